@@ -1,0 +1,137 @@
+"""In-memory session data: the phantom's poses with their dwell windows, and tracker frames.
+
+These are the shared currency of every layer. They are plain arrays, so that a million
+frames cost a few tens of MB and every analysis step is vectorised.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+PHASES: tuple[str, ...] = ("calibration-translation", "calibration-rotation", "evaluation")
+
+
+@dataclass(frozen=True)
+class FrameSet:
+    """Timestamped 6DOF tracker frames, in the tracker's own frame A.
+
+    ``t_s`` is on the same clock as the dwell windows of the matching :class:`PoseTable`.
+    ``position_mm`` is ``δ_AM'`` (n, 3); ``quat_wxyz`` is ``R_AM'`` as scalar-first unit
+    quaternions (n, 4); an invalid frame may hold NaN. ``host_time_s`` and
+    ``device_frame`` are optional provenance (host receive time, the device's own
+    timestamp or frame number) and are carried through untouched.
+    """
+
+    t_s: NDArray[np.float64]
+    position_mm: NDArray[np.float64]
+    quat_wxyz: NDArray[np.float64]
+    valid: NDArray[np.bool_]
+    host_time_s: NDArray[np.float64] | None = None
+    device_frame: NDArray[np.float64] | None = None
+
+    def __post_init__(self) -> None:
+        n = len(self.t_s)
+        if self.position_mm.shape != (n, 3) or self.quat_wxyz.shape != (n, 4):
+            raise ValueError(
+                f"frame arrays disagree: {n} times, positions {self.position_mm.shape}, "
+                f"quaternions {self.quat_wxyz.shape}"
+            )
+        if self.valid.shape != (n,):
+            raise ValueError(f"valid has shape {self.valid.shape}, expected ({n},)")
+        for name in ("host_time_s", "device_frame"):
+            extra = getattr(self, name)
+            if extra is not None and extra.shape != (n,):
+                raise ValueError(f"{name} has shape {extra.shape}, expected ({n},)")
+
+    def __len__(self) -> int:
+        return len(self.t_s)
+
+    @classmethod
+    def empty(cls) -> FrameSet:
+        return cls(
+            t_s=np.zeros(0),
+            position_mm=np.zeros((0, 3)),
+            quat_wxyz=np.zeros((0, 4)),
+            valid=np.zeros(0, dtype=bool),
+        )
+
+    @classmethod
+    def concatenate(cls, parts: list[FrameSet]) -> FrameSet:
+        """Join frame sets in order; provenance columns survive only if every part has them."""
+        parts = [p for p in parts if len(p)]
+        if not parts:
+            return cls.empty()
+
+        def opt(name: str) -> NDArray[np.float64] | None:
+            cols = [getattr(p, name) for p in parts]
+            return None if any(c is None for c in cols) else np.concatenate(cols)
+
+        return cls(
+            t_s=np.concatenate([p.t_s for p in parts]),
+            position_mm=np.concatenate([p.position_mm for p in parts]),
+            quat_wxyz=np.concatenate([p.quat_wxyz for p in parts]),
+            valid=np.concatenate([p.valid for p in parts]),
+            host_time_s=opt("host_time_s"),
+            device_frame=opt("device_frame"),
+        )
+
+    def shifted(self, offset_s: float) -> FrameSet:
+        """A copy with ``offset_s`` added to ``t_s``; the raw arrays are never modified."""
+        return FrameSet(
+            t_s=self.t_s + offset_s,
+            position_mm=self.position_mm,
+            quat_wxyz=self.quat_wxyz,
+            valid=self.valid,
+            host_time_s=self.host_time_s,
+            device_frame=self.device_frame,
+        )
+
+
+@dataclass(frozen=True)
+class PoseTable:
+    """The phantom poses of one session, in protocol order.
+
+    ``intended`` (n, 6) is ``[lr_mm, si_mm, ap_mm, pitch_deg, roll_deg, yaw_deg]`` of H' in H.
+    ``achieved`` (n, 6), when known, is the forward kinematics of the encoder read-back;
+    NaN rows mean "not measured". ``[t_start_s, t_end_s]`` is the dwell window.
+    """
+
+    pose_id: tuple[str, ...]
+    phase: tuple[str, ...]
+    intended: NDArray[np.float64]
+    t_start_s: NDArray[np.float64]
+    t_end_s: NDArray[np.float64]
+    achieved: NDArray[np.float64] | None = None
+    extra: dict[str, object] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        n = len(self.pose_id)
+        if len(self.phase) != n or self.intended.shape != (n, 6):
+            raise ValueError("pose table columns disagree in length")
+        if self.t_start_s.shape != (n,) or self.t_end_s.shape != (n,):
+            raise ValueError("dwell window columns disagree in length")
+        if self.achieved is not None and self.achieved.shape != (n, 6):
+            raise ValueError(f"achieved has shape {self.achieved.shape}, expected ({n}, 6)")
+        bad = sorted(set(self.phase) - set(PHASES))
+        if bad:
+            raise ValueError(f"unknown phase {bad[0]!r}; expected one of {', '.join(PHASES)}")
+
+    def __len__(self) -> int:
+        return len(self.pose_id)
+
+    def mask(self, phase: str) -> NDArray[np.bool_]:
+        return np.array([p == phase for p in self.phase], dtype=bool)
+
+    def shifted(self, offset_s: float) -> PoseTable:
+        return PoseTable(
+            pose_id=self.pose_id,
+            phase=self.phase,
+            intended=self.intended,
+            t_start_s=self.t_start_s + offset_s,
+            t_end_s=self.t_end_s + offset_s,
+            achieved=self.achieved,
+            extra=dict(self.extra),
+        )

@@ -1,0 +1,50 @@
+"""Rigid transforms and the phantom's axis conventions (method notes, section 1).
+
+Axes: LR = X, SI = Y, AP = Z (mm); pitch about LR, roll about SI, yaw about AP (degrees).
+An intended rotation is ``Rotation.from_euler(EULER_SEQ, [pitch, roll, yaw], degrees=True)``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.spatial.transform import Rotation
+
+#: scipy's lower-case sequence: extrinsic rotations about the fixed X, Y, Z axes of H.
+EULER_SEQ = "xyz"
+EULER_CONVENTION = (
+    "scipy Rotation.from_euler('xyz', [pitch_deg, roll_deg, yaw_deg], degrees=True): "
+    "extrinsic rotations about phantom LR (X), SI (Y), AP (Z), applied about H's origin"
+)
+
+TRANSLATION_AXES: tuple[str, ...] = ("lr_mm", "si_mm", "ap_mm")
+ROTATION_AXES: tuple[str, ...] = ("pitch_deg", "roll_deg", "yaw_deg")
+AXES: tuple[str, ...] = TRANSLATION_AXES + ROTATION_AXES
+
+
+def rotation_from_angles_deg(angles_deg: ArrayLike) -> Rotation:
+    """Rotation(s) from ``[pitch, roll, yaw]`` in degrees; accepts shape (3,) or (n, 3)."""
+    return Rotation.from_euler(EULER_SEQ, np.asarray(angles_deg, dtype=float), degrees=True)
+
+
+def angles_deg_from_rotation(rotation: Rotation) -> NDArray[np.float64]:
+    """``[pitch, roll, yaw]`` in degrees of a rotation (or stack of rotations)."""
+    return rotation.as_euler(EULER_SEQ, degrees=True)
+
+
+def pose6_to_rt(pose6: ArrayLike) -> tuple[NDArray[np.float64], Rotation]:
+    """Split ``[lr, si, ap, pitch, roll, yaw]``, shape (6,) or (n, 6), into t and R."""
+    p = np.asarray(pose6, dtype=float)
+    return p[..., :3].copy(), rotation_from_angles_deg(p[..., 3:])
+
+
+def rt_to_pose6(translation_mm: ArrayLike, rotation: Rotation) -> NDArray[np.float64]:
+    """Join a translation and rotation into ``[lr, si, ap, pitch, roll, yaw]``."""
+    t = np.asarray(translation_mm, dtype=float)
+    return np.concatenate([t, angles_deg_from_rotation(rotation)], axis=-1)
+
+
+def pose6_dict(values: ArrayLike) -> dict[str, float]:
+    """The six named values of one pose vector, for JSON documents."""
+    v = np.asarray(values, dtype=float).reshape(6)
+    return {k: float(x) for k, x in zip(AXES, v, strict=True)}

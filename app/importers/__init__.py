@@ -1,0 +1,1 @@
+"""importers layer; see docs/architecture.md."""
