@@ -1,0 +1,100 @@
+// Entry point: trade a one-time ?token= for the session cookie, then route on the hash.
+import { ApiError, get, post } from "./api.js";
+import { errorBox, h, loading, mount } from "./ui.js";
+import { overviewPage } from "./pages/overview.js";
+import { runPage } from "./pages/run.js";
+import { sessionPage } from "./pages/session.js";
+import { trendsPage } from "./pages/trends.js";
+import { importPage } from "./pages/import.js";
+import { adminPage } from "./pages/admin.js";
+
+export const state = { user: null };
+
+const ROUTES = [
+  [/^\/?$/, "overview", () => overviewPage()],
+  [/^\/run$/, "run", (_, q) => runPage(q)],
+  [/^\/sessions\/([^/]+)$/, "overview", (m) => sessionPage(decodeURIComponent(m[1]))],
+  [/^\/devices\/([^/]+)\/trends$/, "overview", (m, q) => trendsPage(decodeURIComponent(m[1]), q)],
+  [/^\/import$/, "import", (_, q) => importPage(q)],
+  [/^\/admin$/, "admin", () => adminPage()],
+];
+
+async function login() {
+  const url = new URL(window.location.href);
+  const token = url.searchParams.get("token");
+  if (!token) return;
+  // Remove the secret from the address bar and history before anything else.
+  url.searchParams.delete("token");
+  window.history.replaceState(null, "", url.pathname + url.search + url.hash);
+  await post("auth/login", { token });
+}
+
+async function whoAmI() {
+  try {
+    state.user = await get("auth/me");
+  } catch (e) {
+    if (e instanceof ApiError && e.status === 401) state.user = null;
+    else throw e;
+  }
+  const who = document.getElementById("who");
+  who.textContent = state.user ? `${state.user.name ?? state.user.username} · ${state.user.role}` : "";
+}
+
+function loginForm(message) {
+  const input = h("input", { type: "password", id: "token-input", autocomplete: "off", required: true });
+  const err = h("div");
+  const form = h("form", { class: "panel", onsubmit: async (ev) => {
+    ev.preventDefault();
+    err.replaceChildren();
+    try {
+      await post("auth/login", { token: input.value.trim() });
+      await whoAmI();
+      route();
+    } catch (e) { err.replaceChildren(errorBox(e)); }
+  } },
+  h("h1", {}, "Sign in"),
+  h("p", {}, message || "Open the login link that `trackqa serve` printed, or paste an API token."),
+  h("div", { class: "row" }, h("label", { class: "grow" }, "API token", input),
+    h("button", { class: "primary", type: "submit" }, "Sign in")),
+  err);
+  mount(form);
+  input.focus();
+}
+
+export function route() {
+  const raw = window.location.hash.replace(/^#/, "") || "/";
+  const [path, query = ""] = raw.split("?");
+  const q = new URLSearchParams(query);
+  for (const a of document.querySelectorAll("[data-nav]")) a.removeAttribute("aria-current");
+  if (!state.user) return loginForm();
+  for (const [re, nav, render] of ROUTES) {
+    const m = path.match(re);
+    if (!m) continue;
+    document.querySelector(`[data-nav="${nav}"]`)?.setAttribute("aria-current", "page");
+    mount(loading());
+    Promise.resolve()
+      .then(() => render(m, q))
+      .catch((e) => mount(h("h1", {}, "Error"), errorBox(e)));
+    return;
+  }
+  mount(h("h1", {}, "Not found"), errorBox(new Error(`no page at #${path}`)), h("a", { href: "#/" }, "Back to the overview"));
+}
+
+async function start() {
+  window.addEventListener("hashchange", route);
+  try {
+    await login();
+  } catch (e) {
+    await whoAmI().catch(() => {});
+    if (!state.user) return loginForm(`The login link was refused: ${e.message}`);
+  }
+  try {
+    await whoAmI();
+  } catch (e) {
+    mount(h("h1", {}, "Error"), errorBox(e));
+    return;
+  }
+  route();
+}
+
+start();

@@ -1,0 +1,65 @@
+// Import recorded data: the CSV pair, PLUS .igs.mha or AlignRT deltas, with the device's mapping.
+import { get, items, request } from "../api.js";
+import { errorBox, h, loading, mount, statusBadge } from "../ui.js";
+
+const FORMATS = [
+  ["csv", "trackqa CSV pair (poses.csv + frames.csv)"],
+  ["plus", "PLUS sequence metafile (.igs.mha) for the frames"],
+  ["alignrt", "AlignRT real-time deltas (RealTimeDeltas_*.txt) for the frames"],
+];
+
+export async function importPage(q) {
+  const [devices, profiles] = await Promise.all([get("devices"), get("profiles")]).then((xs) => xs.map(items));
+  const wanted = q.get("device");
+  const device = h("select", { id: "import-device", name: "device", required: true },
+    devices.map((d) => h("option", { value: d.id, selected: String(d.id) === wanted || undefined }, d.name)));
+  const format = h("select", { id: "import-format", name: "format" }, FORMATS.map(([v, t]) => h("option", { value: v }, t)));
+  const profile = h("select", { id: "import-profile", name: "profile" }, profiles.map((p) => h("option", { value: p.name, selected: p.name === "srs" || undefined }, `${p.name} v${p.version}`)));
+  const poses = h("input", { type: "file", id: "import-poses", name: "poses", accept: ".csv,text/csv", required: true });
+  const frames = h("input", { type: "file", id: "import-frames", name: "frames", required: true });
+  const mapping = h("p", { class: "small muted", id: "import-mapping" });
+  const showMapping = () => {
+    const d = devices.find((x) => String(x.id) === device.value);
+    const m = d?.axis_mapping ?? d?.mapping;
+    mapping.textContent = `Axis mapping of ${d?.name ?? "the device"}: ${m ? JSON.stringify(m) : "identity (none configured)"}`;
+  };
+  device.addEventListener("change", showMapping);
+  showMapping();
+  const out = h("div", { id: "import-result", "aria-live": "polite" });
+  const submit = h("button", { class: "primary", type: "submit", id: "import-submit" }, "Import and analyse");
+  const form = h("form", { class: "panel", onsubmit: async (ev) => {
+    ev.preventDefault();
+    const fd = new FormData();
+    fd.append("poses", poses.files[0]);
+    fd.append("frames", frames.files[0]);
+    fd.append("format", format.value);
+    fd.append("profile", profile.value);
+    submit.disabled = true;
+    out.replaceChildren(loading("Uploading and analysing…"));
+    try {
+      // A retried click must not create a duplicate session.
+      const key = `${device.value}-${poses.files[0].name}-${poses.files[0].size}-${frames.files[0].name}-${frames.files[0].size}-${frames.files[0].lastModified}`;
+      const s = await request("POST", `devices/${device.value}/imports`, { form: fd, headers: { "Idempotency-Key": key } });
+      showResult(s, out);
+    } catch (e) {
+      out.replaceChildren(errorBox(e));
+    } finally {
+      submit.disabled = false;
+    }
+  } },
+  h("div", { class: "row" }, h("label", {}, "Device", device), h("label", {}, "Format", format), h("label", {}, "Tolerance profile", profile)),
+  mapping,
+  h("div", { class: "row" }, h("label", {}, "Poses (poses.csv)", poses), h("label", {}, "Frames (frames.csv, .igs.mha or AlignRT .txt)", frames), submit));
+  mount(h("h1", {}, "Import recorded data"), form, out);
+}
+
+async function showResult(s, out) {
+  const id = s.id ?? s.session_id ?? s.session?.id;
+  let verdict = s.verdict?.status ?? s.verdict ?? null;
+  if (!verdict && id !== undefined) {
+    try { verdict = (await get(`sessions/${id}/result`)).verdict?.status ?? null; } catch { /* shown below as unknown */ }
+  }
+  out.replaceChildren(h("section", { class: "panel notice", id: "import-done", "data-session-id": id ?? "" },
+    h("p", {}, `Imported as session ${id}: `, verdict ? statusBadge(verdict) : statusBadge("none", "no verdict")),
+    h("a", { href: `#/sessions/${id}` }, "Open the result")));
+}

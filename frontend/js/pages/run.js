@@ -1,0 +1,117 @@
+// Run daily QA: choose the set-up, start, follow the SSE progress stream, abort, then go to the result.
+import { API, get, items, post } from "../api.js";
+import { errorBox, fmtDuration, h, mount, statusBadge } from "../ui.js";
+import { FINAL } from "../model.js";
+
+const opt = (value, text, selected) => h("option", { value, selected: selected || undefined }, text);
+
+export async function runPage(q) {
+  const [devices, phantoms, protocols, profiles] = await Promise.all([
+    get("devices"), get("phantoms"), get("protocols"), get("profiles"),
+  ]).then((xs) => xs.map(items));
+  const wanted = q.get("device");
+  const device = h("select", { id: "run-device", required: true },
+    devices.filter((d) => d.active !== false).map((d) => opt(d.id, `${d.name}${d.room ? ` (room ${d.room})` : ""}`, String(d.id) === wanted)));
+  const phantom = h("select", { id: "run-phantom", required: true }, phantoms.map((p) => opt(p.id, p.name)));
+  const protocol = h("select", { id: "run-protocol", required: true },
+    protocols.map((p) => opt(p.name, `${p.name} v${p.version}`, p.name === "daily-quick")));
+  const profile = h("select", { id: "run-profile", required: true },
+    profiles.map((p) => opt(p.name, `${p.name} v${p.version}`, p.name === "srs")));
+  const lightsOn = h("input", { type: "radio", name: "lights", value: "on", id: "lights-on", checked: true });
+  const lightsOff = h("input", { type: "radio", name: "lights", value: "off", id: "lights-off" });
+  const notes = h("textarea", { id: "run-notes", placeholder: "Conditions, anything unusual" });
+  const startBtn = h("button", { class: "primary", type: "submit", id: "run-start" }, "Start");
+  const live = h("section", { class: "panel", id: "run-live", hidden: true, "aria-live": "polite" });
+  const err = h("div");
+
+  const form = h("form", { class: "panel", onsubmit: async (ev) => {
+    ev.preventDefault();
+    err.replaceChildren();
+    startBtn.disabled = true;
+    try {
+      const s = await post("sessions", {
+        device_id: Number(device.value) || device.value,
+        phantom_id: Number(phantom.value) || phantom.value,
+        protocol: protocol.value,
+        profile: profile.value,
+        conditions: { room_lights: lightsOn.checked ? "on" : "off", notes: notes.value },
+      });
+      follow(s, live, () => { startBtn.disabled = false; });
+    } catch (e) {
+      err.replaceChildren(errorBox(e));
+      startBtn.disabled = false;
+    }
+  } },
+  h("div", { class: "row" },
+    h("label", {}, "Device", device), h("label", {}, "Phantom", phantom),
+    h("label", {}, "Protocol", protocol), h("label", {}, "Tolerance profile", profile),
+    h("fieldset", {}, h("legend", {}, "Room lights"),
+      h("label", { class: "inline", for: "lights-on" }, lightsOn, "On"),
+      h("label", { class: "inline", for: "lights-off" }, lightsOff, "Off"))),
+  h("div", { class: "row" }, h("label", { class: "grow" }, "Notes", notes), startBtn),
+  err);
+  mount(h("h1", {}, "Run daily QA"), form, live);
+  device.focus();
+}
+
+function follow(session, live, onEnd) {
+  const bar = h("div");
+  const track = h("div", { class: "progress", role: "progressbar", id: "run-progress", "aria-valuemin": 0,
+    "aria-valuemax": 100, "aria-valuenow": 0, "aria-label": "Session progress" }, bar);
+  const text = h("p", { id: "run-progress-text" }, "Queued…");
+  const statusEl = h("p", {}, statusBadge("pending", "queued"));
+  const err = h("div");
+  const abort = h("button", { class: "danger", type: "button", id: "run-abort", onclick: async () => {
+    abort.disabled = true;
+    try { await post(`sessions/${session.id}/abort`); } catch (e) { err.replaceChildren(errorBox(e)); abort.disabled = false; }
+  } }, "Abort");
+  live.hidden = false;
+  live.replaceChildren(h("h2", {}, `Session ${session.id}`), statusEl, track, text, h("div", { class: "row" }, abort), err);
+
+  const es = new EventSource(`${API}/sessions/${session.id}/events`);
+  let done = false;
+  const finish = (status, reason) => {
+    if (done) return;
+    done = true;
+    es.close();
+    abort.disabled = true;
+    onEnd();
+    if (status === "completed") {
+      window.location.hash = `#/sessions/${session.id}`;
+    } else {
+      statusEl.replaceChildren(statusBadge(status === "aborted" ? "tolerance" : "action", status));
+      if (reason) err.replaceChildren(errorBox(new Error(reason)));
+      live.append(h("p", {}, h("a", { href: `#/sessions/${session.id}` }, "Open the session")));
+    }
+  };
+  const onData = (ev) => {
+    let d;
+    try { d = JSON.parse(ev.data); } catch { return; }
+    const status = d.status ?? d.session_status;
+    if (status) statusEl.replaceChildren(statusBadge(status === "completed" ? "ok" : "pending", status));
+    const k = d.k ?? d.pose_k ?? d.progress?.k;
+    const n = d.n ?? d.pose_n ?? d.progress?.n;
+    if (Number.isFinite(k) && Number.isFinite(n) && n > 0) {
+      const pct = Math.round((100 * k) / n);
+      bar.style.width = `${pct}%`;
+      track.setAttribute("aria-valuenow", pct);
+      text.textContent = `${d.phase ?? ""} · pose ${k} of ${n}${d.pose_id ? ` (${d.pose_id})` : ""} · ETA ${fmtDuration(d.eta_s)}`;
+    } else if (d.phase || status) {
+      text.textContent = `${d.phase ?? status}`;
+    }
+    if (status && FINAL.has(status)) {
+      if (status === "completed") { bar.style.width = "100%"; track.setAttribute("aria-valuenow", 100); }
+      finish(status, d.reason ?? d.failure_reason);
+    }
+  };
+  es.onmessage = onData;
+  for (const type of ["progress", "status", "done", "end", "final"]) es.addEventListener(type, onData);
+  es.onerror = async () => {
+    if (done) return;
+    // The stream ended or broke: ask the server for the final state instead of guessing.
+    try {
+      const s = await get(`sessions/${session.id}`);
+      if (FINAL.has(s.status)) finish(s.status, s.failure_reason ?? s.reason);
+    } catch (e) { err.replaceChildren(errorBox(e)); }
+  };
+}

@@ -1,0 +1,217 @@
+// Session result: verdict, 3D intended-vs-measured plot, Table I, calibration, poses, downloads.
+import { API, ApiError, get, post } from "../api.js";
+import { AXES, AXIS_LABEL, classify, current, errorBox, fmtNum, fmtTime, h, levelsFor, mount, plot, statusBadge, STATUS } from "../ui.js";
+import { sessionOperator, sessionTime } from "../model.js";
+import { state } from "../app.js";
+
+// The seed's angular states, in its order; a result may hold only some of them.
+const STATE_ORDER = ["none", "pitch1", "pitch5", "roll1", "roll5", "yaw1", "yaw5"];
+const STATE_LABEL = { none: "No rotation", pitch1: "Pitch 1°", pitch5: "Pitch 5°", roll1: "Roll 1°", roll5: "Roll 5°", yaw1: "Yaw 1°", yaw5: "Yaw 5°" };
+
+export async function sessionPage(id) {
+  const session = await get(`sessions/${id}`);
+  const head = h("div", { class: "panel" },
+    h("h1", {}, `Session ${session.id}`),
+    h("p", { class: "muted" }, [
+      session.device_name ?? (session.device_id !== undefined ? `device ${session.device_id}` : null),
+      session.protocol_name ?? session.protocol?.name ?? session.protocol,
+      `status ${session.status}`, fmtTime(sessionTime(session)), `by ${sessionOperator(session)}`,
+    ].filter((x) => x && typeof x !== "object").join(" · ")));
+  if (session.status !== "completed") {
+    mount(head, errorBox(new Error(`This session is ${session.status}${session.failure_reason ? `: ${session.failure_reason}` : ""}; it has no result.`)),
+      downloads(id));
+    return;
+  }
+  let result;
+  try {
+    result = await get(`sessions/${id}/result`);
+  } catch (e) {
+    if (e instanceof ApiError) { mount(head, errorBox(e), downloads(id)); return; }
+    throw e;
+  }
+  const gen = mount(head, verdictPanel(result), plotPanel(result), tablePanel(result),
+    h("div", { class: "grid2" }, calibrationPanel(result), h("div", {}, downloads(id), reanalyzePanel(id))),
+    posesPanel(result));
+  if (gen === current()) await drawPlot(result);
+}
+
+function verdictPanel(r) {
+  const v = r.verdict ?? {};
+  const s = STATUS[v.status] ?? { icon: "?", text: v.status };
+  return h("section", { class: "panel", id: "verdict", "data-status": v.status ?? "" },
+    h("div", { class: "verdict" },
+      h("span", { class: `big ${v.status}` }, h("span", { "aria-hidden": "true" }, `${s.icon} `), s.text.toUpperCase()),
+      h("div", {},
+        h("div", {}, `Profile ${v.profile} v${v.profile_version} · ${v.n_judged} poses judged, ${v.n_not_judged} outside the judged workspace`),
+        h("div", { class: "muted small" }, `Protocol ${r.protocol ? `${r.protocol.name} v${r.protocol.version}` : "—"} · reference: ${r.reference} · software ${r.software_version}`))),
+    v.reasons?.length
+      ? h("ul", { class: "reasons", id: "verdict-reasons" }, v.reasons.map((x) => h("li", {}, statusBadge(x.level), " ", x.message)))
+      : h("p", { class: "muted" }, "Every judged pose is inside the tolerance."));
+}
+
+// --- 3D plot -------------------------------------------------------------------------------
+
+export function evalStates(r) {
+  const present = new Set((r.evaluation?.poses ?? []).map((p) => p.angular_state));
+  return [...STATE_ORDER.filter((s) => present.has(s)), ...[...present].filter((s) => !STATE_ORDER.includes(s)).sort()];
+}
+
+// Traces for one angular state: intended (x), measured (o, error magnified), error vectors,
+// and untracked poses when there are any. The browser tests count these.
+export function plotTraces(r, stateName, factor) {
+  const poses = (r.evaluation?.poses ?? []).filter((p) => p.angular_state === stateName);
+  const tracked = poses.filter((p) => p.tracked && p.error);
+  const untracked = poses.filter((p) => !(p.tracked && p.error));
+  const xyz = (ps, f) => ({ x: ps.map((p) => f(p, "lr_mm")), y: ps.map((p) => f(p, "si_mm")), z: ps.map((p) => f(p, "ap_mm")) });
+  const shown = (p, k) => p.intended[k] + factor * p.error[k];
+  const seg = { x: [], y: [], z: [] };
+  for (const p of tracked) {
+    for (const [a, k] of [["x", "lr_mm"], ["y", "si_mm"], ["z", "ap_mm"]]) seg[a].push(p.intended[k], shown(p, k), null);
+  }
+  const hover = tracked.map((p) => `${p.pose_id}<br>error LR ${fmtNum(p.error.lr_mm)} SI ${fmtNum(p.error.si_mm)} AP ${fmtNum(p.error.ap_mm)} mm<br>status ${p.status ?? "not judged"}`);
+  const traces = [
+    { type: "scatter3d", mode: "markers", name: "intended (x)", ...xyz(poses, (p, k) => p.intended[k]),
+      marker: { symbol: "x", size: 5, color: "#24292f" }, text: poses.map((p) => p.pose_id), hovertemplate: "%{text}<br>intended<extra></extra>" },
+    { type: "scatter3d", mode: "markers", name: `measured (o), error ×${factor}`, ...xyz(tracked, shown),
+      marker: { symbol: "circle-open", size: 6, color: "#1f6feb" }, text: hover, hovertemplate: "%{text}<extra></extra>" },
+    { type: "scatter3d", mode: "lines", name: `error ×${factor}`, ...seg, line: { color: "#cf222e", width: 4 }, hoverinfo: "skip" },
+  ];
+  if (untracked.length) {
+    traces.push({ type: "scatter3d", mode: "markers", name: "untracked ✖", ...xyz(untracked, (p, k) => p.intended[k]),
+      marker: { symbol: "diamond", size: 7, color: "#cf222e" }, text: untracked.map((p) => `${p.pose_id}: not tracked`), hovertemplate: "%{text}<extra></extra>" });
+  }
+  return traces;
+}
+
+function plotPanel(r) {
+  const states = evalStates(r);
+  const tabs = h("div", { class: "tabs", role: "group", "aria-label": "Angular state", id: "state-tabs" },
+    states.map((s, i) => h("button", { type: "button", "data-state": s, "aria-pressed": i === 0 ? "true" : "false",
+      onclick: (ev) => {
+        for (const b of tabs.querySelectorAll("button")) b.setAttribute("aria-pressed", "false");
+        ev.currentTarget.setAttribute("aria-pressed", "true");
+        drawPlot(r);
+      } }, STATE_LABEL[s] ?? s)));
+  const factor = h("input", { type: "number", id: "magnify", min: 1, max: 1000, step: 1, value: 20, style: "width: 6em", onchange: () => drawPlot(r) });
+  return h("section", { class: "panel" },
+    h("h2", {}, "Intended vs measured positions"),
+    h("div", { class: "row" }, tabs, h("label", { class: "inline" }, "Magnify errors ×", factor)),
+    h("div", { class: "plot plot3d", id: "plot3d", role: "img", "aria-label": "3D plot of intended and measured positions in mm" }),
+    h("p", { class: "small muted" }, "x: intended position · o: measured position with its error magnified by the factor · red: error vector."));
+}
+
+async function drawPlot(r) {
+  const el = document.getElementById("plot3d");
+  if (!el) return;
+  const stateName = document.querySelector("#state-tabs [aria-pressed='true']")?.dataset.state;
+  const factor = Math.max(1, Number(document.getElementById("magnify").value) || 1);
+  if (!stateName) { el.replaceChildren(h("p", { class: "muted" }, "No evaluation poses in this result.")); return; }
+  el.dataset.state = stateName;
+  const axis = (t) => ({ title: { text: t } });
+  try {
+    if (window.Plotly && el.data) window.Plotly.purge(el);
+    await plot(el, plotTraces(r, stateName, factor), {
+      margin: { l: 0, r: 0, t: 10, b: 0 }, legend: { x: 0, y: 1 },
+      scene: { xaxis: axis("LR (mm)"), yaxis: axis("SI (mm)"), zaxis: axis("AP (mm)"), aspectmode: "cube" },
+      uirevision: "keep",
+    });
+  } catch (e) {
+    el.replaceChildren(errorBox(e));
+  }
+}
+
+// --- tables ----------------------------------------------------------------------------------
+
+function rmseCell(value, profile, axis) {
+  const lv = levelsFor(profile, axis);
+  const st = classify(value, lv);
+  const s = STATUS[st];
+  const unit = axis.endsWith("_mm") ? "mm" : "°";
+  return h("td", { class: `num cell-${st}`, "data-status": st,
+    title: lv ? `${s.text}: tolerance ${lv.tol} ${unit}, action ${lv.act} ${unit}` : "" },
+  fmtNum(value), value === null || value === undefined ? null : h("span", { class: "cell-icon", "aria-label": s.text }, s.icon));
+}
+
+function tablePanel(r) {
+  const rows = r.evaluation?.table_i ?? [];
+  const prof = r.profile;
+  const maxRow = r.evaluation?.max_rmse;
+  return h("section", { class: "panel" },
+    h("h2", {}, "RMSE per position and axis (Table I)"),
+    h("p", { class: "small muted" }, prof
+      ? `Cells against ${prof.name} v${prof.version}: ✔ ≤ ${prof.translation_tolerance_mm} mm / ${prof.rotation_tolerance_deg}° · ▲ tolerance ≤ ${prof.translation_action_mm} mm / ${prof.rotation_action_deg}° · ✖ action above.`
+      : "No profile snapshot in this result."),
+    h("div", { class: "table-wrap" }, h("table", { id: "rmse-table" },
+      h("thead", {}, h("tr", {}, h("th", {}, "Position (mm)"), AXES.map((a) => h("th", { scope: "col" }, `RMSE ${AXIS_LABEL[a]}`)), h("th", {}, "Poses"))),
+      h("tbody", {},
+        rows.map((row) => h("tr", { "data-group": row.group }, h("th", { scope: "row" }, row.label), AXES.map((a) => rmseCell(row.rmse?.[a], prof, a)), h("td", { class: "num" }, row.n_poses))),
+        maxRow ? h("tr", { "data-group": "max" }, h("th", { scope: "row" }, "Maximum (all tracked)"), AXES.map((a) => rmseCell(maxRow[a], prof, a)), h("td", {})) : null))));
+}
+
+function vec(v, unit) {
+  return Array.isArray(v) ? `[${v.map((x) => fmtNum(x)).join(", ")}] ${unit}` : "—";
+}
+
+function calibrationPanel(r) {
+  const c = r.calibration ?? {};
+  const res = c.residuals ?? {};
+  const u = c.uncertainty ?? {};
+  const kv = (k, v) => [h("dt", {}, k), h("dd", {}, v)];
+  return h("section", { class: "panel", id: "calibration" },
+    h("h2", {}, "Calibration"),
+    h("dl", { class: "kv" },
+      kv("Method", c.method ?? "—"),
+      kv("Lever arm |δHN|", `${fmtNum(c.lever_arm_mm, 2)} mm`),
+      kv("Poses used", Object.entries(c.n_poses ?? {}).map(([k, n]) => `${k}: ${n}`).join(", ") || "—"),
+      kv("Residual translation RMS / max", `${fmtNum(res.translation_rms_mm)} / ${fmtNum(res.translation_max_mm)} mm`),
+      kv("Residual rotation RMS / max", `${fmtNum(res.rotation_rms_deg)} / ${fmtNum(res.rotation_max_deg)} °`),
+      kv("δHN", vec(c.delta_HN_mm, "mm")), kv("δAM", vec(c.delta_AM_mm, "mm")), kv("δBM", vec(c.delta_BM_mm, "mm")),
+      kv("u(R_HA) (1σ)", vec(u.R_HA_deg, "°")), kv("u(δHN) (1σ)", vec(u.delta_HN_mm, "mm")),
+      kv("u(δAM) (1σ)", vec(u.delta_AM_mm, "mm")), kv("u(R_AM) (1σ)", vec(u.R_AM_deg, "°")),
+      kv("Condition number", fmtNum(c.condition_number, 2)),
+      kv("Time offset", `${fmtNum(r.time_offset_s)} s`)));
+}
+
+function downloads(id) {
+  const a = (path, name, text) => h("a", { class: "button", href: `${API}/sessions/${id}/${path}`, download: name }, text);
+  return h("section", { class: "panel", id: "downloads" }, h("h2", {}, "Downloads"),
+    h("div", { class: "row" }, a("result", `session-${id}-result.json`, "Result JSON"), a("frames.csv", `session-${id}-frames.csv`, "frames.csv"), a("poses.csv", `session-${id}-poses.csv`, "poses.csv")));
+}
+
+function reanalyzePanel(id) {
+  const role = state.user?.role;
+  if (role !== "physicist" && role !== "admin") return null;
+  const method = h("select", { id: "reanalyze-method" }, h("option", { value: "joint" }, "joint"), h("option", { value: "sequential" }, "sequential"));
+  const out = h("div");
+  const btn = h("button", { type: "button", id: "reanalyze", onclick: async () => {
+    btn.disabled = true;
+    out.replaceChildren(h("p", { class: "loading" }, "Reanalysing…"));
+    try {
+      await post(`sessions/${id}/reanalyze`, { method: method.value });
+      out.replaceChildren(h("p", { class: "notice" }, "A new result was stored; the old one is kept."));
+      setTimeout(() => sessionPage(id).catch((e) => out.replaceChildren(errorBox(e))), 600);
+    } catch (e) { out.replaceChildren(errorBox(e)); btn.disabled = false; }
+  } }, "Reanalyze");
+  return h("section", { class: "panel" }, h("h2", {}, "Reanalysis"),
+    h("p", { class: "small muted" }, "Runs the analysis again on the stored raw data with the current software; the old result stays."),
+    h("div", { class: "row" }, h("label", {}, "Method", method), btn), out);
+}
+
+function posesPanel(r) {
+  const poses = r.evaluation?.poses ?? [];
+  const untracked = poses.filter((p) => !p.tracked);
+  return h("section", { class: "panel", id: "poses" },
+    h("h2", {}, "Evaluation poses"),
+    untracked.length
+      ? h("div", { class: "error", id: "untracked" }, `${untracked.length} pose(s) not tracked: ${untracked.map((p) => p.pose_id).join(", ")}`)
+      : h("p", { class: "muted small", id: "untracked" }, "Every evaluation pose was tracked."),
+    h("details", {}, h("summary", {}, `All ${poses.length} evaluation poses`),
+      h("div", { class: "table-wrap" }, h("table", {},
+        h("thead", {}, h("tr", {}, ["Pose", "Position", "State", "Frames (valid/total)", "Valid (%)"].map((t) => h("th", {}, t)),
+          AXES.map((a) => h("th", {}, `Error ${AXIS_LABEL[a]}`)), h("th", {}, "Status"))),
+        h("tbody", {}, poses.map((p) => h("tr", { class: p.tracked ? "" : "untracked" },
+          h("td", {}, p.pose_id), h("td", {}, p.position), h("td", {}, p.angular_state),
+          h("td", { class: "num" }, `${p.n_frames}/${p.n_total}`), h("td", { class: "num" }, fmtNum(100 * p.valid_fraction, 1)),
+          AXES.map((a) => h("td", { class: "num" }, fmtNum(p.error?.[a]))),
+          h("td", {}, p.tracked ? (p.status ? statusBadge(p.status) : statusBadge("none")) : statusBadge("action", "untracked")))))))));
+}

@@ -1,0 +1,95 @@
+// Device history: time series per metric with tolerance/action bands; click a point to open it.
+import { get, qs } from "../api.js";
+import { AXES, AXIS_LABEL, current, errorBox, h, loading, mount, plot } from "../ui.js";
+import { trendLevels, trendPoints } from "../model.js";
+
+const SIX = AXES.map((a) => `max_rmse.${a}`);
+const VERDICT_COLOR = { ok: "#1a7f37", tolerance: "#bf8700", action: "#cf222e" };
+const LIGHT_SYMBOL = { on: "circle", off: "diamond-open", unknown: "square" };
+const dateInput = (d) => d.toISOString().slice(0, 10);
+
+export async function trendsPage(deviceId, q) {
+  const device = await get(`devices/${deviceId}`);
+  const metric = h("select", { id: "trend-metric" },
+    h("option", { value: "six" }, "The six maximal RMSEs"),
+    SIX.map((m) => h("option", { value: m }, `Max RMSE ${AXIS_LABEL[m.split(".")[1]]}`)),
+    h("option", { value: "custom" }, "Other metric…"));
+  const custom = h("input", { id: "trend-custom", placeholder: "e.g. table_i.iso.si_mm", hidden: true });
+  const from = h("input", { type: "date", id: "trend-from", value: q.get("from") ?? dateInput(new Date(Date.now() - 90 * 86400000)) });
+  const to = h("input", { type: "date", id: "trend-to", value: q.get("to") ?? dateInput(new Date()) });
+  const out = h("div", { id: "trend-plots" });
+  const redraw = () => draw(deviceId, metric.value === "custom" ? [custom.value.trim()].filter(Boolean) : metric.value === "six" ? SIX : [metric.value], from.value, to.value, out);
+  metric.addEventListener("change", () => { custom.hidden = metric.value !== "custom"; if (metric.value !== "custom") redraw(); });
+  for (const el of [custom, from, to]) el.addEventListener("change", redraw);
+  mount(
+    h("h1", {}, `Trends · ${device.name}`),
+    h("div", { class: "panel row" }, h("label", {}, "Metric", metric), custom, h("label", {}, "From", from), h("label", {}, "To", to),
+      h("span", { class: "small muted" }, "Colour: verdict (✔ ok green, ▲ tolerance amber, ✖ action red) · ● lights on, ◇ lights off · click a point to open its session")),
+    out);
+  await redraw();
+}
+
+async function draw(deviceId, metrics, from, to, out) {
+  out.replaceChildren(loading());
+  const gen = current();
+  const toEnd = to ? `${to}T23:59:59` : undefined;
+  let answers;
+  try {
+    answers = await Promise.all(metrics.map((m) => get(`devices/${deviceId}/trends${qs({ metric: m, from: from || undefined, to: toEnd })}`)));
+  } catch (e) {
+    if (gen === current()) out.replaceChildren(errorBox(e));
+    return;
+  }
+  if (gen !== current()) return;
+  if (!metrics.length) { out.replaceChildren(h("p", { class: "muted" }, "Enter a metric name.")); return; }
+  const divs = metrics.map((m) => h("div", { class: "plot trend-plot", "data-metric": m, role: "img", "aria-label": `Trend of ${m}` }));
+  out.replaceChildren(h("div", { class: metrics.length > 1 ? "cards" : "" }, divs.map((d) => h("div", { class: "panel" }, d))));
+  if (metrics.length > 1) out.firstChild.style.gridTemplateColumns = "repeat(auto-fill, minmax(520px, 1fr))";
+  await Promise.all(answers.map((a, i) => drawOne(divs[i], metrics[i], a, from, toEnd)));
+}
+
+async function drawOne(el, metric, answer, from, to) {
+  const pts = trendPoints(answer);
+  const lv = trendLevels(answer);
+  const axis = metric.split(".").pop();
+  const unit = lv.unit || (axis.endsWith("_deg") ? "°" : "mm");
+  const label = AXIS_LABEL[axis] ? `${metric.startsWith("max_rmse") ? "Max RMSE " : ""}${AXIS_LABEL[axis]}` : `${metric} (${unit})`;
+  if (!pts.length) {
+    el.replaceChildren(h("p", { class: "muted" }, `${label}: no sessions in this range.`));
+    return;
+  }
+  const groups = new Map();
+  for (const p of pts) {
+    const key = `${p.verdict ?? "none"}|${p.lights}`;
+    if (!groups.has(key)) groups.set(key, []);
+    groups.get(key).push(p);
+  }
+  const traces = [...groups.entries()].map(([key, ps]) => {
+    const [verdict, lights] = key.split("|");
+    return { type: "scatter", mode: "markers", name: `${verdict} · lights ${lights}`,
+      x: ps.map((p) => p.t), y: ps.map((p) => p.value), customdata: ps.map((p) => p.session_id),
+      marker: { color: VERDICT_COLOR[verdict] ?? "#6e7781", symbol: LIGHT_SYMBOL[lights], size: 8, line: { width: 1.5, color: VERDICT_COLOR[verdict] ?? "#6e7781" } },
+      hovertemplate: `session %{customdata}<br>%{x}<br>%{y:.3f} ${unit}<br>${verdict}, lights ${lights}<extra></extra>` };
+  });
+  const ymax = Math.max(...pts.map((p) => p.value), (lv.act ?? 0) * 1.3);
+  const band = (y0, y1, color, name) => ({ type: "rect", xref: "paper", x0: 0, x1: 1, y0, y1, fillcolor: color, opacity: 0.18, line: { width: 0 }, layer: "below", name });
+  const shapes = [];
+  if (lv.tol !== null) shapes.push(band(0, lv.tol, "#1a7f37", "ok"));
+  if (lv.tol !== null && lv.act !== null) shapes.push(band(lv.tol, lv.act, "#bf8700", "tolerance"));
+  if (lv.act !== null) shapes.push(band(lv.act, ymax * 1.05, "#cf222e", "action"));
+  const annotations = [];
+  if (lv.tol !== null) annotations.push({ xref: "paper", x: 1, y: lv.tol, text: `tolerance ${lv.tol} ${unit}`, showarrow: false, xanchor: "right", yanchor: "bottom", font: { size: 10 } });
+  if (lv.act !== null) annotations.push({ xref: "paper", x: 1, y: lv.act, text: `action ${lv.act} ${unit}`, showarrow: false, xanchor: "right", yanchor: "bottom", font: { size: 10 } });
+  await plot(el, traces, {
+    title: { text: label, font: { size: 14 } }, height: 320, shapes, annotations,
+    xaxis: { title: { text: "Session date (local time)" }, type: "date", range: from && to ? [from, to] : undefined },
+    yaxis: { title: { text: label }, rangemode: "tozero", range: [0, ymax * 1.05] },
+    legend: { orientation: "h", y: -0.3 }, margin: { l: 60, r: 10, t: 36, b: 60 },
+  });
+  el.dataset.points = String(pts.length);
+  el.dataset.bands = String(shapes.length);
+  el.on("plotly_click", (ev) => {
+    const id = ev.points?.[0]?.customdata;
+    if (id !== undefined) window.location.hash = `#/sessions/${id}`;
+  });
+}

@@ -1,0 +1,97 @@
+// Small DOM helpers shared by the pages.
+export function h(tag, attrs = {}, ...children) {
+  const el = document.createElement(tag);
+  for (const [k, v] of Object.entries(attrs || {})) {
+    if (v === undefined || v === null || v === false) continue;
+    if (k === "class") el.className = v;
+    else if (k.startsWith("on")) el.addEventListener(k.slice(2), v);
+    else if (k === "html") el.innerHTML = v;
+    else el.setAttribute(k, v === true ? "" : v);
+  }
+  for (const c of children.flat()) {
+    if (c === undefined || c === null || c === false) continue;
+    el.append(c instanceof Node ? c : document.createTextNode(String(c)));
+  }
+  return el;
+}
+
+export const STATUS = {
+  ok: { icon: "✔", text: "OK" },
+  tolerance: { icon: "▲", text: "Tolerance" },
+  action: { icon: "✖", text: "Action" },
+  overdue: { icon: "⏰", text: "Overdue" },
+  pending: { icon: "○", text: "Not done today" },
+  none: { icon: "–", text: "Not judged" },
+  failed: { icon: "✖", text: "Failed" },
+};
+
+export function statusBadge(status, label) {
+  const s = STATUS[status] || { icon: "•", text: status || "unknown" };
+  return h("span", { class: `status ${STATUS[status] ? status : "none"}`, "data-status": status || "" },
+    h("span", { "aria-hidden": "true" }, s.icon), label || s.text);
+}
+
+export function loading(text = "Loading…") {
+  return h("p", { class: "loading", role: "status" }, text);
+}
+
+export function errorBox(err) {
+  return h("div", { class: "error", role: "alert" }, err?.message || String(err));
+}
+
+export function fmtTime(iso) {
+  if (!iso) return "—";
+  const d = new Date(iso);
+  if (Number.isNaN(d.getTime())) return String(iso);
+  return d.toLocaleString(undefined, { year: "numeric", month: "short", day: "2-digit", hour: "2-digit", minute: "2-digit" });
+}
+
+export function fmtNum(v, digits = 3) {
+  return v === null || v === undefined || Number.isNaN(v) ? "—" : Number(v).toFixed(digits);
+}
+
+export function fmtDuration(s) {
+  if (s === null || s === undefined || !Number.isFinite(s)) return "—";
+  s = Math.max(0, Math.round(s));
+  const m = Math.floor(s / 60);
+  return m ? `${m} min ${s % 60} s` : `${s} s`;
+}
+
+// Axis names of the six-vector and their units.
+export const AXES = ["lr_mm", "si_mm", "ap_mm", "pitch_deg", "roll_deg", "yaw_deg"];
+export const AXIS_LABEL = {
+  lr_mm: "LR (mm)", si_mm: "SI (mm)", ap_mm: "AP (mm)",
+  pitch_deg: "Pitch (°)", roll_deg: "Roll (°)", yaw_deg: "Yaw (°)",
+};
+
+// Classify a value against a profile's levels for one axis ("_mm" translation, "_deg" rotation).
+export function levelsFor(profile, axis) {
+  if (!profile) return null;
+  return axis.endsWith("_mm")
+    ? { tol: profile.translation_tolerance_mm, act: profile.translation_action_mm }
+    : { tol: profile.rotation_tolerance_deg, act: profile.rotation_action_deg };
+}
+
+export function classify(value, lv) {
+  if (value === null || value === undefined || !lv) return "none";
+  if (value > lv.act) return "action";
+  if (value > lv.tol) return "tolerance";
+  return "ok";
+}
+
+// Render into the main panel, keeping a reference so stale async work can tell it lost.
+let generation = 0;
+export function mount(...children) {
+  const main = document.getElementById("main");
+  main.replaceChildren(...children);
+  return ++generation;
+}
+export const current = () => generation;
+
+// A Plotly.newPlot that waits for the deferred bundle and shows errors in place.
+export async function plot(el, data, layout, config = {}) {
+  for (let i = 0; i < 100 && !window.Plotly; i++) await new Promise((r) => setTimeout(r, 50));
+  if (!window.Plotly) throw new Error("plotly.js did not load from /vendor/plotly.min.js");
+  return window.Plotly.newPlot(el, data, { margin: { l: 60, r: 20, t: 30, b: 50 }, ...layout },
+    { displaylogo: false, responsive: true, ...config });
+}
