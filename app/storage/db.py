@@ -1,0 +1,152 @@
+"""Engines, sessions and schema migration for SQLite (default) and PostgreSQL.
+
+Usage::
+
+    from app.storage.db import Database, init_db
+
+    init_db(url)                    # alembic upgrade head; what ``trackqa serve`` does
+    db = Database(url)              # engine + sessionmaker
+    with db.transaction() as s:     # commits on success, rolls back on error
+        s.add(...)
+    with db.session() as s:         # plain session, you commit
+        ...
+    db.dispose()
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+from sqlalchemy import Engine, create_engine, event
+from sqlalchemy.engine import make_url
+from sqlalchemy.orm import Session, sessionmaker
+
+DEFAULT_DATABASE_URL = "sqlite:///./trackqa.db"
+URL_ENV = "TRACKQA_DATABASE_URL"
+#: How long a SQLite writer waits for another one before giving up (the worker and the API
+#: write from different threads).
+SQLITE_BUSY_TIMEOUT_MS = 30_000
+
+
+class DatabaseError(RuntimeError):
+    """A database URL or schema problem the user can fix."""
+
+
+def resolve_url(url: str | None = None) -> str:
+    """The URL to use: ``url``, else ``$TRACKQA_DATABASE_URL``, else the SQLite default.
+
+    ``postgresql://`` and ``postgres://`` are taken to mean the psycopg 3 driver, the one
+    installed.
+    """
+    url = url or os.environ.get(URL_ENV) or DEFAULT_DATABASE_URL
+    for prefix in ("postgres://", "postgresql://"):
+        if url.startswith(prefix):
+            return "postgresql+psycopg://" + url[len(prefix) :]
+    return url
+
+
+def _sqlite_on_connect(dbapi_conn: Any, _record: Any) -> None:
+    cur = dbapi_conn.cursor()
+    try:
+        cur.execute("PRAGMA foreign_keys=ON")
+        cur.execute(f"PRAGMA busy_timeout={SQLITE_BUSY_TIMEOUT_MS}")
+        # WAL lets the API read while the worker writes; not available for :memory:.
+        cur.execute("PRAGMA journal_mode=WAL")
+        cur.execute("PRAGMA synchronous=NORMAL")
+    finally:
+        cur.close()
+
+
+def make_engine(url: str | None = None, **kwargs: Any) -> Engine:
+    """An engine for ``url`` (see :func:`resolve_url`), with SQLite set up for threads and WAL."""
+    url = resolve_url(url)
+    try:
+        parsed = make_url(url)
+    except Exception as exc:  # sqlalchemy.exc.ArgumentError and friends
+        raise DatabaseError(f"invalid database URL {url!r}: {exc}") from None
+    backend = parsed.get_backend_name()
+    if backend == "sqlite":
+        kwargs.setdefault("connect_args", {})
+        kwargs["connect_args"].setdefault("check_same_thread", False)
+        kwargs["connect_args"].setdefault("timeout", SQLITE_BUSY_TIMEOUT_MS / 1000)
+        database = parsed.database
+        if database and database != ":memory:":
+            parent = Path(database).expanduser().resolve().parent
+            if not parent.is_dir():
+                raise DatabaseError(f"database directory {parent} does not exist")
+        engine = create_engine(parsed, **kwargs)
+        event.listen(engine, "connect", _sqlite_on_connect)
+        return engine
+    if backend == "postgresql":
+        kwargs.setdefault("pool_pre_ping", True)
+        return create_engine(parsed, **kwargs)
+    raise DatabaseError(f"unsupported database {backend!r} in {url!r}; use sqlite or postgresql")
+
+
+class Database:
+    """An engine and its sessionmaker; the handle every repository, job and route receives."""
+
+    def __init__(self, url: str | None = None, *, engine: Engine | None = None) -> None:
+        self.engine = engine if engine is not None else make_engine(url)
+        self.url = self.engine.url.render_as_string(hide_password=False)
+        self.sessionmaker: sessionmaker[Session] = sessionmaker(self.engine, expire_on_commit=False)
+
+    @property
+    def dialect(self) -> str:
+        return self.engine.dialect.name
+
+    def session(self) -> Session:
+        return self.sessionmaker()
+
+    @contextmanager
+    def transaction(self) -> Iterator[Session]:
+        """A session in a transaction: committed on success, rolled back on an exception."""
+        with self.sessionmaker.begin() as s:
+            yield s
+
+    def dispose(self) -> None:
+        self.engine.dispose()
+
+    def __repr__(self) -> str:
+        return f"Database({self.engine.url.render_as_string(hide_password=True)!r})"
+
+
+def migrations_dir() -> Path:
+    """The Alembic script directory: ``migrations/`` at the top of the source tree."""
+    candidates = [Path(__file__).resolve().parents[2] / "migrations", Path.cwd() / "migrations"]
+    for c in candidates:
+        if (c / "env.py").is_file():
+            return c
+    raise DatabaseError(
+        "cannot find the migrations/ directory (looked in "
+        + ", ".join(str(c) for c in candidates)
+        + ")"
+    )
+
+
+def alembic_config(url: str | None = None) -> Any:
+    """An Alembic ``Config`` for ``url`` without needing ``alembic.ini`` on disk."""
+    from alembic.config import Config
+
+    cfg = Config()
+    cfg.set_main_option("script_location", str(migrations_dir()))
+    # ConfigParser interpolates '%': escape it (URL-encoded passwords contain it).
+    cfg.set_main_option("sqlalchemy.url", resolve_url(url).replace("%", "%%"))
+    return cfg
+
+
+def init_db(url: str | None = None) -> None:
+    """Bring the database at ``url`` to the newest schema (``alembic upgrade head``)."""
+    from alembic import command
+
+    command.upgrade(alembic_config(url), "head")
+
+
+def downgrade_db(url: str | None = None, revision: str = "base") -> None:
+    from alembic import command
+
+    command.downgrade(alembic_config(url), revision)

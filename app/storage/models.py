@@ -1,0 +1,405 @@
+"""The database schema: SQLAlchemy 2 typed ORM models.
+
+Design rules:
+
+* **Raw data is immutable.** A :class:`PoseBlock` (one pose's six-vectors plus every tracker
+  frame received since the previous pose, as one binary blob) is written once and never
+  updated; the ORM refuses it (see :func:`_refuse_immutable_changes`) and on PostgreSQL a
+  trigger does too.
+* **Results are versioned.** Re-analysis adds a new :class:`AnalysisResult` for the same
+  session and flips ``is_current``; old results stay, with snapshots of the protocol and
+  tolerance profile they were judged with.
+* **The audit log is append-only**, in the ORM and (on PostgreSQL) by trigger.
+* Timestamps are timezone-aware UTC everywhere (:class:`UTCDateTime`), on SQLite as well.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+from typing import Any
+
+from sqlalchemy import (
+    JSON,
+    Boolean,
+    DateTime,
+    Double,
+    ForeignKey,
+    Index,
+    Integer,
+    LargeBinary,
+    MetaData,
+    String,
+    Text,
+    UniqueConstraint,
+    event,
+)
+from sqlalchemy.engine import Dialect
+from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, relationship
+from sqlalchemy.types import TypeDecorator
+
+SIX_AXES: tuple[str, ...] = ("lr_mm", "si_mm", "ap_mm", "pitch_deg", "roll_deg", "yaw_deg")
+
+# Value sets (kept as plain strings in the database, checked by the repository).
+DEVICE_KINDS = ("ir", "surface")
+ROLES = ("viewer", "operator", "physicist", "admin")
+TOKEN_KINDS = ("api", "login", "cookie")
+SESSION_STATUSES = (
+    "queued",
+    "running",
+    "analyzing",
+    "completed",
+    "failed",
+    "aborted",
+    "interrupted",
+)
+#: Statuses of a session whose job is (or was, if the process died) still going.
+ACTIVE_STATUSES = ("queued", "running", "analyzing")
+SESSION_SOURCES = ("acquisition", "import")
+VERDICT_STATUSES = ("ok", "tolerance", "action")
+
+# Deterministic constraint names, so that migrations can address them on every dialect.
+NAMING_CONVENTION = {
+    "ix": "ix_%(column_0_label)s",
+    "uq": "uq_%(table_name)s_%(column_0_N_name)s",
+    "ck": "ck_%(table_name)s_%(constraint_name)s",
+    "fk": "fk_%(table_name)s_%(column_0_name)s_%(referred_table_name)s",
+    "pk": "pk_%(table_name)s",
+}
+
+
+def utcnow() -> dt.datetime:
+    return dt.datetime.now(dt.UTC)
+
+
+class UTCDateTime(TypeDecorator[dt.datetime]):
+    """A timezone-aware UTC datetime on every backend.
+
+    SQLite has no time zones and hands back naive values; this stores UTC and always
+    returns aware UTC datetimes, so comparisons in Python never mix naive and aware.
+    Naive input is taken to be UTC.
+    """
+
+    impl = DateTime(timezone=True)
+    cache_ok = True
+
+    def process_bind_param(self, value: dt.datetime | None, dialect: Dialect) -> Any:
+        if value is None:
+            return None
+        if value.tzinfo is None:
+            value = value.replace(tzinfo=dt.UTC)
+        value = value.astimezone(dt.UTC)
+        return value.replace(tzinfo=None) if dialect.name == "sqlite" else value
+
+    def process_result_value(self, value: Any, dialect: Dialect) -> dt.datetime | None:
+        if value is None:
+            return None
+        if value.tzinfo is None:
+            return value.replace(tzinfo=dt.UTC)
+        return value.astimezone(dt.UTC)
+
+
+class Base(DeclarativeBase):
+    metadata = MetaData(naming_convention=NAMING_CONVENTION)
+    type_annotation_map = {  # noqa: RUF012 (SQLAlchemy reads it once, at class creation)
+        dt.datetime: UTCDateTime(),
+        dict[str, Any]: JSON(),
+        list[Any]: JSON(),
+        bytes: LargeBinary(),
+        float: Double(),
+    }
+
+
+def _created() -> Mapped[dt.datetime]:
+    return mapped_column(default=utcnow)
+
+
+# --------------------------------------------------------------------------- users and auth
+
+
+class User(Base):
+    __tablename__ = "users"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    name: Mapped[str] = mapped_column(String(100), unique=True)
+    role: Mapped[str] = mapped_column(String(20))
+    active: Mapped[bool] = mapped_column(Boolean, default=True)
+    created_at: Mapped[dt.datetime] = _created()
+
+    tokens: Mapped[list[ApiToken]] = relationship(back_populates="user")
+
+
+class ApiToken(Base):
+    """A bearer token, stored as the SHA-256 hex digest of the secret; never the secret."""
+
+    __tablename__ = "api_tokens"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    user_id: Mapped[int] = mapped_column(ForeignKey("users.id", ondelete="CASCADE"), index=True)
+    token_hash: Mapped[str] = mapped_column(String(64), unique=True)
+    prefix: Mapped[str] = mapped_column(String(16))  # first characters, for display only
+    kind: Mapped[str] = mapped_column(String(10), default="api")
+    name: Mapped[str | None] = mapped_column(String(100))
+    created_at: Mapped[dt.datetime] = _created()
+    expires_at: Mapped[dt.datetime | None]
+    last_used_at: Mapped[dt.datetime | None]
+    revoked_at: Mapped[dt.datetime | None]
+    one_time: Mapped[bool] = mapped_column(Boolean, default=False)
+
+    user: Mapped[User] = relationship(back_populates="tokens")
+
+
+# --------------------------------------------------------------------------- catalogue
+
+
+class Device(Base):
+    """A tracking system under QA."""
+
+    __tablename__ = "devices"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    name: Mapped[str] = mapped_column(String(100), unique=True)
+    kind: Mapped[str] = mapped_column(String(10))  # ir | surface
+    vendor: Mapped[str] = mapped_column(String(100), default="")
+    model: Mapped[str] = mapped_column(String(100), default="")
+    serial: Mapped[str] = mapped_column(String(100), default="")
+    room: Mapped[str] = mapped_column(String(100), default="")
+    active: Mapped[bool] = mapped_column(Boolean, default=True)
+    #: ``sim:polaris-like``, ``igtl://host:port/Name``, ... (see open_tracker)
+    tracker_source: Mapped[str | None] = mapped_column(String(300))
+    #: per-device axis/sign mapping for importers whose conventions are unknown
+    axis_mapping: Mapped[dict[str, Any] | None]
+    qa_frequency_days: Mapped[int | None] = mapped_column(Integer)
+    created_at: Mapped[dt.datetime] = _created()
+
+
+class Phantom(Base):
+    __tablename__ = "phantoms"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    name: Mapped[str] = mapped_column(String(100), unique=True)
+    driver: Mapped[str] = mapped_column(String(50), default="hexapod")
+    #: ``sim://``, ``/dev/ttyUSB0``, ``socket://host:port`` (see open_phantom)
+    port_url: Mapped[str] = mapped_column(String(300))
+    geometry: Mapped[dict[str, Any] | None]
+    active: Mapped[bool] = mapped_column(Boolean, default=True)
+    created_at: Mapped[dt.datetime] = _created()
+
+
+class ProtocolVersion(Base):
+    """One version of a QA protocol; ``definition`` is ``Protocol.to_dict()``."""
+
+    __tablename__ = "protocol_versions"
+    __table_args__ = (UniqueConstraint("name", "version"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    name: Mapped[str] = mapped_column(String(100))
+    version: Mapped[int] = mapped_column(Integer)
+    definition: Mapped[dict[str, Any]]
+    builtin: Mapped[bool] = mapped_column(Boolean, default=False)
+    created_by_id: Mapped[int | None] = mapped_column(ForeignKey("users.id", ondelete="SET NULL"))
+    created_at: Mapped[dt.datetime] = _created()
+
+
+class ProfileVersion(Base):
+    """One version of a tolerance profile; ``definition`` is ``ToleranceProfile.to_dict()``."""
+
+    __tablename__ = "profile_versions"
+    __table_args__ = (UniqueConstraint("name", "version"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    name: Mapped[str] = mapped_column(String(100))
+    version: Mapped[int] = mapped_column(Integer)
+    definition: Mapped[dict[str, Any]]
+    builtin: Mapped[bool] = mapped_column(Boolean, default=False)
+    created_by_id: Mapped[int | None] = mapped_column(ForeignKey("users.id", ondelete="SET NULL"))
+    created_at: Mapped[dt.datetime] = _created()
+
+
+# --------------------------------------------------------------------------- sessions
+
+
+class QASession(Base):
+    """One QA run of a device: an acquisition on a phantom, or an import of recorded data."""
+
+    __tablename__ = "qa_sessions"
+    __table_args__ = (
+        # A retried import with the same Idempotency-Key for the same device is the same
+        # session. NULL keys never collide (SQL semantics on both backends).
+        UniqueConstraint("device_id", "idempotency_key"),
+        Index("ix_qa_sessions_device_created", "device_id", "created_at"),
+        Index("ix_qa_sessions_status", "status"),
+        Index("ix_qa_sessions_phantom_status", "phantom_id", "status"),
+        Index("ix_qa_sessions_created", "created_at"),
+    )
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    device_id: Mapped[int] = mapped_column(ForeignKey("devices.id", ondelete="RESTRICT"))
+    phantom_id: Mapped[int | None] = mapped_column(ForeignKey("phantoms.id", ondelete="RESTRICT"))
+    protocol_name: Mapped[str | None] = mapped_column(String(100))
+    protocol_version: Mapped[int | None] = mapped_column(Integer)
+    profile_name: Mapped[str] = mapped_column(String(100))
+    profile_version: Mapped[int] = mapped_column(Integer)
+    requested_by_id: Mapped[int | None] = mapped_column(ForeignKey("users.id", ondelete="SET NULL"))
+    created_at: Mapped[dt.datetime] = _created()
+    started_at: Mapped[dt.datetime | None]
+    finished_at: Mapped[dt.datetime | None]
+    #: e.g. ``{"room_lights": "on" | "off", "notes": "..."}``
+    conditions: Mapped[dict[str, Any]] = mapped_column(default=dict)
+    #: analysis options: ``{"method": "joint", "reference": "intended", ...}``
+    analysis_options: Mapped[dict[str, Any]] = mapped_column(default=dict)
+    status: Mapped[str] = mapped_column(String(20), default="queued")
+    failure_reason: Mapped[str | None] = mapped_column(Text)
+    #: last progress event: ``{"phase", "k", "n", "pose_id", "eta_s"}``
+    progress: Mapped[dict[str, Any] | None]
+    source: Mapped[str] = mapped_column(String(20), default="acquisition")
+    idempotency_key: Mapped[str | None] = mapped_column(String(200))
+
+    device: Mapped[Device] = relationship()
+    phantom: Mapped[Phantom | None] = relationship()
+    requested_by: Mapped[User | None] = relationship()
+    pose_blocks: Mapped[list[PoseBlock]] = relationship(
+        back_populates="session", order_by="PoseBlock.index"
+    )
+    results: Mapped[list[AnalysisResult]] = relationship(
+        back_populates="session", order_by="AnalysisResult.id"
+    )
+
+
+class PoseBlock(Base):
+    """Raw data, one row per pose: the six-vectors and the frames, written once.
+
+    ``frames`` is :mod:`app.storage.rawcodec`'s lossless blob of every tracker frame received
+    since the previous block, including those received while the phantom moved. A block
+    with ``pose_id`` NULL is an orphan: frames received after the last pose (an abort, the
+    tail of a recording). Concatenating the blocks in ``index`` order gives back the
+    session's FrameSet exactly.
+    """
+
+    __tablename__ = "pose_blocks"
+    __table_args__ = (UniqueConstraint("session_id", "index"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    session_id: Mapped[int] = mapped_column(ForeignKey("qa_sessions.id", ondelete="CASCADE"))
+    index: Mapped[int] = mapped_column(Integer)
+    pose_id: Mapped[str | None] = mapped_column(String(100))
+    phase: Mapped[str | None] = mapped_column(String(40))
+    intended_lr_mm: Mapped[float | None]
+    intended_si_mm: Mapped[float | None]
+    intended_ap_mm: Mapped[float | None]
+    intended_pitch_deg: Mapped[float | None]
+    intended_roll_deg: Mapped[float | None]
+    intended_yaw_deg: Mapped[float | None]
+    # NULL means "not measured" (NaN in a PoseTable)
+    achieved_lr_mm: Mapped[float | None]
+    achieved_si_mm: Mapped[float | None]
+    achieved_ap_mm: Mapped[float | None]
+    achieved_pitch_deg: Mapped[float | None]
+    achieved_roll_deg: Mapped[float | None]
+    achieved_yaw_deg: Mapped[float | None]
+    t_start_s: Mapped[float | None]
+    t_end_s: Mapped[float | None]
+    n_frames: Mapped[int] = mapped_column(Integer)
+    frames: Mapped[bytes]
+    created_at: Mapped[dt.datetime] = _created()
+
+    session: Mapped[QASession] = relationship(back_populates="pose_blocks")
+
+
+# --------------------------------------------------------------------------- results
+
+
+class AnalysisResult(Base):
+    """One analysis of a session's raw data. Never edited; re-analysis adds another."""
+
+    __tablename__ = "analysis_results"
+    __table_args__ = (Index("ix_analysis_results_session_current", "session_id", "is_current"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    session_id: Mapped[int] = mapped_column(ForeignKey("qa_sessions.id", ondelete="CASCADE"))
+    created_at: Mapped[dt.datetime] = _created()
+    created_by_id: Mapped[int | None] = mapped_column(ForeignKey("users.id", ondelete="SET NULL"))
+    software_version: Mapped[str] = mapped_column(String(40))
+    method: Mapped[str] = mapped_column(String(20))
+    reference: Mapped[str] = mapped_column(String(20), default="intended")
+    #: the result document of docs/architecture.md, exactly as ``trackqa analyze --json``
+    document: Mapped[dict[str, Any]]
+    #: flattened numeric metrics for trends: ``{"max_rmse.si_mm": 0.21, "table_i.lr5.si_mm": ..}``
+    summary: Mapped[dict[str, Any]] = mapped_column(default=dict)
+    verdict_status: Mapped[str] = mapped_column(String(20))
+    profile_name: Mapped[str] = mapped_column(String(100))
+    profile_version: Mapped[int] = mapped_column(Integer)
+    protocol_snapshot: Mapped[dict[str, Any] | None]
+    profile_snapshot: Mapped[dict[str, Any]]
+    is_current: Mapped[bool] = mapped_column(Boolean, default=True)
+
+    session: Mapped[QASession] = relationship(back_populates="results")
+    poses: Mapped[list[ResultPose]] = relationship(
+        back_populates="result", order_by="ResultPose.id", cascade="all, delete-orphan"
+    )
+
+
+class ResultPose(Base):
+    """Per-pose evaluation rows of a result, for querying without parsing documents."""
+
+    __tablename__ = "result_poses"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    result_id: Mapped[int] = mapped_column(
+        ForeignKey("analysis_results.id", ondelete="CASCADE"), index=True
+    )
+    pose_id: Mapped[str] = mapped_column(String(100))
+    phase: Mapped[str] = mapped_column(String(40), default="evaluation")
+    group: Mapped[str | None] = mapped_column(String(40))
+    position: Mapped[str | None] = mapped_column(String(60))
+    angular_state: Mapped[str | None] = mapped_column(String(40))
+    rmse_lr_mm: Mapped[float | None]
+    rmse_si_mm: Mapped[float | None]
+    rmse_ap_mm: Mapped[float | None]
+    rmse_pitch_deg: Mapped[float | None]
+    rmse_roll_deg: Mapped[float | None]
+    rmse_yaw_deg: Mapped[float | None]
+    error_lr_mm: Mapped[float | None]
+    error_si_mm: Mapped[float | None]
+    error_ap_mm: Mapped[float | None]
+    error_pitch_deg: Mapped[float | None]
+    error_roll_deg: Mapped[float | None]
+    error_yaw_deg: Mapped[float | None]
+    n_frames: Mapped[int | None] = mapped_column(Integer)
+    tracked: Mapped[bool] = mapped_column(Boolean)
+    judged: Mapped[bool] = mapped_column(Boolean, default=False)
+    status: Mapped[str | None] = mapped_column(String(20))
+
+    result: Mapped[AnalysisResult] = relationship(back_populates="poses")
+
+
+# --------------------------------------------------------------------------- audit
+
+
+class AuditEvent(Base):
+    """Who did what, when. Append-only."""
+
+    __tablename__ = "audit_events"
+    __table_args__ = (Index("ix_audit_events_entity", "entity", "entity_id"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    at: Mapped[dt.datetime] = mapped_column(default=utcnow, index=True)
+    user_id: Mapped[int | None] = mapped_column(ForeignKey("users.id", ondelete="SET NULL"))
+    action: Mapped[str] = mapped_column(String(60))
+    entity: Mapped[str] = mapped_column(String(40))
+    entity_id: Mapped[str | None] = mapped_column(String(60))
+    detail: Mapped[dict[str, Any]] = mapped_column(default=dict)
+
+
+class ImmutableRowError(RuntimeError):
+    """An attempt to change raw data or the audit log."""
+
+
+@event.listens_for(Session, "before_flush")
+def _refuse_immutable_changes(session: Session, flush_context: Any, instances: Any) -> None:
+    """Raw data and audit events are written once: refuse updates (and audit deletes)."""
+    for obj in session.dirty:
+        if isinstance(obj, PoseBlock | AuditEvent) and session.is_modified(obj):
+            raise ImmutableRowError(f"{type(obj).__name__} rows are never modified once written")
+    for obj in session.deleted:
+        if isinstance(obj, AuditEvent):
+            raise ImmutableRowError("the audit log is append-only")

@@ -1,0 +1,90 @@
+"""Migrations: upgrade from empty, downgrade to base, and agreement with the models."""
+
+from __future__ import annotations
+
+import pytest
+from alembic.autogenerate import compare_metadata
+from alembic.migration import MigrationContext
+from sqlalchemy import inspect, text
+
+from app.storage.db import Database, downgrade_db, init_db
+from app.storage.models import AuditEvent, Base, Device, ImmutableRowError, PoseBlock, QASession
+
+EXPECTED_TABLES = {t.name for t in Base.metadata.sorted_tables}
+
+
+def _tables(url: str) -> set[str]:
+    db = Database(url)
+    try:
+        return set(inspect(db.engine).get_table_names()) - {"alembic_version"}
+    finally:
+        db.dispose()
+
+
+def test_upgrade_from_empty_then_downgrade_to_base(empty_db_url: str) -> None:
+    assert _tables(empty_db_url) == set()
+    init_db(empty_db_url)
+    assert _tables(empty_db_url) == EXPECTED_TABLES
+    init_db(empty_db_url)  # idempotent: already at head
+    downgrade_db(empty_db_url, "base")
+    assert _tables(empty_db_url) == set()
+    init_db(empty_db_url)  # and up again from base
+    assert _tables(empty_db_url) == EXPECTED_TABLES
+
+
+def test_models_and_migrations_agree(db_url: str) -> None:
+    db = Database(db_url)
+    try:
+        with db.engine.connect() as conn:
+            ctx = MigrationContext.configure(conn, opts={"compare_type": True})
+            diff = compare_metadata(ctx, Base.metadata)
+    finally:
+        db.dispose()
+    assert diff == [], f"models and migrations differ: {diff}"
+
+
+def test_sqlite_pragmas(db_url: str) -> None:
+    db = Database(db_url)
+    try:
+        with db.engine.connect() as conn:
+            if db.dialect == "sqlite":
+                assert conn.execute(text("PRAGMA journal_mode")).scalar() == "wal"
+                assert conn.execute(text("PRAGMA foreign_keys")).scalar() == 1
+            else:
+                assert db.dialect == "postgresql"
+    finally:
+        db.dispose()
+
+
+def _block(session_id: int) -> PoseBlock:
+    return PoseBlock(session_id=session_id, index=0, n_frames=0, frames=b"")
+
+
+def test_raw_blocks_and_audit_are_immutable(db: Database) -> None:
+    with db.transaction() as s:
+        dev = Device(name="d", kind="ir")
+        s.add(dev)
+        s.flush()
+        sess = QASession(device_id=dev.id, profile_name="srs", profile_version=1)
+        s.add(sess)
+        s.flush()
+        s.add(_block(sess.id))
+        s.add(AuditEvent(action="create", entity="device", entity_id=str(dev.id)))
+    with db.session() as s:
+        block = s.query(PoseBlock).one()
+        block.n_frames = 5
+        with pytest.raises(ImmutableRowError):
+            s.flush()
+        s.rollback()
+        ev = s.query(AuditEvent).one()
+        s.delete(ev)
+        with pytest.raises(ImmutableRowError):
+            s.flush()
+        s.rollback()
+    # Below the ORM, PostgreSQL refuses too (a trigger); SQLite relies on the ORM.
+    if db.dialect == "postgresql":
+        from sqlalchemy.exc import DBAPIError
+
+        for sql in ("UPDATE pose_blocks SET n_frames = 7", "DELETE FROM audit_events"):
+            with db.engine.connect() as conn, pytest.raises(DBAPIError, match="never"):
+                conn.execute(text(sql))
