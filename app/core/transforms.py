@@ -48,3 +48,24 @@ def pose6_dict(values: ArrayLike) -> dict[str, float]:
     """The six named values of one pose vector, for JSON documents."""
     v = np.asarray(values, dtype=float).reshape(6)
     return {k: float(x) for k, x in zip(AXES, v, strict=True)}
+
+
+#: Largest |R Rᵀ − I| entry accepted as a rotation: recorders print 6 significant digits.
+ORTHONORMAL_TOL = 1e-2
+
+
+def check_rotation_matrices(
+    mats: ArrayLike, tol: float = ORTHONORMAL_TOL
+) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
+    """Which of the (n, 3, 3) matrices are proper rotations, and which are reflections.
+
+    Returns ``(ok, reflection)``: ``ok`` is finite, orthonormal within ``tol`` and det > 0;
+    ``reflection`` is orthonormal with det < 0 (a handedness change no rotation can fix).
+    """
+    m = np.asarray(mats, dtype=float).reshape(-1, 3, 3)
+    finite = np.isfinite(m).all(axis=(1, 2))
+    safe = np.where(finite[:, None, None], m, 0.0)
+    dev = np.abs(safe @ np.swapaxes(safe, 1, 2) - np.eye(3)).max(axis=(1, 2))
+    ortho = finite & (dev <= tol)
+    det = np.linalg.det(safe)
+    return ortho & (det > 0), ortho & (det < 0)

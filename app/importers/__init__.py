@@ -1,1 +1,154 @@
-"""importers layer; see docs/architecture.md."""
+"""Importers: tracker recordings in the field's formats, turned into a :class:`FrameSet`.
+
+One entry point, :func:`import_frames`, serves the CLI (``trackqa import-frames``) and the
+service's upload endpoint. Every problem with the input raises :class:`ImportFormatError`,
+whose message is a single line ``FILE:ROW: problem``; the raw input is never modified.
+
+Formats (docs/importers.md):
+
+* ``plus``: PLUS toolkit sequence metafiles (``.igs.mha``), :mod:`app.importers.plus`;
+* ``alignrt``: AlignRT real-time deltas, :mod:`app.importers.alignrt`;
+* ``csv``: generic CSV with a column mapping, :mod:`app.importers.generic`;
+* ``trackqa``: the project's own ``frames.csv``, :mod:`app.importers.csvfiles`.
+
+HTTP-push batches are validated by :func:`app.importers.push.parse_push_batch`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from app.core.data import FrameSet
+
+FORMATS: tuple[str, ...] = ("plus", "alignrt", "csv", "trackqa")
+
+
+class ImportFormatError(ValueError):
+    """Input that cannot be imported, with where it went wrong.
+
+    ``str(exc)`` is one line: ``FILE:ROW: problem`` (``FILE: problem`` when no row applies).
+    ``row`` is a 1-based line number for text files, or a locator such as ``frames[3]``.
+    """
+
+    def __init__(self, file: str, row: int | str | None, msg: str) -> None:
+        self.file = file
+        self.row = row
+        self.msg = " ".join(str(msg).split())  # always one line
+        where = file if row is None else f"{file}:{row}"
+        super().__init__(f"{where}: {self.msg}")
+
+
+@dataclass(frozen=True)
+class ImportResult:
+    """What an importer produced: the frames, how many are invalid, and non-fatal notes."""
+
+    frames: FrameSet
+    n_invalid: int
+    warnings: tuple[str, ...] = ()
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def n_frames(self) -> int:
+        return len(self.frames)
+
+
+def read_input(data: bytes | str | Path, name: str | None) -> tuple[bytes, str]:
+    """The raw bytes of ``data`` and the name to use in messages.
+
+    A :class:`~pathlib.Path` is read from disk; ``str`` is the file's text itself (as an
+    upload delivers it), not a path.
+    """
+    if isinstance(data, Path):
+        label = name or data.name
+        try:
+            return data.read_bytes(), label
+        except OSError as exc:
+            raise ImportFormatError(
+                label, None, f"cannot read file: {exc.strerror or exc}"
+            ) from exc
+    if isinstance(data, str):
+        return data.encode("utf-8"), name or "<text>"
+    if isinstance(data, bytes | bytearray | memoryview):
+        return bytes(data), name or "<upload>"
+    raise TypeError(f"data must be bytes, str or Path, not {type(data).__name__}")
+
+
+def decode_text(raw: bytes, name: str) -> str:
+    """Decode a text format strictly: binary junk gets a message naming the line."""
+    if not raw.strip():
+        raise ImportFormatError(name, None, "file is empty")
+    if b"\x00" in raw:
+        line = raw[: raw.index(b"\x00")].count(b"\n") + 1
+        raise ImportFormatError(name, line, "binary data (NUL byte) where text was expected")
+    if raw.startswith(b"\xef\xbb\xbf"):
+        raw = raw[3:]
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = raw[: exc.start].count(b"\n") + 1
+        raise ImportFormatError(
+            name, line, f"not UTF-8 text (byte 0x{raw[exc.start]:02x} at offset {exc.start})"
+        ) from exc
+
+
+def import_frames(
+    fmt: str,
+    data: bytes | str | Path,
+    *,
+    transform: str | None = None,
+    mapping: str | dict[str, str] | None = None,
+    columns: str | dict[str, str] | None = None,
+    name: str | None = None,
+) -> ImportResult:
+    """Import tracker frames from a recorded file.
+
+    ``fmt`` is one of :data:`FORMATS`. ``transform`` picks the PLUS transform by name,
+    without the ``Transform`` suffix (``"ProbeToTracker"``). ``mapping`` is the per-device
+    axis and sign mapping (``"x=-LAT,y=LNG,z=VRT"``, :mod:`app.importers.mapping`) for the
+    surface-system and generic formats; ``columns`` is the generic CSV column mapping.
+    ``name`` labels messages (defaults to the file name). Raises :class:`ImportFormatError`.
+    """
+    raw, label = read_input(data, name)
+    fmt = fmt.strip().lower()
+    if fmt not in FORMATS:
+        raise ImportFormatError(
+            label, None, f"unknown format {fmt!r}; expected one of {', '.join(FORMATS)}"
+        )
+    if transform is not None and fmt != "plus":
+        raise ImportFormatError(label, None, "--transform only applies to the plus format")
+    if columns is not None and fmt != "csv":
+        raise ImportFormatError(label, None, "a column mapping only applies to the csv format")
+    if fmt == "plus":
+        if mapping is not None:
+            raise ImportFormatError(
+                label,
+                None,
+                "an axis mapping does not apply to PLUS files (transforms are used as recorded)",
+            )
+        from app.importers.plus import import_plus
+
+        return import_plus(raw, label, transform=transform)
+    if fmt == "alignrt":
+        from app.importers.alignrt import import_alignrt
+
+        return import_alignrt(raw, label, mapping=mapping)
+    if fmt == "csv":
+        from app.importers.generic import import_generic_csv
+
+        return import_generic_csv(raw, label, columns=columns, mapping=mapping)
+    # the project's own format
+    if mapping is not None:
+        raise ImportFormatError(label, None, "an axis mapping does not apply to trackqa frames")
+    from app.importers.csvfiles import CsvFormatError, parse_frames_csv
+
+    decode_text(raw, label)  # empty and binary input get this module's messages
+    try:
+        frames = parse_frames_csv(raw, name=label)
+    except CsvFormatError as exc:
+        raise ImportFormatError(exc.file, exc.row, exc.message) from exc
+    return ImportResult(frames=frames, n_invalid=int((~frames.valid).sum()))
+
+
+__all__ = ["FORMATS", "ImportFormatError", "ImportResult", "import_frames"]

@@ -1,0 +1,269 @@
+"""Generic CSV with a column mapping, for any tracker that can export a table.
+
+The column spec is ``key=COLUMN`` pairs separated by commas, naming the file's header
+columns (surrounding spaces ignored), plus options::
+
+    t=Time,x=PosX,y=PosY,z=PosZ,qw=Q0,qx=Qx,qy=Qy,qz=Qz,valid=State,unit=cm
+
+* ``t``: time column (required); ``time_unit=s|ms`` (default ``s``).
+* ``x``, ``y``, ``z``: position columns; ``unit=mm|cm|m`` (default ``mm``).
+* the orientation, exactly one of:
+  ``qw, qx, qy, qz`` (scalar-first unit quaternion; normalised if within 1e-3 of unit);
+  ``rx, ry, rz`` Euler angles in degrees, composed as ``euler=SEQ`` (scipy sequence,
+  default ``xyz``: extrinsic about x, y, z, the phantom's convention);
+  ``matrix=COLUMN``: 16 consecutive columns from ``COLUMN``, a row-major 4×4 in ``unit``,
+  whose last column is the position (then ``x, y, z`` are not given).
+* ``valid=COLUMN`` (optional): ``1/0``, ``true/false``, ``yes/no``, ``ok/invalid``,
+  ``ok/missing``. Without it every frame is valid.
+* ``sep=comma|semicolon|tab`` (default: guessed from the header line).
+
+Empty cells are allowed only in invalid rows; they become NaN. The per-device axis
+mapping (``x=-Y,y=X,z=Z``, device axes ``X, Y, Z`` being the file's x, y, z) is applied
+after the unit conversion.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from app.core.data import FrameSet
+from app.core.transforms import check_rotation_matrices
+from app.importers import ImportFormatError, ImportResult, decode_text
+from app.importers.mapping import AxisMapping, MappingError, parse_mapping
+
+DEVICE_AXES: tuple[str, ...] = ("X", "Y", "Z")
+DEFAULT_COLUMNS = "t=t_s,x=x_mm,y=y_mm,z=z_mm,qw=qw,qx=qx,qy=qy,qz=qz"
+_COLUMN_KEYS = ("t", "x", "y", "z", "qw", "qx", "qy", "qz", "rx", "ry", "rz", "matrix", "valid")
+_OPTIONS = {
+    "unit": ("mm", "cm", "m"),
+    "time_unit": ("s", "ms"),
+    "sep": ("comma", "semicolon", "tab"),
+    "euler": None,
+}
+_UNIT_TO_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
+_SEPARATORS = {"comma": ",", "semicolon": ";", "tab": "\t"}
+_TRUE = {"1", "true", "yes", "ok", "valid", "visible", "tracked"}
+_FALSE = {"0", "false", "no", "invalid", "missing", "not_tracked", "partially_out_of_volume"}
+QUAT_NORM_TOL = 1e-3
+
+
+class ColumnSpecError(ValueError):
+    pass
+
+
+def parse_columns(spec: str | dict[str, str] | None) -> dict[str, str]:
+    """Validate a column spec into ``{key: column or option value}``."""
+    if spec is None:
+        spec = DEFAULT_COLUMNS
+    if isinstance(spec, dict):
+        items = [(str(k).strip().lower(), str(v).strip()) for k, v in spec.items()]
+    else:
+        items = []
+        for part in spec.split(","):
+            if part.count("=") != 1:
+                raise ColumnSpecError(
+                    f"column spec: {part.strip()!r} is not of the form key=COLUMN"
+                )
+            k, v = part.split("=")
+            items.append((k.strip().lower(), v.strip()))
+    out: dict[str, str] = {}
+    for k, v in items:
+        if k not in _COLUMN_KEYS and k not in _OPTIONS:
+            allowed = ", ".join(_COLUMN_KEYS + tuple(_OPTIONS))
+            raise ColumnSpecError(f"column spec: unknown key {k!r}; allowed: {allowed}")
+        if k in out:
+            raise ColumnSpecError(f"column spec: {k} is given twice")
+        if not v:
+            raise ColumnSpecError(f"column spec: {k} has no value")
+        choices = _OPTIONS.get(k)
+        if choices is not None and v.lower() not in choices:
+            raise ColumnSpecError(f"column spec: {k}={v!r}; expected one of {', '.join(choices)}")
+        out[k] = v.lower() if k in _OPTIONS else v
+    if "t" not in out:
+        raise ColumnSpecError("column spec: the time column t= is required")
+    kinds = [
+        kind
+        for kind, keys in (
+            ("quaternion", "qw qx qy qz"),
+            ("euler", "rx ry rz"),
+            ("matrix", "matrix"),
+        )
+        if any(k in out for k in keys.split())
+    ]
+    if len(kinds) != 1:
+        raise ColumnSpecError(
+            "column spec: give exactly one orientation: qw,qx,qy,qz or rx,ry,rz or matrix="
+            + (f" (got {' and '.join(kinds)})" if kinds else "")
+        )
+    need = {"quaternion": "qw qx qy qz x y z", "euler": "rx ry rz x y z", "matrix": "matrix"}
+    missing = [k for k in need[kinds[0]].split() if k not in out]
+    if missing:
+        raise ColumnSpecError(f"column spec: missing {', '.join(missing)}")
+    if kinds[0] == "matrix" and any(k in out for k in "xyz"):
+        raise ColumnSpecError("column spec: with matrix= the position comes from the matrix")
+    if "euler" in out and kinds[0] != "euler":
+        raise ColumnSpecError("column spec: euler= only applies with rx, ry, rz")
+    if "euler" in out:
+        try:
+            Rotation.from_euler(out["euler"], [0.0, 0.0, 0.0])
+        except ValueError as exc:
+            raise ColumnSpecError(f"column spec: euler={out['euler']!r}: {exc}") from None
+    out["_kind"] = kinds[0]
+    return out
+
+
+def _parse_valid(cell: str) -> bool | None:
+    c = cell.strip().lower()
+    if c in _TRUE:
+        return True
+    if c in _FALSE:
+        return False
+    return None
+
+
+def import_generic_csv(
+    raw: bytes,
+    name: str,
+    *,
+    columns: str | dict[str, str] | None = None,
+    mapping: str | dict[str, str] | AxisMapping | None = None,
+) -> ImportResult:
+    try:
+        spec = parse_columns(columns)
+    except ColumnSpecError as exc:
+        raise ImportFormatError(name, None, str(exc)) from exc
+    try:
+        axis_map = parse_mapping(mapping, DEVICE_AXES)
+    except MappingError as exc:
+        raise ImportFormatError(name, None, str(exc)) from exc
+    text = decode_text(raw, name)
+    first = text.split("\n", 1)[0]
+    sep = spec.get("sep")
+    delimiter = (
+        _SEPARATORS[sep]
+        if sep
+        else "\t"
+        if "\t" in first
+        else ";"
+        if first.count(";") > first.count(",")
+        else ","
+    )
+    rows = list(csv.reader(io.StringIO(text), delimiter=delimiter))
+    header = [c.strip() for c in rows[0]]
+    lookup = {c: j for j, c in enumerate(header)}
+    lookup_ci = {c.lower(): j for j, c in enumerate(header)}
+
+    def col(key: str) -> int:
+        wanted = spec[key]
+        j = lookup.get(wanted, lookup_ci.get(wanted.lower()))
+        if j is None:
+            raise ImportFormatError(
+                name, 1, f"no column {wanted!r} (for {key}); the header has: {', '.join(header)}"
+            )
+        return j
+
+    kind = spec["_kind"]
+    if kind == "matrix":
+        start = col("matrix")
+        if start + 16 > len(header):
+            raise ImportFormatError(
+                name, 1, f"matrix= needs 16 columns from {spec['matrix']!r}, the header ends first"
+            )
+        numeric = [col("t"), *range(start, start + 16)]
+    else:
+        rot_keys = ("qw", "qx", "qy", "qz") if kind == "quaternion" else ("rx", "ry", "rz")
+        numeric = [col(k) for k in ("t", "x", "y", "z", *rot_keys)]
+    valid_col = col("valid") if "valid" in spec else None
+
+    body = [(ln, r) for ln, r in enumerate(rows[1:], start=2) if any(c.strip() for c in r)]
+    if not body:
+        raise ImportFormatError(name, 1, "no data rows after the header")
+    width = max([*numeric, valid_col or 0]) + 1
+    values = np.full((len(body), len(numeric)), np.nan)
+    valid = np.ones(len(body), dtype=bool)
+    for k, (ln, r) in enumerate(body):
+        if len(r) < width:
+            raise ImportFormatError(
+                name, ln, f"row has {len(r)} fields, expected at least {width} (truncated?)"
+            )
+        if valid_col is not None:
+            v = _parse_valid(r[valid_col])
+            if v is None:
+                raise ImportFormatError(
+                    name,
+                    ln,
+                    f"column {header[valid_col]!r}: {r[valid_col].strip()!r} is not a validity "
+                    "flag (1/0, true/false, ok/invalid)",
+                )
+            valid[k] = v
+        for q, j in enumerate(numeric):
+            cell = r[j].strip()
+            if not cell and not valid[k] and q > 0:
+                continue
+            try:
+                values[k, q] = float(cell)
+            except ValueError:
+                raise ImportFormatError(
+                    name, ln, f"column {header[j]!r}: {cell!r} is not a number"
+                ) from None
+            if not np.isfinite(values[k, q]) and valid[k]:
+                raise ImportFormatError(name, ln, f"column {header[j]!r}: {cell!r} in a valid row")
+    lines = np.array([ln for ln, _ in body])
+    t_s = values[:, 0] * (1e-3 if spec.get("time_unit") == "ms" else 1.0)
+    if not np.isfinite(t_s).all():
+        k = int(np.argmax(~np.isfinite(t_s)))
+        raise ImportFormatError(name, int(lines[k]), "time must be a finite number")
+    if np.any(np.diff(t_s) < 0):
+        k = int(np.argmax(np.diff(t_s) < 0)) + 1
+        raise ImportFormatError(name, int(lines[k]), "time goes backwards")
+    to_mm = _UNIT_TO_MM[spec.get("unit", "mm")]
+
+    n = len(body)
+    quat = np.full((n, 4), np.nan)
+    if kind == "matrix":
+        mats = values[:, 1:].reshape(n, 4, 4)
+        pos = mats[:, :3, 3] * to_mm
+        ok, reflection = check_rotation_matrices(mats[:, :3, :3])
+        bad = valid & ~ok
+        if bad.any():
+            k = int(np.argmax(bad))
+            why = "a reflection (det < 0)" if reflection[k] else "not a rotation"
+            raise ImportFormatError(name, int(lines[k]), f"the 4x4 matrix is {why}")
+        rot_ok = ok
+        if ok.any():
+            quat[ok] = Rotation.from_matrix(mats[ok, :3, :3]).as_quat()[:, [3, 0, 1, 2]]
+    else:
+        pos = values[:, 1:4] * to_mm
+        rot = values[:, 4:]
+        rot_ok = np.isfinite(rot).all(axis=1)
+        if kind == "quaternion":
+            norm = np.linalg.norm(np.where(rot_ok[:, None], rot, 0.0), axis=1)
+            bad = valid & (np.abs(norm - 1.0) > QUAT_NORM_TOL)
+            if bad.any():
+                k = int(np.argmax(bad))
+                raise ImportFormatError(
+                    name, int(lines[k]), f"quaternion norm {norm[k]:.6g} is not 1"
+                )
+            rot_ok &= norm > 0
+            quat[rot_ok] = rot[rot_ok] / norm[rot_ok, None]
+        else:
+            seq = spec.get("euler", "xyz")
+            if rot_ok.any():
+                r = Rotation.from_euler(seq, rot[rot_ok], degrees=True)
+                quat[rot_ok] = r.as_quat()[:, [3, 0, 1, 2]]
+    position_mm = axis_map.apply_positions(pos)
+    if not axis_map.is_identity and rot_ok.any():
+        r = Rotation.from_quat(quat[rot_ok][:, [1, 2, 3, 0]])
+        quat[rot_ok] = axis_map.apply_rotations(r).as_quat()[:, [3, 0, 1, 2]]
+    frames = FrameSet(t_s=t_s, position_mm=position_mm, quat_wxyz=quat, valid=valid)
+    warnings = (axis_map.warning,) if axis_map.warning else ()
+    return ImportResult(
+        frames=frames,
+        n_invalid=int((~valid).sum()),
+        warnings=warnings,
+        meta={"columns": {k: v for k, v in spec.items() if not k.startswith("_")}},
+    )

@@ -1,0 +1,249 @@
+"""PLUS toolkit sequence metafiles (``.igs.mha``): tracked transforms per frame.
+
+The file is a MetaImage text header of ``Key = value`` lines, then (after
+``ElementDataFile = LOCAL``) optional binary pixel data, which is never read. Per-frame
+fields are ``Seq_FrameNNNN_<Field>``; the ones used here:
+
+* ``<Name>Transform``: 16 numbers, a row-major 4×4 homogeneous matrix in mm;
+* ``<Name>TransformStatus``: ``OK`` or ``INVALID`` (missing means OK, as in PLUS);
+* ``Timestamp`` (s) and, when present, ``FrameNumber``.
+
+Two header styles occur in PLUS's own test data: the older one lists
+``CustomFrameFieldNames`` and ``DefaultFrameTransformName`` and puts ``DimSize`` after the
+frames; the newer one puts ``DimSize`` (and other keys, alphabetically) first, has no
+``FrameNumber`` and may hold several transforms per frame. Both are read the same way,
+because every key is parsed regardless of where it stands.
+"""
+
+from __future__ import annotations
+
+import re
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from app.core.data import FrameSet
+from app.core.transforms import check_rotation_matrices
+from app.importers import ImportFormatError, ImportResult
+
+_FRAME_KEY = re.compile(r"Seq_Frame(\d+)_(\w+)\Z")
+_END_KEY = "ElementDataFile"
+_SUFFIX = "Transform"
+
+
+def _header_text(raw: bytes, name: str) -> tuple[list[str], bool]:
+    """The header lines (up to and including ``ElementDataFile``), decoded strictly.
+
+    Binary pixel data may follow the header, so only the bytes before the end of the
+    ``ElementDataFile`` line are decoded. Returns the lines and whether that line was found.
+    """
+    if not raw.strip():
+        raise ImportFormatError(name, None, "file is empty")
+    match = re.search(rb"(?m)^[ \t]*ElementDataFile[ \t]*=[^\n]*", raw)
+    head = raw[: match.end()] if match else raw
+    if b"\x00" in head:
+        line = head[: head.index(b"\x00")].count(b"\n") + 1
+        raise ImportFormatError(
+            name, line, "binary data in the header: not a PLUS sequence metafile"
+        )
+    try:
+        text = head.decode("ascii")
+    except UnicodeDecodeError as exc:
+        line = head[: exc.start].count(b"\n") + 1
+        raise ImportFormatError(
+            name,
+            line,
+            f"non-ASCII byte 0x{head[exc.start]:02x} in the header: not a PLUS sequence metafile",
+        ) from exc
+    return text.split("\n"), match is not None
+
+
+def _numbers(text: str, name: str, line: int, what: str, count: int) -> list[float]:
+    parts = text.split()
+    if len(parts) != count:
+        raise ImportFormatError(name, line, f"{what} has {len(parts)} numbers, expected {count}")
+    try:
+        values = [float(p) for p in parts]
+    except ValueError:
+        bad = next(p for p in parts if not _is_float(p))
+        raise ImportFormatError(name, line, f"{what}: {bad!r} is not a number") from None
+    if not all(np.isfinite(values)):
+        raise ImportFormatError(name, line, f"{what} contains a non-finite number")
+    return values
+
+
+def _is_float(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
+def available_transforms(fields: dict[str, dict[int, tuple[int, str]]]) -> list[str]:
+    return sorted(k[: -len(_SUFFIX)] for k in fields if k.endswith(_SUFFIX) and k != _SUFFIX)
+
+
+def import_plus(raw: bytes, name: str, *, transform: str | None = None) -> ImportResult:
+    """Read one transform of a PLUS sequence metafile into frames.
+
+    ``transform`` is the name without the ``Transform`` suffix (``ProbeToTracker``); a
+    trailing ``Transform`` is accepted too. Without it, the file's
+    ``DefaultFrameTransformName`` is used, or the only transform the file has.
+    """
+    lines, ended = _header_text(raw, name)
+    if not ended:
+        if not any(ln.lstrip().startswith(("ObjectType", "Seq_Frame")) for ln in lines):
+            raise ImportFormatError(name, 1, "not a PLUS sequence metafile (no MetaImage header)")
+        raise ImportFormatError(
+            name, len(lines), "truncated: the header never reaches 'ElementDataFile = LOCAL'"
+        )
+    header: dict[str, tuple[int, str]] = {}
+    # field name -> {frame index -> (line number, value)}
+    fields: dict[str, dict[int, tuple[int, str]]] = {}
+    for lineno, line in enumerate(lines, start=1):
+        line = line.strip()
+        if not line:
+            continue
+        key, sep, value = line.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise ImportFormatError(name, lineno, f"expected 'Key = value', got {line[:60]!r}")
+        value = value.strip()
+        m = _FRAME_KEY.match(key)
+        if m:
+            per_frame = fields.setdefault(m.group(2), {})
+            index = int(m.group(1))
+            if index in per_frame:
+                raise ImportFormatError(name, lineno, f"{key} is given twice")
+            per_frame[index] = (lineno, value)
+        else:
+            header[key] = (lineno, value)
+    if header.get("ObjectType", (0, ""))[1] != "Image" and not fields:
+        raise ImportFormatError(name, None, "not a PLUS sequence metafile (no Seq_Frame fields)")
+    if not fields:
+        raise ImportFormatError(name, None, "the sequence has no frames (no Seq_Frame fields)")
+
+    names = available_transforms(fields)
+    chosen = _choose_transform(name, header, names, transform)
+    tfield = chosen + _SUFFIX
+    matrices = fields[tfield]
+    stamps = fields.get("Timestamp")
+    if stamps is None:
+        raise ImportFormatError(name, None, "the frames have no Timestamp field")
+
+    frame_ids = sorted(set().union(*(f.keys() for f in fields.values())))
+    n = len(frame_ids)
+    if frame_ids != list(range(n)):
+        gap = next(i for i, f in enumerate(frame_ids) if f != i)
+        raise ImportFormatError(name, None, f"frame {gap:04d} is missing from the sequence")
+    dim = header.get("DimSize")
+    if dim is not None:
+        declared = dim[1].split()
+        if not declared or not _is_float(declared[-1]):
+            raise ImportFormatError(name, dim[0], f"DimSize {dim[1]!r} is not a list of numbers")
+        if int(float(declared[-1])) != n:
+            raise ImportFormatError(
+                name,
+                dim[0],
+                f"DimSize declares {int(float(declared[-1]))} frames but the header holds {n} "
+                "(truncated or edited file?)",
+            )
+
+    t_s = np.empty(n)
+    mats = np.empty((n, 4, 4))
+    valid = np.ones(n, dtype=bool)
+    statuses = fields.get(tfield + "Status", {})
+    numbers = fields.get("FrameNumber")
+    device_frame = np.arange(n, dtype=float)
+    for i in range(n):
+        if i not in matrices:
+            raise ImportFormatError(name, None, f"frame {i:04d} has no {tfield}")
+        if i not in stamps:
+            raise ImportFormatError(name, None, f"frame {i:04d} has no Timestamp")
+        lineno, value = matrices[i]
+        mats[i] = np.reshape(_numbers(value, name, lineno, f"frame {i:04d} {tfield}", 16), (4, 4))
+        lineno, value = stamps[i]
+        t_s[i] = _numbers(value, name, lineno, f"frame {i:04d} Timestamp", 1)[0]
+        if i in statuses:
+            lineno, status = statuses[i]
+            if status.upper() not in ("OK", "INVALID"):
+                raise ImportFormatError(
+                    name, lineno, f"frame {i:04d} status {status!r}: expected OK or INVALID"
+                )
+            valid[i] = status.upper() == "OK"
+        if numbers is not None:
+            if i not in numbers:
+                raise ImportFormatError(name, None, f"frame {i:04d} has no FrameNumber")
+            lineno, value = numbers[i]
+            device_frame[i] = _numbers(value, name, lineno, f"frame {i:04d} FrameNumber", 1)[0]
+
+    if np.any(np.diff(t_s) < 0):
+        i = int(np.argmax(np.diff(t_s) < 0)) + 1
+        raise ImportFormatError(
+            name,
+            stamps[i][0],
+            f"frame {i:04d} Timestamp {t_s[i]:g} s is earlier than the frame before",
+        )
+    bottom_bad = np.abs(mats[:, 3, :] - [0.0, 0.0, 0.0, 1.0]).max(axis=1) > 1e-6
+    ok, reflection = check_rotation_matrices(mats[:, :3, :3])
+    bad = valid & (~ok | bottom_bad)
+    if bad.any():
+        i = int(np.argmax(bad))
+        why = (
+            "last row is not 0 0 0 1"
+            if bottom_bad[i]
+            else "a reflection (det < 0), not a rotation"
+            if reflection[i]
+            else "not a rotation (rows not orthonormal)"
+        )
+        raise ImportFormatError(name, matrices[i][0], f"frame {i:04d} {tfield} is {why}")
+
+    # Invalid frames may hold anything (PLUS often writes identity or zeros); they keep
+    # their position and get a NaN orientation when it is not a rotation.
+    quat = np.full((n, 4), np.nan)
+    if ok.any():
+        xyzw = Rotation.from_matrix(mats[ok, :3, :3]).as_quat()
+        quat[ok] = xyzw[:, [3, 0, 1, 2]]
+    frames = FrameSet(
+        t_s=t_s,
+        position_mm=mats[:, :3, 3].copy(),
+        quat_wxyz=quat,
+        valid=valid,
+        device_frame=device_frame,
+    )
+    first_frame_line = min(ln for f in fields.values() for ln, _ in f.values())
+    style = "dimsize-first" if dim is not None and dim[0] < first_frame_line else "frames-first"
+    return ImportResult(
+        frames=frames,
+        n_invalid=int((~valid).sum()),
+        meta={"transform": chosen, "available_transforms": names, "header_style": style},
+    )
+
+
+def _choose_transform(
+    name: str, header: dict[str, tuple[int, str]], names: list[str], transform: str | None
+) -> str:
+    if not names:
+        raise ImportFormatError(name, None, "the frames hold no <Name>Transform fields")
+    listing = ", ".join(names)
+    if transform is not None:
+        wanted = transform.strip()
+        if wanted.endswith(_SUFFIX) and wanted[: -len(_SUFFIX)] in names:
+            wanted = wanted[: -len(_SUFFIX)]
+        if wanted not in names:
+            raise ImportFormatError(
+                name, None, f"no transform named {transform!r}; the file has: {listing}"
+            )
+        return wanted
+    default = header.get("DefaultFrameTransformName")
+    if default is not None:
+        d = default[1].strip()
+        d = d[: -len(_SUFFIX)] if d.endswith(_SUFFIX) else d
+        if d in names:
+            return d
+    if len(names) == 1:
+        return names[0]
+    raise ImportFormatError(
+        name, None, f"the file has several transforms; choose one with --transform: {listing}"
+    )

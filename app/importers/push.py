@@ -1,0 +1,188 @@
+"""HTTP-push batches: a tracker-side program posts frames as JSON; this validates them.
+
+The batch format (``trackqa.push/1``, docs/importers.md)::
+
+    {
+      "schema": "trackqa.push/1",          // optional
+      "device": "polaris-1",               // optional, free text
+      "frames": [
+        {"t_s": 12.250, "x_mm": 1.0, "y_mm": 2.0, "z_mm": 3.0,
+         "qw": 1.0, "qx": 0.0, "qy": 0.0, "qz": 0.0,
+         "valid": 1, "device_frame": 4711}    // valid defaults to 1; device_frame optional
+      ]
+    }
+
+``t_s`` is the tracker's clock; the receiving service stamps ``host_time_s`` itself.
+A valid frame needs all seven pose numbers, finite, in range, with a unit quaternion
+(normalised when within 1e-3 of unit); an invalid frame may give ``null`` for them, which
+becomes NaN. Times must increase strictly, within the batch and after the previous batch
+(``after_t_s``). Unknown keys are refused, so a misspelt field never passes silently.
+Every refusal is an :class:`~app.importers.ImportFormatError` naming the frame and field.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from typing import Any
+
+import numpy as np
+
+from app.core.data import FrameSet
+from app.importers import ImportFormatError
+
+SCHEMA = "trackqa.push/1"
+MAX_BATCH_BYTES = 4 * 1024 * 1024
+MAX_FRAMES = 10_000
+#: No tracker sees further than this from its origin; beyond it a unit is surely wrong.
+MAX_ABS_POSITION_MM = 10_000.0
+#: Covers both session-relative seconds and Unix time.
+MAX_ABS_TIME_S = 1e10
+QUAT_NORM_TOL = 1e-3
+POSE_KEYS: tuple[str, ...] = ("x_mm", "y_mm", "z_mm", "qw", "qx", "qy", "qz")
+FRAME_KEYS: frozenset[str] = frozenset(("t_s", "valid", "device_frame", *POSE_KEYS))
+BATCH_KEYS: frozenset[str] = frozenset(("schema", "device", "frames"))
+
+
+def _reject_constant(token: str) -> float:
+    raise ValueError(f"{token} is not allowed (JSON numbers must be finite)")
+
+
+def _number(value: Any, where: str, name: str, *, nullable: bool) -> float:
+    if value is None and nullable:
+        return math.nan
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        got = "null" if value is None else f"{type(value).__name__} {json.dumps(value)[:30]}"
+        raise ImportFormatError(name, where, f"must be a number, got {got}")
+    v = float(value)
+    if not math.isfinite(v):
+        raise ImportFormatError(name, where, "must be finite")
+    return v
+
+
+def parse_push_batch(
+    data: bytes | str | dict[str, Any],
+    *,
+    received_at_s: float | None = None,
+    after_t_s: float | None = None,
+    max_frames: int = MAX_FRAMES,
+    max_bytes: int = MAX_BATCH_BYTES,
+    name: str = "push",
+) -> FrameSet:
+    """Validate one pushed batch and return its frames.
+
+    ``received_at_s`` (host clock) becomes every frame's ``host_time_s``; ``after_t_s`` is
+    the last ``t_s`` already accepted for this session, so batches cannot overlap.
+    """
+    if isinstance(data, dict):
+        doc: Any = data
+    else:
+        raw = data.encode("utf-8") if isinstance(data, str) else bytes(data)
+        if len(raw) > max_bytes:
+            raise ImportFormatError(
+                name, None, f"batch is {len(raw)} bytes, more than the limit of {max_bytes}"
+            )
+        try:
+            doc = json.loads(raw.decode("utf-8"), parse_constant=_reject_constant)
+        except UnicodeDecodeError as exc:
+            raise ImportFormatError(name, None, f"batch is not UTF-8 (offset {exc.start})") from exc
+        except ValueError as exc:
+            raise ImportFormatError(name, None, f"batch is not valid JSON: {exc}") from exc
+    if not isinstance(doc, dict):
+        raise ImportFormatError(name, None, "batch must be a JSON object with a 'frames' list")
+    unknown = sorted(set(doc) - BATCH_KEYS)
+    if unknown:
+        raise ImportFormatError(name, None, f"unknown key {unknown[0]!r} in the batch")
+    if "schema" in doc and doc["schema"] != SCHEMA:
+        raise ImportFormatError(name, "schema", f"expected {SCHEMA!r}, got {doc['schema']!r}")
+    if "device" in doc and not isinstance(doc["device"], str):
+        raise ImportFormatError(name, "device", "must be a string")
+    frames = doc.get("frames")
+    if not isinstance(frames, list):
+        raise ImportFormatError(name, "frames", "must be a list of frame objects")
+    n = len(frames)
+    if n == 0:
+        raise ImportFormatError(name, "frames", "is empty")
+    if n > max_frames:
+        raise ImportFormatError(
+            name, "frames", f"has {n} frames, more than the limit of {max_frames} per batch"
+        )
+
+    t_s = np.empty(n)
+    pose = np.empty((n, 7))
+    valid = np.ones(n, dtype=bool)
+    device_frame = np.full(n, np.nan)
+    has_device_frame = np.zeros(n, dtype=bool)
+    for i, f in enumerate(frames):
+        at = f"frames[{i}]"
+        if not isinstance(f, dict):
+            raise ImportFormatError(name, at, "must be an object")
+        unknown = sorted(set(f) - FRAME_KEYS)
+        if unknown:
+            allowed = ", ".join(sorted(FRAME_KEYS))
+            raise ImportFormatError(name, at, f"unknown key {unknown[0]!r}; allowed: {allowed}")
+        v = f.get("valid", 1)
+        if v not in (0, 1) or v is None:
+            raise ImportFormatError(name, f"{at}.valid", f"must be 0, 1, true or false, got {v!r}")
+        valid[i] = bool(v)
+        if "t_s" not in f:
+            raise ImportFormatError(name, at, "t_s is missing")
+        t_s[i] = _number(f["t_s"], f"{at}.t_s", name, nullable=False)
+        if abs(t_s[i]) > MAX_ABS_TIME_S:
+            raise ImportFormatError(name, f"{at}.t_s", f"{t_s[i]:g} s is out of range")
+        for q, key in enumerate(POSE_KEYS):
+            if key not in f and valid[i]:
+                raise ImportFormatError(name, at, f"{key} is missing from a valid frame")
+            pose[i, q] = _number(f.get(key), f"{at}.{key}", name, nullable=not valid[i])
+        if "device_frame" in f:
+            device_frame[i] = _number(f["device_frame"], f"{at}.device_frame", name, nullable=False)
+            has_device_frame[i] = True
+
+    if has_device_frame.any() and not has_device_frame.all():
+        i = int(np.argmin(has_device_frame))
+        raise ImportFormatError(
+            name, f"frames[{i}]", "device_frame is missing (give it in every frame or none)"
+        )
+    position = pose[:, :3]
+    far = valid & (np.abs(position) > MAX_ABS_POSITION_MM).any(axis=1)
+    if far.any():
+        i = int(np.argmax(far))
+        raise ImportFormatError(
+            name,
+            f"frames[{i}]",
+            f"position {np.round(position[i], 3).tolist()} mm is beyond ±{MAX_ABS_POSITION_MM:g} "
+            "mm (wrong unit?)",
+        )
+    quat = pose[:, 3:]
+    norm = np.linalg.norm(quat, axis=1)
+    bad = valid & ~(np.abs(norm - 1.0) <= QUAT_NORM_TOL)
+    if bad.any():
+        i = int(np.argmax(bad))
+        raise ImportFormatError(
+            name, f"frames[{i}]", f"quaternion norm {norm[i]:.6g} is not 1 (qw, qx, qy, qz)"
+        )
+    step = np.diff(t_s)
+    if np.any(step <= 0):
+        i = int(np.argmax(step <= 0)) + 1
+        raise ImportFormatError(
+            name,
+            f"frames[{i}].t_s",
+            f"{t_s[i]:.9g} s does not follow {t_s[i - 1]:.9g} s (frames must be sorted by time)",
+        )
+    if after_t_s is not None and t_s[0] <= after_t_s:
+        raise ImportFormatError(
+            name,
+            "frames[0].t_s",
+            f"{t_s[0]:.9g} s is not after the previous batch's last frame ({after_t_s:.9g} s)",
+        )
+    with np.errstate(invalid="ignore", divide="ignore"):
+        quat = np.where((norm > 0)[:, None], quat / norm[:, None], np.nan)
+    host = None if received_at_s is None else np.full(n, float(received_at_s))
+    return FrameSet(
+        t_s=t_s,
+        position_mm=position.copy(),
+        quat_wxyz=quat,
+        valid=valid,
+        host_time_s=host,
+        device_frame=device_frame if has_device_frame.all() else None,
+    )
