@@ -1,1 +1,128 @@
-"""api layer; see docs/architecture.md."""
+"""The FastAPI application: ``create_app(settings)``.
+
+All resources live under ``/api/v1`` (OpenAPI schema at ``/api/v1/openapi.json``,
+interactive docs at ``/api/v1/docs``); the static dashboard is served at ``/``.
+
+Start-up (the lifespan): bring the database schema to head with the migrations, mark
+sessions left running by a dead process ``interrupted``, start the session worker, and in
+demo mode seed demo devices and history in a background thread, so the server answers
+at once.
+"""
+
+from __future__ import annotations
+
+import importlib
+import logging
+import threading
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from typing import Any
+
+from fastapi import FastAPI
+from fastapi.middleware.cors import CORSMiddleware
+
+from app import __version__
+from app.api.errors import BodySizeLimitMiddleware, install_error_handlers
+from app.settings import Settings
+
+log = logging.getLogger("trackqa.api")
+API_PREFIX = "/api/v1"
+_ROUTERS = (
+    "health",
+    "auth",
+    "devices",
+    "phantoms",
+    "catalogue",
+    "users",
+    "audit",
+)
+
+
+def _start_worker(app: FastAPI, settings: Settings) -> Any:
+    try:
+        from app.jobs.worker import SessionWorker
+    except ModuleNotFoundError as exc:
+        log.warning("session worker unavailable (%s); sessions cannot run", exc)
+        return None
+    worker = SessionWorker(app.state.db, sim_speed=settings.sim_speed if settings.demo else None)
+    recovered = worker.recover_interrupted()
+    if recovered:
+        log.warning("marked %s session(s) interrupted after an unclean stop", recovered)
+    worker.start()
+    return worker
+
+
+def _seed_demo_in_background(app: FastAPI) -> threading.Thread | None:
+    try:
+        from app.jobs.demo import seed_demo
+    except ModuleNotFoundError as exc:
+        log.warning("demo seeding unavailable (%s)", exc)
+        return None
+
+    def run() -> None:
+        try:
+            seed_demo(app.state.db)
+            log.info("demo data ready")
+        except Exception:
+            log.exception("demo seeding failed")
+
+    thread = threading.Thread(target=run, name="trackqa-demo-seed", daemon=True)
+    thread.start()
+    return thread
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    settings = settings or Settings()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        from app.storage.db import Database, init_db
+
+        init_db(settings.database_url)
+        app.state.db = Database(settings.database_url)
+        app.state.worker = _start_worker(app, settings) if settings.start_worker else None
+        app.state.demo_thread = _seed_demo_in_background(app) if settings.demo else None
+        try:
+            yield
+        finally:
+            worker = app.state.worker
+            if worker is not None:
+                worker.stop()
+            app.state.db.dispose()
+
+    app = FastAPI(
+        title="trackqa",
+        version=__version__,
+        description="Quality assurance for 6DOF patient tracking systems in radiotherapy.",
+        openapi_url=f"{API_PREFIX}/openapi.json",
+        docs_url=f"{API_PREFIX}/docs",
+        redoc_url=None,
+        lifespan=lifespan,
+    )
+    app.state.settings = settings
+    app.state.worker = None
+    install_error_handlers(app)
+    app.add_middleware(
+        BodySizeLimitMiddleware,
+        max_upload_bytes=settings.max_upload_bytes,
+        max_json_bytes=settings.max_json_bytes,
+    )
+    if settings.cors_origins:
+        app.add_middleware(
+            CORSMiddleware,
+            allow_origins=settings.cors_origins,
+            allow_credentials=True,
+            allow_methods=["*"],
+            allow_headers=["*"],
+        )
+    for name in _ROUTERS:
+        module = importlib.import_module(f"app.api.routes.{name}")
+        app.include_router(module.router, prefix=API_PREFIX)
+    try:
+        from app.api.frontend import mount_frontend
+    except ModuleNotFoundError as exc:
+        if exc.name != "app.api.frontend":
+            raise
+    else:
+        mount_frontend(app)
+    return app

@@ -1,0 +1,71 @@
+"""``/api/v1/devices``: the tracking systems under QA."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from fastapi import APIRouter, Query, Response
+from sqlalchemy import select
+
+from app.api.deps import DbSession, Physicist, Viewer, audit
+from app.api.routes._crud import MAX_LIMIT, commit_or_409, get_or_404, paginate
+from app.api.schemas import DeviceIn, DeviceKind, DeviceOut, DevicePatch, Page
+from app.storage.models import Device
+
+router = APIRouter(prefix="/devices", tags=["devices"])
+
+
+@router.get("", response_model=Page[DeviceOut], summary="List devices")
+def list_devices(
+    db: DbSession,
+    _: Viewer,
+    room: str | None = Query(default=None, max_length=100),
+    kind: DeviceKind | None = None,
+    active: bool | None = None,
+    limit: int = Query(default=100, ge=1, le=MAX_LIMIT),
+    offset: int = Query(default=0, ge=0),
+) -> dict[str, Any]:
+    q = select(Device).order_by(Device.name, Device.id)
+    if room is not None:
+        q = q.where(Device.room == room)
+    if kind is not None:
+        q = q.where(Device.kind == kind)
+    if active is not None:
+        q = q.where(Device.active == active)
+    return paginate(db, q, limit, offset)
+
+
+@router.post("", response_model=DeviceOut, status_code=201, summary="Register a device")
+def create_device(body: DeviceIn, db: DbSession, user: Physicist) -> Device:
+    dev = Device(**body.model_dump())
+    db.add(dev)
+    commit_or_409(db, f"device {body.name!r}")
+    audit(db, user, "device.create", "device", dev.id, name=dev.name)
+    db.commit()
+    return dev
+
+
+@router.get("/{device_id}", response_model=DeviceOut, summary="One device")
+def get_device(device_id: int, db: DbSession, _: Viewer) -> Device:
+    return get_or_404(db, Device, device_id, "device")
+
+
+@router.patch("/{device_id}", response_model=DeviceOut, summary="Change a device")
+def update_device(device_id: int, body: DevicePatch, db: DbSession, user: Physicist) -> Device:
+    dev = get_or_404(db, Device, device_id, "device")
+    changes = body.model_dump(exclude_unset=True)
+    for key, value in changes.items():
+        setattr(dev, key, value)
+    audit(db, user, "device.update", "device", dev.id, changes=sorted(changes))
+    commit_or_409(db, f"device {dev.name!r}")
+    return dev
+
+
+@router.delete("/{device_id}", status_code=204, summary="Delete a device without sessions")
+def delete_device(device_id: int, db: DbSession, user: Physicist) -> Response:
+    dev = get_or_404(db, Device, device_id, "device")
+    name = dev.name
+    db.delete(dev)
+    audit(db, user, "device.delete", "device", device_id, name=name)
+    commit_or_409(db, f"device {name!r}")
+    return Response(status_code=204)

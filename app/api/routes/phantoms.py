@@ -1,0 +1,65 @@
+"""``/api/v1/phantoms``: the motion phantoms that sessions run on."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from fastapi import APIRouter, Query, Response
+from sqlalchemy import select
+
+from app.api.deps import DbSession, Physicist, Viewer, audit
+from app.api.routes._crud import MAX_LIMIT, commit_or_409, get_or_404, paginate
+from app.api.schemas import Page, PhantomIn, PhantomOut, PhantomPatch
+from app.storage.models import Phantom
+
+router = APIRouter(prefix="/phantoms", tags=["phantoms"])
+
+
+@router.get("", response_model=Page[PhantomOut], summary="List phantoms")
+def list_phantoms(
+    db: DbSession,
+    _: Viewer,
+    active: bool | None = None,
+    limit: int = Query(default=100, ge=1, le=MAX_LIMIT),
+    offset: int = Query(default=0, ge=0),
+) -> dict[str, Any]:
+    q = select(Phantom).order_by(Phantom.name, Phantom.id)
+    if active is not None:
+        q = q.where(Phantom.active == active)
+    return paginate(db, q, limit, offset)
+
+
+@router.post("", response_model=PhantomOut, status_code=201, summary="Register a phantom")
+def create_phantom(body: PhantomIn, db: DbSession, user: Physicist) -> Phantom:
+    ph = Phantom(**body.model_dump())
+    db.add(ph)
+    commit_or_409(db, f"phantom {body.name!r}")
+    audit(db, user, "phantom.create", "phantom", ph.id, name=ph.name)
+    db.commit()
+    return ph
+
+
+@router.get("/{phantom_id}", response_model=PhantomOut, summary="One phantom")
+def get_phantom(phantom_id: int, db: DbSession, _: Viewer) -> Phantom:
+    return get_or_404(db, Phantom, phantom_id, "phantom")
+
+
+@router.patch("/{phantom_id}", response_model=PhantomOut, summary="Change a phantom")
+def update_phantom(phantom_id: int, body: PhantomPatch, db: DbSession, user: Physicist) -> Phantom:
+    ph = get_or_404(db, Phantom, phantom_id, "phantom")
+    changes = body.model_dump(exclude_unset=True)
+    for key, value in changes.items():
+        setattr(ph, key, value)
+    audit(db, user, "phantom.update", "phantom", ph.id, changes=sorted(changes))
+    commit_or_409(db, f"phantom {ph.name!r}")
+    return ph
+
+
+@router.delete("/{phantom_id}", status_code=204, summary="Delete a phantom without sessions")
+def delete_phantom(phantom_id: int, db: DbSession, user: Physicist) -> Response:
+    ph = get_or_404(db, Phantom, phantom_id, "phantom")
+    name = ph.name
+    db.delete(ph)
+    audit(db, user, "phantom.delete", "phantom", phantom_id, name=name)
+    commit_or_409(db, f"phantom {name!r}")
+    return Response(status_code=204)

@@ -1,0 +1,306 @@
+"""Request and response bodies of the REST API (pydantic v2).
+
+Inputs are strict: unknown fields are refused, numbers must be finite (JSON ``NaN`` and
+``Infinity`` are refused), strings are bounded and may not carry control characters, and
+free-form objects (conditions, mappings, geometry) are bounded in size and depth.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import math
+from typing import Annotated, Any, Generic, Literal, TypeVar
+
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, StringConstraints
+
+T = TypeVar("T")
+
+_MAX_FREE_JSON_BYTES = 16_384
+_MAX_DEPTH = 6
+
+
+def _no_control_chars(value: str) -> str:
+    bad = next((c for c in value if (ord(c) < 32 and c not in "\t\n\r") or ord(c) == 127), None)
+    if bad is not None:
+        raise ValueError(f"control character U+{ord(bad):04X} is not allowed")
+    return value
+
+
+def _finite_json(value: Any, depth: int = 0) -> Any:
+    if depth > _MAX_DEPTH:
+        raise ValueError(f"nested deeper than {_MAX_DEPTH} levels")
+    if isinstance(value, float) and not math.isfinite(value):
+        raise ValueError("numbers must be finite (no NaN or Infinity)")
+    if isinstance(value, dict):
+        for k, v in value.items():
+            if not isinstance(k, str):
+                raise ValueError("object keys must be strings")
+            _no_control_chars(k)
+            _finite_json(v, depth + 1)
+    elif isinstance(value, list):
+        for v in value:
+            _finite_json(v, depth + 1)
+    elif isinstance(value, str):
+        _no_control_chars(value)
+    return value
+
+
+def _bounded_object(value: dict[str, Any]) -> dict[str, Any]:
+    _finite_json(value)
+    if len(json.dumps(value)) > _MAX_FREE_JSON_BYTES:
+        raise ValueError(f"object larger than {_MAX_FREE_JSON_BYTES} bytes")
+    return value
+
+
+Name = Annotated[
+    str,
+    StringConstraints(strip_whitespace=True, min_length=1, max_length=100),
+    AfterValidator(_no_control_chars),
+]
+ShortText = Annotated[
+    str, StringConstraints(strip_whitespace=True, max_length=100), AfterValidator(_no_control_chars)
+]
+UrlText = Annotated[
+    str,
+    StringConstraints(strip_whitespace=True, min_length=1, max_length=300),
+    AfterValidator(_no_control_chars),
+]
+FreeObject = Annotated[dict[str, Any], AfterValidator(_bounded_object)]
+Role = Literal["viewer", "operator", "physicist", "admin"]
+DeviceKind = Literal["ir", "surface"]
+Method = Literal["joint", "sequential"]
+SessionStatus = Literal[
+    "queued", "running", "analyzing", "completed", "failed", "aborted", "interrupted"
+]
+
+
+class Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+
+class Out(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+
+
+class Page(Out, Generic[T]):
+    items: list[T]
+    total: int
+    limit: int
+    offset: int
+
+
+# --------------------------------------------------------------------------- devices
+
+
+class DeviceIn(Strict):
+    name: Name
+    kind: DeviceKind
+    vendor: ShortText = ""
+    model: ShortText = ""
+    serial: ShortText = ""
+    room: ShortText = ""
+    active: bool = True
+    tracker_source: UrlText | None = Field(
+        default=None, description="e.g. sim:polaris-like or igtl://host:18944/ToolToTracker"
+    )
+    axis_mapping: FreeObject | None = None
+    qa_frequency_days: int | None = Field(default=None, ge=1, le=3660)
+
+
+class DevicePatch(Strict):
+    name: Name | None = None
+    kind: DeviceKind | None = None
+    vendor: ShortText | None = None
+    model: ShortText | None = None
+    serial: ShortText | None = None
+    room: ShortText | None = None
+    active: bool | None = None
+    tracker_source: UrlText | None = None
+    axis_mapping: FreeObject | None = None
+    qa_frequency_days: int | None = Field(default=None, ge=1, le=3660)
+
+
+class DeviceOut(Out):
+    id: int
+    name: str
+    kind: str
+    vendor: str
+    model: str
+    serial: str
+    room: str
+    active: bool
+    tracker_source: str | None
+    axis_mapping: dict[str, Any] | None
+    qa_frequency_days: int | None
+    created_at: dt.datetime
+
+
+# --------------------------------------------------------------------------- phantoms
+
+
+class PhantomIn(Strict):
+    name: Name
+    driver: Name = "hexapod"
+    port_url: UrlText = Field(description="sim://, /dev/ttyUSB0, socket://host:port")
+    geometry: FreeObject | None = None
+    active: bool = True
+
+
+class PhantomPatch(Strict):
+    name: Name | None = None
+    driver: Name | None = None
+    port_url: UrlText | None = None
+    geometry: FreeObject | None = None
+    active: bool | None = None
+
+
+class PhantomOut(Out):
+    id: int
+    name: str
+    driver: str
+    port_url: str
+    geometry: dict[str, Any] | None
+    active: bool
+    created_at: dt.datetime
+
+
+# --------------------------------------------------------------------------- protocols, profiles
+
+
+class VersionedOut(BaseModel):
+    name: str
+    version: int
+    builtin: bool
+    definition: dict[str, Any]
+    created_at: dt.datetime | None = None
+
+
+# --------------------------------------------------------------------------- sessions
+
+
+class SessionCreate(Strict):
+    device_id: int = Field(ge=1)
+    phantom_id: int = Field(ge=1)
+    protocol: Name = "daily-quick"
+    protocol_version: int | None = Field(default=None, ge=1)
+    profile: Name = "srs"
+    profile_version: int | None = Field(default=None, ge=1)
+    method: Method = "joint"
+    conditions: FreeObject = Field(
+        default_factory=dict, description='e.g. {"room_lights": "off", "notes": "after service"}'
+    )
+
+
+class ReanalyzeIn(Strict):
+    method: Method | None = None
+    profile: Name | None = None
+    profile_version: int | None = Field(default=None, ge=1)
+
+
+class SessionOut(Out):
+    id: int
+    device_id: int
+    phantom_id: int | None
+    protocol_name: str | None
+    protocol_version: int | None
+    profile_name: str
+    profile_version: int
+    requested_by_id: int | None
+    created_at: dt.datetime
+    started_at: dt.datetime | None
+    finished_at: dt.datetime | None
+    conditions: dict[str, Any]
+    analysis_options: dict[str, Any]
+    status: str
+    failure_reason: str | None
+    progress: dict[str, Any] | None
+    source: str
+    verdict: str | None = None
+    result_id: int | None = None
+
+
+class ResultSummaryOut(Out):
+    id: int
+    session_id: int
+    created_at: dt.datetime
+    created_by_id: int | None
+    software_version: str
+    method: str
+    reference: str
+    verdict_status: str
+    profile_name: str
+    profile_version: int
+    is_current: bool
+    summary: dict[str, Any]
+
+
+# --------------------------------------------------------------------------- users, tokens, audit
+
+
+class UserIn(Strict):
+    name: Name
+    role: Role
+    token_name: ShortText | None = None
+
+
+class UserPatch(Strict):
+    role: Role | None = None
+    active: bool | None = None
+
+
+class UserOut(Out):
+    id: int
+    name: str
+    role: str
+    active: bool
+    created_at: dt.datetime
+
+
+class TokenIn(Strict):
+    user_id: int = Field(ge=1)
+    name: ShortText | None = None
+    expires_in_days: int | None = Field(default=None, ge=1, le=3660)
+
+
+class TokenOut(Out):
+    id: int
+    user_id: int
+    prefix: str
+    kind: str
+    name: str | None
+    created_at: dt.datetime
+    expires_at: dt.datetime | None
+    last_used_at: dt.datetime | None
+    revoked_at: dt.datetime | None
+
+
+class TokenCreated(BaseModel):
+    token: str = Field(description="the secret; shown once, stored only as a hash")
+    info: TokenOut
+
+
+class UserCreated(BaseModel):
+    user: UserOut
+    token: str
+
+
+class AuditOut(Out):
+    id: int
+    at: dt.datetime
+    user_id: int | None
+    action: str
+    entity: str
+    entity_id: str | None
+    detail: dict[str, Any]
+
+
+class LoginIn(Strict):
+    token: Annotated[str, StringConstraints(min_length=1, max_length=200)]
+
+
+class MeOut(BaseModel):
+    id: int
+    name: str
+    role: str
+    auth: Literal["bearer", "cookie"]

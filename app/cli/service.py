@@ -1,0 +1,277 @@
+"""``trackqa serve``, ``trackqa user`` and ``trackqa token``: run the service, manage access."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import socket
+import sys
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from typing import Any
+
+from app.cli import CliError
+
+ROLES = ("viewer", "operator", "physicist", "admin")
+
+
+def register(subparsers: Any) -> None:
+    serve = subparsers.add_parser(
+        "serve",
+        help="run the QA service (REST API and dashboard)",
+        description=(
+            "Apply the database migrations and serve the REST API under /api/v1 and the "
+            "dashboard at /. While no admin has logged in yet, prints a one-time login URL."
+        ),
+    )
+    serve.add_argument("--host", help="address to bind (default 127.0.0.1, TRACKQA_HOST)")
+    serve.add_argument("--port", type=int, help="port (default 8000, TRACKQA_PORT; 0 = any)")
+    _db_option(serve)
+    serve.add_argument(
+        "--demo",
+        action="store_true",
+        default=None,
+        help="seed simulated devices and ~60 days of history; run sessions at high speed",
+    )
+    serve.add_argument(
+        "--log-level", default="info", choices=("critical", "error", "warning", "info", "debug")
+    )
+    serve.set_defaults(func=_serve)
+
+    user = subparsers.add_parser("user", help="manage users")
+    user_sub = user.add_subparsers(dest="user_command", metavar="ACTION", required=True)
+    add = user_sub.add_parser("add", help="add a user; prints its API token on the last line")
+    add.add_argument("name")
+    add.add_argument("--role", required=True, choices=ROLES)
+    add.add_argument("--token-name", default="cli", help="label of the first token")
+    _db_option(add)
+    add.set_defaults(func=_user_add)
+    lst = user_sub.add_parser("list", help="list users and their live tokens")
+    _db_option(lst)
+    lst.set_defaults(func=_user_list)
+
+    token = subparsers.add_parser("token", help="manage API tokens")
+    token_sub = token.add_subparsers(dest="token_command", metavar="ACTION", required=True)
+    issue = token_sub.add_parser("issue", help="issue another token to a user")
+    issue.add_argument("name", help="user name")
+    issue.add_argument("--token-name", default="cli")
+    _db_option(issue)
+    issue.set_defaults(func=_token_issue)
+    revoke = token_sub.add_parser("revoke", help="revoke a token by id or by its prefix")
+    revoke.add_argument("token", help="token id (from `user list`) or the token's first characters")
+    _db_option(revoke)
+    revoke.set_defaults(func=_token_revoke)
+
+
+def _db_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--db",
+        metavar="URL",
+        help="database URL (default TRACKQA_DATABASE_URL, else sqlite:///./trackqa.db)",
+    )
+
+
+def _settings(args: argparse.Namespace, **extra: Any) -> Any:
+    from pydantic import ValidationError
+
+    from app.settings import Settings
+
+    overrides: dict[str, Any] = {k: v for k, v in extra.items() if v is not None}
+    if getattr(args, "db", None):
+        overrides["database_url"] = args.db
+    try:
+        return Settings(**overrides)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        where = ".".join(str(p) for p in first.get("loc", ()))
+        raise CliError(f"invalid setting {where}: {first.get('msg')}") from None
+
+
+@contextmanager
+def _database(url: str) -> Iterator[Any]:
+    """The migrated database at ``url``, with database errors turned into one-line errors."""
+    from sqlalchemy.exc import SQLAlchemyError
+
+    from app.storage.db import Database, DatabaseError, init_db
+
+    try:
+        init_db(url)
+        db = Database(url)
+    except DatabaseError as exc:
+        raise CliError(str(exc)) from None
+    except (SQLAlchemyError, OSError) as exc:
+        raise CliError(f"cannot open the database {_safe(url)}: {_first_line(exc)}") from None
+    try:
+        yield db
+    except SQLAlchemyError as exc:
+        raise CliError(f"database error: {_first_line(exc)}") from None
+    finally:
+        db.dispose()
+
+
+def _safe(url: str) -> str:
+    from sqlalchemy.engine import make_url
+
+    try:
+        return make_url(url).render_as_string(hide_password=True)
+    except Exception:
+        return "(unparsable URL)"
+
+
+def _first_line(exc: BaseException) -> str:
+    orig = getattr(exc, "orig", None) or exc
+    return (str(orig).strip().splitlines() or [type(orig).__name__])[0]
+
+
+def _bind(host: str, port: int) -> socket.socket:
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    try:
+        sock.bind((host, port))
+    except OSError as exc:
+        sock.close()
+        raise CliError(f"cannot listen on {host}:{port}: {exc.strerror or exc}") from None
+    sock.listen(128)
+    sock.set_inheritable(True)
+    return sock
+
+
+def _serve(args: argparse.Namespace) -> int:
+    import uvicorn
+
+    from app.api import create_app
+    from app.api.tokens import bootstrap_login
+
+    settings = _settings(args, host=args.host, port=args.port, demo=args.demo)
+    logging.basicConfig(level=args.log_level.upper(), format="%(levelname)s %(name)s: %(message)s")
+    logging.getLogger("alembic").setLevel(logging.WARNING)
+    with _database(settings.database_url) as db, db.session() as s:
+        secret = bootstrap_login(s)
+    sock = _bind(settings.host, settings.port)
+    actual_port = sock.getsockname()[1]
+    settings = settings.model_copy(update={"port": actual_port})
+    url = settings.public_url()
+    mode = "demo service" if settings.demo else "service"
+    print(f"trackqa {mode} on {url} (database {_safe(settings.database_url)})", flush=True)
+    if secret is not None:
+        print("Open this URL to log in as admin (one-time link):", flush=True)
+        print(f"    {url}/?token={secret}", flush=True)
+    app = create_app(settings)
+    config = uvicorn.Config(
+        app, log_level=args.log_level, lifespan="on", proxy_headers=False, access_log=False
+    )
+    server = uvicorn.Server(config)
+    try:
+        server.run(sockets=[sock])
+    finally:
+        sock.close()
+    return 0
+
+
+def _with_db(args: argparse.Namespace, fn: Callable[[Any], int]) -> int:
+    settings = _settings(args)
+    with _database(settings.database_url) as db, db.session() as s:
+        return fn(s)
+
+
+def _user_add(args: argparse.Namespace) -> int:
+    from sqlalchemy import select
+
+    from app.api.deps import audit
+    from app.api.tokens import issue_token
+    from app.storage.models import User
+
+    name = args.name.strip()
+    if not name or len(name) > 100 or any(ord(c) < 32 for c in name):
+        raise CliError("user name must be 1 to 100 printable characters")
+
+    def run(s: Any) -> int:
+        if s.scalars(select(User).where(User.name == name)).first() is not None:
+            raise CliError(f"user {name!r} already exists; use `trackqa token issue {name}`")
+        user = User(name=name, role=args.role, active=True)
+        s.add(user)
+        s.flush()
+        secret, tok = issue_token(s, user, kind="api", name=args.token_name)
+        audit(s, None, "user.create", "user", user.id, name=name, role=args.role, via="cli")
+        audit(s, None, "token.issue", "token", tok.id, user=name, kind="api", via="cli")
+        s.commit()
+        print(f"created {args.role} {name!r} (id {user.id}); API token:", file=sys.stderr)
+        print(secret, flush=True)
+        return 0
+
+    return _with_db(args, run)
+
+
+def _token_issue(args: argparse.Namespace) -> int:
+    from sqlalchemy import select
+
+    from app.api.deps import audit
+    from app.api.tokens import issue_token
+    from app.storage.models import User
+
+    def run(s: Any) -> int:
+        user = s.scalars(select(User).where(User.name == args.name)).first()
+        if user is None:
+            raise CliError(f"no user named {args.name!r}")
+        secret, tok = issue_token(s, user, kind="api", name=args.token_name)
+        audit(s, None, "token.issue", "token", tok.id, user=user.name, kind="api", via="cli")
+        s.commit()
+        print(secret, flush=True)
+        return 0
+
+    return _with_db(args, run)
+
+
+def _user_list(args: argparse.Namespace) -> int:
+    from sqlalchemy import select
+
+    from app.storage.models import ApiToken, User
+
+    def run(s: Any) -> int:
+        users = s.scalars(select(User).order_by(User.name)).all()
+        print(f"{'id':>4}  {'name':<24} {'role':<10} {'active':<6} tokens (id:prefix)")
+        for u in users:
+            toks = s.scalars(
+                select(ApiToken)
+                .where(ApiToken.user_id == u.id, ApiToken.kind == "api")
+                .where(ApiToken.revoked_at.is_(None))
+                .order_by(ApiToken.id)
+            ).all()
+            listed = ", ".join(f"{t.id}:{t.prefix}…" for t in toks) or "-"
+            print(f"{u.id:>4}  {u.name:<24} {u.role:<10} {'yes' if u.active else 'no':<6} {listed}")
+        return 0
+
+    return _with_db(args, run)
+
+
+def _token_revoke(args: argparse.Namespace) -> int:
+    from sqlalchemy import select
+
+    from app.api.deps import audit
+    from app.storage.models import ApiToken, utcnow
+
+    def run(s: Any) -> int:
+        ref = args.token.strip()
+        if ref.isdigit():
+            found = [t for t in [s.get(ApiToken, int(ref))] if t is not None]
+        else:
+            if len(ref) < 8:
+                raise CliError("give a token id or at least its first 8 characters")
+            found = s.scalars(select(ApiToken).where(ApiToken.prefix.startswith(ref[:12]))).all()
+            found = [t for t in found if (t.prefix.startswith(ref) or ref.startswith(t.prefix))]
+        if not found:
+            raise CliError(f"no token matches {ref!r}")
+        if len(found) > 1:
+            raise CliError(f"{len(found)} tokens match {ref!r}; give its id instead")
+        tok = found[0]
+        if tok.revoked_at is not None:
+            print(f"token {tok.id} was already revoked")
+            return 0
+        tok.revoked_at = utcnow()
+        audit(s, None, "token.revoke", "token", tok.id, user_id=tok.user_id, via="cli")
+        s.commit()
+        print(f"revoked token {tok.id} ({tok.prefix}…) of user {tok.user.name!r}")
+        return 0
+
+    return _with_db(args, run)

@@ -1,0 +1,59 @@
+"""Service configuration, read from ``TRACKQA_*`` environment variables (pydantic-settings).
+
+Command-line options (``trackqa serve --db URL --port N``) override the environment; the
+environment overrides these defaults. The defaults are the safe ones for a hospital
+network: bind to localhost only, CORS off, bounded request sizes.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from pydantic import Field, field_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+
+DEFAULT_DATABASE_URL = "sqlite:///./trackqa.db"
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="TRACKQA_", extra="ignore")
+
+    database_url: str = DEFAULT_DATABASE_URL
+    host: str = "127.0.0.1"
+    port: int = Field(default=8000, ge=0, le=65535)
+    #: Origins allowed by CORS, comma separated in the environment; empty keeps CORS off.
+    cors_origins: Annotated[list[str], NoDecode] = Field(default_factory=list)
+    #: Largest multipart upload (an import of a long session's frames), in bytes.
+    max_upload_bytes: int = Field(default=64 * 1024 * 1024, gt=0)
+    #: Largest JSON body (an HTTP-push batch is the biggest legitimate one), in bytes.
+    max_json_bytes: int = Field(default=8 * 1024 * 1024, gt=0)
+    #: Acceleration of simulated hardware in demo mode (the phantom simulator's --speed).
+    sim_speed: float = Field(default=50.0, gt=0)
+    #: Seed demo devices and history, and run simulated sessions at ``sim_speed``.
+    demo: bool = False
+    #: The externally visible URL, used for the printed login link; default http://host:port.
+    base_url: str | None = None
+    #: Mark the session cookie ``Secure`` (set this behind an HTTPS reverse proxy).
+    cookie_secure: bool = False
+    #: Lifetime of the browser session cookie, in seconds.
+    cookie_max_age_s: int = Field(default=12 * 3600, gt=0)
+    #: Start the background session worker (tests of the pure API may turn it off).
+    start_worker: bool = True
+
+    @field_validator("cors_origins", mode="before")
+    @classmethod
+    def _split_origins(cls, value: object) -> object:
+        if isinstance(value, str):
+            return [o.strip() for o in value.split(",") if o.strip()]
+        return value
+
+    def public_url(self) -> str:
+        """The base URL a browser should open: ``base_url`` or ``http://host:port``."""
+        if self.base_url:
+            return self.base_url.rstrip("/")
+        host = self.host
+        if host in ("0.0.0.0", "::"):
+            host = "127.0.0.1"
+        if ":" in host and not host.startswith("["):
+            host = f"[{host}]"
+        return f"http://{host}:{self.port}"
