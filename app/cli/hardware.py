@@ -1,0 +1,257 @@
+"""``trackqa phantom-sim`` and ``trackqa acquire``: the simulated phantom; recording a session."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import signal
+import sys
+import threading
+from pathlib import Path
+from typing import Any
+
+from app import __version__
+from app.cli import CliError
+from app.core.clock import Clock, RealClock, ScaledClock, SimClock
+from app.core.protocols import Protocol, ProtocolError, get_protocol
+from app.hardware.phantom.simulator import FAULT_SYNTAX
+
+# --------------------------------------------------------------------------- phantom-sim
+
+
+def _cmd_phantom_sim(args: argparse.Namespace) -> int:
+    from app.hardware.phantom.simulator import PhantomSimulator, parse_faults
+
+    if not args.speed > 0:
+        raise CliError("--speed must be positive")
+    try:
+        faults = parse_faults(args.fault)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    sim = PhantomSimulator(speed=args.speed, seed=args.seed, faults=faults)
+    try:
+        if args.pty:
+            where = sim.serve_pty()
+        else:
+            url = args.listen
+            if not url.startswith("socket://"):
+                raise CliError(f"--listen {url!r}: expected socket://HOST:PORT")
+            host, _, port_text = url[len("socket://") :].rpartition(":")
+            if not host or not port_text.isdigit() or int(port_text) > 65535:
+                raise CliError(f"--listen {url!r}: expected socket://HOST:PORT")
+            try:
+                h, p = sim.serve_tcp(host, int(port_text))
+            except OSError as exc:
+                raise CliError(f"cannot listen on {url}: {exc}") from None
+            where = f"socket://{h}:{p}"
+        print(where, flush=True)
+        print(
+            f"phantom simulator serving on {where} (speed {args.speed:g}); Ctrl-C to stop",
+            file=sys.stderr,
+            flush=True,
+        )
+        done = threading.Event()
+        signal.signal(signal.SIGTERM, lambda *_: done.set())
+        try:
+            while not done.wait(0.5):
+                pass
+        except KeyboardInterrupt:
+            pass
+    finally:
+        sim.close()
+    return 0
+
+
+# --------------------------------------------------------------------------- acquire
+
+
+def _load_protocol(name: str) -> Protocol:
+    path = Path(name)
+    if name.endswith(".json"):
+        try:
+            data = json.loads(path.read_text(encoding="utf-8"))
+        except OSError as exc:
+            raise CliError(f"cannot read protocol file {name}: {exc.strerror}") from None
+        except json.JSONDecodeError as exc:
+            raise CliError(f"{name}: not JSON (line {exc.lineno}: {exc.msg})") from None
+        try:
+            return Protocol.from_dict(data)
+        except ProtocolError as exc:
+            raise CliError(f"{name}: {exc}") from None
+    try:
+        return get_protocol(name)
+    except ProtocolError as exc:
+        raise CliError(str(exc)) from None
+
+
+def _parse_speed(text: str | None) -> float:
+    if text is None:
+        return 1.0
+    if text == "max":
+        return math.inf
+    try:
+        speed = float(text)
+    except ValueError:
+        raise CliError(f"--speed {text!r}: expected a positive number or 'max'") from None
+    if not (speed > 0 and math.isfinite(speed)):
+        raise CliError(f"--speed {text!r}: expected a positive number or 'max'")
+    return speed
+
+
+def _fmt_s(t: float) -> str:
+    t = max(0, round(t))
+    return f"{t // 60}:{t % 60:02d}"
+
+
+def _cmd_acquire(args: argparse.Namespace) -> int:
+    from app.hardware.phantom import PhantomError, is_simulated, open_phantom
+    from app.hardware.runner import ProgressEvent, TrajectoryRunner
+    from app.hardware.trackers import TrackerError, is_simulated_tracker, open_tracker
+    from app.importers.csvfiles import write_frames_csv, write_poses_csv
+
+    protocol = _load_protocol(args.protocol)
+    simulated = is_simulated(args.phantom) and is_simulated_tracker(args.tracker)
+    speed = _parse_speed(args.speed)
+    if speed != 1.0 and not simulated:
+        raise CliError(
+            "--speed applies only to simulated hardware (a sim:// phantom and a sim: tracker); "
+            "real hardware runs in real time"
+        )
+    out = Path(args.out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise CliError(f"cannot create output directory {out}: {exc.strerror}") from None
+
+    # "max": virtual time that jumps on every wait, so a whole protocol takes a few seconds
+    clock: Clock = (
+        SimClock() if speed == math.inf else ScaledClock(speed) if speed != 1.0 else RealClock()
+    )
+    try:
+        phantom = open_phantom(args.phantom, clock=clock)
+    except (PhantomError, ValueError) as exc:
+        raise CliError(f"phantom {args.phantom}: {exc}") from None
+    try:
+        try:
+            ident = phantom.identify()
+            tracker = open_tracker(args.tracker, phantom=phantom, clock=clock, seed=args.seed)
+        except (PhantomError, TrackerError) as exc:
+            raise CliError(str(exc)) from None
+        try:
+            result = _run_with_progress(
+                TrajectoryRunner, ProgressEvent, phantom, tracker, protocol, clock, args.quiet
+            )
+        finally:
+            tracker.close()
+    finally:
+        phantom.close()
+
+    write_poses_csv(out / "poses.csv", result.poses)
+    write_frames_csv(out / "frames.csv", result.frames)
+    meta: dict[str, Any] = {
+        "schema": "trackqa.acquisition/1",
+        "software_version": __version__,
+        "status": result.status,
+        "reason": result.reason,
+        "protocol": {"name": protocol.name, "version": protocol.version},
+        "phantom": {"url": args.phantom, "identify": ident},
+        "tracker": {"spec": args.tracker, "seed": args.seed},
+        "speed": "max" if speed == math.inf else speed,
+        "n_poses": len(result.poses),
+        "n_planned": result.n_planned,
+        "n_frames": len(result.frames),
+        "n_valid_frames": int(result.frames.valid.sum()),
+        "duration_s": result.ended_s - result.started_s,
+    }
+    truth = getattr(tracker, "extrinsics", None)
+    if truth is not None:
+        meta["simulated_truth"] = {"tracker_preset": tracker.preset, "extrinsics": truth}
+    (out / "acquisition.json").write_text(json.dumps(meta, indent=2) + "\n", encoding="utf-8")
+
+    print(
+        f"{result.status}: {len(result.poses)} of {result.n_planned} poses, "
+        f"{len(result.frames)} frames ({meta['n_valid_frames']} valid) in "
+        f"{_fmt_s(meta['duration_s'])} → {out / 'poses.csv'}, {out / 'frames.csv'}"
+    )
+    if result.reason:
+        print(f"trackqa acquire: {result.reason}", file=sys.stderr)
+    if result.status == "completed":
+        return 0
+    return 130 if result.reason.startswith("interrupted") else 1
+
+
+def _run_with_progress(  # type: ignore[no-untyped-def]
+    runner_cls, event_cls, phantom, tracker, protocol, clock, quiet: bool
+):
+    """Run with a rich progress bar on stderr: poses done, phase and state, ETA."""
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
+
+    console = Console(stderr=True)
+    columns = (
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("poses · {task.fields[phase]} · {task.fields[state]} · ETA {task.fields[eta]}"),
+    )
+    with Progress(*columns, console=console, disable=quiet, transient=False) as bar:
+        task = bar.add_task("acquire", total=len(protocol), phase="", state="", eta="?")
+
+        def on_progress(ev: event_cls) -> None:  # type: ignore[valid-type]
+            done = ev.k if ev.state == "completed" else ev.k - 1
+            bar.update(
+                task,
+                completed=done,
+                description=ev.pose_id,
+                phase=ev.phase,
+                state=ev.state,
+                eta=_fmt_s(ev.eta_s),
+            )
+
+        runner = runner_cls(phantom, tracker, protocol, clock=clock, on_progress=on_progress)
+        return runner.run()
+
+
+# --------------------------------------------------------------------------- register
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = subparsers.add_parser(
+        "phantom-sim",
+        help="serve the simulated phantom over a TCP socket or a pty",
+        description="Serve the simulated hexapod phantom, speaking docs/serial-protocol.md.",
+    )
+    where = p.add_mutually_exclusive_group(required=True)
+    where.add_argument("--listen", metavar="socket://HOST:PORT", help="TCP address (port 0: any)")
+    where.add_argument("--pty", action="store_true", help="serve on a new pty; prints its path")
+    p.add_argument("--speed", type=float, default=1.0, help="divide move times by K")
+    p.add_argument("--seed", type=int, default=None, help="seed of the actuator errors")
+    p.add_argument("--fault", action="append", default=[], help=f"inject a fault: {FAULT_SYNTAX}")
+    p.set_defaults(func=_cmd_phantom_sim)
+
+    a = subparsers.add_parser(
+        "acquire",
+        help="run a protocol on a phantom while recording a tracker",
+        description=(
+            "Drive the phantom through a protocol, record the tracker, and write "
+            "DIR/poses.csv (with the achieved poses) and DIR/frames.csv for `trackqa analyze`."
+        ),
+    )
+    a.add_argument("--phantom", required=True, metavar="URL", help="sim://, /dev/ttyUSB0, ...")
+    a.add_argument(
+        "--tracker", required=True, metavar="SOURCE", help="sim:<preset> or igtl://host:port/Dev"
+    )
+    a.add_argument(
+        "--protocol", required=True, metavar="NAME", help="built-in name or a .json file"
+    )
+    a.add_argument("--out", required=True, metavar="DIR")
+    a.add_argument(
+        "--speed",
+        default=None,
+        metavar="K",
+        help="run K times faster, or 'max' for virtual time (simulated hardware only)",
+    )
+    a.add_argument("--seed", type=int, default=None, help="seed of the simulated tracker")
+    a.add_argument("--quiet", action="store_true", help="no progress bar")
+    a.set_defaults(func=_cmd_acquire)

@@ -1,0 +1,250 @@
+"""The trajectory runner: drive a phantom through a protocol while recording a tracker.
+
+Per pose: move → wait until settled → settle margin → dwell → next. The dwell windows are
+stamped on the runner's clock, the clock every tracker source stamps its frames on. All
+waiting goes through the injected clock, so a simulated clock runs a 30-minute protocol in
+seconds while real hardware runs in real time.
+
+Whatever happens, the data so far is kept: ``stop()`` (from any thread) or Ctrl-C stops
+the phantom and ends the run ``aborted``; a phantom fault, a lost port or a broken tracker
+stream ends it ``failed`` with the reason. Only poses whose dwell completed enter
+``RunResult.poses``; every frame received enters ``RunResult.frames``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from app.core.clock import Clock, RealClock
+from app.core.data import FrameSet, PoseTable
+from app.core.protocols import Protocol
+from app.hardware.phantom.base import Phantom, PhantomError, PhantomFault, PhantomLimitError
+from app.hardware.trackers.base import TrackerError, TrackerSource
+
+STATES = ("checking", "moving", "settling", "dwell", "completed", "aborted", "failed")
+
+
+@dataclass(frozen=True)
+class ProgressEvent:
+    k: int  # 1-based index of the pose in hand (poses done = k - 1 until "completed")
+    n: int
+    pose_id: str
+    phase: str
+    state: str  # one of STATES
+    elapsed_s: float
+    eta_s: float
+
+
+@dataclass(frozen=True)
+class PoseRecord:
+    """One completed pose, handed to ``on_pose`` as soon as its dwell ends."""
+
+    index: int  # 0-based position in the protocol
+    pose_id: str
+    phase: str
+    intended: NDArray[np.float64]
+    achieved: NDArray[np.float64]
+    t_start_s: float
+    t_end_s: float
+    frames: FrameSet  # every frame received since the previous record
+
+
+@dataclass
+class RunResult:
+    status: str  # "completed" | "aborted" | "failed"
+    reason: str
+    poses: PoseTable
+    frames: FrameSet
+    n_planned: int
+    started_s: float
+    ended_s: float
+    protocol: dict[str, object] = field(default_factory=dict)
+
+
+class TrajectoryRunner:
+    """Run ``protocol`` on ``phantom`` while recording ``tracker``.
+
+    ``settle_timeout_s`` bounds each wait for the phantom to settle (on the clock);
+    ``tick_s`` is how often waits check for ``stop()`` and report progress.
+    """
+
+    def __init__(
+        self,
+        phantom: Phantom,
+        tracker: TrackerSource,
+        protocol: Protocol,
+        clock: Clock | None = None,
+        on_progress: Callable[[ProgressEvent], None] | None = None,
+        on_pose: Callable[[PoseRecord], None] | None = None,
+        *,
+        settle_timeout_s: float = 60.0,
+        tick_s: float = 0.5,
+        nominal_move_s: float = 2.0,
+    ) -> None:
+        self.phantom = phantom
+        self.tracker = tracker
+        self.protocol = protocol
+        self.clock: Clock = clock or RealClock()
+        self.on_progress = on_progress
+        self.on_pose = on_pose
+        self.settle_timeout_s = settle_timeout_s
+        self.tick_s = tick_s
+        self._move_s = nominal_move_s
+        self._stop = threading.Event()
+        self._records: list[PoseRecord] = []
+        self._frames: list[FrameSet] = []
+        self._t_begin = 0.0
+        self._moves: list[float] = []
+
+    # -- control -----------------------------------------------------------------------
+    def stop(self) -> None:
+        """Stop the phantom and end the run as aborted; safe from any thread, idempotent."""
+        first = not self._stop.is_set()
+        self._stop.set()
+        if first:
+            with contextlib.suppress(PhantomError):
+                self.phantom.stop()
+
+    @property
+    def stopping(self) -> bool:
+        return self._stop.is_set()
+
+    # -- the run -----------------------------------------------------------------------
+    def run(self) -> RunResult:
+        self._t_begin = self.clock.now()
+        poses = self.protocol.poses
+        n = len(poses)
+        status, reason = "completed", ""
+        k = 0
+        try:
+            self._emit(1, "checking")
+            self.phantom.check_reachable(self.protocol.intended, [p.pose_id for p in poses])
+            self.tracker.start()
+            for k in range(n):
+                if self._stop.is_set():
+                    break
+                self._run_pose(k)
+            if self._stop.is_set():
+                status, reason = "aborted", self._where(k, "stopped by the operator")
+        except KeyboardInterrupt:
+            self.stop()
+            status, reason = "aborted", self._where(k, "interrupted")
+        except PhantomLimitError as exc:
+            status, reason = "failed", f"refused before moving: {exc}"
+        except (PhantomError, TrackerError) as exc:
+            if self._stop.is_set():
+                status, reason = "aborted", self._where(k, "stopped by the operator")
+            else:
+                status, reason = "failed", self._where(k, str(exc))
+                if not isinstance(exc, PhantomFault):  # a fault has stopped it already
+                    with contextlib.suppress(PhantomError):
+                        self.phantom.stop()
+        finally:
+            with contextlib.suppress(TrackerError):
+                self._frames.append(self.tracker.read())
+        if status == "completed" and len(self._records) < n:
+            status = "aborted"
+        self._emit(min(k + 1, n), status)
+        return self._result(status, reason)
+
+    def _where(self, k: int, what: str) -> str:
+        pose = self.protocol.poses[min(k, len(self.protocol.poses) - 1)]
+        return f"{what} at pose {k + 1} of {len(self.protocol.poses)} ({pose.pose_id})"
+
+    def _run_pose(self, k: int) -> None:
+        pose = self.protocol.poses[k]
+        self._emit(k + 1, "moving")
+        t_move = self.clock.now()
+        self.phantom.move_to(pose.vector)
+        achieved = self.phantom.wait_settled(self.settle_timeout_s)
+        self._moves.append(self.clock.now() - t_move)
+        self._emit(k + 1, "settling")
+        if not self._wait(self.protocol.settle_margin_s, k, "settling"):
+            return
+        t_start = self.clock.now()
+        self._emit(k + 1, "dwell")
+        if not self._wait(self.protocol.dwell_of(pose), k, "dwell"):
+            return
+        t_end = self.clock.now()
+        frames = self.tracker.read()
+        self._frames.append(frames)
+        rec = PoseRecord(
+            index=k,
+            pose_id=pose.pose_id,
+            phase=pose.phase,
+            intended=pose.vector,
+            achieved=np.asarray(achieved, dtype=float).reshape(6),
+            t_start_s=t_start,
+            t_end_s=t_end,
+            frames=frames,
+        )
+        self._records.append(rec)
+        if self.on_pose is not None:
+            self.on_pose(rec)
+
+    def _wait(self, dt_s: float, k: int, state: str) -> bool:
+        """Sleep ``dt_s`` on the clock in ticks; False when stopped meanwhile."""
+        end = self.clock.now() + dt_s
+        while not self._stop.is_set():
+            rem = end - self.clock.now()
+            if rem <= 0:
+                return True
+            self.clock.sleep(min(rem, self.tick_s))
+            self._emit(k + 1, state)
+        return False
+
+    # -- progress ----------------------------------------------------------------------
+    def _eta_s(self, k: int, state: str) -> float:
+        """Time left: nominal timings of the poses after pose k, plus what is left of k."""
+        poses = self.protocol.poses
+        move = float(np.mean(self._moves)) if self._moves else self._move_s
+        margin = self.protocol.settle_margin_s
+        rest = sum(self.protocol.dwell_of(p) + margin + move for p in poses[k:])
+        if state in ("completed", "aborted", "failed"):
+            return 0.0
+        return rest if state in ("checking", "moving") else rest - move
+
+    def _emit(self, k: int, state: str) -> None:
+        if self.on_progress is None:
+            return
+        n = len(self.protocol.poses)
+        pose = self.protocol.poses[min(max(k, 1), n) - 1]
+        self.on_progress(
+            ProgressEvent(
+                k=k,
+                n=n,
+                pose_id=pose.pose_id,
+                phase=pose.phase,
+                state=state,
+                elapsed_s=self.clock.now() - self._t_begin,
+                eta_s=self._eta_s(k - 1 if state not in STATES[4:] else k, state),
+            )
+        )
+
+    def _result(self, status: str, reason: str) -> RunResult:
+        recs = self._records
+        table = PoseTable(
+            pose_id=tuple(r.pose_id for r in recs),
+            phase=tuple(r.phase for r in recs),
+            intended=np.array([r.intended for r in recs]).reshape(-1, 6),
+            t_start_s=np.array([r.t_start_s for r in recs], dtype=float),
+            t_end_s=np.array([r.t_end_s for r in recs], dtype=float),
+            achieved=np.array([r.achieved for r in recs]).reshape(-1, 6),
+            extra={"protocol": {"name": self.protocol.name, "version": self.protocol.version}},
+        )
+        return RunResult(
+            status=status,
+            reason=reason,
+            poses=table,
+            frames=FrameSet.concatenate(self._frames),
+            n_planned=len(self.protocol.poses),
+            started_s=self._t_begin,
+            ended_s=self.clock.now(),
+            protocol={"name": self.protocol.name, "version": self.protocol.version},
+        )
