@@ -1,0 +1,558 @@
+"""Calibration of the phantom frame H to the tracker frame A (method notes, section 2).
+
+Two methods, both over the calibration poses' per-pose means:
+
+* ``sequential``: the seed's method as the notes correct it. Kabsch (weighted
+  ``Rotation.align_vectors``) between the centred intended displacements and the centred
+  measured positions of the translation trajectory gives ``R_AH``;
+  ``δ_AM = mean(δ_AM') − R_AH mean(δ_HH')`` (the seed's Eq. 3 has the opposite overall sign);
+  ``R_AM`` is the mean measured orientation of that trajectory; the lever arm ``δ_HN`` is
+  the least-squares solution of the stacked ``(R_HH'_i − I) δ_HN = δ_NN'_i − δ_HH'_i`` over
+  all rotation poses (one pose alone is singular, so the seed's Eq. 4 inverse never exists).
+* ``joint`` (default): nonlinear least squares over every calibration pose, positions and
+  orientations, each whitened by the tracker's noise, started from the sequential result.
+  Standard uncertainties come from the Jacobian at the solution.
+
+Everything the analysis needs afterwards is in :class:`Calibration`: ``to_phantom`` maps
+tracker frames to the measured pose of H' in H (notes §2.3).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.optimize import least_squares
+from scipy.spatial.transform import Rotation
+
+from app.core.data import PHASES, FrameSet, PoseTable
+from app.core.transforms import AXES, EULER_SEQ, pose6_dict
+
+CAL_T, CAL_R, _EVAL = PHASES
+METHODS: tuple[str, ...] = ("joint", "sequential")
+MIN_TRANSLATION_POSES = 3
+MIN_ROTATION_POSES = 2
+#: Per-pose floor added to the noise of a pose mean: the phantom's own repeatability.
+#: Without it, 120 frames of 0.05 mm noise would claim 5 µm per pose, which no phantom meets.
+POSE_FLOOR_MM = 0.02
+POSE_FLOOR_DEG = 0.01
+#: Used only when the data cannot give a noise estimate (one frame per pose).
+DEFAULT_NOISE_MM = 0.1
+DEFAULT_NOISE_DEG = 0.05
+
+
+class CalibrationError(ValueError):
+    """The calibration data cannot determine the frames; the message says why."""
+
+
+@dataclass(frozen=True)
+class FrameNoise:
+    """Per-frame tracker noise, 1 σ, along the tracker's axes (A)."""
+
+    position_mm: NDArray[np.float64]
+    rotation_deg: NDArray[np.float64]
+    estimated: bool = True
+
+    @classmethod
+    def coerce(cls, value: Any) -> FrameNoise | None:
+        """Accept a FrameNoise, a ``(position_mm, rotation_deg)`` pair (scalars or 3-vectors)
+        or a dict with those keys."""
+        if value is None or isinstance(value, FrameNoise):
+            return value
+        if isinstance(value, dict):
+            pos, rot = value.get("position_mm"), value.get("rotation_deg")
+        else:
+            pos, rot = value
+        p = np.broadcast_to(np.asarray(pos, dtype=float), (3,)).copy()
+        r = np.broadcast_to(np.asarray(rot, dtype=float), (3,)).copy()
+        if not (np.all(p > 0) and np.all(r > 0) and np.all(np.isfinite(p + r))):
+            raise CalibrationError("frame noise must be positive and finite")
+        return cls(p, r, estimated=False)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "position_mm": self.position_mm.tolist(),
+            "rotation_deg": self.rotation_deg.tolist(),
+            "estimated": self.estimated,
+        }
+
+
+# ----------------------------------------------------------------------------- windows
+
+
+def window_indices(
+    poses: PoseTable, frames: FrameSet
+) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """``[lo, hi)`` frame index range of each pose's dwell window (both ends inclusive in
+    time). Frames must be sorted by time."""
+    lo = np.searchsorted(frames.t_s, poses.t_start_s, side="left")
+    hi = np.searchsorted(frames.t_s, poses.t_end_s, side="right")
+    return lo.astype(np.int64), hi.astype(np.int64)
+
+
+def frames_of(
+    lo: NDArray[np.int64], hi: NDArray[np.int64], select: NDArray[np.int64]
+) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """Frame indices of the selected poses' windows and, for each, the position of its
+    pose in ``select``. Vectorised: no loop over frames."""
+    counts = np.maximum(hi[select] - lo[select], 0)
+    owner = np.repeat(np.arange(len(select)), counts)
+    starts = np.repeat(lo[select], counts)
+    offsets = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
+    return starts + offsets, owner
+
+
+@dataclass(frozen=True)
+class PoseMeans:
+    """Per-pose means of the valid frames of some poses (the calibration's input)."""
+
+    index: NDArray[np.int64]  # rows of the PoseTable
+    pose_id: tuple[str, ...]
+    phase: tuple[str, ...]
+    reference: NDArray[np.float64]  # (m, 6) pose of H' in H used as truth
+    position_mm: NDArray[np.float64]  # (m, 3), NaN if no valid frame
+    rotation: Rotation | None  # (k,) for the poses with valid frames
+    n_valid: NDArray[np.int64]
+    n_total: NDArray[np.int64]
+    noise: FrameNoise
+
+
+def pose_means(
+    poses: PoseTable,
+    frames: FrameSet,
+    select: NDArray[np.int64],
+    reference: NDArray[np.float64],
+) -> PoseMeans:
+    """Mean position and orientation of each selected pose, and the pooled frame noise."""
+    lo, hi = window_indices(poses, frames)
+    idx, owner = frames_of(lo, hi, select)
+    ok = frames.valid[idx]
+    idx, owner = idx[ok], owner[ok]
+    m = len(select)
+    n_valid = np.bincount(owner, minlength=m).astype(np.int64)
+    n_total = np.maximum(hi[select] - lo[select], 0).astype(np.int64)
+    pos = frames.position_mm[idx]
+    sums = np.stack([np.bincount(owner, weights=pos[:, k], minlength=m) for k in range(3)], 1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean_pos = sums / n_valid[:, None]
+    quats = frames.quat_wxyz[idx]
+    have = np.flatnonzero(n_valid > 0)
+    rotation: Rotation | None = None
+    noise_pos: NDArray[np.float64] | None = None
+    noise_rot: NDArray[np.float64] | None = None
+    if len(have):
+        # One Rotation.mean per pose (poses, not frames, are looped over).
+        bounds = np.concatenate([[0], np.cumsum(n_valid)])
+        means = [
+            Rotation.from_quat(quats[bounds[j] : bounds[j + 1]], scalar_first=True).mean()
+            for j in have
+        ]
+        rotation = Rotation.concatenate(means)
+        dof = len(idx) - len(have)
+        if dof >= 3:
+            dev_p = pos - mean_pos[owner]
+            slot = np.full(m, -1)
+            slot[have] = np.arange(len(have))
+            R_frames = Rotation.from_quat(quats, scalar_first=True)
+            dev_r = (R_frames * rotation[slot[owner]].inv()).as_rotvec()
+            noise_pos = np.sqrt((dev_p**2).sum(axis=0) / dof)
+            noise_rot = np.rad2deg(np.sqrt((dev_r**2).sum(axis=0) / dof))
+    if noise_pos is None or noise_rot is None or np.any(noise_pos <= 0) or np.any(noise_rot <= 0):
+        noise = FrameNoise(
+            np.full(3, DEFAULT_NOISE_MM), np.full(3, DEFAULT_NOISE_DEG), estimated=False
+        )
+    else:
+        noise = FrameNoise(noise_pos, noise_rot)
+    return PoseMeans(
+        index=np.asarray(select, dtype=np.int64),
+        pose_id=tuple(poses.pose_id[i] for i in select),
+        phase=tuple(poses.phase[i] for i in select),
+        reference=reference[select],
+        position_mm=mean_pos,
+        rotation=rotation,
+        n_valid=n_valid,
+        n_total=n_total,
+        noise=noise,
+    )
+
+
+# ----------------------------------------------------------------------------- result
+
+
+@dataclass
+class Calibration:
+    """The calibrated frames: ``R_HA``, ``δ_AM``, ``R_AM`` and the lever arm ``δ_HN``."""
+
+    method: str
+    R_HA: Rotation
+    delta_AM_mm: NDArray[np.float64]  # noqa: N815
+    R_AM: Rotation
+    delta_HN_mm: NDArray[np.float64]  # noqa: N815
+    condition_number: float
+    n_poses: dict[str, int]
+    uncertainty: dict[str, NDArray[np.float64]] = field(default_factory=dict)
+    residuals: dict[str, Any] = field(default_factory=dict)
+    noise: FrameNoise | None = None
+    chi2_per_dof: float | None = None
+
+    @property
+    def R_AH(self) -> Rotation:
+        return self.R_HA.inv()
+
+    @property
+    def delta_BM_mm(self) -> NDArray[np.float64]:
+        """``δ_BM = R_HA δ_AM`` (the corrected Eq. 3)."""
+        return self.R_HA.apply(self.delta_AM_mm)
+
+    @property
+    def lever_arm_mm(self) -> float:
+        return float(np.linalg.norm(self.delta_HN_mm))
+
+    def to_phantom(
+        self, position_mm: ArrayLike, rotation: Rotation
+    ) -> tuple[NDArray[np.float64], Rotation]:
+        """Measured pose of H' in H from tracker frames (notes §2.3)::
+
+        R_HH' = R_HA R_AM' R_AM^T R_AH
+        δ_HH' = R_HA (δ_AM' − δ_AM) − (R_HH' − I) δ_HN
+        """
+        R_HH = self.R_HA * rotation * self.R_AM.inv() * self.R_AH
+        p = np.asarray(position_mm, dtype=float)
+        d = self.R_HA.apply(p - self.delta_AM_mm) - (
+            R_HH.apply(self.delta_HN_mm) - self.delta_HN_mm
+        )
+        return d, R_HH
+
+    def predict(self, pose6_HH: ArrayLike) -> tuple[NDArray[np.float64], Rotation]:
+        """Forward model: what the tracker should report with H' at ``pose6_HH``."""
+        p = np.asarray(pose6_HH, dtype=float).reshape(-1, 6)
+        R = Rotation.from_euler(EULER_SEQ, p[:, 3:], degrees=True)
+        pos = self.delta_AM_mm + self.R_AH.apply(
+            p[:, :3] + R.apply(self.delta_HN_mm) - self.delta_HN_mm
+        )
+        return pos, self.R_AH * R * self.R_HA * self.R_AM
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "method": self.method,
+            "R_HA": self.R_HA.as_matrix().tolist(),
+            "delta_HN_mm": self.delta_HN_mm.tolist(),
+            "delta_AM_mm": self.delta_AM_mm.tolist(),
+            "R_AM": self.R_AM.as_matrix().tolist(),
+            "delta_BM_mm": self.delta_BM_mm.tolist(),
+            "lever_arm_mm": self.lever_arm_mm,
+            "residuals": self.residuals,
+            "uncertainty": {k: v.tolist() for k, v in self.uncertainty.items()},
+            "condition_number": self.condition_number,
+            "n_poses": dict(self.n_poses),
+            "noise": self.noise.to_dict() if self.noise else None,
+            "chi2_per_dof": self.chi2_per_dof,
+        }
+
+
+# ----------------------------------------------------------------------------- checks
+
+
+def _kabsch(
+    measured: NDArray[np.float64], intended: NDArray[np.float64], w: NDArray[np.float64]
+) -> tuple[Rotation, float, float | None]:
+    """Proper rotation ``C`` with ``measured ≈ C intended`` (both centred), its weighted RMS
+    residual, and the RMS of the best *improper* fit (a reflection), when the points span
+    three dimensions, to detect a handedness mismatch."""
+    C, _ = Rotation.align_vectors(measured, intended, weights=w)
+    ws = w / w.sum()
+    rms = float(np.sqrt((ws * ((measured - C.apply(intended)) ** 2).sum(axis=1)).sum()))
+    sv = np.linalg.svd(intended, compute_uv=False)
+    improper: float | None = None
+    if len(sv) == 3 and sv[2] > 1e-6 * sv[0]:
+        C2, _ = Rotation.align_vectors(-measured, intended, weights=w)
+        improper = float(np.sqrt((ws * ((measured + C2.apply(intended)) ** 2).sum(axis=1)).sum()))
+    return C, rms, improper
+
+
+def _check_handedness(
+    rms: float, improper: float | None, what: str, unit: str, floor: float
+) -> None:
+    if improper is not None and rms > max(3.0 * improper, floor):
+        raise CalibrationError(
+            f"handedness mismatch in the {what}: the measured data are a mirror image of the "
+            f"phantom's motion (a proper rotation fits with RMS {rms:.3g} {unit}, a "
+            f"reflection with {improper:.3g} {unit}). Check the tracker's axis signs and "
+            "order (an importer mapping with one axis flipped or two swapped)."
+        )
+    if rms > 10 * floor:
+        raise CalibrationError(
+            f"the {what} do not follow a rigid motion (RMS residual {rms:.3g} {unit} after "
+            "the best rotation): check the tracker's axis mapping, units and the pose file"
+        )
+
+
+# ----------------------------------------------------------------------------- model
+
+
+@dataclass(frozen=True)
+class _Model:
+    """Residuals of the forward model at the pose means, whitened by the pose-mean noise.
+
+    Parameters ``x`` (12) perturb a base estimate: ``R_HA = exp(x[0:3]) R_HA0`` (H axes),
+    ``δ_AM = x[3:6]``, ``δ_HN = x[6:9]``, ``R_AM = exp(x[9:12]) R_AM0`` (A axes).
+    """
+
+    R_HA0: Rotation
+    R_AM0: Rotation
+    delta: NDArray[np.float64]  # (m, 3) reference translations
+    R_ref: Rotation  # (m,)
+    pos: NDArray[np.float64]  # (m, 3)
+    rot: Rotation  # (m,)
+    Wp: NDArray[np.float64]  # (m, 3, 3) whitening (inverse Cholesky) of the position mean
+    Wr: NDArray[np.float64]  # (m, 3, 3) same for orientation (radians)
+
+    def unpack(self, x: NDArray[np.float64]) -> tuple[Rotation, NDArray, NDArray, Rotation]:
+        R_HA = Rotation.from_rotvec(x[0:3]) * self.R_HA0
+        R_AM = Rotation.from_rotvec(x[9:12]) * self.R_AM0
+        return R_HA, x[3:6], x[6:9], R_AM
+
+    def residuals(
+        self, x: NDArray[np.float64], sel: NDArray[np.bool_], parts: str = "pr"
+    ) -> NDArray[np.float64]:
+        R_HA, d_AM, d_HN, R_AM = self.unpack(x)
+        R_AH = R_HA.inv()
+        out = []
+        R_ref = self.R_ref[sel] if sel.any() else None
+        if R_ref is None:
+            return np.zeros(0)
+        if "p" in parts:
+            pred = d_AM + R_AH.apply(self.delta[sel] + R_ref.apply(d_HN) - d_HN)
+            e = pred - self.pos[sel]
+            out.append(np.einsum("nij,nj->ni", self.Wp[sel], e).ravel())
+        if "r" in parts:
+            pred_r = R_AH * R_ref * R_HA * R_AM
+            e = (self.rot[sel] * pred_r.inv()).as_rotvec()
+            out.append(np.einsum("nij,nj->ni", self.Wr[sel], e).ravel())
+        return np.concatenate(out)
+
+
+def _whitening(cov_frame: NDArray[np.float64], n: NDArray[np.int64], floor: float) -> NDArray:
+    cov = cov_frame[None, :, :] / n[:, None, None] + (floor**2) * np.eye(3)[None]
+    L = np.linalg.cholesky(cov)
+    return np.linalg.inv(L)
+
+
+def _jacobian(fun: Any, x0: NDArray[np.float64], cols: slice, h: float) -> NDArray[np.float64]:
+    """Central-difference Jacobian of ``fun`` over ``x0[cols]`` (12 parameters at most)."""
+    idx = range(cols.start, cols.stop)
+    J = []
+    for k in idx:
+        dx = np.zeros_like(x0)
+        dx[k] = h
+        J.append((fun(x0 + dx) - fun(x0 - dx)) / (2 * h))
+    return np.column_stack(J)
+
+
+def _cov(J: NDArray[np.float64], r: NDArray[np.float64]) -> tuple[NDArray[np.float64], float]:
+    """Parameter covariance ``(JᵀJ)⁻¹``, inflated by the reduced χ² when the data scatter
+    more than the noise model says (unmodelled phantom error). Returns it and χ²/dof."""
+    dof = max(len(r) - J.shape[1], 1)
+    chi2 = float(r @ r) / dof
+    cov = np.linalg.pinv(J.T @ J) * max(1.0, chi2)
+    return cov, chi2
+
+
+def _sd(cov: NDArray[np.float64], sl: slice, deg: bool = False) -> NDArray[np.float64]:
+    v = np.sqrt(np.clip(np.diag(cov)[sl], 0, None))
+    return np.rad2deg(v) if deg else v
+
+
+# ----------------------------------------------------------------------------- calibrate
+
+
+def calibrate(
+    poses: PoseTable,
+    frames: FrameSet,
+    method: str = "joint",
+    reference: NDArray[np.float64] | None = None,
+    frame_noise: Any = None,
+) -> Calibration:
+    """Calibrate from the calibration poses of a session.
+
+    ``reference`` (n, 6) is the pose of H' in H taken as truth for every row of ``poses``
+    (the intended poses by default; the achieved ones when the phantom measured them).
+    """
+    if method not in METHODS:
+        raise CalibrationError(f"unknown calibration method {method!r}; use one of {METHODS}")
+    ref = poses.intended if reference is None else np.asarray(reference, dtype=float)
+    t_sel = np.flatnonzero(poses.mask(CAL_T))
+    r_sel = np.flatnonzero(poses.mask(CAL_R))
+    select = np.concatenate([t_sel, r_sel])
+    if len(t_sel) < MIN_TRANSLATION_POSES or len(r_sel) < MIN_ROTATION_POSES:
+        raise CalibrationError(
+            f"too few calibration poses: {len(t_sel)} translation and {len(r_sel)} rotation "
+            f"(need at least {MIN_TRANSLATION_POSES} and {MIN_ROTATION_POSES})"
+        )
+    means = pose_means(poses, frames, select, ref)
+    if means.rotation is None:
+        raise CalibrationError(
+            "no valid frame in any calibration pose (the tracker data are all NaN or invalid)"
+        )
+    noise = FrameNoise.coerce(frame_noise) or means.noise
+    used = means.n_valid > 0
+    is_t = np.array([p == CAL_T for p in means.phase])
+    nt, nr = int((used & is_t).sum()), int((used & ~is_t).sum())
+    if nt < MIN_TRANSLATION_POSES or nr < MIN_ROTATION_POSES:
+        raise CalibrationError(
+            f"too few calibration poses with valid frames: {nt} translation and {nr} rotation "
+            f"(need at least {MIN_TRANSLATION_POSES} and {MIN_ROTATION_POSES})"
+        )
+    # Compact arrays over the used poses only.
+    u = np.flatnonzero(used)
+    delta = means.reference[u, :3]
+    R_ref = Rotation.from_euler(EULER_SEQ, means.reference[u, 3:], degrees=True)
+    pos = means.position_mm[u]
+    rot = means.rotation  # already only the used poses, in order
+    n = means.n_valid[u]
+    ist = is_t[u]
+
+    # --- sequential: R_AH by weighted Kabsch over the translation trajectory -------------
+    w = n[ist].astype(float)
+    dT, pT = delta[ist], pos[ist]
+    d_bar = np.average(dT, axis=0, weights=w)
+    p_bar = np.average(pT, axis=0, weights=w)
+    sv = np.linalg.svd(dT - d_bar, compute_uv=False)
+    if sv[1] <= 1e-6 * max(sv[0], 1e-12):
+        raise CalibrationError(
+            "the calibration translations are collinear (or all the same point): they cannot "
+            "fix the orientation of the tracker; use a cube or plane of points"
+        )
+    R_AH, rms_t, improper_t = _kabsch(pT - p_bar, dT - d_bar, w)
+    pos_floor = max(0.5, 5 * float(np.max(noise.position_mm)))
+    _check_handedness(rms_t, improper_t, "calibration translations", "mm", pos_floor)
+    R_HA = R_AH.inv()
+    delta_AM = p_bar - R_AH.apply(d_bar)  # corrected Eq. (3): δ_BM = R_HA δ_AM
+    R_AM = rot[ist].mean(weights=w)
+
+    # --- lever arm: stacked least squares over the rotation poses -------------------------
+    R_rot = R_ref[~ist]
+    axes = R_rot.as_rotvec()
+    ang = np.linalg.norm(axes, axis=1)
+    if np.any(ang < 1e-9):
+        k = int(np.flatnonzero(~ist)[np.flatnonzero(ang < 1e-9)[0]])
+        raise CalibrationError(f"calibration-rotation pose {means.pose_id[u[k]]!r} does not rotate")
+    sv_axes = np.linalg.svd(axes / ang[:, None], compute_uv=False)
+    if len(sv_axes) < 2 or sv_axes[1] < 1e-3 * sv_axes[0]:
+        raise CalibrationError(
+            "the calibration rotations span fewer than two axes, so the lever arm δ_HN along "
+            "the rotation axis is undetermined ((R − I) is singular about its own axis); "
+            "rotate about at least two of pitch, roll and yaw"
+        )
+    # Orientation handedness: each rotation pose's measured relative rotation, expressed as
+    # a rotation vector in A, must be R_AH times the intended rotation vector.
+    meas_rel = (rot[~ist] * R_AM.inv()).as_rotvec()
+    _, rms_r, improper_r = _kabsch(meas_rel, axes, np.ones(len(axes)))
+    rot_floor = np.deg2rad(max(0.5, 5 * float(np.max(noise.rotation_deg))))
+    _check_handedness(
+        np.rad2deg(rms_r),
+        None if improper_r is None else np.rad2deg(improper_r),
+        "calibration rotations",
+        "deg",
+        np.rad2deg(rot_floor),
+    )
+    A = (R_rot.as_matrix() - np.eye(3)[None]).reshape(-1, 3)
+    b = (R_HA.apply(pos[~ist] - delta_AM) - delta[~ist]).reshape(-1)
+    delta_HN, *_ = np.linalg.lstsq(A, b, rcond=None)
+    cond = float(np.linalg.cond(A))
+
+    cov_p = np.diag(noise.position_mm**2)
+    cov_r = np.diag(np.deg2rad(noise.rotation_deg) ** 2)
+    model = _Model(
+        R_HA0=R_HA,
+        R_AM0=R_AM,
+        delta=delta,
+        R_ref=R_ref,
+        pos=pos,
+        rot=rot,
+        Wp=_whitening(cov_p, n, POSE_FLOOR_MM),
+        Wr=_whitening(cov_r, n, np.deg2rad(POSE_FLOOR_DEG)),
+    )
+    x0 = np.concatenate([np.zeros(3), delta_AM, delta_HN, np.zeros(3)])
+    everything = np.ones(len(u), dtype=bool)
+    h = 1e-6
+
+    if method == "sequential":
+        x = x0
+        unc: dict[str, NDArray[np.float64]] = {}
+        chis = []
+        # Each block's uncertainty from the sub-problem that determined it.
+        f = lambda z: model.residuals(z, ist, "p")  # noqa: E731
+        cov, c = _cov(_jacobian(f, x, slice(0, 6), h), f(x))
+        chis.append(c)
+        unc["R_HA_deg"] = _sd(cov, slice(0, 3), deg=True)
+        unc["delta_AM_mm"] = _sd(cov, slice(3, 6))
+        f = lambda z: model.residuals(z, ~ist, "p")  # noqa: E731
+        cov, c = _cov(_jacobian(f, x, slice(6, 9), h), f(x))
+        chis.append(c)
+        unc["delta_HN_mm"] = _sd(cov, slice(0, 3))
+        f = lambda z: model.residuals(z, ist, "r")  # noqa: E731
+        cov, c = _cov(_jacobian(f, x, slice(9, 12), h), f(x))
+        chis.append(c)
+        unc["R_AM_deg"] = _sd(cov, slice(0, 3), deg=True)
+        chi2 = float(np.mean(chis))
+    else:
+        sol = least_squares(
+            lambda z: model.residuals(z, everything), x0, method="lm", x_scale="jac"
+        )
+        x = sol.x
+        r = model.residuals(x, everything)
+        cov, chi2 = _cov(sol.jac, r)
+        unc = {
+            "R_HA_deg": _sd(cov, slice(0, 3), deg=True),
+            "delta_AM_mm": _sd(cov, slice(3, 6)),
+            "delta_HN_mm": _sd(cov, slice(6, 9)),
+            "R_AM_deg": _sd(cov, slice(9, 12), deg=True),
+        }
+    R_HA_f, delta_AM_f, delta_HN_f, R_AM_f = model.unpack(x)
+    cal = Calibration(
+        method=method,
+        R_HA=R_HA_f,
+        delta_AM_mm=np.asarray(delta_AM_f, dtype=float).copy(),
+        R_AM=R_AM_f,
+        delta_HN_mm=np.asarray(delta_HN_f, dtype=float).copy(),
+        condition_number=cond,
+        n_poses={CAL_T: nt, CAL_R: nr},
+        uncertainty={k: np.asarray(v) for k, v in unc.items()},
+        noise=noise,
+        chi2_per_dof=chi2,
+    )
+    cal.residuals = _residuals(cal, means, u)
+    return cal
+
+
+def _residuals(cal: Calibration, means: PoseMeans, used: NDArray[np.int64]) -> dict[str, Any]:
+    """Per calibration pose: measured (calibrated) minus reference pose, six axes."""
+    err = np.full((len(means.pose_id), 6), np.nan)
+    assert means.rotation is not None
+    d, R = cal.to_phantom(means.position_mm[used], means.rotation)
+    ref = means.reference[used]
+    R_ref = Rotation.from_euler(EULER_SEQ, ref[:, 3:], degrees=True)
+    err[used, :3] = d - ref[:, :3]
+    err[used, 3:] = (R_ref.inv() * R).as_euler(EULER_SEQ, degrees=True)
+    t_norm = np.linalg.norm(err[used, :3], axis=1)
+    r_mag = np.rad2deg((R_ref.inv() * R).magnitude())
+    entries = []
+    for i, pid in enumerate(means.pose_id):
+        e: dict[str, Any] = {"pose_id": pid, "phase": means.phase[i]}
+        if i in set(used.tolist()):
+            e.update(pose6_dict(err[i]))
+        else:
+            e.update({k: None for k in AXES})
+        e["n_frames"] = int(means.n_valid[i])
+        e["used"] = bool(means.n_valid[i] > 0)
+        entries.append(e)
+    return {
+        "translation_rms_mm": float(np.sqrt(np.mean(t_norm**2))),
+        "translation_max_mm": float(np.max(t_norm)),
+        "rotation_rms_deg": float(np.sqrt(np.mean(r_mag**2))),
+        "rotation_max_deg": float(np.max(r_mag)),
+        "poses": entries,
+    }

@@ -1,0 +1,387 @@
+"""The project's own session files: ``poses.csv`` and ``frames.csv``.
+
+``poses.csv``::
+
+    pose_id,phase,lr_mm,si_mm,ap_mm,pitch_deg,roll_deg,yaw_deg,t_start_s,t_end_s
+    [,achieved_lr_mm,achieved_si_mm,achieved_ap_mm,achieved_pitch_deg,achieved_roll_deg,
+     achieved_yaw_deg]
+
+``frames.csv``::
+
+    t_s,x_mm,y_mm,z_mm,qw,qx,qy,qz,valid[,host_time_s,device_frame]
+
+Rows are numbered as lines of the file (the header is row 1). Every problem is a
+:class:`CsvFormatError` whose ``str`` is one line, ``FILE:ROW: problem``. The frame
+reader parses with numpy in one pass (a million frames in about a second) and only falls
+back to a line-by-line scan to say precisely what is wrong with a file that failed.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+import os
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from app.core.data import PHASES, FrameSet, PoseTable
+from app.core.transforms import AXES
+
+POSE_COLUMNS: tuple[str, ...] = ("pose_id", "phase", *AXES, "t_start_s", "t_end_s")
+ACHIEVED_COLUMNS: tuple[str, ...] = tuple(f"achieved_{a}" for a in AXES)
+FRAME_COLUMNS: tuple[str, ...] = ("t_s", "x_mm", "y_mm", "z_mm", "qw", "qx", "qy", "qz", "valid")
+FRAME_OPTIONAL_COLUMNS: tuple[str, ...] = ("host_time_s", "device_frame")
+#: A valid frame's quaternion must be a unit quaternion to this tolerance.
+QUAT_NORM_TOLERANCE = 1e-3
+
+PathOrText = str | bytes | os.PathLike[str]
+
+
+class CsvFormatError(ValueError):
+    """A problem in a session file, located by file name and row (line) number."""
+
+    def __init__(self, file: str, row: int | None, message: str) -> None:
+        self.file = file
+        self.row = row
+        self.message = message
+        super().__init__(str(self))
+
+    def __str__(self) -> str:
+        where = f"{self.file}:{self.row}" if self.row is not None else self.file
+        return f"{where}: {self.message}"
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def _load(source: PathOrText, name: str | None, default_name: str) -> tuple[str, str]:
+    """Text and display name of a path, or of literal CSV text/bytes.
+
+    A ``str`` containing a newline is CSV text; any other ``str`` or a path-like is a path.
+    """
+    if isinstance(source, bytes):
+        return _decode(source, name or default_name), name or default_name
+    if isinstance(source, str) and ("\n" in source or source == ""):
+        return source, name or default_name
+    path = Path(source)
+    display = name or path.name
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise CsvFormatError(display, None, "file not found") from None
+    except IsADirectoryError:
+        raise CsvFormatError(display, None, "is a directory, not a file") from None
+    except OSError as exc:
+        raise CsvFormatError(display, None, f"cannot read: {exc.strerror or exc}") from None
+    return _decode(data, display), display
+
+
+def _decode(data: bytes, name: str) -> str:
+    try:
+        text = data.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise CsvFormatError(name, None, f"not UTF-8 text (byte {exc.start})") from None
+    return text.replace("\r\n", "\n").replace("\r", "\n")
+
+
+def _header(text: str, name: str, required: Sequence[str], optional: Sequence[str]) -> list[str]:
+    first = text.split("\n", 1)[0]
+    if not text.strip():
+        raise CsvFormatError(name, 1, "empty file (expected a header row)")
+    cols = [c.strip() for c in first.split(",")]
+    seen: set[str] = set()
+    for c in cols:
+        if c in seen:
+            raise CsvFormatError(name, 1, f"duplicated column {c!r}")
+        seen.add(c)
+    missing = [c for c in required if c not in seen]
+    if missing:
+        raise CsvFormatError(name, 1, f"missing column {missing[0]!r} (header: {first.strip()})")
+    unknown = [c for c in cols if c not in required and c not in optional]
+    if unknown:
+        raise CsvFormatError(name, 1, f"unknown column {unknown[0]!r}")
+    return cols
+
+
+def _float_field(value: str, name: str, row: int, column: str, allow_empty: bool) -> float:
+    v = value.strip()
+    if v == "":
+        if allow_empty:
+            return math.nan
+        raise CsvFormatError(name, row, f"empty value in column {column!r}")
+    try:
+        return float(v)
+    except ValueError:
+        raise CsvFormatError(name, row, f"column {column!r}: {v[:40]!r} is not a number") from None
+
+
+def _first_true(mask: NDArray[np.bool_]) -> int:
+    return int(np.flatnonzero(mask)[0])
+
+
+# --------------------------------------------------------------------------- poses.csv
+
+
+def parse_poses_csv(text: str | bytes, name: str = "poses.csv") -> PoseTable:
+    """Parse ``poses.csv`` text. ``PoseTable.extra`` records ``source`` and each pose's
+    ``rows`` (line numbers), so later errors can point at the file."""
+    if isinstance(text, bytes):
+        text = _decode(text, name)
+    else:
+        text = text.replace("\r\n", "\n").replace("\r", "\n")
+    cols = _header(text, name, POSE_COLUMNS, ACHIEVED_COLUMNS)
+    has_achieved = any(c in cols for c in ACHIEVED_COLUMNS)
+    if has_achieved:
+        missing = [c for c in ACHIEVED_COLUMNS if c not in cols]
+        if missing:
+            raise CsvFormatError(
+                name, 1, f"missing column {missing[0]!r} (achieved_* columns come as all six)"
+            )
+    index = {c: i for i, c in enumerate(cols)}
+    ids: list[str] = []
+    phases: list[str] = []
+    intended: list[list[float]] = []
+    achieved: list[list[float]] = []
+    windows: list[tuple[float, float]] = []
+    rows: list[int] = []
+    seen: dict[str, int] = {}
+    lines = text.split("\n")
+    for lineno, record in enumerate(csv.reader(io.StringIO(text)), start=1):
+        if lineno == 1:
+            continue
+        if not record or all(not f.strip() for f in record):
+            continue
+        if len(record) != len(cols):
+            truncated = lineno == len(lines) or (lineno == len(lines) - 1 and lines[-1] == "")
+            what = "truncated last line" if truncated and len(record) < len(cols) else "row"
+            raise CsvFormatError(
+                name, lineno, f"{what} has {len(record)} fields, expected {len(cols)}"
+            )
+        pid = record[index["pose_id"]].strip()
+        if not pid:
+            raise CsvFormatError(name, lineno, "empty pose_id")
+        if pid in seen:
+            raise CsvFormatError(
+                name, lineno, f"duplicated pose_id {pid!r} (first on row {seen[pid]})"
+            )
+        seen[pid] = lineno
+        phase = record[index["phase"]].strip()
+        if phase not in PHASES:
+            raise CsvFormatError(
+                name, lineno, f"unknown phase {phase!r}; expected one of {', '.join(PHASES)}"
+            )
+        vals = [_float_field(record[index[c]], name, lineno, c, False) for c in AXES]
+        if not all(math.isfinite(v) for v in vals):
+            raise CsvFormatError(name, lineno, "intended pose values must be finite")
+        t0 = _float_field(record[index["t_start_s"]], name, lineno, "t_start_s", False)
+        t1 = _float_field(record[index["t_end_s"]], name, lineno, "t_end_s", False)
+        if not (math.isfinite(t0) and math.isfinite(t1)):
+            raise CsvFormatError(name, lineno, "dwell window times must be finite")
+        if t1 <= t0:
+            raise CsvFormatError(name, lineno, f"t_end_s {t1:g} is not after t_start_s {t0:g}")
+        if windows and t0 < windows[-1][1]:
+            raise CsvFormatError(
+                name,
+                lineno,
+                f"dwell window starts at {t0:g} s, before the previous pose's window ends "
+                f"({windows[-1][1]:g} s): windows must be in time order and not overlap",
+            )
+        if has_achieved:
+            ach = [_float_field(record[index[c]], name, lineno, c, True) for c in ACHIEVED_COLUMNS]
+            finite = [math.isfinite(v) for v in ach]
+            if any(finite) and not all(finite):
+                raise CsvFormatError(
+                    name, lineno, "achieved pose is partly missing: give all six values or none"
+                )
+            achieved.append(ach)
+        ids.append(pid)
+        phases.append(phase)
+        intended.append(vals)
+        windows.append((t0, t1))
+        rows.append(lineno)
+    if not ids:
+        raise CsvFormatError(name, 2, "no poses (the file has only a header)")
+    w = np.array(windows, dtype=float)
+    return PoseTable(
+        pose_id=tuple(ids),
+        phase=tuple(phases),
+        intended=np.array(intended, dtype=float),
+        t_start_s=w[:, 0].copy(),
+        t_end_s=w[:, 1].copy(),
+        achieved=np.array(achieved, dtype=float) if has_achieved else None,
+        extra={"source": name, "rows": tuple(rows)},
+    )
+
+
+def read_poses_csv(path_or_text: PathOrText, name: str | None = None) -> PoseTable:
+    """Read ``poses.csv`` from a path (or from CSV text/bytes; see :func:`_load`)."""
+    text, display = _load(path_or_text, name, "poses.csv")
+    return parse_poses_csv(text, display)
+
+
+def poses_csv_text(poses: PoseTable) -> str:
+    out = io.StringIO()
+    w = csv.writer(out, lineterminator="\n")
+    header = list(POSE_COLUMNS) + (list(ACHIEVED_COLUMNS) if poses.achieved is not None else [])
+    w.writerow(header)
+    for i in range(len(poses)):
+        row: list[str] = [poses.pose_id[i], poses.phase[i]]
+        row += [repr(float(v)) for v in poses.intended[i]]
+        row += [repr(float(poses.t_start_s[i])), repr(float(poses.t_end_s[i]))]
+        if poses.achieved is not None:
+            row += ["" if not np.isfinite(v) else repr(float(v)) for v in poses.achieved[i]]
+        w.writerow(row)
+    return out.getvalue()
+
+
+def write_poses_csv(path: str | os.PathLike[str], poses: PoseTable) -> None:
+    Path(path).write_text(poses_csv_text(poses), encoding="utf-8")
+
+
+# --------------------------------------------------------------------------- frames.csv
+
+
+def parse_frames_csv(text: str | bytes, name: str = "frames.csv") -> FrameSet:
+    """Parse ``frames.csv`` text into a :class:`FrameSet`, checking every rule."""
+    if isinstance(text, bytes):
+        text = _decode(text, name)
+    else:
+        text = text.replace("\r\n", "\n").replace("\r", "\n")
+    cols = _header(text, name, FRAME_COLUMNS, FRAME_OPTIONAL_COLUMNS)
+    body_start = text.find("\n")
+    body = "" if body_start < 0 else text[body_start + 1 :]
+    if not body.strip():
+        raise CsvFormatError(name, 2, "no frames (the file has only a header)")
+    body_core = body.rstrip("\n")
+    data: NDArray[np.float64] | None = None
+    # Fast path: a clean file (no blank lines inside, no empty fields) in one numpy call.
+    if "\n\n" not in body_core and ",," not in body_core and not body_core.startswith(","):
+        try:
+            data = np.loadtxt(
+                io.StringIO(body_core), delimiter=",", dtype=np.float64, ndmin=2, comments=None
+            )
+        except ValueError:
+            data = None
+    if data is None or data.shape[1] != len(cols):
+        data, rows = _scan_frames(body, name, len(cols))
+    else:
+        rows = np.arange(2, 2 + len(data))
+    return _frames_from_array(data, rows, cols, name)
+
+
+def _scan_frames(
+    body: str, name: str, n_cols: int
+) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+    """Line-by-line parse that either succeeds (empty fields become NaN) or names the row."""
+    lines = body.split("\n")
+    last_content = max((i for i, ln in enumerate(lines) if ln.strip()), default=-1)
+    values: list[list[float]] = []
+    rows: list[int] = []
+    for i, line in enumerate(lines):
+        if not line.strip():
+            continue
+        lineno = i + 2
+        fields = line.split(",")
+        if len(fields) != n_cols:
+            what = "truncated last line" if i == last_content and len(fields) < n_cols else "row"
+            raise CsvFormatError(
+                name, lineno, f"{what} has {len(fields)} fields, expected {n_cols}"
+            )
+        row: list[float] = []
+        for j, f in enumerate(fields):
+            v = f.strip()
+            if v == "":
+                row.append(math.nan)
+                continue
+            try:
+                row.append(float(v))
+            except ValueError:
+                raise CsvFormatError(
+                    name, lineno, f"field {j + 1}: {v[:40]!r} is not a number"
+                ) from None
+        values.append(row)
+        rows.append(lineno)
+    return np.array(values, dtype=np.float64).reshape(-1, n_cols), np.array(rows, dtype=np.int64)
+
+
+def _frames_from_array(
+    data: NDArray[np.float64], rows: NDArray[np.int64], cols: list[str], name: str
+) -> FrameSet:
+    col = {c: data[:, i] for i, c in enumerate(cols)}
+    t = col["t_s"]
+    bad = ~np.isfinite(t)
+    if bad.any():
+        k = _first_true(bad)
+        raise CsvFormatError(name, int(rows[k]), f"t_s is {t[k]!r}; every frame needs a time")
+    raw_valid = col["valid"]
+    bad = ~((raw_valid == 0) | (raw_valid == 1))
+    if bad.any():
+        k = _first_true(bad)
+        raise CsvFormatError(name, int(rows[k]), f"valid must be 0 or 1, got {raw_valid[k]!r}")
+    valid = raw_valid == 1
+    dt = np.diff(t)
+    if (dt <= 0).any():
+        k = _first_true(dt <= 0) + 1
+        problem = "duplicated timestamp" if dt[k - 1] == 0 else "timestamps go backwards"
+        raise CsvFormatError(
+            name, int(rows[k]), f"{problem}: t_s {t[k]!r} after {t[k - 1]!r} (must increase)"
+        )
+    position = np.column_stack([col["x_mm"], col["y_mm"], col["z_mm"]])
+    quat = np.column_stack([col["qw"], col["qx"], col["qy"], col["qz"]])
+    finite = np.isfinite(position).all(axis=1) & np.isfinite(quat).all(axis=1)
+    bad = valid & ~finite
+    if bad.any():
+        k = _first_true(bad)
+        raise CsvFormatError(name, int(rows[k]), "NaN or missing value in a frame marked valid")
+    norm = np.linalg.norm(quat, axis=1)
+    bad = valid & (np.abs(norm - 1.0) > QUAT_NORM_TOLERANCE)
+    if bad.any():
+        k = _first_true(bad)
+        raise CsvFormatError(
+            name, int(rows[k]), f"quaternion norm is {norm[k]:.6g}, expected 1 (qw,qx,qy,qz)"
+        )
+    return FrameSet(
+        t_s=t.copy(),
+        position_mm=position,
+        quat_wxyz=quat,
+        valid=valid,
+        host_time_s=col["host_time_s"].copy() if "host_time_s" in col else None,
+        device_frame=col["device_frame"].copy() if "device_frame" in col else None,
+    )
+
+
+def read_frames_csv(path_or_text: PathOrText, name: str | None = None) -> FrameSet:
+    """Read ``frames.csv`` from a path (or from CSV text/bytes; see :func:`_load`)."""
+    text, display = _load(path_or_text, name, "frames.csv")
+    return parse_frames_csv(text, display)
+
+
+def frames_csv_text(frames: FrameSet) -> str:
+    """``frames.csv`` text. Positions to 1 nm, quaternions to 1e-9, times to 1 µs."""
+    cols = list(FRAME_COLUMNS)
+    parts: list[NDArray[np.float64]] = [
+        frames.t_s[:, None],
+        frames.position_mm,
+        frames.quat_wxyz,
+        frames.valid.astype(float)[:, None],
+    ]
+    fmt = ["%.6f", "%.6f", "%.6f", "%.6f", "%.9f", "%.9f", "%.9f", "%.9f", "%d"]
+    for extra in FRAME_OPTIONAL_COLUMNS:
+        v = getattr(frames, extra)
+        if v is not None:
+            cols.append(extra)
+            parts.append(v[:, None])
+            fmt.append("%.6f" if extra == "host_time_s" else "%.17g")
+    out = io.StringIO()
+    out.write(",".join(cols) + "\n")
+    if len(frames):
+        np.savetxt(out, np.hstack(parts), fmt=fmt, delimiter=",")
+    return out.getvalue()
+
+
+def write_frames_csv(path: str | os.PathLike[str], frames: FrameSet) -> None:
+    Path(path).write_text(frames_csv_text(frames), encoding="utf-8")
