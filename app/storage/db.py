@@ -139,11 +139,24 @@ def alembic_config(url: str | None = None) -> Any:
     return cfg
 
 
-def init_db(url: str | None = None) -> None:
-    """Bring the database at ``url`` to the newest schema (``alembic upgrade head``)."""
+def init_db(url: str | None = None, *, seed_builtins: bool = True) -> None:
+    """Bring the database at ``url`` to the newest schema (``alembic upgrade head``).
+
+    Then, unless ``seed_builtins`` is false, register the built-in protocols and tolerance
+    profiles (idempotent), so that listing them needs no special case.
+    """
     from alembic import command
 
     command.upgrade(alembic_config(url), "head")
+    if seed_builtins:
+        from app.storage.repository import ensure_builtins
+
+        db = Database(url)
+        try:
+            with db.transaction() as s:
+                ensure_builtins(s)
+        finally:
+            db.dispose()
 
 
 def downgrade_db(url: str | None = None, revision: str = "base") -> None:

@@ -1,0 +1,101 @@
+"""Lossless, compact binary encoding of a :class:`FrameSet` (one blob per pose block).
+
+Layout (little-endian)::
+
+    magic  b"TQF1"
+    flags  uint8   bit0 zlib, bit1 host_time_s present, bit2 device_frame present
+    n      uint64  number of frames
+    body   (zlib-compressed if bit0) the byte planes of the float64 columns
+           t_s, x, y, z, qw, qx, qy, qz, [host_time_s], [device_frame]
+           then valid as n uint8
+
+Every float64 column is stored bit for bit (NaN payloads, signed zeros and all). To make
+it compress, each column is XOR-ed with its predecessor (slowly varying signals share
+their sign, exponent and leading mantissa bits, which cancel to zero) and the eight bytes
+of every value are split into eight planes, so those zeros line up into long runs for
+zlib. Both steps are exact bit permutations / involutions, vectorised with numpy.
+"""
+
+from __future__ import annotations
+
+import struct
+import zlib
+
+import numpy as np
+from numpy.typing import NDArray
+
+from app.core.data import FrameSet
+
+MAGIC = b"TQF1"
+_HEADER = struct.Struct("<4sBQ")
+_ZLIB, _HOST, _DEVICE = 1, 2, 4
+#: zlib level: 6 is the usual speed/size balance; raw data is written once.
+ZLIB_LEVEL = 6
+
+
+class RawCodecError(ValueError):
+    """A blob that is not a valid encoded frame set."""
+
+
+def _columns(frames: FrameSet) -> list[NDArray[np.float64]]:
+    cols = [frames.t_s, *frames.position_mm.T, *frames.quat_wxyz.T]
+    if frames.host_time_s is not None:
+        cols.append(frames.host_time_s)
+    if frames.device_frame is not None:
+        cols.append(frames.device_frame)
+    return [np.ascontiguousarray(c, dtype="<f8") for c in cols]
+
+
+def encode_frames(frames: FrameSet, compress: bool = True) -> bytes:
+    """Encode ``frames`` losslessly; see the module docstring for the layout."""
+    n = len(frames)
+    flags = (_ZLIB if compress else 0) | (_HOST if frames.host_time_s is not None else 0)
+    flags |= _DEVICE if frames.device_frame is not None else 0
+    cols = _columns(frames)
+    bits = np.stack([c.view("<u8") for c in cols]) if n else np.zeros((len(cols), 0), "<u8")
+    delta = bits.copy()
+    delta[:, 1:] ^= bits[:, :-1]
+    # (k, n) uint64 -> (k, n, 8) bytes -> planes (k, 8, n)
+    planes = delta.view(np.uint8).reshape(len(cols), n, 8).transpose(0, 2, 1)
+    valid = np.ascontiguousarray(frames.valid, dtype=bool).view(np.uint8)
+    body = np.ascontiguousarray(planes).tobytes() + valid.tobytes()
+    if compress:
+        body = zlib.compress(body, ZLIB_LEVEL)
+    return _HEADER.pack(MAGIC, flags, n) + body
+
+
+def decode_frames(blob: bytes) -> FrameSet:
+    """The exact inverse of :func:`encode_frames`."""
+    if len(blob) < _HEADER.size:
+        raise RawCodecError(f"frame blob too short ({len(blob)} bytes)")
+    magic, flags, n = _HEADER.unpack_from(blob)
+    if magic != MAGIC:
+        raise RawCodecError(f"not a trackqa frame blob (magic {magic!r})")
+    body = blob[_HEADER.size :]
+    if flags & _ZLIB:
+        try:
+            body = zlib.decompress(body)
+        except zlib.error as exc:
+            raise RawCodecError(f"corrupt frame blob: {exc}") from None
+    k = 8 + bool(flags & _HOST) + bool(flags & _DEVICE)
+    expected = k * n * 8 + n
+    if len(body) != expected:
+        raise RawCodecError(f"frame blob holds {len(body)} bytes, expected {expected}")
+    planes = np.frombuffer(body, dtype=np.uint8, count=k * n * 8).reshape(k, 8, n)
+    delta = np.ascontiguousarray(planes.transpose(0, 2, 1)).view("<u8").reshape(k, n)
+    bits = np.bitwise_xor.accumulate(delta, axis=1) if n else delta
+    cols = bits.view("<f8").astype(np.float64)
+    valid_raw = np.frombuffer(body, dtype=np.uint8, offset=k * n * 8, count=n)
+    if np.any(valid_raw > 1):
+        raise RawCodecError("frame blob has a valid flag other than 0 or 1")
+    extra = iter(cols[8:])
+    host = next(extra).copy() if flags & _HOST else None
+    device = next(extra).copy() if flags & _DEVICE else None
+    return FrameSet(
+        t_s=cols[0].copy(),
+        position_mm=np.ascontiguousarray(cols[1:4].T),
+        quat_wxyz=np.ascontiguousarray(cols[4:8].T),
+        valid=valid_raw.astype(bool),
+        host_time_s=host,
+        device_frame=device,
+    )

@@ -1,0 +1,99 @@
+"""The frame blob codec is lossless to the bit, NaN payloads included."""
+
+from __future__ import annotations
+
+import zlib
+
+import numpy as np
+import pytest
+
+from app.core.data import FrameSet
+from app.core.protocols import get_protocol
+from app.core.simulator import simulate_session
+from app.storage.rawcodec import RawCodecError, decode_frames, encode_frames
+
+
+def _bits(a: np.ndarray | None) -> bytes | None:
+    return None if a is None else np.ascontiguousarray(a, dtype="<f8").tobytes()
+
+
+def assert_bit_exact(a: FrameSet, b: FrameSet) -> None:
+    assert len(a) == len(b)
+    for name in ("t_s", "position_mm", "quat_wxyz", "host_time_s", "device_frame"):
+        assert _bits(getattr(a, name)) == _bits(getattr(b, name)), name
+    assert b.valid.dtype == np.bool_
+    np.testing.assert_array_equal(a.valid, b.valid)
+
+
+def _nasty_frames(n: int, host: bool, device: bool, seed: int = 0) -> FrameSet:
+    rng = np.random.default_rng(seed)
+    t = np.cumsum(rng.uniform(0.1, 0.2, n))
+    pos = rng.normal(0, 10, (n, 3))
+    quat = rng.normal(0, 1, (n, 4))
+    quat /= np.linalg.norm(quat, axis=1, keepdims=True)
+    valid = rng.random(n) > 0.2
+    # Invalid frames carry NaNs with distinct payloads (and a negative-signed one), plus
+    # special values elsewhere: all must survive bit for bit.
+    payloads = np.array([0x7FF8000000000001, 0x7FF00000DEADBEEF, 0xFFF8000000000123], "<u8")
+    bad = np.flatnonzero(~valid)
+    pos.view("<u8")[bad, 0] = payloads[bad % 3]
+    quat.view("<u8")[bad, 2] = payloads[(bad + 1) % 3]
+    if n > 3:
+        pos[1, 1] = -0.0
+        pos[2, 2] = np.inf
+        t[3] = np.nextafter(t[3], np.inf)
+    return FrameSet(
+        t_s=t,
+        position_mm=pos,
+        quat_wxyz=quat,
+        valid=valid,
+        host_time_s=t + 1e6 + rng.normal(0, 1e-3, n) if host else None,
+        device_frame=np.arange(n, dtype=float) * 3 if device else None,
+    )
+
+
+@pytest.mark.parametrize("host", [False, True])
+@pytest.mark.parametrize("device", [False, True])
+@pytest.mark.parametrize("compress", [False, True])
+def test_round_trip_is_bit_exact(host: bool, device: bool, compress: bool) -> None:
+    frames = _nasty_frames(500, host, device)
+    blob = encode_frames(frames, compress=compress)
+    back = decode_frames(blob)
+    assert_bit_exact(frames, back)
+    # the NaN payloads really are there (not canonical NaNs)
+    assert set(back.position_mm.view("<u8")[~back.valid, 0]) == {
+        0x7FF8000000000001,
+        0x7FF00000DEADBEEF,
+        0xFFF8000000000123,
+    }
+    assert np.signbit(back.position_mm[1, 1]) and back.position_mm[1, 1] == 0
+
+
+@pytest.mark.parametrize("n", [0, 1, 2])
+def test_tiny_frame_sets(n: int) -> None:
+    frames = _nasty_frames(n, True, False)
+    assert_bit_exact(frames, decode_frames(encode_frames(frames)))
+
+
+def test_simulated_session_compresses() -> None:
+    sim = simulate_session(get_protocol("paper-2016"), "polaris-like", seed=3)
+    blob = encode_frames(sim.frames)
+    raw = len(sim.frames) * (9 * 8 + 1)
+    print(
+        f"\npaper-2016 polaris-like: {len(sim.frames)} frames, {raw} B raw, {len(blob)} B encoded"
+    )
+    assert_bit_exact(sim.frames, decode_frames(blob))
+    assert len(blob) < 0.6 * raw
+
+
+def test_corrupt_blobs_are_refused() -> None:
+    blob = encode_frames(_nasty_frames(10, False, False))
+    with pytest.raises(RawCodecError, match="magic"):
+        decode_frames(b"XXXX" + blob[4:])
+    with pytest.raises(RawCodecError, match="too short"):
+        decode_frames(blob[:5])
+    with pytest.raises(RawCodecError, match="corrupt"):
+        decode_frames(blob[:20] + b"\x00" * 10)
+    # a well-formed zlib stream of the wrong length
+    with pytest.raises(RawCodecError, match="expected"):
+        decode_frames(blob[:13] + zlib.compress(b"\x00" * 7))
