@@ -224,7 +224,6 @@ def estimate_time_offset(
     )
     best = max([coarse, score(float(fit.x))], key=lambda r: r[0])
     peak, move_s, kf, c = best
-    k = round(kf)
     offset = ta - tb + float(np.interp(kf, np.arange(len(lags)), lags)) * dt
 
     period = float(np.median(poses.t_end_s[1:] - poses.t_end_s[:-1]))
