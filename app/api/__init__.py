@@ -33,6 +33,10 @@ _ROUTERS = (
     "devices",
     "phantoms",
     "catalogue",
+    "sessions",
+    "imports",
+    "push",
+    "trends",
     "users",
     "audit",
 )
@@ -77,9 +81,15 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         from app.storage.db import Database, init_db
+        from app.storage.repository import ensure_builtins
 
         init_db(settings.database_url)
         app.state.db = Database(settings.database_url)
+        try:
+            with app.state.db.transaction() as s:
+                ensure_builtins(s)
+        except ModuleNotFoundError as exc:  # a core module not installed: run without it
+            log.warning("built-in catalogue incomplete: %s", exc)
         app.state.worker = _start_worker(app, settings) if settings.start_worker else None
         app.state.demo_thread = _seed_demo_in_background(app) if settings.demo else None
         try:
@@ -101,6 +111,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     app.state.settings = settings
     app.state.worker = None
+    from app.api.routes.push import PushHub
+
+    app.state.push_hub = PushHub()
     install_error_handlers(app)
     app.add_middleware(
         BodySizeLimitMiddleware,

@@ -131,8 +131,21 @@ async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
     return error_response(500, "internal server error; the details are in the server log")
 
 
+async def _repository_error(_: Request, exc: Exception) -> JSONResponse:
+    from app.storage import repository as repo
+
+    if isinstance(exc, repo.NotFoundError):
+        return error_response(404, str(exc), "not_found")
+    if isinstance(exc, repo.ConflictError):
+        return error_response(409, str(exc), "conflict")
+    return error_response(422, str(exc), "validation_error")
+
+
 def install_error_handlers(app: FastAPI) -> None:
+    from app.storage.repository import RepositoryError
+
     app.add_exception_handler(ApiError, _api_error)
+    app.add_exception_handler(RepositoryError, _repository_error)
     app.add_exception_handler(StarletteHTTPException, _http_error)
     app.add_exception_handler(RequestValidationError, _validation_error)
     app.add_exception_handler(Exception, _unexpected)

@@ -168,7 +168,7 @@ class PhantomOut(Out):
 # --------------------------------------------------------------------------- protocols, profiles
 
 
-class VersionedOut(BaseModel):
+class VersionedOut(Out):
     name: str
     version: int
     builtin: bool
@@ -233,6 +233,12 @@ class ResultSummaryOut(Out):
     profile_version: int
     is_current: bool
     summary: dict[str, Any]
+
+
+class ResultOut(ResultSummaryOut):
+    document: dict[str, Any]
+    protocol_snapshot: dict[str, Any] | None
+    profile_snapshot: dict[str, Any]
 
 
 # --------------------------------------------------------------------------- users, tokens, audit

@@ -1,0 +1,237 @@
+"""``POST /api/v1/devices/{id}/imports``: a recorded session, analysed as the CLI would.
+
+Multipart form: ``poses`` (the project's ``poses.csv``) and ``frames`` (a file in
+``format``: ``trackqa`` = the project's ``frames.csv``, ``plus`` = PLUS ``.igs.mha``,
+``alignrt`` = AlignRT real-time deltas, ``csv`` = generic CSV with ``columns``), plus the
+optional fields ``transform`` (PLUS), ``mapping`` (axis mapping; defaults to the device's),
+``columns``, ``profile``, ``profile_version``, ``method``, ``protocol`` and
+``conditions`` (a JSON object).
+
+The raw data is stored as received and analysed; the answer is ``201`` with the completed
+session. An ``Idempotency-Key`` header makes the import safe to retry: a second request
+with the same key for the same device answers ``200`` with the first session and stores
+nothing new.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Annotated, Any
+
+from fastapi import APIRouter, File, Form, Header, Request, UploadFile
+from fastapi.responses import JSONResponse
+from sqlalchemy.exc import IntegrityError
+
+from app.api.deps import DbSession, Operator, audit
+from app.api.errors import ApiError, not_found
+from app.api.routes.sessions import session_out
+from app.api.schemas import FreeObject, Method, SessionOut
+from app.storage import repository as repo
+from app.storage.models import Device, QASession
+
+router = APIRouter(tags=["imports"])
+FORMATS = ("trackqa", "plus", "alignrt", "csv")
+MAX_KEY_LENGTH = 200
+
+
+def _text_field(value: str | None, what: str, max_length: int = 300) -> str | None:
+    if value is None:
+        return None
+    value = value.strip()
+    if not value:
+        return None
+    if len(value) > max_length or any(ord(c) < 32 or ord(c) == 127 for c in value):
+        raise ApiError(422, f"form field {what!r}: at most {max_length} printable characters")
+    return value
+
+
+def _conditions(raw: str | None) -> dict[str, Any]:
+    if raw is None or not raw.strip():
+        return {}
+    try:
+        value = json.loads(raw, parse_constant=_no_constant)
+    except ValueError as exc:
+        raise ApiError(422, f"form field 'conditions' is not valid JSON: {exc}") from None
+    if not isinstance(value, dict):
+        raise ApiError(422, "form field 'conditions' must be a JSON object")
+    from pydantic import TypeAdapter, ValidationError
+
+    try:
+        return TypeAdapter(FreeObject).validate_python(value)
+    except ValidationError as exc:
+        msg = exc.errors()[0].get("msg", "invalid")
+        raise ApiError(422, f"form field 'conditions': {msg}") from None
+
+
+def _no_constant(token: str) -> float:
+    raise ValueError(f"{token} is not allowed")
+
+
+def _mapping(value: str | None, device: Device) -> str | dict[str, str] | None:
+    if value is not None:
+        return value
+    m = device.axis_mapping
+    if isinstance(m, dict):
+        spec = m.get("spec")
+        return spec if isinstance(spec, str) else {str(k): str(v) for k, v in m.items()}
+    return None
+
+
+def _existing(db: DbSession, device_id: int, key: str) -> JSONResponse | None:
+    sess = repo.find_session_by_idempotency_key(db, device_id, key)
+    if sess is None:
+        return None
+    body = session_out(db, [sess])[0].model_dump(mode="json")
+    return JSONResponse(body, status_code=200, headers={"Idempotent-Replay": "true"})
+
+
+@router.post(
+    "/devices/{device_id}/imports",
+    response_model=SessionOut,
+    status_code=201,
+    summary="Import a recorded session and analyse it",
+    responses={200: {"description": "a retry with a known Idempotency-Key: the first session"}},
+)
+async def import_session(
+    device_id: int,
+    request: Request,
+    db: DbSession,
+    user: Operator,
+    poses: Annotated[UploadFile, File(description="poses.csv")],
+    frames: Annotated[UploadFile, File(description="the tracker recording, in `format`")],
+    format: Annotated[str, Form()] = "trackqa",
+    transform: Annotated[str | None, Form()] = None,
+    mapping: Annotated[str | None, Form()] = None,
+    columns: Annotated[str | None, Form()] = None,
+    profile: Annotated[str, Form()] = "srs",
+    profile_version: Annotated[int | None, Form(ge=1)] = None,
+    method: Annotated[Method, Form()] = "joint",
+    protocol: Annotated[str | None, Form()] = None,
+    conditions: Annotated[str | None, Form()] = None,
+    idempotency_key: Annotated[str | None, Header(alias="Idempotency-Key")] = None,
+) -> Any:
+    from starlette.concurrency import run_in_threadpool
+
+    fmt = format.strip().lower()
+    if fmt not in FORMATS:
+        raise ApiError(422, f"unknown format {format!r}; expected one of {', '.join(FORMATS)}")
+    key = _text_field(idempotency_key, "Idempotency-Key", MAX_KEY_LENGTH)
+    poses_raw = await poses.read()
+    frames_raw = await frames.read()
+    return await run_in_threadpool(
+        _import,
+        db,
+        user,
+        device_id,
+        key,
+        fmt,
+        (poses.filename or "poses.csv", poses_raw),
+        (frames.filename or "frames", frames_raw),
+        {
+            "transform": _text_field(transform, "transform"),
+            "mapping": _text_field(mapping, "mapping"),
+            "columns": _text_field(columns, "columns", 2000),
+            "profile": _text_field(profile, "profile", 100) or "srs",
+            "profile_version": profile_version,
+            "method": method,
+            "protocol": _text_field(protocol, "protocol", 100),
+            "conditions": _conditions(conditions),
+        },
+    )
+
+
+def _parse(
+    fmt: str,
+    poses_file: tuple[str, bytes],
+    frames_file: tuple[str, bytes],
+    opts: dict[str, Any],
+    device: Device,
+) -> tuple[Any, Any]:
+    from app.importers import ImportFormatError, import_frames
+    from app.importers.csvfiles import CsvFormatError, parse_frames_csv, parse_poses_csv
+
+    try:
+        pose_table = parse_poses_csv(poses_file[1], name=poses_file[0])
+        if fmt == "trackqa":
+            frame_set = parse_frames_csv(frames_file[1], name=frames_file[0])
+        else:
+            frame_set = import_frames(
+                fmt,
+                frames_file[1],
+                transform=opts["transform"],
+                mapping=_mapping(opts["mapping"], device) if fmt != "plus" else None,
+                columns=opts["columns"],
+                name=frames_file[0],
+            ).frames
+    except (CsvFormatError, ImportFormatError, ValueError) as exc:
+        message = str(exc).splitlines()[0] if str(exc) else "invalid file"
+        raise ApiError(422, message, "bad_file") from None
+    return pose_table, frame_set
+
+
+def _import(
+    db: DbSession,
+    user: Any,
+    device_id: int,
+    key: str | None,
+    fmt: str,
+    poses_file: tuple[str, bytes],
+    frames_file: tuple[str, bytes],
+    opts: dict[str, Any],
+) -> Any:
+    device = db.get(Device, device_id)
+    if device is None:
+        raise not_found("device", device_id)
+    if key is not None:
+        replay = _existing(db, device_id, key)
+        if replay is not None:
+            return replay
+    pose_table, frame_set = _parse(fmt, poses_file, frames_file, opts, device)
+    profile = repo.resolve_profile(db, opts["profile"], opts["profile_version"])
+    protocol_version = None
+    if opts["protocol"] is not None:
+        protocol_version = repo.resolve_protocol(db, opts["protocol"]).version
+    sess = repo.create_session(
+        db,
+        device_id=device.id,
+        protocol_name=opts["protocol"],
+        protocol_version=protocol_version,
+        profile_name=profile.name,
+        profile_version=profile.version,
+        requested_by_id=user.id,
+        conditions=opts["conditions"],
+        analysis_options={"method": opts["method"]},
+        source="import",
+        status="analyzing",
+        idempotency_key=key,
+    )
+    try:
+        repo.save_raw(db, sess.id, pose_table, frame_set)
+        db.commit()
+    except IntegrityError:
+        # A concurrent retry with the same key won the race: answer with its session.
+        db.rollback()
+        replay = _existing(db, device_id, key) if key is not None else None
+        if replay is not None:
+            return replay
+        raise
+    meta = {
+        "format": fmt,
+        "poses_file": poses_file[0],
+        "frames_file": frames_file[0],
+        "n_poses": len(pose_table),
+        "n_frames": len(frame_set),
+    }
+    try:
+        repo.analyze_session(db, sess.id, created_by_id=user.id)
+    except repo.RepositoryError as exc:
+        db.rollback()
+        repo.set_status(db, sess.id, "failed", reason=str(exc))
+        audit(db, user, "session.import", "session", sess.id, status="failed", **meta)
+        db.commit()
+        raise ApiError(422, str(exc), "analysis_failed") from None
+    repo.set_status(db, sess.id, "completed")
+    audit(db, user, "session.import", "session", sess.id, status="completed", **meta)
+    db.commit()
+    db.refresh(sess)
+    return session_out(db, [db.get(QASession, sess.id)])[0]

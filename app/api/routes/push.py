@@ -1,0 +1,109 @@
+"""``POST /api/v1/devices/{id}/frames``: a tracker-side program pushes frames in batches.
+
+Batches (``trackqa.push/1``, validated by :func:`app.importers.push.parse_push_batch`) are
+stamped with the server's receive time as ``host_time_s`` and appended, in order, to the
+device's push buffer on this server (:class:`PushHub`, ``app.state.push_hub``). A tracker
+source reads them with :meth:`PushHub.read`; a batch whose times do not follow the
+previous one is refused, so the stream never goes backwards.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+from typing import Any
+
+from fastapi import APIRouter, Request
+
+from app.api.deps import DbSession, Operator, audit
+from app.api.errors import ApiError, not_found
+from app.core.data import FrameSet
+from app.storage.models import Device
+
+router = APIRouter(tags=["push"])
+
+#: Frames kept per device until read (about 30 minutes at 60 Hz).
+MAX_BUFFERED_FRAMES = 120_000
+
+
+class PushHub:
+    """Per-device FIFO of pushed frames; thread-safe."""
+
+    def __init__(self, max_frames: int = MAX_BUFFERED_FRAMES) -> None:
+        self._lock = threading.Lock()
+        self._buffers: dict[int, deque[FrameSet]] = {}
+        self._counts: dict[int, int] = {}
+        self._last_t: dict[int, float] = {}
+        self.max_frames = max_frames
+
+    def last_t_s(self, device_id: int) -> float | None:
+        with self._lock:
+            return self._last_t.get(device_id)
+
+    def append(self, device_id: int, frames: FrameSet) -> int:
+        """Queue ``frames``; returns how many frames are waiting. Raises ``OverflowError``."""
+        with self._lock:
+            waiting = self._counts.get(device_id, 0) + len(frames)
+            if waiting > self.max_frames:
+                raise OverflowError(
+                    f"{waiting} frames would be waiting for device {device_id}, more than "
+                    f"{self.max_frames}; nothing is reading them"
+                )
+            self._buffers.setdefault(device_id, deque()).append(frames)
+            self._counts[device_id] = waiting
+            self._last_t[device_id] = float(frames.t_s[-1])
+            return waiting
+
+    def read(self, device_id: int) -> FrameSet:
+        """Every frame pushed for the device since the last read, in order."""
+        with self._lock:
+            parts = list(self._buffers.pop(device_id, ()))
+            self._counts[device_id] = 0
+        return FrameSet.concatenate(parts)
+
+
+def get_hub(request: Request) -> PushHub:
+    hub = getattr(request.app.state, "push_hub", None)
+    if hub is None:
+        hub = request.app.state.push_hub = PushHub()
+    return hub
+
+
+@router.post("/devices/{device_id}/frames", status_code=202, summary="Push a batch of frames")
+async def push_frames(
+    device_id: int, request: Request, db: DbSession, user: Operator
+) -> dict[str, Any]:
+    from app.importers import ImportFormatError
+    from app.importers.push import parse_push_batch
+
+    received_at_s = time.time()
+    device = db.get(Device, device_id)
+    if device is None:
+        raise not_found("device", device_id)
+    raw = await request.body()
+    hub = get_hub(request)
+    try:
+        frames = parse_push_batch(
+            raw,
+            received_at_s=received_at_s,
+            after_t_s=hub.last_t_s(device_id),
+            max_bytes=request.app.state.settings.max_json_bytes,
+            name=f"device {device_id} push",
+        )
+        waiting = hub.append(device_id, frames)
+    except ImportFormatError as exc:
+        raise ApiError(422, str(exc), "bad_batch") from None
+    except OverflowError as exc:
+        raise ApiError(429, str(exc), "too_many_frames") from None
+    n_invalid = int((~frames.valid).sum())
+    if not hub.last_t_s(device_id) or waiting == len(frames):
+        # The first batch after a read: note it once, not for every batch.
+        audit(db, user, "device.push", "device", device_id, n_frames=len(frames))
+        db.commit()
+    return {
+        "accepted": len(frames),
+        "invalid": n_invalid,
+        "last_t_s": float(frames.t_s[-1]),
+        "waiting": waiting,
+    }

@@ -1,0 +1,360 @@
+"""``/api/v1/sessions``: run QA sessions, follow them live, read and export their results.
+
+A new session is stored ``queued`` and handed to the background worker, which runs the
+acquisition on the phantom and tracker and then the analysis; the request answers 202 at
+once. ``GET /sessions/{id}/events`` streams progress as Server-Sent Events until the final
+status. The raw data is never changed: re-analysis adds a result, the old one stays.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import datetime as dt
+import json
+from collections.abc import AsyncIterator, Sequence
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Query, Request
+from fastapi.responses import PlainTextResponse, StreamingResponse
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+from starlette.concurrency import run_in_threadpool
+
+from app.api.deps import DbSession, Operator, Physicist, Viewer, audit
+from app.api.errors import ApiError, not_found
+from app.api.routes._crud import MAX_LIMIT
+from app.api.schemas import (
+    Page,
+    ReanalyzeIn,
+    ResultOut,
+    ResultSummaryOut,
+    SessionCreate,
+    SessionOut,
+    SessionStatus,
+)
+from app.storage import repository as repo
+from app.storage.models import AnalysisResult, Device, Phantom, QASession
+
+router = APIRouter(prefix="/sessions", tags=["sessions"])
+
+#: How often the event stream looks at the session's stored progress.
+EVENT_POLL_S = 0.2
+#: A comment line this often keeps proxies from closing an idle stream.
+HEARTBEAT_S = 15.0
+
+
+def session_out(db: Session, sessions: Sequence[QASession]) -> list[SessionOut]:
+    """Sessions with their current result's verdict, in one query for the whole page."""
+    ids = [s.id for s in sessions]
+    current: dict[int, tuple[int, str]] = {}
+    if ids:
+        rows = db.execute(
+            select(AnalysisResult.session_id, AnalysisResult.id, AnalysisResult.verdict_status)
+            .where(AnalysisResult.session_id.in_(ids), AnalysisResult.is_current.is_(True))
+            .order_by(AnalysisResult.id)
+        ).all()
+        current = {sid: (rid, verdict) for sid, rid, verdict in rows}
+    out = []
+    for s in sessions:
+        item = SessionOut.model_validate(s)
+        if s.id in current:
+            item.result_id, item.verdict = current[s.id]
+        out.append(item)
+    return out
+
+
+def get_session_or_404(db: Session, session_id: int) -> QASession:
+    sess = db.get(QASession, session_id)
+    if sess is None:
+        raise not_found("session", session_id)
+    return sess
+
+
+def _worker(request: Request) -> Any:
+    worker = getattr(request.app.state, "worker", None)
+    if worker is None:
+        raise ApiError(503, "the session worker is not running on this server", "unavailable")
+    return worker
+
+
+@router.post("", response_model=SessionOut, status_code=202, summary="Start a QA session")
+def create_session(body: SessionCreate, request: Request, db: DbSession, user: Operator) -> Any:
+    """Queue an acquisition and its analysis; 409 while the phantom is busy."""
+    device = db.get(Device, body.device_id)
+    if device is None:
+        raise ApiError(422, f"device {body.device_id} does not exist", "validation_error")
+    phantom = db.get(Phantom, body.phantom_id)
+    if phantom is None:
+        raise ApiError(422, f"phantom {body.phantom_id} does not exist", "validation_error")
+    if not device.active or not phantom.active:
+        what = f"device {device.name!r}" if not device.active else f"phantom {phantom.name!r}"
+        raise ApiError(409, f"{what} is deactivated", "inactive")
+    if not device.tracker_source:
+        raise ApiError(
+            422, f"device {device.name!r} has no tracker source to acquire from", "no_tracker"
+        )
+    try:
+        protocol = repo.resolve_protocol(db, body.protocol, body.protocol_version)
+        profile = repo.resolve_profile(db, body.profile, body.profile_version)
+    except repo.NotFoundError as exc:
+        raise ApiError(422, str(exc), "validation_error") from None
+    worker = _worker(request)
+    busy = repo.active_session_on_phantom(db, phantom.id)
+    if busy is not None:
+        raise ApiError(
+            409, f"phantom {phantom.name!r} is busy with session {busy.id} ({busy.status})", "busy"
+        )
+    sess = repo.create_session(
+        db,
+        device_id=device.id,
+        phantom_id=phantom.id,
+        protocol_name=protocol.name,
+        protocol_version=protocol.version,
+        profile_name=profile.name,
+        profile_version=profile.version,
+        requested_by_id=user.id,
+        conditions=body.conditions,
+        analysis_options={"method": body.method},
+        source="acquisition",
+        status="queued",
+    )
+    audit(
+        db, user, "session.create", "session", sess.id, device_id=device.id, phantom_id=phantom.id
+    )
+    db.commit()
+    try:
+        worker.submit_acquisition(sess.id)
+    except Exception as exc:
+        from app.jobs.worker import PhantomBusyError
+
+        if isinstance(exc, PhantomBusyError):
+            repo.set_status(db, sess.id, "failed", reason=f"not started: {exc}")
+            db.commit()
+            raise ApiError(409, str(exc), "busy") from None
+        raise
+    db.refresh(sess)
+    return session_out(db, [sess])[0]
+
+
+@router.get("", response_model=Page[SessionOut], summary="List sessions, newest first")
+def list_sessions(
+    db: DbSession,
+    _: Viewer,
+    device_id: int | None = Query(default=None, ge=1),
+    phantom_id: int | None = Query(default=None, ge=1),
+    status: Annotated[list[SessionStatus] | None, Query()] = None,
+    source: Annotated[str | None, Query(pattern="^(acquisition|import)$")] = None,
+    from_: Annotated[dt.datetime | None, Query(alias="from")] = None,
+    to: dt.datetime | None = None,
+    limit: int = Query(default=50, ge=1, le=MAX_LIMIT),
+    offset: int = Query(default=0, ge=0),
+) -> dict[str, Any]:
+    """Filters: device, phantom, status (repeatable), source, ``from`` ≤ created < ``to``."""
+    page = repo.list_sessions(
+        db,
+        device_id=device_id,
+        phantom_id=phantom_id,
+        status=status or None,
+        since=from_,
+        until=to,
+        source=source,
+        limit=limit,
+        offset=offset,
+    )
+    return {
+        "items": session_out(db, page.items),
+        "total": page.total,
+        "limit": page.limit,
+        "offset": page.offset,
+    }
+
+
+@router.get("/{session_id}", response_model=SessionOut, summary="Status and progress")
+def get_session(session_id: int, db: DbSession, _: Viewer) -> Any:
+    return session_out(db, [get_session_or_404(db, session_id)])[0]
+
+
+@router.post("/{session_id}/abort", response_model=SessionOut, summary="Stop safely, keep data")
+def abort_session(session_id: int, request: Request, db: DbSession, user: Operator) -> Any:
+    sess = get_session_or_404(db, session_id)
+    if sess.status not in ("queued", "running"):
+        raise ApiError(409, f"session {session_id} is {sess.status}; nothing to abort", "conflict")
+    _worker(request).abort(session_id)
+    audit(db, user, "session.abort", "session", session_id)
+    db.commit()
+    db.refresh(sess)
+    return session_out(db, [sess])[0]
+
+
+# --------------------------------------------------------------------------- events
+
+
+def _snapshot(request: Request, session_id: int) -> dict[str, Any] | None:
+    with request.app.state.db.session() as db:
+        sess = db.get(QASession, session_id)
+        if sess is None:
+            return None
+        res = repo.current_result(db, session_id) if sess.status == "completed" else None
+        return {
+            "session_id": sess.id,
+            "status": sess.status,
+            "progress": sess.progress,
+            "failure_reason": sess.failure_reason,
+            "verdict": res.verdict_status if res is not None else None,
+            "result_id": res.id if res is not None else None,
+        }
+
+
+def _sse(event: str, data: dict[str, Any]) -> str:
+    return f"event: {event}\ndata: {json.dumps(data, separators=(',', ':'))}\n\n"
+
+
+async def _events(request: Request, session_id: int, first: dict[str, Any]) -> AsyncIterator[str]:
+    last: dict[str, Any] | None = None
+    snap: dict[str, Any] | None = first
+    since_beat = 0.0
+    yield "retry: 2000\n\n"
+    while snap is not None:
+        if snap != last:
+            progress = snap.get("progress") or {}
+            event = {**progress, **snap}
+            if snap["status"] in repo.TERMINAL_STATUSES:
+                yield _sse("status", event)
+                return
+            yield _sse("progress", event)
+            last = snap
+            since_beat = 0.0
+        elif since_beat >= HEARTBEAT_S:
+            yield ": keep-alive\n\n"
+            since_beat = 0.0
+        await asyncio.sleep(EVENT_POLL_S)
+        since_beat += EVENT_POLL_S
+        if await request.is_disconnected():
+            return
+        snap = await run_in_threadpool(_snapshot, request, session_id)
+
+
+@router.get(
+    "/{session_id}/events",
+    summary="Server-Sent Events of progress, ending with the final status",
+    response_class=StreamingResponse,
+    responses={200: {"content": {"text/event-stream": {}}}},
+)
+async def session_events(session_id: int, request: Request, _: Viewer) -> StreamingResponse:
+    """``event: progress`` with ``phase``, ``k``, ``n``, ``pose_id``, ``eta_s`` and ``status``
+    while it runs; one ``event: status`` with the final status (and verdict), then the end."""
+    first = await run_in_threadpool(_snapshot, request, session_id)
+    if first is None:
+        raise not_found("session", session_id)
+    return StreamingResponse(
+        _events(request, session_id, first),
+        media_type="text/event-stream",
+        headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"},
+    )
+
+
+# --------------------------------------------------------------------------- results
+
+
+@router.get("/{session_id}/result", summary="The current result document")
+def get_result(session_id: int, db: DbSession, _: Viewer) -> dict[str, Any]:
+    """The same JSON document as ``trackqa analyze --json``."""
+    sess = get_session_or_404(db, session_id)
+    res = repo.current_result(db, session_id)
+    if res is None:
+        raise ApiError(
+            404, f"session {session_id} has no result yet (status {sess.status})", "no_result"
+        )
+    return res.document
+
+
+@router.get(
+    "/{session_id}/results",
+    response_model=list[ResultSummaryOut],
+    summary="Every analysis of this session, oldest first",
+)
+def list_results(session_id: int, db: DbSession, _: Viewer) -> list[AnalysisResult]:
+    get_session_or_404(db, session_id)
+    return repo.list_results(db, session_id)
+
+
+@router.get("/{session_id}/results/{result_id}", response_model=ResultOut, summary="One analysis")
+def get_one_result(session_id: int, result_id: int, db: DbSession, _: Viewer) -> AnalysisResult:
+    res = db.get(AnalysisResult, result_id)
+    if res is None or res.session_id != session_id:
+        raise not_found(f"result of session {session_id}", result_id)
+    return res
+
+
+@router.post(
+    "/{session_id}/reanalyze",
+    response_model=ResultOut,
+    status_code=201,
+    summary="Analyse the stored raw data again; the old result stays",
+)
+def reanalyze(
+    session_id: int, db: DbSession, user: Physicist, body: ReanalyzeIn | None = None
+) -> AnalysisResult:
+    body = body or ReanalyzeIn()
+    sess = get_session_or_404(db, session_id)
+    if sess.status in ("queued", "running", "analyzing"):
+        raise ApiError(409, f"session {session_id} is still {sess.status}", "conflict")
+    res = repo.analyze_session(
+        db,
+        session_id,
+        method=body.method,
+        profile_name=body.profile,
+        profile_version=body.profile_version,
+        created_by_id=user.id,
+    )
+    audit(
+        db,
+        user,
+        "session.reanalyze",
+        "session",
+        session_id,
+        result_id=res.id,
+        method=res.method,
+        profile=f"{res.profile_name}@{res.profile_version}",
+    )
+    db.commit()
+    return res
+
+
+# --------------------------------------------------------------------------- exports
+
+
+def _csv(text: str, filename: str) -> PlainTextResponse:
+    return PlainTextResponse(
+        text,
+        media_type="text/csv; charset=utf-8",
+        headers={"Content-Disposition": f'attachment; filename="{filename}"'},
+    )
+
+
+@router.get(
+    "/{session_id}/frames.csv",
+    response_class=PlainTextResponse,
+    responses={200: {"content": {"text/csv": {}}}},
+    summary="Every raw tracker frame, as frames.csv",
+)
+def export_frames(session_id: int, db: DbSession, _: Viewer) -> PlainTextResponse:
+    from app.importers.csvfiles import frames_csv_text
+
+    get_session_or_404(db, session_id)
+    _, frames = repo.load_raw(db, session_id)
+    return _csv(frames_csv_text(frames), f"session-{session_id}-frames.csv")
+
+
+@router.get(
+    "/{session_id}/poses.csv",
+    response_class=PlainTextResponse,
+    responses={200: {"content": {"text/csv": {}}}},
+    summary="The phantom poses and dwell windows, as poses.csv",
+)
+def export_poses(session_id: int, db: DbSession, _: Viewer) -> PlainTextResponse:
+    from app.importers.csvfiles import poses_csv_text
+
+    get_session_or_404(db, session_id)
+    poses, _ = repo.load_raw(db, session_id)
+    return _csv(poses_csv_text(poses), f"session-{session_id}-poses.csv")
