@@ -6,6 +6,7 @@ import datetime as dt
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 
@@ -314,3 +315,47 @@ def test_audit_log(db: Database) -> None:
         assert [e.action for e in page.items] == ["session.create", "device.create"]
         assert page.items[1].detail == {"name": "x", "v": 3}
         assert repo.list_audit(s, entity="session", entity_id=5).total == 1
+
+
+def test_reanalysis_adds_a_result_and_keeps_the_old_one(db: Database) -> None:
+    sim = simulate_session(get_protocol("daily-quick"), "polaris-like", seed=21)
+    with db.transaction() as s:
+        sid = _session(s, add_device(s).id, protocol_name="daily-quick", protocol_version=1).id
+        repo.save_raw(s, sid, sim.poses, sim.frames)
+    with db.transaction() as s:
+        first = repo.analyze_session(s, sid)
+        first_id, first_doc = first.id, first.document
+    with db.transaction() as s:
+        second = repo.analyze_session(s, sid, method="sequential")
+        second_id = second.id
+    with db.session() as s:
+        results = repo.list_results(s, sid)
+        assert [r.id for r in results] == [first_id, second_id]
+        assert [r.is_current for r in results] == [False, True]
+        assert results[0].document == first_doc  # untouched
+        assert results[0].method == "joint" and results[1].method == "sequential"
+        assert results[1].document["calibration"]["method"] == "sequential"
+        assert results[0].protocol_snapshot == get_protocol("daily-quick").to_dict()
+        assert results[0].profile_snapshot["name"] == "srs"
+        # the stored calibration recovered the simulator's hidden extrinsics
+        truth, cal = sim.truth["extrinsics"], results[0].document["calibration"]
+        np.testing.assert_allclose(cal["delta_AM_mm"], truth["delta_AM_mm"], atol=0.1)
+        dR = Rotation.from_matrix(cal["R_HA"]) * Rotation.from_matrix(truth["R_HA"]).inv()
+        assert np.degrees(dR.magnitude()) < 0.5
+        # a polaris-like tracker passes the SRS profile on a daily check
+        assert results[0].verdict_status == "ok"
+        si = results[0].summary["max_rmse.si_mm"]
+        assert 0.0 < si < 0.5
+        # the raw data was only read
+        _, frames = repo.load_raw(s, sid)
+        assert_bit_exact(sim.frames, frames)
+
+
+def test_analysis_failure_is_a_clear_error(db: Database) -> None:
+    sim = simulate_session(get_protocol("daily-quick"), "polaris-like", seed=1)
+    late = sim.frames.shifted(10_000.0)  # on another clock: no frame in any dwell window
+    with db.transaction() as s:
+        sid = _session(s, add_device(s).id).id
+        repo.save_raw(s, sid, sim.poses, late)
+    with db.session() as s, pytest.raises(repo.InvalidError, match="no frames in its dwell"):
+        repo.analyze_session(s, sid)
