@@ -1,0 +1,165 @@
+"""Imports with Idempotency-Key, results equal to the CLI's, exports, reanalysis, trends."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from app.cli import main as cli_main
+from app.importers.csvfiles import parse_frames_csv, parse_poses_csv
+from tests.api.conftest import Api
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory: pytest.TempPathFactory) -> dict[str, object]:
+    """A simulated daily-quick session (polaris-like) and the CLI's analysis of it."""
+    out = tmp_path_factory.mktemp("recorded")
+    assert cli_main(["simulate", "--tracker", "polaris-like", "--protocol", "daily-quick",
+                     "--seed", "11", "--out", str(out)]) == 0  # fmt: skip
+    return {"dir": out, "truth": json.loads((out / "truth.json").read_text())}
+
+
+def _cli_json(capsys: pytest.CaptureFixture[str], d: Path, *extra: str) -> dict[str, object]:
+    capsys.readouterr()
+    assert cli_main(["analyze", str(d / "poses.csv"), str(d / "frames.csv"), "--json", *extra]) == 0
+    return json.loads(capsys.readouterr().out)
+
+
+def _device(api: Api, name: str = "polaris-A") -> int:
+    r = api.post("/api/v1/devices", "physicist", json={"name": name, "kind": "ir"})
+    assert r.status_code == 201, r.text
+    return int(r.json()["id"])
+
+
+def _upload(api: Api, device_id: int, d: Path, key: str | None = None, **fields: str):
+    files = {
+        "poses": ("poses.csv", (d / "poses.csv").read_bytes(), "text/csv"),
+        "frames": ("frames.csv", (d / "frames.csv").read_bytes(), "text/csv"),
+    }
+    headers = {"Idempotency-Key": key} if key else {}
+    return api.post(
+        f"/api/v1/devices/{device_id}/imports", "operator", files=files, data=fields,
+        headers=headers,
+    )  # fmt: skip
+
+
+def test_import_idempotent_result_equals_cli(
+    api: Api, recorded: dict[str, object], capsys: pytest.CaptureFixture[str]
+) -> None:
+    d = Path(str(recorded["dir"]))
+    dev = _device(api)
+    r = _upload(api, dev, d, key="qa-2026-12-14-A", conditions='{"room_lights": "off"}')
+    assert r.status_code == 201, r.text
+    first = r.json()
+    assert first["status"] == "completed" and first["source"] == "import"
+    assert first["conditions"] == {"room_lights": "off"}
+
+    retry = _upload(api, dev, d, key="qa-2026-12-14-A")
+    assert retry.status_code == 200, retry.text
+    assert retry.json()["id"] == first["id"]
+    listed = api.get(f"/api/v1/sessions?device_id={dev}", "viewer").json()
+    assert listed["total"] == 1
+
+    doc = api.get(f"/api/v1/sessions/{first['id']}/result", "viewer").json()
+    assert doc == _cli_json(capsys, d)
+    assert first["verdict"] == doc["verdict"]["status"]
+    # The polaris-like preset is far inside the SRS tolerances (method notes, Table I).
+    assert doc["verdict"]["status"] == "ok"
+    assert max(doc["evaluation"]["max_rmse"][a] for a in ("lr_mm", "si_mm", "ap_mm")) < 0.5
+
+    # Without a key, the same upload is a new session.
+    again = _upload(api, dev, d)
+    assert again.status_code == 201 and again.json()["id"] != first["id"]
+
+
+def test_exports_round_trip_bit_exactly(api: Api, recorded: dict[str, object]) -> None:
+    d = Path(str(recorded["dir"]))
+    dev = _device(api)
+    sid = _upload(api, dev, d).json()["id"]
+    frames_text = api.get(f"/api/v1/sessions/{sid}/frames.csv", "viewer")
+    poses_text = api.get(f"/api/v1/sessions/{sid}/poses.csv", "viewer")
+    assert frames_text.status_code == 200 and frames_text.headers["content-type"].startswith(
+        "text/csv"
+    )
+    orig_f = parse_frames_csv((d / "frames.csv").read_bytes())
+    back_f = parse_frames_csv(frames_text.content)
+    for col in ("t_s", "position_mm", "quat_wxyz", "valid", "device_frame"):
+        np.testing.assert_array_equal(getattr(back_f, col), getattr(orig_f, col))
+    assert frames_text.text == (d / "frames.csv").read_text()
+    orig_p = parse_poses_csv((d / "poses.csv").read_bytes())
+    back_p = parse_poses_csv(poses_text.content)
+    assert back_p.pose_id == orig_p.pose_id and back_p.phase == orig_p.phase
+    for col in ("intended", "achieved", "t_start_s", "t_end_s"):
+        np.testing.assert_array_equal(getattr(back_p, col), getattr(orig_p, col))
+
+
+def test_reanalysis_keeps_the_old_result(
+    api: Api, recorded: dict[str, object], capsys: pytest.CaptureFixture[str]
+) -> None:
+    d = Path(str(recorded["dir"]))
+    sid = _upload(api, _device(api), d).json()["id"]
+    before = api.get(f"/api/v1/sessions/{sid}/result").json()
+    r = api.post(f"/api/v1/sessions/{sid}/reanalyze", "operator", json={"method": "sequential"})
+    assert r.status_code == 403
+    r = api.post(f"/api/v1/sessions/{sid}/reanalyze", "physicist", json={"method": "sequential"})
+    assert r.status_code == 201, r.text
+    assert r.json()["method"] == "sequential" and r.json()["is_current"] is True
+    history = api.get(f"/api/v1/sessions/{sid}/results").json()
+    assert [h["method"] for h in history] == ["joint", "sequential"]
+    assert [h["is_current"] for h in history] == [False, True]
+    old = api.get(f"/api/v1/sessions/{sid}/results/{history[0]['id']}").json()
+    assert old["document"] == before
+    now = api.get(f"/api/v1/sessions/{sid}/result").json()
+    assert now == _cli_json(capsys, d, "--method", "sequential")
+    # Re-analysis against the conventional profile: its limits appear in the document.
+    r = api.post(f"/api/v1/sessions/{sid}/reanalyze", "physicist", json={"profile": "conventional"})
+    assert r.status_code == 201, r.text
+    assert r.json()["document"]["verdict"]["profile"] == "conventional"
+    assert len(api.get(f"/api/v1/sessions/{sid}/results").json()) == 3
+
+
+def test_import_errors_are_precise(api: Api, recorded: dict[str, object]) -> None:
+    d = Path(str(recorded["dir"]))
+    dev = _device(api)
+    bad = (d / "frames.csv").read_text().splitlines()
+    bad[5] = bad[5].replace(",", ",abc,", 1)
+    files = {
+        "poses": ("poses.csv", (d / "poses.csv").read_bytes()),
+        "frames": ("my-frames.csv", ("\n".join(bad) + "\n").encode()),
+    }
+    r = api.post(f"/api/v1/devices/{dev}/imports", "operator", files=files)
+    assert r.status_code == 422, r.text
+    assert r.json()["detail"].startswith("my-frames.csv:6:"), r.json()
+    r = api.post(f"/api/v1/devices/{dev}/imports", "operator", files=files, data={"format": "jpeg"})
+    assert r.status_code == 422 and "unknown format" in r.json()["detail"]
+    r = api.post(f"/api/v1/devices/{dev}/imports", "viewer", files=files)
+    assert r.status_code == 403
+    r = api.post("/api/v1/devices/999/imports", "operator", files=files)
+    assert r.status_code == 404
+    assert api.get("/api/v1/sessions").json()["total"] == 0
+
+
+def test_trends_carry_levels_and_verdicts(api: Api, recorded: dict[str, object]) -> None:
+    d = Path(str(recorded["dir"]))
+    dev = _device(api)
+    ids = [
+        _upload(api, dev, d, conditions=json.dumps({"room_lights": lights})).json()["id"]
+        for lights in ("on", "off")
+    ]
+    doc = api.get(f"/api/v1/sessions/{ids[0]}/result").json()
+    r = api.get(f"/api/v1/devices/{dev}/trends?metric=max_rmse.si_mm", "viewer")
+    assert r.status_code == 200, r.text
+    t = r.json()
+    assert [p["session_id"] for p in t["points"]] == ids
+    assert t["points"][0]["value"] == doc["evaluation"]["max_rmse"]["si_mm"]
+    assert [p["conditions"]["room_lights"] for p in t["points"]] == ["on", "off"]
+    assert t["tolerance"] == doc["profile"]["translation_tolerance_mm"]
+    assert t["action"] == doc["profile"]["translation_action_mm"]
+    assert all(p["verdict"] == doc["verdict"]["status"] for p in t["points"])
+    r = api.get(f"/api/v1/devices/{dev}/trends?metric=max_rmse.yaw_deg&from=2999-01-01T00:00:00Z")
+    assert r.status_code == 200 and r.json()["points"] == []
+    r = api.get(f"/api/v1/devices/{dev}/trends?metric=bogus.metric")
+    assert r.status_code == 422 and "unknown metric" in r.json()["detail"]
