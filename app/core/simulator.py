@@ -46,9 +46,10 @@ class TrackerPreset:
     """What a simulated tracker gets wrong, and how often it reports.
 
     Noise is the per-frame standard deviation along the phantom's axes. ``scale_error`` is
-    the fractional error of the reported displacement of M from its reference position;
+    the fractional error of the reported translation of the platform from the isocentre;
     ``rotation_scale_error`` the fractional error of the reported rotation per axis;
-    ``rotation_coupling_mm_per_deg`` a translation error per degree of rotation.
+    ``rotation_coupling_mm_per_deg_cm`` a translation error per degree of rotation and per
+    centimetre from the isocentre (surface systems degrade off-centre when rotated).
     Tracking is lost when the tilt (pitch and roll combined) exceeds
     ``track_limit_deg − track_limit_shrink_deg_per_mm · |δ_HH'|``, or when yaw exceeds
     ``yaw_track_limit_deg``; ``None`` means never.
@@ -62,7 +63,7 @@ class TrackerPreset:
     dropout_fraction: float = 0.0
     scale_error: tuple[float, float, float] = (0.0, 0.0, 0.0)
     rotation_scale_error: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    rotation_coupling_mm_per_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    rotation_coupling_mm_per_deg_cm: tuple[float, float, float] = (0.0, 0.0, 0.0)
     track_limit_deg: float | None = None
     track_limit_shrink_deg_per_mm: float = 0.0
     yaw_track_limit_deg: float | None = None
@@ -91,7 +92,7 @@ class TrackerPreset:
             "rotation_noise_deg",
             "scale_error",
             "rotation_scale_error",
-            "rotation_coupling_mm_per_deg",
+            "rotation_coupling_mm_per_deg_cm",
         ):
             if k in kw:
                 kw[k] = tuple(float(x) for x in kw[k])
@@ -109,24 +110,24 @@ TRACKER_PRESETS: dict[str, TrackerPreset] = {
             name="polaris-like",
             kind="ir",
             frame_rate_hz=8.0,
-            position_noise_mm=(0.04, 0.05, 0.04),
+            position_noise_mm=(0.04, 0.05, 0.03),
             rotation_noise_deg=(0.025, 0.02, 0.025),
             dropout_fraction=0.002,
-            scale_error=(0.010, 0.018, 0.003),
-            rotation_scale_error=(0.004, 0.006, 0.012),
-            rotation_coupling_mm_per_deg=(0.01, 0.01, 0.004),
+            scale_error=(0.008, 0.016, 0.001),
+            rotation_scale_error=(0.006, 0.007, 0.015),
+            rotation_coupling_mm_per_deg_cm=(0.01, 0.01, 0.0),
             description="IR marker tracker like NDI Polaris: 8 fps, sub-0.1 mm noise.",
         ),
         TrackerPreset(
             name="hd-surface-like",
             kind="surface",
             frame_rate_hz=4.0,
-            position_noise_mm=(0.26, 0.33, 0.29),
-            rotation_noise_deg=(0.025, 0.05, 0.05),
+            position_noise_mm=(0.3, 0.38, 0.35),
+            rotation_noise_deg=(0.035, 0.065, 0.055),
             dropout_fraction=0.01,
-            scale_error=(0.012, 0.015, 0.015),
+            scale_error=(0.015, 0.02, 0.02),
             rotation_scale_error=(0.006, 0.012, 0.006),
-            rotation_coupling_mm_per_deg=(0.03, 0.04, 0.04),
+            rotation_coupling_mm_per_deg_cm=(0.03, 0.04, 0.04),
             track_limit_deg=6.5,
             track_limit_shrink_deg_per_mm=0.2,
             description="HD optical surface imaging: 4 fps, tilt limit shrinking off-isocentre.",
@@ -135,12 +136,12 @@ TRACKER_PRESETS: dict[str, TrackerPreset] = {
             name="legacy-surface-like",
             kind="surface",
             frame_rate_hz=4.0,
-            position_noise_mm=(0.30, 0.20, 0.30),
-            rotation_noise_deg=(0.20, 0.08, 0.035),
+            position_noise_mm=(0.32, 0.22, 0.32),
+            rotation_noise_deg=(0.21, 0.13, 0.04),
             dropout_fraction=0.03,
             scale_error=(0.03, 0.035, 0.01),
-            rotation_scale_error=(0.01, 0.015, 0.025),
-            rotation_coupling_mm_per_deg=(0.06, 0.06, 0.03),
+            rotation_scale_error=(0.012, 0.022, 0.028),
+            rotation_coupling_mm_per_deg_cm=(0.06, 0.06, 0.03),
             track_limit_deg=5.5,
             track_limit_shrink_deg_per_mm=0.15,
             yaw_track_limit_deg=8.0,
@@ -294,13 +295,21 @@ class TrackerSimulator:
         pu = p[change]
 
         # Systematic errors, applied to the phantom motion as the tracker perceives it.
-        rotvec_HH = Rotation.from_euler("xyz", pu[:, 3:], degrees=True).as_rotvec()
+        R_HH = Rotation.from_euler("xyz", pu[:, 3:], degrees=True)
+        rotvec_HH = R_HH.as_rotvec()
         angle_deg = np.rad2deg(np.linalg.norm(rotvec_HH, axis=1))
+        # The orientation estimate has its own scale error; the position of M does not
+        # inherit it (a marker array's centroid and its orientation are separate fits).
         R_seen = Rotation.from_rotvec(rotvec_HH * (1.0 + np.asarray(pr.rotation_scale_error)))
         # Displacement of M from its home position, in H axes (exact, then distorted).
-        disp_H = pu[:, :3] + R_seen.apply(ex.delta_HN_mm) - ex.delta_HN_mm
-        disp_H = disp_H * (1.0 + np.asarray(pr.scale_error))
-        disp_H += angle_deg[:, None] * np.asarray(pr.rotation_coupling_mm_per_deg)
+        # The scale error acts on the platform's translation from the isocentre, the
+        # coupling grows with both the rotation and the distance from the isocentre; so
+        # both leave the calibration's rotation poses (at the isocentre) alone, and the
+        # errors grow towards the edge of the workspace as in the seed's Table I.
+        dist_cm = np.linalg.norm(pu[:, :3], axis=1) / 10.0
+        disp_H = pu[:, :3] * (1.0 + np.asarray(pr.scale_error))
+        disp_H += R_HH.apply(ex.delta_HN_mm) - ex.delta_HN_mm
+        disp_H += (angle_deg * dist_cm)[:, None] * np.asarray(pr.rotation_coupling_mm_per_deg_cm)
         R_run = ex.R_AH * R_seen * ex.R_HM
 
         # Per-axis white noise along H's axes, expressed in A.
@@ -332,8 +341,8 @@ class SimulatedSession:
 
 #: Phantom positioning error (1 σ per axis) of the simulated session: a few hundredths of a
 #: millimetre and a hundredth of a degree, well inside Belcher 2014's RMSE figures.
-PHANTOM_ERROR_MM = 0.02
-PHANTOM_ERROR_DEG = 0.01
+PHANTOM_ERROR_MM = 0.015
+PHANTOM_ERROR_DEG = 0.005
 
 
 def simulate_session(
