@@ -103,12 +103,15 @@ def parse_mapping(
     elif isinstance(spec, str):
         text = spec.strip()
         if not text:
-            raise MappingError("axis mapping is empty; expected e.g. 'x=-LAT,y=LNG,z=VRT'")
+            raise MappingError(
+                f"axis mapping is empty; expected e.g. 'x=-{axes[0]},y={axes[1]},z={axes[2]}'"
+            )
         items = []
         for part in text.split(","):
             if part.count("=") != 1:
                 raise MappingError(
-                    f"axis mapping {text!r}: {part.strip()!r} is not of the form 'x=AXIS'"
+                    f"axis mapping {text!r}: {part.strip()!r} is not of the form 'x=AXIS' "
+                    f"(pairs separated by commas, e.g. 'x=-{axes[0]},y={axes[1]},z={axes[2]}')"
                 )
             k, v = part.split("=")
             items.append((k, v))

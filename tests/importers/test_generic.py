@@ -1,0 +1,148 @@
+"""Generic CSV with a column mapping."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from app.importers import ImportFormatError, import_frames
+
+RNG = np.random.default_rng(11)
+N = 25
+T = np.arange(N) * 0.05
+P = RNG.uniform(-50, 50, (N, 3))
+R = Rotation.random(N, random_state=RNG)
+
+
+def _csv(header: list[str], cols: list[np.ndarray], sep: str = ",") -> str:
+    data = np.column_stack(cols)
+    rows = [sep.join(header)] + [sep.join(f"{v:.12g}" for v in row) for row in data]
+    return "\n".join(rows) + "\n"
+
+
+def _angle_deg(a: np.ndarray, b: Rotation) -> float:
+    return float(np.degrees((Rotation.from_quat(a[:, [1, 2, 3, 0]]).inv() * b).magnitude()).max())
+
+
+def test_quaternion_columns_with_names_and_spaces() -> None:
+    q = R.as_quat()  # x y z w
+    text = _csv(
+        ["Time", " PosX", " PosY", " PosZ", " Q0", " Qx", " Qy", " Qz"],
+        [T, P, q[:, [3]], q[:, :3]],
+    )
+    spec = "t=Time,x=PosX,y=PosY,z=PosZ,qw=Q0,qx=Qx,qy=Qy,qz=Qz"
+    res = import_frames("csv", text, columns=spec, name="g.csv")
+    np.testing.assert_allclose(res.frames.t_s, T)
+    np.testing.assert_allclose(res.frames.position_mm, P, atol=1e-9)
+    assert _angle_deg(res.frames.quat_wxyz, R) < 1e-8
+    assert res.frames.valid.all() and res.n_invalid == 0
+
+
+def test_euler_cm_ms_semicolon_and_validity_column() -> None:
+    ang = R.as_euler("zyx", degrees=True)
+    valid = np.where(np.arange(N) % 7 == 3, 0.0, 1.0)
+    text = _csv(
+        ["ms", "X", "Y", "Z", "A", "B", "C", "ok"],
+        [T * 1000, P / 10, ang, valid],
+        sep=";",
+    )
+    spec = "t=ms,time_unit=ms,x=X,y=Y,z=Z,rx=A,ry=B,rz=C,euler=zyx,unit=cm,valid=ok"
+    res = import_frames("csv", text, columns=spec, name="g.csv")
+    np.testing.assert_allclose(res.frames.t_s, T, atol=1e-12)
+    np.testing.assert_allclose(res.frames.position_mm, P, atol=1e-8)
+    assert _angle_deg(res.frames.quat_wxyz, R) < 1e-8
+    assert res.n_invalid == 4 and np.flatnonzero(~res.frames.valid).tolist() == [3, 10, 17, 24]
+
+
+def test_matrix_columns_and_mapping() -> None:
+    mats = np.tile(np.eye(4), (N, 1, 1))
+    mats[:, :3, :3] = R.as_matrix()
+    mats[:, :3, 3] = P
+    header = ["t"] + [f"m{i}{j}" for i in range(4) for j in range(4)]
+    text = _csv(header, [T, mats.reshape(N, 16)], sep="\t")
+    res = import_frames("csv", text, columns="t=t,matrix=m00", mapping="x=Y,y=-X,z=Z", name="g.csv")
+    m = np.array([[0, 1, 0], [-1, 0, 0], [0, 0, 1.0]])
+    np.testing.assert_allclose(res.frames.position_mm, P @ m.T, atol=1e-9)
+    expect = Rotation.from_matrix(m @ R.as_matrix() @ m.T)
+    assert _angle_deg(res.frames.quat_wxyz, expect) < 1e-8
+    assert res.warnings == ()
+
+
+def test_default_columns_read_trackqa_like_names() -> None:
+    q = R.as_quat()
+    text = _csv(
+        ["t_s", "x_mm", "y_mm", "z_mm", "qw", "qx", "qy", "qz"], [T, P, q[:, [3]], q[:, :3]]
+    )
+    assert len(import_frames("csv", text, name="g.csv").frames) == N
+
+
+@pytest.mark.parametrize(
+    ("spec", "problem"),
+    [
+        ("x=X,y=Y,z=Z,qw=A,qx=B,qy=C,qz=D", "the time column t= is required"),
+        ("t=T,x=X,y=Y,z=Z", "give exactly one orientation"),
+        ("t=T,x=X,y=Y,z=Z,qw=A,rx=B,ry=C,rz=D,qx=E,qy=F,qz=G", "quaternion and euler"),
+        ("t=T,x=X,y=Y,qw=A,qx=B,qy=C,qz=D", "missing z"),
+        ("t=T,x=X,y=Y,z=Z,rx=A,ry=B,rz=C,unit=inch", "unit='inch'"),
+        ("t=T,x=X,y=Y,z=Z,rx=A,ry=B,rz=C,euler=abc", "euler='abc'"),
+        ("t=T,matrix=M,x=X", "position comes from the matrix"),
+        ("t=T,colour=red,matrix=M", "unknown key 'colour'"),
+        ("t=T,t=U,matrix=M", "t is given twice"),
+    ],
+)
+def test_column_spec_errors(spec: str, problem: str) -> None:
+    with pytest.raises(ImportFormatError) as exc:
+        import_frames("csv", "T,X\n1,2\n", columns=spec, name="g.csv")
+    assert problem in str(exc.value)
+    assert str(exc.value).startswith("g.csv: column spec")
+
+
+def test_data_errors_name_the_row() -> None:
+    q = R.as_quat()
+    header = ["t_s", "x_mm", "y_mm", "z_mm", "qw", "qx", "qy", "qz"]
+    good = _csv(header, [T, P, q[:, [3]], q[:, :3]]).split("\n")
+    spec = "t=t_s,x=x_mm,y=y_mm,z=z_mm,qw=qw,qx=qx,qy=qy,qz=qz"
+
+    def err(lines: list[str], columns: str = spec) -> str:
+        with pytest.raises(ImportFormatError) as exc:
+            import_frames("csv", "\n".join(lines), columns=columns, name="g.csv")
+        return str(exc.value)
+
+    bad = good.copy()
+    bad[4] = bad[4].replace(",", ",abc", 1)
+    assert err(bad).startswith("g.csv:5: column 'x_mm': 'abc")
+    bad = good.copy()
+    bad[6] = "0.3,1,2,3,2,0,0,0"
+    assert err(bad) == "g.csv:7: quaternion norm 2 is not 1"
+    bad = good.copy()
+    bad[6] = "0.0001,1,2,3,1,0,0,0"
+    assert err(bad) == "g.csv:7: time goes backwards"
+    bad = good.copy()
+    bad[3] = "0.1,1,2"
+    assert err(bad).startswith("g.csv:4: row has 3 fields")
+    bad = good.copy()
+    bad[3] = "0.1,nan,2,3,1,0,0,0"
+    assert err(bad) == "g.csv:4: column 'x_mm': 'nan' in a valid row"
+    assert err(good, spec.replace("qz=qz", "qz=quat_z")).startswith(
+        "g.csv:1: no column 'quat_z' (for qz); the header has: t_s, x_mm"
+    )
+    assert err(good[:1]) == "g.csv:1: no data rows after the header"
+
+
+def test_reflected_matrix_is_refused() -> None:
+    mats = np.tile(np.eye(4), (N, 1, 1))
+    mats[5, 2, 2] = -1
+    header = ["t"] + [f"m{i}" for i in range(16)]
+    text = _csv(header, [T, mats.reshape(N, 16)])
+    with pytest.raises(ImportFormatError, match=r"^g\.csv:7: the 4x4 matrix is a reflection"):
+        import_frames("csv", text, columns="t=t,matrix=m0", name="g.csv")
+
+
+def test_empty_cells_allowed_only_in_invalid_rows() -> None:
+    text = "t,x,y,z,qw,qx,qy,qz,state\n0,1,2,3,1,0,0,0,OK\n0.1,,,,,,,,MISSING\n"
+    spec = "t=t,x=x,y=y,z=z,qw=qw,qx=qx,qy=qy,qz=qz,valid=state"
+    f = import_frames("csv", text, columns=spec, name="g.csv").frames
+    assert f.valid.tolist() == [True, False] and np.isnan(f.position_mm[1]).all()
+    with pytest.raises(ImportFormatError, match=r"g\.csv:3: column 'state': 'maybe'"):
+        import_frames("csv", text.replace("MISSING", "maybe"), columns=spec, name="g.csv")

@@ -1,0 +1,212 @@
+"""PLUS sequence metafiles: the real files from the PLUS toolkit, and broken copies of them."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from app.importers import ImportFormatError, import_frames
+
+PLUS_DIR = Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "plus"
+PROSTATE = PLUS_DIR / "Prostate10_tracker.igs.mha"
+SLIDING = PLUS_DIR / "SlidingProbeTrackingData.igs.mha"
+SYNTHETIC = PLUS_DIR / "SyntheticTrackerBuffer20.igs.mha"
+
+
+def _matrix(values: str) -> np.ndarray:
+    return np.array(values.split(), dtype=float).reshape(4, 4)
+
+
+def test_the_real_files_are_there() -> None:
+    # a missing data directory must fail loudly, never skip
+    for f in (PROSTATE, SLIDING, SYNTHETIC, PLUS_DIR / "LICENSE"):
+        assert f.is_file(), f"missing test data {f}"
+
+
+def test_prostate_frames_first_style() -> None:
+    res = import_frames("plus", PROSTATE)
+    f = res.frames
+    assert res.meta["header_style"] == "frames-first"
+    assert res.meta["transform"] == "ToolToTracker"  # from DefaultFrameTransformName
+    assert len(f) == 10 and res.n_invalid == 0 and f.valid.all()
+    np.testing.assert_array_equal(f.t_s, 1.0 + 0.5 * np.arange(10))
+    np.testing.assert_array_equal(f.device_frame, np.arange(1, 11))  # FrameNumber
+    # frame 0, read by hand from line 17 of the file
+    m0 = _matrix(
+        "-0.208747 -0.972904 0.0993168 229.828 0.481211 -0.190655 -0.855521 -44.6484 "
+        "0.851242 -0.130739 0.50794 -25.0031 0 0 0 1"
+    )
+    np.testing.assert_array_equal(f.position_mm[0], [229.828, -44.6484, -25.0031])
+    r0 = Rotation.from_quat(f.quat_wxyz[0, [1, 2, 3, 0]]).as_matrix()
+    np.testing.assert_allclose(r0, m0[:3, :3], atol=5e-4)  # 6 printed digits
+    np.testing.assert_array_equal(f.position_mm[9], [231.725, -45.0949, -23.7923])
+
+
+def test_synthetic_buffer_exact_rotation() -> None:
+    f = import_frames("plus", SYNTHETIC).frames
+    assert len(f) == 20
+    np.testing.assert_array_equal(f.position_mm[0], [10, 20, 30])
+    np.testing.assert_array_equal(f.position_mm[19], [10, 20, 31])
+    np.testing.assert_array_equal(f.t_s[[0, 19]], [1.0, 10.5])
+    # frame 3: [[.36 .48 -.8] [-.8 .6 0] [.48 .64 .6]] is exactly q = (0.8, 0.2, -0.4, -0.4)
+    np.testing.assert_allclose(f.quat_wxyz[3], [0.8, 0.2, -0.4, -0.4], atol=1e-12)
+    np.testing.assert_allclose(f.quat_wxyz[0], [1, 0, 0, 0], atol=1e-12)
+
+
+def test_sliding_probe_dimsize_first_style_with_several_transforms() -> None:
+    res = import_frames("plus", SLIDING, transform="ProbeToTracker")
+    f = res.frames
+    assert res.meta["header_style"] == "dimsize-first"
+    assert res.meta["available_transforms"] == [
+        "NeedleToTracker",
+        "ProbeToTracker",
+        "ReferenceToTracker",
+    ]
+    assert len(f) == 85 and f.valid.all()
+    np.testing.assert_array_equal(
+        f.position_mm[0], [91.98129272460938, -50.49953842163086, -10.98241710662842]
+    )
+    assert f.position_mm[84, 0] == 96.98129272460938
+    assert f.t_s[0] == 167.1779999999853 and f.t_s[84] == 184.2749999999942
+    np.testing.assert_array_equal(f.device_frame, np.arange(85))  # no FrameNumber: index
+    needle = import_frames("plus", SLIDING, transform="NeedleToTrackerTransform").frames
+    np.testing.assert_array_equal(
+        needle.position_mm[0], [84, -7.193397998809815, -6.94658374786377]
+    )
+    ref = import_frames("plus", SLIDING, transform="ReferenceToTracker").frames
+    np.testing.assert_allclose(ref.quat_wxyz, np.tile([1.0, 0, 0, 0], (85, 1)))
+
+
+def test_transform_choice_errors_list_the_names() -> None:
+    with pytest.raises(ImportFormatError) as exc:
+        import_frames("plus", SLIDING)
+    assert "NeedleToTracker, ProbeToTracker, ReferenceToTracker" in str(exc.value)
+    with pytest.raises(ImportFormatError) as exc:
+        import_frames("plus", SLIDING, transform="StylusToTracker")
+    msg = str(exc.value)
+    assert msg.startswith("SlidingProbeTrackingData.igs.mha: no transform named 'StylusToTracker'")
+    assert "ProbeToTracker" in msg and "\n" not in msg
+
+
+def _edit(path: Path, old: str, new: str) -> bytes:
+    text = path.read_text()
+    assert old in text
+    return text.replace(old, new, 1).encode()
+
+
+def test_invalid_status_maps_to_valid_0() -> None:
+    raw = _edit(
+        PROSTATE,
+        "Seq_Frame0002_ToolToTrackerTransformStatus = OK",
+        "Seq_Frame0002_ToolToTrackerTransformStatus = INVALID",
+    )
+    res = import_frames("plus", raw, name="p.mha")
+    assert res.n_invalid == 1
+    assert res.frames.valid.tolist() == [i != 2 for i in range(10)]
+
+
+def test_invalid_frame_may_hold_a_non_rotation() -> None:
+    raw = _edit(
+        SYNTHETIC,
+        "Seq_Frame0004_ToolToTrackerTransformStatus = OK",
+        "Seq_Frame0004_ToolToTrackerTransformStatus = INVALID",
+    )
+    key = b"Seq_Frame0004_ToolToTrackerTransform = "
+    old = key + b"0.36 0.48 -0.8 10  -0.8 0.6 0 20  0.48 0.64 0.6 34"
+    assert old in raw
+    raw = raw.replace(old, key + b"0 0 0 10  0 0 0 20  0 0 0 34")  # all-zero rotation part
+    f = import_frames("plus", raw, name="s.mha").frames
+    assert not f.valid[4] and np.isnan(f.quat_wxyz[4]).all()
+    np.testing.assert_array_equal(f.position_mm[4], [10, 20, 34])
+
+
+def test_binary_data_after_the_header_is_not_read() -> None:
+    raw = PROSTATE.read_bytes() + bytes(range(256)) * 4
+    assert len(import_frames("plus", raw, name="b.mha").frames) == 10
+
+
+def _line_of(raw: bytes, needle: bytes) -> int:
+    return raw[: raw.index(needle)].count(b"\n") + 1
+
+
+@pytest.mark.parametrize(
+    ("make", "expected"),
+    [
+        (lambda t: t[: len(t) // 2], "truncated"),
+        (lambda t: b"", "file is empty"),
+        (lambda t: b"   \n\n", "file is empty"),
+        (
+            lambda t: bytes(np.random.default_rng(1).integers(0, 256, 4000, dtype=np.uint8)),
+            "not a PLUS sequence metafile",
+        ),
+        (lambda t: b"hello world\n", "not a PLUS sequence metafile"),
+    ],
+    ids=["truncated", "empty", "blank", "binary-junk", "text-junk"],
+)
+def test_malformed_files(make, expected: str) -> None:  # type: ignore[no-untyped-def]
+    with pytest.raises(ImportFormatError) as exc:
+        import_frames("plus", make(PROSTATE.read_bytes()), name="x.mha")
+    assert expected in str(exc.value)
+    assert str(exc.value).startswith("x.mha") and "\n" not in str(exc.value)
+
+
+def test_bad_number_names_the_line() -> None:
+    raw = _edit(PROSTATE, "229.828", "229.8x8")
+    with pytest.raises(ImportFormatError) as exc:
+        import_frames("plus", raw, name="p.mha")
+    assert exc.value.row == _line_of(raw, b"229.8x8") == 17
+    assert str(exc.value) == (
+        "p.mha:17: frame 0000 ToolToTrackerTransform: '229.8x8' is not a number"
+    )
+
+
+def test_short_matrix_and_missing_frame() -> None:
+    raw = _edit(
+        PROSTATE, " 0 0 0 1 \nSeq_Frame0000_Unfiltered", " 0 0 1 \nSeq_Frame0000_Unfiltered"
+    )
+    with pytest.raises(ImportFormatError, match="has 15 numbers, expected 16"):
+        import_frames("plus", raw, name="p.mha")
+    text = PROSTATE.read_text()
+    dropped = "\n".join(ln for ln in text.split("\n") if not ln.startswith("Seq_Frame0004_"))
+    with pytest.raises(ImportFormatError, match="frame 0004 is missing"):
+        import_frames("plus", dropped, name="p.mha")
+    last_dropped = "\n".join(ln for ln in text.split("\n") if not ln.startswith("Seq_Frame0009_"))
+    with pytest.raises(
+        ImportFormatError, match="DimSize declares 10 frames but the header holds 9"
+    ):
+        import_frames("plus", last_dropped, name="p.mha")
+
+
+def test_reflection_and_shear_are_errors_naming_the_frame() -> None:
+    row = "Seq_Frame0001_ToolToTrackerTransform = 1 0 0 10  0 1 0 20  0 0 1 31"
+    raw = _edit(SYNTHETIC, row, row.replace("0 0 1 31", "0 0 -1 31"))
+    with pytest.raises(ImportFormatError) as exc:
+        import_frames("plus", raw, name="s.mha")
+    assert "frame 0001" in str(exc.value) and "reflection" in str(exc.value)
+    assert exc.value.row == _line_of(raw, b"Seq_Frame0001_ToolToTrackerTransform =")
+    raw = _edit(SYNTHETIC, row, row.replace("1 0 0 10", "1 0.3 0 10"))
+    with pytest.raises(ImportFormatError, match="frame 0001 ToolToTrackerTransform is not a rot"):
+        import_frames("plus", raw, name="s.mha")
+
+
+def test_unknown_status_and_backwards_time() -> None:
+    raw = _edit(
+        PROSTATE,
+        "Seq_Frame0003_ToolToTrackerTransformStatus = OK",
+        "Seq_Frame0003_ToolToTrackerTransformStatus = MAYBE",
+    )
+    with pytest.raises(ImportFormatError, match="status 'MAYBE': expected OK or INVALID"):
+        import_frames("plus", raw, name="p.mha")
+    raw = _edit(PROSTATE, "Seq_Frame0005_Timestamp = 3.5", "Seq_Frame0005_Timestamp = 0.5")
+    with pytest.raises(ImportFormatError, match=r"frame 0005 Timestamp 0\.5 s is earlier"):
+        import_frames("plus", raw, name="p.mha")
+
+
+def test_non_ascii_header_is_refused_precisely() -> None:
+    raw = PROSTATE.read_bytes().replace(b"AnatomicalOrientation = RAI", b"Anatomical\xe9 = RAI")
+    with pytest.raises(ImportFormatError) as exc:
+        import_frames("plus", raw, name="p.mha")
+    assert exc.value.row == 9 and "0xe9" in str(exc.value)

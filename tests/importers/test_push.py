@@ -1,0 +1,125 @@
+"""HTTP-push batch parsing and validation."""
+
+from __future__ import annotations
+
+import copy
+import json
+from typing import Any
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from app.importers import ImportFormatError
+from app.importers.push import SCHEMA, parse_push_batch
+
+
+def _batch(n: int = 5, seed: int = 0) -> dict[str, Any]:
+    rng = np.random.default_rng(seed)
+    q = Rotation.random(n, random_state=rng).as_quat()[:, [3, 0, 1, 2]]
+    p = rng.uniform(-100, 100, (n, 3))
+    frames = [
+        {
+            "t_s": 10.0 + 0.125 * i,
+            "x_mm": p[i, 0],
+            "y_mm": p[i, 1],
+            "z_mm": p[i, 2],
+            "qw": q[i, 0],
+            "qx": q[i, 1],
+            "qy": q[i, 2],
+            "qz": q[i, 3],
+            "valid": 1,
+            "device_frame": 100 + i,
+        }
+        for i in range(n)
+    ]
+    return {"schema": SCHEMA, "device": "polaris-1", "frames": frames}
+
+
+def test_a_good_batch_round_trips() -> None:
+    doc = _batch()
+    fs = parse_push_batch(json.dumps(doc).encode(), received_at_s=1234.5)
+    assert len(fs) == 5 and fs.valid.all()
+    np.testing.assert_array_equal(fs.t_s, [f["t_s"] for f in doc["frames"]])
+    np.testing.assert_array_equal(
+        fs.position_mm, [[f["x_mm"], f["y_mm"], f["z_mm"]] for f in doc["frames"]]
+    )
+    np.testing.assert_allclose(
+        fs.quat_wxyz, [[f["qw"], f["qx"], f["qy"], f["qz"]] for f in doc["frames"]], atol=1e-15
+    )
+    np.testing.assert_array_equal(fs.device_frame, np.arange(100, 105))
+    np.testing.assert_array_equal(fs.host_time_s, np.full(5, 1234.5))
+
+
+def test_invalid_frames_may_omit_the_pose() -> None:
+    doc = _batch(3)
+    doc["frames"][1] = {"t_s": doc["frames"][1]["t_s"], "valid": 0, "x_mm": None, "device_frame": 1}
+    fs = parse_push_batch(doc)
+    assert fs.valid.tolist() == [True, False, True]
+    assert np.isnan(fs.position_mm[1]).all() and np.isnan(fs.quat_wxyz[1]).all()
+    assert fs.host_time_s is None
+
+
+def _err(doc: Any, **kw: Any) -> str:
+    data = doc if isinstance(doc, bytes | str) else json.dumps(doc)
+    with pytest.raises(ImportFormatError) as exc:
+        parse_push_batch(data, **kw)
+    msg = str(exc.value)
+    assert "\n" not in msg and msg.startswith("push")
+    return msg
+
+
+def _with(change) -> dict[str, Any]:  # type: ignore[no-untyped-def]
+    doc = copy.deepcopy(_batch())
+    change(doc)
+    return doc
+
+
+def test_rejections_are_precise() -> None:
+    good = json.dumps(_batch())
+    assert "not valid JSON" in _err(good[:-3])
+    assert "NaN is not allowed" in _err(good.replace('"x_mm": ', '"x_mm": NaN, "_": ', 1))
+    assert _err(good.replace('"y_mm": ', '"y_mm": 1e999, "_y": ', 1)).startswith("push:frames[0]")
+    doc = _batch()
+    doc["frames"][2]["z_mm"] = 1e999
+    assert (
+        _err(json.dumps(doc).replace("Infinity", "1e999")) == "push:frames[2].z_mm: must be finite"
+    )
+    assert (
+        _err(_with(lambda d: d["frames"][3].update(x_mm="12")))
+        == 'push:frames[3].x_mm: must be a number, got str "12"'
+    )
+    assert "must be a number, got bool" in _err(_with(lambda d: d["frames"][0].update(qw=True)))
+    assert "must be a number, got null" in _err(_with(lambda d: d["frames"][0].update(qw=None)))
+    assert (
+        _err(_with(lambda d: d["frames"][1].pop("qz")))
+        == "push:frames[1]: qz is missing from a valid frame"
+    )
+    assert "unknown key 'x'" in _err(_with(lambda d: d["frames"][1].update(x=1.0)))
+    assert "unknown key 'extra'" in _err(_with(lambda d: d.update(extra=1)))
+    assert "must be 0, 1, true or false" in _err(_with(lambda d: d["frames"][0].update(valid=2)))
+    assert "is empty" in _err({"frames": []})
+    assert "must be a list" in _err({"frames": {}})
+    assert "must be a JSON object" in _err([1, 2])
+    assert "expected 'trackqa.push/1'" in _err(_with(lambda d: d.update(schema="v0")))
+    assert "device_frame is missing" in _err(_with(lambda d: d["frames"][4].pop("device_frame")))
+
+
+def test_range_and_order() -> None:
+    assert "quaternion norm 2 is not 1" in _err(
+        _with(lambda d: d["frames"][2].update(qw=2.0, qx=0.0, qy=0.0, qz=0.0))
+    )
+    assert "beyond ±10000 mm (wrong unit?)" in _err(
+        _with(lambda d: d["frames"][1].update(x_mm=25_000.0))
+    )
+    assert "out of range" in _err(_with(lambda d: d["frames"][1].update(t_s=1e12)))
+    msg = _err(_with(lambda d: d["frames"][3].update(t_s=10.0)))
+    assert msg.startswith("push:frames[3].t_s: 10 s does not follow 10.25 s")
+    assert "does not follow" in _err(_with(lambda d: d["frames"][1].update(t_s=10.0)))
+    assert "not after the previous batch" in _err(_batch(), after_t_s=10.0)
+    parse_push_batch(_batch(), after_t_s=9.99)  # continuing is fine
+
+
+def test_size_limits() -> None:
+    assert "more than the limit of 3 per batch" in _err(_batch(5), max_frames=3)
+    assert "more than the limit of 100" in _err(_batch(5), max_bytes=100)
