@@ -1,6 +1,7 @@
 // Entry point: trade a one-time ?token= for the session cookie, then route on the hash.
 import { ApiError, get, post } from "./api.js";
 import { errorBox, h, loading, mount } from "./ui.js";
+import { loadUserNames } from "./model.js";
 import { overviewPage } from "./pages/overview.js";
 import { runPage } from "./pages/run.js";
 import { sessionPage } from "./pages/session.js";
@@ -36,6 +37,7 @@ async function whoAmI() {
     if (e instanceof ApiError && e.status === 401) state.user = null;
     else throw e;
   }
+  if (state.user) await loadUserNames(state.user.role);
   const who = document.getElementById("who");
   who.textContent = state.user ? `${state.user.name ?? state.user.username} · ${state.user.role}` : "";
 }

@@ -1,7 +1,23 @@
 // One place that knows the API's field names, so the pages read plain values.
 export const sessionTime = (s) => s?.finished_at ?? s?.completed_at ?? s?.started_at ?? s?.created_at ?? null;
-export const sessionOperator = (s) =>
-  s?.requested_by_name ?? s?.requested_by?.name ?? s?.operator ?? s?.user?.name ?? s?.requested_by ?? "—";
+import { get, items } from "./api.js";
+
+// Names of users by id. Only admins may list users; others see "user N".
+let userNames = null;
+export async function loadUserNames(role) {
+  if (userNames || role !== "admin") return;
+  try {
+    userNames = new Map(items(await get("users?limit=500")).map((u) => [u.id, u.name]));
+  } catch {
+    userNames = new Map();
+  }
+}
+export const sessionOperator = (s) => {
+  if (s?.requested_by_name) return s.requested_by_name;
+  const id = s?.requested_by_id;
+  if (id === null || id === undefined) return s?.source === "import" ? "import" : "the scheduler";
+  return userNames?.get(id) ?? `user ${id}`;
+};
 export const sessionVerdict = (s) => {
   const v = s?.verdict ?? s?.result?.verdict;
   return typeof v === "string" ? v : (v?.status ?? null);
@@ -29,19 +45,15 @@ export function dailyStatus(device, lastCompleted, now = new Date()) {
 // Trend answer → plain points.
 export function trendPoints(tr) {
   const pts = tr?.points ?? [];
-  return pts.map((p) => ({
+  return pts.filter((p) => p.value !== null && p.value !== undefined).map((p) => ({
     session_id: p.session_id ?? p.id,
-    t: p.timestamp ?? p.t ?? p.time ?? p.finished_at,
+    t: p.at ?? p.timestamp ?? p.t,
     value: p.value,
     verdict: p.verdict?.status ?? p.verdict ?? p.status ?? null,
     lights: lightsOf(p),
   }));
 }
+const UNIT = { mm: "mm", deg: "°", s: "s" };
 export function trendLevels(tr) {
-  const lv = tr?.levels ?? tr;
-  return {
-    tol: lv?.tolerance ?? lv?.tolerance_level ?? lv?.tol ?? null,
-    act: lv?.action ?? lv?.action_level ?? lv?.act ?? null,
-    unit: tr?.unit ?? (String(tr?.metric ?? "").endsWith("_deg") ? "°" : "mm"),
-  };
+  return { tol: tr?.tolerance ?? null, act: tr?.action ?? null, unit: UNIT[tr?.unit] ?? tr?.unit ?? "" };
 }

@@ -3,7 +3,7 @@ import { get, items, request } from "../api.js";
 import { errorBox, h, loading, mount, statusBadge } from "../ui.js";
 
 const FORMATS = [
-  ["csv", "trackqa CSV pair (poses.csv + frames.csv)"],
+  ["trackqa", "trackqa CSV pair (poses.csv + frames.csv)"],
   ["plus", "PLUS sequence metafile (.igs.mha) for the frames"],
   ["alignrt", "AlignRT real-time deltas (RealTimeDeltas_*.txt) for the frames"],
 ];
@@ -17,12 +17,20 @@ export async function importPage(q) {
   const profile = h("select", { id: "import-profile", name: "profile" }, profiles.map((p) => h("option", { value: p.name, selected: p.name === "srs" || undefined }, `${p.name} v${p.version}`)));
   const poses = h("input", { type: "file", id: "import-poses", name: "poses", accept: ".csv,text/csv", required: true });
   const frames = h("input", { type: "file", id: "import-frames", name: "frames", required: true });
-  const mapping = h("p", { class: "small muted", id: "import-mapping" });
+  const mappingNote = h("p", { class: "small muted", id: "import-mapping" });
+  const mapping = h("input", { id: "import-mapping-override", name: "mapping", placeholder: "e.g. x=-LAT,y=LNG,z=VRT" });
+  const transform = h("input", { id: "import-transform", name: "transform", placeholder: "e.g. ProbeToTracker" });
+  const lights = h("select", { id: "import-lights" }, h("option", { value: "" }, "not recorded"), h("option", { value: "on" }, "on"), h("option", { value: "off" }, "off"));
   const showMapping = () => {
     const d = devices.find((x) => String(x.id) === device.value);
-    const m = d?.axis_mapping ?? d?.mapping;
-    mapping.textContent = `Axis mapping of ${d?.name ?? "the device"}: ${m ? JSON.stringify(m) : "identity (none configured)"}`;
+    const m = d?.axis_mapping;
+    mappingNote.textContent = `Axis mapping of ${d?.name ?? "the device"} (used for AlignRT unless overridden): ${m ? (m.spec ?? JSON.stringify(m)) : "none configured"}`;
   };
+  const showFields = () => {
+    transform.closest("label").hidden = format.value !== "plus";
+    mapping.closest("label").hidden = format.value !== "alignrt";
+  };
+  format.addEventListener("change", showFields);
   device.addEventListener("change", showMapping);
   showMapping();
   const out = h("div", { id: "import-result", "aria-live": "polite" });
@@ -34,6 +42,9 @@ export async function importPage(q) {
     fd.append("frames", frames.files[0]);
     fd.append("format", format.value);
     fd.append("profile", profile.value);
+    if (format.value === "plus" && transform.value.trim()) fd.append("transform", transform.value.trim());
+    if (format.value === "alignrt" && mapping.value.trim()) fd.append("mapping", mapping.value.trim());
+    if (lights.value) fd.append("conditions", JSON.stringify({ room_lights: lights.value }));
     submit.disabled = true;
     out.replaceChildren(loading("Uploading and analysing…"));
     try {
@@ -48,9 +59,12 @@ export async function importPage(q) {
     }
   } },
   h("div", { class: "row" }, h("label", {}, "Device", device), h("label", {}, "Format", format), h("label", {}, "Tolerance profile", profile)),
-  mapping,
+  h("div", { class: "row" }, h("label", {}, "PLUS transform name", transform), h("label", {}, "Axis mapping override", mapping),
+    h("label", {}, "Room lights", lights)),
+  mappingNote,
   h("div", { class: "row" }, h("label", {}, "Poses (poses.csv)", poses), h("label", {}, "Frames (frames.csv, .igs.mha or AlignRT .txt)", frames), submit));
   mount(h("h1", {}, "Import recorded data"), form, out);
+  showFields();
 }
 
 async function showResult(s, out) {

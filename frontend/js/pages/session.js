@@ -10,13 +10,17 @@ const STATE_LABEL = { none: "No rotation", pitch1: "Pitch 1°", pitch5: "Pitch 5
 
 export async function sessionPage(id) {
   const session = await get(`sessions/${id}`);
+  const device = await get(`devices/${session.device_id}`).catch(() => null);
   const head = h("div", { class: "panel" },
     h("h1", {}, `Session ${session.id}`),
     h("p", { class: "muted" }, [
-      session.device_name ?? (session.device_id !== undefined ? `device ${session.device_id}` : null),
-      session.protocol_name ?? session.protocol?.name ?? session.protocol,
+      device ? h("a", { href: `#/devices/${device.id}/trends` }, device.name) : `device ${session.device_id}`,
+      session.source === "import" ? "imported" : null,
+      session.protocol_name ? `${session.protocol_name} v${session.protocol_version}` : null,
       `status ${session.status}`, fmtTime(sessionTime(session)), `by ${sessionOperator(session)}`,
-    ].filter((x) => x && typeof x !== "object").join(" · ")));
+      session.conditions?.room_lights ? `room lights ${session.conditions.room_lights}` : null,
+      session.conditions?.notes || null,
+    ].filter(Boolean).flatMap((x, i) => (i ? [" · ", x] : [x]))));
   if (session.status !== "completed") {
     mount(head, errorBox(new Error(`This session is ${session.status}${session.failure_reason ? `: ${session.failure_reason}` : ""}; it has no result.`)),
       downloads(id));

@@ -1,0 +1,315 @@
+"""End-to-end: the dashboard in the system Chromium against a real ``trackqa serve --demo``.
+
+The tests of this module share one logged-in page and run in file order: log in, look at
+the overview, run a daily QA, read its result, look at trends, import a recording, and
+finally check that nothing was fetched from any host but the server.
+"""
+
+from __future__ import annotations
+
+import subprocess
+from urllib.parse import urlsplit
+
+import pytest
+
+from tests.browser.conftest import Dashboard, _trackqa, wait_for_demo
+
+pytestmark = pytest.mark.browser
+
+AXES = ("lr_mm", "si_mm", "ap_mm", "pitch_deg", "roll_deg", "yaw_deg")
+# The computed background colours of the table cells (css/app.css --ok-bg, --tol-bg, --act-bg).
+CELL_BG = {
+    "ok": "rgb(218, 251, 225)",
+    "tolerance": "rgb(255, 248, 197)",
+    "action": "rgb(255, 235, 233)",
+}
+
+
+def _items(x: object) -> list[dict]:
+    return x["items"] if isinstance(x, dict) else x  # type: ignore[index,return-value]
+
+
+def _classify(value: float | None, tol: float, act: float) -> str:
+    if value is None:
+        return "none"
+    return "action" if value > act else "tolerance" if value > tol else "ok"
+
+
+def test_login_with_the_printed_url_sets_a_cookie_and_hides_the_token(dash: Dashboard) -> None:
+    page = dash.page
+    assert "token=" not in page.url, "the one-time token must leave the address bar"
+    me = dash.api("auth/me")
+    assert me["role"] == "admin"
+    assert page.locator("#who").inner_text() == f"{me['name']} · admin"
+    cookies = dash.context.cookies()
+    assert cookies and all(c["httpOnly"] for c in cookies), cookies
+    # The one-time token is spent: a second browser presenting it is refused, with a message.
+    other = dash.context.browser.new_context()
+    try:
+        p2 = other.new_page()
+        p2.goto(dash.server.login_url)
+        err = p2.locator(".error")
+        err.wait_for()
+        assert "refused" in err.inner_text()
+    finally:
+        other.close()
+
+
+def test_overview_lists_every_demo_device_with_a_status(dash: Dashboard) -> None:
+    devices = wait_for_demo(dash)
+    dash.goto("/")
+    page = dash.page
+    cards = page.locator("#device-cards .card")
+    cards.first.wait_for()
+    assert cards.count() == len(devices)
+    page.wait_for_function(
+        "[...document.querySelectorAll('#device-cards .card')].every(c => c.dataset.status)"
+    )
+    page.wait_for_function(
+        "[...document.querySelectorAll('.spark')].every(s => s.querySelector('.main-svg'))"
+    )
+    allowed = {
+        "ok": "OK",
+        "tolerance": "Tolerance",
+        "action": "Action",
+        "pending": "Not done today",
+        "overdue": "Overdue",
+    }
+    for dev in devices:
+        card = page.locator(f".card[data-device-id='{dev['id']}']")
+        assert card.locator("h2").inner_text() == dev["name"]
+        status = card.get_attribute("data-status")
+        assert status in allowed
+        # The badge carries a word, not only a colour.
+        assert allowed[status] in card.locator(".status").inner_text()
+        newest = _items(dash.api(f"sessions?device_id={dev['id']}&status=completed&limit=1"))[0]
+        assert card.locator(f"a[href='#/sessions/{newest['id']}']").count() == 1
+    # The room filter hides the cards of other rooms.
+    rooms = sorted({d["room"] for d in devices if d["room"]})
+    if len(rooms) > 1:
+        page.select_option("#filter-room", rooms[0])
+        visible = page.locator("#device-cards .card:visible")
+        assert visible.count() == sum(d["room"] == rooms[0] for d in devices)
+        page.select_option("#filter-room", "")
+    dash.shot("overview-1280")
+    page.set_viewport_size({"width": 1920, "height": 1080})
+    dash.shot("overview-1920")
+    page.set_viewport_size({"width": 1280, "height": 800})
+
+
+@pytest.fixture(scope="module")
+def finished_session(dash: Dashboard) -> int:
+    """Run daily-quick from the form and return the session id the page went to."""
+    devices = wait_for_demo(dash)
+    dash.goto("/run")
+    page = dash.page
+    page.wait_for_selector("#run-device")
+    page.select_option("#run-device", str(devices[0]["id"]))
+    page.select_option("#run-protocol", "daily-quick")
+    page.check("#lights-off")
+    page.fill("#run-notes", "browser test")
+    # Record every value the progress bar takes, from the first event on.
+    page.evaluate(
+        """() => {
+        window.__progress = [];
+        new MutationObserver((ms) => { for (const m of ms) {
+          if (m.target.id === 'run-progress')
+            window.__progress.push(Number(m.target.getAttribute('aria-valuenow')));
+        } }).observe(document.body, {subtree: true, attributes: true,
+                                     attributeFilter: ['aria-valuenow']});
+        }"""
+    )
+    page.click("#run-start")
+    page.wait_for_selector("#run-progress")
+    dash.shot("run-progress")
+    page.wait_for_url("**/#/sessions/*", timeout=120_000)
+    values = page.evaluate("window.__progress")
+    sid = int(page.url.rsplit("/", 1)[1])
+    page.wait_for_selector("#verdict")
+    dash.finished_values = values  # type: ignore[attr-defined]
+    return sid
+
+
+def test_daily_qa_runs_to_completion_with_an_advancing_progress_bar(
+    dash: Dashboard, finished_session: int
+) -> None:
+    values = dash.finished_values  # type: ignore[attr-defined]
+    inside = [v for v in values if 0 < v < 100]
+    assert len(set(inside)) >= 2, f"progress bar values seen: {values}"
+    assert values == sorted(values), f"progress went backwards: {values}"
+    s = dash.api(f"sessions/{finished_session}")
+    assert s["status"] == "completed"
+    assert s["conditions"]["room_lights"] == "off"
+    assert s["protocol_name"] == "daily-quick"
+
+
+def test_result_page_draws_the_3d_plot_and_the_coloured_rmse_table(
+    dash: Dashboard, finished_session: int
+) -> None:
+    page = dash.page
+    result = dash.api(f"sessions/{finished_session}/result")
+    poses = result["evaluation"]["poses"]
+    states = list(dict.fromkeys(p["angular_state"] for p in poses))
+    page.wait_for_function("document.getElementById('plot3d').data")
+    for state in ["none", *[s for s in states if s != "none"][:1]]:
+        page.click(f"#state-tabs button[data-state='{state}']")
+        page.wait_for_function(f"document.getElementById('plot3d').dataset.state === '{state}'")
+        page.wait_for_function("document.getElementById('plot3d').data")
+        in_state = [p for p in poses if p["angular_state"] == state]
+        tracked = [p for p in in_state if p["tracked"]]
+        expected = 3 + (1 if len(tracked) < len(in_state) else 0)
+        traces = page.evaluate(
+            "document.getElementById('plot3d').data.map(t => "
+            "({name: t.name, n: t.x.length, symbol: t.marker && t.marker.symbol}))"
+        )
+        assert len(traces) == expected, traces
+        assert traces[0]["n"] == len(in_state) and traces[0]["symbol"] == "x"
+        assert traces[1]["n"] == len(tracked) and traces[1]["symbol"] == "circle-open"
+        assert traces[2]["n"] == 3 * len(tracked)  # one segment and a gap per error vector
+    # Magnification moves the measured marker to intended + factor × error.
+    page.click("#state-tabs button[data-state='none']")
+    page.fill("#magnify", "50")
+    page.dispatch_event("#magnify", "change")
+    page.wait_for_function("document.getElementById('plot3d').data[1].name.includes('×50')")
+    p0 = next(p for p in poses if p["angular_state"] == "none" and p["tracked"])
+    idx = [p["pose_id"] for p in poses if p["angular_state"] == "none" and p["tracked"]].index(
+        p0["pose_id"]
+    )
+    x_shown = page.evaluate(f"document.getElementById('plot3d').data[1].x[{idx}]")
+    assert x_shown == pytest.approx(p0["intended"]["lr_mm"] + 50 * p0["error"]["lr_mm"])
+
+    # Table I: one row per group plus the maximum; each cell coloured by the profile levels.
+    prof = result["profile"]
+    rows = result["evaluation"]["table_i"]
+    assert page.locator("#rmse-table tbody tr").count() == len(rows) + 1
+    seen = set()
+    for row in rows:
+        for axis in AXES:
+            lv = (
+                (prof["translation_tolerance_mm"], prof["translation_action_mm"])
+                if axis.endswith("_mm")
+                else (prof["rotation_tolerance_deg"], prof["rotation_action_deg"])
+            )
+            want = _classify(row["rmse"][axis], *lv)
+            seen.add(want)
+            cell = page.locator(f"#rmse-table tr[data-group='{row['group']}'] td").nth(
+                AXES.index(axis)
+            )
+            assert cell.get_attribute("data-status") == want
+            if want != "none":
+                bg = cell.evaluate("c => getComputedStyle(c).backgroundColor")
+                assert bg == CELL_BG[want]
+                assert f"{row['rmse'][axis]:.3f}" in cell.inner_text()
+    assert seen & set(CELL_BG)
+    verdict = page.locator("#verdict")
+    assert verdict.get_attribute("data-status") == result["verdict"]["status"]
+    assert result["verdict"]["status"].upper() in verdict.locator(".big").inner_text()
+    assert page.locator("#verdict-reasons li").count() == len(result["verdict"]["reasons"])
+    lever = f"{result['calibration']['lever_arm_mm']:.2f} mm"
+    assert lever in page.locator("#calibration").inner_text()
+    for link in ("result", "frames.csv", "poses.csv"):
+        href = page.locator(f"#downloads a[href$='/{link}']").get_attribute("href")
+        r = dash.context.request.get(dash.server.base_url + href)
+        assert r.ok, href
+    dash.shot("session-result")
+
+
+def test_trends_draw_bands_and_points_and_a_click_opens_the_session(dash: Dashboard) -> None:
+    devices = wait_for_demo(dash)
+    dev = devices[0]
+    dash.goto(f"/devices/{dev['id']}/trends")
+    page = dash.page
+    page.wait_for_function("document.querySelectorAll('.trend-plot[data-points]').length === 6")
+    frm = page.input_value("#trend-from")
+    to = page.input_value("#trend-to")
+    for axis in AXES:
+        metric = f"max_rmse.{axis}"
+        answer = dash.api(f"devices/{dev['id']}/trends?metric={metric}&from={frm}&to={to}T23:59:59")
+        el = page.locator(f".trend-plot[data-metric='{metric}']")
+        n_points = el.evaluate("e => e.data.reduce((s, t) => s + t.x.length, 0)")
+        assert n_points == len(answer["points"]) > 0
+        shapes = el.evaluate("e => e.layout.shapes.map(s => [s.y0, s.y1])")
+        assert len(shapes) == 3  # ok, tolerance and action bands
+        tol, act = shapes[0][1], shapes[1][1]
+        assert (tol, act) == (answer["tolerance"], answer["action"]) or (tol, act) == (
+            answer["levels"]["tolerance"],
+            answer["levels"]["action"],
+        )
+        unit = "°" if axis.endswith("_deg") else "mm"
+        assert unit in el.evaluate("e => e.layout.yaxis.title.text")
+    # Lights on and off differ by marker symbol, verdicts by colour.
+    symbols = page.locator(".trend-plot").first.evaluate(
+        "e => [...new Set(e.data.map(t => t.name.split(' · ')[1] + '=' + t.marker.symbol))]"
+    )
+    assert len({s.split("=")[1] for s in symbols}) == len(symbols)
+    dash.shot("trends")
+    # Click a real point: Plotly's own pixel mapping of the first point of the first trace.
+    el = page.locator(".trend-plot[data-metric='max_rmse.si_mm']")
+    sid, px, py = el.evaluate(
+        """e => { const fl = e._fullLayout, t = e.data[0];
+        return [t.customdata[0],
+                fl.xaxis._offset + fl.xaxis.d2p(t.x[0]),
+                fl.yaxis._offset + fl.yaxis.d2p(t.y[0])]; }"""
+    )
+    box = el.bounding_box()
+    page.mouse.move(box["x"] + px, box["y"] + py)
+    page.mouse.click(box["x"] + px, box["y"] + py)
+    page.wait_for_url(f"**/#/sessions/{sid}")
+    page.wait_for_selector("#verdict")
+
+
+def test_import_through_the_form_creates_an_analysed_session(dash: Dashboard, tmp_path) -> None:
+    devices = wait_for_demo(dash)
+    out = tmp_path / "rec"
+    subprocess.run(
+        [*_trackqa(), "simulate", "--protocol", "daily-quick", "--out", str(out), "--seed", "3"],
+        check=True,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    dash.goto(f"/import?device={devices[1]['id']}")
+    page = dash.page
+    page.wait_for_selector("#import-device")
+    page.set_input_files("#import-poses", str(out / "poses.csv"))
+    page.set_input_files("#import-frames", str(out / "frames.csv"))
+    page.click("#import-submit")
+    done = page.locator("#import-done")
+    done.wait_for(timeout=60_000)
+    sid = int(done.get_attribute("data-session-id"))
+    s = dash.api(f"sessions/{sid}")
+    assert s["device_id"] == devices[1]["id"] and s["source"] == "import"
+    result = dash.api(f"sessions/{sid}/result")
+    assert result["verdict"]["status"] in done.inner_text().lower()
+    dash.shot("import")
+    page.click("#import-done a")
+    page.wait_for_selector("#verdict")
+
+
+def test_api_errors_are_shown_not_blank(dash: Dashboard) -> None:
+    dash.goto("/sessions/987654")
+    err = dash.page.locator(".error")
+    err.wait_for()
+    assert "987654" in err.inner_text() and "404" in err.inner_text()
+
+
+def test_admin_page_lists_the_catalogue(dash: Dashboard) -> None:
+    dash.goto("/admin")
+    page = dash.page
+    page.wait_for_selector("#admin-devices table")
+    page.wait_for_selector("#admin-users table")
+    devices = _items(dash.api("devices"))
+    text = page.locator("#admin-devices").inner_text()
+    assert all(d["name"] in text for d in devices)
+    assert "srs" in page.locator("#admin-tolerance").inner_text()
+    dash.shot("admin")
+
+
+def test_no_request_leaves_the_server(dash: Dashboard) -> None:
+    assert dash.requests, "no requests were recorded"
+    foreign = [u for u in dash.requests if urlsplit(u).netloc != dash.server.netloc]
+    assert not foreign, f"requests to other hosts: {foreign[:5]}"
+    assert any(u.endswith("/vendor/plotly.min.js") for u in dash.requests)
+    assert not dash.console_errors or all("404" in e for e in dash.console_errors), (
+        dash.console_errors
+    )
