@@ -97,15 +97,19 @@ class TrajectoryRunner:
         self.tick_s = tick_s
         self._move_s = nominal_move_s
         self._stop = threading.Event()
+        self._stop_reason = "stopped by the operator"
         self._records: list[PoseRecord] = []
         self._frames: list[FrameSet] = []
         self._t_begin = 0.0
+        self._t_end = 0.0
         self._moves: list[float] = []
 
     # -- control -----------------------------------------------------------------------
-    def stop(self) -> None:
+    def stop(self, reason: str = "stopped by the operator") -> None:
         """Stop the phantom and end the run as aborted; safe from any thread, idempotent."""
         first = not self._stop.is_set()
+        if first:
+            self._stop_reason = reason
         self._stop.set()
         if first:
             with contextlib.suppress(PhantomError):
@@ -127,25 +131,26 @@ class TrajectoryRunner:
             self.phantom.check_reachable(self.protocol.intended, [p.pose_id for p in poses])
             self.tracker.start()
             for k in range(n):
+                self._run_pose(k)
                 if self._stop.is_set():
                     break
-                self._run_pose(k)
             if self._stop.is_set():
-                status, reason = "aborted", self._where(k, "stopped by the operator")
+                status, reason = "aborted", self._where(k, self._stop_reason)
         except KeyboardInterrupt:
-            self.stop()
-            status, reason = "aborted", self._where(k, "interrupted")
+            self.stop(reason="interrupted")
+            status, reason = "aborted", self._where(k, self._stop_reason)
         except PhantomLimitError as exc:
             status, reason = "failed", f"refused before moving: {exc}"
         except (PhantomError, TrackerError) as exc:
             if self._stop.is_set():
-                status, reason = "aborted", self._where(k, "stopped by the operator")
+                status, reason = "aborted", self._where(k, self._stop_reason)
             else:
                 status, reason = "failed", self._where(k, str(exc))
                 if not isinstance(exc, PhantomFault):  # a fault has stopped it already
                     with contextlib.suppress(PhantomError):
                         self.phantom.stop()
         finally:
+            self._t_end = self.clock.now()
             with contextlib.suppress(TrackerError):
                 self._frames.append(self.tracker.read())
         if status == "completed" and len(self._records) < n:
@@ -245,6 +250,6 @@ class TrajectoryRunner:
             frames=FrameSet.concatenate(self._frames),
             n_planned=len(self.protocol.poses),
             started_s=self._t_begin,
-            ended_s=self.clock.now(),
+            ended_s=self._t_end,
             protocol={"name": self.protocol.name, "version": self.protocol.version},
         )

@@ -16,7 +16,7 @@ one line in :data:`DRIVERS` choosing it by URL scheme.
 from __future__ import annotations
 
 from collections.abc import Callable
-from urllib.parse import parse_qs, urlsplit
+from urllib.parse import unquote, urlsplit
 
 from app.core.clock import Clock
 from app.core.kinematics import PhantomGeometry
@@ -55,6 +55,15 @@ __all__ = [
 DRIVERS: dict[str, Callable[[str, PhantomGeometry, Clock | None], Phantom]] = {}
 
 
+def _query(url: str) -> dict[str, str]:
+    """``?a=1&b=x`` as a dict; '+' stays '+' (it is part of the fault syntax)."""
+    out: dict[str, str] = {}
+    for part in filter(None, urlsplit(url).query.split("&")):
+        key, _, value = part.partition("=")
+        out[unquote(key)] = unquote(value)
+    return out
+
+
 def is_simulated(url: str) -> bool:
     return url.startswith("sim://") or url == "sim"
 
@@ -74,8 +83,14 @@ def open_phantom(
     """
     geometry = geometry or PhantomGeometry()
     if is_simulated(url):
-        query = parse_qs(urlsplit(url).query)
-        seed = int(query["seed"][0]) if "seed" in query else None
+        query = _query(url)
+        try:
+            seed = int(query["seed"]) if query.get("seed") else None
+        except ValueError:
+            raise ValueError(f"{url}: seed must be an integer") from None
+        unknown = sorted(set(query) - {"seed", "faults"})
+        if unknown:
+            raise ValueError(f"{url}: unknown option {unknown[0]!r} (known: seed, faults)")
         faults = parse_faults(query.get("faults"))
         sim = PhantomSimulator(geometry, speed=speed, clock=clock, seed=seed, faults=faults)
         host, port = sim.serve_tcp("127.0.0.1", 0)
