@@ -214,6 +214,25 @@ def test_result_page_draws_the_3d_plot_and_the_coloured_rmse_table(
     dash.shot("session-result")
 
 
+def test_abort_stops_a_running_session_and_says_so(dash: Dashboard) -> None:
+    devices = wait_for_demo(dash)
+    dash.goto(f"/run?device={devices[-1]['id']}")
+    page = dash.page
+    page.wait_for_selector("#run-device")
+    page.select_option("#run-protocol", "paper-2016")
+    page.click("#run-start")
+    page.wait_for_function(
+        "Number(document.getElementById('run-progress')?.getAttribute('aria-valuenow')) > 0"
+    )
+    page.click("#run-abort")
+    page.wait_for_selector("#run-live .status:has-text('aborted')", timeout=60_000)
+    sid = int(page.locator("#run-live h2").inner_text().split()[-1])
+    s = dash.api(f"sessions/{sid}")
+    assert s["status"] == "aborted"
+    assert page.locator(f"#run-live a[href='#/sessions/{sid}']").count() == 1
+    dash.shot("run-aborted")
+
+
 def test_trends_draw_bands_and_points_and_a_click_opens_the_session(dash: Dashboard) -> None:
     devices = wait_for_demo(dash)
     dev = devices[0]

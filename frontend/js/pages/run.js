@@ -93,9 +93,11 @@ function follow(session, live, onEnd) {
     const n = d.n ?? d.pose_n ?? d.progress?.n;
     if (Number.isFinite(k) && Number.isFinite(n) && n > 0) {
       const pct = Math.round((100 * k) / n);
-      bar.style.width = `${pct}%`;
-      track.setAttribute("aria-valuenow", pct);
-      text.textContent = `${d.phase ?? ""} · pose ${k} of ${n}${d.pose_id ? ` (${d.pose_id})` : ""} · ETA ${fmtDuration(d.eta_s)}`;
+      if (String(pct) !== track.getAttribute("aria-valuenow")) {
+        bar.style.width = `${pct}%`;
+        track.setAttribute("aria-valuenow", pct);
+      }
+      text.textContent = `${d.phase ?? ""} · pose ${k} of ${n} (${pct} %)${d.pose_id ? ` (${d.pose_id})` : ""} · ETA ${fmtDuration(d.eta_s)}`;
     } else if (d.phase || status) {
       text.textContent = `${d.phase ?? status}`;
     }

@@ -1,6 +1,6 @@
 // Device history: time series per metric with tolerance/action bands; click a point to open it.
 import { get, qs } from "../api.js";
-import { AXES, AXIS_LABEL, current, errorBox, h, loading, mount, plot } from "../ui.js";
+import { AXES, AXIS_LABEL, current, errorBox, fmtTime, h, loading, mount, plot, statusBadge } from "../ui.js";
 import { trendLevels, trendPoints } from "../model.js";
 
 const SIX = AXES.map((a) => `max_rmse.${a}`);
@@ -45,7 +45,18 @@ async function draw(deviceId, metrics, from, to, out) {
   const divs = metrics.map((m) => h("div", { class: "plot trend-plot", "data-metric": m, role: "img", "aria-label": `Trend of ${m}` }));
   out.replaceChildren(h("div", { class: metrics.length > 1 ? "cards" : "" }, divs.map((d) => h("div", { class: "panel" }, d))));
   if (metrics.length > 1) out.firstChild.style.gridTemplateColumns = "repeat(auto-fill, minmax(520px, 1fr))";
+  out.append(sessionList(answers[0]));
   await Promise.all(answers.map((a, i) => drawOne(divs[i], metrics[i], a, from, toEnd)));
+}
+
+// The same sessions as links, so that every point is reachable from the keyboard too.
+function sessionList(answer) {
+  const pts = trendPoints(answer).reverse();
+  return h("details", { class: "panel", id: "trend-sessions" }, h("summary", {}, `${pts.length} sessions in this range (newest first)`),
+    h("div", { class: "table-wrap" }, h("table", {},
+      h("thead", {}, h("tr", {}, ["Session", "Date", "Verdict", "Room lights"].map((t) => h("th", {}, t)))),
+      h("tbody", {}, pts.map((p) => h("tr", {}, h("td", {}, h("a", { href: `#/sessions/${p.session_id}` }, `#${p.session_id}`)),
+        h("td", {}, fmtTime(p.t)), h("td", {}, statusBadge(p.verdict)), h("td", {}, p.lights)))))));
 }
 
 async function drawOne(el, metric, answer, from, to) {
