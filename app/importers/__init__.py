@@ -69,7 +69,13 @@ def read_input(data: bytes | str | Path, name: str | None) -> tuple[bytes, str]:
                 label, None, f"cannot read file: {exc.strerror or exc}"
             ) from exc
     if isinstance(data, str):
-        return data.encode("utf-8"), name or "<text>"
+        label = name or "<text>"
+        if "\n" not in data and len(data) < 4096 and Path(data).is_file():
+            # a one-line string naming an existing file is surely a path passed by mistake
+            raise ImportFormatError(
+                label, None, f"{data!r} is a file name; pass pathlib.Path({data!r}) to read it"
+            )
+        return data.encode("utf-8"), label
     if isinstance(data, bytes | bytearray | memoryview):
         return bytes(data), name or "<upload>"
     raise TypeError(f"data must be bytes, str or Path, not {type(data).__name__}")

@@ -154,3 +154,10 @@ def test_trackqa_frames_round_trip(tmp_path: Path) -> None:
     bad[3] = bad[3].replace(",", ",zz", 1)
     with pytest.raises(ImportFormatError, match=r"^f2\.csv:4: "):
         import_frames("trackqa", "\n".join(bad), name="f2.csv")
+
+
+def test_a_path_given_as_str_is_not_taken_for_content() -> None:
+    path = str(PLUS_DIR / "Prostate10_tracker.igs.mha")
+    with pytest.raises(ImportFormatError, match=r"is a file name; pass pathlib\.Path"):
+        import_frames("plus", path)
+    assert len(import_frames("plus", Path(path)).frames) == 10
