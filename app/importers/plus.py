@@ -80,6 +80,32 @@ def _is_float(text: str) -> bool:
     return True
 
 
+def _column(
+    fields: dict[str, dict[int, tuple[int, str]]], field: str, n: int, count: int, name: str
+) -> np.ndarray:
+    """Field ``field`` of frames 0..n-1 as an (n, count) array, parsed in one numpy call.
+
+    Only when that fails are the frames scanned one by one, to name the culprit's line.
+    """
+    per_frame = fields[field]
+    missing = [i for i in range(n) if i not in per_frame]
+    if missing:
+        raise ImportFormatError(name, None, f"frame {missing[0]:04d} has no {field}")
+    values = [per_frame[i][1] for i in range(n)]
+    try:
+        out = np.array(" ".join(values).split(), dtype=float)
+        if out.size == n * count and np.isfinite(out).all():
+            out = out.reshape(n, count)
+            if all(len(v.split()) == count for v in values):
+                return out
+    except ValueError:
+        pass
+    for i in range(n):
+        lineno, value = per_frame[i]
+        _numbers(value, name, lineno, f"frame {i:04d} {field}", count)
+    raise AssertionError("unreachable: the slow scan found no bad frame")  # pragma: no cover
+
+
 def available_transforms(fields: dict[str, dict[int, tuple[int, str]]]) -> list[str]:
     return sorted(k[: -len(_SUFFIX)] for k in fields if k.endswith(_SUFFIX) and k != _SUFFIX)
 
@@ -150,33 +176,24 @@ def import_plus(raw: bytes, name: str, *, transform: str | None = None) -> Impor
                 "(truncated or edited file?)",
             )
 
-    t_s = np.empty(n)
-    mats = np.empty((n, 4, 4))
-    valid = np.ones(n, dtype=bool)
     statuses = fields.get(tfield + "Status", {})
     numbers = fields.get("FrameNumber")
-    device_frame = np.arange(n, dtype=float)
-    for i in range(n):
-        if i not in matrices:
-            raise ImportFormatError(name, None, f"frame {i:04d} has no {tfield}")
-        if i not in stamps:
-            raise ImportFormatError(name, None, f"frame {i:04d} has no Timestamp")
-        lineno, value = matrices[i]
-        mats[i] = np.reshape(_numbers(value, name, lineno, f"frame {i:04d} {tfield}", 16), (4, 4))
-        lineno, value = stamps[i]
-        t_s[i] = _numbers(value, name, lineno, f"frame {i:04d} Timestamp", 1)[0]
-        if i in statuses:
-            lineno, status = statuses[i]
-            if status.upper() not in ("OK", "INVALID"):
-                raise ImportFormatError(
-                    name, lineno, f"frame {i:04d} status {status!r}: expected OK or INVALID"
-                )
-            valid[i] = status.upper() == "OK"
-        if numbers is not None:
-            if i not in numbers:
-                raise ImportFormatError(name, None, f"frame {i:04d} has no FrameNumber")
-            lineno, value = numbers[i]
-            device_frame[i] = _numbers(value, name, lineno, f"frame {i:04d} FrameNumber", 1)[0]
+    mats = _column(fields, tfield, n, 16, name).reshape(n, 4, 4)
+    t_s = _column(fields, "Timestamp", n, 1, name)[:, 0]
+    device_frame = (
+        np.arange(n, dtype=float)
+        if numbers is None
+        else _column(fields, "FrameNumber", n, 1, name)[:, 0]
+    )
+    status = np.array([statuses.get(i, (0, "OK"))[1].upper() for i in range(n)])
+    unknown = ~np.isin(status, ["OK", "INVALID"])
+    if unknown.any():
+        i = int(np.argmax(unknown))
+        lineno, text = statuses[i]
+        raise ImportFormatError(
+            name, lineno, f"frame {i:04d} status {text!r}: expected OK or INVALID"
+        )
+    valid = status == "OK"
 
     if np.any(np.diff(t_s) < 0):
         i = int(np.argmax(np.diff(t_s) < 0)) + 1
