@@ -210,7 +210,30 @@ def _run_with_progress(  # type: ignore[no-untyped-def]
             )
 
         runner = runner_cls(phantom, tracker, protocol, clock=clock, on_progress=on_progress)
-        return runner.run()
+        # The run goes in a worker thread so that Ctrl-C here reaches the runner through
+        # its thread-safe stop(): the phantom stops and everything recorded is kept.
+        # (an Event, not Thread.join: a join interrupted by Ctrl-C can leave is_alive() wrong)
+        box: list[Any] = []
+        finished = threading.Event()
+
+        def work() -> None:
+            try:
+                box.append(runner.run())
+            except BaseException as exc:  # handed to the main thread below
+                box.append(exc)
+            finally:
+                finished.set()
+
+        threading.Thread(target=work, daemon=True).start()
+        while not finished.is_set():
+            try:
+                finished.wait(0.1)
+            except KeyboardInterrupt:
+                bar.console.print("stopping the phantom; keeping what was recorded")
+                runner.stop(reason="interrupted")
+        if isinstance(box[0], BaseException):
+            raise box[0]
+        return box[0]
 
 
 # --------------------------------------------------------------------------- register

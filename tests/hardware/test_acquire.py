@@ -1,0 +1,177 @@
+"""Whole acquisitions: paper-2016 against the simulated phantom, analysed; the CLI end to end."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from app.cli import main
+from app.core.analysis import TrackingQA
+from app.core.clock import RealClock, SimClock
+from app.core.protocols import get_protocol
+from app.core.simulator import simulate_session
+from app.hardware.phantom import SerialPhantom, open_phantom
+from app.hardware.runner import TrajectoryRunner
+from app.hardware.trackers import open_tracker
+from app.importers.csvfiles import read_frames_csv, read_poses_csv
+
+pytestmark = pytest.mark.timeout(120)
+PAPER = get_protocol("paper-2016")
+AXES6 = ("lr_mm", "si_mm", "ap_mm", "pitch_deg", "roll_deg", "yaw_deg")
+#: the seed's Table I, maximal RMSE (method notes, section 3)
+TABLE_I = {
+    "polaris-like": (0.18, 0.25, 0.07, 0.05, 0.05, 0.09),
+    "hd-surface-like": (0.46, 0.60, 0.54, 0.06, 0.11, 0.08),
+}
+#: the installed console script (``pip install -e .`` puts it beside the interpreter)
+CLI = [str(Path(sys.executable).with_name("trackqa"))]
+ENV = {**os.environ, "COLUMNS": "120"}
+
+
+def max_rmse(doc: dict) -> np.ndarray:
+    return np.array([doc["evaluation"]["max_rmse"][k] for k in AXES6])
+
+
+@pytest.mark.parametrize("preset", ["polaris-like", "hd-surface-like"])
+def test_paper_2016_acquisition_then_analysis(preset: str) -> None:
+    clock = SimClock()
+    phantom = open_phantom("sim://?seed=11", clock=clock)
+    try:
+        tracker = open_tracker(f"sim:{preset}", phantom=phantom, clock=clock, seed=11)
+        res = TrajectoryRunner(phantom, tracker, PAPER, clock=clock).run()
+    finally:
+        phantom.close()
+    assert res.status == "completed" and len(res.poses) == len(PAPER) == 112
+    doc = TrackingQA(res.poses, res.frames, profile="srs").analyze().to_dict()
+
+    # the calibration finds the tracker's hidden extrinsics
+    truth = tracker.extrinsics  # type: ignore[attr-defined]
+    cal = doc["calibration"]
+    R_err = Rotation.from_matrix(cal["R_HA"]) * Rotation.from_matrix(truth["R_HA"]).inv()
+    assert np.degrees(R_err.magnitude()) < 0.3
+    np.testing.assert_allclose(cal["delta_HN_mm"], truth["delta_HN_mm"], atol=1.5)
+
+    # verdict and RMSE as the preset's own simulated session gives them, and near Table I
+    ref = simulate_session(PAPER, preset, seed=11)
+    ref_doc = TrackingQA(ref.poses, ref.frames, profile="srs").analyze().to_dict()
+    assert doc["verdict"]["status"] == ref_doc["verdict"]["status"] == "ok"
+    got, want = max_rmse(doc), max_rmse(ref_doc)
+    tol = np.array([0.12] * 3 + [0.03] * 3)
+    assert np.all(np.abs(got - want) <= tol), (got, want)
+    assert np.all(np.abs(got - np.array(TABLE_I[preset])) <= tol), got
+    # the surface tracker loses the same poses (it sees the same achieved motion)
+    assert doc["evaluation"]["untracked"] == ref_doc["evaluation"]["untracked"]
+    if preset == "hd-surface-like":
+        assert len(doc["evaluation"]["untracked"]) > 0
+
+
+def test_acquire_cli_then_analyze(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    acq = subprocess.run(
+        [*CLI, "acquire", "--phantom", "sim://?seed=3", "--tracker", "sim:polaris-like",
+         "--protocol", "paper-2016", "--out", str(out), "--speed", "max", "--seed", "8"],
+        capture_output=True, text=True, env=ENV, timeout=100,
+    )  # fmt: skip
+    assert acq.returncode == 0, acq.stderr
+    assert acq.stdout.startswith("completed: 112 of 112 poses")
+    assert "112/112" in acq.stderr  # the progress bar
+    meta = json.loads((out / "acquisition.json").read_text())
+    assert meta["status"] == "completed" and meta["n_poses"] == 112
+    poses = read_poses_csv(out / "poses.csv")
+    frames = read_frames_csv(out / "frames.csv")
+    assert poses.achieved is not None and len(poses) == 112
+    assert 0 < np.abs(poses.achieved - poses.intended).max() < 0.2
+    assert len(frames) == meta["n_frames"] and frames.device_frame is not None
+
+    ana = subprocess.run(
+        [*CLI, "analyze", str(out / "poses.csv"), str(out / "frames.csv"), "--json"],
+        capture_output=True, text=True, env=ENV, timeout=100,
+    )  # fmt: skip
+    assert ana.returncode == 0, ana.stderr
+    doc = json.loads(ana.stdout)
+    assert doc["verdict"]["status"] == "ok"
+    truth = meta["simulated_truth"]["extrinsics"]
+    np.testing.assert_allclose(doc["calibration"]["delta_HN_mm"], truth["delta_HN_mm"], atol=1.5)
+    assert np.all(max_rmse(doc)[:3] < 0.4) and np.all(max_rmse(doc)[3:] < 0.12)
+
+
+def test_acquire_ctrl_c_stops_the_phantom_and_keeps_the_files(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    proc = subprocess.Popen(
+        [*CLI, "acquire", "--phantom", "sim://", "--tracker", "sim:polaris-like",
+         "--protocol", "paper-2016", "--out", str(out), "--speed", "200"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV,
+    )  # fmt: skip
+    try:
+        time.sleep(3.0)  # a few poses in (a pose is ~0.1 s at this speed)
+        assert proc.poll() is None, proc.communicate()
+        proc.send_signal(signal.SIGINT)
+        stdout, stderr = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, stderr
+    assert stdout.startswith("aborted: ")
+    assert "interrupted at pose" in stderr
+    meta = json.loads((out / "acquisition.json").read_text())
+    assert meta["status"] == "aborted" and 0 < meta["n_poses"] < 112
+    poses = read_poses_csv(out / "poses.csv")
+    frames = read_frames_csv(out / "frames.csv")
+    assert len(poses) == meta["n_poses"] and len(frames) == meta["n_frames"] > 0
+    assert frames.t_s[-1] >= poses.t_end_s[-1]
+
+
+def test_acquire_refuses_speed_for_real_hardware(tmp_path: Path, capsys) -> None:
+    rc = main(["acquire", "--phantom", "/dev/ttyUSB7", "--tracker", "sim:polaris-like",
+               "--protocol", "daily-quick", "--out", str(tmp_path), "--speed", "10"])  # fmt: skip
+    assert rc == 2
+    assert "--speed applies only to simulated hardware" in capsys.readouterr().err
+    rc = main(["acquire", "--phantom", "sim://", "--tracker", "sim:polaris-like",
+               "--protocol", "daily-quick", "--out", str(tmp_path), "--speed", "fast"])  # fmt: skip
+    assert rc == 2
+    assert "--speed 'fast': expected a positive number or 'max'" in capsys.readouterr().err
+    assert not (tmp_path / "poses.csv").exists()
+
+
+@pytest.mark.parametrize("mode", ["socket", "pty"])
+def test_phantom_sim_command_serves_the_driver(mode: str) -> None:
+    args = ["--listen", "socket://127.0.0.1:0"] if mode == "socket" else ["--pty"]
+    proc = subprocess.Popen(
+        [*CLI, "phantom-sim", *args, "--speed", "20", "--fault", "garble@1"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV,
+    )  # fmt: skip
+    try:
+        assert proc.stdout is not None
+        where = proc.stdout.readline().strip()
+        if mode == "socket":
+            assert where.startswith("socket://127.0.0.1:")
+        else:
+            assert where.startswith("/dev/")
+        with SerialPhantom(where, clock=RealClock()) as drv:
+            assert drv.identify().startswith("trackqa-sim")
+            assert drv.retry_counts["checksum"] == 1  # the injected garbled reply
+            drv.move_to([0.0, 3.0, 0.0, 0.0, 1.0, 0.0])
+            np.testing.assert_allclose(drv.wait_settled(10.0), [0, 3, 0, 0, 1, 0], atol=0.2)
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=10)
+        assert proc.returncode == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+def test_phantom_sim_command_errors(capsys) -> None:
+    assert main(["phantom-sim", "--listen", "tcp://x"]) == 2
+    assert "expected socket://HOST:PORT" in capsys.readouterr().err
+    assert main(["phantom-sim", "--pty", "--fault", "boom@1"]) == 2
+    assert "bad fault 'boom@1'" in capsys.readouterr().err
