@@ -1,0 +1,196 @@
+"""TrackingQA end to end on simulated sessions, against the simulator's truth."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from app.core.analysis import AnalysisError, TrackingQA
+from app.core.protocols import Protocol, ProtocolPose, get_protocol
+from app.core.simulator import TrackerPreset, simulate_session
+from app.core.transforms import AXES
+
+DAILY = get_protocol("daily-quick")
+SIX = set(AXES)
+
+
+def clean(kind: str = "ir", **kw) -> TrackerPreset:
+    base = dict(
+        name="clean",
+        kind=kind,
+        frame_rate_hz=8.0,
+        position_noise_mm=(0.02, 0.02, 0.02),
+        rotation_noise_deg=(0.002, 0.002, 0.002),
+    )
+    return TrackerPreset(**(base | kw))
+
+
+@pytest.fixture(scope="module")
+def daily_result():
+    s = simulate_session(DAILY, "polaris-like", seed=11)
+    return s, TrackingQA(s.poses, s.frames).results()
+
+
+def test_result_document_has_the_documented_shape(daily_result):
+    _, res = daily_result
+    d = json.loads(json.dumps(res.to_dict(), allow_nan=False))
+    assert set(d) == {
+        "schema", "software_version", "euler_convention", "reference", "calibration",
+        "evaluation", "verdict", "profile", "protocol", "time_offset_s",
+    }  # fmt: skip
+    assert d["schema"] == "trackqa.result/1" and d["reference"] == "intended"
+    cal = d["calibration"]
+    keys = "method R_HA delta_HN_mm delta_AM_mm R_AM delta_BM_mm lever_arm_mm residuals"
+    for k in (*keys.split(), "uncertainty", "condition_number", "n_poses"):
+        assert k in cal, k
+    assert cal["method"] == "joint"
+    assert np.array(cal["R_HA"]).shape == (3, 3) and len(cal["delta_HN_mm"]) == 3
+    assert set(cal["uncertainty"]) == {"R_HA_deg", "delta_HN_mm", "delta_AM_mm", "R_AM_deg"}
+    assert cal["n_poses"] == {"calibration-translation": 9, "calibration-rotation": 6}
+    assert len(cal["residuals"]["poses"]) == 15
+    ev = d["evaluation"]
+    assert len(ev["poses"]) == 10
+    p = ev["poses"][0]
+    for k in ("error", "sd", "rmse", "intended", "measured", "achieved"):
+        assert set(p[k]) == SIX, k
+    assert p["position"] == "iso" and p["angular_state"] == "none" and p["group"] == "iso"
+    assert p["tracked"] is True and p["judged"] is True and p["status"] in ("ok", "tolerance")
+    assert p["n_frames"] <= p["n_total"] and p["n_total"] >= 39
+    assert set(ev["max_rmse"]) == SIX
+    assert [r["group"] for r in ev["table_i"]] == ["iso", "lr5", "si5", "ap5"]
+    assert ev["table_i"][1]["label"] == "(±5,0,0)" and ev["table_i"][1]["n_poses"] == 2
+    assert d["verdict"]["profile"] == "srs" and d["verdict"]["n_judged"] == 10
+    assert d["profile"] == res.profile.to_dict()
+    assert d["protocol"] == {"name": "daily-quick", "version": 1}
+    assert "Verdict (srs v1" in res.report_text() and "(±5,0,0)" in res.report_text()
+
+
+def test_errors_match_a_known_scale_error():
+    """A 5 % LR scale error shows up as ±0.25 mm at lr±5 and nothing at the isocentre."""
+    preset = clean(scale_error=(0.05, 0.0, 0.0))
+    s = simulate_session(DAILY, preset, seed=12, phantom_error=False)
+    res = TrackingQA(s.poses, s.frames, profile="conventional").results()
+    ev = res.evaluation
+    err = dict(zip(ev.pose_id, ev.error, strict=True))
+    # The calibration's Kabsch fit is blind to a symmetric scale error, so the full error
+    # appears in the evaluation, with its sign: measured − intended.
+    assert err["E-lr+5-none"][0] == pytest.approx(0.25, abs=0.03)
+    assert err["E-lr-5-none"][0] == pytest.approx(-0.25, abs=0.03)
+    assert abs(err["E-iso-none"][0]) < 0.03
+    assert abs(err["E-si+5-none"][1]) < 0.03
+    rm = dict(zip(ev.pose_id, ev.rmse, strict=True))
+    assert rm["E-lr+5-none"][0] == pytest.approx(np.hypot(0.25, 0.02), abs=0.03)
+    sd = dict(zip(ev.pose_id, ev.sd, strict=True))
+    # Precision = the noise (rotation noise times the lever arm adds < 0.006 mm here).
+    assert sd["E-iso-none"][0] == pytest.approx(0.02, rel=0.35)
+    # Measured pose = intended + error, in phantom coordinates.
+    meas = dict(zip(ev.pose_id, ev.measured, strict=True))
+    assert meas["E-lr+5-none"][0] == pytest.approx(5.25, abs=0.03)
+    assert meas["E-iso-pitch1"][3] == pytest.approx(1.0, abs=0.01)
+
+
+def test_rotation_error_is_measured_against_the_intended_rotation():
+    preset = clean(rotation_scale_error=(0.1, 0.0, 0.0))  # pitch reported 10 % too big
+    s = simulate_session(DAILY, preset, seed=13, phantom_error=False)
+    ev = TrackingQA(s.poses, s.frames, method="sequential").results().evaluation
+    err = dict(zip(ev.pose_id, ev.error, strict=True))
+    assert err["E-iso-pitch1"][3] == pytest.approx(0.1, abs=0.01)
+    assert abs(err["E-iso-roll1"][4]) < 0.01 and abs(err["E-iso-none"][3]) < 0.01
+
+
+def _tilt_protocol() -> Protocol:
+    cal = [p for p in DAILY.poses if p.phase != "evaluation"]
+    ev = [
+        ProtocolPose("E-iso-none", "evaluation"),
+        ProtocolPose("E-lr+10-pitch5", "evaluation", lr_mm=10, pitch_deg=5),
+        ProtocolPose("E-lr+5-pitch1", "evaluation", lr_mm=5, pitch_deg=1),
+    ]
+    return Protocol(name="tilt", poses=tuple(cal + ev), dwell_s=4.0)
+
+
+def test_failure_to_track_is_detected_and_reported():
+    preset = clean(kind="surface", track_limit_deg=6.0, track_limit_shrink_deg_per_mm=0.2)
+    s = simulate_session(_tilt_protocol(), preset, seed=14, phantom_error=False)
+    res = TrackingQA(s.poses, s.frames, profile="conventional").results()
+    d = res.to_dict()
+    ev = {p["pose_id"]: p for p in d["evaluation"]["poses"]}
+    lost = ev["E-lr+10-pitch5"]
+    assert lost["tracked"] is False and lost["n_frames"] == 0 and lost["n_total"] > 0
+    assert lost["rmse"] == {a: None for a in AXES} and lost["status"] == "action"
+    assert d["evaluation"]["untracked"] == ["E-lr+10-pitch5"]
+    assert d["verdict"]["status"] == "action"
+    # The srs profile does not judge that pose: reported but not judged.
+    srs = TrackingQA(s.poses, s.frames, profile="srs").results().to_dict()
+    ev = {p["pose_id"]: p for p in srs["evaluation"]["poses"]}
+    assert ev["E-lr+10-pitch5"]["judged"] is False and ev["E-lr+10-pitch5"]["status"] is None
+    assert srs["verdict"]["status"] == "ok"
+    # max_rmse covers tracked poses only.
+    mx = max(p["rmse"]["lr_mm"] for p in srs["evaluation"]["poses"] if p["tracked"])
+    assert srs["evaluation"]["max_rmse"]["lr_mm"] == mx
+
+
+def test_min_valid_fraction_decides_tracked():
+    s = simulate_session(DAILY, clean(dropout_fraction=0.3), seed=15, phantom_error=False)
+    strict = TrackingQA(s.poses, s.frames, min_valid_fraction=0.9).results().evaluation
+    loose = TrackingQA(s.poses, s.frames, min_valid_fraction=0.5).results().evaluation
+    assert not strict.tracked.any() and loose.tracked.all()
+    np.testing.assert_allclose(strict.valid_fraction, 0.7, atol=0.2)
+    # Untracked poses keep their numbers (never silently dropped) and fail the srs verdict.
+    assert np.isfinite(strict.rmse).all()
+    v = TrackingQA(s.poses, s.frames, min_valid_fraction=0.9).results().verdict
+    assert v.status == "action" and all(r["axis"] is None for r in v.reasons)
+
+
+def test_time_offset_is_applied_without_touching_raw_frames():
+    s = simulate_session(DAILY, "polaris-like", seed=16)
+    late = s.frames.shifted(7.5)
+    t_before = late.t_s.copy()
+    with pytest.raises(AnalysisError, match="no frames in its dwell window"):
+        TrackingQA(s.poses, dataclasses.replace(late, t_s=late.t_s + 1000)).analyze()
+    a = TrackingQA(s.poses, s.frames).results().to_dict()
+    b = TrackingQA(s.poses, late, time_offset_s=-7.5).results().to_dict()
+    np.testing.assert_array_equal(late.t_s, t_before)
+    assert b["time_offset_s"] == -7.5
+    assert a["evaluation"]["max_rmse"] == pytest.approx(b["evaluation"]["max_rmse"], abs=1e-9)
+
+
+def test_pose_without_frames_is_named():
+    s = simulate_session(DAILY, "polaris-like", seed=17)
+    i = s.poses.pose_id.index("E-si+5-none")
+    inside = (s.frames.t_s >= s.poses.t_start_s[i]) & (s.frames.t_s <= s.poses.t_end_s[i])
+    keep = ~inside
+    f = dataclasses.replace(
+        s.frames,
+        t_s=s.frames.t_s[keep],
+        position_mm=s.frames.position_mm[keep],
+        quat_wxyz=s.frames.quat_wxyz[keep],
+        valid=s.frames.valid[keep],
+        device_frame=s.frames.device_frame[keep],
+    )
+    with pytest.raises(AnalysisError, match="'E-si\\+5-none' has no frames") as ei:
+        TrackingQA(s.poses, f).analyze()
+    assert ei.value.pose_index == i
+
+
+def test_reference_achieved():
+    s = simulate_session(DAILY, "polaris-like", seed=18)
+    res = TrackingQA(s.poses, s.frames, reference="achieved").results().to_dict()
+    assert res["reference"] == "achieved"
+    p = res["evaluation"]["poses"][0]
+    assert p["achieved"] == pytest.approx(dict(zip(AXES, s.poses.achieved[15], strict=True)))
+    no_ach = dataclasses.replace(s.poses, achieved=None)
+    with pytest.raises(AnalysisError, match="needs achieved poses"):
+        TrackingQA(no_ach, s.frames, reference="achieved").analyze()
+
+
+def test_bad_options_are_refused():
+    s = simulate_session(DAILY, "polaris-like", seed=19)
+    with pytest.raises(AnalysisError, match="unknown method"):
+        TrackingQA(s.poses, s.frames, method="magic")
+    with pytest.raises(AnalysisError, match="unknown tolerance profile"):
+        TrackingQA(s.poses, s.frames, profile="lenient")
+    with pytest.raises(AnalysisError, match="min_valid_fraction"):
+        TrackingQA(s.poses, s.frames, min_valid_fraction=1.5)

@@ -1,0 +1,144 @@
+"""poses.csv / frames.csv: round trips and every bad input named by file and row."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from app.core.protocols import get_protocol
+from app.core.simulator import simulate_session
+from app.importers.csvfiles import (
+    CsvFormatError,
+    frames_csv_text,
+    parse_frames_csv,
+    parse_poses_csv,
+    poses_csv_text,
+    read_frames_csv,
+    read_poses_csv,
+    write_frames_csv,
+    write_poses_csv,
+)
+
+FRAMES_HEADER = "t_s,x_mm,y_mm,z_mm,qw,qx,qy,qz,valid"
+POSES_HEADER = "pose_id,phase,lr_mm,si_mm,ap_mm,pitch_deg,roll_deg,yaw_deg,t_start_s,t_end_s"
+
+
+@pytest.fixture(scope="module")
+def session():
+    return simulate_session(get_protocol("daily-quick"), "hd-surface-like", seed=5)
+
+
+def test_round_trip_through_files(tmp_path, session):
+    write_poses_csv(tmp_path / "poses.csv", session.poses)
+    write_frames_csv(tmp_path / "frames.csv", session.frames)
+    poses = read_poses_csv(tmp_path / "poses.csv")
+    frames = read_frames_csv(str(tmp_path / "frames.csv"))
+    assert poses.pose_id == session.poses.pose_id
+    assert poses.phase == session.poses.phase
+    np.testing.assert_array_equal(poses.intended, session.poses.intended)
+    np.testing.assert_array_equal(poses.achieved, session.poses.achieved)
+    np.testing.assert_array_equal(poses.t_start_s, session.poses.t_start_s)
+    assert poses.extra["rows"][0] == 2 and poses.extra["source"] == "poses.csv"
+    np.testing.assert_array_equal(frames.valid, session.frames.valid)
+    assert (~frames.valid).sum() > 0  # dropouts survive as invalid rows, not dropped
+    ok = frames.valid
+    np.testing.assert_allclose(frames.position_mm[ok], session.frames.position_mm[ok], atol=1e-6)
+    np.testing.assert_allclose(frames.quat_wxyz[ok], session.frames.quat_wxyz[ok], atol=1e-9)
+    np.testing.assert_array_equal(frames.device_frame, session.frames.device_frame)
+    assert np.isnan(frames.position_mm[~ok]).all()
+
+
+def test_text_and_bytes_variants(session):
+    text = frames_csv_text(session.frames)
+    a = parse_frames_csv(text)
+    b = parse_frames_csv(text.replace("\n", "\r\n").encode())
+    c = read_frames_csv(text)  # a str with newlines is CSV text
+    np.testing.assert_array_equal(a.t_s, b.t_s)
+    np.testing.assert_array_equal(a.t_s, c.t_s)
+    p = parse_poses_csv(poses_csv_text(session.poses).encode(), name="upload.csv")
+    assert p.extra["source"] == "upload.csv" and len(p) == len(session.poses)
+
+
+def test_empty_fields_in_invalid_frames_are_nan():
+    text = f"{FRAMES_HEADER}\n0.0,1,2,3,1,0,0,0,1\n0.1,,,,,,,,0\n0.2,1,2,3,1,0,0,0,1\n"
+    f = parse_frames_csv(text)
+    assert f.valid.tolist() == [True, False, True]
+    assert np.isnan(f.position_mm[1]).all()
+
+
+def _frames(rows: list[str], header: str = FRAMES_HEADER) -> str:
+    return header + "\n" + "\n".join(rows) + "\n"
+
+
+GOOD = "0.0,1,2,3,1,0,0,0,1"
+
+
+@pytest.mark.parametrize(
+    ("text", "row", "fragment"),
+    [
+        ("", 1, "empty file"),
+        ("t_s,x_mm,y_mm,z_mm,qw,qx,qy,qz\n0,1,2,3,1,0,0,0\n", 1, "missing column 'valid'"),
+        (FRAMES_HEADER + "\n", 2, "no frames"),
+        (_frames([GOOD, "0.1,1,abc,3,1,0,0,0,1"]), 3, "'abc' is not a number"),
+        (_frames([GOOD, "0.1,1,2,3,1,0,0,0,1", "0.05,1,2,3,1,0,0,0,1"]), 4, "backwards"),
+        (_frames([GOOD, "0.0,1,2,3,1,0,0,0,1"]), 3, "duplicated timestamp"),
+        (_frames([GOOD, "0.1,nan,2,3,1,0,0,0,1"]), 3, "NaN or missing value in a frame marked"),
+        (_frames([GOOD, "0.1,1,2,3,1,0,0,0,2"]), 3, "valid must be 0 or 1"),
+        (_frames([GOOD, "0.1,1,2,3,1,0,0,0,0.5"]), 3, "valid must be 0 or 1"),
+        (FRAMES_HEADER + "\n" + GOOD + "\n0.1,1,2,3,1,0", 3, "truncated last line"),
+        (_frames([GOOD, "0.1,1,2,3,1,0,0,0,1,7"]), 3, "10 fields, expected 9"),
+        (_frames([GOOD, "0.1,1,2,3,2,0,0,0,1"]), 3, "quaternion norm"),
+        (_frames([GOOD, "nan,1,2,3,1,0,0,0,1"]), 3, "every frame needs a time"),
+        (_frames([GOOD], FRAMES_HEADER + ",colour"), 1, "unknown column 'colour'"),
+    ],
+)
+def test_frames_errors(text, row, fragment):
+    with pytest.raises(CsvFormatError) as ei:
+        parse_frames_csv(text, name="frames.csv")
+    msg = str(ei.value)
+    assert msg.startswith(f"frames.csv:{row}: "), msg
+    assert fragment in msg
+    assert "\n" not in msg
+
+
+def test_row_numbers_survive_blank_lines():
+    text = FRAMES_HEADER + "\n" + GOOD + "\n\n0.1,1,2,x,1,0,0,0,1\n"
+    with pytest.raises(CsvFormatError, match=r"^frames\.csv:4: "):
+        parse_frames_csv(text)
+
+
+def _poses(rows: list[str], header: str = POSES_HEADER) -> str:
+    return header + "\n" + "\n".join(rows) + "\n"
+
+
+P1 = "CT01,calibration-translation,0,0,0,0,0,0,1,2"
+P2 = "CT02,calibration-translation,7.5,0,0,0,0,0,3,4"
+
+
+@pytest.mark.parametrize(
+    ("text", "row", "fragment"),
+    [
+        ("", 1, "empty file"),
+        (POSES_HEADER.replace(",yaw_deg", "") + "\n", 1, "missing column 'yaw_deg'"),
+        (POSES_HEADER + "\n", 2, "no poses"),
+        (_poses([P1, "CT02,calibration-translation,x,0,0,0,0,0,3,4"]), 3, "'x' is not a number"),
+        (_poses([P1, "CT01,calibration-translation,1,0,0,0,0,0,3,4"]), 3, "duplicated pose_id"),
+        (_poses([P1, "CT02,warmup,1,0,0,0,0,0,3,4"]), 3, "unknown phase 'warmup'"),
+        (_poses([P1, "CT02,calibration-translation,1,0,0,0,0,0,4,3"]), 3, "not after t_start_s"),
+        (_poses([P2, "CT03,calibration-translation,1,0,0,0,0,0,1,2"]), 3, "time order"),
+        (POSES_HEADER + "\n" + P1 + "\nCT02,calibration-translation,1,0", 3, "truncated"),
+        (_poses([P1], POSES_HEADER + ",achieved_lr_mm"), 1, "missing column 'achieved_si_mm'"),
+    ],
+)
+def test_poses_errors(text, row, fragment):
+    with pytest.raises(CsvFormatError) as ei:
+        parse_poses_csv(text, name="poses.csv")
+    msg = str(ei.value)
+    assert msg.startswith(f"poses.csv:{row}: "), msg
+    assert fragment in msg
+    assert "\n" not in msg
+
+
+def test_missing_file_is_a_one_line_error(tmp_path):
+    with pytest.raises(CsvFormatError, match=r"^nope\.csv: file not found$"):
+        read_frames_csv(tmp_path / "nope.csv")
