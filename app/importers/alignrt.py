@@ -29,6 +29,7 @@ from __future__ import annotations
 import csv
 import io
 import re
+from typing import NoReturn
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -110,22 +111,18 @@ def import_alignrt(
     body = [(ln, r) for ln, r in body if any(c.strip() for c in r)]
     if not body:
         raise ImportFormatError(name, hline, "no data rows after the column header")
-    values = np.empty((len(body), len(needed)))
-    for k, (ln, r) in enumerate(body):
-        if len(r) < width:
-            raise ImportFormatError(
-                name, ln, f"row has {len(r)} fields, expected at least {width} (truncated?)"
-            )
-        for q, j in enumerate(needed):
-            cell = r[j].strip()
-            try:
-                values[k, q] = float(cell)
-            except ValueError:
-                raise ImportFormatError(
-                    name, ln, f"column {header[j].strip()!r}: {cell!r} is not a number"
-                ) from None
-        if not np.isfinite(values[k]).all():
-            raise ImportFormatError(name, ln, "non-finite number (nan/inf) in a data row")
+    short = next(((ln, len(r)) for ln, r in body if len(r) < width), None)
+    if short is not None:
+        raise ImportFormatError(
+            name, short[0], f"row has {short[1]} fields, expected at least {width} (truncated?)"
+        )
+    try:  # one numpy conversion; the row-by-row scan below only locates a failure
+        values = np.array([[r[j] for j in needed] for _, r in body], dtype=float)
+    except ValueError:
+        values = None
+    if values is None or not np.isfinite(values).all():
+        _locate_bad_cell(body, needed, header, name)
+    assert values is not None
 
     t_s = values[:, 0] * time_scale
     lines = np.array([ln for ln, _ in body])
@@ -150,3 +147,23 @@ def import_alignrt(
         warnings=tuple(warnings),
         meta={"header": meta, "units": units, "mapping": axis_map.spec},
     )
+
+
+def _locate_bad_cell(
+    body: list[tuple[int, list[str]]], needed: list[int], header: list[str], name: str
+) -> NoReturn:
+    """Raise the precise error for the first cell that is not a finite number."""
+    for ln, r in body:
+        for j in needed:
+            cell = r[j].strip()
+            try:
+                v = float(cell)
+            except ValueError:
+                raise ImportFormatError(
+                    name, ln, f"column {header[j].strip()!r}: {cell!r} is not a number"
+                ) from None
+            if not np.isfinite(v):
+                raise ImportFormatError(
+                    name, ln, f"column {header[j].strip()!r}: {cell!r} is not a finite number"
+                )
+    raise AssertionError("unreachable: no bad cell found")  # pragma: no cover

@@ -183,35 +183,11 @@ def import_generic_csv(
     if not body:
         raise ImportFormatError(name, 1, "no data rows after the header")
     width = max([*numeric, valid_col or 0]) + 1
-    values = np.full((len(body), len(numeric)), np.nan)
-    valid = np.ones(len(body), dtype=bool)
-    for k, (ln, r) in enumerate(body):
-        if len(r) < width:
-            raise ImportFormatError(
-                name, ln, f"row has {len(r)} fields, expected at least {width} (truncated?)"
-            )
-        if valid_col is not None:
-            v = _parse_valid(r[valid_col])
-            if v is None:
-                raise ImportFormatError(
-                    name,
-                    ln,
-                    f"column {header[valid_col]!r}: {r[valid_col].strip()!r} is not a validity "
-                    "flag (1/0, true/false, ok/invalid)",
-                )
-            valid[k] = v
-        for q, j in enumerate(numeric):
-            cell = r[j].strip()
-            if not cell and not valid[k] and q > 0:
-                continue
-            try:
-                values[k, q] = float(cell)
-            except ValueError:
-                raise ImportFormatError(
-                    name, ln, f"column {header[j]!r}: {cell!r} is not a number"
-                ) from None
-            if not np.isfinite(values[k, q]) and valid[k]:
-                raise ImportFormatError(name, ln, f"column {header[j]!r}: {cell!r} in a valid row")
+    fast = _fast_values(body, numeric, valid_col, width)
+    if fast is not None:
+        values, valid = fast
+    else:
+        values, valid = _scan_values(body, numeric, valid_col, width, header, name)
     lines = np.array([ln for ln, _ in body])
     t_s = values[:, 0] * (1e-3 if spec.get("time_unit") == "ms" else 1.0)
     if not np.isfinite(t_s).all():
@@ -267,3 +243,70 @@ def import_generic_csv(
         warnings=warnings,
         meta={"columns": {k: v for k, v in spec.items() if not k.startswith("_")}},
     )
+
+
+def _fast_values(
+    body: list[tuple[int, list[str]]], numeric: list[int], valid_col: int | None, width: int
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """All cells converted in one numpy call, or None when anything needs a precise error."""
+    if any(len(r) < width for _, r in body):
+        return None
+    cells = np.array([[r[j].strip() for j in numeric] for _, r in body], dtype=str)
+    if valid_col is None:
+        valid = np.ones(len(body), dtype=bool)
+    else:
+        flags = np.char.lower(np.array([r[valid_col].strip() for _, r in body], dtype=str))
+        if not np.isin(flags, list(_TRUE | _FALSE)).all():
+            return None
+        valid = np.isin(flags, list(_TRUE))
+    empty = cells == ""
+    if (empty & valid[:, None]).any() or empty[:, 0].any():
+        return None
+    try:
+        values = np.where(empty, "nan", cells).astype(float)
+    except ValueError:
+        return None
+    if not np.isfinite(values[valid]).all():
+        return None
+    return values, valid
+
+
+def _scan_values(
+    body: list[tuple[int, list[str]]],
+    numeric: list[int],
+    valid_col: int | None,
+    width: int,
+    header: list[str],
+    name: str,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Row by row, raising the precise error for the first bad cell."""
+    values = np.full((len(body), len(numeric)), np.nan)
+    valid = np.ones(len(body), dtype=bool)
+    for k, (ln, r) in enumerate(body):
+        if len(r) < width:
+            raise ImportFormatError(
+                name, ln, f"row has {len(r)} fields, expected at least {width} (truncated?)"
+            )
+        if valid_col is not None:
+            v = _parse_valid(r[valid_col])
+            if v is None:
+                raise ImportFormatError(
+                    name,
+                    ln,
+                    f"column {header[valid_col]!r}: {r[valid_col].strip()!r} is not a validity "
+                    "flag (1/0, true/false, ok/invalid)",
+                )
+            valid[k] = v
+        for q, j in enumerate(numeric):
+            cell = r[j].strip()
+            if not cell and not valid[k] and q > 0:
+                continue
+            try:
+                values[k, q] = float(cell)
+            except ValueError:
+                raise ImportFormatError(
+                    name, ln, f"column {header[j]!r}: {cell!r} is not a number"
+                ) from None
+            if not np.isfinite(values[k, q]) and valid[k]:
+                raise ImportFormatError(name, ln, f"column {header[j]!r}: {cell!r} in a valid row")
+    return values, valid

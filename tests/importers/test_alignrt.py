@@ -125,6 +125,11 @@ def test_malformed_files(truth) -> None:  # type: ignore[no-untyped-def]
     back[20] = back[20].replace(" 2.000,", " 0.100,")
     cases.append(("\r\n".join(back), "a.txt:21: elapsed time goes backwards"))
     cases.append(("\r\n".join(lines[:12]), "a.txt:12: no data rows"))
+    nan = lines.copy()
+    parts = nan[13].split(",")
+    parts[1] = " nan"  # D.VRT of the second data row
+    nan[13] = ",".join(parts)
+    cases.append(("\r\n".join(nan), "a.txt:14: column 'D.VRT (cm)': 'nan' is not a finite"))
     cases.append(("", "a.txt: file is empty"))
     for content, expected in cases:
         with pytest.raises(ImportFormatError) as exc:
