@@ -13,6 +13,8 @@ from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 DEFAULT_DATABASE_URL = "sqlite:///./trackqa.db"
+#: Demo sessions run this many times faster than real time: daily-quick in a few seconds.
+DEMO_SIM_SPEED = 60.0
 
 
 class Settings(BaseSettings):
@@ -27,8 +29,9 @@ class Settings(BaseSettings):
     max_upload_bytes: int = Field(default=64 * 1024 * 1024, gt=0)
     #: Largest JSON body (an HTTP-push batch is the biggest legitimate one), in bytes.
     max_json_bytes: int = Field(default=8 * 1024 * 1024, gt=0)
-    #: Acceleration of simulated hardware in demo mode (the phantom simulator's --speed).
-    sim_speed: float = Field(default=50.0, gt=0)
+    #: How many times faster than real time simulated hardware (a ``sim://`` phantom with a
+    #: ``sim:`` tracker) runs; ``inf`` skips every wait. Default: 1, or 60 in demo mode.
+    sim_speed: float | None = Field(default=None, gt=0)
     #: Seed demo devices and history, and run simulated sessions at ``sim_speed``.
     demo: bool = False
     #: The externally visible URL, used for the printed login link; default http://host:port.
@@ -46,6 +49,11 @@ class Settings(BaseSettings):
         if isinstance(value, str):
             return [o.strip() for o in value.split(",") if o.strip()]
         return value
+
+    def effective_sim_speed(self) -> float:
+        if self.sim_speed is not None:
+            return float(self.sim_speed)
+        return DEMO_SIM_SPEED if self.demo else 1.0
 
     def public_url(self) -> str:
         """The base URL a browser should open: ``base_url`` or ``http://host:port``."""

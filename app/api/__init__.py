@@ -43,16 +43,13 @@ _ROUTERS = (
 
 
 def _start_worker(app: FastAPI, settings: Settings) -> Any:
-    try:
-        from app.jobs.worker import SessionWorker
-    except ModuleNotFoundError as exc:
-        log.warning("session worker unavailable (%s); sessions cannot run", exc)
-        return None
-    worker = SessionWorker(app.state.db, sim_speed=settings.sim_speed if settings.demo else None)
-    recovered = worker.recover_interrupted()
+    """The session worker; it first marks sessions a dead process left ``interrupted``."""
+    from app.jobs.worker import SessionWorker
+
+    worker = SessionWorker(app.state.db, sim_speed=settings.effective_sim_speed())
+    recovered = worker.start()
     if recovered:
-        log.warning("marked %s session(s) interrupted after an unclean stop", recovered)
-    worker.start()
+        log.warning("marked session(s) %s interrupted after an unclean stop", recovered)
     return worker
 
 
@@ -97,7 +94,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         finally:
             worker = app.state.worker
             if worker is not None:
-                worker.stop()
+                worker.shutdown()
             app.state.db.dispose()
 
     app = FastAPI(

@@ -3,10 +3,16 @@ PostgreSQL), a TestClient, and one bearer token per role."""
 
 from __future__ import annotations
 
+import math
+import socket
+import threading
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 
+import httpx
 import pytest
+import uvicorn
 from fastapi.testclient import TestClient
 
 from app.api import create_app
@@ -69,5 +75,40 @@ def api(db_url: str) -> Iterator[Api]:
 
 @pytest.fixture
 def api_worker(db_url: str) -> Iterator[Api]:
-    """The API with its background worker and fast simulated hardware."""
-    yield from api_for(Settings(database_url=db_url, sim_speed=200.0, demo=False))
+    """A live server with its worker; simulated hardware skips every wait (virtual time)."""
+    yield from live_api_for(Settings(database_url=db_url, sim_speed=math.inf))
+
+
+def live_api_for(settings: Settings) -> Iterator[Api]:
+    """The app served by uvicorn on a free local port, driven by a real httpx client.
+
+    Unlike the TestClient, which buffers a whole response, this streams: a test can act
+    while it reads a session's event stream.
+    """
+    app = create_app(settings)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    sock.bind(("127.0.0.1", 0))
+    port = sock.getsockname()[1]
+    server = uvicorn.Server(uvicorn.Config(app, log_level="warning", lifespan="on"))
+    thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
+    thread.start()
+    try:
+        with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=60.0) as client:
+            for _ in range(200):
+                if server.started:
+                    break
+                time.sleep(0.05)
+            assert server.started, "uvicorn did not start"
+            tokens, users = make_tokens(app.state.db)
+            yield Api(client=client, tokens=tokens, users=users, db=app.state.db)  # type: ignore[arg-type]
+    finally:
+        server.should_exit = True
+        thread.join(30)
+        sock.close()
+
+
+@pytest.fixture
+def api_paced(db_url: str) -> Iterator[Api]:
+    """A live server whose simulated hardware runs 20x faster than real time, so a
+    daily-quick session lasts about ten seconds and can be caught while it runs."""
+    yield from live_api_for(Settings(database_url=db_url, sim_speed=20.0))

@@ -16,13 +16,13 @@ nothing new.
 from __future__ import annotations
 
 import json
+from functools import partial
 from typing import Annotated, Any
 
 from fastapi import APIRouter, File, Form, Header, Request, UploadFile
 from fastapi.responses import JSONResponse
-from sqlalchemy.exc import IntegrityError
 
-from app.api.deps import DbSession, Operator, audit
+from app.api.deps import DbSession, Operator
 from app.api.errors import ApiError, not_found
 from app.api.routes.sessions import session_out
 from app.api.schemas import FreeObject, Method, SessionOut
@@ -95,7 +95,6 @@ def _existing(db: DbSession, device_id: int, key: str) -> JSONResponse | None:
 async def import_session(
     device_id: int,
     request: Request,
-    db: DbSession,
     user: Operator,
     poses: Annotated[UploadFile, File(description="poses.csv")],
     frames: Annotated[UploadFile, File(description="the tracker recording, in `format`")],
@@ -120,7 +119,7 @@ async def import_session(
     frames_raw = await frames.read()
     return await run_in_threadpool(
         _import,
-        db,
+        request,
         user,
         device_id,
         key,
@@ -170,7 +169,7 @@ def _parse(
 
 
 def _import(
-    db: DbSession,
+    request: Request,
     user: Any,
     device_id: int,
     key: str | None,
@@ -179,59 +178,46 @@ def _import(
     frames_file: tuple[str, bytes],
     opts: dict[str, Any],
 ) -> Any:
-    device = db.get(Device, device_id)
-    if device is None:
-        raise not_found("device", device_id)
-    if key is not None:
-        replay = _existing(db, device_id, key)
-        if replay is not None:
-            return replay
-    pose_table, frame_set = _parse(fmt, poses_file, frames_file, opts, device)
-    profile = repo.resolve_profile(db, opts["profile"], opts["profile_version"])
-    protocol_version = None
-    if opts["protocol"] is not None:
-        protocol_version = repo.resolve_protocol(db, opts["protocol"]).version
-    sess = repo.create_session(
-        db,
-        device_id=device.id,
-        protocol_name=opts["protocol"],
-        protocol_version=protocol_version,
-        profile_name=profile.name,
-        profile_version=profile.version,
-        requested_by_id=user.id,
+    from app.jobs.worker import import_session
+
+    database = request.app.state.db
+    with database.session() as db:
+        device = db.get(Device, device_id)
+        if device is None:
+            raise not_found("device", device_id)
+        if key is not None:
+            replay = _existing(db, device_id, key)
+            if replay is not None:
+                return replay
+        pose_table, frame_set = _parse(fmt, poses_file, frames_file, opts, device)
+        if opts["protocol"] is not None:
+            protocol = repo.resolve_protocol(db, opts["protocol"])
+            pose_table.extra["protocol"] = {"name": protocol.name, "version": protocol.version}
+    worker = getattr(request.app.state, "worker", None)
+    run = worker.import_session if worker is not None else partial(import_session, database)
+    outcome = run(
+        device_id=device_id,
+        poses=pose_table,
+        frames=frame_set,
+        profile_name=opts["profile"],
+        profile_version=opts["profile_version"],
         conditions=opts["conditions"],
         analysis_options={"method": opts["method"]},
-        source="import",
-        status="analyzing",
+        requested_by_id=user.id,
         idempotency_key=key,
+        source_format=fmt,
     )
-    try:
-        repo.save_raw(db, sess.id, pose_table, frame_set)
-        db.commit()
-    except IntegrityError:
-        # A concurrent retry with the same key won the race: answer with its session.
-        db.rollback()
-        replay = _existing(db, device_id, key) if key is not None else None
-        if replay is not None:
-            return replay
-        raise
-    meta = {
-        "format": fmt,
-        "poses_file": poses_file[0],
-        "frames_file": frames_file[0],
-        "n_poses": len(pose_table),
-        "n_frames": len(frame_set),
-    }
-    try:
-        repo.analyze_session(db, sess.id, created_by_id=user.id)
-    except repo.RepositoryError as exc:
-        db.rollback()
-        repo.set_status(db, sess.id, "failed", reason=str(exc))
-        audit(db, user, "session.import", "session", sess.id, status="failed", **meta)
-        db.commit()
-        raise ApiError(422, str(exc), "analysis_failed") from None
-    repo.set_status(db, sess.id, "completed")
-    audit(db, user, "session.import", "session", sess.id, status="completed", **meta)
-    db.commit()
-    db.refresh(sess)
-    return session_out(db, [db.get(QASession, sess.id)])[0]
+    with database.session() as db:
+        body = session_out(db, [db.get(QASession, outcome.session_id)])[0]
+    if not outcome.created:
+        return JSONResponse(
+            body.model_dump(mode="json"), status_code=200, headers={"Idempotent-Replay": "true"}
+        )
+    if outcome.status != "completed":
+        raise ApiError(
+            422,
+            f"session {outcome.session_id} stored, but its analysis failed: "
+            f"{outcome.failure_reason}",
+            "analysis_failed",
+        )
+    return body

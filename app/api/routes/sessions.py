@@ -8,7 +8,6 @@ status. The raw data is never changed: re-analysis adds a result, the old one st
 
 from __future__ import annotations
 
-import asyncio
 import datetime as dt
 import json
 from collections.abc import AsyncIterator, Sequence
@@ -37,7 +36,7 @@ from app.storage.models import AnalysisResult, Device, Phantom, QASession
 
 router = APIRouter(prefix="/sessions", tags=["sessions"])
 
-#: How often the event stream looks at the session's stored progress.
+#: The event stream checks for a closed connection this often.
 EVENT_POLL_S = 0.2
 #: A comment line this often keeps proxies from closing an idle stream.
 HEARTBEAT_S = 15.0
@@ -80,60 +79,30 @@ def _worker(request: Request) -> Any:
 @router.post("", response_model=SessionOut, status_code=202, summary="Start a QA session")
 def create_session(body: SessionCreate, request: Request, db: DbSession, user: Operator) -> Any:
     """Queue an acquisition and its analysis; 409 while the phantom is busy."""
-    device = db.get(Device, body.device_id)
-    if device is None:
+    from app.jobs.worker import PhantomBusyError
+
+    if db.get(Device, body.device_id) is None:
         raise ApiError(422, f"device {body.device_id} does not exist", "validation_error")
-    phantom = db.get(Phantom, body.phantom_id)
-    if phantom is None:
+    if db.get(Phantom, body.phantom_id) is None:
         raise ApiError(422, f"phantom {body.phantom_id} does not exist", "validation_error")
-    if not device.active or not phantom.active:
-        what = f"device {device.name!r}" if not device.active else f"phantom {phantom.name!r}"
-        raise ApiError(409, f"{what} is deactivated", "inactive")
-    if not device.tracker_source:
-        raise ApiError(
-            422, f"device {device.name!r} has no tracker source to acquire from", "no_tracker"
-        )
+    worker = _worker(request)
     try:
-        protocol = repo.resolve_protocol(db, body.protocol, body.protocol_version)
-        profile = repo.resolve_profile(db, body.profile, body.profile_version)
+        sess = worker.start_acquisition(
+            device_id=body.device_id,
+            phantom_id=body.phantom_id,
+            protocol_name=body.protocol,
+            protocol_version=body.protocol_version,
+            profile_name=body.profile,
+            profile_version=body.profile_version,
+            conditions=body.conditions,
+            analysis_options={"method": body.method},
+            requested_by_id=user.id,
+        )
+    except PhantomBusyError as exc:
+        raise ApiError(409, str(exc), "busy") from None
     except repo.NotFoundError as exc:
         raise ApiError(422, str(exc), "validation_error") from None
-    worker = _worker(request)
-    busy = repo.active_session_on_phantom(db, phantom.id)
-    if busy is not None:
-        raise ApiError(
-            409, f"phantom {phantom.name!r} is busy with session {busy.id} ({busy.status})", "busy"
-        )
-    sess = repo.create_session(
-        db,
-        device_id=device.id,
-        phantom_id=phantom.id,
-        protocol_name=protocol.name,
-        protocol_version=protocol.version,
-        profile_name=profile.name,
-        profile_version=profile.version,
-        requested_by_id=user.id,
-        conditions=body.conditions,
-        analysis_options={"method": body.method},
-        source="acquisition",
-        status="queued",
-    )
-    audit(
-        db, user, "session.create", "session", sess.id, device_id=device.id, phantom_id=phantom.id
-    )
-    db.commit()
-    try:
-        worker.submit_acquisition(sess.id)
-    except Exception as exc:
-        from app.jobs.worker import PhantomBusyError
-
-        if isinstance(exc, PhantomBusyError):
-            repo.set_status(db, sess.id, "failed", reason=f"not started: {exc}")
-            db.commit()
-            raise ApiError(409, str(exc), "busy") from None
-        raise
-    db.refresh(sess)
-    return session_out(db, [sess])[0]
+    return session_out(db, [get_session_or_404(db, sess.id)])[0]
 
 
 @router.get("", response_model=Page[SessionOut], summary="List sessions, newest first")
@@ -176,62 +145,69 @@ def get_session(session_id: int, db: DbSession, _: Viewer) -> Any:
 
 @router.post("/{session_id}/abort", response_model=SessionOut, summary="Stop safely, keep data")
 def abort_session(session_id: int, request: Request, db: DbSession, user: Operator) -> Any:
-    sess = get_session_or_404(db, session_id)
-    if sess.status not in ("queued", "running"):
-        raise ApiError(409, f"session {session_id} is {sess.status}; nothing to abort", "conflict")
-    _worker(request).abort(session_id)
+    """Stops the phantom; the frames recorded so far stay with the session (``aborted``)."""
+    get_session_or_404(db, session_id)
+    worker = _worker(request)
+    worker.abort(session_id, reason=f"aborted by {user.name}")
+    worker.wait(session_id, timeout_s=10.0)
     audit(db, user, "session.abort", "session", session_id)
     db.commit()
-    db.refresh(sess)
-    return session_out(db, [sess])[0]
+    db.expire_all()
+    return session_out(db, [get_session_or_404(db, session_id)])[0]
 
 
 # --------------------------------------------------------------------------- events
-
-
-def _snapshot(request: Request, session_id: int) -> dict[str, Any] | None:
-    with request.app.state.db.session() as db:
-        sess = db.get(QASession, session_id)
-        if sess is None:
-            return None
-        res = repo.current_result(db, session_id) if sess.status == "completed" else None
-        return {
-            "session_id": sess.id,
-            "status": sess.status,
-            "progress": sess.progress,
-            "failure_reason": sess.failure_reason,
-            "verdict": res.verdict_status if res is not None else None,
-            "result_id": res.id if res is not None else None,
-        }
 
 
 def _sse(event: str, data: dict[str, Any]) -> str:
     return f"event: {event}\ndata: {json.dumps(data, separators=(',', ':'))}\n\n"
 
 
-async def _events(request: Request, session_id: int, first: dict[str, Any]) -> AsyncIterator[str]:
-    last: dict[str, Any] | None = None
-    snap: dict[str, Any] | None = first
+def _final_event(request: Request, session_id: int, event: dict[str, Any]) -> dict[str, Any]:
+    """The final status event, completed with the session's verdict and reason."""
+    with request.app.state.db.session() as db:
+        sess = db.get(QASession, session_id)
+        res = repo.current_result(db, session_id)
+        return {
+            **event,
+            "session_id": session_id,
+            "status": sess.status if sess is not None else event.get("status"),
+            "reason": sess.failure_reason if sess is not None else event.get("reason"),
+            "result_id": res.id if res is not None else None,
+            "verdict": res.verdict_status if res is not None else None,
+        }
+
+
+async def _events(request: Request, session_id: int, subscription: Any) -> AsyncIterator[str]:
+    """Relay the worker's events: ``progress`` while it runs, ``status`` on each change; end
+    after the final status."""
+    from app.jobs.worker import FINAL_STATUSES
+
     since_beat = 0.0
-    yield "retry: 2000\n\n"
-    while snap is not None:
-        if snap != last:
-            progress = snap.get("progress") or {}
-            event = {**progress, **snap}
-            if snap["status"] in repo.TERMINAL_STATUSES:
-                yield _sse("status", event)
+    try:
+        yield "retry: 2000\n\n"
+        while True:
+            ev = await run_in_threadpool(subscription.get, EVENT_POLL_S * 5)
+            if await request.is_disconnected():
                 return
-            yield _sse("progress", event)
-            last = snap
+            if ev is None:
+                since_beat += EVENT_POLL_S * 5
+                if since_beat >= HEARTBEAT_S:
+                    since_beat = 0.0
+                    yield ": keep-alive\n\n"
+                continue
             since_beat = 0.0
-        elif since_beat >= HEARTBEAT_S:
-            yield ": keep-alive\n\n"
-            since_beat = 0.0
-        await asyncio.sleep(EVENT_POLL_S)
-        since_beat += EVENT_POLL_S
-        if await request.is_disconnected():
-            return
-        snap = await run_in_threadpool(_snapshot, request, session_id)
+            kind = ev.get("type", "status")
+            data = {k: v for k, v in ev.items() if k != "type"}
+            if kind == "status" and data.get("status") in FINAL_STATUSES:
+                final = await run_in_threadpool(_final_event, request, session_id, data)
+                yield _sse("status", final)
+                return
+            if kind == "progress":
+                data.setdefault("status", "running")
+            yield _sse(kind, data)
+    finally:
+        subscription.close()
 
 
 @router.get(
@@ -240,14 +216,18 @@ async def _events(request: Request, session_id: int, first: dict[str, Any]) -> A
     response_class=StreamingResponse,
     responses={200: {"content": {"text/event-stream": {}}}},
 )
-async def session_events(session_id: int, request: Request, _: Viewer) -> StreamingResponse:
-    """``event: progress`` with ``phase``, ``k``, ``n``, ``pose_id``, ``eta_s`` and ``status``
-    while it runs; one ``event: status`` with the final status (and verdict), then the end."""
-    first = await run_in_threadpool(_snapshot, request, session_id)
-    if first is None:
-        raise not_found("session", session_id)
+def session_events(
+    session_id: int, request: Request, db: DbSession, _: Viewer
+) -> StreamingResponse:
+    """``event: progress`` (``phase``, ``k`` of ``n``, ``pose_id``, ``eta_s``,
+    ``elapsed_s``) while it runs, ``event: status`` on each status change, and a final
+    ``event: status`` (``completed``/``failed``/``aborted``/``interrupted`` with ``reason``,
+    ``result_id`` and ``verdict``) after which the stream ends. A finished session's
+    stream holds just that final event."""
+    get_session_or_404(db, session_id)
+    subscription = _worker(request).subscribe(session_id)
     return StreamingResponse(
-        _events(request, session_id, first),
+        _events(request, session_id, subscription),
         media_type="text/event-stream",
         headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"},
     )
