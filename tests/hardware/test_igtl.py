@@ -156,3 +156,22 @@ def test_bad_urls_are_refused_with_the_reason(url: str, problem: str) -> None:
 def test_url_defaults() -> None:
     src = IGTLSource.from_url("igtl://tracker.local/Probe%20One")
     assert (src.host, src.port, src.device_name) == ("tracker.local", DEFAULT_PORT, "Probe One")
+
+
+def test_invalid_status_in_v2_metadata_marks_the_frame(server: pyigtl.OpenIGTLinkServer) -> None:
+    """PLUS Server (OpenIGTLink v3) sends the tool status as message metadata."""
+    src = IGTLSource.from_url(f"igtl://127.0.0.1:{server.port}/ProbeToTracker")
+    src.start()
+    try:
+        _wait(server.is_connected, "the client to connect")
+        mats = _matrices(2, seed=3)
+        for m, status in zip(mats, ("OK", "INVALID"), strict=True):
+            msg = pyigtl.TransformMessage(m, device_name="ProbeToTracker")
+            msg.header_version = 2
+            msg.metadata = {"ProbeToTrackerTransformStatus": status}
+            server.send_message(msg, wait=True)
+        frames = _collect(src, 2)
+    finally:
+        src.close()
+    assert frames.valid.tolist() == [True, False]
+    np.testing.assert_array_equal(frames.position_mm, mats[:, :3, 3].astype(float))
