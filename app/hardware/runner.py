@@ -102,6 +102,7 @@ class TrajectoryRunner:
         self._frames: list[FrameSet] = []
         self._t_begin = 0.0
         self._t_end = 0.0
+        self._moved = False
         self._moves: list[float] = []
 
     # -- control -----------------------------------------------------------------------
@@ -130,6 +131,7 @@ class TrajectoryRunner:
             self._emit(1, "checking")
             self.phantom.check_reachable(self.protocol.intended, [p.pose_id for p in poses])
             self.tracker.start()
+            self._moved = True
             for k in range(n):
                 self._run_pose(k)
                 if self._stop.is_set():
@@ -140,12 +142,21 @@ class TrajectoryRunner:
             self.stop(reason="interrupted")
             status, reason = "aborted", self._where(k, self._stop_reason)
         except PhantomLimitError as exc:
-            status, reason = "failed", f"refused before moving: {exc}"
-        except (PhantomError, TrackerError) as exc:
+            if not self._moved:
+                status, reason = "failed", f"refused before moving: {exc}"
+            else:
+                status, reason = "failed", self._where(k, str(exc))
+        except Exception as exc:
+            # Anything else (a callback that raised, a bug) ends the run too, data kept.
             if self._stop.is_set():
                 status, reason = "aborted", self._where(k, self._stop_reason)
             else:
-                status, reason = "failed", self._where(k, str(exc))
+                what = (
+                    str(exc)
+                    if isinstance(exc, PhantomError | TrackerError)
+                    else f"{type(exc).__name__}: {exc}"
+                )
+                status, reason = "failed", self._where(k, what)
                 if not isinstance(exc, PhantomFault):  # a fault has stopped it already
                     with contextlib.suppress(PhantomError):
                         self.phantom.stop()

@@ -241,3 +241,22 @@ def test_serial_exception_on_write_is_a_disconnection(rig) -> None:
     with pytest.raises(PhantomDisconnected):
         drv.status()
     assert isinstance(drv._port, serial.SerialBase)
+
+
+def test_vendor_drivers_are_found_by_scheme() -> None:
+    from app.hardware import phantom as pkg
+
+    with pytest.raises(PhantomError, match=r"no phantom driver for acme:// \(expected"):
+        open_phantom("acme://10.0.0.5")
+    clock = SimClock()
+    sim = PhantomSimulator(G, clock=clock)
+    host, port = sim.serve_tcp()
+    pkg.DRIVERS["labrig"] = lambda url, geometry, clk: SerialPhantom(
+        f"socket://{host}:{port}", geometry, clock=clk
+    )
+    try:
+        with open_phantom("labrig://bench-2", clock=clock) as ph:  # type: ignore[attr-defined]
+            assert ph.identify().startswith("trackqa-sim")
+    finally:
+        del pkg.DRIVERS["labrig"]
+        sim.close()

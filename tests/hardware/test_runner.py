@@ -243,3 +243,19 @@ def test_open_tracker_errors() -> None:
         open_tracker("usb:3")
     with pytest.raises(TrackerError, match="before start"):
         open_tracker("sim:polaris-like").read()
+
+
+def test_a_failing_callback_ends_the_run_with_data_kept(opened) -> None:
+    ph, clock = opened()
+    tracker = open_tracker("sim:polaris-like", phantom=ph, clock=clock)
+
+    def on_pose(rec: PoseRecord) -> None:
+        if rec.index == 1:
+            raise RuntimeError("disk full")
+
+    res = TrajectoryRunner(ph, tracker, QUICK, clock=clock, on_pose=on_pose).run()
+    assert res.status == "failed"
+    assert res.reason == "RuntimeError: disk full at pose 2 of 25 (CT02)"
+    assert len(res.poses) == 2  # the record was taken before the callback failed
+    assert ph.status().fault_code == 1
+    assert_no_lost_frames(res, 8.0)

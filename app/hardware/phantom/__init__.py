@@ -9,12 +9,16 @@
 * anything else (``/dev/ttyUSB0``, ``socket://host:port``, ``loop://``, a pty path) goes to
   ``serial.serial_for_url``.
 
-A vendor driver is one new module here with a class implementing :class:`Phantom`, plus
-one line in :data:`DRIVERS` choosing it by URL scheme.
+A vendor driver is one new module, ``app/hardware/phantom/driver_<scheme>.py``, with a
+class implementing :class:`Phantom` and a function ``open_url(url, geometry, clock) ->
+Phantom``; URLs ``<scheme>://...`` then reach it (``hexamotion://10.0.0.5`` →
+``driver_hexamotion``). Code that builds its own drivers can also register a factory in
+:data:`DRIVERS`.
 """
 
 from __future__ import annotations
 
+import importlib
 from collections.abc import Callable
 from urllib.parse import unquote, urlsplit
 
@@ -107,4 +111,19 @@ def open_phantom(
     scheme = urlsplit(url).scheme
     if scheme in DRIVERS:
         return DRIVERS[scheme](url, geometry, clock)
+    if scheme and scheme not in _PYSERIAL_SCHEMES and scheme.isidentifier():
+        try:
+            module = importlib.import_module(f"app.hardware.phantom.driver_{scheme}")
+        except ModuleNotFoundError as exc:
+            if exc.name != f"app.hardware.phantom.driver_{scheme}":
+                raise
+            raise PhantomError(
+                f"no phantom driver for {scheme}:// (expected app/hardware/phantom/"
+                f"driver_{scheme}.py); serial ports are /dev/..., socket://, loop://"
+            ) from None
+        return module.open_url(url, geometry, clock)
     return SerialPhantom(url, geometry, clock=clock)
+
+
+#: URL schemes that pyserial's serial_for_url handles itself
+_PYSERIAL_SCHEMES = frozenset({"socket", "loop", "rfc2217", "spy", "hwgrep", "alt", "cp2110"})
