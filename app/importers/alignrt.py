@@ -43,6 +43,7 @@ DEVICE_AXES: tuple[str, ...] = ("LAT", "LNG", "VRT")
 #: Rotation columns in the order of the assumed Euler sequence (about LAT, LNG, VRT).
 ROTATION_COLUMNS: tuple[str, ...] = ("PITCH", "ROLL", "RTN")
 INVALID_THRESHOLD = 999.0
+EXPECTED_HEADER_LINES = 11
 _UNIT_TO_MM = {"mm": 1.0, "cm": 10.0}
 _COLUMN = re.compile(r"^\s*D\.(\w+)\s*\(\s*(\w+)\s*\)\s*$", re.IGNORECASE)
 _TIME = re.compile(r"^\s*elapsed\s+time\s*\(\s*(sec|s|ms)\s*\)\s*$", re.IGNORECASE)
@@ -139,6 +140,11 @@ def import_alignrt(
     quat = xyzw[:, [3, 0, 1, 2]]
 
     warnings = [axis_map.warning] if axis_map.warning else []
+    if len(meta) != EXPECTED_HEADER_LINES:
+        warnings.append(
+            f"{len(meta)} header lines before the column header, not the usual "
+            f"{EXPECTED_HEADER_LINES}: check that this is a real-time deltas file"
+        )
     units = {a: ("cm" if cols[a][1] == 10.0 else "mm") for a in DEVICE_AXES}
     frames = FrameSet(t_s=t_s, position_mm=position_mm, quat_wxyz=quat, valid=valid)
     return ImportResult(

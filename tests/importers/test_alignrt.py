@@ -57,6 +57,10 @@ def test_cm_and_mm_files_give_the_same_frames(truth) -> None:  # type: ignore[no
     assert cm.meta["units"] == {"LAT": "cm", "LNG": "cm", "VRT": "cm"}
     assert mm.meta["units"]["VRT"] == "mm"
     assert cm.meta["header"]["Patient Name"] == "value 0" and len(cm.meta["header"]) == 11
+    assert cm.warnings == ()
+    shorter = alignrt_text(t, d, "cm").split("\r\n", 2)[2]  # two header lines fewer
+    res = import_frames("alignrt", shorter, name="s.txt")
+    assert len(res.frames) == 40 and "9 header lines" in res.warnings[0]
     for res in (cm, mm):
         f = res.frames
         assert len(f) == 40 and res.n_invalid == 0
