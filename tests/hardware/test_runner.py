@@ -259,3 +259,12 @@ def test_a_failing_callback_ends_the_run_with_data_kept(opened) -> None:
     assert len(res.poses) == 2  # the record was taken before the callback failed
     assert ph.status().fault_code == 1
     assert_no_lost_frames(res, 8.0)
+
+
+def test_open_tracker_dispatches_igtl_lazily() -> None:
+    from app.hardware.trackers.base import TrackerSource
+    from app.hardware.trackers.igtl import IGTLSource
+
+    src = open_tracker("igtl://127.0.0.1:18944/ProbeToTracker", clock=SimClock())
+    assert isinstance(src, IGTLSource) and isinstance(src, TrackerSource)
+    src.close()
