@@ -374,11 +374,16 @@ def calibrate(
     method: str = "joint",
     reference: NDArray[np.float64] | None = None,
     frame_noise: Any = None,
+    pose_floor_mm: float = POSE_FLOOR_MM,
+    pose_floor_deg: float = POSE_FLOOR_DEG,
 ) -> Calibration:
     """Calibrate from the calibration poses of a session.
 
     ``reference`` (n, 6) is the pose of H' in H taken as truth for every row of ``poses``
     (the intended poses by default; the achieved ones when the phantom measured them).
+    ``frame_noise`` (a :class:`FrameNoise` or ``(position_mm, rotation_deg)``) overrides the
+    noise estimated from the within-dwell scatter; ``pose_floor_*`` is the phantom's
+    repeatability added to every pose mean's noise (0 for a perfect phantom).
     """
     if method not in METHODS:
         raise CalibrationError(f"unknown calibration method {method!r}; use one of {METHODS}")
@@ -472,8 +477,8 @@ def calibrate(
         R_ref=R_ref,
         pos=pos,
         rot=rot,
-        Wp=_whitening(cov_p, n, POSE_FLOOR_MM),
-        Wr=_whitening(cov_r, n, np.deg2rad(POSE_FLOOR_DEG)),
+        Wp=_whitening(cov_p, n, pose_floor_mm),
+        Wr=_whitening(cov_r, n, np.deg2rad(pose_floor_deg)),
     )
     x0 = np.concatenate([np.zeros(3), delta_AM, delta_HN, np.zeros(3)])
     everything = np.ones(len(u), dtype=bool)
@@ -555,4 +560,58 @@ def _residuals(cal: Calibration, means: PoseMeans, used: NDArray[np.int64]) -> d
         "rotation_rms_deg": float(np.sqrt(np.mean(r_mag**2))),
         "rotation_max_deg": float(np.max(r_mag)),
         "poses": entries,
+    }
+
+
+def cramer_rao_bound(
+    reference: ArrayLike,
+    phases: tuple[str, ...] | list[str],
+    n_frames: ArrayLike,
+    noise: FrameNoise,
+    R_HA: Rotation,
+    delta_AM_mm: ArrayLike,
+    delta_HN_mm: ArrayLike,
+    R_AM: Rotation,
+) -> dict[str, float]:
+    """Cramér–Rao bound of the calibration for white frame noise, at a known truth.
+
+    The Fisher information of the joint model (positions and orientations of every
+    calibration pose, ``n_frames`` frames each, no phantom error) is ``JᵀJ`` of the whitened
+    residuals; its inverse bounds the covariance of any unbiased estimator. Returns the RMS
+    norms ``sqrt(trace)``: ``R_HA_deg``, ``delta_HN_mm``, ``delta_AM_mm``, ``R_AM_deg``.
+    """
+    ref = np.asarray(reference, dtype=float).reshape(-1, 6)
+    keep = np.array([p in (CAL_T, CAL_R) for p in phases])
+    ref = ref[keep]
+    n = np.asarray(n_frames, dtype=np.int64)[keep]
+    R_ref = Rotation.from_euler(EULER_SEQ, ref[:, 3:], degrees=True)
+    d_AM = np.asarray(delta_AM_mm, dtype=float)
+    d_HN = np.asarray(delta_HN_mm, dtype=float)
+    R_AH = R_HA.inv()
+    pos = d_AM + R_AH.apply(ref[:, :3] + R_ref.apply(d_HN) - d_HN)
+    rot = R_AH * R_ref * R_HA * R_AM
+    model = _Model(
+        R_HA0=R_HA,
+        R_AM0=R_AM,
+        delta=ref[:, :3],
+        R_ref=R_ref,
+        pos=pos,
+        rot=rot,
+        Wp=_whitening(np.diag(noise.position_mm**2), n, 0.0),
+        Wr=_whitening(np.diag(np.deg2rad(noise.rotation_deg) ** 2), n, 0.0),
+    )
+    x = np.concatenate([np.zeros(3), d_AM, d_HN, np.zeros(3)])
+    everything = np.ones(len(ref), dtype=bool)
+    J = _jacobian(lambda z: model.residuals(z, everything), x, slice(0, 12), 1e-6)
+    cov = np.linalg.inv(J.T @ J)
+
+    def norm(sl: slice, deg: bool = False) -> float:
+        v = float(np.sqrt(np.trace(cov[sl, sl])))
+        return float(np.rad2deg(v)) if deg else v
+
+    return {
+        "R_HA_deg": norm(slice(0, 3), True),
+        "delta_AM_mm": norm(slice(3, 6)),
+        "delta_HN_mm": norm(slice(6, 9)),
+        "R_AM_deg": norm(slice(9, 12), True),
     }
