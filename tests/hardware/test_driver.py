@@ -87,7 +87,7 @@ def test_out_of_range_pose_is_refused_with_no_byte_sent(rig) -> None:
         drv.move_to([0.0, 0.0, 70.0, 0.0, 0.0, 0.0])
     with pytest.raises(PhantomLimitError):
         drv.check_reachable(np.array([[0, 0, 0, 0, 0, 0], [0, 0, 0, 30.0, 0, 0]]))
-    assert sim.received == before and sim.moves_received == 0
+    assert list(sim.received) == before and sim.moves_received == 0
 
 
 def test_simulator_refuses_out_of_stroke_lengths_itself(rig) -> None:

@@ -24,6 +24,7 @@ import select
 import socket
 import threading
 import tty
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -135,8 +136,8 @@ class PhantomSimulator:
         self._pending: tuple[float, int] | None = None  # (time, code) a fault will latch
         self.commands_received = 0
         self.moves_received = 0
-        #: every raw line received, in order (for tests and debugging)
-        self.received: list[bytes] = []
+        #: the latest raw lines received, in order (for tests and debugging)
+        self.received: deque[bytes] = deque(maxlen=100_000)
         self._servers: list[threading.Thread] = []
         self._shutdown = threading.Event()
         self._sockets: list[socket.socket] = []
@@ -183,8 +184,8 @@ class PhantomSimulator:
         t = self.clock.now()
         start = self._now_lengths()
         self._cut(t)
-        err = np.clip(self._rng.normal(0.0, self.actuator_error_mm, 6), -3, 3)
-        actual = target + err * (self.actuator_error_mm > 0)
+        # Gaussian actuator error, clipped at 3σ: a real controller's in-position window
+        actual = target + np.clip(self._rng.normal(size=6), -3.0, 3.0) * self.actuator_error_mm
         dur = (np.max(np.abs(actual - start)) / self.strut_speed_mm_s + self.accel_time_s) / (
             self.speed
         )
