@@ -10,7 +10,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from app.core.calibration import CalibrationError, calibrate
+from app.core.calibration import CalibrationError, FrameNoise, calibrate, cramer_rao_bound
 from app.core.data import FrameSet
 from app.core.protocols import Protocol, ProtocolPose, get_protocol
 from app.core.simulator import Extrinsics, TrackerPreset, simulate_session
@@ -239,3 +239,25 @@ def test_too_few_valid_poses_is_refused():
     frames = dataclasses.replace(s.frames, valid=valid)
     with pytest.raises(CalibrationError, match="with valid frames: 2 translation"):
         calibrate(s.poses, frames)
+
+
+@pytest.mark.parametrize(
+    ("kind", "pos_mm", "rot_deg", "fps", "bound_deg", "bound_mm"),
+    [("ir", 0.05, 0.03, 8.0, 0.013, 0.08), ("surface", 0.3, 0.06, 4.0, 0.08, 0.64)],
+)
+def test_cramer_rao_bound_matches_the_notes(kind, pos_mm, rot_deg, fps, bound_deg, bound_mm):
+    """paper-2016, 15 s dwell: the notes quote 0.013° / 0.08 mm (IR), 0.08° / 0.64 mm."""
+    proto = get_protocol("paper-2016")
+    truth = Extrinsics.random(kind, np.random.default_rng(9))
+    b = cramer_rao_bound(
+        proto.intended,
+        [p.phase for p in proto.poses],
+        np.full(len(proto), int(15 * fps)),
+        FrameNoise(np.full(3, pos_mm), np.full(3, rot_deg)),
+        truth.R_HA,
+        truth.delta_AM_mm,
+        truth.delta_HN_mm,
+        truth.R_AM,
+    )
+    assert b["R_HA_deg"] == pytest.approx(bound_deg, rel=0.1)
+    assert b["delta_HN_mm"] == pytest.approx(bound_mm, rel=0.1)
