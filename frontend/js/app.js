@@ -42,9 +42,9 @@ async function whoAmI() {
   who.textContent = state.user ? `${state.user.name ?? state.user.username} · ${state.user.role}` : "";
 }
 
-function loginForm(message) {
+function loginForm(problem) {
   const input = h("input", { type: "password", id: "token-input", autocomplete: "off", required: true });
-  const err = h("div");
+  const err = h("div", {}, problem ? errorBox(new Error(problem)) : null);
   const form = h("form", { class: "panel", onsubmit: async (ev) => {
     ev.preventDefault();
     err.replaceChildren();
@@ -55,7 +55,7 @@ function loginForm(message) {
     } catch (e) { err.replaceChildren(errorBox(e)); }
   } },
   h("h1", {}, "Sign in"),
-  h("p", {}, message || "Open the login link that `trackqa serve` printed, or paste an API token."),
+  h("p", {}, "Open the login link that `trackqa serve` printed, or paste an API token."),
   h("div", { class: "row" }, h("label", { class: "grow" }, "API token", input),
     h("button", { class: "primary", type: "submit" }, "Sign in")),
   err);

@@ -183,17 +183,16 @@ def dash(server: Server, browser: object) -> Iterator[Dashboard]:
         context.close()
 
 
-def wait_for_demo(d: Dashboard, min_points: int = 20) -> list[dict]:
-    """Wait until the demo backfill has given every device some history."""
+def wait_for_demo(d: Dashboard) -> list[dict]:
+    """Wait until the demo backfill is done (the server logs it), then list the devices."""
     deadline = time.monotonic() + DEMO_TIMEOUT_S
-    while True:
-        devices = d.api("devices")
-        devices = devices["items"] if isinstance(devices, dict) else devices
-        counts = [
-            len(d.api(f"devices/{x['id']}/trends?metric=max_rmse.si_mm")["points"]) for x in devices
-        ]
-        if len(devices) >= 3 and min(counts) >= min_points:
-            return devices
+    while not any("demo data ready" in line for line in d.server.output):
+        if any("demo seeding failed" in line for line in d.server.output):
+            pytest.fail(f"the demo backfill failed:\n{d.server.log()}")
         if time.monotonic() > deadline:
-            pytest.fail(f"demo history incomplete after {DEMO_TIMEOUT_S} s: {counts} points")
-        time.sleep(1.0)
+            pytest.fail(f"the demo backfill did not finish in {DEMO_TIMEOUT_S} s")
+        time.sleep(0.5)
+    devices = d.api("devices")
+    devices = devices["items"] if isinstance(devices, dict) else devices
+    assert len(devices) >= 3, devices
+    return devices
