@@ -1,0 +1,253 @@
+"""Service benchmark: API latency on a large database, and import throughput.
+
+* Latency, p50 and p95, through the real app (``create_app``) and an HTTP test client, of
+  the device list, one session's result document (a full ``paper-2016`` analysis) and a
+  year-long trend, with 20 devices × 10 years of daily sessions and results in the
+  database (inserted in bulk; the historical result documents are trimmed to their
+  verdict, while their summaries, which the trends read, are complete).
+* Import throughput in frames/s: a ``paper-2016`` recording through
+  ``POST /devices/{id}/imports`` (CSV parse, storage, analysis), and through
+  ``import_session`` directly.
+
+``TRACKQA_BENCH_DATABASE_URL`` points it at another (empty) database, e.g. PostgreSQL;
+the default is a temporary SQLite file.
+"""
+
+from __future__ import annotations
+
+import copy
+import datetime as dt
+import os
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+N_DEVICES = 20
+N_YEARS = 10
+N_REQUESTS = 200
+BATCH = 5000
+
+
+def _percentiles(samples_s: list[float]) -> dict[str, float]:
+    ms = np.array(samples_s) * 1000.0
+    return {
+        "p50_ms": float(np.percentile(ms, 50)),
+        "p95_ms": float(np.percentile(ms, 95)),
+        "n": len(ms),
+    }
+
+
+def _daily_summary_template() -> tuple[dict[str, Any], dict[str, Any]]:
+    """A real daily-quick result document and its summary, to vary per day."""
+    from app.core.analysis import TrackingQA
+    from app.core.protocols import get_protocol
+    from app.core.simulator import simulate_session
+    from app.storage.repository import summarize
+
+    sim = simulate_session(get_protocol("daily-quick"), "polaris-like", seed=1)
+    doc = TrackingQA(sim.poses, sim.frames).results().to_dict()
+    return doc, summarize(doc)
+
+
+def _bulk_history(db: Any, today: dt.date) -> tuple[list[int], int]:
+    """20 devices × 10 years of daily completed sessions with results, inserted in bulk."""
+    from sqlalchemy import insert
+
+    from app.core.protocols import get_protocol
+    from app.storage.models import AnalysisResult, Device, QASession
+
+    doc, summary = _daily_summary_template()
+    profile = doc["profile"]
+    protocol_snapshot = get_protocol("daily-quick").to_dict()
+    days = N_YEARS * 365
+    rng = np.random.default_rng(7)
+    keys = list(summary)
+    base = np.array([summary[k] for k in keys])
+    with db.transaction() as s:
+        s.execute(
+            insert(Device),
+            [
+                {"id": i + 1, "name": f"bench device {i + 1:02d}", "kind": "ir",
+                 "vendor": "", "model": "", "serial": "", "room": "", "active": True,
+                 "tracker_source": "sim:polaris-like", "created_at": dt.datetime.now(dt.UTC)}
+                for i in range(N_DEVICES)
+            ],
+        )  # fmt: skip
+    sid = 0
+    sessions: list[dict[str, Any]] = []
+    results: list[dict[str, Any]] = []
+
+    def flush() -> None:
+        with db.transaction() as s:
+            s.execute(insert(QASession), sessions)
+            s.execute(insert(AnalysisResult), results)
+        sessions.clear()
+        results.clear()
+
+    for dev in range(1, N_DEVICES + 1):
+        factors = rng.lognormal(0.0, 0.15, size=(days, len(keys)))
+        for d in range(days):
+            sid += 1
+            at = dt.datetime.combine(
+                today - dt.timedelta(days=days - d), dt.time(7, 30), tzinfo=dt.UTC
+            )
+            values = dict(zip(keys, (base * factors[d]).tolist(), strict=True))
+            status = "ok" if values.get("max_rmse.si_mm", 0) < 0.5 else "tolerance"
+            sessions.append(
+                {"id": sid, "device_id": dev, "phantom_id": None,
+                 "protocol_name": "daily-quick", "protocol_version": 1,
+                 "profile_name": "srs", "profile_version": 1, "created_at": at,
+                 "started_at": at, "finished_at": at + dt.timedelta(minutes=4),
+                 "conditions": {"room_lights": "on"}, "analysis_options": {},
+                 "status": "completed", "source": "import",
+                 "idempotency_key": f"bench-{d}"}
+            )  # fmt: skip
+            results.append(
+                {"id": sid, "session_id": sid, "created_at": at + dt.timedelta(minutes=4),
+                 "software_version": "0.1.0", "method": "joint", "reference": "intended",
+                 "document": {"schema": doc["schema"], "verdict": {"status": status}},
+                 "summary": values, "verdict_status": status, "profile_name": "srs",
+                 "profile_version": 1, "protocol_snapshot": protocol_snapshot,
+                 "profile_snapshot": profile, "is_current": True}
+            )  # fmt: skip
+            if len(sessions) >= BATCH:
+                flush()
+    if sessions:
+        flush()
+    return list(range(1, N_DEVICES + 1)), sid
+
+
+def _fix_sequences(db: Any) -> None:
+    """After explicit ids, move PostgreSQL's id sequences past them."""
+    if db.dialect != "postgresql":
+        return
+    from sqlalchemy import text
+
+    with db.transaction() as s:
+        for table in ("devices", "qa_sessions", "analysis_results"):
+            s.execute(
+                text(
+                    f"SELECT setval(pg_get_serial_sequence('{table}', 'id'), "
+                    f"(SELECT MAX(id) FROM {table}))"
+                )
+            )
+
+
+def _time(client: Any, url: str, headers: dict[str, str], n: int) -> list[float]:
+    out = []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        r = client.get(url, headers=headers)
+        out.append(time.perf_counter() - t0)
+        if r.status_code != 200:
+            raise RuntimeError(f"GET {url}: {r.status_code} {r.text[:200]}")
+    return out
+
+
+def run() -> dict[str, Any]:
+    from fastapi.testclient import TestClient
+
+    from app.api import create_app
+    from app.api.tokens import issue_token
+    from app.core.protocols import get_protocol
+    from app.core.simulator import simulate_session
+    from app.importers.csvfiles import frames_csv_text, poses_csv_text
+    from app.jobs.worker import import_session
+    from app.settings import Settings
+    from app.storage.db import Database, init_db
+    from app.storage.models import User
+
+    out: dict[str, Any] = {}
+    with tempfile.TemporaryDirectory(prefix="trackqa-bench-") as tmp:
+        url = os.environ.get("TRACKQA_BENCH_DATABASE_URL") or f"sqlite:///{Path(tmp) / 'b.db'}"
+        init_db(url)
+        db = Database(url)
+        t0 = time.perf_counter()
+        device_ids, n_sessions = _bulk_history(db, dt.datetime.now(dt.UTC).date())
+        _fix_sequences(db)
+        out["bulk_insert"] = {
+            "sessions": n_sessions,
+            "s": time.perf_counter() - t0,
+        }
+
+        # One realistic full-size result, and the import throughput without HTTP.
+        sim = simulate_session(get_protocol("paper-2016"), "polaris-like", seed=3)
+        t0 = time.perf_counter()
+        outcome = import_session(db, device_id=device_ids[0], poses=sim.poses, frames=sim.frames)
+        direct_s = time.perf_counter() - t0
+        assert outcome.status == "completed", outcome
+        out["import_direct"] = {
+            "frames": len(sim.frames),
+            "s": direct_s,
+            "frames_per_s": len(sim.frames) / direct_s,
+        }
+        with db.transaction() as s:
+            user = User(name="bench", role="admin", active=True)
+            s.add(user)
+            s.flush()
+            secret, _ = issue_token(s, user)
+        db.dispose()
+
+        settings = Settings(database_url=url, start_worker=False, demo=False)
+        headers = {"Authorization": f"Bearer {secret}"}
+        today = dt.datetime.now(dt.UTC)
+        year_ago = (today - dt.timedelta(days=365)).isoformat()
+        with TestClient(create_app(settings)) as client:
+            dev = device_ids[N_DEVICES // 2]
+            trend_url = (
+                f"/api/v1/devices/{dev}/trends?metric=max_rmse.si_mm"
+                f"&from={year_ago.replace('+00:00', 'Z')}"
+            )
+            r = client.get(trend_url, headers=headers)
+            n_points = len(r.json()["points"])
+            assert 360 <= n_points <= 366, n_points
+            cases = {
+                "device list": "/api/v1/devices",
+                "session result (paper-2016)": f"/api/v1/sessions/{outcome.session_id}/result",
+                f"year-long trend ({n_points} points)": trend_url,
+            }
+            for name, path in cases.items():
+                _time(client, path, headers, 5)  # warm-up
+                out[name] = _percentiles(_time(client, path, headers, N_REQUESTS))
+
+            # Import over HTTP: CSV upload, parse, store, analyse.
+            files = {
+                "poses": ("poses.csv", poses_csv_text(sim.poses).encode(), "text/csv"),
+                "frames": ("frames.csv", frames_csv_text(sim.frames).encode(), "text/csv"),
+            }
+            samples = []
+            for _ in range(3):
+                t0 = time.perf_counter()
+                r = client.post(
+                    f"/api/v1/devices/{device_ids[1]}/imports", files=copy.deepcopy(files),
+                    headers=headers,
+                )  # fmt: skip
+                samples.append(time.perf_counter() - t0)
+                if r.status_code not in (200, 201, 202):
+                    raise RuntimeError(f"import: {r.status_code} {r.text[:300]}")
+            best = min(samples)
+            out["import_http"] = {
+                "frames": len(sim.frames),
+                "s": best,
+                "frames_per_s": len(sim.frames) / best,
+            }
+
+    print(f"service: {N_DEVICES} devices × {N_YEARS} years = {n_sessions} sessions "
+          f"(bulk insert {out['bulk_insert']['s']:.1f} s), {N_REQUESTS} requests each")  # fmt: skip
+    for name, v in out.items():
+        if "p50_ms" in v:
+            print(f"  GET {name:<36} p50 {v['p50_ms']:7.2f} ms   p95 {v['p95_ms']:7.2f} ms")
+    for name in ("import_http", "import_direct"):
+        v = out[name]
+        print(
+            f"  {name.replace('_', ' '):<40} {v['frames_per_s']:9.0f} frames/s "
+            f"({v['frames']} frames in {v['s']:.2f} s)"
+        )
+    return out
+
+
+if __name__ == "__main__":
+    run()
