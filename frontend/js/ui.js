@@ -19,7 +19,7 @@ export const STATUS = {
   ok: { icon: "✔", text: "OK" },
   tolerance: { icon: "▲", text: "Tolerance" },
   action: { icon: "✖", text: "Action" },
-  overdue: { icon: "⏰", text: "Overdue" },
+  overdue: { icon: "◷", text: "Overdue" },
   pending: { icon: "○", text: "Not done today" },
   none: { icon: "–", text: "Not judged" },
   failed: { icon: "✖", text: "Failed" },

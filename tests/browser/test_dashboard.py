@@ -160,10 +160,12 @@ def test_result_page_draws_the_3d_plot_and_the_coloured_rmse_table(
         expected = 3 + (1 if len(tracked) < len(in_state) else 0)
         traces = page.evaluate(
             "document.getElementById('plot3d').data.map(t => "
-            "({name: t.name, n: t.x.length, symbol: t.marker && t.marker.symbol}))"
+            "({name: t.name, n: t.x.length, mode: t.mode, text: t.text,"
+            " symbol: t.marker && t.marker.symbol}))"
         )
         assert len(traces) == expected, traces
-        assert traces[0]["n"] == len(in_state) and traces[0]["symbol"] == "x"
+        assert traces[0]["n"] == len(in_state)
+        assert traces[0]["mode"] == "text" and set(traces[0]["text"]) == {"×"}
         assert traces[1]["n"] == len(tracked) and traces[1]["symbol"] == "circle-open"
         assert traces[2]["n"] == 3 * len(tracked)  # one segment and a gap per error vector
     # Magnification moves the measured marker to intended + factor × error.
@@ -299,7 +301,9 @@ def test_import_through_the_form_creates_an_analysed_session(dash: Dashboard, tm
     s = dash.api(f"sessions/{sid}")
     assert s["device_id"] == devices[1]["id"] and s["source"] == "import"
     result = dash.api(f"sessions/{sid}/result")
-    assert result["verdict"]["status"] in done.inner_text().lower()
+    assert done.locator(".status").get_attribute("data-status") == result["verdict"]["status"]
+    shown = done.locator("#import-max-rmse td").all_inner_texts()
+    assert shown == [f"{result['evaluation']['max_rmse'][a]:.3f}" for a in AXES]
     dash.shot("import")
     page.click("#import-done a")
     page.wait_for_selector("#verdict")

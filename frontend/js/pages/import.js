@@ -1,6 +1,6 @@
 // Import recorded data: the CSV pair, PLUS .igs.mha or AlignRT deltas, with the device's mapping.
 import { get, items, request } from "../api.js";
-import { errorBox, h, loading, mount, statusBadge } from "../ui.js";
+import { AXES, AXIS_LABEL, errorBox, fmtNum, h, loading, mount, statusBadge } from "../ui.js";
 
 const FORMATS = [
   ["trackqa", "trackqa CSV pair (poses.csv + frames.csv)"],
@@ -68,12 +68,22 @@ export async function importPage(q) {
 }
 
 async function showResult(s, out) {
-  const id = s.id ?? s.session_id ?? s.session?.id;
-  let verdict = s.verdict?.status ?? s.verdict ?? null;
-  if (!verdict && id !== undefined) {
-    try { verdict = (await get(`sessions/${id}/result`)).verdict?.status ?? null; } catch { /* shown below as unknown */ }
-  }
-  out.replaceChildren(h("section", { class: "panel notice", id: "import-done", "data-session-id": id ?? "" },
-    h("p", {}, `Imported as session ${id}: `, verdict ? statusBadge(verdict) : statusBadge("none", "no verdict")),
-    h("a", { href: `#/sessions/${id}` }, "Open the result")));
+  const id = s.id;
+  let result = null;
+  let problem = null;
+  try { result = await get(`sessions/${id}/result`); } catch (e) { problem = e; }
+  const v = result?.verdict;
+  const max = result?.evaluation?.max_rmse ?? {};
+  const untracked = result?.evaluation?.untracked ?? [];
+  out.replaceChildren(h("section", { class: "panel", id: "import-done", "data-session-id": id },
+    h("h2", {}, `Imported as session ${id}`),
+    v ? h("div", { class: "verdict" }, h("span", { class: `big ${v.status}` }, statusBadge(v.status)),
+      h("span", {}, `${v.n_judged} poses judged against ${v.profile} v${v.profile_version}`)) : null,
+    v?.reasons?.length ? h("ul", { class: "reasons" }, v.reasons.map((r) => h("li", {}, r.message))) : null,
+    result ? h("div", { class: "table-wrap" }, h("table", { id: "import-max-rmse" },
+      h("thead", {}, h("tr", {}, AXES.map((a) => h("th", {}, `Max RMSE ${AXIS_LABEL[a]}`)))),
+      h("tbody", {}, h("tr", {}, AXES.map((a) => h("td", { class: "num" }, fmtNum(max[a]))))))) : null,
+    untracked.length ? h("p", { class: "error" }, `Untracked poses: ${untracked.join(", ")}`) : null,
+    problem ? errorBox(problem) : null,
+    h("p", {}, h("a", { href: `#/sessions/${id}` }, "Open the full result"))));
 }

@@ -84,7 +84,7 @@ async function sparkline(el, d, gen) {
   }
   await plot(el, [{ x: pts.map((p) => p.t), y: pts.map((p) => p.value), type: "scatter", mode: "lines",
     line: { width: 1.5, color: "#1f6feb" }, hovertemplate: "%{x}<br>%{y:.3f} mm<extra></extra>" }],
-  { margin: { l: 34, r: 4, t: 4, b: 16 }, height: 48, showlegend: false,
+  { margin: { l: 44, r: 4, t: 4, b: 4 }, height: 48, width: el.clientWidth || undefined, showlegend: false,
     xaxis: { visible: false }, yaxis: { title: { text: "" }, ticksuffix: " mm", nticks: 3, tickfont: { size: 9 } } },
   { staticPlot: false, displayModeBar: false });
 }

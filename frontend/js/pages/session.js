@@ -74,8 +74,11 @@ export function plotTraces(r, stateName, factor) {
   }
   const hover = tracked.map((p) => `${p.pose_id}<br>error LR ${fmtNum(p.error.lr_mm)} SI ${fmtNum(p.error.si_mm)} AP ${fmtNum(p.error.ap_mm)} mm<br>status ${p.status ?? "not judged"}`);
   const traces = [
-    { type: "scatter3d", mode: "markers", name: "intended (x)", ...xyz(poses, (p, k) => p.intended[k]),
-      marker: { symbol: "x", size: 5, color: "#24292f" }, text: poses.map((p) => p.pose_id), hovertemplate: "%{text}<br>intended<extra></extra>" },
+    // Plotly draws the 3D "x" marker with an emoji glyph that closed systems often lack, so
+    // the intended points are the plain text glyph "×", present in every font.
+    { type: "scatter3d", mode: "text", name: "intended (×)", ...xyz(poses, (p, k) => p.intended[k]),
+      text: poses.map(() => "×"), textfont: { size: 20, color: "#24292f" },
+      hovertext: poses.map((p) => `${p.pose_id}: intended`), hoverinfo: "text" },
     { type: "scatter3d", mode: "markers", name: `measured (o), error ×${factor}`, ...xyz(tracked, shown),
       marker: { symbol: "circle-open", size: 6, color: "#1f6feb" }, text: hover, hovertemplate: "%{text}<extra></extra>" },
     { type: "scatter3d", mode: "lines", name: `error ×${factor}`, ...seg, line: { color: "#cf222e", width: 4 }, hoverinfo: "skip" },
@@ -101,7 +104,7 @@ function plotPanel(r) {
     h("h2", {}, "Intended vs measured positions"),
     h("div", { class: "row" }, tabs, h("label", { class: "inline" }, "Magnify errors ×", factor)),
     h("div", { class: "plot plot3d", id: "plot3d", role: "img", "aria-label": "3D plot of intended and measured positions in mm" }),
-    h("p", { class: "small muted" }, "x: intended position · o: measured position with its error magnified by the factor · red: error vector."));
+    h("p", { class: "small muted" }, "×: intended position · o: measured position with its error magnified by the factor · red: error vector."));
 }
 
 async function drawPlot(r) {

@@ -15,7 +15,7 @@ export async function trendsPage(deviceId, q) {
     SIX.map((m) => h("option", { value: m }, `Max RMSE ${AXIS_LABEL[m.split(".")[1]]}`)),
     h("option", { value: "custom" }, "Other metric…"));
   const custom = h("input", { id: "trend-custom", placeholder: "e.g. table_i.iso.si_mm", hidden: true });
-  const from = h("input", { type: "date", id: "trend-from", value: q.get("from") ?? dateInput(new Date(Date.now() - 90 * 86400000)) });
+  const from = h("input", { type: "date", id: "trend-from", value: q.get("from") ?? dateInput(new Date(Date.now() - 60 * 86400000)) });
   const to = h("input", { type: "date", id: "trend-to", value: q.get("to") ?? dateInput(new Date()) });
   const out = h("div", { id: "trend-plots" });
   const redraw = () => draw(deviceId, metric.value === "custom" ? [custom.value.trim()].filter(Boolean) : metric.value === "six" ? SIX : [metric.value], from.value, to.value, out);
