@@ -15,6 +15,7 @@ from app import __version__
 from app.cli import CliError
 from app.core.clock import Clock, RealClock, ScaledClock, SimClock
 from app.core.protocols import Protocol, ProtocolError, get_protocol
+from app.hardware.phantom.base import FAULT_CODES
 from app.hardware.phantom.simulator import FAULT_SYNTAX
 
 # --------------------------------------------------------------------------- phantom-sim
@@ -135,12 +136,27 @@ def _cmd_acquire(args: argparse.Namespace) -> int:
     try:
         try:
             ident = phantom.identify()
+            status = phantom.status()
+            if status.fault and args.reset:
+                phantom.reset()
+            elif status.fault:
+                raise CliError(
+                    f"phantom reports {status}: {FAULT_CODES.get(status.fault_code, 'unknown')}; "
+                    "check it, then run again with --reset to clear the latch"
+                )
             tracker = open_tracker(args.tracker, phantom=phantom, clock=clock, seed=args.seed)
         except (PhantomError, TrackerError) as exc:
             raise CliError(str(exc)) from None
         try:
             result = _run_with_progress(
-                TrajectoryRunner, ProgressEvent, phantom, tracker, protocol, clock, args.quiet
+                TrajectoryRunner,
+                ProgressEvent,
+                phantom,
+                tracker,
+                protocol,
+                clock,
+                args.quiet,
+                speed,
             )
         finally:
             tracker.close()
@@ -158,6 +174,10 @@ def _cmd_acquire(args: argparse.Namespace) -> int:
         "phantom": {"url": args.phantom, "identify": ident},
         "tracker": {"spec": args.tracker, "seed": args.seed},
         "speed": "max" if speed == math.inf else speed,
+        "time_base": (
+            "t_s and the dwell windows are seconds on the acquisition clock"
+            + ("" if speed == 1.0 else " (virtual: simulated hardware run faster)")
+        ),
         "n_poses": len(result.poses),
         "n_planned": result.n_planned,
         "n_frames": len(result.frames),
@@ -182,9 +202,12 @@ def _cmd_acquire(args: argparse.Namespace) -> int:
 
 
 def _run_with_progress(  # type: ignore[no-untyped-def]
-    runner_cls, event_cls, phantom, tracker, protocol, clock, quiet: bool
+    runner_cls, event_cls, phantom, tracker, protocol, clock, quiet: bool, speed: float
 ):
-    """Run with a rich progress bar on stderr: poses done, phase and state, ETA."""
+    """Run with a rich progress bar on stderr: poses done, phase and state, ETA.
+
+    The ETA is wall-clock time: the runner's (virtual) estimate divided by ``speed``.
+    """
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
 
@@ -206,7 +229,7 @@ def _run_with_progress(  # type: ignore[no-untyped-def]
                 description=ev.pose_id,
                 phase=ev.phase,
                 state=ev.state,
-                eta=_fmt_s(ev.eta_s),
+                eta="-" if speed == math.inf else _fmt_s(ev.eta_s / speed),
             )
 
         runner = runner_cls(phantom, tracker, protocol, clock=clock, on_progress=on_progress)
@@ -277,4 +300,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[ty
     )
     a.add_argument("--seed", type=int, default=None, help="seed of the simulated tracker")
     a.add_argument("--quiet", action="store_true", help="no progress bar")
+    a.add_argument(
+        "--reset", action="store_true", help="clear a latched stop or fault before starting"
+    )
     a.set_defaults(func=_cmd_acquire)

@@ -19,7 +19,7 @@ from app.core.analysis import TrackingQA
 from app.core.clock import RealClock, SimClock
 from app.core.protocols import get_protocol
 from app.core.simulator import simulate_session
-from app.hardware.phantom import SerialPhantom, open_phantom
+from app.hardware.phantom import PhantomSimulator, SerialPhantom, open_phantom
 from app.hardware.runner import TrajectoryRunner
 from app.hardware.trackers import open_tracker
 from app.importers.csvfiles import read_frames_csv, read_poses_csv
@@ -175,3 +175,43 @@ def test_phantom_sim_command_errors(capsys) -> None:
     assert "expected socket://HOST:PORT" in capsys.readouterr().err
     assert main(["phantom-sim", "--pty", "--fault", "boom@1"]) == 2
     assert "bad fault 'boom@1'" in capsys.readouterr().err
+
+
+def test_acquire_from_a_socket_phantom_with_a_json_protocol(tmp_path: Path, capsys) -> None:
+    # A phantom on a plain socket:// URL is "real hardware" to the CLI: real time, no
+    # --speed; the sim: tracker then watches the encoder read-back. The simulator runs its
+    # moves 20 times faster so that this stays short.
+    proto_file = tmp_path / "two.json"
+    proto_file.write_text(
+        json.dumps(
+            {
+                "name": "two-poses",
+                "dwell_s": 0.3,
+                "settle_margin_s": 0.0,
+                "poses": [
+                    {"pose_id": "A", "phase": "evaluation", "lr_mm": 2.0},
+                    {"pose_id": "B", "phase": "evaluation", "yaw_deg": 1.0},
+                ],
+            }
+        )
+    )
+    sim = PhantomSimulator(speed=20.0, seed=4)
+    host, port = sim.serve_tcp()
+    url = f"socket://{host}:{port}"
+    args = ["acquire", "--phantom", url, "--tracker", "sim:polaris-like", "--protocol",
+            str(proto_file), "--out", str(tmp_path / "run"), "--quiet"]  # fmt: skip
+    try:
+        with SerialPhantom(url) as drv:
+            drv.stop()  # left latched by an earlier session
+        assert main(args) == 2
+        err = capsys.readouterr().err
+        assert "phantom reports fault 1: stopped" in err and "--reset" in err
+        assert main([*args, "--reset"]) == 0
+        assert capsys.readouterr().out.startswith("completed: 2 of 2 poses")
+    finally:
+        sim.close()
+    poses = read_poses_csv(tmp_path / "run" / "poses.csv")
+    frames = read_frames_csv(tmp_path / "run" / "frames.csv")
+    assert poses.pose_id == ("A", "B")
+    np.testing.assert_allclose(poses.achieved, [[2, 0, 0, 0, 0, 0], [0, 0, 0, 0, 0, 1]], atol=0.2)
+    assert len(frames) >= 2 * 0.3 * 8

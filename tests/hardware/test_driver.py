@@ -260,3 +260,24 @@ def test_vendor_drivers_are_found_by_scheme() -> None:
     finally:
         del pkg.DRIVERS["labrig"]
         sim.close()
+
+
+@pytest.mark.parametrize(
+    ("raw", "reply"),
+    [
+        (b"STATUS*00\n", "ERR 1 checksum mismatch"),
+        (b"STATUS\n", "ERR 2 line 'STATUS' has no checksum suffix"),
+        (proto.encode_line("JUMP"), "ERR 2 unknown command 'JUMP'"),
+        (proto.encode_line("MOVE 1 2 3"), "ERR 2 MOVE: expected 6 strut lengths, got 3"),
+        (proto.encode_line("MOVE 200 200 200 200 200 nan"), "ERR 2 MOVE: strut 6 length 'nan'"),
+        (b"X" * 300 + b"\n", "ERR 5 line too long"),
+        (b"Y" * 300, "ERR 5 line too long"),  # no newline at all
+    ],
+)
+def test_simulator_answers_bad_commands_with_error_codes(rig, raw: bytes, reply: str) -> None:
+    sim, drv = rig()
+    drv._port.write(raw)
+    body = proto.decode_line(drv._port.read_until(b"\n"))
+    assert body.startswith(reply)
+    assert drv.status().idle  # and carries on
+    assert sim.moves_received == 0

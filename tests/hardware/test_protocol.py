@@ -51,9 +51,9 @@ def test_decode_accepts_crlf_and_lower_case_checksum() -> None:
     ("raw", "message"),
     [
         (b"STATUS IDLE*30", "truncated"),
-        (b"STATUS IDLE\n", "no '\\*XX' checksum"),
-        (b"STATUS IDLE*3\n", "no '\\*XX' checksum"),
-        (b"STATUS IDLE*ZZ\n", "no '\\*XX' checksum"),
+        (b"STATUS IDLE\n", "has no checksum suffix"),
+        (b"STATUS IDLE*3\n", "has no checksum suffix"),
+        (b"STATUS IDLE*ZZ\n", "has no checksum suffix"),
         (b"STATUS IDLE*31\n", "checksum mismatch"),
         (b"STATUS \xff*00\n", "non-ASCII"),
         (b"STA\tTUS*00\n", "printable ASCII"),

@@ -72,7 +72,9 @@ def decode_line(raw: bytes) -> str:
         raise ProtocolError(f"non-ASCII bytes in line {raw[:40]!r}") from None
     body, sep, cs = text.rpartition("*")
     if not sep or len(cs) != 2 or not re.fullmatch(r"[0-9A-Fa-f]{2}", cs):
-        raise ProtocolError(f"line {text[:40]!r} has no '*XX' checksum")
+        raise ProtocolError(
+            f"line {text[:40]!r} has no checksum suffix (a star and two hex digits)"
+        )
     if not _BODY_RE.fullmatch(body) or "*" in body:
         raise ProtocolError(f"line {text[:40]!r}: body must be printable ASCII without '*'")
     if checksum(body) != cs.upper():
