@@ -152,3 +152,21 @@ def test_demo_and_console_script():
     )  # fmt: skip
     assert "RMSE per position" in out.stdout and "Verdict (srs v1" in out.stdout
     assert "hidden truth" in out.stdout
+
+
+def test_simulate_a_user_protocol(tmp_path, capsys):
+    from app.core.protocols import get_protocol
+
+    data = get_protocol("daily-quick").to_dict() | {"name": "my-check", "dwell_s": 2.0}
+    data["builtin"] = False
+    proto = _write(
+        tmp_path / "mine.json", json.dumps({k: v for k, v in data.items() if k != "builtin"})
+    )
+    assert main(["simulate", "--protocol", str(proto), "--seed", "1", "--out", str(tmp_path)]) == 0
+    assert json.loads((tmp_path / "truth.json").read_text())["protocol"]["name"] == "my-check"
+    capsys.readouterr()
+    _write(tmp_path / "broken.json", "{")
+    assert (
+        main(["simulate", "--protocol", str(tmp_path / "broken.json"), "--out", str(tmp_path)]) == 2
+    )
+    assert "broken.json:1: not JSON" in capsys.readouterr().err

@@ -14,7 +14,7 @@ from app.cli import CliError
 from app.core.analysis import AnalysisError, AnalysisResult, TrackingQA
 from app.core.calibration import METHODS
 from app.core.data import FrameSet, PoseTable
-from app.core.protocols import BUILTIN_PROTOCOLS, ProtocolError, get_protocol
+from app.core.protocols import BUILTIN_PROTOCOLS, Protocol, ProtocolError, get_protocol
 from app.core.simulator import TRACKER_PRESETS, simulate_session
 from app.core.tolerances import BUILTIN_PROFILES, ToleranceError, ToleranceProfile
 from app.importers.csvfiles import (
@@ -32,7 +32,11 @@ def register(sub: Any) -> None:
         help="simulate a session with a tracker preset; writes poses.csv, frames.csv, truth.json",
     )
     p.add_argument("--tracker", default="polaris-like", choices=sorted(TRACKER_PRESETS))
-    p.add_argument("--protocol", default="paper-2016", help=", ".join(BUILTIN_PROTOCOLS))
+    p.add_argument(
+        "--protocol",
+        default="paper-2016",
+        help=f"{', '.join(BUILTIN_PROTOCOLS)} or a protocol JSON file",
+    )
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--out", required=True, help="output directory (created if missing)")
     p.add_argument(
@@ -142,11 +146,27 @@ def run_analysis(
 # --------------------------------------------------------------------------- commands
 
 
-def _cmd_simulate(args: argparse.Namespace) -> int:
+def _protocol(spec: str) -> Protocol:
+    """A built-in protocol by name, or a user protocol from a JSON file."""
+    if not spec.endswith(".json"):
+        try:
+            return get_protocol(spec)
+        except ProtocolError as exc:
+            raise CliError(str(exc)) from None
     try:
-        protocol = get_protocol(args.protocol)
+        data = json.loads(Path(spec).read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise CliError(f"{spec}: cannot read: {exc.strerror}") from None
+    except json.JSONDecodeError as exc:
+        raise CliError(f"{spec}:{exc.lineno}: not JSON ({exc.msg})") from None
+    try:
+        return Protocol.from_dict(data)
     except ProtocolError as exc:
-        raise CliError(str(exc)) from None
+        raise CliError(f"{spec}: {exc}") from None
+
+
+def _cmd_simulate(args: argparse.Namespace) -> int:
+    protocol = _protocol(args.protocol)
     out = Path(args.out)
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -193,10 +213,7 @@ def _cmd_analyze(args: argparse.Namespace) -> int:
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    try:
-        protocol = get_protocol(args.protocol)
-    except ProtocolError as exc:
-        raise CliError(str(exc)) from None
+    protocol = _protocol(args.protocol)
     profile = _profile(args.profile)
     print(
         f"Simulating {protocol.name} ({len(protocol)} poses) with a {args.tracker} tracker "

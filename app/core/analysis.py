@@ -167,8 +167,24 @@ class TrackingQA:
             raise AnalysisError("the session has no poses")
         if len(frames) == 0:
             raise AnalysisError("the session has no tracker frames")
+        if not np.all(np.isfinite(frames.t_s)):
+            k = int(np.flatnonzero(~np.isfinite(frames.t_s))[0])
+            raise AnalysisError(f"frame {k}: time is not a finite number")
         if len(frames) > 1 and np.any(np.diff(frames.t_s) <= 0):
-            raise AnalysisError("frame times must strictly increase")
+            k = int(np.flatnonzero(np.diff(frames.t_s) <= 0)[0]) + 1
+            raise AnalysisError(f"frame {k}: frame times must strictly increase")
+        v = frames.valid
+        finite = np.isfinite(frames.position_mm).all(axis=1) & np.isfinite(frames.quat_wxyz).all(
+            axis=1
+        )
+        norm = np.linalg.norm(np.where(np.isfinite(frames.quat_wxyz), frames.quat_wxyz, 0), axis=1)
+        bad = v & (~finite | (np.abs(norm - 1.0) > 1e-3))
+        if bad.any():
+            k = int(np.flatnonzero(bad)[0])
+            raise AnalysisError(
+                f"frame {k} (t = {frames.t_s[k]:g} s) is marked valid but holds NaN or a "
+                "non-unit quaternion"
+            )
         for phase in (CAL_T, CAL_R, EVALUATION):
             if not poses.mask(phase).any():
                 raise AnalysisError(f"the session has no {phase} poses")

@@ -194,3 +194,17 @@ def test_bad_options_are_refused():
         TrackingQA(s.poses, s.frames, profile="lenient")
     with pytest.raises(AnalysisError, match="min_valid_fraction"):
         TrackingQA(s.poses, s.frames, min_valid_fraction=1.5)
+
+
+def test_in_memory_frames_are_checked_too():
+    """Sources other than the CSV reader (streams, uploads) get the same one-line refusal."""
+    s = simulate_session(DAILY, "polaris-like", seed=20)
+    pos = s.frames.position_mm.copy()
+    k = int(np.flatnonzero(s.frames.valid)[10])
+    pos[k, 1] = np.nan
+    with pytest.raises(AnalysisError, match=f"frame {k} .* marked valid but holds NaN"):
+        TrackingQA(s.poses, dataclasses.replace(s.frames, position_mm=pos)).analyze()
+    t = s.frames.t_s.copy()
+    t[5] = t[4]
+    with pytest.raises(AnalysisError, match="frame 5: frame times must strictly increase"):
+        TrackingQA(s.poses, dataclasses.replace(s.frames, t_s=t)).analyze()
