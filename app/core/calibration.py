@@ -41,6 +41,8 @@ POSE_FLOOR_DEG = 0.01
 #: Used only when the data cannot give a noise estimate (one frame per pose).
 DEFAULT_NOISE_MM = 0.1
 DEFAULT_NOISE_DEG = 0.05
+#: The tracker's axes seen through its orientations and through its positions must agree.
+ORIENTATION_AGREEMENT_DEG = 5.0
 
 
 class CalibrationError(ValueError):
@@ -454,7 +456,7 @@ def calibrate(
     # Orientation handedness: each rotation pose's measured relative rotation, expressed as
     # a rotation vector in A, must be R_AH times the intended rotation vector.
     meas_rel = (rot[~ist] * R_AM.inv()).as_rotvec()
-    _, rms_r, improper_r = _kabsch(meas_rel, axes, np.ones(len(axes)))
+    C_rot, rms_r, improper_r = _kabsch(meas_rel, axes, np.ones(len(axes)))
     rot_floor = np.deg2rad(max(0.5, 5 * float(np.max(noise.rotation_deg))))
     _check_handedness(
         np.rad2deg(rms_r),
@@ -463,6 +465,16 @@ def calibrate(
         "deg",
         np.rad2deg(rot_floor),
     )
+    # Rotation vectors are pseudovectors: a mirrored orientation mapping still fits *some*
+    # proper rotation, but not the one the positions gave. Compare the two.
+    disagree_deg = float(np.rad2deg((C_rot * R_AH.inv()).magnitude()))
+    if disagree_deg > ORIENTATION_AGREEMENT_DEG:
+        raise CalibrationError(
+            "handedness mismatch in the calibration rotations: the measured orientations "
+            f"turn about axes {disagree_deg:.1f}° away from those the positions imply (a "
+            "flipped sign or swapped axes in the orientation mapping of the tracker or "
+            "importer)"
+        )
     A = (R_rot.as_matrix() - np.eye(3)[None]).reshape(-1, 3)
     b = (R_HA.apply(pos[~ist] - delta_AM) - delta[~ist]).reshape(-1)
     delta_HN, *_ = np.linalg.lstsq(A, b, rcond=None)

@@ -261,3 +261,19 @@ def test_cramer_rao_bound_matches_the_notes(kind, pos_mm, rot_deg, fps, bound_de
     )
     assert b["R_HA_deg"] == pytest.approx(bound_deg, rel=0.1)
     assert b["delta_HN_mm"] == pytest.approx(bound_mm, rel=0.1)
+
+
+def test_handedness_mismatch_of_a_surface_tracker_is_named():
+    s = simulate_session(DAILY, "hd-surface-like", seed=8)
+    with pytest.raises(CalibrationError, match="handedness mismatch in the calibration trans"):
+        calibrate(s.poses, _mirror(s.frames, np.diag([1.0, 1.0, -1.0])))
+
+
+def test_mirrored_orientations_alone_are_named():
+    """Positions mapped correctly, but the importer mirrored the rotation axes."""
+    s = simulate_session(DAILY, "polaris-like", seed=9)
+    S = np.diag([1.0, -1.0, 1.0])
+    mirrored = _mirror(s.frames, S)
+    only_rot = dataclasses.replace(s.frames, quat_wxyz=mirrored.quat_wxyz)
+    with pytest.raises(CalibrationError, match="handedness mismatch in the calibration rot"):
+        calibrate(s.poses, only_rot)
