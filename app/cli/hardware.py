@@ -109,7 +109,7 @@ def _cmd_acquire(args: argparse.Namespace) -> int:
     from app.hardware.phantom import PhantomError, is_simulated, open_phantom
     from app.hardware.runner import ProgressEvent, TrajectoryRunner
     from app.hardware.trackers import TrackerError, is_simulated_tracker, open_tracker
-    from app.importers.csvfiles import write_frames_csv, write_poses_csv
+    from app.importers.csvfiles import frames_csv_text, poses_csv_text
 
     protocol = _load_protocol(args.protocol)
     simulated = is_simulated(args.phantom) and is_simulated_tracker(args.tracker)
@@ -157,14 +157,15 @@ def _cmd_acquire(args: argparse.Namespace) -> int:
                 clock,
                 args.quiet,
                 speed,
+                _Persister(out, protocol).on_pose,
             )
         finally:
             tracker.close()
     finally:
         phantom.close()
 
-    write_poses_csv(out / "poses.csv", result.poses)
-    write_frames_csv(out / "frames.csv", result.frames)
+    _write_atomic(out / "poses.csv", poses_csv_text(result.poses))
+    _write_atomic(out / "frames.csv", frames_csv_text(result.frames))
     meta: dict[str, Any] = {
         "schema": "trackqa.acquisition/1",
         "software_version": __version__,
@@ -201,8 +202,41 @@ def _cmd_acquire(args: argparse.Namespace) -> int:
     return 130 if result.reason.startswith("interrupted") else 1
 
 
+def _write_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".part")
+    tmp.write_text(text, encoding="utf-8")
+    tmp.replace(path)
+
+
+class _Persister:
+    """Writes the files as the run goes: even a crash keeps every completed pose.
+
+    After each pose, ``poses.csv`` is rewritten (atomically) and that pose's frames are
+    appended to ``frames.csv``; the end of the run rewrites both from the full result.
+    """
+
+    def __init__(self, out: Path, protocol: Protocol) -> None:
+        self.out, self.protocol = out, protocol
+        self.records: list[Any] = []
+        self.frames_header: str | None = None
+
+    def on_pose(self, rec: Any) -> None:
+        from app.hardware.runner import pose_table
+        from app.importers.csvfiles import frames_csv_text, poses_csv_text
+
+        self.records.append(rec)
+        _write_atomic(self.out / "poses.csv", poses_csv_text(pose_table(self.records)))
+        header, _, body = frames_csv_text(rec.frames).partition("\n")
+        if self.frames_header is None:
+            self.frames_header = header
+            _write_atomic(self.out / "frames.csv", header + "\n" + body)
+        elif header == self.frames_header:  # else the final write puts it right
+            with (self.out / "frames.csv").open("a", encoding="utf-8") as f:
+                f.write(body)
+
+
 def _run_with_progress(  # type: ignore[no-untyped-def]
-    runner_cls, event_cls, phantom, tracker, protocol, clock, quiet: bool, speed: float
+    runner_cls, event_cls, phantom, tracker, protocol, clock, quiet: bool, speed: float, on_pose
 ):
     """Run with a rich progress bar on stderr: poses done, phase and state, ETA.
 
@@ -232,7 +266,9 @@ def _run_with_progress(  # type: ignore[no-untyped-def]
                 eta="-" if speed == math.inf else _fmt_s(ev.eta_s / speed),
             )
 
-        runner = runner_cls(phantom, tracker, protocol, clock=clock, on_progress=on_progress)
+        runner = runner_cls(
+            phantom, tracker, protocol, clock=clock, on_progress=on_progress, on_pose=on_pose
+        )
         # The run goes in a worker thread so that Ctrl-C here reaches the runner through
         # its thread-safe stop(): the phantom stops and everything recorded is kept.
         # (an Event, not Thread.join: a join interrupted by Ctrl-C can leave is_alive() wrong)

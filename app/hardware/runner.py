@@ -67,6 +67,20 @@ class RunResult:
     protocol: dict[str, object] = field(default_factory=dict)
 
 
+def pose_table(records: list[PoseRecord], protocol: Protocol | None = None) -> PoseTable:
+    """The :class:`PoseTable` of some completed poses (intended and achieved)."""
+    extra = {"protocol": {"name": protocol.name, "version": protocol.version}} if protocol else {}
+    return PoseTable(
+        pose_id=tuple(r.pose_id for r in records),
+        phase=tuple(r.phase for r in records),
+        intended=np.array([r.intended for r in records]).reshape(-1, 6),
+        t_start_s=np.array([r.t_start_s for r in records], dtype=float),
+        t_end_s=np.array([r.t_end_s for r in records], dtype=float),
+        achieved=np.array([r.achieved for r in records]).reshape(-1, 6),
+        extra=extra,
+    )
+
+
 class TrajectoryRunner:
     """Run ``protocol`` on ``phantom`` while recording ``tracker``.
 
@@ -244,20 +258,10 @@ class TrajectoryRunner:
         )
 
     def _result(self, status: str, reason: str) -> RunResult:
-        recs = self._records
-        table = PoseTable(
-            pose_id=tuple(r.pose_id for r in recs),
-            phase=tuple(r.phase for r in recs),
-            intended=np.array([r.intended for r in recs]).reshape(-1, 6),
-            t_start_s=np.array([r.t_start_s for r in recs], dtype=float),
-            t_end_s=np.array([r.t_end_s for r in recs], dtype=float),
-            achieved=np.array([r.achieved for r in recs]).reshape(-1, 6),
-            extra={"protocol": {"name": self.protocol.name, "version": self.protocol.version}},
-        )
         return RunResult(
             status=status,
             reason=reason,
-            poses=table,
+            poses=pose_table(self._records, self.protocol),
             frames=FrameSet.concatenate(self._frames),
             n_planned=len(self.protocol.poses),
             started_s=self._t_begin,

@@ -108,12 +108,20 @@ def test_acquire_ctrl_c_stops_the_phantom_and_keeps_the_files(tmp_path: Path) ->
     out = tmp_path / "run"
     proc = subprocess.Popen(
         [*CLI, "acquire", "--phantom", "sim://", "--tracker", "sim:polaris-like",
-         "--protocol", "paper-2016", "--out", str(out), "--speed", "200"],
+         "--protocol", "paper-2016", "--out", str(out), "--speed", "50"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV,
     )  # fmt: skip
     try:
-        time.sleep(3.0)  # a few poses in (a pose is ~0.1 s at this speed)
+        # the files grow pose by pose: wait for two poses, then press Ctrl-C
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and proc.poll() is None:
+            p = out / "poses.csv"
+            if p.exists() and len(p.read_text().splitlines()) >= 3:
+                break
+            time.sleep(0.05)
         assert proc.poll() is None, proc.communicate()
+        partial = read_poses_csv(out / "poses.csv")
+        assert len(partial) >= 2 and len(read_frames_csv(out / "frames.csv")) > 0
         proc.send_signal(signal.SIGINT)
         stdout, stderr = proc.communicate(timeout=30)
     finally:
@@ -128,6 +136,8 @@ def test_acquire_ctrl_c_stops_the_phantom_and_keeps_the_files(tmp_path: Path) ->
     frames = read_frames_csv(out / "frames.csv")
     assert len(poses) == meta["n_poses"] and len(frames) == meta["n_frames"] > 0
     assert frames.t_s[-1] >= poses.t_end_s[-1]
+    assert poses.pose_id[: len(partial)] == partial.pose_id
+    assert not list(out.glob("*.part"))
 
 
 def test_acquire_refuses_speed_for_real_hardware(tmp_path: Path, capsys) -> None:
