@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation
 
 from app.core.kinematics import (
     KinematicsError,
@@ -16,6 +17,7 @@ from app.core.kinematics import (
     check_reachable,
     forward_kinematics,
     inverse_kinematics,
+    strut_vectors_mm,
 )
 from app.core.protocols import BUILTIN_PROTOCOLS
 
@@ -126,3 +128,33 @@ def test_geometry_dict_round_trip_and_validation() -> None:
         PhantomGeometry(stroke_min_mm=260.0, stroke_max_mm=250.0)
     with pytest.raises(ValueError, match="outside the stroke"):
         PhantomGeometry(stroke_min_mm=100.0, stroke_max_mm=150.0)
+
+
+@pytest.mark.parametrize("height_mm", [0.0, 60.0, 200.0])
+@settings(max_examples=60, deadline=None)
+@given(pose=st.tuples(mm, mm, mm, deg, deg, deg))
+def test_round_trip_for_other_control_points(height_mm: float, pose: tuple[float, ...]) -> None:
+    # Moving H up the axis changes every strut for a rotation, never the round trip.
+    g = PhantomGeometry(control_point_height_mm=height_mm, stroke_min_mm=1, stroke_max_mm=1000)
+    pose6 = np.array(pose)
+    L = inverse_kinematics(g, pose6)
+    np.testing.assert_allclose(forward_kinematics(g, L), pose6, rtol=0, atol=1e-9)
+    # and from a poor starting guess too
+    np.testing.assert_allclose(
+        forward_kinematics(g, L, initial=-pose6 / 2), pose6, rtol=0, atol=1e-9
+    )
+
+
+def test_rotation_is_about_the_control_point() -> None:
+    # A 5° pitch about H moves the platform joints on circles around H: the joints'
+    # distance to H is unchanged, and H itself (pose translation 0) stays put.
+    pitch = np.array([0, 0, 0, 5.0, 0, 0])
+    vec = strut_vectors_mm(G, pitch)[0]  # l_i = R p_i − b_i
+    moved_joints = vec + G.base_joints_mm()
+    np.testing.assert_allclose(
+        np.linalg.norm(moved_joints, axis=1),
+        np.linalg.norm(G.platform_joints_mm(), axis=1),
+        atol=1e-12,
+    )
+    expected = Rotation.from_euler("x", 5.0, degrees=True).apply(G.platform_joints_mm())
+    np.testing.assert_allclose(moved_joints, expected, atol=1e-12)

@@ -93,7 +93,7 @@ def test_tracker_observes_the_achieved_pose_not_the_command(opened) -> None:
         name="exact", kind="ir", frame_rate_hz=10.0,
         position_noise_mm=(0, 0, 0), rotation_noise_deg=(0, 0, 0),
     )  # fmt: skip
-    src = SimTrackerSource(exact, phantom=ph, clock=clock, seed=9)  # type: ignore[arg-type]
+    src = SimTrackerSource(exact, phantom=ph, clock=clock, seed=9)
     res = TrajectoryRunner(ph, src, QUICK, clock=clock).run()
     assert res.status == "completed"
     f = res.frames

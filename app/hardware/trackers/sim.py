@@ -19,14 +19,14 @@ import numpy as np
 
 from app.core.clock import Clock, RealClock
 from app.core.data import FrameSet
-from app.core.simulator import TrackerSimulator
+from app.core.simulator import TrackerPreset, TrackerSimulator
 from app.hardware.trackers.base import TrackerError
 
 
 class SimTrackerSource:
     def __init__(
         self,
-        preset: str,
+        preset: str | TrackerPreset,
         phantom: object | None = None,
         clock: Clock | None = None,
         seed: int | None = None,
