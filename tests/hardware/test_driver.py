@@ -285,8 +285,8 @@ def test_simulator_answers_bad_commands_with_error_codes(rig, raw: bytes, reply:
 
 def test_disconnection_over_a_pty_is_reported() -> None:
     clock = SimClock()
-    with PhantomSimulator(G, clock=clock, faults="disconnect@2") as sim:
-        with SerialPhantom(sim.serve_pty(), G, clock=clock, reply_timeout_s=0.3) as drv:
-            drv.identify()
-            with pytest.raises(PhantomDisconnected, match="lost"):
-                drv.status()
+    sim = PhantomSimulator(G, clock=clock, faults="disconnect@2")
+    with sim, SerialPhantom(sim.serve_pty(), G, clock=clock, reply_timeout_s=0.3) as drv:
+        drv.identify()
+        with pytest.raises(PhantomDisconnected, match="lost"):
+            drv.status()

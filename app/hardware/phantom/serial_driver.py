@@ -227,7 +227,8 @@ class SerialPhantom:
         self._expect("RESET", proto.Ack)
 
     def close(self) -> None:
-        with contextlib.suppress(serial.SerialException, OSError):
+        # best effort: a hung-up pty raises termios.error, which is no OSError
+        with contextlib.suppress(Exception):
             self._port.close()
         if self.on_close is not None:
             self.on_close()
