@@ -142,3 +142,22 @@ def test_poses_errors(text, row, fragment):
 def test_missing_file_is_a_one_line_error(tmp_path):
     with pytest.raises(CsvFormatError, match=r"^nope\.csv: file not found$"):
         read_frames_csv(tmp_path / "nope.csv")
+
+
+def test_achieved_not_measured_round_trips_as_nan(tmp_path, session):
+    import dataclasses
+
+    ach = session.poses.achieved.copy()
+    ach[3] = np.nan
+    poses = dataclasses.replace(session.poses, achieved=ach)
+    write_poses_csv(tmp_path / "p.csv", poses)
+    back = read_poses_csv(tmp_path / "p.csv")
+    assert np.isnan(back.achieved[3]).all()
+    np.testing.assert_array_equal(back.achieved[4], ach[4])
+    text = (tmp_path / "p.csv").read_text().splitlines()
+    cells = text[4].split(",")  # line 5 of the file: pose 3
+    assert cells[-6:] == [""] * 6
+    cells[-1] = "0.1"  # one of six achieved values on a "not measured" row
+    bad = "\n".join([*text[:4], ",".join(cells), *text[5:]]) + "\n"
+    with pytest.raises(CsvFormatError, match=r"^poses\.csv:5: achieved pose is partly missing"):
+        parse_poses_csv(bad)
