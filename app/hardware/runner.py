@@ -147,6 +147,8 @@ class TrajectoryRunner:
             self.tracker.start()
             self._moved = True
             for k in range(n):
+                if self._stop.is_set():
+                    break
                 self._run_pose(k)
                 if self._stop.is_set():
                     break
@@ -176,7 +178,7 @@ class TrajectoryRunner:
                         self.phantom.stop()
         finally:
             self._t_end = self.clock.now()
-            with contextlib.suppress(TrackerError):
+            with contextlib.suppress(Exception):  # a stream that broke, or never started
                 self._frames.append(self.tracker.read())
         if status == "completed" and len(self._records) < n:
             status = "aborted"

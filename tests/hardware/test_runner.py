@@ -268,3 +268,19 @@ def test_open_tracker_dispatches_igtl_lazily() -> None:
     src = open_tracker("igtl://127.0.0.1:18944/ProbeToTracker", clock=SimClock())
     assert isinstance(src, IGTLSource) and isinstance(src, TrackerSource)
     src.close()
+
+
+def test_stop_before_the_first_move_moves_nothing(opened) -> None:
+    ph, clock = opened()
+    tracker = open_tracker("sim:polaris-like", phantom=ph, clock=clock)
+    runner: TrajectoryRunner
+
+    def on_progress(ev: ProgressEvent) -> None:
+        if ev.state == "checking":
+            runner.stop()
+
+    runner = TrajectoryRunner(ph, tracker, QUICK, clock=clock, on_progress=on_progress)
+    res = runner.run()
+    assert res.status == "aborted" and res.reason.endswith("at pose 1 of 25 (CT01)")
+    assert len(res.poses) == 0
+    assert ph.simulator is not None and ph.simulator.moves_received == 0
