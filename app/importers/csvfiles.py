@@ -85,7 +85,12 @@ def _decode(data: bytes, name: str) -> str:
         text = data.decode("utf-8-sig")
     except UnicodeDecodeError as exc:
         raise CsvFormatError(name, None, f"not UTF-8 text (byte {exc.start})") from None
-    return text.replace("\r\n", "\n").replace("\r", "\n")
+    return _normalise(text)
+
+
+def _normalise(text: str) -> str:
+    """Unix newlines, no byte-order mark."""
+    return text.removeprefix("\ufeff").replace("\r\n", "\n").replace("\r", "\n")
 
 
 def _header(text: str, name: str, required: Sequence[str], optional: Sequence[str]) -> list[str]:
@@ -129,10 +134,7 @@ def _first_true(mask: NDArray[np.bool_]) -> int:
 def parse_poses_csv(text: str | bytes, name: str = "poses.csv") -> PoseTable:
     """Parse ``poses.csv`` text. ``PoseTable.extra`` records ``source`` and each pose's
     ``rows`` (line numbers), so later errors can point at the file."""
-    if isinstance(text, bytes):
-        text = _decode(text, name)
-    else:
-        text = text.replace("\r\n", "\n").replace("\r", "\n")
+    text = _decode(text, name) if isinstance(text, bytes) else _normalise(text)
     cols = _header(text, name, POSE_COLUMNS, ACHIEVED_COLUMNS)
     has_achieved = any(c in cols for c in ACHIEVED_COLUMNS)
     if has_achieved:
@@ -247,10 +249,7 @@ def write_poses_csv(path: str | os.PathLike[str], poses: PoseTable) -> None:
 
 def parse_frames_csv(text: str | bytes, name: str = "frames.csv") -> FrameSet:
     """Parse ``frames.csv`` text into a :class:`FrameSet`, checking every rule."""
-    if isinstance(text, bytes):
-        text = _decode(text, name)
-    else:
-        text = text.replace("\r\n", "\n").replace("\r", "\n")
+    text = _decode(text, name) if isinstance(text, bytes) else _normalise(text)
     cols = _header(text, name, FRAME_COLUMNS, FRAME_OPTIONAL_COLUMNS)
     body_start = text.find("\n")
     body = "" if body_start < 0 else text[body_start + 1 :]

@@ -161,3 +161,15 @@ def test_achieved_not_measured_round_trips_as_nan(tmp_path, session):
     bad = "\n".join([*text[:4], ",".join(cells), *text[5:]]) + "\n"
     with pytest.raises(CsvFormatError, match=r"^poses\.csv:5: achieved pose is partly missing"):
         parse_poses_csv(bad)
+
+
+def test_columns_by_name_in_any_order_with_provenance():
+    text = (
+        "\ufeffvalid, qw,qx,qy,qz,t_s,x_mm,y_mm,z_mm,device_frame,host_time_s\n"
+        "1,1,0,0,0,0.5,1,2,3,17,100.25\n"
+        "0,nan,nan,nan,nan,0.75,nan,nan,nan,18,100.5\n"
+    )
+    f = parse_frames_csv(text)
+    assert f.t_s.tolist() == [0.5, 0.75] and f.valid.tolist() == [True, False]
+    assert f.position_mm[0].tolist() == [1.0, 2.0, 3.0]
+    assert f.device_frame.tolist() == [17.0, 18.0] and f.host_time_s.tolist() == [100.25, 100.5]
