@@ -24,7 +24,7 @@ from numpy.typing import NDArray
 from app.core.clock import Clock, RealClock
 from app.core.data import FrameSet, PoseTable
 from app.core.protocols import Protocol
-from app.hardware.phantom.base import Phantom, PhantomError, PhantomFault, PhantomLimitError
+from app.hardware.phantom.base import KinematicLimitError, Phantom, PhantomError, PhantomFault
 from app.hardware.trackers.base import TrackerError, TrackerSource
 
 STATES = ("checking", "moving", "settling", "dwell", "completed", "aborted", "failed")
@@ -157,7 +157,7 @@ class TrajectoryRunner:
         except KeyboardInterrupt:
             self.stop(reason="interrupted")
             status, reason = "aborted", self._where(k, self._stop_reason)
-        except PhantomLimitError as exc:
+        except KinematicLimitError as exc:  # the core's, and every driver's subclass of it
             if not self._moved:
                 status, reason = "failed", f"refused before moving: {exc}"
             else:

@@ -290,3 +290,13 @@ def test_disconnection_over_a_pty_is_reported() -> None:
         drv.identify()
         with pytest.raises(PhantomDisconnected, match="lost"):
             drv.status()
+
+
+def test_limit_errors_are_phantom_errors_and_value_errors(rig) -> None:
+    from app.core.kinematics import PhantomLimitError as CoreLimitError
+
+    _, drv = rig()
+    with pytest.raises(PhantomError) as e:
+        drv.move_to([0, 0, 0, 0, 30.0, 0])
+    assert isinstance(e.value, PhantomLimitError) and isinstance(e.value, CoreLimitError)
+    assert isinstance(e.value, ValueError) and e.value.strut >= 1 and e.value.pose_index == 0

@@ -12,7 +12,8 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from app.core.kinematics import KinematicsError, PhantomLimitError
+from app.core.kinematics import KinematicsError
+from app.core.kinematics import PhantomLimitError as KinematicLimitError
 
 __all__ = [
     "FAULT_CODES",
@@ -47,6 +48,18 @@ class PhantomFault(PhantomError):  # noqa: N818 (names in the interface)
         self.code = code
         text = FAULT_CODES.get(code, "unknown fault")
         super().__init__(message or f"phantom fault {code}: {text}")
+
+
+class PhantomLimitError(KinematicLimitError, PhantomError):
+    """A pose outside the phantom's reach; nothing was sent.
+
+    Both the ``ValueError`` of :func:`app.core.kinematics.check_reachable` and a
+    :class:`PhantomError`, so either ``except`` catches it.
+    """
+
+    @classmethod
+    def wrap(cls, exc: KinematicLimitError) -> PhantomLimitError:
+        return cls(str(exc), pose_index=exc.pose_index, pose_id=exc.pose_id, strut=exc.strut)
 
 
 class PhantomTimeout(PhantomError):  # noqa: N818 (names in the interface)

@@ -28,6 +28,7 @@ from app.core.kinematics import (
 )
 from app.hardware.phantom import protocol as proto
 from app.hardware.phantom.base import (
+    KinematicLimitError,
     PhantomDisconnected,
     PhantomError,
     PhantomFault,
@@ -163,11 +164,14 @@ class SerialPhantom:
     def check_reachable(
         self, poses6: ArrayLike, pose_ids: tuple[str, ...] | list[str] | None = None
     ) -> None:
-        check_reachable(self.geometry, poses6, pose_ids)
+        try:
+            check_reachable(self.geometry, poses6, pose_ids)
+        except KinematicLimitError as exc:
+            raise PhantomLimitError.wrap(exc) from None
 
     def move_to(self, pose6: ArrayLike) -> None:
         pose = np.asarray(pose6, dtype=float).reshape(6)
-        check_reachable(self.geometry, pose[None])  # raises before any byte is sent
+        self.check_reachable(pose[None])  # raises before any byte is sent
         L = inverse_kinematics(self.geometry, pose)
         self._expect(proto.format_command("MOVE", L), proto.Ack)
         self._target_L, self._target_pose = L, pose
