@@ -89,6 +89,8 @@ def window_indices(
 ) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
     """``[lo, hi)`` frame index range of each pose's dwell window (both ends inclusive in
     time). Frames must be sorted by time."""
+    if len(frames) > 1 and not np.all(np.diff(frames.t_s) > 0):
+        raise ValueError("frame times must strictly increase")
     lo = np.searchsorted(frames.t_s, poses.t_start_s, side="left")
     hi = np.searchsorted(frames.t_s, poses.t_end_s, side="right")
     return lo.astype(np.int64), hi.astype(np.int64)

@@ -134,3 +134,10 @@ def test_presets_reproduce_table_i():
 def _session(proto, name, seed):
     s = simulate_session(proto, name, seed=seed)
     return s.poses, s.frames
+
+
+def test_preset_dict_round_trip():
+    for preset in TRACKER_PRESETS.values():
+        assert TrackerPreset.from_dict(preset.to_dict()) == preset
+    with pytest.raises(ValueError, match="tracker kind"):
+        TrackerPreset("x", "magnetic", 10.0, (0.1,) * 3, (0.1,) * 3)
