@@ -550,23 +550,22 @@ def calibrate(
 def _residuals(cal: Calibration, means: PoseMeans, used: NDArray[np.int64]) -> dict[str, Any]:
     """Per calibration pose: measured (calibrated) minus reference pose, six axes."""
     err = np.full((len(means.pose_id), 6), np.nan)
-    assert means.rotation is not None
+    if means.rotation is None:  # calibrate() refuses this case before getting here
+        raise CalibrationError("no valid frame in any calibration pose")
     d, R = cal.to_phantom(means.position_mm[used], means.rotation)
     ref = means.reference[used]
-    R_ref = Rotation.from_euler(EULER_SEQ, ref[:, 3:], degrees=True)
+    R_err = Rotation.from_euler(EULER_SEQ, ref[:, 3:], degrees=True).inv() * R
     err[used, :3] = d - ref[:, :3]
-    err[used, 3:] = (R_ref.inv() * R).as_euler(EULER_SEQ, degrees=True)
+    err[used, 3:] = R_err.as_euler(EULER_SEQ, degrees=True)
     t_norm = np.linalg.norm(err[used, :3], axis=1)
-    r_mag = np.rad2deg((R_ref.inv() * R).magnitude())
+    r_mag = np.rad2deg(R_err.magnitude())
+    is_used = means.n_valid > 0
     entries = []
     for i, pid in enumerate(means.pose_id):
         e: dict[str, Any] = {"pose_id": pid, "phase": means.phase[i]}
-        if i in set(used.tolist()):
-            e.update(pose6_dict(err[i]))
-        else:
-            e.update({k: None for k in AXES})
+        e.update(pose6_dict(err[i]) if is_used[i] else {k: None for k in AXES})
         e["n_frames"] = int(means.n_valid[i])
-        e["used"] = bool(means.n_valid[i] > 0)
+        e["used"] = bool(is_used[i])
         entries.append(e)
     return {
         "translation_rms_mm": float(np.sqrt(np.mean(t_norm**2))),

@@ -208,3 +208,14 @@ def test_in_memory_frames_are_checked_too():
     t[5] = t[4]
     with pytest.raises(AnalysisError, match="frame 5: frame times must strictly increase"):
         TrackingQA(s.poses, dataclasses.replace(s.frames, t_s=t)).analyze()
+
+
+def test_a_calibration_pose_without_valid_frames_is_reported_not_hidden():
+    s = simulate_session(DAILY, "polaris-like", seed=21)
+    i = s.poses.pose_id.index("CT05")
+    valid = s.frames.valid.copy()
+    valid[(s.frames.t_s >= s.poses.t_start_s[i]) & (s.frames.t_s <= s.poses.t_end_s[i])] = False
+    d = TrackingQA(s.poses, dataclasses.replace(s.frames, valid=valid)).results().to_dict()
+    entry = {e["pose_id"]: e for e in d["calibration"]["residuals"]["poses"]}["CT05"]
+    assert entry["used"] is False and entry["n_frames"] == 0 and entry["lr_mm"] is None
+    assert d["calibration"]["n_poses"]["calibration-translation"] == 8
