@@ -139,12 +139,8 @@ def list_audit(
 
 
 def _builtin_profiles() -> dict[str, ToleranceProfile]:
-    try:
-        from app.core.tolerances import BUILTIN_PROFILES
-    except ModuleNotFoundError as exc:  # the core is being built alongside
-        if exc.name == "app.core.tolerances":
-            return {}
-        raise
+    from app.core.tolerances import BUILTIN_PROFILES
+
     return dict(BUILTIN_PROFILES)
 
 

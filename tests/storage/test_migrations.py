@@ -43,6 +43,24 @@ def test_models_and_migrations_agree(db_url: str) -> None:
     assert diff == [], f"models and migrations differ: {diff}"
 
 
+def test_the_agreement_check_sees_a_drifted_model(db_url: str) -> None:
+    """The comparison above is not vacuous: a column the migrations lack is reported."""
+    from sqlalchemy import Column, Integer, MetaData
+
+    drifted = MetaData(naming_convention=Base.metadata.naming_convention)
+    for table in Base.metadata.sorted_tables:
+        table.to_metadata(drifted)
+    drifted.tables["devices"].append_column(Column("warp_factor", Integer, nullable=True))
+    db = Database(db_url)
+    try:
+        with db.engine.connect() as conn:
+            ctx = MigrationContext.configure(conn, opts={"compare_type": True})
+            diff = compare_metadata(ctx, drifted)
+    finally:
+        db.dispose()
+    assert [(d[0], d[3].name) for d in diff] == [("add_column", "warp_factor")]
+
+
 def test_sqlite_pragmas(db_url: str) -> None:
     db = Database(db_url)
     try:
