@@ -14,6 +14,7 @@ from typing import Any
 from app import __version__
 from app.cli import CliError
 from app.core.clock import Clock, RealClock, ScaledClock, SimClock
+from app.core.kinematics import PhantomGeometry
 from app.core.protocols import Protocol, ProtocolError, get_protocol
 from app.hardware.phantom.base import FAULT_CODES
 from app.hardware.phantom.simulator import FAULT_SYNTAX
@@ -30,7 +31,9 @@ def _cmd_phantom_sim(args: argparse.Namespace) -> int:
         faults = parse_faults(args.fault)
     except ValueError as exc:
         raise CliError(str(exc)) from None
-    sim = PhantomSimulator(speed=args.speed, seed=args.seed, faults=faults)
+    sim = PhantomSimulator(
+        _load_geometry(args.geometry), speed=args.speed, seed=args.seed, faults=faults
+    )
     try:
         if args.pty:
             where = sim.serve_pty()
@@ -65,6 +68,21 @@ def _cmd_phantom_sim(args: argparse.Namespace) -> int:
 
 
 # --------------------------------------------------------------------------- acquire
+
+
+def _load_geometry(path: str | None) -> PhantomGeometry:
+    if path is None:
+        return PhantomGeometry()
+    try:
+        data = json.loads(Path(path).read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise CliError(f"cannot read geometry file {path}: {exc.strerror}") from None
+    except json.JSONDecodeError as exc:
+        raise CliError(f"{path}: not JSON (line {exc.lineno}: {exc.msg})") from None
+    try:
+        return PhantomGeometry.from_dict(data)
+    except ValueError as exc:
+        raise CliError(f"{path}: {exc}") from None
 
 
 def _load_protocol(name: str) -> Protocol:
@@ -112,6 +130,7 @@ def _cmd_acquire(args: argparse.Namespace) -> int:
     from app.importers.csvfiles import frames_csv_text, poses_csv_text
 
     protocol = _load_protocol(args.protocol)
+    geometry = _load_geometry(args.geometry)
     simulated = is_simulated(args.phantom) and is_simulated_tracker(args.tracker)
     speed = _parse_speed(args.speed)
     if speed != 1.0 and not simulated:
@@ -130,7 +149,7 @@ def _cmd_acquire(args: argparse.Namespace) -> int:
         SimClock() if speed == math.inf else ScaledClock(speed) if speed != 1.0 else RealClock()
     )
     try:
-        phantom = open_phantom(args.phantom, clock=clock)
+        phantom = open_phantom(args.phantom, geometry=geometry, clock=clock)
     except (PhantomError, ValueError) as exc:
         raise CliError(f"phantom {args.phantom}: {exc}") from None
     try:
@@ -172,7 +191,11 @@ def _cmd_acquire(args: argparse.Namespace) -> int:
         "status": result.status,
         "reason": result.reason,
         "protocol": {"name": protocol.name, "version": protocol.version},
-        "phantom": {"url": args.phantom, "identify": ident},
+        "phantom": {
+            "url": args.phantom,
+            "identify": ident,
+            "geometry": geometry.to_dict(),
+        },
         "tracker": {"spec": args.tracker, "seed": args.seed},
         "speed": "max" if speed == math.inf else speed,
         "time_base": (
@@ -310,6 +333,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[ty
     p.add_argument("--speed", type=float, default=1.0, help="divide move times by K")
     p.add_argument("--seed", type=int, default=None, help="seed of the actuator errors")
     p.add_argument("--fault", action="append", default=[], help=f"inject a fault: {FAULT_SYNTAX}")
+    p.add_argument("--geometry", metavar="FILE.json", help="phantom geometry (default built in)")
     p.set_defaults(func=_cmd_phantom_sim)
 
     a = subparsers.add_parser(
@@ -336,6 +360,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[ty
     )
     a.add_argument("--seed", type=int, default=None, help="seed of the simulated tracker")
     a.add_argument("--quiet", action="store_true", help="no progress bar")
+    a.add_argument("--geometry", metavar="FILE.json", help="phantom geometry (default built in)")
     a.add_argument(
         "--reset", action="store_true", help="clear a latched stop or fault before starting"
     )

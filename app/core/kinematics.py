@@ -244,16 +244,20 @@ def check_reachable(
 ) -> None:
     """Raise :class:`PhantomLimitError` for the first pose outside the strut stroke.
 
-    The message names the pose (index and id), the strut and by how much it exceeds the
-    stroke. Non-finite poses are refused too.
+    The message names the pose (1-based number and id), the strut and by how much it
+    exceeds the stroke; the error's ``pose_index`` is 0-based. Non-finite poses are refused.
     """
     p, _ = _as_poses(poses6)
-    ids = list(pose_ids) if pose_ids is not None else [f"#{i}" for i in range(len(p))]
+    ids = list(pose_ids) if pose_ids is not None else [""] * len(p)
+    if len(ids) != len(p):
+        raise ValueError(f"{len(ids)} pose ids for {len(p)} poses")
     bad_rows = np.flatnonzero(~np.all(np.isfinite(p), axis=1))
     if bad_rows.size:
         i = int(bad_rows[0])
         raise PhantomLimitError(
-            f"pose {i} ({ids[i]}): values must be finite", pose_index=i, pose_id=ids[i]
+            f"pose {i + 1}{f' ({ids[i]})' if ids[i] else ''}: values must be finite",
+            pose_index=i,
+            pose_id=ids[i],
         )
     if not len(p):
         return
@@ -267,7 +271,8 @@ def check_reachable(
         which = "longer than the maximum" if over[i, s] > 0 else "shorter than the minimum"
         vals = ", ".join(f"{k}={v:g}" for k, v in zip(AXES, p[i], strict=True))
         raise PhantomLimitError(
-            f"pose {i} ({ids[i]}: {vals}) is out of reach: strut {s + 1} would be "
+            f"pose {i + 1} ({f'{ids[i]}: ' if ids[i] else ''}{vals}) is out of reach: "
+            f"strut {s + 1} would be "
             f"{L[i, s]:.3f} mm, {excess[i, s]:.3f} mm {which} stroke "
             f"[{geometry.stroke_min_mm:g}, {geometry.stroke_max_mm:g}] mm",
             pose_index=i,

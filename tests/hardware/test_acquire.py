@@ -225,3 +225,22 @@ def test_acquire_from_a_socket_phantom_with_a_json_protocol(tmp_path: Path, caps
     assert poses.pose_id == ("A", "B")
     np.testing.assert_allclose(poses.achieved, [[2, 0, 0, 0, 0, 0], [0, 0, 0, 0, 0, 1]], atol=0.2)
     assert len(frames) >= 2 * 0.3 * 8
+
+
+def test_geometry_files(tmp_path: Path, capsys) -> None:
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"home_height_mm": "tall"}')
+    out = str(tmp_path / "o")
+    args = ["acquire", "--phantom", "sim://", "--tracker", "sim:polaris-like",
+            "--protocol", "daily-quick", "--out", out, "--speed", "max"]  # fmt: skip
+    assert main([*args, "--geometry", str(bad)]) == 2
+    assert f"{bad}: phantom geometry: home_height_mm must be a number" in capsys.readouterr().err
+    # a smaller hexapod (30 mm stroke) cannot reach the protocol: refused before moving
+    small = tmp_path / "small.json"
+    small.write_text(json.dumps({"stroke_min_mm": 185.0, "stroke_max_mm": 205.0}))
+    assert main([*args, "--geometry", str(small), "--quiet"]) == 1
+    captured = capsys.readouterr()
+    assert captured.out.startswith("failed: 0 of 25 poses")
+    assert "refused before moving: pose 3 (CT03" in captured.err
+    meta = json.loads((tmp_path / "o" / "acquisition.json").read_text())
+    assert meta["phantom"]["geometry"]["stroke_max_mm"] == 205.0

@@ -88,7 +88,7 @@ def test_reachability_names_pose_strut_and_excess() -> None:
         check_reachable(G, poses, ["a", "b", "lift"])
     msg = str(err.value)
     assert err.value.pose_index == 2 and err.value.pose_id == "lift" and err.value.strut == 1
-    assert "pose 2 (lift" in msg and "strut 1" in msg
+    assert "pose 3 (lift" in msg and "strut 1" in msg
     assert f"{L[0] - G.stroke_max_mm:.3f} mm longer than the maximum" in msg
 
 

@@ -160,7 +160,7 @@ def test_unreachable_protocol_is_refused_before_moving(opened) -> None:
     tracker = open_tracker("sim:polaris-like", phantom=ph, clock=clock)
     res = TrajectoryRunner(ph, tracker, bad, clock=clock).run()
     assert res.status == "failed"
-    assert "refused before moving: pose 1 (lift" in res.reason and "strut" in res.reason
+    assert "refused before moving: pose 2 (lift" in res.reason and "strut" in res.reason
     assert len(res.poses) == 0
     sim = ph.simulator
     assert sim is not None and sim.moves_received == 0
