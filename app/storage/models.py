@@ -4,12 +4,12 @@ Design rules:
 
 * **Raw data is immutable.** A :class:`PoseBlock` (one pose's six-vectors plus every tracker
   frame received since the previous pose, as one binary blob) is written once and never
-  updated; the ORM refuses it (see :func:`_refuse_immutable_changes`) and on PostgreSQL a
+  updated; the ORM refuses it (see :func:`_refuse_immutable_changes`) and a database
   trigger does too.
 * **Results are versioned.** Re-analysis adds a new :class:`AnalysisResult` for the same
   session and flips ``is_current``; old results stay, with snapshots of the protocol and
   tolerance profile they were judged with.
-* **The audit log is append-only**, in the ORM and (on PostgreSQL) by trigger.
+* **The audit log is append-only**, in the ORM and by database triggers.
 * Timestamps are timezone-aware UTC everywhere (:class:`UTCDateTime`), on SQLite as well.
 """
 
@@ -383,7 +383,8 @@ class AuditEvent(Base):
 
     id: Mapped[int] = mapped_column(primary_key=True)
     at: Mapped[dt.datetime] = mapped_column(default=utcnow, index=True)
-    user_id: Mapped[int | None] = mapped_column(ForeignKey("users.id", ondelete="SET NULL"))
+    # No ON DELETE action: the log is never rewritten, so a user in it cannot be deleted.
+    user_id: Mapped[int | None] = mapped_column(ForeignKey("users.id"))
     action: Mapped[str] = mapped_column(String(60))
     entity: Mapped[str] = mapped_column(String(40))
     entity_id: Mapped[str | None] = mapped_column(String(60))

@@ -1,7 +1,10 @@
 """Initial schema: catalogue, sessions, raw pose blocks, results, users, tokens, audit.
 
-On PostgreSQL, triggers also make raw pose blocks immutable and the audit log
-append-only (the ORM refuses the same on every backend).
+Triggers make raw pose blocks immutable and the audit log append-only below the ORM
+(which refuses the same): a PL/pgSQL function on PostgreSQL, RAISE(ABORT) on SQLite. A
+later migration that rebuilds one of these tables in SQLite batch mode must recreate
+its triggers. Audit events keep their user: a user who appears in the log cannot be
+deleted (deactivate instead).
 
 Revision ID: 0001
 Revises:
@@ -30,22 +33,40 @@ $$ LANGUAGE plpgsql
 """
 
 
-def _create_triggers() -> None:
-    op.execute(_IMMUTABLE_FN)
-    op.execute(
-        "CREATE TRIGGER pose_blocks_immutable BEFORE UPDATE ON pose_blocks "
-        "FOR EACH ROW EXECUTE FUNCTION trackqa_refuse_change()"
-    )
-    op.execute(
-        "CREATE TRIGGER audit_events_append_only BEFORE UPDATE OR DELETE ON audit_events "
-        "FOR EACH ROW EXECUTE FUNCTION trackqa_refuse_change()"
-    )
+_SQLITE_TRIGGERS = {
+    "pose_blocks_immutable": ("UPDATE", "pose_blocks", "updated"),
+    "audit_events_no_update": ("UPDATE", "audit_events", "updated"),
+    "audit_events_no_delete": ("DELETE", "audit_events", "deleted"),
+}
 
 
-def _drop_triggers() -> None:
-    op.execute("DROP TRIGGER IF EXISTS audit_events_append_only ON audit_events")
-    op.execute("DROP TRIGGER IF EXISTS pose_blocks_immutable ON pose_blocks")
-    op.execute("DROP FUNCTION IF EXISTS trackqa_refuse_change()")
+def _create_triggers(dialect: str) -> None:
+    if dialect == "postgresql":
+        op.execute(_IMMUTABLE_FN)
+        op.execute(
+            "CREATE TRIGGER pose_blocks_immutable BEFORE UPDATE ON pose_blocks "
+            "FOR EACH ROW EXECUTE FUNCTION trackqa_refuse_change()"
+        )
+        op.execute(
+            "CREATE TRIGGER audit_events_append_only BEFORE UPDATE OR DELETE ON audit_events "
+            "FOR EACH ROW EXECUTE FUNCTION trackqa_refuse_change()"
+        )
+    elif dialect == "sqlite":
+        for name, (event, table, verb) in _SQLITE_TRIGGERS.items():
+            op.execute(
+                f"CREATE TRIGGER {name} BEFORE {event} ON {table} BEGIN "
+                f"SELECT RAISE(ABORT, 'trackqa: {table} rows are never {verb}'); END"
+            )
+
+
+def _drop_triggers(dialect: str) -> None:
+    if dialect == "postgresql":
+        op.execute("DROP TRIGGER IF EXISTS audit_events_append_only ON audit_events")
+        op.execute("DROP TRIGGER IF EXISTS pose_blocks_immutable ON pose_blocks")
+        op.execute("DROP FUNCTION IF EXISTS trackqa_refuse_change()")
+    elif dialect == "sqlite":
+        for name in _SQLITE_TRIGGERS:
+            op.execute(f"DROP TRIGGER IF EXISTS {name}")
 
 
 def upgrade() -> None:
@@ -123,7 +144,6 @@ def upgrade() -> None:
             ["user_id"],
             ["users.id"],
             name=op.f("fk_audit_events_user_id_users"),
-            ondelete="SET NULL",
         ),
         sa.PrimaryKeyConstraint("id", name=op.f("pk_audit_events")),
     )
@@ -325,13 +345,11 @@ def upgrade() -> None:
     with op.batch_alter_table("result_poses", schema=None) as batch_op:
         batch_op.create_index(batch_op.f("ix_result_poses_result_id"), ["result_id"], unique=False)
 
-    if op.get_bind().dialect.name == "postgresql":
-        _create_triggers()
+    _create_triggers(op.get_bind().dialect.name)
 
 
 def downgrade() -> None:
-    if op.get_bind().dialect.name == "postgresql":
-        _drop_triggers()
+    _drop_triggers(op.get_bind().dialect.name)
     with op.batch_alter_table("result_poses", schema=None) as batch_op:
         batch_op.drop_index(batch_op.f("ix_result_poses_result_id"))
 

@@ -99,10 +99,18 @@ def test_raw_blocks_and_audit_are_immutable(db: Database) -> None:
         with pytest.raises(ImmutableRowError):
             s.flush()
         s.rollback()
-    # Below the ORM, PostgreSQL refuses too (a trigger); SQLite relies on the ORM.
-    if db.dialect == "postgresql":
-        from sqlalchemy.exc import DBAPIError
+    # Below the ORM, the database refuses too (triggers), on both backends.
+    from sqlalchemy.exc import DBAPIError
 
-        for sql in ("UPDATE pose_blocks SET n_frames = 7", "DELETE FROM audit_events"):
-            with db.engine.connect() as conn, pytest.raises(DBAPIError, match="never"):
-                conn.execute(text(sql))
+    for sql, verb in (
+        ("UPDATE pose_blocks SET n_frames = 7", "pose_blocks rows are never updated"),
+        ("UPDATE audit_events SET action = 'x'", "audit_events rows are never updated"),
+        ("DELETE FROM audit_events", "audit_events rows are never deleted"),
+    ):
+        with db.engine.connect() as conn, pytest.raises(DBAPIError, match=verb):
+            conn.execute(text(sql))
+    # ... while deleting a session still takes its raw blocks with it (no orphans)
+    with db.transaction() as s:
+        s.execute(text("DELETE FROM qa_sessions"))
+    with db.session() as s:
+        assert s.query(PoseBlock).count() == 0
