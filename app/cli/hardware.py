@@ -330,7 +330,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[ty
     where = p.add_mutually_exclusive_group(required=True)
     where.add_argument("--listen", metavar="socket://HOST:PORT", help="TCP address (port 0: any)")
     where.add_argument("--pty", action="store_true", help="serve on a new pty; prints its path")
-    p.add_argument("--speed", type=float, default=1.0, help="divide move times by K")
+    p.add_argument("--speed", type=float, default=1.0, metavar="K", help="divide move times by K")
     p.add_argument("--seed", type=int, default=None, help="seed of the actuator errors")
     p.add_argument("--fault", action="append", default=[], help=f"inject a fault: {FAULT_SYNTAX}")
     p.add_argument("--geometry", metavar="FILE.json", help="phantom geometry (default built in)")
