@@ -40,14 +40,14 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any
 
-from sqlalchemy import select
+from sqlalchemy import func, select
 from sqlalchemy.exc import IntegrityError
 
 from app.core.clock import Clock, RealClock, ScaledClock, SimClock
 from app.core.data import FrameSet, PoseTable
 from app.storage import repository as repo
 from app.storage.db import Database
-from app.storage.models import ACTIVE_STATUSES, Device, Phantom, QASession
+from app.storage.models import ACTIVE_STATUSES, Device, Phantom, PoseBlock, QASession
 
 log = logging.getLogger(__name__)
 
@@ -359,7 +359,7 @@ class SessionWorker:
             for sess in rows:
                 if sess.id in owned:
                     continue
-                n_blocks = len(sess.pose_blocks)
+                n_blocks = s.scalar(select(func.count()).where(PoseBlock.session_id == sess.id))
                 was = sess.status
                 repo.set_status(
                     s,
