@@ -74,6 +74,8 @@ export function route() {
     if (!m) continue;
     document.querySelector(`[data-nav="${nav}"]`)?.setAttribute("aria-current", "page");
     mount(loading());
+    // After a navigation, keyboard and screen-reader users continue in the new content.
+    if (document.activeElement && document.activeElement !== document.body) document.getElementById("main").focus({ preventScroll: true });
     Promise.resolve()
       .then(() => render(m, q))
       .catch((e) => mount(h("h1", {}, "Error"), errorBox(e)));
@@ -84,6 +86,11 @@ export function route() {
 
 async function start() {
   window.addEventListener("hashchange", route);
+  // The skip link focuses the content without touching the hash, which is the router's.
+  document.querySelector(".skip").addEventListener("click", (ev) => {
+    ev.preventDefault();
+    document.getElementById("main").focus();
+  });
   try {
     await login();
   } catch (e) {

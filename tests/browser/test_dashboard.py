@@ -7,10 +7,12 @@ finally check that nothing was fetched from any host but the server.
 
 from __future__ import annotations
 
+import csv
 import subprocess
 from urllib.parse import urlsplit
 
 import pytest
+from playwright.sync_api import expect
 
 from tests.browser.conftest import Dashboard, _trackqa, wait_for_demo
 
@@ -33,6 +35,33 @@ def _classify(value: float | None, tol: float, act: float) -> str:
     if value is None:
         return "none"
     return "action" if value > act else "tolerance" if value > tol else "ok"
+
+
+def _check_table_i(page: object, result: dict) -> set[str]:
+    """Table I: one row per group plus the maximum; each cell coloured by the profile."""
+    prof = result["profile"]
+    rows = result["evaluation"]["table_i"]
+    page.wait_for_selector("#rmse-table")
+    assert page.locator("#rmse-table tbody tr").count() == len(rows) + 1
+    seen = set()
+    for row in rows:
+        for axis in AXES:
+            lv = (
+                (prof["translation_tolerance_mm"], prof["translation_action_mm"])
+                if axis.endswith("_mm")
+                else (prof["rotation_tolerance_deg"], prof["rotation_action_deg"])
+            )
+            want = _classify(row["rmse"][axis], *lv)
+            seen.add(want)
+            cell = page.locator(f"#rmse-table tr[data-group='{row['group']}'] td").nth(
+                AXES.index(axis)
+            )
+            assert cell.get_attribute("data-status") == want
+            if want != "none":
+                bg = cell.evaluate("c => getComputedStyle(c).backgroundColor")
+                assert bg == CELL_BG[want]
+                assert f"{row['rmse'][axis]:.3f}" in cell.inner_text()
+    return seen
 
 
 def test_login_with_the_printed_url_sets_a_cookie_and_hides_the_token(dash: Dashboard) -> None:
@@ -122,7 +151,14 @@ def finished_session(dash: Dashboard) -> int:
     page.click("#run-start")
     page.wait_for_selector("#run-progress")
     dash.shot("run-progress")
-    page.wait_for_url("**/#/sessions/*", timeout=120_000)
+    try:
+        page.wait_for_url("**/#/sessions/*", timeout=120_000)
+    except Exception:
+        dash.shot("run-stuck")
+        pytest.fail(
+            f"the session did not finish: {page.locator('#run-live').inner_text()}\n"
+            f"server output:\n{dash.server.log()}"
+        )
     values = page.evaluate("window.__progress")
     sid = int(page.url.rsplit("/", 1)[1])
     page.wait_for_selector("#verdict")
@@ -180,29 +216,8 @@ def test_result_page_draws_the_3d_plot_and_the_coloured_rmse_table(
     x_shown = page.evaluate(f"document.getElementById('plot3d').data[1].x[{idx}]")
     assert x_shown == pytest.approx(p0["intended"]["lr_mm"] + 50 * p0["error"]["lr_mm"])
 
-    # Table I: one row per group plus the maximum; each cell coloured by the profile levels.
-    prof = result["profile"]
-    rows = result["evaluation"]["table_i"]
-    assert page.locator("#rmse-table tbody tr").count() == len(rows) + 1
-    seen = set()
-    for row in rows:
-        for axis in AXES:
-            lv = (
-                (prof["translation_tolerance_mm"], prof["translation_action_mm"])
-                if axis.endswith("_mm")
-                else (prof["rotation_tolerance_deg"], prof["rotation_action_deg"])
-            )
-            want = _classify(row["rmse"][axis], *lv)
-            seen.add(want)
-            cell = page.locator(f"#rmse-table tr[data-group='{row['group']}'] td").nth(
-                AXES.index(axis)
-            )
-            assert cell.get_attribute("data-status") == want
-            if want != "none":
-                bg = cell.evaluate("c => getComputedStyle(c).backgroundColor")
-                assert bg == CELL_BG[want]
-                assert f"{row['rmse'][axis]:.3f}" in cell.inner_text()
-    assert seen & set(CELL_BG)
+    seen = _check_table_i(page, result)
+    assert "ok" in seen
     verdict = page.locator("#verdict")
     assert verdict.get_attribute("data-status") == result["verdict"]["status"]
     assert result["verdict"]["status"].upper() in verdict.locator(".big").inner_text()
@@ -214,6 +229,45 @@ def test_result_page_draws_the_3d_plot_and_the_coloured_rmse_table(
         r = dash.context.request.get(dash.server.base_url + href)
         assert r.ok, href
     dash.shot("session-result")
+
+
+def test_a_tolerance_session_has_amber_cells_with_an_icon(dash: Dashboard) -> None:
+    """The demo's drifting surface system has sessions judged ``tolerance``."""
+    devices = wait_for_demo(dash)
+    found = None
+    for dev in devices:
+        page_ = _items(dash.api(f"sessions?device_id={dev['id']}&status=completed&limit=200"))
+        found = found or next((x for x in page_ if x["verdict"] == "tolerance"), None)
+    assert found is not None, "the demo history holds no tolerance session"
+    dash.goto(f"/sessions/{found['id']}")
+    result = dash.api(f"sessions/{found['id']}/result")
+    seen = _check_table_i(dash.page, result)
+    assert "tolerance" in seen
+    cell = dash.page.locator("#rmse-table td[data-status='tolerance']").first
+    assert "▲" in cell.inner_text()
+    reasons = dash.page.locator("#verdict-reasons li")
+    assert reasons.count() == len(result["verdict"]["reasons"]) > 0
+    assert result["verdict"]["reasons"][0]["message"] in reasons.first.inner_text()
+    dash.shot("session-tolerance")
+
+
+def test_reanalyze_adds_a_result_and_keeps_the_old_one(
+    dash: Dashboard, finished_session: int
+) -> None:
+    before = dash.api(f"sessions/{finished_session}/results")
+    dash.goto(f"/sessions/{finished_session}")
+    page = dash.page
+    page.wait_for_selector("#reanalyze")
+    page.select_option("#reanalyze-method", "sequential")
+    page.click("#reanalyze")
+    page.wait_for_selector(".notice:has-text('new result')")
+    after = dash.api(f"sessions/{finished_session}/results")
+    assert len(after) == len(before) + 1
+    assert {r["id"] for r in before} < {r["id"] for r in after}
+    assert dash.api(f"sessions/{finished_session}/result")["calibration"]["method"] == "sequential"
+    page.wait_for_function(
+        "document.getElementById('calibration')?.innerText.includes('sequential')"
+    )
 
 
 def test_abort_stops_a_running_session_and_says_so(dash: Dashboard) -> None:
@@ -289,6 +343,21 @@ def test_import_through_the_form_creates_an_analysed_session(dash: Dashboard, tm
         text=True,
         timeout=120,
     )
+    # Lose tracking during one evaluation pose: every frame of its dwell window is invalid.
+    lost = "E-iso-pitch1"
+    with (out / "poses.csv").open() as f:
+        row = next(r for r in csv.DictReader(f) if r["pose_id"] == lost)
+    t0, t1 = float(row["t_start_s"]), float(row["t_end_s"])
+    with (out / "frames.csv").open() as f:
+        frames = list(csv.DictReader(f))
+    fields = list(frames[0])
+    for fr in frames:
+        if t0 - 0.5 <= float(fr["t_s"]) <= t1 + 0.5:
+            fr["valid"] = "0"
+    with (out / "frames.csv").open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=fields)
+        w.writeheader()
+        w.writerows(frames)
     dash.goto(f"/import?device={devices[1]['id']}")
     page = dash.page
     page.wait_for_selector("#import-device")
@@ -304,9 +373,18 @@ def test_import_through_the_form_creates_an_analysed_session(dash: Dashboard, tm
     assert done.locator(".status").get_attribute("data-status") == result["verdict"]["status"]
     shown = done.locator("#import-max-rmse td").all_inner_texts()
     assert shown == [f"{result['evaluation']['max_rmse'][a]:.3f}" for a in AXES]
+    assert result["evaluation"]["untracked"] == [lost]
+    assert lost in done.locator(".error").inner_text()
     dash.shot("import")
     page.click("#import-done a")
     page.wait_for_selector("#verdict")
+    # The result page flags the pose and draws it as a fourth trace in its angular state.
+    assert lost in page.locator("#untracked").inner_text()
+    page.click("#state-tabs button[data-state='pitch1']")
+    page.wait_for_function("document.getElementById('plot3d').dataset.state === 'pitch1'")
+    names = page.evaluate("document.getElementById('plot3d').data.map(t => t.name)")
+    assert len(names) == 4 and names[3].startswith("untracked"), names
+    dash.shot("session-untracked")
 
 
 def test_api_errors_are_shown_not_blank(dash: Dashboard) -> None:
@@ -326,6 +404,49 @@ def test_admin_page_lists_the_catalogue(dash: Dashboard) -> None:
     assert all(d["name"] in text for d in devices)
     assert "srs" in page.locator("#admin-tolerance").inner_text()
     dash.shot("admin")
+
+
+def test_a_profile_edit_stores_a_new_version(dash: Dashboard) -> None:
+    old = dash.api("profiles/conventional")
+    dash.goto("/admin")
+    page = dash.page
+    row = page.locator("#admin-tolerance tr", has_text="conventional")
+    row.locator("summary").click()
+    form = row.locator("form")
+    form.locator("input[name='translation_tolerance_mm']").fill("0.8")
+    form.locator("button[type='submit']").click()
+    version_cell = page.locator("#admin-tolerance tr", has_text="conventional").locator("td").nth(1)
+    expect(version_cell).to_have_text(str(old["version"] + 1), timeout=30_000)
+    assert page.locator("#admin-tolerance .error").count() == 0
+    new = dash.api("profiles/conventional")
+    assert new["version"] == old["version"] + 1
+    assert new["definition"]["translation_tolerance_mm"] == 0.8
+    versions = dash.api("profiles/conventional/versions")
+    assert versions[0]["definition"] == old["definition"]  # the old version is untouched
+
+
+def test_pages_are_keyboard_reachable(dash: Dashboard) -> None:
+    dash.goto("/")
+    page = dash.page
+    page.reload()
+    page.wait_for_selector("#device-cards .card")
+    page.keyboard.press("Tab")  # the skip link
+    assert page.evaluate("document.activeElement.textContent") == "Skip to content"
+    page.keyboard.press("Enter")
+    assert page.evaluate("document.activeElement.id") == "main"
+    assert page.url.endswith("#/")
+    page.keyboard.press("Tab")  # into the content: the room filter
+    assert page.evaluate("document.activeElement.id") == "filter-room"
+    page.keyboard.press("Shift+Tab")  # back to the last link of the navigation
+    assert page.evaluate("document.activeElement.getAttribute('href')") == "#/admin"
+    page.reload()
+    page.wait_for_selector("#device-cards .card")
+    for _ in range(3):
+        page.keyboard.press("Tab")
+    assert page.evaluate("document.activeElement.getAttribute('href')") == "#/run"
+    page.keyboard.press("Enter")
+    page.wait_for_selector("#run-device")
+    assert page.evaluate("document.activeElement.id") == "run-device"
 
 
 def test_no_request_leaves_the_server(dash: Dashboard) -> None:

@@ -77,7 +77,7 @@ export function plotTraces(r, stateName, factor) {
     // Plotly draws the 3D "x" marker with an emoji glyph that closed systems often lack, so
     // the intended points are the plain text glyph "×", present in every font.
     { type: "scatter3d", mode: "text", name: "intended (×)", ...xyz(poses, (p, k) => p.intended[k]),
-      text: poses.map(() => "×"), textfont: { size: 20, color: "#24292f" },
+      text: poses.map(() => "×"), textposition: "middle center", textfont: { size: 20, color: "#24292f" },
       hovertext: poses.map((p) => `${p.pose_id}: intended`), hoverinfo: "text" },
     { type: "scatter3d", mode: "markers", name: `measured (o), error ×${factor}`, ...xyz(tracked, shown),
       marker: { symbol: "circle-open", size: 6, color: "#1f6feb" }, text: hover, hovertemplate: "%{text}<extra></extra>" },
