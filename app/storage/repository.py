@@ -210,8 +210,6 @@ def add_protocol_version(
         p = Protocol.from_dict({**definition, "version": 1})
     except ProtocolError as exc:
         raise InvalidError(str(exc)) from None
-    if p.name in BUILTIN_PROTOCOLS and definition.get("builtin"):
-        raise InvalidError("a user protocol cannot claim to be built in")
     current = s.scalar(
         select(func.max(ProtocolVersion.version)).where(ProtocolVersion.name == p.name)
     )

@@ -344,3 +344,39 @@ def test_import_to_unknown_device_or_profile(db: Database) -> None:
             s.get(Device, did) is not None
             and s.scalar(select(func.count()).select_from(Phantom)) == 0
         )
+
+
+def test_submit_a_created_session_then_reanalyze(db: Database, worker: SessionWorker) -> None:
+    did, pid = _catalogue(db)
+
+    def queued() -> int:
+        with db.transaction() as s:
+            return repo.create_session(
+                s, device_id=did, phantom_id=pid, protocol_name="daily-quick",
+                protocol_version=1, profile_name="srs", profile_version=1,
+            ).id  # fmt: skip
+
+    sid = queued()
+    worker.submit_acquisition(sid)
+    assert worker.wait(sid, 60)
+    assert _status(db, sid).status == "completed"
+    with pytest.raises(repo.ConflictError, match="only a queued acquisition"):
+        worker.submit_acquisition(sid)
+
+    with db.session() as s:
+        first = repo.current_result(s, sid)
+    new_id = worker.reanalyze(sid, method="sequential")
+    with db.session() as s:
+        results = repo.list_results(s, sid)
+    assert [r.id for r in results] == [first.id, new_id]
+    assert [r.method for r in results] == ["joint", "sequential"]
+    assert results[0].document == first.document
+
+    # a second queued session for a phantom that is in use is refused and marked failed
+    busy, blocker = queued(), queued()
+    with db.transaction() as s:
+        repo.set_status(s, blocker, "running")  # as if another process were running it
+    with pytest.raises(PhantomBusyError):
+        worker.submit_acquisition(busy)
+    row = _status(db, busy)
+    assert row.status == "failed" and f"busy with session {blocker}" in row.failure_reason
