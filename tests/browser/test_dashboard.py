@@ -8,6 +8,7 @@ finally check that nothing was fetched from any host but the server.
 from __future__ import annotations
 
 import csv
+import datetime as dt
 import subprocess
 from urllib.parse import urlsplit
 
@@ -20,6 +21,13 @@ pytestmark = pytest.mark.browser
 
 AXES = ("lr_mm", "si_mm", "ap_mm", "pitch_deg", "roll_deg", "yaw_deg")
 # The computed background colours of the table cells (css/app.css --ok-bg, --tol-bg, --act-bg).
+STATUS_WORD = {
+    "ok": "OK",
+    "tolerance": "Tolerance",
+    "action": "Action",
+    "pending": "Not done today",
+    "overdue": "Overdue",
+}
 CELL_BG = {
     "ok": "rgb(218, 251, 225)",
     "tolerance": "rgb(255, 248, 197)",
@@ -29,6 +37,39 @@ CELL_BG = {
 
 def _items(x: object) -> list[dict]:
     return x["items"] if isinstance(x, dict) else x  # type: ignore[index,return-value]
+
+
+def _expected_status(device: dict, newest: dict | None, now: dt.datetime) -> str:
+    """Today's status by the rule the overview documents (local calendar days)."""
+    if newest is None:
+        return "overdue"
+    stamp = newest["finished_at"] or newest["started_at"] or newest["created_at"]
+    day = dt.datetime.fromisoformat(stamp).astimezone().date()
+    days = (now.astimezone().date() - day).days
+    if days <= 0:
+        return newest["verdict"]
+    return "overdue" if days > (device["qa_frequency_days"] or 1) else "pending"
+
+
+def _check_overview(dash: Dashboard, devices: list[dict]) -> None:
+    dash.goto("/")
+    page = dash.page
+    page.wait_for_function(
+        "document.querySelectorAll('#device-cards .card').length > 0 && "
+        "[...document.querySelectorAll('#device-cards .card')].every(c => c.dataset.status)"
+    )
+    assert page.locator("#device-cards .card").count() == len(devices)
+    for dev in devices:
+        card = page.locator(f".card[data-device-id='{dev['id']}']")
+        assert card.locator("h2").inner_text() == dev["name"]
+        listed = _items(dash.api(f"sessions?device_id={dev['id']}&status=completed&limit=1"))
+        newest = listed[0] if listed else None
+        want = _expected_status(dev, newest, dt.datetime.now(dt.UTC))
+        assert card.get_attribute("data-status") == want, dev["name"]
+        # The badge carries a word, not only a colour.
+        assert STATUS_WORD[want] in card.locator(".status").inner_text()
+        if newest is not None:
+            assert card.locator(f"a[href='#/sessions/{newest['id']}']").count() == 1
 
 
 def _classify(value: float | None, tol: float, act: float) -> str:
@@ -86,40 +127,22 @@ def test_login_with_the_printed_url_sets_a_cookie_and_hides_the_token(dash: Dash
 
 def test_overview_lists_every_demo_device_with_a_status(dash: Dashboard) -> None:
     devices = wait_for_demo(dash)
-    dash.goto("/")
+    _check_overview(dash, devices)
     page = dash.page
-    cards = page.locator("#device-cards .card")
-    cards.first.wait_for()
-    assert cards.count() == len(devices)
-    page.wait_for_function(
-        "[...document.querySelectorAll('#device-cards .card')].every(c => c.dataset.status)"
-    )
     page.wait_for_function(
         "[...document.querySelectorAll('.spark')].every(s => s.querySelector('.main-svg'))"
     )
-    allowed = {
-        "ok": "OK",
-        "tolerance": "Tolerance",
-        "action": "Action",
-        "pending": "Not done today",
-        "overdue": "Overdue",
-    }
-    for dev in devices:
-        card = page.locator(f".card[data-device-id='{dev['id']}']")
-        assert card.locator("h2").inner_text() == dev["name"]
-        status = card.get_attribute("data-status")
-        assert status in allowed
-        # The badge carries a word, not only a colour.
-        assert allowed[status] in card.locator(".status").inner_text()
-        newest = _items(dash.api(f"sessions?device_id={dev['id']}&status=completed&limit=1"))[0]
-        assert card.locator(f"a[href='#/sessions/{newest['id']}']").count() == 1
     # The room filter hides the cards of other rooms.
     rooms = sorted({d["room"] for d in devices if d["room"]})
-    if len(rooms) > 1:
-        page.select_option("#filter-room", rooms[0])
-        visible = page.locator("#device-cards .card:visible")
-        assert visible.count() == sum(d["room"] == rooms[0] for d in devices)
-        page.select_option("#filter-room", "")
+    assert len(rooms) > 1, "the demo devices stand in different rooms"
+    page.select_option("#filter-room", rooms[0])
+    visible = page.locator("#device-cards .card:visible")
+    assert visible.count() == sum(d["room"] == rooms[0] for d in devices)
+    page.select_option("#filter-room", "")
+    page.select_option("#filter-kind", "ir")
+    assert visible.count() == sum(d["kind"] == "ir" for d in devices)
+    page.select_option("#filter-kind", "")
+    assert visible.count() == len(devices)
     dash.shot("overview-1280")
     page.set_viewport_size({"width": 1920, "height": 1080})
     dash.shot("overview-1920")
@@ -179,6 +202,14 @@ def test_daily_qa_runs_to_completion_with_an_advancing_progress_bar(
     assert s["protocol_name"] == "daily-quick"
 
 
+def test_overview_shows_the_verdict_of_todays_run(dash: Dashboard, finished_session: int) -> None:
+    devices = wait_for_demo(dash)
+    s = dash.api(f"sessions/{finished_session}")
+    _check_overview(dash, devices)
+    card = dash.page.locator(f".card[data-device-id='{s['device_id']}']")
+    assert card.get_attribute("data-status") == s["verdict"]
+
+
 def test_result_page_draws_the_3d_plot_and_the_coloured_rmse_table(
     dash: Dashboard, finished_session: int
 ) -> None:
@@ -186,7 +217,8 @@ def test_result_page_draws_the_3d_plot_and_the_coloured_rmse_table(
     result = dash.api(f"sessions/{finished_session}/result")
     poses = result["evaluation"]["poses"]
     states = list(dict.fromkeys(p["angular_state"] for p in poses))
-    page.wait_for_function("document.getElementById('plot3d').data")
+    dash.goto(f"/sessions/{finished_session}")
+    page.wait_for_function("document.getElementById('plot3d')?.data")
     for state in ["none", *[s for s in states if s != "none"][:1]]:
         page.click(f"#state-tabs button[data-state='{state}']")
         page.wait_for_function(f"document.getElementById('plot3d').dataset.state === '{state}'")
@@ -229,6 +261,9 @@ def test_result_page_draws_the_3d_plot_and_the_coloured_rmse_table(
         r = dash.context.request.get(dash.server.base_url + href)
         assert r.ok, href
     dash.shot("session-result")
+    page.set_viewport_size({"width": 1920, "height": 1080})
+    dash.shot("session-result-1920")
+    page.set_viewport_size({"width": 1280, "height": 800})
 
 
 def test_a_tolerance_session_has_amber_cells_with_an_icon(dash: Dashboard) -> None:
