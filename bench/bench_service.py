@@ -8,6 +8,7 @@
 * Import throughput in frames/s: a ``paper-2016`` recording through
   ``POST /devices/{id}/imports`` (CSV parse, storage, analysis), and through
   ``import_session`` directly.
+* The demo backfill of ``trackqa serve --demo`` (3 devices × about 60 days), on SQLite.
 
 ``TRACKQA_BENCH_DATABASE_URL`` points it at another (empty) database, e.g. PostgreSQL;
 the default is a temporary SQLite file.
@@ -178,7 +179,8 @@ def run() -> dict[str, Any]:
         t0 = time.perf_counter()
         outcome = import_session(db, device_id=device_ids[0], poses=sim.poses, frames=sim.frames)
         direct_s = time.perf_counter() - t0
-        assert outcome.status == "completed", outcome
+        if outcome.status != "completed":
+            raise RuntimeError(f"bench import did not complete: {outcome}")
         out["import_direct"] = {
             "frames": len(sim.frames),
             "s": direct_s,
@@ -203,7 +205,8 @@ def run() -> dict[str, Any]:
             )
             r = client.get(trend_url, headers=headers)
             n_points = len(r.json()["points"])
-            assert 360 <= n_points <= 366, n_points
+            if not 360 <= n_points <= 366:
+                raise RuntimeError(f"a year-long trend has {n_points} points")
             cases = {
                 "device list": "/api/v1/devices",
                 "session result (paper-2016)": f"/api/v1/sessions/{outcome.session_id}/result",
@@ -235,6 +238,20 @@ def run() -> dict[str, Any]:
                 "frames_per_s": len(sim.frames) / best,
             }
 
+        # The demo backfill `trackqa serve --demo` runs: 3 devices × ~60 days, on SQLite.
+        from app.jobs.demo import seed_demo
+
+        demo_url = f"sqlite:///{Path(tmp) / 'demo.db'}"
+        init_db(demo_url)
+        demo_db = Database(demo_url)
+        t0 = time.perf_counter()
+        seeded = seed_demo(demo_db)
+        out["demo_backfill"] = {
+            "sessions": seeded["sessions_created"],
+            "s": time.perf_counter() - t0,
+        }
+        demo_db.dispose()
+
     print(f"service: {N_DEVICES} devices × {N_YEARS} years = {n_sessions} sessions "
           f"(bulk insert {out['bulk_insert']['s']:.1f} s), {N_REQUESTS} requests each")  # fmt: skip
     for name, v in out.items():
@@ -246,6 +263,8 @@ def run() -> dict[str, Any]:
             f"  {name.replace('_', ' '):<40} {v['frames_per_s']:9.0f} frames/s "
             f"({v['frames']} frames in {v['s']:.2f} s)"
         )
+    v = out["demo_backfill"]
+    print(f"  demo backfill (serve --demo)             {v['sessions']} sessions in {v['s']:.1f} s")
     return out
 
 
