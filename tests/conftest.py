@@ -110,8 +110,10 @@ def _start_postgres() -> PostgresServer:
             pytrace=False,
         )
     as_user: str | None = None
-    base = Path(tempfile.mkdtemp(prefix="trackqa-pg-"))
-    if os.geteuid() == 0:
+    root = os.geteuid() == 0
+    # As root, stay out of a private $TMPDIR that the postgres user could not enter.
+    base = Path(tempfile.mkdtemp(prefix="trackqa-pg-", dir="/tmp" if root else None))
+    if root:
         # PostgreSQL refuses to run as root: hand the cluster to the postgres system user.
         try:
             pw = pwd.getpwnam("postgres")
