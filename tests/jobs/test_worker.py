@@ -22,7 +22,7 @@ from app.core.simulator import TRACKER_PRESETS, simulate_session
 from app.jobs.worker import PhantomBusyError, SessionWorker, import_session
 from app.storage import repository as repo
 from app.storage.db import Database
-from app.storage.models import AuditEvent, Device, Phantom, PoseBlock, QASession
+from app.storage.models import SIX_AXES, AuditEvent, Device, Phantom, PoseBlock, QASession
 from tests.db_factories import add_device, add_phantom
 from tests.storage.test_rawcodec import assert_bit_exact
 
@@ -380,3 +380,26 @@ def test_submit_a_created_session_then_reanalyze(db: Database, worker: SessionWo
         worker.submit_acquisition(busy)
     row = _status(db, busy)
     assert row.status == "failed" and f"busy with session {blocker}" in row.failure_reason
+
+
+#: The seed's Table I, maximal RMSE of the IR marker tracker (mm, mm, mm, °, °, °).
+TABLE_I_POLARIS = (0.18, 0.25, 0.07, 0.05, 0.05, 0.09)
+
+
+def test_full_paper_protocol_through_the_worker(db: Database, worker: SessionWorker) -> None:
+    did, pid = _catalogue(db)
+    sess = worker.start_acquisition(device_id=did, phantom_id=pid, protocol_name="paper-2016")
+    assert worker.wait(sess.id, 240)
+    with db.session() as s:
+        assert repo.get(s, QASession, sess.id).status == "completed"
+        res = repo.current_result(s, sess.id)
+        size = repo.raw_size_bytes(s, sess.id)
+        poses, frames = repo.load_raw(s, sess.id)
+    print(f"\n[{db.dialect}] paper-2016 via the worker: {len(frames)} frames, {size / 1e6:.3f} MB")
+    assert len(poses) == len(get_protocol("paper-2016")) == 112
+    assert size < 2_000_000
+    # a polaris-like tracker lands near the seed's Table I, and passes SRS
+    assert res.verdict_status == "ok"
+    got = [res.document["evaluation"]["max_rmse"][a] for a in SIX_AXES]
+    for axis, value, ref in zip(SIX_AXES, got, TABLE_I_POLARIS, strict=True):
+        assert 0.5 * ref < value < 1.7 * ref, (axis, value, ref)
