@@ -324,6 +324,25 @@ def test_abort_stops_a_running_session_and_says_so(dash: Dashboard) -> None:
     dash.shot("run-aborted")
 
 
+def test_a_running_session_page_follows_it_to_its_result(dash: Dashboard) -> None:
+    devices = wait_for_demo(dash)
+    phantom = _items(dash.api("phantoms"))[0]
+    r = dash.context.request.post(
+        f"{dash.server.base_url}/api/v1/sessions",
+        data={"device_id": devices[1]["id"], "phantom_id": phantom["id"],
+              "protocol": "daily-quick", "profile": "srs",
+              "conditions": {"room_lights": "on"}},
+    )  # fmt: skip
+    assert r.status == 202, r.text()
+    sid = r.json()["id"]
+    dash.goto(f"/sessions/{sid}")
+    page = dash.page
+    page.wait_for_selector("#run-progress")
+    page.wait_for_selector("#verdict", timeout=120_000)
+    assert dash.api(f"sessions/{sid}")["status"] == "completed"
+    assert page.url.endswith(f"#/sessions/{sid}")
+
+
 def test_trends_draw_bands_and_points_and_a_click_opens_the_session(dash: Dashboard) -> None:
     devices = wait_for_demo(dash)
     dev = devices[0]
@@ -482,6 +501,44 @@ def test_pages_are_keyboard_reachable(dash: Dashboard) -> None:
     page.keyboard.press("Enter")
     page.wait_for_selector("#run-device")
     assert page.evaluate("document.activeElement.id") == "run-device"
+
+
+def test_a_viewer_signs_in_with_a_token_and_is_refused_with_messages(
+    dash: Dashboard, finished_session: int
+) -> None:
+    made = subprocess.run(
+        [*_trackqa(), "user", "add", "vera", "--role", "viewer", "--db", dash.server.db_url],
+        check=True,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    token = made.stdout.strip().splitlines()[-1]
+    context = dash.context.browser.new_context(viewport={"width": 1280, "height": 800})
+    try:
+        page = context.new_page()
+        page.on("request", lambda req: dash.requests.append(req.url))
+        page.goto(dash.server.base_url + "/")
+        page.fill("#token-input", "not-a-token")
+        page.click("button[type='submit']")
+        assert "invalid" in page.locator(".error").inner_text()
+        page.fill("#token-input", token)
+        page.click("button[type='submit']")
+        expect(page.locator("#who")).to_have_text("vera · viewer")
+        page.goto(f"{dash.server.base_url}/#/sessions/{finished_session}")
+        page.wait_for_selector("#verdict")
+        assert page.locator("#reanalyze").count() == 0  # physicists only
+        page.goto(f"{dash.server.base_url}/#/admin")
+        assert "viewer" in page.locator(".error").inner_text()
+        page.goto(f"{dash.server.base_url}/#/run")
+        page.wait_for_selector("#run-start")
+        page.click("#run-start")
+        refusal = page.locator("#main form .error")
+        refusal.wait_for()
+        assert "403" in refusal.inner_text()
+        assert page.locator("#run-live").is_hidden()
+    finally:
+        context.close()
 
 
 def test_no_request_leaves_the_server(dash: Dashboard) -> None:

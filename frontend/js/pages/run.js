@@ -54,7 +54,8 @@ export async function runPage(q) {
   device.focus();
 }
 
-function follow(session, live, onEnd) {
+// Follow a session's progress in ``live``; also used by the session page for a running session.
+export function follow(session, live, onEnd = () => {}) {
   const bar = h("div");
   const track = h("div", { class: "progress", role: "progressbar", id: "run-progress", "aria-valuemin": 0,
     "aria-valuemax": 100, "aria-valuenow": 0, "aria-label": "Session progress" }, bar);
@@ -70,6 +71,8 @@ function follow(session, live, onEnd) {
 
   const es = new EventSource(`${API}/sessions/${session.id}/events`);
   let done = false;
+  // Leaving the page stops listening; the session itself runs on in the server.
+  window.addEventListener("hashchange", () => { if (!done) { done = true; es.close(); } }, { once: true });
   const finish = (status, reason) => {
     if (done) return;
     done = true;
@@ -77,7 +80,9 @@ function follow(session, live, onEnd) {
     abort.disabled = true;
     onEnd();
     if (status === "completed") {
-      window.location.hash = `#/sessions/${session.id}`;
+      const target = `#/sessions/${session.id}`;
+      if (window.location.hash === target) window.dispatchEvent(new HashChangeEvent("hashchange"));
+      else window.location.hash = target;
     } else {
       statusEl.replaceChildren(statusBadge(status === "aborted" ? "tolerance" : "action", status));
       if (reason) err.replaceChildren(errorBox(new Error(reason)));

@@ -3,6 +3,7 @@ import { API, ApiError, get, post } from "../api.js";
 import { AXES, AXIS_LABEL, classify, current, errorBox, fmtNum, fmtTime, h, levelsFor, mount, plot, statusBadge, STATUS } from "../ui.js";
 import { sessionOperator, sessionTime } from "../model.js";
 import { state } from "../app.js";
+import { follow } from "./run.js";
 
 // The seed's angular states, in its order; a result may hold only some of them.
 const STATE_ORDER = ["none", "pitch1", "pitch5", "roll1", "roll5", "yaw1", "yaw5"];
@@ -21,6 +22,12 @@ export async function sessionPage(id) {
       session.conditions?.room_lights ? `room lights ${session.conditions.room_lights}` : null,
       session.conditions?.notes || null,
     ].filter(Boolean).flatMap((x, i) => (i ? [" · ", x] : [x]))));
+  if (["queued", "running", "analyzing"].includes(session.status)) {
+    const live = h("section", { class: "panel", id: "run-live", "aria-live": "polite" });
+    mount(head, live);
+    follow(session, live);
+    return;
+  }
   if (session.status !== "completed") {
     mount(head, errorBox(new Error(`This session is ${session.status}${session.failure_reason ? `: ${session.failure_reason}` : ""}; it has no result.`)),
       downloads(id));
