@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import signal
 import socket
 import sys
 from collections.abc import Callable, Iterator
@@ -157,16 +158,32 @@ def _serve(args: argparse.Namespace) -> int:
     if secret is not None:
         print("Open this URL to log in as admin (one-time link):", flush=True)
         print(f"    {url}/?token={secret}", flush=True)
+    else:
+        print(
+            "An admin has logged in before: log in with your API token, or make one with "
+            "`trackqa user add NAME --role R`.",
+            flush=True,
+        )
     app = create_app(settings)
     config = uvicorn.Config(
         app, log_level=args.log_level, lifespan="on", proxy_headers=False, access_log=False
     )
     server = uvicorn.Server(config)
+    # uvicorn shuts down gracefully on SIGINT/SIGTERM, then re-raises the signal: make both
+    # an ordinary exit with status 0 (Ctrl-C, `docker stop`).
+    previous = signal.signal(signal.SIGTERM, _exit_on_signal)
     try:
         server.run(sockets=[sock])
+    except KeyboardInterrupt:
+        pass
     finally:
+        signal.signal(signal.SIGTERM, previous)
         sock.close()
     return 0
+
+
+def _exit_on_signal(signum: int, _frame: Any) -> None:
+    raise SystemExit(0)
 
 
 def _with_db(args: argparse.Namespace, fn: Callable[[Any], int]) -> int:
