@@ -631,14 +631,14 @@ class SessionWorker:
             protocol = repo.resolve_protocol(s, str(sess.protocol_name), sess.protocol_version)
             port_url, geometry = phantom_row.port_url, phantom_row.geometry
             tracker_spec = str(device.tracker_source)
-            if job.abort_reason is not None:
-                repo.set_status(s, sid, "aborted", reason=job.abort_reason)
-                status = "aborted"
+            if job.abort_reason is not None:  # stopped before it started
+                status = "interrupted" if self._shutting_down else "aborted"
+                repo.set_status(s, sid, status, reason=job.abort_reason)
             else:
                 repo.set_status(s, sid, "running")
                 status = "running"
         self._publish_status(sid, status, job.abort_reason)
-        if status == "aborted":
+        if status != "running":
             return
 
         simulated = is_simulated(port_url) and is_simulated_tracker(tracker_spec)
