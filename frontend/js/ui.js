@@ -46,6 +46,14 @@ export function fmtTime(iso) {
   return d.toLocaleString(undefined, { year: "numeric", month: "short", day: "2-digit", hour: "2-digit", minute: "2-digit" });
 }
 
+// Plotly shows date strings as written, so times are handed over in local time.
+const pad = (n) => String(n).padStart(2, "0");
+export const localDate = (d) => `${d.getFullYear()}-${pad(d.getMonth() + 1)}-${pad(d.getDate())}`;
+export function localStamp(iso) {
+  const d = new Date(iso);
+  return `${localDate(d)} ${pad(d.getHours())}:${pad(d.getMinutes())}:${pad(d.getSeconds())}`;
+}
+
 export function fmtNum(v, digits = 3) {
   return v === null || v === undefined || Number.isNaN(v) ? "—" : Number(v).toFixed(digits);
 }

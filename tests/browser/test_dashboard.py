@@ -349,12 +349,10 @@ def test_trends_draw_bands_and_points_and_a_click_opens_the_session(dash: Dashbo
     dash.goto(f"/devices/{dev['id']}/trends")
     page = dash.page
     page.wait_for_function("document.querySelectorAll('.trend-plot[data-points]').length === 6")
-    frm = page.input_value("#trend-from")
-    to = page.input_value("#trend-to")
     for axis in AXES:
         metric = f"max_rmse.{axis}"
-        answer = dash.api(f"devices/{dev['id']}/trends?metric={metric}&from={frm}&to={to}T23:59:59")
         el = page.locator(f".trend-plot[data-metric='{metric}']")
+        answer = dash.api(f"devices/{dev['id']}/trends{el.get_attribute('data-query')}")
         n_points = el.evaluate("e => e.data.reduce((s, t) => s + t.x.length, 0)")
         assert n_points == len(answer["points"]) > 0
         shapes = el.evaluate("e => e.layout.shapes.map(s => [s.y0, s.y1])")

@@ -1,6 +1,6 @@
 // Overview: one card per device with today's status, the last session and a sparkline.
 import { get, items, qs } from "../api.js";
-import { current, errorBox, fmtTime, h, loading, mount, plot, statusBadge } from "../ui.js";
+import { current, errorBox, fmtTime, h, loading, localStamp, mount, plot, statusBadge } from "../ui.js";
 import { dailyStatus, sessionOperator, sessionTime, trendPoints } from "../model.js";
 
 const TRANSLATION_METRICS = ["max_rmse.lr_mm", "max_rmse.si_mm", "max_rmse.ap_mm"];
@@ -82,7 +82,7 @@ async function sparkline(el, d, gen) {
     el.replaceChildren(h("span", { class: "muted small" }, "No trend data"));
     return;
   }
-  await plot(el, [{ x: pts.map((p) => p.t), y: pts.map((p) => p.value), type: "scatter", mode: "lines",
+  await plot(el, [{ x: pts.map((p) => localStamp(p.t)), y: pts.map((p) => p.value), type: "scatter", mode: "lines",
     line: { width: 1.5, color: "#1f6feb" }, hovertemplate: "%{x}<br>%{y:.3f} mm<extra></extra>" }],
   { margin: { l: 44, r: 4, t: 4, b: 4 }, height: 48, width: el.clientWidth || undefined, showlegend: false,
     xaxis: { visible: false }, yaxis: { title: { text: "" }, ticksuffix: " mm", nticks: 3, tickfont: { size: 9 } } },

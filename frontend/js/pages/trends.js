@@ -1,12 +1,11 @@
 // Device history: time series per metric with tolerance/action bands; click a point to open it.
 import { get, qs } from "../api.js";
-import { AXES, AXIS_LABEL, current, errorBox, fmtTime, h, loading, mount, plot, statusBadge } from "../ui.js";
+import { AXES, AXIS_LABEL, current, errorBox, fmtTime, h, loading, localDate, localStamp, mount, plot, statusBadge } from "../ui.js";
 import { trendLevels, trendPoints } from "../model.js";
 
 const SIX = AXES.map((a) => `max_rmse.${a}`);
 const VERDICT_COLOR = { ok: "#1a7f37", tolerance: "#bf8700", action: "#cf222e" };
 const LIGHT_SYMBOL = { on: "circle", off: "diamond-open", unknown: "square" };
-const dateInput = (d) => d.toISOString().slice(0, 10);
 
 export async function trendsPage(deviceId, q) {
   const device = await get(`devices/${deviceId}`);
@@ -15,8 +14,8 @@ export async function trendsPage(deviceId, q) {
     SIX.map((m) => h("option", { value: m }, `Max RMSE ${AXIS_LABEL[m.split(".")[1]]}`)),
     h("option", { value: "custom" }, "Other metric…"));
   const custom = h("input", { id: "trend-custom", placeholder: "e.g. table_i.iso.si_mm", hidden: true });
-  const from = h("input", { type: "date", id: "trend-from", value: q.get("from") ?? dateInput(new Date(Date.now() - 60 * 86400000)) });
-  const to = h("input", { type: "date", id: "trend-to", value: q.get("to") ?? dateInput(new Date()) });
+  const from = h("input", { type: "date", id: "trend-from", value: q.get("from") ?? localDate(new Date(Date.now() - 60 * 86400000)) });
+  const to = h("input", { type: "date", id: "trend-to", value: q.get("to") ?? localDate(new Date()) });
   const out = h("div", { id: "trend-plots" });
   const redraw = () => draw(deviceId, metric.value === "custom" ? [custom.value.trim()].filter(Boolean) : metric.value === "six" ? SIX : [metric.value], from.value, to.value, out);
   metric.addEventListener("change", () => { custom.hidden = metric.value !== "custom"; if (metric.value !== "custom") redraw(); });
@@ -32,21 +31,25 @@ export async function trendsPage(deviceId, q) {
 async function draw(deviceId, metrics, from, to, out) {
   out.replaceChildren(loading());
   const gen = current();
-  const toEnd = to ? `${to}T23:59:59` : undefined;
+  // The date inputs are local calendar days; the API wants instants.
+  const since = from ? new Date(`${from}T00:00:00`).toISOString() : undefined;
+  const until = to ? new Date(`${to}T23:59:59.999`).toISOString() : undefined;
+  const query = (m) => qs({ metric: m, from: since, to: until });
   let answers;
   try {
-    answers = await Promise.all(metrics.map((m) => get(`devices/${deviceId}/trends${qs({ metric: m, from: from || undefined, to: toEnd })}`)));
+    answers = await Promise.all(metrics.map((m) => get(`devices/${deviceId}/trends${query(m)}`)));
   } catch (e) {
     if (gen === current()) out.replaceChildren(errorBox(e));
     return;
   }
   if (gen !== current()) return;
   if (!metrics.length) { out.replaceChildren(h("p", { class: "muted" }, "Enter a metric name.")); return; }
-  const divs = metrics.map((m) => h("div", { class: "plot trend-plot", "data-metric": m, role: "img", "aria-label": `Trend of ${m}` }));
+  const divs = metrics.map((m) => h("div", { class: "plot trend-plot", "data-metric": m, "data-query": query(m), role: "img", "aria-label": `Trend of ${m}` }));
   out.replaceChildren(h("div", { class: metrics.length > 1 ? "cards" : "" }, divs.map((d) => h("div", { class: "panel" }, d))));
   if (metrics.length > 1) out.firstChild.style.gridTemplateColumns = "repeat(auto-fill, minmax(520px, 1fr))";
   out.append(sessionList(answers[0]));
-  await Promise.all(answers.map((a, i) => drawOne(divs[i], metrics[i], a, from, toEnd)));
+  const range = from && to ? [`${from} 00:00:00`, `${to} 23:59:59`] : undefined;
+  await Promise.all(answers.map((a, i) => drawOne(divs[i], metrics[i], a, range)));
 }
 
 // The same sessions as links, so that every point is reachable from the keyboard too.
@@ -59,7 +62,7 @@ function sessionList(answer) {
         h("td", {}, fmtTime(p.t)), h("td", {}, statusBadge(p.verdict)), h("td", {}, p.lights)))))));
 }
 
-async function drawOne(el, metric, answer, from, to) {
+async function drawOne(el, metric, answer, range) {
   const pts = trendPoints(answer);
   const lv = trendLevels(answer);
   const axis = metric.split(".").pop();
@@ -78,7 +81,7 @@ async function drawOne(el, metric, answer, from, to) {
   const traces = [...groups.entries()].map(([key, ps]) => {
     const [verdict, lights] = key.split("|");
     return { type: "scatter", mode: "markers", name: `${verdict} · lights ${lights}`,
-      x: ps.map((p) => p.t), y: ps.map((p) => p.value), customdata: ps.map((p) => p.session_id),
+      x: ps.map((p) => localStamp(p.t)), y: ps.map((p) => p.value), customdata: ps.map((p) => p.session_id),
       marker: { color: VERDICT_COLOR[verdict] ?? "#6e7781", symbol: LIGHT_SYMBOL[lights], size: 8, line: { width: 1.5, color: VERDICT_COLOR[verdict] ?? "#6e7781" } },
       hovertemplate: `session %{customdata}<br>%{x}<br>%{y:.3f} ${unit}<br>${verdict}, lights ${lights}<extra></extra>` };
   });
@@ -93,7 +96,7 @@ async function drawOne(el, metric, answer, from, to) {
   if (lv.act !== null) annotations.push({ xref: "paper", x: 1, y: lv.act, text: `action ${lv.act} ${unit}`, showarrow: false, xanchor: "right", yanchor: "bottom", font: { size: 10 } });
   await plot(el, traces, {
     title: { text: label, font: { size: 14 } }, height: 320, shapes, annotations,
-    xaxis: { title: { text: "Session date (local time)" }, type: "date", range: from && to ? [from, to] : undefined },
+    xaxis: { title: { text: "Session date (local time)" }, type: "date", range },
     yaxis: { title: { text: label }, rangemode: "tozero", range: [0, ymax * 1.05] },
     legend: { orientation: "h", y: -0.3 }, margin: { l: 60, r: 10, t: 36, b: 60 },
   });
