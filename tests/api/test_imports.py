@@ -163,3 +163,42 @@ def test_trends_carry_levels_and_verdicts(api: Api, recorded: dict[str, object])
     assert r.status_code == 200 and r.json()["points"] == []
     r = api.get(f"/api/v1/devices/{dev}/trends?metric=bogus.metric")
     assert r.status_code == 422 and "unknown metric" in r.json()["detail"]
+
+
+def test_failed_analysis_keeps_the_raw_data(api: Api, recorded: dict[str, object]) -> None:
+    d = Path(str(recorded["dir"]))
+    dev = _device(api)
+    rows = (d / "poses.csv").read_text().splitlines()
+    # Two calibration translations are too few to calibrate.
+    kept = [rows[0], rows[1], rows[2]] + [r for r in rows[1:] if r.startswith("E-")]
+    files = {
+        "poses": ("poses.csv", ("\n".join(kept) + "\n").encode()),
+        "frames": ("frames.csv", (d / "frames.csv").read_bytes()),
+    }
+    r = api.post(f"/api/v1/devices/{dev}/imports", "operator", files=files)
+    assert r.status_code == 422 and r.json()["code"] == "analysis_failed", r.text
+    sessions = api.get(f"/api/v1/sessions?device_id={dev}").json()["items"]
+    assert len(sessions) == 1 and sessions[0]["status"] == "failed"
+    assert sessions[0]["failure_reason"]
+    poses = api.get(f"/api/v1/sessions/{sessions[0]['id']}/poses.csv").text.splitlines()
+    assert len(poses) == len(kept)
+    # A device with sessions cannot be deleted, only deactivated.
+    r = api.delete(f"/api/v1/devices/{dev}", "physicist")
+    assert r.status_code == 409 and r.json()["code"] == "in_use", r.text
+    assert api.patch(f"/api/v1/devices/{dev}", "physicist", json={"active": False}).is_success
+
+
+def test_server_faults_are_json_without_traceback(api: Api) -> None:
+    app = api.client.app  # type: ignore[attr-defined]
+
+    @app.get("/api/v1/test-fault")
+    def fault() -> None:
+        raise RuntimeError("secret internal detail /etc/passwd")
+
+    r = api.client.get("/api/v1/test-fault")
+    assert r.status_code == 500
+    assert r.json() == {
+        "detail": "internal server error; the details are in the server log",
+        "code": "internal_error",
+    }
+    assert "secret" not in r.text and "Traceback" not in r.text
