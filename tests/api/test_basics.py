@@ -103,7 +103,11 @@ def test_oversize_body_is_413_json(db_url: str) -> None:
     from app.settings import Settings
     from tests.api.conftest import api_for
 
-    gen = api_for(Settings(database_url=db_url, start_worker=False, max_json_bytes=1000))
+    gen = api_for(
+        Settings(
+            database_url=db_url, start_worker=False, max_json_bytes=1000, max_upload_bytes=5000
+        )
+    )
     a = next(gen)
     try:
         big = json.dumps({"name": "x", "kind": "ir", "vendor": "v" * 5000}).encode()
@@ -118,6 +122,14 @@ def test_oversize_body_is_413_json(db_url: str) -> None:
         )
         assert r.status_code == 413 and r.json()["code"] == "payload_too_large"
         assert a.get("/api/v1/devices").json()["total"] == 0
+        # Uploads have their own, larger limit.
+        dev = a.post("/api/v1/devices", "physicist", json={"name": "d", "kind": "ir"}).json()
+        files = {"poses": ("poses.csv", b"x" * 3000), "frames": ("frames.csv", b"y" * 3000)}
+        r = a.post(f"/api/v1/devices/{dev['id']}/imports", "operator", files=files)
+        assert r.status_code == 413 and "5000 bytes" in r.json()["detail"]
+        files = {"poses": ("poses.csv", b"x" * 1500), "frames": ("frames.csv", b"y" * 1500)}
+        r = a.post(f"/api/v1/devices/{dev['id']}/imports", "operator", files=files)
+        assert r.status_code == 422 and r.json()["code"] == "bad_file"  # past the size check
     finally:
         gen.close()
 
