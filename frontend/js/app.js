@@ -39,7 +39,15 @@ async function whoAmI() {
   }
   if (state.user) await loadUserNames(state.user.role);
   const who = document.getElementById("who");
-  who.textContent = state.user ? `${state.user.name ?? state.user.username} · ${state.user.role}` : "";
+  who.replaceChildren(...(state.user ? [`${state.user.name} · ${state.user.role} `,
+    h("button", { type: "button", class: "signout", id: "sign-out", onclick: signOut }, "Sign out")] : []));
+}
+
+async function signOut() {
+  try { await post("auth/logout"); } catch { /* the cookie may already be gone */ }
+  state.user = null;
+  document.getElementById("who").replaceChildren();
+  loginForm();
 }
 
 function loginForm(problem) {
@@ -63,6 +71,8 @@ function loginForm(problem) {
   input.focus();
 }
 
+let navigation = 0;
+
 export function route() {
   const raw = window.location.hash.replace(/^#/, "") || "/";
   const [path, query = ""] = raw.split("?");
@@ -76,9 +86,18 @@ export function route() {
     mount(loading());
     // After a navigation, keyboard and screen-reader users continue in the new content.
     if (document.activeElement && document.activeElement !== document.body) document.getElementById("main").focus({ preventScroll: true });
+    const mine = ++navigation;
     Promise.resolve()
       .then(() => render(m, q))
-      .catch((e) => mount(h("h1", {}, "Error"), errorBox(e)));
+      .catch((e) => {
+        if (mine !== navigation) return; // the user has moved on; do not cover the new page
+        if (e instanceof ApiError && e.status === 401) {
+          state.user = null;
+          document.getElementById("who").textContent = "";
+          return loginForm(`Your session has ended: ${e.message}`);
+        }
+        mount(h("h1", {}, "Error"), errorBox(e));
+      });
     return;
   }
   mount(h("h1", {}, "Not found"), errorBox(new Error(`no page at #${path}`)), h("a", { href: "#/" }, "Back to the overview"));

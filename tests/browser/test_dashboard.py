@@ -110,7 +110,7 @@ def test_login_with_the_printed_url_sets_a_cookie_and_hides_the_token(dash: Dash
     assert "token=" not in page.url, "the one-time token must leave the address bar"
     me = dash.api("auth/me")
     assert me["role"] == "admin"
-    assert page.locator("#who").inner_text() == f"{me['name']} · admin"
+    assert page.locator("#who").inner_text().startswith(f"{me['name']} · admin")
     cookies = dash.context.cookies()
     assert cookies and all(c["httpOnly"] for c in cookies), cookies
     # The one-time token is spent: a second browser presenting it is refused, with a message.
@@ -489,7 +489,9 @@ def test_pages_are_keyboard_reachable(dash: Dashboard) -> None:
     assert page.url.endswith("#/")
     page.keyboard.press("Tab")  # into the content: the room filter
     assert page.evaluate("document.activeElement.id") == "filter-room"
-    page.keyboard.press("Shift+Tab")  # back to the last link of the navigation
+    page.keyboard.press("Shift+Tab")  # back over the header: sign out, then the navigation
+    assert page.evaluate("document.activeElement.id") == "sign-out"
+    page.keyboard.press("Shift+Tab")
     assert page.evaluate("document.activeElement.getAttribute('href')") == "#/admin"
     page.reload()
     page.wait_for_selector("#device-cards .card")
@@ -522,7 +524,7 @@ def test_a_viewer_signs_in_with_a_token_and_is_refused_with_messages(
         assert "invalid" in page.locator(".error").inner_text()
         page.fill("#token-input", token)
         page.click("button[type='submit']")
-        expect(page.locator("#who")).to_have_text("vera · viewer")
+        expect(page.locator("#who")).to_contain_text("vera · viewer")
         page.goto(f"{dash.server.base_url}/#/sessions/{finished_session}")
         page.wait_for_selector("#verdict")
         assert page.locator("#reanalyze").count() == 0  # physicists only
@@ -535,6 +537,10 @@ def test_a_viewer_signs_in_with_a_token_and_is_refused_with_messages(
         refusal.wait_for()
         assert "403" in refusal.inner_text()
         assert page.locator("#run-live").is_hidden()
+        # Signing out revokes the cookie: the API refuses it afterwards.
+        page.click("#sign-out")
+        page.wait_for_selector("#token-input")
+        assert context.request.get(f"{dash.server.base_url}/api/v1/auth/me").status == 401
     finally:
         context.close()
 
