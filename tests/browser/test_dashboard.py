@@ -462,9 +462,9 @@ def test_a_profile_edit_stores_a_new_version(dash: Dashboard) -> None:
     old = dash.api("profiles/conventional")
     dash.goto("/admin")
     page = dash.page
-    row = page.locator("#admin-tolerance tr", has_text="conventional")
-    row.locator("summary").click()
-    form = row.locator("form")
+    editor = page.locator("#admin-tolerance details[data-profile='conventional']")
+    editor.locator("summary").click()
+    form = editor.locator("form")
     form.locator("input[name='translation_tolerance_mm']").fill("0.8")
     form.locator("button[type='submit']").click()
     version_cell = page.locator("#admin-tolerance tr", has_text="conventional").locator("td").nth(1)

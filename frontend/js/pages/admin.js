@@ -64,7 +64,16 @@ async function devicesPanel(body, reload) {
   body.replaceChildren(
     table(["Name", "Kind", "Vendor / model", "Serial", "Room", "Tracker source", "QA every (days)", "Axis mapping", "Active", ""],
       devices.map((d) => [h("a", { href: `#/devices/${d.id}/trends` }, d.name), d.kind, `${d.vendor ?? ""} ${d.model ?? ""}`, d.serial ?? "", d.room ?? "",
-        d.tracker_source ?? "—", d.qa_frequency_days ?? 1, d.axis_mapping ? JSON.stringify(d.axis_mapping) : "identity", d.active === false ? "no" : "yes", toggle(d)])),
+        d.tracker_source ?? "—", d.qa_frequency_days ?? 1, d.axis_mapping ? (d.axis_mapping.spec ?? JSON.stringify(d.axis_mapping)) : "none", d.active === false ? "no" : "yes", toggle(d)])),
+    ...devices.map((d) => h("details", { class: "edit", "data-device": d.id }, h("summary", {}, `Edit ${d.name}`),
+      smallForm([["room", "Room", "text", d.room], ["tracker_source", "Tracker source", "text", d.tracker_source ?? ""],
+        ["qa_frequency_days", "QA every (days)", "number", d.qa_frequency_days ?? 1],
+        ["axis_mapping", "Axis mapping (e.g. x=-LAT,y=LNG,z=VRT; empty for none)", "text", d.axis_mapping?.spec ?? ""]],
+      "Save", async (v) => {
+        await patch(`devices/${d.id}`, { ...v, tracker_source: v.tracker_source || null,
+          axis_mapping: v.axis_mapping.trim() ? { spec: v.axis_mapping.trim() } : null });
+        reload();
+      }))),
     h("h3", {}, "Add a device"),
     smallForm([["name", "Name"], ["kind", "Kind", ["ir", "surface"], "ir"], ["vendor", "Vendor"], ["model", "Model"], ["serial", "Serial"],
       ["room", "Room"], ["tracker_source", "Tracker source", "text", "sim:polaris-like"], ["qa_frequency_days", "QA every (days)", "number", 1]],
@@ -90,15 +99,17 @@ const profileDef = (p) => p.definition ?? p;
 
 async function profilesPanel(body, reload) {
   const profiles = items(await get("profiles"));
+  // Editing never changes a stored version: saving stores the next version of the profile.
   const edit = (p) => {
     const d = profileDef(p);
-    return h("details", {}, h("summary", {}, "Edit (new version)"),
+    return h("details", { class: "edit", "data-profile": p.name }, h("summary", {}, `Edit ${p.name} (saves v${p.version + 1})`),
       smallForm([...PROFILE_FIELDS.map(([k, label]) => [k, label, "number", d[k]]), ["description", "Description", "text", d.description ?? ""]],
-        `Save as v${(p.version ?? 0) + 1}`, async (v) => { await post(`profiles/${encodeURIComponent(p.name)}/versions`, { ...d, ...v, name: p.name }); reload(); }));
+        `Save as v${p.version + 1}`, async (v) => { await post(`profiles/${encodeURIComponent(p.name)}/versions`, { ...d, ...v, name: p.name }); reload(); }));
   };
   body.replaceChildren(
-    table(["Name", "Version", ...PROFILE_FIELDS.map(([, l]) => l), ""],
-      profiles.map((p) => { const d = profileDef(p); return [p.name, p.version, ...PROFILE_FIELDS.map(([k]) => d[k] ?? "—"), edit(p)]; })),
+    table(["Name", "Version", ...PROFILE_FIELDS.map(([, l]) => l), "Description"],
+      profiles.map((p) => { const d = profileDef(p); return [p.name, p.version, ...PROFILE_FIELDS.map(([k]) => d[k] ?? "—"), d.description ?? ""]; })),
+    ...profiles.map(edit),
     h("h3", {}, "Add a profile"),
     smallForm([["name", "Name"], ...PROFILE_FIELDS.map(([k, label]) => [k, label, "number", ""]), ["description", "Description"]],
       "Add profile", async (v) => { await post("profiles", v); reload(); }));
