@@ -13,7 +13,7 @@ export async function trendsPage(deviceId, q) {
     h("option", { value: "six" }, "The six maximal RMSEs"),
     SIX.map((m) => h("option", { value: m }, `Max RMSE ${AXIS_LABEL[m.split(".")[1]]}`)),
     h("option", { value: "custom" }, "Other metric…"));
-  const custom = h("input", { id: "trend-custom", placeholder: "e.g. table_i.iso.si_mm", hidden: true });
+  const custom = h("input", { id: "trend-custom", "aria-label": "Metric name", placeholder: "e.g. table_i.lr5.si_mm", hidden: true });
   const from = h("input", { type: "date", id: "trend-from", value: q.get("from") ?? localDate(new Date(Date.now() - 60 * 86400000)) });
   const to = h("input", { type: "date", id: "trend-to", value: q.get("to") ?? localDate(new Date()) });
   const out = h("div", { id: "trend-plots" });
@@ -67,7 +67,9 @@ async function drawOne(el, metric, answer, range) {
   const lv = trendLevels(answer);
   const axis = metric.split(".").pop();
   const unit = lv.unit || (axis.endsWith("_deg") ? "°" : "mm");
-  const label = AXIS_LABEL[axis] ? `${metric.startsWith("max_rmse") ? "Max RMSE " : ""}${AXIS_LABEL[axis]}` : `${metric} (${unit})`;
+  const prefix = metric.slice(0, metric.length - axis.length - 1);
+  const label = !AXIS_LABEL[axis] ? `${metric} (${unit})`
+    : prefix === "max_rmse" ? `Max RMSE ${AXIS_LABEL[axis]}` : `${prefix} · ${AXIS_LABEL[axis]}`;
   if (!pts.length) {
     el.replaceChildren(h("p", { class: "muted" }, `${label}: no sessions in this range.`));
     return;
