@@ -365,10 +365,17 @@ def test_trends_draw_bands_and_points_and_a_click_opens_the_session(dash: Dashbo
         unit = "°" if axis.endswith("_deg") else "mm"
         assert unit in el.evaluate("e => e.layout.yaxis.title.text")
     # Lights on and off differ by marker symbol, verdicts by colour.
-    symbols = page.locator(".trend-plot").first.evaluate(
-        "e => [...new Set(e.data.map(t => t.name.split(' · ')[1] + '=' + t.marker.symbol))]"
+    # Lights off draws the verdict's shape open; verdicts differ by shape and colour.
+    groups = page.locator(".trend-plot").first.evaluate(
+        "e => e.data.map(t => [t.name, t.marker.symbol, t.marker.color])"
     )
-    assert len({s.split("=")[1] for s in symbols}) == len(symbols)
+    shape = {"ok": "circle", "tolerance": "triangle-up", "action": "x"}
+    for name, symbol, _ in groups:
+        verdict, lights = name.split(" · ")
+        assert symbol == shape[verdict] + ("-open" if lights == "lights off" else "")
+    assert any(n.endswith("lights off") for n, _, _ in groups)
+    assert any(n.endswith("lights on") for n, _, _ in groups)
+    assert len({c for _, _, c in groups}) == len({n.split(" · ")[0] for n, _, _ in groups})
     dash.shot("trends")
     # Click a real point: Plotly's own pixel mapping of the first point of the first trace.
     el = page.locator(".trend-plot[data-metric='max_rmse.si_mm']")

@@ -5,7 +5,11 @@ import { trendLevels, trendPoints } from "../model.js";
 
 const SIX = AXES.map((a) => `max_rmse.${a}`);
 const VERDICT_COLOR = { ok: "#1a7f37", tolerance: "#bf8700", action: "#cf222e" };
-const LIGHT_SYMBOL = { on: "circle", off: "diamond-open", unknown: "square" };
+// Verdicts differ by shape as well as colour (as the ✔ ▲ ✖ badges do); lights off draws the
+// shape open, lights unknown adds a dot.
+const VERDICT_SHAPE = { ok: "circle", tolerance: "triangle-up", action: "x" };
+const LIGHT_SUFFIX = { on: "", off: "-open", unknown: "-dot" };
+const symbolOf = (verdict, lights) => `${VERDICT_SHAPE[verdict] ?? "square"}${LIGHT_SUFFIX[lights]}`;
 
 export async function trendsPage(deviceId, q) {
   const device = await get(`devices/${deviceId}`);
@@ -23,7 +27,7 @@ export async function trendsPage(deviceId, q) {
   mount(
     h("h1", {}, `Trends · ${device.name}`),
     h("div", { class: "panel row" }, h("label", {}, "Metric", metric), custom, h("label", {}, "From", from), h("label", {}, "To", to),
-      h("span", { class: "small muted" }, "Colour: verdict (✔ ok green, ▲ tolerance amber, ✖ action red) · ● lights on, ◇ lights off · click a point to open its session")),
+      h("span", { class: "small muted" }, "Verdict by shape and colour: ● ok (green), ▲ tolerance (amber), ✖ action (red) · filled: room lights on, open: lights off · click a point to open its session")),
     out);
   await redraw();
 }
@@ -84,7 +88,7 @@ async function drawOne(el, metric, answer, range) {
     const [verdict, lights] = key.split("|");
     return { type: "scatter", mode: "markers", name: `${verdict} · lights ${lights}`,
       x: ps.map((p) => localStamp(p.t)), y: ps.map((p) => p.value), customdata: ps.map((p) => p.session_id),
-      marker: { color: VERDICT_COLOR[verdict] ?? "#6e7781", symbol: LIGHT_SYMBOL[lights], size: 8, line: { width: 1.5, color: VERDICT_COLOR[verdict] ?? "#6e7781" } },
+      marker: { color: VERDICT_COLOR[verdict] ?? "#6e7781", symbol: symbolOf(verdict, lights), size: 9, line: { width: 1.5, color: VERDICT_COLOR[verdict] ?? "#6e7781" } },
       hovertemplate: `session %{customdata}<br>%{x}<br>%{y:.3f} ${unit}<br>${verdict}, lights ${lights}<extra></extra>` };
   });
   const ymax = Math.max(...pts.map((p) => p.value), (lv.act ?? 0) * 1.3);
