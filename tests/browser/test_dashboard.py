@@ -219,7 +219,9 @@ def test_result_page_draws_the_3d_plot_and_the_coloured_rmse_table(
     states = list(dict.fromkeys(p["angular_state"] for p in poses))
     dash.goto(f"/sessions/{finished_session}")
     page.wait_for_function("document.getElementById('plot3d')?.data")
-    for state in ["none", *[s for s in states if s != "none"][:1]]:
+    assert page.locator("#state-tabs button").all_inner_texts()[0] == "No rotation"
+    assert len(states) == page.locator("#state-tabs button").count() > 1
+    for state in states:
         page.click(f"#state-tabs button[data-state='{state}']")
         page.wait_for_function(f"document.getElementById('plot3d').dataset.state === '{state}'")
         page.wait_for_function("document.getElementById('plot3d').data")
