@@ -422,7 +422,15 @@ def test_import_through_the_form_creates_an_analysed_session(dash: Dashboard, tm
     dash.goto(f"/import?device={devices[1]['id']}")
     page = dash.page
     page.wait_for_selector("#import-device")
+    # A wrong file is refused with the server's one-line message, and nothing is stored.
+    before = dash.api(f"sessions?device_id={devices[1]['id']}&limit=1")["total"]
     page.set_input_files("#import-poses", str(out / "poses.csv"))
+    page.set_input_files("#import-frames", str(out / "poses.csv"))
+    page.click("#import-submit")
+    refusal = page.locator("#import-result .error")
+    refusal.wait_for()
+    assert "poses.csv" in refusal.inner_text() and "422" in refusal.inner_text()
+    assert dash.api(f"sessions?device_id={devices[1]['id']}&limit=1")["total"] == before
     page.set_input_files("#import-frames", str(out / "frames.csv"))
     page.click("#import-submit")
     done = page.locator("#import-done")
