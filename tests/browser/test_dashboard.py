@@ -567,6 +567,8 @@ def test_no_request_leaves_the_server(dash: Dashboard) -> None:
     foreign = [u for u in dash.requests if urlsplit(u).netloc != dash.server.netloc]
     assert not foreign, f"requests to other hosts: {foreign[:5]}"
     assert any(u.endswith("/vendor/plotly.min.js") for u in dash.requests)
-    assert not dash.console_errors or all("404" in e for e in dash.console_errors), (
-        dash.console_errors
-    )
+    # The tests provoke some HTTP errors on purpose (404, 422); the browser logs those. Any
+    # other console error or an uncaught exception is a bug of the page.
+    http = "Failed to load resource: the server responded with a status of"
+    scripted = [e for e in dash.console_errors if not e.startswith(http)]
+    assert not scripted, scripted
