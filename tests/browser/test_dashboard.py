@@ -439,7 +439,9 @@ def test_import_through_the_form_creates_an_analysed_session(dash: Dashboard, tm
     s = dash.api(f"sessions/{sid}")
     assert s["device_id"] == devices[1]["id"] and s["source"] == "import"
     result = dash.api(f"sessions/{sid}/result")
-    assert done.locator(".status").get_attribute("data-status") == result["verdict"]["status"]
+    verdict = done.locator(".big")
+    assert verdict.get_attribute("data-status") == result["verdict"]["status"]
+    assert result["verdict"]["status"].upper() in verdict.inner_text()
     shown = done.locator("#import-max-rmse td").all_inner_texts()
     assert shown == [f"{result['evaluation']['max_rmse'][a]:.3f}" for a in AXES]
     assert result["evaluation"]["untracked"] == [lost]

@@ -1,6 +1,6 @@
 // Import recorded data: the CSV pair, PLUS .igs.mha or AlignRT deltas, with the device's mapping.
 import { get, items, request } from "../api.js";
-import { AXES, AXIS_LABEL, errorBox, fmtNum, h, loading, mount, statusBadge } from "../ui.js";
+import { AXES, AXIS_LABEL, errorBox, fmtNum, h, loading, mount, STATUS } from "../ui.js";
 
 const FORMATS = [
   ["trackqa", "trackqa CSV pair (poses.csv + frames.csv)"],
@@ -77,7 +77,8 @@ async function showResult(s, out) {
   const untracked = result?.evaluation?.untracked ?? [];
   out.replaceChildren(h("section", { class: "panel", id: "import-done", "data-session-id": id },
     h("h2", {}, `Imported as session ${id}`),
-    v ? h("div", { class: "verdict" }, h("span", { class: `big ${v.status}` }, statusBadge(v.status)),
+    v ? h("div", { class: "verdict" },
+      h("span", { class: `big ${v.status}`, "data-status": v.status }, h("span", { "aria-hidden": "true" }, `${STATUS[v.status].icon} `), STATUS[v.status].text.toUpperCase()),
       h("span", {}, `${v.n_judged} poses judged against ${v.profile} v${v.profile_version}`)) : null,
     v?.reasons?.length ? h("ul", { class: "reasons" }, v.reasons.map((r) => h("li", {}, r.message))) : null,
     result ? h("div", { class: "table-wrap" }, h("table", { id: "import-max-rmse" },
