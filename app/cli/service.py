@@ -166,7 +166,13 @@ def _serve(args: argparse.Namespace) -> int:
         )
     app = create_app(settings)
     config = uvicorn.Config(
-        app, log_level=args.log_level, lifespan="on", proxy_headers=False, access_log=False
+        app,
+        log_level=args.log_level,
+        lifespan="on",
+        proxy_headers=False,
+        access_log=False,
+        # Open event streams would otherwise hold a Ctrl-C until their session ends.
+        timeout_graceful_shutdown=5,
     )
     server = uvicorn.Server(config)
     # uvicorn shuts down gracefully on SIGINT/SIGTERM, then re-raises the signal: make both
