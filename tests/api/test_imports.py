@@ -202,3 +202,40 @@ def test_server_faults_are_json_without_traceback(api: Api) -> None:
         "code": "internal_error",
     }
     assert "secret" not in r.text and "Traceback" not in r.text
+
+
+def test_generic_csv_import_matches_the_project_format(
+    api: Api, recorded: dict[str, object], capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The same recording as a vendor-style table (cm, semicolons, own column names)."""
+    d = Path(str(recorded["dir"]))
+    f = parse_frames_csv((d / "frames.csv").read_bytes())
+    lines = ["Time;PX;PY;PZ;Q0;Q1;Q2;Q3;State"]
+    for i in range(len(f)):
+        p = f.position_mm[i] / 10.0
+        q = f.quat_wxyz[i]
+        state = "ok" if f.valid[i] else "missing"
+        cells = [repr(float(f.t_s[i])), *(repr(float(v)) for v in p), *(repr(float(v)) for v in q)]
+        lines.append(";".join([*cells, state]))
+    files = {
+        "poses": ("poses.csv", (d / "poses.csv").read_bytes()),
+        "frames": ("vendor.csv", ("\n".join(lines) + "\n").encode()),
+    }
+    columns = "t=Time,x=PX,y=PY,z=PZ,qw=Q0,qx=Q1,qy=Q2,qz=Q3,valid=State,unit=cm"
+    dev = _device(api)
+    r = api.post(
+        f"/api/v1/devices/{dev}/imports", "operator", files=files,
+        data={"format": "csv", "columns": columns},
+    )  # fmt: skip
+    assert r.status_code == 201, r.text
+    doc = api.get(f"/api/v1/sessions/{r.json()['id']}/result").json()
+    cli = _cli_json(capsys, d)
+    assert doc["verdict"]["status"] == cli["verdict"]["status"]
+    for axis, v in cli["evaluation"]["max_rmse"].items():
+        assert doc["evaluation"]["max_rmse"][axis] == pytest.approx(v, rel=1e-6, abs=1e-9)
+    np.testing.assert_allclose(doc["calibration"]["R_HA"], cli["calibration"]["R_HA"], atol=1e-9)
+    r = api.post(
+        f"/api/v1/devices/{dev}/imports", "operator", files=files,
+        data={"format": "csv", "columns": "t=Nope"},
+    )  # fmt: skip
+    assert r.status_code == 422 and r.json()["detail"].startswith("vendor.csv")
