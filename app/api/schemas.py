@@ -216,6 +216,8 @@ class SessionOut(Out):
     failure_reason: str | None
     progress: dict[str, Any] | None
     source: str
+    idempotency_key: str | None = None
+    requested_by_name: str | None = None
     verdict: str | None = None
     result_id: int | None = None
 

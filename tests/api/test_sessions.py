@@ -52,6 +52,7 @@ def test_full_simulated_session_over_http(api_worker: Api) -> None:
     dev, ph = _setup(api)
     sess = _start(api, dev, ph, conditions={"room_lights": "on"})
     assert sess["status"] == "queued" and sess["requested_by_id"] == api.users["operator"]
+    assert sess["requested_by_name"] == "operator-user"
 
     events = list(_events(api, sess["id"]))
     kinds = [e for e, _ in events]

@@ -32,7 +32,7 @@ from app.api.schemas import (
     SessionStatus,
 )
 from app.storage import repository as repo
-from app.storage.models import AnalysisResult, Device, Phantom, QASession
+from app.storage.models import AnalysisResult, Device, Phantom, QASession, User
 
 router = APIRouter(prefix="/sessions", tags=["sessions"])
 
@@ -53,11 +53,18 @@ def session_out(db: Session, sessions: Sequence[QASession]) -> list[SessionOut]:
             .order_by(AnalysisResult.id)
         ).all()
         current = {sid: (rid, verdict) for sid, rid, verdict in rows}
+    user_ids = {s.requested_by_id for s in sessions if s.requested_by_id is not None}
+    names: dict[int, str] = {}
+    if user_ids:
+        rows = db.execute(select(User.id, User.name).where(User.id.in_(user_ids))).all()
+        names = {uid: name for uid, name in rows}
     out = []
     for s in sessions:
         item = SessionOut.model_validate(s)
         if s.id in current:
             item.result_id, item.verdict = current[s.id]
+        if s.requested_by_id is not None:
+            item.requested_by_name = names.get(s.requested_by_id)
         out.append(item)
     return out
 
