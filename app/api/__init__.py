@@ -61,11 +61,15 @@ def _seed_demo_in_background(app: FastAPI) -> threading.Thread | None:
         return None
 
     def run() -> None:
+        app.state.demo_status = "seeding"
         try:
             seed_demo(app.state.db)
-            log.info("demo data ready")
         except Exception:
+            app.state.demo_status = "failed"
             log.exception("demo seeding failed")
+        else:
+            app.state.demo_status = "ready"
+            log.info("demo data ready")
 
     thread = threading.Thread(target=run, name="trackqa-demo-seed", daemon=True)
     thread.start()
@@ -108,6 +112,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     app.state.settings = settings
     app.state.worker = None
+    app.state.demo_status = "seeding" if settings.demo else None
     from app.api.routes.push import PushHub
 
     app.state.push_hub = PushHub()

@@ -16,6 +16,7 @@ def test_health_needs_no_auth(api: Api) -> None:
     assert r.status_code == 200
     assert r.json()["status"] == "ok"
     assert r.json()["database"] == "ok"
+    assert r.json()["demo"] is False and r.json()["demo_data"] is None
 
 
 def test_openapi_schema_is_served(api: Api) -> None:

@@ -135,6 +135,7 @@ def test_serve_demo_answers_quickly_and_seeds_devices(tmp_path: Path) -> None:
             ]
             phantoms = c.get("/api/v1/phantoms").json()["items"]
             assert [p["port_url"] for p in phantoms] == ["sim://"]
+            assert c.get("/api/v1/health").json()["demo_data"] in ("seeding", "ready")
 
 
 def test_user_add_prints_token_on_last_line(tmp_path: Path) -> None:

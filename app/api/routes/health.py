@@ -25,4 +25,6 @@ def health(request: Request) -> dict[str, Any]:
         "version": __version__,
         "database": "ok" if db_ok else "unreachable",
         "demo": bool(request.app.state.settings.demo),
+        # the demo backfill: "seeding", "ready" or "failed" (None outside demo mode)
+        "demo_data": getattr(request.app.state, "demo_status", None),
     }
