@@ -147,9 +147,14 @@ def _serve(args: argparse.Namespace) -> int:
     settings = _settings(args, host=args.host, port=args.port, demo=args.demo)
     logging.basicConfig(level=args.log_level.upper(), format="%(levelname)s %(name)s: %(message)s")
     logging.getLogger("alembic").setLevel(logging.WARNING)
-    with _database(settings.database_url) as db, db.session() as s:
-        secret = bootstrap_login(s)
+    # Bind first: a busy port must not cost the user the login URL printed last time.
     sock = _bind(settings.host, settings.port)
+    try:
+        with _database(settings.database_url) as db, db.session() as s:
+            secret = bootstrap_login(s)
+    except BaseException:
+        sock.close()
+        raise
     actual_port = sock.getsockname()[1]
     settings = settings.model_copy(update={"port": actual_port})
     url = settings.public_url()

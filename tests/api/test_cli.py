@@ -168,3 +168,10 @@ def test_cli_database_errors_are_one_line(tmp_path: Path) -> None:
     assert r.returncode == 2 and "does not exist" in r.stderr and "Traceback" not in r.stderr
     r = _trackqa("user", "add", "x", "--role", "god", "--db", "sqlite://")
     assert r.returncode == 2 and "invalid choice" in r.stderr
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = str(busy.getsockname()[1])
+        r = _trackqa("serve", "--port", port, "--db", f"sqlite:///{tmp_path / 's.db'}")
+    assert r.returncode == 2 and f"cannot listen on 127.0.0.1:{port}" in r.stderr
+    assert "Traceback" not in r.stderr and "token=" not in r.stdout
