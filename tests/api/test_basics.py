@@ -25,6 +25,9 @@ def test_openapi_schema_is_served(api: Api) -> None:
     paths = r.json()["paths"]
     for p in ("/api/v1/sessions", "/api/v1/devices/{device_id}/imports", "/api/v1/health"):
         assert p in paths
+    assert "text/event-stream" in str(paths["/api/v1/sessions/{session_id}/events"])
+    docs = api.client.get("/api/v1/docs")
+    assert docs.status_code == 200 and "/api/v1/openapi.json" in docs.text
 
 
 def test_device_crud_and_audit(api: Api) -> None:
