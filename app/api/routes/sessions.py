@@ -8,6 +8,7 @@ status. The raw data is never changed: re-analysis adds a result, the old one st
 
 from __future__ import annotations
 
+import asyncio
 import datetime as dt
 import json
 from collections.abc import AsyncIterator, Sequence
@@ -36,8 +37,8 @@ from app.storage.models import AnalysisResult, Device, Phantom, QASession, User
 
 router = APIRouter(prefix="/sessions", tags=["sessions"])
 
-#: The event stream checks for a closed connection this often.
-EVENT_POLL_S = 0.2
+#: An event stream looks for new events (and a closed connection) this often.
+EVENT_POLL_S = 0.1
 #: A comment line this often keeps proxies from closing an idle stream.
 HEARTBEAT_S = 15.0
 
@@ -190,20 +191,22 @@ async def _events(request: Request, session_id: int, subscription: Any) -> Async
     after the final status."""
     from app.jobs.worker import FINAL_STATUSES
 
-    since_beat = 0.0
+    idle_s = 0.0
     try:
         yield "retry: 2000\n\n"
         while True:
-            ev = await run_in_threadpool(subscription.get, EVENT_POLL_S * 5)
-            if await request.is_disconnected():
-                return
+            # Non-blocking: an open stream holds no worker thread while it waits.
+            ev = subscription.get(timeout_s=0)
             if ev is None:
-                since_beat += EVENT_POLL_S * 5
-                if since_beat >= HEARTBEAT_S:
-                    since_beat = 0.0
+                await asyncio.sleep(EVENT_POLL_S)
+                idle_s += EVENT_POLL_S
+                if idle_s >= HEARTBEAT_S:
+                    idle_s = 0.0
                     yield ": keep-alive\n\n"
+                if await request.is_disconnected():
+                    return
                 continue
-            since_beat = 0.0
+            idle_s = 0.0
             kind = ev.get("type", "status")
             data = {k: v for k, v in ev.items() if k != "type"}
             if kind == "status" and data.get("status") in FINAL_STATUSES:
