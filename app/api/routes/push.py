@@ -97,8 +97,8 @@ async def push_frames(
     except OverflowError as exc:
         raise ApiError(429, str(exc), "too_many_frames") from None
     n_invalid = int((~frames.valid).sum())
-    if not hub.last_t_s(device_id) or waiting == len(frames):
-        # The first batch after a read: note it once, not for every batch.
+    if waiting == len(frames):
+        # Audit the first batch after a read, not every batch of a 60 Hz stream.
         audit(db, user, "device.push", "device", device_id, n_frames=len(frames))
         db.commit()
     return {
