@@ -133,6 +133,9 @@ def test_import_errors_are_precise(api: Api, recorded: dict[str, object]) -> Non
     r = api.post(f"/api/v1/devices/{dev}/imports", "operator", files=files)
     assert r.status_code == 422, r.text
     assert r.json()["detail"].startswith("my-frames.csv:6:"), r.json()
+    hostile = {**files, "frames": ("../../etc/my-frames.csv", files["frames"][1])}
+    r = api.post(f"/api/v1/devices/{dev}/imports", "operator", files=hostile)
+    assert r.status_code == 422 and r.json()["detail"].startswith("my-frames.csv:6:"), r.text
     r = api.post(f"/api/v1/devices/{dev}/imports", "operator", files=files, data={"format": "jpeg"})
     assert r.status_code == 422 and "unknown format" in r.json()["detail"]
     r = api.post(f"/api/v1/devices/{dev}/imports", "viewer", files=files)

@@ -45,6 +45,13 @@ def _text_field(value: str | None, what: str, max_length: int = 300) -> str | No
     return value
 
 
+def _filename(name: str | None, default: str) -> str:
+    """The upload's base name, printable and short: it appears in error messages."""
+    base = (name or "").replace("\\", "/").rsplit("/", 1)[-1]
+    base = "".join(c for c in base if c.isprintable()).strip()[:100]
+    return base or default
+
+
 def _conditions(raw: str | None) -> dict[str, Any]:
     if raw is None or not raw.strip():
         return {}
@@ -124,8 +131,8 @@ async def import_session(
         device_id,
         key,
         fmt,
-        (poses.filename or "poses.csv", poses_raw),
-        (frames.filename or "frames", frames_raw),
+        (_filename(poses.filename, "poses.csv"), poses_raw),
+        (_filename(frames.filename, "frames"), frames_raw),
         {
             "transform": _text_field(transform, "transform"),
             "mapping": _text_field(mapping, "mapping"),
