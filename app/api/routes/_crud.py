@@ -1,4 +1,4 @@
-"""Shared helpers of the catalogue routers: pagination, commits that map to 409s."""
+"""Shared code of the catalogue routers: lookups, pagination, commits that map to 409s."""
 
 from __future__ import annotations
 
