@@ -41,7 +41,9 @@ def _trackqa(*args: str, env: dict[str, str] | None = None) -> subprocess.Comple
 
 
 @contextmanager
-def _serve(db_url: str, *extra: str) -> Iterator[tuple[str, list[str], subprocess.Popen[str]]]:
+def _serve(
+    db_url: str, *extra: str, env: dict[str, str] | None = None
+) -> Iterator[tuple[str, list[str], subprocess.Popen[str]]]:
     """Start ``trackqa serve``; yields its base URL, the lines printed before it answered."""
     port = _free_port()
     proc = subprocess.Popen(
@@ -50,6 +52,7 @@ def _serve(db_url: str, *extra: str) -> Iterator[tuple[str, list[str], subproces
         stderr=subprocess.DEVNULL,
         text=True,
         cwd=REPO,
+        env={**os.environ, **(env or {})},
     )
     base = f"http://127.0.0.1:{port}"
     lines: list[str] = []
@@ -175,3 +178,36 @@ def test_cli_database_errors_are_one_line(tmp_path: Path) -> None:
         r = _trackqa("serve", "--port", port, "--db", f"sqlite:///{tmp_path / 's.db'}")
     assert r.returncode == 2 and f"cannot listen on 127.0.0.1:{port}" in r.stderr
     assert "Traceback" not in r.stderr and "token=" not in r.stdout
+
+
+def test_a_killed_server_leaves_an_interrupted_session_with_its_data(tmp_path: Path) -> None:
+    db_url = f"sqlite:///{tmp_path / 'killed.db'}"
+    fast = {"TRACKQA_SIM_SPEED": "10"}  # paper-2016 then lasts about three minutes
+    with _serve(db_url, env=fast) as (base, lines, proc), httpx.Client(base_url=base) as c:
+        url = _read_login_url(proc, lines)
+        assert url is not None
+        assert c.post("/api/v1/auth/login", json={"token": url.split("=", 1)[1]}).is_success
+        body = {"name": "d", "kind": "ir", "tracker_source": "sim:polaris-like"}
+        dev = c.post("/api/v1/devices", json=body).json()
+        ph = c.post("/api/v1/phantoms", json={"name": "p", "port_url": "sim://"}).json()
+        sess = c.post(
+            "/api/v1/sessions",
+            json={"device_id": dev["id"], "phantom_id": ph["id"], "protocol": "paper-2016"},
+        ).json()
+        # Wait until the first pose is stored...
+        for _ in range(600):
+            if c.get(f"/api/v1/sessions/{sess['id']}/poses.csv").text.count("\n") >= 2:
+                break
+            time.sleep(0.05)
+        proc.kill()  # ... then the server dies without any chance to clean up.
+        proc.wait(10)
+    with _serve(db_url) as (base, _, _proc), httpx.Client(base_url=base) as c:
+        admin = _trackqa("user", "add", "later", "--role", "viewer", "--db", db_url)
+        token = admin.stdout.strip().splitlines()[-1]
+        h = {"Authorization": f"Bearer {token}"}
+        got = c.get(f"/api/v1/sessions/{sess['id']}", headers=h).json()
+        assert got["status"] == "interrupted", got
+        poses = c.get(f"/api/v1/sessions/{sess['id']}/poses.csv", headers=h).text.splitlines()
+        assert poses[1].startswith("CT01,")
+        frames = c.get(f"/api/v1/sessions/{sess['id']}/frames.csv", headers=h).text
+        assert frames.count("\n") > 100  # the first pose's dwell at the tracker's rate
