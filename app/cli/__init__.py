@@ -3,10 +3,16 @@
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 from app import __version__
+
+if TYPE_CHECKING:
+    from app.core.protocols import Protocol
 
 # Modules that each define ``register(subparsers)``; a command sets ``func(args) -> int``.
 _COMMAND_MODULES = ("analysis", "hardware", "importers", "service")
@@ -14,6 +20,30 @@ _COMMAND_MODULES = ("analysis", "hardware", "importers", "service")
 
 class CliError(Exception):
     """An error the user can fix; printed as one line, without a traceback."""
+
+
+def read_json_file(path: str) -> Any:
+    """The parsed content of a JSON file given on the command line, or a one-line CliError."""
+    try:
+        return json.loads(Path(path).read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise CliError(f"{path}: cannot read: {exc.strerror}") from None
+    except UnicodeDecodeError:
+        raise CliError(f"{path}: not UTF-8 text") from None
+    except json.JSONDecodeError as exc:
+        raise CliError(f"{path}:{exc.lineno}: not JSON ({exc.msg})") from None
+
+
+def load_protocol(spec: str) -> Protocol:
+    """A built-in protocol by name, or a user protocol from a ``.json`` file."""
+    from app.core.protocols import Protocol, ProtocolError, get_protocol
+
+    try:
+        if spec.endswith(".json"):
+            return Protocol.from_dict(read_json_file(spec))
+        return get_protocol(spec)
+    except ProtocolError as exc:
+        raise CliError(f"{spec}: {exc}" if spec.endswith(".json") else str(exc)) from None
 
 
 def build_parser() -> argparse.ArgumentParser:

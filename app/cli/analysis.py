@@ -10,11 +10,11 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from app.cli import CliError
+from app.cli import CliError, load_protocol, read_json_file
 from app.core.analysis import AnalysisError, AnalysisResult, TrackingQA
 from app.core.calibration import METHODS
 from app.core.data import FrameSet, PoseTable
-from app.core.protocols import BUILTIN_PROTOCOLS, Protocol, ProtocolError, get_protocol
+from app.core.protocols import BUILTIN_PROTOCOLS
 from app.core.simulator import TRACKER_PRESETS, simulate_session
 from app.core.tolerances import BUILTIN_PROFILES, ToleranceError, ToleranceProfile
 from app.importers.csvfiles import (
@@ -83,12 +83,7 @@ def _profile(spec: str) -> ToleranceProfile | str:
             f"unknown tolerance profile {spec!r}; built in: {', '.join(BUILTIN_PROFILES)} "
             "(or give a .json file)"
         )
-    try:
-        data = json.loads(Path(spec).read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise CliError(f"{spec}: cannot read: {exc.strerror}") from None
-    except json.JSONDecodeError as exc:
-        raise CliError(f"{spec}:{exc.lineno}: not JSON ({exc.msg})") from None
+    data = read_json_file(spec)
     try:
         return ToleranceProfile.from_dict(data)
     except (ToleranceError, TypeError) as exc:
@@ -146,27 +141,8 @@ def run_analysis(
 # --------------------------------------------------------------------------- commands
 
 
-def _protocol(spec: str) -> Protocol:
-    """A built-in protocol by name, or a user protocol from a JSON file."""
-    if not spec.endswith(".json"):
-        try:
-            return get_protocol(spec)
-        except ProtocolError as exc:
-            raise CliError(str(exc)) from None
-    try:
-        data = json.loads(Path(spec).read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise CliError(f"{spec}: cannot read: {exc.strerror}") from None
-    except json.JSONDecodeError as exc:
-        raise CliError(f"{spec}:{exc.lineno}: not JSON ({exc.msg})") from None
-    try:
-        return Protocol.from_dict(data)
-    except ProtocolError as exc:
-        raise CliError(f"{spec}: {exc}") from None
-
-
 def _cmd_simulate(args: argparse.Namespace) -> int:
-    protocol = _protocol(args.protocol)
+    protocol = load_protocol(args.protocol)
     out = Path(args.out)
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -213,7 +189,7 @@ def _cmd_analyze(args: argparse.Namespace) -> int:
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    protocol = _protocol(args.protocol)
+    protocol = load_protocol(args.protocol)
     profile = _profile(args.profile)
     print(
         f"Simulating {protocol.name} ({len(protocol)} poses) with a {args.tracker} tracker "

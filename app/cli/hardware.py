@@ -12,10 +12,10 @@ from pathlib import Path
 from typing import Any
 
 from app import __version__
-from app.cli import CliError
+from app.cli import CliError, load_protocol, read_json_file
 from app.core.clock import Clock, RealClock, ScaledClock, SimClock
 from app.core.kinematics import PhantomGeometry
-from app.core.protocols import Protocol, ProtocolError, get_protocol
+from app.core.protocols import Protocol
 from app.hardware.phantom.base import FAULT_CODES
 from app.hardware.phantom.simulator import FAULT_SYNTAX
 
@@ -73,35 +73,11 @@ def _cmd_phantom_sim(args: argparse.Namespace) -> int:
 def _load_geometry(path: str | None) -> PhantomGeometry:
     if path is None:
         return PhantomGeometry()
-    try:
-        data = json.loads(Path(path).read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise CliError(f"cannot read geometry file {path}: {exc.strerror}") from None
-    except json.JSONDecodeError as exc:
-        raise CliError(f"{path}: not JSON (line {exc.lineno}: {exc.msg})") from None
+    data = read_json_file(path)
     try:
         return PhantomGeometry.from_dict(data)
     except ValueError as exc:
         raise CliError(f"{path}: {exc}") from None
-
-
-def _load_protocol(name: str) -> Protocol:
-    path = Path(name)
-    if name.endswith(".json"):
-        try:
-            data = json.loads(path.read_text(encoding="utf-8"))
-        except OSError as exc:
-            raise CliError(f"cannot read protocol file {name}: {exc.strerror}") from None
-        except json.JSONDecodeError as exc:
-            raise CliError(f"{name}: not JSON (line {exc.lineno}: {exc.msg})") from None
-        try:
-            return Protocol.from_dict(data)
-        except ProtocolError as exc:
-            raise CliError(f"{name}: {exc}") from None
-    try:
-        return get_protocol(name)
-    except ProtocolError as exc:
-        raise CliError(str(exc)) from None
 
 
 def _parse_speed(text: str | None) -> float:
@@ -129,7 +105,7 @@ def _cmd_acquire(args: argparse.Namespace) -> int:
     from app.hardware.trackers import TrackerError, is_simulated_tracker, open_tracker
     from app.importers.csvfiles import frames_csv_text, poses_csv_text
 
-    protocol = _load_protocol(args.protocol)
+    protocol = load_protocol(args.protocol)
     geometry = _load_geometry(args.geometry)
     simulated = is_simulated(args.phantom) and is_simulated_tracker(args.tracker)
     speed = _parse_speed(args.speed)
