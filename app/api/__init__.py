@@ -92,6 +92,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         except ModuleNotFoundError as exc:  # a core module not installed: run without it
             log.warning("built-in catalogue incomplete: %s", exc)
         app.state.worker = _start_worker(app, settings) if settings.start_worker else None
+        if app.state.worker is not None:  # push: sessions record what the endpoint queues
+            app.state.push_hub = app.state.worker.push_hub
         app.state.demo_thread = _seed_demo_in_background(app) if settings.demo else None
         try:
             yield
@@ -113,7 +115,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.settings = settings
     app.state.worker = None
     app.state.demo_status = "seeding" if settings.demo else None
-    from app.api.routes.push import PushHub
+    from app.hardware.trackers.push import PushHub
 
     app.state.push_hub = PushHub()
     install_error_handlers(app)

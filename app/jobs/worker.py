@@ -45,6 +45,7 @@ from sqlalchemy.exc import IntegrityError
 
 from app.core.clock import Clock, RealClock, ScaledClock, SimClock
 from app.core.data import FrameSet, PoseTable
+from app.hardware.trackers.push import PushHub
 from app.storage import repository as repo
 from app.storage.db import Database
 from app.storage.models import ACTIVE_STATUSES, Device, Phantom, PoseBlock, QASession
@@ -333,6 +334,8 @@ class SessionWorker:
         self.tracker_seed = tracker_seed
         self.progress_interval_s = progress_interval_s
         self.hub = EventHub()
+        #: Frames posted over HTTP, per device; ``push:`` sessions record from it.
+        self.push_hub = PushHub()
         self._lock = threading.Lock()
         self._jobs: dict[int, _Job] = {}
         self._shutting_down = False
@@ -631,6 +634,7 @@ class SessionWorker:
             protocol = repo.resolve_protocol(s, str(sess.protocol_name), sess.protocol_version)
             port_url, geometry = phantom_row.port_url, phantom_row.geometry
             tracker_spec = str(device.tracker_source)
+            device_id = device.id
             if job.abort_reason is not None:  # stopped before it started
                 status = "interrupted" if self._shutting_down else "aborted"
                 repo.set_status(s, sid, status, reason=job.abort_reason)
@@ -686,7 +690,10 @@ class SessionWorker:
         try:
             try:
                 phantom = open_phantom(port_url, _geometry(geometry), clock=clock)
-                tracker = open_tracker(tracker_spec, phantom=phantom, clock=clock, seed=seed)
+                tracker = open_tracker(
+                    tracker_spec, phantom=phantom, clock=clock, seed=seed,
+                    push_hub=self.push_hub, device_id=device_id,
+                )  # fmt: skip
             except (PhantomError, TrackerError, ValueError, OSError) as exc:
                 self._finish(sid, "failed", f"cannot open the hardware: {exc}")
                 return
@@ -713,6 +720,10 @@ class SessionWorker:
             if tracker is not None:
                 with contextlib.suppress(Exception):
                     tracker.close()
+                push_detail = getattr(tracker, "audit_detail", None)
+                if push_detail is not None:  # offset and set-aside count of a push: stream
+                    with contextlib.suppress(Exception), self.db.transaction() as s:
+                        repo.audit(s, "session.push", "session", sid, detail=push_detail())
             if phantom is not None:
                 with contextlib.suppress(Exception):
                     phantom.close()

@@ -2,65 +2,28 @@
 
 Batches (``trackqa.push/1``, validated by :func:`app.importers.push.parse_push_batch`) are
 stamped with the server's receive time as ``host_time_s`` and appended, in order, to the
-device's push buffer on this server (:class:`PushHub`, ``app.state.push_hub``). A tracker
-source reads them with :meth:`PushHub.read`; a batch whose times do not follow the
-previous one is refused, so the stream never goes backwards.
+device's push buffer on this server (:class:`~app.hardware.trackers.push.PushHub`,
+``app.state.push_hub``, the session worker's hub). A session of a device whose tracker
+source is ``push:`` records them (:class:`~app.hardware.trackers.push.PushSource`); a
+batch whose times do not follow the previous one is refused, so the stream never goes
+backwards.
 """
 
 from __future__ import annotations
 
-import threading
 import time
-from collections import deque
 from typing import Any
 
 from fastapi import APIRouter, Request
 
 from app.api.deps import DbSession, Operator, audit
 from app.api.errors import ApiError, not_found
-from app.core.data import FrameSet
+from app.hardware.trackers.push import MAX_BUFFERED_FRAMES, PushHub
 from app.storage.models import Device
 
 router = APIRouter(tags=["push"])
 
-#: Frames kept per device until read (about 30 minutes at 60 Hz).
-MAX_BUFFERED_FRAMES = 120_000
-
-
-class PushHub:
-    """Per-device FIFO of pushed frames; thread-safe."""
-
-    def __init__(self, max_frames: int = MAX_BUFFERED_FRAMES) -> None:
-        self._lock = threading.Lock()
-        self._buffers: dict[int, deque[FrameSet]] = {}
-        self._counts: dict[int, int] = {}
-        self._last_t: dict[int, float] = {}
-        self.max_frames = max_frames
-
-    def last_t_s(self, device_id: int) -> float | None:
-        with self._lock:
-            return self._last_t.get(device_id)
-
-    def append(self, device_id: int, frames: FrameSet) -> int:
-        """Queue ``frames``; returns how many frames are waiting. Raises ``OverflowError``."""
-        with self._lock:
-            waiting = self._counts.get(device_id, 0) + len(frames)
-            if waiting > self.max_frames:
-                raise OverflowError(
-                    f"{waiting} frames would be waiting for device {device_id}, more than "
-                    f"{self.max_frames}; nothing is reading them"
-                )
-            self._buffers.setdefault(device_id, deque()).append(frames)
-            self._counts[device_id] = waiting
-            self._last_t[device_id] = float(frames.t_s[-1])
-            return waiting
-
-    def read(self, device_id: int) -> FrameSet:
-        """Every frame pushed for the device since the last read, in order."""
-        with self._lock:
-            parts = list(self._buffers.pop(device_id, ()))
-            self._counts[device_id] = 0
-        return FrameSet.concatenate(parts)
+__all__ = ["MAX_BUFFERED_FRAMES", "PushHub", "get_hub", "router"]
 
 
 def get_hub(request: Request) -> PushHub:
