@@ -39,10 +39,17 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
+from hypothesis import settings
 from sqlalchemy import create_engine, text
 from sqlalchemy.orm import Session
 
 from app.storage.db import Database, init_db
+
+# CI explores the same examples on every run, so a red build points at the change, not at
+# the draw; locally, each run explores new ones. Property bounds are ~4 sigma either way.
+settings.register_profile("ci", derandomize=True, print_blob=True)
+if os.environ.get("CI"):
+    settings.load_profile("ci")
 
 _TEMPLATE_DB = "trackqa_template"
 _counter = itertools.count(1)
