@@ -4,11 +4,15 @@ from __future__ import annotations
 
 from typing import Any, TypeVar
 
+from fastapi import Response
+from pydantic import BaseModel
 from sqlalchemy import Select, func, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
+from app.api.deps import audit
 from app.api.errors import ApiError, not_found
+from app.storage.models import User
 
 M = TypeVar("M")
 MAX_LIMIT = 500
@@ -41,3 +45,21 @@ def commit_or_409(db: Session, what: str) -> None:
                 409, f"{what} is still referenced by sessions; deactivate it instead", "in_use"
             ) from None
         raise ApiError(409, f"{what} conflicts with existing data", "conflict") from None
+
+
+def patch_row(db: Session, user: User, row: Any, body: BaseModel, entity: str) -> None:
+    """Apply the fields a PATCH body set, audit which ones, and commit."""
+    changes = body.model_dump(exclude_unset=True)
+    for key, value in changes.items():
+        setattr(row, key, value)
+    audit(db, user, f"{entity}.update", entity, row.id, changes=sorted(changes))
+    commit_or_409(db, f"{entity} {row.name!r}")
+
+
+def delete_row(db: Session, user: User, row: Any, entity: str) -> Response:
+    """Delete a catalogue row; one still referenced by sessions is refused with a 409."""
+    ident, name = row.id, row.name
+    db.delete(row)
+    audit(db, user, f"{entity}.delete", entity, ident, name=name)
+    commit_or_409(db, f"{entity} {name!r}")
+    return Response(status_code=204)

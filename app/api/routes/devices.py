@@ -8,7 +8,14 @@ from fastapi import APIRouter, Query, Response
 from sqlalchemy import select
 
 from app.api.deps import DbSession, Physicist, Viewer, audit
-from app.api.routes._crud import MAX_LIMIT, commit_or_409, get_or_404, paginate
+from app.api.routes._crud import (
+    MAX_LIMIT,
+    commit_or_409,
+    delete_row,
+    get_or_404,
+    paginate,
+    patch_row,
+)
 from app.api.schemas import DeviceIn, DeviceKind, DeviceOut, DevicePatch, Page
 from app.storage.models import Device
 
@@ -53,19 +60,11 @@ def get_device(device_id: int, db: DbSession, _: Viewer) -> Device:
 @router.patch("/{device_id}", response_model=DeviceOut, summary="Change a device")
 def update_device(device_id: int, body: DevicePatch, db: DbSession, user: Physicist) -> Device:
     dev = get_or_404(db, Device, device_id, "device")
-    changes = body.model_dump(exclude_unset=True)
-    for key, value in changes.items():
-        setattr(dev, key, value)
-    audit(db, user, "device.update", "device", dev.id, changes=sorted(changes))
-    commit_or_409(db, f"device {dev.name!r}")
+    patch_row(db, user, dev, body, "device")
     return dev
 
 
 @router.delete("/{device_id}", status_code=204, summary="Delete a device without sessions")
 def delete_device(device_id: int, db: DbSession, user: Physicist) -> Response:
     dev = get_or_404(db, Device, device_id, "device")
-    name = dev.name
-    db.delete(dev)
-    audit(db, user, "device.delete", "device", device_id, name=name)
-    commit_or_409(db, f"device {name!r}")
-    return Response(status_code=204)
+    return delete_row(db, user, dev, "device")

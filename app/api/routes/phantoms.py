@@ -8,7 +8,14 @@ from fastapi import APIRouter, Query, Response
 from sqlalchemy import select
 
 from app.api.deps import DbSession, Physicist, Viewer, audit
-from app.api.routes._crud import MAX_LIMIT, commit_or_409, get_or_404, paginate
+from app.api.routes._crud import (
+    MAX_LIMIT,
+    commit_or_409,
+    delete_row,
+    get_or_404,
+    paginate,
+    patch_row,
+)
 from app.api.schemas import Page, PhantomIn, PhantomOut, PhantomPatch
 from app.storage.models import Phantom
 
@@ -47,19 +54,11 @@ def get_phantom(phantom_id: int, db: DbSession, _: Viewer) -> Phantom:
 @router.patch("/{phantom_id}", response_model=PhantomOut, summary="Change a phantom")
 def update_phantom(phantom_id: int, body: PhantomPatch, db: DbSession, user: Physicist) -> Phantom:
     ph = get_or_404(db, Phantom, phantom_id, "phantom")
-    changes = body.model_dump(exclude_unset=True)
-    for key, value in changes.items():
-        setattr(ph, key, value)
-    audit(db, user, "phantom.update", "phantom", ph.id, changes=sorted(changes))
-    commit_or_409(db, f"phantom {ph.name!r}")
+    patch_row(db, user, ph, body, "phantom")
     return ph
 
 
 @router.delete("/{phantom_id}", status_code=204, summary="Delete a phantom without sessions")
 def delete_phantom(phantom_id: int, db: DbSession, user: Physicist) -> Response:
     ph = get_or_404(db, Phantom, phantom_id, "phantom")
-    name = ph.name
-    db.delete(ph)
-    audit(db, user, "phantom.delete", "phantom", phantom_id, name=name)
-    commit_or_409(db, f"phantom {name!r}")
-    return Response(status_code=204)
+    return delete_row(db, user, ph, "phantom")
