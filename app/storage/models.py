@@ -185,34 +185,30 @@ class Phantom(Base):
     created_at: Mapped[dt.datetime] = _created()
 
 
-class ProtocolVersion(Base):
+class _VersionedDefinition:
+    """A named, versioned JSON definition; a new version is a new row, never an edit."""
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    name: Mapped[str] = mapped_column(String(100))
+    version: Mapped[int] = mapped_column(Integer)
+    definition: Mapped[dict[str, Any]]
+    builtin: Mapped[bool] = mapped_column(Boolean, default=False)
+    created_by_id: Mapped[int | None] = mapped_column(ForeignKey("users.id", ondelete="SET NULL"))
+    created_at: Mapped[dt.datetime] = _created()
+
+
+class ProtocolVersion(_VersionedDefinition, Base):
     """One version of a QA protocol; ``definition`` is ``Protocol.to_dict()``."""
 
     __tablename__ = "protocol_versions"
     __table_args__ = (UniqueConstraint("name", "version"),)
 
-    id: Mapped[int] = mapped_column(primary_key=True)
-    name: Mapped[str] = mapped_column(String(100))
-    version: Mapped[int] = mapped_column(Integer)
-    definition: Mapped[dict[str, Any]]
-    builtin: Mapped[bool] = mapped_column(Boolean, default=False)
-    created_by_id: Mapped[int | None] = mapped_column(ForeignKey("users.id", ondelete="SET NULL"))
-    created_at: Mapped[dt.datetime] = _created()
 
-
-class ProfileVersion(Base):
+class ProfileVersion(_VersionedDefinition, Base):
     """One version of a tolerance profile; ``definition`` is ``ToleranceProfile.to_dict()``."""
 
     __tablename__ = "profile_versions"
     __table_args__ = (UniqueConstraint("name", "version"),)
-
-    id: Mapped[int] = mapped_column(primary_key=True)
-    name: Mapped[str] = mapped_column(String(100))
-    version: Mapped[int] = mapped_column(Integer)
-    definition: Mapped[dict[str, Any]]
-    builtin: Mapped[bool] = mapped_column(Boolean, default=False)
-    created_by_id: Mapped[int | None] = mapped_column(ForeignKey("users.id", ondelete="SET NULL"))
-    created_at: Mapped[dt.datetime] = _created()
 
 
 # --------------------------------------------------------------------------- sessions
