@@ -647,6 +647,8 @@ class SessionWorker:
 
         simulated = is_simulated(port_url) and is_simulated_tracker(tracker_spec)
         clock = self._clock(simulated)
+        # Virtual seconds per wall second: the ETA a person waits is eta_s / speed.
+        speed = math.inf if isinstance(clock, SimClock) else getattr(clock, "speed", 1.0)
         seed = self.tracker_seed if self.tracker_seed is not None else sid
         saved = {"n_frames": 0}
         last = {"key": None, "t": 0.0}
@@ -675,6 +677,7 @@ class SessionWorker:
                 "n": ev.n,
                 "pose_id": ev.pose_id,
                 "eta_s": round(float(ev.eta_s), 1),
+                "eta_wall_s": round(float(ev.eta_s) / speed, 1),
                 "elapsed_s": round(float(ev.elapsed_s), 1),
             }
             self.hub.publish(sid, event)

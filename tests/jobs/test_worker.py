@@ -78,6 +78,7 @@ def test_full_simulated_session(db: Database, worker: SessionWorker) -> None:
     ks = [e["k"] for e in progress]
     assert ks == sorted(ks) and ks[-1] == len(protocol) and progress[-1]["n"] == len(protocol)
     assert {"phase", "pose_id", "eta_s", "state"} <= set(progress[0])
+    assert all(e["eta_wall_s"] == 0 for e in progress)  # virtual time: no wall-clock wait
     assert events[-1]["result_id"] is not None
 
     with db.session() as s:
@@ -118,7 +119,9 @@ def test_frames_are_persisted_per_pose_while_running_and_abort_keeps_them(db: Da
     try:
         sess = worker.start_acquisition(device_id=did, phantom_id=pid, protocol_name="daily-quick")
         with worker.subscribe(sess.id) as sub:
-            _wait_for(sub, lambda e: e["type"] == "progress" and e["k"] >= 4)
+            ev = _wait_for(sub, lambda e: e["type"] == "progress" and e["k"] >= 4)
+            # the ETA a person waits for is virtual time over the 25x speed-up
+            assert ev["eta_s"] > 0 and ev["eta_wall_s"] == pytest.approx(ev["eta_s"] / 25, abs=0.1)
             # still running, and the three finished poses are already in the database
             assert _status(db, sess.id).status == "running"
             assert _blocks(db, sess.id) >= 3

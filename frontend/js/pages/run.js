@@ -102,7 +102,7 @@ export function follow(session, live, onEnd = () => {}) {
         bar.style.width = `${pct}%`;
         track.setAttribute("aria-valuenow", pct);
       }
-      text.textContent = `${d.phase ?? ""} · pose ${k} of ${n}${d.pose_id ? ` (${d.pose_id})` : ""} · ${pct} % · ETA ${fmtDuration(d.eta_s)}`;
+      text.textContent = `${d.phase ?? ""} · pose ${k} of ${n}${d.pose_id ? ` (${d.pose_id})` : ""} · ${pct} % · ETA ${fmtDuration(d.eta_wall_s ?? d.eta_s)}`;
     } else if (d.phase || status) {
       text.textContent = `${d.phase ?? status}`;
     }
