@@ -70,6 +70,7 @@ FreeObject = Annotated[dict[str, Any], AfterValidator(_bounded_object)]
 Role = Literal["viewer", "operator", "physicist", "admin"]
 DeviceKind = Literal["ir", "surface"]
 Method = Literal["joint", "sequential"]
+Reference = Literal["achieved", "intended"]
 SessionStatus = Literal[
     "queued", "running", "analyzing", "completed", "failed", "aborted", "interrupted"
 ]
@@ -187,6 +188,10 @@ class SessionCreate(Strict):
     profile: Name = "srs"
     profile_version: int | None = Field(default=None, ge=1)
     method: Method = "joint"
+    reference: Reference = Field(
+        default="achieved",
+        description="measure against the achieved pose (encoder read-back) or the command",
+    )
     conditions: FreeObject = Field(
         default_factory=dict, description='e.g. {"room_lights": "off", "notes": "after service"}'
     )
@@ -194,6 +199,7 @@ class SessionCreate(Strict):
 
 class ReanalyzeIn(Strict):
     method: Method | None = None
+    reference: Reference | None = None
     profile: Name | None = None
     profile_version: int | None = Field(default=None, ge=1)
 

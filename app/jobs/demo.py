@@ -176,7 +176,8 @@ def _store_day(
     lights_off: bool,
     key: str,
 ) -> None:
-    document = repo.run_analysis(sim.poses, sim.frames, profile=spec.profile)
+    options = {"reference": "achieved"}  # as a live acquisition is analysed
+    document = repo.run_analysis(sim.poses, sim.frames, profile=spec.profile, options=options)
     duration = dt.timedelta(seconds=float(sim.frames.t_s[-1] - sim.frames.t_s[0]))
     with db.transaction() as s:
         profile = repo.resolve_profile(s, spec.profile)
@@ -192,6 +193,7 @@ def _store_day(
                 "room_lights": "off" if lights_off else "on",
                 "notes": "simulated demo history",
             },
+            analysis_options=options,
             source="acquisition",
             status="completed",
             idempotency_key=key,

@@ -422,6 +422,10 @@ class SessionWorker:
     ) -> QASession:
         """Create a queued session and start it; :class:`PhantomBusyError` if the phantom is busy.
 
+        The analysis measures the tracker against the *achieved* pose (forward kinematics of
+        the encoder read-back) unless ``analysis_options`` says otherwise, so the phantom's
+        own positioning error is not charged to the tracker.
+
         Raises :class:`~app.storage.repository.NotFoundError` for an unknown device,
         phantom, protocol or profile, :class:`~app.storage.repository.InvalidError` for an
         inactive device or phantom or one without a tracker source.
@@ -454,7 +458,7 @@ class SessionWorker:
                     profile_version=profile.version,
                     requested_by_id=requested_by_id,
                     conditions=conditions,
-                    analysis_options=analysis_options,
+                    analysis_options={"reference": "achieved", **(analysis_options or {})},
                     source="acquisition",
                     status="queued",
                 )

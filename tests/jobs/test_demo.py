@@ -43,7 +43,11 @@ def test_seed_demo_backfills_history_and_is_idempotent(db: Database) -> None:
         stored = repo.current_result(s, some.id)
         poses, frames = repo.load_raw(s, some.id)
         assert len(poses) == 25 and len(frames) > 1000
-        redo = repo.run_analysis(poses, frames, profile=stored.profile_snapshot)
+        # judged like a live acquisition: against the achieved pose, and a re-analysis knows it
+        assert stored.document["reference"] == "achieved" == some.analysis_options["reference"]
+        redo = repo.run_analysis(
+            poses, frames, profile=stored.profile_snapshot, options=some.analysis_options
+        )
         assert redo["evaluation"]["max_rmse"] == stored.document["evaluation"]["max_rmse"]
 
         # the HD surface unit drifts in SI: the last week is clearly worse than the first

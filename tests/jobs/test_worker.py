@@ -401,7 +401,9 @@ def test_full_paper_protocol_through_the_worker(db: Database, worker: SessionWor
     print(f"\n[{db.dialect}] paper-2016 via the worker: {len(frames)} frames, {size / 1e6:.3f} MB")
     assert len(poses) == len(get_protocol("paper-2016")) == 112
     assert size < 2_000_000
-    # a polaris-like tracker lands near the seed's Table I, and passes SRS
+    # judged against the achieved pose, a polaris-like tracker lands near the seed's
+    # Table I, and passes SRS
+    assert res.document["reference"] == "achieved"
     assert res.verdict_status == "ok"
     got = [res.document["evaluation"]["max_rmse"][a] for a in SIX_AXES]
     for axis, value, ref in zip(SIX_AXES, got, TABLE_I_POLARIS, strict=True):

@@ -103,7 +103,7 @@ def create_session(body: SessionCreate, request: Request, db: DbSession, user: O
             profile_name=body.profile,
             profile_version=body.profile_version,
             conditions=body.conditions,
-            analysis_options={"method": body.method},
+            analysis_options={"method": body.method, "reference": body.reference},
             requested_by_id=user.id,
         )
     except PhantomBusyError as exc:
@@ -293,6 +293,7 @@ def reanalyze(
         db,
         session_id,
         method=body.method,
+        reference=body.reference,
         profile_name=body.profile,
         profile_version=body.profile_version,
         created_by_id=user.id,
