@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import httpx
 import pytest
 import uvicorn
+from fastapi import FastAPI
 from fastapi.testclient import TestClient
 
 from app.api import create_app
@@ -76,16 +77,15 @@ def api(db_url: str) -> Iterator[Api]:
 @pytest.fixture
 def api_worker(db_url: str) -> Iterator[Api]:
     """A live server with its worker; simulated hardware skips every wait (virtual time)."""
-    yield from live_api_for(Settings(database_url=db_url, sim_speed=math.inf))
+    yield from live_api_for(create_app(Settings(database_url=db_url, sim_speed=math.inf)))
 
 
-def live_api_for(settings: Settings) -> Iterator[Api]:
+def live_api_for(app: FastAPI) -> Iterator[Api]:
     """The app served by uvicorn on a free local port, driven by a real httpx client.
 
     Unlike the TestClient, which buffers a whole response, this streams: a test can act
     while it reads a session's event stream.
     """
-    app = create_app(settings)
     sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
     sock.bind(("127.0.0.1", 0))
     port = sock.getsockname()[1]
@@ -111,4 +111,4 @@ def live_api_for(settings: Settings) -> Iterator[Api]:
 def api_paced(db_url: str) -> Iterator[Api]:
     """A live server whose simulated hardware runs 20x faster than real time, so a
     daily-quick session lasts about ten seconds and can be caught while it runs."""
-    yield from live_api_for(Settings(database_url=db_url, sim_speed=20.0))
+    yield from live_api_for(create_app(Settings(database_url=db_url, sim_speed=20.0)))

@@ -10,7 +10,6 @@ for, bit-exact: set aside (pushed before the session), recorded, or still queued
 from __future__ import annotations
 
 import math
-import socket
 import threading
 import time
 from collections.abc import Iterator
@@ -19,7 +18,6 @@ from typing import Any
 import httpx
 import numpy as np
 import pytest
-import uvicorn
 from fastapi import FastAPI
 from scipy.spatial.transform import Rotation
 from sqlalchemy import select
@@ -29,7 +27,7 @@ from app.core.simulator import TrackerSimulator
 from app.settings import Settings
 from app.storage import repository as repo
 from app.storage.models import AuditEvent
-from tests.api.conftest import Api, make_tokens
+from tests.api.conftest import Api, live_api_for
 
 #: The tracker's own clock starts far from the server's clocks.
 DEVICE_T0_S = 1000.0
@@ -52,26 +50,8 @@ POSES: list[dict[str, Any]] = [
 def live(db_url: str) -> Iterator[tuple[Api, FastAPI]]:
     """The app with its worker behind uvicorn, and the app (to watch the worker's phantom)."""
     app = create_app(Settings(database_url=db_url))
-    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-    sock.bind(("127.0.0.1", 0))
-    server = uvicorn.Server(uvicorn.Config(app, log_level="warning", lifespan="on"))
-    thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
-    thread.start()
-    try:
-        url = f"http://127.0.0.1:{sock.getsockname()[1]}"
-        with httpx.Client(base_url=url, timeout=60.0) as client:
-            for _ in range(200):
-                if server.started:
-                    break
-                time.sleep(0.05)
-            assert server.started, "uvicorn did not start"
-            tokens, users = make_tokens(app.state.db)
-            api = Api(client=client, tokens=tokens, users=users, db=app.state.db)  # type: ignore[arg-type]
-            yield api, app
-    finally:
-        server.should_exit = True
-        thread.join(30)
-        sock.close()
+    for api in live_api_for(app):
+        yield api, app
 
 
 def _null(v: float) -> float | None:
