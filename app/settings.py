@@ -42,6 +42,19 @@ class Settings(BaseSettings):
     cookie_max_age_s: int = Field(default=12 * 3600, gt=0)
     #: Start the background session worker (tests of the pure API may turn it off).
     start_worker: bool = True
+    #: Database connections each process keeps open, and how many more it may open at a
+    #: peak. A request holds at most one at a time, and an open event stream none.
+    db_pool_size: int = Field(default=5, ge=1)
+    db_max_overflow: int = Field(default=10, ge=0)
+    #: How long a request waits for a free connection before it fails, in seconds.
+    db_pool_timeout_s: float = Field(default=30.0, gt=0)
+    #: Imports parsed and analysed at once per process; the rest wait without holding a
+    #: thread or a connection, so the API (``/health`` included) stays responsive.
+    analysis_concurrency: int = Field(default=2, ge=1)
+    #: A phantom lease lasts this long without a heartbeat; the owner renews it every
+    #: ``heartbeat_s``, which is also how quickly an abort sent to another process acts.
+    lease_ttl_s: float = Field(default=5.0, gt=0)
+    heartbeat_s: float = Field(default=0.5, gt=0)
 
     @field_validator("cors_origins", mode="before")
     @classmethod

@@ -46,7 +46,12 @@ def _start_worker(app: FastAPI, settings: Settings) -> Any:
     """The session worker; it first marks sessions a dead process left ``interrupted``."""
     from app.jobs.worker import SessionWorker
 
-    worker = SessionWorker(app.state.db, sim_speed=settings.effective_sim_speed())
+    worker = SessionWorker(
+        app.state.db,
+        sim_speed=settings.effective_sim_speed(),
+        lease_ttl_s=settings.lease_ttl_s,
+        heartbeat_s=settings.heartbeat_s,
+    )
     recovered = worker.start()
     if recovered:
         log.warning("marked session(s) %s interrupted after an unclean stop", recovered)
@@ -81,11 +86,21 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        import anyio
+
         from app.storage.db import Database, init_db
         from app.storage.repository import ensure_builtins
 
         init_db(settings.database_url)
-        app.state.db = Database(settings.database_url)
+        app.state.db = Database(
+            settings.database_url,
+            pool_size=settings.db_pool_size,
+            max_overflow=settings.db_max_overflow,
+            pool_timeout_s=settings.db_pool_timeout_s,
+        )
+        app.state.analysis_limiter = anyio.CapacityLimiter(settings.analysis_concurrency)
+        # /health has threads of its own: it answers while every other thread is busy.
+        app.state.health_limiter = anyio.CapacityLimiter(2)
         try:
             with app.state.db.transaction() as s:
                 ensure_builtins(s)

@@ -115,7 +115,10 @@ def get_current_user(request: Request, db: DbSession) -> User:
     now = utcnow()
     if tok.last_used_at is None or now - tok.last_used_at > _TOUCH_INTERVAL:
         tok.last_used_at = now
-        db.commit()
+    # End the transaction either way: its connection goes back to the pool, so a route
+    # that hands work to a service (which opens its own session) or streams events never
+    # holds two connections, or one while it waits. The route's next query takes one anew.
+    db.commit()
     request.state.user_id = user.id
     request.state.token_id = tok.id
     return user

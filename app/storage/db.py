@@ -87,11 +87,38 @@ def make_engine(url: str | None = None, **kwargs: Any) -> Engine:
     raise DatabaseError(f"unsupported database {backend!r} in {url!r}; use sqlite or postgresql")
 
 
+def _pool_options(
+    url: str | None, size: int | None, overflow: int | None, timeout_s: float | None
+) -> dict[str, Any]:
+    """Queue-pool sizes, for the engines that have a queue pool (not in-memory SQLite)."""
+    parsed = make_url(resolve_url(url))
+    if parsed.get_backend_name() == "sqlite" and parsed.database in (None, "", ":memory:"):
+        return {}
+    opts: dict[str, Any] = {}
+    if size is not None:
+        opts["pool_size"] = size
+    if overflow is not None:
+        opts["max_overflow"] = overflow
+    if timeout_s is not None:
+        opts["pool_timeout"] = timeout_s
+    return opts
+
+
 class Database:
     """An engine and its sessionmaker; the handle every repository, job and route receives."""
 
-    def __init__(self, url: str | None = None, *, engine: Engine | None = None) -> None:
-        self.engine = engine if engine is not None else make_engine(url)
+    def __init__(
+        self,
+        url: str | None = None,
+        *,
+        engine: Engine | None = None,
+        pool_size: int | None = None,
+        max_overflow: int | None = None,
+        pool_timeout_s: float | None = None,
+    ) -> None:
+        if engine is None:
+            engine = make_engine(url, **_pool_options(url, pool_size, max_overflow, pool_timeout_s))
+        self.engine = engine
         self.url = self.engine.url.render_as_string(hide_password=False)
         self.sessionmaker: sessionmaker[Session] = sessionmaker(self.engine, expire_on_commit=False)
 

@@ -368,6 +368,57 @@ class ResultPose(Base):
     result: Mapped[AnalysisResult] = relationship(back_populates="poses")
 
 
+# --------------------------------------------------------------------------- coordination
+
+
+class SessionLease(Base):
+    """Which process runs a session, and for how long it may still claim to.
+
+    A row exists while a session is queued, running or analysing. ``phantom_id`` is unique,
+    so a phantom has at most one lease: whoever inserts it (or takes over an expired one,
+    a conditional upsert whose row count decides) runs the phantom. The owner renews
+    ``expires_at`` every heartbeat; an expired lease means its owner is gone. An abort is
+    recorded here (``abort_reason``) so that the owner sees it at its next heartbeat,
+    whichever process received the request.
+    """
+
+    __tablename__ = "session_leases"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    session_id: Mapped[int] = mapped_column(
+        ForeignKey("qa_sessions.id", ondelete="CASCADE"), unique=True
+    )
+    #: NULL for an import, which holds no phantom (NULLs never collide).
+    phantom_id: Mapped[int | None] = mapped_column(
+        ForeignKey("phantoms.id", ondelete="CASCADE"), unique=True
+    )
+    owner: Mapped[str] = mapped_column(String(200))
+    acquired_at: Mapped[dt.datetime] = _created()
+    heartbeat_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+    expires_at: Mapped[dt.datetime] = mapped_column(index=True)
+    abort_reason: Mapped[str | None] = mapped_column(Text)
+    abort_requested_at: Mapped[dt.datetime | None]
+
+
+class SessionEvent(Base):
+    """A session event on its way to the event streams of other processes.
+
+    The process that publishes an event delivers it to its own subscribers at once and
+    writes it here; every other process polls this table (one query per tick for all of
+    its streams). Rows are pruned after a few minutes: this is a relay, not a record.
+    """
+
+    __tablename__ = "session_events"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    session_id: Mapped[int] = mapped_column(
+        ForeignKey("qa_sessions.id", ondelete="CASCADE"), index=True
+    )
+    origin: Mapped[str] = mapped_column(String(200))
+    at: Mapped[dt.datetime] = mapped_column(default=utcnow, index=True)
+    event: Mapped[dict[str, Any]]
+
+
 # --------------------------------------------------------------------------- audit
 
 

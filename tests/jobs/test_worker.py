@@ -20,6 +20,7 @@ from app.core.analysis import TrackingQA
 from app.core.protocols import get_protocol
 from app.core.simulator import TRACKER_PRESETS, simulate_session
 from app.jobs.worker import PhantomBusyError, SessionWorker, import_session
+from app.storage import leases
 from app.storage import repository as repo
 from app.storage.db import Database
 from app.storage.models import SIX_AXES, AuditEvent, Device, Phantom, PoseBlock, QASession
@@ -188,7 +189,7 @@ _VICTIM = textwrap.dedent(
     from app.jobs.worker import SessionWorker
     from app.storage.db import Database
     db = Database(sys.argv[1])
-    w = SessionWorker(db, sim_speed=20.0)
+    w = SessionWorker(db, sim_speed=20.0, lease_ttl_s=3.0, heartbeat_s=0.2)
     w.start()
     sess = w.start_acquisition(device_id=int(sys.argv[2]), phantom_id=int(sys.argv[3]),
                                protocol_name="daily-quick")
@@ -228,10 +229,17 @@ def test_a_killed_server_leaves_interrupted_sessions_with_their_data(db: Databas
     assert _status(db, sid).status == "running"
     n_blocks = _blocks(db, sid)
 
-    worker = SessionWorker(db, sim_speed=math.inf)
+    worker = SessionWorker(db, sim_speed=math.inf, lease_ttl_s=1.0, heartbeat_s=0.2)
     recovered = worker.start()
     try:
-        assert sorted(recovered) == sorted([sid, queued_id])
+        # The victim's lease (3 s) has not expired yet: only the session no lease covers is
+        # recovered at once; the victim's follows when its lease runs out.
+        assert recovered == [queued_id]
+        assert _status(db, sid).status == "running"
+        deadline = time.monotonic() + 15
+        while _status(db, sid).status == "running":
+            assert time.monotonic() < deadline, "the expired lease was never reaped"
+            time.sleep(0.1)
         row = _status(db, sid)
         assert row.status == "interrupted" and "server stopped while the session was running" in (
             row.failure_reason or ""
@@ -377,8 +385,9 @@ def test_submit_a_created_session_then_reanalyze(db: Database, worker: SessionWo
 
     # a second queued session for a phantom that is in use is refused and marked failed
     busy, blocker = queued(), queued()
-    with db.transaction() as s:
-        repo.set_status(s, blocker, "running")  # as if another process were running it
+    with db.transaction() as s:  # as if another process were running it
+        repo.set_status(s, blocker, "running")
+        assert leases.acquire(s, session_id=blocker, phantom_id=pid, owner="elsewhere:1")
     with pytest.raises(PhantomBusyError):
         worker.submit_acquisition(busy)
     row = _status(db, busy)

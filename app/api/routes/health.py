@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from typing import Any
 
+import anyio
+import anyio.to_thread
 from fastapi import APIRouter, Request
 from sqlalchemy import text
 
@@ -12,14 +14,20 @@ from app import __version__
 router = APIRouter(tags=["health"])
 
 
-@router.get("/health", summary="Service and database status (no auth)")
-def health(request: Request) -> dict[str, Any]:
-    db_ok = True
+def _database_ok(db: Any) -> bool:
     try:
-        with request.app.state.db.session() as db:
-            db.execute(text("SELECT 1"))
+        with db.session() as s:
+            s.execute(text("SELECT 1"))
     except Exception:  # reported, not raised: health must answer even when the DB is down
-        db_ok = False
+        return False
+    return True
+
+
+@router.get("/health", summary="Service and database status (no auth)")
+async def health(request: Request) -> dict[str, Any]:
+    # Its own small thread limit: a burst of imports or reads cannot queue health behind it.
+    limiter = getattr(request.app.state, "health_limiter", None)
+    db_ok = await anyio.to_thread.run_sync(_database_ok, request.app.state.db, limiter=limiter)
     return {
         "status": "ok" if db_ok else "degraded",
         "version": __version__,

@@ -116,15 +116,14 @@ async def import_session(
     conditions: Annotated[str | None, Form()] = None,
     idempotency_key: Annotated[str | None, Header(alias="Idempotency-Key")] = None,
 ) -> Any:
-    from starlette.concurrency import run_in_threadpool
-
     fmt = format.strip().lower()
     if fmt not in FORMATS:
         raise ApiError(422, f"unknown format {format!r}; expected one of {', '.join(FORMATS)}")
     key = _text_field(idempotency_key, "Idempotency-Key", MAX_KEY_LENGTH)
     poses_raw = await poses.read()
     frames_raw = await frames.read()
-    return await run_in_threadpool(
+    return await _limited(
+        request,
         _import,
         request,
         user,
@@ -144,6 +143,16 @@ async def import_session(
             "conditions": _conditions(conditions),
         },
     )
+
+
+async def _limited(request: Request, fn: Any, *args: Any) -> Any:
+    """``fn(*args)`` in a thread, at most ``analysis_concurrency`` at once per process: the
+    imports waiting their turn hold neither a thread nor a database connection, so the
+    rest of the API (``/health`` included) keeps answering."""
+    import anyio.to_thread
+
+    limiter = getattr(request.app.state, "analysis_limiter", None)
+    return await anyio.to_thread.run_sync(partial(fn, *args), limiter=limiter)
 
 
 def _parse(

@@ -10,12 +10,12 @@ from __future__ import annotations
 
 import asyncio
 import datetime as dt
-import json
 from collections.abc import AsyncIterator, Sequence
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Query, Request
-from fastapi.responses import PlainTextResponse, StreamingResponse
+from fastapi import APIRouter, Depends, Query, Request
+from fastapi.responses import PlainTextResponse
+from fastapi.sse import EventSourceResponse, ServerSentEvent
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
@@ -37,10 +37,9 @@ from app.storage.models import AnalysisResult, Device, Phantom, QASession, User
 
 router = APIRouter(prefix="/sessions", tags=["sessions"])
 
-#: An event stream looks for new events (and a closed connection) this often.
-EVENT_POLL_S = 0.1
-#: A comment line this often keeps proxies from closing an idle stream.
-HEARTBEAT_S = 15.0
+#: A quiet event stream looks the session's status up this often (FastAPI itself sends a
+#: keep-alive comment every 15 s).
+STATUS_CHECK_S = 5.0
 
 
 def session_out(db: Session, sessions: Sequence[QASession]) -> list[SessionOut]:
@@ -94,6 +93,7 @@ def create_session(body: SessionCreate, request: Request, db: DbSession, user: O
     if db.get(Phantom, body.phantom_id) is None:
         raise ApiError(422, f"phantom {body.phantom_id} does not exist", "validation_error")
     worker = _worker(request)
+    db.commit()  # the connection goes back to the pool while the worker uses its own
     try:
         sess = worker.start_acquisition(
             device_id=body.device_id,
@@ -156,8 +156,10 @@ def abort_session(session_id: int, request: Request, db: DbSession, user: Operat
     """Stops the phantom; the frames recorded so far stay with the session (``aborted``)."""
     get_session_or_404(db, session_id)
     worker = _worker(request)
+    db.commit()  # no connection held while the worker records the abort and waits
     worker.abort(session_id, reason=f"aborted by {user.name}")
-    worker.wait(session_id, timeout_s=10.0)
+    # Whichever process runs the session stops it within a heartbeat.
+    worker.wait_final(session_id, timeout_s=10.0)
     audit(db, user, "session.abort", "session", session_id)
     db.commit()
     db.expire_all()
@@ -167,80 +169,61 @@ def abort_session(session_id: int, request: Request, db: DbSession, user: Operat
 # --------------------------------------------------------------------------- events
 
 
-def _sse(event: str, data: dict[str, Any]) -> str:
-    return f"event: {event}\ndata: {json.dumps(data, separators=(',', ':'))}\n\n"
-
-
-def _final_event(request: Request, session_id: int, event: dict[str, Any]) -> dict[str, Any]:
-    """The final status event, completed with the session's verdict and reason."""
-    with request.app.state.db.session() as db:
-        sess = db.get(QASession, session_id)
-        res = repo.current_result(db, session_id)
-        return {
-            **event,
-            "session_id": session_id,
-            "status": sess.status if sess is not None else event.get("status"),
-            "reason": sess.failure_reason if sess is not None else event.get("reason"),
-            "result_id": res.id if res is not None else None,
-            "verdict": res.verdict_status if res is not None else None,
-        }
-
-
-async def _events(request: Request, session_id: int, subscription: Any) -> AsyncIterator[str]:
-    """Relay the worker's events: ``progress`` while it runs, ``status`` on each change; end
-    after the final status."""
-    from app.jobs.worker import FINAL_STATUSES
-
-    idle_s = 0.0
+async def _subscription(session_id: int, request: Request, _: Viewer) -> AsyncIterator[Any]:
+    """The session's events, subscribed on this loop; 404 before the stream starts."""
+    worker = _worker(request)
+    loop = asyncio.get_running_loop()
     try:
-        yield "retry: 2000\n\n"
-        while True:
-            # Non-blocking: an open stream holds no worker thread while it waits.
-            ev = subscription.get(timeout_s=0)
-            if ev is None:
-                await asyncio.sleep(EVENT_POLL_S)
-                idle_s += EVENT_POLL_S
-                if idle_s >= HEARTBEAT_S:
-                    idle_s = 0.0
-                    yield ": keep-alive\n\n"
-                if await request.is_disconnected():
-                    return
-                continue
-            idle_s = 0.0
-            kind = ev.get("type", "status")
-            data = {k: v for k, v in ev.items() if k != "type"}
-            if kind == "status" and data.get("status") in FINAL_STATUSES:
-                final = await run_in_threadpool(_final_event, request, session_id, data)
-                yield _sse("status", final)
-                return
-            if kind == "progress":
-                data.setdefault("status", "running")
-            yield _sse(kind, data)
+        sub = await run_in_threadpool(worker.subscribe, session_id, loop)
+    except repo.NotFoundError:
+        raise not_found("session", session_id) from None
+    try:
+        yield sub
     finally:
-        subscription.close()
+        sub.close()
 
 
 @router.get(
     "/{session_id}/events",
     summary="Server-Sent Events of progress, ending with the final status",
-    response_class=StreamingResponse,
-    responses={200: {"content": {"text/event-stream": {}}}},
+    response_class=EventSourceResponse,
 )
-def session_events(
-    session_id: int, request: Request, db: DbSession, _: Viewer
-) -> StreamingResponse:
+async def session_events(
+    session_id: int, request: Request, sub: Annotated[Any, Depends(_subscription)]
+) -> AsyncIterator[ServerSentEvent]:
     """``event: progress`` (``phase``, ``k`` of ``n``, ``pose_id``, ``eta_s``,
     ``elapsed_s``) while it runs, ``event: status`` on each status change, and a final
     ``event: status`` (``completed``/``failed``/``aborted``/``interrupted`` with ``reason``,
     ``result_id`` and ``verdict``) after which the stream ends. A finished session's
-    stream holds just that final event."""
-    get_session_or_404(db, session_id)
-    subscription = _worker(request).subscribe(session_id)
-    return StreamingResponse(
-        _events(request, session_id, subscription),
-        media_type="text/event-stream",
-        headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"},
-    )
+    stream holds just that final event.
+
+    The stream waits on the in-process broker and holds no database connection meanwhile;
+    after ``STATUS_CHECK_S`` without an event it looks the status up once (a short query),
+    so that it ends even if it missed an event."""
+    from app.jobs.events import FINAL_STATUSES
+
+    service = _worker(request).service
+    yield ServerSentEvent(retry=2000)
+    try:
+        while True:
+            ev = await sub.next_event(timeout_s=STATUS_CHECK_S)
+            if ev is None:
+                snap = await run_in_threadpool(service.snapshot, session_id)
+                if snap["status"] not in FINAL_STATUSES:
+                    continue
+                ev = snap
+            kind = ev.get("type", "status")
+            data = {k: v for k, v in ev.items() if k != "type"}
+            if kind == "status" and data.get("status") in FINAL_STATUSES:
+                final = await run_in_threadpool(service.snapshot, session_id)
+                final.pop("type", None)
+                yield ServerSentEvent(event="status", data={**data, **final})
+                return
+            if kind == "progress":
+                data.setdefault("status", "running")
+            yield ServerSentEvent(event=kind, data=data)
+    finally:
+        sub.close()
 
 
 # --------------------------------------------------------------------------- results

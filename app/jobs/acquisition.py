@@ -1,0 +1,270 @@
+"""One acquisition on a phantom: open the hardware, run the protocol, store every pose's
+frames as it ends, then hand the session to the analysis.
+
+Lifecycle of an acquisition session::
+
+    queued → running → analyzing → completed
+                  ↘ aborted (stop requested; data kept)
+                  ↘ failed (phantom fault, lost tracker, analysis error; reason kept)
+    any active status → interrupted (its process died: its lease expired)
+
+Every pose's frames are written in their own transaction as soon as the pose's dwell ends
+(:meth:`AcquisitionJob.on_pose`), so a crash loses at most the pose in hand. Progress goes
+to this process's streams at once and, throttled, to ``QASession.progress`` and the
+other processes' streams.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import math
+import threading
+import time
+from typing import Any
+
+from app.core.clock import Clock, RealClock, ScaledClock, SimClock
+from app.core.data import FrameSet
+from app.jobs.service import SessionService
+from app.storage import leases
+from app.storage import repository as repo
+from app.storage.models import ACTIVE_STATUSES, QASession
+
+log = logging.getLogger(__name__)
+
+
+def _geometry(data: dict[str, Any] | None) -> Any:
+    if not data:
+        return None
+    from app.core.kinematics import PhantomGeometry
+
+    return PhantomGeometry.from_dict(data)
+
+
+def _slice_frames(frames: FrameSet, start: int) -> FrameSet:
+    return repo._take(frames, slice(start, len(frames)))
+
+
+class AcquisitionJob:
+    """Runs one queued session in its own thread; ``stop(reason)`` from any thread.
+
+    ``sim_speed`` accelerates simulated hardware (a ``sim://`` phantom with a ``sim:``
+    tracker; ``math.inf`` jumps through every wait). ``interrupted`` tells whether a stop
+    comes from the server shutting down (the session then ends ``interrupted``).
+    """
+
+    def __init__(
+        self,
+        service: SessionService,
+        session_id: int,
+        phantom_id: int,
+        *,
+        sim_speed: float = 1.0,
+        tracker_seed: int | None = None,
+        progress_interval_s: float = 0.5,
+        push_hub: Any = None,
+        shutting_down: Any = None,
+    ) -> None:
+        self.service = service
+        self.db = service.db
+        self.session_id = session_id
+        self.phantom_id = phantom_id
+        self.sim_speed = sim_speed
+        self.seed = tracker_seed if tracker_seed is not None else session_id
+        self.progress_interval_s = progress_interval_s
+        self.push_hub = push_hub
+        self._shutting_down = shutting_down or (lambda: False)
+        self._lock = threading.Lock()
+        self.runner: Any = None
+        self.abort_reason: str | None = None
+        self.thread: threading.Thread | None = None
+        self._n_saved = 0
+        self._last_key: Any = None
+        self._last_t = 0.0
+        self._speed = 1.0
+
+    # -- control from other threads ------------------------------------------------------
+    def start(self, on_exit: Any = None) -> None:
+        def target() -> None:
+            try:
+                self.run()
+            finally:
+                if on_exit is not None:
+                    on_exit(self)
+
+        self.thread = threading.Thread(
+            target=target, name=f"trackqa-session-{self.session_id}", daemon=True
+        )
+        self.thread.start()
+
+    def stop(self, reason: str) -> None:
+        """Stop the phantom now (or before it starts); the data so far is kept."""
+        with self._lock:
+            if self.abort_reason is None:
+                self.abort_reason = reason
+            runner = self.runner
+        if runner is not None:
+            runner.stop(reason)
+
+    # -- the thread ----------------------------------------------------------------------
+    def run(self) -> None:
+        """Never raises: the session always gets a final status."""
+        sid = self.session_id
+        try:
+            self._acquire_and_analyze()
+        except Exception as exc:
+            log.exception("session %s crashed", sid)
+            reason = f"internal error: {type(exc).__name__}: {exc}"
+            with contextlib.suppress(Exception):
+                with self.db.session() as s:
+                    active = repo.get(s, QASession, sid).status in ACTIVE_STATUSES
+                if active:
+                    self.service.finish(sid, "failed", reason)
+
+    def _clock(self, simulated: bool) -> Clock:
+        if not simulated or self.sim_speed == 1.0:
+            return RealClock()
+        if math.isinf(self.sim_speed):
+            return SimClock()
+        return ScaledClock(self.sim_speed)
+
+    def _begin(self) -> tuple[str, Any] | None:
+        """Read the session's set-up and mark it running; None if stopped before it began."""
+        sid = self.session_id
+        with self.db.transaction() as s:
+            sess = repo.get(s, QASession, sid)
+            device, phantom_row = sess.device, sess.phantom
+            assert phantom_row is not None
+            setup = {
+                "protocol": repo.resolve_protocol(
+                    s, str(sess.protocol_name), sess.protocol_version
+                ),
+                "port_url": phantom_row.port_url,
+                "geometry": phantom_row.geometry,
+                "tracker_spec": str(device.tracker_source),
+                "device_id": device.id,
+            }
+            with self._lock:
+                reason = self.abort_reason
+            if reason is not None:
+                status = "interrupted" if self._shutting_down() else "aborted"
+                event = self.service.set_status(s, sid, status, reason=reason)
+            else:
+                event = self.service.set_status(s, sid, "running")
+        self.service.publish(sid, event)
+        return None if reason is not None else ("running", setup)
+
+    def _acquire_and_analyze(self) -> None:
+        from app.hardware.phantom import PhantomError, is_simulated, open_phantom
+        from app.hardware.runner import TrajectoryRunner
+        from app.hardware.trackers import TrackerError, is_simulated_tracker, open_tracker
+
+        begun = self._begin()
+        if begun is None:
+            return
+        setup = begun[1]
+        sid = self.session_id
+        spec = setup["tracker_spec"]
+        simulated = is_simulated(setup["port_url"]) and is_simulated_tracker(spec)
+        clock = self._clock(simulated)
+        # Virtual seconds per wall second: the ETA a person waits is eta_s / speed.
+        self._speed = math.inf if isinstance(clock, SimClock) else getattr(clock, "speed", 1.0)
+
+        phantom = tracker = None
+        try:
+            try:
+                phantom = open_phantom(setup["port_url"], _geometry(setup["geometry"]), clock=clock)
+                tracker = open_tracker(
+                    spec, phantom=phantom, clock=clock, seed=self.seed,
+                    push_hub=self.push_hub, device_id=setup["device_id"],
+                )  # fmt: skip
+            except (PhantomError, TrackerError, ValueError, OSError) as exc:
+                self.service.finish(sid, "failed", f"cannot open the hardware: {exc}")
+                return
+            runner = TrajectoryRunner(
+                phantom, tracker, setup["protocol"], clock=clock,
+                on_progress=self.on_progress, on_pose=self.on_pose,
+            )  # fmt: skip
+            with self._lock:
+                self.runner = runner
+                pending = self.abort_reason
+            if pending is not None:
+                runner.stop(pending)
+            truth = getattr(tracker, "extrinsics", None)
+            if truth is not None:
+                with self.db.transaction() as s:
+                    repo.audit(s, "session.simulated", "session", sid,
+                               detail={"tracker": spec, "seed": self.seed,
+                                       "extrinsics": truth})  # fmt: skip
+            try:
+                result = runner.run()
+            except Exception:
+                runner.stop("internal error")
+                raise
+        finally:
+            if tracker is not None:
+                with contextlib.suppress(Exception):
+                    tracker.close()
+                push_detail = getattr(tracker, "audit_detail", None)
+                if push_detail is not None:  # offset and set-aside count of a push: stream
+                    with contextlib.suppress(Exception), self.db.transaction() as s:
+                        repo.audit(s, "session.push", "session", sid, detail=push_detail())
+            if phantom is not None:
+                with contextlib.suppress(Exception):
+                    phantom.close()
+
+        # Frames after the last completed pose (an abort mid-dwell, a fault) are kept too.
+        tail = _slice_frames(result.frames, self._n_saved)
+        if len(tail):
+            with self.db.transaction() as s:
+                repo.save_pose_block(s, sid, tail)
+
+        if result.status != "completed":
+            status = result.status
+            if self._shutting_down() and status == "aborted":
+                status = "interrupted"
+            self.service.finish(sid, status, result.reason or None)
+            return
+
+        with self.db.transaction() as s:
+            event = self.service.set_status(s, sid, "analyzing")
+        self.service.publish(sid, event)
+        self.service.analyze(sid)
+
+    # -- runner callbacks (the job thread) -------------------------------------------------
+    def on_pose(self, rec: Any) -> None:
+        with self.db.transaction() as s:
+            repo.save_pose_block(
+                s,
+                self.session_id,
+                rec.frames,
+                pose_id=rec.pose_id,
+                phase=rec.phase,
+                intended=rec.intended,
+                achieved=rec.achieved,
+                t_start_s=rec.t_start_s,
+                t_end_s=rec.t_end_s,
+            )
+        self._n_saved += len(rec.frames)
+
+    def on_progress(self, ev: Any) -> None:
+        event = {
+            "type": "progress",
+            "phase": ev.phase,
+            "state": ev.state,
+            "k": ev.k,
+            "n": ev.n,
+            "pose_id": ev.pose_id,
+            "eta_s": round(float(ev.eta_s), 1),
+            "eta_wall_s": round(float(ev.eta_s) / self._speed, 1),
+            "elapsed_s": round(float(ev.elapsed_s), 1),
+        }
+        self.service.publish(self.session_id, event)
+        key = (ev.k, ev.state)
+        now = time.monotonic()
+        if key != self._last_key or now - self._last_t >= self.progress_interval_s * 4:
+            self._last_key, self._last_t = key, now
+            with self.db.transaction() as s:
+                row = repo.get(s, QASession, self.session_id)
+                row.progress = {k: v for k, v in event.items() if k != "type"}
+                leases.record_event(s, self.session_id, event, self.service.owner)
