@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterator
 
 import numpy as np
@@ -290,6 +291,19 @@ def test_disconnection_over_a_pty_is_reported() -> None:
         drv.identify()
         with pytest.raises(PhantomDisconnected, match="lost"):
             drv.status()
+
+
+def test_a_pty_whose_far_end_is_gone_is_reported_as_disconnected() -> None:
+    # termios.error (not an OSError) from a hung-up pty must not escape as itself
+    master, slave = os.openpty()
+    drv = SerialPhantom(os.ttyname(slave), G, clock=SimClock(), reply_timeout_s=0.2)
+    os.close(master)
+    try:
+        with pytest.raises(PhantomDisconnected, match="lost"):
+            drv.status()
+    finally:
+        drv.close()
+        os.close(slave)
 
 
 def test_limit_errors_are_phantom_errors_and_value_errors(rig) -> None:

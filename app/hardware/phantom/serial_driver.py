@@ -10,6 +10,7 @@ kinematics before a single byte goes out.
 from __future__ import annotations
 
 import contextlib
+import sys
 import threading
 from collections.abc import Callable
 from typing import TYPE_CHECKING
@@ -39,6 +40,20 @@ from app.hardware.phantom.base import (
 
 if TYPE_CHECKING:
     from app.hardware.phantom.simulator import PhantomSimulator
+
+
+# What a lost port raises. On a pty, pyserial's flush() lets termios.error through, which is
+# not an OSError.
+if sys.platform != "win32":
+    import termios
+
+    _PORT_ERRORS: tuple[type[BaseException], ...] = (
+        serial.SerialException,
+        OSError,
+        termios.error,
+    )
+else:  # pragma: no cover - no termios on Windows
+    _PORT_ERRORS = (serial.SerialException, OSError)
 
 
 class SerialPhantom:
@@ -103,7 +118,7 @@ class SerialPhantom:
                     self._port.write(line)
                     self._port.flush()
                     raw = self._port.read_until(b"\n", proto.MAX_LINE_BYTES + 1)
-                except (serial.SerialException, OSError) as exc:
+                except _PORT_ERRORS as exc:
                     raise PhantomDisconnected(f"phantom port {self.url} lost: {exc}") from None
                 if not raw:
                     last = "timeout"
