@@ -17,7 +17,7 @@ from app.importers.csvfiles import read_frames_csv, write_frames_csv, write_pose
 from .test_alignrt import alignrt_text
 
 REPO = Path(__file__).resolve().parents[2]
-PLUS_DIR = REPO / ".." / "shared" / "data" / "plus"
+PLUS_DIR = REPO / "tests" / "data" / "plus"
 
 
 def trackqa(*args: str | Path) -> subprocess.CompletedProcess[str]:

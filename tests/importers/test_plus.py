@@ -10,7 +10,7 @@ from scipy.spatial.transform import Rotation
 
 from app.importers import ImportFormatError, import_frames
 
-PLUS_DIR = Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "plus"
+PLUS_DIR = Path(__file__).resolve().parents[1] / "data" / "plus"
 PROSTATE = PLUS_DIR / "Prostate10_tracker.igs.mha"
 SLIDING = PLUS_DIR / "SlidingProbeTrackingData.igs.mha"
 SYNTHETIC = PLUS_DIR / "SyntheticTrackerBuffer20.igs.mha"
