@@ -8,8 +8,8 @@ import { sessionPage } from "./pages/session.js";
 import { trendsPage } from "./pages/trends.js";
 import { importPage } from "./pages/import.js";
 import { adminPage } from "./pages/admin.js";
+import { state } from "./state.js";
 
-export const state = { user: null };
 
 const ROUTES = [
   [/^\/?$/, "overview", () => overviewPage()],

@@ -5,7 +5,6 @@ export function h(tag, attrs = {}, ...children) {
     if (v === undefined || v === null || v === false) continue;
     if (k === "class") el.className = v;
     else if (k.startsWith("on")) el.addEventListener(k.slice(2), v);
-    else if (k === "html") el.innerHTML = v;
     else el.setAttribute(k, v === true ? "" : v);
   }
   for (const c of children.flat()) {
@@ -96,10 +95,33 @@ export function mount(...children) {
 }
 export const current = () => generation;
 
-// A Plotly.newPlot that waits for the deferred bundle and shows errors in place.
+// plotly.js is loaded on the first plot, so pages without plots never download it.
+const PLOTLY_URL = "/vendor/plotly.min.js";
+let plotlyLoading = null;
+export function loadPlotly() {
+  if (window.Plotly) return Promise.resolve(window.Plotly);
+  plotlyLoading ??= new Promise((resolve, reject) => {
+    const script = h("script", { src: PLOTLY_URL });
+    script.addEventListener("load", () => window.Plotly
+      ? resolve(window.Plotly) : reject(new Error(`${PLOTLY_URL} did not define Plotly`)));
+    script.addEventListener("error", () => {
+      plotlyLoading = null;  // a later plot may try again
+      script.remove();
+      reject(new Error(`plotly.js did not load from ${PLOTLY_URL}`));
+    });
+    document.head.append(script);
+  });
+  return plotlyLoading;
+}
+
+// Plotly reads a subset of HTML in text; uploaded strings (pose ids) must stay text.
+export function plotText(s) {
+  return String(s).replaceAll("&", "&amp;").replaceAll("<", "&lt;");
+}
+
+// A Plotly.newPlot once the bundle is there; errors surface in place.
 export async function plot(el, data, layout, config = {}) {
-  for (let i = 0; i < 100 && !window.Plotly; i++) await new Promise((r) => setTimeout(r, 50));
-  if (!window.Plotly) throw new Error("plotly.js did not load from /vendor/plotly.min.js");
-  return window.Plotly.newPlot(el, data, { margin: { l: 60, r: 20, t: 30, b: 50 }, ...layout },
+  const Plotly = await loadPlotly();
+  return Plotly.newPlot(el, data, { margin: { l: 60, r: 20, t: 30, b: 50 }, ...layout },
     { displaylogo: false, responsive: true, ...config });
 }

@@ -1,7 +1,7 @@
 // Admin: devices, phantoms, tolerance profiles (a new version on every edit), users and tokens.
 import { del, get, items, patch, post } from "../api.js";
 import { errorBox, fmtTime, h, loading, mount } from "../ui.js";
-import { state } from "../app.js";
+import { state } from "../state.js";
 
 export async function adminPage() {
   tokenNote.replaceChildren();

@@ -1,8 +1,8 @@
 // Session result: verdict, 3D intended-vs-measured plot, Table I, calibration, poses, downloads.
 import { API, ApiError, get, post } from "../api.js";
-import { AXES, AXIS_LABEL, classify, current, errorBox, fmtNum, fmtTime, h, levelsFor, mount, plot, statusBadge, STATUS } from "../ui.js";
+import { AXES, AXIS_LABEL, classify, current, errorBox, fmtNum, fmtTime, h, levelsFor, mount, plot, plotText, statusBadge, STATUS } from "../ui.js";
 import { sessionOperator, sessionTime } from "../model.js";
-import { state } from "../app.js";
+import { state } from "../state.js";
 import { follow } from "./run.js";
 
 // The seed's angular states, in its order; a result may hold only some of them.
@@ -79,20 +79,20 @@ export function plotTraces(r, stateName, factor) {
   for (const p of tracked) {
     for (const [a, k] of [["x", "lr_mm"], ["y", "si_mm"], ["z", "ap_mm"]]) seg[a].push(p.intended[k], shown(p, k), null);
   }
-  const hover = tracked.map((p) => `${p.pose_id}<br>error LR ${fmtNum(p.error.lr_mm)} SI ${fmtNum(p.error.si_mm)} AP ${fmtNum(p.error.ap_mm)} mm<br>status ${p.status ?? "not judged"}`);
+  const hover = tracked.map((p) => `${plotText(p.pose_id)}<br>error LR ${fmtNum(p.error.lr_mm)} SI ${fmtNum(p.error.si_mm)} AP ${fmtNum(p.error.ap_mm)} mm<br>status ${p.status ?? "not judged"}`);
   const traces = [
     // Plotly draws the 3D "x" marker with an emoji glyph that closed systems often lack, so
     // the intended points are the plain text glyph "×", present in every font.
     { type: "scatter3d", mode: "text", name: "intended (×)", ...xyz(poses, (p, k) => p.intended[k]),
       text: poses.map(() => "×"), textposition: "middle center", textfont: { size: 20, color: "#24292f" },
-      hovertext: poses.map((p) => `${p.pose_id}: intended`), hoverinfo: "text" },
+      hovertext: poses.map((p) => `${plotText(p.pose_id)}: intended`), hoverinfo: "text" },
     { type: "scatter3d", mode: "markers", name: `measured (o), error ×${factor}`, ...xyz(tracked, shown),
       marker: { symbol: "circle-open", size: 6, color: "#1f6feb" }, text: hover, hovertemplate: "%{text}<extra></extra>" },
     { type: "scatter3d", mode: "lines", name: `error ×${factor}`, ...seg, line: { color: "#cf222e", width: 4 }, hoverinfo: "skip" },
   ];
   if (untracked.length) {
     traces.push({ type: "scatter3d", mode: "markers", name: "untracked ✖", ...xyz(untracked, (p, k) => p.intended[k]),
-      marker: { symbol: "diamond", size: 7, color: "#cf222e" }, text: untracked.map((p) => `${p.pose_id}: not tracked`), hovertemplate: "%{text}<extra></extra>" });
+      marker: { symbol: "diamond", size: 7, color: "#cf222e" }, text: untracked.map((p) => `${plotText(p.pose_id)}: not tracked`), hovertemplate: "%{text}<extra></extra>" });
   }
   return traces;
 }

@@ -1,0 +1,49 @@
+"""The dashboard's own modules in the real Chromium: lazy Plotly, and text that Plotly renders."""
+
+from __future__ import annotations
+
+from tests.browser.conftest import Dashboard
+
+HOSTILE_ID = '<img src=x onerror="window.__pwned=1">&amp;'
+
+
+def test_a_page_without_plots_does_not_download_plotly(dash: Dashboard) -> None:
+    page = dash.context.new_page()
+    seen: list[str] = []
+    page.on("request", lambda req: seen.append(req.url))
+    try:
+        page.goto(f"{dash.server.base_url}/#/admin")
+        page.wait_for_selector("#admin-devices table")
+        assert not any(u.endswith("/vendor/plotly.min.js") for u in seen), seen
+        assert page.evaluate("typeof window.Plotly") == "undefined"
+        # The first plot loads it, once, and a second call reuses the same promise.
+        same = page.evaluate(
+            """async () => {
+                const ui = await import('/js/ui.js');
+                const a = ui.loadPlotly(), b = ui.loadPlotly();
+                await a;
+                return a === b && typeof window.Plotly.newPlot === 'function';
+            }"""
+        )
+        assert same is True
+        assert sum(u.endswith("/vendor/plotly.min.js") for u in seen) == 1
+    finally:
+        page.close()
+
+
+def test_uploaded_pose_ids_stay_text_in_plotly_hover(dash: Dashboard) -> None:
+    page = dash.page
+    texts = page.evaluate(
+        """async (id) => {
+            const { plotTraces } = await import('/js/pages/session.js');
+            const six = { lr_mm: 1, si_mm: 2, ap_mm: 3, pitch_deg: 0, roll_deg: 0, yaw_deg: 0 };
+            const pose = (pid, tracked) => ({ pose_id: pid, angular_state: 'none', tracked,
+                intended: six, error: tracked ? six : null, status: 'ok' });
+            const r = { evaluation: { poses: [pose(id, true), pose(id, false)] } };
+            const t = plotTraces(r, 'none', 1);
+            return [t[0].hovertext[0], t[1].text[0], t[3].text[0]];
+        }""",
+        HOSTILE_ID,
+    )
+    escaped = "&lt;img src=x onerror=\"window.__pwned=1\">&amp;amp;"
+    assert [t.split(":")[0].split("<br>")[0] for t in texts] == [escaped] * 3
