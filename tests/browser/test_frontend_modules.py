@@ -45,5 +45,5 @@ def test_uploaded_pose_ids_stay_text_in_plotly_hover(dash: Dashboard) -> None:
         }""",
         HOSTILE_ID,
     )
-    escaped = "&lt;img src=x onerror=\"window.__pwned=1\">&amp;amp;"
+    escaped = '&lt;img src=x onerror="window.__pwned=1">&amp;amp;'
     assert [t.split(":")[0].split("<br>")[0] for t in texts] == [escaped] * 3
