@@ -11,7 +11,6 @@ at once.
 
 from __future__ import annotations
 
-import importlib
 import logging
 import threading
 from collections.abc import AsyncIterator
@@ -23,29 +22,46 @@ from fastapi.middleware.cors import CORSMiddleware
 
 from app import __version__
 from app.api.errors import BodySizeLimitMiddleware, install_error_handlers
+from app.api.frontend import mount_frontend
+from app.api.routes import (
+    audit,
+    auth,
+    catalogue,
+    devices,
+    health,
+    imports,
+    phantoms,
+    push,
+    sessions,
+    trends,
+    users,
+)
+from app.hardware.trackers.push import PushHub
+from app.jobs.demo import seed_demo
+from app.jobs.worker import SessionWorker
 from app.settings import Settings
+from app.storage.db import Database, init_db
+from app.storage.repository import ensure_builtins
 
 log = logging.getLogger("trackqa.api")
 API_PREFIX = "/api/v1"
 _ROUTERS = (
-    "health",
-    "auth",
-    "devices",
-    "phantoms",
-    "catalogue",
-    "sessions",
-    "imports",
-    "push",
-    "trends",
-    "users",
-    "audit",
+    health,
+    auth,
+    devices,
+    phantoms,
+    catalogue,
+    sessions,
+    imports,
+    push,
+    trends,
+    users,
+    audit,
 )
 
 
 def _start_worker(app: FastAPI, settings: Settings) -> Any:
     """The session worker; it first marks sessions a dead process left ``interrupted``."""
-    from app.jobs.worker import SessionWorker
-
     worker = SessionWorker(app.state.db, sim_speed=settings.effective_sim_speed())
     recovered = worker.start()
     if recovered:
@@ -53,13 +69,7 @@ def _start_worker(app: FastAPI, settings: Settings) -> Any:
     return worker
 
 
-def _seed_demo_in_background(app: FastAPI) -> threading.Thread | None:
-    try:
-        from app.jobs.demo import seed_demo
-    except ModuleNotFoundError as exc:
-        log.warning("demo seeding unavailable (%s)", exc)
-        return None
-
+def _seed_demo_in_background(app: FastAPI) -> threading.Thread:
     def run() -> None:
         app.state.demo_status = "seeding"
         try:
@@ -81,16 +91,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        from app.storage.db import Database, init_db
-        from app.storage.repository import ensure_builtins
-
         init_db(settings.database_url)
         app.state.db = Database(settings.database_url)
-        try:
-            with app.state.db.transaction() as s:
-                ensure_builtins(s)
-        except ModuleNotFoundError as exc:  # a core module not installed: run without it
-            log.warning("built-in catalogue incomplete: %s", exc)
+        with app.state.db.transaction() as s:
+            ensure_builtins(s)
         app.state.worker = _start_worker(app, settings) if settings.start_worker else None
         if app.state.worker is not None:  # push: sessions record what the endpoint queues
             app.state.push_hub = app.state.worker.push_hub
@@ -115,8 +119,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.settings = settings
     app.state.worker = None
     app.state.demo_status = "seeding" if settings.demo else None
-    from app.hardware.trackers.push import PushHub
-
     app.state.push_hub = PushHub()
     install_error_handlers(app)
     app.add_middleware(
@@ -132,14 +134,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             allow_methods=["*"],
             allow_headers=["*"],
         )
-    for name in _ROUTERS:
-        module = importlib.import_module(f"app.api.routes.{name}")
+    for module in _ROUTERS:
         app.include_router(module.router, prefix=API_PREFIX)
-    try:
-        from app.api.frontend import mount_frontend
-    except ModuleNotFoundError as exc:
-        if exc.name != "app.api.frontend":
-            raise
-    else:
-        mount_frontend(app)
+    mount_frontend(app)
     return app

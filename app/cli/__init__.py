@@ -14,9 +14,6 @@ from app import __version__
 if TYPE_CHECKING:
     from app.core.protocols import Protocol
 
-# Modules that each define ``register(subparsers)``; a command sets ``func(args) -> int``.
-_COMMAND_MODULES = ("analysis", "hardware", "importers", "service")
-
 
 class CliError(Exception):
     """An error the user can fix; printed as one line, without a traceback."""
@@ -47,18 +44,14 @@ def load_protocol(spec: str) -> Protocol:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    import importlib
+    # Each command module defines ``register(subparsers)``; a command sets ``func(args) -> int``.
+    # Imported here, since they import this module's helpers.
+    from app.cli import analysis, hardware, importers, service
 
     parser = argparse.ArgumentParser(prog="trackqa", description=__doc__)
     parser.add_argument("--version", action="version", version=f"trackqa {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name in _COMMAND_MODULES:
-        try:
-            module = importlib.import_module(f"app.cli.{name}")
-        except ModuleNotFoundError as exc:
-            if exc.name == f"app.cli.{name}":
-                continue
-            raise
+    for module in (analysis, hardware, importers, service):
         module.register(sub)
     return parser
 
