@@ -175,3 +175,12 @@ def test_invalid_status_in_v2_metadata_marks_the_frame(server: pyigtl.OpenIGTLin
         src.close()
     assert frames.valid.tolist() == [True, False]
     np.testing.assert_array_equal(frames.position_mm, mats[:, :3, 3].astype(float))
+
+
+def test_the_pyigtl_internal_we_rely_on_is_still_there() -> None:
+    # IGTLSource replaces the client's incoming_messages dict under its lock, so that no
+    # message is lost; pyproject.toml caps pyigtl, and this says when a new version moves it.
+    client = pyigtl.OpenIGTLinkClient(host="127.0.0.1", port=1, start_now=False)
+    assert isinstance(client.incoming_messages, dict)
+    with client.lock_incoming_messages:
+        pass
