@@ -42,6 +42,10 @@ class Settings(BaseSettings):
     cookie_max_age_s: int = Field(default=12 * 3600, gt=0)
     #: Start the background session worker (tests of the pure API may turn it off).
     start_worker: bool = True
+    #: uvicorn worker processes for ``trackqa serve``.
+    workers: int = Field(default=1, ge=1)
+    #: In demo mode, seed the demo data at start-up (off in workers: the parent seeds).
+    demo_seed: bool = True
     #: Database connections each process keeps open, and how many more it may open at a
     #: peak. A request holds at most one at a time, and an open event stream none.
     db_pool_size: int = Field(default=5, ge=1)

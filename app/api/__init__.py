@@ -112,7 +112,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.state.worker = _start_worker(app, settings) if settings.start_worker else None
         if app.state.worker is not None:  # push: sessions record what the endpoint queues
             app.state.push_hub = app.state.worker.push_hub
-        app.state.demo_thread = _seed_demo_in_background(app) if settings.demo else None
+        seed = settings.demo and settings.demo_seed
+        app.state.demo_thread = _seed_demo_in_background(app) if seed else None
+        if settings.demo and not seed:
+            app.state.demo_status = "ready"
         try:
             yield
         finally:

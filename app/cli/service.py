@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import signal
 import socket
 import sys
@@ -33,6 +34,12 @@ def register(subparsers: Any) -> None:
         action="store_true",
         default=None,
         help="seed simulated devices and ~60 days of history; run sessions at high speed",
+    )
+    serve.add_argument(
+        "--workers",
+        type=int,
+        help="uvicorn worker processes (default 1, TRACKQA_WORKERS); sessions run in whichever "
+        "process holds the phantom's lease",
     )
     serve.add_argument(
         "--log-level", default="info", choices=("critical", "error", "warning", "info", "debug")
@@ -124,42 +131,82 @@ def _first_line(exc: BaseException) -> str:
     return (str(orig).strip().splitlines() or [type(orig).__name__])[0]
 
 
-def _bind(host: str, port: int) -> socket.socket:
-    family = socket.AF_INET6 if ":" in host else socket.AF_INET
-    sock = socket.socket(family, socket.SOCK_STREAM)
-    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+def _uvicorn_config(settings: Any, args: argparse.Namespace, workers: int) -> Any:
+    """uvicorn's own config; several workers import the app factory in each process."""
+    import uvicorn
+
+    from app.api import create_app
+
+    common: dict[str, Any] = {
+        "host": settings.host,
+        "port": settings.port,
+        "log_level": args.log_level,
+        "lifespan": "on",
+        "proxy_headers": False,
+        "access_log": False,
+        # Open event streams would otherwise hold a Ctrl-C until their session ends.
+        "timeout_graceful_shutdown": 5,
+    }
+    if workers == 1:
+        return uvicorn.Config(create_app(settings), **common)
+    return uvicorn.Config("app.api:create_app", factory=True, workers=workers, **common)
+
+
+def _bind(config: Any) -> socket.socket:
+    """uvicorn's own socket set-up (TCP, so accepted connections get TCP_NODELAY)."""
     try:
-        sock.bind((host, port))
-    except OSError as exc:
-        sock.close()
-        raise CliError(f"cannot listen on {host}:{port}: {exc.strerror or exc}") from None
-    sock.listen(128)
-    sock.set_inheritable(True)
-    return sock
+        return config.bind_socket()
+    except SystemExit:  # uvicorn logs the reason and exits; say it the CLI's way
+        raise CliError(f"cannot listen on {config.host}:{config.port}") from None
+
+
+def _export(settings: Any) -> None:
+    """Hand the resolved settings to worker processes, which read them from the
+    environment (``Settings()`` in ``create_app``)."""
+    values = {
+        "DATABASE_URL": settings.database_url,
+        "HOST": settings.host,
+        "PORT": str(settings.port),
+        "DEMO": "true" if settings.demo else "false",
+    }
+    if settings.sim_speed is not None:
+        values["SIM_SPEED"] = repr(float(settings.sim_speed))
+    for key, value in values.items():
+        os.environ[f"TRACKQA_{key}"] = value
 
 
 def _serve(args: argparse.Namespace) -> int:
     import uvicorn
+    from uvicorn.supervisors import Multiprocess
 
-    from app.api import create_app
     from app.api.tokens import bootstrap_login
 
     settings = _settings(args, host=args.host, port=args.port, demo=args.demo)
+    workers = args.workers if args.workers is not None else settings.workers
+    if workers < 1:
+        raise CliError("--workers must be at least 1")
     logging.basicConfig(level=args.log_level.upper(), format="%(levelname)s %(name)s: %(message)s")
     logging.getLogger("alembic").setLevel(logging.WARNING)
     # Bind first: a busy port must not cost the user the login URL printed last time.
-    sock = _bind(settings.host, settings.port)
+    probe = _uvicorn_config(settings, args, 2) if workers > 1 else None
+    sock = _bind(probe or uvicorn.Config(app=None, host=settings.host, port=settings.port))
     try:
-        with _database(settings.database_url) as db, db.session() as s:
-            secret = bootstrap_login(s)
+        with _database(settings.database_url) as db:
+            with db.session() as s:
+                secret = bootstrap_login(s)
+            if workers > 1 and settings.demo:
+                # Seed once here rather than racing in every worker.
+                from app.jobs.demo import seed_demo
+
+                seed_demo(db)
     except BaseException:
         sock.close()
         raise
-    actual_port = sock.getsockname()[1]
-    settings = settings.model_copy(update={"port": actual_port})
+    settings = settings.model_copy(update={"port": sock.getsockname()[1]})
     url = settings.public_url()
     mode = "demo service" if settings.demo else "service"
-    print(f"trackqa {mode} on {url} (database {_safe(settings.database_url)})", flush=True)
+    many = f", {workers} workers" if workers > 1 else ""
+    print(f"trackqa {mode} on {url} (database {_safe(settings.database_url)}{many})", flush=True)
     if secret is not None:
         print("Open this URL to log in as admin (one-time link):", flush=True)
         print(f"    {url}/?token={secret}", flush=True)
@@ -169,22 +216,18 @@ def _serve(args: argparse.Namespace) -> int:
             "`trackqa user add NAME --role R`.",
             flush=True,
         )
-    app = create_app(settings)
-    config = uvicorn.Config(
-        app,
-        log_level=args.log_level,
-        lifespan="on",
-        proxy_headers=False,
-        access_log=False,
-        # Open event streams would otherwise hold a Ctrl-C until their session ends.
-        timeout_graceful_shutdown=5,
-    )
-    server = uvicorn.Server(config)
+    if workers > 1:
+        _export(settings)
+        os.environ["TRACKQA_DEMO_SEED"] = "false"
+    config = _uvicorn_config(settings, args, workers)
     # uvicorn shuts down gracefully on SIGINT/SIGTERM, then re-raises the signal: make both
     # an ordinary exit with status 0 (Ctrl-C, `docker stop`).
     previous = signal.signal(signal.SIGTERM, _exit_on_signal)
     try:
-        server.run(sockets=[sock])
+        if workers == 1:
+            uvicorn.Server(config).run(sockets=[sock])
+        else:
+            Multiprocess(config, sockets=[sock]).run()
     except KeyboardInterrupt:
         pass
     finally:
