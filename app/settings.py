@@ -58,7 +58,7 @@ class Settings(BaseSettings):
     #: A phantom lease lasts this long without a heartbeat; the owner renews it every
     #: ``heartbeat_s``, which is also how quickly an abort sent to another process acts.
     lease_ttl_s: float = Field(default=5.0, gt=0)
-    heartbeat_s: float = Field(default=0.5, gt=0)
+    heartbeat_s: float = Field(default=0.25, gt=0)
 
     @field_validator("cors_origins", mode="before")
     @classmethod

@@ -83,7 +83,7 @@ class SessionWorker:
         tracker_seed: int | None = None,
         progress_interval_s: float = 0.5,
         lease_ttl_s: float = leases.DEFAULT_TTL_S,
-        heartbeat_s: float = 0.5,
+        heartbeat_s: float = 0.25,
         poll_s: float = 0.2,
     ) -> None:
         if not sim_speed > 0:
