@@ -25,7 +25,7 @@ from sqlalchemy.orm import Session
 
 from app.api.errors import ApiError
 from app.storage.db import Database
-from app.storage.models import ROLES, ApiToken, AuditEvent, User, utcnow
+from app.storage.models import ROLES, ApiToken, User, utcnow
 
 COOKIE_NAME = "trackqa_session"
 TOKEN_PREFIX = "tqa_"
@@ -147,24 +147,3 @@ Viewer = Annotated[User, Depends(require_role("viewer"))]
 Operator = Annotated[User, Depends(require_role("operator"))]
 Physicist = Annotated[User, Depends(require_role("physicist"))]
 Admin = Annotated[User, Depends(require_role("admin"))]
-
-
-def audit(
-    db: Session,
-    actor: User | None,
-    action: str,
-    entity: str,
-    entity_id: object | None = None,
-    /,
-    **detail: object,
-) -> AuditEvent:
-    """Append an audit event to ``db`` (committed with the caller's change)."""
-    ev = AuditEvent(
-        user_id=actor.id if actor is not None else None,
-        action=action,
-        entity=entity,
-        entity_id=None if entity_id is None else str(entity_id),
-        detail=dict(detail),
-    )
-    db.add(ev)
-    return ev

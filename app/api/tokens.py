@@ -15,7 +15,8 @@ import datetime as dt
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from app.api.deps import audit, hash_token, new_token_secret
+from app.api.deps import hash_token, new_token_secret
+from app.storage.audit import audit
 from app.storage.models import ApiToken, AuditEvent, User, utcnow
 
 BOOTSTRAP_ADMIN = "admin"
@@ -69,7 +70,7 @@ def bootstrap_login(db: Session) -> str | None:
         admin = User(name=BOOTSTRAP_ADMIN, role="admin", active=True)
         db.add(admin)
         db.flush()
-        audit(db, None, "user.create", "user", admin.id, name=admin.name, role="admin")
+        audit(db, "user.create", "user", admin.id, detail={"name": admin.name, "role": "admin"})
     now = utcnow()
     stale = db.scalars(
         select(ApiToken).where(
@@ -81,6 +82,6 @@ def bootstrap_login(db: Session) -> str | None:
     secret, tok = issue_token(
         db, admin, kind="login", name="first login", expires_at=now + LOGIN_TOKEN_TTL, one_time=True
     )
-    audit(db, None, "token.issue", "token", tok.id, user=admin.name, kind="login")
+    audit(db, "token.issue", "token", tok.id, detail={"user": admin.name, "kind": "login"})
     db.commit()
     return secret

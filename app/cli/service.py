@@ -206,8 +206,8 @@ def _with_db(args: argparse.Namespace, fn: Callable[[Any], int]) -> int:
 def _user_add(args: argparse.Namespace) -> int:
     from sqlalchemy import select
 
-    from app.api.deps import audit
     from app.api.tokens import issue_token
+    from app.storage.audit import audit
     from app.storage.models import User
 
     name = args.name.strip()
@@ -221,8 +221,14 @@ def _user_add(args: argparse.Namespace) -> int:
         s.add(user)
         s.flush()
         secret, tok = issue_token(s, user, kind="api", name=args.token_name)
-        audit(s, None, "user.create", "user", user.id, name=name, role=args.role, via="cli")
-        audit(s, None, "token.issue", "token", tok.id, user=name, kind="api", via="cli")
+        audit(
+            s,
+            "user.create",
+            "user",
+            user.id,
+            detail={"name": name, "role": args.role, "via": "cli"},
+        )
+        audit(s, "token.issue", "token", tok.id, detail={"user": name, "kind": "api", "via": "cli"})
         s.commit()
         print(f"created {args.role} {name!r} (id {user.id}); API token:", file=sys.stderr)
         print(secret, flush=True)
@@ -234,8 +240,8 @@ def _user_add(args: argparse.Namespace) -> int:
 def _token_issue(args: argparse.Namespace) -> int:
     from sqlalchemy import select
 
-    from app.api.deps import audit
     from app.api.tokens import issue_token
+    from app.storage.audit import audit
     from app.storage.models import User
 
     def run(s: Any) -> int:
@@ -243,7 +249,13 @@ def _token_issue(args: argparse.Namespace) -> int:
         if user is None:
             raise CliError(f"no user named {args.name!r}")
         secret, tok = issue_token(s, user, kind="api", name=args.token_name)
-        audit(s, None, "token.issue", "token", tok.id, user=user.name, kind="api", via="cli")
+        audit(
+            s,
+            "token.issue",
+            "token",
+            tok.id,
+            detail={"user": user.name, "kind": "api", "via": "cli"},
+        )
         s.commit()
         print(secret, flush=True)
         return 0
@@ -276,7 +288,7 @@ def _user_list(args: argparse.Namespace) -> int:
 def _token_revoke(args: argparse.Namespace) -> int:
     from sqlalchemy import select
 
-    from app.api.deps import audit
+    from app.storage.audit import audit
     from app.storage.models import ApiToken, utcnow
 
     def run(s: Any) -> int:
@@ -297,7 +309,7 @@ def _token_revoke(args: argparse.Namespace) -> int:
             print(f"token {tok.id} was already revoked")
             return 0
         tok.revoked_at = utcnow()
-        audit(s, None, "token.revoke", "token", tok.id, user_id=tok.user_id, via="cli")
+        audit(s, "token.revoke", "token", tok.id, detail={"user_id": tok.user_id, "via": "cli"})
         s.commit()
         print(f"revoked token {tok.id} ({tok.prefix}…) of user {tok.user.name!r}")
         return 0

@@ -53,6 +53,9 @@ def _sqlite_on_connect(dbapi_conn: Any, _record: Any) -> None:
     cur = dbapi_conn.cursor()
     try:
         cur.execute("PRAGMA foreign_keys=ON")
+        # A REPLACE that deletes a row fires its DELETE triggers (records are append-only);
+        # the schema's insert checks refuse REPLACE on connections without this too.
+        cur.execute("PRAGMA recursive_triggers=ON")
         cur.execute(f"PRAGMA busy_timeout={SQLITE_BUSY_TIMEOUT_MS}")
         # WAL lets the API read while the worker writes; not available for :memory:.
         cur.execute("PRAGMA journal_mode=WAL")

@@ -8,8 +8,12 @@ Design rules:
   trigger does too.
 * **Results are versioned.** Re-analysis adds a new :class:`AnalysisResult` for the same
   session and flips ``is_current``; old results stay, with snapshots of the protocol and
-  tolerance profile they were judged with.
-* **The audit log is append-only**, in the ORM and by database triggers.
+  tolerance profile they were judged with. ``is_current`` is the only column that ever
+  changes, and a partial unique index keeps one current result per session.
+* **The audit log is append-only and hash-chained** (:mod:`app.storage.audit`).
+* Raw blocks, results and audit events are never deleted: the ORM refuses, and database
+  triggers refuse ``UPDATE``, ``DELETE``, SQLite's ``REPLACE`` and PostgreSQL's
+  ``TRUNCATE`` (migration 0002; see docs/records.md).
 * Timestamps are timezone-aware UTC everywhere (:class:`UTCDateTime`), on SQLite as well.
 """
 
@@ -32,6 +36,8 @@ from sqlalchemy import (
     Text,
     UniqueConstraint,
     event,
+    inspect,
+    text,
 )
 from sqlalchemy.engine import Dialect
 from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, relationship
@@ -308,7 +314,17 @@ class AnalysisResult(Base):
     """One analysis of a session's raw data. Never edited; re-analysis adds another."""
 
     __tablename__ = "analysis_results"
-    __table_args__ = (Index("ix_analysis_results_session_current", "session_id", "is_current"),)
+    __table_args__ = (
+        Index("ix_analysis_results_session_current", "session_id", "is_current"),
+        # At most one current result per session, whatever the concurrency.
+        Index(
+            "ux_analysis_results_one_current",
+            "session_id",
+            unique=True,
+            sqlite_where=text("is_current"),
+            postgresql_where=text("is_current"),
+        ),
+    )
 
     id: Mapped[int] = mapped_column(primary_key=True)
     session_id: Mapped[int] = mapped_column(ForeignKey("qa_sessions.id", ondelete="CASCADE"))
@@ -327,6 +343,8 @@ class AnalysisResult(Base):
     protocol_snapshot: Mapped[dict[str, Any] | None]
     profile_snapshot: Mapped[dict[str, Any]]
     is_current: Mapped[bool] = mapped_column(Boolean, default=True)
+    #: SHA-256 of the canonical JSON of ``document`` without its own ``content_sha256``
+    content_sha256: Mapped[str | None] = mapped_column(String(64))
 
     session: Mapped[QASession] = relationship(back_populates="results")
     poses: Mapped[list[ResultPose]] = relationship(
@@ -385,18 +403,43 @@ class AuditEvent(Base):
     entity: Mapped[str] = mapped_column(String(40))
     entity_id: Mapped[str | None] = mapped_column(String(60))
     detail: Mapped[dict[str, Any]] = mapped_column(default=dict)
+    #: the previous event's ``hash`` (NULL for the first event)
+    prev_hash: Mapped[str | None] = mapped_column(String(64))
+    #: SHA-256 over this event's content and ``prev_hash`` (see app.storage.audit)
+    hash: Mapped[str | None] = mapped_column(String(64))
 
 
 class ImmutableRowError(RuntimeError):
     """An attempt to change raw data or the audit log."""
 
 
+_NEVER_DELETED = (PoseBlock, AuditEvent, AnalysisResult, ResultPose)
+
+
 @event.listens_for(Session, "before_flush")
 def _refuse_immutable_changes(session: Session, flush_context: Any, instances: Any) -> None:
-    """Raw data and audit events are written once: refuse updates (and audit deletes)."""
+    """Raw data, results and audit events are written once: refuse updates and deletes.
+
+    The one exception is a result's ``is_current`` flag.
+    """
     for obj in session.dirty:
-        if isinstance(obj, PoseBlock | AuditEvent) and session.is_modified(obj):
+        if isinstance(obj, PoseBlock | AuditEvent | ResultPose) and session.is_modified(obj):
             raise ImmutableRowError(f"{type(obj).__name__} rows are never modified once written")
+        if isinstance(obj, AnalysisResult):
+            state = inspect(obj)
+            changed = [
+                a.key
+                for a in state.mapper.column_attrs
+                if a.key != "is_current" and state.attrs[a.key].history.has_changes()
+            ]
+            if changed:
+                raise ImmutableRowError(
+                    f"analysis results are never modified (only is_current may change): {changed}"
+                )
     for obj in session.deleted:
-        if isinstance(obj, AuditEvent):
-            raise ImmutableRowError("the audit log is append-only")
+        if isinstance(obj, _NEVER_DELETED):
+            raise ImmutableRowError(f"{type(obj).__name__} rows are never deleted")
+
+
+# The audit writer's hooks (chaining at commit) must be in place whenever models are used.
+from app.storage import audit as _audit  # noqa: E402, F401

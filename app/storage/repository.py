@@ -29,6 +29,7 @@ from sqlalchemy.orm import Session
 from app import __version__
 from app.core.data import FrameSet, PoseTable
 from app.core.protocols import BUILTIN_PROTOCOLS, Protocol, ProtocolError
+from app.storage.audit import audit, document_sha256
 from app.storage.models import (
     ACTIVE_STATUSES,
     SESSION_SOURCES,
@@ -94,26 +95,7 @@ class Page:
 # --------------------------------------------------------------------------- audit
 
 
-def audit(
-    s: Session,
-    action: str,
-    entity: str,
-    entity_id: object | None = None,
-    *,
-    user_id: int | None = None,
-    detail: dict[str, Any] | None = None,
-) -> AuditEvent:
-    """Append an event to the audit log (committed with the caller's transaction)."""
-    ev = AuditEvent(
-        user_id=user_id,
-        action=action,
-        entity=entity,
-        entity_id=None if entity_id is None else str(entity_id),
-        detail=_jsonable(detail or {}),
-    )
-    s.add(ev)
-    s.flush()
-    return ev
+# ``audit`` (imported above) is app.storage.audit's writer, the only one: repo.audit(...).
 
 
 def list_audit(
@@ -615,6 +597,11 @@ def save_result(
         raise InvalidError(f"result document has no valid verdict status (got {status!r})")
     profile = document.get("profile") or {}
     cal = document.get("calibration") or {}
+    document["content_sha256"] = content_sha256 = document_sha256(document)
+    # One current result per session, under any concurrency: lock the session row
+    # (PostgreSQL; SQLite's write lock already serialises writers), then flip the flag.
+    # The partial unique index ux_analysis_results_one_current is the backstop.
+    s.execute(select(QASession.id).where(QASession.id == session_id).with_for_update())
     s.execute(
         update(AnalysisResult)
         .where(AnalysisResult.session_id == session_id, AnalysisResult.is_current.is_(True))
@@ -635,10 +622,25 @@ def save_result(
         protocol_snapshot=protocol_snapshot,
         profile_snapshot=profile,
         is_current=True,
+        content_sha256=content_sha256,
     )
     res.poses = [_result_pose(p) for p in (document.get("evaluation") or {}).get("poses") or []]
     s.add(res)
     s.flush()
+    audit(
+        s,
+        "result.create",
+        "session",
+        session_id,
+        user_id=created_by_id,
+        detail={
+            "result_id": res.id,
+            "verdict": status,
+            "method": res.method,
+            "profile": f"{res.profile_name}@{res.profile_version}",
+            "content_sha256": content_sha256,
+        },
+    )
     return res
 
 

@@ -109,8 +109,10 @@ def test_raw_blocks_and_audit_are_immutable(db: Database) -> None:
     ):
         with db.engine.connect() as conn, pytest.raises(DBAPIError, match=verb):
             conn.execute(text(sql))
-    # ... while deleting a session still takes its raw blocks with it (no orphans)
-    with db.transaction() as s:
-        s.execute(text("DELETE FROM qa_sessions"))
+    # ... and a session with raw data cannot be deleted either: the cascade would delete
+    # its blocks, which the triggers refuse (records are append-only).
+    with db.engine.connect() as conn, pytest.raises(DBAPIError, match="never deleted"):
+        conn.execute(text("DELETE FROM qa_sessions"))
     with db.session() as s:
-        assert s.query(PoseBlock).count() == 0
+        assert s.query(PoseBlock).count() == 1
+        assert s.query(QASession).count() == 1

@@ -10,8 +10,8 @@ from sqlalchemy import Select, func, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from app.api.deps import audit
 from app.api.errors import ApiError, not_found
+from app.storage.audit import audit
 from app.storage.models import User
 
 M = TypeVar("M")
@@ -52,7 +52,9 @@ def patch_row(db: Session, user: User, row: Any, body: BaseModel, entity: str) -
     changes = body.model_dump(exclude_unset=True)
     for key, value in changes.items():
         setattr(row, key, value)
-    audit(db, user, f"{entity}.update", entity, row.id, changes=sorted(changes))
+    audit(
+        db, f"{entity}.update", entity, row.id, user_id=user.id, detail={"changes": sorted(changes)}
+    )
     commit_or_409(db, f"{entity} {row.name!r}")
 
 
@@ -60,6 +62,6 @@ def delete_row(db: Session, user: User, row: Any, entity: str) -> Response:
     """Delete a catalogue row; one still referenced by sessions is refused with a 409."""
     ident, name = row.id, row.name
     db.delete(row)
-    audit(db, user, f"{entity}.delete", entity, ident, name=name)
+    audit(db, f"{entity}.delete", entity, ident, user_id=user.id, detail={"name": name})
     commit_or_409(db, f"{entity} {name!r}")
     return Response(status_code=204)

@@ -11,10 +11,11 @@ import datetime as dt
 
 from fastapi import APIRouter, Request, Response
 
-from app.api.deps import COOKIE_NAME, CurrentUser, DbSession, audit, find_token
+from app.api.deps import COOKIE_NAME, CurrentUser, DbSession, find_token
 from app.api.errors import ApiError
 from app.api.schemas import LoginIn, MeOut
 from app.api.tokens import issue_token
+from app.storage.audit import audit
 from app.storage.models import User, utcnow
 
 router = APIRouter(prefix="/auth", tags=["auth"])
@@ -37,7 +38,14 @@ def login(body: LoginIn, request: Request, response: Response, db: DbSession) ->
     secret, _ = issue_token(
         db, user, kind="cookie", name="browser", expires_at=now + dt.timedelta(seconds=max_age)
     )
-    audit(db, user, "auth.login", "user", user.id, token_id=tok.id, kind=tok.kind)
+    audit(
+        db,
+        "auth.login",
+        "user",
+        user.id,
+        user_id=user.id,
+        detail={"token_id": tok.id, "kind": tok.kind},
+    )
     db.commit()
     response.set_cookie(
         COOKIE_NAME,
@@ -58,7 +66,7 @@ def logout(request: Request, db: DbSession) -> Response:
         tok = find_token(db, secret, ("cookie",))
         if tok is not None:
             tok.revoked_at = utcnow()
-            audit(db, tok.user, "auth.logout", "user", tok.user_id)
+            audit(db, "auth.logout", "user", tok.user_id, user_id=tok.user_id)
             db.commit()
     response = Response(status_code=204)
     response.delete_cookie(COOKIE_NAME, path="/", httponly=True, samesite="strict")

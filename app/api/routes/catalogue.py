@@ -16,11 +16,12 @@ from fastapi import APIRouter, Body
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from app.api.deps import DbSession, Physicist, Viewer, audit
+from app.api.deps import DbSession, Physicist, Viewer
 from app.api.errors import ApiError
 from app.api.routes._crud import commit_or_409
 from app.api.schemas import VersionedOut, _finite_json
 from app.storage import repository as repo
+from app.storage.audit import audit
 from app.storage.models import ProfileVersion, ProtocolVersion
 
 router = APIRouter(tags=["protocols and profiles"])
@@ -53,7 +54,7 @@ class Kind:
             row = self.add(db, body, user_id=user.id)
         except repo.InvalidError as exc:
             raise ApiError(422, f"invalid {self.what}: {exc}", "validation_error") from None
-        audit(db, user, f"{self.what}.create", self.what, f"{row.name}@{row.version}")
+        audit(db, f"{self.what}.create", self.what, f"{row.name}@{row.version}", user_id=user.id)
         commit_or_409(db, f"{self.what} {row.name!r} version {row.version}")
         return row
 

@@ -7,7 +7,7 @@ from typing import Any
 from fastapi import APIRouter, Query, Response
 from sqlalchemy import select
 
-from app.api.deps import DbSession, Physicist, Viewer, audit
+from app.api.deps import DbSession, Physicist, Viewer
 from app.api.routes._crud import (
     MAX_LIMIT,
     commit_or_409,
@@ -17,6 +17,7 @@ from app.api.routes._crud import (
     patch_row,
 )
 from app.api.schemas import DeviceIn, DeviceKind, DeviceOut, DevicePatch, Page
+from app.storage.audit import audit
 from app.storage.models import Device
 
 router = APIRouter(prefix="/devices", tags=["devices"])
@@ -47,7 +48,7 @@ def create_device(body: DeviceIn, db: DbSession, user: Physicist) -> Device:
     dev = Device(**body.model_dump())
     db.add(dev)
     commit_or_409(db, f"device {body.name!r}")
-    audit(db, user, "device.create", "device", dev.id, name=dev.name)
+    audit(db, "device.create", "device", dev.id, user_id=user.id, detail={"name": dev.name})
     db.commit()
     return dev
 

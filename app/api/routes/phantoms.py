@@ -7,7 +7,7 @@ from typing import Any
 from fastapi import APIRouter, Query, Response
 from sqlalchemy import select
 
-from app.api.deps import DbSession, Physicist, Viewer, audit
+from app.api.deps import DbSession, Physicist, Viewer
 from app.api.routes._crud import (
     MAX_LIMIT,
     commit_or_409,
@@ -17,6 +17,7 @@ from app.api.routes._crud import (
     patch_row,
 )
 from app.api.schemas import Page, PhantomIn, PhantomOut, PhantomPatch
+from app.storage.audit import audit
 from app.storage.models import Phantom
 
 router = APIRouter(prefix="/phantoms", tags=["phantoms"])
@@ -41,7 +42,7 @@ def create_phantom(body: PhantomIn, db: DbSession, user: Physicist) -> Phantom:
     ph = Phantom(**body.model_dump())
     db.add(ph)
     commit_or_409(db, f"phantom {body.name!r}")
-    audit(db, user, "phantom.create", "phantom", ph.id, name=ph.name)
+    audit(db, "phantom.create", "phantom", ph.id, user_id=user.id, detail={"name": ph.name})
     db.commit()
     return ph
 

@@ -16,9 +16,10 @@ from typing import Any
 
 from fastapi import APIRouter, Request
 
-from app.api.deps import DbSession, Operator, audit
+from app.api.deps import DbSession, Operator
 from app.api.errors import ApiError, not_found
 from app.hardware.trackers.push import MAX_BUFFERED_FRAMES, PushHub
+from app.storage.audit import audit
 from app.storage.models import Device
 
 router = APIRouter(tags=["push"])
@@ -62,7 +63,14 @@ async def push_frames(
     n_invalid = int((~frames.valid).sum())
     if waiting == len(frames):
         # Audit the first batch after a read, not every batch of a 60 Hz stream.
-        audit(db, user, "device.push", "device", device_id, n_frames=len(frames))
+        audit(
+            db,
+            "device.push",
+            "device",
+            device_id,
+            user_id=user.id,
+            detail={"n_frames": len(frames)},
+        )
         db.commit()
     return {
         "accepted": len(frames),

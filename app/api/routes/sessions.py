@@ -20,7 +20,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
-from app.api.deps import DbSession, Operator, Physicist, Viewer, audit
+from app.api.deps import DbSession, Operator, Physicist, Viewer
 from app.api.errors import ApiError, not_found
 from app.api.routes._crud import MAX_LIMIT
 from app.api.schemas import (
@@ -33,6 +33,7 @@ from app.api.schemas import (
     SessionStatus,
 )
 from app.storage import repository as repo
+from app.storage.audit import audit
 from app.storage.models import AnalysisResult, Device, Phantom, QASession, User
 
 router = APIRouter(prefix="/sessions", tags=["sessions"])
@@ -158,7 +159,7 @@ def abort_session(session_id: int, request: Request, db: DbSession, user: Operat
     worker = _worker(request)
     worker.abort(session_id, reason=f"aborted by {user.name}")
     worker.wait(session_id, timeout_s=10.0)
-    audit(db, user, "session.abort", "session", session_id)
+    audit(db, "session.abort", "session", session_id, user_id=user.id)
     db.commit()
     db.expire_all()
     return session_out(db, [get_session_or_404(db, session_id)])[0]
@@ -300,13 +301,15 @@ def reanalyze(
     )
     audit(
         db,
-        user,
         "session.reanalyze",
         "session",
         session_id,
-        result_id=res.id,
-        method=res.method,
-        profile=f"{res.profile_name}@{res.profile_version}",
+        user_id=user.id,
+        detail={
+            "result_id": res.id,
+            "method": res.method,
+            "profile": f"{res.profile_name}@{res.profile_version}",
+        },
     )
     db.commit()
     return res

@@ -8,7 +8,7 @@ from typing import Any
 from fastapi import APIRouter, Query, Response
 from sqlalchemy import select
 
-from app.api.deps import Admin, DbSession, audit
+from app.api.deps import Admin, DbSession
 from app.api.errors import ApiError
 from app.api.routes._crud import MAX_LIMIT, commit_or_409, get_or_404, paginate
 from app.api.schemas import (
@@ -22,6 +22,7 @@ from app.api.schemas import (
     UserPatch,
 )
 from app.api.tokens import issue_token
+from app.storage.audit import audit
 from app.storage.models import ApiToken, User, utcnow
 
 router = APIRouter(tags=["users and tokens"])
@@ -46,8 +47,22 @@ def create_user(body: UserIn, db: DbSession, admin: Admin) -> UserCreated:
     db.add(user)
     commit_or_409(db, f"user {body.name!r}")
     secret, tok = issue_token(db, user, kind="api", name=body.token_name or "default")
-    audit(db, admin, "user.create", "user", user.id, name=user.name, role=user.role)
-    audit(db, admin, "token.issue", "token", tok.id, user=user.name, kind="api")
+    audit(
+        db,
+        "user.create",
+        "user",
+        user.id,
+        user_id=admin.id,
+        detail={"name": user.name, "role": user.role},
+    )
+    audit(
+        db,
+        "token.issue",
+        "token",
+        tok.id,
+        user_id=admin.id,
+        detail={"user": user.name, "kind": "api"},
+    )
     db.commit()
     return UserCreated(user=UserOut.model_validate(user), token=secret)
 
@@ -62,7 +77,7 @@ def update_user(user_id: int, body: UserPatch, db: DbSession, admin: Admin) -> U
         raise ApiError(409, "you cannot demote or disable yourself", "conflict")
     for key, value in changes.items():
         setattr(user, key, value)
-    audit(db, admin, "user.update", "user", user.id, **changes)
+    audit(db, "user.update", "user", user.id, user_id=admin.id, detail=changes)
     db.commit()
     return user
 
@@ -89,7 +104,14 @@ def create_token(body: TokenIn, db: DbSession, admin: Admin) -> TokenCreated:
     user = get_or_404(db, User, body.user_id, "user")
     expires = utcnow() + dt.timedelta(days=body.expires_in_days) if body.expires_in_days else None
     secret, tok = issue_token(db, user, kind="api", name=body.name, expires_at=expires)
-    audit(db, admin, "token.issue", "token", tok.id, user=user.name, kind="api")
+    audit(
+        db,
+        "token.issue",
+        "token",
+        tok.id,
+        user_id=admin.id,
+        detail={"user": user.name, "kind": "api"},
+    )
     db.commit()
     return TokenCreated(token=secret, info=TokenOut.model_validate(tok))
 
@@ -99,6 +121,8 @@ def revoke_token(token_id: int, db: DbSession, admin: Admin) -> Response:
     tok = get_or_404(db, ApiToken, token_id, "token")
     if tok.revoked_at is None:
         tok.revoked_at = utcnow()
-        audit(db, admin, "token.revoke", "token", tok.id, user_id=tok.user_id)
+        audit(
+            db, "token.revoke", "token", tok.id, user_id=admin.id, detail={"user_id": tok.user_id}
+        )
         db.commit()
     return Response(status_code=204)
