@@ -24,6 +24,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from app.api.errors import ApiError
+from app.storage.audit import audit
 from app.storage.db import Database
 from app.storage.models import ROLES, ApiToken, User, utcnow
 
@@ -130,8 +131,9 @@ def require_role(role: str) -> Callable[[User], User]:
         raise ValueError(f"unknown role {role!r}")
     needed = ROLE_RANK[role]
 
-    def guard(user: CurrentUser) -> User:
+    def guard(user: CurrentUser, request: Request, db: DbSession) -> User:
         if ROLE_RANK.get(user.role, -1) < needed:
+            audit_refusal(db, request, user, f"needs the {role} role", role=user.role)
             raise ApiError(
                 403,
                 f"this needs the {role} role or higher; {user.name!r} is {user.role}",
@@ -147,3 +149,19 @@ Viewer = Annotated[User, Depends(require_role("viewer"))]
 Operator = Annotated[User, Depends(require_role("operator"))]
 Physicist = Annotated[User, Depends(require_role("physicist"))]
 Admin = Annotated[User, Depends(require_role("admin"))]
+
+
+def audit_refusal(
+    db: Session, request: Request, user: User | None, reason: str, **detail: object
+) -> None:
+    """Record a 403 in the audit log, committed on its own (the request changes nothing)."""
+    db.rollback()
+    audit(
+        db,
+        "access.denied",
+        "user",
+        None if user is None else user.id,
+        user_id=None if user is None else user.id,
+        detail={"method": request.method, "path": request.url.path, "reason": reason, **detail},
+    )
+    db.commit()

@@ -241,6 +241,8 @@ class ResultSummaryOut(Out):
     profile_version: int
     is_current: bool
     summary: dict[str, Any]
+    #: SHA-256 of the canonical JSON of the document without this key (docs/records.md)
+    content_sha256: str | None = None
 
 
 class ResultOut(ResultSummaryOut):

@@ -15,7 +15,7 @@ if TYPE_CHECKING:
     from app.core.protocols import Protocol
 
 # Modules that each define ``register(subparsers)``; a command sets ``func(args) -> int``.
-_COMMAND_MODULES = ("analysis", "hardware", "importers", "service")
+_COMMAND_MODULES = ("analysis", "audit", "hardware", "importers", "service")
 
 
 class CliError(Exception):

@@ -279,6 +279,8 @@ def _analyze(db: Database, session_id: int, user_id: int | None = None) -> int |
         with db.transaction() as s:
             res = repo.analyze_session(s, session_id, created_by_id=user_id)
             repo.set_status(s, session_id, "completed")
+            repo.audit(s, "session.completed", "session", session_id, user_id=user_id,
+                       detail={"result_id": res.id, "verdict": res.verdict_status})  # fmt: skip
             return res.id
     except repo.RepositoryError as exc:
         reason = str(exc)
@@ -287,6 +289,7 @@ def _analyze(db: Database, session_id: int, user_id: int | None = None) -> int |
         reason = f"analysis crashed: {type(exc).__name__}: {exc}"
     with db.transaction() as s:
         repo.set_status(s, session_id, "failed", reason=reason)
+        repo.audit(s, "session.failed", "session", session_id, detail={"reason": reason})
     return None
 
 

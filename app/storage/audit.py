@@ -257,10 +257,15 @@ def verify_chain(events: Iterable[AuditEvent]) -> ChainReport:
                 return ChainReport(n, expected, False, prev.id, "inserted",
                                    f"event {prev.id} was inserted out of order: event "
                                    f"{ev.id} links past it")  # fmt: skip
-            after = f"after event {prev.id}" if prev is not None else "at the start"
+            if prev is None:
+                where = f"the event(s) before event {ev.id} were deleted"
+            else:
+                gap = list(range(prev.id + 1, ev.id))
+                missing = f" (missing id {', '.join(map(str, gap[:10]))})" if gap else ""
+                where = f"the event(s) between {prev.id} and {ev.id} were deleted{missing}"
             return ChainReport(n, expected, False, ev.id, "deleted",
-                               f"event(s) {after} were deleted, or event {ev.id} was "
-                               "inserted: its link does not match the event before it")  # fmt: skip
+                               f"{where}: event {ev.id} links to a hash that is not its "
+                               "predecessor's")  # fmt: skip
         before_prev_hash = expected
         prev = ev
     head = prev.hash if prev is not None else None

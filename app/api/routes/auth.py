@@ -10,29 +10,50 @@ from __future__ import annotations
 import datetime as dt
 
 from fastapi import APIRouter, Request, Response
+from sqlalchemy import update
 
 from app.api.deps import COOKIE_NAME, CurrentUser, DbSession, find_token
 from app.api.errors import ApiError
 from app.api.schemas import LoginIn, MeOut
 from app.api.tokens import issue_token
 from app.storage.audit import audit
-from app.storage.models import User, utcnow
+from app.storage.models import ApiToken, User, utcnow
 
 router = APIRouter(prefix="/auth", tags=["auth"])
+
+
+def _refuse_login(db: DbSession, request: Request, reason: str, **detail: object) -> ApiError:
+    """Audit a failed login (committed on its own) and return the 401 to raise."""
+    db.rollback()
+    client = request.client.host if request.client is not None else None
+    detail = {"reason": reason, "client": client, **detail}
+    audit(db, "auth.login_failed", "user", None, detail=detail)
+    db.commit()
+    return ApiError(401, "invalid, expired, revoked or already used token", "invalid_token")
 
 
 @router.post("/login", response_model=MeOut, summary="Trade a login or API token for a cookie")
 def login(body: LoginIn, request: Request, response: Response, db: DbSession) -> MeOut:
     tok = find_token(db, body.token, ("login", "api"))
     if tok is None:
-        raise ApiError(401, "invalid, expired, revoked or already used token", "invalid_token")
+        raise _refuse_login(db, request, "unknown, expired or revoked token")
     user = db.get(User, tok.user_id)
     if user is None or not user.active:
-        raise ApiError(401, "this token's user is disabled", "invalid_token")
+        raise _refuse_login(db, request, "the token's user is disabled", token_id=tok.id)
     now = utcnow()
-    tok.last_used_at = now
     if tok.one_time:
-        tok.revoked_at = now
+        # Consume the one-time token atomically: of parallel logins with it, only the one
+        # whose conditional UPDATE changes the row wins (the row lock / write lock decides).
+        won = db.execute(
+            update(ApiToken)
+            .where(ApiToken.id == tok.id, ApiToken.revoked_at.is_(None))
+            .values(revoked_at=now, last_used_at=now)
+            .execution_options(synchronize_session=False)
+        ).rowcount
+        if won != 1:
+            raise _refuse_login(db, request, "one-time token already used", token_id=tok.id)
+    else:
+        tok.last_used_at = now
     settings = request.app.state.settings
     max_age = int(settings.cookie_max_age_s)
     secret, _ = issue_token(

@@ -15,6 +15,7 @@ import time
 from typing import Any
 
 from fastapi import APIRouter, Request
+from starlette.concurrency import run_in_threadpool
 
 from app.api.deps import DbSession, Operator
 from app.api.errors import ApiError, not_found
@@ -61,17 +62,17 @@ async def push_frames(
     except OverflowError as exc:
         raise ApiError(429, str(exc), "too_many_frames") from None
     n_invalid = int((~frames.valid).sum())
-    if waiting == len(frames):
-        # Audit the first batch after a read, not every batch of a 60 Hz stream.
-        audit(
-            db,
-            "device.push",
-            "device",
-            device_id,
-            user_id=user.id,
-            detail={"n_frames": len(frames)},
-        )
-        db.commit()
+    # Every batch is audited: who sent which frames into the record, and when. The commit
+    # waits for the audit chain's lock, so it runs off the event loop.
+    detail = {
+        "n_frames": len(frames),
+        "n_invalid": n_invalid,
+        "first_t_s": float(frames.t_s[0]),
+        "last_t_s": float(frames.t_s[-1]),
+        "waiting": waiting,
+    }
+    audit(db, "device.push", "device", device_id, user_id=user.id, detail=detail)
+    await run_in_threadpool(db.commit)
     return {
         "accepted": len(frames),
         "invalid": n_invalid,

@@ -256,7 +256,9 @@ def get_result(session_id: int, db: DbSession, _: Viewer) -> dict[str, Any]:
         raise ApiError(
             404, f"session {session_id} has no result yet (status {sess.status})", "no_result"
         )
-    return res.document
+    # The document carries its content hash (results older than the hash got it stored
+    # beside the document, computed over the document as it was).
+    return {**res.document, "content_sha256": res.content_sha256}
 
 
 @router.get(

@@ -54,7 +54,9 @@ function verdictPanel(r) {
       h("span", { class: `big ${v.status}` }, h("span", { "aria-hidden": "true" }, `${s.icon} `), s.text.toUpperCase()),
       h("div", {},
         h("div", {}, `Profile ${v.profile} v${v.profile_version} · ${v.n_judged} poses judged, ${v.n_not_judged} outside the judged workspace`),
-        h("div", { class: "muted small" }, `Protocol ${r.protocol ? `${r.protocol.name} v${r.protocol.version}` : "—"} · reference: ${r.reference} · software ${r.software_version}`))),
+        h("div", { class: "muted small" }, `Protocol ${r.protocol ? `${r.protocol.name} v${r.protocol.version}` : "—"} · reference: ${r.reference} · software ${r.software_version}`),
+        h("div", { class: "muted small", id: "content-hash", title: "SHA-256 of this result document (see docs/records.md)" },
+          "Content SHA-256: ", h("code", {}, r.content_sha256 ?? "—")))),
     v.reasons?.length
       ? h("ul", { class: "reasons", id: "verdict-reasons" }, v.reasons.map((x) => h("li", {}, statusBadge(x.level), " ", x.message)))
       : h("p", { class: "muted" }, "Every judged pose is inside the tolerance."));
