@@ -232,11 +232,10 @@ def verify_chain(events: Iterable[AuditEvent]) -> ChainReport:
     """Check the chain over ``events`` given in id order; stops at the first fault.
 
     * ``edited``: the event's hash does not match its content;
-    * ``deleted``: the event's content is intact but its link names a hash that is not
-      the previous event's (the event before it is gone);
-    * ``inserted``: an intact-looking event that the next one skips over, or one whose
-      link names an earlier event than its predecessor; an event that has no hash at all
-      was inserted around the writer (``unsealed``).
+    * ``deleted``: the event is intact but links to a hash that is not its predecessor's
+      (the event(s) between them are gone);
+    * ``inserted``: the event after it links past it, to the hash before it;
+    * ``unsealed``: the event has no hash at all (inserted around the writer).
     """
     prev: AuditEvent | None = None
     before_prev_hash: str | None = None
@@ -247,16 +246,21 @@ def verify_chain(events: Iterable[AuditEvent]) -> ChainReport:
             return ChainReport(n, prev.hash if prev else None, False, ev.id, "unsealed",
                                f"event {ev.id} has no hash: it was inserted around the "
                                "audit writer")  # fmt: skip
-        if event_hash(ev) != ev.hash:
-            return ChainReport(n, prev.hash if prev else None, False, ev.id, "edited",
+        content_ok = event_hash(ev) == ev.hash
+        expected = prev.hash if prev is not None else None
+        if ev.prev_hash == expected and not content_ok:
+            return ChainReport(n, expected, False, ev.id, "edited",
                                f"event {ev.id} was edited: its content no longer matches "
                                "its hash")  # fmt: skip
-        expected = prev.hash if prev is not None else None
         if ev.prev_hash != expected:
             if prev is not None and ev.prev_hash == before_prev_hash:
-                return ChainReport(n, expected, False, prev.id, "inserted",
+                return ChainReport(n, before_prev_hash, False, prev.id, "inserted",
                                    f"event {prev.id} was inserted out of order: event "
                                    f"{ev.id} links past it")  # fmt: skip
+            if not content_ok:
+                return ChainReport(n, expected, False, ev.id, "edited",
+                                   f"event {ev.id} was edited: neither its content nor its "
+                                   "link match")  # fmt: skip
             if prev is None:
                 where = f"the event(s) before event {ev.id} were deleted"
             else:
