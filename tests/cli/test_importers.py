@@ -13,8 +13,7 @@ from app.core.protocols import get_protocol
 from app.core.simulator import simulate_session
 from app.importers import ImportFormatError, import_frames
 from app.importers.csvfiles import read_frames_csv, write_frames_csv, write_poses_csv
-
-from .test_alignrt import alignrt_text
+from tests.importers.test_alignrt import alignrt_text
 
 REPO = Path(__file__).resolve().parents[2]
 PLUS_DIR = REPO / "tests" / "data" / "plus"
