@@ -21,8 +21,8 @@ from app.storage.audit import document_sha256, verify_audit_log
 from app.storage.db import Database
 from app.storage.models import AnalysisResult, ApiToken, AuditEvent
 from tests.api.conftest import Api, make_tokens
-from tests.api.test_cli import _read_login_url, _serve
 from tests.api.test_sessions import _events, _setup, _start
+from tests.cli.test_service import _read_login_url, _serve
 from tests.db_factories import add_device
 
 
