@@ -42,12 +42,26 @@ class Settings(BaseSettings):
     cookie_max_age_s: int = Field(default=12 * 3600, gt=0)
     #: Start the background session worker (tests of the pure API may turn it off).
     start_worker: bool = True
+    #: Hosts (``host`` or ``host:port``, comma separated) that ``socket://`` and
+    #: ``rfc2217://`` phantoms may connect to. Empty: network phantoms are refused.
+    phantom_hosts: Annotated[list[str], NoDecode] = Field(default_factory=list)
 
     @field_validator("cors_origins", mode="before")
     @classmethod
     def _split_origins(cls, value: object) -> object:
         if isinstance(value, str):
             return [o.strip() for o in value.split(",") if o.strip()]
+        return value
+
+    @field_validator("phantom_hosts", mode="before")
+    @classmethod
+    def _split_hosts(cls, value: object) -> object:
+        if isinstance(value, str):
+            value = value.split(",")
+        if isinstance(value, list | tuple):
+            from app.hardware.phantom.urls import parse_host_list
+
+            return list(parse_host_list([str(v) for v in value]))  # a bad entry fails here
         return value
 
     def effective_sim_speed(self) -> float:

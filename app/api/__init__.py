@@ -46,7 +46,11 @@ def _start_worker(app: FastAPI, settings: Settings) -> Any:
     """The session worker; it first marks sessions a dead process left ``interrupted``."""
     from app.jobs.worker import SessionWorker
 
-    worker = SessionWorker(app.state.db, sim_speed=settings.effective_sim_speed())
+    worker = SessionWorker(
+        app.state.db,
+        sim_speed=settings.effective_sim_speed(),
+        phantom_hosts=settings.phantom_hosts,
+    )
     recovered = worker.start()
     if recovered:
         log.warning("marked session(s) %s interrupted after an unclean stop", recovered)

@@ -100,11 +100,17 @@ def _fmt_s(t: float) -> str:
 
 
 def _cmd_acquire(args: argparse.Namespace) -> int:
-    from app.hardware.phantom import PhantomError, is_simulated, open_phantom
+    from app.hardware.phantom import PhantomError, check_phantom_url, is_simulated, open_phantom
+    from app.hardware.phantom.urls import hosts_from_environment, parse_host_list
     from app.hardware.runner import ProgressEvent, TrajectoryRunner
     from app.hardware.trackers import TrackerError, is_simulated_tracker, open_tracker
     from app.importers.csvfiles import frames_csv_text, poses_csv_text
 
+    try:
+        hosts = (*hosts_from_environment(), *parse_host_list(args.phantom_host))
+        check_phantom_url(args.phantom, hosts)
+    except PhantomError as exc:
+        raise CliError(f"phantom {args.phantom}: {exc}") from None
     protocol = load_protocol(args.protocol)
     geometry = _load_geometry(args.geometry)
     simulated = is_simulated(args.phantom) and is_simulated_tracker(args.tracker)
@@ -125,7 +131,7 @@ def _cmd_acquire(args: argparse.Namespace) -> int:
         SimClock() if speed == math.inf else ScaledClock(speed) if speed != 1.0 else RealClock()
     )
     try:
-        phantom = open_phantom(args.phantom, geometry=geometry, clock=clock)
+        phantom = open_phantom(args.phantom, geometry=geometry, clock=clock, allowed_hosts=hosts)
     except (PhantomError, ValueError) as exc:
         raise CliError(f"phantom {args.phantom}: {exc}") from None
     try:
@@ -320,7 +326,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[ty
             "DIR/poses.csv (with the achieved poses) and DIR/frames.csv for `trackqa analyze`."
         ),
     )
-    a.add_argument("--phantom", required=True, metavar="URL", help="sim://, /dev/ttyUSB0, ...")
+    a.add_argument(
+        "--phantom",
+        required=True,
+        metavar="URL",
+        help="sim://, /dev/ttyUSB0, COM3, socket://HOST:PORT (HOST given with --phantom-host)",
+    )
+    a.add_argument(
+        "--phantom-host",
+        action="append",
+        default=[],
+        metavar="HOST[:PORT]",
+        help="a host a socket:// or rfc2217:// phantom may be on, besides TRACKQA_PHANTOM_HOSTS "
+        "(repeatable)",
+    )
     a.add_argument(
         "--tracker", required=True, metavar="SOURCE", help="sim:<preset> or igtl://host:port/Dev"
     )

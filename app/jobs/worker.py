@@ -36,7 +36,7 @@ import math
 import queue
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Collection, Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -326,6 +326,7 @@ class SessionWorker:
         sim_speed: float = 1.0,
         tracker_seed: int | None = None,
         progress_interval_s: float = 0.5,
+        phantom_hosts: Collection[str] = (),
     ) -> None:
         if not sim_speed > 0:
             raise ValueError("sim_speed must be positive")
@@ -333,6 +334,8 @@ class SessionWorker:
         self.sim_speed = float(sim_speed)
         self.tracker_seed = tracker_seed
         self.progress_interval_s = progress_interval_s
+        #: Hosts a network phantom may be on (``TRACKQA_PHANTOM_HOSTS``); none by default.
+        self.phantom_hosts = tuple(phantom_hosts)
         self.hub = EventHub()
         #: Frames posted over HTTP, per device; ``push:`` sessions record from it.
         self.push_hub = PushHub()
@@ -696,7 +699,9 @@ class SessionWorker:
         phantom = tracker = None
         try:
             try:
-                phantom = open_phantom(port_url, _geometry(geometry), clock=clock)
+                phantom = open_phantom(
+                    port_url, _geometry(geometry), clock=clock, allowed_hosts=self.phantom_hosts
+                )
                 tracker = open_tracker(
                     tracker_spec, phantom=phantom, clock=clock, seed=seed,
                     push_hub=self.push_hub, device_id=device_id,

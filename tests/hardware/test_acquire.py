@@ -208,8 +208,8 @@ def test_acquire_from_a_socket_phantom_with_a_json_protocol(tmp_path: Path, caps
     sim = PhantomSimulator(speed=20.0, seed=4)
     host, port = sim.serve_tcp()
     url = f"socket://{host}:{port}"
-    args = ["acquire", "--phantom", url, "--tracker", "sim:polaris-like", "--protocol",
-            str(proto_file), "--out", str(tmp_path / "run"), "--quiet"]  # fmt: skip
+    args = ["acquire", "--phantom", url, "--phantom-host", host, "--tracker", "sim:polaris-like",
+            "--protocol", str(proto_file), "--out", str(tmp_path / "run"), "--quiet"]  # fmt: skip
     try:
         with SerialPhantom(url) as drv:
             drv.stop()  # left latched by an earlier session

@@ -213,9 +213,9 @@ def test_open_phantom_sim_and_errors() -> None:
     finally:
         ph.close()
     with pytest.raises(PhantomDisconnected, match="cannot open phantom port"):
-        open_phantom("socket://127.0.0.1:1")
+        open_phantom("socket://127.0.0.1:1", allowed_hosts=["127.0.0.1"])
     with pytest.raises(PhantomError, match="speed applies only"):
-        open_phantom("loop://", speed=5.0)
+        open_phantom("/dev/ttyUSB7", speed=5.0)
     with pytest.raises(ValueError, match="bad fault 'explode@1'"):
         open_phantom("sim://?faults=explode@1")
 
@@ -246,7 +246,7 @@ def test_serial_exception_on_write_is_a_disconnection(rig) -> None:
 def test_vendor_drivers_are_found_by_scheme() -> None:
     from app.hardware import phantom as pkg
 
-    with pytest.raises(PhantomError, match=r"no phantom driver for acme:// \(expected"):
+    with pytest.raises(PhantomError, match=r"no phantom driver for acme://; use sim://"):
         open_phantom("acme://10.0.0.5")
     clock = SimClock()
     sim = PhantomSimulator(G, clock=clock)
@@ -255,7 +255,7 @@ def test_vendor_drivers_are_found_by_scheme() -> None:
         f"socket://{host}:{port}", geometry, clock=clk
     )
     try:
-        with open_phantom("labrig://bench-2", clock=clock) as ph:  # type: ignore[attr-defined]
+        with open_phantom("labrig://bench-2", clock=clock, allowed_hosts=["bench-2"]) as ph:
             assert ph.identify().startswith("trackqa-sim")
     finally:
         del pkg.DRIVERS["labrig"]

@@ -4,10 +4,11 @@ from __future__ import annotations
 
 from typing import Any
 
-from fastapi import APIRouter, Query, Response
+from fastapi import APIRouter, Query, Request, Response
 from sqlalchemy import select
 
 from app.api.deps import DbSession, Physicist, Viewer, audit
+from app.api.errors import ApiError
 from app.api.routes._crud import (
     MAX_LIMIT,
     commit_or_409,
@@ -36,8 +37,22 @@ def list_phantoms(
     return paginate(db, q, limit, offset)
 
 
+def check_port_url(request: Request, url: str, what: str = "port_url") -> None:
+    """422 unless the service may open ``url`` (app/hardware/phantom/urls.py says which)."""
+    from app.hardware.phantom.urls import PhantomUrlError, check_phantom_url
+
+    try:
+        check_phantom_url(url, request.app.state.settings.phantom_hosts)
+    except PhantomUrlError as exc:
+        raise ApiError(422, f"{what}: {exc}", "invalid_port_url") from None
+
+
 @router.post("", response_model=PhantomOut, status_code=201, summary="Register a phantom")
-def create_phantom(body: PhantomIn, db: DbSession, user: Physicist) -> Phantom:
+def create_phantom(body: PhantomIn, request: Request, db: DbSession, user: Physicist) -> Phantom:
+    """``port_url`` is ``sim://``, a local serial device (``/dev/tty*``,
+    ``/dev/serial/by-id/*``, ``COMn``), or ``socket://HOST:PORT`` / ``rfc2217://HOST:PORT``
+    to a host in ``TRACKQA_PHANTOM_HOSTS``; anything else is refused with 422."""
+    check_port_url(request, body.port_url)
     ph = Phantom(**body.model_dump())
     db.add(ph)
     commit_or_409(db, f"phantom {body.name!r}")
@@ -52,8 +67,12 @@ def get_phantom(phantom_id: int, db: DbSession, _: Viewer) -> Phantom:
 
 
 @router.patch("/{phantom_id}", response_model=PhantomOut, summary="Change a phantom")
-def update_phantom(phantom_id: int, body: PhantomPatch, db: DbSession, user: Physicist) -> Phantom:
+def update_phantom(
+    phantom_id: int, body: PhantomPatch, request: Request, db: DbSession, user: Physicist
+) -> Phantom:
     ph = get_or_404(db, Phantom, phantom_id, "phantom")
+    if body.port_url is not None:
+        check_port_url(request, body.port_url)
     patch_row(db, user, ph, body, "phantom")
     return ph
 

@@ -91,8 +91,13 @@ def create_session(body: SessionCreate, request: Request, db: DbSession, user: O
 
     if db.get(Device, body.device_id) is None:
         raise ApiError(422, f"device {body.device_id} does not exist", "validation_error")
-    if db.get(Phantom, body.phantom_id) is None:
+    phantom = db.get(Phantom, body.phantom_id)
+    if phantom is None:
         raise ApiError(422, f"phantom {body.phantom_id} does not exist", "validation_error")
+    # Checked again: the allow-list may have shrunk since the phantom was registered.
+    from app.api.routes.phantoms import check_port_url
+
+    check_port_url(request, phantom.port_url, f"phantom {phantom.id} port_url")
     worker = _worker(request)
     try:
         sess = worker.start_acquisition(

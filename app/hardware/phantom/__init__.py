@@ -6,8 +6,13 @@
   socket and connects the real :class:`SerialPhantom` to it through
   ``socket://127.0.0.1:PORT``, so demos exercise the real driver. Query options:
   ``sim://?faults=drop@3,stall@2&seed=1``.
-* anything else (``/dev/ttyUSB0``, ``socket://host:port``, ``loop://``, a pty path) goes to
-  ``serial.serial_for_url``.
+* a local serial device (``/dev/ttyUSB0``, ``COM3``) or ``socket://host:port`` /
+  ``rfc2217://host:port`` goes to ``serial.serial_for_url``.
+
+Every URL is first checked by :func:`~app.hardware.phantom.urls.check_phantom_url`:
+pyserial's other handlers (``spy://`` writes files, ``loop://``, ...) and URL options are
+refused, and a network phantom must be on a host in ``allowed_hosts`` (by default
+``TRACKQA_PHANTOM_HOSTS``).
 
 A vendor driver is one new module, ``app/hardware/phantom/driver_<scheme>.py``, with a
 class implementing :class:`Phantom` and a function ``open_url(url, geometry, clock) ->
@@ -19,7 +24,7 @@ Phantom``; URLs ``<scheme>://...`` then reach it (``hexamotion://10.0.0.5`` →
 from __future__ import annotations
 
 import importlib
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 from urllib.parse import unquote, urlsplit
 
 from app.core.clock import Clock
@@ -37,6 +42,12 @@ from app.hardware.phantom.base import (
 )
 from app.hardware.phantom.serial_driver import SerialPhantom
 from app.hardware.phantom.simulator import PhantomSimulator, parse_faults
+from app.hardware.phantom.urls import (
+    ALLOWED_FORMS,
+    PhantomUrlError,
+    check_phantom_url,
+    hosts_from_environment,
+)
 
 __all__ = [
     "DRIVERS",
@@ -50,7 +61,9 @@ __all__ = [
     "PhantomSimulator",
     "PhantomStatus",
     "PhantomTimeout",
+    "PhantomUrlError",
     "SerialPhantom",
+    "check_phantom_url",
     "is_simulated",
     "open_phantom",
 ]
@@ -77,14 +90,19 @@ def open_phantom(
     geometry: PhantomGeometry | None = None,
     speed: float = 1.0,
     clock: Clock | None = None,
+    allowed_hosts: Collection[str] | None = None,
 ) -> Phantom:
-    """Open a phantom by URL.
+    """Open a phantom by URL, after :func:`check_phantom_url` accepted it.
 
     ``speed`` divides the simulator's move times (``sim://`` only; on top of whatever
     ``clock`` does). ``clock`` is what the driver waits on. The simulated phantom keeps its
     simulator as ``phantom.simulator`` (the ``sim:`` tracker observes its true motion),
-    and closing the phantom shuts the simulator down.
+    and closing the phantom shuts the simulator down. ``allowed_hosts`` lists the hosts a
+    network phantom may be on; ``None`` means ``TRACKQA_PHANTOM_HOSTS``.
     """
+    if allowed_hosts is None:
+        allowed_hosts = hosts_from_environment()
+    check_phantom_url(url, allowed_hosts)
     geometry = geometry or PhantomGeometry()
     if is_simulated(url):
         query = _query(url)
@@ -117,9 +135,8 @@ def open_phantom(
         except ModuleNotFoundError as exc:
             if exc.name != f"app.hardware.phantom.driver_{scheme}":
                 raise
-            raise PhantomError(
-                f"no phantom driver for {scheme}:// (expected app/hardware/phantom/"
-                f"driver_{scheme}.py); serial ports are /dev/..., socket://, loop://"
+            raise PhantomUrlError(
+                f"no phantom driver for {scheme}://; use {ALLOWED_FORMS}"
             ) from None
         return module.open_url(url, geometry, clock)
     return SerialPhantom(url, geometry, clock=clock)

@@ -31,9 +31,27 @@ ERROR_CODES: dict[int, str] = {
     5: "line too long",
 }
 
+#: Longest excerpt of a received line quoted in an error: enough to recognise a protocol
+#: word, too short to relay another service's banner (an HTTP reply, an SSH greeting).
+EXCERPT_CHARS = 16
+#: ``ERR`` replies passed their checksum: their reason text may be quoted a little longer.
+MAX_QUOTED_MESSAGE = 60
+
 _BODY_RE = re.compile(r"[\x20-\x7e]{1," + str(MAX_LINE_BYTES - 4) + "}")
 _NUMBER_RE = re.compile(r"[+-]?\d{1,4}(?:\.\d{1,6})?")
 _INT_RE = re.compile(r"\d{1,3}")
+
+
+def excerpt(data: bytes | str, limit: int = EXCERPT_CHARS) -> str:
+    """A short, printable, quoted excerpt of what the other end sent, for error messages.
+
+    Non-printable characters become ``?`` and anything past ``limit`` characters is cut
+    (marked ``...``), so a failure reason never relays a remote reply at length.
+    """
+    text = data.decode("ascii", "replace") if isinstance(data, bytes) else data
+    cut = len(text) > limit
+    shown = "".join(c if " " <= c <= "~" and c not in "'\\" else "?" for c in text[:limit])
+    return f"'{shown}...'" if cut else f"'{shown}'"
 
 
 class ProtocolError(PhantomError):
@@ -62,23 +80,23 @@ def decode_line(raw: bytes) -> str:
     if len(raw) > MAX_LINE_BYTES:
         raise ProtocolError(f"line too long ({len(raw)} bytes, at most {MAX_LINE_BYTES})")
     if not raw.endswith(b"\n"):
-        raise ProtocolError(f"truncated line {raw[:40]!r}: no newline")
+        raise ProtocolError(f"truncated line {excerpt(raw)}: no newline")
     line = raw[:-1]
     if line.endswith(b"\r"):
         line = line[:-1]
     try:
         text = line.decode("ascii")
     except UnicodeDecodeError:
-        raise ProtocolError(f"non-ASCII bytes in line {raw[:40]!r}") from None
+        raise ProtocolError(f"non-ASCII bytes in line {excerpt(raw)}") from None
     body, sep, cs = text.rpartition("*")
     if not sep or len(cs) != 2 or not re.fullmatch(r"[0-9A-Fa-f]{2}", cs):
         raise ProtocolError(
-            f"line {text[:40]!r} has no checksum suffix (a star and two hex digits)"
+            f"line {excerpt(text)} has no checksum suffix (a star and two hex digits)"
         )
     if not _BODY_RE.fullmatch(body) or "*" in body:
-        raise ProtocolError(f"line {text[:40]!r}: body must be printable ASCII without '*'")
+        raise ProtocolError(f"line {excerpt(text)}: body must be printable ASCII without '*'")
     if checksum(body) != cs.upper():
-        raise ChecksumError(f"checksum mismatch in {text[:40]!r}: expected {checksum(body)}")
+        raise ChecksumError(f"checksum mismatch in {excerpt(text)}: expected {checksum(body)}")
     return body
 
 
@@ -140,7 +158,7 @@ def parse_reply(body: str) -> Reply:
     fields = rest.split(" ") if rest else []
     if word == "ACK":
         if len(fields) != 1 or fields[0] not in ("MOVE", "HOME", "STOP", "RESET"):
-            raise ProtocolError(f"malformed ACK reply {body[:40]!r}")
+            raise ProtocolError(f"malformed ACK reply {excerpt(body)}")
         return Ack(fields[0])
     if word == "STATUS":
         if fields == ["IDLE"]:
@@ -151,18 +169,18 @@ def parse_reply(body: str) -> Reply:
             code = int(fields[1])
             if code >= 1:
                 return StatusReply("fault", code)
-        raise ProtocolError(f"malformed STATUS reply {body[:40]!r}")
+        raise ProtocolError(f"malformed STATUS reply {excerpt(body)}")
     if word == "POS":
         return PositionReply(parse_lengths(fields, "POS reply"))
     if word == "ID":
         if not rest.strip():
             raise ProtocolError("empty ID reply")
-        return IdentReply(rest)
+        return IdentReply(rest[:MAX_QUOTED_MESSAGE])
     if word == "ERR":
         if not fields or not _INT_RE.fullmatch(fields[0]):
-            raise ProtocolError(f"malformed ERR reply {body[:40]!r}")
-        return ErrorReply(int(fields[0]), " ".join(fields[1:]))
-    raise ProtocolError(f"unknown reply {body[:40]!r}")
+            raise ProtocolError(f"malformed ERR reply {excerpt(body)}")
+        return ErrorReply(int(fields[0]), " ".join(fields[1:])[:MAX_QUOTED_MESSAGE])
+    raise ProtocolError(f"unknown reply {excerpt(body)}")
 
 
 # -- commands (host → phantom) --------------------------------------------------------------
