@@ -35,12 +35,25 @@ def plotly_bundle_path() -> Path:
     return path
 
 
+#: No file in frontend/ has a longer path; a longer one is refused before touching the disk.
+_MAX_PATH_CHARS = 200
+
+
 def _static(relative: str) -> FileResponse:
     root = FRONTEND_DIR.resolve()
-    path = (root / relative).resolve()
-    # Refuse anything that escapes frontend/ (``..``, absolute paths, symlinks out).
-    if not path.is_relative_to(root) or not path.is_file():
-        raise HTTPException(status_code=404, detail=f"not found: /{relative}")
+    # A NUL, a control character or an overlong name never names a file (and NUL made
+    # the path functions raise ValueError, a 500).
+    if len(relative) > _MAX_PATH_CHARS or not relative.isprintable():
+        raise HTTPException(status_code=404, detail="not found: not a file name")
+    missing = HTTPException(status_code=404, detail=f"not found: /{relative}")
+    try:
+        path = (root / relative).resolve()
+        # Refuse anything that escapes frontend/ (``..``, absolute paths, symlinks out).
+        found = path.is_relative_to(root) and path.is_file()
+    except (OSError, ValueError):
+        found = False
+    if not found:
+        raise missing
     media = _CONTENT_TYPES.get(path.suffix) or mimetypes.guess_type(path.name)[0]
     return FileResponse(path, media_type=media or "application/octet-stream", headers=_NO_CACHE)
 

@@ -10,24 +10,50 @@ from __future__ import annotations
 import datetime as dt
 import json
 import math
-from typing import Annotated, Any, Generic, Literal, TypeVar
+import re
+from typing import Annotated, Any, ClassVar, Generic, Literal, TypeVar
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, StringConstraints
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    ConfigDict,
+    Field,
+    StringConstraints,
+    model_validator,
+)
 
 T = TypeVar("T")
 
 _MAX_FREE_JSON_BYTES = 16_384
 _MAX_DEPTH = 6
+#: Longest string inside a free-form object or a definition, and longest key.
+MAX_TEXT_CHARS = 10_000
+MAX_KEY_CHARS = 200
+#: Lone surrogates cannot be encoded (UTF-8, the database, a JSON answer): one stored
+#: surrogate made every list containing it answer 500. Control characters other than
+#: tab, newline and carriage return (NUL above all, which PostgreSQL refuses) neither.
+_BAD_TEXT_RE = re.compile("[\x00-\x08\x0b\x0c\x0e-\x1f\x7f\ud800-\udfff]")
 
 
-def _no_control_chars(value: str) -> str:
-    bad = next((c for c in value if (ord(c) < 32 and c not in "\t\n\r") or ord(c) == 127), None)
-    if bad is not None:
-        raise ValueError(f"control character U+{ord(bad):04X} is not allowed")
+def check_text(value: str) -> str:
+    """``value`` if it is valid Unicode without NUL or control characters, else ValueError."""
+    m = _BAD_TEXT_RE.search(value)
+    if m is not None:
+        c = ord(m.group())
+        if 0xD800 <= c <= 0xDFFF:
+            raise ValueError(
+                f"lone surrogate U+{c:04X} at character {m.start()} is not valid Unicode"
+            )
+        raise ValueError(f"control character U+{c:04X} at character {m.start()} is not allowed")
     return value
 
 
 def _finite_json(value: Any, depth: int = 0) -> Any:
+    """Check a free-form JSON value: bounded depth and strings, finite numbers, clean text.
+
+    The depth is checked on the way down, so a deeply nested value is refused at the
+    first level past the limit, never by a RecursionError.
+    """
     if depth > _MAX_DEPTH:
         raise ValueError(f"nested deeper than {_MAX_DEPTH} levels")
     if isinstance(value, float) and not math.isfinite(value):
@@ -36,13 +62,17 @@ def _finite_json(value: Any, depth: int = 0) -> Any:
         for k, v in value.items():
             if not isinstance(k, str):
                 raise ValueError("object keys must be strings")
-            _no_control_chars(k)
+            if len(k) > MAX_KEY_CHARS:
+                raise ValueError(f"object key longer than {MAX_KEY_CHARS} characters")
+            check_text(k)
             _finite_json(v, depth + 1)
     elif isinstance(value, list):
         for v in value:
             _finite_json(v, depth + 1)
     elif isinstance(value, str):
-        _no_control_chars(value)
+        if len(value) > MAX_TEXT_CHARS:
+            raise ValueError(f"string longer than {MAX_TEXT_CHARS} characters")
+        check_text(value)
     return value
 
 
@@ -56,17 +86,48 @@ def _bounded_object(value: dict[str, Any]) -> dict[str, Any]:
 Name = Annotated[
     str,
     StringConstraints(strip_whitespace=True, min_length=1, max_length=100),
-    AfterValidator(_no_control_chars),
+    AfterValidator(check_text),
 ]
 ShortText = Annotated[
-    str, StringConstraints(strip_whitespace=True, max_length=100), AfterValidator(_no_control_chars)
+    str, StringConstraints(strip_whitespace=True, max_length=100), AfterValidator(check_text)
 ]
 UrlText = Annotated[
     str,
     StringConstraints(strip_whitespace=True, min_length=1, max_length=300),
-    AfterValidator(_no_control_chars),
+    AfterValidator(check_text),
 ]
 FreeObject = Annotated[dict[str, Any], AfterValidator(_bounded_object)]
+
+#: Ids and offsets fit every engine's INTEGER column: SQLite's is 64-bit, PostgreSQL's is
+#: 32-bit, and a larger number in a query is an overflow (a 500), not a miss.
+MAX_ID = 2**31 - 1
+Id = Annotated[int, Field(ge=1, le=MAX_ID, description="a row id")]
+Offset = Annotated[int, Field(ge=0, le=MAX_ID, description="rows to skip")]
+Version = Annotated[int, Field(ge=1, le=MAX_ID)]
+
+
+#: A clean string for a query or path parameter (a NUL reached PostgreSQL as a 500); give
+#: its length with ``Query(max_length=...)``.
+SafeText = Annotated[str, AfterValidator(check_text)]
+#: A catalogue name in a path.
+NameParam = Annotated[
+    str, StringConstraints(min_length=1, max_length=100), AfterValidator(check_text)
+]
+
+
+def _representable(value: dt.datetime) -> dt.datetime:
+    """Naive means UTC; refuse times whose UTC form leaves the calendar (year 1..9999)."""
+    try:
+        if value.tzinfo is not None:
+            value.astimezone(dt.UTC)
+        else:
+            value.replace(tzinfo=dt.UTC).astimezone(dt.UTC)
+    except OverflowError:
+        raise ValueError("date and time out of range once converted to UTC") from None
+    return value
+
+
+Timestamp = Annotated[dt.datetime, AfterValidator(_representable)]
 Role = Literal["viewer", "operator", "physicist", "admin"]
 DeviceKind = Literal["ir", "surface"]
 Method = Literal["joint", "sequential"]
@@ -78,6 +139,21 @@ SessionStatus = Literal[
 
 class Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+
+class Patch(Strict):
+    """A PATCH body: absent fields stay as they are, and ``null`` is accepted only for the
+    fields in ``nullable_fields`` (the nullable columns); elsewhere it would reach a NOT
+    NULL column."""
+
+    nullable_fields: ClassVar[frozenset[str]] = frozenset()
+
+    @model_validator(mode="after")
+    def _no_null_for_required(self) -> Patch:
+        for name in sorted(self.model_fields_set):
+            if getattr(self, name) is None and name not in self.nullable_fields:
+                raise ValueError(f"{name!r} cannot be null; leave it out to keep its value")
+        return self
 
 
 class Out(BaseModel):
@@ -109,7 +185,10 @@ class DeviceIn(Strict):
     qa_frequency_days: int | None = Field(default=None, ge=1, le=3660)
 
 
-class DevicePatch(Strict):
+class DevicePatch(Patch):
+    nullable_fields: ClassVar[frozenset[str]] = frozenset(
+        {"tracker_source", "axis_mapping", "qa_frequency_days"}
+    )
     name: Name | None = None
     kind: DeviceKind | None = None
     vendor: ShortText | None = None
@@ -148,7 +227,8 @@ class PhantomIn(Strict):
     active: bool = True
 
 
-class PhantomPatch(Strict):
+class PhantomPatch(Patch):
+    nullable_fields: ClassVar[frozenset[str]] = frozenset({"geometry"})
     name: Name | None = None
     driver: Name | None = None
     port_url: UrlText | None = None
@@ -181,12 +261,12 @@ class VersionedOut(Out):
 
 
 class SessionCreate(Strict):
-    device_id: int = Field(ge=1)
-    phantom_id: int = Field(ge=1)
+    device_id: Id
+    phantom_id: Id
     protocol: Name = "daily-quick"
-    protocol_version: int | None = Field(default=None, ge=1)
+    protocol_version: Version | None = None
     profile: Name = "srs"
-    profile_version: int | None = Field(default=None, ge=1)
+    profile_version: Version | None = None
     method: Method = "joint"
     reference: Reference = Field(
         default="achieved",
@@ -201,7 +281,7 @@ class ReanalyzeIn(Strict):
     method: Method | None = None
     reference: Reference | None = None
     profile: Name | None = None
-    profile_version: int | None = Field(default=None, ge=1)
+    profile_version: Version | None = None
 
 
 class SessionOut(Out):
@@ -258,7 +338,7 @@ class UserIn(Strict):
     token_name: ShortText | None = None
 
 
-class UserPatch(Strict):
+class UserPatch(Patch):
     role: Role | None = None
     active: bool | None = None
 
@@ -272,7 +352,7 @@ class UserOut(Out):
 
 
 class TokenIn(Strict):
-    user_id: int = Field(ge=1)
+    user_id: Id
     name: ShortText | None = None
     expires_in_days: int | None = Field(default=None, ge=1, le=3660)
 
@@ -310,7 +390,9 @@ class AuditOut(Out):
 
 
 class LoginIn(Strict):
-    token: Annotated[str, StringConstraints(min_length=1, max_length=200)]
+    token: Annotated[
+        str, StringConstraints(min_length=1, max_length=200), AfterValidator(check_text)
+    ]
 
 
 class MeOut(BaseModel):

@@ -22,7 +22,7 @@ import csv
 import io
 import math
 import os
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -31,6 +31,8 @@ from numpy.typing import NDArray
 from app.core.data import PHASES, FrameSet, PoseTable
 from app.core.transforms import AXES
 
+#: A pose id is stored in a 100-character column.
+MAX_POSE_ID_CHARS = 100
 POSE_COLUMNS: tuple[str, ...] = ("pose_id", "phase", *AXES, "t_start_s", "t_end_s")
 ACHIEVED_COLUMNS: tuple[str, ...] = tuple(f"achieved_{a}" for a in AXES)
 FRAME_COLUMNS: tuple[str, ...] = ("t_s", "x_mm", "y_mm", "z_mm", "qw", "qx", "qy", "qz", "valid")
@@ -85,12 +87,30 @@ def _decode(data: bytes, name: str) -> str:
         text = data.decode("utf-8-sig")
     except UnicodeDecodeError as exc:
         raise CsvFormatError(name, None, f"not UTF-8 text (byte {exc.start})") from None
-    return _normalise(text)
+    return _normalise(text, name)
 
 
-def _normalise(text: str) -> str:
-    """Unix newlines, no byte-order mark."""
-    return text.removeprefix("\ufeff").replace("\r\n", "\n").replace("\r", "\n")
+def _normalise(text: str, name: str = "<text>") -> str:
+    """Unix newlines, no byte-order mark; NUL is refused (no text format has one)."""
+    text = text.removeprefix("\ufeff").replace("\r\n", "\n").replace("\r", "\n")
+    at = text.find("\x00")
+    if at >= 0:
+        line = text.count("\n", 0, at) + 1
+        raise CsvFormatError(name, line, "NUL character where text was expected")
+    return text
+
+
+def _records(text: str, name: str) -> Iterator[list[str]]:
+    """``csv.reader`` rows; a malformed row (an oversized field, ...) is a CsvFormatError."""
+    reader = csv.reader(io.StringIO(text))
+    while True:
+        try:
+            record = next(reader)
+        except StopIteration:
+            return
+        except csv.Error as exc:
+            raise CsvFormatError(name, reader.line_num, f"not valid CSV: {exc}") from None
+        yield record
 
 
 def _header(text: str, name: str, required: Sequence[str], optional: Sequence[str]) -> list[str]:
@@ -134,7 +154,7 @@ def _first_true(mask: NDArray[np.bool_]) -> int:
 def parse_poses_csv(text: str | bytes, name: str = "poses.csv") -> PoseTable:
     """Parse ``poses.csv`` text. ``PoseTable.extra`` records ``source`` and each pose's
     ``rows`` (line numbers), so later errors can point at the file."""
-    text = _decode(text, name) if isinstance(text, bytes) else _normalise(text)
+    text = _decode(text, name) if isinstance(text, bytes) else _normalise(text, name)
     cols = _header(text, name, POSE_COLUMNS, ACHIEVED_COLUMNS)
     has_achieved = any(c in cols for c in ACHIEVED_COLUMNS)
     if has_achieved:
@@ -152,7 +172,7 @@ def parse_poses_csv(text: str | bytes, name: str = "poses.csv") -> PoseTable:
     rows: list[int] = []
     seen: dict[str, int] = {}
     lines = text.split("\n")
-    for lineno, record in enumerate(csv.reader(io.StringIO(text)), start=1):
+    for lineno, record in enumerate(_records(text, name), start=1):
         if lineno == 1:
             continue
         if not record or all(not f.strip() for f in record):
@@ -166,6 +186,12 @@ def parse_poses_csv(text: str | bytes, name: str = "poses.csv") -> PoseTable:
         pid = record[index["pose_id"]].strip()
         if not pid:
             raise CsvFormatError(name, lineno, "empty pose_id")
+        if len(pid) > MAX_POSE_ID_CHARS:
+            raise CsvFormatError(
+                name, lineno, f"pose_id of {len(pid)} characters; at most {MAX_POSE_ID_CHARS}"
+            )
+        if not pid.isprintable():
+            raise CsvFormatError(name, lineno, f"pose_id {pid[:40]!r} is not printable text")
         if pid in seen:
             raise CsvFormatError(
                 name, lineno, f"duplicated pose_id {pid!r} (first on row {seen[pid]})"
@@ -249,7 +275,7 @@ def write_poses_csv(path: str | os.PathLike[str], poses: PoseTable) -> None:
 
 def parse_frames_csv(text: str | bytes, name: str = "frames.csv") -> FrameSet:
     """Parse ``frames.csv`` text into a :class:`FrameSet`, checking every rule."""
-    text = _decode(text, name) if isinstance(text, bytes) else _normalise(text)
+    text = _decode(text, name) if isinstance(text, bytes) else _normalise(text, name)
     cols = _header(text, name, FRAME_COLUMNS, FRAME_OPTIONAL_COLUMNS)
     body_start = text.find("\n")
     body = "" if body_start < 0 else text[body_start + 1 :]

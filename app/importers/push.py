@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from typing import Any
 
 import numpy as np
@@ -42,6 +43,27 @@ QUAT_NORM_TOL = 1e-3
 POSE_KEYS: tuple[str, ...] = ("x_mm", "y_mm", "z_mm", "qw", "qx", "qy", "qz")
 FRAME_KEYS: frozenset[str] = frozenset(("t_s", "valid", "device_frame", *POSE_KEYS))
 BATCH_KEYS: frozenset[str] = frozenset(("schema", "device", "frames"))
+#: A batch is three levels deep (batch, frames list, frame); anything much deeper is an
+#: attack on the JSON parser's recursion, refused before parsing.
+MAX_DEPTH = 8
+
+_JSON_STRING_RE = re.compile(rb'"[^"\\]*(?:\\.[^"\\]*)*"', re.DOTALL)
+_NON_BRACKETS = bytes(b for b in range(256) if b not in b"[]{}")
+
+
+def json_nesting_depth(raw: bytes | str) -> int:
+    """How deeply arrays and objects nest in a JSON text, found without parsing it.
+
+    Brackets inside strings do not count. Linear in the length and small in memory, so a
+    megabyte of ``[`` is refused before ``json.loads`` recurses into it.
+    """
+    data = raw.encode("utf-8", "surrogatepass") if isinstance(raw, str) else bytes(raw)
+    brackets = _JSON_STRING_RE.sub(b"", data).translate(None, _NON_BRACKETS)
+    if not brackets:
+        return 0
+    codes = np.frombuffer(brackets, dtype=np.uint8)
+    step = np.where((codes == 0x5B) | (codes == 0x7B), 1, -1)
+    return int(np.cumsum(step).max())
 
 
 def _reject_constant(token: str) -> float:
@@ -82,8 +104,12 @@ def parse_push_batch(
             raise ImportFormatError(
                 name, None, f"batch is {len(raw)} bytes, more than the limit of {max_bytes}"
             )
+        if json_nesting_depth(raw) > MAX_DEPTH:
+            raise ImportFormatError(name, None, f"batch is nested deeper than {MAX_DEPTH} levels")
         try:
             doc = json.loads(raw.decode("utf-8"), parse_constant=_reject_constant)
+        except RecursionError:
+            raise ImportFormatError(name, None, "batch is nested too deeply") from None
         except UnicodeDecodeError as exc:
             raise ImportFormatError(name, None, f"batch is not UTF-8 (offset {exc.start})") from exc
         except ValueError as exc:

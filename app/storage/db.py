@@ -15,7 +15,9 @@ Usage::
 
 from __future__ import annotations
 
+import json
 import os
+import re
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -49,7 +51,40 @@ def resolve_url(url: str | None = None) -> str:
     return url
 
 
+_SURROGATE_ESCAPE_RE = re.compile(r"\\u[dD][89abAB]")
+
+
+def _scrub(value: Any) -> Any:
+    """``value`` with every lone surrogate replaced by U+FFFD (pairs become their character)."""
+    if isinstance(value, str):
+        return value.encode("utf-16", "surrogatepass").decode("utf-16", "replace")
+    if isinstance(value, dict):
+        return {_scrub(k): _scrub(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_scrub(v) for v in value]
+    return value
+
+
+def safe_json_loads(text: str | bytes) -> Any:
+    """Read a stored JSON column so that it can always be sent back.
+
+    A lone surrogate escape (``"\\ud800"``) is valid JSON but not encodable Unicode: one
+    stored by an older version made every list that contained it fail. Such strings are
+    read with U+FFFD in its place; the row itself is left as it is.
+    """
+    if isinstance(text, bytes):
+        text = text.decode("utf-8", "replace")
+    value = json.loads(text)
+    return _scrub(value) if _SURROGATE_ESCAPE_RE.search(text) else value
+
+
+def _lenient_text(raw: bytes) -> str:
+    # SQLite stores whatever bytes it is given as TEXT; bad UTF-8 reads as U+FFFD, not a 500.
+    return raw.decode("utf-8", "replace")
+
+
 def _sqlite_on_connect(dbapi_conn: Any, _record: Any) -> None:
+    dbapi_conn.text_factory = _lenient_text
     cur = dbapi_conn.cursor()
     try:
         cur.execute("PRAGMA foreign_keys=ON")
@@ -69,6 +104,7 @@ def make_engine(url: str | None = None, **kwargs: Any) -> Engine:
     except Exception as exc:  # sqlalchemy.exc.ArgumentError and friends
         raise DatabaseError(f"invalid database URL {url!r}: {exc}") from None
     backend = parsed.get_backend_name()
+    kwargs.setdefault("json_deserializer", safe_json_loads)
     if backend == "sqlite":
         kwargs.setdefault("connect_args", {})
         kwargs["connect_args"].setdefault("check_same_thread", False)

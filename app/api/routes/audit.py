@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import datetime as dt
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Query
@@ -10,7 +9,7 @@ from sqlalchemy import select
 
 from app.api.deps import DbSession, Physicist
 from app.api.routes._crud import MAX_LIMIT, paginate
-from app.api.schemas import AuditOut, Page
+from app.api.schemas import AuditOut, Id, Offset, Page, SafeText, Timestamp
 from app.storage.models import AuditEvent
 
 router = APIRouter(tags=["audit"])
@@ -20,14 +19,14 @@ router = APIRouter(tags=["audit"])
 def list_audit(
     db: DbSession,
     _: Physicist,
-    user_id: int | None = Query(default=None, ge=1),
-    action: str | None = Query(default=None, max_length=60),
-    entity: str | None = Query(default=None, max_length=40),
-    entity_id: str | None = Query(default=None, max_length=60),
-    from_: Annotated[dt.datetime | None, Query(alias="from")] = None,
-    to: dt.datetime | None = None,
+    user_id: Id | None = None,
+    action: Annotated[SafeText | None, Query(max_length=60)] = None,
+    entity: Annotated[SafeText | None, Query(max_length=40)] = None,
+    entity_id: Annotated[SafeText | None, Query(max_length=60)] = None,
+    from_: Annotated[Timestamp | None, Query(alias="from")] = None,
+    to: Timestamp | None = None,
     limit: int = Query(default=100, ge=1, le=MAX_LIMIT),
-    offset: int = Query(default=0, ge=0),
+    offset: Offset = 0,
 ) -> dict[str, Any]:
     q = select(AuditEvent).order_by(AuditEvent.id.desc())
     if user_id is not None:

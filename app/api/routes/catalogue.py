@@ -19,7 +19,7 @@ from sqlalchemy.orm import Session
 from app.api.deps import DbSession, Physicist, Viewer, audit
 from app.api.errors import ApiError
 from app.api.routes._crud import commit_or_409
-from app.api.schemas import VersionedOut, _finite_json
+from app.api.schemas import NameParam, Version, VersionedOut, _finite_json
 from app.storage import repository as repo
 from app.storage.models import ProfileVersion, ProtocolVersion
 
@@ -82,7 +82,7 @@ def _routes(kind: Kind, plural: str) -> None:
         return repo.list_versions(db, kind.model, latest_only=True)
 
     @router.get(f"/{plural}/{{name}}", response_model=VersionedOut, name=f"get_{kind.what}")
-    def get_latest(name: str, db: DbSession, _: Viewer) -> Any:
+    def get_latest(name: NameParam, db: DbSession, _: Viewer) -> Any:
         return kind.get(db, name)
 
     @router.get(
@@ -90,7 +90,7 @@ def _routes(kind: Kind, plural: str) -> None:
         response_model=list[VersionedOut],
         name=f"list_{kind.what}_versions",
     )
-    def list_versions(name: str, db: DbSession, _: Viewer) -> list[Any]:
+    def list_versions(name: NameParam, db: DbSession, _: Viewer) -> list[Any]:
         kind.get(db, name)
         return kind.rows(db, name)
 
@@ -99,7 +99,7 @@ def _routes(kind: Kind, plural: str) -> None:
         response_model=VersionedOut,
         name=f"get_{kind.what}_version",
     )
-    def get_version(name: str, version: int, db: DbSession, _: Viewer) -> Any:
+    def get_version(name: NameParam, version: Version, db: DbSession, _: Viewer) -> Any:
         return kind.get(db, name, version)
 
     @router.post(
@@ -123,7 +123,7 @@ def _routes(kind: Kind, plural: str) -> None:
         status_code=201,
         name=f"new_{kind.what}_version",
     )
-    def new_version(name: str, db: DbSession, user: Physicist, body: DefinitionBody) -> Any:
+    def new_version(name: NameParam, db: DbSession, user: Physicist, body: DefinitionBody) -> Any:
         """The next version of an existing one (built-in or stored)."""
         body = _definition({"name": name, **body})
         if body["name"] != name:

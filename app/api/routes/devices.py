@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Annotated, Any
 
 from fastapi import APIRouter, Query, Response
 from sqlalchemy import select
@@ -16,7 +16,16 @@ from app.api.routes._crud import (
     paginate,
     patch_row,
 )
-from app.api.schemas import DeviceIn, DeviceKind, DeviceOut, DevicePatch, Page
+from app.api.schemas import (
+    DeviceIn,
+    DeviceKind,
+    DeviceOut,
+    DevicePatch,
+    Id,
+    Offset,
+    Page,
+    SafeText,
+)
 from app.storage.models import Device
 
 router = APIRouter(prefix="/devices", tags=["devices"])
@@ -26,11 +35,11 @@ router = APIRouter(prefix="/devices", tags=["devices"])
 def list_devices(
     db: DbSession,
     _: Viewer,
-    room: str | None = Query(default=None, max_length=100),
+    room: Annotated[SafeText | None, Query(max_length=100)] = None,
     kind: DeviceKind | None = None,
     active: bool | None = None,
     limit: int = Query(default=100, ge=1, le=MAX_LIMIT),
-    offset: int = Query(default=0, ge=0),
+    offset: Offset = 0,
 ) -> dict[str, Any]:
     q = select(Device).order_by(Device.name, Device.id)
     if room is not None:
@@ -53,18 +62,18 @@ def create_device(body: DeviceIn, db: DbSession, user: Physicist) -> Device:
 
 
 @router.get("/{device_id}", response_model=DeviceOut, summary="One device")
-def get_device(device_id: int, db: DbSession, _: Viewer) -> Device:
+def get_device(device_id: Id, db: DbSession, _: Viewer) -> Device:
     return get_or_404(db, Device, device_id, "device")
 
 
 @router.patch("/{device_id}", response_model=DeviceOut, summary="Change a device")
-def update_device(device_id: int, body: DevicePatch, db: DbSession, user: Physicist) -> Device:
+def update_device(device_id: Id, body: DevicePatch, db: DbSession, user: Physicist) -> Device:
     dev = get_or_404(db, Device, device_id, "device")
     patch_row(db, user, dev, body, "device")
     return dev
 
 
 @router.delete("/{device_id}", status_code=204, summary="Delete a device without sessions")
-def delete_device(device_id: int, db: DbSession, user: Physicist) -> Response:
+def delete_device(device_id: Id, db: DbSession, user: Physicist) -> Response:
     dev = get_or_404(db, Device, device_id, "device")
     return delete_row(db, user, dev, "device")

@@ -15,6 +15,7 @@ nothing new.
 
 from __future__ import annotations
 
+import csv
 import json
 from functools import partial
 from typing import Annotated, Any
@@ -25,13 +26,17 @@ from fastapi.responses import JSONResponse
 from app.api.deps import DbSession, Operator
 from app.api.errors import ApiError, not_found
 from app.api.routes.sessions import session_out
-from app.api.schemas import FreeObject, Method, SessionOut
+from app.api.schemas import FreeObject, Id, Method, SessionOut, Version, check_text
+from app.importers.push import json_nesting_depth
 from app.storage import repository as repo
 from app.storage.models import Device, QASession
 
 router = APIRouter(tags=["imports"])
 FORMATS = ("trackqa", "plus", "alignrt", "csv")
 MAX_KEY_LENGTH = 200
+MAX_CONDITIONS_CHARS = 16_384
+#: One more than the schemas' free-object depth: the object itself is a level.
+MAX_CONDITIONS_DEPTH = 8
 
 
 def _text_field(value: str | None, what: str, max_length: int = 300) -> str | None:
@@ -40,8 +45,12 @@ def _text_field(value: str | None, what: str, max_length: int = 300) -> str | No
     value = value.strip()
     if not value:
         return None
-    if len(value) > max_length or any(ord(c) < 32 or ord(c) == 127 for c in value):
+    if len(value) > max_length:
         raise ApiError(422, f"form field {what!r}: at most {max_length} printable characters")
+    try:
+        check_text(value)
+    except ValueError as exc:
+        raise ApiError(422, f"form field {what!r}: {exc}") from None
     return value
 
 
@@ -53,8 +62,18 @@ def _filename(name: str | None, default: str) -> str:
 
 
 def _conditions(raw: str | None) -> dict[str, Any]:
+    """The ``conditions`` form field as a checked object; refused before anything is stored."""
     if raw is None or not raw.strip():
         return {}
+    if len(raw) > MAX_CONDITIONS_CHARS:
+        raise ApiError(
+            422, f"form field 'conditions': longer than {MAX_CONDITIONS_CHARS} characters"
+        )
+    depth = json_nesting_depth(raw)
+    if depth > MAX_CONDITIONS_DEPTH:
+        raise ApiError(
+            422, f"form field 'conditions': nested deeper than {MAX_CONDITIONS_DEPTH} levels"
+        )
     try:
         value = json.loads(raw, parse_constant=_no_constant)
     except ValueError as exc:
@@ -100,7 +119,7 @@ def _existing(db: DbSession, device_id: int, key: str) -> JSONResponse | None:
     responses={200: {"description": "a retry with a known Idempotency-Key: the first session"}},
 )
 async def import_session(
-    device_id: int,
+    device_id: Id,
     request: Request,
     user: Operator,
     poses: Annotated[UploadFile, File(description="poses.csv")],
@@ -110,7 +129,7 @@ async def import_session(
     mapping: Annotated[str | None, Form()] = None,
     columns: Annotated[str | None, Form()] = None,
     profile: Annotated[str, Form()] = "srs",
-    profile_version: Annotated[int | None, Form(ge=1)] = None,
+    profile_version: Annotated[Version | None, Form()] = None,
     method: Annotated[Method, Form()] = "joint",
     protocol: Annotated[str | None, Form()] = None,
     conditions: Annotated[str | None, Form()] = None,
@@ -120,7 +139,7 @@ async def import_session(
 
     fmt = format.strip().lower()
     if fmt not in FORMATS:
-        raise ApiError(422, f"unknown format {format!r}; expected one of {', '.join(FORMATS)}")
+        raise ApiError(422, f"unknown format {format[:20]!r}; expected one of {', '.join(FORMATS)}")
     key = _text_field(idempotency_key, "Idempotency-Key", MAX_KEY_LENGTH)
     poses_raw = await poses.read()
     frames_raw = await frames.read()
@@ -169,7 +188,7 @@ def _parse(
                 columns=opts["columns"],
                 name=frames_file[0],
             ).frames
-    except (CsvFormatError, ImportFormatError, ValueError) as exc:
+    except (CsvFormatError, ImportFormatError, ValueError, csv.Error) as exc:
         message = str(exc).splitlines()[0] if str(exc) else "invalid file"
         raise ApiError(422, message, "bad_file") from None
     return pose_table, frame_set

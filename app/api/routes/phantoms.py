@@ -17,7 +17,7 @@ from app.api.routes._crud import (
     paginate,
     patch_row,
 )
-from app.api.schemas import Page, PhantomIn, PhantomOut, PhantomPatch
+from app.api.schemas import Id, Offset, Page, PhantomIn, PhantomOut, PhantomPatch
 from app.storage.models import Phantom
 
 router = APIRouter(prefix="/phantoms", tags=["phantoms"])
@@ -29,7 +29,7 @@ def list_phantoms(
     _: Viewer,
     active: bool | None = None,
     limit: int = Query(default=100, ge=1, le=MAX_LIMIT),
-    offset: int = Query(default=0, ge=0),
+    offset: Offset = 0,
 ) -> dict[str, Any]:
     q = select(Phantom).order_by(Phantom.name, Phantom.id)
     if active is not None:
@@ -62,13 +62,13 @@ def create_phantom(body: PhantomIn, request: Request, db: DbSession, user: Physi
 
 
 @router.get("/{phantom_id}", response_model=PhantomOut, summary="One phantom")
-def get_phantom(phantom_id: int, db: DbSession, _: Viewer) -> Phantom:
+def get_phantom(phantom_id: Id, db: DbSession, _: Viewer) -> Phantom:
     return get_or_404(db, Phantom, phantom_id, "phantom")
 
 
 @router.patch("/{phantom_id}", response_model=PhantomOut, summary="Change a phantom")
 def update_phantom(
-    phantom_id: int, body: PhantomPatch, request: Request, db: DbSession, user: Physicist
+    phantom_id: Id, body: PhantomPatch, request: Request, db: DbSession, user: Physicist
 ) -> Phantom:
     ph = get_or_404(db, Phantom, phantom_id, "phantom")
     if body.port_url is not None:
@@ -78,6 +78,6 @@ def update_phantom(
 
 
 @router.delete("/{phantom_id}", status_code=204, summary="Delete a phantom without sessions")
-def delete_phantom(phantom_id: int, db: DbSession, user: Physicist) -> Response:
+def delete_phantom(phantom_id: Id, db: DbSession, user: Physicist) -> Response:
     ph = get_or_404(db, Phantom, phantom_id, "phantom")
     return delete_row(db, user, ph, "phantom")

@@ -18,6 +18,7 @@ from fastapi import APIRouter, Request
 
 from app.api.deps import DbSession, Operator, audit
 from app.api.errors import ApiError, not_found
+from app.api.schemas import Id
 from app.hardware.trackers.push import MAX_BUFFERED_FRAMES, PushHub
 from app.storage.models import Device
 
@@ -35,7 +36,7 @@ def get_hub(request: Request) -> PushHub:
 
 @router.post("/devices/{device_id}/frames", status_code=202, summary="Push a batch of frames")
 async def push_frames(
-    device_id: int, request: Request, db: DbSession, user: Operator
+    device_id: Id, request: Request, db: DbSession, user: Operator
 ) -> dict[str, Any]:
     from app.importers import ImportFormatError
     from app.importers.push import parse_push_batch

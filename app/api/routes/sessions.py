@@ -9,7 +9,6 @@ status. The raw data is never changed: re-analysis adds a result, the old one st
 from __future__ import annotations
 
 import asyncio
-import datetime as dt
 import json
 from collections.abc import AsyncIterator, Sequence
 from typing import Annotated, Any
@@ -24,6 +23,8 @@ from app.api.deps import DbSession, Operator, Physicist, Viewer, audit
 from app.api.errors import ApiError, not_found
 from app.api.routes._crud import MAX_LIMIT
 from app.api.schemas import (
+    Id,
+    Offset,
     Page,
     ReanalyzeIn,
     ResultOut,
@@ -31,6 +32,7 @@ from app.api.schemas import (
     SessionCreate,
     SessionOut,
     SessionStatus,
+    Timestamp,
 )
 from app.storage import repository as repo
 from app.storage.models import AnalysisResult, Device, Phantom, QASession, User
@@ -122,14 +124,14 @@ def create_session(body: SessionCreate, request: Request, db: DbSession, user: O
 def list_sessions(
     db: DbSession,
     _: Viewer,
-    device_id: int | None = Query(default=None, ge=1),
-    phantom_id: int | None = Query(default=None, ge=1),
+    device_id: Id | None = None,
+    phantom_id: Id | None = None,
     status: Annotated[list[SessionStatus] | None, Query()] = None,
     source: Annotated[str | None, Query(pattern="^(acquisition|import)$")] = None,
-    from_: Annotated[dt.datetime | None, Query(alias="from")] = None,
-    to: dt.datetime | None = None,
+    from_: Annotated[Timestamp | None, Query(alias="from")] = None,
+    to: Timestamp | None = None,
     limit: int = Query(default=50, ge=1, le=MAX_LIMIT),
-    offset: int = Query(default=0, ge=0),
+    offset: Offset = 0,
 ) -> dict[str, Any]:
     """Filters: device, phantom, status (repeatable), source, ``from`` ≤ created < ``to``."""
     page = repo.list_sessions(
@@ -152,12 +154,12 @@ def list_sessions(
 
 
 @router.get("/{session_id}", response_model=SessionOut, summary="Status and progress")
-def get_session(session_id: int, db: DbSession, _: Viewer) -> Any:
+def get_session(session_id: Id, db: DbSession, _: Viewer) -> Any:
     return session_out(db, [get_session_or_404(db, session_id)])[0]
 
 
 @router.post("/{session_id}/abort", response_model=SessionOut, summary="Stop safely, keep data")
-def abort_session(session_id: int, request: Request, db: DbSession, user: Operator) -> Any:
+def abort_session(session_id: Id, request: Request, db: DbSession, user: Operator) -> Any:
     """Stops the phantom; the frames recorded so far stay with the session (``aborted``)."""
     get_session_or_404(db, session_id)
     worker = _worker(request)
@@ -231,9 +233,7 @@ async def _events(request: Request, session_id: int, subscription: Any) -> Async
     response_class=StreamingResponse,
     responses={200: {"content": {"text/event-stream": {}}}},
 )
-def session_events(
-    session_id: int, request: Request, db: DbSession, _: Viewer
-) -> StreamingResponse:
+def session_events(session_id: Id, request: Request, db: DbSession, _: Viewer) -> StreamingResponse:
     """``event: progress`` (``phase``, ``k`` of ``n``, ``pose_id``, ``eta_s``,
     ``elapsed_s``) while it runs, ``event: status`` on each status change, and a final
     ``event: status`` (``completed``/``failed``/``aborted``/``interrupted`` with ``reason``,
@@ -252,7 +252,7 @@ def session_events(
 
 
 @router.get("/{session_id}/result", summary="The current result document")
-def get_result(session_id: int, db: DbSession, _: Viewer) -> dict[str, Any]:
+def get_result(session_id: Id, db: DbSession, _: Viewer) -> dict[str, Any]:
     """The same JSON document as ``trackqa analyze --json``."""
     sess = get_session_or_404(db, session_id)
     res = repo.current_result(db, session_id)
@@ -268,13 +268,13 @@ def get_result(session_id: int, db: DbSession, _: Viewer) -> dict[str, Any]:
     response_model=list[ResultSummaryOut],
     summary="Every analysis of this session, oldest first",
 )
-def list_results(session_id: int, db: DbSession, _: Viewer) -> list[AnalysisResult]:
+def list_results(session_id: Id, db: DbSession, _: Viewer) -> list[AnalysisResult]:
     get_session_or_404(db, session_id)
     return repo.list_results(db, session_id)
 
 
 @router.get("/{session_id}/results/{result_id}", response_model=ResultOut, summary="One analysis")
-def get_one_result(session_id: int, result_id: int, db: DbSession, _: Viewer) -> AnalysisResult:
+def get_one_result(session_id: Id, result_id: Id, db: DbSession, _: Viewer) -> AnalysisResult:
     res = db.get(AnalysisResult, result_id)
     if res is None or res.session_id != session_id:
         raise not_found(f"result of session {session_id}", result_id)
@@ -288,7 +288,7 @@ def get_one_result(session_id: int, result_id: int, db: DbSession, _: Viewer) ->
     summary="Analyse the stored raw data again; the old result stays",
 )
 def reanalyze(
-    session_id: int, db: DbSession, user: Physicist, body: ReanalyzeIn | None = None
+    session_id: Id, db: DbSession, user: Physicist, body: ReanalyzeIn | None = None
 ) -> AnalysisResult:
     body = body or ReanalyzeIn()
     sess = get_session_or_404(db, session_id)
@@ -334,7 +334,7 @@ def _csv(text: str, filename: str) -> PlainTextResponse:
     responses={200: {"content": {"text/csv": {}}}},
     summary="Every raw tracker frame, as frames.csv",
 )
-def export_frames(session_id: int, db: DbSession, _: Viewer) -> PlainTextResponse:
+def export_frames(session_id: Id, db: DbSession, _: Viewer) -> PlainTextResponse:
     from app.importers.csvfiles import frames_csv_text
 
     get_session_or_404(db, session_id)
@@ -348,7 +348,7 @@ def export_frames(session_id: int, db: DbSession, _: Viewer) -> PlainTextRespons
     responses={200: {"content": {"text/csv": {}}}},
     summary="The phantom poses and dwell windows, as poses.csv",
 )
-def export_poses(session_id: int, db: DbSession, _: Viewer) -> PlainTextResponse:
+def export_poses(session_id: Id, db: DbSession, _: Viewer) -> PlainTextResponse:
     from app.importers.csvfiles import poses_csv_text
 
     get_session_or_404(db, session_id)

@@ -12,6 +12,8 @@ from app.api.deps import Admin, DbSession, audit
 from app.api.errors import ApiError
 from app.api.routes._crud import MAX_LIMIT, commit_or_409, get_or_404, paginate
 from app.api.schemas import (
+    Id,
+    Offset,
     Page,
     TokenCreated,
     TokenIn,
@@ -32,7 +34,7 @@ def list_users(
     db: DbSession,
     _: Admin,
     limit: int = Query(default=100, ge=1, le=MAX_LIMIT),
-    offset: int = Query(default=0, ge=0),
+    offset: Offset = 0,
 ) -> dict[str, Any]:
     return paginate(db, select(User).order_by(User.name), limit, offset)
 
@@ -53,7 +55,7 @@ def create_user(body: UserIn, db: DbSession, admin: Admin) -> UserCreated:
 
 
 @router.patch("/users/{user_id}", response_model=UserOut, summary="Change a role or disable")
-def update_user(user_id: int, body: UserPatch, db: DbSession, admin: Admin) -> User:
+def update_user(user_id: Id, body: UserPatch, db: DbSession, admin: Admin) -> User:
     user = get_or_404(db, User, user_id, "user")
     changes = body.model_dump(exclude_unset=True)
     if user.id == admin.id and (
@@ -71,10 +73,10 @@ def update_user(user_id: int, body: UserPatch, db: DbSession, admin: Admin) -> U
 def list_tokens(
     db: DbSession,
     _: Admin,
-    user_id: int | None = Query(default=None, ge=1),
+    user_id: Id | None = None,
     include_revoked: bool = False,
     limit: int = Query(default=100, ge=1, le=MAX_LIMIT),
-    offset: int = Query(default=0, ge=0),
+    offset: Offset = 0,
 ) -> dict[str, Any]:
     q = select(ApiToken).where(ApiToken.kind == "api").order_by(ApiToken.id)
     if user_id is not None:
@@ -95,7 +97,7 @@ def create_token(body: TokenIn, db: DbSession, admin: Admin) -> TokenCreated:
 
 
 @router.delete("/tokens/{token_id}", status_code=204, summary="Revoke a token")
-def revoke_token(token_id: int, db: DbSession, admin: Admin) -> Response:
+def revoke_token(token_id: Id, db: DbSession, admin: Admin) -> Response:
     tok = get_or_404(db, ApiToken, token_id, "token")
     if tok.revoked_at is None:
         tok.revoked_at = utcnow()
