@@ -10,7 +10,6 @@ from __future__ import annotations
 import datetime as dt
 import json
 import math
-import re
 from typing import Annotated, Any, ClassVar, Generic, Literal, TypeVar
 
 from pydantic import (
@@ -22,6 +21,10 @@ from pydantic import (
     model_validator,
 )
 
+from app.core.text import check_text
+
+__all__ = ["check_text"]
+
 T = TypeVar("T")
 
 _MAX_FREE_JSON_BYTES = 16_384
@@ -29,23 +32,6 @@ _MAX_DEPTH = 6
 #: Longest string inside a free-form object or a definition, and longest key.
 MAX_TEXT_CHARS = 10_000
 MAX_KEY_CHARS = 200
-#: Lone surrogates cannot be encoded (UTF-8, the database, a JSON answer): one stored
-#: surrogate made every list containing it answer 500. Control characters other than
-#: tab, newline and carriage return (NUL above all, which PostgreSQL refuses) neither.
-_BAD_TEXT_RE = re.compile("[\x00-\x08\x0b\x0c\x0e-\x1f\x7f\ud800-\udfff]")
-
-
-def check_text(value: str) -> str:
-    """``value`` if it is valid Unicode without NUL or control characters, else ValueError."""
-    m = _BAD_TEXT_RE.search(value)
-    if m is not None:
-        c = ord(m.group())
-        if 0xD800 <= c <= 0xDFFF:
-            raise ValueError(
-                f"lone surrogate U+{c:04X} at character {m.start()} is not valid Unicode"
-            )
-        raise ValueError(f"control character U+{c:04X} at character {m.start()} is not allowed")
-    return value
 
 
 def _finite_json(value: Any, depth: int = 0) -> Any:

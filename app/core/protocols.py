@@ -31,6 +31,8 @@ _AXIS_NAMES = ("lr", "si", "ap")
 #: Sanity bounds for a user-defined protocol; the phantom's own reachability check is stricter.
 MAX_TRANSLATION_MM = 100.0
 MAX_ROTATION_DEG = 45.0
+#: Pose ids are stored in a 100-character column.
+MAX_POSE_ID_CHARS = 100
 
 
 class ProtocolError(ValueError):
@@ -165,6 +167,10 @@ class Protocol:
             pid, phase = rp.get("pose_id"), rp.get("phase")
             if not isinstance(pid, str) or not pid.strip():
                 raise ProtocolError(f"pose {i}: 'pose_id' must be a non-empty string")
+            if len(pid) > MAX_POSE_ID_CHARS:
+                raise ProtocolError(
+                    f"pose {i}: 'pose_id' is longer than {MAX_POSE_ID_CHARS} characters"
+                )
             if not isinstance(phase, str):
                 raise ProtocolError(f"pose {i}: 'phase' must be a string")
             poses.append(ProtocolPose(pose_id=pid, phase=phase, **kwargs))

@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from app.core.data import FrameSet
+from app.core.text import check_text
 from app.importers import ImportFormatError
 
 SCHEMA = "trackqa.push/1"
@@ -121,8 +122,13 @@ def parse_push_batch(
         raise ImportFormatError(name, None, f"unknown key {unknown[0]!r} in the batch")
     if "schema" in doc and doc["schema"] != SCHEMA:
         raise ImportFormatError(name, "schema", f"expected {SCHEMA!r}, got {doc['schema']!r}")
-    if "device" in doc and not isinstance(doc["device"], str):
-        raise ImportFormatError(name, "device", "must be a string")
+    if "device" in doc:
+        if not isinstance(doc["device"], str) or len(doc["device"]) > 100:
+            raise ImportFormatError(name, "device", "must be a string of at most 100 characters")
+        try:
+            check_text(doc["device"])
+        except ValueError as exc:
+            raise ImportFormatError(name, "device", str(exc)) from None
     frames = doc.get("frames")
     if not isinstance(frames, list):
         raise ImportFormatError(name, "frames", "must be a list of frame objects")

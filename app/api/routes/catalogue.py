@@ -8,6 +8,7 @@ Definitions are validated by the core's ``from_dict`` and stored as its ``to_dic
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Annotated, Any
@@ -24,6 +25,8 @@ from app.storage import repository as repo
 from app.storage.models import ProfileVersion, ProtocolVersion
 
 router = APIRouter(tags=["protocols and profiles"])
+#: A protocol of a thousand poses is about 100 kB.
+MAX_DEFINITION_BYTES = 1024 * 1024
 DefinitionBody = Annotated[dict[str, Any], Body(description="the core object's to_dict() form")]
 
 
@@ -69,6 +72,10 @@ def _definition(body: Any) -> dict[str, Any]:
         _finite_json(body)
     except ValueError as exc:
         raise ApiError(422, f"invalid definition: {exc}", "validation_error") from None
+    if len(json.dumps(body)) > MAX_DEFINITION_BYTES:
+        raise ApiError(
+            422, f"the definition is larger than {MAX_DEFINITION_BYTES} bytes", "validation_error"
+        )
     name = body.get("name")
     if not isinstance(name, str) or not name.strip() or len(name) > 100:
         raise ApiError(422, "'name' must be a string of 1 to 100 characters", "validation_error")
