@@ -68,6 +68,7 @@ def _start_worker(app: FastAPI, settings: Settings) -> Any:
         sim_speed=settings.effective_sim_speed(),
         lease_ttl_s=settings.lease_ttl_s,
         heartbeat_s=settings.heartbeat_s,
+        phantom_hosts=settings.phantom_hosts,
     )
     recovered = worker.start()
     if recovered:

@@ -32,6 +32,7 @@ import asyncio
 import logging
 import threading
 import time
+from collections.abc import Collection
 from typing import Any
 
 from app.hardware.trackers.push import PushHub
@@ -85,6 +86,7 @@ class SessionWorker:
         lease_ttl_s: float = leases.DEFAULT_TTL_S,
         heartbeat_s: float = 0.25,
         poll_s: float = 0.2,
+        phantom_hosts: Collection[str] = (),
     ) -> None:
         if not sim_speed > 0:
             raise ValueError("sim_speed must be positive")
@@ -96,6 +98,8 @@ class SessionWorker:
         self.progress_interval_s = progress_interval_s
         self.heartbeat_s = heartbeat_s
         self.poll_s = poll_s
+        #: Hosts a network phantom may be on (``TRACKQA_PHANTOM_HOSTS``); none by default.
+        self.phantom_hosts = tuple(phantom_hosts)
         self.hub = EventHub()
         self.owner = new_owner()
         self.service = SessionService(db, self.hub, owner=self.owner, lease_ttl_s=lease_ttl_s)
@@ -232,6 +236,7 @@ class SessionWorker:
             tracker_seed=self.tracker_seed,
             progress_interval_s=self.progress_interval_s,
             push_hub=self.push_hub,
+            phantom_hosts=self.phantom_hosts,
             shutting_down=lambda: self._shutting_down,
         )
         with self._lock:
