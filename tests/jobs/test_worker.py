@@ -310,7 +310,8 @@ def test_import_analyses_like_the_cli_and_is_idempotent(db: Database) -> None:
     expected = TrackingQA(sim.poses, sim.frames, profile="srs", method="joint").results().to_dict()
     with db.session() as s:
         res = repo.current_result(s, first.session_id)
-        assert res.document == expected  # exactly what `trackqa analyze --json` prints
+        # exactly what `trackqa analyze --json` prints, plus the stored content hash
+        assert {k: v for k, v in res.document.items() if k != "content_sha256"} == expected
         sess = repo.get(s, QASession, first.session_id)
         assert sess.source == "import" and sess.protocol_name == "daily-quick"
         _, frames = repo.load_raw(s, first.session_id)
