@@ -27,6 +27,12 @@ services:
       TRACKQA_DATABASE_URL: postgresql+psycopg://trackqa:${TRACKQA_DB_PASSWORD:?set TRACKQA_DB_PASSWORD}@db:5432/trackqa
       # The URL browsers use; the printed login link is built from it.
       TRACKQA_BASE_URL: ${TRACKQA_BASE_URL:-http://127.0.0.1:8000}
+      # uvicorn worker processes; sessions run in whichever one holds the phantom's lease.
+      TRACKQA_WORKERS: ${TRACKQA_WORKERS:-4}
+      # Connections per worker: keep workers x (pool + overflow) below PostgreSQL's
+      # max_connections (100 by default).
+      TRACKQA_DB_POOL_SIZE: ${TRACKQA_DB_POOL_SIZE:-5}
+      TRACKQA_DB_MAX_OVERFLOW: ${TRACKQA_DB_MAX_OVERFLOW:-10}
     # Published on the host's loopback only; put an HTTPS reverse proxy in front for a
     # hospital network (and set TRACKQA_COOKIE_SECURE=true).
     ports:
