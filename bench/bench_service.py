@@ -53,8 +53,19 @@ def _daily_summary_template() -> tuple[dict[str, Any], dict[str, Any]]:
     return doc, summarize(doc)
 
 
-def _bulk_history(db: Any, today: dt.date) -> tuple[list[int], int]:
-    """20 devices × 10 years of daily completed sessions with results, inserted in bulk."""
+def _bulk_history(
+    db: Any,
+    today: dt.date,
+    *,
+    n_devices: int = N_DEVICES,
+    n_years: int = N_YEARS,
+    full_documents: bool = False,
+) -> tuple[list[int], int]:
+    """20 devices × 10 years of daily completed sessions with results, inserted in bulk.
+
+    With ``full_documents`` every result keeps the whole daily-quick document (about 22 kB,
+    as a real history has), else only its verdict.
+    """
     from sqlalchemy import insert
 
     from app.core.protocols import get_protocol
@@ -63,7 +74,7 @@ def _bulk_history(db: Any, today: dt.date) -> tuple[list[int], int]:
     doc, summary = _daily_summary_template()
     profile = doc["profile"]
     protocol_snapshot = get_protocol("daily-quick").to_dict()
-    days = N_YEARS * 365
+    days = n_years * 365
     rng = np.random.default_rng(7)
     keys = list(summary)
     base = np.array([summary[k] for k in keys])
@@ -74,7 +85,7 @@ def _bulk_history(db: Any, today: dt.date) -> tuple[list[int], int]:
                 {"id": i + 1, "name": f"bench device {i + 1:02d}", "kind": "ir",
                  "vendor": "", "model": "", "serial": "", "room": "", "active": True,
                  "tracker_source": "sim:polaris-like", "created_at": dt.datetime.now(dt.UTC)}
-                for i in range(N_DEVICES)
+                for i in range(n_devices)
             ],
         )  # fmt: skip
     sid = 0
@@ -88,7 +99,7 @@ def _bulk_history(db: Any, today: dt.date) -> tuple[list[int], int]:
         sessions.clear()
         results.clear()
 
-    for dev in range(1, N_DEVICES + 1):
+    for dev in range(1, n_devices + 1):
         factors = rng.lognormal(0.0, 0.15, size=(days, len(keys)))
         for d in range(days):
             sid += 1
@@ -109,7 +120,11 @@ def _bulk_history(db: Any, today: dt.date) -> tuple[list[int], int]:
             results.append(
                 {"id": sid, "session_id": sid, "created_at": at + dt.timedelta(minutes=4),
                  "software_version": "0.1.0", "method": "joint", "reference": "intended",
-                 "document": {"schema": doc["schema"], "verdict": {"status": status}},
+                 "document": (
+                     {**doc, "verdict": {**doc["verdict"], "status": status}}
+                     if full_documents
+                     else {"schema": doc["schema"], "verdict": {"status": status}}
+                 ),
                  "summary": values, "verdict_status": status, "profile_name": "srs",
                  "profile_version": 1, "protocol_snapshot": protocol_snapshot,
                  "profile_snapshot": profile, "is_current": True}
@@ -118,7 +133,7 @@ def _bulk_history(db: Any, today: dt.date) -> tuple[list[int], int]:
                 flush()
     if sessions:
         flush()
-    return list(range(1, N_DEVICES + 1)), sid
+    return list(range(1, n_devices + 1)), sid
 
 
 def _fix_sequences(db: Any) -> None:
