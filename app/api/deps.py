@@ -21,7 +21,7 @@ from typing import Annotated
 
 from fastapi import Depends, Request
 from sqlalchemy import select
-from sqlalchemy.orm import Session
+from sqlalchemy.orm import Session, joinedload
 
 from app.api.errors import ApiError
 from app.storage.db import Database
@@ -64,7 +64,9 @@ def find_token(
     if not secret or len(secret) > 200:
         return None
     digest = hash_token(secret)
-    tok = db.scalars(select(ApiToken).where(ApiToken.token_hash == digest)).first()
+    # The user comes in the same query: every authenticated request needs both.
+    q = select(ApiToken).where(ApiToken.token_hash == digest).options(joinedload(ApiToken.user))
+    tok = db.scalars(q).first()
     if tok is None or not hmac.compare_digest(tok.token_hash, digest):
         return None
     now = now or utcnow()

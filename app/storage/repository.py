@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING, Any, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
-from sqlalchemy import func, select, update
+from sqlalchemy import Text, cast, func, select, true, update
 from sqlalchemy.orm import Session
 
 from app import __version__
@@ -672,6 +672,18 @@ def current_result(s: Session, session_id: int) -> AnalysisResult | None:
     return s.scalars(q.order_by(AnalysisResult.id.desc()).limit(1)).first()
 
 
+def current_document_json(s: Session, session_id: int) -> str | None:
+    """The current result's document as the JSON text the database holds, or None.
+
+    For serving it as is: decoding a large document into Python objects only to encode
+    it again was most of the time of ``GET /sessions/{id}/result``.
+    """
+    q = select(cast(AnalysisResult.document, Text)).where(
+        AnalysisResult.session_id == session_id, AnalysisResult.is_current.is_(True)
+    )
+    return s.scalars(q.order_by(AnalysisResult.id.desc()).limit(1)).first()
+
+
 def list_results(s: Session, session_id: int) -> list[AnalysisResult]:
     q = select(AnalysisResult).where(AnalysisResult.session_id == session_id)
     return list(s.scalars(q.order_by(AnalysisResult.id)))
@@ -867,12 +879,14 @@ def trends(
             )
         )
     else:
-        q = select(*cols, AnalysisResult.summary).join(
+        # The database extracts the one number (JSON_EXTRACT / ->>): decoding every
+        # result's whole summary in Python was most of a long trend's time.
+        q = select(*cols, AnalysisResult.summary[metric].as_float()).join(
             AnalysisResult, AnalysisResult.session_id == QASession.id
         )
     q = q.where(QASession.device_id == device_id)
     if not include_not_current:
-        q = q.where(AnalysisResult.is_current.is_(True))
+        q = q.where(AnalysisResult.is_current == true())  # "= true" can use the index
     if since is not None:
         q = q.where(QASession.created_at >= since)
     if until is not None:
@@ -889,8 +903,7 @@ def trends(
         snapshots[(name, version)] = _levels(snap or {}, unit)
 
     trend = Trend(device_id=device_id, metric=metric, unit=unit)
-    for sid, rid, at, verdict, conditions, pname, pversion, payload in rows:
-        value = payload if pose_id is not None else (payload or {}).get(metric)
+    for sid, rid, at, verdict, conditions, pname, pversion, value in rows:
         tol, act = snapshots[(pname, pversion)]
         trend.points.append(
             TrendPoint(

@@ -14,7 +14,7 @@ import json
 from collections.abc import AsyncIterator, Sequence
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Query, Request
+from fastapi import APIRouter, Query, Request, Response
 from fastapi.responses import PlainTextResponse, StreamingResponse
 from sqlalchemy import select
 from sqlalchemy.orm import Session
@@ -246,16 +246,22 @@ def session_events(
 # --------------------------------------------------------------------------- results
 
 
-@router.get("/{session_id}/result", summary="The current result document")
-def get_result(session_id: int, db: DbSession, _: Viewer) -> dict[str, Any]:
+@router.get(
+    "/{session_id}/result",
+    summary="The current result document",
+    response_class=Response,
+    responses={200: {"content": {"application/json": {}}}},
+)
+def get_result(session_id: int, db: DbSession, _: Viewer) -> Response:
     """The same JSON document as ``trackqa analyze --json``."""
-    sess = get_session_or_404(db, session_id)
-    res = repo.current_result(db, session_id)
-    if res is None:
+    # The stored JSON text as it is: decoding and re-encoding ~100 kB is not needed.
+    document = repo.current_document_json(db, session_id)
+    if document is None:
+        sess = get_session_or_404(db, session_id)
         raise ApiError(
             404, f"session {session_id} has no result yet (status {sess.status})", "no_result"
         )
-    return res.document
+    return Response(document, media_type="application/json")
 
 
 @router.get(

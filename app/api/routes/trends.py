@@ -6,6 +6,7 @@ import datetime as dt
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Query
+from fastapi.responses import JSONResponse
 
 from app.api.deps import DbSession, Viewer
 from app.storage import repository as repo
@@ -31,8 +32,9 @@ def device_trend(
     ] = "max_rmse.si_mm",
     from_: Annotated[dt.datetime | None, Query(alias="from")] = None,
     to: dt.datetime | None = None,
-) -> dict[str, Any]:
+) -> Any:
     """Points (oldest first) with the session time ``at``, ``value``, ``verdict``,
     ``conditions``, ``session_id`` and the judging profile's ``tolerance`` and ``action``
     levels; the top level repeats the newest point's levels for drawing bands."""
-    return repo.trends(db, device_id, metric, since=from_, until=to).to_dict()
+    # Already plain JSON types: skip FastAPI's per-value re-encoding of every point.
+    return JSONResponse(repo.trends(db, device_id, metric, since=from_, until=to).to_dict())
