@@ -274,7 +274,7 @@ def _server(url: str, workers: int, tmp: Path) -> Iterator[tuple[str, int]]:
             # Every worker ran its start-up (a later one would mark a live session
             # interrupted: a known issue, fixed by database leases).
             started = log_path.read_text().count("Application startup complete")
-            if started >= workers:
+            if started >= workers and _answers(f"http://127.0.0.1:{port}/api/v1/health"):
                 break
             if time.monotonic() > deadline:
                 raise RuntimeError(f"server did not start: {log_path.read_text()[-2000:]}")
@@ -287,6 +287,14 @@ def _server(url: str, workers: int, tmp: Path) -> Iterator[tuple[str, int]]:
         except subprocess.TimeoutExpired:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
+
+
+def _answers(url: str) -> bool:
+    try:
+        with urllib.request.urlopen(url, timeout=5) as r:
+            return r.status == 200
+    except OSError:
+        return False
 
 
 def _live_check(base: str, token: str, session_id: int) -> str:

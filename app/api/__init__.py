@@ -30,6 +30,7 @@ from app.api.routes import (
     devices,
     health,
     imports,
+    overview,
     phantoms,
     push,
     sessions,
@@ -55,6 +56,7 @@ _ROUTERS = (
     imports,
     push,
     trends,
+    overview,
     users,
     audit,
 )

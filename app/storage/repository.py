@@ -925,6 +925,62 @@ def trends(
     return trend
 
 
+def latest_sessions(
+    s: Session, device_ids: Sequence[int], status: str = "completed"
+) -> dict[int, QASession]:
+    """Each device's newest session with ``status`` (newest ``created_at``, then id), in one
+    query for all devices."""
+    if not device_ids:
+        return {}
+    rank = (
+        func.row_number()
+        .over(
+            partition_by=QASession.device_id,
+            order_by=(QASession.created_at.desc(), QASession.id.desc()),
+        )
+        .label("rank")
+    )
+    ranked = (
+        select(QASession.id, rank)
+        .where(QASession.device_id.in_(device_ids), QASession.status == status)
+        .subquery()
+    )
+    q = select(QASession).join(ranked, ranked.c.id == QASession.id).where(ranked.c.rank == 1)
+    return {row.device_id: row for row in s.scalars(q)}
+
+
+def worst_of_trends(
+    s: Session, device_ids: Sequence[int], metrics: Sequence[str], since: dt.datetime
+) -> dict[int, list[dict[str, Any]]]:
+    """Per device, the largest of ``metrics`` (summary names) in each current result of a
+    session created at or after ``since``, oldest first: ``{session_id, at, value}``.
+
+    What the overview's sparklines draw, for every device in one query instead of one
+    trend request per device and metric. Sessions with none of the metrics are left out.
+    """
+    if not device_ids:
+        return {}
+    values = [AnalysisResult.summary[m].as_float() for m in metrics]
+    q = (
+        select(QASession.device_id, QASession.id, QASession.created_at, *values)
+        .join(AnalysisResult, AnalysisResult.session_id == QASession.id)
+        .where(
+            QASession.device_id.in_(device_ids),
+            QASession.created_at >= since,
+            AnalysisResult.is_current == true(),
+        )
+        .order_by(QASession.created_at, QASession.id, AnalysisResult.id)
+    )
+    out: dict[int, list[dict[str, Any]]] = {d: [] for d in device_ids}
+    for device_id, session_id, at, *vals in s.execute(q):
+        present = [v for v in vals if v is not None]
+        if present:
+            out[device_id].append(
+                {"session_id": session_id, "at": at.isoformat(), "value": max(present)}
+            )
+    return out
+
+
 # --------------------------------------------------------------------------- helpers
 
 

@@ -149,6 +149,26 @@ def test_overview_lists_every_demo_device_with_a_status(dash: Dashboard) -> None
     page.set_viewport_size({"width": 1280, "height": 800})
 
 
+def test_the_overview_loads_with_at_most_three_api_requests(dash: Dashboard) -> None:
+    """A fresh load of the overview asks the API for every card at once, not per device."""
+    devices = wait_for_demo(dash)
+    dash.goto("/")
+    page = dash.page
+    first = len(dash.requests)
+    page.reload()
+    page.wait_for_function(
+        "document.querySelectorAll('#device-cards .card').length > 0 && "
+        "[...document.querySelectorAll('#device-cards .card')].every(c => c.dataset.status) && "
+        "[...document.querySelectorAll('.spark')].every(s => s.querySelector('.main-svg'))"
+    )
+    page.wait_for_load_state("networkidle")
+    api = [u for u in dash.requests[first:] if "/api/v1/" in urlsplit(u).path]
+    assert page.locator("#device-cards .card").count() == len(devices)
+    assert len(devices) >= 3, "the check means little with fewer devices"
+    assert 1 <= len(api) <= 3, api
+    assert sum("/api/v1/overview" in u for u in api) == 1, api
+
+
 @pytest.fixture(scope="module")
 def finished_session(dash: Dashboard) -> int:
     """Run daily-quick from the form and return the session id the page went to."""

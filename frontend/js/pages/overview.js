@@ -1,12 +1,12 @@
 // Overview: one card per device with today's status, the last session and a sparkline.
+// One request (GET /overview) brings every card's data.
 import { get, items, qs } from "../api.js";
 import { current, errorBox, fmtTime, h, loading, localStamp, mount, plot, statusBadge } from "../ui.js";
 import { dailyStatus, sessionOperator, sessionTime, trendPoints } from "../model.js";
 
-const TRANSLATION_METRICS = ["max_rmse.lr_mm", "max_rmse.si_mm", "max_rmse.ap_mm"];
-
 export async function overviewPage() {
-  const devices = items(await get("devices")).filter((d) => d.active !== false);
+  const entries = items(await get(`overview${qs({ days: 30 })}`)).filter((e) => e.device.active !== false);
+  const devices = entries.map((e) => e.device);
   const rooms = [...new Set(devices.map((d) => d.room).filter(Boolean))].sort();
   const kinds = [...new Set(devices.map((d) => d.kind).filter(Boolean))].sort();
   const room = h("select", { id: "filter-room" }, h("option", { value: "" }, "All rooms"),
@@ -30,7 +30,7 @@ export async function overviewPage() {
     devices.length ? grid : h("p", { class: "muted" }, "No devices yet. Add one in Admin."),
   );
   const gen = current();
-  await Promise.all(cards.map((c, i) => fillCard(c, devices[i], gen)));
+  await Promise.all(cards.map((c, i) => fillCard(c, entries[i], gen)));
 }
 
 function deviceCard(d) {
@@ -46,11 +46,11 @@ function deviceCard(d) {
       h("a", { href: `#/import?device=${d.id}` }, "Import")));
 }
 
-async function fillCard(card, d, gen) {
+async function fillCard(card, entry, gen) {
   const slot = card.querySelector(".status-slot");
+  const d = entry.device;
   try {
-    const sessions = items(await get(`sessions${qs({ device_id: d.id, status: "completed", limit: 1 })}`));
-    const last = sessions[0] ?? null;
+    const last = entry.last_completed ?? null;
     const status = dailyStatus(d, last);
     if (gen !== current()) return;
     card.classList.add(status);
@@ -59,24 +59,15 @@ async function fillCard(card, d, gen) {
     card.querySelector(".last").replaceChildren(last
       ? h("span", {}, "Last: ", h("a", { href: `#/sessions/${last.id}` }, fmtTime(sessionTime(last))), ` by ${sessionOperator(last)}`)
       : "No completed session yet");
-    await sparkline(card.querySelector(".spark"), d, gen);
+    await sparkline(card.querySelector(".spark"), entry, gen);
   } catch (e) {
     if (gen === current()) slot.replaceChildren(errorBox(e));
   }
 }
 
-async function sparkline(el, d, gen) {
-  const from = new Date(Date.now() - 30 * 86400000).toISOString();
-  const series = await Promise.all(TRANSLATION_METRICS.map((m) => get(`devices/${d.id}/trends${qs({ metric: m, from })}`)));
-  // Worst of LR/SI/AP per session.
-  const worst = new Map();
-  for (const s of series) {
-    for (const p of trendPoints(s)) {
-      const prev = worst.get(p.session_id);
-      if (!prev || p.value > prev.value) worst.set(p.session_id, p);
-    }
-  }
-  const pts = [...worst.values()].sort((a, b) => new Date(a.t) - new Date(b.t));
+async function sparkline(el, entry, gen) {
+  // The server sends the worst of LR/SI/AP per session, oldest first.
+  const pts = trendPoints({ points: entry.spark ?? [] });
   if (gen !== current()) return;
   if (!pts.length) {
     el.replaceChildren(h("span", { class: "muted small" }, "No trend data"));
