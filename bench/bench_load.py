@@ -18,8 +18,13 @@ result documents (``bench_service``'s bulk seeding), plus the imported ``paper-2
 session. The client is a small asyncio HTTP/1.1 client in this process, so on a small
 machine it shares the CPU with the server: the figures are what a client sees.
 
+Beside the latency, ``CPU ms/req`` is the CPU time the server processes (and, on
+PostgreSQL, the database server's) spent per answered request, read from ``/proc``: on a
+machine shared with other work it is steadier than the latency.
+
 ``python -m bench load`` runs only this benchmark. ``TRACKQA_BENCH_LOAD_S`` sets the
-seconds per measurement (default 2).
+seconds per measurement (default 2). ``TRACKQA_BENCH_APP_DIR`` serves another checkout
+of the project (e.g. an older revision, for a before/after comparison on one database).
 """
 
 from __future__ import annotations
@@ -27,6 +32,7 @@ from __future__ import annotations
 import asyncio
 import datetime as dt
 import json
+import math
 import os
 import signal
 import subprocess
@@ -64,9 +70,12 @@ class Cell:
     errors: int = 0
     elapsed_s: float = 0.0
     first_error: str | None = None
+    cpu_s: float = math.nan
+    warmup_n: int = 0  # answers during the warm-up, which the CPU time includes
 
     def stats(self) -> dict[str, float]:
         ms = np.array(self.latencies_s or [np.nan]) * 1000.0
+        answered = max(1, len(self.latencies_s) + self.errors + self.warmup_n)
         return {
             "req_s": len(self.latencies_s) / self.elapsed_s if self.elapsed_s else 0.0,
             "p50_ms": float(np.percentile(ms, 50)),
@@ -74,6 +83,7 @@ class Cell:
             "p99_ms": float(np.percentile(ms, 99)),
             "n": len(self.latencies_s),
             "errors": self.errors,
+            "cpu_ms_per_req": 1000.0 * self.cpu_s / answered,
         }
 
 
@@ -123,7 +133,8 @@ async def _client(
                 continue
             done = time.perf_counter()
             if now < start:
-                continue  # warm-up
+                cell.warmup_n += 1
+                continue
             if status != 200:
                 cell.errors += 1
                 cell.first_error = cell.first_error or f"HTTP {status}: {body[:200]!r}"
@@ -133,13 +144,40 @@ async def _client(
         writer.close()
 
 
-async def _load(host: str, port: int, path: str, token: str, cell: Cell) -> None:
+async def _load(
+    host: str, port: int, path: str, token: str, cell: Cell, seconds: float = SECONDS
+) -> None:
     t0 = time.perf_counter()
-    start, stop = t0 + WARMUP_S, t0 + WARMUP_S + SECONDS
+    start, stop = t0 + WARMUP_S, t0 + WARMUP_S + seconds
     await asyncio.gather(
         *(_client(host, port, path, token, cell, start, stop) for _ in range(cell.clients))
     )
-    cell.elapsed_s = SECONDS
+    cell.elapsed_s = seconds
+
+
+_TICK_S = 1.0 / os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 0.01
+
+
+def _cpu_s(pgid: int, postmaster: int | None) -> float:
+    """CPU seconds so far of the server's process group and of the database server's
+    processes (the postmaster and its children); NaN where ``/proc`` is unavailable."""
+    total = 0.0
+    try:
+        entries = os.listdir("/proc")
+    except OSError:
+        return math.nan
+    for entry in entries:
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/stat") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        ppid, pgrp = int(fields[1]), int(fields[2])
+        if pgrp == pgid or (postmaster is not None and postmaster in (int(entry), ppid)):
+            total += (int(fields[11]) + int(fields[12])) * _TICK_S
+    return total
 
 
 def _http(base: str, method: str, path: str, token: str, body: dict[str, Any] | None = None) -> Any:
@@ -157,15 +195,17 @@ def _http(base: str, method: str, path: str, token: str, body: dict[str, Any] | 
 
 
 @contextmanager
-def _databases(tmp: Path) -> Iterator[list[tuple[str, str]]]:
+def _databases(tmp: Path) -> Iterator[list[tuple[str, str, int | None]]]:
+    """(engine, URL, the database server's pid or None) for SQLite and PostgreSQL."""
     from tests.pgserver import PostgresUnavailableError, start_postgres, stop_postgres
 
-    out = [("SQLite", f"sqlite:///{tmp / 'load.db'}")]
+    out: list[tuple[str, str, int | None]] = [("SQLite", f"sqlite:///{tmp / 'load.db'}", None)]
     server = None
     try:
         server = start_postgres()
         server.admin_execute("CREATE DATABASE trackqa_load")
-        out.append(("PostgreSQL", server.url("trackqa_load")))
+        postmaster = int((server.datadir / "postmaster.pid").read_text().split()[0])
+        out.append(("PostgreSQL", server.url("trackqa_load"), postmaster))
     except PostgresUnavailableError as exc:
         print(f"  PostgreSQL skipped: {exc}")
     try:
@@ -250,12 +290,15 @@ def _serve_command(port: int, workers: int) -> list[str]:
 
 
 @contextmanager
-def _server(url: str, workers: int, tmp: Path) -> Iterator[tuple[str, int]]:
+def _server(url: str, workers: int, tmp: Path) -> Iterator[tuple[str, int, int]]:
+    """A server on a free port: yields its host, port and process group."""
     from tests.pgserver import free_port
 
     port = free_port()
+    app_dir = Path(os.environ.get("TRACKQA_BENCH_APP_DIR") or REPO)
     env = {
         **os.environ,
+        "PYTHONPATH": str(app_dir),
         "TRACKQA_DATABASE_URL": url,
         "TRACKQA_SIM_SPEED": str(LIVE_SIM_SPEED),
         "PYTHONUNBUFFERED": "1",
@@ -263,7 +306,7 @@ def _server(url: str, workers: int, tmp: Path) -> Iterator[tuple[str, int]]:
     log_path = tmp / f"server-{port}.log"
     with open(log_path, "w") as log:
         proc = subprocess.Popen(
-            _serve_command(port, workers), cwd=REPO, env=env, stdout=log,
+            _serve_command(port, workers), cwd=app_dir, env=env, stdout=log,
             stderr=subprocess.STDOUT, start_new_session=True,
         )  # fmt: skip
     try:
@@ -279,7 +322,7 @@ def _server(url: str, workers: int, tmp: Path) -> Iterator[tuple[str, int]]:
             if time.monotonic() > deadline:
                 raise RuntimeError(f"server did not start: {log_path.read_text()[-2000:]}")
             time.sleep(0.2)
-        yield "127.0.0.1", port
+        yield "127.0.0.1", port, proc.pid
     finally:
         os.killpg(proc.pid, signal.SIGTERM)
         try:
@@ -333,7 +376,7 @@ def run() -> dict[str, Any]:
         _databases(Path(tmp_name)) as databases,
     ):
         tmp = Path(tmp_name)
-        for engine, url in databases:
+        for engine, url, postmaster in databases:
             seeded = _seed(url)
             print(
                 f"  {engine}: {seeded.n_sessions} sessions seeded in {seeded.seed_s:.1f} s",
@@ -351,8 +394,11 @@ def run() -> dict[str, Any]:
                 ),
             }
             for workers in WORKERS:
-                with _server(url, workers, tmp) as (host, port):
+                with _server(url, workers, tmp) as (host, port, pgid):
                     base = f"http://{host}:{port}"
+                    # Every worker builds its routes and caches on first use: not measured.
+                    for path in paths.values():
+                        asyncio.run(_load(host, port, path, seeded.token, Cell("", 8), 1.0))
                     n_points = len(
                         _http(base, "GET", paths["year-long trend"], seeded.token)["points"]
                     )
@@ -364,7 +410,9 @@ def run() -> dict[str, Any]:
                     for name, path in paths.items():
                         for clients in CLIENTS:
                             cell = Cell(name, clients)
+                            cpu0 = _cpu_s(pgid, postmaster)
                             asyncio.run(_load(host, port, path, seeded.token, cell))
+                            cell.cpu_s = _cpu_s(pgid, postmaster) - cpu0
                             stats = cell.stats()
                             if cell.first_error:
                                 stats["first_error"] = cell.first_error  # type: ignore[assignment]
@@ -387,14 +435,15 @@ def _print_table(rows: list[tuple[str, int, str, int, dict[str, float]]]) -> Non
     base = {(e, w, c): s["p95_ms"] for e, w, n, c, s in rows if n.startswith("health")}
     print(
         f"\n  {'engine':<10} {'workers':>7} {'endpoint':<18} {'clients':>7} {'req/s':>8} "
-        f"{'p50 ms':>8} {'p95 ms':>8} {'p99 ms':>8} {'errors':>6} {'×health p95':>11}"
+        f"{'p50 ms':>8} {'p95 ms':>8} {'p99 ms':>8} {'errors':>6} {'×health p95':>11} "
+        f"{'CPU ms/req':>10}"
     )
     for engine, workers, name, clients, s in rows:
         ratio = s["p95_ms"] / base[(engine, workers, clients)]
         print(
             f"  {engine:<10} {workers:>7} {name:<18} {clients:>7} {s['req_s']:>8.0f} "
             f"{s['p50_ms']:>8.1f} {s['p95_ms']:>8.1f} {s['p99_ms']:>8.1f} {s['errors']:>6} "
-            f"{ratio:>11.1f}"
+            f"{ratio:>11.1f} {s['cpu_ms_per_req']:>10.2f}"
         )
         if "first_error" in s:
             print(f"      first error: {s['first_error']}")
