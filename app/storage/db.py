@@ -30,6 +30,8 @@ URL_ENV = "TRACKQA_DATABASE_URL"
 #: How long a SQLite writer waits for another one before giving up (the worker and the API
 #: write from different threads).
 SQLITE_BUSY_TIMEOUT_MS = 30_000
+#: Largest part of a SQLite file read through a memory map (address space, not memory).
+SQLITE_MMAP_BYTES = 1 << 30
 
 
 class DatabaseError(RuntimeError):
@@ -57,6 +59,9 @@ def _sqlite_on_connect(dbapi_conn: Any, _record: Any) -> None:
         # WAL lets the API read while the worker writes; not available for :memory:.
         cur.execute("PRAGMA journal_mode=WAL")
         cur.execute("PRAGMA synchronous=NORMAL")
+        # Read pages through a memory map, shared by every connection and process: a
+        # year-long trend walks ~8 MB of result rows, four times the default page cache.
+        cur.execute(f"PRAGMA mmap_size={SQLITE_MMAP_BYTES}")
     finally:
         cur.close()
 

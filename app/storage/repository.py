@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import datetime as dt
 import itertools
+import json
 import math
 import re
 from collections.abc import Sequence
@@ -863,7 +864,8 @@ def trends(
         AnalysisResult.id,
         QASession.created_at,
         AnalysisResult.verdict_status,
-        QASession.conditions,
+        # As text: a history repeats a few conditions, each decoded once below.
+        cast(QASession.conditions, Text),
         AnalysisResult.profile_name,
         AnalysisResult.profile_version,
     ]
@@ -903,8 +905,12 @@ def trends(
         snapshots[(name, version)] = _levels(snap or {}, unit)
 
     trend = Trend(device_id=device_id, metric=metric, unit=unit)
-    for sid, rid, at, verdict, conditions, pname, pversion, value in rows:
+    decoded: dict[str | None, dict[str, Any]] = {}
+    for sid, rid, at, verdict, conditions_text, pname, pversion, value in rows:
         tol, act = snapshots[(pname, pversion)]
+        conditions = decoded.get(conditions_text)
+        if conditions is None:
+            conditions = decoded[conditions_text] = json.loads(conditions_text or "{}") or {}
         trend.points.append(
             TrendPoint(
                 session_id=sid,
@@ -912,7 +918,7 @@ def trends(
                 at=at,
                 value=None if value is None else float(value),
                 verdict=verdict,
-                conditions=conditions or {},
+                conditions=conditions,
                 profile=pname,
                 profile_version=pversion,
                 tolerance=tol,

@@ -68,6 +68,7 @@ def test_sqlite_pragmas(db_url: str) -> None:
             if db.dialect == "sqlite":
                 assert conn.execute(text("PRAGMA journal_mode")).scalar() == "wal"
                 assert conn.execute(text("PRAGMA foreign_keys")).scalar() == 1
+                assert conn.execute(text("PRAGMA mmap_size")).scalar() > 0
             else:
                 assert db.dialect == "postgresql"
     finally:
