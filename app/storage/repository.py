@@ -30,6 +30,7 @@ from sqlalchemy.orm import Session
 from app import __version__
 from app.core.data import FrameSet, PoseTable
 from app.core.protocols import BUILTIN_PROTOCOLS, Protocol, ProtocolError
+from app.storage.audit import audit, document_sha256
 from app.storage.models import (
     ACTIVE_STATUSES,
     SESSION_SOURCES,
@@ -95,26 +96,7 @@ class Page:
 # --------------------------------------------------------------------------- audit
 
 
-def audit(
-    s: Session,
-    action: str,
-    entity: str,
-    entity_id: object | None = None,
-    *,
-    user_id: int | None = None,
-    detail: dict[str, Any] | None = None,
-) -> AuditEvent:
-    """Append an event to the audit log (committed with the caller's transaction)."""
-    ev = AuditEvent(
-        user_id=user_id,
-        action=action,
-        entity=entity,
-        entity_id=None if entity_id is None else str(entity_id),
-        detail=_jsonable(detail or {}),
-    )
-    s.add(ev)
-    s.flush()
-    return ev
+# ``audit`` (imported above) is app.storage.audit's writer, the only one: repo.audit(...).
 
 
 def list_audit(
@@ -616,6 +598,11 @@ def save_result(
         raise InvalidError(f"result document has no valid verdict status (got {status!r})")
     profile = document.get("profile") or {}
     cal = document.get("calibration") or {}
+    document["content_sha256"] = content_sha256 = document_sha256(document)
+    # One current result per session, under any concurrency: lock the session row
+    # (PostgreSQL; SQLite's write lock already serialises writers), then flip the flag.
+    # The partial unique index ux_analysis_results_one_current is the backstop.
+    s.execute(select(QASession.id).where(QASession.id == session_id).with_for_update())
     s.execute(
         update(AnalysisResult)
         .where(AnalysisResult.session_id == session_id, AnalysisResult.is_current.is_(True))
@@ -636,10 +623,25 @@ def save_result(
         protocol_snapshot=protocol_snapshot,
         profile_snapshot=profile,
         is_current=True,
+        content_sha256=content_sha256,
     )
     res.poses = [_result_pose(p) for p in (document.get("evaluation") or {}).get("poses") or []]
     s.add(res)
     s.flush()
+    audit(
+        s,
+        "result.create",
+        "session",
+        session_id,
+        user_id=created_by_id,
+        detail={
+            "result_id": res.id,
+            "verdict": status,
+            "method": res.method,
+            "profile": f"{res.profile_name}@{res.profile_version}",
+            "content_sha256": content_sha256,
+        },
+    )
     return res
 
 
@@ -673,16 +675,33 @@ def current_result(s: Session, session_id: int) -> AnalysisResult | None:
     return s.scalars(q.order_by(AnalysisResult.id.desc()).limit(1)).first()
 
 
-def current_document_json(s: Session, session_id: int) -> str | None:
-    """The current result's document as the JSON text the database holds, or None.
+_CONTENT_SHA_RE = re.compile(r'"content_sha256"\s*:\s*"([0-9a-f]{64})"')
 
-    For serving it as is: decoding a large document into Python objects only to encode
-    it again was most of the time of ``GET /sessions/{id}/result``.
+
+def current_document_json(s: Session, session_id: int) -> str | None:
+    """The current result's document, with its ``content_sha256``, as JSON text; or None.
+
+    The same JSON as ``{**document, "content_sha256": <the stored hash>}``, but served
+    from the text the database holds: decoding a large document into Python objects
+    only to encode it again was most of the time of ``GET /sessions/{id}/result``.
+    Documents stored with their hash (every new one) go out as they are; an older one
+    gets the key added; one whose own hash differs from the stored one is re-encoded.
     """
-    q = select(cast(AnalysisResult.document, Text)).where(
+    q = select(cast(AnalysisResult.document, Text), AnalysisResult.content_sha256).where(
         AnalysisResult.session_id == session_id, AnalysisResult.is_current.is_(True)
     )
-    return s.scalars(q.order_by(AnalysisResult.id.desc()).limit(1)).first()
+    row = s.execute(q.order_by(AnalysisResult.id.desc()).limit(1)).first()
+    if row is None:
+        return None
+    text, sha = row[0].strip(), row[1]
+    if '"content_sha256"' not in text and text.endswith("}"):
+        inner = text[:-1].rstrip()
+        comma = "" if inner.endswith("{") else ", "
+        return f'{inner}{comma}"content_sha256": {json.dumps(sha)}}}'
+    found = _CONTENT_SHA_RE.findall(text)
+    if found == [sha]:
+        return text
+    return json.dumps({**json.loads(text), "content_sha256": sha})
 
 
 def list_results(s: Session, session_id: int) -> list[AnalysisResult]:
