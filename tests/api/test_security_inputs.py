@@ -270,6 +270,28 @@ def _assert_lists_answer(w: World) -> None:
     assert api.get(f"/api/v1/devices/{w.device}/trends").status_code == 200
 
 
+_OWN_LIST = {
+    "device": "/api/v1/devices",
+    "phantom": "/api/v1/phantoms",
+    "protocol": "/api/v1/protocols",
+    "profile": "/api/v1/profiles",
+    "user": "/api/v1/users",
+    "token": "/api/v1/tokens",
+    "session": "/api/v1/sessions",
+    "reanalyze": "/api/v1/sessions/{session}/results",
+    "import": "/api/v1/sessions",
+}
+
+
+def _assert_own_list(w: World, case: str) -> None:
+    """The list the write went to; every list is read again at the end of the test (rows
+    are never deleted, so a bad one stored by any example would show there too)."""
+    path = _OWN_LIST.get(case.split(".")[0])
+    if path is not None:
+        r = w.api.get(path.format(session=w.session))
+        assert r.status_code == 200, (case, path, r.text)
+
+
 def _run_case(world: World, case: str, runner: Case, s: str) -> None:
     r = runner(world, s)
     _assert_answer(r, case, s)
@@ -277,8 +299,8 @@ def _run_case(world: World, case: str, runner: Case, s: str) -> None:
     if bad:
         # a string that cannot be stored is refused at the edge, never stored and broken later
         assert 400 <= r.status_code < 500, (case, repr(s), r.status_code, r.text)
-    if r.status_code < 300:  # what was stored must list; a refusal stored nothing
-        _assert_lists_answer(world)
+    if r.status_code < 300:  # what was stored must list
+        _assert_own_list(world, case)
 
 
 _HC = [HealthCheck.function_scoped_fixture, HealthCheck.too_slow]
@@ -320,7 +342,7 @@ def test_every_import_field_refuses_unencodable_text(world: World, case: str) ->
             doc = r.json()
             assert "\ud800" not in json.dumps(doc["conditions"], ensure_ascii=False)
         if r.status_code < 300:
-            _assert_lists_answer(world)
+            _assert_own_list(world, case)
 
     check()
     _assert_lists_answer(world)
