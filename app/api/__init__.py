@@ -142,4 +142,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             raise
     else:
         mount_frontend(app)
+    from app.api.openapi import install_openapi
+
+    install_openapi(app)
     return app

@@ -140,6 +140,7 @@ def require_role(role: str) -> Callable[[User], User]:
         return user
 
     guard.__name__ = f"require_{role}"
+    guard.required_role = role  # type: ignore[attr-defined]  # read by app.api.openapi
     return guard
 
 

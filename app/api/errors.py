@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import json
 import logging
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from typing import Any
 
 from fastapi import FastAPI, Request
@@ -104,14 +104,42 @@ async def _api_error(_: Request, exc: Exception) -> JSONResponse:
     return error_response(exc.status_code, exc.detail, exc.code, exc.headers)
 
 
-async def _http_error(_: Request, exc: Exception) -> JSONResponse:
+def iter_routes(routes: Sequence[Any]) -> Iterator[Any]:
+    """Every route, with included routers flattened (newer FastAPI includes them lazily)."""
+    import fastapi.routing
+
+    contexts = getattr(fastapi.routing, "iter_route_contexts", None)
+    if contexts is None:
+        yield from routes
+    else:
+        yield from contexts(routes)
+
+
+def _allowed_methods(request: Request) -> str:
+    """Every method some route serves at this path (Starlette names only the first route's)."""
+    from starlette.routing import Match
+
+    methods: set[str] = set()
+    for route in iter_routes(request.app.router.routes):
+        route_methods = getattr(route, "methods", None)
+        if route_methods and route.matches(request.scope)[0] != Match.NONE:
+            methods |= set(route_methods)
+    return ", ".join(sorted(methods))
+
+
+async def _http_error(request: Request, exc: Exception) -> JSONResponse:
     assert isinstance(exc, StarletteHTTPException)
     detail = exc.detail if isinstance(exc.detail, str) else json.dumps(_clean(exc.detail))
+    headers = dict(getattr(exc, "headers", None) or {})
     if exc.status_code == 404 and detail == "Not Found":
         detail = "no such endpoint"
-    elif exc.status_code == 405 and detail == "Method Not Allowed":
-        detail = "method not allowed on this endpoint"
-    return error_response(exc.status_code, detail, headers=getattr(exc, "headers", None))
+    elif exc.status_code == 405:
+        if detail == "Method Not Allowed":
+            detail = "method not allowed on this endpoint"
+        allowed = _allowed_methods(request)
+        if allowed:
+            headers["Allow"] = allowed
+    return error_response(exc.status_code, detail, headers=headers or None)
 
 
 async def _validation_error(_: Request, exc: Exception) -> JSONResponse:

@@ -10,9 +10,18 @@ from __future__ import annotations
 import datetime as dt
 import json
 import math
+import re
 from typing import Annotated, Any, Generic, Literal, TypeVar
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, StringConstraints
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Field,
+    StrictBool,
+    StringConstraints,
+)
 
 T = TypeVar("T")
 
@@ -53,19 +62,60 @@ def _bounded_object(value: dict[str, Any]) -> dict[str, Any]:
     return value
 
 
+# The schema states what the validators refuse, so clients (and fuzzers) can know it:
+# no control characters but tab/CR/LF; a name has a non-space. (Lone surrogates cannot
+# be written in a JSON Schema pattern; UTF-8 text cannot carry them anyway.)
+_TEXT_CHARS = "[^\\x00-\\x08\\x0b\\x0c\\x0e-\\x1f\\x7f]"
+TEXT_PATTERN = f"^{_TEXT_CHARS}*$"
+NAME_PATTERN = f"^\\s*[^\\s\\x00-\\x1f\\x7f]{_TEXT_CHARS}*$"
+_TEXT_SCHEMA = Field(json_schema_extra={"pattern": TEXT_PATTERN})
+_NAME_SCHEMA = Field(json_schema_extra={"pattern": NAME_PATTERN})
+
+
+def _at_most(n: int) -> BeforeValidator:
+    """Bound the length as sent (``max_length`` alone counts after stripping spaces)."""
+
+    def check(value: Any) -> Any:
+        if isinstance(value, str) and len(value) > n:
+            raise ValueError(f"at most {n} characters")
+        return value
+
+    return BeforeValidator(check)
+
+
 Name = Annotated[
     str,
+    _at_most(100),
     StringConstraints(strip_whitespace=True, min_length=1, max_length=100),
     AfterValidator(_no_control_chars),
+    _NAME_SCHEMA,
 ]
 ShortText = Annotated[
-    str, StringConstraints(strip_whitespace=True, max_length=100), AfterValidator(_no_control_chars)
+    str,
+    _at_most(100),
+    StringConstraints(strip_whitespace=True, max_length=100),
+    AfterValidator(_no_control_chars),
+    _TEXT_SCHEMA,
 ]
 UrlText = Annotated[
     str,
+    _at_most(300),
     StringConstraints(strip_whitespace=True, min_length=1, max_length=300),
     AfterValidator(_no_control_chars),
+    _NAME_SCHEMA,
 ]
+
+
+def _iso_datetime(value: Any) -> Any:
+    """Only an ISO 8601 date(-time) string; pydantic alone would read ``0.5`` as Unix time."""
+    if isinstance(value, str) and not _ISO_START.match(value):
+        raise ValueError("expected an ISO 8601 date-time such as 2026-01-31T12:00:00Z")
+    return value
+
+
+_ISO_START = re.compile(r"^\d{4}-\d{2}-\d{2}")
+#: A date-time query parameter (``from``, ``to``).
+QueryTime = Annotated[dt.datetime, BeforeValidator(_iso_datetime)]
 FreeObject = Annotated[dict[str, Any], AfterValidator(_bounded_object)]
 Role = Literal["viewer", "operator", "physicist", "admin"]
 DeviceKind = Literal["ir", "surface"]
@@ -101,7 +151,7 @@ class DeviceIn(Strict):
     model: ShortText = ""
     serial: ShortText = ""
     room: ShortText = ""
-    active: bool = True
+    active: StrictBool = True
     tracker_source: UrlText | None = Field(
         default=None, description="e.g. sim:polaris-like or igtl://host:18944/ToolToTracker"
     )
@@ -116,7 +166,7 @@ class DevicePatch(Strict):
     model: ShortText | None = None
     serial: ShortText | None = None
     room: ShortText | None = None
-    active: bool | None = None
+    active: StrictBool | None = None
     tracker_source: UrlText | None = None
     axis_mapping: FreeObject | None = None
     qa_frequency_days: int | None = Field(default=None, ge=1, le=3660)
@@ -145,7 +195,7 @@ class PhantomIn(Strict):
     driver: Name = "hexapod"
     port_url: UrlText = Field(description="sim://, /dev/ttyUSB0, socket://host:port")
     geometry: FreeObject | None = None
-    active: bool = True
+    active: StrictBool = True
 
 
 class PhantomPatch(Strict):
@@ -153,7 +203,7 @@ class PhantomPatch(Strict):
     driver: Name | None = None
     port_url: UrlText | None = None
     geometry: FreeObject | None = None
-    active: bool | None = None
+    active: StrictBool | None = None
 
 
 class PhantomOut(Out):
@@ -260,7 +310,7 @@ class UserIn(Strict):
 
 class UserPatch(Strict):
     role: Role | None = None
-    active: bool | None = None
+    active: StrictBool | None = None
 
 
 class UserOut(Out):

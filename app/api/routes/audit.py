@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import datetime as dt
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Query
@@ -10,7 +9,7 @@ from sqlalchemy import select
 
 from app.api.deps import DbSession, Physicist
 from app.api.routes._crud import MAX_LIMIT, paginate
-from app.api.schemas import AuditOut, Page
+from app.api.schemas import AuditOut, Page, QueryTime
 from app.storage.models import AuditEvent
 
 router = APIRouter(tags=["audit"])
@@ -24,8 +23,8 @@ def list_audit(
     action: str | None = Query(default=None, max_length=60),
     entity: str | None = Query(default=None, max_length=40),
     entity_id: str | None = Query(default=None, max_length=60),
-    from_: Annotated[dt.datetime | None, Query(alias="from")] = None,
-    to: dt.datetime | None = None,
+    from_: Annotated[QueryTime | None, Query(alias="from")] = None,
+    to: QueryTime | None = None,
     limit: int = Query(default=100, ge=1, le=MAX_LIMIT),
     offset: int = Query(default=0, ge=0),
 ) -> dict[str, Any]:

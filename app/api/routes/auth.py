@@ -13,6 +13,7 @@ from fastapi import APIRouter, Request, Response
 
 from app.api.deps import COOKIE_NAME, CurrentUser, DbSession, audit, find_token
 from app.api.errors import ApiError
+from app.api.openapi import errors
 from app.api.schemas import LoginIn, MeOut
 from app.api.tokens import issue_token
 from app.storage.models import User, utcnow
@@ -20,7 +21,12 @@ from app.storage.models import User, utcnow
 router = APIRouter(prefix="/auth", tags=["auth"])
 
 
-@router.post("/login", response_model=MeOut, summary="Trade a login or API token for a cookie")
+@router.post(
+    "/login",
+    response_model=MeOut,
+    summary="Trade a login or API token for a cookie",
+    responses=errors(s401="The token is invalid, expired, revoked or already used"),
+)
 def login(body: LoginIn, request: Request, response: Response, db: DbSession) -> MeOut:
     tok = find_token(db, body.token, ("login", "api"))
     if tok is None:

@@ -18,13 +18,30 @@ from sqlalchemy.orm import Session
 
 from app.api.deps import DbSession, Physicist, Viewer, audit
 from app.api.errors import ApiError
+from app.api.openapi import errors
 from app.api.routes._crud import commit_or_409
-from app.api.schemas import VersionedOut, _finite_json
+from app.api.schemas import NAME_PATTERN, VersionedOut, _finite_json
 from app.storage import repository as repo
 from app.storage.models import ProfileVersion, ProtocolVersion
 
 router = APIRouter(tags=["protocols and profiles"])
-DefinitionBody = Annotated[dict[str, Any], Body(description="the core object's to_dict() form")]
+DefinitionBody = Annotated[
+    dict[str, Any],
+    Body(
+        description="the core object's to_dict() form",
+        json_schema_extra={
+            "required": ["name"],
+            "properties": {
+                "name": {
+                    "type": "string",
+                    "minLength": 1,
+                    "maxLength": 100,
+                    "pattern": NAME_PATTERN,
+                }
+            },
+        },
+    ),
+]
 
 
 @dataclass(frozen=True)
@@ -103,7 +120,11 @@ def _routes(kind: Kind, plural: str) -> None:
         return kind.get(db, name, version)
 
     @router.post(
-        f"/{plural}", response_model=VersionedOut, status_code=201, name=f"create_{kind.what}"
+        f"/{plural}",
+        response_model=VersionedOut,
+        status_code=201,
+        name=f"create_{kind.what}",
+        responses=errors(409),
     )
     def create(db: DbSession, user: Physicist, body: DefinitionBody) -> Any:
         """A new one, stored as version 1 (409 if the name exists)."""
@@ -122,6 +143,7 @@ def _routes(kind: Kind, plural: str) -> None:
         response_model=VersionedOut,
         status_code=201,
         name=f"new_{kind.what}_version",
+        responses=errors(409),
     )
     def new_version(name: str, db: DbSession, user: Physicist, body: DefinitionBody) -> Any:
         """The next version of an existing one (built-in or stored)."""

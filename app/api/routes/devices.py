@@ -8,6 +8,7 @@ from fastapi import APIRouter, Query, Response
 from sqlalchemy import select
 
 from app.api.deps import DbSession, Physicist, Viewer, audit
+from app.api.openapi import errors
 from app.api.routes._crud import (
     MAX_LIMIT,
     commit_or_409,
@@ -42,7 +43,13 @@ def list_devices(
     return paginate(db, q, limit, offset)
 
 
-@router.post("", response_model=DeviceOut, status_code=201, summary="Register a device")
+@router.post(
+    "",
+    response_model=DeviceOut,
+    status_code=201,
+    responses=errors(409),
+    summary="Register a device",
+)
 def create_device(body: DeviceIn, db: DbSession, user: Physicist) -> Device:
     dev = Device(**body.model_dump())
     db.add(dev)
@@ -57,14 +64,21 @@ def get_device(device_id: int, db: DbSession, _: Viewer) -> Device:
     return get_or_404(db, Device, device_id, "device")
 
 
-@router.patch("/{device_id}", response_model=DeviceOut, summary="Change a device")
+@router.patch(
+    "/{device_id}", responses=errors(409), response_model=DeviceOut, summary="Change a device"
+)
 def update_device(device_id: int, body: DevicePatch, db: DbSession, user: Physicist) -> Device:
     dev = get_or_404(db, Device, device_id, "device")
     patch_row(db, user, dev, body, "device")
     return dev
 
 
-@router.delete("/{device_id}", status_code=204, summary="Delete a device without sessions")
+@router.delete(
+    "/{device_id}",
+    status_code=204,
+    responses=errors(409),
+    summary="Delete a device without sessions",
+)
 def delete_device(device_id: int, db: DbSession, user: Physicist) -> Response:
     dev = get_or_404(db, Device, device_id, "device")
     return delete_row(db, user, dev, "device")

@@ -8,6 +8,7 @@ from fastapi import APIRouter, Query, Response
 from sqlalchemy import select
 
 from app.api.deps import DbSession, Physicist, Viewer, audit
+from app.api.openapi import errors
 from app.api.routes._crud import (
     MAX_LIMIT,
     commit_or_409,
@@ -36,7 +37,13 @@ def list_phantoms(
     return paginate(db, q, limit, offset)
 
 
-@router.post("", response_model=PhantomOut, status_code=201, summary="Register a phantom")
+@router.post(
+    "",
+    response_model=PhantomOut,
+    status_code=201,
+    responses=errors(409),
+    summary="Register a phantom",
+)
 def create_phantom(body: PhantomIn, db: DbSession, user: Physicist) -> Phantom:
     ph = Phantom(**body.model_dump())
     db.add(ph)
@@ -51,14 +58,21 @@ def get_phantom(phantom_id: int, db: DbSession, _: Viewer) -> Phantom:
     return get_or_404(db, Phantom, phantom_id, "phantom")
 
 
-@router.patch("/{phantom_id}", response_model=PhantomOut, summary="Change a phantom")
+@router.patch(
+    "/{phantom_id}", responses=errors(409), response_model=PhantomOut, summary="Change a phantom"
+)
 def update_phantom(phantom_id: int, body: PhantomPatch, db: DbSession, user: Physicist) -> Phantom:
     ph = get_or_404(db, Phantom, phantom_id, "phantom")
     patch_row(db, user, ph, body, "phantom")
     return ph
 
 
-@router.delete("/{phantom_id}", status_code=204, summary="Delete a phantom without sessions")
+@router.delete(
+    "/{phantom_id}",
+    status_code=204,
+    responses=errors(409),
+    summary="Delete a phantom without sessions",
+)
 def delete_phantom(phantom_id: int, db: DbSession, user: Physicist) -> Response:
     ph = get_or_404(db, Phantom, phantom_id, "phantom")
     return delete_row(db, user, ph, "phantom")

@@ -12,16 +12,54 @@ backwards.
 from __future__ import annotations
 
 import time
-from typing import Any
+from typing import Any, Literal
 
 from fastapi import APIRouter, Request
+from pydantic import BaseModel, ConfigDict, Field
 
 from app.api.deps import DbSession, Operator, audit
 from app.api.errors import ApiError, not_found
+from app.api.openapi import errors
 from app.hardware.trackers.push import MAX_BUFFERED_FRAMES, PushHub
+from app.importers.push import MAX_FRAMES
 from app.storage.models import Device
 
 router = APIRouter(tags=["push"])
+
+
+class PushFrame(BaseModel):
+    """One frame of a ``trackqa.push/1`` batch (documentation; the parser checks it)."""
+
+    model_config = ConfigDict(extra="forbid")
+    t_s: float = Field(description="tracker clock; increasing within and across batches")
+    x_mm: float | None = None
+    y_mm: float | None = None
+    z_mm: float | None = None
+    qw: float | None = None
+    qx: float | None = None
+    qy: float | None = None
+    qz: float | None = None
+    valid: Literal[0, 1] | bool = 1
+    device_frame: float | None = None
+
+
+class PushBatch(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    schema_: Literal["trackqa.push/1"] | None = Field(default=None, alias="schema")
+    device: str | None = None
+    frames: list[PushFrame] = Field(min_length=1, max_length=MAX_FRAMES)
+
+
+_BATCH_BODY = {
+    "requestBody": {
+        "required": True,
+        "content": {
+            "application/json": {
+                "schema": PushBatch.model_json_schema(ref_template="#/components/schemas/{model}")
+            }
+        },
+    }
+}
 
 __all__ = ["MAX_BUFFERED_FRAMES", "PushHub", "get_hub", "router"]
 
@@ -33,7 +71,18 @@ def get_hub(request: Request) -> PushHub:
     return hub
 
 
-@router.post("/devices/{device_id}/frames", status_code=202, summary="Push a batch of frames")
+@router.post(
+    "/devices/{device_id}/frames",
+    status_code=202,
+    summary="Push a batch of frames",
+    openapi_extra=_BATCH_BODY,
+    responses=errors(
+        400,
+        413,
+        s422="The batch breaks a rule: frames out of order, not a unit quaternion, ...",
+        s429="Too many frames wait for a session to read them",
+    ),
+)
 async def push_frames(
     device_id: int, request: Request, db: DbSession, user: Operator
 ) -> dict[str, Any]:

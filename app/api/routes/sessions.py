@@ -9,7 +9,6 @@ status. The raw data is never changed: re-analysis adds a result, the old one st
 from __future__ import annotations
 
 import asyncio
-import datetime as dt
 import json
 from collections.abc import AsyncIterator, Sequence
 from typing import Annotated, Any
@@ -22,9 +21,11 @@ from starlette.concurrency import run_in_threadpool
 
 from app.api.deps import DbSession, Operator, Physicist, Viewer, audit
 from app.api.errors import ApiError, not_found
+from app.api.openapi import errors
 from app.api.routes._crud import MAX_LIMIT
 from app.api.schemas import (
     Page,
+    QueryTime,
     ReanalyzeIn,
     ResultOut,
     ResultSummaryOut,
@@ -84,7 +85,13 @@ def _worker(request: Request) -> Any:
     return worker
 
 
-@router.post("", response_model=SessionOut, status_code=202, summary="Start a QA session")
+@router.post(
+    "",
+    response_model=SessionOut,
+    status_code=202,
+    summary="Start a QA session",
+    responses=errors(503, s409="The phantom is busy with another session"),
+)
 def create_session(body: SessionCreate, request: Request, db: DbSession, user: Operator) -> Any:
     """Queue an acquisition and its analysis; 409 while the phantom is busy."""
     from app.jobs.worker import PhantomBusyError
@@ -121,8 +128,8 @@ def list_sessions(
     phantom_id: int | None = Query(default=None, ge=1),
     status: Annotated[list[SessionStatus] | None, Query()] = None,
     source: Annotated[str | None, Query(pattern="^(acquisition|import)$")] = None,
-    from_: Annotated[dt.datetime | None, Query(alias="from")] = None,
-    to: dt.datetime | None = None,
+    from_: Annotated[QueryTime | None, Query(alias="from")] = None,
+    to: QueryTime | None = None,
     limit: int = Query(default=50, ge=1, le=MAX_LIMIT),
     offset: int = Query(default=0, ge=0),
 ) -> dict[str, Any]:
@@ -151,7 +158,12 @@ def get_session(session_id: int, db: DbSession, _: Viewer) -> Any:
     return session_out(db, [get_session_or_404(db, session_id)])[0]
 
 
-@router.post("/{session_id}/abort", response_model=SessionOut, summary="Stop safely, keep data")
+@router.post(
+    "/{session_id}/abort",
+    response_model=SessionOut,
+    summary="Stop safely, keep data",
+    responses=errors(503, s409="The session has already finished"),
+)
 def abort_session(session_id: int, request: Request, db: DbSession, user: Operator) -> Any:
     """Stops the phantom; the frames recorded so far stay with the session (``aborted``)."""
     get_session_or_404(db, session_id)
@@ -224,7 +236,7 @@ async def _events(request: Request, session_id: int, subscription: Any) -> Async
     "/{session_id}/events",
     summary="Server-Sent Events of progress, ending with the final status",
     response_class=StreamingResponse,
-    responses={200: {"content": {"text/event-stream": {}}}},
+    responses={200: {"content": {"text/event-stream": {}}}, **errors(503)},
 )
 def session_events(
     session_id: int, request: Request, db: DbSession, _: Viewer
@@ -281,6 +293,7 @@ def get_one_result(session_id: int, result_id: int, db: DbSession, _: Viewer) ->
     response_model=ResultOut,
     status_code=201,
     summary="Analyse the stored raw data again; the old result stays",
+    responses=errors(s409="The session is still running"),
 )
 def reanalyze(
     session_id: int, db: DbSession, user: Physicist, body: ReanalyzeIn | None = None

@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-import datetime as dt
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Query
 
 from app.api.deps import DbSession, Viewer
+from app.api.schemas import QueryTime
 from app.storage import repository as repo
 
 router = APIRouter(tags=["trends"])
@@ -29,8 +29,8 @@ def device_trend(
             ),
         ),
     ] = "max_rmse.si_mm",
-    from_: Annotated[dt.datetime | None, Query(alias="from")] = None,
-    to: dt.datetime | None = None,
+    from_: Annotated[QueryTime | None, Query(alias="from")] = None,
+    to: QueryTime | None = None,
 ) -> dict[str, Any]:
     """Points (oldest first) with the session time ``at``, ``value``, ``verdict``,
     ``conditions``, ``session_id`` and the judging profile's ``tolerance`` and ``action``

@@ -5,11 +5,12 @@ from __future__ import annotations
 import datetime as dt
 from typing import Any
 
-from fastapi import APIRouter, Query, Response
+from fastapi import APIRouter, Query, Request, Response
 from sqlalchemy import select
 
 from app.api.deps import Admin, DbSession, audit
 from app.api.errors import ApiError
+from app.api.openapi import errors
 from app.api.routes._crud import MAX_LIMIT, commit_or_409, get_or_404, paginate
 from app.api.schemas import (
     Page,
@@ -37,7 +38,13 @@ def list_users(
     return paginate(db, select(User).order_by(User.name), limit, offset)
 
 
-@router.post("/users", response_model=UserCreated, status_code=201, summary="Add a user")
+@router.post(
+    "/users",
+    response_model=UserCreated,
+    status_code=201,
+    summary="Add a user",
+    responses=errors(s409="A user of that name exists"),
+)
 def create_user(body: UserIn, db: DbSession, admin: Admin) -> UserCreated:
     """Creates the user and a first API token; the token is shown only in this answer."""
     if db.scalars(select(User).where(User.name == body.name)).first() is not None:
@@ -52,7 +59,12 @@ def create_user(body: UserIn, db: DbSession, admin: Admin) -> UserCreated:
     return UserCreated(user=UserOut.model_validate(user), token=secret)
 
 
-@router.patch("/users/{user_id}", response_model=UserOut, summary="Change a role or disable")
+@router.patch(
+    "/users/{user_id}",
+    response_model=UserOut,
+    summary="Change a role or disable",
+    responses=errors(s409="An admin cannot demote or disable themselves"),
+)
 def update_user(user_id: int, body: UserPatch, db: DbSession, admin: Admin) -> User:
     user = get_or_404(db, User, user_id, "user")
     changes = body.model_dump(exclude_unset=True)
@@ -84,7 +96,13 @@ def list_tokens(
     return paginate(db, q, limit, offset)
 
 
-@router.post("/tokens", response_model=TokenCreated, status_code=201, summary="Issue a token")
+@router.post(
+    "/tokens",
+    response_model=TokenCreated,
+    status_code=201,
+    summary="Issue a token",
+    responses=errors(s404="No user with that user_id"),
+)
 def create_token(body: TokenIn, db: DbSession, admin: Admin) -> TokenCreated:
     user = get_or_404(db, User, body.user_id, "user")
     expires = utcnow() + dt.timedelta(days=body.expires_in_days) if body.expires_in_days else None
@@ -94,9 +112,17 @@ def create_token(body: TokenIn, db: DbSession, admin: Admin) -> TokenCreated:
     return TokenCreated(token=secret, info=TokenOut.model_validate(tok))
 
 
-@router.delete("/tokens/{token_id}", status_code=204, summary="Revoke a token")
-def revoke_token(token_id: int, db: DbSession, admin: Admin) -> Response:
+@router.delete(
+    "/tokens/{token_id}",
+    status_code=204,
+    summary="Revoke a token",
+    responses=errors(s409="The token authenticates this very request; log out instead"),
+)
+def revoke_token(token_id: int, request: Request, db: DbSession, admin: Admin) -> Response:
     tok = get_or_404(db, ApiToken, token_id, "token")
+    if tok.id == getattr(request.state, "token_id", None):
+        # An admin revoking their own credential mid-request locks themselves out.
+        raise ApiError(409, "this token authenticates this request; revoke it with another")
     if tok.revoked_at is None:
         tok.revoked_at = utcnow()
         audit(db, admin, "token.revoke", "token", tok.id, user_id=tok.user_id)
