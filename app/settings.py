@@ -50,6 +50,18 @@ class Settings(BaseSettings):
             return [o.strip() for o in value.split(",") if o.strip()]
         return value
 
+    @field_validator("cors_origins")
+    @classmethod
+    def _no_wildcard(cls, value: list[str]) -> list[str]:
+        # CORS here always allows credentials (the session cookie); '*' would hand it to
+        # every site, which browsers forbid and a misconfigured proxy might not.
+        if "*" in value:
+            raise ValueError(
+                "TRACKQA_CORS_ORIGINS='*' cannot be used: the API allows credentials "
+                "(the session cookie), so list the dashboard origins explicitly"
+            )
+        return value
+
     def effective_sim_speed(self) -> float:
         if self.sim_speed is not None:
             return float(self.sim_speed)

@@ -21,6 +21,8 @@ from fastapi import FastAPI
 from fastapi.middleware.cors import CORSMiddleware
 
 from app import __version__
+from app.api import docs
+from app.api.deps import COOKIE_NAME
 from app.api.errors import BodySizeLimitMiddleware, install_error_handlers
 from app.api.frontend import mount_frontend
 from app.api.openapi import install_openapi
@@ -37,6 +39,7 @@ from app.api.routes import (
     trends,
     users,
 )
+from app.api.security import RequestGuard, SecurityHeaders
 from app.hardware.trackers.push import PushHub
 from app.jobs.demo import seed_demo
 from app.jobs.worker import SessionWorker
@@ -113,7 +116,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         version=__version__,
         description="Quality assurance for 6DOF patient tracking systems in radiotherapy.",
         openapi_url=f"{API_PREFIX}/openapi.json",
-        docs_url=f"{API_PREFIX}/docs",
+        docs_url=None,  # served offline by app.api.docs
         redoc_url=None,
         lifespan=lifespan,
     )
@@ -127,6 +130,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         max_upload_bytes=settings.max_upload_bytes,
         max_json_bytes=settings.max_json_bytes,
     )
+    # Added after the size limit, so it runs first: no body is read before the token.
+    trusted = [*settings.cors_origins, *([settings.base_url] if settings.base_url else [])]
+    app.add_middleware(RequestGuard, cookie_name=COOKIE_NAME, trusted_origins=tuple(trusted))
     if settings.cors_origins:
         app.add_middleware(
             CORSMiddleware,
@@ -135,8 +141,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             allow_methods=["*"],
             allow_headers=["*"],
         )
+    app.add_middleware(SecurityHeaders)
     for module in _ROUTERS:
         app.include_router(module.router, prefix=API_PREFIX)
+    app.include_router(docs.router)
     mount_frontend(app)
     install_openapi(app)
     return app

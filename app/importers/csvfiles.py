@@ -22,7 +22,7 @@ import csv
 import io
 import math
 import os
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -225,13 +225,27 @@ def read_poses_csv(path_or_text: PathOrText, name: str | None = None) -> PoseTab
     return parse_poses_csv(text, display)
 
 
-def poses_csv_text(poses: PoseTable) -> str:
+#: A spreadsheet runs a cell starting with one of these as a formula (OWASP CSV injection).
+FORMULA_STARTS = ("=", "+", "-", "@", "\t", "\r")
+
+
+def spreadsheet_safe(text: str) -> str:
+    """``text`` with a leading ``'`` when a spreadsheet would run it as a formula.
+
+    For text cells only: numbers such as ``-1.5`` are written as numbers and stay so.
+    """
+    return "'" + text if text.startswith(FORMULA_STARTS) else text
+
+
+def poses_csv_text(poses: PoseTable, for_spreadsheet: bool = False) -> str:
+    """``poses.csv`` text; ``for_spreadsheet`` neutralises formula-like text cells."""
+    text = spreadsheet_safe if for_spreadsheet else str
     out = io.StringIO()
     w = csv.writer(out, lineterminator="\n")
     header = list(POSE_COLUMNS) + (list(ACHIEVED_COLUMNS) if poses.achieved is not None else [])
     w.writerow(header)
     for i in range(len(poses)):
-        row: list[str] = [poses.pose_id[i], poses.phase[i]]
+        row: list[str] = [text(poses.pose_id[i]), text(poses.phase[i])]
         row += [repr(float(v)) for v in poses.intended[i]]
         row += [repr(float(poses.t_start_s[i])), repr(float(poses.t_end_s[i]))]
         if poses.achieved is not None:
@@ -359,27 +373,40 @@ def read_frames_csv(path_or_text: PathOrText, name: str | None = None) -> FrameS
     return parse_frames_csv(text, display)
 
 
+_FRAME_FORMATS = ["%.6f", "%.6f", "%.6f", "%.6f", "%.9f", "%.9f", "%.9f", "%.9f", "%d"]
+_OPTIONAL_FORMATS = {"host_time_s": "%.6f", "device_frame": "%.17g"}
+#: Rows formatted per numpy call when streaming, so memory stays bounded.
+CSV_CHUNK_ROWS = 20_000
+
+
+def frames_csv_columns(optional: Sequence[str] = ()) -> list[str]:
+    """The ``frames.csv`` columns with these of :data:`FRAME_OPTIONAL_COLUMNS`."""
+    return list(FRAME_COLUMNS) + [c for c in FRAME_OPTIONAL_COLUMNS if c in optional]
+
+
+def frames_csv_rows(frames: FrameSet, optional: Sequence[str] = ()) -> Iterator[str]:
+    """``frames.csv`` data lines (no header) in chunks of :data:`CSV_CHUNK_ROWS`."""
+    cols = frames_csv_columns(optional)
+    fmt = _FRAME_FORMATS + [_OPTIONAL_FORMATS[c] for c in cols[len(FRAME_COLUMNS) :]]
+    for start in range(0, len(frames), CSV_CHUNK_ROWS):
+        sl = slice(start, start + CSV_CHUNK_ROWS)
+        parts: list[NDArray[np.float64]] = [
+            frames.t_s[sl, None],
+            frames.position_mm[sl],
+            frames.quat_wxyz[sl],
+            frames.valid[sl].astype(float)[:, None],
+        ]
+        parts += [getattr(frames, c)[sl, None] for c in cols[len(FRAME_COLUMNS) :]]
+        out = io.StringIO()
+        np.savetxt(out, np.hstack(parts), fmt=fmt, delimiter=",")
+        yield out.getvalue()
+
+
 def frames_csv_text(frames: FrameSet) -> str:
     """``frames.csv`` text. Positions to 1 nm, quaternions to 1e-9, times to 1 µs."""
-    cols = list(FRAME_COLUMNS)
-    parts: list[NDArray[np.float64]] = [
-        frames.t_s[:, None],
-        frames.position_mm,
-        frames.quat_wxyz,
-        frames.valid.astype(float)[:, None],
-    ]
-    fmt = ["%.6f", "%.6f", "%.6f", "%.6f", "%.9f", "%.9f", "%.9f", "%.9f", "%d"]
-    for extra in FRAME_OPTIONAL_COLUMNS:
-        v = getattr(frames, extra)
-        if v is not None:
-            cols.append(extra)
-            parts.append(v[:, None])
-            fmt.append("%.6f" if extra == "host_time_s" else "%.17g")
-    out = io.StringIO()
-    out.write(",".join(cols) + "\n")
-    if len(frames):
-        np.savetxt(out, np.hstack(parts), fmt=fmt, delimiter=",")
-    return out.getvalue()
+    optional = [c for c in FRAME_OPTIONAL_COLUMNS if getattr(frames, c) is not None]
+    header = ",".join(frames_csv_columns(optional)) + "\n"
+    return header + "".join(frames_csv_rows(frames, optional))
 
 
 def write_frames_csv(path: str | os.PathLike[str], frames: FrameSet) -> None:

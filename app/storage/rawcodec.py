@@ -99,3 +99,19 @@ def decode_frames(blob: bytes) -> FrameSet:
         host_time_s=host,
         device_frame=device,
     )
+
+
+#: Bytes of a blob's header: enough for :func:`optional_columns`.
+HEADER_BYTES = _HEADER.size
+
+
+def optional_columns(header: bytes) -> tuple[str, ...]:
+    """The optional FrameSet columns a blob holds, read from its first HEADER_BYTES only."""
+    if len(header) < _HEADER.size:
+        raise RawCodecError(f"frame blob too short ({len(header)} bytes)")
+    magic, flags, _ = _HEADER.unpack_from(header)
+    if magic != MAGIC:
+        raise RawCodecError(f"not a trackqa frame blob (magic {magic!r})")
+    return tuple(
+        name for bit, name in ((_HOST, "host_time_s"), (_DEVICE, "device_frame")) if flags & bit
+    )

@@ -523,12 +523,32 @@ def raw_size_bytes(s: Session, session_id: int) -> int:
 
 def load_raw(s: Session, session_id: int) -> tuple[PoseTable, FrameSet]:
     """A session's poses and every frame, exactly as written."""
-    sess = get(s, QASession, session_id)
     blocks = list(
         s.scalars(
             select(PoseBlock).where(PoseBlock.session_id == session_id).order_by(PoseBlock.index)
         )
     )
+    poses = _poses_of(get(s, QASession, session_id), blocks)
+    frames = FrameSet.concatenate([decode_frames(b.frames) for b in blocks])
+    return poses, frames
+
+
+def load_poses(s: Session, session_id: int) -> PoseTable:
+    """A session's poses as :func:`load_raw` gives them, without loading any frame."""
+    from sqlalchemy.orm import defer
+
+    blocks = list(
+        s.scalars(
+            select(PoseBlock)
+            .options(defer(PoseBlock.frames))
+            .where(PoseBlock.session_id == session_id, PoseBlock.pose_id.is_not(None))
+            .order_by(PoseBlock.index)
+        )
+    )
+    return _poses_of(get(s, QASession, session_id), blocks)
+
+
+def _poses_of(sess: QASession, blocks: list[PoseBlock]) -> PoseTable:
     pose_blocks = [b for b in blocks if b.pose_id is not None]
 
     def six(b: PoseBlock, prefix: str) -> list[float]:
@@ -551,8 +571,7 @@ def load_raw(s: Session, session_id: int) -> tuple[PoseTable, FrameSet]:
         achieved=achieved,
         extra=extra,
     )
-    frames = FrameSet.concatenate([decode_frames(b.frames) for b in blocks])
-    return poses, frames
+    return poses
 
 
 def _nan(v: float | None) -> float:

@@ -119,9 +119,19 @@ export function plotText(s) {
   return String(s).replaceAll("&", "&amp;").replaceAll("<", "&lt;");
 }
 
+// Clinical data never leaves the site: no toolbar button sends a chart to Plotly's cloud.
+// Applied after a page's own config, so no page can turn them back on.
+export const PLOT_PRIVACY = {
+  displaylogo: false,
+  showSendToCloud: false,
+  showEditInChartStudio: false,
+  showLink: false,
+  modeBarButtonsToRemove: ["sendDataToCloud", "editInChartStudio"],
+};
+
 // A Plotly.newPlot once the bundle is there; errors surface in place.
 export async function plot(el, data, layout, config = {}) {
   const Plotly = await loadPlotly();
   return Plotly.newPlot(el, data, { margin: { l: 60, r: 20, t: 30, b: 50 }, ...layout },
-    { displaylogo: false, responsive: true, ...config });
+    { responsive: true, ...config, ...PLOT_PRIVACY });
 }

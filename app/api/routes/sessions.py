@@ -328,26 +328,62 @@ def reanalyze(
 # --------------------------------------------------------------------------- exports
 
 
-def _csv(text: str, filename: str) -> PlainTextResponse:
-    return PlainTextResponse(
-        text,
-        media_type="text/csv; charset=utf-8",
-        headers={"Content-Disposition": f'attachment; filename="{filename}"'},
-    )
+def _csv_headers(filename: str) -> dict[str, str]:
+    return {"Content-Disposition": f'attachment; filename="{filename}"'}
+
+
+def _frame_blocks(db: Session, session_id: int) -> tuple[list[int], tuple[str, ...]]:
+    """The session's raw blocks in order, and the optional columns all of them hold.
+
+    Only each blob's header is read here (``substr``), never the frames themselves.
+    """
+    from sqlalchemy import func
+
+    from app.storage.models import PoseBlock
+    from app.storage.rawcodec import HEADER_BYTES, optional_columns
+
+    rows = db.execute(
+        select(PoseBlock.id, PoseBlock.n_frames, func.substr(PoseBlock.frames, 1, HEADER_BYTES))
+        .where(PoseBlock.session_id == session_id)
+        .order_by(PoseBlock.index)
+    ).all()
+    # as FrameSet.concatenate: a provenance column survives only if every part has it
+    present = [set(optional_columns(bytes(head))) for _, n, head in rows if n]
+    common = set.intersection(*present) if present else set()
+    return [bid for bid, _, _ in rows], tuple(sorted(common))
+
+
+def _frames_csv_stream(database: Any, block_ids: list[int], optional: tuple[str, ...]) -> Any:
+    """``frames.csv`` one raw block at a time: memory does not grow with the session."""
+    from app.importers.csvfiles import frames_csv_columns, frames_csv_rows
+    from app.storage.models import PoseBlock
+    from app.storage.rawcodec import decode_frames
+
+    yield (",".join(frames_csv_columns(optional)) + "\n").encode()
+    for bid in block_ids:
+        with database.session() as db:
+            blob = db.scalar(select(PoseBlock.frames).where(PoseBlock.id == bid))
+        if blob is None:
+            continue
+        for chunk in frames_csv_rows(decode_frames(blob), optional):
+            yield chunk.encode()
 
 
 @router.get(
     "/{session_id}/frames.csv",
-    response_class=PlainTextResponse,
+    response_class=StreamingResponse,
     responses={200: {"content": {"text/csv": {}}}},
-    summary="Every raw tracker frame, as frames.csv",
+    summary="Every raw tracker frame, as frames.csv (streamed)",
 )
-def export_frames(session_id: int, db: DbSession, _: Viewer) -> PlainTextResponse:
-    from app.importers.csvfiles import frames_csv_text
-
+def export_frames(session_id: int, request: Request, db: DbSession, _: Viewer) -> StreamingResponse:
     get_session_or_404(db, session_id)
-    _, frames = repo.load_raw(db, session_id)
-    return _csv(frames_csv_text(frames), f"session-{session_id}-frames.csv")
+    block_ids, optional = _frame_blocks(db, session_id)
+    db.close()  # give the connection back: each block is read with a connection of its own
+    return StreamingResponse(
+        _frames_csv_stream(request.app.state.db, block_ids, optional),
+        media_type="text/csv; charset=utf-8",
+        headers=_csv_headers(f"session-{session_id}-frames.csv"),
+    )
 
 
 @router.get(
@@ -357,8 +393,14 @@ def export_frames(session_id: int, db: DbSession, _: Viewer) -> PlainTextRespons
     summary="The phantom poses and dwell windows, as poses.csv",
 )
 def export_poses(session_id: int, db: DbSession, _: Viewer) -> PlainTextResponse:
+    """Text cells a spreadsheet would run as a formula (``=``, ``+``, ``-``, ``@``, tab, CR
+    first) are prefixed with ``'``; numbers are written as numbers."""
     from app.importers.csvfiles import poses_csv_text
 
     get_session_or_404(db, session_id)
-    poses, _ = repo.load_raw(db, session_id)
-    return _csv(poses_csv_text(poses), f"session-{session_id}-poses.csv")
+    poses = repo.load_poses(db, session_id)
+    return PlainTextResponse(
+        poses_csv_text(poses, for_spreadsheet=True),
+        media_type="text/csv; charset=utf-8",
+        headers=_csv_headers(f"session-{session_id}-poses.csv"),
+    )
