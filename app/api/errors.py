@@ -20,6 +20,8 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 log = logging.getLogger("trackqa.api")
+#: The longest ``detail`` an error answer carries.
+MAX_DETAIL_CHARS = 500
 
 _CODES = {
     400: "bad_request",
@@ -65,6 +67,8 @@ def error_response(
     headers: dict[str, str] | None = None,
     **extra: Any,
 ) -> JSONResponse:
+    if len(detail) > MAX_DETAIL_CHARS:  # a message may quote input; never echo it whole
+        detail = detail[: MAX_DETAIL_CHARS - 1] + "…"
     body: dict[str, Any] = {"detail": detail, "code": code or _CODES.get(status_code, "error")}
     body.update(extra)
     return JSONResponse(body, status_code=status_code, headers=headers)

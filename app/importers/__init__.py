@@ -16,6 +16,7 @@ HTTP-push batches are validated by :func:`app.importers.push.parse_push_batch`.
 
 from __future__ import annotations
 
+import csv
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -23,6 +24,8 @@ from typing import Any
 from app.core.data import FrameSet
 
 FORMATS: tuple[str, ...] = ("plus", "alignrt", "csv", "trackqa")
+#: An error message quotes at most this many characters of the input.
+MAX_MESSAGE_CHARS = 240
 
 
 class ImportFormatError(ValueError):
@@ -35,7 +38,9 @@ class ImportFormatError(ValueError):
     def __init__(self, file: str, row: int | str | None, msg: str) -> None:
         self.file = file
         self.row = row
-        self.msg = " ".join(str(msg).split())  # always one line
+        # always one line, and short: the input quoted in it may be a megabyte-long line
+        text = " ".join(str(msg)[: 4 * MAX_MESSAGE_CHARS].split())
+        self.msg = text if len(text) <= MAX_MESSAGE_CHARS else text[: MAX_MESSAGE_CHARS - 1] + "…"
         where = file if row is None else f"{file}:{row}"
         super().__init__(f"{where}: {self.msg}")
 
@@ -136,14 +141,17 @@ def import_frames(
         from app.importers.plus import import_plus
 
         return import_plus(raw, label, transform=transform)
-    if fmt == "alignrt":
-        from app.importers.alignrt import import_alignrt
+    try:
+        if fmt == "alignrt":
+            from app.importers.alignrt import import_alignrt
 
-        return import_alignrt(raw, label, mapping=mapping)
-    if fmt == "csv":
-        from app.importers.generic import import_generic_csv
+            return import_alignrt(raw, label, mapping=mapping)
+        if fmt == "csv":
+            from app.importers.generic import import_generic_csv
 
-        return import_generic_csv(raw, label, columns=columns, mapping=mapping)
+            return import_generic_csv(raw, label, columns=columns, mapping=mapping)
+    except csv.Error as exc:  # e.g. a field over the csv module's limit: one huge line
+        raise ImportFormatError(label, None, f"not a readable CSV file ({exc})") from None
     # the project's own format
     if mapping is not None:
         raise ImportFormatError(label, None, "an axis mapping does not apply to trackqa frames")

@@ -24,6 +24,7 @@ import math
 import os
 from collections.abc import Iterator, Sequence
 from pathlib import Path
+from typing import BinaryIO
 
 import numpy as np
 from numpy.typing import NDArray
@@ -52,7 +53,16 @@ class CsvFormatError(ValueError):
 
     def __str__(self) -> str:
         where = f"{self.file}:{self.row}" if self.row is not None else self.file
-        return f"{where}: {self.message}"
+        return f"{where}: {bounded(self.message)}"
+
+
+#: An error message quotes at most this much of the input.
+MAX_MESSAGE_CHARS = 240
+
+
+def bounded(text: str, limit: int = MAX_MESSAGE_CHARS) -> str:
+    """``text`` cut to ``limit`` characters with an ellipsis: a bad line may be megabytes."""
+    return text if len(text) <= limit else text[: limit - 1] + "…"
 
 
 # --------------------------------------------------------------------------- helpers
@@ -101,14 +111,17 @@ def _header(text: str, name: str, required: Sequence[str], optional: Sequence[st
     seen: set[str] = set()
     for c in cols:
         if c in seen:
-            raise CsvFormatError(name, 1, f"duplicated column {c!r}")
+            raise CsvFormatError(name, 1, f"duplicated column {bounded(c, 60)!r}")
         seen.add(c)
     missing = [c for c in required if c not in seen]
     if missing:
-        raise CsvFormatError(name, 1, f"missing column {missing[0]!r} (header: {first.strip()})")
+        header = bounded(first.strip(), 200)
+        raise CsvFormatError(
+            name, 1, f"missing column {bounded(missing[0], 60)!r} (header: {header})"
+        )
     unknown = [c for c in cols if c not in required and c not in optional]
     if unknown:
-        raise CsvFormatError(name, 1, f"unknown column {unknown[0]!r}")
+        raise CsvFormatError(name, 1, f"unknown column {bounded(unknown[0], 60)!r}")
     return cols
 
 
@@ -287,17 +300,22 @@ def parse_frames_csv(text: str | bytes, name: str = "frames.csv") -> FrameSet:
 
 
 def _scan_frames(
-    body: str, name: str, n_cols: int
+    body: str, name: str, n_cols: int, first_line: int = 2, is_last: bool = True
 ) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
-    """Line-by-line parse that either succeeds (empty fields become NaN) or names the row."""
+    """Line-by-line parse that either succeeds (empty fields become NaN) or names the row.
+
+    ``body`` starts at line ``first_line`` of the file; ``is_last``: it ends the file.
+    """
     lines = body.split("\n")
     last_content = max((i for i, ln in enumerate(lines) if ln.strip()), default=-1)
+    if not is_last:
+        last_content = -1
     values: list[list[float]] = []
     rows: list[int] = []
     for i, line in enumerate(lines):
         if not line.strip():
             continue
-        lineno = i + 2
+        lineno = i + first_line
         fields = line.split(",")
         if len(fields) != n_cols:
             what = "truncated last line" if i == last_content and len(fields) < n_cols else "row"
@@ -319,6 +337,87 @@ def _scan_frames(
         values.append(row)
         rows.append(lineno)
     return np.array(values, dtype=np.float64).reshape(-1, n_cols), np.array(rows, dtype=np.int64)
+
+
+#: Bytes read per step when parsing an uploaded frames.csv from a file.
+STREAM_CHUNK_BYTES = 4 * 1024 * 1024
+#: The header of a frames.csv is one short line; a longer first line is not a header.
+MAX_HEADER_BYTES = 64 * 1024
+
+
+def _parse_body(
+    body: str, name: str, n_cols: int, first_line: int, is_last: bool
+) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+    """Data lines (starting at ``first_line``) as an array, fast when the text is clean."""
+    core = body.rstrip("\n")
+    if "\n\n" not in core and ",," not in core and not core.startswith(","):
+        try:
+            data = np.loadtxt(
+                io.StringIO(core), delimiter=",", dtype=np.float64, ndmin=2, comments=None
+            )
+        except ValueError:
+            data = None
+        if data is not None and data.shape[1] == n_cols:
+            return data, np.arange(first_line, first_line + len(data))
+    return _scan_frames(body, name, n_cols, first_line, is_last)
+
+
+def parse_frames_csv_file(file: BinaryIO, name: str = "frames.csv") -> FrameSet:
+    """Parse ``frames.csv`` from a binary file a chunk at a time, checking every rule.
+
+    The same result and the same errors as :func:`parse_frames_csv`, but memory grows with
+    the frames parsed, not with copies of the text: an upload is read from its spooled
+    temporary file in :data:`STREAM_CHUNK_BYTES` steps cut at line ends.
+    """
+    head = file.readline(MAX_HEADER_BYTES)
+    if head.startswith(b"\xef\xbb\xbf"):
+        head = head[3:]
+    if len(head) >= MAX_HEADER_BYTES and not head.endswith(b"\n"):
+        raise CsvFormatError(name, 1, f"the header line is longer than {MAX_HEADER_BYTES} bytes")
+    offset = len(head)
+    header_text = _decode(head, name)
+    cols = _header(header_text, name, FRAME_COLUMNS, FRAME_OPTIONAL_COLUMNS)
+    n_cols = len(cols)
+    datas: list[NDArray[np.float64]] = []
+    rows: list[NDArray[np.int64]] = []
+    line = 2
+    pending = b""
+    any_content = False
+    while True:
+        chunk = file.read(STREAM_CHUNK_BYTES)
+        is_last = not chunk
+        data_bytes = pending + chunk
+        if not is_last:
+            cut = data_bytes.rfind(b"\n")  # pieces end at a line end (CR-only files: whole)
+            if cut < 0:
+                pending = data_bytes
+                continue
+            data_bytes, pending = data_bytes[: cut + 1], data_bytes[cut + 1 :]
+        else:
+            pending = b""
+        if data_bytes:
+            try:
+                text = data_bytes.decode("utf-8")
+            except UnicodeDecodeError as exc:
+                where = line + data_bytes[: exc.start].count(b"\n")
+                raise CsvFormatError(
+                    name, where, f"not UTF-8 text (byte {offset + exc.start})"
+                ) from None
+            body = _normalise(text) if "\r" in text else text
+            if body.strip():
+                any_content = True
+                d, r = _parse_body(body, name, n_cols, line, is_last)
+                datas.append(d)
+                rows.append(r)
+            line += body.count("\n")
+            offset += len(data_bytes)
+        if is_last:
+            break
+    if not any_content:
+        raise CsvFormatError(name, 2, "no frames (the file has only a header)")
+    data = np.concatenate(datas) if len(datas) > 1 else datas[0]
+    del datas
+    return _frames_from_array(data, np.concatenate(rows), cols, name)
 
 
 def _frames_from_array(

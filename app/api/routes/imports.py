@@ -17,13 +17,14 @@ from __future__ import annotations
 
 import json
 from functools import partial
-from typing import Annotated, Any
+from typing import Annotated, Any, BinaryIO
 
 from fastapi import APIRouter, File, Form, Header, Request, UploadFile
 from fastapi.responses import JSONResponse
 
 from app.api.deps import DbSession, Operator
 from app.api.errors import ApiError, not_found
+from app.api.openapi import errors
 from app.api.routes.sessions import session_out
 from app.api.schemas import FreeObject, Method, SessionOut
 from app.storage import repository as repo
@@ -32,6 +33,8 @@ from app.storage.models import Device, QASession
 router = APIRouter(tags=["imports"])
 FORMATS = ("trackqa", "plus", "alignrt", "csv")
 MAX_KEY_LENGTH = 200
+#: A protocol has at most a few thousand poses; a bigger poses.csv is not one.
+MAX_POSES_BYTES = 4 * 1024 * 1024
 
 
 def _text_field(value: str | None, what: str, max_length: int = 300) -> str | None:
@@ -97,7 +100,10 @@ def _existing(db: DbSession, device_id: int, key: str) -> JSONResponse | None:
     response_model=SessionOut,
     status_code=201,
     summary="Import a recorded session and analyse it",
-    responses={200: {"description": "a retry with a known Idempotency-Key: the first session"}},
+    responses={
+        200: {"description": "a retry with a known Idempotency-Key: the first session"},
+        **errors(s413="The upload, or its poses.csv, exceeds the size limit"),
+    },
 )
 async def import_session(
     device_id: int,
@@ -122,8 +128,12 @@ async def import_session(
     if fmt not in FORMATS:
         raise ApiError(422, f"unknown format {format!r}; expected one of {', '.join(FORMATS)}")
     key = _text_field(idempotency_key, "Idempotency-Key", MAX_KEY_LENGTH)
-    poses_raw = await poses.read()
-    frames_raw = await frames.read()
+    poses_raw = await poses.read(MAX_POSES_BYTES + 1)
+    if len(poses_raw) > MAX_POSES_BYTES:
+        raise ApiError(413, f"poses.csv is larger than {MAX_POSES_BYTES} bytes", "file_too_large")
+    # The project's frames.csv is parsed from the spooled upload a chunk at a time; the
+    # other formats are read whole (within the upload limit).
+    frames_raw: bytes | BinaryIO = frames.file if fmt == "trackqa" else await frames.read()
     return await run_in_threadpool(
         _import,
         request,
@@ -149,17 +159,17 @@ async def import_session(
 def _parse(
     fmt: str,
     poses_file: tuple[str, bytes],
-    frames_file: tuple[str, bytes],
+    frames_file: tuple[str, Any],
     opts: dict[str, Any],
     device: Device,
 ) -> tuple[Any, Any]:
     from app.importers import ImportFormatError, import_frames
-    from app.importers.csvfiles import CsvFormatError, parse_frames_csv, parse_poses_csv
+    from app.importers.csvfiles import CsvFormatError, parse_frames_csv_file, parse_poses_csv
 
     try:
         pose_table = parse_poses_csv(poses_file[1], name=poses_file[0])
         if fmt == "trackqa":
-            frame_set = parse_frames_csv(frames_file[1], name=frames_file[0])
+            frame_set = parse_frames_csv_file(frames_file[1], name=frames_file[0])
         else:
             frame_set = import_frames(
                 fmt,
@@ -182,7 +192,7 @@ def _import(
     key: str | None,
     fmt: str,
     poses_file: tuple[str, bytes],
-    frames_file: tuple[str, bytes],
+    frames_file: tuple[str, Any],
     opts: dict[str, Any],
 ) -> Any:
     from app.jobs.worker import import_session
