@@ -16,12 +16,14 @@ from typing import Any, Literal
 
 from fastapi import APIRouter, Request
 from pydantic import BaseModel, ConfigDict, Field
+from starlette.concurrency import run_in_threadpool
 
-from app.api.deps import DbSession, Operator, audit
+from app.api.deps import DbSession, Operator
 from app.api.errors import ApiError, not_found
 from app.api.openapi import errors
 from app.hardware.trackers.push import MAX_BUFFERED_FRAMES, PushHub
 from app.importers.push import MAX_FRAMES
+from app.storage.audit import audit
 from app.storage.models import Device
 
 router = APIRouter(tags=["push"])
@@ -109,10 +111,17 @@ async def push_frames(
     except OverflowError as exc:
         raise ApiError(429, str(exc), "too_many_frames") from None
     n_invalid = int((~frames.valid).sum())
-    if waiting == len(frames):
-        # Audit the first batch after a read, not every batch of a 60 Hz stream.
-        audit(db, user, "device.push", "device", device_id, n_frames=len(frames))
-        db.commit()
+    # Every batch is audited: who sent which frames into the record, and when. The commit
+    # waits for the audit chain's lock, so it runs off the event loop.
+    detail = {
+        "n_frames": len(frames),
+        "n_invalid": n_invalid,
+        "first_t_s": float(frames.t_s[0]),
+        "last_t_s": float(frames.t_s[-1]),
+        "waiting": waiting,
+    }
+    audit(db, "device.push", "device", device_id, user_id=user.id, detail=detail)
+    await run_in_threadpool(db.commit)
     return {
         "accepted": len(frames),
         "invalid": n_invalid,
