@@ -30,6 +30,7 @@ _PAGE = f"""<!doctype html>
   <link rel="icon" href="{DOCS_PATH}/assets/favicon-32x32.png">
 </head>
 <body>
+  <noscript><p><a href="{OPENAPI_URL}">The OpenAPI schema (JSON)</a></p></noscript>
   <div id="swagger-ui"></div>
   <script src="{DOCS_PATH}/assets/swagger-ui-bundle.js"></script>
   <script src="{DOCS_PATH}/init.js"></script>

@@ -141,6 +141,7 @@ def test_api_docs_are_served_without_a_cdn_or_inline_script(api: Api) -> None:
     assert "<script>" not in html  # every script has a src
     srcs = [part.split('"', 1)[0] for part in html.split('src="')[1:]]
     hrefs = [part.split('"', 1)[0] for part in html.split('href="')[1:]]
+    hrefs.remove("/api/v1/openapi.json")
     assert len(srcs) == 2
     for url in srcs + hrefs:
         assert url.startswith("/api/v1/docs/")
