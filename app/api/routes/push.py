@@ -21,6 +21,7 @@ from starlette.concurrency import run_in_threadpool
 from app.api.deps import DbSession, Operator
 from app.api.errors import ApiError, not_found
 from app.api.openapi import errors
+from app.api.schemas import Id
 from app.hardware.trackers.push import MAX_BUFFERED_FRAMES, PushHub
 from app.importers.push import MAX_FRAMES
 from app.storage.audit import audit
@@ -86,7 +87,7 @@ def get_hub(request: Request) -> PushHub:
     ),
 )
 async def push_frames(
-    device_id: int, request: Request, db: DbSession, user: Operator
+    device_id: Id, request: Request, db: DbSession, user: Operator
 ) -> dict[str, Any]:
     from app.importers import ImportFormatError
     from app.importers.push import parse_push_batch

@@ -24,14 +24,16 @@ from app.api.errors import ApiError, not_found
 from app.api.openapi import errors
 from app.api.routes._crud import MAX_LIMIT
 from app.api.schemas import (
+    Id,
+    Offset,
     Page,
-    QueryTime,
     ReanalyzeIn,
     ResultOut,
     ResultSummaryOut,
     SessionCreate,
     SessionOut,
     SessionStatus,
+    Timestamp,
 )
 from app.storage import repository as repo
 from app.storage.audit import audit
@@ -99,8 +101,13 @@ def create_session(body: SessionCreate, request: Request, db: DbSession, user: O
 
     if db.get(Device, body.device_id) is None:
         raise ApiError(422, f"device {body.device_id} does not exist", "validation_error")
-    if db.get(Phantom, body.phantom_id) is None:
+    phantom = db.get(Phantom, body.phantom_id)
+    if phantom is None:
         raise ApiError(422, f"phantom {body.phantom_id} does not exist", "validation_error")
+    # Checked again: the allow-list may have shrunk since the phantom was registered.
+    from app.api.routes.phantoms import check_port_url
+
+    check_port_url(request, phantom.port_url, f"phantom {phantom.id} port_url")
     worker = _worker(request)
     try:
         sess = worker.start_acquisition(
@@ -125,14 +132,14 @@ def create_session(body: SessionCreate, request: Request, db: DbSession, user: O
 def list_sessions(
     db: DbSession,
     _: Viewer,
-    device_id: int | None = Query(default=None, ge=1),
-    phantom_id: int | None = Query(default=None, ge=1),
+    device_id: Id | None = None,
+    phantom_id: Id | None = None,
     status: Annotated[list[SessionStatus] | None, Query()] = None,
     source: Annotated[str | None, Query(pattern="^(acquisition|import)$")] = None,
-    from_: Annotated[QueryTime | None, Query(alias="from")] = None,
-    to: QueryTime | None = None,
+    from_: Annotated[Timestamp | None, Query(alias="from")] = None,
+    to: Timestamp | None = None,
     limit: int = Query(default=50, ge=1, le=MAX_LIMIT),
-    offset: int = Query(default=0, ge=0),
+    offset: Offset = 0,
 ) -> dict[str, Any]:
     """Filters: device, phantom, status (repeatable), source, ``from`` ≤ created < ``to``."""
     page = repo.list_sessions(
@@ -155,7 +162,7 @@ def list_sessions(
 
 
 @router.get("/{session_id}", response_model=SessionOut, summary="Status and progress")
-def get_session(session_id: int, db: DbSession, _: Viewer) -> Any:
+def get_session(session_id: Id, db: DbSession, _: Viewer) -> Any:
     return session_out(db, [get_session_or_404(db, session_id)])[0]
 
 
@@ -165,7 +172,7 @@ def get_session(session_id: int, db: DbSession, _: Viewer) -> Any:
     summary="Stop safely, keep data",
     responses=errors(503, s409="The session has already finished"),
 )
-def abort_session(session_id: int, request: Request, db: DbSession, user: Operator) -> Any:
+def abort_session(session_id: Id, request: Request, db: DbSession, user: Operator) -> Any:
     """Stops the phantom; the frames recorded so far stay with the session (``aborted``)."""
     get_session_or_404(db, session_id)
     worker = _worker(request)
@@ -239,9 +246,7 @@ async def _events(request: Request, session_id: int, subscription: Any) -> Async
     response_class=StreamingResponse,
     responses={200: {"content": {"text/event-stream": {}}}, **errors(503)},
 )
-def session_events(
-    session_id: int, request: Request, db: DbSession, _: Viewer
-) -> StreamingResponse:
+def session_events(session_id: Id, request: Request, db: DbSession, _: Viewer) -> StreamingResponse:
     """``event: progress`` (``phase``, ``k`` of ``n``, ``pose_id``, ``eta_s``,
     ``elapsed_s``) while it runs, ``event: status`` on each status change, and a final
     ``event: status`` (``completed``/``failed``/``aborted``/``interrupted`` with ``reason``,
@@ -260,7 +265,7 @@ def session_events(
 
 
 @router.get("/{session_id}/result", summary="The current result document")
-def get_result(session_id: int, db: DbSession, _: Viewer) -> dict[str, Any]:
+def get_result(session_id: Id, db: DbSession, _: Viewer) -> dict[str, Any]:
     """The same JSON document as ``trackqa analyze --json``."""
     sess = get_session_or_404(db, session_id)
     res = repo.current_result(db, session_id)
@@ -278,13 +283,13 @@ def get_result(session_id: int, db: DbSession, _: Viewer) -> dict[str, Any]:
     response_model=list[ResultSummaryOut],
     summary="Every analysis of this session, oldest first",
 )
-def list_results(session_id: int, db: DbSession, _: Viewer) -> list[AnalysisResult]:
+def list_results(session_id: Id, db: DbSession, _: Viewer) -> list[AnalysisResult]:
     get_session_or_404(db, session_id)
     return repo.list_results(db, session_id)
 
 
 @router.get("/{session_id}/results/{result_id}", response_model=ResultOut, summary="One analysis")
-def get_one_result(session_id: int, result_id: int, db: DbSession, _: Viewer) -> AnalysisResult:
+def get_one_result(session_id: Id, result_id: Id, db: DbSession, _: Viewer) -> AnalysisResult:
     res = db.get(AnalysisResult, result_id)
     if res is None or res.session_id != session_id:
         raise not_found(f"result of session {session_id}", result_id)
@@ -299,7 +304,7 @@ def get_one_result(session_id: int, result_id: int, db: DbSession, _: Viewer) ->
     responses=errors(s409="The session is still running"),
 )
 def reanalyze(
-    session_id: int, db: DbSession, user: Physicist, body: ReanalyzeIn | None = None
+    session_id: Id, db: DbSession, user: Physicist, body: ReanalyzeIn | None = None
 ) -> AnalysisResult:
     body = body or ReanalyzeIn()
     sess = get_session_or_404(db, session_id)
@@ -380,7 +385,7 @@ def _frames_csv_stream(database: Any, block_ids: list[int], optional: tuple[str,
     responses={200: {"content": {"text/csv": {}}}},
     summary="Every raw tracker frame, as frames.csv (streamed)",
 )
-def export_frames(session_id: int, request: Request, db: DbSession, _: Viewer) -> StreamingResponse:
+def export_frames(session_id: Id, request: Request, db: DbSession, _: Viewer) -> StreamingResponse:
     get_session_or_404(db, session_id)
     block_ids, optional = _frame_blocks(db, session_id)
     db.close()  # give the connection back: each block is read with a connection of its own
@@ -397,7 +402,7 @@ def export_frames(session_id: int, request: Request, db: DbSession, _: Viewer) -
     responses={200: {"content": {"text/csv": {}}}},
     summary="The phantom poses and dwell windows, as poses.csv",
 )
-def export_poses(session_id: int, db: DbSession, _: Viewer) -> PlainTextResponse:
+def export_poses(session_id: Id, db: DbSession, _: Viewer) -> PlainTextResponse:
     """Text cells a spreadsheet would run as a formula (``=``, ``+``, ``-``, ``@``, tab, CR
     first) are prefixed with ``'``; numbers are written as numbers."""
     from app.importers.csvfiles import poses_csv_text

@@ -13,6 +13,8 @@ from app.api.errors import ApiError
 from app.api.openapi import errors
 from app.api.routes._crud import MAX_LIMIT, commit_or_409, get_or_404, paginate
 from app.api.schemas import (
+    Id,
+    Offset,
     Page,
     TokenCreated,
     TokenIn,
@@ -34,7 +36,7 @@ def list_users(
     db: DbSession,
     _: Admin,
     limit: int = Query(default=100, ge=1, le=MAX_LIMIT),
-    offset: int = Query(default=0, ge=0),
+    offset: Offset = 0,
 ) -> dict[str, Any]:
     return paginate(db, select(User).order_by(User.name), limit, offset)
 
@@ -80,7 +82,7 @@ def create_user(body: UserIn, db: DbSession, admin: Admin) -> UserCreated:
     summary="Change a role or disable",
     responses=errors(s409="An admin cannot demote or disable themselves"),
 )
-def update_user(user_id: int, body: UserPatch, db: DbSession, admin: Admin) -> User:
+def update_user(user_id: Id, body: UserPatch, db: DbSession, admin: Admin) -> User:
     user = get_or_404(db, User, user_id, "user")
     changes = body.model_dump(exclude_unset=True)
     if user.id == admin.id and (
@@ -98,10 +100,10 @@ def update_user(user_id: int, body: UserPatch, db: DbSession, admin: Admin) -> U
 def list_tokens(
     db: DbSession,
     _: Admin,
-    user_id: int | None = Query(default=None, ge=1),
+    user_id: Id | None = None,
     include_revoked: bool = False,
     limit: int = Query(default=100, ge=1, le=MAX_LIMIT),
-    offset: int = Query(default=0, ge=0),
+    offset: Offset = 0,
 ) -> dict[str, Any]:
     q = select(ApiToken).where(ApiToken.kind == "api").order_by(ApiToken.id)
     if user_id is not None:
@@ -140,7 +142,7 @@ def create_token(body: TokenIn, db: DbSession, admin: Admin) -> TokenCreated:
     summary="Revoke a token",
     responses=errors(s409="The token authenticates this very request; log out instead"),
 )
-def revoke_token(token_id: int, request: Request, db: DbSession, admin: Admin) -> Response:
+def revoke_token(token_id: Id, request: Request, db: DbSession, admin: Admin) -> Response:
     tok = get_or_404(db, ApiToken, token_id, "token")
     if tok.id == getattr(request.state, "token_id", None):
         # An admin revoking their own credential mid-request locks themselves out.
