@@ -128,10 +128,10 @@ Version = Annotated[int, Field(ge=1, le=MAX_ID)]
 
 #: A clean string for a query or path parameter (a NUL reached PostgreSQL as a 500); give
 #: its length with ``Query(max_length=...)``.
-SafeText = Annotated[str, AfterValidator(check_text)]
+SafeText = Annotated[str, AfterValidator(check_text), _TEXT_SCHEMA]
 #: A catalogue name in a path.
 NameParam = Annotated[
-    str, StringConstraints(min_length=1, max_length=100), AfterValidator(check_text)
+    str, StringConstraints(min_length=1, max_length=100), AfterValidator(check_text), _TEXT_SCHEMA
 ]
 
 
@@ -420,7 +420,10 @@ class AuditOut(Out):
 
 class LoginIn(Strict):
     token: Annotated[
-        str, StringConstraints(min_length=1, max_length=200), AfterValidator(check_text)
+        str,
+        StringConstraints(min_length=1, max_length=200),
+        AfterValidator(check_text),
+        _TEXT_SCHEMA,
     ]
 
 

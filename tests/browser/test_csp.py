@@ -1,0 +1,111 @@
+"""The Content-Security-Policy holds in real Chromium, and the pages still work under it.
+
+A fresh browser context (with the dashboard's cookie) records every CSP violation the page
+reports (``securitypolicyviolation`` events and console messages) and every request, while
+it visits each page, draws plots and opens the API docs. Nothing may be refused, nothing
+may be fetched from another origin, and no plot toolbar may offer to send data away.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+import pytest
+
+from tests.browser.conftest import Dashboard, wait_for_demo
+
+pytestmark = pytest.mark.browser
+
+_RECORD_VIOLATIONS = """
+window.__csp = [];
+document.addEventListener("securitypolicyviolation", (e) => {
+  window.__csp.push(`${e.violatedDirective} ${e.blockedURI} ${e.sourceFile}:${e.lineNumber}`);
+});
+"""
+
+
+@pytest.fixture(scope="module")
+def guarded(dash: Dashboard, browser: object) -> Iterator[dict[str, object]]:
+    context = browser.new_context(viewport={"width": 1280, "height": 800})
+    context.add_cookies(dash.context.cookies())
+    context.add_init_script(_RECORD_VIOLATIONS)
+    page = context.new_page()
+    page.set_default_timeout(30_000)
+    seen: dict[str, object] = {"page": page, "requests": [], "console": [], "responses": []}
+    page.on("request", lambda r: seen["requests"].append(r.url))  # type: ignore[union-attr]
+    page.on("console", lambda m: seen["console"].append(m.text))  # type: ignore[union-attr]
+    page.on("response", lambda r: seen["responses"].append(r))  # type: ignore[union-attr]
+    try:
+        yield seen
+    finally:
+        context.close()
+
+
+def _violations(page: object, console: list[str]) -> list[str]:
+    events = page.evaluate("window.__csp || []")
+    logged = [c for c in console if "Content Security Policy" in c or "Content-Security" in c]
+    return [*events, *logged]
+
+
+def test_pages_work_under_the_csp_with_no_violation(dash: Dashboard, guarded: dict) -> None:
+    page = guarded["page"]
+    base = dash.server.base_url
+    devices = wait_for_demo(dash)
+    done = dash.api("sessions?status=completed&limit=1")["items"]
+    assert done, "the demo has completed sessions"
+    response = page.goto(f"{base}/#/")
+    csp = response.headers["content-security-policy"]
+    assert "script-src 'self'" in csp and "frame-ancestors 'none'" in csp
+    assert response.headers["referrer-policy"] == "no-referrer"
+    page.wait_for_selector(".card[data-device-id]")
+    page.goto(f"{base}/#/devices/{devices[0]['id']}/trends")
+    page.wait_for_function("document.querySelectorAll('.trend-plot[data-points]').length > 0")
+    page.goto(f"{base}/#/sessions/{done[0]['id']}")
+    page.wait_for_function("document.getElementById('plot3d')?.data")
+    for where in ("/admin", "/import", "/run"):
+        page.goto(f"{base}/#{where}")
+        page.wait_for_selector("main h1, main h2")
+    assert _violations(page, guarded["console"]) == []
+    foreign = [u for u in guarded["requests"] if not u.startswith((base, "data:", "blob:"))]
+    assert foreign == []
+
+
+def test_plot_toolbars_offer_no_cloud_button(dash: Dashboard, guarded: dict) -> None:
+    page = guarded["page"]
+    devices = wait_for_demo(dash)
+    page.goto(f"{dash.server.base_url}/#/devices/{devices[0]['id']}/trends")
+    page.wait_for_function("document.querySelectorAll('.trend-plot[data-points]').length > 0")
+    page.hover(".trend-plot")
+    page.wait_for_selector(".modebar-btn", state="attached")
+    titles = page.evaluate(
+        "[...document.querySelectorAll('.modebar-btn')].map(b => b.getAttribute('data-title'))"
+    )
+    assert titles, "the modebar is there"
+    assert any("png" in (t or "").lower() for t in titles)  # local download stays
+    for t in titles:
+        low = (t or "").lower()
+        assert "cloud" not in low and "chart studio" not in low and "edit" not in low, t
+    assert page.locator(".modebar-btn--logo, a[href*='plotly.com']").count() == 0
+    assert page.locator("[data-attr='sendDataToCloud'], [data-val='sendDataToCloud']").count() == 0
+    # every plot on the page was drawn with the same config
+    configs = page.evaluate(
+        "[...document.querySelectorAll('.js-plotly-plot')].map(p => ({"
+        " cloud: p._context.showSendToCloud, studio: p._context.showEditInChartStudio,"
+        " logo: p._context.displaylogo }))"
+    )
+    assert configs and all(c == {"cloud": False, "studio": False, "logo": False} for c in configs)
+
+
+def test_api_docs_render_offline_under_the_csp(dash: Dashboard, guarded: dict) -> None:
+    page = guarded["page"]
+    base = dash.server.base_url
+    before = len(guarded["requests"])
+    response = page.goto(f"{base}/api/v1/docs")
+    assert "script-src 'self'" in response.headers["content-security-policy"]
+    page.wait_for_selector(".swagger-ui .info .title", timeout=30_000)
+    assert "trackqa" in page.locator(".swagger-ui .info .title").inner_text()
+    page.wait_for_selector(".opblock-tag", timeout=30_000)
+    assert page.locator(".opblock").count() >= 40
+    new = guarded["requests"][before:]
+    assert new and all(u.startswith(base) or u.startswith("data:") for u in new), new
+    assert _violations(page, guarded["console"]) == []
