@@ -10,10 +10,10 @@ passes), then:
 * one export, and 4 exports in parallel (``GET /sessions/{id}/frames.csv``);
 * 8 anonymous 20 MB uploads: how long until each 401, and how much body was sent.
 
-Figures are ratios in this run: the peak growth over the idle server's RSS, divided by the
-file size (per client for the parallel cases). Streaming keeps them well below 1 and about
-flat in the number of clients. ``TRACKQA_BENCH_SERVER_PYTHONPATH`` runs another checkout's
-server (to compare with an older version).
+Figures are ratios in this run: the peak growth over the server's RSS just before the
+scenario, divided by the file size (per client for the parallel cases). Streaming keeps
+the export's about flat in the number of clients. ``TRACKQA_BENCH_SERVER_PYTHONPATH``
+runs another checkout's server (to compare with an older version).
 """
 
 from __future__ import annotations
@@ -81,6 +81,14 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
+#: ``trackqa`` as this interpreter runs it (PYTHONPATH may point at another checkout).
+TRACKQA = [
+    sys.executable,
+    "-c",
+    "import sys; from app.cli import main; sys.exit(main(sys.argv[1:]))",
+]
+
+
 def _start(tmp: Path) -> tuple[subprocess.Popen[bytes], str, str]:
     db_url = f"sqlite:///{tmp / 'bench.db'}"
     port = _free_port()
@@ -89,16 +97,16 @@ def _start(tmp: Path) -> tuple[subprocess.Popen[bytes], str, str]:
     other = os.environ.get("TRACKQA_BENCH_SERVER_PYTHONPATH")
     if other:
         env["PYTHONPATH"] = other
-    out = subprocess.run([sys.executable, "-m", "app.cli", "user", "add", "bench", "--role",
+    out = subprocess.run([*TRACKQA, "user", "add", "bench", "--role",
                           "admin", "--db", db_url], capture_output=True, text=True, env=env,
                          cwd=tmp)  # fmt: skip
-    lines = (out.stdout + out.stderr).strip().splitlines()
+    lines = out.stdout.strip().splitlines()
     token = lines[-1].strip() if lines else ""
     if not token.startswith("tqa_"):
         raise RuntimeError(f"no token issued: {out.stdout} {out.stderr}")
     log = (tmp / "serve.log").open("wb")
     proc = subprocess.Popen(
-        [sys.executable, "-m", "app.cli", "serve", "--port", str(port), "--db", db_url],
+        [*TRACKQA, "serve", "--port", str(port), "--db", db_url],
         env=env, cwd=tmp, stdout=log, stderr=subprocess.STDOUT,
     )  # fmt: skip
     base = f"http://127.0.0.1:{port}"
@@ -126,10 +134,13 @@ def _parallel(n: int, fn: Any) -> list[Any]:
 
 
 def _peak(pid: int, base_kib: int, fn: Any) -> tuple[float, Any]:
-    """Peak RSS growth (MiB) over the idle baseline while ``fn`` runs."""
+    """Peak RSS growth (MiB) while ``fn`` runs, over the RSS just before it (memory an
+    earlier scenario left allocated is not counted again)."""
+    time.sleep(0.5)
+    before = _rss_kib(pid, "VmRSS")
     _reset_peak(pid)
     result = fn()
-    return (_rss_kib(pid, "VmHWM") - base_kib) / 1024.0, result
+    return (_rss_kib(pid, "VmHWM") - before) / 1024.0, result
 
 
 def _anonymous_upload(base: str, size: int) -> tuple[float, int]:

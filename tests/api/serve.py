@@ -28,7 +28,13 @@ def free_port() -> int:
 
 def trackqa_command() -> list[str]:
     script = Path(sys.executable).with_name("trackqa")
-    return [str(script)] if script.exists() else [sys.executable, "-m", "app.cli"]
+    if script.exists():
+        return [str(script)]
+    return [
+        sys.executable,
+        "-c",
+        "import sys; from app.cli import main; sys.exit(main(sys.argv[1:]))",
+    ]
 
 
 @dataclass
