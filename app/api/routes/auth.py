@@ -14,6 +14,7 @@ from sqlalchemy import update
 
 from app.api.deps import COOKIE_NAME, CurrentUser, DbSession, find_token
 from app.api.errors import ApiError
+from app.api.openapi import errors
 from app.api.schemas import LoginIn, MeOut
 from app.api.tokens import issue_token
 from app.storage.audit import audit
@@ -32,7 +33,12 @@ def _refuse_login(db: DbSession, request: Request, reason: str, **detail: object
     return ApiError(401, "invalid, expired, revoked or already used token", "invalid_token")
 
 
-@router.post("/login", response_model=MeOut, summary="Trade a login or API token for a cookie")
+@router.post(
+    "/login",
+    response_model=MeOut,
+    summary="Trade a login or API token for a cookie",
+    responses=errors(s401="The token is invalid, expired, revoked or already used"),
+)
 def login(body: LoginIn, request: Request, response: Response, db: DbSession) -> MeOut:
     tok = find_token(db, body.token, ("login", "api"))
     if tok is None:
