@@ -24,7 +24,8 @@ machine shared with other work it is steadier than the latency.
 
 ``python -m bench load`` runs only this benchmark. ``TRACKQA_BENCH_LOAD_S`` sets the
 seconds per measurement (default 2). ``TRACKQA_BENCH_APP_DIR`` serves another checkout
-of the project (e.g. an older revision, for a before/after comparison on one database).
+of the project (e.g. an older revision, for a before/after comparison on one database);
+``TRACKQA_BENCH_UVICORN_ARGS`` adds uvicorn options (e.g. ``--http h11 --loop asyncio``).
 """
 
 from __future__ import annotations
@@ -281,11 +282,15 @@ def _serve_command(port: int, workers: int) -> list[str]:
         [str(trackqa), "serve", "--help"], capture_output=True, text=True, timeout=60
     ).stdout
     if "--workers" in help_text:
-        return [str(trackqa), "serve", "--port", str(port), "--workers", str(workers)]
+        return [
+            str(trackqa), "serve", "--port", str(port), "--workers", str(workers),
+            "--log-level", "info",
+        ]  # fmt: skip
     return [
         sys.executable, "-m", "uvicorn", "--factory", "app.api:create_app",
         "--host", "127.0.0.1", "--port", str(port), "--workers", str(workers),
         "--no-access-log", "--log-level", "info",
+        *os.environ.get("TRACKQA_BENCH_UVICORN_ARGS", "").split(),
     ]  # fmt: skip
 
 

@@ -53,7 +53,7 @@ def resolve_url(url: str | None = None) -> str:
     return url
 
 
-_SURROGATE_ESCAPE_RE = re.compile(r"\\u[dD][89abAB]")
+SURROGATE_ESCAPE_RE = re.compile(r"\\u[dD][89abAB]")
 
 
 def _scrub(value: Any) -> Any:
@@ -77,7 +77,7 @@ def safe_json_loads(text: str | bytes) -> Any:
     if isinstance(text, bytes):
         text = text.decode("utf-8", "replace")
     value = json.loads(text)
-    return _scrub(value) if _SURROGATE_ESCAPE_RE.search(text) else value
+    return _scrub(value) if SURROGATE_ESCAPE_RE.search(text) else value
 
 
 def _lenient_text(raw: bytes) -> str:

@@ -31,6 +31,7 @@ from app import __version__
 from app.core.data import FrameSet, PoseTable
 from app.core.protocols import BUILTIN_PROTOCOLS, Protocol, ProtocolError
 from app.storage.audit import audit, document_sha256
+from app.storage.db import SURROGATE_ESCAPE_RE, safe_json_loads
 from app.storage.models import (
     ACTIVE_STATUSES,
     SESSION_SOURCES,
@@ -713,6 +714,8 @@ def current_document_json(s: Session, session_id: int) -> str | None:
     if row is None:
         return None
     text, sha = row[0].strip(), row[1]
+    if SURROGATE_ESCAPE_RE.search(text):  # read as the ORM would: U+FFFD for lone ones
+        return json.dumps({**safe_json_loads(text), "content_sha256": sha})
     if '"content_sha256"' not in text and text.endswith("}"):
         inner = text[:-1].rstrip()
         comma = "" if inner.endswith("{") else ", "
@@ -948,7 +951,7 @@ def trends(
         tol, act = snapshots[(pname, pversion)]
         conditions = decoded.get(conditions_text)
         if conditions is None:
-            conditions = decoded[conditions_text] = json.loads(conditions_text or "{}") or {}
+            conditions = decoded[conditions_text] = safe_json_loads(conditions_text or "{}") or {}
         trend.points.append(
             TrendPoint(
                 session_id=sid,

@@ -46,9 +46,13 @@ def test_the_served_text_is_the_document_with_its_stored_hash(db: Database) -> N
         _raw_result(s, no_hash, doc, None)
         empty = _session(s, dev)
         _raw_result(s, empty, {}, "01" * 32)
+        # What an older version could store: a lone surrogate escape, unencodable text.
+        surrogate = _session(s, dev)
+        bad = {**doc, "verdict": {**doc["verdict"], "reasons": [{"message": "x\ud800"}]}}
+        _raw_result(s, surrogate, bad, "23" * 32)
         missing = _session(s, dev)
     with db.session() as s:
-        for sid in (fresh, older, tampered, no_hash, empty):
+        for sid in (fresh, older, tampered, no_hash, empty, surrogate):
             res = repo.current_result(s, sid)
             assert res is not None
             text = repo.current_document_json(s, sid)
@@ -60,5 +64,8 @@ def test_the_served_text_is_the_document_with_its_stored_hash(db: Database) -> N
         assert json.loads(repo.current_document_json(s, tampered) or "")["content_sha256"] == (
             "ef" * 32
         )
+        served = repo.current_document_json(s, surrogate) or ""
+        served.encode("utf-8")  # sendable
+        assert json.loads(served)["verdict"]["reasons"] == [{"message": "x\ufffd"}]
         assert repo.current_document_json(s, missing) is None
         assert repo.current_document_json(s, 10_000) is None
