@@ -40,6 +40,8 @@ class Settings(BaseSettings):
     cookie_secure: bool = False
     #: Lifetime of the browser session cookie, in seconds.
     cookie_max_age_s: int = Field(default=12 * 3600, gt=0)
+    #: The site (hospital, department) named on every session report.
+    site_name: str = Field(default="", max_length=200)
     #: Start the background session worker (tests of the pure API may turn it off).
     start_worker: bool = True
 

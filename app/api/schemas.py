@@ -71,6 +71,7 @@ Role = Literal["viewer", "operator", "physicist", "admin"]
 DeviceKind = Literal["ir", "surface"]
 Method = Literal["joint", "sequential"]
 Reference = Literal["achieved", "intended"]
+ReviewState = Literal["unreviewed", "approved", "rejected"]
 SessionStatus = Literal[
     "queued", "running", "analyzing", "completed", "failed", "aborted", "interrupted"
 ]
@@ -226,6 +227,53 @@ class SessionOut(Out):
     requested_by_name: str | None = None
     verdict: str | None = None
     result_id: int | None = None
+    #: the current result's review state; null while the session has no result
+    review: ReviewState | None = None
+    reviewed_by_name: str | None = None
+    reviewed_at: dt.datetime | None = None
+
+
+def _no_surrogates(value: str) -> str:
+    bad = next((c for c in value if 0xD800 <= ord(c) <= 0xDFFF), None)
+    if bad is not None:
+        raise ValueError(f"unpaired surrogate U+{ord(bad):04X} is not allowed")
+    return value
+
+
+#: Free text of a review: bounded, no control characters but tab/newline, no surrogates.
+ReviewText = Annotated[
+    str,
+    StringConstraints(strip_whitespace=True, max_length=2000),
+    AfterValidator(_no_control_chars),
+    AfterValidator(_no_surrogates),
+]
+
+
+class ReviewIn(Strict):
+    decision: Literal["approve", "reject"]
+    comment: ReviewText = Field(default="", description="required when rejecting")
+    result_id: int | None = Field(
+        default=None, ge=1, description="the result you reviewed; 409 if it is no longer current"
+    )
+
+
+class CommentIn(Strict):
+    comment: ReviewText
+    result_id: int | None = Field(default=None, ge=1)
+
+
+class ReviewOut(Out):
+    id: int
+    result_id: int
+    session_id: int
+    user_id: int
+    user_name: str
+    user_role: str
+    decision: str
+    comment: str
+    own_work: bool
+    result_sha256: str | None
+    at: dt.datetime
 
 
 class ResultSummaryOut(Out):
@@ -261,6 +309,9 @@ class UserIn(Strict):
 class UserPatch(Strict):
     role: Role | None = None
     active: bool | None = None
+    may_approve_own: bool | None = Field(
+        default=None, description="may approve sessions this user ran (off by default)"
+    )
 
 
 class UserOut(Out):
@@ -268,6 +319,7 @@ class UserOut(Out):
     name: str
     role: str
     active: bool
+    may_approve_own: bool = False
     created_at: dt.datetime
 
 

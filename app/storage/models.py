@@ -32,6 +32,7 @@ from sqlalchemy import (
     Text,
     UniqueConstraint,
     event,
+    text,
 )
 from sqlalchemy.engine import Dialect
 from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, relationship
@@ -56,6 +57,10 @@ SESSION_STATUSES = (
 ACTIVE_STATUSES = ("queued", "running", "analyzing")
 SESSION_SOURCES = ("acquisition", "import")
 VERDICT_STATUSES = ("ok", "tolerance", "action")
+#: What a review record says: a sign-off (approve or reject) or a note appended later.
+REVIEW_DECISIONS = ("approve", "reject", "comment")
+#: A session's review state, derived from its current result's sign-off.
+REVIEW_STATES = ("unreviewed", "approved", "rejected")
 
 # Deterministic constraint names, so that migrations can address them on every dialect.
 NAMING_CONVENTION = {
@@ -124,6 +129,11 @@ class User(Base):
     role: Mapped[str] = mapped_column(String(20))
     active: Mapped[bool] = mapped_column(Boolean, default=True)
     created_at: Mapped[dt.datetime] = _created()
+    #: May sign off (approve) a session this user ran or a result this user produced.
+    #: Off by default: QA is checked by a second person unless an admin allows otherwise.
+    may_approve_own: Mapped[bool] = mapped_column(
+        Boolean, default=False, server_default=text("false")
+    )
 
     tokens: Mapped[list[ApiToken]] = relationship(back_populates="user")
 
@@ -368,6 +378,46 @@ class ResultPose(Base):
     result: Mapped[AnalysisResult] = relationship(back_populates="poses")
 
 
+# --------------------------------------------------------------------------- reviews
+
+
+class ResultReview(Base):
+    """One review record of one result: a sign-off (approve/reject) or a later comment.
+
+    Append-only (ORM and triggers). A result has at most one sign-off (a partial unique
+    index); after it the result is locked and only ``comment`` records are added. A
+    re-analysis makes a new result, which starts unreviewed. ``result_sha256`` is the
+    content hash of the document that was signed, so the sign-off names what it covers.
+    """
+
+    __tablename__ = "result_reviews"
+    __table_args__ = (
+        Index("ix_result_reviews_session", "session_id"),
+        Index(
+            "ux_result_reviews_one_signoff",
+            "result_id",
+            unique=True,
+            sqlite_where=text("decision IN ('approve', 'reject')"),
+            postgresql_where=text("decision IN ('approve', 'reject')"),
+        ),
+    )
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    # No ON DELETE action: a reviewed result and a reviewer stay (records are kept).
+    result_id: Mapped[int] = mapped_column(ForeignKey("analysis_results.id"), index=True)
+    session_id: Mapped[int] = mapped_column(ForeignKey("qa_sessions.id"))
+    user_id: Mapped[int] = mapped_column(ForeignKey("users.id"))
+    #: the reviewer's name and role when they signed (users may change later)
+    user_name: Mapped[str] = mapped_column(String(100))
+    user_role: Mapped[str] = mapped_column(String(20))
+    decision: Mapped[str] = mapped_column(String(10))  # approve | reject | comment
+    comment: Mapped[str] = mapped_column(Text, default="")
+    #: the reviewer ran the session or produced the result (allowed by may_approve_own)
+    own_work: Mapped[bool] = mapped_column(Boolean, default=False)
+    result_sha256: Mapped[str | None] = mapped_column(String(64))
+    at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+
+
 # --------------------------------------------------------------------------- audit
 
 
@@ -400,3 +450,14 @@ def _refuse_immutable_changes(session: Session, flush_context: Any, instances: A
     for obj in session.deleted:
         if isinstance(obj, AuditEvent):
             raise ImmutableRowError("the audit log is append-only")
+
+
+@event.listens_for(Session, "before_flush")
+def _refuse_review_changes(session: Session, flush_context: Any, instances: Any) -> None:
+    """Review records are written once: a later word is a new ``comment`` record."""
+    for obj in session.dirty:
+        if isinstance(obj, ResultReview) and session.is_modified(obj):
+            raise ImmutableRowError("review records are never modified; add a comment instead")
+    for obj in session.deleted:
+        if isinstance(obj, ResultReview):
+            raise ImmutableRowError("review records are never deleted")

@@ -352,10 +352,14 @@ def list_sessions(
     since: dt.datetime | None = None,
     until: dt.datetime | None = None,
     source: str | None = None,
+    review: str | None = None,
     limit: int = 50,
     offset: int = 0,
 ) -> Page:
-    """Sessions newest first, filtered; ``since`` is inclusive, ``until`` exclusive."""
+    """Sessions newest first, filtered; ``since`` is inclusive, ``until`` exclusive.
+
+    ``review`` (``unreviewed``, ``approved``, ``rejected``) keeps sessions whose current
+    result is in that review state (see :mod:`app.storage.reviews`)."""
     q = select(QASession)
     if device_id is not None:
         q = q.where(QASession.device_id == device_id)
@@ -375,6 +379,10 @@ def list_sessions(
         q = q.where(QASession.created_at < until)
     if source is not None:
         q = q.where(QASession.source == source)
+    if review is not None:
+        from app.storage.reviews import review_condition
+
+        q = q.where(review_condition(review))
     return _page(s, q, QASession.created_at.desc(), limit, offset, tiebreak=QASession.id.desc())
 
 

@@ -28,12 +28,14 @@ from app.api.schemas import (
     ReanalyzeIn,
     ResultOut,
     ResultSummaryOut,
+    ReviewState,
     SessionCreate,
     SessionOut,
     SessionStatus,
 )
 from app.storage import repository as repo
 from app.storage.models import AnalysisResult, Device, Phantom, QASession, User
+from app.storage.reviews import review_states
 
 router = APIRouter(prefix="/sessions", tags=["sessions"])
 
@@ -59,11 +61,16 @@ def session_out(db: Session, sessions: Sequence[QASession]) -> list[SessionOut]:
     if user_ids:
         rows = db.execute(select(User.id, User.name).where(User.id.in_(user_ids))).all()
         names = {uid: name for uid, name in rows}
+    reviewed = review_states(db, ids)
     out = []
     for s in sessions:
         item = SessionOut.model_validate(s)
         if s.id in current:
             item.result_id, item.verdict = current[s.id]
+        if s.id in reviewed:
+            rs = reviewed[s.id]
+            item.review = rs.state  # type: ignore[assignment]
+            item.reviewed_by_name, item.reviewed_at = rs.by, rs.at
         if s.requested_by_id is not None:
             item.requested_by_name = names.get(s.requested_by_id)
         out.append(item)
@@ -121,12 +128,15 @@ def list_sessions(
     phantom_id: int | None = Query(default=None, ge=1),
     status: Annotated[list[SessionStatus] | None, Query()] = None,
     source: Annotated[str | None, Query(pattern="^(acquisition|import)$")] = None,
+    review: ReviewState | None = None,
     from_: Annotated[dt.datetime | None, Query(alias="from")] = None,
     to: dt.datetime | None = None,
     limit: int = Query(default=50, ge=1, le=MAX_LIMIT),
     offset: int = Query(default=0, ge=0),
 ) -> dict[str, Any]:
-    """Filters: device, phantom, status (repeatable), source, ``from`` ≤ created < ``to``."""
+    """Filters: device, phantom, status (repeatable), source, ``from`` ≤ created < ``to``,
+    and ``review`` (the current result's review state: ``review=unreviewed`` is the queue
+    of results waiting for sign-off)."""
     page = repo.list_sessions(
         db,
         device_id=device_id,
@@ -135,6 +145,7 @@ def list_sessions(
         since=from_,
         until=to,
         source=source,
+        review=review,
         limit=limit,
         offset=offset,
     )

@@ -1,0 +1,138 @@
+"""Review and sign-off of a session's current result, and the session's PDF report.
+
+* ``POST /sessions/{id}/review`` ``{"decision": "approve" | "reject", "comment": "…"}``:
+  physicists and admins; 409 when the current result is already signed (it is locked) or
+  the session has no result; 403 when approving your own session without the user's
+  ``may_approve_own`` permission.
+* ``POST /sessions/{id}/comments``: a note appended to the current result, signed or not
+  (operators and up). Nothing is ever edited.
+* ``GET /sessions/{id}/reviews``: every record of every result, oldest first.
+* ``GET /sessions/{id}/report.pdf``: the report of the current result (see app.reports).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from fastapi import APIRouter, Request, Response
+
+from app.api.deps import DbSession, Operator, Physicist, Viewer
+from app.api.errors import ApiError, not_found
+from app.api.schemas import CommentIn, ReviewIn, ReviewOut
+from app.storage import repository as repo
+from app.storage import reviews
+from app.storage.models import Device, Phantom, QASession, ResultReview, User
+
+router = APIRouter(prefix="/sessions", tags=["review and reports"])
+
+
+def _record(db: DbSession, session_id: int, user: User, decision: str, body: Any) -> Any:
+    try:
+        row = reviews.add_review(
+            db, session_id, user, decision, body.comment, result_id=body.result_id
+        )
+    except repo.NotFoundError:
+        raise not_found("session", session_id) from None
+    except reviews.OwnWorkError as exc:
+        raise ApiError(403, str(exc), "own_session") from None
+    except reviews.LockedError as exc:
+        raise ApiError(409, str(exc), "locked") from None
+    except reviews.NoResultError as exc:
+        raise ApiError(409, str(exc), "no_result") from None
+    except repo.ConflictError as exc:
+        raise ApiError(409, str(exc), "conflict") from None
+    except repo.InvalidError as exc:
+        raise ApiError(422, str(exc), "validation_error") from None
+    db.commit()
+    return row
+
+
+@router.post(
+    "/{session_id}/review",
+    response_model=ReviewOut,
+    status_code=201,
+    summary="Approve or reject the current result (sign-off)",
+)
+def review_session(session_id: int, body: ReviewIn, db: DbSession, user: Physicist) -> Any:
+    """A rejection needs a comment. The signed result is locked; a reanalysis makes a new
+    result that needs its own review."""
+    return _record(db, session_id, user, body.decision, body)
+
+
+@router.post(
+    "/{session_id}/comments",
+    response_model=ReviewOut,
+    status_code=201,
+    summary="Append a comment to the current result",
+)
+def comment_session(session_id: int, body: CommentIn, db: DbSession, user: Operator) -> Any:
+    return _record(db, session_id, user, "comment", body)
+
+
+@router.get(
+    "/{session_id}/reviews",
+    response_model=list[ReviewOut],
+    summary="Every review record of this session's results, oldest first",
+)
+def list_session_reviews(session_id: int, db: DbSession, _: Viewer) -> list[ResultReview]:
+    if db.get(QASession, session_id) is None:
+        raise not_found("session", session_id)
+    return reviews.list_reviews(db, session_id)
+
+
+@router.get(
+    "/{session_id}/report.pdf",
+    response_class=Response,
+    responses={200: {"content": {"application/pdf": {}}}},
+    summary="The session's report as a PDF",
+)
+def session_report(session_id: int, request: Request, db: DbSession, _: Viewer) -> Response:
+    from app.reports.pdf import ReportContext, Review, pdf_bytes
+
+    sess = db.get(QASession, session_id)
+    if sess is None:
+        raise not_found("session", session_id)
+    res = repo.current_result(db, session_id)
+    if res is None:
+        raise ApiError(
+            404, f"session {session_id} has no result yet (status {sess.status})", "no_result"
+        )
+    device = db.get(Device, sess.device_id)
+    phantom = db.get(Phantom, sess.phantom_id) if sess.phantom_id is not None else None
+    operator = db.get(User, sess.requested_by_id) if sess.requested_by_id is not None else None
+    records = [r for r in reviews.list_reviews(db, session_id) if r.result_id == res.id]
+    settings = getattr(request.app.state, "settings", None)
+    document = dict(res.document)
+    stored_hash = getattr(res, "content_sha256", None)
+    if stored_hash and "content_sha256" not in document:
+        document["content_sha256"] = stored_hash
+    ctx = ReportContext(
+        site=getattr(settings, "site_name", "") or "",
+        device=device.name if device else f"device {sess.device_id}",
+        device_kind=device.kind if device else "",
+        vendor_model=" ".join(x for x in (device.vendor, device.model) if x) if device else "",
+        serial=device.serial if device else "",
+        room=device.room if device else "",
+        phantom=phantom.name if phantom else "",
+        session_id=sess.id,
+        result_id=res.id,
+        session_time=sess.started_at or sess.created_at,
+        operator=operator.name if operator else "",
+        source=sess.source,
+        conditions={k: v for k, v in (sess.conditions or {}).items() if isinstance(v, str)},
+        reviews=[
+            Review(r.decision, r.user_name, r.at, r.comment, r.user_role, r.own_work)
+            for r in records
+        ],
+    )
+    # Everything is read: give the connection back before the CPU-bound rendering.
+    db.close()
+    body = pdf_bytes(document, ctx)
+    return Response(
+        body,
+        media_type="application/pdf",
+        headers={
+            "Content-Disposition": f'attachment; filename="session-{session_id}-report.pdf"',
+            "Cache-Control": "no-store",
+        },
+    )
