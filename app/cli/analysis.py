@@ -62,6 +62,10 @@ def register(sub: Any) -> None:
         help="seconds added to the frame times, or 'auto' to find it by cross-correlation",
     )
     a.add_argument("--min-valid-fraction", type=float, default=0.8, metavar="F")
+    a.add_argument("--pdf", metavar="FILE", help="also write the session report as a PDF")
+    a.add_argument("--site", default="", help="site named on the PDF report")
+    a.add_argument("--device", default="", help="device named on the PDF report")
+    a.add_argument("--serial", default="", help="device serial number on the PDF report")
     a.set_defaults(func=_cmd_analyze)
 
     d = sub.add_parser("demo", help="offline demonstration: simulate, analyze, print the report")
@@ -181,11 +185,24 @@ def _cmd_analyze(args: argparse.Namespace) -> int:
         min_valid_fraction=args.min_valid_fraction,
         time_offset_s=offset,
     )
+    if args.pdf:
+        _write_pdf(args, res)
     if args.json:
         print(json.dumps(res.to_dict(), indent=2, allow_nan=False))
     else:
         print(res.report_text(), end="")
     return 0
+
+
+def _write_pdf(args: argparse.Namespace, res: AnalysisResult) -> None:
+    from app.reports.pdf import ReportContext, write_pdf
+
+    ctx = ReportContext(site=args.site, device=args.device, serial=args.serial)
+    try:
+        write_pdf(Path(args.pdf), res.to_dict(), ctx)
+    except OSError as exc:
+        raise CliError(f"{args.pdf}: cannot write: {exc.strerror or exc}") from None
+    print(f"wrote {args.pdf}", file=sys.stderr)
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:

@@ -238,6 +238,35 @@ class TrackingQA:
         assert self._result is not None
         return self._result
 
+    def publish_pdf(
+        self,
+        path: Any,
+        *,
+        site: str = "",
+        device: str = "",
+        serial: str = "",
+        phantom: str = "",
+        operator: str = "",
+        magnification: float = 20.0,
+    ) -> None:
+        """Write the session report (as ``GET /sessions/{id}/report.pdf``) to ``path``,
+        a file name or a binary file object; pylinac's ``publish_pdf``.
+
+        The rendering lives in :mod:`app.reports.pdf` (reportlab, matplotlib), imported
+        here and only here, so the core itself still imports nothing but numpy and scipy.
+        """
+        from app.reports.pdf import ReportContext, write_pdf
+
+        ctx = ReportContext(
+            site=site,
+            device=device,
+            serial=serial,
+            phantom=phantom,
+            operator=operator,
+            magnification=magnification,
+        )
+        write_pdf(path, self.results().to_dict(), ctx)
+
 
 # ----------------------------------------------------------------------------- report
 
