@@ -2,6 +2,7 @@
 import { get, items, qs } from "../api.js";
 import { current, errorBox, fmtTime, h, loading, localStamp, mount, plot, statusBadge } from "../ui.js";
 import { dailyStatus, sessionOperator, sessionTime, trendPoints } from "../model.js";
+import { reviewQueue } from "./review.js";
 
 const TRANSLATION_METRICS = ["max_rmse.lr_mm", "max_rmse.si_mm", "max_rmse.ap_mm"];
 
@@ -24,12 +25,15 @@ export async function overviewPage() {
   room.addEventListener("change", applyFilter);
   kind.addEventListener("change", applyFilter);
   grid.append(...cards);
+  const queue = h("div", { id: "review-queue-slot" });
   mount(
     h("h1", {}, "Devices"),
     h("div", { class: "panel row" }, h("label", {}, "Room", room), h("label", {}, "Kind", kind)),
     devices.length ? grid : h("p", { class: "muted" }, "No devices yet. Add one in Admin."),
+    queue,
   );
   const gen = current();
+  reviewQueue(devices).then((panel) => { if (gen === current()) queue.replaceChildren(panel); });
   await Promise.all(cards.map((c, i) => fillCard(c, devices[i], gen)));
 }
 

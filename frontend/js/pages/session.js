@@ -4,6 +4,7 @@ import { AXES, AXIS_LABEL, classify, current, errorBox, fmtNum, fmtTime, h, leve
 import { sessionOperator, sessionTime } from "../model.js";
 import { state } from "../state.js";
 import { follow } from "./run.js";
+import { hookPrint, keepPrintCopy, reviewPanel } from "./review.js";
 
 // The seed's angular states, in its order; a result may hold only some of them.
 const STATE_ORDER = ["none", "pitch1", "pitch5", "roll1", "roll5", "yaw1", "yaw5"];
@@ -40,9 +41,11 @@ export async function sessionPage(id) {
     if (e instanceof ApiError) { mount(head, errorBox(e), downloads(id)); return; }
     throw e;
   }
-  const gen = mount(head, verdictPanel(result), plotPanel(result), tablePanel(result),
-    h("div", { class: "grid2" }, calibrationPanel(result), h("div", {}, downloads(id), reanalyzePanel(id))),
+  const review = await reviewPanel(session, () => sessionPage(id));
+  const gen = mount(head, verdictPanel(result), review, plotPanel(result), tablePanel(result),
+    h("div", { class: "grid2" }, calibrationPanel(result), h("div", {}, downloads(id, true), reanalyzePanel(id))),
     posesPanel(result));
+  hookPrint();
   if (gen === current()) await drawPlot(result);
 }
 
@@ -129,6 +132,7 @@ async function drawPlot(r) {
       scene: { xaxis: axis("LR (mm)"), yaxis: axis("SI (mm)"), zaxis: axis("AP (mm)"), aspectmode: "cube" },
       uirevision: "keep",
     });
+    keepPrintCopy(el);
   } catch (e) {
     el.replaceChildren(errorBox(e));
   }
@@ -186,10 +190,13 @@ function calibrationPanel(r) {
       kv("Time offset", `${fmtNum(r.time_offset_s)} s`)));
 }
 
-function downloads(id) {
-  const a = (path, name, text) => h("a", { class: "button", href: `${API}/sessions/${id}/${path}`, download: name }, text);
+function downloads(id, hasResult = false) {
+  const a = (path, name, text, extra = {}) => h("a", { class: "button", href: `${API}/sessions/${id}/${path}`, download: name, ...extra }, text);
   return h("section", { class: "panel", id: "downloads" }, h("h2", {}, "Downloads"),
-    h("div", { class: "row" }, a("result", `session-${id}-result.json`, "Result JSON"), a("frames.csv", `session-${id}-frames.csv`, "frames.csv"), a("poses.csv", `session-${id}-poses.csv`, "poses.csv")));
+    h("div", { class: "row" },
+      hasResult ? a("report.pdf", `session-${id}-report.pdf`, "Report (PDF)", { id: "report-pdf", class: "button primary" }) : null,
+      hasResult ? h("button", { type: "button", id: "print-page", onclick: () => window.print() }, "Print") : null,
+      a("result", `session-${id}-result.json`, "Result JSON"), a("frames.csv", `session-${id}-frames.csv`, "frames.csv"), a("poses.csv", `session-${id}-poses.csv`, "poses.csv")));
 }
 
 function reanalyzePanel(id) {
@@ -206,7 +213,7 @@ function reanalyzePanel(id) {
       setTimeout(() => sessionPage(id).catch((e) => out.replaceChildren(errorBox(e))), 600);
     } catch (e) { out.replaceChildren(errorBox(e)); btn.disabled = false; }
   } }, "Reanalyze");
-  return h("section", { class: "panel" }, h("h2", {}, "Reanalysis"),
+  return h("section", { class: "panel no-print" }, h("h2", {}, "Reanalysis"),
     h("p", { class: "small muted" }, "Runs the analysis again on the stored raw data with the current software; the old result stays."),
     h("div", { class: "row" }, h("label", {}, "Method", method), btn), out);
 }
