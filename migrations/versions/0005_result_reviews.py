@@ -8,8 +8,10 @@
 * ``users.may_approve_own``: whether a user may approve a session they ran themselves
   (off by default).
 
+Reviews reference results, which 0002 made undeletable, so no ON DELETE action is needed.
+
 Revision ID: 0005
-Revises: 0001
+Revises: 0002
 Create Date: 2026-12-16 09:00:00
 """
 
@@ -21,7 +23,7 @@ import sqlalchemy as sa
 from alembic import op
 
 revision: str = "0005"
-down_revision: str | None = "0001"
+down_revision: str | None = "0002"
 branch_labels: str | Sequence[str] | None = None
 depends_on: str | Sequence[str] | None = None
 

@@ -20,7 +20,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
-from app.api.deps import DbSession, Operator, Physicist, Viewer, audit
+from app.api.deps import DbSession, Operator, Physicist, Viewer
 from app.api.errors import ApiError, not_found
 from app.api.routes._crud import MAX_LIMIT
 from app.api.schemas import (
@@ -34,6 +34,7 @@ from app.api.schemas import (
     SessionStatus,
 )
 from app.storage import repository as repo
+from app.storage.audit import audit
 from app.storage.models import AnalysisResult, Device, Phantom, QASession, User
 from app.storage.reviews import review_states
 
@@ -169,7 +170,7 @@ def abort_session(session_id: int, request: Request, db: DbSession, user: Operat
     worker = _worker(request)
     worker.abort(session_id, reason=f"aborted by {user.name}")
     worker.wait(session_id, timeout_s=10.0)
-    audit(db, user, "session.abort", "session", session_id)
+    audit(db, "session.abort", "session", session_id, user_id=user.id)
     db.commit()
     db.expire_all()
     return session_out(db, [get_session_or_404(db, session_id)])[0]
@@ -266,7 +267,9 @@ def get_result(session_id: int, db: DbSession, _: Viewer) -> dict[str, Any]:
         raise ApiError(
             404, f"session {session_id} has no result yet (status {sess.status})", "no_result"
         )
-    return res.document
+    # The document carries its content hash (results older than the hash got it stored
+    # beside the document, computed over the document as it was).
+    return {**res.document, "content_sha256": res.content_sha256}
 
 
 @router.get(
@@ -311,13 +314,15 @@ def reanalyze(
     )
     audit(
         db,
-        user,
         "session.reanalyze",
         "session",
         session_id,
-        result_id=res.id,
-        method=res.method,
-        profile=f"{res.profile_name}@{res.profile_version}",
+        user_id=user.id,
+        detail={
+            "result_id": res.id,
+            "method": res.method,
+            "profile": f"{res.profile_name}@{res.profile_version}",
+        },
     )
     db.commit()
     return res
