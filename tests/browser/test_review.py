@@ -131,6 +131,7 @@ def test_sign_off_refuses_your_own_session_and_takes_a_second_physicist(
     assert "Approved by dr-second" in signed and "locked" in signed
     assert page2.locator("#review-approve").count() == 0
     assert "checked: within srs" in page2.locator("#review-records").inner_text()
+    assert "null" not in page2.locator("#review").inner_text()
     s = second.api("get", f"sessions/{sid}")
     assert s["review"] == "approved" and s["reviewed_by_name"] == "dr-second"
     SCREENSHOTS.mkdir(parents=True, exist_ok=True)

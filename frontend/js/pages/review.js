@@ -54,7 +54,8 @@ export async function reviewPanel(session, reload) {
       btns.forEach((b) => { b.disabled = false; });
     }
   };
-  panel.append(
+  const add = (...xs) => panel.append(...xs.filter((x) => x !== null && x !== undefined));
+  add(
     h("h2", {}, "Review ", reviewBadge(session.review)),
     signed
       ? h("p", { id: "review-signed" }, `${WORD[signed.decision]} by ${signed.user_name} on ${fmtTime(signed.at)}. This result is locked: later words are appended as comments.`)
@@ -72,10 +73,10 @@ export async function reviewPanel(session, reload) {
   }
   if (atLeast("operator")) {
     const note = h("textarea", { id: "comment-text", rows: 2, maxlength: 2000, placeholder: "Add a comment (it is appended, never edited)" });
-    const add = h("button", { type: "button", id: "comment-add" }, "Add comment");
-    add.addEventListener("click", send(`sessions/${session.id}/comments`, () => ({ comment: note.value }), [add]));
+    const addBtn = h("button", { type: "button", id: "comment-add" }, "Add comment");
+    addBtn.addEventListener("click", send(`sessions/${session.id}/comments`, () => ({ comment: note.value }), [addBtn]));
     panel.append(h("details", { class: "no-print", ...(signed ? { open: true } : {}) }, h("summary", {}, "Add a comment"),
-      h("label", {}, "Comment", note), h("div", { class: "row" }, add)));
+      h("label", {}, "Comment", note), h("div", { class: "row" }, addBtn)));
   }
   panel.append(out);
   return panel;
@@ -96,7 +97,7 @@ export async function reviewQueue(devices) {
         h("a", { href: `#/sessions/${s.id}` }, `Session ${s.id}`), ` · ${names.get(s.device_id) ?? `device ${s.device_id}`} · `,
         s.verdict ? h("span", { class: `status ${s.verdict}` }, s.verdict) : null, ` · ${fmtTime(sessionTime(s))} by ${sessionOperator(s)}`)))
       : h("p", { class: "muted small" }, "Every result has been reviewed."),
-    total > list.length ? h("p", { class: "muted small" }, `… and ${total - list.length} more.`) : null);
+    total > list.length ? h("p", { class: "muted small" }, `… and ${total - list.length} more.`) : "");
   } catch (e) {
     panel.append(errorBox(e));
   }
