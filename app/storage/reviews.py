@@ -27,6 +27,7 @@ from sqlalchemy import and_, exists, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
+from app.core.text import check_text
 from app.reports import document_sha256
 from app.storage import repository as repo
 from app.storage.models import (
@@ -139,18 +140,14 @@ def _check_comment(comment: str, decision: str) -> str:
     comment = comment.strip()
     if len(comment) > MAX_COMMENT_CHARS:
         raise repo.InvalidError(f"comment longer than {MAX_COMMENT_CHARS} characters")
-    bad = next((c for c in comment if _refused_char(c)), None)
-    if bad is not None:
-        raise repo.InvalidError(f"comment holds the character U+{ord(bad):04X}, not allowed")
+    try:
+        check_text(comment)
+    except ValueError as exc:
+        raise repo.InvalidError(f"comment: {exc}") from None
     if decision in ("reject", "comment") and not comment:
         what = "a rejection needs" if decision == "reject" else "a comment needs"
         raise repo.InvalidError(f"{what} some text")
     return comment
-
-
-def _refused_char(c: str) -> bool:
-    o = ord(c)
-    return (o < 32 and c not in "\t\n\r") or o == 127 or 0xD800 <= o <= 0xDFFF
 
 
 def add_review(
