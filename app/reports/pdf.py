@@ -102,6 +102,14 @@ def _vec(v: Any, unit: str, digits: int = 3) -> str:
     return "[" + ", ".join(_num(x, digits) for x in v) + f"] {unit}"
 
 
+def _with_interval(value: Any, interval: Any) -> str:
+    if not isinstance(value, int | float):
+        return "—"
+    if isinstance(interval, list | tuple) and len(interval) == 2:
+        return f"{_num(value)} [{_num(interval[0])}, {_num(interval[1])}]"
+    return _num(value)
+
+
 def _when(t: dt.datetime | None) -> str:
     if t is None:
         return "—"
@@ -514,22 +522,33 @@ def write_pdf(
         story.append(p("Timing", h2))
         story.append(kv([(str(k), json.dumps(v, default=str)) for k, v in timing.items()]))
 
-    # --- per-pose table
+    # --- per-pose table (with the 95 % intervals of the 3D errors, when the result has them)
     poses = ev.get("poses") or []
     story.append(p(f"Evaluation poses ({len(poses)})", h2))
+    intervals = any("vector_error_mm" in q for q in poses)
+    extra_head = ["|Δ| mm (95 %)", "angle ° (95 %)"] if intervals else []
     prow: list[list[Any]] = [
-        ["Pose", "State", "Frames", *(f"Err {AXIS_LABEL[a]}" for a in AXES), "Status"]
+        ["Pose", "State", "Frames", *(f"Err {AXIS_LABEL[a]}" for a in AXES), *extra_head, "Status"]
     ]
     pmarks: list[Any] = []
     for i, q in enumerate(poses, start=1):
         err = q.get("error") or {}
         st = q.get("status") if q.get("tracked") else "untracked"
+        extra_cells = (
+            [
+                _with_interval(q.get("vector_error_mm"), q.get("vector_error_ci95_mm")),
+                _with_interval(q.get("angle_error_deg"), q.get("angle_error_ci95_deg")),
+            ]
+            if intervals
+            else []
+        )
         prow.append(
             [
                 Paragraph(escape(str(q.get("pose_id"))), small),
                 q.get("angular_state") or "",
-                f"{q.get('n_frames')}/{q.get('n_total')}",
+                f"{q.get('n_frames')}/{q.get('n_expected', q.get('n_total'))}",
                 *(_num(err.get(a)) for a in AXES),
+                *(Paragraph(escape(c), small) for c in extra_cells),
                 {
                     "ok": "✔ ok",
                     "tolerance": "▲ tol.",
@@ -541,14 +560,27 @@ def write_pdf(
         if st in STATUS_BG or st == "untracked":
             bg = STATUS_BG.get(st or "", STATUS_BG["action"])
             pmarks.append(("BACKGROUND", (-1, i), (-1, i), colors.HexColor(bg)))
+    widths = (
+        [30 * mm, 11 * mm, 12 * mm] + [11 * mm] * 6 + [21 * mm, 21 * mm] + [14 * mm]
+        if intervals
+        else [38 * mm, 14 * mm, 14 * mm] + [15 * mm] * 6 + [19 * mm]
+    )
     story.append(
         table(
             prow,
-            widths=[38 * mm, 14 * mm, 14 * mm] + [15 * mm] * 6 + [19 * mm],
-            size=6.5,
+            widths=widths,
+            size=6 if intervals else 6.5,
             extra=[("ALIGN", (2, 1), (-2, -1), "RIGHT"), *pmarks],
         )
     )
+    if intervals:
+        story.append(
+            p(
+                "|Δ|: length of the translation error, angle: rotation error angle, each with "
+                "its 95 % interval from the frame noise and the calibration's uncertainty.",
+                small,
+            )
+        )
 
     # --- profile snapshot
     story.append(p("Tolerance profile (snapshot used for this verdict)", h2))

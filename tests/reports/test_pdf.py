@@ -89,6 +89,10 @@ def test_later_fields_are_shown_when_present(qa: TrackingQA) -> None:
     ]
     doc["timing"] = {"analysis_s": 0.42}
     doc["content_sha256"] = "ab" * 32
+    # Per-pose 95 % intervals of the 3D errors (result schema 2).
+    last = doc["evaluation"]["poses"][-1]
+    last.update(vector_error_mm=0.2351, vector_error_ci95_mm=[0.1234, 0.3456],
+                angle_error_deg=0.0567, angle_error_ci95_deg=[0.0123, 0.0987])  # fmt: skip
     # An untracked pose shows as such in the table and as a diamond in its plot.
     pose = doc["evaluation"]["poses"][0]
     pose.update(tracked=False, status=None, error=dict.fromkeys(pose["error"]))
@@ -98,12 +102,15 @@ def test_later_fields_are_shown_when_present(qa: TrackingQA) -> None:
     assert "analysis_s" in text and "0.42" in text
     assert "ab" * 32 in text  # a stored hash is shown as it is
     assert "✖ untracked" in text
+    flat = " ".join(text.split())  # a table cell may wrap
+    assert "0.235 [0.123, 0.346]" in flat and "0.057 [0.012, 0.099]" in flat
+    assert "95 % interval" in text
     assert "magnified × 50" in text.replace("\n", " ")
     assert n_images == len(_states(doc))
     # Without the later fields: no warnings heading at all, and no crash on a bare document.
     bare = {k: v for k, v in doc.items() if k not in ("warnings", "timing", "content_sha256")}
     text, _ = _read(pdf_bytes(bare))
-    assert "Warnings" not in text and "Not reviewed" in text
+    assert "Warnings" not in text and "Not reviewed" in text and "95 % interval" not in text
 
 
 def test_cli_analyze_pdf(qa: TrackingQA, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
