@@ -108,7 +108,8 @@ def test_later_fields_are_shown_when_present(qa: TrackingQA) -> None:
     assert "magnified × 50" in text.replace("\n", " ")
     assert n_images == len(_states(doc))
     # Without the later fields: no warnings heading at all, and no crash on a bare document.
-    bare = {k: v for k, v in doc.items() if k not in ("warnings", "timing", "content_sha256")}
+    fresh = qa.results().to_dict()
+    bare = {k: v for k, v in fresh.items() if k not in ("warnings", "timing", "content_sha256")}
     text, _ = _read(pdf_bytes(bare))
     assert "Warnings" not in text and "Not reviewed" in text and "95 % interval" not in text
 

@@ -9,6 +9,7 @@ from sqlalchemy import select
 
 from app.api.deps import DbSession, Physicist, Viewer
 from app.api.errors import ApiError
+from app.api.openapi import errors
 from app.api.routes._crud import (
     MAX_LIMIT,
     commit_or_409,
@@ -48,7 +49,13 @@ def check_port_url(request: Request, url: str, what: str = "port_url") -> None:
         raise ApiError(422, f"{what}: {exc}", "invalid_port_url") from None
 
 
-@router.post("", response_model=PhantomOut, status_code=201, summary="Register a phantom")
+@router.post(
+    "",
+    response_model=PhantomOut,
+    status_code=201,
+    responses=errors(409),
+    summary="Register a phantom",
+)
 def create_phantom(body: PhantomIn, request: Request, db: DbSession, user: Physicist) -> Phantom:
     """``port_url`` is ``sim://``, a local serial device (``/dev/tty*``,
     ``/dev/serial/by-id/*``, ``COMn``), or ``socket://HOST:PORT`` / ``rfc2217://HOST:PORT``
@@ -67,7 +74,9 @@ def get_phantom(phantom_id: Id, db: DbSession, _: Viewer) -> Phantom:
     return get_or_404(db, Phantom, phantom_id, "phantom")
 
 
-@router.patch("/{phantom_id}", response_model=PhantomOut, summary="Change a phantom")
+@router.patch(
+    "/{phantom_id}", responses=errors(409), response_model=PhantomOut, summary="Change a phantom"
+)
 def update_phantom(
     phantom_id: Id, body: PhantomPatch, request: Request, db: DbSession, user: Physicist
 ) -> Phantom:
@@ -78,7 +87,12 @@ def update_phantom(
     return ph
 
 
-@router.delete("/{phantom_id}", status_code=204, summary="Delete a phantom without sessions")
+@router.delete(
+    "/{phantom_id}",
+    status_code=204,
+    responses=errors(409),
+    summary="Delete a phantom without sessions",
+)
 def delete_phantom(phantom_id: Id, db: DbSession, user: Physicist) -> Response:
     ph = get_or_404(db, Phantom, phantom_id, "phantom")
     return delete_row(db, user, ph, "phantom")

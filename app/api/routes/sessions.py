@@ -21,6 +21,7 @@ from starlette.concurrency import run_in_threadpool
 
 from app.api.deps import DbSession, Operator, Physicist, Viewer
 from app.api.errors import ApiError, not_found
+from app.api.openapi import errors
 from app.api.routes._crud import MAX_LIMIT
 from app.api.schemas import (
     Id,
@@ -94,7 +95,13 @@ def _worker(request: Request) -> Any:
     return worker
 
 
-@router.post("", response_model=SessionOut, status_code=202, summary="Start a QA session")
+@router.post(
+    "",
+    response_model=SessionOut,
+    status_code=202,
+    summary="Start a QA session",
+    responses=errors(503, s409="The phantom is busy with another session"),
+)
 def create_session(body: SessionCreate, request: Request, db: DbSession, user: Operator) -> Any:
     """Queue an acquisition and its analysis; 409 while the phantom is busy."""
     from app.jobs.worker import PhantomBusyError
@@ -170,7 +177,12 @@ def get_session(session_id: Id, db: DbSession, _: Viewer) -> Any:
     return session_out(db, [get_session_or_404(db, session_id)])[0]
 
 
-@router.post("/{session_id}/abort", response_model=SessionOut, summary="Stop safely, keep data")
+@router.post(
+    "/{session_id}/abort",
+    response_model=SessionOut,
+    summary="Stop safely, keep data",
+    responses=errors(503, s409="The session has already finished"),
+)
 def abort_session(session_id: Id, request: Request, db: DbSession, user: Operator) -> Any:
     """Stops the phantom; the frames recorded so far stay with the session (``aborted``)."""
     get_session_or_404(db, session_id)
@@ -243,7 +255,7 @@ async def _events(request: Request, session_id: int, subscription: Any) -> Async
     "/{session_id}/events",
     summary="Server-Sent Events of progress, ending with the final status",
     response_class=StreamingResponse,
-    responses={200: {"content": {"text/event-stream": {}}}},
+    responses={200: {"content": {"text/event-stream": {}}}, **errors(503)},
 )
 def session_events(session_id: Id, request: Request, db: DbSession, _: Viewer) -> StreamingResponse:
     """``event: progress`` (``phase``, ``k`` of ``n``, ``pose_id``, ``eta_s``,
@@ -300,6 +312,7 @@ def get_one_result(session_id: Id, result_id: Id, db: DbSession, _: Viewer) -> A
     response_model=ResultOut,
     status_code=201,
     summary="Analyse the stored raw data again; the old result stays",
+    responses=errors(s409="The session is still running"),
 )
 def reanalyze(
     session_id: Id, db: DbSession, user: Physicist, body: ReanalyzeIn | None = None
@@ -336,26 +349,62 @@ def reanalyze(
 # --------------------------------------------------------------------------- exports
 
 
-def _csv(text: str, filename: str) -> PlainTextResponse:
-    return PlainTextResponse(
-        text,
-        media_type="text/csv; charset=utf-8",
-        headers={"Content-Disposition": f'attachment; filename="{filename}"'},
-    )
+def _csv_headers(filename: str) -> dict[str, str]:
+    return {"Content-Disposition": f'attachment; filename="{filename}"'}
+
+
+def _frame_blocks(db: Session, session_id: int) -> tuple[list[int], tuple[str, ...]]:
+    """The session's raw blocks in order, and the optional columns all of them hold.
+
+    Only each blob's header is read here (``substr``), never the frames themselves.
+    """
+    from sqlalchemy import func
+
+    from app.storage.models import PoseBlock
+    from app.storage.rawcodec import HEADER_BYTES, optional_columns
+
+    rows = db.execute(
+        select(PoseBlock.id, PoseBlock.n_frames, func.substr(PoseBlock.frames, 1, HEADER_BYTES))
+        .where(PoseBlock.session_id == session_id)
+        .order_by(PoseBlock.index)
+    ).all()
+    # as FrameSet.concatenate: a provenance column survives only if every part has it
+    present = [set(optional_columns(bytes(head))) for _, n, head in rows if n]
+    common = set.intersection(*present) if present else set()
+    return [bid for bid, _, _ in rows], tuple(sorted(common))
+
+
+def _frames_csv_stream(database: Any, block_ids: list[int], optional: tuple[str, ...]) -> Any:
+    """``frames.csv`` one raw block at a time: memory does not grow with the session."""
+    from app.importers.csvfiles import frames_csv_columns, frames_csv_rows
+    from app.storage.models import PoseBlock
+    from app.storage.rawcodec import decode_frames
+
+    yield (",".join(frames_csv_columns(optional)) + "\n").encode()
+    for bid in block_ids:
+        with database.session() as db:
+            blob = db.scalar(select(PoseBlock.frames).where(PoseBlock.id == bid))
+        if blob is None:
+            continue
+        for chunk in frames_csv_rows(decode_frames(blob), optional):
+            yield chunk.encode()
 
 
 @router.get(
     "/{session_id}/frames.csv",
-    response_class=PlainTextResponse,
+    response_class=StreamingResponse,
     responses={200: {"content": {"text/csv": {}}}},
-    summary="Every raw tracker frame, as frames.csv",
+    summary="Every raw tracker frame, as frames.csv (streamed)",
 )
-def export_frames(session_id: Id, db: DbSession, _: Viewer) -> PlainTextResponse:
-    from app.importers.csvfiles import frames_csv_text
-
+def export_frames(session_id: Id, request: Request, db: DbSession, _: Viewer) -> StreamingResponse:
     get_session_or_404(db, session_id)
-    _, frames = repo.load_raw(db, session_id)
-    return _csv(frames_csv_text(frames), f"session-{session_id}-frames.csv")
+    block_ids, optional = _frame_blocks(db, session_id)
+    db.close()  # give the connection back: each block is read with a connection of its own
+    return StreamingResponse(
+        _frames_csv_stream(request.app.state.db, block_ids, optional),
+        media_type="text/csv; charset=utf-8",
+        headers=_csv_headers(f"session-{session_id}-frames.csv"),
+    )
 
 
 @router.get(
@@ -365,8 +414,14 @@ def export_frames(session_id: Id, db: DbSession, _: Viewer) -> PlainTextResponse
     summary="The phantom poses and dwell windows, as poses.csv",
 )
 def export_poses(session_id: Id, db: DbSession, _: Viewer) -> PlainTextResponse:
+    """Text cells a spreadsheet would run as a formula (``=``, ``+``, ``-``, ``@``, tab, CR
+    first) are prefixed with ``'``; numbers are written as numbers."""
     from app.importers.csvfiles import poses_csv_text
 
     get_session_or_404(db, session_id)
-    poses, _ = repo.load_raw(db, session_id)
-    return _csv(poses_csv_text(poses), f"session-{session_id}-poses.csv")
+    poses = repo.load_poses(db, session_id)
+    return PlainTextResponse(
+        poses_csv_text(poses, for_spreadsheet=True),
+        media_type="text/csv; charset=utf-8",
+        headers=_csv_headers(f"session-{session_id}-poses.csv"),
+    )
