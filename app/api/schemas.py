@@ -351,14 +351,14 @@ ReviewText = Annotated[
 class ReviewIn(Strict):
     decision: Literal["approve", "reject"]
     comment: ReviewText = Field(default="", description="required when rejecting")
-    result_id: int | None = Field(
-        default=None, ge=1, description="the result you reviewed; 409 if it is no longer current"
+    result_id: Id | None = Field(
+        default=None, description="the result you reviewed; 409 if it is no longer current"
     )
 
 
 class CommentIn(Strict):
     comment: ReviewText
-    result_id: int | None = Field(default=None, ge=1)
+    result_id: Id | None = None
 
 
 class ReviewOut(Out):

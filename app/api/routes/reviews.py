@@ -18,7 +18,8 @@ from fastapi import APIRouter, Request, Response
 
 from app.api.deps import DbSession, Operator, Physicist, Viewer
 from app.api.errors import ApiError, not_found
-from app.api.schemas import CommentIn, ReviewIn, ReviewOut
+from app.api.openapi import errors
+from app.api.schemas import CommentIn, Id, ReviewIn, ReviewOut
 from app.storage import repository as repo
 from app.storage import reviews
 from app.storage.models import Device, Phantom, QASession, ResultReview, User
@@ -52,8 +53,13 @@ def _record(db: DbSession, session_id: int, user: User, decision: str, body: Any
     response_model=ReviewOut,
     status_code=201,
     summary="Approve or reject the current result (sign-off)",
+    responses=errors(
+        s403="A role below physicist, or approving your own session without the permission",
+        s409="The current result is already signed (locked), is not the one named, or the "
+        "session has no result",
+    ),
 )
-def review_session(session_id: int, body: ReviewIn, db: DbSession, user: Physicist) -> Any:
+def review_session(session_id: Id, body: ReviewIn, db: DbSession, user: Physicist) -> Any:
     """A rejection needs a comment. The signed result is locked; a reanalysis makes a new
     result that needs its own review."""
     return _record(db, session_id, user, body.decision, body)
@@ -64,8 +70,9 @@ def review_session(session_id: int, body: ReviewIn, db: DbSession, user: Physici
     response_model=ReviewOut,
     status_code=201,
     summary="Append a comment to the current result",
+    responses=errors(s409="The session has no result, or the one named is not current"),
 )
-def comment_session(session_id: int, body: CommentIn, db: DbSession, user: Operator) -> Any:
+def comment_session(session_id: Id, body: CommentIn, db: DbSession, user: Operator) -> Any:
     return _record(db, session_id, user, "comment", body)
 
 
@@ -74,7 +81,7 @@ def comment_session(session_id: int, body: CommentIn, db: DbSession, user: Opera
     response_model=list[ReviewOut],
     summary="Every review record of this session's results, oldest first",
 )
-def list_session_reviews(session_id: int, db: DbSession, _: Viewer) -> list[ResultReview]:
+def list_session_reviews(session_id: Id, db: DbSession, _: Viewer) -> list[ResultReview]:
     if db.get(QASession, session_id) is None:
         raise not_found("session", session_id)
     return reviews.list_reviews(db, session_id)
@@ -86,7 +93,7 @@ def list_session_reviews(session_id: int, db: DbSession, _: Viewer) -> list[Resu
     responses={200: {"content": {"application/pdf": {}}}},
     summary="The session's report as a PDF",
 )
-def session_report(session_id: int, request: Request, db: DbSession, _: Viewer) -> Response:
+def session_report(session_id: Id, request: Request, db: DbSession, _: Viewer) -> Response:
     from app.reports.pdf import ReportContext, Review, pdf_bytes
 
     sess = db.get(QASession, session_id)
