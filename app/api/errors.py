@@ -58,6 +58,17 @@ def not_found(what: str, ident: object) -> ApiError:
     return ApiError(404, f"{what} {ident} not found", "not_found")
 
 
+class SafeJSONResponse(JSONResponse):
+    """A JSON answer that can always be encoded: an error may echo part of the input (a
+    field name in ``errors[].loc``), and a lone surrogate there is sent as ``?``."""
+
+    def render(self, content: Any) -> bytes:
+        text = json.dumps(
+            content, ensure_ascii=False, allow_nan=False, indent=None, separators=(",", ":")
+        )
+        return text.encode("utf-8", "replace")
+
+
 def error_response(
     status_code: int,
     detail: str,
@@ -67,7 +78,7 @@ def error_response(
 ) -> JSONResponse:
     body: dict[str, Any] = {"detail": detail, "code": code or _CODES.get(status_code, "error")}
     body.update(extra)
-    return JSONResponse(body, status_code=status_code, headers=headers)
+    return SafeJSONResponse(body, status_code=status_code, headers=headers)
 
 
 def _loc(loc: Sequence[Any]) -> str:

@@ -170,6 +170,12 @@ CASES: dict[str, Case] = {
         f"device.{f}": _device_case(f)
         for f in ("name", "vendor", "model", "serial", "room", "tracker_source")
     },
+    "device.unknown_key": lambda w, s: _send_json(
+        w.api, "POST", "/api/v1/devices", {"name": w.uniq("dev"), "kind": "ir", s: 1}
+    ),
+    "user.patch.unknown_key": lambda w, s: _send_json(
+        w.api, "PATCH", f"/api/v1/users/{w.api.users['viewer']}", {s: None}
+    ),
     "device.axis_mapping.value": _device_case("axis_mapping", lambda s: {"spec": s}),
     "device.axis_mapping.key": _device_case("axis_mapping", lambda s: {s: "lr"}),
     **{
