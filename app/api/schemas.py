@@ -10,13 +10,16 @@ from __future__ import annotations
 import datetime as dt
 import json
 import math
+import re
 from typing import Annotated, Any, ClassVar, Generic, Literal, TypeVar
 
 from pydantic import (
     AfterValidator,
     BaseModel,
+    BeforeValidator,
     ConfigDict,
     Field,
+    StrictBool,
     StringConstraints,
     model_validator,
 )
@@ -69,19 +72,50 @@ def _bounded_object(value: dict[str, Any]) -> dict[str, Any]:
     return value
 
 
+# The schema states what the validators refuse, so clients (and fuzzers) can know it:
+# no control characters but tab/CR/LF; a name has a non-space. (Lone surrogates cannot
+# be written in a JSON Schema pattern; UTF-8 text cannot carry them anyway.)
+_TEXT_CHARS = "[^\\x00-\\x08\\x0b\\x0c\\x0e-\\x1f\\x7f]"
+TEXT_PATTERN = f"^{_TEXT_CHARS}*$"
+NAME_PATTERN = f"^\\s*[^\\s\\x00-\\x1f\\x7f]{_TEXT_CHARS}*$"
+_TEXT_SCHEMA = Field(json_schema_extra={"pattern": TEXT_PATTERN})
+_NAME_SCHEMA = Field(json_schema_extra={"pattern": NAME_PATTERN})
+
+
+def _at_most(n: int) -> BeforeValidator:
+    """Bound the length as sent (``max_length`` alone counts after stripping spaces)."""
+
+    def check(value: Any) -> Any:
+        if isinstance(value, str) and len(value) > n:
+            raise ValueError(f"at most {n} characters")
+        return value
+
+    return BeforeValidator(check)
+
+
 Name = Annotated[
     str,
+    _at_most(100),
     StringConstraints(strip_whitespace=True, min_length=1, max_length=100),
     AfterValidator(check_text),
+    _NAME_SCHEMA,
 ]
 ShortText = Annotated[
-    str, StringConstraints(strip_whitespace=True, max_length=100), AfterValidator(check_text)
+    str,
+    _at_most(100),
+    StringConstraints(strip_whitespace=True, max_length=100),
+    AfterValidator(check_text),
+    _TEXT_SCHEMA,
 ]
 UrlText = Annotated[
     str,
+    _at_most(300),
     StringConstraints(strip_whitespace=True, min_length=1, max_length=300),
     AfterValidator(check_text),
+    _NAME_SCHEMA,
 ]
+
+
 FreeObject = Annotated[dict[str, Any], AfterValidator(_bounded_object)]
 
 #: Ids and offsets fit every engine's INTEGER column: SQLite's is 64-bit, PostgreSQL's is
@@ -94,10 +128,10 @@ Version = Annotated[int, Field(ge=1, le=MAX_ID)]
 
 #: A clean string for a query or path parameter (a NUL reached PostgreSQL as a 500); give
 #: its length with ``Query(max_length=...)``.
-SafeText = Annotated[str, AfterValidator(check_text)]
+SafeText = Annotated[str, AfterValidator(check_text), _TEXT_SCHEMA]
 #: A catalogue name in a path.
 NameParam = Annotated[
-    str, StringConstraints(min_length=1, max_length=100), AfterValidator(check_text)
+    str, StringConstraints(min_length=1, max_length=100), AfterValidator(check_text), _TEXT_SCHEMA
 ]
 
 
@@ -113,7 +147,14 @@ def _representable(value: dt.datetime) -> dt.datetime:
     return value
 
 
-Timestamp = Annotated[dt.datetime, AfterValidator(_representable)]
+def _iso_datetime(value: Any) -> Any:
+    """Only an ISO 8601 date(-time) string; pydantic alone would read ``0.5`` as Unix time."""
+    if isinstance(value, str) and not re.match(r"\d{4}-\d{2}-\d{2}", value):
+        raise ValueError("expected an ISO 8601 date-time such as 2026-01-31T12:00:00Z")
+    return value
+
+
+Timestamp = Annotated[dt.datetime, BeforeValidator(_iso_datetime), AfterValidator(_representable)]
 Role = Literal["viewer", "operator", "physicist", "admin"]
 DeviceKind = Literal["ir", "surface"]
 Method = Literal["joint", "sequential"]
@@ -163,7 +204,7 @@ class DeviceIn(Strict):
     model: ShortText = ""
     serial: ShortText = ""
     room: ShortText = ""
-    active: bool = True
+    active: StrictBool = True
     tracker_source: UrlText | None = Field(
         default=None, description="e.g. sim:polaris-like or igtl://host:18944/ToolToTracker"
     )
@@ -181,7 +222,7 @@ class DevicePatch(Patch):
     model: ShortText | None = None
     serial: ShortText | None = None
     room: ShortText | None = None
-    active: bool | None = None
+    active: StrictBool | None = None
     tracker_source: UrlText | None = None
     axis_mapping: FreeObject | None = None
     qa_frequency_days: int | None = Field(default=None, ge=1, le=3660)
@@ -210,7 +251,7 @@ class PhantomIn(Strict):
     driver: Name = "hexapod"
     port_url: UrlText = Field(description="sim://, /dev/ttyUSB0, socket://host:port")
     geometry: FreeObject | None = None
-    active: bool = True
+    active: StrictBool = True
 
 
 class PhantomPatch(Patch):
@@ -219,7 +260,7 @@ class PhantomPatch(Patch):
     driver: Name | None = None
     port_url: UrlText | None = None
     geometry: FreeObject | None = None
-    active: bool | None = None
+    active: StrictBool | None = None
 
 
 class PhantomOut(Out):
@@ -307,6 +348,8 @@ class ResultSummaryOut(Out):
     profile_version: int
     is_current: bool
     summary: dict[str, Any]
+    #: SHA-256 of the canonical JSON of the document without this key (docs/records.md)
+    content_sha256: str | None = None
 
 
 class ResultOut(ResultSummaryOut):
@@ -326,7 +369,7 @@ class UserIn(Strict):
 
 class UserPatch(Patch):
     role: Role | None = None
-    active: bool | None = None
+    active: StrictBool | None = None
 
 
 class UserOut(Out):
@@ -377,7 +420,10 @@ class AuditOut(Out):
 
 class LoginIn(Strict):
     token: Annotated[
-        str, StringConstraints(min_length=1, max_length=200), AfterValidator(check_text)
+        str,
+        StringConstraints(min_length=1, max_length=200),
+        AfterValidator(check_text),
+        _TEXT_SCHEMA,
     ]
 
 

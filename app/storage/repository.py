@@ -29,6 +29,7 @@ from sqlalchemy.orm import Session
 from app import __version__
 from app.core.data import FrameSet, PoseTable
 from app.core.protocols import BUILTIN_PROTOCOLS, Protocol, ProtocolError
+from app.storage.audit import audit, document_sha256
 from app.storage.models import (
     ACTIVE_STATUSES,
     SESSION_SOURCES,
@@ -94,26 +95,7 @@ class Page:
 # --------------------------------------------------------------------------- audit
 
 
-def audit(
-    s: Session,
-    action: str,
-    entity: str,
-    entity_id: object | None = None,
-    *,
-    user_id: int | None = None,
-    detail: dict[str, Any] | None = None,
-) -> AuditEvent:
-    """Append an event to the audit log (committed with the caller's transaction)."""
-    ev = AuditEvent(
-        user_id=user_id,
-        action=action,
-        entity=entity,
-        entity_id=None if entity_id is None else str(entity_id),
-        detail=_jsonable(detail or {}),
-    )
-    s.add(ev)
-    s.flush()
-    return ev
+# ``audit`` (imported above) is app.storage.audit's writer, the only one: repo.audit(...).
 
 
 def list_audit(
@@ -523,12 +505,32 @@ def raw_size_bytes(s: Session, session_id: int) -> int:
 
 def load_raw(s: Session, session_id: int) -> tuple[PoseTable, FrameSet]:
     """A session's poses and every frame, exactly as written."""
-    sess = get(s, QASession, session_id)
     blocks = list(
         s.scalars(
             select(PoseBlock).where(PoseBlock.session_id == session_id).order_by(PoseBlock.index)
         )
     )
+    poses = _poses_of(get(s, QASession, session_id), blocks)
+    frames = FrameSet.concatenate([decode_frames(b.frames) for b in blocks])
+    return poses, frames
+
+
+def load_poses(s: Session, session_id: int) -> PoseTable:
+    """A session's poses as :func:`load_raw` gives them, without loading any frame."""
+    from sqlalchemy.orm import defer
+
+    blocks = list(
+        s.scalars(
+            select(PoseBlock)
+            .options(defer(PoseBlock.frames))
+            .where(PoseBlock.session_id == session_id, PoseBlock.pose_id.is_not(None))
+            .order_by(PoseBlock.index)
+        )
+    )
+    return _poses_of(get(s, QASession, session_id), blocks)
+
+
+def _poses_of(sess: QASession, blocks: list[PoseBlock]) -> PoseTable:
     pose_blocks = [b for b in blocks if b.pose_id is not None]
 
     def six(b: PoseBlock, prefix: str) -> list[float]:
@@ -551,8 +553,7 @@ def load_raw(s: Session, session_id: int) -> tuple[PoseTable, FrameSet]:
         achieved=achieved,
         extra=extra,
     )
-    frames = FrameSet.concatenate([decode_frames(b.frames) for b in blocks])
-    return poses, frames
+    return poses
 
 
 def _nan(v: float | None) -> float:
@@ -615,6 +616,11 @@ def save_result(
         raise InvalidError(f"result document has no valid verdict status (got {status!r})")
     profile = document.get("profile") or {}
     cal = document.get("calibration") or {}
+    document["content_sha256"] = content_sha256 = document_sha256(document)
+    # One current result per session, under any concurrency: lock the session row
+    # (PostgreSQL; SQLite's write lock already serialises writers), then flip the flag.
+    # The partial unique index ux_analysis_results_one_current is the backstop.
+    s.execute(select(QASession.id).where(QASession.id == session_id).with_for_update())
     s.execute(
         update(AnalysisResult)
         .where(AnalysisResult.session_id == session_id, AnalysisResult.is_current.is_(True))
@@ -635,10 +641,25 @@ def save_result(
         protocol_snapshot=protocol_snapshot,
         profile_snapshot=profile,
         is_current=True,
+        content_sha256=content_sha256,
     )
     res.poses = [_result_pose(p) for p in (document.get("evaluation") or {}).get("poses") or []]
     s.add(res)
     s.flush()
+    audit(
+        s,
+        "result.create",
+        "session",
+        session_id,
+        user_id=created_by_id,
+        detail={
+            "result_id": res.id,
+            "verdict": status,
+            "method": res.method,
+            "profile": f"{res.profile_name}@{res.profile_version}",
+            "content_sha256": content_sha256,
+        },
+    )
     return res
 
 

@@ -17,17 +17,35 @@ from fastapi import APIRouter, Body
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from app.api.deps import DbSession, Physicist, Viewer, audit
+from app.api.deps import DbSession, Physicist, Viewer
 from app.api.errors import ApiError
+from app.api.openapi import errors
 from app.api.routes._crud import commit_or_409
-from app.api.schemas import NameParam, Version, VersionedOut, _finite_json
+from app.api.schemas import NAME_PATTERN, NameParam, Version, VersionedOut, _finite_json
 from app.storage import repository as repo
+from app.storage.audit import audit
 from app.storage.models import ProfileVersion, ProtocolVersion
 
 router = APIRouter(tags=["protocols and profiles"])
 #: A protocol of a thousand poses is about 100 kB.
 MAX_DEFINITION_BYTES = 1024 * 1024
-DefinitionBody = Annotated[dict[str, Any], Body(description="the core object's to_dict() form")]
+DefinitionBody = Annotated[
+    dict[str, Any],
+    Body(
+        description="the core object's to_dict() form",
+        json_schema_extra={
+            "required": ["name"],
+            "properties": {
+                "name": {
+                    "type": "string",
+                    "minLength": 1,
+                    "maxLength": 100,
+                    "pattern": NAME_PATTERN,
+                }
+            },
+        },
+    ),
+]
 
 
 @dataclass(frozen=True)
@@ -56,7 +74,7 @@ class Kind:
             row = self.add(db, body, user_id=user.id)
         except repo.InvalidError as exc:
             raise ApiError(422, f"invalid {self.what}: {exc}", "validation_error") from None
-        audit(db, user, f"{self.what}.create", self.what, f"{row.name}@{row.version}")
+        audit(db, f"{self.what}.create", self.what, f"{row.name}@{row.version}", user_id=user.id)
         commit_or_409(db, f"{self.what} {row.name!r} version {row.version}")
         return row
 
@@ -110,7 +128,11 @@ def _routes(kind: Kind, plural: str) -> None:
         return kind.get(db, name, version)
 
     @router.post(
-        f"/{plural}", response_model=VersionedOut, status_code=201, name=f"create_{kind.what}"
+        f"/{plural}",
+        response_model=VersionedOut,
+        status_code=201,
+        name=f"create_{kind.what}",
+        responses=errors(409),
     )
     def create(db: DbSession, user: Physicist, body: DefinitionBody) -> Any:
         """A new one, stored as version 1 (409 if the name exists)."""
@@ -129,6 +151,7 @@ def _routes(kind: Kind, plural: str) -> None:
         response_model=VersionedOut,
         status_code=201,
         name=f"new_{kind.what}_version",
+        responses=errors(409),
     )
     def new_version(name: NameParam, db: DbSession, user: Physicist, body: DefinitionBody) -> Any:
         """The next version of an existing one (built-in or stored)."""
