@@ -182,7 +182,12 @@ def _cmd_analyze(args: argparse.Namespace) -> int:
         time_offset_s=offset,
     )
     if args.json:
-        print(json.dumps(res.to_dict(), indent=2, allow_nan=False))
+        from app.storage.audit import document_sha256
+
+        # The same document the service stores, with the same content hash.
+        doc = res.to_dict()
+        doc["content_sha256"] = document_sha256(doc)
+        print(json.dumps(doc, indent=2, allow_nan=False))
     else:
         print(res.report_text(), end="")
     return 0

@@ -121,10 +121,10 @@ def test_push_batches_are_validated_and_queued(api: Api) -> None:
     np.testing.assert_array_equal(frames.valid, [True] * 5 + [False] * 5)
     assert frames.host_time_s is not None and np.all(frames.host_time_s > 1.7e9)
     assert len(hub.read(dev)) == 0
-    # One audit event per stream start (the first batch after a read), not per batch.
+    # One audit event per batch: every batch that enters the record is accounted for.
     assert api.post(f"/api/v1/devices/{dev}/frames", "operator", json=_batch(5.0)).is_success
     pushes = api.get("/api/v1/audit?action=device.push").json()["items"]
-    assert [e["detail"]["n_frames"] for e in pushes] == [5, 5]
+    assert [e["detail"]["n_frames"] for e in pushes] == [5, 5, 5]
     assert {e["user_id"] for e in pushes} == {api.users["operator"]}
 
 

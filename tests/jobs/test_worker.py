@@ -21,6 +21,7 @@ from app.core.protocols import get_protocol
 from app.core.simulator import TRACKER_PRESETS, simulate_session
 from app.jobs.worker import PhantomBusyError, SessionWorker, import_session
 from app.storage import repository as repo
+from app.storage.audit import document_sha256
 from app.storage.db import Database
 from app.storage.models import SIX_AXES, AuditEvent, Device, Phantom, PoseBlock, QASession
 from tests.db_factories import add_device, add_phantom
@@ -300,6 +301,7 @@ def test_import_analyses_like_the_cli_and_is_idempotent(db: Database) -> None:
     )  # fmt: skip
     assert first.created and first.status == "completed" and first.result_id is not None
     expected = TrackingQA(sim.poses, sim.frames, profile="srs", method="joint").results().to_dict()
+    expected["content_sha256"] = document_sha256(expected)
     with db.session() as s:
         res = repo.current_result(s, first.session_id)
         assert res.document == expected  # exactly what `trackqa analyze --json` prints

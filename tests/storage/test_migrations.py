@@ -116,3 +116,63 @@ def test_raw_blocks_and_audit_are_immutable(db: Database) -> None:
     with db.session() as s:
         assert s.query(PoseBlock).count() == 1
         assert s.query(QASession).count() == 1
+
+
+def test_0002_chains_existing_events_demotes_duplicate_currents_and_downgrades(
+    empty_db_url: str,
+) -> None:
+    """Data written before 0002 (no hashes, two current results of one session, as
+    concurrent re-analyses left them) is chained, hashed and repaired by the upgrade."""
+    from alembic import command
+
+    from app.storage.audit import document_sha256, verify_audit_log
+    from app.storage.db import alembic_config
+    from app.storage.models import AnalysisResult
+
+    command.upgrade(alembic_config(empty_db_url), "0001")
+    db = Database(empty_db_url)
+    try:
+        with db.engine.begin() as conn:
+            conn.execute(text("INSERT INTO devices (id, name, kind, vendor, model, serial, room, "
+                              "active, created_at) VALUES (1, 'd', 'ir', '', '', '', '', true, "
+                              "'2026-01-01 00:00:00')"))  # fmt: skip
+            conn.execute(text("INSERT INTO qa_sessions (id, device_id, profile_name, "
+                              "profile_version, created_at, conditions, analysis_options, "
+                              "status, source) VALUES (1, 1, 'srs', 1, '2026-01-01 00:00:00', "
+                              "'{}', '{}', 'completed', 'import')"))  # fmt: skip
+            for rid in (1, 2):
+                conn.execute(
+                    text("INSERT INTO analysis_results (id, session_id, created_at, "
+                         "software_version, method, reference, document, summary, "
+                         "verdict_status, profile_name, profile_version, profile_snapshot, "
+                         "is_current) VALUES (:id, 1, '2026-01-01 00:00:00', '0.1', 'joint', "
+                         "'intended', :doc, '{}', 'ok', 'srs', 1, '{}', true)"),
+                    {"id": rid, "doc": f'{{"verdict": {{"status": "ok"}}, "n": {rid}}}'},
+                )  # fmt: skip
+            for i in range(3):
+                conn.execute(
+                    text("INSERT INTO audit_events (at, action, entity, entity_id, detail) "
+                         "VALUES (:at, 'device.update', 'device', '1', :d)"),
+                    {"at": f"2026-01-01 00:00:0{i}", "d": f'{{"i": {i}}}'},
+                )  # fmt: skip
+        init_db(empty_db_url)  # 0001 -> head
+        with db.session() as s:
+            report = verify_audit_log(s)
+            assert report.ok and report.n_events == 3, report.message
+            results = s.query(AnalysisResult).order_by(AnalysisResult.id).all()
+            assert [r.is_current for r in results] == [False, True]  # the newest stays
+            for r in results:
+                assert r.content_sha256 == document_sha256(r.document)
+        downgrade_db(empty_db_url, "0001")
+        with db.engine.connect() as conn:
+            columns = {c["name"] for c in inspect(conn).get_columns("audit_events")}
+            assert "hash" not in columns and "prev_hash" not in columns
+        from sqlalchemy.exc import DBAPIError
+
+        with db.engine.connect() as conn, pytest.raises(DBAPIError, match="never updated"):
+            conn.execute(text("UPDATE audit_events SET action = 'x'"))  # 0001's triggers
+        init_db(empty_db_url)  # and up again
+        with db.session() as s:
+            assert verify_audit_log(s).ok
+    finally:
+        db.dispose()
