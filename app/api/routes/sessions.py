@@ -9,7 +9,6 @@ status. The raw data is never changed: re-analysis adds a result, the old one st
 from __future__ import annotations
 
 import asyncio
-import datetime as dt
 import json
 from collections.abc import AsyncIterator, Sequence
 from typing import Annotated, Any
@@ -22,8 +21,11 @@ from starlette.concurrency import run_in_threadpool
 
 from app.api.deps import DbSession, Operator, Physicist, Viewer
 from app.api.errors import ApiError, not_found
+from app.api.openapi import errors
 from app.api.routes._crud import MAX_LIMIT
 from app.api.schemas import (
+    Id,
+    Offset,
     Page,
     ReanalyzeIn,
     ResultOut,
@@ -31,6 +33,7 @@ from app.api.schemas import (
     SessionCreate,
     SessionOut,
     SessionStatus,
+    Timestamp,
 )
 from app.storage import repository as repo
 from app.storage.audit import audit
@@ -85,15 +88,26 @@ def _worker(request: Request) -> Any:
     return worker
 
 
-@router.post("", response_model=SessionOut, status_code=202, summary="Start a QA session")
+@router.post(
+    "",
+    response_model=SessionOut,
+    status_code=202,
+    summary="Start a QA session",
+    responses=errors(503, s409="The phantom is busy with another session"),
+)
 def create_session(body: SessionCreate, request: Request, db: DbSession, user: Operator) -> Any:
     """Queue an acquisition and its analysis; 409 while the phantom is busy."""
     from app.jobs.worker import PhantomBusyError
 
     if db.get(Device, body.device_id) is None:
         raise ApiError(422, f"device {body.device_id} does not exist", "validation_error")
-    if db.get(Phantom, body.phantom_id) is None:
+    phantom = db.get(Phantom, body.phantom_id)
+    if phantom is None:
         raise ApiError(422, f"phantom {body.phantom_id} does not exist", "validation_error")
+    # Checked again: the allow-list may have shrunk since the phantom was registered.
+    from app.api.routes.phantoms import check_port_url
+
+    check_port_url(request, phantom.port_url, f"phantom {phantom.id} port_url")
     worker = _worker(request)
     try:
         sess = worker.start_acquisition(
@@ -118,14 +132,14 @@ def create_session(body: SessionCreate, request: Request, db: DbSession, user: O
 def list_sessions(
     db: DbSession,
     _: Viewer,
-    device_id: int | None = Query(default=None, ge=1),
-    phantom_id: int | None = Query(default=None, ge=1),
+    device_id: Id | None = None,
+    phantom_id: Id | None = None,
     status: Annotated[list[SessionStatus] | None, Query()] = None,
     source: Annotated[str | None, Query(pattern="^(acquisition|import)$")] = None,
-    from_: Annotated[dt.datetime | None, Query(alias="from")] = None,
-    to: dt.datetime | None = None,
+    from_: Annotated[Timestamp | None, Query(alias="from")] = None,
+    to: Timestamp | None = None,
     limit: int = Query(default=50, ge=1, le=MAX_LIMIT),
-    offset: int = Query(default=0, ge=0),
+    offset: Offset = 0,
 ) -> dict[str, Any]:
     """Filters: device, phantom, status (repeatable), source, ``from`` ≤ created < ``to``."""
     page = repo.list_sessions(
@@ -148,12 +162,17 @@ def list_sessions(
 
 
 @router.get("/{session_id}", response_model=SessionOut, summary="Status and progress")
-def get_session(session_id: int, db: DbSession, _: Viewer) -> Any:
+def get_session(session_id: Id, db: DbSession, _: Viewer) -> Any:
     return session_out(db, [get_session_or_404(db, session_id)])[0]
 
 
-@router.post("/{session_id}/abort", response_model=SessionOut, summary="Stop safely, keep data")
-def abort_session(session_id: int, request: Request, db: DbSession, user: Operator) -> Any:
+@router.post(
+    "/{session_id}/abort",
+    response_model=SessionOut,
+    summary="Stop safely, keep data",
+    responses=errors(503, s409="The session has already finished"),
+)
+def abort_session(session_id: Id, request: Request, db: DbSession, user: Operator) -> Any:
     """Stops the phantom; the frames recorded so far stay with the session (``aborted``)."""
     get_session_or_404(db, session_id)
     worker = _worker(request)
@@ -225,11 +244,9 @@ async def _events(request: Request, session_id: int, subscription: Any) -> Async
     "/{session_id}/events",
     summary="Server-Sent Events of progress, ending with the final status",
     response_class=StreamingResponse,
-    responses={200: {"content": {"text/event-stream": {}}}},
+    responses={200: {"content": {"text/event-stream": {}}}, **errors(503)},
 )
-def session_events(
-    session_id: int, request: Request, db: DbSession, _: Viewer
-) -> StreamingResponse:
+def session_events(session_id: Id, request: Request, db: DbSession, _: Viewer) -> StreamingResponse:
     """``event: progress`` (``phase``, ``k`` of ``n``, ``pose_id``, ``eta_s``,
     ``elapsed_s``) while it runs, ``event: status`` on each status change, and a final
     ``event: status`` (``completed``/``failed``/``aborted``/``interrupted`` with ``reason``,
@@ -248,7 +265,7 @@ def session_events(
 
 
 @router.get("/{session_id}/result", summary="The current result document")
-def get_result(session_id: int, db: DbSession, _: Viewer) -> dict[str, Any]:
+def get_result(session_id: Id, db: DbSession, _: Viewer) -> dict[str, Any]:
     """The same JSON document as ``trackqa analyze --json``."""
     sess = get_session_or_404(db, session_id)
     res = repo.current_result(db, session_id)
@@ -266,13 +283,13 @@ def get_result(session_id: int, db: DbSession, _: Viewer) -> dict[str, Any]:
     response_model=list[ResultSummaryOut],
     summary="Every analysis of this session, oldest first",
 )
-def list_results(session_id: int, db: DbSession, _: Viewer) -> list[AnalysisResult]:
+def list_results(session_id: Id, db: DbSession, _: Viewer) -> list[AnalysisResult]:
     get_session_or_404(db, session_id)
     return repo.list_results(db, session_id)
 
 
 @router.get("/{session_id}/results/{result_id}", response_model=ResultOut, summary="One analysis")
-def get_one_result(session_id: int, result_id: int, db: DbSession, _: Viewer) -> AnalysisResult:
+def get_one_result(session_id: Id, result_id: Id, db: DbSession, _: Viewer) -> AnalysisResult:
     res = db.get(AnalysisResult, result_id)
     if res is None or res.session_id != session_id:
         raise not_found(f"result of session {session_id}", result_id)
@@ -284,9 +301,10 @@ def get_one_result(session_id: int, result_id: int, db: DbSession, _: Viewer) ->
     response_model=ResultOut,
     status_code=201,
     summary="Analyse the stored raw data again; the old result stays",
+    responses=errors(s409="The session is still running"),
 )
 def reanalyze(
-    session_id: int, db: DbSession, user: Physicist, body: ReanalyzeIn | None = None
+    session_id: Id, db: DbSession, user: Physicist, body: ReanalyzeIn | None = None
 ) -> AnalysisResult:
     body = body or ReanalyzeIn()
     sess = get_session_or_404(db, session_id)
@@ -320,26 +338,62 @@ def reanalyze(
 # --------------------------------------------------------------------------- exports
 
 
-def _csv(text: str, filename: str) -> PlainTextResponse:
-    return PlainTextResponse(
-        text,
-        media_type="text/csv; charset=utf-8",
-        headers={"Content-Disposition": f'attachment; filename="{filename}"'},
-    )
+def _csv_headers(filename: str) -> dict[str, str]:
+    return {"Content-Disposition": f'attachment; filename="{filename}"'}
+
+
+def _frame_blocks(db: Session, session_id: int) -> tuple[list[int], tuple[str, ...]]:
+    """The session's raw blocks in order, and the optional columns all of them hold.
+
+    Only each blob's header is read here (``substr``), never the frames themselves.
+    """
+    from sqlalchemy import func
+
+    from app.storage.models import PoseBlock
+    from app.storage.rawcodec import HEADER_BYTES, optional_columns
+
+    rows = db.execute(
+        select(PoseBlock.id, PoseBlock.n_frames, func.substr(PoseBlock.frames, 1, HEADER_BYTES))
+        .where(PoseBlock.session_id == session_id)
+        .order_by(PoseBlock.index)
+    ).all()
+    # as FrameSet.concatenate: a provenance column survives only if every part has it
+    present = [set(optional_columns(bytes(head))) for _, n, head in rows if n]
+    common = set.intersection(*present) if present else set()
+    return [bid for bid, _, _ in rows], tuple(sorted(common))
+
+
+def _frames_csv_stream(database: Any, block_ids: list[int], optional: tuple[str, ...]) -> Any:
+    """``frames.csv`` one raw block at a time: memory does not grow with the session."""
+    from app.importers.csvfiles import frames_csv_columns, frames_csv_rows
+    from app.storage.models import PoseBlock
+    from app.storage.rawcodec import decode_frames
+
+    yield (",".join(frames_csv_columns(optional)) + "\n").encode()
+    for bid in block_ids:
+        with database.session() as db:
+            blob = db.scalar(select(PoseBlock.frames).where(PoseBlock.id == bid))
+        if blob is None:
+            continue
+        for chunk in frames_csv_rows(decode_frames(blob), optional):
+            yield chunk.encode()
 
 
 @router.get(
     "/{session_id}/frames.csv",
-    response_class=PlainTextResponse,
+    response_class=StreamingResponse,
     responses={200: {"content": {"text/csv": {}}}},
-    summary="Every raw tracker frame, as frames.csv",
+    summary="Every raw tracker frame, as frames.csv (streamed)",
 )
-def export_frames(session_id: int, db: DbSession, _: Viewer) -> PlainTextResponse:
-    from app.importers.csvfiles import frames_csv_text
-
+def export_frames(session_id: Id, request: Request, db: DbSession, _: Viewer) -> StreamingResponse:
     get_session_or_404(db, session_id)
-    _, frames = repo.load_raw(db, session_id)
-    return _csv(frames_csv_text(frames), f"session-{session_id}-frames.csv")
+    block_ids, optional = _frame_blocks(db, session_id)
+    db.close()  # give the connection back: each block is read with a connection of its own
+    return StreamingResponse(
+        _frames_csv_stream(request.app.state.db, block_ids, optional),
+        media_type="text/csv; charset=utf-8",
+        headers=_csv_headers(f"session-{session_id}-frames.csv"),
+    )
 
 
 @router.get(
@@ -348,9 +402,15 @@ def export_frames(session_id: int, db: DbSession, _: Viewer) -> PlainTextRespons
     responses={200: {"content": {"text/csv": {}}}},
     summary="The phantom poses and dwell windows, as poses.csv",
 )
-def export_poses(session_id: int, db: DbSession, _: Viewer) -> PlainTextResponse:
+def export_poses(session_id: Id, db: DbSession, _: Viewer) -> PlainTextResponse:
+    """Text cells a spreadsheet would run as a formula (``=``, ``+``, ``-``, ``@``, tab, CR
+    first) are prefixed with ``'``; numbers are written as numbers."""
     from app.importers.csvfiles import poses_csv_text
 
     get_session_or_404(db, session_id)
-    poses, _ = repo.load_raw(db, session_id)
-    return _csv(poses_csv_text(poses), f"session-{session_id}-poses.csv")
+    poses = repo.load_poses(db, session_id)
+    return PlainTextResponse(
+        poses_csv_text(poses, for_spreadsheet=True),
+        media_type="text/csv; charset=utf-8",
+        headers=_csv_headers(f"session-{session_id}-poses.csv"),
+    )
