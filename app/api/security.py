@@ -110,6 +110,11 @@ class RequestGuard:
         if method in _UNSAFE_METHODS and cookie is not None and not bearer:
             refusal = self._cross_site(scope, headers)
             if refusal is not None:
+                database = getattr(getattr(scope.get("app"), "state", None), "db", None)
+                if database is not None:  # every 403 is in the audit log
+                    await run_in_threadpool(
+                        _audit_cross_site, database, cookie, method, scope["path"], refusal
+                    )
                 await error_response(403, refusal, "cross_site")(scope, receive, send)
                 return
         if _has_body(headers) and scope["path"] not in _NO_AUTH_PATHS:
@@ -185,3 +190,16 @@ def _token_is_live(database: object, secret: str, kinds: tuple[str, ...]) -> boo
             return False
         user = db.get(User, tok.user_id)
         return user is not None and bool(user.active)
+
+
+def _audit_cross_site(database: object, cookie: str, method: str, path: str, refusal: str) -> None:
+    """Record a cross-site refusal, with the cookie's user when the cookie is live."""
+    from app.api.deps import find_token
+    from app.storage.audit import audit
+
+    with database.session() as db:  # type: ignore[attr-defined]
+        tok = find_token(db, cookie, ("cookie",))
+        user_id = None if tok is None else tok.user_id
+        detail = {"method": method, "path": path, "reason": refusal[:200], "code": "cross_site"}
+        audit(db, "access.denied", "user", user_id, user_id=user_id, detail=detail)
+        db.commit()

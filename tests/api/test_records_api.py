@@ -137,11 +137,20 @@ def test_failed_logins_and_refusals_are_audited(api: Api) -> None:
     assert r.status_code == 403
     r = api.get("/api/v1/audit", "operator")
     assert r.status_code == 403
+    # A cross-site change riding on an admin's cookie is refused before any route runs.
+    login = api.client.post("/api/v1/auth/login", json={"token": api.tokens["admin"]})
+    assert login.status_code == 200
+    r = api.client.post("/api/v1/devices", json={"name": "csrf", "kind": "ir"},
+                        headers={"Origin": "http://evil.example"})  # fmt: skip
+    assert r.status_code == 403 and r.json()["code"] == "cross_site"
+    api.client.cookies.clear()
     denied = _actions(api.db, "access.denied")
     assert [(e.user_id, e.detail["method"], e.detail["path"]) for e in denied] == [
         (api.users["viewer"], "POST", "/api/v1/devices"),
         (api.users["operator"], "GET", "/api/v1/audit"),
+        (api.users["admin"], "POST", "/api/v1/devices"),
     ]
+    assert denied[-1].detail["code"] == "cross_site"
     with api.db.session() as s:
         assert verify_audit_log(s).ok
 
