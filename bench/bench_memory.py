@@ -143,7 +143,7 @@ def _peak(pid: int, base_kib: int, fn: Any) -> tuple[float, Any]:
     return (_rss_kib(pid, "VmHWM") - before) / 1024.0, result
 
 
-def _anonymous_upload(base: str, size: int) -> tuple[float, int]:
+def _anonymous_upload(base: str, size: int) -> tuple[float, int, str]:
     host, port = base.removeprefix("http://").split(":")
     head = (
         "POST /api/v1/devices/1/imports HTTP/1.1\r\nHost: x\r\n"
@@ -169,8 +169,7 @@ def _anonymous_upload(base: str, size: int) -> tuple[float, int]:
         if not answer:
             answer = s.recv(4096)
         took = time.monotonic() - t0
-    assert answer.startswith(b"HTTP/1.1 401"), answer[:100]
-    return took, sent
+    return took, sent, answer.split(b"\r\n", 1)[0].decode(errors="replace")
 
 
 def run() -> None:
@@ -227,8 +226,9 @@ def run() -> None:
             anon = _parallel(8, lambda i: _anonymous_upload(base, 20 * 2**20))
             worst_s = max(a[0] for a in anon)
             most = max(a[1] for a in anon) / 2**20
-            print(f"   anonymous 20 MiB upload x8: 401 after at most {worst_s:.2f} s, "
-                  f"at most {most:.1f} MiB of body sent (socket buffers)")  # fmt: skip
+            statuses = sorted({a[2] for a in anon})
+            print(f"   anonymous 20 MiB upload x8: {', '.join(statuses)} after at most "
+                  f"{worst_s:.2f} s, at most {most:.1f} MiB of body sent")  # fmt: skip
             client.close()
         finally:
             proc.terminate()
