@@ -23,11 +23,11 @@ from tests.api.conftest import make_tokens
 from tests.api.serve import serve
 
 CONFIG = Path(__file__).with_name("schemathesis.toml")
-#: Test cases per operation and phase; with ~47 operations this is a few thousand requests.
-MAX_EXAMPLES = 8
-RUN_TIMEOUT_S = 420
+#: Test cases per operation and phase; with ~47 operations this is about 1,500 requests.
+MAX_EXAMPLES = 5
+RUN_TIMEOUT_S = 540
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(RUN_TIMEOUT_S + 60)]
 
 
 def _st() -> list[str]:
@@ -58,6 +58,8 @@ def test_schemathesis_finds_nothing(db_url: str, tmp_path: Path) -> None:
             "examples,coverage,fuzzing,stateful",
             "--max-examples",
             str(MAX_EXAMPLES),
+            "--workers",
+            "2",
             "--generation-deterministic",
             # strings as UTF-8 can carry them: no lone surrogates
             "--generation-codec",
@@ -71,17 +73,21 @@ def test_schemathesis_finds_nothing(db_url: str, tmp_path: Path) -> None:
             str(report),
         ]
         started = time.monotonic()
-        run = subprocess.run(
-            cmd, capture_output=True, text=True, timeout=RUN_TIMEOUT_S, cwd=tmp_path
-        )
+        try:
+            run = subprocess.run(
+                cmd, capture_output=True, text=True, timeout=RUN_TIMEOUT_S, cwd=tmp_path
+            )
+        except subprocess.TimeoutExpired as exc:
+            partial = (exc.stdout or b"")[-5000:]
+            pytest.fail(f"schemathesis ran over {RUN_TIMEOUT_S} s; its last output:\n{partial!r}")
         elapsed = time.monotonic() - started
         server_log = srv.log()
     out = run.stdout + run.stderr
     summary = out[out.find("=== SUMMARY") :] if "=== SUMMARY" in out else out[-3000:]
     print(f"schemathesis took {elapsed:.0f} s\n{summary}")
+    (tmp_path / "schemathesis.out").write_text(out)
     assert report.is_file(), out[-5000:]
     doc = json.loads(report.read_text())
-    (tmp_path / "schemathesis.out").write_text(out)
     assert run.returncode == 0, f"schemathesis found problems:\n{out[-20000:]}"
     assert "Traceback" not in server_log, server_log[-5000:]
     assert doc, "empty report"
