@@ -89,5 +89,9 @@ def test_schemathesis_finds_nothing(db_url: str, tmp_path: Path) -> None:
     assert report.is_file(), out[-5000:]
     doc = json.loads(report.read_text())
     assert run.returncode == 0, f"schemathesis found problems:\n{out[-20000:]}"
+    assert doc["complete"] and doc["failures"] == [] and doc["errors"] == []
+    assert doc["operations"]["tested"] == doc["operations"]["total"] >= 40
+    assert doc["phases"]["stateful"]["status"] == "success", doc["phases"]
+    assert doc["test_cases"]["generated"] > 1000
+    assert doc["test_cases"]["with_failures"] == 0
     assert "Traceback" not in server_log, server_log[-5000:]
-    assert doc, "empty report"
