@@ -59,7 +59,7 @@ def test_analyze_report_and_options(session_dir, capsys):
                "--min-valid-fraction", "0.5"])  # fmt: skip
     out = capsys.readouterr().out
     assert rc == 0
-    assert "Calibration (sequential" in out and "Verdict (conventional v1" in out
+    assert "Calibration (sequential" in out and "Verdict (conventional v2" in out
 
 
 def test_time_offset_auto_reports_what_it_found(tmp_path, session_dir, capsys):
@@ -128,7 +128,7 @@ def test_bad_inputs_give_one_line_and_exit_2(tmp_path, session_dir, capsys):
     capsys.readouterr()
     main(["analyze", str(poses), str(tmp_path / "f.csv")])
     err = capsys.readouterr().err
-    assert "has no frames in its dwell window" in err and "poses.csv:" in err
+    assert "have no frames in their dwell windows" in err and "poses.csv:" in err
 
 
 def test_bad_options_exit_2(session_dir, capsys):
@@ -150,7 +150,7 @@ def test_demo_and_console_script():
         [str(exe), "demo", "--protocol", "daily-quick", "--tracker", "polaris-like"],
         capture_output=True, text=True, timeout=120, check=True,
     )  # fmt: skip
-    assert "RMSE per position" in out.stdout and "Verdict (srs v1" in out.stdout
+    assert "RMSE per position" in out.stdout and "Verdict (srs v2" in out.stdout
     assert "hidden truth" in out.stdout
 
 

@@ -57,11 +57,18 @@ def register(sub: Any) -> None:
     a.add_argument("--json", action="store_true", help="print the result document as JSON")
     a.add_argument(
         "--time-offset",
-        default="0",
+        default="auto",
         metavar="SECONDS|auto",
-        help="seconds added to the frame times, or 'auto' to find it by cross-correlation",
+        help="seconds added to the frame times, or 'auto' (default): estimate it by "
+        "cross-correlation and apply it only when reliable",
     )
-    a.add_argument("--min-valid-fraction", type=float, default=0.8, metavar="F")
+    a.add_argument(
+        "--min-valid-fraction",
+        type=float,
+        default=None,
+        metavar="F",
+        help="dropout limit on availability (valid / expected frames); default: the profile's",
+    )
     a.set_defaults(func=_cmd_analyze)
 
     d = sub.add_parser("demo", help="offline demonstration: simulate, analyze, print the report")
@@ -106,17 +113,10 @@ def _analysis_error(exc: AnalysisError, poses: PoseTable, poses_path: str) -> Cl
     return CliError(f"{poses_path}: {exc.message}")
 
 
-def _time_offset(spec: str, poses: PoseTable, frames: FrameSet, frames_path: str) -> float:
+def _time_offset(spec: str) -> float | None:
+    """``None`` for 'auto' (the analysis estimates it), else the seconds given."""
     if spec.strip().lower() == "auto":
-        from app.core.timing import estimate_time_offset
-
-        try:
-            found = estimate_time_offset(poses, frames)
-        except ValueError as exc:
-            raise CliError(f"{frames_path}: automatic time offset failed: {exc}") from None
-        offset = float(found.offset_s)
-        print(f"time offset found: {offset:+.3f} s", file=sys.stderr)
-        return offset
+        return None
     try:
         offset = float(spec)
     except ValueError:
@@ -167,10 +167,10 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 
 def _cmd_analyze(args: argparse.Namespace) -> int:
     profile = _profile(args.profile)
-    if not (0.0 <= args.min_valid_fraction <= 1.0):
+    if args.min_valid_fraction is not None and not (0.0 <= args.min_valid_fraction <= 1.0):
         raise CliError("--min-valid-fraction must be between 0 and 1")
     poses, frames = _read(args.poses, args.frames)
-    offset = _time_offset(args.time_offset, poses, frames, args.frames)
+    offset = _time_offset(args.time_offset)
     res = run_analysis(
         poses,
         frames,
@@ -181,8 +181,17 @@ def _cmd_analyze(args: argparse.Namespace) -> int:
         min_valid_fraction=args.min_valid_fraction,
         time_offset_s=offset,
     )
+    timing = res.timing or {}
+    if timing.get("source") == "estimated":
+        est = timing.get("estimated_offset_s")
+        found = "none" if est is None else f"{est:+.3f} s"
+        state = "applied" if timing.get("applied") else "not applied"
+        rel = "reliable" if timing.get("reliable") else "unreliable"
+        print(f"time offset found: {found} ({rel}, {state})", file=sys.stderr)
     if args.json:
         print(json.dumps(res.to_dict(), indent=2, allow_nan=False))
+        for w in res.warnings or []:
+            print(f"warning: [{w['code']}] {w['message']}", file=sys.stderr)
     else:
         print(res.report_text(), end="")
     return 0

@@ -9,6 +9,12 @@ res.report_text()   # Table-I-style report and verdict
 ```
 
 The raw ``poses`` and ``frames`` are never modified: a time offset produces a shifted copy.
+
+Before calibrating, the analysis always estimates the clock offset between the poses and
+the frames (:func:`app.core.timing.estimate_time_offset`). It applies the estimate only
+when it is reliable and at least :data:`~app.core.timing.MIN_APPLIED_OFFSET_S`, never when
+it is unreliable, and says what it did in ``timing`` and ``warnings``. A given
+``time_offset_s`` is applied as given.
 """
 
 from __future__ import annotations
@@ -31,11 +37,40 @@ from app.core.calibration import (
     window_indices,
 )
 from app.core.data import FrameSet, PoseTable
-from app.core.evaluation import DEFAULT_MIN_VALID_FRACTION, EVALUATION, Evaluation, evaluate
-from app.core.tolerances import ToleranceError, ToleranceProfile, Verdict, get_profile, judge
-from app.core.transforms import AXES, EULER_CONVENTION
+from app.core.evaluation import EVALUATION, Z95, Evaluation, evaluate
+from app.core.timing import (
+    MIN_APPLIED_OFFSET_S,
+    DwellMotion,
+    TimeAlignmentError,
+    TimeOffset,
+    describe_offset,
+    dwell_motion,
+    estimate_time_offset,
+)
+from app.core.tolerances import (
+    ToleranceError,
+    ToleranceProfile,
+    Verdict,
+    fmt_vs,
+    get_profile,
+    judge,
+)
+from app.core.transforms import AXES, EULER_CONVENTION, TRANSLATION_AXES
 
-SCHEMA = "trackqa.result/1"
+SCHEMA = "trackqa.result/2"
+#: Documents this software reads; older ones keep the verdict they were stored with.
+READABLE_SCHEMAS: tuple[str, ...] = ("trackqa.result/1", SCHEMA)
+#: Warning codes of the result document.
+WARNING_CODES: tuple[str, ...] = (
+    "clock_offset_applied",
+    "clock_offset_unreliable",
+    "dwell_motion",
+    "weak_calibration",
+    "dropout",
+    "lost_tracking",
+)
+#: A weak-calibration warning from this share of the profile's refusal fraction.
+WEAK_CALIBRATION_WARN_SHARE = 0.5
 REFERENCES: tuple[str, ...] = ("intended", "achieved")
 
 
@@ -58,6 +93,8 @@ class AnalysisResult:
     reference: str
     time_offset_s: float
     protocol: dict[str, Any] | None
+    timing: dict[str, Any] | None = None
+    warnings: list[dict[str, Any]] | None = None
 
     def to_dict(self) -> dict[str, Any]:
         ev = self.evaluation
@@ -65,6 +102,8 @@ class AnalysisResult:
             {
                 "schema": SCHEMA,
                 "software_version": __version__,
+                "warnings": list(self.warnings or []),
+                "timing": self.timing,
                 "euler_convention": EULER_CONVENTION,
                 "reference": self.reference,
                 "calibration": self.calibration.to_dict(),
@@ -77,6 +116,7 @@ class AnalysisResult:
                     "table_i": ev.table_i(),
                     "untracked": ev.untracked,
                     "min_valid_fraction": ev.min_valid_fraction,
+                    "frame_rate_hz": ev.frame_rate_hz,
                 },
                 "verdict": self.verdict.to_dict(),
                 "profile": self.profile.to_dict(),
@@ -108,7 +148,12 @@ def _clean(obj: Any) -> Any:
 
 
 class TrackingQA:
-    """Analyse one session: calibration, evaluation and verdict."""
+    """Analyse one session: clock alignment, calibration, evaluation and verdict.
+
+    ``time_offset_s=None`` (the default) estimates the clock offset and applies it only
+    when reliable and large enough to matter; a number is applied as given.
+    ``min_valid_fraction`` overrides the profile's dropout limit on availability.
+    """
 
     def __init__(
         self,
@@ -116,10 +161,11 @@ class TrackingQA:
         frames: FrameSet,
         profile: str | ToleranceProfile | dict[str, Any] = "srs",
         method: str = "joint",
-        min_valid_fraction: float = DEFAULT_MIN_VALID_FRACTION,
+        min_valid_fraction: float | None = None,
         reference: str = "intended",
         frame_noise: Any = None,
-        time_offset_s: float = 0.0,
+        time_offset_s: float | None = None,
+        max_offset_s: float = 30.0,
     ) -> None:
         if method not in METHODS:
             raise AnalysisError(f"unknown method {method!r}; use one of {', '.join(METHODS)}")
@@ -127,9 +173,9 @@ class TrackingQA:
             raise AnalysisError(
                 f"unknown reference {reference!r}; use one of {', '.join(REFERENCES)}"
             )
-        if not (0.0 <= float(min_valid_fraction) <= 1.0):
+        if min_valid_fraction is not None and not (0.0 <= float(min_valid_fraction) <= 1.0):
             raise AnalysisError(f"min_valid_fraction must be in [0, 1], got {min_valid_fraction}")
-        if not math.isfinite(float(time_offset_s)):
+        if time_offset_s is not None and not math.isfinite(float(time_offset_s)):
             raise AnalysisError("time_offset_s must be finite")
         try:
             self.profile = get_profile(profile)
@@ -138,10 +184,11 @@ class TrackingQA:
         self.poses = poses
         self.frames = frames
         self.method = method
-        self.min_valid_fraction = float(min_valid_fraction)
+        self.min_valid_fraction = None if min_valid_fraction is None else float(min_valid_fraction)
         self.reference = reference
         self.frame_noise = frame_noise
-        self.time_offset_s = float(time_offset_s)
+        self.time_offset_s = None if time_offset_s is None else float(time_offset_s)
+        self.max_offset_s = float(max_offset_s)
         self._result: AnalysisResult | None = None
 
     def _reference_array(self) -> NDArray[np.float64]:
@@ -188,38 +235,167 @@ class TrackingQA:
         for phase in (CAL_T, CAL_R, EVALUATION):
             if not poses.mask(phase).any():
                 raise AnalysisError(f"the session has no {phase} poses")
+
+    def _check_windows(self, frames: FrameSet, timing: dict[str, Any]) -> None:
+        """Only when *no* window holds a frame is the session unanalysable; an empty window
+        otherwise makes its pose untracked (evaluation) or unused (calibration)."""
+        poses = self.poses
         lo, hi = window_indices(poses, frames)
-        empty = np.flatnonzero(hi <= lo)
-        if len(empty):
-            i = int(empty[0])
-            hint = ""
-            if frames.t_s[-1] < poses.t_start_s[i] or frames.t_s[0] > poses.t_end_s[i]:
-                hint = (
-                    f"; frames span {frames.t_s[0]:g}–{frames.t_s[-1]:g} s: are the two files "
-                    "on the same clock (see the time-offset option)?"
-                )
-            raise AnalysisError(
-                f"pose {poses.pose_id[i]!r} has no frames in its dwell window "
-                f"[{poses.t_start_s[i]:g}, {poses.t_end_s[i]:g}] s{hint}",
-                pose_index=i,
+        if np.any(hi > lo):
+            return
+        hint = (
+            f"; frames span {frames.t_s[0]:g}–{frames.t_s[-1]:g} s, poses "
+            f"{poses.t_start_s.min():g}–{poses.t_end_s.max():g} s: the two are not on the "
+            "same clock"
+        )
+        est = timing.get("estimated_offset_s")
+        if est is not None:
+            hint += f" ({describe_offset(est)}; see the time-offset option)"
+        else:
+            hint += " (see the time-offset option)"
+        raise AnalysisError(f"no pose has frames in its dwell window{hint}")
+
+    def _timing(self, warnings: list[dict[str, Any]]) -> tuple[dict[str, Any], float]:
+        """The clock offset to apply, and what was found."""
+        if self.time_offset_s is not None:
+            off = self.time_offset_s
+            return {
+                "time_offset_s": off,
+                "applied": off != 0.0,
+                "reliable": None,
+                "source": "given",
+                "estimated_offset_s": None,
+            }, off
+        info: dict[str, Any] = {
+            "time_offset_s": 0.0,
+            "applied": False,
+            "reliable": False,
+            "source": "estimated",
+            "estimated_offset_s": None,
+        }
+        try:
+            found: TimeOffset = estimate_time_offset(
+                self.poses, self.frames, max_offset_s=self.max_offset_s
             )
+        except (TimeAlignmentError, ValueError) as exc:
+            info["error"] = str(exc)
+            warnings.append(
+                {
+                    "code": "clock_offset_unreliable",
+                    "message": f"the clock offset between poses and frames could not be "
+                    f"estimated ({exc}); no offset applied",
+                }
+            )
+            return info, 0.0
+        info.update(
+            estimated_offset_s=found.offset_s,
+            reliable=found.reliable,
+            correlation=found.correlation,
+            second_correlation=found.second_correlation,
+        )
+        peak = f"correlation peak {found.correlation:.3f}, runner-up {found.second_correlation:.3f}"
+        if not found.reliable:
+            warnings.append(
+                {
+                    "code": "clock_offset_unreliable",
+                    "message": (
+                        f"the clock offset estimate {found.offset_s:+.3f} s is unreliable "
+                        f"({peak}); not applied"
+                    ),
+                }
+            )
+            return info, 0.0
+        if abs(found.offset_s) < MIN_APPLIED_OFFSET_S:
+            return info, 0.0
+        info.update(time_offset_s=found.offset_s, applied=True)
+        warnings.append(
+            {
+                "code": "clock_offset_applied",
+                "message": (
+                    f"{describe_offset(found.offset_s)} against the poses ({peak}); frame "
+                    f"times shifted by {found.offset_s:+.3f} s before the analysis"
+                ),
+            }
+        )
+        return info, found.offset_s
+
+    def _cause(self, timing: dict[str, Any], motion: DwellMotion) -> str:
+        """The likely cause of a failed calibration, when the timing points to one."""
+        cal = np.array([p != EVALUATION for p in self.poses.phase])
+        n_moving = int((motion.moving & cal).sum())
+        parts = []
+        est = timing.get("estimated_offset_s")
+        if est is not None and not timing.get("applied") and abs(est) >= MIN_APPLIED_OFFSET_S:
+            what = "unreliable" if not timing.get("reliable") else "not applied"
+            parts.append(f"{describe_offset(est)} (clock offset estimate {est:+.3f} s, {what})")
+        if n_moving:
+            parts.append(
+                f"{n_moving} calibration dwell window(s) show motion, so the poses and frames "
+                "are probably not on the same clock"
+            )
+        return "; ".join(parts)
 
     def analyze(self) -> AnalysisResult:
-        frames = self.frames.shifted(self.time_offset_s) if self.time_offset_s else self.frames
-        self._check(frames)
+        self._check(self.frames)
+        warnings: list[dict[str, Any]] = []
+        timing, offset = self._timing(warnings)
+        frames = self.frames.shifted(offset) if offset else self.frames
+        self._check_windows(frames, timing)
         ref = self._reference_array()
+        motion = dwell_motion(self.poses, frames)
         try:
             cal = calibrate(
                 self.poses, frames, method=self.method, reference=ref, frame_noise=self.frame_noise
             )
         except CalibrationError as exc:
-            raise AnalysisError(f"calibration failed: {exc}") from None
+            cause = self._cause(timing, motion)
+            lo, hi = window_indices(self.poses, frames)
+            cal_rows = [i for i, p in enumerate(self.poses.phase) if p != EVALUATION]
+            empty = [i for i in cal_rows if hi[i] <= lo[i]]
+            msg = f"calibration failed: {exc}"
+            if cause:
+                msg = f"calibration failed, probably because {cause}: {exc}"
+            if empty:
+                first = self.poses.pose_id[empty[0]]
+                more = f" and {len(empty) - 1} more calibration pose(s)" if len(empty) > 1 else ""
+                msg += (
+                    f"; {first!r}{more} have no frames in their dwell windows (frames span "
+                    f"{frames.t_s[0]:g}–{frames.t_s[-1]:g} s)"
+                )
+                raise AnalysisError(msg, pose_index=empty[0]) from None
+            raise AnalysisError(msg) from None
+        prof = self.profile
+        min_av = self.min_valid_fraction
+        if min_av is None:
+            min_av = prof.min_availability if prof.min_availability is not None else 0.0
         ev = evaluate(
-            self.poses, frames, cal, reference=ref, min_valid_fraction=self.min_valid_fraction
+            self.poses,
+            frames,
+            cal,
+            reference=ref,
+            min_valid_fraction=min_av,
+            min_frames=prof.min_frames,
+            max_gap_fraction=prof.max_gap_fraction,
+            moving=motion.moving,
+            drift_mm=motion.drift_mm,
+            drift_deg=motion.drift_deg,
         )
+        if self.min_valid_fraction is not None and prof.min_availability != min_av:
+            prof_for_judge = _with(prof, min_availability=min_av or None)
+        else:
+            prof_for_judge = prof
         verdict = judge(
-            self.profile, ev.pose_id, ev.intended, ev.tracked, ev.rmse, ev.error, ev.valid_fraction
+            prof_for_judge,
+            ev.pose_id,
+            ev.intended,
+            ev.tracked,
+            ev.rmse,
+            ev.error,
+            ev.valid_fraction,
+            evaluation=ev,
         )
+        self._calibration_check(cal, ev, verdict, warnings)
+        self._pose_warnings(ev, verdict, motion, warnings)
         proto = self.poses.extra.get("protocol")
         self._result = AnalysisResult(
             calibration=cal,
@@ -227,16 +403,120 @@ class TrackingQA:
             verdict=verdict,
             profile=self.profile,
             reference=self.reference,
-            time_offset_s=self.time_offset_s,
+            time_offset_s=offset,
             protocol=dict(proto) if isinstance(proto, dict) else None,
+            timing=timing,
+            warnings=warnings,
         )
         return self._result
+
+    def _calibration_check(
+        self, cal: Calibration, ev: Evaluation, verdict: Verdict, warnings: list[dict[str, Any]]
+    ) -> None:
+        """Refuse when the calibration's own uncertainty would decide the verdict."""
+        frac = self.profile.max_calibration_uncertainty_fraction
+        if frac is None:
+            return
+        judged = np.array(verdict.judged, dtype=bool) & ev.tracked
+        if not judged.any():
+            return
+        tol = np.array([self.profile.limits(a)[0] for a in AXES])
+        ratio = Z95 * ev.u_calibration / tol  # (m, 6)
+        worst_axis = np.argmax(ratio, axis=1)
+        worst = ratio[np.arange(len(ev)), worst_axis]
+        worst = np.where(judged, worst, 0.0)
+        i = int(np.argmax(worst))
+        if worst[i] <= WEAK_CALIBRATION_WARN_SHARE * frac:
+            return
+        k = int(worst_axis[i])
+        unit = " mm" if AXES[k] in TRANSLATION_AXES else "°"
+        bad = [ev.pose_id[j] for j in np.flatnonzero(worst > frac)]
+        detail = (
+            f"the calibration alone leaves ±{fmt_vs(Z95 * ev.u_calibration[i, k], tol[k])}{unit} "
+            f"(95 %) on {AXES[k]} at {ev.pose_id[i]}, {worst[i]:.3g} × the {tol[k]:g}{unit} "
+            f"tolerance"
+        )
+        fix = suggest_calibration_poses(self.poses, cal, ev, judged, self.profile)
+        if worst[i] > frac:
+            raise AnalysisError(
+                f"weak calibration: {detail} (the limit is {frac:g} ×), at {len(bad)} judged "
+                f"pose(s): {', '.join(bad[:8])}{' …' if len(bad) > 8 else ''}. {fix}"
+            )
+        warnings.append({"code": "weak_calibration", "message": f"{detail}. {fix}"})
+
+    def _pose_warnings(
+        self,
+        ev: Evaluation,
+        verdict: Verdict,
+        motion: DwellMotion,
+        warnings: list[dict[str, Any]],
+    ) -> None:
+        moving = np.flatnonzero(motion.moving)
+        for j in moving:
+            pid = self.poses.pose_id[j]
+            warnings.append(
+                {
+                    "code": "dwell_motion",
+                    "pose_id": pid,
+                    "message": (
+                        f"{pid}: the frames move during the dwell (drift "
+                        f"{motion.drift_mm[j]:.3g} mm, {motion.drift_deg[j]:.3g}° over the "
+                        "window): the phantom had not settled, or the clocks disagree"
+                    ),
+                }
+            )
+        for i, pid in enumerate(ev.pose_id):
+            if not ev.tracked[i]:
+                warnings.append(
+                    {
+                        "code": "lost_tracking",
+                        "pose_id": pid,
+                        "message": f"{pid}: lost tracking ({ev.lost_reason[i]})",
+                    }
+                )
+            elif ev.availability[i] < ev.min_valid_fraction:
+                warnings.append(
+                    {
+                        "code": "dropout",
+                        "pose_id": pid,
+                        "message": (
+                            f"{pid}: availability {ev.availability[i]:.3g} "
+                            f"({int(ev.n_frames[i])} of {int(ev.n_expected[i])} expected "
+                            f"frames at {ev.frame_rate_hz:.3g} fps)"
+                        ),
+                    }
+                )
 
     def results(self) -> AnalysisResult:
         if self._result is None:
             self.analyze()
         assert self._result is not None
         return self._result
+
+
+def _with(profile: ToleranceProfile, **kw: Any) -> ToleranceProfile:
+    return ToleranceProfile.from_dict(profile.to_dict() | kw)
+
+
+def suggest_calibration_poses(
+    poses: PoseTable,
+    cal: Calibration,
+    ev: Evaluation,
+    judged: NDArray[np.bool_],
+    profile: ToleranceProfile,
+) -> str:
+    """A sentence naming the calibration poses that would shrink the calibration's
+    uncertainty at the judged poses the most (see :func:`calibration_pose_gain`)."""
+    from app.core.calibration import calibration_pose_gain
+
+    try:
+        ranked = calibration_pose_gain(poses, cal, ev, judged, profile)
+    except Exception:  # advice only; the refusal itself stands
+        return "Add calibration rotations about every axis, and larger ones."
+    if not ranked:
+        return "Add calibration rotations about every axis, and larger ones."
+    best = ", ".join(f"{name} (to {r:.2g} ×)" for name, r in ranked[:3])
+    return f"Adding these calibration poses would help most: {best}."
 
 
 # ----------------------------------------------------------------------------- report
@@ -255,10 +535,25 @@ def _report(res: AnalysisResult) -> str:
     lines = [f"trackqa {d['software_version']} — 6DOF tracking QA"]
     if d["protocol"]:
         lines.append(f"protocol: {d['protocol']['name']} v{d['protocol']['version']}")
-    lines.append(
-        f"reference: {d['reference']} poses; time offset {d['time_offset_s']:+.3f} s; "
-        f"rotations: {d['euler_convention'].split(':')[0]}"
+    tm = d.get("timing") or {}
+    how = (
+        "given"
+        if tm.get("source") == "given"
+        else "estimated and applied"
+        if tm.get("applied")
+        else "not applied"
     )
+    lines.append(
+        f"reference: {d['reference']} poses; time offset {d['time_offset_s']:+.3f} s ({how}); "
+        f"rotations: {d['euler_convention'].split(':')[0]}, errors in the room frame H"
+    )
+    if d.get("warnings"):
+        lines.append("")
+        lines.append(f"Warnings ({len(d['warnings'])}):")
+        for w in d["warnings"][:20]:
+            lines.append(f"  ! [{w['code']}] {w['message']}")
+        if len(d["warnings"]) > 20:
+            lines.append(f"  … and {len(d['warnings']) - 20} more")
     lines.append("")
     r = cal["residuals"]
     u = cal["uncertainty"]
@@ -270,6 +565,10 @@ def _report(res: AnalysisResult) -> str:
         f"  lever arm |δ_HN| {cal['lever_arm_mm']:.2f} mm "
         f"(± {np.linalg.norm(u['delta_HN_mm']):.2f} mm), condition number "
         f"{cal['condition_number']:.2f}; R_HA ± {np.linalg.norm(u['R_HA_deg']):.3f}°"
+    )
+    lines.append(
+        f"  pose-to-pose scatter (variance component) {cal['pose_scatter_mm']:.4f} mm, "
+        f"{cal['pose_scatter_deg']:.4f}°; χ²/dof {cal['chi2_per_dof']:.2f}"
     )
     lines.append(
         f"  residuals: translation RMS {r['translation_rms_mm']:.3f} mm "

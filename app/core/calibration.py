@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.optimize import least_squares
+from scipy.optimize import brentq, least_squares
 from scipy.spatial.transform import Rotation
 
 from app.core.data import PHASES, FrameSet, PoseTable
@@ -34,10 +34,9 @@ CAL_T, CAL_R, _EVAL = PHASES
 METHODS: tuple[str, ...] = ("joint", "sequential")
 MIN_TRANSLATION_POSES = 3
 MIN_ROTATION_POSES = 2
-#: Per-pose floor added to the noise of a pose mean: the phantom's own repeatability.
-#: Without it, 120 frames of 0.05 mm noise would claim 5 µm per pose, which no phantom meets.
-POSE_FLOOR_MM = 0.02
-POSE_FLOOR_DEG = 0.01
+#: A translation pose of the sequential method must not rotate more than this (degrees):
+#: its Kabsch step assumes R_HH' = I and would charge the rotation to the tracker.
+SEQUENTIAL_MAX_TRANSLATION_ROTATION_DEG = 0.05
 #: Used only when the data cannot give a noise estimate (one frame per pose).
 DEFAULT_NOISE_MM = 0.1
 DEFAULT_NOISE_DEG = 0.05
@@ -56,6 +55,24 @@ class FrameNoise:
     position_mm: NDArray[np.float64]
     rotation_deg: NDArray[np.float64]
     estimated: bool = True
+    #: Full pooled covariances (mm², rad²) in A, when estimated: a tracker's noise is
+    #: anisotropic along axes that need not be A's, so the off-diagonal terms matter.
+    position_cov_mm2: NDArray[np.float64] | None = None
+    rotation_cov_rad2: NDArray[np.float64] | None = None
+
+    def covariances(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """(position mm², rotation rad²) 3×3 frame covariances."""
+        cp = (
+            self.position_cov_mm2
+            if self.position_cov_mm2 is not None
+            else np.diag(self.position_mm**2)
+        )
+        cr = (
+            self.rotation_cov_rad2
+            if self.rotation_cov_rad2 is not None
+            else np.diag(np.deg2rad(self.rotation_deg) ** 2)
+        )
+        return cp, cr
 
     @classmethod
     def coerce(cls, value: Any) -> FrameNoise | None:
@@ -146,6 +163,8 @@ def pose_means(
     rotation: Rotation | None = None
     noise_pos: NDArray[np.float64] | None = None
     noise_rot: NDArray[np.float64] | None = None
+    cov_pos: NDArray[np.float64] | None = None
+    cov_rot: NDArray[np.float64] | None = None
     if len(have):
         # One Rotation.mean per pose (poses, not frames, are looped over).
         bounds = np.concatenate([[0], np.cumsum(n_valid)])
@@ -161,14 +180,16 @@ def pose_means(
             slot[have] = np.arange(len(have))
             R_frames = Rotation.from_quat(quats, scalar_first=True)
             dev_r = (R_frames * rotation[slot[owner]].inv()).as_rotvec()
-            noise_pos = np.sqrt((dev_p**2).sum(axis=0) / dof)
-            noise_rot = np.rad2deg(np.sqrt((dev_r**2).sum(axis=0) / dof))
+            cov_pos = dev_p.T @ dev_p / dof
+            cov_rot = dev_r.T @ dev_r / dof
+            noise_pos = np.sqrt(np.diag(cov_pos))
+            noise_rot = np.rad2deg(np.sqrt(np.diag(cov_rot)))
     if noise_pos is None or noise_rot is None or np.any(noise_pos <= 0) or np.any(noise_rot <= 0):
         noise = FrameNoise(
             np.full(3, DEFAULT_NOISE_MM), np.full(3, DEFAULT_NOISE_DEG), estimated=False
         )
     else:
-        noise = FrameNoise(noise_pos, noise_rot)
+        noise = FrameNoise(noise_pos, noise_rot, True, cov_pos, cov_rot)
     return PoseMeans(
         index=np.asarray(select, dtype=np.int64),
         pose_id=tuple(poses.pose_id[i] for i in select),
@@ -200,6 +221,25 @@ class Calibration:
     residuals: dict[str, Any] = field(default_factory=dict)
     noise: FrameNoise | None = None
     chi2_per_dof: float | None = None
+    #: (12, 12) covariance of the parameters, in the order of :meth:`perturbed`.
+    covariance: NDArray[np.float64] | None = None
+    #: The pose-to-pose scatter (1 σ per axis) estimated as a variance component.
+    pose_scatter_mm: float = 0.0
+    pose_scatter_deg: float = 0.0
+
+    def perturbed(self, dx: NDArray[np.float64]) -> Calibration:
+        """A copy moved by ``dx`` (12): small rotations of ``R_HA`` (about H's axes, rad),
+        ``δ_AM`` (mm), ``δ_HN`` (mm), small rotations of ``R_AM`` (about A's axes, rad).
+        The parametrisation of :attr:`covariance`."""
+        return Calibration(
+            method=self.method,
+            R_HA=Rotation.from_rotvec(dx[0:3]) * self.R_HA,
+            delta_AM_mm=self.delta_AM_mm + dx[3:6],
+            R_AM=Rotation.from_rotvec(dx[9:12]) * self.R_AM,
+            delta_HN_mm=self.delta_HN_mm + dx[6:9],
+            condition_number=self.condition_number,
+            n_poses=self.n_poses,
+        )
 
     @property
     def R_AH(self) -> Rotation:
@@ -253,6 +293,9 @@ class Calibration:
             "n_poses": dict(self.n_poses),
             "noise": self.noise.to_dict() if self.noise else None,
             "chi2_per_dof": self.chi2_per_dof,
+            "pose_scatter_mm": self.pose_scatter_mm,
+            "pose_scatter_deg": self.pose_scatter_deg,
+            "covariance": None if self.covariance is None else self.covariance.tolist(),
         }
 
 
@@ -318,6 +361,14 @@ class _Model:
         R_AM = Rotation.from_rotvec(x[9:12]) * self.R_AM0
         return R_HA, x[3:6], x[6:9], R_AM
 
+    def raw(self, x: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Unwhitened residuals of every pose: position (m, 3) mm, orientation (m, 3) rad."""
+        R_HA, d_AM, d_HN, R_AM = self.unpack(x)
+        R_AH = R_HA.inv()
+        pred = d_AM + R_AH.apply(self.delta + self.R_ref.apply(d_HN) - d_HN)
+        pred_r = R_AH * self.R_ref * R_HA * R_AM
+        return pred - self.pos, (self.rot * pred_r.inv()).as_rotvec()
+
     def residuals(
         self, x: NDArray[np.float64], sel: NDArray[np.bool_], parts: str = "pr"
     ) -> NDArray[np.float64]:
@@ -340,6 +391,7 @@ class _Model:
 
 def _whitening(cov_frame: NDArray[np.float64], n: NDArray[np.int64], floor: float) -> NDArray:
     cov = cov_frame[None, :, :] / n[:, None, None] + (floor**2) * np.eye(3)[None]
+    cov = cov + 1e-30 * np.eye(3)[None]  # a noiseless simulation must still factor
     L = np.linalg.cholesky(cov)
     return np.linalg.inv(L)
 
@@ -355,13 +407,51 @@ def _jacobian(fun: Any, x0: NDArray[np.float64], cols: slice, h: float) -> NDArr
     return np.column_stack(J)
 
 
-def _cov(J: NDArray[np.float64], r: NDArray[np.float64]) -> tuple[NDArray[np.float64], float]:
-    """Parameter covariance ``(JᵀJ)⁻¹``, inflated by the reduced χ² when the data scatter
-    more than the noise model says (unmodelled phantom error). Returns it and χ²/dof."""
+def _inverse(F: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Inverse of a Fisher information; a direction the data do not determine gets a huge
+    variance (not the zero a pseudo-inverse would give it)."""
+    d = np.sqrt(np.clip(np.diag(F), 1e-300, None))
+    Fs = F / np.outer(d, d)
+    w, V = np.linalg.eigh(Fs)
+    w_max = max(float(w.max()), 1e-300)
+    inv_w = np.where(w > 1e-12 * w_max, 1.0 / np.maximum(w, 1e-300), 1e12 / w_max)
+    return (V * inv_w) @ V.T / np.outer(d, d)
+
+
+def _cov(
+    J: NDArray[np.float64], r: NDArray[np.float64], inflate: bool = True
+) -> tuple[NDArray[np.float64], float]:
+    """Parameter covariance ``(JᵀJ)⁻¹`` and χ²/dof; with ``inflate``, scaled up by the
+    reduced χ² when the data scatter more than the noise model says."""
     dof = max(len(r) - J.shape[1], 1)
     chi2 = float(r @ r) / dof
-    cov = np.linalg.pinv(J.T @ J) * max(1.0, chi2)
+    cov = _inverse(J.T @ J) * (max(1.0, chi2) if inflate else 1.0)
     return cov, chi2
+
+
+def _scatter(e: NDArray[np.float64], S: NDArray[np.float64], dof: float) -> float:
+    """Pose-to-pose scatter σ (isotropic, 1 σ per axis) as a variance component.
+
+    ``e`` (m, 3) are raw residuals of the pose means, ``S`` (m, 3, 3) their covariance
+    from the frame noise alone. σ² ≥ 0 solves ``Σ eᵢᵀ (Sᵢ + σ² I)⁻¹ eᵢ = dof`` (the
+    residuals' χ² equals its degrees of freedom); it is 0 when the frame noise already
+    explains the residuals. The left side falls monotonically with σ², so a bracketed
+    root finder is exact.
+    """
+    if dof <= 0 or len(e) == 0:
+        return 0.0
+    w, V = np.linalg.eigh(S)
+    proj = np.einsum("mij,mi->mj", V, e) ** 2  # (m, 3) residual along each eigenvector
+
+    def g(s2: float) -> float:
+        return float(np.sum(proj / (w + s2))) - dof
+
+    if g(0.0) <= 0:
+        return 0.0
+    hi = max(float(np.sum(e**2)) / dof, 1e-30)
+    while g(hi) > 0:
+        hi *= 4
+    return float(np.sqrt(brentq(g, 0.0, hi, xtol=1e-14 * hi + 1e-30, rtol=1e-10)))
 
 
 def _sd(cov: NDArray[np.float64], sl: slice, deg: bool = False) -> NDArray[np.float64]:
@@ -378,16 +468,18 @@ def calibrate(
     method: str = "joint",
     reference: NDArray[np.float64] | None = None,
     frame_noise: Any = None,
-    pose_floor_mm: float = POSE_FLOOR_MM,
-    pose_floor_deg: float = POSE_FLOOR_DEG,
+    pose_floor_mm: float | None = None,
+    pose_floor_deg: float | None = None,
 ) -> Calibration:
     """Calibrate from the calibration poses of a session.
 
     ``reference`` (n, 6) is the pose of H' in H taken as truth for every row of ``poses``
     (the intended poses by default; the achieved ones when the phantom measured them).
     ``frame_noise`` (a :class:`FrameNoise` or ``(position_mm, rotation_deg)``) overrides the
-    noise estimated from the within-dwell scatter; ``pose_floor_*`` is the phantom's
-    repeatability added to every pose mean's noise (0 for a perfect phantom).
+    noise estimated from the within-dwell scatter. The pose-to-pose scatter (the phantom's
+    repeatability, and anything else that moves a pose mean but not its frames) is
+    estimated from the residuals as a variance component, one for translation and one for
+    rotation; ``pose_floor_*`` fixes it instead (0 for a perfect phantom).
     """
     if method not in METHODS:
         raise CalibrationError(f"unknown calibration method {method!r}; use one of {METHODS}")
@@ -423,6 +515,17 @@ def calibrate(
     n = means.n_valid[u]
     ist = is_t[u]
 
+    if method == "sequential":
+        turn = np.rad2deg(R_ref[ist].magnitude())
+        if turn.max() > SEQUENTIAL_MAX_TRANSLATION_ROTATION_DEG:
+            k = int(np.flatnonzero(ist)[int(np.argmax(turn))])
+            raise CalibrationError(
+                f"the sequential method needs calibration-translation poses that do not "
+                f"rotate, but {means.pose_id[u[k]]!r} rotates {turn.max():.3g}° (limit "
+                f"{SEQUENTIAL_MAX_TRANSLATION_ROTATION_DEG:g}°); its Kabsch step would charge "
+                "that rotation to the tracker. Use the joint method, which models it"
+            )
+
     # --- sequential: R_AH by weighted Kabsch over the translation trajectory -------------
     w = n[ist].astype(float)
     dT, pT = delta[ist], pos[ist]
@@ -449,7 +552,7 @@ def calibrate(
         k = int(np.flatnonzero(~ist)[np.flatnonzero(ang < 1e-9)[0]])
         raise CalibrationError(f"calibration-rotation pose {means.pose_id[u[k]]!r} does not rotate")
     sv_axes = np.linalg.svd(axes / ang[:, None], compute_uv=False)
-    if len(sv_axes) < 2 or sv_axes[1] < 1e-3 * sv_axes[0]:
+    if len(sv_axes) < 2 or sv_axes[1] < 1e-6 * sv_axes[0]:
         raise CalibrationError(
             "the calibration rotations span fewer than two axes, so the lever arm δ_HN along "
             "the rotation axis is undetermined ((R − I) is singular about its own axis); "
@@ -482,54 +585,97 @@ def calibrate(
     delta_HN, *_ = np.linalg.lstsq(A, b, rcond=None)
     cond = float(np.linalg.cond(A))
 
-    cov_p = np.diag(noise.position_mm**2)
-    cov_r = np.diag(np.deg2rad(noise.rotation_deg) ** 2)
-    model = _Model(
-        R_HA0=R_HA,
-        R_AM0=R_AM,
-        delta=delta,
-        R_ref=R_ref,
-        pos=pos,
-        rot=rot,
-        Wp=_whitening(cov_p, n, pose_floor_mm),
-        Wr=_whitening(cov_r, n, np.deg2rad(pose_floor_deg)),
-    )
+    cov_p, cov_r = noise.covariances()
+
+    def make_model(sp_mm: float, sp_rad: float) -> _Model:
+        return _Model(
+            R_HA0=R_HA,
+            R_AM0=R_AM,
+            delta=delta,
+            R_ref=R_ref,
+            pos=pos,
+            rot=rot,
+            Wp=_whitening(cov_p, n, sp_mm),
+            Wr=_whitening(cov_r, n, sp_rad),
+        )
+
+    fixed_mm = None if pose_floor_mm is None else float(pose_floor_mm)
+    fixed_rad = None if pose_floor_deg is None else float(np.deg2rad(pose_floor_deg))
     x0 = np.concatenate([np.zeros(3), delta_AM, delta_HN, np.zeros(3)])
     everything = np.ones(len(u), dtype=bool)
     h = 1e-6
+    # Residual degrees of freedom of each half (positions, orientations), sharing the 12
+    # parameters equally: the variance components make each half's χ² equal to them.
+    dof_half = 3 * len(u) - 6
 
+    def scatter_at(model: _Model, x: NDArray[np.float64]) -> tuple[float, float]:
+        e_p, e_r = model.raw(x)
+        sp = (
+            fixed_mm
+            if fixed_mm is not None
+            else _scatter(e_p, np.broadcast_to(cov_p, (len(n), 3, 3)) / n[:, None, None], dof_half)
+        )
+        sr = (
+            fixed_rad
+            if fixed_rad is not None
+            else _scatter(e_r, np.broadcast_to(cov_r, (len(n), 3, 3)) / n[:, None, None], dof_half)
+        )
+        return sp, sr
+
+    sp_mm, sp_rad = (fixed_mm or 0.0), (fixed_rad or 0.0)
+    model = make_model(sp_mm, sp_rad)
     if method == "sequential":
         x = x0
-        unc: dict[str, NDArray[np.float64]] = {}
+        if fixed_mm is None or fixed_rad is None:
+            sp_mm, sp_rad = scatter_at(model, x)
+            model = make_model(sp_mm, sp_rad)
         chis = []
-        # Each block's uncertainty from the sub-problem that determined it.
+        full = np.zeros((12, 12))
         f = lambda z: model.residuals(z, ist, "p")  # noqa: E731
         cov, c = _cov(_jacobian(f, x, slice(0, 6), h), f(x))
         chis.append(c)
-        unc["R_HA_deg"] = _sd(cov, slice(0, 3), deg=True)
-        unc["delta_AM_mm"] = _sd(cov, slice(3, 6))
+        full[0:6, 0:6] = cov
         f = lambda z: model.residuals(z, ~ist, "p")  # noqa: E731
         cov, c = _cov(_jacobian(f, x, slice(6, 9), h), f(x))
         chis.append(c)
-        unc["delta_HN_mm"] = _sd(cov, slice(0, 3))
+        full[6:9, 6:9] = cov
         f = lambda z: model.residuals(z, ist, "r")  # noqa: E731
         cov, c = _cov(_jacobian(f, x, slice(9, 12), h), f(x))
         chis.append(c)
-        unc["R_AM_deg"] = _sd(cov, slice(0, 3), deg=True)
+        full[9:12, 9:12] = cov
+        # Blocks only: each sub-problem's own uncertainty, their correlations ignored.
+        cov = full
         chi2 = float(np.mean(chis))
     else:
-        sol = least_squares(
-            lambda z: model.residuals(z, everything), x0, method="lm", x_scale="jac"
-        )
-        x = sol.x
+        x = x0
+        # Alternate the fit and the variance components (a few rounds converge: the
+        # components only reweight poses against each other).
+        for _ in range(4):
+            sol = least_squares(
+                lambda z, m=model: m.residuals(z, everything), x, method="lm", x_scale="jac"
+            )
+            x = sol.x
+            if fixed_mm is not None and fixed_rad is not None:
+                break
+            new_mm, new_rad = scatter_at(model, x)
+            done = abs(new_mm - sp_mm) <= 0.02 * max(new_mm, 1e-6) and abs(
+                new_rad - sp_rad
+            ) <= 0.02 * max(new_rad, 1e-8)
+            sp_mm, sp_rad = new_mm, new_rad
+            model = make_model(sp_mm, sp_rad)
+            if done:
+                break
         r = model.residuals(x, everything)
-        cov, chi2 = _cov(sol.jac, r)
-        unc = {
-            "R_HA_deg": _sd(cov, slice(0, 3), deg=True),
-            "delta_AM_mm": _sd(cov, slice(3, 6)),
-            "delta_HN_mm": _sd(cov, slice(6, 9)),
-            "R_AM_deg": _sd(cov, slice(9, 12), deg=True),
-        }
+        J = _jacobian(lambda z: model.residuals(z, everything), x, slice(0, 12), h)
+        # The variance components already bring χ²/dof to 1 where the data say so, so
+        # the covariance is not inflated again (and not shrunk when χ² comes out below 1).
+        cov, chi2 = _cov(J, r, inflate=False)
+    unc = {
+        "R_HA_deg": _sd(cov, slice(0, 3), deg=True),
+        "delta_AM_mm": _sd(cov, slice(3, 6)),
+        "delta_HN_mm": _sd(cov, slice(6, 9)),
+        "R_AM_deg": _sd(cov, slice(9, 12), deg=True),
+    }
     R_HA_f, delta_AM_f, delta_HN_f, R_AM_f = model.unpack(x)
     cal = Calibration(
         method=method,
@@ -542,6 +688,9 @@ def calibrate(
         uncertainty={k: np.asarray(v) for k, v in unc.items()},
         noise=noise,
         chi2_per_dof=chi2,
+        covariance=cov,
+        pose_scatter_mm=float(sp_mm),
+        pose_scatter_deg=float(np.rad2deg(sp_rad)),
     )
     cal.residuals = _residuals(cal, means, u)
     return cal
@@ -554,7 +703,8 @@ def _residuals(cal: Calibration, means: PoseMeans, used: NDArray[np.int64]) -> d
         raise CalibrationError("no valid frame in any calibration pose")
     d, R = cal.to_phantom(means.position_mm[used], means.rotation)
     ref = means.reference[used]
-    R_err = Rotation.from_euler(EULER_SEQ, ref[:, 3:], degrees=True).inv() * R
+    # Room-frame error rotation, as in the evaluation.
+    R_err = R * Rotation.from_euler(EULER_SEQ, ref[:, 3:], degrees=True).inv()
     err[used, :3] = d - ref[:, :3]
     err[used, 3:] = R_err.as_euler(EULER_SEQ, degrees=True)
     t_norm = np.linalg.norm(err[used, :3], axis=1)
@@ -628,3 +778,76 @@ def cramer_rao_bound(
         "delta_HN_mm": norm(slice(6, 9)),
         "R_AM_deg": norm(slice(9, 12), True),
     }
+
+
+# ----------------------------------------------------------------------------- advice
+
+#: Candidate additions to a calibration protocol, each a ± pair, for the advice of
+#: :func:`calibration_pose_gain`.
+CANDIDATE_POSES: tuple[tuple[str, str, tuple[float, ...]], ...] = (
+    ("pitch ±5° at the isocentre", CAL_R, (0, 0, 0, 5, 0, 0)),
+    ("roll ±5° at the isocentre", CAL_R, (0, 0, 0, 0, 5, 0)),
+    ("yaw ±5° at the isocentre", CAL_R, (0, 0, 0, 0, 0, 5)),
+    ("LR ±10 mm translations", CAL_T, (10, 0, 0, 0, 0, 0)),
+    ("SI ±10 mm translations", CAL_T, (0, 10, 0, 0, 0, 0)),
+    ("AP ±10 mm translations", CAL_T, (0, 0, 10, 0, 0, 0)),
+)
+
+
+def _fisher_of_poses(cal: Calibration, pose6: NDArray[np.float64], n_frames: int) -> NDArray:
+    """Fisher information (12 × 12) that calibration poses at ``pose6`` would add, with
+    ``n_frames`` frames each at the calibration's frame noise and pose scatter."""
+    noise = cal.noise or FrameNoise(np.full(3, DEFAULT_NOISE_MM), np.full(3, DEFAULT_NOISE_DEG))
+    cov_p, cov_r = noise.covariances()
+    pos, rot = cal.predict(pose6)
+    n = np.full(len(pose6), max(int(n_frames), 1))
+    model = _Model(
+        R_HA0=cal.R_HA,
+        R_AM0=cal.R_AM,
+        delta=pose6[:, :3],
+        R_ref=Rotation.from_euler(EULER_SEQ, pose6[:, 3:], degrees=True),
+        pos=pos,
+        rot=rot,
+        Wp=_whitening(cov_p, n, cal.pose_scatter_mm),
+        Wr=_whitening(cov_r, n, float(np.deg2rad(cal.pose_scatter_deg))),
+    )
+    x = np.concatenate([np.zeros(3), cal.delta_AM_mm, cal.delta_HN_mm, np.zeros(3)])
+    everything = np.ones(len(pose6), dtype=bool)
+    J = _jacobian(lambda z: model.residuals(z, everything), x, slice(0, 12), 1e-6)
+    return J.T @ J
+
+
+def calibration_pose_gain(
+    poses: PoseTable, cal: Calibration, ev: Any, judged: NDArray[np.bool_], profile: Any
+) -> list[tuple[str, float]]:
+    """Which candidate calibration poses would best cut the calibration's uncertainty at
+    the judged evaluation poses: ``[(name, worst ratio after adding it)]``, best first.
+
+    The ratio is the worst, over judged poses and axes, of the calibration's 95 %
+    uncertainty over the profile's tolerance. Each candidate ± pair's Fisher information
+    is added to the calibration's own (the inverse of its covariance) and propagated to
+    the judged poses' errors as in the evaluation.
+    """
+    from app.core.evaluation import Z95, calibration_error_covariance
+
+    if cal.covariance is None or not judged.any():
+        return []
+    F = np.linalg.pinv(cal.covariance)
+    cal_n = [e["n_frames"] for e in cal.residuals.get("poses", []) if e.get("used")]
+    n_frames = int(np.median(cal_n)) if cal_n else 10
+    ref = ev.reference[judged]
+    pos, rot = cal.predict(ref)
+    quat = rot.as_quat(scalar_first=True)
+    tol = np.array([profile.limits(a)[0] for a in AXES])
+    out = []
+    for name, _phase, p6 in CANDIDATE_POSES:
+        v = np.asarray(p6, dtype=float)
+        cand = np.vstack([v, -v])
+        C_new = _inverse(F + _fisher_of_poses(cal, cand, n_frames))
+        trial = Calibration(**{**cal.__dict__, "covariance": C_new})
+        c = calibration_error_covariance(trial, pos, quat, ref)
+        if c is None:
+            continue
+        u = np.sqrt(np.clip(np.diagonal(c, axis1=1, axis2=2), 0, None))
+        out.append((name, float(np.max(Z95 * u / tol))))
+    return sorted(out, key=lambda t: t[1])

@@ -3,17 +3,21 @@
 For every valid frame inside an evaluation pose's dwell window, the tracker frame is
 mapped to the measured pose of H' in H (notes §2.3) and compared with the reference pose
 (notes §2.4): translation ``δ_HH'_meas − δ_HH'_ref`` along LR/SI/AP, rotation the "xyz"
-Euler angles of ``R_ref^T R_meas`` as pitch/roll/yaw. Per pose: the mean error
-(accuracy), the within-dwell standard deviation (precision), the RMSE against the
-reference, the number of valid and total frames, and whether it was tracked (a valid
-fraction of at least ``min_valid_fraction``). Untracked poses are kept and reported.
+Euler angles of ``R_meas R_ref^T`` (the error rotation in the room frame H, like the
+translation) as pitch/roll/yaw. Per pose: the mean error (accuracy) with its standard
+uncertainty (frame noise, the calibration's own covariance and the pose-to-pose scatter),
+the 3D length of the translation error and the angle of the rotation error, the
+within-dwell standard deviation (precision), the RMSE against the reference (the seed's
+figure), the valid frames against those expected (frame rate × dwell), the longest gap,
+and whether tracking was lost (too few valid frames to measure, or a sustained gap).
+Untracked poses are kept and reported.
 
 All per-frame work is vectorised; the per-pose reductions use ``np.bincount``.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -26,7 +30,13 @@ from app.core.protocols import angular_state, position_key, table_i_group
 from app.core.transforms import AXES, EULER_SEQ
 
 EVALUATION = PHASES[2]
-DEFAULT_MIN_VALID_FRACTION = 0.8
+#: Availability (valid / expected frames) below which a pose is reported as dropout.
+DEFAULT_MIN_VALID_FRACTION = 0.5
+#: Fewer valid frames than this cannot give a mean and an SD with an uncertainty.
+DEFAULT_MIN_FRAMES = 3
+#: A gap without valid frames longer than this share of the dwell is lost tracking.
+DEFAULT_MAX_GAP_FRACTION = 0.5
+Z95 = 1.959963984540054
 
 
 @dataclass(frozen=True)
@@ -43,10 +53,24 @@ class Evaluation:
     sd: NDArray[np.float64]
     rmse: NDArray[np.float64]
     n_frames: NDArray[np.int64]  # valid frames in the window
-    n_total: NDArray[np.int64]
-    valid_fraction: NDArray[np.float64]
-    tracked: NDArray[np.bool_]
-    min_valid_fraction: float
+    n_total: NDArray[np.int64]  # rows in the window, valid or not
+    valid_fraction: NDArray[np.float64]  # n_frames / n_total (rows present)
+    tracked: NDArray[np.bool_]  # not lost: enough valid frames and no sustained gap
+    min_valid_fraction: float  # the dropout limit on availability
+    n_expected: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    availability: NDArray[np.float64] = field(default_factory=lambda: np.zeros(0))
+    max_gap_s: NDArray[np.float64] = field(default_factory=lambda: np.zeros(0))
+    lost_reason: tuple[str | None, ...] = ()
+    frame_rate_hz: float = float("nan")
+    u_error: NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 6)))
+    u_calibration: NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 6)))
+    vector_error_mm: NDArray[np.float64] = field(default_factory=lambda: np.zeros(0))
+    u_vector_mm: NDArray[np.float64] = field(default_factory=lambda: np.zeros(0))
+    angle_error_deg: NDArray[np.float64] = field(default_factory=lambda: np.zeros(0))
+    u_angle_deg: NDArray[np.float64] = field(default_factory=lambda: np.zeros(0))
+    moving: NDArray[np.bool_] = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    drift_mm: NDArray[np.float64] = field(default_factory=lambda: np.zeros(0))
+    drift_deg: NDArray[np.float64] = field(default_factory=lambda: np.zeros(0))
 
     def __len__(self) -> int:
         return len(self.pose_id)
@@ -110,15 +134,55 @@ class Evaluation:
                     "error": _six(self.error[i]) if ok else {a: None for a in AXES},
                     "sd": _six(self.sd[i]),
                     "rmse": _six(self.rmse[i]) if ok else {a: None for a in AXES},
+                    "accuracy_ci95": (
+                        {
+                            a: (
+                                [float(e - Z95 * u), float(e + Z95 * u)]
+                                if np.isfinite(e) and np.isfinite(u)
+                                else None
+                            )
+                            for a, e, u in zip(AXES, self.error[i], self.u_error[i], strict=True)
+                        }
+                        if ok
+                        else None
+                    ),
+                    "u_error": _six(self.u_error[i]) if ok else None,
+                    "u_calibration": _six(self.u_calibration[i]) if ok else None,
+                    "vector_error_mm": _num(self.vector_error_mm[i]) if ok else None,
+                    "vector_error_ci95_mm": _interval(self.vector_error_mm[i], self.u_vector_mm[i])
+                    if ok
+                    else None,
+                    "angle_error_deg": _num(self.angle_error_deg[i]) if ok else None,
+                    "angle_error_ci95_deg": _interval(self.angle_error_deg[i], self.u_angle_deg[i])
+                    if ok
+                    else None,
                     "n_frames": int(self.n_frames[i]),
                     "n_total": int(self.n_total[i]),
+                    "n_expected": int(self.n_expected[i]),
+                    "availability": float(self.availability[i]),
                     "valid_fraction": float(self.valid_fraction[i]),
+                    "max_gap_s": _num(self.max_gap_s[i]),
+                    "motion": bool(self.moving[i]),
+                    "drift_mm": _num(self.drift_mm[i]),
+                    "drift_deg": _num(self.drift_deg[i]),
                     "tracked": bool(self.tracked[i]),
+                    "lost_reason": self.lost_reason[i],
                     "judged": bool(judged[i]),
                     "status": status[i],
                 }
             )
         return out
+
+
+def _num(x: float) -> float | None:
+    return float(x) if np.isfinite(x) else None
+
+
+def _interval(value: float, u: float) -> list[float] | None:
+    """95 % interval of a length (never below zero)."""
+    if not (np.isfinite(value) and np.isfinite(u)):
+        return None
+    return [float(max(value - Z95 * u, 0.0)), float(value + Z95 * u)]
 
 
 def _six(v: NDArray[np.float64]) -> dict[str, float | None]:
@@ -136,8 +200,9 @@ def frame_errors(
     ``reference[owner]``.
 
     Written so that only two Rotation products run per frame: with ``v = R_AM^T R_AH δ_HN``,
-    ``(R_HH'_meas − I) δ_HN = R_HA R_AM' v − δ_HN``, and the error rotation is
-    ``(R_ref^T R_HA) R_AM' (R_AM^T R_AH)`` with the outer factors per pose.
+    ``(R_HH'_meas − I) δ_HN = R_HA R_AM' v − δ_HN``, and the error rotation, in the room
+    frame H, is ``R_HH'_meas R_ref^T = R_HA R_AM' (R_AM^T R_AH R_ref^T)`` with the last
+    factor per pose.
     """
     R_AMp = Rotation.from_quat(quat_wxyz, scalar_first=True)
     c = calibration
@@ -145,13 +210,55 @@ def frame_errors(
     w = R_AMp.apply(v)
     delta = c.R_HA.apply(position_mm - c.delta_AM_mm - w) + c.delta_HN_mm
     R_ref = Rotation.from_euler(EULER_SEQ, reference[:, 3:], degrees=True)
-    left = R_ref.inv() * c.R_HA
-    right = c.R_AM.inv() * c.R_AH
-    E = left[owner] * (R_AMp * right)
+    right = c.R_AM.inv() * c.R_AH * R_ref.inv()
+    E = c.R_HA * (R_AMp * right[owner])
     err = np.empty((len(owner), 6))
     err[:, :3] = delta - reference[owner, :3]
     err[:, 3:] = E.as_euler(EULER_SEQ, degrees=True)
     return delta, err
+
+
+def estimate_frame_rate(frames: FrameSet) -> float:
+    """Frames per second from the median spacing of the rows present (robust to missing
+    rows and to a few long gaps). NaN with fewer than two frames."""
+    if len(frames) < 2:
+        return float("nan")
+    step = float(np.median(np.diff(frames.t_s)))
+    return 1.0 / step if step > 0 else float("nan")
+
+
+def calibration_error_covariance(
+    calibration: Calibration,
+    position_mm: NDArray[np.float64],
+    quat_wxyz: NDArray[np.float64],
+    reference: NDArray[np.float64],
+    h: float = 1e-6,
+) -> NDArray[np.float64] | None:
+    """(m, 6, 6) covariance of each pose's six-axis error due to the calibration alone.
+
+    The error of one representative frame per pose is differentiated numerically with
+    respect to the twelve calibration parameters (small rotations of ``R_HA`` in H and of
+    ``R_AM`` in A, ``δ_AM``, ``δ_HN``) and the calibration's covariance is propagated:
+    ``Σ_i = J_i C J_iᵀ``. ``None`` when the calibration carries no covariance.
+    """
+    C = calibration.covariance
+    if C is None or len(position_mm) == 0:
+        return None
+    m = len(position_mm)
+    owner = np.arange(m)
+    cols = []
+    for k in range(12):
+        errs = []
+        for sign in (1.0, -1.0):
+            dx = np.zeros(12)
+            dx[k] = sign * h
+            errs.append(
+                frame_errors(calibration.perturbed(dx), position_mm, quat_wxyz, reference, owner)[1]
+            )
+        d = (errs[0] - errs[1]) / (2 * h)
+        cols.append(d)
+    J = np.stack(cols, axis=2)  # (m, 6, 12)
+    return np.einsum("mik,kl,mjl->mij", J, C, J)
 
 
 def evaluate(
@@ -160,8 +267,20 @@ def evaluate(
     calibration: Calibration,
     reference: NDArray[np.float64] | None = None,
     min_valid_fraction: float = DEFAULT_MIN_VALID_FRACTION,
+    *,
+    min_frames: int = DEFAULT_MIN_FRAMES,
+    max_gap_fraction: float | None = DEFAULT_MAX_GAP_FRACTION,
+    frame_rate_hz: float | None = None,
+    moving: NDArray[np.bool_] | None = None,
+    drift_mm: NDArray[np.float64] | None = None,
+    drift_deg: NDArray[np.float64] | None = None,
 ) -> Evaluation:
-    """Evaluate every evaluation pose of ``poses`` against ``reference`` (default intended)."""
+    """Evaluate every evaluation pose of ``poses`` against ``reference`` (default intended).
+
+    ``min_valid_fraction`` is the dropout limit on availability (reported, judged by the
+    profile); ``min_frames`` and ``max_gap_fraction`` decide lost tracking. ``moving`` and
+    the drifts (per row of ``poses``) come from :func:`app.core.timing.dwell_motion`.
+    """
     if not (0.0 <= min_valid_fraction <= 1.0):
         raise ValueError(f"min_valid_fraction must be in [0, 1], got {min_valid_fraction}")
     ref_all = poses.intended if reference is None else np.asarray(reference, dtype=float)
@@ -197,8 +316,87 @@ def evaluate(
         measured[have, :3] = t_sum.T[have] / n[have, None]
         R_ref = Rotation.from_euler(EULER_SEQ, ref[have, 3:], degrees=True)
         R_mean_err = Rotation.from_euler(EULER_SEQ, mean[have, 3:], degrees=True)
-        measured[have, 3:] = (R_ref * R_mean_err).as_euler(EULER_SEQ, degrees=True)
-    tracked = (n > 0) & (vf >= min_valid_fraction - 1e-12)
+        measured[have, 3:] = (R_mean_err * R_ref).as_euler(EULER_SEQ, degrees=True)
+
+    # Availability: valid frames against those the frame rate promises over the dwell.
+    rate = estimate_frame_rate(frames) if frame_rate_hz is None else float(frame_rate_hz)
+    dwell = poses.t_end_s[sel] - poses.t_start_s[sel]
+    n_expected = (
+        np.maximum(np.round(dwell * rate), 1).astype(np.int64)
+        if np.isfinite(rate)
+        else np.maximum(n_total, 1)
+    )
+    availability = np.minimum(n / n_expected, 1.0)
+    # The longest stretch of the window without a valid frame (its edges included).
+    t = frames.t_s[idx]
+    gap = dwell.astype(float).copy()
+    if len(idx):
+        first = np.full(m, np.inf)
+        last = np.full(m, -np.inf)
+        np.minimum.at(first, owner, t)
+        np.maximum.at(last, owner, t)
+        inner = np.zeros(m)
+        same = owner[1:] == owner[:-1]
+        if same.any():
+            np.maximum.at(inner, owner[1:][same], np.diff(t)[same])
+        edge = np.maximum(first - poses.t_start_s[sel], poses.t_end_s[sel] - last)
+        gap = np.where(have, np.maximum(inner, np.maximum(edge, 0.0)), gap)
+    lost_reason: list[str | None] = []
+    for i in range(m):
+        if n[i] == 0:
+            lost_reason.append(
+                "no frames in its dwell window" if n_total[i] == 0 else "no valid frame"
+            )
+        elif n[i] < min_frames:
+            lost_reason.append(f"only {int(n[i])} valid frame(s), fewer than {min_frames}")
+        elif max_gap_fraction is not None and gap[i] > max_gap_fraction * dwell[i] + 1e-9:
+            lost_reason.append(f"no valid frame for {gap[i]:.3g} s of its {dwell[i]:.3g} s dwell")
+        else:
+            lost_reason.append(None)
+    tracked = np.array([r is None for r in lost_reason], dtype=bool)
+
+    # Uncertainty of the mean error: frame noise, the calibration, the pose scatter.
+    scatter = np.array(
+        [calibration.pose_scatter_mm] * 3 + [calibration.pose_scatter_deg] * 3, dtype=float
+    )
+    with np.errstate(invalid="ignore", divide="ignore"):
+        var_frames = sd**2 / n[:, None]
+    cov = np.zeros((m, 6, 6))
+    cov[:, range(6), range(6)] = np.nan_to_num(var_frames, nan=0.0) + scatter**2
+    u_cal = np.zeros((m, 6))
+    if have.any():
+        starts = np.concatenate([[0], np.cumsum(n)[:-1]])
+        rep = idx[starts[have]]
+        c_cal = calibration_error_covariance(
+            calibration, frames.position_mm[rep], frames.quat_wxyz[rep], ref[have]
+        )
+        if c_cal is not None:
+            cov[have] += c_cal
+            u_cal[have] = np.sqrt(np.clip(np.diagonal(c_cal, axis1=1, axis2=2), 0, None))
+    u_err = np.sqrt(np.clip(np.diagonal(cov, axis1=1, axis2=2), 0, None))
+    u_err[~have] = np.nan
+    vec = np.linalg.norm(mean[:, :3], axis=1)
+    ang = np.full(m, np.nan)
+    if have.any():
+        ang[have] = np.rad2deg(
+            Rotation.from_euler(EULER_SEQ, mean[have, 3:], degrees=True).magnitude()
+        )
+
+    # Uncertainty of a length along its own direction (isotropic if it is zero).
+    def along(v: NDArray[np.float64], c: NDArray[np.float64]) -> NDArray[np.float64]:
+        norm = np.linalg.norm(v, axis=1, keepdims=True)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            d = np.where(norm > 0, v / norm, 1 / np.sqrt(3))
+        return np.sqrt(np.clip(np.einsum("mi,mij,mj->m", d, c, d), 0, None))
+
+    u_vec = along(np.nan_to_num(mean[:, :3]), cov[:, :3, :3])
+    u_ang = along(np.nan_to_num(mean[:, 3:]), cov[:, 3:, 3:])
+    u_vec[~have] = np.nan
+    u_ang[~have] = np.nan
+
+    def per_eval(x: NDArray | None, fill: Any) -> NDArray:
+        return np.full(m, fill) if x is None else np.asarray(x)[sel]
+
     return Evaluation(
         index=sel.astype(np.int64),
         pose_id=tuple(poses.pose_id[i] for i in sel),
@@ -214,4 +412,18 @@ def evaluate(
         valid_fraction=vf,
         tracked=tracked,
         min_valid_fraction=float(min_valid_fraction),
+        n_expected=n_expected,
+        availability=availability,
+        max_gap_s=gap,
+        lost_reason=tuple(lost_reason),
+        frame_rate_hz=rate,
+        u_error=u_err,
+        u_calibration=u_cal,
+        vector_error_mm=vec,
+        u_vector_mm=u_vec,
+        angle_error_deg=ang,
+        u_angle_deg=u_ang,
+        moving=per_eval(moving, False).astype(bool),
+        drift_mm=per_eval(drift_mm, 0.0).astype(float),
+        drift_deg=per_eval(drift_deg, 0.0).astype(float),
     )

@@ -32,6 +32,8 @@ from app.core.data import FrameSet, PoseTable
 from app.core.protocols import Protocol
 
 TRACKER_KINDS: tuple[str, ...] = ("ir", "surface")
+MOVES: tuple[str, ...] = ("linear", "realistic")
+WHILE_MOVING: tuple[str, ...] = ("track", "garbage", "invalid")
 
 
 def _vec3(value: ArrayLike, what: str) -> NDArray[np.float64]:
@@ -353,14 +355,33 @@ def simulate_session(
     phantom_error: bool = True,
     start_s: float = 0.0,
     move_s: float = 2.0,
+    *,
+    move: str = "linear",
+    clock_offset_s: float = 0.0,
+    while_moving: str = "track",
+    pose_bias: dict[str, ArrayLike] | None = None,
 ) -> SimulatedSession:
     """A whole session: the phantom visits every pose and the tracker records throughout.
 
-    Timeline per pose: ``move_s`` moving from the previous pose (linear in the six pose
-    components), the protocol's settle margin, then the dwell window. Frames are emitted at
-    the tracker's rate over the whole session, including while the phantom moves; only the
-    dwell windows are analysed.
+    Timeline per pose: ``move_s`` moving from the previous pose, the protocol's settle
+    margin, then the dwell window. Frames are emitted at the tracker's rate over the whole
+    session, including while the phantom moves; only the dwell windows are analysed.
+
+    ``move`` is ``"linear"`` (constant speed in the six pose components, taking ``move_s``)
+    or ``"realistic"``: a minimum-jerk profile whose duration grows with the size of the
+    step (a quarter of ``move_s`` for a tiny step, all of it for the largest), as a
+    velocity-limited platform moves. ``clock_offset_s`` makes the tracker's clock run that
+    much late (frames stamped ``t + clock_offset_s``) while the pose table stays on the
+    phantom's clock. ``while_moving`` is what the tracker reports while the phantom moves:
+    ``"track"`` the true motion, ``"garbage"`` random positions and orientations flagged
+    valid (a surface system losing its reference), ``"invalid"`` nothing. ``pose_bias``
+    maps a pose id to a six-vector ``[lr, si, ap, pitch, roll, yaw]`` the tracker adds to
+    that pose while the phantom holds it: a planted error of known size.
     """
+    if move not in MOVES:
+        raise ValueError(f"move must be one of {MOVES}, got {move!r}")
+    if while_moving not in WHILE_MOVING:
+        raise ValueError(f"while_moving must be one of {WHILE_MOVING}, got {while_moving!r}")
     pr = get_preset(preset)
     rng = np.random.default_rng(seed)
     sim = TrackerSimulator(pr, seed=int(rng.integers(2**63)), extrinsics=extrinsics)
@@ -379,19 +400,51 @@ def simulate_session(
     t_start = t_arrive + protocol.settle_margin_s
     t_end = t_start + dwell
 
-    # Piecewise-linear trajectory knots: (t_move0, previous pose), (t_arrive, pose), held
-    # until the next move starts.
-    previous = np.vstack([np.zeros((1, 6)), achieved[:-1]])
-    knots_t = np.column_stack([t_move0, t_arrive]).reshape(-1)
-    knots_p = np.stack([previous, achieved], axis=1).reshape(-1, 6)
-    # Tiny nudge so np.interp sees strictly increasing knots even when move_s == 0.
-    knots_t = knots_t + np.arange(len(knots_t)) * 1e-9
+    # What the tracker should see while the phantom holds pose k: the achieved pose plus
+    # any planted bias. The phantom moves from the previous held pose to the next.
+    seen = achieved.copy()
+    ids = [q.pose_id for q in protocol.poses]
+    for pid, b in (pose_bias or {}).items():
+        j = ids.index(pid)
+        seen[j] = seen[j] + np.broadcast_to(np.asarray(b, dtype=float), (6,))
+    previous = np.vstack([np.zeros((1, 6)), seen[:-1]])
+    if move == "realistic":
+        size = np.linalg.norm(seen[:, :3] - previous[:, :3], axis=1) + np.linalg.norm(
+            seen[:, 3:] - previous[:, 3:], axis=1
+        )
+        dur = move_s * np.clip(size / max(float(size.max()), 1e-12), 0.25, 1.0)
+    else:
+        dur = np.full(n, float(move_s))
     period_s = 1.0 / pr.frame_rate_hz
     n_frames = int(np.floor((t_end[-1] - start_s) / period_s)) + 1
     t = start_s + np.arange(n_frames) * period_s
-    traj = np.column_stack([np.interp(t, knots_t, knots_p[:, k]) for k in range(6)])
+    # The segment each frame falls in and how far through its move the phantom is.
+    k = np.clip(np.searchsorted(t_move0, t, side="right") - 1, 0, n - 1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        tau = np.where(dur[k] > 0, (t - t_move0[k]) / dur[k], 1.0)
+    tau = np.clip(tau, 0.0, 1.0)
+    s_tau = tau if move == "linear" else tau**3 * (10 - 15 * tau + 6 * tau**2)
+    traj = previous[k] + s_tau[:, None] * (seen[k] - previous[k])
     frames = sim.observe(t, traj)
-    frames = replace(frames, device_frame=np.arange(n_frames, dtype=float))
+    moving = (tau > 0) & (tau < 1)
+    if while_moving != "track" and moving.any():
+        pos, quat, valid = frames.position_mm.copy(), frames.quat_wxyz.copy(), frames.valid.copy()
+        if while_moving == "invalid":
+            pos[moving], quat[moving], valid[moving] = np.nan, np.nan, False
+        else:
+            g = np.random.default_rng(rng.integers(2**63))
+            m = int(moving.sum())
+            pos[moving] = np.nanmean(pos, axis=0) + g.normal(scale=100.0, size=(m, 3))
+            quat[moving] = Rotation.random(m, random_state=g).as_quat(
+                canonical=True, scalar_first=True
+            )
+            valid[moving] = True
+        frames = replace(frames, position_mm=pos, quat_wxyz=quat, valid=valid)
+    frames = replace(
+        frames,
+        t_s=frames.t_s + float(clock_offset_s),
+        device_frame=np.arange(n_frames, dtype=float),
+    )
 
     poses = PoseTable(
         pose_id=tuple(q.pose_id for q in protocol.poses),
@@ -407,6 +460,12 @@ def simulate_session(
         "preset": pr.to_dict(),
         "seed": seed,
         "protocol": {"name": protocol.name, "version": protocol.version},
+        "clock_offset_s": float(clock_offset_s),
+        "move": move,
+        "while_moving": while_moving,
+        "pose_bias": {
+            k: list(map(float, np.broadcast_to(v, (6,)))) for k, v in (pose_bias or {}).items()
+        },
         "phantom_error": {
             "enabled": bool(phantom_error),
             "sd_mm": PHANTOM_ERROR_MM if phantom_error else 0.0,
@@ -414,3 +473,21 @@ def simulate_session(
         },
     }
     return SimulatedSession(poses=poses, frames=frames, truth=truth)
+
+
+def drop_frames(frames: FrameSet, drop: NDArray[np.bool_]) -> FrameSet:
+    """The frame set without the rows where ``drop`` is true: rows missing from a file (a
+    logger that skipped them), not frames the tracker marked invalid."""
+    keep = ~np.asarray(drop, dtype=bool)
+
+    def opt(a: NDArray[np.float64] | None) -> NDArray[np.float64] | None:
+        return None if a is None else a[keep]
+
+    return FrameSet(
+        t_s=frames.t_s[keep],
+        position_mm=frames.position_mm[keep],
+        quat_wxyz=frames.quat_wxyz[keep],
+        valid=frames.valid[keep],
+        host_time_s=opt(frames.host_time_s),
+        device_frame=opt(frames.device_frame),
+    )

@@ -30,9 +30,10 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.fft import next_fast_len
 from scipy.ndimage import uniform_filter1d
 from scipy.optimize import minimize_scalar
-from scipy.signal import correlate, correlation_lags
+from scipy.signal import correlation_lags
 from scipy.spatial.transform import Rotation
 
 from app.core.data import FrameSet, PoseTable
@@ -41,6 +42,10 @@ from app.core.transforms import rotation_from_angles_deg
 #: mm of motion that one degree of rotation counts as: a marker ~57 mm from the axis.
 ROTATION_WEIGHT_MM_PER_DEG = 1.0
 MIN_CORRELATION = 0.3
+#: Shares of each move's duration that scale with the step's size (see intended_profile).
+ALPHAS: tuple[float, ...] = (0.0, 0.5, 1.0)
+#: ... and the shortest move as a share of the longest.
+FLOORS: tuple[float, ...] = (0.0, 0.25, 0.5)
 MAX_SECOND_RATIO = 0.95
 
 
@@ -124,6 +129,15 @@ def _step_sizes(poses: PoseTable, weight_mm_per_deg: float) -> NDArray[np.float6
     return dt + weight_mm_per_deg * dtheta
 
 
+def _min_jerk(x: NDArray[np.float64]) -> NDArray[np.float64]:
+    return x**3 * (10 - 15 * x + 6 * x**2)
+
+
+#: Speed profiles of one move, as the share of the move done by a fraction of its time:
+#: constant speed (``box``) or a minimum-jerk bell (``bell``), as smooth controllers move.
+SHAPES = {"box": lambda x: x, "bell": _min_jerk}
+
+
 def intended_profile(
     poses: PoseTable,
     t0_s: float,
@@ -132,24 +146,34 @@ def intended_profile(
     move_s: float,
     steps: NDArray[np.float64],
     smooth_s: float,
+    alpha: float = 0.0,
+    shape: str = "box",
+    floor: float = 0.0,
 ) -> NDArray[np.float64]:
-    """Boxes of area ``steps`` starting at each ``t_end[k−1]``, lasting ``move_s`` (≤ gap)."""
+    """The expected speed: one pulse of area ``steps[k]`` per move, starting at each
+    ``t_end[k−1]`` and lasting ``move_s·max((1 − α) + α·step/largest step, floor)`` (at
+    least two samples, at most the gap to the next dwell), with the speed profile
+    ``shape``. ``α`` and ``floor`` describe a velocity-limited platform whose short moves
+    still take a minimum time (acceleration and settling).
+
+    Each sample is the average over its own interval ``[t_i − dt/2, t_i + dt/2]`` (the
+    pulse's cumulative share at the two ends), so an edge between samples is split between
+    them and the profile has no half-sample bias.
+    """
     start = poses.t_end_s[:-1]
     gap = np.maximum(poses.t_start_s[1:] - start, dt_s)
-    dur = np.minimum(move_s, gap)
-    # Each sample is the average over its own interval [t_i − dt/2, t_i + dt/2], so that
-    # an edge between samples is split between them and the profile has no half-sample bias.
-    height = steps / dur
-    edges = np.zeros(n + 2)
-    for pos_s, h in ((start, height), (start + dur, -height)):
-        u = (pos_s - t0_s) / dt_s
-        j = np.ceil(u - 0.5)
-        w = j + 0.5 - u  # in (0, 1]: the share of sample j after the edge
-        j = j.astype(int)
-        inside = (j >= 0) & (j <= n)
-        np.add.at(edges, j[inside], h[inside] * w[inside])
-        np.add.at(edges, j[inside] + 1, h[inside] * (1 - w[inside]))
-    sig = np.cumsum(edges)[:n]
+    share = (1.0 - alpha) + alpha * steps / max(float(steps.max()), 1e-12)
+    dur = np.minimum(np.clip(move_s * np.maximum(share, floor), 2 * dt_s, None), gap)
+    cdf = SHAPES[shape]
+    L = int(np.ceil(float(dur.max()) / dt_s)) + 2
+    j0 = np.floor((start - t0_s) / dt_s + 0.5).astype(np.int64)
+    J = j0[:, None] + np.arange(L)[None, :]
+    lo_t = t0_s + (J - 0.5) * dt_s
+    tau_lo = np.clip((lo_t - start[:, None]) / dur[:, None], 0.0, 1.0)
+    tau_hi = np.clip((lo_t + dt_s - start[:, None]) / dur[:, None], 0.0, 1.0)
+    w = steps[:, None] * (cdf(tau_hi) - cdf(tau_lo)) / dt_s
+    inside = (J >= 0) & (n > J)
+    sig = np.bincount(J[inside], weights=w[inside], minlength=n)[:n]
     width = max(1, round(smooth_s / dt_s))
     return uniform_filter1d(sig, size=width, mode="nearest")
 
@@ -178,7 +202,7 @@ def estimate_time_offset(
     dt = grid_dt_s if grid_dt_s is not None else _grid_dt(frames.t_s)
     tb, measured, n_used = measured_speed_profile(frames, dt, smooth_s, weight_mm_per_deg)
     mb = measured - measured.mean()
-    norm_b = float(np.linalg.norm(mb))
+    norm_b = float(np.sqrt(np.sum(mb * mb)))
     if norm_b == 0:
         raise TimeAlignmentError("the frames show no motion at all")
 
@@ -195,11 +219,20 @@ def estimate_time_offset(
     if not inside.any():
         raise TimeAlignmentError("the frames and poses do not overlap within max_offset_s")
 
-    def score(move_s: float) -> tuple[float, float, float, NDArray[np.float64]]:
-        """(refined peak value, move_s, refined peak index, correlation) of one filter."""
-        a = intended_profile(poses, ta, n_a, dt, move_s, steps, smooth_s)
+    # The measured profile's spectrum once; each filter then costs one rfft and one irfft
+    # (``correlate(a, b) = convolve(a, b[::-1])``, the lags of ``correlation_lags``).
+    n_full = n_a + len(mb) - 1
+    nfft = next_fast_len(n_full, real=True)
+    spec_b = np.fft.rfft(mb[::-1], nfft)
+
+    def score(
+        move_s: float, alpha: float = 0.0, shape: str = "box", floor: float = 0.0
+    ) -> tuple[float, float, float, NDArray[np.float64], tuple[float, str, float]]:
+        """(refined peak value, move_s, refined peak index, correlation, (α, shape, floor))."""
+        a = intended_profile(poses, ta, n_a, dt, move_s, steps, smooth_s, alpha, shape, floor)
         ma = a - a.mean()
-        c = correlate(ma, mb, mode="full", method="fft") / (np.linalg.norm(ma) * norm_b)
+        norm_a = float(np.sqrt(np.sum(ma * ma)))
+        c = np.fft.irfft(np.fft.rfft(ma, nfft) * spec_b, nfft)[:n_full] / (norm_a * norm_b)
         c = np.where(inside, c, -np.inf)
         k = int(np.argmax(c))
         peak, frac = float(c[k]), 0.0
@@ -208,22 +241,34 @@ def estimate_time_offset(
             if denom < 0:
                 frac = float(np.clip(0.5 * (c[k - 1] - c[k + 1]) / denom, -0.5, 0.5))
                 peak = float(c[k] - 0.25 * (c[k - 1] - c[k + 1]) * frac)
-        return peak, move_s, k + frac, c
+        return peak, move_s, k + frac, c, (alpha, shape, floor)
 
-    # The move duration: a coarse geometric grid, then a bounded 1-D search around the
-    # best. Each candidate is one matched filter (one FFT). It matters: the filter locks
-    # onto the centre of each move, so a wrong duration biases the offset by half the error.
+    # The moves: constant speed or a minimum-jerk bell; constant duration (α = 0) or
+    # longer the larger the step (α → 1: velocity-limited); and the longest move. A coarse
+    # grid over all three, then a bounded 1-D search of the duration at the best shape and
+    # α. Each candidate is one matched filter (one FFT). It matters: the filter locks onto
+    # the centre of each move, so a wrong duration biases the offset by half the error.
     lo = max(2 * dt, 0.1)
     ratio = (max_move / lo) ** (1 / 7) if max_move > lo else 1.0
-    coarse = max((score(float(m)) for m in move_grid), key=lambda r: r[0])
+    coarse = max(
+        (
+            score(float(m), a, sh, fl)
+            for m in move_grid
+            for a in ALPHAS
+            for sh in SHAPES
+            for fl in (FLOORS if a > 0 else (0.0,))
+        ),
+        key=lambda r: r[0],
+    )
+    alpha, shape, floor = coarse[4]
     fit = minimize_scalar(
-        lambda m: -score(float(m))[0],
+        lambda m: -score(float(m), alpha, shape, floor)[0],
         bounds=(max(coarse[1] / ratio, dt), min(coarse[1] * ratio, max_move) + 1e-9),
         method="bounded",
         options={"xatol": 1e-3},
     )
-    best = max([coarse, score(float(fit.x))], key=lambda r: r[0])
-    peak, move_s, kf, c = best
+    best = max([coarse, score(float(fit.x), alpha, shape, floor)], key=lambda r: r[0])
+    peak, move_s, kf, c, _ = best
     offset = ta - tb + float(np.interp(kf, np.arange(len(lags)), lags)) * dt
 
     period = float(np.median(poses.t_end_s[1:] - poses.t_end_s[:-1]))
@@ -238,3 +283,107 @@ def estimate_time_offset(
         n_frames_used=n_used,
         max_offset_s=float(max_offset_s),
     )
+
+
+# ----------------------------------------------------------------------------- policy
+
+#: An offset smaller than this is not applied even when reliable: it moves a window edge by
+#: at most a frame or two of a typical tracker, and the estimator's own bias is ~0.03 s.
+MIN_APPLIED_OFFSET_S = 0.1
+
+
+def describe_offset(offset_s: float) -> str:
+    """``offset_s`` (added to the frames' times) as a sentence about the frames' clock."""
+    if offset_s < 0:
+        return f"the frames look {-offset_s:.3g} s late"
+    return f"the frames look {offset_s:.3g} s early"
+
+
+# ----------------------------------------------------------------------------- motion
+
+#: Threshold on the sum of squared z-scores of the within-dwell trend of the six pose
+#: components (χ² with 6 degrees of freedom: p ≈ 3·10⁻⁶ per pose for white noise).
+MOTION_CHI2 = 36.0
+#: ... and the fitted drift over the window must be at least this large to matter.
+MOTION_MIN_MM = 0.05
+MOTION_MIN_DEG = 0.025
+MOTION_MIN_FRAMES = 5
+
+
+@dataclass(frozen=True)
+class DwellMotion:
+    """Per pose: the linear drift over its dwell window, and whether it counts as motion."""
+
+    drift_mm: NDArray[np.float64]  # |fitted velocity| × window length
+    drift_deg: NDArray[np.float64]
+    chi2: NDArray[np.float64]
+    moving: NDArray[np.bool_]
+
+
+def dwell_motion(poses: PoseTable, frames: FrameSet) -> DwellMotion:
+    """Detect motion inside each dwell window, on the raw tracker frames.
+
+    Per window a straight line is fitted to each of the marker's three positions and to
+    the three components of its rotation relative to the window's first valid frame (both
+    independent of the unknown extrinsics). The slope's z-scores use the noise pooled over
+    all windows (median of the per-window residual SDs, so a few moving windows do not
+    hide themselves), and a window is *moving* when their squared sum exceeds
+    :data:`MOTION_CHI2` and the drift over the window is at least
+    :data:`MOTION_MIN_MM` or :data:`MOTION_MIN_DEG`. A phantom still settling, or frames
+    on a late clock that catch the end of a move, show up here.
+    """
+    m = len(poses)
+    lo = np.searchsorted(frames.t_s, poses.t_start_s, side="left")
+    hi = np.searchsorted(frames.t_s, poses.t_end_s, side="right")
+    counts = np.maximum(hi - lo, 0)
+    owner = np.repeat(np.arange(m), counts)
+    idx = np.repeat(lo, counts) + (
+        np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
+    )
+    ok = frames.valid[idx]
+    idx, owner = idx[ok], owner[ok]
+    n = np.bincount(owner, minlength=m).astype(float)
+    zeros = np.zeros(m)
+    if len(idx) == 0:
+        return DwellMotion(zeros, zeros.copy(), zeros.copy(), np.zeros(m, dtype=bool))
+    first = np.full(m, -1)
+    starts = np.concatenate([[0], np.cumsum(n.astype(int))[:-1]])
+    have = n > 0
+    first[have] = idx[starts[have]]
+    R = Rotation.from_quat(frames.quat_wxyz[idx], scalar_first=True)
+    R0 = Rotation.from_quat(frames.quat_wxyz[first[owner]], scalar_first=True)
+    x = np.column_stack([frames.position_mm[idx], np.degrees((R * R0.inv()).as_rotvec())])  # (k, 6)
+    t = frames.t_s[idx]
+
+    def s(w: NDArray[np.float64]) -> NDArray[np.float64]:
+        return np.bincount(owner, weights=w, minlength=m)
+
+    with np.errstate(invalid="ignore", divide="ignore"):
+        t_bar = s(t) / n
+        dt = t - t_bar[owner]
+        sxx = s(dt**2)
+        x_bar = np.stack([s(x[:, k]) for k in range(6)], 1) / n[:, None]
+        dx = x - x_bar[owner]
+        sxy = np.stack([s(dt * dx[:, k]) for k in range(6)], 1)
+        syy = np.stack([s(dx[:, k] ** 2) for k in range(6)], 1)
+        slope = sxy / sxx[:, None]
+        resid = np.clip(syy - slope**2 * sxx[:, None], 0, None) / (n[:, None] - 2)
+    enough = n >= MOTION_MIN_FRAMES
+    if not enough.any():
+        return DwellMotion(zeros, zeros.copy(), zeros.copy(), np.zeros(m, dtype=bool))
+    sigma = np.sqrt(np.median(resid[enough], axis=0))
+    sigma = np.maximum(sigma, 1e-9)
+    length = poses.t_end_s - poses.t_start_s
+    with np.errstate(invalid="ignore"):
+        chi2 = np.sum((slope / sigma) ** 2 * sxx[:, None], axis=1)
+        drift_mm = np.linalg.norm(slope[:, :3], axis=1) * length
+        drift_deg = np.linalg.norm(slope[:, 3:], axis=1) * length
+    chi2 = np.where(enough, chi2, 0.0)
+    drift_mm = np.where(enough, drift_mm, 0.0)
+    drift_deg = np.where(enough, drift_deg, 0.0)
+    moving = (
+        enough
+        & (chi2 > MOTION_CHI2)
+        & ((drift_mm >= MOTION_MIN_MM) | (drift_deg >= MOTION_MIN_DEG))
+    )
+    return DwellMotion(drift_mm, drift_deg, chi2, moving)

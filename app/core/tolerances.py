@@ -7,6 +7,14 @@ profile later never rewrites history.
 Statuses follow QATrack+: ``ok`` inside the tolerance, ``tolerance`` outside it but inside
 the action level, ``action`` beyond the action level. A pose inside the judged workspace
 that lost tracking is ``action``. Poses outside the workspace are reported, not judged.
+
+With ``metric="accuracy"`` (the built-in profiles from version 2) accuracy and precision
+are judged separately: the mean error per axis, the 3D length of the translation error
+and the angle of the rotation error against their limits, each with its 95 % confidence
+interval (a pose whose interval straddles a limit is ``borderline`` in its reason), and
+the per-frame SD against the precision limits. Lost tracking (too few valid frames or a
+sustained gap) is ``action``; dropout (availability below ``min_availability``) is
+``tolerance``. The older metrics ``rmse`` and ``abs_error`` compare one number per axis.
 """
 
 from __future__ import annotations
@@ -21,8 +29,9 @@ from numpy.typing import ArrayLike
 from app.core.transforms import AXES, ROTATION_AXES, TRANSLATION_AXES
 
 STATUSES: tuple[str, ...] = ("ok", "tolerance", "action")
-METRICS: tuple[str, ...] = ("rmse", "abs_error")
+METRICS: tuple[str, ...] = ("rmse", "abs_error", "accuracy")
 _EPS = 1e-9
+Z95 = 1.959963984540054
 _AXIS_LABEL = {
     "lr_mm": "LR",
     "si_mm": "SI",
@@ -39,6 +48,24 @@ class ToleranceError(ValueError):
 
 def worst(statuses: list[str]) -> str:
     return max(statuses, key=STATUSES.index) if statuses else "ok"
+
+
+def fmt_vs(value: float, limit: float) -> str:
+    """``value`` with enough decimals to show on which side of ``limit`` it lies
+    (``0.502`` against 0.5, not ``0.50``); plain Python numbers, never numpy reprs."""
+    v, lim = float(value), float(limit)
+    for d in range(2, 7):
+        if round(v, d) != round(lim, d) or d == 6:
+            return f"{v:.{d}f}"
+    return f"{v:.6f}"  # pragma: no cover
+
+
+_OPTIONAL_LIMITS: tuple[tuple[str, str, str], ...] = (
+    ("translation_vector_tolerance_mm", "translation_vector_action_mm", "mm"),
+    ("rotation_angle_tolerance_deg", "rotation_angle_action_deg", "deg"),
+    ("precision_translation_tolerance_mm", "precision_translation_action_mm", "mm"),
+    ("precision_rotation_tolerance_deg", "precision_rotation_action_deg", "deg"),
+)
 
 
 @dataclass(frozen=True)
@@ -62,6 +89,23 @@ class ToleranceProfile:
     metric: str = "rmse"
     description: str = ""
     basis: str = ""
+    translation_vector_tolerance_mm: float | None = None
+    translation_vector_action_mm: float | None = None
+    rotation_angle_tolerance_deg: float | None = None
+    rotation_angle_action_deg: float | None = None
+    precision_translation_tolerance_mm: float | None = None
+    precision_translation_action_mm: float | None = None
+    precision_rotation_tolerance_deg: float | None = None
+    precision_rotation_action_deg: float | None = None
+    #: Lost tracking: fewer valid frames than this, or a gap longer than this share of
+    #: the dwell (None: gaps are not judged).
+    min_frames: int = 3
+    max_gap_fraction: float | None = 0.5
+    #: Dropout: availability (valid / expected frames) below this is ``tolerance``.
+    min_availability: float | None = None
+    #: Refuse when the calibration's own 95 % uncertainty at a judged pose exceeds this
+    #: share of the tolerance (None: not checked).
+    max_calibration_uncertainty_fraction: float | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not self.name.strip():
@@ -90,6 +134,41 @@ class ToleranceProfile:
                 raise ToleranceError(f"profile {self.name!r}: {k} must be a number or null")
             if v < 0:
                 raise ToleranceError(f"profile {self.name!r}: {k} must not be negative")
+        for tol, act, unit in _OPTIONAL_LIMITS:
+            t, a = getattr(self, tol), getattr(self, act)
+            if (t is None) != (a is None):
+                raise ToleranceError(
+                    f"profile {self.name!r}: give both {tol} and {act}, or neither"
+                )
+            if t is None:
+                continue
+            for k, v in ((tol, t), (act, a)):
+                if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+                    raise ToleranceError(f"profile {self.name!r}: {k} must be a finite number")
+                if v <= 0:
+                    raise ToleranceError(f"profile {self.name!r}: {k} must be positive")
+            if a < t:
+                raise ToleranceError(
+                    f"profile {self.name!r}: {act} ({a:g} {unit}) is below {tol} ({t:g} {unit})"
+                )
+        if (
+            isinstance(self.min_frames, bool)
+            or not isinstance(self.min_frames, int)
+            or not 1 <= self.min_frames <= 100_000
+        ):
+            raise ToleranceError(f"profile {self.name!r}: min_frames must be an integer ≥ 1")
+        for k, hi in (
+            ("max_gap_fraction", 1.0),
+            ("min_availability", 1.0),
+            ("max_calibration_uncertainty_fraction", 10.0),
+        ):
+            v = getattr(self, k)
+            if v is None:
+                continue
+            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+                raise ToleranceError(f"profile {self.name!r}: {k} must be a number or null")
+            if not 0 < v <= hi:
+                raise ToleranceError(f"profile {self.name!r}: {k} must be in (0, {hi:g}]")
         if self.metric not in METRICS:
             raise ToleranceError(
                 f"profile {self.name!r}: metric must be one of {', '.join(METRICS)}"
@@ -127,43 +206,100 @@ class ToleranceProfile:
     def judge_pose(
         self, pose_id: str, tracked: bool, values: dict[str, float | None], note: str = ""
     ) -> tuple[str, list[dict[str, Any]]]:
-        """Status of one judged pose and the reasons (one per axis out of tolerance)."""
+        """Status of one judged pose and the reasons (one per axis out of tolerance), for
+        the one-number-per-axis metrics (``rmse``, ``abs_error``)."""
         if not tracked:
-            return "action", [
-                {
-                    "pose_id": pose_id,
-                    "axis": None,
-                    "value": None,
-                    "limit": None,
-                    "level": "action",
-                    "message": f"{pose_id}: lost tracking{note} inside the judged workspace",
-                }
-            ]
+            return "action", [_lost(pose_id, note)]
         reasons: list[dict[str, Any]] = []
         statuses = []
+        what = "RMSE" if self.metric == "rmse" else "|error|"
         for axis in AXES:
             v = values.get(axis)
             if v is None or not math.isfinite(v):
                 continue
-            lvl = self.level(axis, abs(v))
-            statuses.append(lvl)
-            if lvl == "ok":
-                continue
             tol, act = self.limits(axis)
-            limit = act if lvl == "action" else tol
-            unit = "mm" if axis in TRANSLATION_AXES else "°"
-            sp = " " if unit == "mm" else ""
-            what = "RMSE" if self.metric == "rmse" else "|error|"
+            lvl, r = _check(pose_id, axis, f"{_AXIS_LABEL[axis]} {what}", abs(v), tol, act, None)
+            statuses.append(lvl)
+            if r is not None:
+                reasons.append(r)
+        return worst(statuses), reasons
+
+    def judge_accuracy(self, pose_id: str, q: dict[str, Any]) -> tuple[str, list[dict[str, Any]]]:
+        """Status and reasons of one tracked, judged pose under ``metric="accuracy"``.
+
+        ``q`` holds ``error`` and ``u_error`` (six each), ``sd`` (six), ``vector_mm``,
+        ``u_vector_mm``, ``angle_deg``, ``u_angle_deg`` and ``availability``.
+        """
+        checks: list[tuple[str, str, float, float, float, float | None]] = []
+        for k, axis in enumerate(AXES):
+            tol, act = self.limits(axis)
+            e, u = q["error"][k], q["u_error"][k]
+            checks.append((axis, f"{_AXIS_LABEL[axis]} mean error", abs(e), tol, act, u))
+        if self.translation_vector_tolerance_mm is not None:
+            checks.append(
+                (
+                    "vector_mm",
+                    "3D translation error",
+                    q["vector_mm"],
+                    self.translation_vector_tolerance_mm,
+                    float(self.translation_vector_action_mm or 0),
+                    q["u_vector_mm"],
+                )
+            )
+        if self.rotation_angle_tolerance_deg is not None:
+            checks.append(
+                (
+                    "angle_deg",
+                    "rotation error angle",
+                    q["angle_deg"],
+                    self.rotation_angle_tolerance_deg,
+                    float(self.rotation_angle_action_deg or 0),
+                    q["u_angle_deg"],
+                )
+            )
+        for k, axis in enumerate(AXES):
+            lim = (
+                (self.precision_translation_tolerance_mm, self.precision_translation_action_mm)
+                if axis in TRANSLATION_AXES
+                else (self.precision_rotation_tolerance_deg, self.precision_rotation_action_deg)
+            )
+            if lim[0] is None or lim[1] is None:
+                continue
+            checks.append(
+                (
+                    f"sd_{axis}",
+                    f"{_AXIS_LABEL[axis]} precision (SD)",
+                    q["sd"][k],
+                    lim[0],
+                    lim[1],
+                    None,
+                )
+            )
+        statuses: list[str] = []
+        reasons: list[dict[str, Any]] = []
+        for axis, what, v, tol, act, u in checks:
+            if v is None or not math.isfinite(v):
+                continue
+            lvl, r = _check(pose_id, axis, what, v, tol, act, u)
+            statuses.append(lvl)
+            if r is not None:
+                reasons.append(r)
+        a = q.get("availability")
+        if self.min_availability is not None and a is not None and a < self.min_availability:
+            statuses.append("tolerance")
             reasons.append(
                 {
                     "pose_id": pose_id,
-                    "axis": axis,
-                    "value": abs(float(v)),
-                    "limit": limit,
-                    "level": lvl,
+                    "axis": None,
+                    "kind": "dropout",
+                    "value": float(a),
+                    "limit": self.min_availability,
+                    "level": "tolerance",
+                    "borderline": False,
                     "message": (
-                        f"{pose_id}: {_AXIS_LABEL[axis]} {what} {abs(v):.2f}{sp}{unit} > "
-                        f"{limit:g}{sp}{unit} {lvl if lvl == 'tolerance' else 'action level'}"
+                        f"{pose_id}: dropout: availability {fmt_vs(a, self.min_availability)} "
+                        f"({q.get('n_frames')} of {q.get('n_expected')} expected frames) < "
+                        f"{self.min_availability:g}"
                     ),
                 }
             )
@@ -184,6 +320,7 @@ class ToleranceProfile:
             "metric": self.metric,
             "description": self.description,
             "basis": self.basis,
+            **{k: getattr(self, k) for k in _V2_FIELDS},
         }
 
     @classmethod
@@ -214,7 +351,145 @@ class ToleranceProfile:
         return cls(**kw)
 
 
+def _unit(axis: str) -> str:
+    if axis in TRANSLATION_AXES or axis.endswith("_mm"):
+        return " mm"
+    return "°"
+
+
+def _lost(pose_id: str, note: str) -> dict[str, Any]:
+    return {
+        "pose_id": pose_id,
+        "axis": None,
+        "kind": "lost_tracking",
+        "value": None,
+        "limit": None,
+        "level": "action",
+        "borderline": False,
+        "message": f"{pose_id}: lost tracking{note} inside the judged workspace",
+    }
+
+
+def _check(
+    pose_id: str, axis: str, what: str, v: float, tol: float, act: float, u: float | None
+) -> tuple[str, dict[str, Any] | None]:
+    """Level of ``v`` against (tol, act) and, unless plainly ok, its reason. With a
+    standard uncertainty ``u`` the reason gives the 95 % interval and says ``borderline``
+    when the interval straddles the limit that decided (or, for ``ok``, the tolerance)."""
+    v = float(v)
+    lvl = "action" if v > act + _EPS else "tolerance" if v > tol + _EPS else "ok"
+    limit = act if lvl == "action" else tol
+    unit = _unit(axis)
+    lo = hi = None
+    borderline = False
+    if u is not None and math.isfinite(u):
+        lo, hi = max(v - Z95 * float(u), 0.0), v + Z95 * float(u)
+        near = [x for x in (tol, act) if lo <= x <= hi]
+        borderline = bool(near)
+        if borderline and lvl != "ok":
+            limit = min(near, key=lambda x: abs(x - v))
+    if lvl == "ok" and not borderline:
+        return lvl, None
+    level_word = {"ok": "inside", "tolerance": ">", "action": ">"}[lvl]
+    if lvl == "ok":
+        text = f"{what} {fmt_vs(v, limit)}{unit} ≤ {limit:g}{unit} tolerance"
+    else:
+        name = "tolerance" if limit == tol else "action level"
+        text = f"{what} {fmt_vs(v, limit)}{unit} {level_word} {limit:g}{unit} {name}"
+    if lo is not None and hi is not None:
+        ci = f"95% CI {fmt_vs(lo, limit)}–{fmt_vs(hi, limit)}{unit}"
+        text += f" (borderline: {ci} straddles {limit:g}{unit})" if borderline else f" ({ci})"
+    return lvl, {
+        "pose_id": pose_id,
+        "axis": axis,
+        "kind": "precision" if axis.startswith("sd_") else "accuracy",
+        "value": v,
+        "limit": limit,
+        "level": lvl,
+        "borderline": borderline,
+        "ci95": None if lo is None else [lo, hi],
+        "message": f"{pose_id}: {text}",
+    }
+
+
+_V2_FIELDS: tuple[str, ...] = (
+    *(k for pair in _OPTIONAL_LIMITS for k in pair[:2]),
+    "min_frames",
+    "max_gap_fraction",
+    "min_availability",
+    "max_calibration_uncertainty_fraction",
+)
+
 SRS = ToleranceProfile(
+    name="srs",
+    version=2,
+    translation_tolerance_mm=0.5,
+    translation_action_mm=1.0,
+    rotation_tolerance_deg=0.25,
+    rotation_action_deg=0.5,
+    workspace_translation_mm=5.0,
+    workspace_rotation_deg=1.0,
+    metric="accuracy",
+    translation_vector_tolerance_mm=0.5,
+    translation_vector_action_mm=1.0,
+    rotation_angle_tolerance_deg=0.25,
+    rotation_angle_action_deg=0.5,
+    precision_translation_tolerance_mm=0.75,
+    precision_translation_action_mm=1.0,
+    precision_rotation_tolerance_deg=0.375,
+    precision_rotation_action_deg=0.5,
+    min_frames=3,
+    max_gap_fraction=0.5,
+    min_availability=0.5,
+    max_calibration_uncertainty_fraction=0.5,
+    description=(
+        "Stereotactic radiosurgery: judges the seed's SRS subset, poses within 5 mm and 1°. "
+        "Accuracy (mean error per axis, 3D length, rotation angle) and precision (per-frame "
+        "SD) are judged separately."
+    ),
+    basis=(
+        "TG-42: 1-2 mm SRS end to end, so the camera must stay sub-mm (seed, Sec. 4); the "
+        "millimetre is a distance in space, hence the 3D limit beside the per-axis ones. "
+        "MPPG 9.a: SRS positioning 1 mm, couch 1 mm / 0.5°. TG-142: SRS 1 mm, couch 0.5°. "
+        "Precision: a single frame's ±2 SD band within 1.5 mm (tolerance) or 2 mm (action)."
+    ),
+)
+
+CONVENTIONAL = ToleranceProfile(
+    name="conventional",
+    version=2,
+    translation_tolerance_mm=1.0,
+    translation_action_mm=2.0,
+    rotation_tolerance_deg=0.5,
+    rotation_action_deg=1.0,
+    workspace_translation_mm=None,
+    workspace_rotation_deg=None,
+    metric="accuracy",
+    translation_vector_tolerance_mm=1.0,
+    translation_vector_action_mm=2.0,
+    rotation_angle_tolerance_deg=0.5,
+    rotation_angle_action_deg=1.0,
+    precision_translation_tolerance_mm=1.5,
+    precision_translation_action_mm=2.0,
+    precision_rotation_tolerance_deg=0.75,
+    precision_rotation_action_deg=1.0,
+    min_frames=3,
+    max_gap_fraction=0.5,
+    min_availability=0.5,
+    max_calibration_uncertainty_fraction=0.5,
+    description="Conventional fractionation: judges every evaluation pose.",
+    basis=(
+        "TG-142 daily localisation 2 mm for non-SRS; couch 2 mm / 1°. Precision: a single "
+        "frame's ±2 SD band within 3 mm (tolerance) or 4 mm (action)."
+    ),
+)
+
+BUILTIN_PROFILES: dict[str, ToleranceProfile] = {p.name: p for p in (SRS, CONVENTIONAL)}
+
+#: The built-in profiles as version 1 defined them (per-axis RMSE, lost tracking below a
+#: valid fraction of 0.8): results judged with them keep their snapshot; these are for
+#: comparison and tests.
+SRS_V1 = ToleranceProfile(
     name="srs",
     version=1,
     translation_tolerance_mm=0.5,
@@ -223,16 +498,10 @@ SRS = ToleranceProfile(
     rotation_action_deg=0.5,
     workspace_translation_mm=5.0,
     workspace_rotation_deg=1.0,
-    description=(
-        "Stereotactic radiosurgery: judges the seed's SRS subset, poses within 5 mm and 1°."
-    ),
-    basis=(
-        "TG-42: 1-2 mm SRS end to end, so the camera must stay sub-mm (seed, Sec. 4). "
-        "MPPG 9.a: SRS positioning 1 mm, couch 1 mm / 0.5°. TG-142: SRS 1 mm, couch 0.5°."
-    ),
+    metric="rmse",
+    description="Stereotactic radiosurgery (version 1: per-axis RMSE).",
 )
-
-CONVENTIONAL = ToleranceProfile(
+CONVENTIONAL_V1 = ToleranceProfile(
     name="conventional",
     version=1,
     translation_tolerance_mm=1.0,
@@ -241,11 +510,9 @@ CONVENTIONAL = ToleranceProfile(
     rotation_action_deg=1.0,
     workspace_translation_mm=None,
     workspace_rotation_deg=None,
-    description="Conventional fractionation: judges every evaluation pose.",
-    basis="TG-142 daily localisation 2 mm for non-SRS; couch 2 mm / 1°.",
+    metric="rmse",
+    description="Conventional fractionation (version 1: per-axis RMSE).",
 )
-
-BUILTIN_PROFILES: dict[str, ToleranceProfile] = {p.name: p for p in (SRS, CONVENTIONAL)}
 
 
 def get_profile(profile: str | ToleranceProfile | dict[str, Any]) -> ToleranceProfile:
@@ -294,10 +561,18 @@ def judge(
     rmse: ArrayLike,
     mean_error: ArrayLike,
     valid_fraction: ArrayLike | None = None,
+    *,
+    evaluation: Any = None,
 ) -> Verdict:
-    """Judge evaluation poses: ``rmse`` and ``mean_error`` are (n, 6) in AXES order."""
+    """Judge evaluation poses: ``rmse`` and ``mean_error`` are (n, 6) in AXES order.
+
+    ``metric="accuracy"`` needs the :class:`~app.core.evaluation.Evaluation` itself
+    (uncertainties, SDs, lengths, availability) as ``evaluation``.
+    """
     P = np.asarray(intended, dtype=float).reshape(-1, 6)
     tr = np.asarray(tracked, dtype=bool)
+    if profile.metric == "accuracy" and evaluation is None:
+        raise ToleranceError("metric 'accuracy' needs the evaluation (uncertainties, SDs)")
     metric = np.asarray(rmse if profile.metric == "rmse" else mean_error, dtype=float)
     vf = None if valid_fraction is None else np.asarray(valid_fraction, dtype=float)
     reasons: list[dict[str, Any]] = []
@@ -309,9 +584,31 @@ def judge(
             judged.append(False)
             continue
         judged.append(True)
-        values = {a: (None if not tr[i] else float(metric[i, k])) for k, a in enumerate(AXES)}
-        note = "" if vf is None else f" (valid fraction {vf[i]:.2f})"
-        s, r = profile.judge_pose(pid, bool(tr[i]), values, note)
+        if profile.metric == "accuracy":
+            ev = evaluation
+            if not tr[i]:
+                why = ev.lost_reason[i] if ev.lost_reason else None
+                s, r = "action", [_lost(pid, f" ({why})" if why else "")]
+            else:
+                s, r = profile.judge_accuracy(
+                    pid,
+                    {
+                        "error": ev.error[i],
+                        "u_error": ev.u_error[i],
+                        "sd": ev.sd[i],
+                        "vector_mm": float(ev.vector_error_mm[i]),
+                        "u_vector_mm": float(ev.u_vector_mm[i]),
+                        "angle_deg": float(ev.angle_error_deg[i]),
+                        "u_angle_deg": float(ev.u_angle_deg[i]),
+                        "availability": float(ev.availability[i]),
+                        "n_frames": int(ev.n_frames[i]),
+                        "n_expected": int(ev.n_expected[i]),
+                    },
+                )
+        else:
+            values = {a: (None if not tr[i] else float(metric[i, k])) for k, a in enumerate(AXES)}
+            note = "" if vf is None else f" (valid fraction {vf[i]:.2f})"
+            s, r = profile.judge_pose(pid, bool(tr[i]), values, note)
         status.append(s)
         reasons.extend(r)
     overall = worst([s for s in status if s is not None])
@@ -321,9 +618,11 @@ def judge(
             {
                 "pose_id": None,
                 "axis": None,
+                "kind": "nothing_judged",
                 "value": None,
                 "limit": None,
                 "level": "action",
+                "borderline": False,
                 "message": (
                     f"no evaluation pose lies inside the {profile.name!r} profile's workspace, "
                     "so nothing could be judged"

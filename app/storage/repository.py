@@ -692,7 +692,9 @@ def run_analysis(
         frames,
         profile=profile,
         method=opts.get("method", "joint"),
-        min_valid_fraction=float(opts.get("min_valid_fraction", 0.8)),
+        min_valid_fraction=(
+            None if opts.get("min_valid_fraction") is None else float(opts["min_valid_fraction"])
+        ),
         reference=opts.get("reference", "intended"),
     )
     qa.analyze()

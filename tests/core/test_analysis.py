@@ -10,7 +10,7 @@ import pytest
 
 from app.core.analysis import AnalysisError, TrackingQA
 from app.core.protocols import Protocol, ProtocolPose, get_protocol
-from app.core.simulator import TrackerPreset, simulate_session
+from app.core.simulator import TrackerPreset, drop_frames, simulate_session
 from app.core.transforms import AXES
 
 DAILY = get_protocol("daily-quick")
@@ -39,9 +39,11 @@ def test_result_document_has_the_documented_shape(daily_result):
     d = json.loads(json.dumps(res.to_dict(), allow_nan=False))
     assert set(d) == {
         "schema", "software_version", "euler_convention", "reference", "calibration",
-        "evaluation", "verdict", "profile", "protocol", "time_offset_s",
+        "evaluation", "verdict", "profile", "protocol", "time_offset_s", "warnings", "timing",
     }  # fmt: skip
-    assert d["schema"] == "trackqa.result/1" and d["reference"] == "intended"
+    assert d["schema"] == "trackqa.result/2" and d["reference"] == "intended"
+    assert set(d["timing"]) >= {"time_offset_s", "applied", "reliable"}
+    assert d["timing"]["applied"] is False and d["warnings"] == []
     cal = d["calibration"]
     keys = "method R_HA delta_HN_mm delta_AM_mm R_AM delta_BM_mm lever_arm_mm residuals"
     for k in (*keys.split(), "uncertainty", "condition_number", "n_poses"):
@@ -65,7 +67,9 @@ def test_result_document_has_the_documented_shape(daily_result):
     assert d["verdict"]["profile"] == "srs" and d["verdict"]["n_judged"] == 10
     assert d["profile"] == res.profile.to_dict()
     assert d["protocol"] == {"name": "daily-quick", "version": 1}
-    assert "Verdict (srs v1" in res.report_text() and "(±5,0,0)" in res.report_text()
+    for k in ("availability", "n_expected", "accuracy_ci95", "vector_error_mm", "motion"):
+        assert k in p, k
+    assert "Verdict (srs v2" in res.report_text() and "(±5,0,0)" in res.report_text()
 
 
 def test_errors_match_a_known_scale_error():
@@ -132,23 +136,26 @@ def test_failure_to_track_is_detected_and_reported():
     assert srs["evaluation"]["max_rmse"]["lr_mm"] == mx
 
 
-def test_min_valid_fraction_decides_tracked():
+def test_min_valid_fraction_is_the_dropout_limit_not_lost_tracking():
+    """Semantics changed in result schema 2: availability below the limit is *dropout*
+    (tolerance, with a warning); lost tracking is too few frames or a sustained gap."""
     s = simulate_session(DAILY, clean(dropout_fraction=0.3), seed=15, phantom_error=False)
-    strict = TrackingQA(s.poses, s.frames, min_valid_fraction=0.9).results().evaluation
-    loose = TrackingQA(s.poses, s.frames, min_valid_fraction=0.5).results().evaluation
-    assert not strict.tracked.any() and loose.tracked.all()
-    np.testing.assert_allclose(strict.valid_fraction, 0.7, atol=0.2)
-    # Untracked poses keep their numbers (never silently dropped) and fail the srs verdict.
-    assert np.isfinite(strict.rmse).all()
-    v = TrackingQA(s.poses, s.frames, min_valid_fraction=0.9).results().verdict
-    assert v.status == "action" and all(r["axis"] is None for r in v.reasons)
+    strict = TrackingQA(s.poses, s.frames, min_valid_fraction=0.9).results()
+    loose = TrackingQA(s.poses, s.frames, min_valid_fraction=0.5).results()
+    assert strict.evaluation.tracked.all() and loose.evaluation.tracked.all()
+    np.testing.assert_allclose(strict.evaluation.availability, 0.7, atol=0.2)
+    assert np.isfinite(strict.evaluation.rmse).all()
+    v = strict.verdict
+    assert v.status == "tolerance" and {r["kind"] for r in v.reasons} == {"dropout"}
+    assert {w["code"] for w in strict.warnings} == {"dropout"}
+    assert loose.verdict.status == "ok" and loose.warnings == []
 
 
 def test_time_offset_is_applied_without_touching_raw_frames():
     s = simulate_session(DAILY, "polaris-like", seed=16)
     late = s.frames.shifted(7.5)
     t_before = late.t_s.copy()
-    with pytest.raises(AnalysisError, match="no frames in its dwell window"):
+    with pytest.raises(AnalysisError, match="no pose has frames in its dwell window"):
         TrackingQA(s.poses, dataclasses.replace(late, t_s=late.t_s + 1000)).analyze()
     a = TrackingQA(s.poses, s.frames).results().to_dict()
     b = TrackingQA(s.poses, late, time_offset_s=-7.5).results().to_dict()
@@ -157,22 +164,26 @@ def test_time_offset_is_applied_without_touching_raw_frames():
     assert a["evaluation"]["max_rmse"] == pytest.approx(b["evaluation"]["max_rmse"], abs=1e-9)
 
 
-def test_pose_without_frames_is_named():
-    s = simulate_session(DAILY, "polaris-like", seed=17)
-    i = s.poses.pose_id.index("E-si+5-none")
+def _without_window(s, pose_id):
+    i = s.poses.pose_id.index(pose_id)
     inside = (s.frames.t_s >= s.poses.t_start_s[i]) & (s.frames.t_s <= s.poses.t_end_s[i])
-    keep = ~inside
-    f = dataclasses.replace(
-        s.frames,
-        t_s=s.frames.t_s[keep],
-        position_mm=s.frames.position_mm[keep],
-        quat_wxyz=s.frames.quat_wxyz[keep],
-        valid=s.frames.valid[keep],
-        device_frame=s.frames.device_frame[keep],
-    )
-    with pytest.raises(AnalysisError, match="'E-si\\+5-none' has no frames") as ei:
-        TrackingQA(s.poses, f).analyze()
-    assert ei.value.pose_index == i
+    return drop_frames(s.frames, inside)
+
+
+def test_pose_without_frames_is_untracked_not_a_failed_session():
+    """Semantics changed in result schema 2: an empty window makes its pose untracked."""
+    s = simulate_session(DAILY, "polaris-like", seed=17)
+    d = TrackingQA(s.poses, _without_window(s, "E-si+5-none")).results().to_dict()
+    p = {q["pose_id"]: q for q in d["evaluation"]["poses"]}["E-si+5-none"]
+    assert p["tracked"] is False and p["n_total"] == 0 and p["availability"] == 0.0
+    assert p["lost_reason"] == "no frames in its dwell window"
+    assert d["verdict"]["status"] == "action"  # judged by srs
+    assert d["evaluation"]["untracked"] == ["E-si+5-none"]
+    # Outside the judged workspace it is reported and the session still passes.
+    paper = simulate_session(get_protocol("paper-2016"), "polaris-like", seed=17)
+    d = TrackingQA(paper.poses, _without_window(paper, "E-lr+10-pitch5")).results().to_dict()
+    assert d["evaluation"]["untracked"] == ["E-lr+10-pitch5"]
+    assert d["verdict"]["status"] == "ok"
 
 
 def test_reference_achieved():

@@ -9,6 +9,7 @@ from app.core.tolerances import (
     BUILTIN_PROFILES,
     CONVENTIONAL,
     SRS,
+    SRS_V1,
     ToleranceError,
     ToleranceProfile,
     judge,
@@ -69,7 +70,7 @@ def test_verdict_levels_axes_and_workspace():
     rmse[3, 4] = 0.3  # roll beyond tolerance
     rmse[5, :] = 5.0  # awful, but outside the workspace
     tracked = np.array([True, True, True, True, False, True, False])
-    v = judge(SRS, ids, intended, tracked, rmse, rmse * 0, np.array([1, 1, 1, 1, 0.3, 1, 0]))
+    v = judge(SRS_V1, ids, intended, tracked, rmse, rmse * 0, np.array([1, 1, 1, 1, 0.3, 1, 0]))
     assert v.status == "action"
     assert v.pose_status == ["ok", "tolerance", "action", "tolerance", "action", None, None]
     assert v.judged == [True, True, True, True, True, False, False]
@@ -86,13 +87,13 @@ def test_verdict_levels_axes_and_workspace():
 def test_status_is_the_worst_judged_pose():
     intended = np.zeros((2, 6))
     rmse = np.full((2, 6), 0.1)
-    assert judge(SRS, ["a", "b"], intended, [True, True], rmse, rmse).status == "ok"
+    assert judge(SRS_V1, ["a", "b"], intended, [True, True], rmse, rmse).status == "ok"
     rmse[1, 5] = 0.26
-    v = judge(SRS, ["a", "b"], intended, [True, True], rmse, rmse)
+    v = judge(SRS_V1, ["a", "b"], intended, [True, True], rmse, rmse)
     assert v.status == "tolerance" and v.reasons[0]["axis"] == "yaw_deg"
     # Exactly at the limit is still inside.
     rmse[1, 5] = 0.25
-    assert judge(SRS, ["a", "b"], intended, [True, True], rmse, rmse).status == "ok"
+    assert judge(SRS_V1, ["a", "b"], intended, [True, True], rmse, rmse).status == "ok"
 
 
 def test_metric_abs_error_uses_the_mean_error():
@@ -109,6 +110,6 @@ def test_metric_abs_error_uses_the_mean_error():
 
 def test_nothing_judged_is_not_a_pass():
     v = judge(
-        SRS, ["far"], np.array([_row((10, 0, 0))]), [True], np.zeros((1, 6)), np.zeros((1, 6))
+        SRS_V1, ["far"], np.array([_row((10, 0, 0))]), [True], np.zeros((1, 6)), np.zeros((1, 6))
     )
     assert v.status == "action" and "nothing could be judged" in v.reasons[0]["message"]
