@@ -339,7 +339,7 @@ def _check_handedness(
 # ----------------------------------------------------------------------------- model
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class _Model:
     """Residuals of the forward model at the pose means, whitened by the pose-mean noise.
 
@@ -372,21 +372,60 @@ class _Model:
     def residuals(
         self, x: NDArray[np.float64], sel: NDArray[np.bool_], parts: str = "pr"
     ) -> NDArray[np.float64]:
-        R_HA, d_AM, d_HN, R_AM = self.unpack(x)
-        R_AH = R_HA.inv()
-        out = []
-        R_ref = self.R_ref[sel] if sel.any() else None
-        if R_ref is None:
+        """Whitened residuals of the selected poses. Plain matrix algebra (the rotations'
+        matrices are cached), because the least-squares fit calls this a few hundred
+        times; :meth:`raw` is the same model through ``Rotation``, and the tests hold
+        the two together."""
+        if not sel.any():
             return np.zeros(0)
+        c = self._cache()
+        R_HA = _expm(x[0:3]) @ c["R_HA0"]
+        R_AM = _expm(x[9:12]) @ c["R_AM0"]
+        R_AH = R_HA.T
+        d_AM, d_HN = x[3:6], x[6:9]
+        out = []
+        Rr = c["R_ref"][sel]
         if "p" in parts:
-            pred = d_AM + R_AH.apply(self.delta[sel] + R_ref.apply(d_HN) - d_HN)
+            pred = d_AM + (self.delta[sel] + Rr @ d_HN - d_HN) @ R_AH.T
             e = pred - self.pos[sel]
             out.append(np.einsum("nij,nj->ni", self.Wp[sel], e).ravel())
         if "r" in parts:
-            pred_r = R_AH * R_ref * R_HA * R_AM
-            e = (self.rot[sel] * pred_r.inv()).as_rotvec()
-            out.append(np.einsum("nij,nj->ni", self.Wr[sel], e).ravel())
+            pred_r = R_AH @ Rr @ (R_HA @ R_AM)
+            E = c["rot"][sel] @ np.swapaxes(pred_r, 1, 2)
+            out.append(np.einsum("nij,nj->ni", self.Wr[sel], _logm(E)).ravel())
         return np.concatenate(out)
+
+    def _cache(self) -> dict[str, NDArray[np.float64]]:
+        c = self.__dict__.get("_matrices")
+        if c is None:
+            c = {
+                "R_HA0": self.R_HA0.as_matrix(),
+                "R_AM0": self.R_AM0.as_matrix(),
+                "R_ref": self.R_ref.as_matrix().reshape(-1, 3, 3),
+                "rot": self.rot.as_matrix().reshape(-1, 3, 3),
+            }
+            object.__setattr__(self, "_matrices", c)
+        return c
+
+
+def _expm(v: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Rotation matrix of a rotation vector (Rodrigues)."""
+    th = float(np.sqrt(v @ v))
+    K = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+    if th < 1e-8:
+        return np.eye(3) + K + 0.5 * K @ K
+    return np.eye(3) + np.sin(th) / th * K + (1 - np.cos(th)) / th**2 * K @ K
+
+
+def _logm(E: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Rotation vectors (n, 3) of rotation matrices (n, 3, 3) well short of 180°: the
+    residual rotations of a fit."""
+    w = np.stack([E[:, 2, 1] - E[:, 1, 2], E[:, 0, 2] - E[:, 2, 0], E[:, 1, 0] - E[:, 0, 1]], 1)
+    cos = np.clip((np.trace(E, axis1=1, axis2=2) - 1) / 2, -1.0, 1.0)
+    th = np.arccos(cos)
+    s = np.sin(th)
+    f = np.where(s > 1e-8, th / np.where(s > 1e-8, 2 * s, 1.0), 0.5 + th**2 / 12)
+    return w * f[:, None]
 
 
 def _whitening(cov_frame: NDArray[np.float64], n: NDArray[np.int64], floor: float) -> NDArray:

@@ -27,6 +27,7 @@ value more than half a pose period away from the peak) says how clear it is.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -44,6 +45,8 @@ ROTATION_WEIGHT_MM_PER_DEG = 1.0
 MIN_CORRELATION = 0.3
 #: Shares of each move's duration that scale with the step's size (see intended_profile).
 ALPHAS: tuple[float, ...] = (0.0, 0.5, 1.0)
+#: How much better (in correlation) a minimum-jerk bell must fit than a box to be used.
+SHAPE_MARGIN = 0.004
 #: ... and the shortest move as a share of the longest.
 FLOORS: tuple[float, ...] = (0.0, 0.25, 0.5)
 MAX_SECOND_RATIO = 0.95
@@ -250,24 +253,35 @@ def estimate_time_offset(
     # the centre of each move, so a wrong duration biases the offset by half the error.
     lo = max(2 * dt, 0.1)
     ratio = (max_move / lo) ** (1 / 7) if max_move > lo else 1.0
-    coarse = max(
-        (
-            score(float(m), a, sh, fl)
-            for m in move_grid
-            for a in ALPHAS
-            for sh in SHAPES
-            for fl in (FLOORS if a > 0 else (0.0,))
-        ),
-        key=lambda r: r[0],
-    )
-    alpha, shape, floor = coarse[4]
-    fit = minimize_scalar(
-        lambda m: -score(float(m), alpha, shape, floor)[0],
-        bounds=(max(coarse[1] / ratio, dt), min(coarse[1] * ratio, max_move) + 1e-9),
-        method="bounded",
-        options={"xatol": 1e-3},
-    )
-    best = max([coarse, score(float(fit.x), alpha, shape, floor)], key=lambda r: r[0])
+    # Each shape is refined on its own: a bell tolerates a wrong duration better than a
+    # box, so on the coarse grid alone it could win where a box at the right duration
+    # fits better.
+    per_shape: dict[str, Any] = {}
+    for sh in SHAPES:
+        coarse = max(
+            (
+                score(float(m), a, sh, fl)
+                for m in move_grid
+                for a in ALPHAS
+                for fl in (FLOORS if a > 0 else (0.0,))
+            ),
+            key=lambda r: r[0],
+        )
+        alpha, _, floor = coarse[4]
+        fit = minimize_scalar(
+            lambda m, a=alpha, sh=sh, fl=floor: -score(float(m), a, sh, fl)[0],
+            bounds=(max(coarse[1] / ratio, dt), min(coarse[1] * ratio, max_move) + 1e-9),
+            method="bounded",
+            options={"xatol": 1e-3},
+        )
+        per_shape[sh] = max([coarse, score(float(fit.x), alpha, sh, floor)], key=lambda r: r[0])
+    # Box and bell at their own best durations put a move's centre at different times
+    # (a bell fits a box about 1.5× as long), so where the data cannot tell them apart
+    # (short moves, slow frames) the constant-speed box is kept: a bell must fit clearly
+    # better.
+    best = per_shape["box"]
+    if per_shape["bell"][0] > best[0] + SHAPE_MARGIN:
+        best = per_shape["bell"]
     peak, move_s, kf, c, _ = best
     offset = ta - tb + float(np.interp(kf, np.arange(len(lags)), lags)) * dt
 
