@@ -431,16 +431,18 @@ class TrackingQA:
         k = int(worst_axis[i])
         unit = " mm" if AXES[k] in TRANSLATION_AXES else "°"
         bad = [ev.pose_id[j] for j in np.flatnonzero(worst > frac)]
+        label = AXES[k].split("_")[0]
+        label = label.upper() if len(label) == 2 else label
         detail = (
             f"the calibration alone leaves ±{fmt_vs(Z95 * ev.u_calibration[i, k], tol[k])}{unit} "
-            f"(95 %) on {AXES[k]} at {ev.pose_id[i]}, {worst[i]:.3g} × the {tol[k]:g}{unit} "
+            f"(95 %) on {label} at {ev.pose_id[i]}, {worst[i]:.3g} × the {tol[k]:g}{unit} "
             f"tolerance"
         )
         fix = suggest_calibration_poses(self.poses, cal, ev, judged, self.profile)
         if worst[i] > frac:
             raise AnalysisError(
                 f"weak calibration: {detail} (the limit is {frac:g} ×), at {len(bad)} judged "
-                f"pose(s): {', '.join(bad[:8])}{' …' if len(bad) > 8 else ''}. {fix}"
+                f"pose(s): {', '.join(bad[:8])}{', …' if len(bad) > 8 else ''}. {fix}"
             )
         warnings.append({"code": "weak_calibration", "message": f"{detail}. {fix}"})
 

@@ -581,7 +581,9 @@ def calibrate(
     _check_handedness(rms_t, improper_t, "calibration translations", "mm", pos_floor)
     R_HA = R_AH.inv()
     delta_AM = p_bar - R_AH.apply(d_bar)  # corrected Eq. (3): δ_BM = R_HA δ_AM
-    R_AM = rot[ist].mean(weights=w)
+    # Each translation pose's own rotation (none in a protocol; a pose file may have one)
+    # taken out before averaging: R_AM'_i = R_AH R_HH'_i R_HA R_AM.
+    R_AM = ((R_AH * R_ref[ist] * R_HA).inv() * rot[ist]).mean(weights=w)
 
     # --- lever arm: stacked least squares over the rotation poses -------------------------
     R_rot = R_ref[~ist]
@@ -611,7 +613,11 @@ def calibrate(
     )
     # Rotation vectors are pseudovectors: a mirrored orientation mapping still fits *some*
     # proper rotation, but not the one the positions gave. Compare the two.
-    disagree_deg = float(np.rad2deg((C_rot * R_AH.inv()).magnitude()))
+    # Compared pose by pose (not the two fitted rotations), so that rotations about nearly
+    # one axis, which leave C_rot free about that axis, are not mistaken for a mirror.
+    pred_rel = R_AH.apply(axes)
+    rel = float(np.sqrt(np.sum((meas_rel - pred_rel) ** 2) / max(np.sum(axes**2), 1e-300)))
+    disagree_deg = float(np.rad2deg(2 * np.arcsin(min(rel / 2, 1.0))))
     if disagree_deg > ORIENTATION_AGREEMENT_DEG:
         raise CalibrationError(
             "handedness mismatch in the calibration rotations: the measured orientations "
