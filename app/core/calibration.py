@@ -602,7 +602,7 @@ def calibrate(
     # Orientation handedness: each rotation pose's measured relative rotation, expressed as
     # a rotation vector in A, must be R_AH times the intended rotation vector.
     meas_rel = (rot[~ist] * R_AM.inv()).as_rotvec()
-    C_rot, rms_r, improper_r = _kabsch(meas_rel, axes, np.ones(len(axes)))
+    _, rms_r, improper_r = _kabsch(meas_rel, axes, np.ones(len(axes)))
     rot_floor = np.deg2rad(max(0.5, 5 * float(np.max(noise.rotation_deg))))
     _check_handedness(
         np.rad2deg(rms_r),

@@ -234,7 +234,7 @@ def test_messages_show_the_deciding_digit():
 def test_rotation_errors_are_in_the_room_frame():
     """A 0.3° tilt about the room's LR axis at 45° of yaw is pitch 0.3° (tolerance), not
     pitch 0.21° and roll −0.21° in the moved frame (both ok)."""
-    poses = CAL_POSES + (ProtocolPose("E-yaw45", "evaluation", yaw_deg=45.0),)
+    poses = (*CAL_POSES, ProtocolPose("E-yaw45", "evaluation", yaw_deg=45.0))
     proto = Protocol(name="room", poses=poses, dwell_s=5.0)
     tilt = Rotation.from_euler("x", 0.3, degrees=True) * Rotation.from_euler("z", 45, degrees=True)
     seen = tilt.as_euler("xyz", degrees=True) - np.array([0, 0, 45.0])
