@@ -253,7 +253,7 @@ class TrackingQA:
             hint += f" ({describe_offset(est)}; see the time-offset option)"
         else:
             hint += " (see the time-offset option)"
-        raise AnalysisError(f"no pose has frames in its dwell window{hint}")
+        raise AnalysisError(f"every pose has no frames in its dwell window{hint}")
 
     def _timing(self, warnings: list[dict[str, Any]]) -> tuple[dict[str, Any], float]:
         """The clock offset to apply, and what was found."""

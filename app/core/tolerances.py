@@ -630,3 +630,13 @@ def judge(
             }
         )
     return Verdict(profile, overall, reasons, status, judged)
+
+
+#: Every built-in profile version, newest last per name: stored sessions judged with an
+#: older version resolve to it.
+BUILTIN_PROFILE_VERSIONS: tuple[ToleranceProfile, ...] = (
+    SRS_V1,
+    CONVENTIONAL_V1,
+    SRS,
+    CONVENTIONAL,
+)

@@ -136,8 +136,10 @@ def ensure_builtins(s: Session) -> None:
                     name=p.name, version=p.version, definition=p.to_dict(), builtin=True
                 )
             )
+    from app.core.tolerances import BUILTIN_PROFILE_VERSIONS
+
     have_t = {tuple(r) for r in s.execute(select(ProfileVersion.name, ProfileVersion.version))}
-    for t in _builtin_profiles().values():
+    for t in BUILTIN_PROFILE_VERSIONS:
         if (t.name, t.version) not in have_t:
             s.add(
                 ProfileVersion(name=t.name, version=t.version, definition=t.to_dict(), builtin=True)
@@ -177,9 +179,14 @@ def resolve_profile(s: Session, name: str, version: int | None = None) -> Tolera
     row = _latest(s, ProfileVersion, name, version)
     if row is not None:
         return ToleranceProfile.from_dict({**row.definition, "version": row.version})
+    from app.core.tolerances import BUILTIN_PROFILE_VERSIONS
+
     builtin = _builtin_profiles().get(name)
     if builtin is not None and version in (None, builtin.version):
         return builtin
+    for old in BUILTIN_PROFILE_VERSIONS:
+        if old.name == name and old.version == version:
+            return old
     what = f"tolerance profile {name!r}" + (f" version {version}" if version is not None else "")
     raise NotFoundError(f"{what} does not exist")
 

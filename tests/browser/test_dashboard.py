@@ -457,6 +457,10 @@ def test_import_through_the_form_creates_an_analysed_session(dash: Dashboard, tm
     page.wait_for_selector("#verdict")
     # The result page flags the pose and draws it as a fourth trace in its angular state.
     assert lost in page.locator("#untracked").inner_text()
+    # ... and lists the result's warnings (schema 2), the lost pose among them.
+    codes = page.locator("#warnings li").evaluate_all("els => els.map(e => e.dataset.code)")
+    assert codes == [w["code"] for w in result["warnings"]] and "lost_tracking" in codes
+    assert lost in page.locator("#warnings").inner_text()
     page.click("#state-tabs button[data-state='pitch1']")
     page.wait_for_function("document.getElementById('plot3d').dataset.state === 'pitch1'")
     names = page.evaluate("document.getElementById('plot3d').data.map(t => t.name)")

@@ -155,7 +155,7 @@ def test_time_offset_is_applied_without_touching_raw_frames():
     s = simulate_session(DAILY, "polaris-like", seed=16)
     late = s.frames.shifted(7.5)
     t_before = late.t_s.copy()
-    with pytest.raises(AnalysisError, match="no pose has frames in its dwell window"):
+    with pytest.raises(AnalysisError, match="every pose has no frames in its dwell window"):
         TrackingQA(s.poses, dataclasses.replace(late, t_s=late.t_s + 1000)).analyze()
     a = TrackingQA(s.poses, s.frames).results().to_dict()
     b = TrackingQA(s.poses, late, time_offset_s=-7.5).results().to_dict()

@@ -359,3 +359,48 @@ def test_analysis_failure_is_a_clear_error(db: Database) -> None:
         repo.save_raw(s, sid, sim.poses, late)
     with db.session() as s, pytest.raises(repo.InvalidError, match="no frames in its dwell"):
         repo.analyze_session(s, sid)
+
+
+def test_results_stored_under_schema_1_stay_readable_and_keep_their_verdict(
+    db: Database,
+) -> None:
+    """A result judged by the previous software (schema 1, srs v1: 30 % dropout was 'lost
+    tracking', action) is stored as it was; re-analysing with today's software (schema 2,
+    srs v2: dropout is availability, judged apart) adds a result and leaves it alone."""
+    from app.core.analysis import SCHEMA, TrackingQA
+    from app.core.simulator import TrackerPreset
+    from app.core.tolerances import SRS_V1
+
+    preset = TrackerPreset(
+        name="dropout", kind="ir", frame_rate_hz=8.0, position_noise_mm=(0.03,) * 3,
+        rotation_noise_deg=(0.01,) * 3, dropout_fraction=0.3,
+    )  # fmt: skip
+    sim = simulate_session(get_protocol("daily-quick"), preset, seed=15, phantom_error=False)
+    new = TrackingQA(sim.poses, sim.frames).results().to_dict()
+    old = {k: v for k, v in new.items() if k not in ("warnings", "timing")}
+    old["schema"] = "trackqa.result/1"
+    old["profile"] = SRS_V1.to_dict()
+    old["verdict"] = {
+        "profile": "srs", "profile_version": 1, "status": "action", "n_judged": 10,
+        "n_not_judged": 0,
+        "reasons": [{"pose_id": "E-iso-none", "axis": None, "value": None, "limit": None,
+                     "level": "action",
+                     "message": "E-iso-none: lost tracking (valid fraction 0.70) inside the "
+                                "judged workspace"}],
+    }  # fmt: skip
+    with db.transaction() as s:
+        sid = _session(s, add_device(s).id, protocol_name="daily-quick", protocol_version=1).id
+        repo.save_raw(s, sid, sim.poses, sim.frames)
+        old_id = repo.save_result(s, sid, old).id
+    with db.transaction() as s:
+        repo.analyze_session(s, sid, profile_name="srs", profile_version=2)
+    with db.session() as s:
+        first, second = repo.list_results(s, sid)
+        assert first.id == old_id and first.verdict_status == "action"
+        assert first.document["schema"] == "trackqa.result/1"
+        assert first.document["verdict"]["status"] == "action"
+        assert "warnings" not in first.document and first.profile_version == 1
+        assert second.document["schema"] == SCHEMA == "trackqa.result/2"
+        # 70 % availability is above srs v2's 0.5 dropout limit, and every error is tiny
+        assert second.verdict_status == "ok" and second.document["warnings"] == []
+        assert second.profile_version == 2

@@ -59,7 +59,19 @@ function verdictPanel(r) {
           "Content SHA-256: ", h("code", {}, r.content_sha256 ?? "—")))),
     v.reasons?.length
       ? h("ul", { class: "reasons", id: "verdict-reasons" }, v.reasons.map((x) => h("li", {}, statusBadge(x.level), " ", x.message)))
-      : h("p", { class: "muted" }, "Every judged pose is inside the tolerance."));
+      : h("p", { class: "muted" }, "Every judged pose is inside the tolerance."),
+    warningsList(r));
+}
+
+// Warnings (result schema 2): what the analysis did or doubts, beside the verdict. Older
+// results have none, and say nothing here.
+function warningsList(r) {
+  const w = r.warnings ?? [];
+  if (!w.length) return null;
+  return h("div", { id: "warnings" },
+    h("h3", {}, `Warnings (${w.length})`),
+    h("ul", { class: "reasons" }, w.map((x) => h("li", { "data-code": x.code },
+      statusBadge("tolerance", x.code.replaceAll("_", " ")), " ", x.message))));
 }
 
 // --- 3D plot -------------------------------------------------------------------------------
@@ -185,7 +197,8 @@ function calibrationPanel(r) {
       kv("u(R_HA) (1σ)", vec(u.R_HA_deg, "°")), kv("u(δHN) (1σ)", vec(u.delta_HN_mm, "mm")),
       kv("u(δAM) (1σ)", vec(u.delta_AM_mm, "mm")), kv("u(R_AM) (1σ)", vec(u.R_AM_deg, "°")),
       kv("Condition number", fmtNum(c.condition_number, 2)),
-      kv("Time offset", `${fmtNum(r.time_offset_s)} s`)));
+      kv("Time offset", `${fmtNum(r.time_offset_s)} s${r.timing ? ` (${r.timing.source === "given" ? "given" : r.timing.applied ? "estimated, applied" : r.timing.reliable ? "estimated, too small to apply" : "estimate unreliable, not applied"})` : ""}`),
+      kv("Pose-to-pose scatter", c.pose_scatter_mm == null ? "—" : `${fmtNum(c.pose_scatter_mm, 4)} mm, ${fmtNum(c.pose_scatter_deg, 4)} °`)));
 }
 
 function downloads(id) {
@@ -223,11 +236,11 @@ function posesPanel(r) {
       : h("p", { class: "muted small", id: "untracked" }, "Every evaluation pose was tracked."),
     h("details", {}, h("summary", {}, `All ${poses.length} evaluation poses`),
       h("div", { class: "table-wrap" }, h("table", {},
-        h("thead", {}, h("tr", {}, ["Pose", "Position", "State", "Frames (valid/total)", "Valid (%)"].map((t) => h("th", {}, t)),
+        h("thead", {}, h("tr", {}, ["Pose", "Position", "State", "Frames (valid/expected)", "Availability (%)"].map((t) => h("th", {}, t)),
           AXES.map((a) => h("th", {}, `Error ${AXIS_LABEL[a]}`)), h("th", {}, "Status"))),
         h("tbody", {}, poses.map((p) => h("tr", { class: p.tracked ? "" : "untracked" },
           h("td", {}, p.pose_id), h("td", {}, p.position), h("td", {}, p.angular_state),
-          h("td", { class: "num" }, `${p.n_frames}/${p.n_total}`), h("td", { class: "num" }, fmtNum(100 * p.valid_fraction, 1)),
+          h("td", { class: "num" }, `${p.n_frames}/${p.n_expected ?? p.n_total}`), h("td", { class: "num" }, fmtNum(100 * (p.availability ?? p.valid_fraction), 1)),
           AXES.map((a) => h("td", { class: "num" }, fmtNum(p.error?.[a]))),
           h("td", {}, p.tracked ? (p.status ? statusBadge(p.status) : statusBadge("none")) : statusBadge("action", "untracked")))))))));
 }
