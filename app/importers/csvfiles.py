@@ -315,19 +315,25 @@ def _frames_from_array(
     bad = ~np.isfinite(t)
     if bad.any():
         k = _first_true(bad)
-        raise CsvFormatError(name, int(rows[k]), f"t_s is {t[k]!r}; every frame needs a time")
+        raise CsvFormatError(
+            name, int(rows[k]), f"t_s is {float(t[k])!r}; every frame needs a time"
+        )
     raw_valid = col["valid"]
     bad = ~((raw_valid == 0) | (raw_valid == 1))
     if bad.any():
         k = _first_true(bad)
-        raise CsvFormatError(name, int(rows[k]), f"valid must be 0 or 1, got {raw_valid[k]!r}")
+        raise CsvFormatError(
+            name, int(rows[k]), f"valid must be 0 or 1, got {float(raw_valid[k])!r}"
+        )
     valid = raw_valid == 1
     dt = np.diff(t)
     if (dt <= 0).any():
         k = _first_true(dt <= 0) + 1
         problem = "duplicated timestamp" if dt[k - 1] == 0 else "timestamps go backwards"
         raise CsvFormatError(
-            name, int(rows[k]), f"{problem}: t_s {t[k]!r} after {t[k - 1]!r} (must increase)"
+            name,
+            int(rows[k]),
+            f"{problem}: t_s {float(t[k])!r} after {float(t[k - 1])!r} (must increase)",
         )
     position = np.column_stack([col["x_mm"], col["y_mm"], col["z_mm"]])
     quat = np.column_stack([col["qw"], col["qx"], col["qy"], col["qz"]])

@@ -173,3 +173,18 @@ def test_columns_by_name_in_any_order_with_provenance():
     assert f.t_s.tolist() == [0.5, 0.75] and f.valid.tolist() == [True, False]
     assert f.position_mm[0].tolist() == [1.0, 2.0, 3.0]
     assert f.device_frame.tolist() == [17.0, 18.0] and f.host_time_s.tolist() == [100.25, 100.5]
+
+
+def test_errors_print_plain_numbers_not_numpy_reprs(tmp_path):
+    """Messages said ``np.float64(2.0)`` (numpy 2's repr); they say ``2.0``."""
+    cases = [
+        (_frames([GOOD, "0.1,1,2,3,1,0,0,0,2"]), "got 2.0"),
+        (_frames([GOOD, "0.0,1,2,3,1,0,0,0,1"]), "t_s 0.0 after 0.0"),
+        (_frames([GOOD, "nan,1,2,3,1,0,0,0,1"]), "t_s is nan"),
+    ]
+    for text, expected in cases:
+        path = tmp_path / "f.csv"
+        path.write_text(text)
+        with pytest.raises(CsvFormatError) as ei:
+            read_frames_csv(path)
+        assert expected in str(ei.value) and "np." not in str(ei.value)

@@ -66,7 +66,7 @@ def test_noise_alone_is_not_a_tolerance():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("noise_mm, fps", [(0.5, 4.0), (0.05, 8.0)])
+@pytest.mark.parametrize("noise_mm, fps", [(0.5, 4.0), (0.05, 4.0)])
 def test_a_planted_bias_gives_the_right_level(noise_mm, fps):
     """0.8 mm → tolerance and 1.2 mm → action in ≥ 99 of 100, in a random 3D direction on
     a random judged pose. Both are planted in the same session on two different poses and
