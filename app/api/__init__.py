@@ -21,8 +21,11 @@ from fastapi import FastAPI
 from fastapi.middleware.cors import CORSMiddleware
 
 from app import __version__
+from app.api import docs
+from app.api.deps import COOKIE_NAME
 from app.api.errors import BodySizeLimitMiddleware, install_error_handlers
 from app.api.frontend import mount_frontend
+from app.api.openapi import install_openapi
 from app.api.routes import (
     audit,
     auth,
@@ -36,6 +39,7 @@ from app.api.routes import (
     trends,
     users,
 )
+from app.api.security import RequestGuard, SecurityHeaders
 from app.hardware.trackers.push import PushHub
 from app.jobs.demo import seed_demo
 from app.jobs.worker import SessionWorker
@@ -62,7 +66,11 @@ _ROUTERS = (
 
 def _start_worker(app: FastAPI, settings: Settings) -> Any:
     """The session worker; it first marks sessions a dead process left ``interrupted``."""
-    worker = SessionWorker(app.state.db, sim_speed=settings.effective_sim_speed())
+    worker = SessionWorker(
+        app.state.db,
+        sim_speed=settings.effective_sim_speed(),
+        phantom_hosts=settings.phantom_hosts,
+    )
     recovered = worker.start()
     if recovered:
         log.warning("marked session(s) %s interrupted after an unclean stop", recovered)
@@ -112,7 +120,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         version=__version__,
         description="Quality assurance for 6DOF patient tracking systems in radiotherapy.",
         openapi_url=f"{API_PREFIX}/openapi.json",
-        docs_url=f"{API_PREFIX}/docs",
+        docs_url=None,  # served offline by app.api.docs
         redoc_url=None,
         lifespan=lifespan,
     )
@@ -126,6 +134,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         max_upload_bytes=settings.max_upload_bytes,
         max_json_bytes=settings.max_json_bytes,
     )
+    # Added after the size limit, so it runs first: no body is read before the token.
+    trusted = [*settings.cors_origins, *([settings.base_url] if settings.base_url else [])]
+    app.add_middleware(RequestGuard, cookie_name=COOKIE_NAME, trusted_origins=tuple(trusted))
     if settings.cors_origins:
         app.add_middleware(
             CORSMiddleware,
@@ -134,7 +145,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             allow_methods=["*"],
             allow_headers=["*"],
         )
+    app.add_middleware(SecurityHeaders)
     for module in _ROUTERS:
         app.include_router(module.router, prefix=API_PREFIX)
+    app.include_router(docs.router)
     mount_frontend(app)
+    install_openapi(app)
     return app

@@ -15,23 +15,31 @@ nothing new.
 
 from __future__ import annotations
 
+import csv
 import json
 from functools import partial
-from typing import Annotated, Any
+from typing import Annotated, Any, BinaryIO
 
 from fastapi import APIRouter, File, Form, Header, Request, UploadFile
 from fastapi.responses import JSONResponse
 
 from app.api.deps import DbSession, Operator
 from app.api.errors import ApiError, not_found
+from app.api.openapi import errors
 from app.api.routes.sessions import session_out
-from app.api.schemas import FreeObject, Method, SessionOut
+from app.api.schemas import FreeObject, Id, Method, SessionOut, Version, check_text
+from app.importers.push import json_nesting_depth
 from app.storage import repository as repo
 from app.storage.models import Device, QASession
 
 router = APIRouter(tags=["imports"])
 FORMATS = ("trackqa", "plus", "alignrt", "csv")
 MAX_KEY_LENGTH = 200
+#: A protocol has at most a few thousand poses; a bigger poses.csv is not one.
+MAX_POSES_BYTES = 4 * 1024 * 1024
+MAX_CONDITIONS_CHARS = 16_384
+#: One more than the schemas' free-object depth: the object itself is a level.
+MAX_CONDITIONS_DEPTH = 8
 
 
 def _text_field(value: str | None, what: str, max_length: int = 300) -> str | None:
@@ -40,8 +48,12 @@ def _text_field(value: str | None, what: str, max_length: int = 300) -> str | No
     value = value.strip()
     if not value:
         return None
-    if len(value) > max_length or any(ord(c) < 32 or ord(c) == 127 for c in value):
+    if len(value) > max_length:
         raise ApiError(422, f"form field {what!r}: at most {max_length} printable characters")
+    try:
+        check_text(value)
+    except ValueError as exc:
+        raise ApiError(422, f"form field {what!r}: {exc}") from None
     return value
 
 
@@ -53,8 +65,18 @@ def _filename(name: str | None, default: str) -> str:
 
 
 def _conditions(raw: str | None) -> dict[str, Any]:
+    """The ``conditions`` form field as a checked object; refused before anything is stored."""
     if raw is None or not raw.strip():
         return {}
+    if len(raw) > MAX_CONDITIONS_CHARS:
+        raise ApiError(
+            422, f"form field 'conditions': longer than {MAX_CONDITIONS_CHARS} characters"
+        )
+    depth = json_nesting_depth(raw)
+    if depth > MAX_CONDITIONS_DEPTH:
+        raise ApiError(
+            422, f"form field 'conditions': nested deeper than {MAX_CONDITIONS_DEPTH} levels"
+        )
     try:
         value = json.loads(raw, parse_constant=_no_constant)
     except ValueError as exc:
@@ -97,10 +119,13 @@ def _existing(db: DbSession, device_id: int, key: str) -> JSONResponse | None:
     response_model=SessionOut,
     status_code=201,
     summary="Import a recorded session and analyse it",
-    responses={200: {"description": "a retry with a known Idempotency-Key: the first session"}},
+    responses={
+        200: {"description": "a retry with a known Idempotency-Key: the first session"},
+        **errors(s413="The upload, or its poses.csv, exceeds the size limit"),
+    },
 )
 async def import_session(
-    device_id: int,
+    device_id: Id,
     request: Request,
     user: Operator,
     poses: Annotated[UploadFile, File(description="poses.csv")],
@@ -110,7 +135,7 @@ async def import_session(
     mapping: Annotated[str | None, Form()] = None,
     columns: Annotated[str | None, Form()] = None,
     profile: Annotated[str, Form()] = "srs",
-    profile_version: Annotated[int | None, Form(ge=1)] = None,
+    profile_version: Annotated[Version | None, Form()] = None,
     method: Annotated[Method, Form()] = "joint",
     protocol: Annotated[str | None, Form()] = None,
     conditions: Annotated[str | None, Form()] = None,
@@ -120,10 +145,14 @@ async def import_session(
 
     fmt = format.strip().lower()
     if fmt not in FORMATS:
-        raise ApiError(422, f"unknown format {format!r}; expected one of {', '.join(FORMATS)}")
+        raise ApiError(422, f"unknown format {format[:20]!r}; expected one of {', '.join(FORMATS)}")
     key = _text_field(idempotency_key, "Idempotency-Key", MAX_KEY_LENGTH)
-    poses_raw = await poses.read()
-    frames_raw = await frames.read()
+    poses_raw = await poses.read(MAX_POSES_BYTES + 1)
+    if len(poses_raw) > MAX_POSES_BYTES:
+        raise ApiError(413, f"poses.csv is larger than {MAX_POSES_BYTES} bytes", "file_too_large")
+    # The project's frames.csv is parsed from the spooled upload a chunk at a time; the
+    # other formats are read whole (within the upload limit).
+    frames_raw: bytes | BinaryIO = frames.file if fmt == "trackqa" else await frames.read()
     return await run_in_threadpool(
         _import,
         request,
@@ -149,17 +178,17 @@ async def import_session(
 def _parse(
     fmt: str,
     poses_file: tuple[str, bytes],
-    frames_file: tuple[str, bytes],
+    frames_file: tuple[str, Any],
     opts: dict[str, Any],
     device: Device,
 ) -> tuple[Any, Any]:
     from app.importers import ImportFormatError, import_frames
-    from app.importers.csvfiles import CsvFormatError, parse_frames_csv, parse_poses_csv
+    from app.importers.csvfiles import CsvFormatError, parse_frames_csv_file, parse_poses_csv
 
     try:
         pose_table = parse_poses_csv(poses_file[1], name=poses_file[0])
         if fmt == "trackqa":
-            frame_set = parse_frames_csv(frames_file[1], name=frames_file[0])
+            frame_set = parse_frames_csv_file(frames_file[1], name=frames_file[0])
         else:
             frame_set = import_frames(
                 fmt,
@@ -169,7 +198,7 @@ def _parse(
                 columns=opts["columns"],
                 name=frames_file[0],
             ).frames
-    except (CsvFormatError, ImportFormatError, ValueError) as exc:
+    except (CsvFormatError, ImportFormatError, ValueError, csv.Error) as exc:
         message = str(exc).splitlines()[0] if str(exc) else "invalid file"
         raise ApiError(422, message, "bad_file") from None
     return pose_table, frame_set
@@ -182,7 +211,7 @@ def _import(
     key: str | None,
     fmt: str,
     poses_file: tuple[str, bytes],
-    frames_file: tuple[str, bytes],
+    frames_file: tuple[str, Any],
     opts: dict[str, Any],
 ) -> Any:
     from app.jobs.worker import import_session
