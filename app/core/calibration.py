@@ -693,8 +693,12 @@ def calibrate(
         chi2 = float(np.mean(chis))
     else:
         x = x0
-        # Alternate the fit and the variance components (a few rounds converge: the
-        # components only reweight poses against each other).
+        if fixed_mm is None or fixed_rad is None:
+            # A first guess of the components at the sequential solution saves a round.
+            sp_mm, sp_rad = scatter_at(model, x)
+            model = make_model(sp_mm, sp_rad)
+        # Alternate the fit and the variance components (they only reweight poses against
+        # each other, so two or three rounds agree to 5 %).
         for _ in range(4):
             sol = least_squares(
                 lambda z, m=model: m.residuals(z, everything), x, method="lm", x_scale="jac"
@@ -703,15 +707,15 @@ def calibrate(
             if fixed_mm is not None and fixed_rad is not None:
                 break
             new_mm, new_rad = scatter_at(model, x)
-            done = abs(new_mm - sp_mm) <= 0.02 * max(new_mm, 1e-6) and abs(
+            done = abs(new_mm - sp_mm) <= 0.05 * max(new_mm, 1e-6) and abs(
                 new_rad - sp_rad
-            ) <= 0.02 * max(new_rad, 1e-8)
-            sp_mm, sp_rad = new_mm, new_rad
-            model = make_model(sp_mm, sp_rad)
+            ) <= 0.05 * max(new_rad, 1e-8)
             if done:
                 break
+            sp_mm, sp_rad = new_mm, new_rad
+            model = make_model(sp_mm, sp_rad)
         r = model.residuals(x, everything)
-        J = _jacobian(lambda z: model.residuals(z, everything), x, slice(0, 12), h)
+        J = sol.jac
         # The variance components already bring χ²/dof to 1 where the data say so, so
         # the covariance is not inflated again (and not shrunk when χ² comes out below 1).
         cov, chi2 = _cov(J, r, inflate=False)

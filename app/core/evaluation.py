@@ -246,17 +246,14 @@ def calibration_error_covariance(
         return None
     m = len(position_mm)
     owner = np.arange(m)
+    # Forward differences: the error is smooth in the parameters and h is tiny.
+    base = frame_errors(calibration, position_mm, quat_wxyz, reference, owner)[1]
     cols = []
     for k in range(12):
-        errs = []
-        for sign in (1.0, -1.0):
-            dx = np.zeros(12)
-            dx[k] = sign * h
-            errs.append(
-                frame_errors(calibration.perturbed(dx), position_mm, quat_wxyz, reference, owner)[1]
-            )
-        d = (errs[0] - errs[1]) / (2 * h)
-        cols.append(d)
+        dx = np.zeros(12)
+        dx[k] = h
+        moved = frame_errors(calibration.perturbed(dx), position_mm, quat_wxyz, reference, owner)
+        cols.append((moved[1] - base) / h)
     J = np.stack(cols, axis=2)  # (m, 6, 12)
     return np.einsum("mik,kl,mjl->mij", J, C, J)
 

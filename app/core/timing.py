@@ -44,11 +44,11 @@ from app.core.transforms import rotation_from_angles_deg
 ROTATION_WEIGHT_MM_PER_DEG = 1.0
 MIN_CORRELATION = 0.3
 #: Shares of each move's duration that scale with the step's size (see intended_profile).
-ALPHAS: tuple[float, ...] = (0.0, 0.5, 1.0)
+ALPHAS: tuple[float, ...] = (0.0, 1.0)
 #: How much better (in correlation) a minimum-jerk bell must fit than a box to be used.
 SHAPE_MARGIN = 0.004
 #: ... and the shortest move as a share of the longest.
-FLOORS: tuple[float, ...] = (0.0, 0.25, 0.5)
+FLOORS: tuple[float, ...] = (0.25,)
 MAX_SECOND_RATIO = 0.95
 
 
