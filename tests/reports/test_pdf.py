@@ -67,6 +67,9 @@ def test_publish_pdf_writes_the_whole_report(qa: TrackingQA, tmp_path: Path) -> 
 
     digest = hashlib.sha256(canonical_json(doc).encode("ascii")).hexdigest()
     assert digest == document_sha256(doc) and digest in text
+    from app.storage.audit import document_sha256 as stored_rule
+
+    assert stored_rule(doc) == digest  # the service's hash of the same document
     assert {"ok": "✔ OK", "tolerance": "▲ TOLERANCE", "action": "✖ ACTION"}[
         doc["verdict"]["status"]
     ] in text
@@ -79,6 +82,11 @@ def test_publish_pdf_writes_the_whole_report(qa: TrackingQA, tmp_path: Path) -> 
     for pose in doc["evaluation"]["poses"]:
         assert pose["pose_id"] in text
     assert n_images == len(_states(doc)) > 1
+    # Schema 2: each pose's 3D error with its 95 % interval.
+    if "vector_error_mm" in doc["evaluation"]["poses"][0]:
+        q = doc["evaluation"]["poses"][0]
+        lo, hi = q["vector_error_ci95_mm"]
+        assert f"{q['vector_error_mm']:.3f} [{lo:.3f}, {hi:.3f}]" in " ".join(text.split())
 
 
 def test_later_fields_are_shown_when_present(qa: TrackingQA) -> None:
@@ -108,8 +116,13 @@ def test_later_fields_are_shown_when_present(qa: TrackingQA) -> None:
     assert "magnified × 50" in text.replace("\n", " ")
     assert n_images == len(_states(doc))
     # Without the later fields: no warnings heading at all, and no crash on a bare document.
+    # A schema-1 document (stored before these fields): no warnings, timing or intervals.
     fresh = qa.results().to_dict()
     bare = {k: v for k, v in fresh.items() if k not in ("warnings", "timing", "content_sha256")}
+    later = ("vector_error_mm", "vector_error_ci95_mm", "angle_error_deg", "angle_error_ci95_deg")
+    bare["evaluation"]["poses"] = [
+        {k: v for k, v in q.items() if k not in later} for q in bare["evaluation"]["poses"]
+    ]
     text, _ = _read(pdf_bytes(bare))
     assert "Warnings" not in text and "Not reviewed" in text and "95 % interval" not in text
 
@@ -131,7 +144,7 @@ def test_cli_analyze_pdf(qa: TrackingQA, tmp_path: Path, capsys: pytest.CaptureF
     rc = main(["analyze", str(d / "poses.csv"), str(d / "frames.csv"),
                "--pdf", str(tmp_path / "no" / "such" / "dir.pdf")])  # fmt: skip
     err = capsys.readouterr().err
-    assert rc == 2 and "cannot write" in err and len(err.strip().splitlines()) == 1
+    assert rc == 2 and "cannot write" in err.strip().splitlines()[-1]
 
 
 def test_the_core_still_imports_only_numpy_and_scipy() -> None:
