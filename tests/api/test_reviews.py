@@ -130,6 +130,12 @@ def test_approving_your_own_session_needs_the_permission(
     assert "may approve own" in r.json()["detail"]
     assert api.get(f"{S}/{sid}", "viewer").json()["review"] == "unreviewed"
     assert not [e for e in _audit(api, sid) if e["action"] == "result.approve"]
+    # The refusal itself is in the audit log.
+    denied = api.get(f"/api/v1/audit?entity=user&entity_id={api.users['physicist']}&limit=50",
+                     "admin").json()["items"]  # fmt: skip
+    mine = [e for e in denied if e["action"] == "access.denied"]
+    assert mine and mine[0]["detail"]["reason"] == "approving own session"
+    assert mine[0]["detail"]["session_id"] == sid
 
     # The flag is off by default and an admin's to give.
     me = api.get("/api/v1/users?limit=100", "admin").json()["items"]

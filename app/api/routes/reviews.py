@@ -16,7 +16,7 @@ from typing import Any
 
 from fastapi import APIRouter, Request, Response
 
-from app.api.deps import DbSession, Operator, Physicist, Viewer
+from app.api.deps import DbSession, Operator, Physicist, Viewer, audit_refusal
 from app.api.errors import ApiError, not_found
 from app.api.openapi import errors
 from app.api.schemas import CommentIn, Id, ReviewIn, ReviewOut
@@ -27,7 +27,9 @@ from app.storage.models import Device, Phantom, QASession, ResultReview, User
 router = APIRouter(prefix="/sessions", tags=["review and reports"])
 
 
-def _record(db: DbSession, session_id: int, user: User, decision: str, body: Any) -> Any:
+def _record(
+    db: DbSession, request: Request, session_id: int, user: User, decision: str, body: Any
+) -> Any:
     try:
         row = reviews.add_review(
             db, session_id, user, decision, body.comment, result_id=body.result_id
@@ -35,6 +37,7 @@ def _record(db: DbSession, session_id: int, user: User, decision: str, body: Any
     except repo.NotFoundError:
         raise not_found("session", session_id) from None
     except reviews.OwnWorkError as exc:
+        audit_refusal(db, request, user, "approving own session", session_id=session_id)
         raise ApiError(403, str(exc), "own_session") from None
     except reviews.LockedError as exc:
         raise ApiError(409, str(exc), "locked") from None
@@ -59,10 +62,12 @@ def _record(db: DbSession, session_id: int, user: User, decision: str, body: Any
         "session has no result",
     ),
 )
-def review_session(session_id: Id, body: ReviewIn, db: DbSession, user: Physicist) -> Any:
+def review_session(
+    session_id: Id, body: ReviewIn, request: Request, db: DbSession, user: Physicist
+) -> Any:
     """A rejection needs a comment. The signed result is locked; a reanalysis makes a new
     result that needs its own review."""
-    return _record(db, session_id, user, body.decision, body)
+    return _record(db, request, session_id, user, body.decision, body)
 
 
 @router.post(
@@ -72,8 +77,10 @@ def review_session(session_id: Id, body: ReviewIn, db: DbSession, user: Physicis
     summary="Append a comment to the current result",
     responses=errors(s409="The session has no result, or the one named is not current"),
 )
-def comment_session(session_id: Id, body: CommentIn, db: DbSession, user: Operator) -> Any:
-    return _record(db, session_id, user, "comment", body)
+def comment_session(
+    session_id: Id, body: CommentIn, request: Request, db: DbSession, user: Operator
+) -> Any:
+    return _record(db, request, session_id, user, "comment", body)
 
 
 @router.get(
