@@ -40,6 +40,8 @@ class Settings(BaseSettings):
     cookie_secure: bool = False
     #: Lifetime of the browser session cookie, in seconds.
     cookie_max_age_s: int = Field(default=12 * 3600, gt=0)
+    #: The site (hospital, department) named on every session report.
+    site_name: str = Field(default="", max_length=200)
     #: Start the background session worker (tests of the pure API may turn it off).
     start_worker: bool = True
     #: uvicorn worker processes for ``trackqa serve``.
@@ -68,6 +70,18 @@ class Settings(BaseSettings):
     def _split_origins(cls, value: object) -> object:
         if isinstance(value, str):
             return [o.strip() for o in value.split(",") if o.strip()]
+        return value
+
+    @field_validator("cors_origins")
+    @classmethod
+    def _no_wildcard(cls, value: list[str]) -> list[str]:
+        # CORS here always allows credentials (the session cookie); '*' would hand it to
+        # every site, which browsers forbid and a misconfigured proxy might not.
+        if "*" in value:
+            raise ValueError(
+                "TRACKQA_CORS_ORIGINS='*' cannot be used: the API allows credentials "
+                "(the session cookie), so list the dashboard origins explicitly"
+            )
         return value
 
     @field_validator("phantom_hosts", mode="before")

@@ -21,7 +21,7 @@ from typing import Annotated
 
 from fastapi import Depends, Request
 from sqlalchemy import select
-from sqlalchemy.orm import Session
+from sqlalchemy.orm import Session, joinedload
 
 from app.api.errors import ApiError
 from app.storage.audit import audit
@@ -65,7 +65,9 @@ def find_token(
     if not secret or len(secret) > 200:
         return None
     digest = hash_token(secret)
-    tok = db.scalars(select(ApiToken).where(ApiToken.token_hash == digest)).first()
+    # The user comes in the same query: every authenticated request needs both.
+    q = select(ApiToken).where(ApiToken.token_hash == digest).options(joinedload(ApiToken.user))
+    tok = db.scalars(q).first()
     if tok is None or not hmac.compare_digest(tok.token_hash, digest):
         return None
     now = now or utcnow()
@@ -145,6 +147,7 @@ def require_role(role: str) -> Callable[[User], User]:
         return user
 
     guard.__name__ = f"require_{role}"
+    guard.required_role = role  # type: ignore[attr-defined]  # read by app.api.openapi
     return guard
 
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import json
 import logging
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from typing import Any
 
 from fastapi import FastAPI, Request
@@ -20,6 +20,8 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 log = logging.getLogger("trackqa.api")
+#: The longest ``detail`` an error answer carries.
+MAX_DETAIL_CHARS = 500
 
 _CODES = {
     400: "bad_request",
@@ -58,6 +60,17 @@ def not_found(what: str, ident: object) -> ApiError:
     return ApiError(404, f"{what} {ident} not found", "not_found")
 
 
+class SafeJSONResponse(JSONResponse):
+    """A JSON answer that can always be encoded: an error may echo part of the input (a
+    field name in ``errors[].loc``), and a lone surrogate there is sent as ``?``."""
+
+    def render(self, content: Any) -> bytes:
+        text = json.dumps(
+            content, ensure_ascii=False, allow_nan=False, indent=None, separators=(",", ":")
+        )
+        return text.encode("utf-8", "replace")
+
+
 def error_response(
     status_code: int,
     detail: str,
@@ -65,9 +78,11 @@ def error_response(
     headers: dict[str, str] | None = None,
     **extra: Any,
 ) -> JSONResponse:
+    if len(detail) > MAX_DETAIL_CHARS:  # a message may quote input; never echo it whole
+        detail = detail[: MAX_DETAIL_CHARS - 1] + "…"
     body: dict[str, Any] = {"detail": detail, "code": code or _CODES.get(status_code, "error")}
     body.update(extra)
-    return JSONResponse(body, status_code=status_code, headers=headers)
+    return SafeJSONResponse(body, status_code=status_code, headers=headers)
 
 
 def _loc(loc: Sequence[Any]) -> str:
@@ -104,14 +119,42 @@ async def _api_error(_: Request, exc: Exception) -> JSONResponse:
     return error_response(exc.status_code, exc.detail, exc.code, exc.headers)
 
 
-async def _http_error(_: Request, exc: Exception) -> JSONResponse:
+def iter_routes(routes: Sequence[Any]) -> Iterator[Any]:
+    """Every route, with included routers flattened (newer FastAPI includes them lazily)."""
+    import fastapi.routing
+
+    contexts = getattr(fastapi.routing, "iter_route_contexts", None)
+    if contexts is None:
+        yield from routes
+    else:
+        yield from contexts(routes)
+
+
+def _allowed_methods(request: Request) -> str:
+    """Every method some route serves at this path (Starlette names only the first route's)."""
+    from starlette.routing import Match
+
+    methods: set[str] = set()
+    for route in iter_routes(request.app.router.routes):
+        route_methods = getattr(route, "methods", None)
+        if route_methods and route.matches(request.scope)[0] != Match.NONE:
+            methods |= set(route_methods)
+    return ", ".join(sorted(methods))
+
+
+async def _http_error(request: Request, exc: Exception) -> JSONResponse:
     assert isinstance(exc, StarletteHTTPException)
     detail = exc.detail if isinstance(exc.detail, str) else json.dumps(_clean(exc.detail))
+    headers = dict(getattr(exc, "headers", None) or {})
     if exc.status_code == 404 and detail == "Not Found":
         detail = "no such endpoint"
-    elif exc.status_code == 405 and detail == "Method Not Allowed":
-        detail = "method not allowed on this endpoint"
-    return error_response(exc.status_code, detail, headers=getattr(exc, "headers", None))
+    elif exc.status_code == 405:
+        if detail == "Method Not Allowed":
+            detail = "method not allowed on this endpoint"
+        allowed = _allowed_methods(request)
+        if allowed:
+            headers["Allow"] = allowed
+    return error_response(exc.status_code, detail, headers=headers or None)
 
 
 async def _validation_error(_: Request, exc: Exception) -> JSONResponse:

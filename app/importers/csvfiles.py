@@ -24,6 +24,7 @@ import math
 import os
 from collections.abc import Iterator, Sequence
 from pathlib import Path
+from typing import BinaryIO
 
 import numpy as np
 from numpy.typing import NDArray
@@ -54,7 +55,16 @@ class CsvFormatError(ValueError):
 
     def __str__(self) -> str:
         where = f"{self.file}:{self.row}" if self.row is not None else self.file
-        return f"{where}: {self.message}"
+        return f"{where}: {bounded(self.message)}"
+
+
+#: An error message quotes at most this much of the input.
+MAX_MESSAGE_CHARS = 240
+
+
+def bounded(text: str, limit: int = MAX_MESSAGE_CHARS) -> str:
+    """``text`` cut to ``limit`` characters with an ellipsis: a bad line may be megabytes."""
+    return text if len(text) <= limit else text[: limit - 1] + "…"
 
 
 # --------------------------------------------------------------------------- helpers
@@ -121,14 +131,17 @@ def _header(text: str, name: str, required: Sequence[str], optional: Sequence[st
     seen: set[str] = set()
     for c in cols:
         if c in seen:
-            raise CsvFormatError(name, 1, f"duplicated column {c!r}")
+            raise CsvFormatError(name, 1, f"duplicated column {bounded(c, 60)!r}")
         seen.add(c)
     missing = [c for c in required if c not in seen]
     if missing:
-        raise CsvFormatError(name, 1, f"missing column {missing[0]!r} (header: {first.strip()})")
+        header = bounded(first.strip(), 200)
+        raise CsvFormatError(
+            name, 1, f"missing column {bounded(missing[0], 60)!r} (header: {header})"
+        )
     unknown = [c for c in cols if c not in required and c not in optional]
     if unknown:
-        raise CsvFormatError(name, 1, f"unknown column {unknown[0]!r}")
+        raise CsvFormatError(name, 1, f"unknown column {bounded(unknown[0], 60)!r}")
     return cols
 
 
@@ -251,13 +264,27 @@ def read_poses_csv(path_or_text: PathOrText, name: str | None = None) -> PoseTab
     return parse_poses_csv(text, display)
 
 
-def poses_csv_text(poses: PoseTable) -> str:
+#: A spreadsheet runs a cell starting with one of these as a formula (OWASP CSV injection).
+FORMULA_STARTS = ("=", "+", "-", "@", "\t", "\r")
+
+
+def spreadsheet_safe(text: str) -> str:
+    """``text`` with a leading ``'`` when a spreadsheet would run it as a formula.
+
+    For text cells only: numbers such as ``-1.5`` are written as numbers and stay so.
+    """
+    return "'" + text if text.startswith(FORMULA_STARTS) else text
+
+
+def poses_csv_text(poses: PoseTable, for_spreadsheet: bool = False) -> str:
+    """``poses.csv`` text; ``for_spreadsheet`` neutralises formula-like text cells."""
+    text = spreadsheet_safe if for_spreadsheet else str
     out = io.StringIO()
     w = csv.writer(out, lineterminator="\n")
     header = list(POSE_COLUMNS) + (list(ACHIEVED_COLUMNS) if poses.achieved is not None else [])
     w.writerow(header)
     for i in range(len(poses)):
-        row: list[str] = [poses.pose_id[i], poses.phase[i]]
+        row: list[str] = [text(poses.pose_id[i]), text(poses.phase[i])]
         row += [repr(float(v)) for v in poses.intended[i]]
         row += [repr(float(poses.t_start_s[i])), repr(float(poses.t_end_s[i]))]
         if poses.achieved is not None:
@@ -299,17 +326,22 @@ def parse_frames_csv(text: str | bytes, name: str = "frames.csv") -> FrameSet:
 
 
 def _scan_frames(
-    body: str, name: str, n_cols: int
+    body: str, name: str, n_cols: int, first_line: int = 2, is_last: bool = True
 ) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
-    """Line-by-line parse that either succeeds (empty fields become NaN) or names the row."""
+    """Line-by-line parse that either succeeds (empty fields become NaN) or names the row.
+
+    ``body`` starts at line ``first_line`` of the file; ``is_last``: it ends the file.
+    """
     lines = body.split("\n")
     last_content = max((i for i, ln in enumerate(lines) if ln.strip()), default=-1)
+    if not is_last:
+        last_content = -1
     values: list[list[float]] = []
     rows: list[int] = []
     for i, line in enumerate(lines):
         if not line.strip():
             continue
-        lineno = i + 2
+        lineno = i + first_line
         fields = line.split(",")
         if len(fields) != n_cols:
             what = "truncated last line" if i == last_content and len(fields) < n_cols else "row"
@@ -333,6 +365,87 @@ def _scan_frames(
     return np.array(values, dtype=np.float64).reshape(-1, n_cols), np.array(rows, dtype=np.int64)
 
 
+#: Bytes read per step when parsing an uploaded frames.csv from a file.
+STREAM_CHUNK_BYTES = 4 * 1024 * 1024
+#: The header of a frames.csv is one short line; a longer first line is not a header.
+MAX_HEADER_BYTES = 64 * 1024
+
+
+def _parse_body(
+    body: str, name: str, n_cols: int, first_line: int, is_last: bool
+) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+    """Data lines (starting at ``first_line``) as an array, fast when the text is clean."""
+    core = body.rstrip("\n")
+    if "\n\n" not in core and ",," not in core and not core.startswith(","):
+        try:
+            data = np.loadtxt(
+                io.StringIO(core), delimiter=",", dtype=np.float64, ndmin=2, comments=None
+            )
+        except ValueError:
+            data = None
+        if data is not None and data.shape[1] == n_cols:
+            return data, np.arange(first_line, first_line + len(data))
+    return _scan_frames(body, name, n_cols, first_line, is_last)
+
+
+def parse_frames_csv_file(file: BinaryIO, name: str = "frames.csv") -> FrameSet:
+    """Parse ``frames.csv`` from a binary file a chunk at a time, checking every rule.
+
+    The same result and the same errors as :func:`parse_frames_csv`, but memory grows with
+    the frames parsed, not with copies of the text: an upload is read from its spooled
+    temporary file in :data:`STREAM_CHUNK_BYTES` steps cut at line ends.
+    """
+    head = file.readline(MAX_HEADER_BYTES)
+    if head.startswith(b"\xef\xbb\xbf"):
+        head = head[3:]
+    if len(head) >= MAX_HEADER_BYTES and not head.endswith(b"\n"):
+        raise CsvFormatError(name, 1, f"the header line is longer than {MAX_HEADER_BYTES} bytes")
+    offset = len(head)
+    header_text = _decode(head, name)
+    cols = _header(header_text, name, FRAME_COLUMNS, FRAME_OPTIONAL_COLUMNS)
+    n_cols = len(cols)
+    datas: list[NDArray[np.float64]] = []
+    rows: list[NDArray[np.int64]] = []
+    line = 2
+    pending = b""
+    any_content = False
+    while True:
+        chunk = file.read(STREAM_CHUNK_BYTES)
+        is_last = not chunk
+        data_bytes = pending + chunk
+        if not is_last:
+            cut = data_bytes.rfind(b"\n")  # pieces end at a line end (CR-only files: whole)
+            if cut < 0:
+                pending = data_bytes
+                continue
+            data_bytes, pending = data_bytes[: cut + 1], data_bytes[cut + 1 :]
+        else:
+            pending = b""
+        if data_bytes:
+            try:
+                text = data_bytes.decode("utf-8")
+            except UnicodeDecodeError as exc:
+                where = line + data_bytes[: exc.start].count(b"\n")
+                raise CsvFormatError(
+                    name, where, f"not UTF-8 text (byte {offset + exc.start})"
+                ) from None
+            body = _normalise(text) if "\r" in text else text
+            if body.strip():
+                any_content = True
+                d, r = _parse_body(body, name, n_cols, line, is_last)
+                datas.append(d)
+                rows.append(r)
+            line += body.count("\n")
+            offset += len(data_bytes)
+        if is_last:
+            break
+    if not any_content:
+        raise CsvFormatError(name, 2, "no frames (the file has only a header)")
+    data = np.concatenate(datas) if len(datas) > 1 else datas[0]
+    del datas
+    return _frames_from_array(data, np.concatenate(rows), cols, name)
+
+
 def _frames_from_array(
     data: NDArray[np.float64], rows: NDArray[np.int64], cols: list[str], name: str
 ) -> FrameSet:
@@ -341,19 +454,25 @@ def _frames_from_array(
     bad = ~np.isfinite(t)
     if bad.any():
         k = _first_true(bad)
-        raise CsvFormatError(name, int(rows[k]), f"t_s is {t[k]!r}; every frame needs a time")
+        raise CsvFormatError(
+            name, int(rows[k]), f"t_s is {float(t[k])!r}; every frame needs a time"
+        )
     raw_valid = col["valid"]
     bad = ~((raw_valid == 0) | (raw_valid == 1))
     if bad.any():
         k = _first_true(bad)
-        raise CsvFormatError(name, int(rows[k]), f"valid must be 0 or 1, got {raw_valid[k]!r}")
+        raise CsvFormatError(
+            name, int(rows[k]), f"valid must be 0 or 1, got {float(raw_valid[k])!r}"
+        )
     valid = raw_valid == 1
     dt = np.diff(t)
     if (dt <= 0).any():
         k = _first_true(dt <= 0) + 1
         problem = "duplicated timestamp" if dt[k - 1] == 0 else "timestamps go backwards"
         raise CsvFormatError(
-            name, int(rows[k]), f"{problem}: t_s {t[k]!r} after {t[k - 1]!r} (must increase)"
+            name,
+            int(rows[k]),
+            f"{problem}: t_s {float(t[k])!r} after {float(t[k - 1])!r} (must increase)",
         )
     position = np.column_stack([col["x_mm"], col["y_mm"], col["z_mm"]])
     quat = np.column_stack([col["qw"], col["qx"], col["qy"], col["qz"]])
@@ -385,27 +504,40 @@ def read_frames_csv(path_or_text: PathOrText, name: str | None = None) -> FrameS
     return parse_frames_csv(text, display)
 
 
+_FRAME_FORMATS = ["%.6f", "%.6f", "%.6f", "%.6f", "%.9f", "%.9f", "%.9f", "%.9f", "%d"]
+_OPTIONAL_FORMATS = {"host_time_s": "%.6f", "device_frame": "%.17g"}
+#: Rows formatted per numpy call when streaming, so memory stays bounded.
+CSV_CHUNK_ROWS = 20_000
+
+
+def frames_csv_columns(optional: Sequence[str] = ()) -> list[str]:
+    """The ``frames.csv`` columns with these of :data:`FRAME_OPTIONAL_COLUMNS`."""
+    return list(FRAME_COLUMNS) + [c for c in FRAME_OPTIONAL_COLUMNS if c in optional]
+
+
+def frames_csv_rows(frames: FrameSet, optional: Sequence[str] = ()) -> Iterator[str]:
+    """``frames.csv`` data lines (no header) in chunks of :data:`CSV_CHUNK_ROWS`."""
+    cols = frames_csv_columns(optional)
+    fmt = _FRAME_FORMATS + [_OPTIONAL_FORMATS[c] for c in cols[len(FRAME_COLUMNS) :]]
+    for start in range(0, len(frames), CSV_CHUNK_ROWS):
+        sl = slice(start, start + CSV_CHUNK_ROWS)
+        parts: list[NDArray[np.float64]] = [
+            frames.t_s[sl, None],
+            frames.position_mm[sl],
+            frames.quat_wxyz[sl],
+            frames.valid[sl].astype(float)[:, None],
+        ]
+        parts += [getattr(frames, c)[sl, None] for c in cols[len(FRAME_COLUMNS) :]]
+        out = io.StringIO()
+        np.savetxt(out, np.hstack(parts), fmt=fmt, delimiter=",")
+        yield out.getvalue()
+
+
 def frames_csv_text(frames: FrameSet) -> str:
     """``frames.csv`` text. Positions to 1 nm, quaternions to 1e-9, times to 1 µs."""
-    cols = list(FRAME_COLUMNS)
-    parts: list[NDArray[np.float64]] = [
-        frames.t_s[:, None],
-        frames.position_mm,
-        frames.quat_wxyz,
-        frames.valid.astype(float)[:, None],
-    ]
-    fmt = ["%.6f", "%.6f", "%.6f", "%.6f", "%.9f", "%.9f", "%.9f", "%.9f", "%d"]
-    for extra in FRAME_OPTIONAL_COLUMNS:
-        v = getattr(frames, extra)
-        if v is not None:
-            cols.append(extra)
-            parts.append(v[:, None])
-            fmt.append("%.6f" if extra == "host_time_s" else "%.17g")
-    out = io.StringIO()
-    out.write(",".join(cols) + "\n")
-    if len(frames):
-        np.savetxt(out, np.hstack(parts), fmt=fmt, delimiter=",")
-    return out.getvalue()
+    optional = [c for c in FRAME_OPTIONAL_COLUMNS if getattr(frames, c) is not None]
+    header = ",".join(frames_csv_columns(optional)) + "\n"
+    return header + "".join(frames_csv_rows(frames, optional))
 
 
 def write_frames_csv(path: str | os.PathLike[str], frames: FrameSet) -> None:

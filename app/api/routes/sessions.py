@@ -12,8 +12,8 @@ import asyncio
 from collections.abc import AsyncIterator, Sequence
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Depends, Query, Request
-from fastapi.responses import PlainTextResponse
+from fastapi import APIRouter, Depends, Query, Request, Response
+from fastapi.responses import PlainTextResponse, StreamingResponse
 from fastapi.sse import EventSourceResponse, ServerSentEvent
 from sqlalchemy import select
 from sqlalchemy.orm import Session
@@ -21,6 +21,7 @@ from starlette.concurrency import run_in_threadpool
 
 from app.api.deps import DbSession, Operator, Physicist, Viewer
 from app.api.errors import ApiError, not_found
+from app.api.openapi import errors
 from app.api.routes._crud import MAX_LIMIT
 from app.api.schemas import (
     Id,
@@ -29,6 +30,7 @@ from app.api.schemas import (
     ReanalyzeIn,
     ResultOut,
     ResultSummaryOut,
+    ReviewState,
     SessionCreate,
     SessionOut,
     SessionStatus,
@@ -37,6 +39,7 @@ from app.api.schemas import (
 from app.storage import repository as repo
 from app.storage.audit import audit
 from app.storage.models import AnalysisResult, Device, Phantom, QASession, User
+from app.storage.reviews import review_states
 
 router = APIRouter(prefix="/sessions", tags=["sessions"])
 
@@ -61,11 +64,16 @@ def session_out(db: Session, sessions: Sequence[QASession]) -> list[SessionOut]:
     if user_ids:
         rows = db.execute(select(User.id, User.name).where(User.id.in_(user_ids))).all()
         names = {uid: name for uid, name in rows}
+    reviewed = review_states(db, ids)
     out = []
     for s in sessions:
         item = SessionOut.model_validate(s)
         if s.id in current:
             item.result_id, item.verdict = current[s.id]
+        if s.id in reviewed:
+            rs = reviewed[s.id]
+            item.review = rs.state  # type: ignore[assignment]
+            item.reviewed_by_name, item.reviewed_at = rs.by, rs.at
         if s.requested_by_id is not None:
             item.requested_by_name = names.get(s.requested_by_id)
         out.append(item)
@@ -86,7 +94,13 @@ def _worker(request: Request) -> Any:
     return worker
 
 
-@router.post("", response_model=SessionOut, status_code=202, summary="Start a QA session")
+@router.post(
+    "",
+    response_model=SessionOut,
+    status_code=202,
+    summary="Start a QA session",
+    responses=errors(503, s409="The phantom is busy with another session"),
+)
 def create_session(body: SessionCreate, request: Request, db: DbSession, user: Operator) -> Any:
     """Queue an acquisition and its analysis; 409 while the phantom is busy."""
     from app.jobs.worker import PhantomBusyError
@@ -129,12 +143,15 @@ def list_sessions(
     phantom_id: Id | None = None,
     status: Annotated[list[SessionStatus] | None, Query()] = None,
     source: Annotated[str | None, Query(pattern="^(acquisition|import)$")] = None,
+    review: ReviewState | None = None,
     from_: Annotated[Timestamp | None, Query(alias="from")] = None,
     to: Timestamp | None = None,
     limit: int = Query(default=50, ge=1, le=MAX_LIMIT),
     offset: Offset = 0,
 ) -> dict[str, Any]:
-    """Filters: device, phantom, status (repeatable), source, ``from`` ≤ created < ``to``."""
+    """Filters: device, phantom, status (repeatable), source, ``from`` ≤ created < ``to``,
+    and ``review`` (the current result's review state: ``review=unreviewed`` is the queue
+    of results waiting for sign-off)."""
     page = repo.list_sessions(
         db,
         device_id=device_id,
@@ -143,6 +160,7 @@ def list_sessions(
         since=from_,
         until=to,
         source=source,
+        review=review,
         limit=limit,
         offset=offset,
     )
@@ -159,7 +177,12 @@ def get_session(session_id: Id, db: DbSession, _: Viewer) -> Any:
     return session_out(db, [get_session_or_404(db, session_id)])[0]
 
 
-@router.post("/{session_id}/abort", response_model=SessionOut, summary="Stop safely, keep data")
+@router.post(
+    "/{session_id}/abort",
+    response_model=SessionOut,
+    summary="Stop safely, keep data",
+    responses=errors(503, s409="The session has already finished"),
+)
 def abort_session(session_id: Id, request: Request, db: DbSession, user: Operator) -> Any:
     """Stops the phantom; the frames recorded so far stay with the session (``aborted``)."""
     get_session_or_404(db, session_id)
@@ -195,6 +218,7 @@ async def _subscription(session_id: Id, request: Request, _: Viewer) -> AsyncIte
     "/{session_id}/events",
     summary="Server-Sent Events of progress, ending with the final status",
     response_class=EventSourceResponse,
+    responses={**errors(503)},
 )
 async def session_events(
     session_id: Id, request: Request, sub: Annotated[Any, Depends(_subscription)]
@@ -237,18 +261,22 @@ async def session_events(
 # --------------------------------------------------------------------------- results
 
 
-@router.get("/{session_id}/result", summary="The current result document")
-def get_result(session_id: Id, db: DbSession, _: Viewer) -> dict[str, Any]:
+@router.get(
+    "/{session_id}/result",
+    summary="The current result document",
+    response_class=Response,
+    responses={200: {"content": {"application/json": {}}}},
+)
+def get_result(session_id: Id, db: DbSession, _: Viewer) -> Response:
     """The same JSON document as ``trackqa analyze --json``."""
-    sess = get_session_or_404(db, session_id)
-    res = repo.current_result(db, session_id)
-    if res is None:
+    # The stored JSON text as it is: decoding and re-encoding ~100 kB is not needed.
+    document = repo.current_document_json(db, session_id)
+    if document is None:
+        sess = get_session_or_404(db, session_id)
         raise ApiError(
             404, f"session {session_id} has no result yet (status {sess.status})", "no_result"
         )
-    # The document carries its content hash (results older than the hash got it stored
-    # beside the document, computed over the document as it was).
-    return {**res.document, "content_sha256": res.content_sha256}
+    return Response(document, media_type="application/json")
 
 
 @router.get(
@@ -274,6 +302,7 @@ def get_one_result(session_id: Id, result_id: Id, db: DbSession, _: Viewer) -> A
     response_model=ResultOut,
     status_code=201,
     summary="Analyse the stored raw data again; the old result stays",
+    responses=errors(s409="The session is still running"),
 )
 def reanalyze(
     session_id: Id, db: DbSession, user: Physicist, body: ReanalyzeIn | None = None
@@ -310,26 +339,62 @@ def reanalyze(
 # --------------------------------------------------------------------------- exports
 
 
-def _csv(text: str, filename: str) -> PlainTextResponse:
-    return PlainTextResponse(
-        text,
-        media_type="text/csv; charset=utf-8",
-        headers={"Content-Disposition": f'attachment; filename="{filename}"'},
-    )
+def _csv_headers(filename: str) -> dict[str, str]:
+    return {"Content-Disposition": f'attachment; filename="{filename}"'}
+
+
+def _frame_blocks(db: Session, session_id: int) -> tuple[list[int], tuple[str, ...]]:
+    """The session's raw blocks in order, and the optional columns all of them hold.
+
+    Only each blob's header is read here (``substr``), never the frames themselves.
+    """
+    from sqlalchemy import func
+
+    from app.storage.models import PoseBlock
+    from app.storage.rawcodec import HEADER_BYTES, optional_columns
+
+    rows = db.execute(
+        select(PoseBlock.id, PoseBlock.n_frames, func.substr(PoseBlock.frames, 1, HEADER_BYTES))
+        .where(PoseBlock.session_id == session_id)
+        .order_by(PoseBlock.index)
+    ).all()
+    # as FrameSet.concatenate: a provenance column survives only if every part has it
+    present = [set(optional_columns(bytes(head))) for _, n, head in rows if n]
+    common = set.intersection(*present) if present else set()
+    return [bid for bid, _, _ in rows], tuple(sorted(common))
+
+
+def _frames_csv_stream(database: Any, block_ids: list[int], optional: tuple[str, ...]) -> Any:
+    """``frames.csv`` one raw block at a time: memory does not grow with the session."""
+    from app.importers.csvfiles import frames_csv_columns, frames_csv_rows
+    from app.storage.models import PoseBlock
+    from app.storage.rawcodec import decode_frames
+
+    yield (",".join(frames_csv_columns(optional)) + "\n").encode()
+    for bid in block_ids:
+        with database.session() as db:
+            blob = db.scalar(select(PoseBlock.frames).where(PoseBlock.id == bid))
+        if blob is None:
+            continue
+        for chunk in frames_csv_rows(decode_frames(blob), optional):
+            yield chunk.encode()
 
 
 @router.get(
     "/{session_id}/frames.csv",
-    response_class=PlainTextResponse,
+    response_class=StreamingResponse,
     responses={200: {"content": {"text/csv": {}}}},
-    summary="Every raw tracker frame, as frames.csv",
+    summary="Every raw tracker frame, as frames.csv (streamed)",
 )
-def export_frames(session_id: Id, db: DbSession, _: Viewer) -> PlainTextResponse:
-    from app.importers.csvfiles import frames_csv_text
-
+def export_frames(session_id: Id, request: Request, db: DbSession, _: Viewer) -> StreamingResponse:
     get_session_or_404(db, session_id)
-    _, frames = repo.load_raw(db, session_id)
-    return _csv(frames_csv_text(frames), f"session-{session_id}-frames.csv")
+    block_ids, optional = _frame_blocks(db, session_id)
+    db.close()  # give the connection back: each block is read with a connection of its own
+    return StreamingResponse(
+        _frames_csv_stream(request.app.state.db, block_ids, optional),
+        media_type="text/csv; charset=utf-8",
+        headers=_csv_headers(f"session-{session_id}-frames.csv"),
+    )
 
 
 @router.get(
@@ -339,8 +404,14 @@ def export_frames(session_id: Id, db: DbSession, _: Viewer) -> PlainTextResponse
     summary="The phantom poses and dwell windows, as poses.csv",
 )
 def export_poses(session_id: Id, db: DbSession, _: Viewer) -> PlainTextResponse:
+    """Text cells a spreadsheet would run as a formula (``=``, ``+``, ``-``, ``@``, tab, CR
+    first) are prefixed with ``'``; numbers are written as numbers."""
     from app.importers.csvfiles import poses_csv_text
 
     get_session_or_404(db, session_id)
-    poses, _ = repo.load_raw(db, session_id)
-    return _csv(poses_csv_text(poses), f"session-{session_id}-poses.csv")
+    poses = repo.load_poses(db, session_id)
+    return PlainTextResponse(
+        poses_csv_text(poses, for_spreadsheet=True),
+        media_type="text/csv; charset=utf-8",
+        headers=_csv_headers(f"session-{session_id}-poses.csv"),
+    )

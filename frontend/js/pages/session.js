@@ -4,6 +4,7 @@ import { AXES, AXIS_LABEL, classify, current, errorBox, fmtNum, fmtTime, h, leve
 import { sessionOperator, sessionTime } from "../model.js";
 import { state } from "../state.js";
 import { follow } from "./run.js";
+import { hookPrint, keepPrintCopy, reviewPanel } from "./review.js";
 
 // The seed's angular states, in its order; a result may hold only some of them.
 const STATE_ORDER = ["none", "pitch1", "pitch5", "roll1", "roll5", "yaw1", "yaw5"];
@@ -40,9 +41,11 @@ export async function sessionPage(id) {
     if (e instanceof ApiError) { mount(head, errorBox(e), downloads(id)); return; }
     throw e;
   }
-  const gen = mount(head, verdictPanel(result), plotPanel(result), tablePanel(result),
-    h("div", { class: "grid2" }, calibrationPanel(result), h("div", {}, downloads(id), reanalyzePanel(id))),
+  const review = await reviewPanel(session, () => sessionPage(id));
+  const gen = mount(head, verdictPanel(result), review, plotPanel(result), tablePanel(result),
+    h("div", { class: "grid2" }, calibrationPanel(result), h("div", {}, downloads(id, true), reanalyzePanel(id))),
     posesPanel(result));
+  hookPrint();
   if (gen === current()) await drawPlot(result);
 }
 
@@ -59,7 +62,19 @@ function verdictPanel(r) {
           "Content SHA-256: ", h("code", {}, r.content_sha256 ?? "—")))),
     v.reasons?.length
       ? h("ul", { class: "reasons", id: "verdict-reasons" }, v.reasons.map((x) => h("li", {}, statusBadge(x.level), " ", x.message)))
-      : h("p", { class: "muted" }, "Every judged pose is inside the tolerance."));
+      : h("p", { class: "muted" }, "Every judged pose is inside the tolerance."),
+    warningsList(r));
+}
+
+// Warnings (result schema 2): what the analysis did or doubts, beside the verdict. Older
+// results have none, and say nothing here.
+function warningsList(r) {
+  const w = r.warnings ?? [];
+  if (!w.length) return null;
+  return h("div", { id: "warnings" },
+    h("h3", {}, `Warnings (${w.length})`),
+    h("ul", { class: "reasons" }, w.map((x) => h("li", { "data-code": x.code },
+      statusBadge("tolerance", x.code.replaceAll("_", " ")), " ", x.message))));
 }
 
 // --- 3D plot -------------------------------------------------------------------------------
@@ -131,6 +146,7 @@ async function drawPlot(r) {
       scene: { xaxis: axis("LR (mm)"), yaxis: axis("SI (mm)"), zaxis: axis("AP (mm)"), aspectmode: "cube" },
       uirevision: "keep",
     });
+    keepPrintCopy(el);
   } catch (e) {
     el.replaceChildren(errorBox(e));
   }
@@ -185,13 +201,17 @@ function calibrationPanel(r) {
       kv("u(R_HA) (1σ)", vec(u.R_HA_deg, "°")), kv("u(δHN) (1σ)", vec(u.delta_HN_mm, "mm")),
       kv("u(δAM) (1σ)", vec(u.delta_AM_mm, "mm")), kv("u(R_AM) (1σ)", vec(u.R_AM_deg, "°")),
       kv("Condition number", fmtNum(c.condition_number, 2)),
-      kv("Time offset", `${fmtNum(r.time_offset_s)} s`)));
+      kv("Time offset", `${fmtNum(r.time_offset_s)} s${r.timing ? ` (${r.timing.source === "given" ? "given" : r.timing.applied ? "estimated, applied" : r.timing.reliable ? "estimated, too small to apply" : "estimate unreliable, not applied"})` : ""}`),
+      kv("Pose-to-pose scatter", c.pose_scatter_mm == null ? "—" : `${fmtNum(c.pose_scatter_mm, 4)} mm, ${fmtNum(c.pose_scatter_deg, 4)} °`)));
 }
 
-function downloads(id) {
-  const a = (path, name, text) => h("a", { class: "button", href: `${API}/sessions/${id}/${path}`, download: name }, text);
+function downloads(id, hasResult = false) {
+  const a = (path, name, text, extra = {}) => h("a", { class: "button", href: `${API}/sessions/${id}/${path}`, download: name, ...extra }, text);
   return h("section", { class: "panel", id: "downloads" }, h("h2", {}, "Downloads"),
-    h("div", { class: "row" }, a("result", `session-${id}-result.json`, "Result JSON"), a("frames.csv", `session-${id}-frames.csv`, "frames.csv"), a("poses.csv", `session-${id}-poses.csv`, "poses.csv")));
+    h("div", { class: "row" },
+      hasResult ? a("report.pdf", `session-${id}-report.pdf`, "Report (PDF)", { id: "report-pdf", class: "button primary" }) : null,
+      hasResult ? h("button", { type: "button", id: "print-page", onclick: () => window.print() }, "Print") : null,
+      a("result", `session-${id}-result.json`, "Result JSON"), a("frames.csv", `session-${id}-frames.csv`, "frames.csv"), a("poses.csv", `session-${id}-poses.csv`, "poses.csv")));
 }
 
 function reanalyzePanel(id) {
@@ -208,7 +228,7 @@ function reanalyzePanel(id) {
       setTimeout(() => sessionPage(id).catch((e) => out.replaceChildren(errorBox(e))), 600);
     } catch (e) { out.replaceChildren(errorBox(e)); btn.disabled = false; }
   } }, "Reanalyze");
-  return h("section", { class: "panel" }, h("h2", {}, "Reanalysis"),
+  return h("section", { class: "panel no-print" }, h("h2", {}, "Reanalysis"),
     h("p", { class: "small muted" }, "Runs the analysis again on the stored raw data with the current software; the old result stays."),
     h("div", { class: "row" }, h("label", {}, "Method", method), btn), out);
 }
@@ -223,11 +243,11 @@ function posesPanel(r) {
       : h("p", { class: "muted small", id: "untracked" }, "Every evaluation pose was tracked."),
     h("details", {}, h("summary", {}, `All ${poses.length} evaluation poses`),
       h("div", { class: "table-wrap" }, h("table", {},
-        h("thead", {}, h("tr", {}, ["Pose", "Position", "State", "Frames (valid/total)", "Valid (%)"].map((t) => h("th", {}, t)),
+        h("thead", {}, h("tr", {}, ["Pose", "Position", "State", "Frames (valid/expected)", "Availability (%)"].map((t) => h("th", {}, t)),
           AXES.map((a) => h("th", {}, `Error ${AXIS_LABEL[a]}`)), h("th", {}, "Status"))),
         h("tbody", {}, poses.map((p) => h("tr", { class: p.tracked ? "" : "untracked" },
           h("td", {}, p.pose_id), h("td", {}, p.position), h("td", {}, p.angular_state),
-          h("td", { class: "num" }, `${p.n_frames}/${p.n_total}`), h("td", { class: "num" }, fmtNum(100 * p.valid_fraction, 1)),
+          h("td", { class: "num" }, `${p.n_frames}/${p.n_expected ?? p.n_total}`), h("td", { class: "num" }, fmtNum(100 * (p.availability ?? p.valid_fraction), 1)),
           AXES.map((a) => h("td", { class: "num" }, fmtNum(p.error?.[a]))),
           h("td", {}, p.tracked ? (p.status ? statusBadge(p.status) : statusBadge("none")) : statusBadge("action", "untracked")))))))));
 }
