@@ -312,8 +312,7 @@ def test_import_analyses_like_the_cli_and_is_idempotent(db: Database) -> None:
     expected["content_sha256"] = document_sha256(expected)
     with db.session() as s:
         res = repo.current_result(s, first.session_id)
-        # exactly what `trackqa analyze --json` prints, plus the stored content hash
-        assert {k: v for k, v in res.document.items() if k != "content_sha256"} == expected
+        assert res.document == expected  # exactly what `trackqa analyze --json` prints
         sess = repo.get(s, QASession, first.session_id)
         assert sess.source == "import" and sess.protocol_name == "daily-quick"
         _, frames = repo.load_raw(s, first.session_id)
