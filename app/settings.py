@@ -55,6 +55,13 @@ class Settings(BaseSettings):
     #: ``heartbeat_s``, which is also how quickly an abort sent to another process acts.
     lease_ttl_s: float = Field(default=5.0, gt=0)
     heartbeat_s: float = Field(default=0.5, gt=0)
+    #: A room agent's lease: how long a network break (or a server restart) may last
+    #: before its session is interrupted, and how often the agent renews it (also how
+    #: quickly it sees an abort).
+    agent_lease_ttl_s: float = Field(default=30.0, gt=0)
+    agent_heartbeat_s: float = Field(default=0.25, gt=0)
+    #: How long a session of an agent-attached phantom waits for its agent to claim it.
+    agent_claim_timeout_s: float = Field(default=600.0, gt=0)
 
     @field_validator("cors_origins", mode="before")
     @classmethod

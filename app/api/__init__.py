@@ -25,6 +25,7 @@ from app import __version__
 from app.api.errors import BodySizeLimitMiddleware, install_error_handlers
 from app.api.frontend import mount_frontend
 from app.api.routes import (
+    agent,
     audit,
     auth,
     catalogue,
@@ -58,6 +59,7 @@ _ROUTERS = (
     trends,
     users,
     audit,
+    agent,
 )
 
 

@@ -109,6 +109,12 @@ def get_current_user(request: Request, db: DbSession) -> User:
             "invalid_token",
             {"WWW-Authenticate": "Bearer"},
         )
+    if tok.phantom_id is not None:
+        raise ApiError(
+            403,
+            "a room agent's token may use only the /api/v1/agent endpoints of its phantom",
+            "forbidden",
+        )
     user = db.get(User, tok.user_id)
     if user is None or not user.active:
         raise ApiError(401, "this token's user is disabled", "invalid_token")
@@ -125,6 +131,41 @@ def get_current_user(request: Request, db: DbSession) -> User:
 
 
 CurrentUser = Annotated[User, Depends(get_current_user)]
+
+
+def get_agent_token(request: Request, db: DbSession) -> ApiToken:
+    """The room agent's token (bearer only), scoped to one phantom; other tokens get 403."""
+    secret, how = _credentials(request)
+    if not secret or how != "bearer":
+        raise ApiError(
+            401,
+            "a room agent authenticates with 'Authorization: Bearer <agent token>'",
+            "unauthorized",
+            {"WWW-Authenticate": "Bearer"},
+        )
+    tok = find_token(db, secret, ("api",))
+    if tok is None:
+        raise ApiError(
+            401,
+            "invalid, expired or revoked token",
+            "invalid_token",
+            {"WWW-Authenticate": "Bearer"},
+        )
+    if tok.phantom_id is None:
+        raise ApiError(403, "this endpoint is for room agents' tokens only", "forbidden")
+    user = db.get(User, tok.user_id)
+    if user is None or not user.active:
+        raise ApiError(401, "this token's user is disabled", "invalid_token")
+    now = utcnow()
+    if tok.last_used_at is None or now - tok.last_used_at > _TOUCH_INTERVAL:
+        tok.last_used_at = now
+    db.commit()  # as in get_current_user: no connection held into the route's work
+    request.state.user_id = user.id
+    request.state.token_id = tok.id
+    return tok
+
+
+AgentToken = Annotated[ApiToken, Depends(get_agent_token)]
 
 
 def require_role(role: str) -> Callable[[User], User]:

@@ -146,6 +146,8 @@ class PhantomIn(Strict):
     port_url: UrlText = Field(description="sim://, /dev/ttyUSB0, socket://host:port")
     geometry: FreeObject | None = None
     active: bool = True
+    #: ``agent``: a room agent beside the phantom runs its sessions (``trackqa agent``)
+    attachment: Literal["server", "agent"] = "server"
 
 
 class PhantomPatch(Strict):
@@ -154,6 +156,7 @@ class PhantomPatch(Strict):
     port_url: UrlText | None = None
     geometry: FreeObject | None = None
     active: bool | None = None
+    attachment: Literal["server", "agent"] | None = None
 
 
 class PhantomOut(Out):
@@ -164,6 +167,8 @@ class PhantomOut(Out):
     geometry: dict[str, Any] | None
     active: bool
     created_at: dt.datetime
+    attachment: str = "server"
+    agent_seen_at: dt.datetime | None = None
 
 
 # --------------------------------------------------------------------------- protocols, profiles

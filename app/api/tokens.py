@@ -16,7 +16,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from app.api.deps import audit, hash_token, new_token_secret
-from app.storage.models import ApiToken, AuditEvent, User, utcnow
+from app.storage.models import ApiToken, AuditEvent, Phantom, User, utcnow
 
 BOOTSTRAP_ADMIN = "admin"
 #: A printed login URL stays valid this long (it is also single-use).
@@ -30,8 +30,13 @@ def issue_token(
     name: str | None = None,
     expires_at: dt.datetime | None = None,
     one_time: bool = False,
+    phantom_id: int | None = None,
 ) -> tuple[str, ApiToken]:
-    """Create a token for ``user``; returns the secret (shown once) and the stored row."""
+    """Create a token for ``user``; returns the secret (shown once) and the stored row.
+
+    With ``phantom_id`` it is a room agent's token, good only for that phantom's agent
+    endpoints (:func:`app.api.deps.get_agent_token`).
+    """
     secret = new_token_secret()
     tok = ApiToken(
         user_id=user.id,
@@ -41,9 +46,33 @@ def issue_token(
         name=name,
         expires_at=expires_at,
         one_time=one_time,
+        phantom_id=phantom_id,
     )
     db.add(tok)
     db.flush()
+    return secret, tok
+
+
+def agent_user_name(phantom: Phantom) -> str:
+    return f"agent:{phantom.name}"[:100]
+
+
+def issue_agent_token(db: Session, phantom: Phantom, name: str = "agent") -> tuple[str, ApiToken]:
+    """A token for the room agent of ``phantom``, under a user of its own (created on
+    first use) so that the audit log names the agent. Marks the phantom agent-attached.
+    Does not commit."""
+    uname = agent_user_name(phantom)
+    user = db.scalars(select(User).where(User.name == uname)).first()
+    if user is None:
+        user = User(name=uname, role="viewer", active=True)
+        db.add(user)
+        db.flush()
+        audit(db, None, "user.create", "user", user.id, name=uname, role="viewer", agent=True)
+    if phantom.attachment != "agent":
+        phantom.attachment = "agent"
+        audit(db, None, "phantom.attach", "phantom", phantom.id, attachment="agent")
+    secret, tok = issue_token(db, user, kind="api", name=name, phantom_id=phantom.id)
+    audit(db, None, "token.issue", "token", tok.id, user=uname, kind="agent", phantom=phantom.id)
     return secret, tok
 
 

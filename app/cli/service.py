@@ -54,8 +54,12 @@ def register(subparsers: Any) -> None:
     token = subparsers.add_parser("token", help="manage API tokens")
     token_sub = token.add_subparsers(dest="token_command", metavar="ACTION", required=True)
     issue = token_sub.add_parser("issue", help="issue another token to a user")
-    issue.add_argument("name", help="user name")
+    issue.add_argument("name", nargs="?", help="user name (not with --agent)")
     issue.add_argument("--token-name", default="cli")
+    issue.add_argument(
+        "--agent", action="store_true", help="a room agent's token, scoped to --phantom"
+    )
+    issue.add_argument("--phantom", metavar="NAME", help="the agent's phantom (with --agent)")
     _db_option(issue)
     issue.set_defaults(func=_token_issue)
     revoke = token_sub.add_parser("revoke", help="revoke a token by id or by its prefix")
@@ -237,6 +241,13 @@ def _token_issue(args: argparse.Namespace) -> int:
     from app.api.deps import audit
     from app.api.tokens import issue_token
     from app.storage.models import User
+
+    if args.agent or args.phantom:
+        from app.cli.agent import issue_agent_token_cli
+
+        return _with_db(args, lambda s: issue_agent_token_cli(s, args))
+    if not args.name:
+        raise CliError("give the user name, or --agent --phantom NAME")
 
     def run(s: Any) -> int:
         user = s.scalars(select(User).where(User.name == args.name)).first()

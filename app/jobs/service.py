@@ -133,12 +133,24 @@ class SessionService:
         conditions: dict[str, Any] | None = None,
         analysis_options: dict[str, Any] | None = None,
         requested_by_id: int | None = None,
+        for_agent: bool = False,
     ) -> QASession:
         """A queued session that holds its phantom's lease; :class:`PhantomBusyError` if
-        another live lease holds the phantom (then nothing is written)."""
+        another live lease holds the phantom (then nothing is written).
+
+        ``for_agent``: the phantom is agent-attached and its room agent will claim the
+        session (:mod:`app.jobs.agent`); without it, such a phantom is refused, so that
+        the server never drives a port a room agent owns.
+        """
         with self.db.transaction() as s:
             device = repo.get(s, Device, device_id)
             phantom = repo.get(s, Phantom, phantom_id)
+            if (phantom.attachment == "agent") != for_agent:
+                raise repo.ConflictError(
+                    f"phantom {phantom_id} is run by its room agent"
+                    if phantom.attachment == "agent"
+                    else f"phantom {phantom_id} is run by the server, not a room agent"
+                )
             if not device.active:
                 raise repo.InvalidError(f"device {device_id} is not active")
             if not phantom.active:
@@ -192,6 +204,8 @@ class SessionService:
                 )
             if sess.phantom_id is None:
                 raise repo.InvalidError(f"session {session_id} has no phantom")
+            if sess.phantom is not None and sess.phantom.attachment == "agent":
+                raise repo.ConflictError(f"session {session_id} waits for its phantom's room agent")
             phantom_id = sess.phantom_id
             try:
                 with s.begin_nested():
@@ -236,7 +250,10 @@ class SessionService:
                 raise repo.ConflictError(
                     f"session {session_id} has finished acquiring and is being analysed"
                 )
-            if leases.request_abort(s, session_id, reason):
+            lease = leases.lease_of(s, session_id)
+            waiting = lease is not None and lease.owner.startswith("agent-queue:")
+            # A session still waiting for its room agent has nobody to stop: end it now.
+            if not waiting and leases.request_abort(s, session_id, reason):
                 return True
             event = self.set_status(s, session_id, "aborted", reason=reason)
             leases.release_any(s, session_id)

@@ -124,6 +124,42 @@ def renew(
     return [Held(sid, reason) for sid, reason in rows]
 
 
+def hand_over(
+    s: Session,
+    session_id: int,
+    from_owner: str,
+    to_owner: str,
+    ttl_s: float = DEFAULT_TTL_S,
+    now: dt.datetime | None = None,
+) -> bool:
+    """Pass a live lease from ``from_owner`` to ``to_owner`` (a room agent claiming its
+    queued session); one conditional update, so of two claimants exactly one wins."""
+    now = now or utcnow()
+    res = s.execute(
+        update(SessionLease)
+        .where(
+            SessionLease.session_id == session_id,
+            SessionLease.owner == from_owner,
+            SessionLease.expires_at >= now,
+        )
+        .values(
+            owner=to_owner,
+            heartbeat_at=now,
+            expires_at=now + dt.timedelta(seconds=ttl_s),
+        )
+    )
+    return res.rowcount == 1
+
+
+def _gone(owner: str) -> str:
+    """Why a lease's session is interrupted, from who held the lease."""
+    if owner.startswith("agent-queue:"):
+        return "no room agent claimed it in time"
+    if owner.startswith("agent:"):
+        return "the room agent stopped sending heartbeats"
+    return "the server stopped"
+
+
 def release(s: Session, session_id: int, owner: str) -> None:
     """Give a session's lease up (its session has reached a final status)."""
     s.execute(
@@ -183,14 +219,16 @@ def reap_expired(s: Session, now: dt.datetime | None = None) -> list[int]:
     """
     now = now or utcnow()
     rows = s.execute(
-        select(SessionLease.id, SessionLease.session_id).where(SessionLease.expires_at < now)
+        select(SessionLease.id, SessionLease.session_id, SessionLease.owner).where(
+            SessionLease.expires_at < now
+        )
     ).all()
     marked = []
-    for lease_id, sid in rows:
+    for lease_id, sid, owner in rows:
         gone = s.execute(
             delete(SessionLease).where(SessionLease.id == lease_id, SessionLease.expires_at < now)
         )
-        if gone.rowcount == 1 and interrupt(s, sid, "the server stopped"):
+        if gone.rowcount == 1 and interrupt(s, sid, _gone(owner)):
             marked.append(sid)
     return marked
 

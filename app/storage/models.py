@@ -43,6 +43,8 @@ SIX_AXES: tuple[str, ...] = ("lr_mm", "si_mm", "ap_mm", "pitch_deg", "roll_deg",
 DEVICE_KINDS = ("ir", "surface")
 ROLES = ("viewer", "operator", "physicist", "admin")
 TOKEN_KINDS = ("api", "login", "cookie")
+#: Who runs a phantom's sessions: the server's own worker, or a room agent beside it.
+PHANTOM_ATTACHMENTS = ("server", "agent")
 SESSION_STATUSES = (
     "queued",
     "running",
@@ -144,6 +146,10 @@ class ApiToken(Base):
     last_used_at: Mapped[dt.datetime | None]
     revoked_at: Mapped[dt.datetime | None]
     one_time: Mapped[bool] = mapped_column(Boolean, default=False)
+    #: Set for a room agent's token: it may use the agent endpoints for this phantom only.
+    phantom_id: Mapped[int | None] = mapped_column(
+        ForeignKey("phantoms.id", ondelete="CASCADE"), index=True
+    )
 
     user: Mapped[User] = relationship(back_populates="tokens")
 
@@ -183,6 +189,11 @@ class Phantom(Base):
     geometry: Mapped[dict[str, Any] | None]
     active: Mapped[bool] = mapped_column(Boolean, default=True)
     created_at: Mapped[dt.datetime] = _created()
+    #: ``server``: this server's worker drives ``port_url``; ``agent``: a room agent
+    #: claims the phantom's sessions over the API (its ``port_url`` is informative only).
+    attachment: Mapped[str] = mapped_column(String(10), default="server", server_default="server")
+    #: The last time the room agent was heard from (a claim poll or a heartbeat).
+    agent_seen_at: Mapped[dt.datetime | None]
 
 
 class _VersionedDefinition:

@@ -90,12 +90,19 @@ def create_session(body: SessionCreate, request: Request, db: DbSession, user: O
 
     if db.get(Device, body.device_id) is None:
         raise ApiError(422, f"device {body.device_id} does not exist", "validation_error")
-    if db.get(Phantom, body.phantom_id) is None:
+    phantom = db.get(Phantom, body.phantom_id)
+    if phantom is None:
         raise ApiError(422, f"phantom {body.phantom_id} does not exist", "validation_error")
     worker = _worker(request)
+    if phantom.attachment == "agent":  # queued for the phantom's room agent to claim
+        from app.api.routes.agent import agent_sessions
+
+        start = agent_sessions(request).queue
+    else:
+        start = worker.start_acquisition
     db.commit()  # the connection goes back to the pool while the worker uses its own
     try:
-        sess = worker.start_acquisition(
+        sess = start(
             device_id=body.device_id,
             phantom_id=body.phantom_id,
             protocol_name=body.protocol,

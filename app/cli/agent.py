@@ -1,0 +1,132 @@
+"""``trackqa agent``: the room agent beside a phantom; and issuing its scoped token."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import signal
+import sys
+from pathlib import Path
+from typing import Any
+
+from app.cli import CliError
+
+
+def register(sub: Any) -> None:
+    p = sub.add_parser(
+        "agent",
+        help="run the sessions of one phantom for a trackqa server (the room agent)",
+        description=(
+            "Claims the queued sessions of its phantom from the server, runs them on the "
+            "local phantom and tracker, and uploads the raw data as it is recorded, "
+            "buffered on local disk until the server acknowledges it."
+        ),
+    )
+    env = os.environ.get
+    p.add_argument("--server", default=env("TRACKQA_AGENT_SERVER"), help="the server's base URL")
+    p.add_argument(
+        "--token",
+        default=env("TRACKQA_AGENT_TOKEN"),
+        help="the agent token (`trackqa token issue --agent --phantom NAME`); "
+        "or TRACKQA_AGENT_TOKEN",
+    )
+    p.add_argument("--phantom", default=env("TRACKQA_AGENT_PHANTOM"), help="the phantom's name")
+    p.add_argument(
+        "--port",
+        default=env("TRACKQA_AGENT_PORT"),
+        help="the phantom's port here: /dev/ttyUSB0, socket://HOST:PORT, sim://",
+    )
+    p.add_argument(
+        "--tracker",
+        default=env("TRACKQA_AGENT_TRACKER"),
+        help="the tracker source here: sim:polaris-like, igtl://HOST:PORT/Device",
+    )
+    p.add_argument(
+        "--state-dir",
+        default=env("TRACKQA_AGENT_STATE_DIR", "./trackqa-agent"),
+        help="where the journals of recorded data are kept (default ./trackqa-agent)",
+    )
+    p.add_argument(
+        "--speed",
+        type=float,
+        default=float(env("TRACKQA_AGENT_SPEED", "1")),
+        help="virtual-time speed-up with a sim: tracker (demos, tests); real hardware runs at 1",
+    )
+    p.add_argument("--seed", type=int, default=None, help="the simulated tracker's seed")
+    p.add_argument("--poll", type=float, default=1.0, help="seconds between claim polls")
+    p.add_argument(
+        "--once", action="store_true", help="exit after one session (and the journals before it)"
+    )
+    p.set_defaults(func=_cmd_agent)
+
+
+def _cmd_agent(args: argparse.Namespace) -> int:
+    from app.agent import AgentConfig, AgentRefusedError, RoomAgent
+
+    for name in ("server", "token", "phantom", "port", "tracker"):
+        if not getattr(args, name):
+            raise CliError(f"--{name} is required (or TRACKQA_AGENT_{name.upper()})")
+    if not args.server.startswith(("http://", "https://")):
+        raise CliError(f"--server {args.server!r}: expected http://HOST:PORT or https://...")
+    if not (args.speed > 0 and args.speed < float("inf")):
+        raise CliError("--speed must be a positive number")
+    if args.speed != 1.0 and not args.tracker.startswith("sim:"):
+        raise CliError("--speed applies only to a simulated (sim:) tracker")
+    if not args.poll > 0:
+        raise CliError("--poll must be positive")
+    logging.basicConfig(
+        level=logging.INFO, format="%(asctime)s trackqa-agent %(levelname)s %(message)s"
+    )
+    logging.getLogger("httpx").setLevel(logging.WARNING)
+    cfg = AgentConfig(
+        server_url=args.server,
+        token=args.token,
+        phantom=args.phantom,
+        port_url=args.port,
+        tracker=args.tracker,
+        state_dir=Path(args.state_dir),
+        speed=args.speed,
+        seed=args.seed,
+        poll_s=args.poll,
+    )
+    agent = RoomAgent(cfg)
+    # SIGTERM / Ctrl-C: stop the phantom, send what is left; a second one gives up waiting.
+    signal.signal(signal.SIGTERM, lambda *_: agent.stop())
+    signal.signal(signal.SIGINT, lambda *_: agent.stop())
+    print(
+        f"trackqa agent {agent.agent_id} for phantom {cfg.phantom!r} on {cfg.port_url}, "
+        f"tracker {cfg.tracker}, server {cfg.server_url}",
+        flush=True,
+    )
+    try:
+        agent.run_forever(max_sessions=1 if args.once else None)
+    except AgentRefusedError as exc:
+        print(f"trackqa agent: the server refused: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def issue_agent_token_cli(s: Any, args: argparse.Namespace) -> int:
+    """``trackqa token issue --agent --phantom NAME``: prints the token on the last line."""
+    from sqlalchemy import select
+
+    from app.api.tokens import issue_agent_token
+    from app.storage.models import Phantom
+
+    if not args.agent or not args.phantom:
+        raise CliError("an agent token needs both --agent and --phantom NAME")
+    if args.name:
+        raise CliError("an agent token has a user of its own: give --phantom, not a user name")
+    phantom = s.scalars(select(Phantom).where(Phantom.name == args.phantom)).first()
+    if phantom is None:
+        raise CliError(f"no phantom named {args.phantom!r}")
+    secret, tok = issue_agent_token(s, phantom, name=args.token_name)
+    s.commit()
+    print(
+        f"agent token {tok.id} for phantom {phantom.name!r} (id {phantom.id}), "
+        "which is now agent-attached:",
+        file=sys.stderr,
+    )
+    print(secret, flush=True)
+    return 0
