@@ -23,7 +23,10 @@ COPY alembic.ini ./
 COPY migrations ./migrations
 COPY frontend ./frontend
 COPY docker/prestart.sh /usr/local/bin/trackqa-prestart
-RUN chmod 0755 /usr/local/bin/trackqa-prestart
+COPY docker/agent-init.sh /usr/local/bin/trackqa-agent-init
+COPY docker/agent-start.sh /usr/local/bin/trackqa-agent
+RUN chmod 0755 /usr/local/bin/trackqa-prestart /usr/local/bin/trackqa-agent-init \
+        /usr/local/bin/trackqa-agent
 
 USER trackqa
 # Inside a container the service must listen on all interfaces; publish the port on the

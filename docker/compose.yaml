@@ -41,5 +41,64 @@ services:
     #   - dialout
     restart: unless-stopped
 
+  # --- one treatment room: the phantom (here its simulator) and its room agent ----------
+  # In a clinic the agent runs on the room's PC beside the phantom, reaching the server
+  # over HTTPS; only its token ties it to the phantom (docs/agent.md).
+  phantom-sim:
+    build:
+      context: ..
+      dockerfile: docker/Dockerfile
+    entrypoint: ["trackqa", "phantom-sim", "--listen", "socket://0.0.0.0:5760"]
+    restart: unless-stopped
+
+  agent-init:  # registers the demo room's phantom and writes its agent token, once
+    build:
+      context: ..
+      dockerfile: docker/Dockerfile
+    entrypoint: ["trackqa-agent-init"]
+    user: root
+    environment:
+      TRACKQA_DATABASE_URL: postgresql+psycopg://trackqa:${TRACKQA_DB_PASSWORD:?set TRACKQA_DB_PASSWORD}@db:5432/trackqa
+      TRACKQA_AGENT_PHANTOM: room-1
+      TRACKQA_AGENT_PORT: socket://phantom-sim:5760
+      TRACKQA_AGENT_DEVICE: room-1-tracker
+    volumes:
+      - agent-token:/run/trackqa-agent
+    depends_on:
+      db:
+        condition: service_healthy
+
+  agent:
+    build:
+      context: ..
+      dockerfile: docker/Dockerfile
+    entrypoint: ["trackqa-agent"]
+    environment:
+      TRACKQA_AGENT_SERVER: http://trackqa:8000
+      TRACKQA_AGENT_TOKEN_FILE: /run/trackqa-agent/token
+      TRACKQA_AGENT_PHANTOM: room-1
+      TRACKQA_AGENT_PORT: socket://phantom-sim:5760
+      TRACKQA_AGENT_TRACKER: sim:polaris-like
+      # The journal of recorded data: keep it on a volume, so a restart loses nothing.
+      TRACKQA_AGENT_STATE_DIR: /var/lib/trackqa/agent
+    volumes:
+      - agent-token:/run/trackqa-agent:ro
+      - agent-journal:/var/lib/trackqa
+    # A real phantom instead of the simulator:
+    # devices:
+    #   - /dev/ttyUSB0:/dev/ttyUSB0
+    # group_add:
+    #   - dialout
+    depends_on:
+      agent-init:
+        condition: service_completed_successfully
+      trackqa:
+        condition: service_healthy
+      phantom-sim:
+        condition: service_started
+    restart: unless-stopped
+
 volumes:
   pgdata:
+  agent-token:
+  agent-journal:

@@ -402,13 +402,23 @@ class SessionRun:
             if phantom is not None:
                 with contextlib.suppress(Exception):
                     phantom.close()
-        from app.storage.repository import _take
-
-        tail = _take(result.frames, slice(self._n_saved, len(result.frames)))
+        tail = _frames_from(result.frames, self._n_saved)
         if len(tail):
             self.record(block_body(len(self.bodies), tail))
         log.info("session %s: run %s %s", self.sid, result.status, result.reason or "")
         return result.status, result.reason or None
+
+
+def _frames_from(frames: Any, start: int) -> Any:
+    """``frames[start:]`` as a FrameSet (every column, provenance included)."""
+    from dataclasses import fields, replace
+
+    cut = {
+        f.name: getattr(frames, f.name)[start:]
+        for f in fields(frames)
+        if getattr(frames, f.name) is not None
+    }
+    return replace(frames, **cut)
 
 
 class RoomAgent:

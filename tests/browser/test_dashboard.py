@@ -574,3 +574,21 @@ def test_no_request_leaves_the_server(dash: Dashboard) -> None:
     http = "Failed to load resource: the server responded with a status of"
     scripted = [e for e in dash.console_errors if not e.startswith(http)]
     assert not scripted, scripted
+
+
+def test_admin_shows_who_runs_each_phantom_and_when_its_agent_was_heard(dash: Dashboard) -> None:
+    dash.goto("/admin")
+    page = dash.page
+    page.wait_for_selector("#admin-phantoms table")
+    form = page.locator("#admin-phantoms form")
+    form.locator("input[name='name']").fill("zz-room-agent")
+    form.locator("input[name='port_url']").fill("/dev/ttyUSB0")
+    form.locator("select[name='attachment']").select_option("agent")
+    form.locator("button[type='submit']").click()
+    row = page.locator("#admin-phantoms tr", has_text="zz-room-agent")
+    expect(row).to_contain_text("room agent", timeout=30_000)
+    expect(row).to_contain_text("never")  # no agent has called in yet
+    demo = _items(dash.api("phantoms"))[0]
+    assert demo["attachment"] == "server"
+    demo_row = page.locator("#admin-phantoms tr", has_text=demo["name"])
+    assert demo_row.locator("[data-attachment='server']").count() == 1

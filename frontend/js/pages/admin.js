@@ -83,9 +83,13 @@ async function devicesPanel(body, reload) {
 async function phantomsPanel(body, reload) {
   const phantoms = items(await get("phantoms"));
   body.replaceChildren(
-    table(["Name", "Driver", "Port URL", "Active"], phantoms.map((p) => [p.name, p.driver, p.port_url, p.active === false ? "no" : "yes"])),
+    table(["Name", "Driver", "Port URL", "Run by", "Agent last heard", "Active"], phantoms.map((p) => [p.name, p.driver, p.port_url,
+      h("span", { class: "attachment", "data-attachment": p.attachment ?? "server" }, p.attachment === "agent" ? "room agent" : "server"),
+      p.attachment === "agent" ? (p.agent_seen_at ? fmtTime(p.agent_seen_at) : "never") : "—",
+      p.active === false ? "no" : "yes"])),
     h("h3", {}, "Add a phantom"),
-    smallForm([["name", "Name"], ["driver", "Driver", "text", "hexapod"], ["port_url", "Port URL", "text", "sim://"]],
+    smallForm([["name", "Name"], ["driver", "Driver", "text", "hexapod"], ["port_url", "Port URL", "text", "sim://"],
+      ["attachment", "Run by", ["server", "agent"], "server"]],
       "Add phantom", async (v) => { await post("phantoms", v); reload(); }));
 }
 
