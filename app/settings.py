@@ -63,15 +63,29 @@ class Settings(BaseSettings):
     #: before its session is interrupted, and how often the agent renews it (also how
     #: quickly it sees an abort).
     agent_lease_ttl_s: float = Field(default=30.0, gt=0)
-    agent_heartbeat_s: float = Field(default=0.25, gt=0)
+    agent_heartbeat_s: float = Field(default=0.2, gt=0)
     #: How long a session of an agent-attached phantom waits for its agent to claim it.
     agent_claim_timeout_s: float = Field(default=600.0, gt=0)
+    #: Hosts (``host`` or ``host:port``, comma separated) that ``socket://`` and
+    #: ``rfc2217://`` phantoms may connect to. Empty: network phantoms are refused.
+    phantom_hosts: Annotated[list[str], NoDecode] = Field(default_factory=list)
 
     @field_validator("cors_origins", mode="before")
     @classmethod
     def _split_origins(cls, value: object) -> object:
         if isinstance(value, str):
             return [o.strip() for o in value.split(",") if o.strip()]
+        return value
+
+    @field_validator("phantom_hosts", mode="before")
+    @classmethod
+    def _split_hosts(cls, value: object) -> object:
+        if isinstance(value, str):
+            value = value.split(",")
+        if isinstance(value, list | tuple):
+            from app.hardware.phantom.urls import parse_host_list
+
+            return list(parse_host_list([str(v) for v in value]))  # a bad entry fails here
         return value
 
     def effective_sim_speed(self) -> float:

@@ -79,6 +79,8 @@ services:
       TRACKQA_AGENT_PHANTOM: room-1
       TRACKQA_AGENT_PORT: socket://phantom-sim:5760
       TRACKQA_AGENT_TRACKER: sim:polaris-like
+      # The hosts a socket:// phantom may be on (the same allow-list as the server's).
+      TRACKQA_PHANTOM_HOSTS: phantom-sim
       # The journal of recorded data: keep it on a volume, so a restart loses nothing.
       TRACKQA_AGENT_STATE_DIR: /var/lib/trackqa/agent
     volumes:

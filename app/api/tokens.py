@@ -15,7 +15,8 @@ import datetime as dt
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from app.api.deps import audit, hash_token, new_token_secret
+from app.api.deps import hash_token, new_token_secret
+from app.storage.audit import audit
 from app.storage.models import ApiToken, AuditEvent, Phantom, User, utcnow
 
 BOOTSTRAP_ADMIN = "admin"
@@ -67,12 +68,18 @@ def issue_agent_token(db: Session, phantom: Phantom, name: str = "agent") -> tup
         user = User(name=uname, role="viewer", active=True)
         db.add(user)
         db.flush()
-        audit(db, None, "user.create", "user", user.id, name=uname, role="viewer", agent=True)
+        audit(
+            db, "user.create", "user", user.id,
+            detail={"name": uname, "role": "viewer", "agent": True},
+        )  # fmt: skip
     if phantom.attachment != "agent":
         phantom.attachment = "agent"
-        audit(db, None, "phantom.attach", "phantom", phantom.id, attachment="agent")
+        audit(db, "phantom.attach", "phantom", phantom.id, detail={"attachment": "agent"})
     secret, tok = issue_token(db, user, kind="api", name=name, phantom_id=phantom.id)
-    audit(db, None, "token.issue", "token", tok.id, user=uname, kind="agent", phantom=phantom.id)
+    audit(
+        db, "token.issue", "token", tok.id,
+        detail={"user": uname, "kind": "agent", "phantom": phantom.id},
+    )  # fmt: skip
     return secret, tok
 
 
@@ -98,7 +105,7 @@ def bootstrap_login(db: Session) -> str | None:
         admin = User(name=BOOTSTRAP_ADMIN, role="admin", active=True)
         db.add(admin)
         db.flush()
-        audit(db, None, "user.create", "user", admin.id, name=admin.name, role="admin")
+        audit(db, "user.create", "user", admin.id, detail={"name": admin.name, "role": "admin"})
     now = utcnow()
     stale = db.scalars(
         select(ApiToken).where(
@@ -110,6 +117,6 @@ def bootstrap_login(db: Session) -> str | None:
     secret, tok = issue_token(
         db, admin, kind="login", name="first login", expires_at=now + LOGIN_TOKEN_TTL, one_time=True
     )
-    audit(db, None, "token.issue", "token", tok.id, user=admin.name, kind="login")
+    audit(db, "token.issue", "token", tok.id, detail={"user": admin.name, "kind": "login"})
     db.commit()
     return secret

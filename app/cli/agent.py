@@ -35,7 +35,8 @@ def register(sub: Any) -> None:
     p.add_argument(
         "--port",
         default=env("TRACKQA_AGENT_PORT"),
-        help="the phantom's port here: /dev/ttyUSB0, socket://HOST:PORT, sim://",
+        help="the phantom's port here: /dev/ttyUSB0, sim://, or socket://HOST:PORT to a "
+        "host listed in TRACKQA_PHANTOM_HOSTS",
     )
     p.add_argument(
         "--tracker",
@@ -75,6 +76,17 @@ def _cmd_agent(args: argparse.Namespace) -> int:
         raise CliError("--speed applies only to a simulated (sim:) tracker")
     if not args.poll > 0:
         raise CliError("--poll must be positive")
+    from app.hardware.phantom.urls import (
+        ENV_HOSTS,
+        PhantomUrlError,
+        check_phantom_url,
+        hosts_from_environment,
+    )
+
+    try:  # the server's allow-list rules, with this PC's TRACKQA_PHANTOM_HOSTS
+        check_phantom_url(args.port, hosts_from_environment())
+    except (PhantomUrlError, ValueError) as exc:
+        raise CliError(f"--port {args.port!r}: {exc} (hosts come from {ENV_HOSTS})") from None
     logging.basicConfig(
         level=logging.INFO, format="%(asctime)s trackqa-agent %(levelname)s %(message)s"
     )

@@ -63,6 +63,7 @@ class AcquisitionJob:
         tracker_seed: int | None = None,
         progress_interval_s: float = 0.5,
         push_hub: Any = None,
+        phantom_hosts: tuple[str, ...] = (),
         shutting_down: Any = None,
     ) -> None:
         self.service = service
@@ -73,6 +74,7 @@ class AcquisitionJob:
         self.seed = tracker_seed if tracker_seed is not None else session_id
         self.progress_interval_s = progress_interval_s
         self.push_hub = push_hub
+        self.phantom_hosts = phantom_hosts
         self._shutting_down = shutting_down or (lambda: False)
         self._lock = threading.Lock()
         self.runner: Any = None
@@ -173,7 +175,10 @@ class AcquisitionJob:
         phantom = tracker = None
         try:
             try:
-                phantom = open_phantom(setup["port_url"], _geometry(setup["geometry"]), clock=clock)
+                phantom = open_phantom(
+                    setup["port_url"], _geometry(setup["geometry"]), clock=clock,
+                    allowed_hosts=self.phantom_hosts,
+                )  # fmt: skip
                 tracker = open_tracker(
                     spec, phantom=phantom, clock=clock, seed=self.seed,
                     push_hub=self.push_hub, device_id=setup["device_id"],

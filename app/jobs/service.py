@@ -403,6 +403,10 @@ class SessionService:
                     protocol_snapshot=protocol_snapshot, created_by_id=user_id,
                 )  # fmt: skip
                 result_id = res.id
+                repo.audit(s, "session.completed", "session", session_id, user_id=user_id,
+                           detail={"result_id": res.id, "verdict": res.verdict_status})  # fmt: skip
+            else:
+                repo.audit(s, "session.failed", "session", session_id, detail={"reason": reason})
             event = self.set_status(s, session_id, status, reason=reason, result_id=result_id)
         self.publish(session_id, event)
         return result_id

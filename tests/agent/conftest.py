@@ -131,7 +131,8 @@ class Stack:
                 "--speed", str(SPEED), "--state-dir", str(self.tmp / state), "--poll", "0.2",
                 *extra,
             ],
-            stdout=log, stderr=subprocess.STDOUT, cwd=REPO, env=os.environ.copy(),
+            stdout=log, stderr=subprocess.STDOUT, cwd=REPO,
+            env={**os.environ, "TRACKQA_PHANTOM_HOSTS": "127.0.0.1"},
         )  # fmt: skip
         self.agents.append(proc)
         return proc
@@ -217,6 +218,7 @@ def make_stack(db_url: str, tmp_path: Path, env: dict[str, str] | None = None) -
             "TRACKQA_AGENT_HEARTBEAT_S": "0.25",
             "TRACKQA_LEASE_TTL_S": "2",
             "TRACKQA_HEARTBEAT_S": "0.25",
+            "TRACKQA_PHANTOM_HOSTS": "127.0.0.1",
             **(env or {}),
         },
         tmp_path / "server.log",

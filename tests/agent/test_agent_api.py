@@ -84,7 +84,7 @@ def _make(api: Api, name: str = "room-1") -> tuple[int, int, str]:
         "/api/v1/devices",
         json={"name": f"dev-{name}", "kind": "ir", "tracker_source": "sim:polaris-like"},
     ).json()
-    ph = api.post("/api/v1/phantoms", json={"name": name, "port_url": "socket://127.0.0.1:1"})
+    ph = api.post("/api/v1/phantoms", json={"name": name, "port_url": "/dev/ttyUSB0"})
     ph_id = ph.json()["id"]
     with api.db.session() as s:
         secret, _ = issue_agent_token(s, s.get(Phantom, ph_id))

@@ -8,6 +8,7 @@ Definitions are validated by the core's ``from_dict`` and stored as its ``to_dic
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Annotated, Any
@@ -16,14 +17,17 @@ from fastapi import APIRouter, Body
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from app.api.deps import DbSession, Physicist, Viewer, audit
+from app.api.deps import DbSession, Physicist, Viewer
 from app.api.errors import ApiError
 from app.api.routes._crud import commit_or_409
-from app.api.schemas import VersionedOut, _finite_json
+from app.api.schemas import NameParam, Version, VersionedOut, _finite_json
 from app.storage import repository as repo
+from app.storage.audit import audit
 from app.storage.models import ProfileVersion, ProtocolVersion
 
 router = APIRouter(tags=["protocols and profiles"])
+#: A protocol of a thousand poses is about 100 kB.
+MAX_DEFINITION_BYTES = 1024 * 1024
 DefinitionBody = Annotated[dict[str, Any], Body(description="the core object's to_dict() form")]
 
 
@@ -53,7 +57,7 @@ class Kind:
             row = self.add(db, body, user_id=user.id)
         except repo.InvalidError as exc:
             raise ApiError(422, f"invalid {self.what}: {exc}", "validation_error") from None
-        audit(db, user, f"{self.what}.create", self.what, f"{row.name}@{row.version}")
+        audit(db, f"{self.what}.create", self.what, f"{row.name}@{row.version}", user_id=user.id)
         commit_or_409(db, f"{self.what} {row.name!r} version {row.version}")
         return row
 
@@ -69,6 +73,10 @@ def _definition(body: Any) -> dict[str, Any]:
         _finite_json(body)
     except ValueError as exc:
         raise ApiError(422, f"invalid definition: {exc}", "validation_error") from None
+    if len(json.dumps(body)) > MAX_DEFINITION_BYTES:
+        raise ApiError(
+            422, f"the definition is larger than {MAX_DEFINITION_BYTES} bytes", "validation_error"
+        )
     name = body.get("name")
     if not isinstance(name, str) or not name.strip() or len(name) > 100:
         raise ApiError(422, "'name' must be a string of 1 to 100 characters", "validation_error")
@@ -82,7 +90,7 @@ def _routes(kind: Kind, plural: str) -> None:
         return repo.list_versions(db, kind.model, latest_only=True)
 
     @router.get(f"/{plural}/{{name}}", response_model=VersionedOut, name=f"get_{kind.what}")
-    def get_latest(name: str, db: DbSession, _: Viewer) -> Any:
+    def get_latest(name: NameParam, db: DbSession, _: Viewer) -> Any:
         return kind.get(db, name)
 
     @router.get(
@@ -90,7 +98,7 @@ def _routes(kind: Kind, plural: str) -> None:
         response_model=list[VersionedOut],
         name=f"list_{kind.what}_versions",
     )
-    def list_versions(name: str, db: DbSession, _: Viewer) -> list[Any]:
+    def list_versions(name: NameParam, db: DbSession, _: Viewer) -> list[Any]:
         kind.get(db, name)
         return kind.rows(db, name)
 
@@ -99,7 +107,7 @@ def _routes(kind: Kind, plural: str) -> None:
         response_model=VersionedOut,
         name=f"get_{kind.what}_version",
     )
-    def get_version(name: str, version: int, db: DbSession, _: Viewer) -> Any:
+    def get_version(name: NameParam, version: Version, db: DbSession, _: Viewer) -> Any:
         return kind.get(db, name, version)
 
     @router.post(
@@ -123,7 +131,7 @@ def _routes(kind: Kind, plural: str) -> None:
         status_code=201,
         name=f"new_{kind.what}_version",
     )
-    def new_version(name: str, db: DbSession, user: Physicist, body: DefinitionBody) -> Any:
+    def new_version(name: NameParam, db: DbSession, user: Physicist, body: DefinitionBody) -> Any:
         """The next version of an existing one (built-in or stored)."""
         body = _definition({"name": name, **body})
         if body["name"] != name:

@@ -9,7 +9,6 @@ status. The raw data is never changed: re-analysis adds a result, the old one st
 from __future__ import annotations
 
 import asyncio
-import datetime as dt
 from collections.abc import AsyncIterator, Sequence
 from typing import Annotated, Any
 
@@ -20,10 +19,12 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
-from app.api.deps import DbSession, Operator, Physicist, Viewer, audit
+from app.api.deps import DbSession, Operator, Physicist, Viewer
 from app.api.errors import ApiError, not_found
 from app.api.routes._crud import MAX_LIMIT
 from app.api.schemas import (
+    Id,
+    Offset,
     Page,
     ReanalyzeIn,
     ResultOut,
@@ -31,8 +32,10 @@ from app.api.schemas import (
     SessionCreate,
     SessionOut,
     SessionStatus,
+    Timestamp,
 )
 from app.storage import repository as repo
+from app.storage.audit import audit
 from app.storage.models import AnalysisResult, Device, Phantom, QASession, User
 
 router = APIRouter(prefix="/sessions", tags=["sessions"])
@@ -93,6 +96,12 @@ def create_session(body: SessionCreate, request: Request, db: DbSession, user: O
     phantom = db.get(Phantom, body.phantom_id)
     if phantom is None:
         raise ApiError(422, f"phantom {body.phantom_id} does not exist", "validation_error")
+    # Checked again: the allow-list may have shrunk since the phantom was registered. An
+    # agent-attached phantom's port is opened by its agent, under the agent's allow-list.
+    from app.api.routes.phantoms import check_port_url
+
+    if phantom.attachment != "agent":
+        check_port_url(request, phantom.port_url, f"phantom {phantom.id} port_url")
     worker = _worker(request)
     if phantom.attachment == "agent":  # queued for the phantom's room agent to claim
         from app.api.routes.agent import agent_sessions
@@ -124,14 +133,14 @@ def create_session(body: SessionCreate, request: Request, db: DbSession, user: O
 def list_sessions(
     db: DbSession,
     _: Viewer,
-    device_id: int | None = Query(default=None, ge=1),
-    phantom_id: int | None = Query(default=None, ge=1),
+    device_id: Id | None = None,
+    phantom_id: Id | None = None,
     status: Annotated[list[SessionStatus] | None, Query()] = None,
     source: Annotated[str | None, Query(pattern="^(acquisition|import)$")] = None,
-    from_: Annotated[dt.datetime | None, Query(alias="from")] = None,
-    to: dt.datetime | None = None,
+    from_: Annotated[Timestamp | None, Query(alias="from")] = None,
+    to: Timestamp | None = None,
     limit: int = Query(default=50, ge=1, le=MAX_LIMIT),
-    offset: int = Query(default=0, ge=0),
+    offset: Offset = 0,
 ) -> dict[str, Any]:
     """Filters: device, phantom, status (repeatable), source, ``from`` ≤ created < ``to``."""
     page = repo.list_sessions(
@@ -154,12 +163,12 @@ def list_sessions(
 
 
 @router.get("/{session_id}", response_model=SessionOut, summary="Status and progress")
-def get_session(session_id: int, db: DbSession, _: Viewer) -> Any:
+def get_session(session_id: Id, db: DbSession, _: Viewer) -> Any:
     return session_out(db, [get_session_or_404(db, session_id)])[0]
 
 
 @router.post("/{session_id}/abort", response_model=SessionOut, summary="Stop safely, keep data")
-def abort_session(session_id: int, request: Request, db: DbSession, user: Operator) -> Any:
+def abort_session(session_id: Id, request: Request, db: DbSession, user: Operator) -> Any:
     """Stops the phantom; the frames recorded so far stay with the session (``aborted``)."""
     get_session_or_404(db, session_id)
     worker = _worker(request)
@@ -167,7 +176,7 @@ def abort_session(session_id: int, request: Request, db: DbSession, user: Operat
     worker.abort(session_id, reason=f"aborted by {user.name}")
     # Whichever process runs the session stops it within a heartbeat.
     worker.wait_final(session_id, timeout_s=10.0)
-    audit(db, user, "session.abort", "session", session_id)
+    audit(db, "session.abort", "session", session_id, user_id=user.id)
     db.commit()
     db.expire_all()
     return session_out(db, [get_session_or_404(db, session_id)])[0]
@@ -176,7 +185,7 @@ def abort_session(session_id: int, request: Request, db: DbSession, user: Operat
 # --------------------------------------------------------------------------- events
 
 
-async def _subscription(session_id: int, request: Request, _: Viewer) -> AsyncIterator[Any]:
+async def _subscription(session_id: Id, request: Request, _: Viewer) -> AsyncIterator[Any]:
     """The session's events, subscribed on this loop; 404 before the stream starts."""
     worker = _worker(request)
     loop = asyncio.get_running_loop()
@@ -196,7 +205,7 @@ async def _subscription(session_id: int, request: Request, _: Viewer) -> AsyncIt
     response_class=EventSourceResponse,
 )
 async def session_events(
-    session_id: int, request: Request, sub: Annotated[Any, Depends(_subscription)]
+    session_id: Id, request: Request, sub: Annotated[Any, Depends(_subscription)]
 ) -> AsyncIterator[ServerSentEvent]:
     """``event: progress`` (``phase``, ``k`` of ``n``, ``pose_id``, ``eta_s``,
     ``elapsed_s``) while it runs, ``event: status`` on each status change, and a final
@@ -237,7 +246,7 @@ async def session_events(
 
 
 @router.get("/{session_id}/result", summary="The current result document")
-def get_result(session_id: int, db: DbSession, _: Viewer) -> dict[str, Any]:
+def get_result(session_id: Id, db: DbSession, _: Viewer) -> dict[str, Any]:
     """The same JSON document as ``trackqa analyze --json``."""
     sess = get_session_or_404(db, session_id)
     res = repo.current_result(db, session_id)
@@ -245,7 +254,9 @@ def get_result(session_id: int, db: DbSession, _: Viewer) -> dict[str, Any]:
         raise ApiError(
             404, f"session {session_id} has no result yet (status {sess.status})", "no_result"
         )
-    return res.document
+    # The document carries its content hash (results older than the hash got it stored
+    # beside the document, computed over the document as it was).
+    return {**res.document, "content_sha256": res.content_sha256}
 
 
 @router.get(
@@ -253,13 +264,13 @@ def get_result(session_id: int, db: DbSession, _: Viewer) -> dict[str, Any]:
     response_model=list[ResultSummaryOut],
     summary="Every analysis of this session, oldest first",
 )
-def list_results(session_id: int, db: DbSession, _: Viewer) -> list[AnalysisResult]:
+def list_results(session_id: Id, db: DbSession, _: Viewer) -> list[AnalysisResult]:
     get_session_or_404(db, session_id)
     return repo.list_results(db, session_id)
 
 
 @router.get("/{session_id}/results/{result_id}", response_model=ResultOut, summary="One analysis")
-def get_one_result(session_id: int, result_id: int, db: DbSession, _: Viewer) -> AnalysisResult:
+def get_one_result(session_id: Id, result_id: Id, db: DbSession, _: Viewer) -> AnalysisResult:
     res = db.get(AnalysisResult, result_id)
     if res is None or res.session_id != session_id:
         raise not_found(f"result of session {session_id}", result_id)
@@ -273,7 +284,7 @@ def get_one_result(session_id: int, result_id: int, db: DbSession, _: Viewer) ->
     summary="Analyse the stored raw data again; the old result stays",
 )
 def reanalyze(
-    session_id: int, db: DbSession, user: Physicist, body: ReanalyzeIn | None = None
+    session_id: Id, db: DbSession, user: Physicist, body: ReanalyzeIn | None = None
 ) -> AnalysisResult:
     body = body or ReanalyzeIn()
     sess = get_session_or_404(db, session_id)
@@ -290,13 +301,15 @@ def reanalyze(
     )
     audit(
         db,
-        user,
         "session.reanalyze",
         "session",
         session_id,
-        result_id=res.id,
-        method=res.method,
-        profile=f"{res.profile_name}@{res.profile_version}",
+        user_id=user.id,
+        detail={
+            "result_id": res.id,
+            "method": res.method,
+            "profile": f"{res.profile_name}@{res.profile_version}",
+        },
     )
     db.commit()
     return res
@@ -319,7 +332,7 @@ def _csv(text: str, filename: str) -> PlainTextResponse:
     responses={200: {"content": {"text/csv": {}}}},
     summary="Every raw tracker frame, as frames.csv",
 )
-def export_frames(session_id: int, db: DbSession, _: Viewer) -> PlainTextResponse:
+def export_frames(session_id: Id, db: DbSession, _: Viewer) -> PlainTextResponse:
     from app.importers.csvfiles import frames_csv_text
 
     get_session_or_404(db, session_id)
@@ -333,7 +346,7 @@ def export_frames(session_id: int, db: DbSession, _: Viewer) -> PlainTextRespons
     responses={200: {"content": {"text/csv": {}}}},
     summary="The phantom poses and dwell windows, as poses.csv",
 )
-def export_poses(session_id: int, db: DbSession, _: Viewer) -> PlainTextResponse:
+def export_poses(session_id: Id, db: DbSession, _: Viewer) -> PlainTextResponse:
     from app.importers.csvfiles import poses_csv_text
 
     get_session_or_404(db, session_id)
