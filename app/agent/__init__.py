@@ -251,7 +251,9 @@ class SessionRun:
         ttl = float(self.claim.get("lease_ttl_s", 30.0))
         last_ok = time.monotonic()
         path = f"/sessions/{self.sid}/heartbeat"
+        next_at = time.monotonic()
         while not self._ended.is_set():
+            next_at += period  # a fixed rate: a slow answer does not stretch the interval
             r = self.api.once("POST", path, {"agent_id": self.agent.agent_id})
             now = time.monotonic()
             if r is not None and r.status_code == 200:
@@ -270,7 +272,8 @@ class SessionRun:
             elif now - last_ok > ttl:
                 # The server has given the session up by now: the phantom must not move on.
                 self.stop(f"no answer from the server for {now - last_ok:.0f} s")
-            self._ended.wait(period)
+            next_at = max(next_at, time.monotonic())
+            self._ended.wait(next_at - time.monotonic())
 
     def _lose_lease(self, out: dict[str, Any]) -> None:
         if not self._lost_lease:

@@ -24,13 +24,14 @@ from starlette.concurrency import run_in_threadpool
 
 from app.api.deps import AgentToken
 from app.api.errors import error_response
-from app.api.schemas import Name, Strict, _no_control_chars
+from app.api.schemas import MAX_ID, Name, Strict
+from app.core.text import check_text
 from app.jobs.agent import MAX_BLOCK_FRAMES, MAX_BLOCKS, AgentError, AgentSessions, Block
 
 router = APIRouter(prefix="/agent", tags=["agent"])
 
 AgentId = Annotated[str, StringConstraints(pattern=r"^[A-Za-z0-9_-]{8,64}$")]
-SessionId = Annotated[int, Path(ge=1, le=2**31 - 1)]
+SessionId = Annotated[int, Path(ge=1, le=MAX_ID)]
 Seq = Annotated[int, Path(ge=0, lt=MAX_BLOCKS)]
 Six = Annotated[list[float], Field(min_length=6, max_length=6)]
 #: A block's frames, base64 of the rawcodec blob: 200 000 frames compress far below this.
@@ -50,7 +51,10 @@ class BlockIn(Strict):
     agent_id: AgentId
     seq: int = Field(ge=0, lt=MAX_BLOCKS)
     pose_id: Name | None = None
-    phase: Annotated[str, StringConstraints(min_length=1, max_length=40)] | None = None
+    phase: (
+        Annotated[str, StringConstraints(min_length=1, max_length=40), AfterValidator(check_text)]
+        | None
+    ) = None
     intended: Six | None = None
     achieved: Six | None = None
     t_start_s: float | None = None
@@ -66,7 +70,7 @@ class CompleteIn(Strict):
     agent_id: AgentId
     status: Literal["completed", "aborted", "failed"]
     reason: (
-        Annotated[str, StringConstraints(max_length=2000), AfterValidator(_no_control_chars)] | None
+        Annotated[str, StringConstraints(max_length=2000), AfterValidator(check_text)] | None
     ) = None
     n_blocks: int = Field(ge=0, le=MAX_BLOCKS)
 
