@@ -32,6 +32,7 @@ from typing import Any
 
 import numpy as np
 from sqlalchemy import func, select
+from sqlalchemy.exc import IntegrityError
 
 from app.core.data import FrameSet
 from app.jobs.events import FINAL_STATUSES
@@ -314,15 +315,37 @@ class AgentSessions:
                             intended=block.intended, achieved=block.achieved,
                             t_start_s=block.t_start_s, t_end_s=block.t_end_s, index=block.seq,
                         )  # fmt: skip
-                except Exception as exc:  # a concurrent repeat stored it first: look again
-                    if attempt == 0 and "unique" in str(exc).lower():
+                except IntegrityError:  # a concurrent repeat stored it first: look again
+                    if attempt == 0:
                         continue
                     raise
+                event = None
                 if sess.status in LATE_UPLOAD_STATUSES:
                     repo.audit(s, "session.late_block", "session", session_id,
                                detail={"seq": block.seq, "n_frames": len(frames)})  # fmt: skip
-                return {"seq": block.seq, "stored": True, "n_frames": len(frames)}
+                elif block.pose_id is not None:
+                    event = self._progress(s, sess, block, owner)
+            if event is not None and self.hub is not None:
+                self.hub.publish(session_id, event)
+            return {"seq": block.seq, "stored": True, "n_frames": len(frames)}
         raise AgentError(409, "conflict", "the block was stored concurrently; send it again")
+
+    def _progress(self, s: Any, sess: QASession, block: Block, owner: str) -> dict[str, Any]:
+        """The progress event of a stored pose block: what the server's own runner would
+        report at the end of that pose's dwell (the agent sends no progress of its own)."""
+        protocol = repo.resolve_protocol(s, str(sess.protocol_name), sess.protocol_version)
+        ids = [p.pose_id for p in protocol.poses]
+        k = ids.index(str(block.pose_id)) + 1
+        rest = protocol.poses[k:]
+        eta_s = sum(protocol.dwell_of(p) + protocol.settle_margin_s + 2.0 for p in rest)
+        event = {
+            "type": "progress", "phase": block.phase, "state": "dwell", "k": k,
+            "n": len(ids), "pose_id": block.pose_id, "eta_s": round(eta_s, 1),
+            "eta_wall_s": round(eta_s, 1), "elapsed_s": None,
+        }  # fmt: skip
+        sess.progress = {key: v for key, v in event.items() if key != "type"}
+        leases.record_event(s, sess.id, event, owner)
+        return event
 
     def _check_pose(self, s: Any, sess: QASession, block: Block) -> None:
         if block.pose_id is None:

@@ -123,6 +123,10 @@ def test_uploads_are_idempotent_ordered_and_never_rewritten(setup: Setup) -> Non
     assert r.status_code == 409 and r.json()["code"] == "out_of_order"
     assert r.json()["expected_seq"] == 1
     assert setup.put(1, pose_body(1)).status_code == 201
+    with setup.api.db.session() as s:  # the dashboard's progress follows the uploads
+        progress = repo.get(s, QASession, setup.sid).progress
+    assert progress is not None and (progress["k"], progress["n"]) == (2, len(PROTOCOL.poses))
+    assert progress["pose_id"] == PROTOCOL.poses[1].pose_id
     with setup.api.db.session() as s:
         _, got = repo.load_raw(s, setup.sid)
         assert len(repo.get(s, QASession, setup.sid).pose_blocks) == 2
