@@ -24,6 +24,7 @@ from starlette.concurrency import run_in_threadpool
 
 from app.api.deps import AgentToken
 from app.api.errors import error_response
+from app.api.openapi import errors
 from app.api.schemas import MAX_ID, Name, Strict
 from app.core.text import check_text
 from app.jobs.agent import MAX_BLOCK_FRAMES, MAX_BLOCKS, AgentError, AgentSessions, Block
@@ -99,7 +100,18 @@ async def _call(fn: Any, *args: Any, **kwargs: Any) -> Any:
         return error_response(exc.status, exc.detail, exc.code, **exc.extra)
 
 
-@router.post("/claim", summary="Claim the phantom's oldest queued session (204: none)")
+@router.post(
+    "/claim",
+    summary="Claim the phantom's oldest queued session (204: none)",
+    responses={
+        204: {"description": "no session of this phantom is waiting"},
+        **errors(
+            401,
+            s403="Not an agent token, or one for another phantom",
+            s409="The phantom is run by the server, not by an agent",
+        ),
+    },
+)
 async def claim(body: ClaimIn, request: Request, tok: AgentToken) -> Any:
     """The session's id, protocol, geometry, seed and the lease timing to keep."""
     assert tok.phantom_id is not None
@@ -109,13 +121,28 @@ async def claim(body: ClaimIn, request: Request, tok: AgentToken) -> Any:
     return Response(status_code=204) if out is None else out
 
 
-@router.post("/sessions/{session_id}/heartbeat", summary="Renew the lease; learn of an abort")
+@router.post(
+    "/sessions/{session_id}/heartbeat",
+    summary="Renew the lease; learn of an abort",
+    responses=errors(401, s409="This agent no longer holds the session: stop the phantom"),
+)
 async def heartbeat(session_id: SessionId, body: AgentIn, request: Request, tok: AgentToken) -> Any:
     assert tok.phantom_id is not None
     return await _call(agent_sessions(request).heartbeat, session_id, tok.phantom_id, body.agent_id)
 
 
-@router.put("/sessions/{session_id}/blocks/{seq}", summary="Upload one block (idempotent)")
+@router.put(
+    "/sessions/{session_id}/blocks/{seq}",
+    summary="Upload one block (idempotent)",
+    responses={
+        201: {"description": "the block is stored"},
+        **errors(
+            401,
+            s409="Another block holds seq, blocks before it are missing "
+            "(expected_seq), or this agent no longer holds the session",
+        ),
+    },
+)
 async def upload_block(
     session_id: SessionId, seq: Seq, body: BlockIn, request: Request, tok: AgentToken
 ) -> Any:
@@ -157,7 +184,11 @@ async def upload_block(
     return out
 
 
-@router.post("/sessions/{session_id}/complete", summary="Report the end of the run")
+@router.post(
+    "/sessions/{session_id}/complete",
+    summary="Report the end of the run",
+    responses=errors(401, s409="Blocks are missing (n_blocks), or the lease is lost"),
+)
 async def complete(
     session_id: SessionId, body: CompleteIn, request: Request, tok: AgentToken
 ) -> Any:
