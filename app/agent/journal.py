@@ -11,8 +11,8 @@ One directory per session, under the agent's state directory::
 
 Nothing is ever rewritten: a block's line is the exact upload body, so a repeat after a
 crash or a network break sends the same bytes, and the server's idempotent upload
-acknowledges it without storing it twice. A torn last line (the process died while
-appending) was never sent and is ignored. A journal that is ``done`` may be deleted by the
+acknowledges it without storing it twice. A torn line (the process died while appending)
+was never sent and is skipped. A journal that is ``done`` may be deleted by the
 operator; the agent never deletes one.
 """
 
@@ -101,7 +101,11 @@ class SessionJournal:
     def append(self, body: dict[str, Any]) -> int:
         """Append one block's upload body; durable when this returns. Returns its size."""
         line = (json.dumps(body, separators=(",", ":"), allow_nan=False) + "\n").encode()
-        with open(self._blocks, "ab") as f:
+        with open(self._blocks, "ab+") as f:
+            if f.tell() > 0:
+                f.seek(-1, os.SEEK_END)
+                if f.read(1) != b"\n":  # end a torn line left by a crash: it stays unread
+                    line = b"\n" + line
             f.write(line)
             f.flush()
             os.fsync(f.fileno())
@@ -131,9 +135,11 @@ class SessionJournal:
             if not raw:
                 continue
             try:
-                out.append(json.loads(raw))
+                body = json.loads(raw)
             except json.JSONDecodeError:
-                break  # the torn tail of a crash: it was never sent
+                continue  # a line torn by a crash while it was written: never sent
+            if isinstance(body, dict) and body.get("seq") == len(out):
+                out.append(body)
         return out
 
     def acked(self) -> set[int]:
