@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import contextlib
 import logging
-import math
 import threading
 import time
 import uuid
@@ -515,10 +514,3 @@ class RoomAgent:
                 log.error("session %s: journal refused: %s", journal.session_id, exc)
             if not journal.done:
                 journal.mark_done()  # sent as far as the server takes it; the file stays
-
-
-def parse_speed(text: str) -> float:
-    speed = float(text)
-    if not (speed > 0 and math.isfinite(speed)):
-        raise ValueError("speed must be a positive number")
-    return speed
