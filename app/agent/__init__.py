@@ -181,6 +181,8 @@ class SessionRun:
         self.journal = journal
         self.claim = claim
         self.sid = int(claim["session_id"])
+        #: the id the lease was taken under (an earlier run's, for a journal it left)
+        self.agent_id = str(claim.get("agent_id") or agent.agent_id)
         self.stats = RunStats(self.sid)
         self.bodies: list[dict[str, Any]] = journal.blocks()
         self.acked: set[int] = journal.acked()
@@ -217,7 +219,7 @@ class SessionRun:
 
     def upload_all(self) -> None:
         """Send every journalled block in order until each is acknowledged."""
-        aid = self.agent.agent_id
+        aid = self.agent_id
         while True:
             with self._cond:
                 i = self._next_unacked()
@@ -253,7 +255,7 @@ class SessionRun:
         next_at = time.monotonic()
         while not self._ended.is_set():
             next_at += period  # a fixed rate: a slow answer does not stretch the interval
-            r = self.api.once("POST", path, {"agent_id": self.agent.agent_id})
+            r = self.api.once("POST", path, {"agent_id": self.agent_id})
             now = time.monotonic()
             if r is not None and r.status_code == 200:
                 last_ok = now
@@ -348,7 +350,7 @@ class SessionRun:
     def _complete(self) -> None:
         end = self.journal.ended() or {}
         body = {
-            "agent_id": self.agent.agent_id,
+            "agent_id": self.agent_id,
             "status": end.get("status", "failed"),
             "reason": end.get("reason"),
             "n_blocks": int(end.get("n_blocks", len(self.bodies))),
@@ -481,7 +483,7 @@ class RoomAgent:
 
     def run_session(self, claim: dict[str, Any]) -> RunStats:
         journal = SessionJournal(self.cfg.state_dir, int(claim["session_id"]))
-        journal.write_claim(claim)
+        journal.write_claim({**claim, "agent_id": self.agent_id})
         run = SessionRun(self, journal, claim)
         self.current = run
         if self.stop_event.is_set():
@@ -505,7 +507,7 @@ class RoomAgent:
             if claim is None:
                 continue
             if journal.ended() is None:
-                journal.end("failed", "the room agent stopped mid-run", len(journal.blocks()))
+                journal.end("interrupted", "the room agent stopped mid-run", len(journal.blocks()))
             run = SessionRun(self, journal, claim, live=False)
             try:
                 stats = run.run()

@@ -89,6 +89,26 @@ def test_a_killed_agent_leaves_an_interrupted_session_with_its_data(
     assert stack.session(sid)["status"] == "interrupted"
 
 
+def test_a_restarted_agent_sends_its_journal_and_ends_the_dead_run_at_once(
+    stack: Stack,
+) -> None:
+    sid = stack.queue()
+    agent = stack.start_agent()
+    stack.wait(lambda: stack.n_blocks(sid) >= 3, 60, "three blocks on the server")
+    agent.kill()
+    agent.wait(10)
+    t0 = time.monotonic()
+    stack.start_agent("--once")  # same state directory: it finds the journal
+    # well before the 30 s agent lease would have expired
+    stack.wait(lambda: _done(stack, sid), 20, "the dead run to be reported")
+    got = stack.session(sid)
+    assert got["status"] == "interrupted", (got, stack.logs())
+    assert "room agent stopped mid-run" in str(got["failure_reason"])
+    assert time.monotonic() - t0 < 20
+    assert_bitwise_equal(stack.server_frames(sid), journal_frames(stack.journal(sid)))
+    assert stack.journal(sid).done
+
+
 def _prefix(local, server):  # type: ignore[no-untyped-def]
     from app.storage.repository import _take
 

@@ -69,7 +69,8 @@ class BlockIn(Strict):
 
 class CompleteIn(Strict):
     agent_id: AgentId
-    status: Literal["completed", "aborted", "failed"]
+    #: ``interrupted``: a restarted agent reports a run its previous process left unfinished
+    status: Literal["completed", "aborted", "failed", "interrupted"]
     reason: (
         Annotated[str, StringConstraints(max_length=2000), AfterValidator(check_text)] | None
     ) = None
