@@ -44,6 +44,30 @@ class Settings(BaseSettings):
     site_name: str = Field(default="", max_length=200)
     #: Start the background session worker (tests of the pure API may turn it off).
     start_worker: bool = True
+    #: uvicorn worker processes for ``trackqa serve``.
+    workers: int = Field(default=1, ge=1)
+    #: In demo mode, seed the demo data at start-up (off in workers: the parent seeds).
+    demo_seed: bool = True
+    #: Database connections each process keeps open, and how many more it may open at a
+    #: peak. A request holds at most one at a time, and an open event stream none.
+    db_pool_size: int = Field(default=5, ge=1)
+    db_max_overflow: int = Field(default=10, ge=0)
+    #: How long a request waits for a free connection before it fails, in seconds.
+    db_pool_timeout_s: float = Field(default=30.0, gt=0)
+    #: Imports parsed and analysed at once per process; the rest wait without holding a
+    #: thread or a connection, so the API (``/health`` included) stays responsive.
+    analysis_concurrency: int = Field(default=2, ge=1)
+    #: A phantom lease lasts this long without a heartbeat; the owner renews it every
+    #: ``heartbeat_s``, which is also how quickly an abort sent to another process acts.
+    lease_ttl_s: float = Field(default=5.0, gt=0)
+    heartbeat_s: float = Field(default=0.25, gt=0)
+    #: A room agent's lease: how long a network break (or a server restart) may last
+    #: before its session is interrupted, and how often the agent renews it (also how
+    #: quickly it sees an abort).
+    agent_lease_ttl_s: float = Field(default=30.0, gt=0)
+    agent_heartbeat_s: float = Field(default=0.2, gt=0)
+    #: How long a session of an agent-attached phantom waits for its agent to claim it.
+    agent_claim_timeout_s: float = Field(default=600.0, gt=0)
     #: Hosts (``host`` or ``host:port``, comma separated) that ``socket://`` and
     #: ``rfc2217://`` phantoms may connect to. Empty: network phantoms are refused.
     phantom_hosts: Annotated[list[str], NoDecode] = Field(default_factory=list)

@@ -17,6 +17,7 @@ from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from typing import Any
 
+import anyio
 from fastapi import FastAPI
 from fastapi.middleware.cors import CORSMiddleware
 
@@ -27,6 +28,7 @@ from app.api.errors import BodySizeLimitMiddleware, install_error_handlers
 from app.api.frontend import mount_frontend
 from app.api.openapi import install_openapi
 from app.api.routes import (
+    agent,
     audit,
     auth,
     catalogue,
@@ -65,6 +67,7 @@ _ROUTERS = (
     overview,
     users,
     audit,
+    agent,
 )
 
 
@@ -73,6 +76,8 @@ def _start_worker(app: FastAPI, settings: Settings) -> Any:
     worker = SessionWorker(
         app.state.db,
         sim_speed=settings.effective_sim_speed(),
+        lease_ttl_s=settings.lease_ttl_s,
+        heartbeat_s=settings.heartbeat_s,
         phantom_hosts=settings.phantom_hosts,
     )
     recovered = worker.start()
@@ -104,13 +109,24 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         init_db(settings.database_url)
-        app.state.db = Database(settings.database_url)
+        app.state.db = Database(
+            settings.database_url,
+            pool_size=settings.db_pool_size,
+            max_overflow=settings.db_max_overflow,
+            pool_timeout_s=settings.db_pool_timeout_s,
+        )
+        app.state.analysis_limiter = anyio.CapacityLimiter(settings.analysis_concurrency)
+        # /health has threads of its own: it answers while every other thread is busy.
+        app.state.health_limiter = anyio.CapacityLimiter(2)
         with app.state.db.transaction() as s:
             ensure_builtins(s)
         app.state.worker = _start_worker(app, settings) if settings.start_worker else None
         if app.state.worker is not None:  # push: sessions record what the endpoint queues
             app.state.push_hub = app.state.worker.push_hub
-        app.state.demo_thread = _seed_demo_in_background(app) if settings.demo else None
+        seed = settings.demo and settings.demo_seed
+        app.state.demo_thread = _seed_demo_in_background(app) if seed else None
+        if settings.demo and not seed:
+            app.state.demo_status = "ready"
         try:
             yield
         finally:
