@@ -1,9 +1,9 @@
-"""``/api/v1/docs``: Swagger UI served from the installed ``swagger-ui-bundle`` package.
+"""``/api/v1/docs``: Swagger UI served from the installed ``fastapi-offline`` package.
 
 FastAPI's default page loads Swagger UI from a CDN and starts it with an inline script;
 on a closed hospital network the page stays blank, and the Content-Security-Policy forbids
-inline script anyway. Here the assets come from the package and the start-up script is a
-file of its own.
+inline script anyway. Here the assets come from the package (Swagger UI 5, which reads the
+OpenAPI 3.1 schema FastAPI writes) and the start-up script is a file of its own.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ OPENAPI_URL = "/api/v1/openapi.json"
 _ASSETS = {
     "swagger-ui.css": "text/css; charset=utf-8",
     "swagger-ui-bundle.js": "text/javascript; charset=utf-8",
-    "favicon-32x32.png": "image/png",
+    "favicon.png": "image/png",
 }
 _PAGE = f"""<!doctype html>
 <html lang="en">
@@ -27,7 +27,7 @@ _PAGE = f"""<!doctype html>
   <meta charset="utf-8">
   <title>trackqa API</title>
   <link rel="stylesheet" href="{DOCS_PATH}/assets/swagger-ui.css">
-  <link rel="icon" href="{DOCS_PATH}/assets/favicon-32x32.png">
+  <link rel="icon" href="{DOCS_PATH}/assets/favicon.png">
 </head>
 <body>
   <noscript><p><a href="{OPENAPI_URL}">The OpenAPI schema (JSON)</a></p></noscript>
@@ -50,9 +50,9 @@ router = APIRouter(include_in_schema=False)
 
 
 def swagger_ui_dir() -> Path:
-    import swagger_ui_bundle
+    import fastapi_offline
 
-    return Path(swagger_ui_bundle.swagger_ui_path)
+    return Path(fastapi_offline.__file__).resolve().parent / "static"
 
 
 @router.get(DOCS_PATH)

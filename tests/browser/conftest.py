@@ -167,7 +167,10 @@ class Dashboard:
 @pytest.fixture(scope="module")
 def dash(server: Server, browser: object) -> Iterator[Dashboard]:
     """Log in once with the printed one-time URL; the tests of a module share the page."""
-    context = browser.new_context(viewport={"width": 1280, "height": 800})
+    # The tests' own probes (wait_for_function("...")) use eval() in the page, which the
+    # Content-Security-Policy forbids; test_csp.py checks the policy in a context without
+    # this bypass.
+    context = browser.new_context(viewport={"width": 1280, "height": 800}, bypass_csp=True)
     page = context.new_page()
     page.set_default_timeout(30_000)
     requests: list[str] = []

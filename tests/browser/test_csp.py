@@ -15,6 +15,9 @@ import pytest
 from tests.browser.conftest import Dashboard, wait_for_demo
 
 pytestmark = pytest.mark.browser
+# Predicates are functions, not expression strings: Playwright evaluates a string with
+# eval() inside the page, which this very policy forbids.
+_ANY_TREND = "() => document.querySelectorAll('.trend-plot[data-points]').length > 0"
 
 _RECORD_VIOLATIONS = """
 window.__csp = [];
@@ -42,7 +45,7 @@ def guarded(dash: Dashboard, browser: object) -> Iterator[dict[str, object]]:
 
 
 def _violations(page: object, console: list[str]) -> list[str]:
-    events = page.evaluate("window.__csp || []")
+    events = page.evaluate("() => window.__csp || []")
     logged = [c for c in console if "Content Security Policy" in c or "Content-Security" in c]
     return [*events, *logged]
 
@@ -59,9 +62,9 @@ def test_pages_work_under_the_csp_with_no_violation(dash: Dashboard, guarded: di
     assert response.headers["referrer-policy"] == "no-referrer"
     page.wait_for_selector(".card[data-device-id]")
     page.goto(f"{base}/#/devices/{devices[0]['id']}/trends")
-    page.wait_for_function("document.querySelectorAll('.trend-plot[data-points]').length > 0")
+    page.wait_for_function(_ANY_TREND)
     page.goto(f"{base}/#/sessions/{done[0]['id']}")
-    page.wait_for_function("document.getElementById('plot3d')?.data")
+    page.wait_for_function("() => document.getElementById('plot3d')?.data")
     for where in ("/admin", "/import", "/run"):
         page.goto(f"{base}/#{where}")
         page.wait_for_selector("main h1, main h2")
@@ -74,11 +77,12 @@ def test_plot_toolbars_offer_no_cloud_button(dash: Dashboard, guarded: dict) -> 
     page = guarded["page"]
     devices = wait_for_demo(dash)
     page.goto(f"{dash.server.base_url}/#/devices/{devices[0]['id']}/trends")
-    page.wait_for_function("document.querySelectorAll('.trend-plot[data-points]').length > 0")
+    page.wait_for_function(_ANY_TREND)
     page.hover(".trend-plot")
     page.wait_for_selector(".modebar-btn", state="attached")
     titles = page.evaluate(
-        "[...document.querySelectorAll('.modebar-btn')].map(b => b.getAttribute('data-title'))"
+        "() => [...document.querySelectorAll('.modebar-btn')]"
+        ".map(b => b.getAttribute('data-title'))"
     )
     assert titles, "the modebar is there"
     assert any("png" in (t or "").lower() for t in titles)  # local download stays
@@ -89,11 +93,13 @@ def test_plot_toolbars_offer_no_cloud_button(dash: Dashboard, guarded: dict) -> 
     assert page.locator("[data-attr='sendDataToCloud'], [data-val='sendDataToCloud']").count() == 0
     # every plot on the page was drawn with the same config
     configs = page.evaluate(
-        "[...document.querySelectorAll('.js-plotly-plot')].map(p => ({"
+        "() => [...document.querySelectorAll('.js-plotly-plot')].map(p => ({"
         " cloud: p._context.showSendToCloud, studio: p._context.showEditInChartStudio,"
         " logo: p._context.displaylogo }))"
     )
-    assert configs and all(c == {"cloud": False, "studio": False, "logo": False} for c in configs)
+    assert configs
+    for c in configs:  # (plotly.js 3 dropped Chart Studio: its option is then undefined)
+        assert c["cloud"] is False and c["logo"] is False and c["studio"] is not True, c
 
 
 def test_api_docs_render_offline_under_the_csp(dash: Dashboard, guarded: dict) -> None:
