@@ -1,6 +1,6 @@
 """The Content-Security-Policy holds in real Chromium, and the pages still work under it.
 
-A fresh browser context (with the dashboard's cookie) records every CSP violation the page
+A browser context of its own (logged in with an API token) records every CSP violation the page
 reports (``securitypolicyviolation`` events and console messages) and every request, while
 it visits each page, draws plots and opens the API docs. Nothing may be refused, nothing
 may be fetched from another origin, and no plot toolbar may offer to send data away.
@@ -8,11 +8,13 @@ may be fetched from another origin, and no plot toolbar may offer to send data a
 
 from __future__ import annotations
 
+import subprocess
+import time
 from collections.abc import Iterator
 
 import pytest
 
-from tests.browser.conftest import Dashboard, wait_for_demo
+from tests.browser.conftest import DEMO_TIMEOUT_S, Server, _trackqa
 
 pytestmark = pytest.mark.browser
 # Predicates are functions, not expression strings: Playwright evaluates a string with
@@ -28,20 +30,42 @@ document.addEventListener("securitypolicyviolation", (e) => {
 
 
 @pytest.fixture(scope="module")
-def guarded(dash: Dashboard, browser: object) -> Iterator[dict[str, object]]:
+def guarded(server: Server, browser: object) -> Iterator[dict[str, object]]:
+    """A context of its own, logged in with an API token (the printed one-time link is the
+    dashboard fixture's), recording requests and console messages."""
+    out = subprocess.run(
+        [*_trackqa(), "user", "add", "csp-admin", "--role", "admin", "--db", server.db_url],
+        capture_output=True, text=True, timeout=60, cwd=server.tmp,
+    )  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    token = out.stdout.strip().splitlines()[-1]
     context = browser.new_context(viewport={"width": 1280, "height": 800})
-    context.add_cookies(dash.context.cookies())
     context.add_init_script(_RECORD_VIOLATIONS)
+    login = context.request.post(f"{server.base_url}/api/v1/auth/login", data={"token": token})
+    assert login.ok, login.text()
     page = context.new_page()
     page.set_default_timeout(30_000)
-    seen: dict[str, object] = {"page": page, "requests": [], "console": [], "responses": []}
+    seen: dict[str, object] = {"page": page, "requests": [], "console": [], "context": context}
     page.on("request", lambda r: seen["requests"].append(r.url))  # type: ignore[union-attr]
     page.on("console", lambda m: seen["console"].append(m.text))  # type: ignore[union-attr]
-    page.on("response", lambda r: seen["responses"].append(r))  # type: ignore[union-attr]
     try:
         yield seen
     finally:
         context.close()
+
+
+def _api(server: Server, guarded: dict, path: str) -> object:
+    r = guarded["context"].request.get(f"{server.base_url}/api/v1/{path}")
+    assert r.ok, r.text()
+    return r.json()
+
+
+def _devices_after_demo(server: Server, guarded: dict) -> list[dict]:
+    deadline = time.monotonic() + DEMO_TIMEOUT_S
+    while not any("demo data ready" in line for line in server.output):
+        assert time.monotonic() < deadline, "the demo backfill did not finish"
+        time.sleep(0.5)
+    return _api(server, guarded, "devices")["items"]
 
 
 def _violations(page: object, console: list[str]) -> list[str]:
@@ -50,11 +74,11 @@ def _violations(page: object, console: list[str]) -> list[str]:
     return [*events, *logged]
 
 
-def test_pages_work_under_the_csp_with_no_violation(dash: Dashboard, guarded: dict) -> None:
+def test_pages_work_under_the_csp_with_no_violation(server: Server, guarded: dict) -> None:
     page = guarded["page"]
-    base = dash.server.base_url
-    devices = wait_for_demo(dash)
-    done = dash.api("sessions?status=completed&limit=1")["items"]
+    base = server.base_url
+    devices = _devices_after_demo(server, guarded)
+    done = _api(server, guarded, "sessions?status=completed&limit=1")["items"]
     assert done, "the demo has completed sessions"
     response = page.goto(f"{base}/#/")
     csp = response.headers["content-security-policy"]
@@ -73,10 +97,10 @@ def test_pages_work_under_the_csp_with_no_violation(dash: Dashboard, guarded: di
     assert foreign == []
 
 
-def test_plot_toolbars_offer_no_cloud_button(dash: Dashboard, guarded: dict) -> None:
+def test_plot_toolbars_offer_no_cloud_button(server: Server, guarded: dict) -> None:
     page = guarded["page"]
-    devices = wait_for_demo(dash)
-    page.goto(f"{dash.server.base_url}/#/devices/{devices[0]['id']}/trends")
+    devices = _devices_after_demo(server, guarded)
+    page.goto(f"{server.base_url}/#/devices/{devices[0]['id']}/trends")
     page.wait_for_function(_ANY_TREND)
     page.hover(".trend-plot")
     page.wait_for_selector(".modebar-btn", state="attached")
@@ -102,9 +126,9 @@ def test_plot_toolbars_offer_no_cloud_button(dash: Dashboard, guarded: dict) -> 
         assert c["cloud"] is False and c["logo"] is False and c["studio"] is not True, c
 
 
-def test_api_docs_render_offline_under_the_csp(dash: Dashboard, guarded: dict) -> None:
+def test_api_docs_render_offline_under_the_csp(server: Server, guarded: dict) -> None:
     page = guarded["page"]
-    base = dash.server.base_url
+    base = server.base_url
     before = len(guarded["requests"])
     response = page.goto(f"{base}/api/v1/docs")
     assert "script-src 'self'" in response.headers["content-security-policy"]
