@@ -159,6 +159,7 @@ Role = Literal["viewer", "operator", "physicist", "admin"]
 DeviceKind = Literal["ir", "surface"]
 Method = Literal["joint", "sequential"]
 Reference = Literal["achieved", "intended"]
+ReviewState = Literal["unreviewed", "approved", "rejected"]
 SessionStatus = Literal[
     "queued", "running", "analyzing", "completed", "failed", "aborted", "interrupted"
 ]
@@ -333,6 +334,45 @@ class SessionOut(Out):
     requested_by_name: str | None = None
     verdict: str | None = None
     result_id: int | None = None
+    #: the current result's review state; null while the session has no result
+    review: ReviewState | None = None
+    reviewed_by_name: str | None = None
+    reviewed_at: dt.datetime | None = None
+
+
+#: Free text of a review: bounded, valid Unicode, no control characters but tab/newline.
+ReviewText = Annotated[
+    str,
+    StringConstraints(strip_whitespace=True, max_length=2000),
+    AfterValidator(check_text),
+]
+
+
+class ReviewIn(Strict):
+    decision: Literal["approve", "reject"]
+    comment: ReviewText = Field(default="", description="required when rejecting")
+    result_id: Id | None = Field(
+        default=None, description="the result you reviewed; 409 if it is no longer current"
+    )
+
+
+class CommentIn(Strict):
+    comment: ReviewText
+    result_id: Id | None = None
+
+
+class ReviewOut(Out):
+    id: int
+    result_id: int
+    session_id: int
+    user_id: int
+    user_name: str
+    user_role: str
+    decision: str
+    comment: str
+    own_work: bool
+    result_sha256: str | None
+    at: dt.datetime
 
 
 class ResultSummaryOut(Out):
@@ -370,6 +410,9 @@ class UserIn(Strict):
 class UserPatch(Patch):
     role: Role | None = None
     active: StrictBool | None = None
+    may_approve_own: StrictBool | None = Field(
+        default=None, description="may approve sessions this user ran (off by default)"
+    )
 
 
 class UserOut(Out):
@@ -377,6 +420,7 @@ class UserOut(Out):
     name: str
     role: str
     active: bool
+    may_approve_own: bool = False
     created_at: dt.datetime
 
 

@@ -30,6 +30,7 @@ from app.api.schemas import (
     ReanalyzeIn,
     ResultOut,
     ResultSummaryOut,
+    ReviewState,
     SessionCreate,
     SessionOut,
     SessionStatus,
@@ -38,6 +39,7 @@ from app.api.schemas import (
 from app.storage import repository as repo
 from app.storage.audit import audit
 from app.storage.models import AnalysisResult, Device, Phantom, QASession, User
+from app.storage.reviews import review_states
 
 router = APIRouter(prefix="/sessions", tags=["sessions"])
 
@@ -63,11 +65,16 @@ def session_out(db: Session, sessions: Sequence[QASession]) -> list[SessionOut]:
     if user_ids:
         rows = db.execute(select(User.id, User.name).where(User.id.in_(user_ids))).all()
         names = {uid: name for uid, name in rows}
+    reviewed = review_states(db, ids)
     out = []
     for s in sessions:
         item = SessionOut.model_validate(s)
         if s.id in current:
             item.result_id, item.verdict = current[s.id]
+        if s.id in reviewed:
+            rs = reviewed[s.id]
+            item.review = rs.state  # type: ignore[assignment]
+            item.reviewed_by_name, item.reviewed_at = rs.by, rs.at
         if s.requested_by_id is not None:
             item.requested_by_name = names.get(s.requested_by_id)
         out.append(item)
@@ -136,12 +143,15 @@ def list_sessions(
     phantom_id: Id | None = None,
     status: Annotated[list[SessionStatus] | None, Query()] = None,
     source: Annotated[str | None, Query(pattern="^(acquisition|import)$")] = None,
+    review: ReviewState | None = None,
     from_: Annotated[Timestamp | None, Query(alias="from")] = None,
     to: Timestamp | None = None,
     limit: int = Query(default=50, ge=1, le=MAX_LIMIT),
     offset: Offset = 0,
 ) -> dict[str, Any]:
-    """Filters: device, phantom, status (repeatable), source, ``from`` ≤ created < ``to``."""
+    """Filters: device, phantom, status (repeatable), source, ``from`` ≤ created < ``to``,
+    and ``review`` (the current result's review state: ``review=unreviewed`` is the queue
+    of results waiting for sign-off)."""
     page = repo.list_sessions(
         db,
         device_id=device_id,
@@ -150,6 +160,7 @@ def list_sessions(
         since=from_,
         until=to,
         source=source,
+        review=review,
         limit=limit,
         offset=offset,
     )
