@@ -164,9 +164,9 @@ class Dashboard:
         self.page.screenshot(path=str(SCREENSHOTS / f"{name}.png"), full_page=True)
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def dash(server: Server, browser: object) -> Iterator[Dashboard]:
-    """Log in once with the printed one-time URL; the tests of a module share the page."""
+    """Log in once with the printed one-time URL (it works once): every test shares the page."""
     # The tests' own probes (wait_for_function("...")) use eval() in the page, which the
     # Content-Security-Policy forbids; test_csp.py checks the policy in a context without
     # this bypass.
