@@ -32,6 +32,7 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 from sqlalchemy import event, select, text
 from sqlalchemy.orm import Session
 
@@ -54,29 +55,24 @@ def sha256_hex(value: Any) -> str:
 
 
 def plain_json(value: Any) -> Any:
-    """``value`` as JSON gives it back: numpy values made Python ones, NaN/inf made None,
-    tuples made lists, keys made strings. What is stored is exactly what was hashed."""
-    try:
-        import numpy as np
-    except ImportError:  # pragma: no cover - numpy is a core dependency
-        np = None  # type: ignore[assignment]
+    """``value`` as JSON gives it back: numpy values made Python ones, NaN/inf made None
+    (JSON has no NaN, and PostgreSQL's json type refuses it), tuples made lists, keys made
+    strings. What is stored is then exactly what was hashed."""
     if isinstance(value, dict):
         return {str(k): plain_json(v) for k, v in value.items()}
     if isinstance(value, list | tuple):
         return [plain_json(v) for v in value]
-    if np is not None:
-        if isinstance(value, np.ndarray):
-            return plain_json(value.tolist())
-        if isinstance(value, np.bool_):
-            return bool(value)
-        if isinstance(value, np.integer):
-            return int(value)
-        if isinstance(value, np.floating):
-            value = float(value)
-        if isinstance(value, np.str_):
-            return str(value)
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
+    if isinstance(value, np.ndarray):
+        return plain_json(value.tolist())
+    if isinstance(value, np.bool_):
+        return bool(value)
+    if isinstance(value, np.integer):
+        return int(value)
+    if isinstance(value, float | np.floating):
+        f = float(value)
+        return f if math.isfinite(f) else None
+    if isinstance(value, np.str_):
+        return str(value)
     return value
 
 

@@ -30,6 +30,7 @@ from app import __version__
 from app.core.data import FrameSet, PoseTable
 from app.core.protocols import BUILTIN_PROTOCOLS, Protocol, ProtocolError
 from app.storage.audit import audit, document_sha256
+from app.storage.audit import plain_json as _jsonable
 from app.storage.models import (
     ACTIVE_STATUSES,
     SESSION_SOURCES,
@@ -931,28 +932,3 @@ def trends(
         last = trend.points[-1]
         trend.tolerance, trend.action, trend.profile = last.tolerance, last.action, last.profile
     return trend
-
-
-# --------------------------------------------------------------------------- helpers
-
-
-def _jsonable(value: Any) -> Any:
-    """``value`` with numpy scalars/arrays turned into Python ones and NaN/inf into None.
-
-    JSON has no NaN; PostgreSQL's json type rejects it. Documents store "not measured" as
-    null, as the result document's schema says.
-    """
-    if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return _jsonable(value.tolist())
-    if isinstance(value, np.bool_):
-        return bool(value)
-    if isinstance(value, np.integer):
-        return int(value)
-    if isinstance(value, float | np.floating):
-        f = float(value)
-        return f if math.isfinite(f) else None
-    return value
