@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import datetime as dt
 import itertools
+import json
 import math
 import re
 from collections.abc import Sequence
@@ -23,14 +24,14 @@ from typing import TYPE_CHECKING, Any, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
-from sqlalchemy import func, select, update
+from sqlalchemy import Text, cast, func, select, true, update
 from sqlalchemy.orm import Session
 
 from app import __version__
 from app.core.data import FrameSet, PoseTable
 from app.core.protocols import BUILTIN_PROTOCOLS, Protocol, ProtocolError
 from app.storage.audit import audit, document_sha256
-from app.storage.audit import plain_json as _jsonable
+from app.storage.db import SURROGATE_ESCAPE_RE, safe_json_loads
 from app.storage.models import (
     ACTIVE_STATUSES,
     SESSION_SOURCES,
@@ -137,8 +138,10 @@ def ensure_builtins(s: Session) -> None:
                     name=p.name, version=p.version, definition=p.to_dict(), builtin=True
                 )
             )
+    from app.core.tolerances import BUILTIN_PROFILE_VERSIONS
+
     have_t = {tuple(r) for r in s.execute(select(ProfileVersion.name, ProfileVersion.version))}
-    for t in _builtin_profiles().values():
+    for t in BUILTIN_PROFILE_VERSIONS:
         if (t.name, t.version) not in have_t:
             s.add(
                 ProfileVersion(name=t.name, version=t.version, definition=t.to_dict(), builtin=True)
@@ -178,9 +181,14 @@ def resolve_profile(s: Session, name: str, version: int | None = None) -> Tolera
     row = _latest(s, ProfileVersion, name, version)
     if row is not None:
         return ToleranceProfile.from_dict({**row.definition, "version": row.version})
+    from app.core.tolerances import BUILTIN_PROFILE_VERSIONS
+
     builtin = _builtin_profiles().get(name)
     if builtin is not None and version in (None, builtin.version):
         return builtin
+    for old in BUILTIN_PROFILE_VERSIONS:
+        if old.name == name and old.version == version:
+            return old
     what = f"tolerance profile {name!r}" + (f" version {version}" if version is not None else "")
     raise NotFoundError(f"{what} does not exist")
 
@@ -335,10 +343,14 @@ def list_sessions(
     since: dt.datetime | None = None,
     until: dt.datetime | None = None,
     source: str | None = None,
+    review: str | None = None,
     limit: int = 50,
     offset: int = 0,
 ) -> Page:
-    """Sessions newest first, filtered; ``since`` is inclusive, ``until`` exclusive."""
+    """Sessions newest first, filtered; ``since`` is inclusive, ``until`` exclusive.
+
+    ``review`` (``unreviewed``, ``approved``, ``rejected``) keeps sessions whose current
+    result is in that review state (see :mod:`app.storage.reviews`)."""
     q = select(QASession)
     if device_id is not None:
         q = q.where(QASession.device_id == device_id)
@@ -358,6 +370,10 @@ def list_sessions(
         q = q.where(QASession.created_at < until)
     if source is not None:
         q = q.where(QASession.source == source)
+    if review is not None:
+        from app.storage.reviews import review_condition
+
+        q = q.where(review_condition(review))
     return _page(s, q, QASession.created_at.desc(), limit, offset, tiebreak=QASession.id.desc())
 
 
@@ -694,6 +710,37 @@ def current_result(s: Session, session_id: int) -> AnalysisResult | None:
     return s.scalars(q.order_by(AnalysisResult.id.desc()).limit(1)).first()
 
 
+_CONTENT_SHA_RE = re.compile(r'"content_sha256"\s*:\s*"([0-9a-f]{64})"')
+
+
+def current_document_json(s: Session, session_id: int) -> str | None:
+    """The current result's document, with its ``content_sha256``, as JSON text; or None.
+
+    The same JSON as ``{**document, "content_sha256": <the stored hash>}``, but served
+    from the text the database holds: decoding a large document into Python objects
+    only to encode it again was most of the time of ``GET /sessions/{id}/result``.
+    Documents stored with their hash (every new one) go out as they are; an older one
+    gets the key added; one whose own hash differs from the stored one is re-encoded.
+    """
+    q = select(cast(AnalysisResult.document, Text), AnalysisResult.content_sha256).where(
+        AnalysisResult.session_id == session_id, AnalysisResult.is_current.is_(True)
+    )
+    row = s.execute(q.order_by(AnalysisResult.id.desc()).limit(1)).first()
+    if row is None:
+        return None
+    text, sha = row[0].strip(), row[1]
+    if SURROGATE_ESCAPE_RE.search(text):  # read as the ORM would: U+FFFD for lone ones
+        return json.dumps({**safe_json_loads(text), "content_sha256": sha})
+    if '"content_sha256"' not in text and text.endswith("}"):
+        inner = text[:-1].rstrip()
+        comma = "" if inner.endswith("{") else ", "
+        return f'{inner}{comma}"content_sha256": {json.dumps(sha)}}}'
+    found = _CONTENT_SHA_RE.findall(text)
+    if found == [sha]:
+        return text
+    return json.dumps({**json.loads(text), "content_sha256": sha})
+
+
 def list_results(s: Session, session_id: int) -> list[AnalysisResult]:
     q = select(AnalysisResult).where(AnalysisResult.session_id == session_id)
     return list(s.scalars(q.order_by(AnalysisResult.id)))
@@ -714,7 +761,9 @@ def run_analysis(
         frames,
         profile=profile,
         method=opts.get("method", "joint"),
-        min_valid_fraction=float(opts.get("min_valid_fraction", 0.8)),
+        min_valid_fraction=(
+            None if opts.get("min_valid_fraction") is None else float(opts["min_valid_fraction"])
+        ),
         reference=opts.get("reference", "intended"),
     )
     qa.analyze()
@@ -873,7 +922,8 @@ def trends(
         AnalysisResult.id,
         QASession.created_at,
         AnalysisResult.verdict_status,
-        QASession.conditions,
+        # As text: a history repeats a few conditions, each decoded once below.
+        cast(QASession.conditions, Text),
         AnalysisResult.profile_name,
         AnalysisResult.profile_version,
     ]
@@ -889,12 +939,14 @@ def trends(
             )
         )
     else:
-        q = select(*cols, AnalysisResult.summary).join(
+        # The database extracts the one number (JSON_EXTRACT / ->>): decoding every
+        # result's whole summary in Python was most of a long trend's time.
+        q = select(*cols, AnalysisResult.summary[metric].as_float()).join(
             AnalysisResult, AnalysisResult.session_id == QASession.id
         )
     q = q.where(QASession.device_id == device_id)
     if not include_not_current:
-        q = q.where(AnalysisResult.is_current.is_(True))
+        q = q.where(AnalysisResult.is_current == true())  # "= true" can use the index
     if since is not None:
         q = q.where(QASession.created_at >= since)
     if until is not None:
@@ -911,9 +963,12 @@ def trends(
         snapshots[(name, version)] = _levels(snap or {}, unit)
 
     trend = Trend(device_id=device_id, metric=metric, unit=unit)
-    for sid, rid, at, verdict, conditions, pname, pversion, payload in rows:
-        value = payload if pose_id is not None else (payload or {}).get(metric)
+    decoded: dict[str | None, dict[str, Any]] = {}
+    for sid, rid, at, verdict, conditions_text, pname, pversion, value in rows:
         tol, act = snapshots[(pname, pversion)]
+        conditions = decoded.get(conditions_text)
+        if conditions is None:
+            conditions = decoded[conditions_text] = safe_json_loads(conditions_text or "{}") or {}
         trend.points.append(
             TrendPoint(
                 session_id=sid,
@@ -921,7 +976,7 @@ def trends(
                 at=at,
                 value=None if value is None else float(value),
                 verdict=verdict,
-                conditions=conditions or {},
+                conditions=conditions,
                 profile=pname,
                 profile_version=pversion,
                 tolerance=tol,
@@ -932,3 +987,84 @@ def trends(
         last = trend.points[-1]
         trend.tolerance, trend.action, trend.profile = last.tolerance, last.action, last.profile
     return trend
+
+
+def latest_sessions(
+    s: Session, device_ids: Sequence[int], status: str = "completed"
+) -> dict[int, QASession]:
+    """Each device's newest session with ``status`` (newest ``created_at``, then id), in one
+    query for all devices."""
+    if not device_ids:
+        return {}
+    rank = (
+        func.row_number()
+        .over(
+            partition_by=QASession.device_id,
+            order_by=(QASession.created_at.desc(), QASession.id.desc()),
+        )
+        .label("rank")
+    )
+    ranked = (
+        select(QASession.id, rank)
+        .where(QASession.device_id.in_(device_ids), QASession.status == status)
+        .subquery()
+    )
+    q = select(QASession).join(ranked, ranked.c.id == QASession.id).where(ranked.c.rank == 1)
+    return {row.device_id: row for row in s.scalars(q)}
+
+
+def worst_of_trends(
+    s: Session, device_ids: Sequence[int], metrics: Sequence[str], since: dt.datetime
+) -> dict[int, list[dict[str, Any]]]:
+    """Per device, the largest of ``metrics`` (summary names) in each current result of a
+    session created at or after ``since``, oldest first: ``{session_id, at, value}``.
+
+    What the overview's sparklines draw, for every device in one query instead of one
+    trend request per device and metric. Sessions with none of the metrics are left out.
+    """
+    if not device_ids:
+        return {}
+    values = [AnalysisResult.summary[m].as_float() for m in metrics]
+    q = (
+        select(QASession.device_id, QASession.id, QASession.created_at, *values)
+        .join(AnalysisResult, AnalysisResult.session_id == QASession.id)
+        .where(
+            QASession.device_id.in_(device_ids),
+            QASession.created_at >= since,
+            AnalysisResult.is_current == true(),
+        )
+        .order_by(QASession.created_at, QASession.id, AnalysisResult.id)
+    )
+    out: dict[int, list[dict[str, Any]]] = {d: [] for d in device_ids}
+    for device_id, session_id, at, *vals in s.execute(q):
+        present = [v for v in vals if v is not None]
+        if present:
+            out[device_id].append(
+                {"session_id": session_id, "at": at.isoformat(), "value": max(present)}
+            )
+    return out
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def _jsonable(value: Any) -> Any:
+    """``value`` with numpy scalars/arrays turned into Python ones and NaN/inf into None.
+
+    JSON has no NaN; PostgreSQL's json type rejects it. Documents store "not measured" as
+    null, as the result document's schema says.
+    """
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return _jsonable(value.tolist())
+    if isinstance(value, np.bool_):
+        return bool(value)
+    if isinstance(value, np.integer):
+        return int(value)
+    if isinstance(value, float | np.floating):
+        f = float(value)
+        return f if math.isfinite(f) else None
+    return value
