@@ -144,6 +144,7 @@ def test_listed_hosts_and_ports() -> None:
 
 
 def test_settings_read_the_host_list(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.delenv("TRACKQA_PHANTOM_HOSTS", raising=False)
     assert Settings().phantom_hosts == []  # empty by default: no network phantoms
     monkeypatch.setenv("TRACKQA_PHANTOM_HOSTS", "127.0.0.1, rig-2.local:4001")
     assert Settings().phantom_hosts == ["127.0.0.1", "rig-2.local:4001"]
