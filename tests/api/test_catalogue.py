@@ -20,21 +20,29 @@ def test_builtins_are_listed(api: Api) -> None:
     assert protos["paper-2016"]["builtin"] is True
     assert len(protos["paper-2016"]["definition"]["poses"]) == 15 + 6 + 13 * 7
     srs = api.get("/api/v1/profiles/srs", "viewer").json()
-    assert srs["version"] == 1 and srs["definition"]["translation_tolerance_mm"] == 0.5
+    # Version 2 (accuracy and precision judged apart) is current; version 1 stays for the
+    # results and sessions judged with it.
+    assert srs["version"] == 2 and srs["definition"]["translation_tolerance_mm"] == 0.5
+    assert srs["definition"]["metric"] == "accuracy"
+    v1 = api.get("/api/v1/profiles/srs/versions/1", "viewer").json()
+    assert v1["definition"]["metric"] == "rmse" and v1["builtin"] is True
 
 
 def test_new_profile_version_is_used_by_reanalysis_and_trends(api: Api, tmp_path: Path) -> None:
     srs = api.get("/api/v1/profiles/srs").json()["definition"]
-    tighter = {**srs, "translation_tolerance_mm": 0.05, "translation_action_mm": 0.08}
+    # So tight that a daily calibration's own uncertainty is a sizeable share of it: the
+    # weak-calibration refusal is switched off to test the verdict itself.
+    tighter = {**srs, "translation_tolerance_mm": 0.05, "translation_action_mm": 0.08,
+               "max_calibration_uncertainty_fraction": None}  # fmt: skip
     r = api.post("/api/v1/profiles/srs/versions", "operator", json=tighter)
     assert r.status_code == 403
     r = api.post("/api/v1/profiles/srs/versions", "physicist", json=tighter)
     assert r.status_code == 201, r.text
-    assert r.json()["version"] == 2 and r.json()["builtin"] is False
+    assert r.json()["version"] == 3 and r.json()["builtin"] is False
     versions = api.get("/api/v1/profiles/srs/versions").json()
-    assert [v["version"] for v in versions] == [1, 2]
-    assert api.get("/api/v1/profiles/srs/versions/1").json()["definition"] == srs
-    assert api.get("/api/v1/profiles/srs").json()["version"] == 2
+    assert [v["version"] for v in versions] == [1, 2, 3]
+    assert api.get("/api/v1/profiles/srs/versions/2").json()["definition"] == srs
+    assert api.get("/api/v1/profiles/srs").json()["version"] == 3
 
     # An import judged with the new version fails it; the old version is still there.
     assert cli_main(["simulate", "--tracker", "polaris-like", "--protocol", "daily-quick",
@@ -42,9 +50,9 @@ def test_new_profile_version_is_used_by_reanalysis_and_trends(api: Api, tmp_path
     dev = api.post("/api/v1/devices", "physicist", json={"name": "d", "kind": "ir"}).json()["id"]
     files = {n: (f"{n}.csv", (tmp_path / f"{n}.csv").read_bytes()) for n in ("poses", "frames")}
     sess = api.post(f"/api/v1/devices/{dev}/imports", "operator", files=files).json()
-    assert sess["profile_version"] == 2 and sess["verdict"] == "action"
+    assert sess["profile_version"] == 3 and sess["verdict"] == "action"
     doc = api.get(f"/api/v1/sessions/{sess['id']}/result").json()
-    assert doc["verdict"]["profile_version"] == 2
+    assert doc["verdict"]["profile_version"] == 3
     assert any(r["level"] == "action" for r in doc["verdict"]["reasons"])
     trend = api.get(f"/api/v1/devices/{dev}/trends?metric=max_rmse.si_mm").json()
     assert trend["tolerance"] == 0.05 and trend["action"] == 0.08

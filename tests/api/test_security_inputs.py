@@ -408,7 +408,10 @@ def test_a_bad_row_already_stored_cannot_break_a_list(world: World, db_url: str)
             text(f"UPDATE {ses_t} SET conditions = :v WHERE id = :i"),
             {"v": '{"\\udfff": "x\\ud800"}', "i": world.session},
         )
-        row = s.execute(text(f"SELECT id FROM {prof_t} ORDER BY id LIMIT 1")).scalar()
+        # the current srs version: the one /profiles lists
+        row = s.execute(
+            text(f"SELECT id FROM {prof_t} WHERE name = 'srs' ORDER BY version DESC LIMIT 1")
+        ).scalar()
         s.execute(
             text(f"UPDATE {prof_t} SET definition = :v WHERE id = :i"),
             {"v": json.dumps({**_profile(world), "name": "srs", "description": "\ud800"}),
