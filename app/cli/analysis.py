@@ -69,6 +69,10 @@ def register(sub: Any) -> None:
         metavar="F",
         help="dropout limit on availability (valid / expected frames); default: the profile's",
     )
+    a.add_argument("--pdf", metavar="FILE", help="also write the session report as a PDF")
+    a.add_argument("--site", default="", help="site named on the PDF report")
+    a.add_argument("--device", default="", help="device named on the PDF report")
+    a.add_argument("--serial", default="", help="device serial number on the PDF report")
     a.set_defaults(func=_cmd_analyze)
 
     d = sub.add_parser("demo", help="offline demonstration: simulate, analyze, print the report")
@@ -188,13 +192,31 @@ def _cmd_analyze(args: argparse.Namespace) -> int:
         state = "applied" if timing.get("applied") else "not applied"
         rel = "reliable" if timing.get("reliable") else "unreliable"
         print(f"time offset found: {found} ({rel}, {state})", file=sys.stderr)
+    if args.pdf:
+        _write_pdf(args, res)
     if args.json:
-        print(json.dumps(res.to_dict(), indent=2, allow_nan=False))
+        from app.storage.audit import document_sha256
+
+        # The same document the service stores, with the same content hash.
+        doc = res.to_dict()
+        doc["content_sha256"] = document_sha256(doc)
+        print(json.dumps(doc, indent=2, allow_nan=False))
         for w in res.warnings or []:
             print(f"warning: [{w['code']}] {w['message']}", file=sys.stderr)
     else:
         print(res.report_text(), end="")
     return 0
+
+
+def _write_pdf(args: argparse.Namespace, res: AnalysisResult) -> None:
+    from app.reports.pdf import ReportContext, write_pdf
+
+    ctx = ReportContext(site=args.site, device=args.device, serial=args.serial)
+    try:
+        write_pdf(Path(args.pdf), res.to_dict(), ctx)
+    except OSError as exc:
+        raise CliError(f"{args.pdf}: cannot write: {exc.strerror or exc}") from None
+    print(f"wrote {args.pdf}", file=sys.stderr)
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:

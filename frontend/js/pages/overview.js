@@ -1,12 +1,13 @@
 // Overview: one card per device with today's status, the last session and a sparkline.
+// One request (GET /overview) brings every card's data.
 import { get, items, qs } from "../api.js";
 import { current, errorBox, fmtTime, h, loading, localStamp, mount, plot, statusBadge } from "../ui.js";
 import { dailyStatus, sessionOperator, sessionTime, trendPoints } from "../model.js";
-
-const TRANSLATION_METRICS = ["max_rmse.lr_mm", "max_rmse.si_mm", "max_rmse.ap_mm"];
+import { reviewQueue } from "./review.js";
 
 export async function overviewPage() {
-  const devices = items(await get("devices")).filter((d) => d.active !== false);
+  const entries = items(await get(`overview${qs({ days: 30 })}`)).filter((e) => e.device.active !== false);
+  const devices = entries.map((e) => e.device);
   const rooms = [...new Set(devices.map((d) => d.room).filter(Boolean))].sort();
   const kinds = [...new Set(devices.map((d) => d.kind).filter(Boolean))].sort();
   const room = h("select", { id: "filter-room" }, h("option", { value: "" }, "All rooms"),
@@ -24,13 +25,16 @@ export async function overviewPage() {
   room.addEventListener("change", applyFilter);
   kind.addEventListener("change", applyFilter);
   grid.append(...cards);
+  const queue = h("div", { id: "review-queue-slot" });
   mount(
     h("h1", {}, "Devices"),
     h("div", { class: "panel row" }, h("label", {}, "Room", room), h("label", {}, "Kind", kind)),
     devices.length ? grid : h("p", { class: "muted" }, "No devices yet. Add one in Admin."),
+    queue,
   );
   const gen = current();
-  await Promise.all(cards.map((c, i) => fillCard(c, devices[i], gen)));
+  reviewQueue(devices).then((panel) => { if (gen === current()) queue.replaceChildren(panel); });
+  await Promise.all(cards.map((c, i) => fillCard(c, entries[i], gen)));
 }
 
 function deviceCard(d) {
@@ -46,11 +50,11 @@ function deviceCard(d) {
       h("a", { href: `#/import?device=${d.id}` }, "Import")));
 }
 
-async function fillCard(card, d, gen) {
+async function fillCard(card, entry, gen) {
   const slot = card.querySelector(".status-slot");
+  const d = entry.device;
   try {
-    const sessions = items(await get(`sessions${qs({ device_id: d.id, status: "completed", limit: 1 })}`));
-    const last = sessions[0] ?? null;
+    const last = entry.last_completed ?? null;
     const status = dailyStatus(d, last);
     if (gen !== current()) return;
     card.classList.add(status);
@@ -59,24 +63,15 @@ async function fillCard(card, d, gen) {
     card.querySelector(".last").replaceChildren(last
       ? h("span", {}, "Last: ", h("a", { href: `#/sessions/${last.id}` }, fmtTime(sessionTime(last))), ` by ${sessionOperator(last)}`)
       : "No completed session yet");
-    await sparkline(card.querySelector(".spark"), d, gen);
+    await sparkline(card.querySelector(".spark"), entry, gen);
   } catch (e) {
     if (gen === current()) slot.replaceChildren(errorBox(e));
   }
 }
 
-async function sparkline(el, d, gen) {
-  const from = new Date(Date.now() - 30 * 86400000).toISOString();
-  const series = await Promise.all(TRANSLATION_METRICS.map((m) => get(`devices/${d.id}/trends${qs({ metric: m, from })}`)));
-  // Worst of LR/SI/AP per session.
-  const worst = new Map();
-  for (const s of series) {
-    for (const p of trendPoints(s)) {
-      const prev = worst.get(p.session_id);
-      if (!prev || p.value > prev.value) worst.set(p.session_id, p);
-    }
-  }
-  const pts = [...worst.values()].sort((a, b) => new Date(a.t) - new Date(b.t));
+async function sparkline(el, entry, gen) {
+  // The server sends the worst of LR/SI/AP per session, oldest first.
+  const pts = trendPoints({ points: entry.spark ?? [] });
   if (gen !== current()) return;
   if (!pts.length) {
     el.replaceChildren(h("span", { class: "muted small" }, "No trend data"));
