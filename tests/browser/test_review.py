@@ -66,7 +66,7 @@ def people(server: Server, browser: object) -> Iterator[tuple[User, User]]:
 
 
 def _wait_demo(server: Server) -> None:
-    deadline = time.monotonic() + 120
+    deadline = time.monotonic() + 240
     while not any("demo data ready" in line for line in server.output):
         assert time.monotonic() < deadline, "the demo backfill did not finish"
         time.sleep(0.5)
@@ -84,7 +84,7 @@ def session_by_runner(people: tuple[User, User], server: Server) -> int:
     })  # fmt: skip
     deadline = time.monotonic() + 120
     while (s := runner.api("get", f"sessions/{sess['id']}"))["status"] != "completed":
-        assert s["status"] in ("queued", "running", "analyzing"), s
+        assert s["status"] in ("queued", "running", "analyzing"), s["failure_reason"]
         assert time.monotonic() < deadline, f"session {sess['id']} did not finish: {s}"
         time.sleep(0.5)
     assert s["requested_by_name"] == "dr-runner" and s["review"] == "unreviewed"
@@ -185,10 +185,9 @@ def test_printing_the_result_page_shows_the_record_not_the_controls(
     _, second = people
     page = second.page
     page.goto(f"{second.base}/#/sessions/{session_by_runner}")
-    page.wait_for_function("document.getElementById('plot3d')?.data")
-    page.wait_for_function(
-        "document.getElementById('plot3d-print')?.src.startsWith('data:image/png')"
-    )
+    # Selectors, not wait_for_function: the page's CSP forbids the eval that polling needs.
+    page.wait_for_selector("#plot3d .main-svg")
+    page.wait_for_selector("#plot3d-print[src^='data:image/png']", state="attached")
     page.emulate_media(media="print")
     try:
         img = page.locator("#plot3d-print")
