@@ -33,6 +33,7 @@ from app.api.routes import (
     devices,
     health,
     imports,
+    overview,
     phantoms,
     push,
     reviews,
@@ -61,6 +62,7 @@ _ROUTERS = (
     imports,
     push,
     trends,
+    overview,
     users,
     audit,
 )

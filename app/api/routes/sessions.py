@@ -13,7 +13,7 @@ import json
 from collections.abc import AsyncIterator, Sequence
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Query, Request
+from fastapi import APIRouter, Query, Request, Response
 from fastapi.responses import PlainTextResponse, StreamingResponse
 from sqlalchemy import select
 from sqlalchemy.orm import Session
@@ -275,18 +275,22 @@ def session_events(session_id: Id, request: Request, db: DbSession, _: Viewer) -
 # --------------------------------------------------------------------------- results
 
 
-@router.get("/{session_id}/result", summary="The current result document")
-def get_result(session_id: Id, db: DbSession, _: Viewer) -> dict[str, Any]:
+@router.get(
+    "/{session_id}/result",
+    summary="The current result document",
+    response_class=Response,
+    responses={200: {"content": {"application/json": {}}}},
+)
+def get_result(session_id: Id, db: DbSession, _: Viewer) -> Response:
     """The same JSON document as ``trackqa analyze --json``."""
-    sess = get_session_or_404(db, session_id)
-    res = repo.current_result(db, session_id)
-    if res is None:
+    # The stored JSON text as it is: decoding and re-encoding ~100 kB is not needed.
+    document = repo.current_document_json(db, session_id)
+    if document is None:
+        sess = get_session_or_404(db, session_id)
         raise ApiError(
             404, f"session {session_id} has no result yet (status {sess.status})", "no_result"
         )
-    # The document carries its content hash (results older than the hash got it stored
-    # beside the document, computed over the document as it was).
-    return {**res.document, "content_sha256": res.content_sha256}
+    return Response(document, media_type="application/json")
 
 
 @router.get(
