@@ -226,7 +226,7 @@ async def _subscription(session_id: Id, request: Request, _: Viewer) -> AsyncIte
     "/{session_id}/events",
     summary="Server-Sent Events of progress, ending with the final status",
     response_class=EventSourceResponse,
-    responses={200: {"content": {"text/event-stream": {}}}, **errors(503)},
+    responses={**errors(503)},
 )
 async def session_events(
     session_id: Id, request: Request, sub: Annotated[Any, Depends(_subscription)]
