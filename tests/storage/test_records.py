@@ -141,7 +141,7 @@ ATTACKS_SQLITE = [
 ATTACKS_POSTGRES = [
     ("TRUNCATE audit_events", "audit_events rows are never truncated"),
     ("TRUNCATE pose_blocks", "pose_blocks rows are never truncated"),
-    ("TRUNCATE result_poses, analysis_results", "rows are never truncated"),
+    ("TRUNCATE result_poses, analysis_results CASCADE", "rows are never truncated"),
     ("TRUNCATE qa_sessions CASCADE", "rows are never truncated"),
     ("INSERT INTO audit_events (id, at, action, entity, detail, hash) VALUES "
      "(1, now(), 'x', 'user', '{}', 'x') ON CONFLICT (id) DO UPDATE SET action = 'forged'",
