@@ -154,19 +154,21 @@ def test_the_overview_loads_with_at_most_three_api_requests(dash: Dashboard) -> 
     devices = wait_for_demo(dash)
     dash.goto("/")
     page = dash.page
+    page.wait_for_load_state("networkidle")
     first = len(dash.requests)
     page.reload()
-    page.wait_for_function(
-        "document.querySelectorAll('#device-cards .card').length > 0 && "
-        "[...document.querySelectorAll('#device-cards .card')].every(c => c.dataset.status) && "
-        "[...document.querySelectorAll('.spark')].every(s => s.querySelector('.main-svg'))"
-    )
+    # Locators, not a JavaScript predicate: the page's CSP forbids eval.
+    expect(page.locator("#device-cards .card[data-status]")).to_have_count(len(devices))
     page.wait_for_load_state("networkidle")
-    api = [u for u in dash.requests[first:] if "/api/v1/" in urlsplit(u).path]
+    api = [urlsplit(u).path for u in dash.requests[first:] if "/api/v1/" in urlsplit(u).path]
+    # From the reloaded page's first request on (a late answer of the page before may
+    # precede it); the app shell's own requests (who is signed in, user names) aside.
+    api = api[api.index("/api/v1/auth/me") :]
+    page_requests = [p for p in api if p not in ("/api/v1/auth/me", "/api/v1/users")]
     assert page.locator("#device-cards .card").count() == len(devices)
     assert len(devices) >= 3, "the check means little with fewer devices"
-    assert 1 <= len(api) <= 3, api
-    assert sum("/api/v1/overview" in u for u in api) == 1, api
+    assert 1 <= len(page_requests) <= 3, api
+    assert page_requests.count("/api/v1/overview") == 1, api
 
 
 @pytest.fixture(scope="module")
