@@ -253,6 +253,8 @@ class PhantomIn(Strict):
     port_url: UrlText = Field(description="sim://, /dev/ttyUSB0, socket://host:port")
     geometry: FreeObject | None = None
     active: StrictBool = True
+    #: ``agent``: a room agent beside the phantom runs its sessions (``trackqa agent``)
+    attachment: Literal["server", "agent"] = "server"
 
 
 class PhantomPatch(Patch):
@@ -262,6 +264,7 @@ class PhantomPatch(Patch):
     port_url: UrlText | None = None
     geometry: FreeObject | None = None
     active: StrictBool | None = None
+    attachment: Literal["server", "agent"] | None = None
 
 
 class PhantomOut(Out):
@@ -272,6 +275,8 @@ class PhantomOut(Out):
     geometry: dict[str, Any] | None
     active: bool
     created_at: dt.datetime
+    attachment: str = "server"
+    agent_seen_at: dt.datetime | None = None
 
 
 # --------------------------------------------------------------------------- protocols, profiles

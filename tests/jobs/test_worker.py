@@ -20,6 +20,7 @@ from app.core.analysis import TrackingQA
 from app.core.protocols import get_protocol
 from app.core.simulator import TRACKER_PRESETS, simulate_session
 from app.jobs.worker import PhantomBusyError, SessionWorker, import_session
+from app.storage import leases
 from app.storage import repository as repo
 from app.storage.audit import document_sha256
 from app.storage.db import Database
@@ -189,7 +190,7 @@ _VICTIM = textwrap.dedent(
     from app.jobs.worker import SessionWorker
     from app.storage.db import Database
     db = Database(sys.argv[1])
-    w = SessionWorker(db, sim_speed=20.0)
+    w = SessionWorker(db, sim_speed=20.0, lease_ttl_s=3.0, heartbeat_s=0.2)
     w.start()
     sess = w.start_acquisition(device_id=int(sys.argv[2]), phantom_id=int(sys.argv[3]),
                                protocol_name="daily-quick")
@@ -229,10 +230,17 @@ def test_a_killed_server_leaves_interrupted_sessions_with_their_data(db: Databas
     assert _status(db, sid).status == "running"
     n_blocks = _blocks(db, sid)
 
-    worker = SessionWorker(db, sim_speed=math.inf)
+    worker = SessionWorker(db, sim_speed=math.inf, lease_ttl_s=1.0, heartbeat_s=0.2)
     recovered = worker.start()
     try:
-        assert sorted(recovered) == sorted([sid, queued_id])
+        # The victim's lease (3 s) has not expired yet: only the session no lease covers is
+        # recovered at once; the victim's follows when its lease runs out.
+        assert recovered == [queued_id]
+        assert _status(db, sid).status == "running"
+        deadline = time.monotonic() + 15
+        while _status(db, sid).status == "running":
+            assert time.monotonic() < deadline, "the expired lease was never reaped"
+            time.sleep(0.1)
         row = _status(db, sid)
         assert row.status == "interrupted" and "server stopped while the session was running" in (
             row.failure_reason or ""
@@ -304,7 +312,8 @@ def test_import_analyses_like_the_cli_and_is_idempotent(db: Database) -> None:
     expected["content_sha256"] = document_sha256(expected)
     with db.session() as s:
         res = repo.current_result(s, first.session_id)
-        assert res.document == expected  # exactly what `trackqa analyze --json` prints
+        # exactly what `trackqa analyze --json` prints, plus the stored content hash
+        assert {k: v for k, v in res.document.items() if k != "content_sha256"} == expected
         sess = repo.get(s, QASession, first.session_id)
         assert sess.source == "import" and sess.protocol_name == "daily-quick"
         _, frames = repo.load_raw(s, first.session_id)
@@ -379,8 +388,9 @@ def test_submit_a_created_session_then_reanalyze(db: Database, worker: SessionWo
 
     # a second queued session for a phantom that is in use is refused and marked failed
     busy, blocker = queued(), queued()
-    with db.transaction() as s:
-        repo.set_status(s, blocker, "running")  # as if another process were running it
+    with db.transaction() as s:  # as if another process were running it
+        repo.set_status(s, blocker, "running")
+        assert leases.acquire(s, session_id=blocker, phantom_id=pid, owner="elsewhere:1")
     with pytest.raises(PhantomBusyError):
         worker.submit_acquisition(busy)
     row = _status(db, busy)

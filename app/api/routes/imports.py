@@ -141,8 +141,6 @@ async def import_session(
     conditions: Annotated[str | None, Form()] = None,
     idempotency_key: Annotated[str | None, Header(alias="Idempotency-Key")] = None,
 ) -> Any:
-    from starlette.concurrency import run_in_threadpool
-
     fmt = format.strip().lower()
     if fmt not in FORMATS:
         raise ApiError(422, f"unknown format {format[:20]!r}; expected one of {', '.join(FORMATS)}")
@@ -153,7 +151,8 @@ async def import_session(
     # The project's frames.csv is parsed from the spooled upload a chunk at a time; the
     # other formats are read whole (within the upload limit).
     frames_raw: bytes | BinaryIO = frames.file if fmt == "trackqa" else await frames.read()
-    return await run_in_threadpool(
+    return await _limited(
+        request,
         _import,
         request,
         user,
@@ -173,6 +172,16 @@ async def import_session(
             "conditions": _conditions(conditions),
         },
     )
+
+
+async def _limited(request: Request, fn: Any, *args: Any) -> Any:
+    """``fn(*args)`` in a thread, at most ``analysis_concurrency`` at once per process: the
+    imports waiting their turn hold neither a thread nor a database connection, so the
+    rest of the API (``/health`` included) keeps answering."""
+    import anyio.to_thread
+
+    limiter = getattr(request.app.state, "analysis_limiter", None)
+    return await anyio.to_thread.run_sync(partial(fn, *args), limiter=limiter)
 
 
 def _parse(
