@@ -6,7 +6,7 @@ per phantom (unique ``phantom_id``), plus an abort request its owner polls for.
 processes (pruned after minutes; not part of the record).
 
 Revision ID: 0003
-Revises: 0005
+Revises: 0002
 Create Date: 2026-12-16 08:21:21.921791
 """
 
@@ -18,7 +18,7 @@ import sqlalchemy as sa
 from alembic import op
 
 revision: str = "0003"
-down_revision: str | None = "0005"
+down_revision: str | None = "0002"
 branch_labels: str | Sequence[str] | None = None
 depends_on: str | Sequence[str] | None = None
 
