@@ -598,7 +598,14 @@ def test_a_viewer_signs_in_with_a_token_and_is_refused_with_messages(
 
 def test_no_request_leaves_the_server(dash: Dashboard) -> None:
     assert dash.requests, "no requests were recorded"
-    foreign = [u for u in dash.requests if urlsplit(u).netloc != dash.server.netloc]
+
+    # blob: and data: URLs are made in the page (Plotly's images); a blob names its origin.
+    def origin(u: str) -> str:
+        return urlsplit(u.removeprefix("blob:")).netloc
+
+    foreign = [
+        u for u in dash.requests if not u.startswith("data:") and origin(u) != dash.server.netloc
+    ]
     assert not foreign, f"requests to other hosts: {foreign[:5]}"
     assert any(u.endswith("/vendor/plotly.min.js") for u in dash.requests)
     # The tests provoke some HTTP errors on purpose (404, 422); the browser logs those. Any
