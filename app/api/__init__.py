@@ -28,6 +28,7 @@ from app.api.errors import BodySizeLimitMiddleware, install_error_handlers
 from app.api.frontend import mount_frontend
 from app.api.openapi import install_openapi
 from app.api.routes import (
+    agent,
     audit,
     auth,
     catalogue,
@@ -66,6 +67,7 @@ _ROUTERS = (
     overview,
     users,
     audit,
+    agent,
 )
 
 

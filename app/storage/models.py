@@ -49,6 +49,8 @@ SIX_AXES: tuple[str, ...] = ("lr_mm", "si_mm", "ap_mm", "pitch_deg", "roll_deg",
 DEVICE_KINDS = ("ir", "surface")
 ROLES = ("viewer", "operator", "physicist", "admin")
 TOKEN_KINDS = ("api", "login", "cookie")
+#: Who runs a phantom's sessions: the server's own worker, or a room agent beside it.
+PHANTOM_ATTACHMENTS = ("server", "agent")
 SESSION_STATUSES = (
     "queued",
     "running",
@@ -159,6 +161,10 @@ class ApiToken(Base):
     last_used_at: Mapped[dt.datetime | None]
     revoked_at: Mapped[dt.datetime | None]
     one_time: Mapped[bool] = mapped_column(Boolean, default=False)
+    #: Set for a room agent's token: it may use the agent endpoints for this phantom only.
+    phantom_id: Mapped[int | None] = mapped_column(
+        ForeignKey("phantoms.id", ondelete="CASCADE"), index=True
+    )
 
     user: Mapped[User] = relationship(back_populates="tokens")
 
@@ -198,6 +204,11 @@ class Phantom(Base):
     geometry: Mapped[dict[str, Any] | None]
     active: Mapped[bool] = mapped_column(Boolean, default=True)
     created_at: Mapped[dt.datetime] = _created()
+    #: ``server``: this server's worker drives ``port_url``; ``agent``: a room agent
+    #: claims the phantom's sessions over the API (its ``port_url`` is informative only).
+    attachment: Mapped[str] = mapped_column(String(10), default="server", server_default="server")
+    #: The last time the room agent was heard from (a claim poll or a heartbeat).
+    agent_seen_at: Mapped[dt.datetime | None]
 
 
 class _VersionedDefinition:
@@ -395,6 +406,46 @@ class ResultPose(Base):
     result: Mapped[AnalysisResult] = relationship(back_populates="poses")
 
 
+# --------------------------------------------------------------------------- reviews
+
+
+class ResultReview(Base):
+    """One review record of one result: a sign-off (approve/reject) or a later comment.
+
+    Append-only (ORM and triggers). A result has at most one sign-off (a partial unique
+    index); after it the result is locked and only ``comment`` records are added. A
+    re-analysis makes a new result, which starts unreviewed. ``result_sha256`` is the
+    content hash of the document that was signed, so the sign-off names what it covers.
+    """
+
+    __tablename__ = "result_reviews"
+    __table_args__ = (
+        Index("ix_result_reviews_session", "session_id"),
+        Index(
+            "ux_result_reviews_one_signoff",
+            "result_id",
+            unique=True,
+            sqlite_where=text("decision IN ('approve', 'reject')"),
+            postgresql_where=text("decision IN ('approve', 'reject')"),
+        ),
+    )
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    # No ON DELETE action: a reviewed result and a reviewer stay (records are kept).
+    result_id: Mapped[int] = mapped_column(ForeignKey("analysis_results.id"), index=True)
+    session_id: Mapped[int] = mapped_column(ForeignKey("qa_sessions.id"))
+    user_id: Mapped[int] = mapped_column(ForeignKey("users.id"))
+    #: the reviewer's name and role when they signed (users may change later)
+    user_name: Mapped[str] = mapped_column(String(100))
+    user_role: Mapped[str] = mapped_column(String(20))
+    decision: Mapped[str] = mapped_column(String(10))  # approve | reject | comment
+    comment: Mapped[str] = mapped_column(Text, default="")
+    #: the reviewer ran the session or produced the result (allowed by may_approve_own)
+    own_work: Mapped[bool] = mapped_column(Boolean, default=False)
+    result_sha256: Mapped[str | None] = mapped_column(String(64))
+    at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+
+
 # --------------------------------------------------------------------------- coordination
 
 
@@ -444,46 +495,6 @@ class SessionEvent(Base):
     origin: Mapped[str] = mapped_column(String(200))
     at: Mapped[dt.datetime] = mapped_column(default=utcnow, index=True)
     event: Mapped[dict[str, Any]]
-
-
-# --------------------------------------------------------------------------- reviews
-
-
-class ResultReview(Base):
-    """One review record of one result: a sign-off (approve/reject) or a later comment.
-
-    Append-only (ORM and triggers). A result has at most one sign-off (a partial unique
-    index); after it the result is locked and only ``comment`` records are added. A
-    re-analysis makes a new result, which starts unreviewed. ``result_sha256`` is the
-    content hash of the document that was signed, so the sign-off names what it covers.
-    """
-
-    __tablename__ = "result_reviews"
-    __table_args__ = (
-        Index("ix_result_reviews_session", "session_id"),
-        Index(
-            "ux_result_reviews_one_signoff",
-            "result_id",
-            unique=True,
-            sqlite_where=text("decision IN ('approve', 'reject')"),
-            postgresql_where=text("decision IN ('approve', 'reject')"),
-        ),
-    )
-
-    id: Mapped[int] = mapped_column(primary_key=True)
-    # No ON DELETE action: a reviewed result and a reviewer stay (records are kept).
-    result_id: Mapped[int] = mapped_column(ForeignKey("analysis_results.id"), index=True)
-    session_id: Mapped[int] = mapped_column(ForeignKey("qa_sessions.id"))
-    user_id: Mapped[int] = mapped_column(ForeignKey("users.id"))
-    #: the reviewer's name and role when they signed (users may change later)
-    user_name: Mapped[str] = mapped_column(String(100))
-    user_role: Mapped[str] = mapped_column(String(20))
-    decision: Mapped[str] = mapped_column(String(10))  # approve | reject | comment
-    comment: Mapped[str] = mapped_column(Text, default="")
-    #: the reviewer ran the session or produced the result (allowed by may_approve_own)
-    own_work: Mapped[bool] = mapped_column(Boolean, default=False)
-    result_sha256: Mapped[str | None] = mapped_column(String(64))
-    at: Mapped[dt.datetime] = mapped_column(default=utcnow)
 
 
 # --------------------------------------------------------------------------- audit

@@ -154,19 +154,21 @@ def test_the_overview_loads_with_at_most_three_api_requests(dash: Dashboard) -> 
     devices = wait_for_demo(dash)
     dash.goto("/")
     page = dash.page
+    page.wait_for_load_state("networkidle")
     first = len(dash.requests)
     page.reload()
-    page.wait_for_function(
-        "document.querySelectorAll('#device-cards .card').length > 0 && "
-        "[...document.querySelectorAll('#device-cards .card')].every(c => c.dataset.status) && "
-        "[...document.querySelectorAll('.spark')].every(s => s.querySelector('.main-svg'))"
-    )
+    # Locators, not a JavaScript predicate: the page's CSP forbids eval.
+    expect(page.locator("#device-cards .card[data-status]")).to_have_count(len(devices))
     page.wait_for_load_state("networkidle")
-    api = [u for u in dash.requests[first:] if "/api/v1/" in urlsplit(u).path]
+    api = [urlsplit(u).path for u in dash.requests[first:] if "/api/v1/" in urlsplit(u).path]
+    # From the reloaded page's first request on (a late answer of the page before may
+    # precede it); the app shell's own requests (who is signed in, user names) aside.
+    api = api[api.index("/api/v1/auth/me") :]
+    page_requests = [p for p in api if p not in ("/api/v1/auth/me", "/api/v1/users")]
     assert page.locator("#device-cards .card").count() == len(devices)
     assert len(devices) >= 3, "the check means little with fewer devices"
-    assert 1 <= len(api) <= 3, api
-    assert sum("/api/v1/overview" in u for u in api) == 1, api
+    assert 1 <= len(page_requests) <= 3, api
+    assert page_requests.count("/api/v1/overview") == 1, api
 
 
 @pytest.fixture(scope="module")
@@ -596,7 +598,14 @@ def test_a_viewer_signs_in_with_a_token_and_is_refused_with_messages(
 
 def test_no_request_leaves_the_server(dash: Dashboard) -> None:
     assert dash.requests, "no requests were recorded"
-    foreign = [u for u in dash.requests if urlsplit(u).netloc != dash.server.netloc]
+
+    # blob: and data: URLs are made in the page (Plotly's images); a blob names its origin.
+    def origin(u: str) -> str:
+        return urlsplit(u.removeprefix("blob:")).netloc
+
+    foreign = [
+        u for u in dash.requests if not u.startswith("data:") and origin(u) != dash.server.netloc
+    ]
     assert not foreign, f"requests to other hosts: {foreign[:5]}"
     assert any(u.endswith("/vendor/plotly.min.js") for u in dash.requests)
     # The tests provoke some HTTP errors on purpose (404, 422); the browser logs those. Any
@@ -604,3 +613,21 @@ def test_no_request_leaves_the_server(dash: Dashboard) -> None:
     http = "Failed to load resource: the server responded with a status of"
     scripted = [e for e in dash.console_errors if not e.startswith(http)]
     assert not scripted, scripted
+
+
+def test_admin_shows_who_runs_each_phantom_and_when_its_agent_was_heard(dash: Dashboard) -> None:
+    dash.goto("/admin")
+    page = dash.page
+    page.wait_for_selector("#admin-phantoms table")
+    form = page.locator("#admin-phantoms form")
+    form.locator("input[name='name']").fill("zz-room-agent")
+    form.locator("input[name='port_url']").fill("/dev/ttyUSB0")
+    form.locator("select[name='attachment']").select_option("agent")
+    form.locator("button[type='submit']").click()
+    row = page.locator("#admin-phantoms tr", has_text="zz-room-agent")
+    expect(row).to_contain_text("room agent", timeout=30_000)
+    expect(row).to_contain_text("never")  # no agent has called in yet
+    demo = _items(dash.api("phantoms"))[0]
+    assert demo["attachment"] == "server"
+    demo_row = page.locator("#admin-phantoms tr", has_text=demo["name"])
+    assert demo_row.locator("[data-attachment='server']").count() == 1

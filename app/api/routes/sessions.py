@@ -110,14 +110,22 @@ def create_session(body: SessionCreate, request: Request, db: DbSession, user: O
     phantom = db.get(Phantom, body.phantom_id)
     if phantom is None:
         raise ApiError(422, f"phantom {body.phantom_id} does not exist", "validation_error")
-    # Checked again: the allow-list may have shrunk since the phantom was registered.
+    # Checked again: the allow-list may have shrunk since the phantom was registered. An
+    # agent-attached phantom's port is opened by its agent, under the agent's allow-list.
     from app.api.routes.phantoms import check_port_url
 
-    check_port_url(request, phantom.port_url, f"phantom {phantom.id} port_url")
+    if phantom.attachment != "agent":
+        check_port_url(request, phantom.port_url, f"phantom {phantom.id} port_url")
     worker = _worker(request)
+    if phantom.attachment == "agent":  # queued for the phantom's room agent to claim
+        from app.api.routes.agent import agent_sessions
+
+        start = agent_sessions(request).queue
+    else:
+        start = worker.start_acquisition
     db.commit()  # the connection goes back to the pool while the worker uses its own
     try:
-        sess = worker.start_acquisition(
+        sess = start(
             device_id=body.device_id,
             phantom_id=body.phantom_id,
             protocol_name=body.protocol,
