@@ -524,8 +524,8 @@ def test_a_profile_edit_stores_a_new_version(dash: Dashboard) -> None:
     new = dash.api("profiles/conventional")
     assert new["version"] == old["version"] + 1
     assert new["definition"]["translation_tolerance_mm"] == 0.8
-    versions = dash.api("profiles/conventional/versions")
-    assert versions[0]["definition"] == old["definition"]  # the old version is untouched
+    versions = {v["version"]: v for v in dash.api("profiles/conventional/versions")}
+    assert versions[old["version"]]["definition"] == old["definition"]  # the old one is untouched
 
 
 def test_pages_are_keyboard_reachable(dash: Dashboard) -> None:
