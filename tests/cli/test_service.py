@@ -205,7 +205,13 @@ def test_a_killed_server_leaves_an_interrupted_session_with_its_data(tmp_path: P
         admin = _trackqa("user", "add", "later", "--role", "viewer", "--db", db_url)
         token = admin.stdout.strip().splitlines()[-1]
         h = {"Authorization": f"Bearer {token}"}
-        got = c.get(f"/api/v1/sessions/{sess['id']}", headers=h).json()
+        # The dead server's lease (5 s by default) must run out before its session is
+        # declared interrupted: a live owner in another process would still be renewing it.
+        deadline = time.monotonic() + 30.0
+        while (got := c.get(f"/api/v1/sessions/{sess['id']}", headers=h).json())[
+            "status"
+        ] == "running" and time.monotonic() < deadline:
+            time.sleep(0.2)
         assert got["status"] == "interrupted", got
         poses = c.get(f"/api/v1/sessions/{sess['id']}/poses.csv", headers=h).text.splitlines()
         assert poses[1].startswith("CT01,")
