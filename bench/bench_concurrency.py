@@ -151,9 +151,9 @@ def _frames_complete(url: str, session_id: int) -> tuple[int, bool]:
 def _engine_url(engine: str, tmp: Path) -> tuple[str, Any]:
     if engine == "sqlite":
         return f"sqlite:///{tmp / 'bench.db'}", None
-    from tests.conftest import _start_postgres
+    from tests.pgserver import start_postgres
 
-    server = _start_postgres()
+    server = start_postgres()
     server.admin_execute("CREATE DATABASE trackqa_bench")
     return server.url("trackqa_bench"), server
 
@@ -217,7 +217,7 @@ def run() -> dict[str, Any]:
                     table += _measure(engine, workers, url, seeded, baseline)
             finally:
                 if pg is not None:
-                    from tests.conftest import _stop_postgres
+                    from tests.pgserver import stop_postgres
 
-                    _stop_postgres(pg)
+                    stop_postgres(pg)
     return {"cells": table}
