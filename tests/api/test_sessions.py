@@ -51,7 +51,9 @@ def test_full_simulated_session_over_http(api_worker: Api) -> None:
     api = api_worker
     dev, ph = _setup(api)
     sess = _start(api, dev, ph, conditions={"room_lights": "on"})
-    assert sess["status"] == "queued" and sess["requested_by_id"] == api.users["operator"]
+    # The worker may pick the session up before the answer is written: not yet final.
+    assert sess["status"] in ("queued", "running")
+    assert sess["requested_by_id"] == api.users["operator"]
     assert sess["requested_by_name"] == "operator-user"
 
     events = list(_events(api, sess["id"]))
