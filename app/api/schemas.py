@@ -121,6 +121,8 @@ FreeObject = Annotated[dict[str, Any], AfterValidator(_bounded_object)]
 #: Ids and offsets fit every engine's INTEGER column: SQLite's is 64-bit, PostgreSQL's is
 #: 32-bit, and a larger number in a query is an overflow (a 500), not a miss.
 MAX_ID = 2**31 - 1
+#: The most rows one page of a list returns.
+MAX_LIMIT = 500
 Id = Annotated[int, Field(ge=1, le=MAX_ID, description="a row id")]
 Offset = Annotated[int, Field(ge=0, le=MAX_ID, description="rows to skip")]
 Version = Annotated[int, Field(ge=1, le=MAX_ID)]
@@ -467,13 +469,41 @@ class AuditOut(Out):
     detail: dict[str, Any]
 
 
+Password = Annotated[
+    str, StringConstraints(min_length=1, max_length=200), AfterValidator(check_text), _TEXT_SCHEMA
+]
+
+
 class LoginIn(Strict):
-    token: Annotated[
-        str,
-        StringConstraints(min_length=1, max_length=200),
-        AfterValidator(check_text),
-        _TEXT_SCHEMA,
-    ]
+    """Either ``token`` (a one-time login link's or an API token), or ``username`` and
+    ``password``."""
+
+    token: (
+        Annotated[
+            str,
+            StringConstraints(min_length=1, max_length=200),
+            AfterValidator(check_text),
+            _TEXT_SCHEMA,
+        ]
+        | None
+    ) = None
+    username: Name | None = None
+    password: Password | None = None
+
+    @model_validator(mode="after")
+    def _one_way(self) -> LoginIn:
+        by_password = self.username is not None or self.password is not None
+        if self.token is not None and by_password:
+            raise ValueError("send either a token, or a user name and password, not both")
+        if self.token is None and (self.username is None or self.password is None):
+            raise ValueError("send a token, or a user name and a password")
+        return self
+
+
+class PasswordIn(Strict):
+    """A new password (10 to 200 characters); ``null`` removes password sign-in."""
+
+    password: Password | None
 
 
 class MeOut(BaseModel):

@@ -54,6 +54,15 @@ def register(subparsers: Any) -> None:
     add.add_argument("--token-name", default="cli", help="label of the first token")
     _db_option(add)
     add.set_defaults(func=_user_add)
+    pw = user_sub.add_parser(
+        "set-password",
+        help="set a user's sign-in password (asked twice, or one line from --stdin)",
+    )
+    pw.add_argument("name")
+    pw.add_argument("--stdin", action="store_true", help="read the password from standard input")
+    pw.add_argument("--clear", action="store_true", help="remove the password (tokens only)")
+    _db_option(pw)
+    pw.set_defaults(func=_user_set_password)
     lst = user_sub.add_parser("list", help="list users and their live tokens")
     _db_option(lst)
     lst.set_defaults(func=_user_list)
@@ -279,6 +288,42 @@ def _user_add(args: argparse.Namespace) -> int:
         s.commit()
         print(f"created {args.role} {name!r} (id {user.id}); API token:", file=sys.stderr)
         print(secret, flush=True)
+        return 0
+
+    return _with_db(args, run)
+
+
+def _read_password(args: argparse.Namespace) -> str | None:
+    if args.clear:
+        return None
+    if args.stdin:
+        return sys.stdin.readline().rstrip("\r\n")
+    import getpass
+
+    first = getpass.getpass("New password: ")
+    if getpass.getpass("Again: ") != first:
+        raise CliError("the two passwords differ")
+    return first
+
+
+def _user_set_password(args: argparse.Namespace) -> int:
+    from app.storage import repository as repo
+    from app.storage import users as store
+
+    password = _read_password(args)
+
+    def run(s: Any) -> int:
+        user = store.find_user(s, args.name)
+        if user is None:
+            raise CliError(f"no user named {args.name!r}")
+        try:
+            store.set_password(s, user, password, by_id=None)
+        except repo.InvalidError as exc:
+            raise CliError(str(exc)) from None
+        store.revoke_cookies(s, user)
+        s.commit()
+        done = "removed the password of" if password is None else "set the password of"
+        print(f"{done} {user.name!r}; their browser sessions have ended", file=sys.stderr)
         return 0
 
     return _with_db(args, run)

@@ -142,7 +142,24 @@ class User(Base):
         Boolean, default=False, server_default=text("false")
     )
 
+    #: An argon2id hash (``$argon2id$...``) for signing in with a password; None: tokens only.
+    password_hash: Mapped[str | None] = mapped_column(String(200))
+    password_changed_at: Mapped[dt.datetime | None]
+
     tokens: Mapped[list[ApiToken]] = relationship(back_populates="user")
+
+
+class LoginAttempt(Base):
+    """One password sign-in attempt. Failures within a window are counted from this table,
+    so the rate limit holds across every worker process (app/storage/users.py)."""
+
+    __tablename__ = "login_attempts"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    username: Mapped[str] = mapped_column(String(100), index=True)
+    client: Mapped[str | None] = mapped_column(String(64), index=True)
+    at: Mapped[dt.datetime] = mapped_column(default=utcnow, index=True)
+    success: Mapped[bool] = mapped_column(Boolean, default=False)
 
 
 class ApiToken(Base):

@@ -106,10 +106,20 @@ def list_audit(
     entity: str | None = None,
     entity_id: object | None = None,
     user_id: int | None = None,
+    action: str | None = None,
+    since: dt.datetime | None = None,
+    until: dt.datetime | None = None,
     limit: int = 100,
     offset: int = 0,
 ) -> Page:
+    """Audit events, newest first; ``since`` inclusive, ``until`` exclusive."""
     q = select(AuditEvent)
+    if action is not None:
+        q = q.where(AuditEvent.action == action)
+    if since is not None:
+        q = q.where(AuditEvent.at >= since)
+    if until is not None:
+        q = q.where(AuditEvent.at < until)
     if entity is not None:
         q = q.where(AuditEvent.entity == entity)
     if entity_id is not None:

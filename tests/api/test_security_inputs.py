@@ -101,7 +101,7 @@ def _import(w: World, *, poses: bytes | None = None, **fields: bytes) -> httpx.R
 @pytest.fixture
 def world(api: Api, recorded: Path) -> World:
     dev = api.post(
-        "/api/v1/devices", json={"name": "base", "kind": "ir", "tracker_source": "sim:x"}
+        "/api/v1/devices", json={"name": "base", "kind": "ir", "tracker_source": "sim:polaris-like"}
     )
     ph = api.post("/api/v1/phantoms", json={"name": "base", "port_url": "sim://"})
     assert dev.status_code == 201 and ph.status_code == 201

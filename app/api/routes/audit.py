@@ -2,15 +2,13 @@
 
 from __future__ import annotations
 
-from typing import Annotated, Any
+from typing import Annotated
 
 from fastapi import APIRouter, Query
-from sqlalchemy import select
 
 from app.api.deps import DbSession, Physicist
-from app.api.routes._crud import MAX_LIMIT, paginate
-from app.api.schemas import AuditOut, Id, Offset, Page, SafeText, Timestamp
-from app.storage.models import AuditEvent
+from app.api.schemas import MAX_LIMIT, AuditOut, Id, Offset, Page, SafeText, Timestamp
+from app.storage import repository as repo
 
 router = APIRouter(tags=["audit"])
 
@@ -27,18 +25,8 @@ def list_audit(
     to: Timestamp | None = None,
     limit: int = Query(default=100, ge=1, le=MAX_LIMIT),
     offset: Offset = 0,
-) -> dict[str, Any]:
-    q = select(AuditEvent).order_by(AuditEvent.id.desc())
-    if user_id is not None:
-        q = q.where(AuditEvent.user_id == user_id)
-    if action is not None:
-        q = q.where(AuditEvent.action == action)
-    if entity is not None:
-        q = q.where(AuditEvent.entity == entity)
-    if entity_id is not None:
-        q = q.where(AuditEvent.entity_id == entity_id)
-    if from_ is not None:
-        q = q.where(AuditEvent.at >= from_)
-    if to is not None:
-        q = q.where(AuditEvent.at < to)
-    return paginate(db, q, limit, offset)
+) -> repo.Page:
+    return repo.list_audit(
+        db, user_id=user_id, action=action, entity=entity, entity_id=entity_id,
+        since=from_, until=to, limit=limit, offset=offset,
+    )  # fmt: skip

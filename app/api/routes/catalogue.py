@@ -9,22 +9,20 @@ Definitions are validated by the core's ``from_dict`` and stored as its ``to_dic
 from __future__ import annotations
 
 import json
-from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Body
-from sqlalchemy import select
+from fastapi import APIRouter, Body, Query
 from sqlalchemy.orm import Session
 
 from app.api.deps import DbSession, Physicist, Viewer
 from app.api.errors import ApiError
 from app.api.openapi import errors
-from app.api.routes._crud import commit_or_409
-from app.api.schemas import NAME_PATTERN, NameParam, Version, VersionedOut, _finite_json
+from app.api.schemas import NAME_PATTERN, Id, NameParam, Version, VersionedOut, _finite_json
+from app.api.validation import check_protocol_reach
+from app.storage import catalogue
 from app.storage import repository as repo
-from app.storage.audit import audit
-from app.storage.models import ProfileVersion, ProtocolVersion
+from app.storage.models import Phantom, ProfileVersion, ProtocolVersion
 
 router = APIRouter(tags=["protocols and profiles"])
 #: A protocol of a thousand poses is about 100 kB.
@@ -52,11 +50,9 @@ DefinitionBody = Annotated[
 class Kind:
     what: str
     model: type[ProtocolVersion] | type[ProfileVersion]
-    add: Callable[..., Any]
 
     def rows(self, db: Session, name: str) -> list[Any]:
-        q = select(self.model).where(self.model.name == name).order_by(self.model.version)
-        return list(db.scalars(q))
+        return catalogue.versions(db, self.model, name)
 
     def get(self, db: Session, name: str, version: int | None = None) -> Any:
         rows = self.rows(db, name)
@@ -69,18 +65,25 @@ class Kind:
                 return r
         raise ApiError(404, f"{self.what} {name!r} has no version {version}", "not_found")
 
-    def store(self, db: Session, user: Any, body: dict[str, Any]) -> Any:
-        try:
-            row = self.add(db, body, user_id=user.id)
-        except repo.InvalidError as exc:
-            raise ApiError(422, f"invalid {self.what}: {exc}", "validation_error") from None
-        audit(db, f"{self.what}.create", self.what, f"{row.name}@{row.version}", user_id=user.id)
-        commit_or_409(db, f"{self.what} {row.name!r} version {row.version}")
+    def store(self, db: Session, user: Any, body: dict[str, Any], phantom_id: int | None) -> Any:
+        if self.model is ProtocolVersion:
+            # Poses the phantom cannot reach are refused now, not at the first run.
+            ph = repo.get(db, Phantom, phantom_id) if phantom_id is not None else None
+            check_protocol_reach(
+                body, ph.geometry if ph else None, ph.name if ph else "default hexapod"
+            )
+        elif phantom_id is not None:
+            raise ApiError(422, "phantom_id applies to protocols only", "validation_error")
+        row = catalogue.add_version(db, self.model, body, user_id=user.id)
+        db.commit()
         return row
 
 
-PROTOCOLS = Kind("protocol", ProtocolVersion, repo.add_protocol_version)
-PROFILES = Kind("profile", ProfileVersion, repo.add_profile_version)
+PROTOCOLS = Kind("protocol", ProtocolVersion)
+PROFILES = Kind("profile", ProfileVersion)
+#: ``?phantom_id=``: check a protocol's poses against that phantom's strut stroke (without
+#: it, against the default hexapod geometry that phantoms without a geometry use).
+PhantomIdParam = Annotated[Id | None, Query(description="protocols: check reach on this phantom")]
 
 
 def _definition(body: Any) -> dict[str, Any]:
@@ -134,8 +137,11 @@ def _routes(kind: Kind, plural: str) -> None:
         name=f"create_{kind.what}",
         responses=errors(409),
     )
-    def create(db: DbSession, user: Physicist, body: DefinitionBody) -> Any:
-        """A new one, stored as version 1 (409 if the name exists)."""
+    def create(
+        db: DbSession, user: Physicist, body: DefinitionBody, phantom_id: PhantomIdParam = None
+    ) -> Any:
+        """A new one, stored as version 1 (409 if the name exists). A protocol whose poses
+        the phantom cannot reach is refused with 422 ``out_of_reach``, naming the pose."""
         body = _definition(body)
         if kind.rows(db, body["name"].strip()):
             raise ApiError(
@@ -144,7 +150,7 @@ def _routes(kind: Kind, plural: str) -> None:
                 "to add a version",
                 "conflict",
             )
-        return kind.store(db, user, body)
+        return kind.store(db, user, body, phantom_id)
 
     @router.post(
         f"/{plural}/{{name}}/versions",
@@ -153,13 +159,19 @@ def _routes(kind: Kind, plural: str) -> None:
         name=f"new_{kind.what}_version",
         responses=errors(409),
     )
-    def new_version(name: NameParam, db: DbSession, user: Physicist, body: DefinitionBody) -> Any:
+    def new_version(
+        name: NameParam,
+        db: DbSession,
+        user: Physicist,
+        body: DefinitionBody,
+        phantom_id: PhantomIdParam = None,
+    ) -> Any:
         """The next version of an existing one (built-in or stored)."""
         body = _definition({"name": name, **body})
         if body["name"] != name:
             raise ApiError(422, f"the body names {body['name']!r} but the URL {name!r}")
         kind.get(db, name)
-        return kind.store(db, user, body)
+        return kind.store(db, user, body, phantom_id)
 
 
 _routes(PROTOCOLS, "protocols")

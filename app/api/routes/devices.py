@@ -5,19 +5,11 @@ from __future__ import annotations
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Query, Response
-from sqlalchemy import select
 
 from app.api.deps import DbSession, Physicist, Viewer
 from app.api.openapi import errors
-from app.api.routes._crud import (
-    MAX_LIMIT,
-    commit_or_409,
-    delete_row,
-    get_or_404,
-    paginate,
-    patch_row,
-)
 from app.api.schemas import (
+    MAX_LIMIT,
     DeviceIn,
     DeviceKind,
     DeviceOut,
@@ -27,7 +19,9 @@ from app.api.schemas import (
     Page,
     SafeText,
 )
-from app.storage.audit import audit
+from app.api.validation import check_axis_mapping, check_tracker_source
+from app.storage import catalogue
+from app.storage import repository as repo
 from app.storage.models import Device
 
 router = APIRouter(prefix="/devices", tags=["devices"])
@@ -42,15 +36,10 @@ def list_devices(
     active: bool | None = None,
     limit: int = Query(default=100, ge=1, le=MAX_LIMIT),
     offset: Offset = 0,
-) -> dict[str, Any]:
-    q = select(Device).order_by(Device.name, Device.id)
-    if room is not None:
-        q = q.where(Device.room == room)
-    if kind is not None:
-        q = q.where(Device.kind == kind)
-    if active is not None:
-        q = q.where(Device.active == active)
-    return paginate(db, q, limit, offset)
+) -> repo.Page:
+    return catalogue.list_devices(
+        db, room=room, kind=kind, active=active, limit=limit, offset=offset
+    )
 
 
 @router.post(
@@ -61,34 +50,45 @@ def list_devices(
     summary="Register a device",
 )
 def create_device(body: DeviceIn, db: DbSession, user: Physicist) -> Device:
-    dev = Device(**body.model_dump())
-    db.add(dev)
-    commit_or_409(db, f"device {body.name!r}")
-    audit(db, "device.create", "device", dev.id, user_id=user.id, detail={"name": dev.name})
+    """The tracker source and the axis mapping are checked here, with messages in words
+    (``invalid_tracker_source``, ``invalid_axis_mapping``)."""
+    check_tracker_source(body.tracker_source)
+    check_axis_mapping(body.axis_mapping, body.kind)
+    dev = catalogue.create(db, Device, body.model_dump(), user_id=user.id)
     db.commit()
     return dev
 
 
 @router.get("/{device_id}", response_model=DeviceOut, summary="One device")
 def get_device(device_id: Id, db: DbSession, _: Viewer) -> Device:
-    return get_or_404(db, Device, device_id, "device")
+    return repo.get(db, Device, device_id)
 
 
 @router.patch(
     "/{device_id}", responses=errors(409), response_model=DeviceOut, summary="Change a device"
 )
 def update_device(device_id: Id, body: DevicePatch, db: DbSession, user: Physicist) -> Device:
-    dev = get_or_404(db, Device, device_id, "device")
-    patch_row(db, user, dev, body, "device")
+    dev = repo.get(db, Device, device_id)
+    changes: dict[str, Any] = body.model_dump(exclude_unset=True)
+    if "tracker_source" in changes:
+        check_tracker_source(changes["tracker_source"])
+    if "axis_mapping" in changes or "kind" in changes:
+        mapping = changes.get("axis_mapping", dev.axis_mapping)
+        check_axis_mapping(mapping, changes.get("kind", dev.kind))
+    catalogue.update(db, dev, changes, user_id=user.id)
+    db.commit()
     return dev
 
 
 @router.delete(
     "/{device_id}",
     status_code=204,
-    responses=errors(409),
+    responses=errors(s409="Sessions refer to the device: deactivate it instead"),
     summary="Delete a device without sessions",
 )
 def delete_device(device_id: Id, db: DbSession, user: Physicist) -> Response:
-    dev = get_or_404(db, Device, device_id, "device")
-    return delete_row(db, user, dev, "device")
+    """A device that sessions were recorded on is kept for their records: 409 ``conflict``,
+    deactivate it instead (``PATCH {"active": false}``)."""
+    catalogue.delete(db, repo.get(db, Device, device_id), user_id=user.id)
+    db.commit()
+    return Response(status_code=204)

@@ -14,9 +14,8 @@ from fastapi.responses import JSONResponse
 from sqlalchemy import select
 
 from app.api.deps import DbSession, Viewer
-from app.api.routes._crud import MAX_LIMIT
 from app.api.routes.sessions import session_out
-from app.api.schemas import DeviceOut
+from app.api.schemas import MAX_LIMIT, DeviceOut
 from app.storage import repository as repo
 from app.storage.models import Device, utcnow
 

@@ -5,21 +5,13 @@ from __future__ import annotations
 from typing import Any
 
 from fastapi import APIRouter, Query, Request, Response
-from sqlalchemy import select
 
 from app.api.deps import DbSession, Physicist, Viewer
 from app.api.errors import ApiError
 from app.api.openapi import errors
-from app.api.routes._crud import (
-    MAX_LIMIT,
-    commit_or_409,
-    delete_row,
-    get_or_404,
-    paginate,
-    patch_row,
-)
-from app.api.schemas import Id, Offset, Page, PhantomIn, PhantomOut, PhantomPatch
-from app.storage.audit import audit
+from app.api.schemas import MAX_LIMIT, Id, Offset, Page, PhantomIn, PhantomOut, PhantomPatch
+from app.storage import catalogue
+from app.storage import repository as repo
 from app.storage.models import Phantom
 
 router = APIRouter(prefix="/phantoms", tags=["phantoms"])
@@ -32,11 +24,8 @@ def list_phantoms(
     active: bool | None = None,
     limit: int = Query(default=100, ge=1, le=MAX_LIMIT),
     offset: Offset = 0,
-) -> dict[str, Any]:
-    q = select(Phantom).order_by(Phantom.name, Phantom.id)
-    if active is not None:
-        q = q.where(Phantom.active == active)
-    return paginate(db, q, limit, offset)
+) -> repo.Page:
+    return catalogue.list_phantoms(db, active=active, limit=limit, offset=offset)
 
 
 def check_port_url(request: Request, url: str, what: str = "port_url") -> None:
@@ -47,6 +36,17 @@ def check_port_url(request: Request, url: str, what: str = "port_url") -> None:
         check_phantom_url(url, request.app.state.settings.phantom_hosts)
     except PhantomUrlError as exc:
         raise ApiError(422, f"{what}: {exc}", "invalid_port_url") from None
+
+
+def _check_geometry(geometry: dict[str, Any] | None) -> None:
+    if geometry is None:
+        return
+    from app.core.kinematics import PhantomGeometry
+
+    try:
+        PhantomGeometry.from_dict(geometry)
+    except (ValueError, TypeError) as exc:
+        raise ApiError(422, f"Phantom geometry: {exc}", "invalid_geometry") from None
 
 
 @router.post(
@@ -61,17 +61,15 @@ def create_phantom(body: PhantomIn, request: Request, db: DbSession, user: Physi
     ``/dev/serial/by-id/*``, ``COMn``), or ``socket://HOST:PORT`` / ``rfc2217://HOST:PORT``
     to a host in ``TRACKQA_PHANTOM_HOSTS``; anything else is refused with 422."""
     check_port_url(request, body.port_url)
-    ph = Phantom(**body.model_dump())
-    db.add(ph)
-    commit_or_409(db, f"phantom {body.name!r}")
-    audit(db, "phantom.create", "phantom", ph.id, user_id=user.id, detail={"name": ph.name})
+    _check_geometry(body.geometry)
+    ph = catalogue.create(db, Phantom, body.model_dump(), user_id=user.id)
     db.commit()
     return ph
 
 
 @router.get("/{phantom_id}", response_model=PhantomOut, summary="One phantom")
 def get_phantom(phantom_id: Id, db: DbSession, _: Viewer) -> Phantom:
-    return get_or_404(db, Phantom, phantom_id, "phantom")
+    return repo.get(db, Phantom, phantom_id)
 
 
 @router.patch(
@@ -80,19 +78,24 @@ def get_phantom(phantom_id: Id, db: DbSession, _: Viewer) -> Phantom:
 def update_phantom(
     phantom_id: Id, body: PhantomPatch, request: Request, db: DbSession, user: Physicist
 ) -> Phantom:
-    ph = get_or_404(db, Phantom, phantom_id, "phantom")
+    ph = repo.get(db, Phantom, phantom_id)
     if body.port_url is not None:
         check_port_url(request, body.port_url)
-    patch_row(db, user, ph, body, "phantom")
+    _check_geometry(body.geometry)
+    catalogue.update(db, ph, body.model_dump(exclude_unset=True), user_id=user.id)
+    db.commit()
     return ph
 
 
 @router.delete(
     "/{phantom_id}",
     status_code=204,
-    responses=errors(409),
+    responses=errors(s409="Sessions refer to the phantom: deactivate it instead"),
     summary="Delete a phantom without sessions",
 )
 def delete_phantom(phantom_id: Id, db: DbSession, user: Physicist) -> Response:
-    ph = get_or_404(db, Phantom, phantom_id, "phantom")
-    return delete_row(db, user, ph, "phantom")
+    """A phantom that sessions ran on is kept for their records: 409 ``conflict``,
+    deactivate it instead (``PATCH {"active": false}``)."""
+    catalogue.delete(db, repo.get(db, Phantom, phantom_id), user_id=user.id)
+    db.commit()
+    return Response(status_code=204)

@@ -22,8 +22,8 @@ from starlette.concurrency import run_in_threadpool
 from app.api.deps import DbSession, Operator, Physicist, Viewer
 from app.api.errors import ApiError, not_found
 from app.api.openapi import errors
-from app.api.routes._crud import MAX_LIMIT
 from app.api.schemas import (
+    MAX_LIMIT,
     Id,
     Offset,
     Page,
