@@ -23,7 +23,9 @@ PostgreSQL, the database server's) spent per answered request, read from ``/proc
 machine shared with other work it is steadier than the latency.
 
 ``python -m bench load`` runs only this benchmark. ``TRACKQA_BENCH_LOAD_S`` sets the
-seconds per measurement (default 2). ``TRACKQA_BENCH_APP_DIR`` serves another checkout
+seconds per measurement (default 2); ``TRACKQA_BENCH_ENGINES`` (default
+``sqlite,postgresql``) and ``TRACKQA_BENCH_WORKERS`` (default ``1,4``) narrow the grid.
+``TRACKQA_BENCH_APP_DIR`` serves another checkout
 of the project (e.g. an older revision, for a before/after comparison on one database);
 ``TRACKQA_BENCH_UVICORN_ARGS`` adds uvicorn options (e.g. ``--http h11 --loop asyncio``).
 """
@@ -53,7 +55,11 @@ REPO = Path(__file__).resolve().parents[1]
 N_DEVICES = 20
 N_YEARS = 1
 CLIENTS = (1, 10, 50)
-WORKERS = (1, 4)
+WORKERS = tuple(int(w) for w in os.environ.get("TRACKQA_BENCH_WORKERS", "1,4").split(","))
+ENGINES = {
+    e.strip().lower()
+    for e in os.environ.get("TRACKQA_BENCH_ENGINES", "sqlite,postgresql").split(",")
+}
 SECONDS = float(os.environ.get("TRACKQA_BENCH_LOAD_S", "2"))
 WARMUP_S = 0.3
 #: The live daily-quick session (200 s of tracker time) spans the whole load phase.
@@ -200,9 +206,13 @@ def _databases(tmp: Path) -> Iterator[list[tuple[str, str, int | None]]]:
     """(engine, URL, the database server's pid or None) for SQLite and PostgreSQL."""
     from tests.pgserver import PostgresUnavailableError, start_postgres, stop_postgres
 
-    out: list[tuple[str, str, int | None]] = [("SQLite", f"sqlite:///{tmp / 'load.db'}", None)]
+    out: list[tuple[str, str, int | None]] = []
+    if "sqlite" in ENGINES:
+        out.append(("SQLite", f"sqlite:///{tmp / 'load.db'}", None))
     server = None
     try:
+        if "postgresql" not in ENGINES:
+            raise PostgresUnavailableError("not asked for (TRACKQA_BENCH_ENGINES)")
         server = start_postgres()
         server.admin_execute("CREATE DATABASE trackqa_load")
         postmaster = int((server.datadir / "postmaster.pid").read_text().split()[0])
