@@ -29,6 +29,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from sqlalchemy import update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
@@ -113,12 +114,27 @@ class SessionService:
         """Deliver an event to this process's subscribers (the others poll the table)."""
         self.hub.publish(session_id, event)
 
-    def finish(self, session_id: int, status: str, reason: str | None) -> None:
-        """End a session with a final status, audited, and tell every stream."""
+    def finish(self, session_id: int, status: str, reason: str | None) -> bool:
+        """End an active session with a final status, audited, and tell every stream.
+
+        A session another process has already ended (a job that lost its lease was
+        reaped as ``interrupted``) keeps its first final status: returns False then.
+        """
         with self.db.transaction() as s:
+            # The conditional UPDATE takes the row (PostgreSQL) or the write lock (SQLite)
+            # first, so a concurrent reaper and this job cannot both end the session.
+            claimed = s.execute(
+                update(QASession)
+                .where(QASession.id == session_id, QASession.status.in_(ACTIVE_STATUSES))
+                .values(status=QASession.status)
+            ).rowcount
+            if claimed != 1:
+                log.warning("session %s already ended: not marking it %s", session_id, status)
+                return False
             event = self.set_status(s, session_id, status, reason=reason)
             repo.audit(s, f"session.{status}", "session", session_id, detail={"reason": reason})
         self.publish(session_id, event)
+        return True
 
     # -- acquisitions ------------------------------------------------------------------------
     def create_acquisition(

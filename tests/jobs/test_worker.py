@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import datetime as dt
 import math
 import os
 import signal
@@ -24,7 +25,7 @@ from app.storage import leases
 from app.storage import repository as repo
 from app.storage.audit import document_sha256
 from app.storage.db import Database
-from app.storage.models import SIX_AXES, AuditEvent, Device, Phantom, PoseBlock, QASession
+from app.storage.models import SIX_AXES, AuditEvent, Device, Phantom, PoseBlock, QASession, utcnow
 from tests.db_factories import add_device, add_phantom
 from tests.storage.test_rawcodec import assert_bit_exact
 
@@ -271,6 +272,39 @@ def test_shutdown_interrupts_running_sessions(db: Database) -> None:
     assert row.status == "interrupted" and "shut down" in row.failure_reason
     with pytest.raises(repo.ConflictError, match="shutting down"):
         worker.start_acquisition(device_id=did, phantom_id=pid, protocol_name="daily-quick")
+
+
+def test_a_job_that_lost_its_lease_keeps_the_reapers_interrupted(db: Database) -> None:
+    """Another process reaped the lease (as after a network split): this process stops
+    its phantom at the next heartbeat, and its own "aborted" does not overwrite the
+    first final status."""
+    did, pid = _catalogue(db)
+    worker = SessionWorker(db, sim_speed=10.0, heartbeat_s=0.1)
+    worker.start()
+    try:
+        sess = worker.start_acquisition(device_id=did, phantom_id=pid, protocol_name="daily-quick")
+        with worker.subscribe(sess.id) as sub:
+            _wait_for(sub, lambda e: e["type"] == "progress" and e["k"] >= 2)
+        with db.transaction() as s:  # what a reaper in another process does
+            far = utcnow() + dt.timedelta(days=1)
+            assert leases.reap_expired(s, now=far) == [sess.id]
+        assert worker.wait(sess.id, 30)
+        row = _status(db, sess.id)
+        assert row.status == "interrupted", row.failure_reason
+        assert "lost" not in (row.failure_reason or "")
+        n = _blocks(db, sess.id)
+        assert n >= 2
+        time.sleep(0.5)
+        assert _blocks(db, sess.id) == n  # the phantom stopped
+        with db.session() as s:
+            actions = s.scalars(
+                select(AuditEvent.action).where(
+                    AuditEvent.entity_id == str(sess.id), AuditEvent.action.like("session.%")
+                )
+            ).all()
+        assert "session.interrupted" in actions and "session.aborted" not in actions
+    finally:
+        worker.shutdown()
 
 
 def test_hardware_that_cannot_open_fails_the_session(db: Database, worker: SessionWorker) -> None:
