@@ -20,6 +20,7 @@ from typing import Any
 import anyio
 from fastapi import FastAPI
 from fastapi.middleware.cors import CORSMiddleware
+from fastapi.middleware.gzip import GZipMiddleware
 
 from app import __version__
 from app.api import docs
@@ -165,6 +166,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             allow_methods=["*"],
             allow_headers=["*"],
         )
+    # Pages, scripts and JSON answers travel gzipped (event streams and answers that are
+    # compressed already, like plotly.js, pass through); level 6 costs little CPU.
+    app.add_middleware(GZipMiddleware, minimum_size=1000, compresslevel=6)
     app.add_middleware(SecurityHeaders)
     for module in _ROUTERS:
         app.include_router(module.router, prefix=API_PREFIX)

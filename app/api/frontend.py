@@ -6,11 +6,13 @@ the ``plotly`` Python package's own ``package_data/plotly.min.js``.
 
 from __future__ import annotations
 
+import gzip
 import mimetypes
+import threading
 from pathlib import Path
 
-from fastapi import APIRouter, FastAPI, HTTPException
-from fastapi.responses import FileResponse
+from fastapi import APIRouter, FastAPI, HTTPException, Request
+from fastapi.responses import FileResponse, Response
 
 FRONTEND_DIR = Path(__file__).resolve().parents[2] / "frontend"
 _CONTENT_TYPES = {
@@ -66,12 +68,40 @@ def index() -> FileResponse:
     return _static("index.html")
 
 
+_PLOTLY_CACHE = {"Cache-Control": "public, max-age=86400", "Vary": "Accept-Encoding"}
+_gz_lock = threading.Lock()
+_gz: dict[str, bytes] = {}
+
+
+def plotly_gzip() -> bytes:
+    """plotly.min.js gzipped once per process (4.8 MB to about 1.4 MB): compressing it per
+    request would cost more time than the transfer saves on a local network."""
+    with _gz_lock:
+        path = str(plotly_bundle_path())
+        if path not in _gz:
+            _gz[path] = gzip.compress(Path(path).read_bytes(), compresslevel=9, mtime=0)
+        return _gz[path]
+
+
+def _accepts_gzip(request: Request) -> bool:
+    for part in request.headers.get("accept-encoding", "").split(","):
+        coding, _, params = part.strip().partition(";")
+        if coding.strip().lower() in ("gzip", "*") and params.replace(" ", "") != "q=0":
+            return True
+    return False
+
+
 @router.get("/vendor/plotly.min.js")
-def plotly_js() -> FileResponse:
+def plotly_js(request: Request) -> Response:
+    """Only the pages with plots load it (frontend/js/ui.js ``loadPlotly``)."""
+    if _accepts_gzip(request):
+        return Response(
+            plotly_gzip(),
+            media_type=_CONTENT_TYPES[".js"],
+            headers={**_PLOTLY_CACHE, "Content-Encoding": "gzip"},
+        )
     return FileResponse(
-        plotly_bundle_path(),
-        media_type=_CONTENT_TYPES[".js"],
-        headers={"Cache-Control": "public, max-age=86400"},
+        plotly_bundle_path(), media_type=_CONTENT_TYPES[".js"], headers=_PLOTLY_CACHE
     )
 
 
@@ -91,5 +121,9 @@ def js(path: str) -> FileResponse:
 
 
 def mount_frontend(app: FastAPI) -> None:
-    """Add the dashboard routes to ``app``; call after the API routers are included."""
+    """Add the dashboard routes to ``app``; call after the API routers are included.
+
+    Static files and API answers are gzipped by ``GZipMiddleware`` (added in
+    :func:`app.api.create_app`); plotly.js comes pre-compressed.
+    """
     app.include_router(router)

@@ -11,14 +11,18 @@ import { adminPage } from "./pages/admin.js";
 import { state } from "./state.js";
 
 
+// [pattern, nav item, tab title, render, role needed]
 const ROUTES = [
-  [/^\/?$/, "overview", () => overviewPage()],
-  [/^\/run$/, "run", (_, q) => runPage(q)],
-  [/^\/sessions\/([^/]+)$/, "overview", (m) => sessionPage(decodeURIComponent(m[1]))],
-  [/^\/devices\/([^/]+)\/trends$/, "overview", (m, q) => trendsPage(decodeURIComponent(m[1]), q)],
-  [/^\/import$/, "import", (_, q) => importPage(q)],
-  [/^\/admin$/, "admin", () => adminPage()],
+  [/^\/?$/, "overview", "Overview", () => overviewPage()],
+  [/^\/run$/, "run", "Run daily QA", (_, q) => runPage(q), "operator"],
+  [/^\/sessions\/([^/]+)$/, "overview", (m) => `Session ${decodeURIComponent(m[1])}`, (m) => sessionPage(decodeURIComponent(m[1]))],
+  [/^\/devices\/([^/]+)\/trends$/, "overview", "Trends", (m, q) => trendsPage(decodeURIComponent(m[1]), q)],
+  [/^\/import$/, "import", "Import", (_, q) => importPage(q), "operator"],
+  [/^\/admin$/, "admin", "Admin", () => adminPage()],
 ];
+const RANK = { viewer: 0, operator: 1, physicist: 2, admin: 3 };
+const mayDo = (role) => !role || (RANK[state.user?.role] ?? -1) >= RANK[role];
+const setTitle = (what) => { document.title = `${what} · trackqa`; };
 
 async function login() {
   const url = new URL(window.location.href);
@@ -38,6 +42,9 @@ async function whoAmI() {
     else throw e;
   }
   if (state.user) await loadUserNames(state.user.role);
+  // The shell hides what the role cannot do (CSS keys on data-role); the server decides.
+  if (state.user) document.body.dataset.role = state.user.role;
+  else delete document.body.dataset.role;
   const who = document.getElementById("who");
   who.replaceChildren(...(state.user ? [`${state.user.name} · ${state.user.role} `,
     h("button", { type: "button", class: "signout", id: "sign-out", onclick: signOut }, "Sign out")] : []));
@@ -46,29 +53,46 @@ async function whoAmI() {
 async function signOut() {
   try { await post("auth/logout"); } catch { /* the cookie may already be gone */ }
   state.user = null;
+  delete document.body.dataset.role;
   document.getElementById("who").replaceChildren();
   loginForm();
 }
 
+// Sign in with a user name and password, or with a token (a login link's or an API token).
 function loginForm(problem) {
-  const input = h("input", { type: "password", id: "token-input", autocomplete: "off", required: true });
-  const err = h("div", {}, problem ? errorBox(new Error(problem)) : null);
-  const form = h("form", { class: "panel", onsubmit: async (ev) => {
+  setTitle("Sign in");
+  const err = h("div", { "aria-live": "polite" }, problem ? errorBox(new Error(problem)) : null);
+  const submit = (body) => async (ev) => {
     ev.preventDefault();
     err.replaceChildren();
     try {
-      await post("auth/login", { token: input.value.trim() });
+      await post("auth/login", body());
       await whoAmI();
       route();
     } catch (e) { err.replaceChildren(errorBox(e)); }
-  } },
-  h("h1", {}, "Sign in"),
-  h("p", {}, "Open the login link that `trackqa serve` printed, or paste an API token."),
-  h("div", { class: "row" }, h("label", { class: "grow" }, "API token", input),
-    h("button", { class: "primary", type: "submit" }, "Sign in")),
-  err);
-  mount(form);
-  input.focus();
+  };
+  const user = h("input", { type: "text", id: "username-input", autocomplete: "username", required: true, maxlength: 100 });
+  const pass = h("input", { type: "password", id: "password-input", autocomplete: "current-password", required: true, maxlength: 200 });
+  const token = h("input", { type: "password", id: "token-input", autocomplete: "off", required: true, maxlength: 200 });
+  mount(h("section", { class: "panel signin" },
+    h("h1", {}, "Sign in"),
+    err,
+    h("form", { id: "password-form", onsubmit: submit(() => ({ username: user.value.trim(), password: pass.value })) },
+      h("div", { class: "row" },
+        h("label", { class: "grow" }, "User name", user),
+        h("label", { class: "grow" }, "Password", pass),
+        h("button", { class: "primary", type: "submit", id: "password-submit" }, "Sign in"))),
+    h("h2", {}, "Or with a login link or token"),
+    h("form", { id: "token-form", onsubmit: submit(() => ({ token: token.value.trim() })) },
+      h("div", { class: "row" },
+        h("label", { class: "grow" }, "Token", token),
+        h("button", { type: "submit", id: "token-submit" }, "Sign in with token"))),
+    h("div", { class: "help", id: "signin-help" },
+      h("p", {}, "Open the login link that ", h("code", {}, "trackqa serve"), " printed, or paste an API token."),
+      h("p", {}, "No password, or the link has expired? An admin makes you a new token with ",
+        h("code", {}, "trackqa token issue YOUR-NAME"), " (paste it above), or sets a password with ",
+        h("code", {}, "trackqa user set-password YOUR-NAME"), " or on the Admin page."))));
+  user.focus();
 }
 
 let navigation = 0;
@@ -79,10 +103,17 @@ export function route() {
   const q = new URLSearchParams(query);
   for (const a of document.querySelectorAll("[data-nav]")) a.removeAttribute("aria-current");
   if (!state.user) return loginForm();
-  for (const [re, nav, render] of ROUTES) {
+  for (const [re, nav, title, render, role] of ROUTES) {
     const m = path.match(re);
     if (!m) continue;
     document.querySelector(`[data-nav="${nav}"]`)?.setAttribute("aria-current", "page");
+    setTitle(typeof title === "function" ? title(m) : title);
+    if (!mayDo(role)) {
+      mount(h("h1", {}, typeof title === "function" ? title(m) : title),
+        errorBox(new Error(`This page needs the ${role} role or higher; you are signed in as ${state.user.role}.`)),
+        h("a", { href: "#/" }, "Back to the overview"));
+      return;
+    }
     mount(loading());
     // After a navigation, keyboard and screen-reader users continue in the new content.
     if (document.activeElement && document.activeElement !== document.body) document.getElementById("main").focus({ preventScroll: true });
@@ -94,12 +125,14 @@ export function route() {
         if (e instanceof ApiError && e.status === 401) {
           state.user = null;
           document.getElementById("who").textContent = "";
+          delete document.body.dataset.role;
           return loginForm(`Your session has ended: ${e.message}`);
         }
         mount(h("h1", {}, "Error"), errorBox(e));
       });
     return;
   }
+  setTitle("Not found");
   mount(h("h1", {}, "Not found"), errorBox(new Error(`no page at #${path}`)), h("a", { href: "#/" }, "Back to the overview"));
 }
 

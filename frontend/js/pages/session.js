@@ -1,5 +1,6 @@
 // Session result: verdict, 3D intended-vs-measured plot, Table I, calibration, poses, downloads.
 import { API, ApiError, get, post } from "../api.js";
+import { glossary } from "../help.js";
 import { AXES, AXIS_LABEL, classify, current, errorBox, fmtNum, fmtTime, h, levelsFor, mount, plot, plotText, statusBadge, STATUS } from "../ui.js";
 import { sessionOperator, sessionTime } from "../model.js";
 import { state } from "../state.js";
@@ -202,7 +203,8 @@ function calibrationPanel(r) {
       kv("u(δAM) (1σ)", vec(u.delta_AM_mm, "mm")), kv("u(R_AM) (1σ)", vec(u.R_AM_deg, "°")),
       kv("Condition number", fmtNum(c.condition_number, 2)),
       kv("Time offset", `${fmtNum(r.time_offset_s)} s${r.timing ? ` (${r.timing.source === "given" ? "given" : r.timing.applied ? "estimated, applied" : r.timing.reliable ? "estimated, too small to apply" : "estimate unreliable, not applied"})` : ""}`),
-      kv("Pose-to-pose scatter", c.pose_scatter_mm == null ? "—" : `${fmtNum(c.pose_scatter_mm, 4)} mm, ${fmtNum(c.pose_scatter_deg, 4)} °`)));
+      kv("Pose-to-pose scatter", c.pose_scatter_mm == null ? "—" : `${fmtNum(c.pose_scatter_mm, 4)} mm, ${fmtNum(c.pose_scatter_deg, 4)} °`)),
+    glossary("dHN", "dAM", "uRHA", "refAchieved"));
 }
 
 function downloads(id, hasResult = false) {
