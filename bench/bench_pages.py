@@ -1,0 +1,216 @@
+"""Page benchmark: each dashboard page's first load, cold cache, in the system Chromium.
+
+A real ``trackqa serve --demo`` process on a free local port; Playwright drives Debian's
+Chromium and measures through a Chrome DevTools Protocol session (``Network.*`` events):
+
+* **time**: from navigation start until the page shows its content (its own marker
+  element, and no "Loading…"; plots drawn where the page has them), read as the page's
+  ``performance.now()``;
+* **bytes**: the sum of ``encodedDataLength`` over every response of the load, i.e. what
+  crossed the wire, headers included;
+* **requests**, and whether plotly.js was among them.
+
+The browser cache is cleared and disabled over CDP before each load. Each page is loaded
+``REPEATS`` times and the median is shown. The baseline of the same run is the same load
+with ``Accept-Encoding: identity`` (no compression), so the ratios say what compression
+buys; the goal is a first load under 1 s on localhost.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import urllib.request
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+CHROMIUM = os.environ.get("TRACKQA_CHROMIUM", "/usr/bin/chromium")
+ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+        "--disable-component-update", "--disable-sync"]  # fmt: skip
+REPEATS = 3
+GOAL_S = 1.0
+_LOGIN = re.compile(r"(https?://\S+\?token=\S+)")
+
+#: page -> (hash path, JS expression true once the content is shown)
+_SHOWN = "document.querySelector('#main h1') && !document.querySelector('#main .loading')"
+
+
+def _pages(device: int, session: int) -> dict[str, tuple[str, str]]:
+    plotted = "document.querySelector('.js-plotly-plot .main-svg')"
+    return {
+        "sign-in": ("/", "document.querySelector('#token-input')"),
+        "overview": ("/", f"{_SHOWN} && document.querySelector('#device-cards .card')"),
+        "run": ("/run", f"{_SHOWN} && document.querySelector('#run-start')"),
+        "import": ("/import", f"{_SHOWN} && document.querySelector('#import-submit')"),
+        "admin": ("/admin", f"{_SHOWN} && document.querySelector('#admin-users table')"),
+        "trends": (f"/devices/{device}/trends", f"{_SHOWN} && {plotted}"),
+        "session": (
+            f"/sessions/{session}",
+            f"{_SHOWN} && document.querySelector('#verdict') && {plotted}",
+        ),
+    }
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _trackqa() -> list[str]:
+    script = Path(sys.executable).with_name("trackqa")
+    return [str(script)] if script.exists() else [sys.executable, "-m", "app.cli"]
+
+
+@contextmanager
+def _server(tmp: Path) -> Iterator[tuple[str, str, list[str]]]:
+    """``trackqa serve --demo``; yields (base URL, database URL, its output lines)."""
+    port = _free_port()
+    db_url = f"sqlite:///{tmp / 'pages.db'}"
+    env = {k: v for k, v in os.environ.items() if k != "TRACKQA_DATABASE_URL"}
+    proc = subprocess.Popen(
+        [*_trackqa(), "serve", "--demo", "--port", str(port), "--db", db_url],
+        cwd=tmp, env={**env, "PYTHONUNBUFFERED": "1"}, text=True,
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+    )  # fmt: skip
+    out: list[str] = []
+
+    def pump() -> None:
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            out.append(line)
+
+    threading.Thread(target=pump, daemon=True).start()
+    base = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 180
+        while not any("demo data ready" in line for line in out):
+            if proc.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError("trackqa serve --demo did not get ready:\n" + "".join(out[-30:]))
+            time.sleep(0.3)
+        with urllib.request.urlopen(f"{base}/api/v1/health", timeout=5):
+            pass
+        yield base, db_url, out
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=5)
+
+
+def _admin_token(db_url: str) -> str:
+    done = subprocess.run(
+        [*_trackqa(), "user", "add", "bench-pages", "--role", "admin", "--db", db_url],
+        check=True, capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    return done.stdout.strip().splitlines()[-1]
+
+
+def _load(context: Any, url: str, shown: str, encoding: str | None) -> dict[str, Any]:
+    """One cold-cache first load of ``url``, measured over CDP."""
+    page = context.new_page()
+    cdp = context.new_cdp_session(page)
+    cdp.send("Network.enable")
+    cdp.send("Network.clearBrowserCache")
+    cdp.send("Network.setCacheDisabled", {"cacheDisabled": True})
+    if encoding is not None:
+        cdp.send("Network.setExtraHTTPHeaders", {"headers": {"Accept-Encoding": encoding}})
+    urls: dict[str, str] = {}
+    sizes: dict[str, float] = {}
+    cdp.on(
+        "Network.requestWillBeSent", lambda e: urls.__setitem__(e["requestId"], e["request"]["url"])
+    )
+    cdp.on(
+        "Network.loadingFinished",
+        lambda e: sizes.__setitem__(e["requestId"], e["encodedDataLength"]),
+    )
+    page.goto(url, wait_until="commit")
+    handle = page.wait_for_function(f"() => ({shown}) ? performance.now() : false", polling="raf",
+                                    timeout=60_000)  # fmt: skip
+    ready_ms = float(handle.json_value())
+    page.wait_for_load_state("networkidle")
+    page.close()
+    return {
+        "time_s": ready_ms / 1000.0,
+        "bytes": int(sum(sizes.values())),
+        "requests": len(urls),
+        "plotly": any("plotly" in u for u in urls.values()),
+    }
+
+
+def _median(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    return {
+        "time_s": statistics.median(r["time_s"] for r in runs),
+        "bytes": int(statistics.median(r["bytes"] for r in runs)),
+        "requests": max(r["requests"] for r in runs),
+        "plotly": any(r["plotly"] for r in runs),
+    }
+
+
+def run() -> dict[str, Any]:
+    if not (os.path.isfile(CHROMIUM) and os.access(CHROMIUM, os.X_OK)):
+        print(f"   skipped: {CHROMIUM} is missing (Debian's chromium package)")
+        return {}
+    from playwright.sync_api import sync_playwright
+
+    tmp = Path(tempfile.mkdtemp(prefix="trackqa-bench-pages-"))
+    results: dict[str, dict[str, Any]] = {}
+    try:
+        with _server(tmp) as (base, db_url, _), sync_playwright() as pw:
+            token = _admin_token(db_url)
+            browser = pw.chromium.launch(executable_path=CHROMIUM, args=ARGS, headless=True)
+            try:
+                # The readiness probes are strings evaluated in the page, which the CSP
+                # forbids; bypass_csp lets them run and changes nothing that is loaded.
+                anon = browser.new_context(viewport={"width": 1280, "height": 800}, bypass_csp=True)
+                signed = browser.new_context(
+                    viewport={"width": 1280, "height": 800}, bypass_csp=True
+                )
+                r = signed.request.post(f"{base}/api/v1/auth/login", data={"token": token})
+                assert r.ok, r.text()
+                listing = signed.request.get(f"{base}/api/v1/sessions?status=completed&limit=1")
+                session = listing.json()["items"][0]
+                pages = _pages(session["device_id"], session["id"])
+                for name, (path, shown) in pages.items():
+                    ctx = anon if name == "sign-in" else signed
+                    row = {}
+                    for label, enc in (("gzip", None), ("identity", "identity")):
+                        runs = [_load(ctx, f"{base}/#{path}", shown, enc) for _ in range(REPEATS)]
+                        row[label] = _median(runs)
+                    results[name] = row
+            finally:
+                browser.close()
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+    print(f"   cold-cache first load, median of {REPEATS}; baseline: the same load uncompressed")
+    print(f"   {'page':<9} {'time':>8} {'bytes':>10} {'req':>4} {'plotly':>6}   "
+          f"{'uncompressed':>20}   {'time ×':>6} {'bytes ×':>7}  goal {GOAL_S:g} s")  # fmt: skip
+    for name, row in results.items():
+        g, u = row["gzip"], row["identity"]
+        t_ms, t0_ms = g["time_s"] * 1000, u["time_s"] * 1000
+        kb, kb0 = g["bytes"] / 1024, u["bytes"] / 1024
+        plotly = "yes" if g["plotly"] else "no"
+        verdict = "ok" if g["time_s"] < GOAL_S else "SLOW"
+        print(
+            f"   {name:<9} {t_ms:>6.0f} ms {kb:>7.0f} kB {g['requests']:>4} {plotly:>6}   "
+            f"{t0_ms:>6.0f} ms {kb0:>7.0f} kB   {t_ms / t0_ms:>6.2f} {kb / max(kb0, 1e-9):>7.2f}  "
+            f"{verdict}"
+        )
+    return results
+
+
+if __name__ == "__main__":
+    run()
