@@ -2,13 +2,17 @@
 import { ApiError, get, post } from "./api.js";
 import { errorBox, h, loading, mount } from "./ui.js";
 import { loadUserNames } from "./model.js";
-import { overviewPage } from "./pages/overview.js";
-import { runPage } from "./pages/run.js";
-import { sessionPage } from "./pages/session.js";
-import { trendsPage } from "./pages/trends.js";
-import { importPage } from "./pages/import.js";
-import { adminPage } from "./pages/admin.js";
 import { state } from "./state.js";
+
+// Each page's module loads when the page is first opened, so a first visit fetches only
+// the shell and the page it shows.
+const lazy = (file, name) => (...args) => import(`./pages/${file}.js`).then((m) => m[name](...args));
+const overviewPage = lazy("overview", "overviewPage");
+const runPage = lazy("run", "runPage");
+const sessionPage = lazy("session", "sessionPage");
+const trendsPage = lazy("trends", "trendsPage");
+const importPage = lazy("import", "importPage");
+const adminPage = lazy("admin", "adminPage");
 
 
 // [pattern, nav item, tab title, render, role needed]

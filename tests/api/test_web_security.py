@@ -311,7 +311,7 @@ def test_frames_export_is_streamed_and_exact(db_url: str, tmp_path: Path, record
             assert resp.headers.get("transfer-encoding") == "chunked"
             assert "content-length" not in resp.headers
             assert resp.headers["content-type"].startswith("text/csv")
-            pieces = list(resp.iter_raw())
+            pieces = list(resp.iter_bytes())  # decoded: the export travels gzipped
         assert c.get(f"/api/v1/sessions/{sid + 1000}/frames.csv").status_code == 404
     got = b"".join(pieces).decode()
     db = Database(db_url)
