@@ -14,7 +14,6 @@ const trendsPage = lazy("trends", "trendsPage");
 const importPage = lazy("import", "importPage");
 const adminPage = lazy("admin", "adminPage");
 
-
 // [pattern, nav item, tab title, render, role needed]
 const ROUTES = [
   [/^\/?$/, "overview", "Overview", () => overviewPage()],
@@ -113,6 +112,7 @@ export function route() {
     document.querySelector(`[data-nav="${nav}"]`)?.setAttribute("aria-current", "page");
     setTitle(typeof title === "function" ? title(m) : title);
     if (!mayDo(role)) {
+      ++navigation; // a page still loading must not cover this answer
       mount(h("h1", {}, typeof title === "function" ? title(m) : title),
         errorBox(new Error(`This page needs the ${role} role or higher; you are signed in as ${state.user.role}.`)),
         h("a", { href: "#/" }, "Back to the overview"));
