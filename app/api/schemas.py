@@ -500,10 +500,16 @@ class LoginIn(Strict):
         return self
 
 
+#: A new password: 10 to 200 characters (app.storage.users also refuses the user name).
+NewPassword = Annotated[
+    str, StringConstraints(min_length=10, max_length=200), AfterValidator(check_text), _TEXT_SCHEMA
+]
+
+
 class PasswordIn(Strict):
     """A new password (10 to 200 characters); ``null`` removes password sign-in."""
 
-    password: Password | None
+    password: NewPassword | None
 
 
 class MeOut(BaseModel):

@@ -135,7 +135,7 @@ def _routes(kind: Kind, plural: str) -> None:
         response_model=VersionedOut,
         status_code=201,
         name=f"create_{kind.what}",
-        responses=errors(409),
+        responses=errors(409, s404="No phantom with that phantom_id"),
     )
     def create(
         db: DbSession, user: Physicist, body: DefinitionBody, phantom_id: PhantomIdParam = None
@@ -157,7 +157,7 @@ def _routes(kind: Kind, plural: str) -> None:
         response_model=VersionedOut,
         status_code=201,
         name=f"new_{kind.what}_version",
-        responses=errors(409),
+        responses=errors(409, s404="No such name, or no phantom with that phantom_id"),
     )
     def new_version(
         name: NameParam,
