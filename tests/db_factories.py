@@ -6,7 +6,8 @@ from typing import Any
 
 from sqlalchemy.orm import Session
 
-from app.storage.models import SIX_AXES, Device, Phantom
+from app.core.vocab import AXES
+from app.storage.models import Device, Phantom
 
 SRS_SNAPSHOT: dict[str, Any] = {
     "name": "srs",
@@ -33,7 +34,7 @@ def add_phantom(s: Session, name: str = "hexapod", port_url: str = "sim://", **k
 
 
 def six(values: list[float]) -> dict[str, float]:
-    return dict(zip(SIX_AXES, values, strict=True))
+    return dict(zip(AXES, values, strict=True))
 
 
 def fake_document(
@@ -77,8 +78,8 @@ def fake_document(
             "position": "lr+10",
             "angular_state": "pitch5",
             "group": "lr10",
-            "rmse": {a: None for a in SIX_AXES},
-            "error": {a: None for a in SIX_AXES},
+            "rmse": {a: None for a in AXES},
+            "error": {a: None for a in AXES},
             "n_frames": 0,
             "tracked": False,
             "judged": False,

@@ -26,11 +26,12 @@ from sqlalchemy.orm import Session, joinedload
 from app.api.errors import ApiError
 from app.storage.audit import audit
 from app.storage.db import Database
-from app.storage.models import ROLES, ApiToken, User, utcnow
+from app.storage.models import ApiToken, User, utcnow
+from app.storage.vocab import Role, TokenKind
 
 COOKIE_NAME = "trackqa_session"
 TOKEN_PREFIX = "tqa_"
-ROLE_RANK: dict[str, int] = {r: i for i, r in enumerate(ROLES)}
+ROLE_RANK: dict[str, int] = {r: i for i, r in enumerate(Role)}
 #: ``last_used_at`` is refreshed at most this often, so reads don't become writes.
 _TOUCH_INTERVAL = dt.timedelta(seconds=60)
 
@@ -90,7 +91,7 @@ def _credentials(request: Request) -> tuple[str | None, str]:
                 {"WWW-Authenticate": "Bearer"},
             )
         return value.strip(), "bearer"
-    return request.cookies.get(COOKIE_NAME), "cookie"
+    return request.cookies.get(COOKIE_NAME), TokenKind.COOKIE
 
 
 def get_current_user(request: Request, db: DbSession) -> User:
@@ -103,7 +104,7 @@ def get_current_user(request: Request, db: DbSession) -> User:
             {"WWW-Authenticate": "Bearer"},
         )
     # A one-time login token only works at /auth/login; a cookie only as a cookie or bearer.
-    kinds = ("api", "cookie") if how == "bearer" else ("cookie",)
+    kinds = (TokenKind.API, TokenKind.COOKIE) if how == "bearer" else (TokenKind.COOKIE,)
     tok = find_token(db, secret, kinds)
     if tok is None:
         raise ApiError(
@@ -197,10 +198,10 @@ def require_role(role: str) -> Callable[[User], User]:
     return guard
 
 
-Viewer = Annotated[User, Depends(require_role("viewer"))]
-Operator = Annotated[User, Depends(require_role("operator"))]
-Physicist = Annotated[User, Depends(require_role("physicist"))]
-Admin = Annotated[User, Depends(require_role("admin"))]
+Viewer = Annotated[User, Depends(require_role(Role.VIEWER))]
+Operator = Annotated[User, Depends(require_role(Role.OPERATOR))]
+Physicist = Annotated[User, Depends(require_role(Role.PHYSICIST))]
+Admin = Annotated[User, Depends(require_role(Role.ADMIN))]
 
 
 def audit_refusal(

@@ -24,9 +24,34 @@ from pydantic import (
     model_validator,
 )
 
+from app.contracts.result import ResultDocument
 from app.core.text import check_text
+from app.core.vocab import CalibrationMethod, DeviceKind, Reference, VerdictStatus
+from app.storage.vocab import (
+    Attachment,
+    ReviewDecision,
+    ReviewState,
+    Role,
+    SessionSource,
+    SessionStatus,
+    TokenKind,
+)
 
-__all__ = ["check_text"]
+# The vocabularies are re-exported: the routes take them from here with the schemas.
+__all__ = [
+    "Attachment",
+    "CalibrationMethod",
+    "DeviceKind",
+    "Reference",
+    "ReviewDecision",
+    "ReviewState",
+    "Role",
+    "SessionSource",
+    "SessionStatus",
+    "TokenKind",
+    "VerdictStatus",
+    "check_text",
+]
 
 T = TypeVar("T")
 
@@ -155,14 +180,8 @@ def _iso_datetime(value: Any) -> Any:
 
 
 Timestamp = Annotated[dt.datetime, BeforeValidator(_iso_datetime), AfterValidator(_representable)]
-Role = Literal["viewer", "operator", "physicist", "admin"]
-DeviceKind = Literal["ir", "surface"]
-Method = Literal["joint", "sequential"]
-Reference = Literal["achieved", "intended"]
-ReviewState = Literal["unreviewed", "approved", "rejected"]
-SessionStatus = Literal[
-    "queued", "running", "analyzing", "completed", "failed", "aborted", "interrupted"
-]
+#: The analysis method, by the name the API has always used.
+Method = CalibrationMethod
 
 
 class Strict(BaseModel):
@@ -232,7 +251,7 @@ class DevicePatch(Patch):
 class DeviceOut(Out):
     id: int
     name: str
-    kind: str
+    kind: DeviceKind
     vendor: str
     model: str
     serial: str
@@ -254,7 +273,7 @@ class PhantomIn(Strict):
     geometry: FreeObject | None = None
     active: StrictBool = True
     #: ``agent``: a room agent beside the phantom runs its sessions (``trackqa agent``)
-    attachment: Literal["server", "agent"] = "server"
+    attachment: Attachment = Attachment.SERVER
 
 
 class PhantomPatch(Patch):
@@ -264,7 +283,7 @@ class PhantomPatch(Patch):
     port_url: UrlText | None = None
     geometry: FreeObject | None = None
     active: StrictBool | None = None
-    attachment: Literal["server", "agent"] | None = None
+    attachment: Attachment | None = None
 
 
 class PhantomOut(Out):
@@ -275,7 +294,7 @@ class PhantomOut(Out):
     geometry: dict[str, Any] | None
     active: bool
     created_at: dt.datetime
-    attachment: str = "server"
+    attachment: Attachment = Attachment.SERVER
     agent_seen_at: dt.datetime | None = None
 
 
@@ -300,9 +319,9 @@ class SessionCreate(Strict):
     protocol_version: Version | None = None
     profile: Name = "srs"
     profile_version: Version | None = None
-    method: Method = "joint"
+    method: Method = Method.JOINT
     reference: Reference = Field(
-        default="achieved",
+        default=Reference.ACHIEVED,
         description="measure against the achieved pose (encoder read-back) or the command",
     )
     conditions: FreeObject = Field(
@@ -331,13 +350,13 @@ class SessionOut(Out):
     finished_at: dt.datetime | None
     conditions: dict[str, Any]
     analysis_options: dict[str, Any]
-    status: str
+    status: SessionStatus
     failure_reason: str | None
     progress: dict[str, Any] | None
-    source: str
+    source: SessionSource
     idempotency_key: str | None = None
     requested_by_name: str | None = None
-    verdict: str | None = None
+    verdict: VerdictStatus | None = None
     result_id: int | None = None
     #: the current result's review state; null while the session has no result
     review: ReviewState | None = None
@@ -354,7 +373,7 @@ ReviewText = Annotated[
 
 
 class ReviewIn(Strict):
-    decision: Literal["approve", "reject"]
+    decision: Literal[ReviewDecision.APPROVE, ReviewDecision.REJECT]
     comment: ReviewText = Field(default="", description="required when rejecting")
     result_id: Id | None = Field(
         default=None, description="the result you reviewed; 409 if it is no longer current"
@@ -372,8 +391,8 @@ class ReviewOut(Out):
     session_id: int
     user_id: int
     user_name: str
-    user_role: str
-    decision: str
+    user_role: Role
+    decision: ReviewDecision
     comment: str
     own_work: bool
     result_sha256: str | None
@@ -386,9 +405,9 @@ class ResultSummaryOut(Out):
     created_at: dt.datetime
     created_by_id: int | None
     software_version: str
-    method: str
-    reference: str
-    verdict_status: str
+    method: CalibrationMethod
+    reference: Reference
+    verdict_status: VerdictStatus
     profile_name: str
     profile_version: int
     is_current: bool
@@ -398,7 +417,7 @@ class ResultSummaryOut(Out):
 
 
 class ResultOut(ResultSummaryOut):
-    document: dict[str, Any]
+    document: ResultDocument
     protocol_snapshot: dict[str, Any] | None
     profile_snapshot: dict[str, Any]
 
@@ -423,7 +442,7 @@ class UserPatch(Patch):
 class UserOut(Out):
     id: int
     name: str
-    role: str
+    role: Role
     active: bool
     may_approve_own: bool = False
     created_at: dt.datetime
@@ -439,7 +458,7 @@ class TokenOut(Out):
     id: int
     user_id: int
     prefix: str
-    kind: str
+    kind: TokenKind
     name: str | None
     created_at: dt.datetime
     expires_at: dt.datetime | None
@@ -479,5 +498,5 @@ class LoginIn(Strict):
 class MeOut(BaseModel):
     id: int
     name: str
-    role: str
+    role: Role
     auth: Literal["bearer", "cookie"]

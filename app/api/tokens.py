@@ -18,6 +18,7 @@ from sqlalchemy.orm import Session
 from app.api.deps import hash_token, new_token_secret
 from app.storage.audit import audit
 from app.storage.models import ApiToken, AuditEvent, Phantom, User, utcnow
+from app.storage.vocab import Attachment, Role, TokenKind
 
 BOOTSTRAP_ADMIN = "admin"
 #: A printed login URL stays valid this long (it is also single-use).
@@ -65,16 +66,16 @@ def issue_agent_token(db: Session, phantom: Phantom, name: str = "agent") -> tup
     uname = agent_user_name(phantom)
     user = db.scalars(select(User).where(User.name == uname)).first()
     if user is None:
-        user = User(name=uname, role="viewer", active=True)
+        user = User(name=uname, role=Role.VIEWER, active=True)
         db.add(user)
         db.flush()
         audit(
             db, "user.create", "user", user.id,
-            detail={"name": uname, "role": "viewer", "agent": True},
+            detail={"name": uname, "role": Role.VIEWER, "agent": True},
         )  # fmt: skip
-    if phantom.attachment != "agent":
-        phantom.attachment = "agent"
-        audit(db, "phantom.attach", "phantom", phantom.id, detail={"attachment": "agent"})
+    if phantom.attachment != Attachment.AGENT:
+        phantom.attachment = Attachment.AGENT
+        audit(db, "phantom.attach", "phantom", phantom.id, detail={"attachment": Attachment.AGENT})
     secret, tok = issue_token(db, user, kind="api", name=name, phantom_id=phantom.id)
     audit(
         db, "token.issue", "token", tok.id,
@@ -87,7 +88,7 @@ def admin_has_logged_in(db: Session) -> bool:
     q = (
         select(AuditEvent.id)
         .join(User, User.id == AuditEvent.user_id)
-        .where(AuditEvent.action == "auth.login", User.role == "admin")
+        .where(AuditEvent.action == "auth.login", User.role == Role.ADMIN)
         .limit(1)
     )
     return db.scalars(q).first() is not None
@@ -102,21 +103,28 @@ def bootstrap_login(db: Session) -> str | None:
         return None
     admin = db.scalars(select(User).where(User.name == BOOTSTRAP_ADMIN)).first()
     if admin is None:
-        admin = User(name=BOOTSTRAP_ADMIN, role="admin", active=True)
+        admin = User(name=BOOTSTRAP_ADMIN, role=Role.ADMIN, active=True)
         db.add(admin)
         db.flush()
-        audit(db, "user.create", "user", admin.id, detail={"name": admin.name, "role": "admin"})
+        audit(db, "user.create", "user", admin.id, detail={"name": admin.name, "role": Role.ADMIN})
     now = utcnow()
     stale = db.scalars(
         select(ApiToken).where(
-            ApiToken.user_id == admin.id, ApiToken.kind == "login", ApiToken.revoked_at.is_(None)
+            ApiToken.user_id == admin.id,
+            ApiToken.kind == TokenKind.LOGIN,
+            ApiToken.revoked_at.is_(None),
         )
     ).all()
     for tok in stale:
         tok.revoked_at = now
     secret, tok = issue_token(
-        db, admin, kind="login", name="first login", expires_at=now + LOGIN_TOKEN_TTL, one_time=True
+        db,
+        admin,
+        kind=TokenKind.LOGIN,
+        name="first login",
+        expires_at=now + LOGIN_TOKEN_TTL,
+        one_time=True,
     )
-    audit(db, "token.issue", "token", tok.id, detail={"user": admin.name, "kind": "login"})
+    audit(db, "token.issue", "token", tok.id, detail={"user": admin.name, "kind": TokenKind.LOGIN})
     db.commit()
     return secret

@@ -13,8 +13,7 @@ from contextlib import contextmanager
 from typing import Any
 
 from app.cli import CliError
-
-ROLES = ("viewer", "operator", "physicist", "admin")
+from app.storage.vocab import Role
 
 
 def register(subparsers: Any) -> None:
@@ -50,7 +49,7 @@ def register(subparsers: Any) -> None:
     user_sub = user.add_subparsers(dest="user_command", metavar="ACTION", required=True)
     add = user_sub.add_parser("add", help="add a user; prints its API token on the last line")
     add.add_argument("name")
-    add.add_argument("--role", required=True, choices=ROLES)
+    add.add_argument("--role", required=True, choices=list(Role))
     add.add_argument("--token-name", default="cli", help="label of the first token")
     _db_option(add)
     add.set_defaults(func=_user_add)

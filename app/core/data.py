@@ -11,7 +11,9 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-PHASES: tuple[str, ...] = ("calibration-translation", "calibration-rotation", "evaluation")
+from app.core.vocab import PHASES
+
+__all__ = ["PHASES", "FrameSet", "PoseTable"]  # PHASES re-exported: spelt in app.core.vocab
 
 
 @dataclass(frozen=True)

@@ -30,8 +30,9 @@ from scipy.spatial.transform import Rotation
 
 from app.core.data import FrameSet, PoseTable
 from app.core.protocols import Protocol
+from app.core.vocab import DeviceKind
 
-TRACKER_KINDS: tuple[str, ...] = ("ir", "surface")
+TRACKER_KINDS: tuple[DeviceKind, ...] = tuple(DeviceKind)
 MOVES: tuple[str, ...] = ("linear", "realistic")
 WHILE_MOVING: tuple[str, ...] = ("track", "garbage", "invalid")
 
@@ -225,13 +226,13 @@ class Extrinsics:
             v = rng.normal(size=3)
             return v / np.linalg.norm(v)
 
-        if kind == "ir":
+        if kind == DeviceKind.IR:
             R_AH = Rotation.random(random_state=rng)
             delta_HN = direction() * rng.uniform(30.0, 150.0)
             delta_AM = direction() * rng.uniform(1500.0, 3000.0)
             R_HM = Rotation.random(random_state=rng)
             return cls(R_AH, delta_AM - R_AH.apply(delta_HN), delta_HN, R_HM)
-        if kind == "surface":
+        if kind == DeviceKind.SURFACE:
             R_AH = Rotation.from_rotvec(direction() * np.deg2rad(rng.uniform(0.0, 3.0)))
             delta_HN = direction() * rng.uniform(20.0, 100.0)
             return cls(R_AH, -R_AH.apply(delta_HN), delta_HN, R_AH.inv())

@@ -27,8 +27,10 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from app.core.transforms import AXES, ROTATION_AXES, TRANSLATION_AXES
+from app.core.vocab import VerdictStatus
 
-STATUSES: tuple[str, ...] = ("ok", "tolerance", "action")
+#: Verdicts from best to worst.
+STATUSES: tuple[VerdictStatus, ...] = tuple(VerdictStatus)
 METRICS: tuple[str, ...] = ("rmse", "abs_error", "accuracy")
 _EPS = 1e-9
 Z95 = 1.959963984540054
@@ -46,8 +48,8 @@ class ToleranceError(ValueError):
     """A tolerance profile that cannot be used."""
 
 
-def worst(statuses: list[str]) -> str:
-    return max(statuses, key=STATUSES.index) if statuses else "ok"
+def worst(statuses: list[str]) -> VerdictStatus:
+    return VerdictStatus(max(statuses, key=STATUSES.index)) if statuses else VerdictStatus.OK
 
 
 def fmt_vs(value: float, limit: float) -> str:
@@ -198,10 +200,10 @@ class ToleranceProfile:
     def level(self, axis: str, value: float) -> str:
         tol, act = self.limits(axis)
         if value > act:
-            return "action"
+            return VerdictStatus.ACTION
         if value > tol:
-            return "tolerance"
-        return "ok"
+            return VerdictStatus.TOLERANCE
+        return VerdictStatus.OK
 
     def judge_pose(
         self, pose_id: str, tracked: bool, values: dict[str, float | None], note: str = ""
@@ -209,7 +211,7 @@ class ToleranceProfile:
         """Status of one judged pose and the reasons (one per axis out of tolerance), for
         the one-number-per-axis metrics (``rmse``, ``abs_error``)."""
         if not tracked:
-            return "action", [_lost(pose_id, note)]
+            return VerdictStatus.ACTION, [_lost(pose_id, note)]
         reasons: list[dict[str, Any]] = []
         statuses = []
         what = "RMSE" if self.metric == "rmse" else "|error|"
@@ -286,7 +288,7 @@ class ToleranceProfile:
                 reasons.append(r)
         a = q.get("availability")
         if self.min_availability is not None and a is not None and a < self.min_availability:
-            statuses.append("tolerance")
+            statuses.append(VerdictStatus.TOLERANCE)
             reasons.append(
                 {
                     "pose_id": pose_id,
@@ -294,7 +296,7 @@ class ToleranceProfile:
                     "kind": "dropout",
                     "value": float(a),
                     "limit": self.min_availability,
-                    "level": "tolerance",
+                    "level": VerdictStatus.TOLERANCE,
                     "borderline": False,
                     "message": (
                         f"{pose_id}: dropout: availability {fmt_vs(a, self.min_availability)} "
@@ -364,7 +366,7 @@ def _lost(pose_id: str, note: str) -> dict[str, Any]:
         "kind": "lost_tracking",
         "value": None,
         "limit": None,
-        "level": "action",
+        "level": VerdictStatus.ACTION,
         "borderline": False,
         "message": f"{pose_id}: lost tracking{note} inside the judged workspace",
     }
@@ -377,8 +379,14 @@ def _check(
     standard uncertainty ``u`` the reason gives the 95 % interval and says ``borderline``
     when the interval straddles the limit that decided (or, for ``ok``, the tolerance)."""
     v = float(v)
-    lvl = "action" if v > act + _EPS else "tolerance" if v > tol + _EPS else "ok"
-    limit = act if lvl == "action" else tol
+    lvl = (
+        VerdictStatus.ACTION
+        if v > act + _EPS
+        else VerdictStatus.TOLERANCE
+        if v > tol + _EPS
+        else VerdictStatus.OK
+    )
+    limit = act if lvl == VerdictStatus.ACTION else tol
     unit = _unit(axis)
     lo = hi = None
     borderline = False
@@ -386,12 +394,12 @@ def _check(
         lo, hi = max(v - Z95 * float(u), 0.0), v + Z95 * float(u)
         near = [x for x in (tol, act) if lo <= x <= hi]
         borderline = bool(near)
-        if borderline and lvl != "ok":
+        if borderline and lvl != VerdictStatus.OK:
             limit = min(near, key=lambda x: abs(x - v))
-    if lvl == "ok" and not borderline:
+    if lvl == VerdictStatus.OK and not borderline:
         return lvl, None
     level_word = {"ok": "inside", "tolerance": ">", "action": ">"}[lvl]
-    if lvl == "ok":
+    if lvl == VerdictStatus.OK:
         text = f"{what} {fmt_vs(v, limit)}{unit} ≤ {limit:g}{unit} tolerance"
     else:
         name = "tolerance" if limit == tol else "action level"
@@ -588,7 +596,7 @@ def judge(
             ev = evaluation
             if not tr[i]:
                 why = ev.lost_reason[i] if ev.lost_reason else None
-                s, r = "action", [_lost(pid, f" ({why})" if why else "")]
+                s, r = VerdictStatus.ACTION, [_lost(pid, f" ({why})" if why else "")]
             else:
                 s, r = profile.judge_accuracy(
                     pid,
@@ -613,7 +621,7 @@ def judge(
         reasons.extend(r)
     overall = worst([s for s in status if s is not None])
     if not any(judged):
-        overall = "action"
+        overall = VerdictStatus.ACTION
         reasons.append(
             {
                 "pose_id": None,
@@ -621,7 +629,7 @@ def judge(
                 "kind": "nothing_judged",
                 "value": None,
                 "limit": None,
-                "level": "action",
+                "level": VerdictStatus.ACTION,
                 "borderline": False,
                 "message": (
                     f"no evaluation pose lies inside the {profile.name!r} profile's workspace, "

@@ -10,6 +10,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial.transform import Rotation
 
+from app.core.vocab import AXES, ROTATION_AXES, TRANSLATION_AXES
+
 #: scipy's lower-case sequence: extrinsic rotations about the fixed X, Y, Z axes of H.
 EULER_SEQ = "xyz"
 EULER_CONVENTION = (
@@ -17,9 +19,7 @@ EULER_CONVENTION = (
     "extrinsic rotations about phantom LR (X), SI (Y), AP (Z), applied about H's origin"
 )
 
-TRANSLATION_AXES: tuple[str, ...] = ("lr_mm", "si_mm", "ap_mm")
-ROTATION_AXES: tuple[str, ...] = ("pitch_deg", "roll_deg", "yaw_deg")
-AXES: tuple[str, ...] = TRANSLATION_AXES + ROTATION_AXES
+__all__ = ["AXES", "ROTATION_AXES", "TRANSLATION_AXES"]  # re-exported: spelt in app.core.vocab
 
 
 def rotation_from_angles_deg(angles_deg: ArrayLike) -> Rotation:

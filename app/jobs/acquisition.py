@@ -28,7 +28,8 @@ from app.core.data import FrameSet
 from app.jobs.service import SessionService
 from app.storage import leases
 from app.storage import repository as repo
-from app.storage.models import ACTIVE_STATUSES, QASession
+from app.storage.models import QASession
+from app.storage.vocab import ACTIVE_STATUSES, SessionStatus
 
 log = logging.getLogger(__name__)
 
@@ -121,7 +122,7 @@ class AcquisitionJob:
                 with self.db.session() as s:
                     active = repo.get(s, QASession, sid).status in ACTIVE_STATUSES
                 if active:
-                    self.service.finish(sid, "failed", reason)
+                    self.service.finish(sid, SessionStatus.FAILED, reason)
 
     def _clock(self, simulated: bool) -> Clock:
         if not simulated or self.sim_speed == 1.0:
@@ -149,12 +150,14 @@ class AcquisitionJob:
             with self._lock:
                 reason = self.abort_reason
             if reason is not None:
-                status = "interrupted" if self._shutting_down() else "aborted"
+                status = (
+                    SessionStatus.INTERRUPTED if self._shutting_down() else SessionStatus.ABORTED
+                )
                 event = self.service.set_status(s, sid, status, reason=reason)
             else:
-                event = self.service.set_status(s, sid, "running")
+                event = self.service.set_status(s, sid, SessionStatus.RUNNING)
         self.service.publish(sid, event)
-        return None if reason is not None else ("running", setup)
+        return None if reason is not None else (SessionStatus.RUNNING, setup)
 
     def _acquire_and_analyze(self) -> None:
         from app.hardware.phantom import PhantomError, is_simulated, open_phantom
@@ -184,7 +187,7 @@ class AcquisitionJob:
                     push_hub=self.push_hub, device_id=setup["device_id"],
                 )  # fmt: skip
             except (PhantomError, TrackerError, ValueError, OSError) as exc:
-                self.service.finish(sid, "failed", f"cannot open the hardware: {exc}")
+                self.service.finish(sid, SessionStatus.FAILED, f"cannot open the hardware: {exc}")
                 return
             runner = TrajectoryRunner(
                 phantom, tracker, setup["protocol"], clock=clock,
@@ -224,15 +227,15 @@ class AcquisitionJob:
             with self.db.transaction() as s:
                 repo.save_pose_block(s, sid, tail)
 
-        if result.status != "completed":
+        if result.status != SessionStatus.COMPLETED:
             status = result.status
-            if self._shutting_down() and status == "aborted":
-                status = "interrupted"
+            if self._shutting_down() and status == SessionStatus.ABORTED:
+                status = SessionStatus.INTERRUPTED
             self.service.finish(sid, status, result.reason or None)
             return
 
         with self.db.transaction() as s:
-            event = self.service.set_status(s, sid, "analyzing")
+            event = self.service.set_status(s, sid, SessionStatus.ANALYZING)
         self.service.publish(sid, event)
         self.service.analyze(sid)
 

@@ -42,6 +42,7 @@ from app.storage import repository as repo
 from app.storage.db import Database
 from app.storage.models import Phantom, PoseBlock, QASession, SessionLease, utcnow
 from app.storage.rawcodec import _HEADER, MAGIC, RawCodecError, decode_frames, encode_frames
+from app.storage.vocab import Attachment, SessionSource, SessionStatus
 
 log = logging.getLogger(__name__)
 
@@ -51,7 +52,7 @@ MAX_BLOCK_FRAMES = 200_000
 MAX_BLOCKS = 5_000
 #: Statuses in which an agent may still upload blocks it recorded before the run ended
 #: (its journal flushing after a restart): raw data once recorded is never dropped.
-LATE_UPLOAD_STATUSES = ("interrupted", "aborted", "failed")
+LATE_UPLOAD_STATUSES = (SessionStatus.INTERRUPTED, SessionStatus.ABORTED, SessionStatus.FAILED)
 #: The phantom's ``agent_seen_at`` is written at most this often.
 SEEN_INTERVAL = dt.timedelta(seconds=2)
 
@@ -192,7 +193,7 @@ class AgentSessions:
                     403, "forbidden",
                     f"this token is for phantom {ph.name!r}, not {phantom_name!r}",
                 )  # fmt: skip
-            if ph.attachment != "agent":
+            if ph.attachment != Attachment.AGENT:
                 raise AgentError(
                     409, "not_agent_attached", f"phantom {phantom_id} is run by the server"
                 )
@@ -203,7 +204,7 @@ class AgentSessions:
                     SessionLease.phantom_id == phantom_id,
                     SessionLease.owner == queue_owner(phantom_id),
                     SessionLease.expires_at >= utcnow(),
-                    QASession.status == "queued",
+                    QASession.status == SessionStatus.QUEUED,
                 )
             ).first()
             if row is None:
@@ -213,11 +214,11 @@ class AgentSessions:
                 return None  # another agent of this phantom was quicker
             sess = repo.get(s, QASession, sid)
             if abort_reason is not None:  # aborted while it waited
-                event = svc.set_status(s, sid, "aborted", reason=abort_reason)
+                event = svc.set_status(s, sid, SessionStatus.ABORTED, reason=abort_reason)
                 claimed = None
             else:
                 protocol = repo.resolve_protocol(s, str(sess.protocol_name), sess.protocol_version)
-                event = svc.set_status(s, sid, "running")
+                event = svc.set_status(s, sid, SessionStatus.RUNNING)
                 repo.audit(
                     s, "session.claim", "session", sid,
                     detail={"phantom_id": phantom_id, "agent": agent_id},
@@ -276,7 +277,8 @@ class AgentSessions:
             with self.db.transaction() as s:
                 sess = self._session(s, session_id, phantom_id)
                 if self._lease(s, session_id, owner) is None and (
-                    sess.status not in LATE_UPLOAD_STATUSES or sess.source != "acquisition"
+                    sess.status not in LATE_UPLOAD_STATUSES
+                    or sess.source != SessionSource.ACQUISITION
                 ):
                     raise AgentError(
                         409, "lease_lost",
@@ -391,7 +393,7 @@ class AgentSessions:
                 s.scalar(select(func.count()).where(PoseBlock.session_id == session_id)) or 0
             )
             if self._lease(s, session_id, owner) is None:
-                if sess.status in FINAL_STATUSES or sess.status == "analyzing":
+                if sess.status in FINAL_STATUSES or sess.status == SessionStatus.ANALYZING:
                     # A repeat of a completion the server already acted on, or a run the
                     # server gave up on: either way nothing is left to do.
                     return {"session_id": session_id, "status": sess.status, "n_blocks": n_have}
@@ -402,14 +404,14 @@ class AgentSessions:
                     f"session {session_id} has {n_have} block(s), the agent sent {n_blocks}",
                     n_blocks=n_have,
                 )  # fmt: skip
-            if status == "completed":
+            if status == SessionStatus.COMPLETED:
                 leases.hand_over(s, session_id, owner, analysis_owner, leases.IMPORT_TTL_S)
-                event = svc.set_status(s, session_id, "analyzing")
+                event = svc.set_status(s, session_id, SessionStatus.ANALYZING)
             else:
                 event = svc.set_status(s, session_id, status, reason=reason)
                 repo.audit(s, f"session.{status}", "session", session_id, detail={"reason": reason})
         svc.publish(session_id, event)
-        if status == "completed":
+        if status == SessionStatus.COMPLETED:
             analyst = self._service(analysis_owner, leases.IMPORT_TTL_S)
             t = threading.Thread(
                 target=analyst.analyze, args=(session_id,),
@@ -417,7 +419,7 @@ class AgentSessions:
             )  # fmt: skip
             self._threads = [x for x in self._threads if x.is_alive()] + [t]
             t.start()
-            return {"session_id": session_id, "status": "analyzing", "n_blocks": n_have}
+            return {"session_id": session_id, "status": SessionStatus.ANALYZING, "n_blocks": n_have}
         return {"session_id": session_id, "status": status, "n_blocks": n_have}
 
     def join(self, timeout_s: float = 30.0) -> None:

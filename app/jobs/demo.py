@@ -34,6 +34,7 @@ from app.core.simulator import TRACKER_PRESETS, Extrinsics, TrackerPreset, simul
 from app.storage import repository as repo
 from app.storage.db import Database
 from app.storage.models import Device, Phantom, QASession
+from app.storage.vocab import SessionSource, SessionStatus
 
 log = logging.getLogger(__name__)
 
@@ -194,8 +195,8 @@ def _store_day(
                 "notes": "simulated demo history",
             },
             analysis_options=options,
-            source="acquisition",
-            status="completed",
+            source=SessionSource.ACQUISITION,
+            status=SessionStatus.COMPLETED,
             idempotency_key=key,
             created_at=start,
         )

@@ -22,9 +22,10 @@ from typing import Any
 
 from app.storage import leases
 from app.storage.db import Database
+from app.storage.vocab import TERMINAL_STATUSES
 
 #: Statuses that end a session's event stream.
-FINAL_STATUSES = ("completed", "failed", "aborted", "interrupted")
+FINAL_STATUSES = TERMINAL_STATUSES
 
 
 def is_final(event: dict[str, Any]) -> bool:

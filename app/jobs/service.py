@@ -37,12 +37,13 @@ from app.jobs.events import FINAL_STATUSES, EventHub, Subscription, status_event
 from app.storage import leases
 from app.storage import repository as repo
 from app.storage.db import Database
-from app.storage.models import ACTIVE_STATUSES, Device, Phantom, QASession
+from app.storage.models import Device, Phantom, QASession
+from app.storage.vocab import ACTIVE_STATUSES, Attachment, SessionSource, SessionStatus
 
 log = logging.getLogger(__name__)
 
 #: Statuses during which the phantom is in use.
-PHANTOM_BUSY_STATUSES = ("queued", "running")
+PHANTOM_BUSY_STATUSES = (SessionStatus.QUEUED, SessionStatus.RUNNING)
 
 
 def new_owner(kind: str = "server") -> str:
@@ -145,10 +146,10 @@ class SessionService:
         with self.db.transaction() as s:
             device = repo.get(s, Device, device_id)
             phantom = repo.get(s, Phantom, phantom_id)
-            if (phantom.attachment == "agent") != for_agent:
+            if (phantom.attachment == Attachment.AGENT) != for_agent:
                 raise repo.ConflictError(
                     f"phantom {phantom_id} is run by its room agent"
-                    if phantom.attachment == "agent"
+                    if phantom.attachment == Attachment.AGENT
                     else f"phantom {phantom_id} is run by the server, not a room agent"
                 )
             if not device.active:
@@ -173,8 +174,8 @@ class SessionService:
                 requested_by_id=requested_by_id,
                 conditions=conditions,
                 analysis_options={"reference": "achieved", **(analysis_options or {})},
-                source="acquisition",
-                status="queued",
+                source=SessionSource.ACQUISITION,
+                status=SessionStatus.QUEUED,
             )
             self._take_phantom(s, sess.id, phantom_id)
             repo.audit(
@@ -197,14 +198,14 @@ class SessionService:
         busy: PhantomBusyError | None = None
         with self.db.transaction() as s:
             sess = repo.get(s, QASession, session_id)
-            if sess.status != "queued" or sess.source != "acquisition":
+            if sess.status != SessionStatus.QUEUED or sess.source != SessionSource.ACQUISITION:
                 raise repo.ConflictError(
                     f"session {session_id} is {sess.status} ({sess.source}); "
                     "only a queued acquisition can be started"
                 )
             if sess.phantom_id is None:
                 raise repo.InvalidError(f"session {session_id} has no phantom")
-            if sess.phantom is not None and sess.phantom.attachment == "agent":
+            if sess.phantom is not None and sess.phantom.attachment == Attachment.AGENT:
                 raise repo.ConflictError(f"session {session_id} waits for its phantom's room agent")
             phantom_id = sess.phantom_id
             try:
@@ -212,7 +213,7 @@ class SessionService:
                     self._take_phantom(s, session_id, phantom_id)
             except PhantomBusyError as exc:
                 busy = exc
-                event = self.set_status(s, session_id, "failed", reason=str(exc))
+                event = self.set_status(s, session_id, SessionStatus.FAILED, reason=str(exc))
         if busy is not None:
             self.publish(session_id, event)
             raise busy
@@ -243,10 +244,10 @@ class SessionService:
             if sess.status in FINAL_STATUSES:
                 raise repo.ConflictError(
                     f"session {session_id} was interrupted"
-                    if sess.status == "interrupted"
+                    if sess.status == SessionStatus.INTERRUPTED
                     else f"session {session_id} has already {sess.status}"
                 )
-            if sess.status == "analyzing":
+            if sess.status == SessionStatus.ANALYZING:
                 raise repo.ConflictError(
                     f"session {session_id} has finished acquiring and is being analysed"
                 )
@@ -255,7 +256,7 @@ class SessionService:
             # A session still waiting for its room agent has nobody to stop: end it now.
             if not waiting and leases.request_abort(s, session_id, reason):
                 return True
-            event = self.set_status(s, session_id, "aborted", reason=reason)
+            event = self.set_status(s, session_id, SessionStatus.ABORTED, reason=reason)
             leases.release_any(s, session_id)
         self.publish(session_id, event)
         return False
@@ -344,8 +345,8 @@ class SessionService:
                     requested_by_id=requested_by_id,
                     conditions=conditions,
                     analysis_options=opts,
-                    source="import",
-                    status="analyzing",
+                    source=SessionSource.IMPORT,
+                    status=SessionStatus.ANALYZING,
                     idempotency_key=idempotency_key,
                 )
                 sess.started_at = sess.created_at
@@ -390,14 +391,14 @@ class SessionService:
         try:
             document, method, protocol_snapshot = self._compute(session_id)
         except repo.RepositoryError as exc:
-            status, reason = "failed", str(exc)
+            status, reason = SessionStatus.FAILED, str(exc)
         except Exception as exc:  # never leave a session "analyzing" behind
             log.exception("analysis of session %s crashed", session_id)
-            status, reason = "failed", f"analysis crashed: {type(exc).__name__}: {exc}"
+            status, reason = SessionStatus.FAILED, f"analysis crashed: {type(exc).__name__}: {exc}"
         else:
-            status, reason = "completed", None
+            status, reason = SessionStatus.COMPLETED, None
         with self.db.transaction() as s:
-            if status == "completed":
+            if status == SessionStatus.COMPLETED:
                 res = repo.save_result(
                     s, session_id, document, method=method,
                     protocol_snapshot=protocol_snapshot, created_by_id=user_id,
@@ -458,7 +459,7 @@ class SessionService:
                         marked.append(sid)
             events = {}
             for sid in marked:
-                events[sid] = status_event("interrupted")
+                events[sid] = status_event(SessionStatus.INTERRUPTED)
                 leases.record_event(s, sid, events[sid], self.owner)
         for sid, ev in events.items():
             self.publish(sid, ev)

@@ -23,9 +23,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
+from app.core.vocab import AXES
 from app.reports import document_sha256
 
-AXES = ("lr_mm", "si_mm", "ap_mm", "pitch_deg", "roll_deg", "yaw_deg")
 AXIS_LABEL = {
     "lr_mm": "LR mm",
     "si_mm": "SI mm",

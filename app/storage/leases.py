@@ -29,13 +29,13 @@ from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.orm import Session
 
 from app.storage.models import (
-    ACTIVE_STATUSES,
     PoseBlock,
     QASession,
     SessionEvent,
     SessionLease,
     utcnow,
 )
+from app.storage.vocab import ACTIVE_STATUSES, SessionStatus
 
 #: How long a lease lasts without a heartbeat.
 DEFAULT_TTL_S = 5.0
@@ -201,7 +201,7 @@ def interrupt(s: Session, session_id: int, why: str) -> bool:
     repo.set_status(
         s,
         session_id,
-        "interrupted",
+        SessionStatus.INTERRUPTED,
         reason=(
             f"{why} while the session was {was}; "
             f"the {n_blocks} pose block(s) recorded so far are kept"

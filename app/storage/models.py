@@ -43,31 +43,11 @@ from sqlalchemy.engine import Dialect
 from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, relationship
 from sqlalchemy.types import TypeDecorator
 
-SIX_AXES: tuple[str, ...] = ("lr_mm", "si_mm", "ap_mm", "pitch_deg", "roll_deg", "yaw_deg")
+from app.core.vocab import Phase, Reference
+from app.storage.vocab import Attachment, SessionSource, SessionStatus, TokenKind
 
-# Value sets (kept as plain strings in the database, checked by the repository).
-DEVICE_KINDS = ("ir", "surface")
-ROLES = ("viewer", "operator", "physicist", "admin")
-TOKEN_KINDS = ("api", "login", "cookie")
-#: Who runs a phantom's sessions: the server's own worker, or a room agent beside it.
-PHANTOM_ATTACHMENTS = ("server", "agent")
-SESSION_STATUSES = (
-    "queued",
-    "running",
-    "analyzing",
-    "completed",
-    "failed",
-    "aborted",
-    "interrupted",
-)
-#: Statuses of a session whose job is (or was, if the process died) still going.
-ACTIVE_STATUSES = ("queued", "running", "analyzing")
-SESSION_SOURCES = ("acquisition", "import")
-VERDICT_STATUSES = ("ok", "tolerance", "action")
-#: What a review record says: a sign-off (approve or reject) or a note appended later.
-REVIEW_DECISIONS = ("approve", "reject", "comment")
-#: A session's review state, derived from its current result's sign-off.
-REVIEW_STATES = ("unreviewed", "approved", "rejected")
+# The value sets are spelt once, in app.storage.vocab and app.core.vocab; the database keeps
+# them as plain strings, checked by the repository.
 
 # Deterministic constraint names, so that migrations can address them on every dialect.
 NAMING_CONVENTION = {
@@ -154,7 +134,7 @@ class ApiToken(Base):
     user_id: Mapped[int] = mapped_column(ForeignKey("users.id", ondelete="CASCADE"), index=True)
     token_hash: Mapped[str] = mapped_column(String(64), unique=True)
     prefix: Mapped[str] = mapped_column(String(16))  # first characters, for display only
-    kind: Mapped[str] = mapped_column(String(10), default="api")
+    kind: Mapped[str] = mapped_column(String(10), default=TokenKind.API)
     name: Mapped[str | None] = mapped_column(String(100))
     created_at: Mapped[dt.datetime] = _created()
     expires_at: Mapped[dt.datetime | None]
@@ -206,7 +186,9 @@ class Phantom(Base):
     created_at: Mapped[dt.datetime] = _created()
     #: ``server``: this server's worker drives ``port_url``; ``agent``: a room agent
     #: claims the phantom's sessions over the API (its ``port_url`` is informative only).
-    attachment: Mapped[str] = mapped_column(String(10), default="server", server_default="server")
+    attachment: Mapped[str] = mapped_column(
+        String(10), default=Attachment.SERVER, server_default=Attachment.SERVER.value
+    )
     #: The last time the room agent was heard from (a claim poll or a heartbeat).
     agent_seen_at: Mapped[dt.datetime | None]
 
@@ -269,11 +251,11 @@ class QASession(Base):
     conditions: Mapped[dict[str, Any]] = mapped_column(default=dict)
     #: analysis options: ``{"method": "joint", "reference": "intended", ...}``
     analysis_options: Mapped[dict[str, Any]] = mapped_column(default=dict)
-    status: Mapped[str] = mapped_column(String(20), default="queued")
+    status: Mapped[str] = mapped_column(String(20), default=SessionStatus.QUEUED)
     failure_reason: Mapped[str | None] = mapped_column(Text)
     #: last progress event: ``{"phase", "k", "n", "pose_id", "eta_s"}``
     progress: Mapped[dict[str, Any] | None]
-    source: Mapped[str] = mapped_column(String(20), default="acquisition")
+    source: Mapped[str] = mapped_column(String(20), default=SessionSource.ACQUISITION)
     idempotency_key: Mapped[str | None] = mapped_column(String(200))
 
     device: Mapped[Device] = relationship()
@@ -352,7 +334,7 @@ class AnalysisResult(Base):
     created_by_id: Mapped[int | None] = mapped_column(ForeignKey("users.id", ondelete="SET NULL"))
     software_version: Mapped[str] = mapped_column(String(40))
     method: Mapped[str] = mapped_column(String(20))
-    reference: Mapped[str] = mapped_column(String(20), default="intended")
+    reference: Mapped[str] = mapped_column(String(20), default=Reference.INTENDED)
     #: the result document of docs/architecture.md, exactly as ``trackqa analyze --json``
     document: Mapped[dict[str, Any]]
     #: flattened numeric metrics for trends: ``{"max_rmse.si_mm": 0.21, "table_i.lr5.si_mm": ..}``
@@ -382,7 +364,7 @@ class ResultPose(Base):
         ForeignKey("analysis_results.id", ondelete="CASCADE"), index=True
     )
     pose_id: Mapped[str] = mapped_column(String(100))
-    phase: Mapped[str] = mapped_column(String(40), default="evaluation")
+    phase: Mapped[str] = mapped_column(String(40), default=Phase.EVALUATION)
     group: Mapped[str | None] = mapped_column(String(40))
     position: Mapped[str | None] = mapped_column(String(60))
     angular_state: Mapped[str | None] = mapped_column(String(40))

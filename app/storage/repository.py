@@ -30,13 +30,10 @@ from sqlalchemy.orm import Session
 from app import __version__
 from app.core.data import FrameSet, PoseTable
 from app.core.protocols import BUILTIN_PROTOCOLS, Protocol, ProtocolError
+from app.core.vocab import AXES, VerdictStatus
 from app.storage.audit import audit, document_sha256
 from app.storage.db import SURROGATE_ESCAPE_RE, safe_json_loads
 from app.storage.models import (
-    ACTIVE_STATUSES,
-    SESSION_SOURCES,
-    SESSION_STATUSES,
-    SIX_AXES,
     AnalysisResult,
     AuditEvent,
     Base,
@@ -49,14 +46,19 @@ from app.storage.models import (
     utcnow,
 )
 from app.storage.rawcodec import decode_frames, encode_frames
+from app.storage.vocab import (
+    ACTIVE_STATUSES,
+    TERMINAL_STATUSES,
+    SessionSource,
+    SessionStatus,
+)
 
 if TYPE_CHECKING:
     from app.core.tolerances import ToleranceProfile
 
 M = TypeVar("M", bound=Base)
 
-#: Statuses after which a session's job is over.
-TERMINAL_STATUSES = tuple(s for s in SESSION_STATUSES if s not in ACTIVE_STATUSES)
+__all__ = ["TERMINAL_STATUSES"]  # re-exported: spelt in app.storage.vocab
 
 
 class RepositoryError(Exception):
@@ -271,15 +273,15 @@ def create_session(
     requested_by_id: int | None = None,
     conditions: dict[str, Any] | None = None,
     analysis_options: dict[str, Any] | None = None,
-    source: str = "acquisition",
-    status: str = "queued",
+    source: str = SessionSource.ACQUISITION,
+    status: str = SessionStatus.QUEUED,
     idempotency_key: str | None = None,
     created_at: dt.datetime | None = None,
 ) -> QASession:
-    if source not in SESSION_SOURCES:
-        raise InvalidError(f"source must be one of {', '.join(SESSION_SOURCES)}, got {source!r}")
-    if status not in SESSION_STATUSES:
-        raise InvalidError(f"status must be one of {', '.join(SESSION_STATUSES)}, got {status!r}")
+    if source not in tuple(SessionSource):
+        raise InvalidError(f"source must be one of {', '.join(SessionSource)}, got {source!r}")
+    if status not in tuple(SessionStatus):
+        raise InvalidError(f"status must be one of {', '.join(SessionStatus)}, got {status!r}")
     get(s, Device, device_id)
     row = QASession(
         device_id=device_id,
@@ -317,12 +319,12 @@ def set_status(
     progress: dict[str, Any] | None = None,
 ) -> QASession:
     """Move a session to ``status``; stamps ``started_at`` / ``finished_at`` as it goes."""
-    if status not in SESSION_STATUSES:
+    if status not in tuple(SessionStatus):
         raise InvalidError(f"unknown session status {status!r}")
     row = get(s, QASession, session_id)
     now = utcnow()
     row.status = status
-    if status == "running" and row.started_at is None:
+    if status == SessionStatus.RUNNING and row.started_at is None:
         row.started_at = now
     if status in TERMINAL_STATUSES:
         row.finished_at = now
@@ -358,10 +360,10 @@ def list_sessions(
         q = q.where(QASession.phantom_id == phantom_id)
     if status is not None:
         statuses = [status] if isinstance(status, str) else list(status)
-        bad = sorted(set(statuses) - set(SESSION_STATUSES))
+        bad = sorted(set(statuses) - set(tuple(SessionStatus)))
         if bad:
             raise InvalidError(
-                f"unknown session status {bad[0]!r}; expected one of {', '.join(SESSION_STATUSES)}"
+                f"unknown session status {bad[0]!r}; expected one of {', '.join(SessionStatus)}"
             )
         q = q.where(QASession.status.in_(statuses))
     if since is not None:
@@ -437,7 +439,7 @@ def save_pose_block(
         index = 0 if current is None else current + 1
     kw: dict[str, Any] = {}
     for prefix, vec in (("intended", intended), ("achieved", achieved)):
-        for axis, v in zip(SIX_AXES, _six(vec), strict=True):
+        for axis, v in zip(AXES, _six(vec), strict=True):
             kw[f"{prefix}_{axis}"] = v
     block = PoseBlock(
         session_id=session_id,
@@ -551,7 +553,7 @@ def _poses_of(sess: QASession, blocks: list[PoseBlock]) -> PoseTable:
     pose_blocks = [b for b in blocks if b.pose_id is not None]
 
     def six(b: PoseBlock, prefix: str) -> list[float]:
-        vals = [getattr(b, f"{prefix}_{a}") for a in SIX_AXES]
+        vals = [getattr(b, f"{prefix}_{a}") for a in AXES]
         return [math.nan if v is None else v for v in vals]
 
     n = len(pose_blocks)
@@ -629,7 +631,7 @@ def save_result(
     document = _jsonable(document)
     verdict = document.get("verdict") or {}
     status = verdict.get("status")
-    if status not in ("ok", "tolerance", "action"):
+    if status not in tuple(VerdictStatus):
         raise InvalidError(f"result document has no valid verdict status (got {status!r})")
     profile = document.get("profile") or {}
     cal = document.get("calibration") or {}
@@ -684,7 +686,7 @@ def _result_pose(p: dict[str, Any]) -> ResultPose:
     kw: dict[str, Any] = {}
     for what in ("rmse", "error"):
         values = p.get(what) or {}
-        for axis in SIX_AXES:
+        for axis in AXES:
             v = values.get(axis)
             kw[f"{what}_{axis}"] = (
                 float(v) if isinstance(v, int | float) and math.isfinite(v) else None
@@ -909,11 +911,11 @@ def trends(
     """
     m = _METRIC_RE.match(metric or "")
     axis = (m.group("axis") or m.group("taxis") or m.group("paxis")) if m else None
-    if m is None or (axis is not None and axis not in SIX_AXES):
+    if m is None or (axis is not None and axis not in AXES):
         raise InvalidError(
             f"unknown metric {metric!r}; use e.g. max_rmse.si_mm, table_i.lr5.si_mm, "
             "pose.E-iso-none.rmse.yaw_deg or calibration.lever_arm_mm "
-            f"(axes: {', '.join(SIX_AXES)})"
+            f"(axes: {', '.join(AXES)})"
         )
     get(s, Device, device_id)
     unit = _unit(metric)
@@ -990,7 +992,7 @@ def trends(
 
 
 def latest_sessions(
-    s: Session, device_ids: Sequence[int], status: str = "completed"
+    s: Session, device_ids: Sequence[int], status: str = SessionStatus.COMPLETED
 ) -> dict[int, QASession]:
     """Each device's newest session with ``status`` (newest ``created_at``, then id), in one
     query for all devices."""

@@ -31,18 +31,21 @@ from app.core.text import check_text
 from app.reports import document_sha256
 from app.storage import repository as repo
 from app.storage.models import (
-    REVIEW_STATES,
     AnalysisResult,
     QASession,
     ResultReview,
     User,
     utcnow,
 )
+from app.storage.vocab import ReviewDecision, ReviewState
 
-SIGNOFF_DECISIONS = ("approve", "reject")
+SIGNOFF_DECISIONS = (ReviewDecision.APPROVE, ReviewDecision.REJECT)
 #: A review comment's longest length, in characters.
 MAX_COMMENT_CHARS = 2000
-_STATE_OF = {"approve": "approved", "reject": "rejected"}
+_STATE_OF = {
+    ReviewDecision.APPROVE: ReviewState.APPROVED,
+    ReviewDecision.REJECT: ReviewState.REJECTED,
+}
 
 
 class OwnWorkError(repo.RepositoryError):
@@ -58,10 +61,10 @@ class NoResultError(repo.ConflictError):
 
 
 @dataclass(frozen=True)
-class ReviewState:
+class SessionReview:
     """A session's review state and, when signed, who signed its current result and when."""
 
-    state: str
+    state: ReviewState
     result_id: int
     by: str | None = None
     at: dt.datetime | None = None
@@ -75,7 +78,7 @@ def signoff(s: Session, result_id: int) -> ResultReview | None:
     return s.scalars(q.limit(1)).first()
 
 
-def review_states(s: Session, session_ids: list[int]) -> dict[int, ReviewState]:
+def review_states(s: Session, session_ids: list[int]) -> dict[int, SessionReview]:
     """The review state of each session that has a current result, in one query."""
     if not session_ids:
         return {}
@@ -98,27 +101,28 @@ def review_states(s: Session, session_ids: list[int]) -> dict[int, ReviewState]:
         .order_by(AnalysisResult.id)
     ).all()
     return {
-        sid: ReviewState(_STATE_OF.get(decision, "unreviewed"), rid, by, at)
+        sid: SessionReview(_STATE_OF.get(decision, ReviewState.UNREVIEWED), rid, by, at)
         for sid, rid, decision, by, at in rows
     }
 
 
 def review_condition(state: str) -> Any:
     """A WHERE clause on ``QASession`` for sessions whose current result is in ``state``."""
-    if state not in REVIEW_STATES:
+    if state not in tuple(ReviewState):
         raise repo.InvalidError(
-            f"unknown review state {state!r}; expected one of {', '.join(REVIEW_STATES)}"
+            f"unknown review state {state!r}; expected one of {', '.join(ReviewState)}"
         )
     signed = exists().where(
         ResultReview.result_id == AnalysisResult.id,
         ResultReview.decision.in_(SIGNOFF_DECISIONS)
-        if state == "unreviewed"
-        else ResultReview.decision == ("approve" if state == "approved" else "reject"),
+        if state == ReviewState.UNREVIEWED
+        else ResultReview.decision
+        == (ReviewDecision.APPROVE if state == ReviewState.APPROVED else ReviewDecision.REJECT),
     )
     current = exists().where(
         AnalysisResult.session_id == QASession.id,
         AnalysisResult.is_current.is_(True),
-        ~signed if state == "unreviewed" else signed,
+        ~signed if state == ReviewState.UNREVIEWED else signed,
     )
     return current
 
@@ -144,8 +148,8 @@ def _check_comment(comment: str, decision: str) -> str:
         check_text(comment)
     except ValueError as exc:
         raise repo.InvalidError(f"comment: {exc}") from None
-    if decision in ("reject", "comment") and not comment:
-        what = "a rejection needs" if decision == "reject" else "a comment needs"
+    if decision in (ReviewDecision.REJECT, ReviewDecision.COMMENT) and not comment:
+        what = "a rejection needs" if decision == ReviewDecision.REJECT else "a comment needs"
         raise repo.InvalidError(f"{what} some text")
     return comment
 
@@ -161,7 +165,7 @@ def add_review(
 ) -> ResultReview:
     """Record ``decision`` on the session's current result (``result_id``, when given, must
     be it: you sign what you looked at). Roles are the caller's to check."""
-    if decision not in ("approve", "reject", "comment"):
+    if decision not in tuple(ReviewDecision):
         raise repo.InvalidError(f"decision must be approve, reject or comment, got {decision!r}")
     comment = _check_comment(comment, decision)
     sess = repo.get(s, QASession, session_id)
@@ -182,7 +186,7 @@ def add_review(
                 f"({done.decision}d by {done.user_name} at {done.at:%Y-%m-%d %H:%M} UTC); "
                 "it is locked: add a comment, or reanalyse for a new result"
             )
-        if decision == "approve" and own and not user.may_approve_own:
+        if decision == ReviewDecision.APPROVE and own and not user.may_approve_own:
             raise OwnWorkError(
                 f"{user.name} ran session {session_id} or produced its result; approving "
                 "your own QA needs the 'may approve own' permission (ask an admin), or "

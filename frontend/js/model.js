@@ -1,6 +1,7 @@
 // One place that knows the API's field names, so the pages read plain values.
 export const sessionTime = (s) => s?.finished_at ?? s?.completed_at ?? s?.started_at ?? s?.created_at ?? null;
 import { get, items } from "./api.js";
+import { TERMINAL_STATUSES } from "./vocab.js";
 
 // Names of users by id. Only admins may list users; others see "user N".
 let userNames = null;
@@ -29,7 +30,7 @@ export const lightsOf = (s) => {
   if (v === false || v === "off") return "off";
   return "unknown";
 };
-export const FINAL = new Set(["completed", "failed", "aborted", "interrupted"]);
+export const FINAL = new Set(TERMINAL_STATUSES);
 
 // Today's status of a device from its newest completed session and its QA frequency.
 export function dailyStatus(device, lastCompleted, now = new Date()) {

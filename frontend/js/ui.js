@@ -64,8 +64,8 @@ export function fmtDuration(s) {
   return m ? `${m} min ${s % 60} s` : `${s} s`;
 }
 
-// Axis names of the six-vector and their units.
-export const AXES = ["lr_mm", "si_mm", "ap_mm", "pitch_deg", "roll_deg", "yaw_deg"];
+// Axis names of the six-vector (from the API's schema) and their units.
+export { AXES } from "./vocab.js";
 export const AXIS_LABEL = {
   lr_mm: "LR (mm)", si_mm: "SI (mm)", ap_mm: "AP (mm)",
   pitch_deg: "Pitch (°)", roll_deg: "Roll (°)", yaw_deg: "Yaw (°)",

@@ -20,7 +20,8 @@ from app.api import create_app
 from app.api.tokens import issue_token
 from app.settings import Settings
 from app.storage.db import Database
-from app.storage.models import ROLES, User
+from app.storage.models import User
+from app.storage.vocab import Role
 
 
 @dataclass
@@ -51,7 +52,7 @@ def make_tokens(db: Database) -> tuple[dict[str, str], dict[str, int]]:
     tokens: dict[str, str] = {}
     users: dict[str, int] = {}
     with db.session() as s:
-        for role in ROLES:
+        for role in tuple(Role):
             u = User(name=f"{role}-user", role=role, active=True)
             s.add(u)
             s.flush()

@@ -8,10 +8,11 @@ import pytest
 
 from app.api.deps import COOKIE_NAME
 from app.api.tokens import bootstrap_login, issue_token
-from app.storage.models import ROLES, ApiToken, User, utcnow
+from app.storage.models import ApiToken, User, utcnow
+from app.storage.vocab import Role
 from tests.api.conftest import Api
 
-RANK = {r: i for i, r in enumerate(ROLES)}
+RANK = {r: i for i, r in enumerate(tuple(Role))}
 
 # (method, path, json body, the lowest role allowed)
 ENDPOINTS: list[tuple[str, str, object, str]] = [
@@ -52,7 +53,7 @@ def test_every_role_is_refused_what_it_must_not_do(api: Api) -> None:
         assert r.json()["code"] == "unauthorized"
         r = _call(api, method, path, body, {"Authorization": "Bearer tqa_not-a-real-token"})
         assert r.status_code == 401 and r.json()["code"] == "invalid_token", (method, path)
-        for role in ROLES:
+        for role in tuple(Role):
             r = _call(api, method, path, body, api.h(role))
             if RANK[role] < RANK[lowest]:
                 assert r.status_code == 403, (method, path, role, r.text)
@@ -61,7 +62,7 @@ def test_every_role_is_refused_what_it_must_not_do(api: Api) -> None:
                 assert r.status_code not in (401, 403), (method, path, role, r.text)
     # Only the admin's request created a user; the refused ones changed nothing.
     names = [u["name"] for u in api.get("/api/v1/users").json()["items"]]
-    assert sorted(names) == sorted([*(f"{r}-user" for r in ROLES), "eve"])
+    assert sorted(names) == sorted([*(f"{r}-user" for r in tuple(Role)), "eve"])
     creators = {e["user_id"] for e in api.get("/api/v1/audit?action=user.create").json()["items"]}
     assert creators == {api.users["admin"]}
 

@@ -19,12 +19,13 @@ from sqlalchemy import func, select
 from app.core.analysis import TrackingQA
 from app.core.protocols import get_protocol
 from app.core.simulator import TRACKER_PRESETS, simulate_session
+from app.core.vocab import AXES
 from app.jobs.worker import PhantomBusyError, SessionWorker, import_session
 from app.storage import leases
 from app.storage import repository as repo
 from app.storage.audit import document_sha256
 from app.storage.db import Database
-from app.storage.models import SIX_AXES, AuditEvent, Device, Phantom, PoseBlock, QASession
+from app.storage.models import AuditEvent, Device, Phantom, PoseBlock, QASession
 from tests.db_factories import add_device, add_phantom
 from tests.storage.test_rawcodec import assert_bit_exact
 
@@ -416,6 +417,6 @@ def test_full_paper_protocol_through_the_worker(db: Database, worker: SessionWor
     # Table I, and passes SRS
     assert res.document["reference"] == "achieved"
     assert res.verdict_status == "ok"
-    got = [res.document["evaluation"]["max_rmse"][a] for a in SIX_AXES]
-    for axis, value, ref in zip(SIX_AXES, got, TABLE_I_POLARIS, strict=True):
+    got = [res.document["evaluation"]["max_rmse"][a] for a in AXES]
+    for axis, value, ref in zip(AXES, got, TABLE_I_POLARIS, strict=True):
         assert 0.5 * ref < value < 1.7 * ref, (axis, value, ref)

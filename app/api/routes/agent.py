@@ -28,6 +28,7 @@ from app.api.openapi import errors
 from app.api.schemas import MAX_ID, Name, Strict
 from app.core.text import check_text
 from app.jobs.agent import MAX_BLOCK_FRAMES, MAX_BLOCKS, AgentError, AgentSessions, Block
+from app.storage.vocab import SessionStatus
 
 router = APIRouter(prefix="/agent", tags=["agent"])
 
@@ -70,7 +71,12 @@ class BlockIn(Strict):
 class CompleteIn(Strict):
     agent_id: AgentId
     #: ``interrupted``: a restarted agent reports a run its previous process left unfinished
-    status: Literal["completed", "aborted", "failed", "interrupted"]
+    status: Literal[
+        SessionStatus.COMPLETED,
+        SessionStatus.ABORTED,
+        SessionStatus.FAILED,
+        SessionStatus.INTERRUPTED,
+    ]
     reason: (
         Annotated[str, StringConstraints(max_length=2000), AfterValidator(check_text)] | None
     ) = None

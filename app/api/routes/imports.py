@@ -31,6 +31,7 @@ from app.api.schemas import FreeObject, Id, Method, SessionOut, Version, check_t
 from app.importers.push import json_nesting_depth
 from app.storage import repository as repo
 from app.storage.models import Device, QASession
+from app.storage.vocab import SessionStatus
 
 router = APIRouter(tags=["imports"])
 FORMATS = ("trackqa", "plus", "alignrt", "csv")
@@ -258,7 +259,7 @@ def _import(
         return JSONResponse(
             body.model_dump(mode="json"), status_code=200, headers={"Idempotent-Replay": "true"}
         )
-    if outcome.status != "completed":
+    if outcome.status != SessionStatus.COMPLETED:
         raise ApiError(
             422,
             f"session {outcome.session_id} stored, but its analysis failed: "

@@ -30,16 +30,17 @@ from app.api.schemas import (
     ReanalyzeIn,
     ResultOut,
     ResultSummaryOut,
-    ReviewState,
     SessionCreate,
     SessionOut,
-    SessionStatus,
     Timestamp,
 )
+from app.contracts.result import ResultDocument
+from app.core.vocab import VerdictStatus
 from app.storage import repository as repo
 from app.storage.audit import audit
 from app.storage.models import AnalysisResult, Device, Phantom, QASession, User
 from app.storage.reviews import review_states
+from app.storage.vocab import ACTIVE_STATUSES, Attachment, ReviewState, SessionStatus
 
 router = APIRouter(prefix="/sessions", tags=["sessions"])
 
@@ -69,10 +70,11 @@ def session_out(db: Session, sessions: Sequence[QASession]) -> list[SessionOut]:
     for s in sessions:
         item = SessionOut.model_validate(s)
         if s.id in current:
-            item.result_id, item.verdict = current[s.id]
+            item.result_id, verdict = current[s.id]
+            item.verdict = VerdictStatus(verdict)
         if s.id in reviewed:
             rs = reviewed[s.id]
-            item.review = rs.state  # type: ignore[assignment]
+            item.review = rs.state
             item.reviewed_by_name, item.reviewed_at = rs.by, rs.at
         if s.requested_by_id is not None:
             item.requested_by_name = names.get(s.requested_by_id)
@@ -114,10 +116,10 @@ def create_session(body: SessionCreate, request: Request, db: DbSession, user: O
     # agent-attached phantom's port is opened by its agent, under the agent's allow-list.
     from app.api.routes.phantoms import check_port_url
 
-    if phantom.attachment != "agent":
+    if phantom.attachment != Attachment.AGENT:
         check_port_url(request, phantom.port_url, f"phantom {phantom.id} port_url")
     worker = _worker(request)
-    if phantom.attachment == "agent":  # queued for the phantom's room agent to claim
+    if phantom.attachment == Attachment.AGENT:  # queued for the phantom's room agent to claim
         from app.api.routes.agent import agent_sessions
 
         start = agent_sessions(request).queue
@@ -260,7 +262,7 @@ async def session_events(
                 yield ServerSentEvent(event="status", data={**data, **final})
                 return
             if kind == "progress":
-                data.setdefault("status", "running")
+                data.setdefault("status", SessionStatus.RUNNING)
             yield ServerSentEvent(event=kind, data=data)
     finally:
         sub.close()
@@ -272,12 +274,13 @@ async def session_events(
 @router.get(
     "/{session_id}/result",
     summary="The current result document",
-    response_class=Response,
-    responses={200: {"content": {"application/json": {}}}},
+    response_model=ResultDocument,
 )
 def get_result(session_id: Id, db: DbSession, _: Viewer) -> Response:
     """The same JSON document as ``trackqa analyze --json``."""
-    # The stored JSON text as it is: decoding and re-encoding ~100 kB is not needed.
+    # The stored JSON text as it is: decoding and re-encoding ~100 kB is not needed. A
+    # returned Response is not re-validated; the model documents it (and the schema tests
+    # check real answers against it).
     document = repo.current_document_json(db, session_id)
     if document is None:
         sess = get_session_or_404(db, session_id)
@@ -297,7 +300,12 @@ def list_results(session_id: Id, db: DbSession, _: Viewer) -> list[AnalysisResul
     return repo.list_results(db, session_id)
 
 
-@router.get("/{session_id}/results/{result_id}", response_model=ResultOut, summary="One analysis")
+@router.get(
+    "/{session_id}/results/{result_id}",
+    response_model=ResultOut,
+    response_model_exclude_unset=True,
+    summary="One analysis",
+)
 def get_one_result(session_id: Id, result_id: Id, db: DbSession, _: Viewer) -> AnalysisResult:
     res = db.get(AnalysisResult, result_id)
     if res is None or res.session_id != session_id:
@@ -308,6 +316,7 @@ def get_one_result(session_id: Id, result_id: Id, db: DbSession, _: Viewer) -> A
 @router.post(
     "/{session_id}/reanalyze",
     response_model=ResultOut,
+    response_model_exclude_unset=True,
     status_code=201,
     summary="Analyse the stored raw data again; the old result stays",
     responses=errors(s409="The session is still running"),
@@ -317,7 +326,7 @@ def reanalyze(
 ) -> AnalysisResult:
     body = body or ReanalyzeIn()
     sess = get_session_or_404(db, session_id)
-    if sess.status in ("queued", "running", "analyzing"):
+    if sess.status in ACTIVE_STATUSES:
         raise ApiError(409, f"session {session_id} is still {sess.status}", "conflict")
     res = repo.analyze_session(
         db,

@@ -4,9 +4,10 @@ import { ApiError, get, items, post, qs } from "../api.js";
 import { errorBox, fmtTime, h } from "../ui.js";
 import { sessionOperator, sessionTime } from "../model.js";
 import { state } from "../state.js";
+import { Role } from "../vocab.js";
 
-const ROLE_RANK = { viewer: 0, operator: 1, physicist: 2, admin: 3 };
-const atLeast = (role) => (ROLE_RANK[state.user?.role] ?? -1) >= ROLE_RANK[role];
+// Roles come from the API's schema, least privileged first.
+const atLeast = (role) => Role.indexOf(state.user?.role) >= Role.indexOf(role);
 
 export const REVIEW = {
   unreviewed: { icon: "○", text: "Unreviewed", cls: "none" },

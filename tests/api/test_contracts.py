@@ -1,0 +1,77 @@
+"""The API publishes its vocabulary and the result document as schema, and keeps to them."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from app.api.vocab_js import vocab_js
+from app.cli import main as cli_main
+from app.contracts.result import ResultDocument
+from app.core.vocab import Axis, Phase, VerdictStatus
+from app.storage.audit import document_sha256
+from app.storage.vocab import TERMINAL_STATUSES, ReviewState, Role, SessionStatus
+from tests.api.conftest import Api
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _ref(schema: dict) -> str:
+    """The component a property points at (directly, or as the non-null arm of anyOf)."""
+    if "$ref" in schema:
+        return schema["$ref"].rsplit("/", 1)[1]
+    (arm,) = [a for a in schema["anyOf"] if a.get("type") != "null"]
+    return _ref(arm)
+
+
+def test_the_vocabularies_are_enums_in_the_openapi_schema(api: Api) -> None:
+    spec = api.client.get("/api/v1/openapi.json").json()
+    comps = spec["components"]["schemas"]
+    out = comps["SessionOut"]["properties"]
+    assert _ref(out["status"]) == "SessionStatus" and _ref(out["verdict"]) == "VerdictStatus"
+    assert _ref(out["review"]) == "ReviewState"
+    assert _ref(comps["UserOut"]["properties"]["role"]) == "Role"
+    assert comps["SessionStatus"]["enum"] == [s.value for s in SessionStatus]
+    assert comps["SessionStatus"]["x-terminal"] == [s.value for s in TERMINAL_STATUSES]
+    assert comps["VerdictStatus"]["enum"] == ["ok", "tolerance", "action"]
+    assert comps["Role"]["enum"] == [r.value for r in Role]
+    assert comps["ReviewState"]["enum"] == [r.value for r in ReviewState]
+    assert comps["Phase"]["enum"] == [p.value for p in Phase]
+    assert list(comps["Six"]["properties"]) == [a.value for a in Axis]
+    ok = spec["paths"]["/api/v1/sessions/{session_id}/result"]["get"]["responses"]["200"]
+    assert _ref(ok["content"]["application/json"]["schema"]) == "ResultDocument"
+    assert _ref(comps["ResultOut"]["properties"]["document"]) == "ResultDocument"
+
+
+def test_the_frontend_vocabulary_is_generated_from_the_schema(api: Api, capsys) -> None:
+    spec = api.client.get("/api/v1/openapi.json").json()
+    checked_in = (ROOT / "frontend" / "js" / "vocab.js").read_text(encoding="utf-8")
+    assert checked_in == vocab_js(spec), "regenerate: trackqa schema vocab-js"
+    assert 'export const VerdictStatus = Object.freeze(["ok", "tolerance", "action"]);' in (
+        checked_in
+    )
+    assert cli_main(["schema", "vocab-js"]) == 0
+    assert capsys.readouterr().out == checked_in
+    # A changed value set changes the file: the comparison above can fail.
+    spec["components"]["schemas"]["SessionStatus"]["x-terminal"].append("paused")
+    assert vocab_js(spec) != checked_in
+
+
+def test_a_served_result_is_the_model_and_keeps_its_hash(api: Api, tmp_path: Path) -> None:
+    assert cli_main(["simulate", "--tracker", "polaris-like", "--protocol", "daily-quick",
+                     "--seed", "5", "--out", str(tmp_path)]) == 0  # fmt: skip
+    dev = api.post("/api/v1/devices", "physicist", json={"name": "cam", "kind": "ir"}).json()
+    files = {n: (n, (tmp_path / n).read_bytes(), "text/csv") for n in ("poses.csv", "frames.csv")}
+    r = api.post(f"/api/v1/devices/{dev['id']}/imports", "operator", files={
+        "poses": files["poses.csv"], "frames": files["frames.csv"]})  # fmt: skip
+    assert r.status_code == 201, r.text
+    sess = r.json()
+    assert sess["status"] == SessionStatus.COMPLETED and sess["verdict"] in list(VerdictStatus)
+    doc = api.get(f"/api/v1/sessions/{sess['id']}/result", "viewer").json()
+    model = ResultDocument.model_validate(doc)
+    assert model.to_dict() == doc
+    assert document_sha256(doc) == doc["content_sha256"]
+    # The versioned view goes through the model (response_model) and changes nothing.
+    rid = sess["result_id"]
+    one = api.get(f"/api/v1/sessions/{sess['id']}/results/{rid}", "viewer").json()
+    assert one["document"] == doc
+    assert document_sha256(one["document"]) == one["content_sha256"]
