@@ -8,17 +8,10 @@ export class ApiError extends Error {
   }
 }
 
-// FastAPI answers {"detail": "..."} or {"detail": [{"loc": [...], "msg": "..."}]};
-// the service may also answer {"error": "...", "message": "..."}.
+// Every error the API sends is {"detail": "...", "code": "..."} (docs/api.md); anything
+// else (a proxy's HTML page, an empty body) falls back to the HTTP status text.
 function messageOf(body, fallback) {
-  if (!body || typeof body !== "object") return fallback;
-  const d = body.detail ?? body.message ?? body.error;
-  if (typeof d === "string") return d;
-  if (Array.isArray(d)) {
-    return d.map((e) => `${(e.loc || []).filter((x) => x !== "body").join(".")}: ${e.msg}`).join("; ");
-  }
-  if (d && typeof d === "object") return d.message || JSON.stringify(d);
-  return fallback;
+  return typeof body?.detail === "string" ? body.detail : fallback;
 }
 
 export async function request(method, path, { json, form, headers = {} } = {}) {
@@ -52,8 +45,8 @@ export const put = (p, json) => request("PUT", p, { json });
 export const patch = (p, json) => request("PATCH", p, { json });
 export const del = (p) => request("DELETE", p);
 
-// Lists may come bare or paginated as {items: [...], total}.
-export const items = (x) => (Array.isArray(x) ? x : (x?.items ?? x?.results ?? []));
+// Lists come bare or as a Page: {items: [...], total, limit, offset}.
+export const items = (x) => (Array.isArray(x) ? x : x.items);
 
 export function qs(params) {
   const u = new URLSearchParams();

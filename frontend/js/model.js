@@ -1,5 +1,7 @@
-// One place that knows the API's field names, so the pages read plain values.
-export const sessionTime = (s) => s?.finished_at ?? s?.completed_at ?? s?.started_at ?? s?.created_at ?? null;
+// One place that knows the API's field names (SessionOut, TrendPoint in the OpenAPI
+// schema), so the pages read plain values.
+// A session's time: when it ended, else when it started, else when it was asked for.
+export const sessionTime = (s) => s?.finished_at ?? s?.started_at ?? s?.created_at ?? null;
 import { get, items } from "./api.js";
 import { TERMINAL_STATUSES } from "./vocab.js";
 
@@ -19,16 +21,11 @@ export const sessionOperator = (s) => {
   if (id === null || id === undefined) return s?.source === "import" ? "import" : "the scheduler";
   return userNames?.get(id) ?? `user ${id}`;
 };
-export const sessionVerdict = (s) => {
-  const v = s?.verdict ?? s?.result?.verdict;
-  return typeof v === "string" ? v : (v?.status ?? null);
-};
+// SessionOut.verdict: the current result's verdict status, null without a result.
+export const sessionVerdict = (s) => s?.verdict ?? null;
 export const lightsOf = (s) => {
-  const c = s?.conditions ?? {};
-  const v = c.room_lights ?? c.lights ?? c.lights_on;
-  if (v === true || v === "on") return "on";
-  if (v === false || v === "off") return "off";
-  return "unknown";
+  const v = s?.conditions?.room_lights;  // what the run and import forms send
+  return v === "on" || v === "off" ? v : "unknown";
 };
 export const FINAL = new Set(TERMINAL_STATUSES);
 
@@ -36,7 +33,7 @@ export const FINAL = new Set(TERMINAL_STATUSES);
 export function dailyStatus(device, lastCompleted, now = new Date()) {
   if (!lastCompleted) return "overdue";
   const t = new Date(sessionTime(lastCompleted));
-  const freqDays = Number(device.qa_frequency_days ?? device.frequency_days ?? 1) || 1;
+  const freqDays = Number(device.qa_frequency_days ?? 1) || 1;
   const midnight = (d) => new Date(d.getFullYear(), d.getMonth(), d.getDate()).getTime();
   const days = Math.round((midnight(now) - midnight(t)) / 86400000);
   if (days <= 0) return sessionVerdict(lastCompleted) ?? "none";
@@ -47,14 +44,14 @@ export function dailyStatus(device, lastCompleted, now = new Date()) {
 export function trendPoints(tr) {
   const pts = tr?.points ?? [];
   return pts.filter((p) => p.value !== null && p.value !== undefined).map((p) => ({
-    session_id: p.session_id ?? p.id,
-    t: p.at ?? p.timestamp ?? p.t,
+    session_id: p.session_id,
+    t: p.at,
     value: p.value,
-    verdict: p.verdict?.status ?? p.verdict ?? p.status ?? null,
+    verdict: p.verdict ?? null,
     lights: lightsOf(p),
   }));
 }
 const UNIT = { mm: "mm", deg: "°", s: "s" };
 export function trendLevels(tr) {
-  return { tol: tr?.tolerance ?? null, act: tr?.action ?? null, unit: UNIT[tr?.unit] ?? tr?.unit ?? "" };
+  return { tol: tr?.tolerance ?? null, act: tr?.action ?? null, unit: UNIT[tr?.unit] ?? "" };
 }

@@ -92,10 +92,9 @@ export function follow(session, live, onEnd = () => {}) {
   const onData = (ev) => {
     let d;
     try { d = JSON.parse(ev.data); } catch { return; }
-    const status = d.status ?? d.session_status;
+    const status = d.status;
     if (status) statusEl.replaceChildren(statusBadge(status === "completed" ? "ok" : "pending", status));
-    const k = d.k ?? d.pose_k ?? d.progress?.k;
-    const n = d.n ?? d.pose_n ?? d.progress?.n;
+    const { k, n } = d;
     if (Number.isFinite(k) && Number.isFinite(n) && n > 0) {
       const pct = Math.round((100 * k) / n);
       if (String(pct) !== track.getAttribute("aria-valuenow")) {
@@ -108,17 +107,17 @@ export function follow(session, live, onEnd = () => {}) {
     }
     if (status && FINAL.has(status)) {
       if (status === "completed") { bar.style.width = "100%"; track.setAttribute("aria-valuenow", 100); }
-      finish(status, d.reason ?? d.failure_reason);
+      finish(status, d.reason);
     }
   };
   es.onmessage = onData;
-  for (const type of ["progress", "status", "done", "end", "final"]) es.addEventListener(type, onData);
+  for (const type of ["progress", "status"]) es.addEventListener(type, onData);
   es.onerror = async () => {
     if (done) return;
     // The stream ended or broke: ask the server for the final state instead of guessing.
     try {
       const s = await get(`sessions/${session.id}`);
-      if (FINAL.has(s.status)) finish(s.status, s.failure_reason ?? s.reason);
+      if (FINAL.has(s.status)) finish(s.status, s.failure_reason);
     } catch (e) { err.replaceChildren(errorBox(e)); }
   };
 }
