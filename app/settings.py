@@ -12,6 +12,7 @@ from typing import Annotated
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
+#: The embedded default; production sets ``TRACKQA_DATABASE_URL`` to a PostgreSQL URL.
 DEFAULT_DATABASE_URL = "sqlite:///./trackqa.db"
 #: Demo sessions run this many times faster than real time: daily-quick in a few seconds.
 DEMO_SIM_SPEED = 60.0
@@ -117,3 +118,9 @@ class Settings(BaseSettings):
         if ":" in host and not host.startswith("["):
             host = f"[{host}]"
         return f"http://{host}:{self.port}"
+
+
+def database_url(given: str | None = None) -> str:
+    """``given`` (a ``--db`` option), else the configured one (``TRACKQA_DATABASE_URL``,
+    else :data:`DEFAULT_DATABASE_URL`): for commands that need only the database."""
+    return given or Settings().database_url

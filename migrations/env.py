@@ -9,6 +9,7 @@ from logging.config import fileConfig
 from alembic import context
 from sqlalchemy import Connection
 
+from app.settings import database_url
 from app.storage.db import make_engine, resolve_url
 from app.storage.models import Base
 
@@ -21,7 +22,7 @@ target_metadata = Base.metadata
 
 def _url() -> str:
     x_url = context.get_x_argument(as_dictionary=True).get("url")
-    return resolve_url(x_url or config.get_main_option("sqlalchemy.url") or None)
+    return resolve_url(database_url(x_url or config.get_main_option("sqlalchemy.url")))
 
 
 def _configure(connection: Connection) -> None:

@@ -36,11 +36,12 @@ def _verify(args: argparse.Namespace) -> int:
     from sqlalchemy import select
     from sqlalchemy.exc import SQLAlchemyError
 
+    from app.settings import database_url
     from app.storage.audit import document_sha256, verify_audit_log
     from app.storage.db import Database, DatabaseError, resolve_url
     from app.storage.models import AnalysisResult
 
-    url = resolve_url(args.db)
+    url = resolve_url(database_url(args.db))
     try:
         db = Database(url)
     except DatabaseError as exc:

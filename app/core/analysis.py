@@ -38,6 +38,7 @@ from app.core.calibration import (
 )
 from app.core.data import FrameSet, PoseTable
 from app.core.evaluation import EVALUATION, Z95, Evaluation, evaluate
+from app.core.jsonsafe import plain_json
 from app.core.timing import (
     MIN_APPLIED_OFFSET_S,
     DwellMotion,
@@ -98,7 +99,7 @@ class AnalysisResult:
 
     def to_dict(self) -> dict[str, Any]:
         ev = self.evaluation
-        return _clean(
+        return plain_json(
             {
                 "schema": SCHEMA,
                 "software_version": __version__,
@@ -127,24 +128,6 @@ class AnalysisResult:
 
     def report_text(self) -> str:
         return _report(self)
-
-
-def _clean(obj: Any) -> Any:
-    """JSON-safe: NaN/inf become null, numpy scalars become Python numbers."""
-    if isinstance(obj, dict):
-        return {k: _clean(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_clean(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _clean(obj.tolist())
-    if isinstance(obj, np.bool_):
-        return bool(obj)
-    if isinstance(obj, np.integer):
-        return int(obj)
-    if isinstance(obj, float | np.floating):
-        f = float(obj)
-        return f if math.isfinite(f) else None
-    return obj
 
 
 class TrackingQA:

@@ -27,15 +27,14 @@ from __future__ import annotations
 import datetime as dt
 import hashlib
 import json
-import math
 from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any
 
-import numpy as np
 from sqlalchemy import event, select, text
 from sqlalchemy.orm import Session
 
+from app.core.jsonsafe import plain_json
 from app.storage.models import AuditEvent, utcnow
 
 #: ``Session.info`` key of the events waiting for their transaction to commit.
@@ -52,28 +51,6 @@ def canonical_json(value: Any) -> str:
 
 def sha256_hex(value: Any) -> str:
     return hashlib.sha256(canonical_json(value).encode("ascii")).hexdigest()
-
-
-def plain_json(value: Any) -> Any:
-    """``value`` as JSON gives it back: numpy values made Python ones, NaN/inf made None
-    (JSON has no NaN, and PostgreSQL's json type refuses it), tuples made lists, keys made
-    strings. What is stored is then exactly what was hashed."""
-    if isinstance(value, dict):
-        return {str(k): plain_json(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [plain_json(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return plain_json(value.tolist())
-    if isinstance(value, np.bool_):
-        return bool(value)
-    if isinstance(value, np.integer):
-        return int(value)
-    if isinstance(value, float | np.floating):
-        f = float(value)
-        return f if math.isfinite(f) else None
-    if isinstance(value, np.str_):
-        return str(value)
-    return value
 
 
 def _time_text(at: dt.datetime) -> str:

@@ -11,12 +11,14 @@ Usage::
     with db.session() as s:         # plain session, you commit
         ...
     db.dispose()
+
+The URL always comes from the caller: the configuration (``TRACKQA_DATABASE_URL`` and its
+default) is read in one place, :class:`app.settings.Settings`.
 """
 
 from __future__ import annotations
 
 import json
-import os
 import re
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -27,8 +29,6 @@ from sqlalchemy import Engine, create_engine, event
 from sqlalchemy.engine import make_url
 from sqlalchemy.orm import Session, sessionmaker
 
-DEFAULT_DATABASE_URL = "sqlite:///./trackqa.db"
-URL_ENV = "TRACKQA_DATABASE_URL"
 #: How long a SQLite writer waits for another one before giving up (the worker and the API
 #: write from different threads).
 SQLITE_BUSY_TIMEOUT_MS = 30_000
@@ -40,13 +40,9 @@ class DatabaseError(RuntimeError):
     """A database URL or schema problem the user can fix."""
 
 
-def resolve_url(url: str | None = None) -> str:
-    """The URL to use: ``url``, else ``$TRACKQA_DATABASE_URL``, else the SQLite default.
-
-    ``postgresql://`` and ``postgres://`` are taken to mean the psycopg 3 driver, the one
-    installed.
-    """
-    url = url or os.environ.get(URL_ENV) or DEFAULT_DATABASE_URL
+def resolve_url(url: str) -> str:
+    """``url`` with its driver made explicit: ``postgresql://`` and ``postgres://`` are
+    taken to mean the psycopg 3 driver, the one installed."""
     for prefix in ("postgres://", "postgresql://"):
         if url.startswith(prefix):
             return "postgresql+psycopg://" + url[len(prefix) :]
@@ -104,7 +100,7 @@ def _sqlite_on_connect(dbapi_conn: Any, _record: Any) -> None:
         cur.close()
 
 
-def make_engine(url: str | None = None, **kwargs: Any) -> Engine:
+def make_engine(url: str, **kwargs: Any) -> Engine:
     """An engine for ``url`` (see :func:`resolve_url`), with SQLite set up for threads and WAL."""
     url = resolve_url(url)
     try:
@@ -132,7 +128,7 @@ def make_engine(url: str | None = None, **kwargs: Any) -> Engine:
 
 
 def _pool_options(
-    url: str | None, size: int | None, overflow: int | None, timeout_s: float | None
+    url: str, size: int | None, overflow: int | None, timeout_s: float | None
 ) -> dict[str, Any]:
     """Queue-pool sizes, for the engines that have a queue pool (not in-memory SQLite)."""
     parsed = make_url(resolve_url(url))
@@ -161,6 +157,8 @@ class Database:
         pool_timeout_s: float | None = None,
     ) -> None:
         if engine is None:
+            if url is None:
+                raise DatabaseError("a database URL or an engine is needed")
             engine = make_engine(url, **_pool_options(url, pool_size, max_overflow, pool_timeout_s))
         self.engine = engine
         self.url = self.engine.url.render_as_string(hide_password=False)
@@ -199,7 +197,7 @@ def migrations_dir() -> Path:
     )
 
 
-def alembic_config(url: str | None = None) -> Any:
+def alembic_config(url: str) -> Any:
     """An Alembic ``Config`` for ``url`` without needing ``alembic.ini`` on disk."""
     from alembic.config import Config
 
@@ -210,7 +208,7 @@ def alembic_config(url: str | None = None) -> Any:
     return cfg
 
 
-def init_db(url: str | None = None, *, seed_builtins: bool = True) -> None:
+def init_db(url: str, *, seed_builtins: bool = True) -> None:
     """Bring the database at ``url`` to the newest schema (``alembic upgrade head``).
 
     Then, unless ``seed_builtins`` is false, register the built-in protocols and tolerance
@@ -230,7 +228,7 @@ def init_db(url: str | None = None, *, seed_builtins: bool = True) -> None:
             db.dispose()
 
 
-def downgrade_db(url: str | None = None, revision: str = "base") -> None:
+def downgrade_db(url: str, revision: str = "base") -> None:
     from alembic import command
 
     command.downgrade(alembic_config(url), revision)

@@ -29,6 +29,7 @@ from sqlalchemy.orm import Session
 
 from app import __version__
 from app.core.data import FrameSet, PoseTable
+from app.core.jsonsafe import plain_json
 from app.core.protocols import BUILTIN_PROTOCOLS, Protocol, ProtocolError
 from app.core.vocab import AXES, VerdictStatus
 from app.storage.audit import audit, document_sha256
@@ -291,8 +292,8 @@ def create_session(
         profile_name=profile_name,
         profile_version=profile_version,
         requested_by_id=requested_by_id,
-        conditions=_jsonable(conditions or {}),
-        analysis_options=_jsonable(analysis_options or {}),
+        conditions=plain_json(conditions or {}),
+        analysis_options=plain_json(analysis_options or {}),
         source=source,
         status=status,
         idempotency_key=idempotency_key,
@@ -331,7 +332,7 @@ def set_status(
     if reason is not None:
         row.failure_reason = reason
     if progress is not None:
-        row.progress = _jsonable(progress)
+        row.progress = plain_json(progress)
     s.flush()
     return row
 
@@ -628,7 +629,7 @@ def save_result(
     created_at: dt.datetime | None = None,
 ) -> AnalysisResult:
     """Store an analysis document as the session's current result; older ones stay."""
-    document = _jsonable(document)
+    document = plain_json(document)
     verdict = document.get("verdict") or {}
     status = verdict.get("status")
     if status not in tuple(VerdictStatus):
@@ -1048,25 +1049,3 @@ def worst_of_trends(
 
 
 # --------------------------------------------------------------------------- helpers
-
-
-def _jsonable(value: Any) -> Any:
-    """``value`` with numpy scalars/arrays turned into Python ones and NaN/inf into None.
-
-    JSON has no NaN; PostgreSQL's json type rejects it. Documents store "not measured" as
-    null, as the result document's schema says.
-    """
-    if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return _jsonable(value.tolist())
-    if isinstance(value, np.bool_):
-        return bool(value)
-    if isinstance(value, np.integer):
-        return int(value)
-    if isinstance(value, float | np.floating):
-        f = float(value)
-        return f if math.isfinite(f) else None
-    return value

@@ -6,15 +6,21 @@ from pathlib import Path
 
 import pytest
 
-from app.storage.db import DEFAULT_DATABASE_URL, DatabaseError, make_engine, resolve_url
+from app.settings import DEFAULT_DATABASE_URL, Settings, database_url
+from app.storage.db import Database, DatabaseError, make_engine, resolve_url
 
 
 def test_url_resolution(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.delenv("TRACKQA_DATABASE_URL", raising=False)
-    assert resolve_url(None) == DEFAULT_DATABASE_URL == "sqlite:///./trackqa.db"
+    assert database_url() == Settings().database_url == DEFAULT_DATABASE_URL
+    assert DEFAULT_DATABASE_URL == "sqlite:///./trackqa.db"
     monkeypatch.setenv("TRACKQA_DATABASE_URL", "sqlite:////var/lib/x.db")
-    assert resolve_url(None) == "sqlite:////var/lib/x.db"
-    assert resolve_url("sqlite:///y.db") == "sqlite:///y.db"  # explicit beats the environment
+    assert database_url() == Settings().database_url == "sqlite:////var/lib/x.db"
+    assert database_url("sqlite:///y.db") == "sqlite:///y.db"  # explicit beats the environment
+    # The storage layer never reads the environment: the URL always comes from the caller.
+    assert resolve_url("sqlite:///y.db") == "sqlite:///y.db"
+    with pytest.raises(DatabaseError, match="URL or an engine"):
+        Database()
     assert resolve_url("postgresql://u:p@h/db") == "postgresql+psycopg://u:p@h/db"
     assert resolve_url("postgres://u@h:5433/db") == "postgresql+psycopg://u@h:5433/db"
     assert resolve_url("postgresql+psycopg://u@h/db") == "postgresql+psycopg://u@h/db"
