@@ -59,7 +59,7 @@ def throughput() -> None:
     results = {}
     for method in ("joint", "sequential"):
         t0 = time.perf_counter()
-        res = TrackingQA(poses, frames, method=method).analyze()
+        res = TrackingQA(poses, frames).analyze(method=method)
         results[method] = time.perf_counter() - t0
     t_an = results["joint"]
     print(f"  session: {n:,} frames, {len(poses)} poses (simulated in {t_sim:.2f} s)")

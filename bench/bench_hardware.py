@@ -59,7 +59,7 @@ def _session() -> None:
         t1 = time.perf_counter()
     finally:
         ph.close()
-    doc = TrackingQA(res.poses, res.frames, profile="srs").analyze().to_dict()
+    doc = TrackingQA(res.poses, res.frames).analyze(profile="srs").to_dict()
     t2 = time.perf_counter()
     print(f"   paper-2016 acquisition: {res.status}, {len(res.poses)} poses, "
           f"{len(res.frames)} frames, {res.ended_s - res.started_s:.0f} s of session "

@@ -29,7 +29,7 @@ def run() -> None:
     from app.reports.pdf import ReportContext, pdf_bytes
 
     pdf_bytes(  # first use: fonts registered, matplotlib imported
-        TrackingQA(*_session("daily-quick")).results().to_dict(), ReportContext()
+        TrackingQA(*_session("daily-quick")).analyze().to_dict(), ReportContext()
     )
     for name in ("daily-quick", "paper-2016"):
         _one(name)
@@ -41,9 +41,8 @@ def _one(name: str) -> None:
     from app.reports.pdf import ReportContext, eval_states, pdf_bytes, plot_png
 
     poses, frames = _session(name)
-    qa = TrackingQA(poses, frames)
     t_analysis = _best(lambda: TrackingQA(poses, frames).analyze(), repeat=2)
-    doc = qa.results().to_dict()
+    doc = TrackingQA(poses, frames).analyze().to_dict()
     out: list[bytes] = []
     t_pdf = _best(lambda: out.append(pdf_bytes(doc, ReportContext(site="bench"))))
     states = eval_states(doc)

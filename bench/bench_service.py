@@ -49,7 +49,7 @@ def _daily_summary_template() -> tuple[dict[str, Any], dict[str, Any]]:
     from app.storage.repository import summarize
 
     sim = simulate_session(get_protocol("daily-quick"), "polaris-like", seed=1)
-    doc = TrackingQA(sim.poses, sim.frames).results().to_dict()
+    doc = TrackingQA(sim.poses, sim.frames).analyze().to_dict()
     return doc, summarize(doc)
 
 

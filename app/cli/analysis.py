@@ -137,7 +137,7 @@ def run_analysis(
     **kwargs: Any,
 ) -> AnalysisResult:
     try:
-        return TrackingQA(poses, frames, **kwargs).analyze()
+        return TrackingQA(poses, frames).analyze(**kwargs)
     except AnalysisError as exc:
         raise _analysis_error(exc, poses, poses_path) from None
 
@@ -195,10 +195,12 @@ def _cmd_analyze(args: argparse.Namespace) -> int:
     if args.pdf:
         _write_pdf(args, res)
     if args.json:
+        from app.contracts.result import ResultDocument
         from app.storage.audit import document_sha256
 
-        # The same document the service stores, with the same content hash.
-        doc = res.to_dict()
+        # The same document the service stores, with the same content hash; it goes
+        # through the typed model, so what is printed is what the schema says.
+        doc = ResultDocument.model_validate(res.to_dict()).to_dict()
         doc["content_sha256"] = document_sha256(doc)
         print(json.dumps(doc, indent=2, allow_nan=False))
         for w in res.warnings or []:

@@ -1,11 +1,11 @@
 """``TrackingQA``: calibrate, evaluate and judge one session (pylinac style).
 
 ```python
-qa = TrackingQA(poses, frames, profile="srs", method="joint")
-qa.analyze()
-res = qa.results()
-res.to_dict()       # the result document of docs/architecture.md
-res.report_text()   # Table-I-style report and verdict
+qa = TrackingQA(poses, frames)
+res = qa.analyze(profile="srs", method="joint")  # also kept as qa.analysis
+print(qa.results())       # Table-I-style report and verdict
+qa.results_data()         # the typed result document (app.contracts.result)
+res.to_dict()             # the same document as plain JSON
 ```
 
 The raw ``poses`` and ``frames`` are never modified: a time offset produces a shifted copy.
@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -57,6 +57,12 @@ from app.core.tolerances import (
     judge,
 )
 from app.core.transforms import AXES, EULER_CONVENTION, TRANSLATION_AXES
+from app.core.vocab import CalibrationMethod, Reference
+
+if TYPE_CHECKING:
+    from plotly.graph_objects import Figure
+
+    from app.contracts.result import ResultDocument
 
 SCHEMA = "trackqa.result/2"
 #: Documents this software reads; older ones keep the verdict they were stored with.
@@ -72,7 +78,7 @@ WARNING_CODES: tuple[str, ...] = (
 )
 #: A weak-calibration warning from this share of the profile's refusal fraction.
 WEAK_CALIBRATION_WARN_SHARE = 0.5
-REFERENCES: tuple[str, ...] = ("intended", "achieved")
+REFERENCES: tuple[str, ...] = tuple(Reference)
 
 
 class AnalysisError(ValueError):
@@ -133,23 +139,62 @@ class AnalysisResult:
 class TrackingQA:
     """Analyse one session: clock alignment, calibration, evaluation and verdict.
 
-    ``time_offset_s=None`` (the default) estimates the clock offset and applies it only
-    when reliable and large enough to matter; a number is applied as given.
-    ``min_valid_fraction`` overrides the profile's dropout limit on availability.
+    In the shape of pylinac's analysis classes::
+
+        qa = TrackingQA(poses, frames)            # or TrackingQA.from_demo()
+        qa.analyze(profile="srs", method="joint")
+        print(qa.results())                       # the text report
+        doc = qa.results_data()                   # the typed result document
+        figures = qa.plot()                       # plotly figures (paper Figs. 5 and 6)
+        qa.publish_pdf("report.pdf")
+
+    Nothing is computed behind your back: ``results()`` and the rest refuse until
+    ``analyze()`` has run. ``analyze()`` also returns the in-memory
+    :class:`AnalysisResult` (numpy arrays and all), kept as :attr:`analysis`.
     """
 
-    def __init__(
+    profile: ToleranceProfile
+    method: str
+    min_valid_fraction: float | None
+    reference: str
+    frame_noise: Any
+    time_offset_s: float | None
+    max_offset_s: float
+
+    def __init__(self, poses: PoseTable, frames: FrameSet) -> None:
+        self.poses = poses
+        self.frames = frames
+        self._result: AnalysisResult | None = None
+
+    @classmethod
+    def from_demo(
+        cls, protocol: str = "daily-quick", tracker: str = "polaris-like", seed: int = 11
+    ) -> TrackingQA:
+        """A simulated session of a built-in protocol, for a first try (pylinac's
+        ``from_demo_image``): the simulator knows the truth the analysis should find."""
+        from app.core.protocols import get_protocol
+        from app.core.simulator import simulate_session
+
+        session = simulate_session(get_protocol(protocol), tracker, seed=seed)
+        return cls(session.poses, session.frames)
+
+    def analyze(
         self,
-        poses: PoseTable,
-        frames: FrameSet,
         profile: str | ToleranceProfile | dict[str, Any] = "srs",
-        method: str = "joint",
+        method: str = CalibrationMethod.JOINT,
         min_valid_fraction: float | None = None,
-        reference: str = "intended",
+        reference: str = Reference.INTENDED,
         frame_noise: Any = None,
         time_offset_s: float | None = None,
         max_offset_s: float = 30.0,
-    ) -> None:
+    ) -> AnalysisResult:
+        """Run the analysis with these options; the result is kept (:attr:`analysis`) and
+        returned.
+
+        ``time_offset_s=None`` (the default) estimates the clock offset and applies it
+        only when reliable and large enough to matter; a number is applied as given.
+        ``min_valid_fraction`` overrides the profile's dropout limit on availability.
+        """
         if method not in METHODS:
             raise AnalysisError(f"unknown method {method!r}; use one of {', '.join(METHODS)}")
         if reference not in REFERENCES:
@@ -164,15 +209,41 @@ class TrackingQA:
             self.profile = get_profile(profile)
         except ToleranceError as exc:
             raise AnalysisError(str(exc)) from None
-        self.poses = poses
-        self.frames = frames
-        self.method = method
+        self.method = str(method)
         self.min_valid_fraction = None if min_valid_fraction is None else float(min_valid_fraction)
-        self.reference = reference
+        self.reference = str(reference)
         self.frame_noise = frame_noise
         self.time_offset_s = None if time_offset_s is None else float(time_offset_s)
         self.max_offset_s = float(max_offset_s)
-        self._result: AnalysisResult | None = None
+        self._result = None
+        self._result = self._analyze()
+        return self._result
+
+    @property
+    def analysis(self) -> AnalysisResult:
+        """The in-memory result of :meth:`analyze` (arrays, calibration, verdict)."""
+        if self._result is None:
+            raise AnalysisError("not analysed yet: call analyze() first")
+        return self._result
+
+    def results(self) -> str:
+        """The text report: Table-I-style RMSE per position, the verdict and its reasons."""
+        return self.analysis.report_text()
+
+    def results_data(self) -> ResultDocument:
+        """The result document as its typed model (``app.contracts.result``); its
+        ``to_dict()`` is the JSON the CLI prints and the service stores."""
+        from app.contracts.result import ResultDocument
+
+        return ResultDocument.model_validate(self.analysis.to_dict())
+
+    def plot(self) -> list[Figure]:
+        """Plotly figures of the paper's Fig. 5/6 kind: intended against measured
+        positions per evaluation pose (3D), and each pose's errors per axis with the
+        profile's tolerance and action levels. plotly is imported here, not by the core."""
+        from app.reports.figures import analysis_figures
+
+        return analysis_figures(self.analysis.to_dict())
 
     def _reference_array(self) -> NDArray[np.float64]:
         if self.reference == "intended":
@@ -318,7 +389,7 @@ class TrackingQA:
             )
         return "; ".join(parts)
 
-    def analyze(self) -> AnalysisResult:
+    def _analyze(self) -> AnalysisResult:
         self._check(self.frames)
         warnings: list[dict[str, Any]] = []
         timing, offset = self._timing(warnings)
@@ -380,7 +451,7 @@ class TrackingQA:
         self._calibration_check(cal, ev, verdict, warnings)
         self._pose_warnings(ev, verdict, motion, warnings)
         proto = self.poses.extra.get("protocol")
-        self._result = AnalysisResult(
+        return AnalysisResult(
             calibration=cal,
             evaluation=ev,
             verdict=verdict,
@@ -391,7 +462,6 @@ class TrackingQA:
             timing=timing,
             warnings=warnings,
         )
-        return self._result
 
     def _calibration_check(
         self, cal: Calibration, ev: Evaluation, verdict: Verdict, warnings: list[dict[str, Any]]
@@ -472,12 +542,6 @@ class TrackingQA:
                     }
                 )
 
-    def results(self) -> AnalysisResult:
-        if self._result is None:
-            self.analyze()
-        assert self._result is not None
-        return self._result
-
     def publish_pdf(
         self,
         path: Any,
@@ -505,7 +569,7 @@ class TrackingQA:
             operator=operator,
             magnification=magnification,
         )
-        write_pdf(path, self.results().to_dict(), ctx)
+        write_pdf(path, self.analysis.to_dict(), ctx)
 
 
 def _with(profile: ToleranceProfile, **kw: Any) -> ToleranceProfile:

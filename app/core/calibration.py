@@ -29,9 +29,10 @@ from scipy.spatial.transform import Rotation
 
 from app.core.data import PHASES, FrameSet, PoseTable
 from app.core.transforms import AXES, EULER_SEQ, pose6_dict
+from app.core.vocab import CalibrationMethod
 
 CAL_T, CAL_R, _EVAL = PHASES
-METHODS: tuple[str, ...] = ("joint", "sequential")
+METHODS: tuple[str, ...] = tuple(CalibrationMethod)
 MIN_TRANSLATION_POSES = 3
 MIN_ROTATION_POSES = 2
 #: A translation pose of the sequential method must not rotate more than this (degrees):

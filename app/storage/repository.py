@@ -759,9 +759,7 @@ def run_analysis(
     from app.core.analysis import TrackingQA
 
     opts = dict(options or {})
-    qa = TrackingQA(
-        poses,
-        frames,
+    res = TrackingQA(poses, frames).analyze(
         profile=profile,
         method=opts.get("method", "joint"),
         min_valid_fraction=(
@@ -769,8 +767,7 @@ def run_analysis(
         ),
         reference=opts.get("reference", "intended"),
     )
-    qa.analyze()
-    return qa.results().to_dict()
+    return res.to_dict()
 
 
 ANALYSIS_OPTIONS = ("method", "reference", "min_valid_fraction")

@@ -29,8 +29,8 @@ def _doc(**kw: object) -> dict:
         ev = int(np.flatnonzero(s.poses.mask("evaluation"))[0])
         t0, t1 = s.poses.t_start_s[ev], s.poses.t_end_s[ev]
         frames = drop_frames(frames, (frames.t_s >= t0) & (frames.t_s <= t1))
-    qa = TrackingQA(s.poses, frames, **kw)  # type: ignore[arg-type]
-    return json.loads(json.dumps(qa.analyze().to_dict()))
+    res = TrackingQA(s.poses, frames).analyze(**kw)  # type: ignore[arg-type]
+    return json.loads(json.dumps(res.to_dict()))
 
 
 @pytest.mark.parametrize(

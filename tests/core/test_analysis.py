@@ -31,7 +31,7 @@ def clean(kind: str = "ir", **kw) -> TrackerPreset:
 @pytest.fixture(scope="module")
 def daily_result():
     s = simulate_session(DAILY, "polaris-like", seed=11)
-    return s, TrackingQA(s.poses, s.frames).results()
+    return s, TrackingQA(s.poses, s.frames).analyze()
 
 
 def test_result_document_has_the_documented_shape(daily_result):
@@ -76,7 +76,7 @@ def test_errors_match_a_known_scale_error():
     """A 5 % LR scale error shows up as ±0.25 mm at lr±5 and nothing at the isocentre."""
     preset = clean(scale_error=(0.05, 0.0, 0.0))
     s = simulate_session(DAILY, preset, seed=12, phantom_error=False)
-    res = TrackingQA(s.poses, s.frames, profile="conventional").results()
+    res = TrackingQA(s.poses, s.frames).analyze(profile="conventional")
     ev = res.evaluation
     err = dict(zip(ev.pose_id, ev.error, strict=True))
     # The calibration's Kabsch fit is blind to a symmetric scale error, so the full error
@@ -99,7 +99,7 @@ def test_errors_match_a_known_scale_error():
 def test_rotation_error_is_measured_against_the_intended_rotation():
     preset = clean(rotation_scale_error=(0.1, 0.0, 0.0))  # pitch reported 10 % too big
     s = simulate_session(DAILY, preset, seed=13, phantom_error=False)
-    ev = TrackingQA(s.poses, s.frames, method="sequential").results().evaluation
+    ev = TrackingQA(s.poses, s.frames).analyze(method="sequential").evaluation
     err = dict(zip(ev.pose_id, ev.error, strict=True))
     assert err["E-iso-pitch1"][3] == pytest.approx(0.1, abs=0.01)
     assert abs(err["E-iso-roll1"][4]) < 0.01 and abs(err["E-iso-none"][3]) < 0.01
@@ -118,7 +118,7 @@ def _tilt_protocol() -> Protocol:
 def test_failure_to_track_is_detected_and_reported():
     preset = clean(kind="surface", track_limit_deg=6.0, track_limit_shrink_deg_per_mm=0.2)
     s = simulate_session(_tilt_protocol(), preset, seed=14, phantom_error=False)
-    res = TrackingQA(s.poses, s.frames, profile="conventional").results()
+    res = TrackingQA(s.poses, s.frames).analyze(profile="conventional")
     d = res.to_dict()
     ev = {p["pose_id"]: p for p in d["evaluation"]["poses"]}
     lost = ev["E-lr+10-pitch5"]
@@ -127,7 +127,7 @@ def test_failure_to_track_is_detected_and_reported():
     assert d["evaluation"]["untracked"] == ["E-lr+10-pitch5"]
     assert d["verdict"]["status"] == "action"
     # The srs profile does not judge that pose: reported but not judged.
-    srs = TrackingQA(s.poses, s.frames, profile="srs").results().to_dict()
+    srs = TrackingQA(s.poses, s.frames).analyze(profile="srs").to_dict()
     ev = {p["pose_id"]: p for p in srs["evaluation"]["poses"]}
     assert ev["E-lr+10-pitch5"]["judged"] is False and ev["E-lr+10-pitch5"]["status"] is None
     assert srs["verdict"]["status"] == "ok"
@@ -140,8 +140,8 @@ def test_min_valid_fraction_is_the_dropout_limit_not_lost_tracking():
     """Semantics changed in result schema 2: availability below the limit is *dropout*
     (tolerance, with a warning); lost tracking is too few frames or a sustained gap."""
     s = simulate_session(DAILY, clean(dropout_fraction=0.3), seed=15, phantom_error=False)
-    strict = TrackingQA(s.poses, s.frames, min_valid_fraction=0.9).results()
-    loose = TrackingQA(s.poses, s.frames, min_valid_fraction=0.5).results()
+    strict = TrackingQA(s.poses, s.frames).analyze(min_valid_fraction=0.9)
+    loose = TrackingQA(s.poses, s.frames).analyze(min_valid_fraction=0.5)
     assert strict.evaluation.tracked.all() and loose.evaluation.tracked.all()
     np.testing.assert_allclose(strict.evaluation.availability, 0.7, atol=0.2)
     assert np.isfinite(strict.evaluation.rmse).all()
@@ -157,8 +157,8 @@ def test_time_offset_is_applied_without_touching_raw_frames():
     t_before = late.t_s.copy()
     with pytest.raises(AnalysisError, match="every pose has no frames in its dwell window"):
         TrackingQA(s.poses, dataclasses.replace(late, t_s=late.t_s + 1000)).analyze()
-    a = TrackingQA(s.poses, s.frames).results().to_dict()
-    b = TrackingQA(s.poses, late, time_offset_s=-7.5).results().to_dict()
+    a = TrackingQA(s.poses, s.frames).analyze().to_dict()
+    b = TrackingQA(s.poses, late).analyze(time_offset_s=-7.5).to_dict()
     np.testing.assert_array_equal(late.t_s, t_before)
     assert b["time_offset_s"] == -7.5
     assert a["evaluation"]["max_rmse"] == pytest.approx(b["evaluation"]["max_rmse"], abs=1e-9)
@@ -173,7 +173,7 @@ def _without_window(s, pose_id):
 def test_pose_without_frames_is_untracked_not_a_failed_session():
     """Semantics changed in result schema 2: an empty window makes its pose untracked."""
     s = simulate_session(DAILY, "polaris-like", seed=17)
-    d = TrackingQA(s.poses, _without_window(s, "E-si+5-none")).results().to_dict()
+    d = TrackingQA(s.poses, _without_window(s, "E-si+5-none")).analyze().to_dict()
     p = {q["pose_id"]: q for q in d["evaluation"]["poses"]}["E-si+5-none"]
     assert p["tracked"] is False and p["n_total"] == 0 and p["availability"] == 0.0
     assert p["lost_reason"] == "no frames in its dwell window"
@@ -181,30 +181,30 @@ def test_pose_without_frames_is_untracked_not_a_failed_session():
     assert d["evaluation"]["untracked"] == ["E-si+5-none"]
     # Outside the judged workspace it is reported and the session still passes.
     paper = simulate_session(get_protocol("paper-2016"), "polaris-like", seed=17)
-    d = TrackingQA(paper.poses, _without_window(paper, "E-lr+10-pitch5")).results().to_dict()
+    d = TrackingQA(paper.poses, _without_window(paper, "E-lr+10-pitch5")).analyze().to_dict()
     assert d["evaluation"]["untracked"] == ["E-lr+10-pitch5"]
     assert d["verdict"]["status"] == "ok"
 
 
 def test_reference_achieved():
     s = simulate_session(DAILY, "polaris-like", seed=18)
-    res = TrackingQA(s.poses, s.frames, reference="achieved").results().to_dict()
+    res = TrackingQA(s.poses, s.frames).analyze(reference="achieved").to_dict()
     assert res["reference"] == "achieved"
     p = res["evaluation"]["poses"][0]
     assert p["achieved"] == pytest.approx(dict(zip(AXES, s.poses.achieved[15], strict=True)))
     no_ach = dataclasses.replace(s.poses, achieved=None)
     with pytest.raises(AnalysisError, match="needs achieved poses"):
-        TrackingQA(no_ach, s.frames, reference="achieved").analyze()
+        TrackingQA(no_ach, s.frames).analyze(reference="achieved")
 
 
 def test_bad_options_are_refused():
     s = simulate_session(DAILY, "polaris-like", seed=19)
     with pytest.raises(AnalysisError, match="unknown method"):
-        TrackingQA(s.poses, s.frames, method="magic")
+        TrackingQA(s.poses, s.frames).analyze(method="magic")
     with pytest.raises(AnalysisError, match="unknown tolerance profile"):
-        TrackingQA(s.poses, s.frames, profile="lenient")
+        TrackingQA(s.poses, s.frames).analyze(profile="lenient")
     with pytest.raises(AnalysisError, match="min_valid_fraction"):
-        TrackingQA(s.poses, s.frames, min_valid_fraction=1.5)
+        TrackingQA(s.poses, s.frames).analyze(min_valid_fraction=1.5)
 
 
 def test_in_memory_frames_are_checked_too():
@@ -226,7 +226,7 @@ def test_a_calibration_pose_without_valid_frames_is_reported_not_hidden():
     i = s.poses.pose_id.index("CT05")
     valid = s.frames.valid.copy()
     valid[(s.frames.t_s >= s.poses.t_start_s[i]) & (s.frames.t_s <= s.poses.t_end_s[i])] = False
-    d = TrackingQA(s.poses, dataclasses.replace(s.frames, valid=valid)).results().to_dict()
+    d = TrackingQA(s.poses, dataclasses.replace(s.frames, valid=valid)).analyze().to_dict()
     entry = {e["pose_id"]: e for e in d["calibration"]["residuals"]["poses"]}["CT05"]
     assert entry["used"] is False and entry["n_frames"] == 0 and entry["lr_mm"] is None
     assert d["calibration"]["n_poses"]["calibration-translation"] == 8

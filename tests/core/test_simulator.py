@@ -116,7 +116,7 @@ def test_presets_reproduce_table_i():
     for name, table in TABLE_I.items():
         mx = np.mean(
             [
-                TrackingQA(*_session(proto, name, seed)).results().evaluation.max_rmse
+                TrackingQA(*_session(proto, name, seed)).analyze().evaluation.max_rmse
                 for seed in (1, 2, 3)
             ],
             axis=0,

@@ -104,7 +104,7 @@ def ratios() -> dict[tuple[str, str, str], float]:
         acc: dict[str, list[list[float]]] = {}
         for seed in (1, 2, 3):
             s = simulate_session(proto, name, seed=seed)
-            doc = TrackingQA(s.poses, s.frames, time_offset_s=0.0).results().to_dict()
+            doc = TrackingQA(s.poses, s.frames).analyze(time_offset_s=0.0).to_dict()
             for row in doc["evaluation"]["table_i"]:
                 acc.setdefault(row["group"], []).append(
                     [np.nan if row["rmse"][a] is None else row["rmse"][a] for a in AXES]

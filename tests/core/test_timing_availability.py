@@ -41,12 +41,12 @@ def test_clock_offset_is_found_applied_and_the_verdict_is_the_synchronised_one(
 ):
     seed = 31
     sync = simulate_session(protocol, preset, seed=seed, move=move)
-    ref = TrackingQA(sync.poses, sync.frames).results()
+    ref = TrackingQA(sync.poses, sync.frames).analyze()
     assert ref.timing["applied"] is False  # a synchronised file is left alone
     assert abs(ref.timing["estimated_offset_s"]) < 0.05
     for late_s in (0.2, 0.7, 2.0, -1.3):
         s = simulate_session(protocol, preset, seed=seed, move=move, clock_offset_s=late_s)
-        res = TrackingQA(s.poses, s.frames).results()
+        res = TrackingQA(s.poses, s.frames).analyze()
         t = res.timing
         assert t["reliable"] is True and t["applied"] is True, late_s
         assert t["time_offset_s"] == pytest.approx(-late_s, abs=0.05), late_s
@@ -69,7 +69,7 @@ def test_an_unreliable_offset_is_never_applied():
     the correlation has two near-equal peaks, so the estimate (about +18 s here) is
     unreliable, and applying it would wreck a synchronised session."""
     s = simulate_session(PAPER, "polaris-like", seed=5, while_moving="garbage")
-    res = TrackingQA(s.poses, s.frames).results()
+    res = TrackingQA(s.poses, s.frames).analyze()
     t = res.timing
     assert t["reliable"] is False and t["applied"] is False and t["time_offset_s"] == 0.0
     assert abs(t["estimated_offset_s"]) > 5  # the false peak it did not apply
@@ -87,14 +87,14 @@ def test_motion_in_a_dwell_is_flagged():
     s = simulate_session(DAILY, clean(), seed=3, clock_offset_s=1.6, phantom_error=False)
     m = dwell_motion(s.poses, s.frames)
     assert m.moving.sum() >= 0.8 * len(s.poses)
-    res = TrackingQA(s.poses, s.frames, time_offset_s=0.0).results()
+    res = TrackingQA(s.poses, s.frames).analyze(time_offset_s=0.0)
     flagged = {w["pose_id"] for w in res.warnings if w["code"] == "dwell_motion"}
     assert len(flagged) == int(m.moving.sum())
     assert all(p["motion"] for p in res.to_dict()["evaluation"]["poses"] if p["pose_id"] in flagged)
     sync = simulate_session(DAILY, clean(), seed=3, phantom_error=False)
     assert not dwell_motion(sync.poses, sync.frames).moving.any()
     # With the default (estimated) offset the same file is corrected and clean.
-    auto = TrackingQA(s.poses, s.frames).results()
+    auto = TrackingQA(s.poses, s.frames).analyze()
     assert not [w for w in auto.warnings if w["code"] == "dwell_motion"]
 
 
@@ -103,10 +103,10 @@ def test_a_failed_calibration_names_the_clock_not_handedness():
     says the windows show motion and the clocks disagree."""
     s = simulate_session(DAILY, clean(), seed=4, clock_offset_s=20.0, move="realistic")
     with pytest.raises(AnalysisError) as ei:
-        TrackingQA(s.poses, s.frames, time_offset_s=0.0).analyze()
+        TrackingQA(s.poses, s.frames).analyze(time_offset_s=0.0)
     assert "not on the same clock" in ei.value.message
     # Estimated, the offset is found and the session passes.
-    res = TrackingQA(s.poses, s.frames).results()
+    res = TrackingQA(s.poses, s.frames).analyze()
     assert res.timing["applied"] and res.timing["time_offset_s"] == pytest.approx(-20, abs=0.05)
 
 
@@ -126,7 +126,7 @@ def test_missing_rows_lower_availability_and_are_reported_as_dropout():
     drop = np.zeros(len(s.frames), dtype=bool)
     drop[inside[6:]] = True
     n_kept = 6
-    res = TrackingQA(s.poses, drop_frames(s.frames, drop)).results()
+    res = TrackingQA(s.poses, drop_frames(s.frames, drop)).analyze()
     p = {q["pose_id"]: q for q in res.to_dict()["evaluation"]["poses"]}["E-si+5-none"]
     assert p["n_frames"] == n_kept and p["valid_fraction"] == 1.0
     assert p["n_expected"] == 120 and p["availability"] == pytest.approx(n_kept / 120)
@@ -137,7 +137,7 @@ def test_missing_rows_lower_availability_and_are_reported_as_dropout():
     drop = np.zeros(len(s.frames), dtype=bool)
     keep = inside[:: len(inside) // 6][:6]
     drop[np.setdiff1d(inside, keep)] = True
-    res = TrackingQA(s.poses, drop_frames(s.frames, drop)).results()
+    res = TrackingQA(s.poses, drop_frames(s.frames, drop)).analyze()
     p = {q["pose_id"]: q for q in res.to_dict()["evaluation"]["poses"]}["E-si+5-none"]
     assert p["tracked"] is True and p["availability"] == pytest.approx(6 / 120)
     assert res.verdict.status == "tolerance"
@@ -151,7 +151,7 @@ def test_missing_rows_lower_availability_and_are_reported_as_dropout():
 
 def test_an_empty_window_outside_the_workspace_does_not_fail_the_session():
     s = simulate_session(PAPER, clean(), seed=9)
-    res = TrackingQA(s.poses, drop_frames(s.frames, _rows_in(s, "E-ap-10-yaw5"))).results()
+    res = TrackingQA(s.poses, drop_frames(s.frames, _rows_in(s, "E-ap-10-yaw5"))).analyze()
     assert res.evaluation.untracked == ["E-ap-10-yaw5"] and res.verdict.status == "ok"
     assert {w["code"] for w in res.warnings} == {"lost_tracking"}
 
@@ -162,10 +162,10 @@ def test_random_dropout_gives_no_chance_false_alarms():
     slow = clean(frame_rate_hz=1.0, dropout_fraction=0.10)
     for seed in range(5):
         s = simulate_session(PAPER, slow, seed=seed)
-        ev = TrackingQA(s.poses, s.frames, time_offset_s=0.0).results().evaluation
+        ev = TrackingQA(s.poses, s.frames).analyze(time_offset_s=0.0).evaluation
         assert ev.tracked.all() and (ev.availability >= 0.5).all()
     s = simulate_session(PAPER, clean(dropout_fraction=0.25), seed=1)
-    res = TrackingQA(s.poses, s.frames).results()
+    res = TrackingQA(s.poses, s.frames).analyze()
     assert res.evaluation.tracked.all()
     np.testing.assert_allclose(res.evaluation.availability.mean(), 0.75, atol=0.02)
     assert res.verdict.status == "ok" and res.warnings == []
@@ -176,7 +176,7 @@ def test_a_sustained_gap_is_lost_tracking():
     inside = np.flatnonzero(_rows_in(s, "E-iso-none"))
     valid = s.frames.valid.copy()
     valid[inside[: int(0.6 * len(inside))]] = False  # 60 % of the dwell without a frame
-    res = TrackingQA(s.poses, dataclasses.replace(s.frames, valid=valid)).results()
+    res = TrackingQA(s.poses, dataclasses.replace(s.frames, valid=valid)).analyze()
     p = {q["pose_id"]: q for q in res.to_dict()["evaluation"]["poses"]}["E-iso-none"]
     assert p["tracked"] is False and p["max_gap_s"] == pytest.approx(0.6 * 5, abs=0.3)
     assert res.verdict.status == "action"

@@ -59,7 +59,7 @@ def test_noise_alone_is_not_a_tolerance():
     statuses = []
     for seed in range(100):
         s = simulate_session(SRS_SUBSET, surface(0.45), seed=seed)
-        statuses.append(TrackingQA(s.poses, s.frames, time_offset_s=0.0).results().verdict.status)
+        statuses.append(TrackingQA(s.poses, s.frames).analyze(time_offset_s=0.0).verdict.status)
     n_ok = statuses.count("ok")
     print(f"noise 0.45 mm @ 4 fps: srs ok in {n_ok}/100")
     assert n_ok >= 95
@@ -82,7 +82,7 @@ def test_a_planted_bias_gives_the_right_level(noise_mm, fps):
         bias = {a: [*(0.8 * da / np.linalg.norm(da)), 0, 0, 0]}
         bias[b] = [*(1.2 * db / np.linalg.norm(db)), 0, 0, 0]
         s = simulate_session(SRS_SUBSET, surface(noise_mm, fps), seed=seed, pose_bias=bias)
-        res = TrackingQA(s.poses, s.frames, time_offset_s=0.0).results()
+        res = TrackingQA(s.poses, s.frames).analyze(time_offset_s=0.0)
         st = dict(zip(res.evaluation.pose_id, res.verdict.pose_status, strict=True))
         good_tol += st[a] == "tolerance"
         good_act += st[b] == "action"
@@ -168,13 +168,13 @@ def test_accuracy_and_precision_are_judged_apart():
     """A noisy but unbiased tracker is ok; the same noise with a 0.6 mm bias along LR and
     AP (0.36, 0, −0.48 → 0.6 mm in 3D) is tolerance through the 3D limit alone."""
     s = simulate_session(SRS_SUBSET, surface(0.3), seed=3)
-    res = TrackingQA(s.poses, s.frames, time_offset_s=0.0).results()
+    res = TrackingQA(s.poses, s.frames).analyze(time_offset_s=0.0)
     assert res.verdict.status == "ok"
     ev = res.evaluation
     assert (ev.rmse[:, :3] > np.abs(ev.error[:, :3])).all()  # RMSE still reported
     bias = {"E-iso-none": [0.36, 0, -0.48, 0, 0, 0]}
     b = simulate_session(SRS_SUBSET, surface(0.05, 8.0), seed=3, pose_bias=bias)
-    res = TrackingQA(b.poses, b.frames, time_offset_s=0.0).results()
+    res = TrackingQA(b.poses, b.frames).analyze(time_offset_s=0.0)
     reasons = [r for r in res.verdict.reasons if r["level"] != "ok"]
     assert res.verdict.status == "tolerance"
     assert [r["axis"] for r in reasons] == ["vector_mm"]
@@ -186,7 +186,7 @@ def test_accuracy_and_precision_are_judged_apart():
 
 def test_precision_limit_catches_a_noisy_tracker():
     s = simulate_session(SRS_SUBSET, surface(0.9), seed=4)
-    res = TrackingQA(s.poses, s.frames, time_offset_s=0.0).results()
+    res = TrackingQA(s.poses, s.frames).analyze(time_offset_s=0.0)
     kinds = {r["kind"] for r in res.verdict.reasons if r["level"] != "ok"}
     assert "precision" in kinds and res.verdict.status in ("tolerance", "action")
 
@@ -242,7 +242,7 @@ def test_rotation_errors_are_in_the_room_frame():
         proto, IR, seed=6, phantom_error=False, pose_bias={"E-yaw45": [0, 0, 0, *seen]}
     )
     prof = SRS.to_dict() | {"workspace_rotation_deg": None, "name": "srs-all"}
-    res = TrackingQA(s.poses, s.frames, profile=prof, time_offset_s=0.0).results()
+    res = TrackingQA(s.poses, s.frames).analyze(profile=prof, time_offset_s=0.0)
     e = res.evaluation.error[0]
     assert e[3] == pytest.approx(0.3, abs=0.01) and abs(e[4]) < 0.01 and abs(e[5]) < 0.01
     assert res.verdict.status == "tolerance"
@@ -265,12 +265,12 @@ def test_a_nearly_degenerate_calibration_is_refused_and_the_fix_named():
     the poses that would fix it. Roll ±3° instead passes."""
     s = simulate_session(_weak(3.0, 0.05), "polaris-like", seed=2)
     with pytest.raises(AnalysisError, match="weak calibration") as ei:
-        TrackingQA(s.poses, s.frames, time_offset_s=0.0).analyze()
+        TrackingQA(s.poses, s.frames).analyze(time_offset_s=0.0)
     msg = ei.value.message
     assert "tolerance (the limit is 0.5 ×)" in msg and "E-iso-" in msg
     assert "roll ±5° at the isocentre" in msg or "yaw ±5° at the isocentre" in msg
     good = simulate_session(_weak(3.0, 3.0), "polaris-like", seed=2)
-    res = TrackingQA(good.poses, good.frames, time_offset_s=0.0).results()
+    res = TrackingQA(good.poses, good.frames).analyze(time_offset_s=0.0)
     assert res.verdict.status == "ok"
     assert (res.evaluation.u_calibration[:, :3] < 0.05).all()
 

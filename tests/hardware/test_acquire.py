@@ -54,7 +54,7 @@ def test_paper_2016_acquisition_then_analysis(preset: str) -> None:
     # Phantom and tracker share one clock here, so the true offset is 0 and is given: this
     # test is about the acquisition path. (The estimator reads about -0.21 s on runner
     # recordings, against ~0 on simulated sessions; that bias is tracked separately.)
-    doc = TrackingQA(res.poses, res.frames, profile="srs", time_offset_s=0.0).analyze().to_dict()
+    doc = TrackingQA(res.poses, res.frames).analyze(profile="srs", time_offset_s=0.0).to_dict()
 
     # the calibration finds the tracker's hidden extrinsics
     truth = tracker.extrinsics  # type: ignore[attr-defined]
@@ -65,7 +65,7 @@ def test_paper_2016_acquisition_then_analysis(preset: str) -> None:
 
     # verdict and RMSE as the preset's own simulated session gives them, and near Table I
     ref = simulate_session(PAPER, preset, seed=11)
-    ref_doc = TrackingQA(ref.poses, ref.frames, profile="srs", time_offset_s=0.0).analyze()
+    ref_doc = TrackingQA(ref.poses, ref.frames).analyze(profile="srs", time_offset_s=0.0)
     ref_doc = ref_doc.to_dict()
     assert doc["verdict"]["status"] == ref_doc["verdict"]["status"] == "ok"
     got, want = max_rmse(doc), max_rmse(ref_doc)

@@ -343,7 +343,7 @@ def test_import_analyses_like_the_cli_and_is_idempotent(db: Database) -> None:
         conditions={"room_lights": "on"}, source_format="csv",
     )  # fmt: skip
     assert first.created and first.status == "completed" and first.result_id is not None
-    expected = TrackingQA(sim.poses, sim.frames, profile="srs", method="joint").results().to_dict()
+    expected = TrackingQA(sim.poses, sim.frames).analyze(profile="srs", method="joint").to_dict()
     expected["content_sha256"] = document_sha256(expected)
     with db.session() as s:
         res = repo.current_result(s, first.session_id)

@@ -25,8 +25,8 @@ from app.reports.pdf import ReportContext, pdf_bytes
 @pytest.fixture(scope="module")
 def qa() -> TrackingQA:
     sim = simulate_session(BUILTIN_PROTOCOLS["daily-quick"], "hd-surface-like", seed=7)
-    q = TrackingQA(sim.poses, sim.frames, profile="srs")
-    q.analyze()
+    q = TrackingQA(sim.poses, sim.frames)
+    q.analyze(profile="srs")
     return q
 
 
@@ -46,7 +46,7 @@ def test_publish_pdf_writes_the_whole_report(qa: TrackingQA, tmp_path: Path) -> 
                    phantom="hexapod A")  # fmt: skip
     assert out.read_bytes().startswith(b"%PDF-")
     text, n_images = _read(out)
-    doc = qa.results().to_dict()
+    doc = qa.analysis.to_dict()
     for want in (
         "St Elsewhere RT",
         "AlignRT bunker 2",
@@ -90,7 +90,7 @@ def test_publish_pdf_writes_the_whole_report(qa: TrackingQA, tmp_path: Path) -> 
 
 
 def test_later_fields_are_shown_when_present(qa: TrackingQA) -> None:
-    doc = copy.deepcopy(qa.results().to_dict())
+    doc = copy.deepcopy(qa.analysis.to_dict())
     doc["warnings"] = [
         "time offset estimated from 3 poses only",
         {"code": "frame_gap", "message": "a 2.5 s gap in the frames at t = 40 s"},
@@ -117,7 +117,7 @@ def test_later_fields_are_shown_when_present(qa: TrackingQA) -> None:
     assert n_images == len(_states(doc))
     # Without the later fields: no warnings heading at all, and no crash on a bare document.
     # A schema-1 document (stored before these fields): no warnings, timing or intervals.
-    fresh = qa.results().to_dict()
+    fresh = qa.analysis.to_dict()
     bare = {k: v for k, v in fresh.items() if k not in ("warnings", "timing", "content_sha256")}
     later = ("vector_error_mm", "vector_error_ci95_mm", "angle_error_deg", "angle_error_ci95_deg")
     bare["evaluation"]["poses"] = [

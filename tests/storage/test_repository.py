@@ -376,7 +376,7 @@ def test_results_stored_under_schema_1_stay_readable_and_keep_their_verdict(
         rotation_noise_deg=(0.01,) * 3, dropout_fraction=0.3,
     )  # fmt: skip
     sim = simulate_session(get_protocol("daily-quick"), preset, seed=15, phantom_error=False)
-    new = TrackingQA(sim.poses, sim.frames).results().to_dict()
+    new = TrackingQA(sim.poses, sim.frames).analyze().to_dict()
     old = {k: v for k, v in new.items() if k not in ("warnings", "timing")}
     old["schema"] = "trackqa.result/1"
     old["profile"] = SRS_V1.to_dict()

@@ -60,7 +60,7 @@ def test_sql_extracted_trend_values_equal_the_decoded_summaries(db: Database) ->
         # Real analyses of simulated sessions: the summary names a real history has.
         for day in range(6):
             sim = simulate_session(get_protocol("daily-quick"), "polaris-like", seed=day)
-            doc = TrackingQA(sim.poses, sim.frames).results().to_dict()
+            doc = TrackingQA(sim.poses, sim.frames).analyze().to_dict()
             repo.save_result(s, _session(s, dev, base + dt.timedelta(days=day)).id, doc)
         # Awkward numbers, a superseded result and a result without the metric.
         values = [*_awkward_floats(rng, 40), 0.0, 1e-300, 5e-324, 123456789.0, 2.0**-30]
