@@ -19,8 +19,9 @@ import secrets
 from collections.abc import Callable, Iterator
 from typing import Annotated
 
-from fastapi import Depends, Request
-from sqlalchemy import select
+from fastapi import BackgroundTasks, Depends, Request, Security
+from fastapi.security import APIKeyCookie, HTTPAuthorizationCredentials, HTTPBearer
+from sqlalchemy import select, update
 from sqlalchemy.orm import Session, joinedload
 
 from app.api.errors import ApiError
@@ -79,99 +80,117 @@ def find_token(
     return tok
 
 
-def _credentials(request: Request) -> tuple[str | None, str]:
-    header = request.headers.get("authorization")
-    if header:
-        scheme, _, value = header.partition(" ")
-        if scheme.lower() != "bearer" or not value.strip():
-            raise ApiError(
-                401,
-                "malformed Authorization header; expected 'Bearer <token>'",
-                "unauthorized",
-                {"WWW-Authenticate": "Bearer"},
-            )
-        return value.strip(), "bearer"
-    return request.cookies.get(COOKIE_NAME), TokenKind.COOKIE
+#: The two ways to authenticate, as the framework's security schemes: OpenAPI lists them,
+#: and they only read the request (``auto_error=False``: the refusals are ours, below).
+bearer_scheme = HTTPBearer(
+    auto_error=False,
+    scheme_name="bearer",
+    description="An API token (scripts, the room agent): `Authorization: Bearer tqa_…`.",
+)
+cookie_scheme = APIKeyCookie(
+    name=COOKIE_NAME,
+    auto_error=False,
+    scheme_name="cookie",
+    description="The dashboard's HttpOnly session cookie, issued by POST /auth/login.",
+)
+Bearer = Annotated[HTTPAuthorizationCredentials | None, Security(bearer_scheme)]
+Cookie = Annotated[str | None, Security(cookie_scheme)]
 
 
-def get_current_user(request: Request, db: DbSession) -> User:
-    secret, how = _credentials(request)
-    if not secret:
-        raise ApiError(
-            401,
-            "authentication required: send 'Authorization: Bearer <token>' or log in",
-            "unauthorized",
-            {"WWW-Authenticate": "Bearer"},
-        )
-    # A one-time login token only works at /auth/login; a cookie only as a cookie or bearer.
-    kinds = (TokenKind.API, TokenKind.COOKIE) if how == "bearer" else (TokenKind.COOKIE,)
-    tok = find_token(db, secret, kinds)
+def _unauthorized(detail: str, code: str = "unauthorized") -> ApiError:
+    return ApiError(401, detail, code, {"WWW-Authenticate": "Bearer"})
+
+
+def _credentials(request: Request, bearer: Bearer, cookie: Cookie) -> tuple[str | None, str]:
+    if bearer is not None:
+        return bearer.credentials.strip(), "bearer"
+    if request.headers.get("authorization"):  # present, but not 'Bearer <token>'
+        raise _unauthorized("malformed Authorization header; expected 'Bearer <token>'")
+    return cookie, TokenKind.COOKIE
+
+
+def _authenticate(
+    request: Request, secret: str, kinds: tuple[str, ...], agent: bool
+) -> tuple[ApiToken, User]:
+    """The live token and its active user, looked up in a short session of their own.
+
+    The request's own session is not touched, so the route's transaction starts with the
+    route and holds no connection meanwhile: a route that hands work to a service (which
+    opens its own session) or streams events never holds two connections, or one while it
+    waits. The refusals are audited the same way (:func:`audit_refusal`).
+    """
+    database = get_database(request)
+    with database.session() as s:  # closed before any refusal is audited: one connection
+        tok = find_token(s, secret, kinds)
     if tok is None:
-        raise ApiError(
-            401,
-            "invalid, expired or revoked token",
-            "invalid_token",
-            {"WWW-Authenticate": "Bearer"},
-        )
-    if tok.phantom_id is not None:
-        agent = db.get(User, tok.user_id)
-        audit_refusal(db, request, agent, "an agent token outside the agent endpoints",
+        raise _unauthorized("invalid, expired or revoked token", "invalid_token")
+    user = tok.user
+    if agent and tok.phantom_id is None:
+        audit_refusal(database, request, user, "a user's token on an agent endpoint")
+        raise ApiError(403, "this endpoint is for room agents' tokens only", "forbidden")
+    if not agent and tok.phantom_id is not None:
+        audit_refusal(database, request, user, "an agent token outside the agent endpoints",
                       token_id=tok.id, phantom_id=tok.phantom_id)  # fmt: skip
         raise ApiError(
             403,
             "a room agent's token may use only the /api/v1/agent endpoints of its phantom",
             "forbidden",
         )
-    user = db.get(User, tok.user_id)
     if user is None or not user.active:
-        raise ApiError(401, "this token's user is disabled", "invalid_token")
-    now = utcnow()
-    if tok.last_used_at is None or now - tok.last_used_at > _TOUCH_INTERVAL:
-        tok.last_used_at = now
-    # End the transaction either way: its connection goes back to the pool, so a route
-    # that hands work to a service (which opens its own session) or streams events never
-    # holds two connections, or one while it waits. The route's next query takes one anew.
-    db.commit()
+        raise _unauthorized("this token's user is disabled", "invalid_token")
     request.state.user_id = user.id
     request.state.token_id = tok.id
-    return user
+    return tok, user
+
+
+def _touch_later(request: Request, background: BackgroundTasks, tok: ApiToken) -> None:
+    """Stamp the token's last use after the response, in its own transaction: reads stay
+    reads, and the route's transaction is the route's alone."""
+    now = utcnow()
+    if tok.last_used_at is None or now - tok.last_used_at > _TOUCH_INTERVAL:
+        background.add_task(_touch, get_database(request), tok.id, now)
+
+
+def _touch(database: Database, token_id: int, now: dt.datetime) -> None:
+    with database.transaction() as s:
+        s.execute(
+            update(ApiToken)
+            .where(ApiToken.id == token_id)
+            .where(
+                (ApiToken.last_used_at.is_(None)) | (ApiToken.last_used_at < now - _TOUCH_INTERVAL)
+            )
+            .values(last_used_at=now)
+        )
+
+
+def get_current_user(
+    request: Request, db: DbSession, background: BackgroundTasks, bearer: Bearer, cookie: Cookie
+) -> User:
+    secret, how = _credentials(request, bearer, cookie)
+    if not secret:
+        raise _unauthorized(
+            "authentication required: send 'Authorization: Bearer <token>' or log in"
+        )
+    # A one-time login token only works at /auth/login; a cookie only as a cookie or bearer.
+    kinds = (TokenKind.API, TokenKind.COOKIE) if how == "bearer" else (TokenKind.COOKIE,)
+    tok, user = _authenticate(request, secret, kinds, agent=False)
+    _touch_later(request, background, tok)
+    # The route's session gets the user without a query (it was just loaded).
+    return db.merge(user, load=False)
 
 
 CurrentUser = Annotated[User, Depends(get_current_user)]
 
 
-def get_agent_token(request: Request, db: DbSession) -> ApiToken:
+def get_agent_token(
+    request: Request, db: DbSession, background: BackgroundTasks, bearer: Bearer
+) -> ApiToken:
     """The room agent's token (bearer only), scoped to one phantom; other tokens get 403."""
-    secret, how = _credentials(request)
-    if not secret or how != "bearer":
-        raise ApiError(
-            401,
-            "a room agent authenticates with 'Authorization: Bearer <agent token>'",
-            "unauthorized",
-            {"WWW-Authenticate": "Bearer"},
-        )
-    tok = find_token(db, secret, ("api",))
-    if tok is None:
-        raise ApiError(
-            401,
-            "invalid, expired or revoked token",
-            "invalid_token",
-            {"WWW-Authenticate": "Bearer"},
-        )
-    if tok.phantom_id is None:
-        user = db.get(User, tok.user_id)
-        audit_refusal(db, request, user, "a user's token on an agent endpoint")
-        raise ApiError(403, "this endpoint is for room agents' tokens only", "forbidden")
-    user = db.get(User, tok.user_id)
-    if user is None or not user.active:
-        raise ApiError(401, "this token's user is disabled", "invalid_token")
-    now = utcnow()
-    if tok.last_used_at is None or now - tok.last_used_at > _TOUCH_INTERVAL:
-        tok.last_used_at = now
-    db.commit()  # as in get_current_user: no connection held into the route's work
-    request.state.user_id = user.id
-    request.state.token_id = tok.id
-    return tok
+    if bearer is None:
+        raise _unauthorized("a room agent authenticates with 'Authorization: Bearer <agent token>'")
+    tok, _ = _authenticate(request, bearer.credentials.strip(), (TokenKind.API,), agent=True)
+    _touch_later(request, background, tok)
+    return db.merge(tok, load=False)
 
 
 AgentToken = Annotated[ApiToken, Depends(get_agent_token)]
@@ -183,9 +202,11 @@ def require_role(role: str) -> Callable[[User], User]:
         raise ValueError(f"unknown role {role!r}")
     needed = ROLE_RANK[role]
 
-    def guard(user: CurrentUser, request: Request, db: DbSession) -> User:
+    def guard(user: CurrentUser, request: Request) -> User:
         if ROLE_RANK.get(user.role, -1) < needed:
-            audit_refusal(db, request, user, f"needs the {role} role", role=user.role)
+            audit_refusal(
+                get_database(request), request, user, f"needs the {role} role", role=user.role
+            )
             raise ApiError(
                 403,
                 f"this needs the {role} role or higher; {user.name!r} is {user.role}",
@@ -205,16 +226,24 @@ Admin = Annotated[User, Depends(require_role(Role.ADMIN))]
 
 
 def audit_refusal(
-    db: Session, request: Request, user: User | None, reason: str, **detail: object
+    db: Database | Session, request: Request, user: User | None, reason: str, **detail: object
 ) -> None:
-    """Record a 403 in the audit log, committed on its own (the request changes nothing)."""
-    db.rollback()
-    audit(
-        db,
-        "access.denied",
-        "user",
-        None if user is None else user.id,
-        user_id=None if user is None else user.id,
-        detail={"method": request.method, "path": request.url.path, "reason": reason, **detail},
-    )
-    db.commit()
+    """Record a 403 in the audit log, committed on its own (the request changes nothing).
+
+    Given the ``Database`` (the auth dependencies, whose request session is untouched) it
+    writes in a transaction of its own; given the request's session (a route that already
+    queried) it rolls that back and writes there, so a request never holds two connections.
+    """
+    what = {"method": request.method, "path": request.url.path, "reason": reason, **detail}
+    uid = None if user is None else user.id
+
+    def write(s: Session) -> None:
+        audit(s, "access.denied", "user", uid, user_id=uid, detail=what)
+
+    if isinstance(db, Database):
+        with db.transaction() as s:
+            write(s)
+    else:
+        db.rollback()
+        write(db)
+        db.commit()

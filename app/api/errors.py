@@ -207,6 +207,12 @@ class BodySizeLimitMiddleware:
     The declared ``Content-Length`` is checked first; a chunked body is counted as it
     streams and cut off at the limit. Multipart uploads get ``max_upload_bytes``, every
     other body ``max_json_bytes``.
+
+    Starlette's own ``max_body_size`` (1.x) does not cover the same cases, so this stays:
+    its refusal is a plain-text 413, not ``{detail, code}``; it has one limit per app or
+    route, not per content type; and a declared ``Content-Length`` over the limit still
+    runs the endpoint up to its first read. (The token is checked before any byte of a
+    body is read by :class:`app.api.security.RequestGuard`, which runs first.)
     """
 
     def __init__(self, app: ASGIApp, max_upload_bytes: int, max_json_bytes: int) -> None:

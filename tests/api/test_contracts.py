@@ -75,3 +75,31 @@ def test_a_served_result_is_the_model_and_keeps_its_hash(api: Api, tmp_path: Pat
     one = api.get(f"/api/v1/sessions/{sess['id']}/results/{rid}", "viewer").json()
     assert one["document"] == doc
     assert document_sha256(one["document"]) == one["content_sha256"]
+
+
+def test_openapi_shows_both_ways_to_authenticate(api: Api) -> None:
+    spec = api.client.get("/api/v1/openapi.json").json()
+    schemes = spec["components"]["securitySchemes"]
+    assert schemes["bearer"]["type"] == "http" and schemes["bearer"]["scheme"] == "bearer"
+    assert schemes["cookie"] == {**schemes["cookie"], "type": "apiKey", "in": "cookie",
+                                 "name": "trackqa_session"}  # fmt: skip
+    assert spec["paths"]["/api/v1/sessions"]["get"]["security"] == [{"bearer": []}, {"cookie": []}]
+    assert "security" not in spec["paths"]["/api/v1/auth/login"]["post"]
+
+
+def test_the_token_is_stamped_after_the_response_in_its_own_transaction(api: Api) -> None:
+    from sqlalchemy import update
+
+    from app.storage.models import ApiToken
+
+    with api.db.transaction() as s:
+        s.execute(update(ApiToken).values(last_used_at=None))
+    r = api.get("/api/v1/auth/me", "viewer")
+    assert r.status_code == 200 and r.json()["role"] == "viewer"
+    with api.db.session() as s:
+        stamped = {t.user_id: t.last_used_at for t in s.query(ApiToken)}
+    assert stamped[api.users["viewer"]] is not None  # the background task ran
+    assert stamped[api.users["admin"]] is None  # only the token that was used
+    # A malformed Authorization header is refused, not taken for "no header".
+    bad = api.client.get("/api/v1/auth/me", headers={"Authorization": "Basic eA=="})
+    assert bad.status_code == 401 and "malformed Authorization" in bad.json()["detail"]
