@@ -130,7 +130,7 @@ class SessionJournal:
         """Every complete block line, in order (a torn last line is skipped)."""
         if not self._blocks.exists():
             return []
-        out = []
+        out: list[dict[str, Any]] = []
         for raw in self._blocks.read_bytes().split(b"\n"):
             if not raw:
                 continue

@@ -196,7 +196,7 @@ def get_agent_token(
 AgentToken = Annotated[ApiToken, Depends(get_agent_token)]
 
 
-def require_role(role: str) -> Callable[[User], User]:
+def require_role(role: str) -> Callable[..., User]:
     """A dependency that passes users with ``role`` or a higher one, else 403."""
     if role not in ROLE_RANK:
         raise ValueError(f"unknown role {role!r}")

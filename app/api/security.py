@@ -162,7 +162,8 @@ class RequestGuard:
             scheme, _, secret = header.partition(" ")
             if scheme.lower() != "bearer" or not secret.strip():
                 return "malformed Authorization header; expected 'Bearer <token>'", "unauthorized"
-            secret, kinds = secret.strip(), ("api", "cookie")
+            kinds: tuple[str, ...] = ("api", "cookie")
+            secret = secret.strip()
         elif cookie is not None:
             secret, kinds = cookie, ("cookie",)
         else:

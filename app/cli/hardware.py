@@ -192,7 +192,10 @@ def _cmd_acquire(args: argparse.Namespace) -> int:
     }
     truth = getattr(tracker, "extrinsics", None)
     if truth is not None:
-        meta["simulated_truth"] = {"tracker_preset": tracker.preset, "extrinsics": truth}
+        meta["simulated_truth"] = {
+            "tracker_preset": getattr(tracker, "preset", None),
+            "extrinsics": truth,
+        }
     (out / "acquisition.json").write_text(json.dumps(meta, indent=2) + "\n", encoding="utf-8")
 
     print(
@@ -240,7 +243,7 @@ class _Persister:
                 f.write(body)
 
 
-def _run_with_progress(  # type: ignore[no-untyped-def]
+def _run_with_progress(
     runner_cls, event_cls, phantom, tracker, protocol, clock, quiet: bool, speed: float, on_pose
 ):
     """Run with a rich progress bar on stderr: poses done, phase and state, ETA.
@@ -260,7 +263,7 @@ def _run_with_progress(  # type: ignore[no-untyped-def]
     with Progress(*columns, console=console, disable=quiet, transient=False) as bar:
         task = bar.add_task("acquire", total=len(protocol), phase="", state="", eta="?")
 
-        def on_progress(ev: event_cls) -> None:  # type: ignore[valid-type]
+        def on_progress(ev: event_cls) -> None:
             done = ev.k if ev.state == "completed" else ev.k - 1
             bar.update(
                 task,
@@ -303,7 +306,7 @@ def _run_with_progress(  # type: ignore[no-untyped-def]
 # --------------------------------------------------------------------------- register
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "phantom-sim",
         help="serve the simulated phantom over a TCP socket or a pty",

@@ -9,7 +9,7 @@ from pathlib import Path
 from app.cli import CliError
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "import-frames",
         help="convert a PLUS, AlignRT or generic CSV recording into frames.csv",

@@ -192,7 +192,7 @@ def _serve(args: argparse.Namespace) -> int:
     logging.getLogger("alembic").setLevel(logging.WARNING)
     # Bind first: a busy port must not cost the user the login URL printed last time.
     probe = _uvicorn_config(settings, args, 2) if workers > 1 else None
-    sock = _bind(probe or uvicorn.Config(app=None, host=settings.host, port=settings.port))
+    sock = _bind(probe or uvicorn.Config(app=None, host=settings.host, port=settings.port))  # type: ignore[arg-type]  # only binds
     try:
         with _database(settings.database_url) as db:
             with db.session() as s:

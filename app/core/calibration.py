@@ -19,6 +19,7 @@ tracker frames to the measured pose of H' in H (notes §2.3).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -357,7 +358,9 @@ class _Model:
     Wp: NDArray[np.float64]  # (m, 3, 3) whitening (inverse Cholesky) of the position mean
     Wr: NDArray[np.float64]  # (m, 3, 3) same for orientation (radians)
 
-    def unpack(self, x: NDArray[np.float64]) -> tuple[Rotation, NDArray, NDArray, Rotation]:
+    def unpack(
+        self, x: NDArray[np.float64]
+    ) -> tuple[Rotation, NDArray[np.float64], NDArray[np.float64], Rotation]:
         R_HA = Rotation.from_rotvec(x[0:3]) * self.R_HA0
         R_AM = Rotation.from_rotvec(x[9:12]) * self.R_AM0
         return R_HA, x[3:6], x[6:9], R_AM
@@ -429,7 +432,9 @@ def _logm(E: NDArray[np.float64]) -> NDArray[np.float64]:
     return w * f[:, None]
 
 
-def _whitening(cov_frame: NDArray[np.float64], n: NDArray[np.int64], floor: float) -> NDArray:
+def _whitening(
+    cov_frame: NDArray[np.float64], n: NDArray[np.int64], floor: float
+) -> NDArray[np.float64]:
     cov = cov_frame[None, :, :] / n[:, None, None] + (floor**2) * np.eye(3)[None]
     cov = cov + 1e-30 * np.eye(3)[None]  # a noiseless simulation must still factor
     L = np.linalg.cholesky(cov)
@@ -677,6 +682,7 @@ def calibrate(
             model = make_model(sp_mm, sp_rad)
         chis = []
         full = np.zeros((12, 12))
+        f: Callable[[NDArray[np.float64]], NDArray[np.float64]]
         f = lambda z: model.residuals(z, ist, "p")  # noqa: E731
         cov, c = _cov(_jacobian(f, x, slice(0, 6), h), f(x))
         chis.append(c)
@@ -844,7 +850,9 @@ CANDIDATE_POSES: tuple[tuple[str, str, tuple[float, ...]], ...] = (
 )
 
 
-def _fisher_of_poses(cal: Calibration, pose6: NDArray[np.float64], n_frames: int) -> NDArray:
+def _fisher_of_poses(
+    cal: Calibration, pose6: NDArray[np.float64], n_frames: int
+) -> NDArray[np.float64]:
     """Fisher information (12 × 12) that calibration poses at ``pose6`` would add, with
     ``n_frames`` frames each at the calibration's frame noise and pose scatter."""
     noise = cal.noise or FrameNoise(np.full(3, DEFAULT_NOISE_MM), np.full(3, DEFAULT_NOISE_DEG))

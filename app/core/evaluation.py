@@ -391,7 +391,7 @@ def evaluate(
     u_vec[~have] = np.nan
     u_ang[~have] = np.nan
 
-    def per_eval(x: NDArray | None, fill: Any) -> NDArray:
+    def per_eval(x: NDArray[Any] | None, fill: Any) -> NDArray[Any]:
         return np.full(m, fill) if x is None else np.asarray(x)[sel]
 
     return Evaluation(

@@ -226,7 +226,7 @@ def validate_protocol(p: Protocol) -> None:
 def _cal_translations(corners_only: bool) -> list[ProtocolPose]:
     h = 7.5  # half of the 15 mm cube
     pts: list[tuple[float, float, float]] = [(0.0, 0.0, 0.0)]
-    pts += [c for c in itertools.product((-h, h), repeat=3)]
+    pts += [(x, y, z) for x, y, z in itertools.product((-h, h), repeat=3)]
     if not corners_only:
         for i in range(3):
             for s in (-h, h):

@@ -370,7 +370,7 @@ def dwell_motion(poses: PoseTable, frames: FrameSet) -> DwellMotion:
     t = frames.t_s[idx]
 
     def s(w: NDArray[np.float64]) -> NDArray[np.float64]:
-        return np.bincount(owner, weights=w, minlength=m)
+        return np.bincount(owner, weights=w, minlength=m).astype(float)
 
     with np.errstate(invalid="ignore", divide="ignore"):
         t_bar = s(t) / n

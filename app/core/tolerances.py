@@ -279,10 +279,10 @@ class ToleranceProfile:
             )
         statuses: list[str] = []
         reasons: list[dict[str, Any]] = []
-        for axis, what, v, tol, act, u in checks:
+        for name, what, v, tol, act, u in checks:
             if v is None or not math.isfinite(v):
                 continue
-            lvl, r = _check(pose_id, axis, what, v, tol, act, u)
+            lvl, r = _check(pose_id, name, what, v, tol, act, u)
             statuses.append(lvl)
             if r is not None:
                 reasons.append(r)
@@ -596,7 +596,7 @@ def judge(
             ev = evaluation
             if not tr[i]:
                 why = ev.lost_reason[i] if ev.lost_reason else None
-                s, r = VerdictStatus.ACTION, [_lost(pid, f" ({why})" if why else "")]
+                s, r = str(VerdictStatus.ACTION), [_lost(pid, f" ({why})" if why else "")]
             else:
                 s, r = profile.judge_accuracy(
                     pid,
@@ -614,7 +614,9 @@ def judge(
                     },
                 )
         else:
-            values = {a: (None if not tr[i] else float(metric[i, k])) for k, a in enumerate(AXES)}
+            values: dict[str, float | None] = {
+                a: (None if not tr[i] else float(metric[i, k])) for k, a in enumerate(AXES)
+            }
             note = "" if vf is None else f" (valid fraction {vf[i]:.2f})"
             s, r = profile.judge_pose(pid, bool(tr[i]), values, note)
         status.append(s)

@@ -69,7 +69,9 @@ class RunResult:
 
 def pose_table(records: list[PoseRecord], protocol: Protocol | None = None) -> PoseTable:
     """The :class:`PoseTable` of some completed poses (intended and achieved)."""
-    extra = {"protocol": {"name": protocol.name, "version": protocol.version}} if protocol else {}
+    extra: dict[str, object] = (
+        {"protocol": {"name": protocol.name, "version": protocol.version}} if protocol else {}
+    )
     return PoseTable(
         pose_id=tuple(r.pose_id for r in records),
         phase=tuple(r.phase for r in records),

@@ -128,7 +128,7 @@ class SessionService:
                 update(QASession)
                 .where(QASession.id == session_id, QASession.status.in_(ACTIVE_STATUSES))
                 .values(status=QASession.status)
-            ).rowcount
+            ).rowcount  # type: ignore[attr-defined]  # DML gives a CursorResult
             if claimed != 1:
                 log.warning("session %s already ended: not marking it %s", session_id, status)
                 return False
@@ -404,6 +404,8 @@ class SessionService:
         """Analyse a stored session → ``completed`` with a result, or ``failed`` with the
         reason; returns the result id. The computation holds no database connection."""
         result_id: int | None = None
+        status: str
+        reason: str | None
         try:
             document, method, protocol_snapshot = self._compute(session_id)
         except repo.RepositoryError as exc:

@@ -188,9 +188,7 @@ def plot_png(document: dict[str, Any], state: str, magnification: float, dpi: in
 
     def xyz(p: dict[str, Any], scale: float) -> tuple[float, float, float]:
         i, e = p["intended"], p.get("error") or {}
-        return tuple(  # type: ignore[return-value]
-            i[a] + scale * (e.get(a) or 0.0) for a in ("lr_mm", "si_mm", "ap_mm")
-        )
+        return tuple(i[a] + scale * (e.get(a) or 0.0) for a in ("lr_mm", "si_mm", "ap_mm"))
 
     tracked = [
         p for p in poses if p.get("tracked") and (p.get("error") or {}).get("lr_mm") is not None
@@ -351,7 +349,7 @@ def write_pdf(
 
     # --- verdict, reasons, warnings
     verdict = doc.get("verdict") or {}
-    status = verdict.get("status")
+    status = str(verdict.get("status"))
     story.append(p("Verdict", h2))
     vt = Table(
         [

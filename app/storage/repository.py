@@ -250,12 +250,12 @@ def add_profile_version(
 def list_versions(
     s: Session, model: type[ProtocolVersion] | type[ProfileVersion], *, latest_only: bool = False
 ) -> list[Any]:
-    rows = list(s.scalars(select(model).order_by(model.name, model.version)))
+    rows: list[Any] = list(s.scalars(select(model).order_by(model.name, model.version)))
     if not latest_only:
         return rows
     newest: dict[str, Any] = {}
     for r in rows:
-        newest[r.name] = r
+        newest[r.name] = r  # a ProtocolVersion or ProfileVersion
     return list(newest.values())
 
 
@@ -951,10 +951,12 @@ def trends(
         q = q.where(QASession.created_at >= since)
     if until is not None:
         q = q.where(QASession.created_at < until)
-    rows = s.execute(q.order_by(QASession.created_at, QASession.id, AnalysisResult.id)).all()
+    rows: list[Any] = list(
+        s.execute(q.order_by(QASession.created_at, QASession.id, AnalysisResult.id)).all()
+    )
 
     snapshots: dict[tuple[str, int], tuple[float | None, float | None]] = {}
-    for name, version in {(r[5], r[6]) for r in rows}:
+    for name, version in {(str(r[5]), int(r[6])) for r in rows}:
         snap = s.scalar(
             select(AnalysisResult.profile_snapshot)
             .where(AnalysisResult.profile_name == name, AnalysisResult.profile_version == version)

@@ -42,7 +42,7 @@ from app.storage.vocab import ReviewDecision, ReviewState
 SIGNOFF_DECISIONS = (ReviewDecision.APPROVE, ReviewDecision.REJECT)
 #: A review comment's longest length, in characters.
 MAX_COMMENT_CHARS = 2000
-_STATE_OF = {
+_STATE_OF: dict[str | None, ReviewState] = {
     ReviewDecision.APPROVE: ReviewState.APPROVED,
     ReviewDecision.REJECT: ReviewState.REJECTED,
 }

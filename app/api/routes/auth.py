@@ -55,7 +55,7 @@ def login(body: LoginIn, request: Request, response: Response, db: DbSession) ->
             .where(ApiToken.id == tok.id, ApiToken.revoked_at.is_(None))
             .values(revoked_at=now, last_used_at=now)
             .execution_options(synchronize_session=False)
-        ).rowcount
+        ).rowcount  # type: ignore[attr-defined]  # DML gives a CursorResult
         if won != 1:
             raise _refuse_login(db, request, "one-time token already used", token_id=tok.id)
     else:

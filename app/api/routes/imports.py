@@ -137,7 +137,7 @@ async def import_session(
     columns: Annotated[str | None, Form()] = None,
     profile: Annotated[str, Form()] = "srs",
     profile_version: Annotated[Version | None, Form()] = None,
-    method: Annotated[Method, Form()] = "joint",
+    method: Annotated[Method, Form()] = Method.JOINT,
     protocol: Annotated[str | None, Form()] = None,
     conditions: Annotated[str | None, Form()] = None,
     idempotency_key: Annotated[str | None, Header(alias="Idempotency-Key")] = None,

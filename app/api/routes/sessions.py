@@ -63,8 +63,8 @@ def session_out(db: Session, sessions: Sequence[QASession]) -> list[SessionOut]:
     user_ids = {s.requested_by_id for s in sessions if s.requested_by_id is not None}
     names: dict[int, str] = {}
     if user_ids:
-        rows = db.execute(select(User.id, User.name).where(User.id.in_(user_ids))).all()
-        names = {uid: name for uid, name in rows}
+        named = db.execute(select(User.id, User.name).where(User.id.in_(user_ids))).all()
+        names = {uid: name for uid, name in named}
     reviewed = review_states(db, ids)
     out = []
     for s in sessions:

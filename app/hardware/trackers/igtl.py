@@ -47,7 +47,7 @@ DEFAULT_PORT = 18944
 MAX_QUEUED = 100_000
 
 
-class _QueueingDict(dict):  # type: ignore[type-arg]
+class _QueueingDict(dict):
     """pyigtl's ``incoming_messages`` that also queues each message with its receive time."""
 
     def __init__(self, source: IGTLSource) -> None:

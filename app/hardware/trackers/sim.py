@@ -75,7 +75,7 @@ class SimTrackerSource:
         if self.simulator is not None:
             return self.simulator.true_pose_at(t)
         if self.phantom is not None:
-            pose = np.asarray(self.phantom.achieved_pose(), dtype=float)  # type: ignore[attr-defined]
+            pose = np.asarray(self.phantom.achieved_pose(), dtype=np.float64)  # type: ignore[attr-defined]
             return np.broadcast_to(pose, (len(t), 6)).copy()
         return np.zeros((len(t), 6))
 
