@@ -103,3 +103,13 @@ def test_the_token_is_stamped_after_the_response_in_its_own_transaction(api: Api
     # A malformed Authorization header is refused, not taken for "no header".
     bad = api.client.get("/api/v1/auth/me", headers={"Authorization": "Basic eA=="})
     assert bad.status_code == 401 and "malformed Authorization" in bad.json()["detail"]
+
+
+def test_the_frontend_reads_exact_field_names() -> None:
+    """The guesses the pages used to make (names the API never sends) stay gone."""
+    guesses = ("completed_at", "?.results", "p.timestamp", "body.error", "body.message",
+               "session_status", "pose_k", ".frequency_days", "lights_on")  # fmt: skip
+    for path in sorted((ROOT / "frontend" / "js").rglob("*.js")):
+        text = path.read_text(encoding="utf-8")
+        found = [g for g in guesses if g in text]
+        assert not found, f"{path.name}: {found}"
