@@ -1,0 +1,239 @@
+"""Trends with a baseline, control limits and drift flags (``app.core.drift``).
+
+:func:`drift_trend` reads the metric with :func:`repository.trends` (the value is extracted
+by the database) and runs the SPC charts over the device's whole history up to ``until``:
+an EWMA or a CUSUM at a date depends on every earlier point, and the baseline is the
+device's *first* sessions, so neither may change when the shown date range does. Points
+before ``since`` are then left out of the answer.
+
+The baseline is not stored: it is the first ``baseline_n`` sessions with a value, or the
+sessions named in ``baseline_sessions``; both are query parameters of the API, so a
+hospital system asking with the same parameters sees the same flags as the chart.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+from collections.abc import Iterator, Sequence
+from typing import Any
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from app.core.drift import DriftSettings, detect_drift, estimate_baseline
+from app.storage import repository as repo
+from app.storage.models import AnalysisResult, QASession, ResultPose
+
+#: Pawlicki et al. (2005) build their limits on 20 or more in-control sessions.
+DEFAULT_BASELINE_N = 20
+MAX_BASELINE_SESSIONS = 500
+
+
+def metric_status(value: float | None, tol: float | None, act: float | None) -> str | None:
+    """The metric's own status against its levels (as the result page's cells are judged)."""
+    if value is None or tol is None or act is None:
+        return None
+    if value > act:
+        return "action"
+    if value > tol:
+        return "tolerance"
+    return "ok"
+
+
+def drift_trend(
+    s: Session,
+    device_id: int,
+    metric: str,
+    *,
+    since: dt.datetime | None = None,
+    until: dt.datetime | None = None,
+    baseline_n: int | None = None,
+    baseline_sessions: Sequence[int] | None = None,
+    settings: DriftSettings | None = None,
+) -> dict[str, Any]:
+    """The trend answer: ``repository.trends`` points plus ``status``, ``drift``,
+    ``in_baseline``, ``ewma``, ``cusum_pos`` and ``cusum_neg`` per point, and the top-level
+    ``baseline``, ``control_limits`` and ``drift_settings``."""
+    if baseline_sessions:
+        if len(baseline_sessions) > MAX_BASELINE_SESSIONS:
+            raise repo.InvalidError(f"at most {MAX_BASELINE_SESSIONS} baseline sessions")
+        if baseline_n is not None:
+            raise repo.InvalidError("give baseline_n or baseline_sessions, not both")
+    n_wanted = DEFAULT_BASELINE_N if baseline_n is None else baseline_n
+    if not 2 <= n_wanted <= MAX_BASELINE_SESSIONS:
+        raise repo.InvalidError(f"baseline_n must be 2 to {MAX_BASELINE_SESSIONS}")
+    st = settings or DriftSettings()
+    trend = repo.trends(s, device_id, metric, until=until)
+    answer = trend.to_dict()
+    points: list[dict[str, Any]] = answer["points"]
+    valued = [i for i, p in enumerate(points) if p["value"] is not None]
+
+    if baseline_sessions:
+        chosen = set(baseline_sessions)
+        base_idx = [i for i in valued if points[i]["session_id"] in chosen]
+        missing = chosen - {points[i]["session_id"] for i in base_idx}
+        if missing:
+            raise repo.InvalidError(
+                "baseline sessions without a value of this metric for this device: "
+                + ", ".join(str(x) for x in sorted(missing)[:20])
+            )
+        kind = "sessions"
+    else:
+        base_idx = valued[:n_wanted]
+        kind = "first_n"
+    base_set = set(base_idx)
+
+    baseline: dict[str, Any] = {
+        "kind": kind,
+        "n_requested": len(baseline_sessions) if baseline_sessions else n_wanted,
+        "n": len(base_idx),
+        "session_ids": [points[i]["session_id"] for i in base_idx],
+        "from": points[base_idx[0]]["at"] if base_idx else None,
+        "to": points[base_idx[-1]]["at"] if base_idx else None,
+        "mean": None,
+        "sigma": None,
+        # The first-N baseline is usable once it is full; chosen sessions once there are two.
+        "complete": len(base_idx) >= (2 if baseline_sessions else n_wanted),
+    }
+    control_limits: dict[str, float] | None = None
+    for p in points:
+        p["status"] = metric_status(p["value"], p["tolerance"], p["action"])
+        p.update(
+            drift=None, drift_rules=[], in_baseline=False, ewma=None, cusum_pos=None, cusum_neg=None
+        )
+    if baseline["complete"]:
+        b = estimate_baseline([points[i]["value"] for i in base_idx])
+        baseline.update(mean=b.mean, sigma=b.sigma)
+        # Phase II: the charts watch the points after the baseline, starting from its
+        # centre; the baseline's own points are in control by definition.
+        last = base_idx[-1]
+        watched = [i for i in valued if i > last]
+        result = detect_drift([points[i]["value"] for i in watched], b, st)
+        control_limits = result.control_limits()
+        for i in base_idx:
+            points[i].update(drift=False, drift_rules=[])
+        for j, i in enumerate(watched):
+            points[i].update(
+                drift=bool(result.drift[j]),
+                ewma=float(result.ewma[j]),
+                cusum_pos=float(result.cusum_pos[j]),
+                cusum_neg=float(result.cusum_neg[j]),
+                drift_rules=[
+                    name
+                    for name, hit in (
+                        ("shewhart", result.shewhart[j]),
+                        ("ewma", result.ewma_signal[j]),
+                        ("cusum", result.cusum_signal[j]),
+                    )
+                    if hit
+                ],
+            )
+    for i in base_set:
+        points[i]["in_baseline"] = True
+
+    if since is not None:
+        cut = since if since.tzinfo else since.replace(tzinfo=dt.UTC)
+        answer["points"] = [
+            p for p, tp in zip(points, trend.points, strict=True) if _aware(tp.at) >= cut
+        ]
+    flagged = [p for p in answer["points"] if p["drift"]]
+    answer.update(
+        baseline=baseline,
+        control_limits=control_limits,
+        drift_settings={
+            "ewma_lambda": st.ewma_lambda,
+            "ewma_width": st.ewma_width,
+            "cusum_k": st.cusum_k,
+            "cusum_h": st.cusum_h,
+            "shewhart_width": st.shewhart_width,
+        },
+        first_drift_session_id=flagged[0]["session_id"] if flagged else None,
+        n_drift=len(flagged),
+    )
+    return answer
+
+
+def _aware(t: dt.datetime) -> dt.datetime:
+    return t if t.tzinfo else t.replace(tzinfo=dt.UTC)
+
+
+def trend_csv_rows(answer: dict[str, Any]) -> Iterator[list[str]]:
+    """CSV rows of a trend answer, header first. Text cells are made spreadsheet-safe;
+    numbers are written as numbers (``repr``)."""
+    from app.importers.csvfiles import spreadsheet_safe
+
+    unit = answer.get("unit") or ""
+    yield [
+        "session_id",
+        "result_id",
+        "at",
+        "metric",
+        f"value_{unit}" if unit else "value",
+        "status",
+        "verdict",
+        "tolerance",
+        "action",
+        "profile",
+        "profile_version",
+        "in_baseline",
+        "ewma",
+        "cusum_pos",
+        "cusum_neg",
+        "drift",
+        "room_lights",
+    ]
+
+    def num(v: Any) -> str:
+        return "" if v is None else repr(float(v))
+
+    def text(v: Any) -> str:
+        return "" if v is None else spreadsheet_safe(str(v))
+
+    for p in answer["points"]:
+        lights = (p.get("conditions") or {}).get("room_lights")
+        yield [
+            str(p["session_id"]),
+            str(p["result_id"]),
+            p["at"],
+            text(answer["metric"]),
+            num(p["value"]),
+            text(p["status"]),
+            text(p["verdict"]),
+            num(p["tolerance"]),
+            num(p["action"]),
+            text(p["profile"]),
+            str(p["profile_version"]),
+            "true" if p["in_baseline"] else "false",
+            num(p["ewma"]),
+            num(p["cusum_pos"]),
+            num(p["cusum_neg"]),
+            "" if p["drift"] is None else ("true" if p["drift"] else "false"),
+            text(lights),
+        ]
+
+
+def trend_metrics(s: Session, device_id: int) -> dict[str, Any]:
+    """The metric names a device's newest current result offers: its summary names, and
+    the evaluation pose ids for ``pose.<id>.rmse.<axis>`` / ``pose.<id>.error.<axis>``."""
+    from app.storage.models import Device
+
+    repo.get(s, Device, device_id)
+    row = s.execute(
+        select(AnalysisResult.id, AnalysisResult.summary)
+        .join(QASession, QASession.id == AnalysisResult.session_id)
+        .where(QASession.device_id == device_id, AnalysisResult.is_current.is_(True))
+        .order_by(QASession.created_at.desc(), QASession.id.desc())
+        .limit(1)
+    ).first()
+    if row is None:
+        return {"device_id": device_id, "metrics": [], "pose_ids": []}
+    rid, summary = row
+    names = sorted(k for k, v in (summary or {}).items() if isinstance(v, int | float))
+    pose_ids = list(
+        s.scalars(
+            select(ResultPose.pose_id)
+            .where(ResultPose.result_id == rid, ResultPose.phase == "evaluation")
+            .order_by(ResultPose.id)
+        )
+    )
+    return {"device_id": device_id, "metrics": names, "pose_ids": pose_ids}
