@@ -74,6 +74,13 @@ WEAK_CALIBRATION_WARN_SHARE = 0.5
 REFERENCES: tuple[str, ...] = ("intended", "achieved")
 
 
+#: Where the clock offset is given: the option's name in each place that takes it.
+TIME_OFFSET_HINT = (
+    "give the offset as time_offset_s: the import form's 'Time offset (s)' field, "
+    "or trackqa analyze --time-offset"
+)
+
+
 class AnalysisError(ValueError):
     """Data that cannot be analysed. ``pose_index`` names the PoseTable row at fault, if any,
     so a caller holding the file can report ``FILE:ROW``."""
@@ -250,9 +257,9 @@ class TrackingQA:
         )
         est = timing.get("estimated_offset_s")
         if est is not None:
-            hint += f" ({describe_offset(est)}; see the time-offset option)"
+            hint += f" ({describe_offset(est)}; {TIME_OFFSET_HINT})"
         else:
-            hint += " (see the time-offset option)"
+            hint += f" ({TIME_OFFSET_HINT})"
         raise AnalysisError(f"every pose has no frames in its dwell window{hint}")
 
     def _timing(self, warnings: list[dict[str, Any]]) -> tuple[dict[str, Any], float]:

@@ -765,12 +765,13 @@ def run_analysis(
             None if opts.get("min_valid_fraction") is None else float(opts["min_valid_fraction"])
         ),
         reference=opts.get("reference", "intended"),
+        time_offset_s=None if opts.get("time_offset_s") is None else float(opts["time_offset_s"]),
     )
     qa.analyze()
     return qa.results().to_dict()
 
 
-ANALYSIS_OPTIONS = ("method", "reference", "min_valid_fraction")
+ANALYSIS_OPTIONS = ("method", "reference", "min_valid_fraction", "time_offset_s")
 
 
 def analyze_session(

@@ -57,7 +57,7 @@ def test_import_idempotent_result_equals_cli(
     assert first["status"] == "completed" and first["source"] == "import"
     assert first["conditions"] == {"room_lights": "off"}
 
-    retry = _upload(api, dev, d, key="qa-2026-12-14-A")
+    retry = _upload(api, dev, d, key="qa-2026-12-14-A", conditions='{"room_lights": "off"}')
     assert retry.status_code == 200, retry.text
     assert retry.json()["id"] == first["id"]
     listed = api.get(f"/api/v1/sessions?device_id={dev}", "viewer").json()

@@ -9,14 +9,21 @@ optional fields ``transform`` (PLUS), ``mapping`` (axis mapping; defaults to the
 
 The raw data is stored as received and analysed; the answer is ``201`` with the completed
 session. An ``Idempotency-Key`` header makes the import safe to retry: a second request
-with the same key for the same device answers ``200`` with the first session and stores
-nothing new.
+with the same key for the same device, the same files and the same options answers ``200``
+with the first session and stores nothing new. The key covers the whole request, as
+payment APIs do: a request that reuses a key with other files or any other option (format,
+transform, mapping, columns, profile, method, protocol, conditions, time offset) is refused
+with ``409 idempotency_mismatch``. The request's fingerprint (SHA-256 of the files and the
+canonical JSON of the options) is kept in the session's ``analysis_options`` as
+``request_sha256``; a session stored before fingerprints existed answers every retry.
 """
 
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
+import math
 from functools import partial
 from typing import Annotated, Any, BinaryIO
 
@@ -24,8 +31,8 @@ from fastapi import APIRouter, File, Form, Header, Request, UploadFile
 from fastapi.responses import JSONResponse
 
 from app.api.deps import DbSession, Operator
-from app.api.errors import ApiError, not_found
-from app.api.openapi import errors
+from app.api.errors import ApiError, error_response, not_found
+from app.api.openapi import ErrorOut, errors
 from app.api.routes.sessions import session_out
 from app.api.schemas import FreeObject, Id, Method, SessionOut, Version, check_text
 from app.importers.push import json_nesting_depth
@@ -40,6 +47,8 @@ MAX_POSES_BYTES = 4 * 1024 * 1024
 MAX_CONDITIONS_CHARS = 16_384
 #: One more than the schemas' free-object depth: the object itself is a level.
 MAX_CONDITIONS_DEPTH = 8
+#: A clock offset between poses and frames larger than a day is not an offset.
+MAX_TIME_OFFSET_S = 86_400.0
 
 
 def _text_field(value: str | None, what: str, max_length: int = 300) -> str | None:
@@ -106,12 +115,62 @@ def _mapping(value: str | None, device: Device) -> str | dict[str, str] | None:
     return None
 
 
-def _existing(db: DbSession, device_id: int, key: str) -> JSONResponse | None:
+def _fingerprint(
+    fmt: str, poses_file: tuple[str, bytes], frames_file: tuple[str, Any], opts: dict[str, Any]
+) -> str:
+    """SHA-256 of everything the request asks for: both files' bytes and every option.
+
+    File names are left out (a retry from another folder is the same import)."""
+    h = hashlib.sha256()
+    frames = frames_file[1]
+    for part in (hashlib.sha256(poses_file[1]).digest(), _sha256_of(frames)):
+        h.update(part)
+    canonical = json.dumps({"format": fmt, **opts}, sort_keys=True, separators=(",", ":"))
+    h.update(canonical.encode())
+    return h.hexdigest()
+
+
+def _sha256_of(data: bytes | BinaryIO) -> bytes:
+    if isinstance(data, bytes | bytearray):
+        return hashlib.sha256(data).digest()
+    h = hashlib.sha256()
+    data.seek(0)
+    while chunk := data.read(1 << 20):
+        h.update(chunk)
+    data.seek(0)
+    return h.digest()
+
+
+def _replay(db: Any, sess: QASession, fingerprint: str) -> JSONResponse:
+    """The first session's answer for a matching retry; 409 when the request differs."""
+    stored = (sess.analysis_options or {}).get("request_sha256")
+    if stored is not None and stored != fingerprint:
+        raise ApiError(
+            409,
+            f"Idempotency-Key already used for session {sess.id} with different files or "
+            "options; send a new key for a different import",
+            "idempotency_mismatch",
+        )
+    body = session_out(db, [sess])[0].model_dump(mode="json")
+    return JSONResponse(body, status_code=200, headers={"Idempotent-Replay": "true"})
+
+
+def _existing(db: DbSession, device_id: int, key: str, fingerprint: str) -> JSONResponse | None:
     sess = repo.find_session_by_idempotency_key(db, device_id, key)
     if sess is None:
         return None
-    body = session_out(db, [sess])[0].model_dump(mode="json")
-    return JSONResponse(body, status_code=200, headers={"Idempotent-Replay": "true"})
+    return _replay(db, sess, fingerprint)
+
+
+def _offset(value: float | None) -> float | None:
+    if value is None:
+        return None
+    if not math.isfinite(value) or abs(value) > MAX_TIME_OFFSET_S:
+        raise ApiError(
+            422, f"form field 'time_offset_s': a finite number of seconds, at most "
+            f"{MAX_TIME_OFFSET_S:g} in magnitude"
+        )  # fmt: skip
+    return float(value)
 
 
 @router.post(
@@ -121,6 +180,11 @@ def _existing(db: DbSession, device_id: int, key: str) -> JSONResponse | None:
     summary="Import a recorded session and analyse it",
     responses={
         200: {"description": "a retry with a known Idempotency-Key: the first session"},
+        409: {
+            "model": ErrorOut,
+            "description": "the Idempotency-Key was used with other files or options "
+            "(code idempotency_mismatch)",
+        },
         **errors(s413="The upload, or its poses.csv, exceeds the size limit"),
     },
 )
@@ -139,6 +203,10 @@ async def import_session(
     method: Annotated[Method, Form()] = "joint",
     protocol: Annotated[str | None, Form()] = None,
     conditions: Annotated[str | None, Form()] = None,
+    time_offset_s: Annotated[
+        float | None,
+        Form(description="clock offset of the frames against the poses; empty: estimate it"),
+    ] = None,
     idempotency_key: Annotated[str | None, Header(alias="Idempotency-Key")] = None,
 ) -> Any:
     fmt = format.strip().lower()
@@ -170,6 +238,7 @@ async def import_session(
             "method": method,
             "protocol": _text_field(protocol, "protocol", 100),
             "conditions": _conditions(conditions),
+            "time_offset_s": _offset(time_offset_s),
         },
     )
 
@@ -226,12 +295,13 @@ def _import(
     from app.jobs.worker import import_session
 
     database = request.app.state.db
+    fingerprint = _fingerprint(fmt, poses_file, frames_file, opts)
     with database.session() as db:
         device = db.get(Device, device_id)
         if device is None:
             raise not_found("device", device_id)
         if key is not None:
-            replay = _existing(db, device_id, key)
+            replay = _existing(db, device_id, key, fingerprint)
             if replay is not None:
                 return replay
         pose_table, frame_set = _parse(fmt, poses_file, frames_file, opts, device)
@@ -247,22 +317,26 @@ def _import(
         profile_name=opts["profile"],
         profile_version=opts["profile_version"],
         conditions=opts["conditions"],
-        analysis_options={"method": opts["method"]},
+        analysis_options={
+            "method": opts["method"],
+            **({} if opts["time_offset_s"] is None else {"time_offset_s": opts["time_offset_s"]}),
+            "request_sha256": fingerprint,
+        },
         requested_by_id=user.id,
         idempotency_key=key,
         source_format=fmt,
     )
     with database.session() as db:
-        body = session_out(db, [db.get(QASession, outcome.session_id)])[0]
-    if not outcome.created:
-        return JSONResponse(
-            body.model_dump(mode="json"), status_code=200, headers={"Idempotent-Replay": "true"}
-        )
+        sess = db.get(QASession, outcome.session_id)
+        if not outcome.created:  # a concurrent retry with the same key stored it first
+            return _replay(db, sess, fingerprint)
+        body = session_out(db, [sess])[0]
     if outcome.status != "completed":
-        raise ApiError(
+        return error_response(
             422,
             f"session {outcome.session_id} stored, but its analysis failed: "
             f"{outcome.failure_reason}",
             "analysis_failed",
+            session_id=outcome.session_id,
         )
     return body
