@@ -383,9 +383,13 @@ def test_trends_draw_bands_and_points_and_a_click_opens_the_session(dash: Dashbo
         metric = f"max_rmse.{axis}"
         el = page.locator(f".trend-plot[data-metric='{metric}']")
         answer = dash.api(f"devices/{dev['id']}/trends{el.get_attribute('data-query')}")
-        n_points = el.evaluate("e => e.data.reduce((s, t) => s + t.x.length, 0)")
+        n_points = el.evaluate(
+            "e => e.data.filter(t => t.meta === 'points').reduce((s, t) => s + t.x.length, 0)"
+        )
         assert n_points == len(answer["points"]) > 0
-        shapes = el.evaluate("e => e.layout.shapes.map(s => [s.y0, s.y1])")
+        shapes = el.evaluate(
+            "e => e.layout.shapes.filter(s => s.type === 'rect').map(s => [s.y0, s.y1])"
+        )
         assert len(shapes) == 3  # ok, tolerance and action bands
         tol, act = shapes[0][1], shapes[1][1]
         assert (tol, act) == (answer["tolerance"], answer["action"]) or (tol, act) == (
@@ -397,7 +401,8 @@ def test_trends_draw_bands_and_points_and_a_click_opens_the_session(dash: Dashbo
     # Lights on and off differ by marker symbol, verdicts by colour.
     # Lights off draws the verdict's shape open; verdicts differ by shape and colour.
     groups = page.locator(".trend-plot").first.evaluate(
-        "e => e.data.map(t => [t.name, t.marker.symbol, t.marker.color])"
+        "e => e.data.filter(t => t.meta === 'points')"
+        ".map(t => [t.name, t.marker.symbol, t.marker.color])"
     )
     shape = {"ok": "circle", "tolerance": "triangle-up", "action": "x"}
     for name, symbol, _ in groups:

@@ -1,0 +1,111 @@
+"""Trends in the real Chromium against ``trackqa serve --demo``: the demo's HD unit, whose SI
+scale drifts over the 60 days, is flagged before its SI RMSE crosses the tolerance."""
+
+from __future__ import annotations
+
+import csv
+import io
+
+import pytest
+
+from tests.browser.conftest import Dashboard, wait_for_demo
+
+pytestmark = pytest.mark.browser
+
+HD = "HD surface (simulated)"
+IR = "Polaris-like IR (simulated)"
+
+
+def _device(devices: list[dict], name: str) -> dict:
+    return next(d for d in devices if d["name"] == name)
+
+
+def _plot(dash: Dashboard, metric: str):  # type: ignore[no-untyped-def]
+    el = dash.page.locator(f".trend-plot[data-metric='{metric}']")
+    el.locator(".main-svg").first.wait_for()
+    dash.page.wait_for_function(
+        "m => document.querySelector(`.trend-plot[data-metric='${m}']`)?.dataset.points", arg=metric
+    )
+    return el
+
+
+def test_the_hd_units_drift_is_flagged_before_the_tolerance(dash: Dashboard) -> None:
+    devices = wait_for_demo(dash)
+    hd = _device(devices, HD)
+    dash.goto(f"/devices/{hd['id']}/trends")
+    el = _plot(dash, "max_rmse.si_mm")
+    answer = dash.api(f"devices/{hd['id']}/trends{el.get_attribute('data-query')}")
+    first = answer["first_drift_session_id"]
+    assert first is not None, "the HD unit's SI drift is not flagged"
+    pts = answer["points"]
+    i_drift = next(i for i, p in enumerate(pts) if p["drift"])
+    assert pts[i_drift]["session_id"] == first
+    i_tol = next((i for i, p in enumerate(pts) if p["status"] != "ok"), len(pts))
+    assert i_drift < i_tol, "the drift must be flagged before the tolerance is crossed"
+    assert pts[i_drift]["value"] < answer["tolerance"]
+    # The page says so, links the first flagged session and rings the flagged points.
+    banner = dash.page.locator("#trend-drift")
+    assert "max_rmse.si_mm" in (banner.get_attribute("data-drift") or "")
+    assert banner.locator(f"a[href='#/sessions/{first}']").count() >= 1
+    ringed = el.evaluate("e => e.data.filter(t => t.meta === 'drift').flatMap(t => t.customdata)")
+    assert ringed == [p["session_id"] for p in pts if p["drift"]]
+    # The control limits are drawn from the answer's baseline.
+    lines = el.evaluate(
+        "e => Object.fromEntries(e.layout.shapes.filter(s => s.type === 'line')"
+        ".map(s => [s.name, s.y0]))"
+    )
+    assert lines["ucl"] == pytest.approx(answer["control_limits"]["ucl"])
+    assert lines["baseline mean"] == pytest.approx(answer["baseline"]["mean"])
+    dash.shot("trends-drift")
+
+    # The CSV export carries the same flags.
+    href = dash.page.locator(".trend-csv[data-metric='max_rmse.si_mm']").get_attribute("href")
+    body = dash.page.evaluate("async (u) => (await fetch(u)).text()", href)
+    rows = list(csv.DictReader(io.StringIO(body)))
+    assert [r["drift"] == "true" for r in rows] == [bool(p["drift"]) for p in pts]
+
+
+def test_points_are_coloured_by_the_metric_and_the_axis_fits_the_data(dash: Dashboard) -> None:
+    devices = wait_for_demo(dash)
+    hd = _device(devices, HD)
+    dash.goto(f"/devices/{hd['id']}/trends")
+    el = _plot(dash, "max_rmse.lr_mm")
+    answer = dash.api(f"devices/{hd['id']}/trends{el.get_attribute('data-query')}")
+    drawn = el.evaluate(
+        "e => e.data.filter(t => t.meta === 'points')"
+        ".flatMap(t => t.customdata.map(id => [id, t.name.split(' · ')[0], t.marker.color]))"
+    )
+    status = {p["session_id"]: p["status"] for p in answer["points"]}
+    assert {sid: st for sid, st, _ in drawn} == status
+    # The HD unit's LR stays inside the tolerance although many sessions end in TOLERANCE.
+    assert set(status.values()) == {"ok"}
+    assert {p["verdict"] for p in answer["points"]} - {"ok"}
+    assert {c for _, _, c in drawn} == {"#1a7f37"}
+
+    # The IR unit's 0.1 mm data is not flattened under a 1.3 x action axis.
+    ir = _device(devices, IR)
+    dash.goto(f"/devices/{ir['id']}/trends")
+    el = _plot(dash, "max_rmse.si_mm")
+    answer = dash.api(f"devices/{ir['id']}/trends{el.get_attribute('data-query')}")
+    lo, hi = el.evaluate("e => e.layout.yaxis.range")
+    values = [p["value"] for p in answer["points"]]
+    assert hi < answer["tolerance"]
+    assert lo <= min(values) and max(values) <= hi
+    assert (max(values) - min(values)) / (hi - lo) > 0.3
+
+
+def test_device_picker_and_metric_names(dash: Dashboard) -> None:
+    devices = wait_for_demo(dash)
+    hd, ir = _device(devices, HD), _device(devices, IR)
+    dash.goto(f"/devices/{hd['id']}/trends")
+    page = dash.page
+    page.wait_for_selector("#trend-device")
+    names = dash.api(f"devices/{hd['id']}/trend-metrics")["metrics"]
+    listed = page.locator("#trend-metric-names option").evaluate_all("os => os.map(o => o.value)")
+    assert set(names) <= set(listed) and "table_i.si5.si_mm" in listed
+    page.locator("#trend-metric-list summary").click()
+    page.locator("#trend-metric-list button[data-metric='table_i.si5.si_mm']").click()
+    _plot(dash, "table_i.si5.si_mm")
+    page.select_option("#trend-device", str(ir["id"]))
+    page.wait_for_url(f"**/#/devices/{ir['id']}/trends**")
+    page.wait_for_function(f"document.querySelector('h1')?.textContent.includes({IR!r})")
