@@ -107,6 +107,14 @@ ShortText = Annotated[
     AfterValidator(check_text),
     _TEXT_SCHEMA,
 ]
+#: A reason or comment of a few sentences.
+ReasonText = Annotated[
+    str,
+    _at_most(500),
+    StringConstraints(strip_whitespace=True, max_length=500),
+    AfterValidator(check_text),
+    _TEXT_SCHEMA,
+]
 UrlText = Annotated[
     str,
     _at_most(300),
@@ -315,6 +323,8 @@ class ReanalyzeIn(Strict):
     reference: Reference | None = None
     profile: Name | None = None
     profile_version: Version | None = None
+    #: why the session is analysed again; kept in the audit log and the result history
+    reason: ReasonText | None = None
 
 
 class SessionOut(Out):
@@ -395,6 +405,27 @@ class ResultSummaryOut(Out):
     summary: dict[str, Any]
     #: SHA-256 of the canonical JSON of the document without this key (docs/records.md)
     content_sha256: str | None = None
+
+
+class ResultHistoryOut(Out):
+    """One analysis of a session, as the result page's history lists it."""
+
+    id: int
+    session_id: int
+    created_at: dt.datetime
+    created_by_id: int | None
+    created_by_name: str | None
+    method: str
+    reference: str
+    profile_name: str
+    profile_version: int
+    verdict_status: str
+    software_version: str
+    #: the current result: the one the result page and ``GET /sessions/{id}/result`` show
+    is_current: bool
+    content_sha256: str | None
+    #: the reason given for a reanalysis (null for the first analysis)
+    reason: str | None
 
 
 class ResultOut(ResultSummaryOut):

@@ -28,6 +28,7 @@ from app.api.schemas import (
     Offset,
     Page,
     ReanalyzeIn,
+    ResultHistoryOut,
     ResultOut,
     ResultSummaryOut,
     ReviewState,
@@ -297,6 +298,18 @@ def list_results(session_id: Id, db: DbSession, _: Viewer) -> list[AnalysisResul
     return repo.list_results(db, session_id)
 
 
+@router.get(
+    "/{session_id}/history",
+    response_model=list[ResultHistoryOut],
+    summary="Every analysis of this session with who, when, how and why, oldest first",
+)
+def result_history(session_id: Id, db: DbSession, _: Viewer) -> Any:
+    from app.storage.results import result_history as history
+
+    get_session_or_404(db, session_id)
+    return history(db, session_id)
+
+
 @router.get("/{session_id}/results/{result_id}", response_model=ResultOut, summary="One analysis")
 def get_one_result(session_id: Id, result_id: Id, db: DbSession, _: Viewer) -> AnalysisResult:
     res = db.get(AnalysisResult, result_id)
@@ -338,6 +351,8 @@ def reanalyze(
             "result_id": res.id,
             "method": res.method,
             "profile": f"{res.profile_name}@{res.profile_version}",
+            "reference": res.reference,
+            "reason": body.reason or None,
         },
     )
     db.commit()
