@@ -83,7 +83,9 @@ def _check_table_i(page: object, result: dict) -> set[str]:
     prof = result["profile"]
     rows = result["evaluation"]["table_i"]
     page.wait_for_selector("#rmse-table")
-    assert page.locator("#rmse-table tbody tr").count() == len(rows) + 1
+    assert (
+        page.locator("#rmse-table tbody tr:not([data-group='untracked'])").count() == len(rows) + 1
+    )
     seen = set()
     for row in rows:
         for axis in AXES:
@@ -249,7 +251,8 @@ def test_result_page_draws_the_3d_plot_and_the_coloured_rmse_table(
         page.wait_for_function("document.getElementById('plot3d').data")
         in_state = [p for p in poses if p["angular_state"] == state]
         tracked = [p for p in in_state if p["tracked"]]
-        expected = 3 + (1 if len(tracked) < len(in_state) else 0)
+        # intended (text), measured, error vectors, [untracked], and the legend's × glyph
+        expected = 4 + (1 if len(tracked) < len(in_state) else 0)
         traces = page.evaluate(
             "document.getElementById('plot3d').data.map(t => "
             "({name: t.name, n: t.x.length, mode: t.mode, text: t.text,"
@@ -260,6 +263,7 @@ def test_result_page_draws_the_3d_plot_and_the_coloured_rmse_table(
         assert traces[0]["mode"] == "text" and set(traces[0]["text"]) == {"×"}
         assert traces[1]["n"] == len(tracked) and traces[1]["symbol"] == "circle-open"
         assert traces[2]["n"] == 3 * len(tracked)  # one segment and a gap per error vector
+        assert traces[-1]["symbol"] == "x" and traces[-1]["name"] == traces[0]["name"]
     # Magnification moves the measured marker to intended + factor × error.
     page.click("#state-tabs button[data-state='none']")
     page.fill("#magnify", "50")
@@ -324,6 +328,8 @@ def test_reanalyze_adds_a_result_and_keeps_the_old_one(
     page = dash.page
     page.wait_for_selector("#reanalyze")
     page.select_option("#reanalyze-method", "sequential")
+    page.fill("#reanalyze-reason", "check the sequential method")
+    page.once("dialog", lambda d: d.accept())
     page.click("#reanalyze")
     page.wait_for_selector(".notice:has-text('new result')")
     after = dash.api(f"sessions/{finished_session}/results")
@@ -345,8 +351,11 @@ def test_abort_stops_a_running_session_and_says_so(dash: Dashboard) -> None:
     page.wait_for_function(
         "Number(document.getElementById('run-progress')?.getAttribute('aria-valuenow')) > 0"
     )
+    page.once("dialog", lambda d: d.accept())
     page.click("#run-abort")
     page.wait_for_selector("#run-live .status:has-text('aborted')", timeout=60_000)
+    # An abort is not a tolerance: the badge is neutral.
+    assert page.locator("#run-live .status").get_attribute("class") == "status none"
     sid = int(page.locator("#run-live h2").inner_text().split()[-1])
     s = dash.api(f"sessions/{sid}")
     assert s["status"] == "aborted"
@@ -484,6 +493,11 @@ def test_import_through_the_form_creates_an_analysed_session(dash: Dashboard, tm
     page.wait_for_selector("#verdict")
     # The result page flags the pose and draws it as a fourth trace in its angular state.
     assert lost in page.locator("#untracked").inner_text()
+    # Table I is not all green: the untracked pose is counted in its row, in red.
+    row = page.locator("#rmse-table tr[data-group='iso']")
+    assert row.get_attribute("data-untracked") == "1"
+    assert row.locator("td[data-status='action']").count() >= 1
+    assert lost in page.locator("#rmse-table tr[data-group='untracked']").inner_text()
     # ... and lists the result's warnings (schema 2), the lost pose among them.
     codes = page.locator("#warnings li").evaluate_all("els => els.map(e => e.dataset.code)")
     assert codes == [w["code"] for w in result["warnings"]] and "lost_tracking" in codes
@@ -491,7 +505,7 @@ def test_import_through_the_form_creates_an_analysed_session(dash: Dashboard, tm
     page.click("#state-tabs button[data-state='pitch1']")
     page.wait_for_function("document.getElementById('plot3d').dataset.state === 'pitch1'")
     names = page.evaluate("document.getElementById('plot3d').data.map(t => t.name)")
-    assert len(names) == 4 and names[3].startswith("untracked"), names
+    assert len(names) == 5 and names[3].startswith("untracked"), names
     dash.shot("session-untracked")
 
 

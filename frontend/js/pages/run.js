@@ -63,6 +63,7 @@ export function follow(session, live, onEnd = () => {}) {
   const statusEl = h("p", {}, statusBadge("pending", "queued"));
   const err = h("div");
   const abort = h("button", { class: "danger", type: "button", id: "run-abort", onclick: async () => {
+    if (!window.confirm(`Abort session ${session.id}? The phantom stops; the data received so far is kept.`)) return;
     abort.disabled = true;
     try { await post(`sessions/${session.id}/abort`); } catch (e) { err.replaceChildren(errorBox(e)); abort.disabled = false; }
   } }, "Abort");
@@ -84,7 +85,7 @@ export function follow(session, live, onEnd = () => {}) {
       if (window.location.hash === target) window.dispatchEvent(new HashChangeEvent("hashchange"));
       else window.location.hash = target;
     } else {
-      statusEl.replaceChildren(statusBadge(status === "aborted" ? "tolerance" : "action", status));
+      statusEl.replaceChildren(statusBadge(status === "failed" ? "failed" : "none", status));
       if (reason) err.replaceChildren(errorBox(new Error(reason)));
       live.append(h("p", {}, h("a", { href: `#/sessions/${session.id}` }, "Open the session")));
     }

@@ -1,5 +1,5 @@
 // Session result: verdict, 3D intended-vs-measured plot, Table I, calibration, poses, downloads.
-import { API, ApiError, get, post } from "../api.js";
+import { API, ApiError, get, items, post } from "../api.js";
 import { AXES, AXIS_LABEL, classify, current, errorBox, fmtNum, fmtTime, h, levelsFor, mount, plot, plotText, statusBadge, STATUS } from "../ui.js";
 import { sessionOperator, sessionTime } from "../model.js";
 import { state } from "../state.js";
@@ -19,7 +19,7 @@ export async function sessionPage(id) {
       device ? h("a", { href: `#/devices/${device.id}/trends` }, device.name) : `device ${session.device_id}`,
       session.source === "import" ? "imported" : null,
       session.protocol_name ? `${session.protocol_name} v${session.protocol_version}` : null,
-      `status ${session.status}`, fmtTime(sessionTime(session)), `by ${sessionOperator(session)}`,
+      sessionStatusBadge(session.status), fmtTime(sessionTime(session)), `by ${sessionOperator(session)}`,
       session.conditions?.room_lights ? `room lights ${session.conditions.room_lights}` : null,
       session.conditions?.notes || null,
     ].filter(Boolean).flatMap((x, i) => (i ? [" · ", x] : [x]))));
@@ -30,8 +30,10 @@ export async function sessionPage(id) {
     return;
   }
   if (session.status !== "completed") {
-    mount(head, errorBox(new Error(`This session is ${session.status}${session.failure_reason ? `: ${session.failure_reason}` : ""}; it has no result.`)),
-      downloads(id));
+    const text = `This session is ${session.status}${session.failure_reason ? `: ${session.failure_reason}` : ""}; it has no result.`;
+    // Only a failure is an error; an aborted or interrupted session is a neutral notice.
+    const box = session.status === "failed" ? errorBox(new Error(text)) : h("p", { class: "notice", id: "no-result", "data-status": session.status }, text);
+    mount(head, box, downloads(id));
     return;
   }
   let result;
@@ -42,11 +44,20 @@ export async function sessionPage(id) {
     throw e;
   }
   const review = await reviewPanel(session, () => sessionPage(id));
+  const history = await get(`sessions/${id}/history`).catch(() => []);
+  const profiles = await get("profiles").then(items).catch(() => []);
   const gen = mount(head, verdictPanel(result), review, plotPanel(result), tablePanel(result),
-    h("div", { class: "grid2" }, calibrationPanel(result), h("div", {}, downloads(id, true), reanalyzePanel(id))),
-    posesPanel(result));
+    h("div", { class: "grid2" }, calibrationPanel(result), h("div", {}, downloads(id, true), reanalyzePanel(id, result, profiles))),
+    historyPanel(history), posesPanel(result));
   hookPrint();
   if (gen === current()) await drawPlot(result);
+}
+
+// A session's status as a badge: a failure is red, an aborted or interrupted session is
+// neutral (it is not a tolerance), a finished one is plain.
+function sessionStatusBadge(status) {
+  const look = { failed: "failed", completed: "ok" }[status] ?? "none";
+  return statusBadge(look, `status ${status}`);
 }
 
 function verdictPanel(r) {
@@ -100,7 +111,7 @@ export function plotTraces(r, stateName, factor) {
   const traces = [
     // Plotly draws the 3D "x" marker with an emoji glyph that closed systems often lack, so
     // the intended points are the plain text glyph "×", present in every font.
-    { type: "scatter3d", mode: "text", name: "intended (×)", ...xyz(poses, (p, k) => p.intended[k]),
+    { type: "scatter3d", mode: "text", name: "intended (×)", legendgroup: "intended", showlegend: false, ...xyz(poses, (p, k) => p.intended[k]),
       text: poses.map(() => "×"), textposition: "middle center", textfont: { size: 20, color: "#24292f" },
       hovertext: poses.map((p) => `${plotText(p.pose_id)}: intended`), hoverinfo: "text" },
     { type: "scatter3d", mode: "markers", name: `measured (o), error ×${factor}`, ...xyz(tracked, shown),
@@ -108,9 +119,13 @@ export function plotTraces(r, stateName, factor) {
     { type: "scatter3d", mode: "lines", name: `error ×${factor}`, ...seg, line: { color: "#cf222e", width: 4 }, hoverinfo: "skip" },
   ];
   if (untracked.length) {
-    traces.push({ type: "scatter3d", mode: "markers", name: "untracked ✖", ...xyz(untracked, (p, k) => p.intended[k]),
+    traces.push({ type: "scatter3d", mode: "markers", name: "untracked (◆, at the intended position)", ...xyz(untracked, (p, k) => p.intended[k]),
       marker: { symbol: "diamond", size: 7, color: "#cf222e" }, text: untracked.map((p) => `${plotText(p.pose_id)}: not tracked`), hovertemplate: "%{text}<extra></extra>" });
   }
+  // A text trace's legend glyph is "Aa": this empty trace, last so the others keep their
+  // places, gives the legend a drawn × for the intended positions.
+  traces.push({ type: "scatter3d", mode: "markers", name: "intended (×)", legendgroup: "intended", x: [null], y: [null], z: [null],
+    marker: { symbol: "x", size: 6, color: "#24292f" }, hoverinfo: "skip" });
   return traces;
 }
 
@@ -123,27 +138,44 @@ function plotPanel(r) {
         ev.currentTarget.setAttribute("aria-pressed", "true");
         drawPlot(r);
       } }, STATE_LABEL[s] ?? s)));
-  const factor = h("input", { type: "number", id: "magnify", min: 1, max: 1000, step: 1, value: 20, style: "width: 6em", onchange: () => drawPlot(r) });
+  const factor = h("input", { type: "number", id: "magnify", min: 1, max: 1000, step: "any", value: 20, style: "width: 6em",
+    "aria-describedby": "magnify-help", onchange: () => { if (magnification() !== null) drawPlot(r); } });
   return h("section", { class: "panel" },
     h("h2", {}, "Intended vs measured positions"),
     h("div", { class: "row" }, tabs, h("label", { class: "inline" }, "Magnify errors ×", factor)),
     h("div", { class: "plot plot3d", id: "plot3d", role: "img", "aria-label": "3D plot of intended and measured positions in mm" }),
-    h("p", { class: "small muted" }, "×: intended position · o: measured position with its error magnified by the factor · red: error vector."));
+    h("p", { class: "small muted", id: "magnify-help" }, "×: intended position · o: intended position + error × the factor (at least 1) · red: error vector × the factor. The axes are in mm of the phantom; only the errors are magnified."));
+}
+
+// The magnification typed in, or null (and the field marked invalid) unless it is a number ≥ 1.
+function magnification() {
+  const input = document.getElementById("magnify");
+  if (!input) return 1;
+  const v = Number(input.value);
+  const ok = input.value.trim() !== "" && Number.isFinite(v) && v >= 1 && v <= 1000;
+  input.setCustomValidity(ok ? "" : "Magnification must be a number from 1 to 1000.");
+  input.setAttribute("aria-invalid", ok ? "false" : "true");
+  if (!ok) input.reportValidity();
+  return ok ? v : null;
 }
 
 async function drawPlot(r) {
   const el = document.getElementById("plot3d");
   if (!el) return;
   const stateName = document.querySelector("#state-tabs [aria-pressed='true']")?.dataset.state;
-  const factor = Math.max(1, Number(document.getElementById("magnify").value) || 1);
+  const factor = magnification();
+  if (factor === null) return;
   if (!stateName) { el.replaceChildren(h("p", { class: "muted" }, "No evaluation poses in this result.")); return; }
   el.dataset.state = stateName;
-  const axis = (t) => ({ title: { text: t } });
+  el.dataset.factor = String(factor);
+  const axis = (t) => ({ title: { text: `${t} (mm; errors ×${factor})` } });
+  // The camera the user left stays put across angular-state tabs and magnifications.
+  const camera = el._fullLayout?.scene?.camera;
   try {
     if (window.Plotly && el.data) window.Plotly.purge(el);
     await plot(el, plotTraces(r, stateName, factor), {
       margin: { l: 0, r: 0, t: 10, b: 0 }, legend: { x: 0, y: 1 },
-      scene: { xaxis: axis("LR (mm)"), yaxis: axis("SI (mm)"), zaxis: axis("AP (mm)"), aspectmode: "cube" },
+      scene: { xaxis: axis("LR"), yaxis: axis("SI"), zaxis: axis("AP"), aspectmode: "cube", ...(camera ? { camera: structuredClone(camera) } : {}) },
       uirevision: "keep",
     });
     keepPrintCopy(el);
@@ -164,20 +196,35 @@ function rmseCell(value, profile, axis) {
   fmtNum(value), value === null || value === undefined ? null : h("span", { class: "cell-icon", "aria-label": s.text }, s.icon));
 }
 
+// Untracked poses count against the result (lost_tracking in the verdict): Table I shows
+// them per row and lists those outside every row, so an ACTION result is never all green.
+function untrackedCell(n) {
+  if (n === undefined || n === null) return h("td", { class: "num" }, "—");
+  return n > 0
+    ? h("td", { class: "num cell-action", "data-status": "action", title: `${n} pose(s) here were not tracked` }, String(n), h("span", { class: "cell-icon", "aria-label": "Action" }, STATUS.action.icon))
+    : h("td", { class: "num" }, "0");
+}
+
 function tablePanel(r) {
   const rows = r.evaluation?.table_i ?? [];
   const prof = r.profile;
   const maxRow = r.evaluation?.max_rmse;
+  const untracked = r.evaluation?.untracked ?? [];
+  const inRows = rows.reduce((n, row) => n + (row.n_untracked ?? 0), 0);
   return h("section", { class: "panel" },
     h("h2", {}, "RMSE per position and axis (Table I)"),
     h("p", { class: "small muted" }, prof
       ? `Cells against ${prof.name} v${prof.version}: ✔ ≤ ${prof.translation_tolerance_mm} mm / ${prof.rotation_tolerance_deg}° · ▲ tolerance ≤ ${prof.translation_action_mm} mm / ${prof.rotation_action_deg}° · ✖ action above.`
       : "No profile snapshot in this result."),
     h("div", { class: "table-wrap" }, h("table", { id: "rmse-table" },
-      h("thead", {}, h("tr", {}, h("th", {}, "Position (mm)"), AXES.map((a) => h("th", { scope: "col" }, `RMSE ${AXIS_LABEL[a]}`)), h("th", {}, "Poses"))),
+      h("thead", {}, h("tr", {}, h("th", {}, "Position (mm)"), AXES.map((a) => h("th", { scope: "col" }, `RMSE ${AXIS_LABEL[a]}`)), h("th", {}, "Poses"), h("th", {}, "Untracked"))),
       h("tbody", {},
-        rows.map((row) => h("tr", { "data-group": row.group }, h("th", { scope: "row" }, row.label), AXES.map((a) => rmseCell(row.rmse?.[a], prof, a)), h("td", { class: "num" }, row.n_poses))),
-        maxRow ? h("tr", { "data-group": "max" }, h("th", { scope: "row" }, "Maximum (all tracked)"), AXES.map((a) => rmseCell(maxRow[a], prof, a)), h("td", {})) : null))));
+        rows.map((row) => h("tr", { "data-group": row.group, "data-untracked": row.n_untracked ?? 0 }, h("th", { scope: "row" }, row.label), AXES.map((a) => rmseCell(row.rmse?.[a], prof, a)), h("td", { class: "num" }, row.n_poses), untrackedCell(row.n_untracked))),
+        maxRow ? h("tr", { "data-group": "max" }, h("th", { scope: "row" }, "Maximum (all tracked)"), AXES.map((a) => rmseCell(maxRow[a], prof, a)), h("td", {}), untrackedCell(untracked.length)) : null,
+        untracked.length ? h("tr", { "data-group": "untracked", class: "untracked" },
+          h("th", { scope: "row" }, h("span", { class: "cell-icon", "aria-hidden": "true" }, STATUS.action.icon), " Untracked"),
+          h("td", { colspan: AXES.length + 2, class: "cell-action", "data-status": "action" },
+            `${untracked.length} evaluation pose(s) not tracked, not in any RMSE above${untracked.length > inRows ? ` (${untracked.length - inRows} off the axes)` : ""}: ${untracked.join(", ")}`)) : null))));
 }
 
 function vec(v, unit) {
@@ -211,26 +258,58 @@ function downloads(id, hasResult = false) {
     h("div", { class: "row" },
       hasResult ? a("report.pdf", `session-${id}-report.pdf`, "Report (PDF)", { id: "report-pdf", class: "button primary" }) : null,
       hasResult ? h("button", { type: "button", id: "print-page", onclick: () => window.print() }, "Print") : null,
-      a("result", `session-${id}-result.json`, "Result JSON"), a("frames.csv", `session-${id}-frames.csv`, "frames.csv"), a("poses.csv", `session-${id}-poses.csv`, "poses.csv")));
+      hasResult ? a("result", `session-${id}-result.json`, "Result JSON") : null, a("frames.csv", `session-${id}-frames.csv`, "frames.csv"), a("poses.csv", `session-${id}-poses.csv`, "poses.csv")));
 }
 
-function reanalyzePanel(id) {
+function reanalyzePanel(id, result, profiles) {
   const role = state.user?.role;
   if (role !== "physicist" && role !== "admin") return null;
-  const method = h("select", { id: "reanalyze-method" }, h("option", { value: "joint" }, "joint"), h("option", { value: "sequential" }, "sequential"));
-  const out = h("div");
-  const btn = h("button", { type: "button", id: "reanalyze", onclick: async () => {
+  const opt = (v, text, sel) => h("option", { value: v, selected: sel || undefined }, text);
+  const method = h("select", { id: "reanalyze-method" }, ["joint", "sequential"].map((m) => opt(m, m, m === result.calibration?.method)));
+  const reference = h("select", { id: "reanalyze-reference" },
+    opt("intended", "intended (the protocol's poses)", result.reference === "intended"),
+    opt("achieved", "achieved (the phantom's encoder read-back)", result.reference === "achieved"));
+  const shown = result.verdict ?? {};
+  const profile = h("select", { id: "reanalyze-profile" }, profiles.map((p) =>
+    opt(`${p.name}@${p.version}`, `${p.name} v${p.version}`, p.name === shown.profile && p.version === shown.profile_version)));
+  const reason = h("input", { id: "reanalyze-reason", required: true, maxlength: 500, size: 40, placeholder: "why (kept in the audit log)" });
+  const out = h("div", { "aria-live": "polite" });
+  const btn = h("button", { type: "submit", id: "reanalyze" }, "Reanalyse…");
+  const form = h("form", { onsubmit: async (ev) => {
+    ev.preventDefault();
+    if (!reason.value.trim()) { reason.setCustomValidity("Give a reason for the reanalysis."); reason.reportValidity(); return; }
+    reason.setCustomValidity("");
+    const [pname, pversion] = profile.value.split("@");
+    const summary = `Reanalyse session ${id} with method ${method.value}, reference ${reference.value}, profile ${pname} v${pversion}?\n\nA new result is stored and shown; the current one is kept in the history.`;
+    if (!window.confirm(summary)) return;
     btn.disabled = true;
     out.replaceChildren(h("p", { class: "loading" }, "Reanalysing…"));
     try {
-      await post(`sessions/${id}/reanalyze`, { method: method.value });
+      await post(`sessions/${id}/reanalyze`, { method: method.value, reference: reference.value, profile: pname, profile_version: Number(pversion), reason: reason.value.trim() });
       out.replaceChildren(h("p", { class: "notice" }, "A new result was stored; the old one is kept."));
       setTimeout(() => sessionPage(id).catch((e) => out.replaceChildren(errorBox(e))), 600);
     } catch (e) { out.replaceChildren(errorBox(e)); btn.disabled = false; }
-  } }, "Reanalyze");
-  return h("section", { class: "panel no-print" }, h("h2", {}, "Reanalysis"),
-    h("p", { class: "small muted" }, "Runs the analysis again on the stored raw data with the current software; the old result stays."),
-    h("div", { class: "row" }, h("label", {}, "Method", method), btn), out);
+  } },
+  h("div", { class: "row" }, h("label", {}, "Method", method), h("label", {}, "Reference", reference), h("label", {}, "Profile", profile)),
+  h("div", { class: "row" }, h("label", {}, "Reason", reason), btn));
+  reason.addEventListener("input", () => reason.setCustomValidity(""));
+  return h("section", { class: "panel no-print", id: "reanalysis" }, h("h2", {}, "Reanalysis"),
+    h("p", { class: "small muted" }, "Runs the analysis again on the stored raw data with the current software; the old result stays in the history."),
+    form, out);
+}
+
+// Every analysis of the session; the current one is the one this page shows.
+function historyPanel(history) {
+  if (!history.length) return null;
+  return h("section", { class: "panel", id: "result-history" }, h("h2", {}, `Result history (${history.length})`),
+    h("div", { class: "table-wrap" }, h("table", {},
+      h("thead", {}, h("tr", {}, ["Result", "When", "Who", "Method", "Reference", "Profile", "Verdict", "Reason", "Shown"].map((t) => h("th", {}, t)))),
+      h("tbody", {}, history.map((x) => h("tr", { "data-result-id": x.id, "data-current": String(x.is_current), class: x.is_current ? "current" : "" },
+        h("td", {}, `#${x.id}`), h("td", {}, fmtTime(x.created_at)),
+        h("td", {}, x.created_by_name ?? (x.created_by_id ? `user ${x.created_by_id}` : "—")),
+        h("td", {}, x.method), h("td", {}, x.reference), h("td", {}, `${x.profile_name} v${x.profile_version}`),
+        h("td", {}, statusBadge(x.verdict_status)), h("td", {}, x.reason ?? (x.id === history[0].id ? "first analysis" : "—")),
+        h("td", {}, x.is_current ? h("strong", {}, "shown here") : h("a", { href: `${API}/sessions/${x.session_id}/results/${x.id}`, download: `session-${x.session_id}-result-${x.id}.json` }, "JSON"))))))));
 }
 
 function posesPanel(r) {
