@@ -18,8 +18,9 @@ radiotherapy quality assurance", Med. Phys. 32 (2005) 2777-2786).
   ``C-_i = max(0, (mu0 - k sigma) - x_i + C-_{i-1})``, a signal when either exceeds
   ``h sigma``.
 
-Defaults are Montgomery's: ``lam = 0.2, L = 3`` and ``k = 0.5, h = 4`` (in-control average
-run lengths of several hundred points, a one-sigma shift caught in about ten).
+Defaults are Montgomery's: ``lam = 0.2, L = 3`` (``ewma_width``) and ``k = 0.5, h = 4``
+(in-control average run lengths of several hundred points, a one-sigma shift caught in
+about ten).
 A point's ``drift`` flag is any of the three signals. numpy only.
 """
 
