@@ -58,6 +58,9 @@ class ErrorOut(BaseModel):
     errors: list[ErrorItem] | None = Field(
         default=None, description="validation errors only: each problem found"
     )
+    session_id: int | None = Field(
+        default=None, description="analysis_failed only: the session that keeps the raw data"
+    )
 
 
 def errors(*statuses: int, **described: str) -> dict[int | str, dict[str, Any]]:
