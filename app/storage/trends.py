@@ -1,10 +1,10 @@
 """Trends with a baseline, control limits and drift flags (``app.core.drift``).
 
-:func:`drift_trend` reads the metric with :func:`repository.trends` (the value is extracted
-by the database) and runs the SPC charts over the device's whole history up to ``until``:
-an EWMA or a CUSUM at a date depends on every earlier point, and the baseline is the
-device's *first* sessions, so neither may change when the shown date range does. Points
-before ``since`` are then left out of the answer.
+:func:`drift_trend` reads the shown points with :func:`repository.trends` (the value is
+extracted by the database) and runs the SPC charts over the device's whole history up to
+``until``: an EWMA or a CUSUM at a date depends on every earlier point, and the baseline is
+the device's *first* sessions, so neither may change when the shown date range does. The
+points before ``since`` are read by a lighter query (session ids and values only).
 
 The baseline is not stored: it is the first ``baseline_n`` sessions with a value, or the
 sessions named in ``baseline_sessions``; both are query parameters of the API, so a
@@ -17,7 +17,7 @@ import datetime as dt
 from collections.abc import Iterator, Sequence
 from typing import Any
 
-from sqlalchemy import select
+from sqlalchemy import select, true
 from sqlalchemy.orm import Session
 
 from app.core.drift import DriftSettings, detect_drift, estimate_baseline
@@ -63,15 +63,20 @@ def drift_trend(
     if not 2 <= n_wanted <= MAX_BASELINE_SESSIONS:
         raise repo.InvalidError(f"baseline_n must be 2 to {MAX_BASELINE_SESSIONS}")
     st = settings or DriftSettings()
-    trend = repo.trends(s, device_id, metric, until=until)
+    trend = repo.trends(s, device_id, metric, since=since, until=until)  # checks the metric
     answer = trend.to_dict()
-    points: list[dict[str, Any]] = answer["points"]
-    valued = [i for i, p in enumerate(points) if p["value"] is not None]
+    shown: list[dict[str, Any]] = answer["points"]
+    # The charts need every earlier value too, but only the value: one light query.
+    prior = [] if since is None else _values_before(s, device_id, metric, since)
+    n_prior = len(prior)
+    ids = [sid for sid, _ in prior] + [p["session_id"] for p in shown]
+    values = [v for _, v in prior] + [p["value"] for p in shown]
+    valued = [i for i, v in enumerate(values) if v is not None]
 
     if baseline_sessions:
         chosen = set(baseline_sessions)
-        base_idx = [i for i in valued if points[i]["session_id"] in chosen]
-        missing = chosen - {points[i]["session_id"] for i in base_idx}
+        base_idx = [i for i in valued if ids[i] in chosen]
+        missing = chosen - {ids[i] for i in base_idx}
         if missing:
             raise repo.InvalidError(
                 "baseline sessions without a value of this metric for this device: "
@@ -81,61 +86,53 @@ def drift_trend(
     else:
         base_idx = valued[:n_wanted]
         kind = "first_n"
-    base_set = set(base_idx)
+    ends = _times(s, trend, [ids[i] for i in base_idx[:1] + base_idx[-1:]])
 
     baseline: dict[str, Any] = {
         "kind": kind,
         "n_requested": len(baseline_sessions) if baseline_sessions else n_wanted,
         "n": len(base_idx),
-        "session_ids": [points[i]["session_id"] for i in base_idx],
-        "from": points[base_idx[0]]["at"] if base_idx else None,
-        "to": points[base_idx[-1]]["at"] if base_idx else None,
+        "session_ids": [ids[i] for i in base_idx],
+        "from": ends[0] if ends else None,
+        "to": ends[-1] if ends else None,
         "mean": None,
         "sigma": None,
         # The first-N baseline is usable once it is full; chosen sessions once there are two.
         "complete": len(base_idx) >= (2 if baseline_sessions else n_wanted),
     }
     control_limits: dict[str, float] | None = None
-    for p in points:
+    for p in shown:
         p["status"] = metric_status(p["value"], p["tolerance"], p["action"])
         p.update(
             drift=None, drift_rules=[], in_baseline=False, ewma=None, cusum_pos=None, cusum_neg=None
         )
     if baseline["complete"]:
-        b = estimate_baseline([points[i]["value"] for i in base_idx])
+        b = estimate_baseline([values[i] for i in base_idx])
         baseline.update(mean=b.mean, sigma=b.sigma)
         # Phase II: the charts watch the points after the baseline, starting from its
         # centre; the baseline's own points are in control by definition.
         last = base_idx[-1]
         watched = [i for i in valued if i > last]
-        result = detect_drift([points[i]["value"] for i in watched], b, st)
+        result = detect_drift([values[i] for i in watched], b, st)
         control_limits = result.control_limits()
         for i in base_idx:
-            points[i].update(drift=False, drift_rules=[])
-        for j, i in enumerate(watched):
-            points[i].update(
+            if i >= n_prior:
+                shown[i - n_prior]["drift"] = False
+        rules = (("shewhart", result.shewhart), ("ewma", result.ewma_signal),
+                 ("cusum", result.cusum_signal))  # fmt: skip
+        first_shown = next((j for j, i in enumerate(watched) if i >= n_prior), len(watched))
+        for j in range(first_shown, len(watched)):
+            shown[watched[j] - n_prior].update(
                 drift=bool(result.drift[j]),
                 ewma=float(result.ewma[j]),
                 cusum_pos=float(result.cusum_pos[j]),
                 cusum_neg=float(result.cusum_neg[j]),
-                drift_rules=[
-                    name
-                    for name, hit in (
-                        ("shewhart", result.shewhart[j]),
-                        ("ewma", result.ewma_signal[j]),
-                        ("cusum", result.cusum_signal[j]),
-                    )
-                    if hit
-                ],
+                drift_rules=[name for name, hit in rules if hit[j]],
             )
-    for i in base_set:
-        points[i]["in_baseline"] = True
+    for i in base_idx:
+        if i >= n_prior:
+            shown[i - n_prior]["in_baseline"] = True
 
-    if since is not None:
-        cut = since if since.tzinfo else since.replace(tzinfo=dt.UTC)
-        answer["points"] = [
-            p for p, tp in zip(points, trend.points, strict=True) if _aware(tp.at) >= cut
-        ]
     flagged = [p for p in answer["points"] if p["drift"]]
     answer.update(
         baseline=baseline,
@@ -153,8 +150,47 @@ def drift_trend(
     return answer
 
 
-def _aware(t: dt.datetime) -> dt.datetime:
-    return t if t.tzinfo else t.replace(tzinfo=dt.UTC)
+def _values_before(
+    s: Session, device_id: int, metric: str, before: dt.datetime
+) -> list[tuple[int, float | None]]:
+    """``(session_id, value)`` of the device's current results before ``before``, in
+    trend order, read with the same SQL extraction as :func:`repository.trends`."""
+    m = repo._METRIC_RE.match(metric)
+    assert m is not None  # repository.trends checked it
+    pose_id = m.group("pose")
+    if pose_id is not None:
+        col = getattr(ResultPose, f"{m.group('what')}_{m.group('paxis')}")
+        q = select(QASession.id, col).join(
+            AnalysisResult, AnalysisResult.session_id == QASession.id
+        )
+        q = q.join(
+            ResultPose,
+            (ResultPose.result_id == AnalysisResult.id) & (ResultPose.pose_id == pose_id),
+        )
+    else:
+        q = select(QASession.id, AnalysisResult.summary[metric].as_float()).join(
+            AnalysisResult, AnalysisResult.session_id == QASession.id
+        )
+    q = q.where(
+        QASession.device_id == device_id,
+        AnalysisResult.is_current == true(),
+        QASession.created_at < before,
+    ).order_by(QASession.created_at, QASession.id, AnalysisResult.id)
+    # Ids and values only: decoding thousands of timestamps and building a dict per row
+    # was most of the cost; the baseline's first and last times are read by _times.
+    return [(sid, None if v is None else float(v)) for sid, v in s.execute(q)]
+
+
+def _times(s: Session, trend: repo.Trend, session_ids: list[int]) -> list[str]:
+    """ISO times of a few sessions (the baseline's first and last), shown or earlier."""
+    shown = {p.session_id: p.at.isoformat() for p in trend.points}
+    missing = [sid for sid in session_ids if sid not in shown]
+    if missing:
+        rows = s.execute(
+            select(QASession.id, QASession.created_at).where(QASession.id.in_(missing))
+        ).all()
+        shown.update({sid: t.isoformat() for sid, t in rows})
+    return [shown[sid] for sid in session_ids]
 
 
 def trend_csv_rows(answer: dict[str, Any]) -> Iterator[list[str]]:
