@@ -8,6 +8,8 @@
 * Import throughput in frames/s: a ``paper-2016`` recording through
   ``POST /devices/{id}/imports`` (CSV parse, storage, analysis), and through
   ``import_session`` directly.
+* The drift charts of a year-long trend (``app.storage.trends``) against the plain trend
+  (``repository.trends``) on the same ten-year history, as a ratio.
 * The demo backfill of ``trackqa serve --demo`` (3 devices × about 60 days), on SQLite.
 
 ``TRACKQA_BENCH_DATABASE_URL`` points it at another (empty) database, e.g. PostgreSQL;
@@ -206,6 +208,29 @@ def run() -> dict[str, Any]:
             s.add(user)
             s.flush()
             secret, _ = issue_token(s, user)
+        # The drift charts against the plain trend, same data, same run: a year shown out
+        # of ten years of history (the charts read the earlier nine as ids and values).
+        from app.storage import repository as repo
+        from app.storage.trends import drift_trend
+
+        since = dt.datetime.now(dt.UTC) - dt.timedelta(days=365)
+        dev = device_ids[N_DEVICES // 2]
+        timed: dict[str, float] = {}
+        with db.session() as s:
+            for name, fn in (
+                ("plain", lambda: repo.trends(s, dev, "max_rmse.si_mm", since=since).to_dict()),
+                ("drift", lambda: drift_trend(s, dev, "max_rmse.si_mm", since=since)),
+            ):
+                fn()
+                t0 = time.perf_counter()
+                for _ in range(20):
+                    fn()
+                timed[name] = (time.perf_counter() - t0) / 20
+        out["drift_trend"] = {
+            "plain_ms": 1000 * timed["plain"],
+            "drift_ms": 1000 * timed["drift"],
+            "ratio": timed["drift"] / timed["plain"],
+        }
         db.dispose()
 
         settings = Settings(database_url=url, start_worker=False, demo=False)
@@ -278,6 +303,9 @@ def run() -> dict[str, Any]:
             f"  {name.replace('_', ' '):<40} {v['frames_per_s']:9.0f} frames/s "
             f"({v['frames']} frames in {v['s']:.2f} s)"
         )
+    v = out["drift_trend"]
+    print(f"  year-long trend with drift flags         {v['ratio']:.1f} x the plain trend "
+          f"({v['drift_ms']:.1f} ms against {v['plain_ms']:.1f} ms)")  # fmt: skip
     v = out["demo_backfill"]
     print(f"  demo backfill (serve --demo)             {v['sessions']} sessions in {v['s']:.1f} s")
     return out
