@@ -2,6 +2,7 @@
 import { del, get, items, patch, post } from "../api.js";
 import { errorBox, fmtTime, h, loading, mount } from "../ui.js";
 import { state } from "../state.js";
+import { DeviceKind, Role } from "../vocab.js";
 
 export async function adminPage() {
   tokenNote.replaceChildren();
@@ -75,7 +76,7 @@ async function devicesPanel(body, reload) {
         reload();
       }))),
     h("h3", {}, "Add a device"),
-    smallForm([["name", "Name"], ["kind", "Kind", ["ir", "surface"], "ir"], ["vendor", "Vendor"], ["model", "Model"], ["serial", "Serial"],
+    smallForm([["name", "Name"], ["kind", "Kind", [...DeviceKind], "ir"], ["vendor", "Vendor"], ["model", "Model"], ["serial", "Serial"],
       ["room", "Room"], ["tracker_source", "Tracker source", "text", "sim:polaris-like"], ["qa_frequency_days", "QA every (days)", "number", 1]],
     "Add device", async (v) => { await post("devices", v); reload(); }));
 }
@@ -142,6 +143,6 @@ async function usersPanel(body, reload) {
       users.map((u) => [u.name, u.role, u.active === false ? "no" : "yes", fmtTime(u.created_at), tokensOf(u), tokenBtn(u)])),
     tokenNote,
     h("h3", {}, "Add a user"),
-    smallForm([["name", "Name"], ["role", "Role", ["viewer", "operator", "physicist", "admin"], "operator"]],
+    smallForm([["name", "Name"], ["role", "Role", [...Role], "operator"]],
       "Add user", async (v) => { const a = await post("users", v); await reload(); showToken(v.name, a.token); }));
 }

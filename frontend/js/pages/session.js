@@ -1,7 +1,7 @@
 // Session result: verdict, 3D intended-vs-measured plot, Table I, calibration, poses, downloads.
 import { API, ApiError, get, items, post } from "../api.js";
 import { AXES, AXIS_LABEL, classify, current, errorBox, fmtNum, fmtTime, h, levelsFor, mount, plot, plotText, statusBadge, STATUS } from "../ui.js";
-import { sessionOperator, sessionTime } from "../model.js";
+import { FINAL, sessionOperator, sessionTime } from "../model.js";
 import { state } from "../state.js";
 import { follow } from "./run.js";
 import { hookPrint, keepPrintCopy, reviewPanel } from "./review.js";
@@ -23,7 +23,7 @@ export async function sessionPage(id) {
       session.conditions?.room_lights ? `room lights ${session.conditions.room_lights}` : null,
       session.conditions?.notes || null,
     ].filter(Boolean).flatMap((x, i) => (i ? [" · ", x] : [x]))));
-  if (["queued", "running", "analyzing"].includes(session.status)) {
+  if (!FINAL.has(session.status)) {
     const live = h("section", { class: "panel", id: "run-live", "aria-live": "polite" });
     mount(head, live);
     follow(session, live);
