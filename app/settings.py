@@ -42,6 +42,9 @@ class Settings(BaseSettings):
     cookie_max_age_s: int = Field(default=12 * 3600, gt=0)
     #: The site (hospital, department) named on every session report.
     site_name: str = Field(default="", max_length=200)
+    #: The clinic's time zone (IANA name, e.g. ``Europe/Berlin``): QA due dates are its
+    #: calendar dates, so a daily QA done at 23:30 local time counts for that day.
+    timezone: str = "UTC"
     #: Start the background session worker (tests of the pure API may turn it off).
     start_worker: bool = True
     #: uvicorn worker processes for ``trackqa serve``.
@@ -89,6 +92,18 @@ class Settings(BaseSettings):
                 "TRACKQA_CORS_ORIGINS='*' cannot be used: the API allows credentials "
                 "(the session cookie), so list the dashboard origins explicitly"
             )
+        return value
+
+    @field_validator("timezone")
+    @classmethod
+    def _known_zone(cls, value: str) -> str:
+        from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
+
+        try:
+            ZoneInfo(value)
+        except (ZoneInfoNotFoundError, ValueError):
+            raise ValueError(f"unknown time zone {value!r}; use an IANA name such as "
+                             "Europe/Berlin") from None  # fmt: skip
         return value
 
     @field_validator("phantom_hosts", mode="before")

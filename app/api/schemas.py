@@ -211,12 +211,16 @@ class DeviceIn(Strict):
     )
     axis_mapping: FreeObject | None = None
     qa_frequency_days: int | None = Field(default=None, ge=1, le=3660)
+    default_phantom_id: Id | None = Field(default=None, description="the run form's phantom")
+    default_protocol_name: Name | None = Field(default=None, description="the run form's protocol")
+    default_profile_name: Name | None = Field(default=None, description="the run form's profile")
 
 
 class DevicePatch(Patch):
     nullable_fields: ClassVar[frozenset[str]] = frozenset(
-        {"tracker_source", "axis_mapping", "qa_frequency_days"}
-    )
+        {"tracker_source", "axis_mapping", "qa_frequency_days", "default_phantom_id",
+         "default_protocol_name", "default_profile_name"}
+    )  # fmt: skip
     name: Name | None = None
     kind: DeviceKind | None = None
     vendor: ShortText | None = None
@@ -227,6 +231,9 @@ class DevicePatch(Patch):
     tracker_source: UrlText | None = None
     axis_mapping: FreeObject | None = None
     qa_frequency_days: int | None = Field(default=None, ge=1, le=3660)
+    default_phantom_id: Id | None = None
+    default_protocol_name: Name | None = None
+    default_profile_name: Name | None = None
 
 
 class DeviceOut(Out):
@@ -242,6 +249,9 @@ class DeviceOut(Out):
     axis_mapping: dict[str, Any] | None
     qa_frequency_days: int | None
     created_at: dt.datetime
+    default_phantom_id: int | None = None
+    default_protocol_name: str | None = None
+    default_profile_name: str | None = None
 
 
 # --------------------------------------------------------------------------- phantoms

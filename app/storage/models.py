@@ -189,8 +189,34 @@ class Device(Base):
     tracker_source: Mapped[str | None] = mapped_column(String(300))
     #: per-device axis/sign mapping for importers whose conventions are unknown
     axis_mapping: Mapped[dict[str, Any] | None]
+    #: Legacy: a device without schedules (``schedules``) is due every this many days (1).
     qa_frequency_days: Mapped[int | None] = mapped_column(Integer)
     created_at: Mapped[dt.datetime] = _created()
+    #: What the run form proposes for this device (the newest version of each name). No
+    #: foreign key: SQLite cannot add a named one without rebuilding ``devices``, which
+    #: sessions reference; the API checks it on write and deleting the phantom clears it.
+    default_phantom_id: Mapped[int | None] = mapped_column(Integer)
+    default_protocol_name: Mapped[str | None] = mapped_column(String(100))
+    default_profile_name: Mapped[str | None] = mapped_column(String(100))
+
+
+class Schedule(Base):
+    """How often a device's QA is due (``app.core.schedule``). Configuration, not a record:
+    it may change, and every change is audited (``app.storage.schedules``)."""
+
+    __tablename__ = "schedules"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    device_id: Mapped[int] = mapped_column(ForeignKey("devices.id", ondelete="CASCADE"), index=True)
+    name: Mapped[str] = mapped_column(String(100), default="")
+    kind: Mapped[str] = mapped_column(String(10))  # daily | weekly | monthly | interval
+    every_n_days: Mapped[int | None] = mapped_column(Integer)
+    window_days: Mapped[int] = mapped_column(Integer, default=0)
+    #: Only sessions of this protocol count as done; NULL: any completed session.
+    protocol_name: Mapped[str | None] = mapped_column(String(100))
+    active: Mapped[bool] = mapped_column(Boolean, default=True)
+    created_at: Mapped[dt.datetime] = _created()
+    updated_at: Mapped[dt.datetime | None]
 
 
 class Phantom(Base):

@@ -37,6 +37,7 @@ from app.storage.models import (
     SESSION_SOURCES,
     SESSION_STATUSES,
     SIX_AXES,
+    VERDICT_STATUSES,
     AnalysisResult,
     AuditEvent,
     Base,
@@ -344,6 +345,7 @@ def list_sessions(
     until: dt.datetime | None = None,
     source: str | None = None,
     review: str | None = None,
+    verdict: str | None = None,
     limit: int = 50,
     offset: int = 0,
 ) -> Page:
@@ -374,6 +376,15 @@ def list_sessions(
         from app.storage.reviews import review_condition
 
         q = q.where(review_condition(review))
+    if verdict is not None:  # the current result's verdict
+        if verdict not in VERDICT_STATUSES:
+            raise InvalidError(f"unknown verdict {verdict!r}; expected ok, tolerance or action")
+        q = q.where(
+            select(AnalysisResult.id)
+            .where(AnalysisResult.session_id == QASession.id, AnalysisResult.is_current.is_(True),
+                   AnalysisResult.verdict_status == verdict)
+            .exists()
+        )  # fmt: skip
     return _page(s, q, QASession.created_at.desc(), limit, offset, tiebreak=QASession.id.desc())
 
 

@@ -8,6 +8,7 @@ from fastapi import APIRouter, Query, Response
 from sqlalchemy import select
 
 from app.api.deps import DbSession, Physicist, Viewer
+from app.api.errors import ApiError
 from app.api.openapi import errors
 from app.api.routes._crud import (
     MAX_LIMIT,
@@ -28,9 +29,22 @@ from app.api.schemas import (
     SafeText,
 )
 from app.storage.audit import audit
-from app.storage.models import Device
+from app.storage.models import Device, Phantom, ProfileVersion, ProtocolVersion
 
 router = APIRouter(prefix="/devices", tags=["devices"])
+
+
+def check_defaults(db: DbSession, values: dict[str, Any]) -> None:
+    """The run-form defaults must name a phantom, protocol and profile that exist (422)."""
+    pid = values.get("default_phantom_id")
+    if pid is not None and db.get(Phantom, pid) is None:
+        raise ApiError(422, f"default_phantom_id: phantom {pid} does not exist",
+                       "validation_error")  # fmt: skip
+    for key, model, what in (("default_protocol_name", ProtocolVersion, "protocol"),
+                             ("default_profile_name", ProfileVersion, "profile")):  # fmt: skip
+        name = values.get(key)
+        if name is not None and db.scalar(select(model.id).where(model.name == name)) is None:
+            raise ApiError(422, f"{key}: unknown {what} {name!r}", "validation_error")
 
 
 @router.get("", response_model=Page[DeviceOut], summary="List devices")
@@ -61,6 +75,7 @@ def list_devices(
     summary="Register a device",
 )
 def create_device(body: DeviceIn, db: DbSession, user: Physicist) -> Device:
+    check_defaults(db, body.model_dump())
     dev = Device(**body.model_dump())
     db.add(dev)
     commit_or_409(db, f"device {body.name!r}")
@@ -79,6 +94,7 @@ def get_device(device_id: Id, db: DbSession, _: Viewer) -> Device:
 )
 def update_device(device_id: Id, body: DevicePatch, db: DbSession, user: Physicist) -> Device:
     dev = get_or_404(db, Device, device_id, "device")
+    check_defaults(db, body.model_dump(exclude_unset=True))
     patch_row(db, user, dev, body, "device")
     return dev
 

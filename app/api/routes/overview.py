@@ -9,16 +9,18 @@ from __future__ import annotations
 import datetime as dt
 from typing import Any
 
-from fastapi import APIRouter, Query
+from fastapi import APIRouter, Query, Request
 from fastapi.responses import JSONResponse
-from sqlalchemy import select
+from sqlalchemy import func, select
 
 from app.api.deps import DbSession, Viewer
 from app.api.routes._crud import MAX_LIMIT
 from app.api.routes.sessions import session_out
 from app.api.schemas import DeviceOut
 from app.storage import repository as repo
-from app.storage.models import Device, utcnow
+from app.storage import schedules as sched
+from app.storage.models import ACTIVE_STATUSES, Device, QASession, utcnow
+from app.storage.reviews import review_condition
 
 router = APIRouter(tags=["overview"])
 
@@ -28,6 +30,7 @@ SPARK_METRICS = ("max_rmse.lr_mm", "max_rmse.si_mm", "max_rmse.ap_mm")
 
 @router.get("/overview", summary="Every device with its newest completed session and sparkline")
 def overview(
+    request: Request,
     db: DbSession,
     _: Viewer,
     days: int = Query(default=30, ge=1, le=3660, description="sparkline window in days"),
@@ -36,7 +39,13 @@ def overview(
     """``items``: one entry per device (ordered by name), with ``device`` (as in
     ``GET /devices``), ``last_completed`` (its newest completed session, as in
     ``GET /sessions``, or null) and ``spark``: ``{session_id, at, value}`` points, oldest
-    first, of the worst of ``max_rmse.lr_mm/si_mm/ap_mm`` over the last ``days``."""
+    first, of the worst of ``max_rmse.lr_mm/si_mm/ap_mm`` over the last ``days``.
+
+    Each item also has ``due`` (its schedules' states, as in ``GET /due``) and ``running``
+    (its newest queued, running or analyzing session, or null). ``summary`` counts the
+    devices shown: ``overdue`` and ``due`` (devices with a schedule in that state),
+    ``action`` and ``tolerance`` (by their last completed verdict), ``running``, and
+    ``unreviewed`` (sessions of those devices whose current result awaits sign-off)."""
     since = utcnow() - dt.timedelta(days=days)
     q = select(Device).order_by(Device.name, Device.id).limit(MAX_LIMIT)
     if active is not None:
@@ -46,11 +55,50 @@ def overview(
     latest = repo.latest_sessions(db, ids)
     latest_out = dict(zip(latest, session_out(db, list(latest.values())), strict=True))
     spark = repo.worst_of_trends(db, ids, SPARK_METRICS, since)
+    tz = str(getattr(request.app.state.settings, "timezone", "UTC"))
+    due: dict[int, list[dict[str, Any]]] = {i: [] for i in ids}
+    for item in sched.due_items(db, tz=tz, device_ids=ids, include_inactive=True):
+        due[item.device_id].append(item.to_dict())
+    running: dict[int, QASession] = {}
+    if ids:
+        q = (
+            select(QASession)
+            .where(QASession.device_id.in_(ids), QASession.status.in_(ACTIVE_STATUSES))
+            .order_by(QASession.created_at, QASession.id)
+        )
+        running = {r.device_id: r for r in db.scalars(q)}  # the newest wins
+    running_out = dict(zip(running, session_out(db, list(running.values())), strict=True))
+    unreviewed = (
+        db.scalar(
+            select(func.count())
+            .select_from(QASession)
+            .where(QASession.device_id.in_(ids), review_condition("unreviewed"))
+        )
+        if ids
+        else 0
+    ) or 0
+
+    def worst(device_id: int) -> str | None:
+        states = {d["status"] for d in due[device_id]}
+        return next((k for k in ("overdue", "due", "upcoming") if k in states), None)
+
+    summary = {
+        "overdue": sum(1 for i in ids if worst(i) == "overdue"),
+        "due": sum(1 for i in ids if worst(i) == "due"),
+        "action": sum(1 for i in ids if i in latest_out and latest_out[i].verdict == "action"),
+        "tolerance": sum(
+            1 for i in ids if i in latest_out and latest_out[i].verdict == "tolerance"
+        ),
+        "running": len(running),
+        "unreviewed": unreviewed,
+    }
     # Plain JSON types already: no second encoding pass.
     return JSONResponse(
         {
             "since": since.isoformat(),
             "metrics": list(SPARK_METRICS),
+            "timezone": tz,
+            "summary": summary,
             "items": [
                 {
                     "device": DeviceOut.model_validate(d).model_dump(mode="json"),
@@ -58,6 +106,11 @@ def overview(
                         latest_out[d.id].model_dump(mode="json") if d.id in latest_out else None
                     ),
                     "spark": spark[d.id],
+                    "due": due[d.id],
+                    "due_status": worst(d.id),
+                    "running": (
+                        running_out[d.id].model_dump(mode="json") if d.id in running_out else None
+                    ),
                 }
                 for d in devices
             ],

@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import Any
 
 from fastapi import APIRouter, Query, Request, Response
-from sqlalchemy import select
+from sqlalchemy import select, update
 
 from app.api.deps import DbSession, Physicist, Viewer
 from app.api.errors import ApiError
@@ -20,7 +20,7 @@ from app.api.routes._crud import (
 )
 from app.api.schemas import Id, Offset, Page, PhantomIn, PhantomOut, PhantomPatch
 from app.storage.audit import audit
-from app.storage.models import Phantom
+from app.storage.models import Device, Phantom
 
 router = APIRouter(prefix="/phantoms", tags=["phantoms"])
 
@@ -95,4 +95,10 @@ def update_phantom(
 )
 def delete_phantom(phantom_id: Id, db: DbSession, user: Physicist) -> Response:
     ph = get_or_404(db, Phantom, phantom_id, "phantom")
+    # No foreign key holds a device's default phantom (migration 0007): clear it here.
+    db.execute(
+        update(Device)
+        .where(Device.default_phantom_id == phantom_id)
+        .values(default_phantom_id=None)
+    )
     return delete_row(db, user, ph, "phantom")

@@ -152,14 +152,15 @@ def list_sessions(
     status: Annotated[list[SessionStatus] | None, Query()] = None,
     source: Annotated[str | None, Query(pattern="^(acquisition|import)$")] = None,
     review: ReviewState | None = None,
+    verdict: Annotated[str | None, Query(pattern="^(ok|tolerance|action)$")] = None,
     from_: Annotated[Timestamp | None, Query(alias="from")] = None,
     to: Timestamp | None = None,
     limit: int = Query(default=50, ge=1, le=MAX_LIMIT),
     offset: Offset = 0,
 ) -> dict[str, Any]:
     """Filters: device, phantom, status (repeatable), source, ``from`` ≤ created < ``to``,
-    and ``review`` (the current result's review state: ``review=unreviewed`` is the queue
-    of results waiting for sign-off)."""
+    ``review`` (the current result's review state: ``review=unreviewed`` is the queue
+    of results waiting for sign-off) and ``verdict`` (the current result's verdict)."""
     page = repo.list_sessions(
         db,
         device_id=device_id,
@@ -169,6 +170,7 @@ def list_sessions(
         until=to,
         source=source,
         review=review,
+        verdict=verdict,
         limit=limit,
         offset=offset,
     )

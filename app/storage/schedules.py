@@ -1,0 +1,224 @@
+"""QA schedules of devices and their due dates, on a ``Session``.
+
+Schedules are configuration: they may be changed or deleted, and each change writes an
+audit event (``schedule.create`` / ``schedule.update`` / ``schedule.delete``, with the
+values before and after) through the project's one audit writer. Like the repository,
+these functions flush and never commit.
+
+A device without schedules keeps the behaviour it had before schedules existed: it is
+due every ``qa_frequency_days`` days (1 when unset), an *implicit* schedule with no id.
+A completed session counts as the QA done on its local calendar date (``created_at`` in
+the clinic's time zone, ``Settings.timezone``); a schedule with a ``protocol_name``
+counts only that protocol's sessions.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+from zoneinfo import ZoneInfo
+
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session
+
+from app.core.schedule import ScheduleError, ScheduleRule, due_state_at, validate_rule
+from app.core.text import check_text
+from app.storage import repository as repo
+from app.storage.audit import audit
+from app.storage.models import Device, QASession, Schedule, utcnow
+
+#: The fields a client may set.
+FIELDS = ("name", "kind", "every_n_days", "window_days", "protocol_name", "active")
+MAX_NAME_CHARS = 100
+
+
+def _config(sch: Schedule) -> dict[str, Any]:
+    return {f: getattr(sch, f) for f in FIELDS}
+
+
+def _check(values: dict[str, Any]) -> None:
+    try:
+        validate_rule(values["kind"], values.get("every_n_days"), values.get("window_days", 0))
+    except ScheduleError as exc:
+        raise repo.InvalidError(str(exc)) from None
+    for key in ("name", "protocol_name"):
+        v = values.get(key)
+        if v is None:
+            continue
+        if not isinstance(v, str) or len(v) > MAX_NAME_CHARS:
+            raise repo.InvalidError(f"{key} must be text of at most {MAX_NAME_CHARS} characters")
+        try:
+            check_text(v)
+        except ValueError as exc:
+            raise repo.InvalidError(f"{key}: {exc}") from None
+
+
+def list_schedules(s: Session, device_id: int | None = None) -> list[Schedule]:
+    q = select(Schedule).order_by(Schedule.device_id, Schedule.id)
+    if device_id is not None:
+        q = q.where(Schedule.device_id == device_id)
+    return list(s.scalars(q))
+
+
+def create_schedule(s: Session, device_id: int, *, user_id: int | None = None,
+                    **values: Any) -> Schedule:  # fmt: skip
+    """A new schedule of ``device_id`` (NotFoundError if the device does not exist)."""
+    repo.get(s, Device, device_id)
+    values = {"name": "", "window_days": 0, "active": True, "every_n_days": None, **values}
+    unknown = sorted(set(values) - set(FIELDS))
+    if unknown:
+        raise repo.InvalidError(f"unknown schedule field {unknown[0]!r}")
+    _check(values)
+    sch = Schedule(device_id=device_id, **values)
+    s.add(sch)
+    s.flush()
+    audit(s, "schedule.create", "schedule", sch.id, user_id=user_id,
+          detail={"device_id": device_id, "after": _config(sch)})  # fmt: skip
+    return sch
+
+
+def update_schedule(s: Session, schedule_id: int, changes: dict[str, Any], *,
+                    user_id: int | None = None) -> Schedule:  # fmt: skip
+    """Apply ``changes``; the result must still be a valid schedule. Changing the kind away
+    from ``interval`` drops ``every_n_days`` unless the changes set it."""
+    sch = repo.get(s, Schedule, schedule_id)
+    unknown = sorted(set(changes) - set(FIELDS))
+    if unknown:
+        raise repo.InvalidError(f"unknown schedule field {unknown[0]!r}")
+    before = _config(sch)
+    after = {**before, **changes}
+    if "kind" in changes and changes["kind"] != "interval" and "every_n_days" not in changes:
+        after["every_n_days"] = None
+    _check(after)
+    for key, value in after.items():
+        setattr(sch, key, value)
+    sch.updated_at = utcnow()
+    s.flush()
+    audit(s, "schedule.update", "schedule", sch.id, user_id=user_id,
+          detail={"device_id": sch.device_id, "before": before, "after": after})  # fmt: skip
+    return sch
+
+
+def delete_schedule(s: Session, schedule_id: int, *, user_id: int | None = None) -> None:
+    sch = repo.get(s, Schedule, schedule_id)
+    before = _config(sch)
+    device_id = sch.device_id
+    s.delete(sch)
+    s.flush()
+    audit(s, "schedule.delete", "schedule", schedule_id, user_id=user_id,
+          detail={"device_id": device_id, "before": before})  # fmt: skip
+
+
+# --------------------------------------------------------------------------- due dates
+
+
+@dataclass
+class DueItem:
+    """One schedule of one device, where it stands today."""
+
+    device_id: int
+    device_name: str
+    schedule_id: int | None  # None: the implicit schedule of a device without any
+    name: str
+    kind: str
+    every_n_days: int | None
+    window_days: int
+    protocol_name: str | None
+    status: str
+    due_date: dt.date
+    window_end: dt.date
+    days_overdue: int
+    last_done_at: dt.datetime | None
+    last_session_id: int | None
+
+    def to_dict(self) -> dict[str, Any]:
+        out = dict(self.__dict__)
+        out["implicit"] = self.schedule_id is None
+        out["due_date"] = self.due_date.isoformat()
+        out["window_end"] = self.window_end.isoformat()
+        out["last_done_at"] = self.last_done_at.isoformat() if self.last_done_at else None
+        return out
+
+
+def _last_done(
+    s: Session, device_ids: Sequence[int]
+) -> dict[tuple[int, str | None], tuple[dt.datetime, int]]:
+    """Newest completed session per (device, protocol) and per device (protocol key None):
+    its ``created_at`` and id."""
+    if not device_ids:
+        return {}
+    rank = func.row_number().over(
+        partition_by=(QASession.device_id, QASession.protocol_name),
+        order_by=(QASession.created_at.desc(), QASession.id.desc()),
+    )
+    ranked = (
+        select(
+            QASession.device_id,
+            QASession.protocol_name,
+            QASession.created_at,
+            QASession.id,
+            rank.label("rank"),
+        )
+        .where(QASession.device_id.in_(device_ids), QASession.status == "completed")
+        .subquery()
+    )
+    rows = s.execute(
+        select(ranked.c.device_id, ranked.c.protocol_name, ranked.c.created_at, ranked.c.id)
+        .where(ranked.c.rank == 1)
+    ).all()  # fmt: skip
+    out: dict[tuple[int, str | None], tuple[dt.datetime, int]] = {}
+    for device_id, protocol, at, sid in rows:
+        at = at if at.tzinfo else at.replace(tzinfo=dt.UTC)
+        if protocol is not None:
+            out[(device_id, protocol)] = (at, sid)
+        best = out.get((device_id, None))
+        if best is None or (at, sid) > best:
+            out[(device_id, None)] = (at, sid)
+    return out
+
+
+def due_items(s: Session, *, tz: str = "UTC", now: dt.datetime | None = None,
+              device_ids: Sequence[int] | None = None,
+              include_inactive: bool = False) -> list[DueItem]:  # fmt: skip
+    """Every active schedule of every active device (or of ``device_ids``), with its state
+    at ``now`` in the time zone ``tz``, devices by name, schedules by id."""
+    zone = ZoneInfo(tz)
+    now = now or utcnow()
+    q = select(Device).order_by(Device.name, Device.id)
+    if device_ids is not None:
+        q = q.where(Device.id.in_(list(device_ids)))
+    if not include_inactive:
+        q = q.where(Device.active.is_(True))
+    devices = list(s.scalars(q))
+    ids = [d.id for d in devices]
+    schedules: dict[int, list[Schedule]] = {}
+    if ids:
+        for sch in s.scalars(
+            select(Schedule).where(Schedule.device_id.in_(ids)).order_by(Schedule.id)
+        ):
+            schedules.setdefault(sch.device_id, []).append(sch)
+    last = _last_done(s, ids)
+    out: list[DueItem] = []
+    for d in devices:
+        rows = schedules.get(d.id)
+        if rows is None:  # the implicit schedule: every qa_frequency_days days
+            n = d.qa_frequency_days or 1
+            items = [(None, "", "daily" if n == 1 else "interval", None if n == 1 else n, 0,
+                      None, d.created_at)]  # fmt: skip
+        else:
+            items = [(r.id, r.name, r.kind, r.every_n_days, r.window_days, r.protocol_name,
+                      r.created_at) for r in rows if r.active]  # fmt: skip
+        for sid, name, kind, every, window, protocol, start in items:
+            rule = ScheduleRule(kind, every, window)
+            done = last.get((d.id, protocol))
+            st = due_state_at(rule, done[0] if done else None, start, now, zone)
+            out.append(DueItem(
+                device_id=d.id, device_name=d.name, schedule_id=sid, name=name, kind=kind,
+                every_n_days=every, window_days=window, protocol_name=protocol,
+                status=st.status, due_date=st.due_date, window_end=st.window_end,
+                days_overdue=st.days_overdue, last_done_at=done[0] if done else None,
+                last_session_id=done[1] if done else None,
+            ))  # fmt: skip
+    return out
