@@ -16,7 +16,7 @@ import datetime as dt
 from typing import Annotated, Any, ClassVar, Literal
 
 from fastapi import APIRouter, Query, Request, Response
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, Field, StrictBool, StrictInt
 
 from app.api.deps import DbSession, Physicist, Viewer
 from app.api.errors import ApiError
@@ -32,9 +32,9 @@ from app.storage.models import Device, Phantom, Schedule, utcnow
 router = APIRouter(tags=["schedules"])
 
 Kind = Literal["daily", "weekly", "monthly", "interval"]
-EveryN = Annotated[int, Field(ge=1, le=MAX_EVERY_N_DAYS, description="interval only")]
+EveryN = Annotated[StrictInt, Field(ge=1, le=MAX_EVERY_N_DAYS, description="interval only")]
 Window = Annotated[
-    int, Field(ge=0, le=MAX_WINDOW_DAYS, description="days after the due date before overdue")
+    StrictInt, Field(ge=0, le=MAX_WINDOW_DAYS, description="days after the due date before overdue")
 ]
 
 
@@ -46,7 +46,7 @@ class ScheduleIn(Strict):
     protocol_name: Name | None = Field(
         default=None, description="only this protocol's sessions count; null: any"
     )
-    active: bool = True
+    active: StrictBool = True
 
 
 class SchedulePatch(Patch):
@@ -56,7 +56,7 @@ class SchedulePatch(Patch):
     every_n_days: EveryN | None = None
     window_days: Window | None = None
     protocol_name: Name | None = None
-    active: bool | None = None
+    active: StrictBool | None = None
 
 
 class ScheduleOut(Out):
