@@ -5,6 +5,7 @@ import { loadUserNames } from "./model.js";
 import { overviewPage } from "./pages/overview.js";
 import { runPage } from "./pages/run.js";
 import { sessionPage } from "./pages/session.js";
+import { sessionsPage } from "./pages/sessions.js";
 import { trendsPage } from "./pages/trends.js";
 import { importPage } from "./pages/import.js";
 import { adminPage } from "./pages/admin.js";
@@ -14,7 +15,8 @@ import { state } from "./state.js";
 const ROUTES = [
   [/^\/?$/, "overview", () => overviewPage()],
   [/^\/run$/, "run", (_, q) => runPage(q)],
-  [/^\/sessions\/([^/]+)$/, "overview", (m) => sessionPage(decodeURIComponent(m[1]))],
+  [/^\/sessions$/, "sessions", (_, q) => sessionsPage(q)],
+  [/^\/sessions\/([^/]+)$/, "sessions", (m) => sessionPage(decodeURIComponent(m[1]))],
   [/^\/devices\/([^/]+)\/trends$/, "overview", (m, q) => trendsPage(decodeURIComponent(m[1]), q)],
   [/^\/import$/, "import", (_, q) => importPage(q)],
   [/^\/admin$/, "admin", () => adminPage()],

@@ -31,17 +31,6 @@ export const lightsOf = (s) => {
 };
 export const FINAL = new Set(["completed", "failed", "aborted", "interrupted"]);
 
-// Today's status of a device from its newest completed session and its QA frequency.
-export function dailyStatus(device, lastCompleted, now = new Date()) {
-  if (!lastCompleted) return "overdue";
-  const t = new Date(sessionTime(lastCompleted));
-  const freqDays = Number(device.qa_frequency_days ?? device.frequency_days ?? 1) || 1;
-  const midnight = (d) => new Date(d.getFullYear(), d.getMonth(), d.getDate()).getTime();
-  const days = Math.round((midnight(now) - midnight(t)) / 86400000);
-  if (days <= 0) return sessionVerdict(lastCompleted) ?? "none";
-  return days > freqDays ? "overdue" : "pending";
-}
-
 // Trend answer → plain points.
 export function trendPoints(tr) {
   const pts = tr?.points ?? [];

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import datetime as dt
 from typing import Any
+from zoneinfo import ZoneInfo
 
 from fastapi import APIRouter, Query, Request
 from fastapi.responses import JSONResponse
@@ -17,6 +18,7 @@ from app.api.deps import DbSession, Viewer
 from app.api.routes._crud import MAX_LIMIT
 from app.api.routes.sessions import session_out
 from app.api.schemas import DeviceOut
+from app.core.schedule import local_date
 from app.storage import repository as repo
 from app.storage import schedules as sched
 from app.storage.models import ACTIVE_STATUSES, Device, QASession, utcnow
@@ -41,8 +43,9 @@ def overview(
     ``GET /sessions``, or null) and ``spark``: ``{session_id, at, value}`` points, oldest
     first, of the worst of ``max_rmse.lr_mm/si_mm/ap_mm`` over the last ``days``.
 
-    Each item also has ``due`` (its schedules' states, as in ``GET /due``) and ``running``
-    (its newest queued, running or analyzing session, or null). ``summary`` counts the
+    Each item also has ``due`` (its schedules' states, as in ``GET /due``), ``due_status``
+    (the worst of them), ``done_today`` (a completed session on the clinic's ``today``) and
+    ``running`` (its newest queued, running or analyzing session, or null). ``summary`` counts the
     devices shown: ``overdue`` and ``due`` (devices with a schedule in that state),
     ``action`` and ``tolerance`` (by their last completed verdict), ``running``, and
     ``unreviewed`` (sessions of those devices whose current result awaits sign-off)."""
@@ -78,6 +81,12 @@ def overview(
         else 0
     ) or 0
 
+    today = utcnow().astimezone(ZoneInfo(tz)).date()
+
+    def done_today(device_id: int) -> bool:
+        last = latest.get(device_id)
+        return last is not None and local_date(last.created_at, ZoneInfo(tz)) >= today
+
     def worst(device_id: int) -> str | None:
         states = {d["status"] for d in due[device_id]}
         return next((k for k in ("overdue", "due", "upcoming") if k in states), None)
@@ -98,6 +107,7 @@ def overview(
             "since": since.isoformat(),
             "metrics": list(SPARK_METRICS),
             "timezone": tz,
+            "today": today.isoformat(),
             "summary": summary,
             "items": [
                 {
@@ -108,6 +118,7 @@ def overview(
                     "spark": spark[d.id],
                     "due": due[d.id],
                     "due_status": worst(d.id),
+                    "done_today": done_today(d.id),
                     "running": (
                         running_out[d.id].model_dump(mode="json") if d.id in running_out else None
                     ),

@@ -1,12 +1,14 @@
-// Overview: one card per device with today's status, the last session and a sparkline.
-// One request (GET /overview) brings every card's data.
+// Overview: a summary line, then one card per device with today's status, its last
+// verdict, what is due, a running session and a sparkline. One request (GET /overview)
+// brings every card's data; due dates are the server's (GET /due), never computed here.
 import { get, items, qs } from "../api.js";
 import { current, errorBox, fmtTime, h, loading, localStamp, mount, plot, statusBadge } from "../ui.js";
-import { dailyStatus, sessionOperator, sessionTime, trendPoints } from "../model.js";
+import { sessionOperator, sessionTime, sessionVerdict, trendPoints } from "../model.js";
 import { reviewQueue } from "./review.js";
 
 export async function overviewPage() {
-  const entries = items(await get(`overview${qs({ days: 30 })}`)).filter((e) => e.device.active !== false);
+  const answer = await get(`overview${qs({ days: 30 })}`);
+  const entries = items(answer).filter((e) => e.device.active !== false);
   const devices = entries.map((e) => e.device);
   const rooms = [...new Set(devices.map((d) => d.room).filter(Boolean))].sort();
   const kinds = [...new Set(devices.map((d) => d.kind).filter(Boolean))].sort();
@@ -28,6 +30,7 @@ export async function overviewPage() {
   const queue = h("div", { id: "review-queue-slot" });
   mount(
     h("h1", {}, "Devices"),
+    summaryLine(answer.summary),
     h("div", { class: "panel row" }, h("label", {}, "Room", room), h("label", {}, "Kind", kind)),
     devices.length ? grid : h("p", { class: "muted" }, "No devices yet. Add one in Admin."),
     queue,
@@ -37,12 +40,52 @@ export async function overviewPage() {
   await Promise.all(cards.map((c, i) => fillCard(c, entries[i], gen)));
 }
 
+// "2 overdue · 1 action · 3 unreviewed": what needs attention, each part a link.
+function summaryLine(sum) {
+  if (!sum) return null;
+  const parts = [
+    ["overdue", sum.overdue, "overdue", "#/sessions"],
+    ["due", sum.due, "due today", "#/sessions"],
+    ["action", sum.action, "action", "#/sessions?verdict=action"],
+    ["tolerance", sum.tolerance, "tolerance", "#/sessions?verdict=tolerance"],
+    ["running", sum.running, "running", "#/sessions?status=running"],
+    ["unreviewed", sum.unreviewed, "unreviewed", "#/sessions?review=unreviewed"],
+  ].filter(([key, n]) => n || key === "overdue" || key === "unreviewed");
+  const out = h("p", { class: "panel", id: "overview-summary", role: "status" });
+  parts.forEach(([key, n, word, href], i) => {
+    if (i) out.append(" · ");
+    out.append(h("a", { href, "data-summary": key }, h("strong", {}, String(n)), ` ${word}`));
+  });
+  return out;
+}
+
+// Today's status of a card: overdue, else today's verdict, else not done today.
+function todayStatus(entry) {
+  if (entry.due_status === "overdue") return "overdue";
+  if (entry.done_today) return sessionVerdict(entry.last_completed) ?? "none";
+  return "pending";
+}
+
+function dueText(entry) {
+  const due = (entry.due ?? []).filter((x) => x.status !== "upcoming");
+  const next = [...(entry.due ?? [])].sort((a, b) => a.due_date.localeCompare(b.due_date))[0];
+  const label = (x) => `${x.name || x.kind}${x.protocol_name ? ` (${x.protocol_name})` : ""}`;
+  if (due.length) {
+    return due.map((x) => x.status === "overdue"
+      ? `${label(x)}: overdue since ${x.window_end}`
+      : `${label(x)}: due${x.window_end !== x.due_date ? ` until ${x.window_end}` : " today"}`).join(" · ");
+  }
+  return next ? `Next: ${label(next)} on ${next.due_date}` : "No schedule";
+}
+
 function deviceCard(d) {
   return h("article", { class: "card", "data-device-id": d.id, "data-room": d.room ?? "", "data-kind": d.kind ?? "" },
     h("h2", {}, d.name),
     h("div", { class: "meta" }, [d.kind, d.vendor, d.model, d.room && `room ${d.room}`].filter(Boolean).join(" · ")),
     h("div", { class: "status-slot" }, loading("Loading status…")),
+    h("div", { class: "meta due" }),
     h("div", { class: "meta last" }),
+    h("div", { class: "meta running" }),
     h("div", { class: "spark", "aria-label": "Worst translational RMSE over the last 30 days (mm)" }),
     h("div", { class: "links" },
       h("a", { href: `#/run?device=${d.id}` }, "Run daily QA"),
@@ -55,14 +98,23 @@ async function fillCard(card, entry, gen) {
   const d = entry.device;
   try {
     const last = entry.last_completed ?? null;
-    const status = dailyStatus(d, last);
+    const status = todayStatus(entry);
     if (gen !== current()) return;
     card.classList.add(status);
     card.dataset.status = status;
+    card.dataset.due = entry.due_status ?? "";
     slot.replaceChildren(statusBadge(status));
+    card.querySelector(".due").replaceChildren(dueText(entry));
+    // The last verdict stays visible when today's QA is not done yet.
+    const verdict = sessionVerdict(last);
     card.querySelector(".last").replaceChildren(last
-      ? h("span", {}, "Last: ", h("a", { href: `#/sessions/${last.id}` }, fmtTime(sessionTime(last))), ` by ${sessionOperator(last)}`)
+      ? h("span", {}, "Last: ", h("a", { href: `#/sessions/${last.id}` }, fmtTime(sessionTime(last))), ` by ${sessionOperator(last)} `,
+        h("span", { class: `verdict-word ${verdict ?? "none"}`, "data-last-verdict": verdict ?? "" }, `(${verdict ?? "not judged"})`))
       : "No completed session yet");
+    const run = entry.running;
+    card.querySelector(".running").replaceChildren(run
+      ? h("a", { href: `#/run?session=${run.id}`, "data-running": run.id }, `Session ${run.id} is ${run.status}…`)
+      : "");
     await sparkline(card.querySelector(".spark"), entry, gen);
   } catch (e) {
     if (gen === current()) slot.replaceChildren(errorBox(e));

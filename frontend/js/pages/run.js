@@ -1,5 +1,5 @@
 // Run daily QA: choose the set-up, start, follow the SSE progress stream, abort, then go to the result.
-import { API, get, items, post } from "../api.js";
+import { API, get, items, post, qs } from "../api.js";
 import { errorBox, fmtDuration, h, mount, statusBadge } from "../ui.js";
 import { FINAL } from "../model.js";
 
@@ -9,20 +9,71 @@ export async function runPage(q) {
   const [devices, phantoms, protocols, profiles] = await Promise.all([
     get("devices"), get("phantoms"), get("protocols"), get("profiles"),
   ]).then((xs) => xs.map(items));
-  const wanted = q.get("device");
+  const live = h("section", { class: "panel", id: "run-live", hidden: true, "aria-live": "polite" });
+  // ?session=ID: a reload (or the overview's link) reconnects to a session's live progress.
+  const sid = q.get("session");
+  let resumed = null;
+  if (sid) resumed = await get(`sessions/${encodeURIComponent(sid)}`);
+  const active = devices.filter((d) => d.active !== false);
+  const wanted = q.get("device") ?? (resumed ? String(resumed.device_id) : null);
   const device = h("select", { id: "run-device", required: true },
-    devices.filter((d) => d.active !== false).map((d) => opt(d.id, `${d.name}${d.room ? ` (room ${d.room})` : ""}`, String(d.id) === wanted)));
-  const phantom = h("select", { id: "run-phantom", required: true }, phantoms.map((p) => opt(p.id, p.name)));
+    active.map((d) => opt(d.id, `${d.name}${d.room ? ` (room ${d.room})` : ""}`, String(d.id) === wanted)));
+  const usable = phantoms.filter((p) => p.active !== false);
+  const phantom = h("select", { id: "run-phantom", required: true }, usable.map((p) => opt(p.id, p.name)));
   const protocol = h("select", { id: "run-protocol", required: true },
     protocols.map((p) => opt(p.name, `${p.name} v${p.version}`, p.name === "daily-quick")));
   const profile = h("select", { id: "run-profile", required: true },
     profiles.map((p) => opt(p.name, `${p.name} v${p.version}`, p.name === "srs")));
+  const duration = h("p", { id: "run-duration", class: "muted", "aria-live": "polite" });
+  const source = h("p", { id: "run-defaults", class: "muted small" });
   const lightsOn = h("input", { type: "radio", name: "lights", value: "on", id: "lights-on", checked: true });
   const lightsOff = h("input", { type: "radio", name: "lights", value: "off", id: "lights-off" });
   const notes = h("textarea", { id: "run-notes", placeholder: "Conditions, anything unusual" });
   const startBtn = h("button", { class: "primary", type: "submit", id: "run-start" }, "Start");
-  const live = h("section", { class: "panel", id: "run-live", hidden: true, "aria-live": "polite" });
   const err = h("div");
+  const pick = (select, value) => {
+    if (value === null || value === undefined) return false;
+    const o = [...select.options].find((x) => x.value === String(value));
+    if (o) select.value = o.value;
+    return Boolean(o);
+  };
+
+  // The server's estimate for this protocol on this phantom, before Start.
+  let asked = 0;
+  const showDuration = async () => {
+    const mine = ++asked;
+    duration.textContent = "Expected duration: …";
+    try {
+      const d = await get(`protocols/${encodeURIComponent(protocol.value)}/duration${qs({ phantom_id: phantom.value })}`);
+      if (mine !== asked) return;
+      duration.textContent = `Expected duration: ${fmtDuration(d.expected_duration_s)} (${d.n_poses} poses; dwell ${fmtDuration(d.dwell_s)}, moves ${fmtDuration(d.move_s)})`;
+      duration.dataset.seconds = String(d.expected_duration_s);
+    } catch (e) {
+      if (mine === asked) duration.replaceChildren(errorBox(e));
+    }
+  };
+
+  // The device's defaults; without one, what its newest session used; else the first.
+  const applyDefaults = async () => {
+    const d = active.find((x) => String(x.id) === device.value);
+    if (!d) return;
+    let last = null;
+    if (!(d.default_phantom_id && d.default_protocol_name && d.default_profile_name)) {
+      try { last = items(await get(`sessions${qs({ device_id: d.id, limit: 1 })}`))[0] ?? null; } catch { last = null; }
+    }
+    const said = [];
+    if (pick(phantom, d.default_phantom_id)) said.push("phantom");
+    else if (!pick(phantom, last?.phantom_id)) phantom.selectedIndex = 0;
+    if (pick(protocol, d.default_protocol_name)) said.push("protocol");
+    else if (!pick(protocol, last?.protocol_name)) pick(protocol, "daily-quick");
+    if (pick(profile, d.default_profile_name)) said.push("profile");
+    else if (!pick(profile, last?.profile_name)) pick(profile, "srs");
+    source.textContent = said.length ? `The device's default ${said.join(", ")}.` : (last ? "As in the device's last session." : "");
+    await showDuration();
+  };
+  device.addEventListener("change", applyDefaults);
+  protocol.addEventListener("change", showDuration);
+  phantom.addEventListener("change", showDuration);
 
   const form = h("form", { class: "panel", onsubmit: async (ev) => {
     ev.preventDefault();
@@ -36,6 +87,8 @@ export async function runPage(q) {
         profile: profile.value,
         conditions: { room_lights: lightsOn.checked ? "on" : "off", notes: notes.value },
       });
+      // Into the address, without a navigation: a reload comes back to this session.
+      window.history.replaceState(null, "", `#/run?session=${s.id}`);
       follow(s, live, () => { startBtn.disabled = false; });
     } catch (e) {
       err.replaceChildren(errorBox(e));
@@ -48,9 +101,27 @@ export async function runPage(q) {
     h("fieldset", {}, h("legend", {}, "Room lights"),
       h("label", { class: "inline", for: "lights-on" }, lightsOn, "On"),
       h("label", { class: "inline", for: "lights-off" }, lightsOff, "Off"))),
+  source, duration,
   h("div", { class: "row" }, h("label", { class: "grow" }, "Notes", notes), startBtn),
   err);
   mount(h("h1", {}, "Run daily QA"), form, live);
+  if (resumed) {
+    pick(phantom, resumed.phantom_id);
+    pick(protocol, resumed.protocol_name);
+    pick(profile, resumed.profile_name);
+    showDuration();
+    if (FINAL.has(resumed.status)) {
+      live.hidden = false;
+      live.replaceChildren(h("h2", {}, `Session ${resumed.id}`),
+        h("p", {}, statusBadge(resumed.status === "completed" ? "ok" : "failed", resumed.status)),
+        h("p", {}, h("a", { href: `#/sessions/${resumed.id}` }, "Open the session")));
+    } else {
+      startBtn.disabled = true;
+      follow(resumed, live, () => { startBtn.disabled = false; });
+    }
+  } else {
+    applyDefaults();
+  }
   device.focus();
 }
 
