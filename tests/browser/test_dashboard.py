@@ -538,8 +538,13 @@ def test_pages_are_keyboard_reachable(dash: Dashboard) -> None:
     page.keyboard.press("Enter")
     assert page.evaluate("document.activeElement.id") == "main"
     assert page.url.endswith("#/")
-    page.keyboard.press("Tab")  # into the content: the room filter
+    page.keyboard.press("Tab")  # into the content: the summary's links, the room filter
+    for _ in range(page.locator("#overview-summary a").count()):
+        assert page.evaluate("document.activeElement.dataset.summary")
+        page.keyboard.press("Tab")
     assert page.evaluate("document.activeElement.id") == "filter-room"
+    for _ in range(page.locator("#overview-summary a").count()):
+        page.keyboard.press("Shift+Tab")
     page.keyboard.press("Shift+Tab")  # back over the header: sign out, then the navigation
     assert page.evaluate("document.activeElement.id") == "sign-out"
     page.keyboard.press("Shift+Tab")
