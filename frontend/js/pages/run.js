@@ -6,9 +6,11 @@ import { FINAL } from "../model.js";
 const opt = (value, text, selected) => h("option", { value, selected: selected || undefined }, text);
 
 export async function runPage(q) {
-  const [devices, phantoms, protocols, profiles] = await Promise.all([
-    get("devices"), get("phantoms"), get("protocols"), get("profiles"),
+  const [devices, phantoms, protocols, profiles, cards] = await Promise.all([
+    get("devices"), get("phantoms"), get("protocols"), get("profiles"), get("overview?days=1"),
   ]).then((xs) => xs.map(items));
+  // Each device's newest completed session: the fallback where a device has no default.
+  const lastOf = new Map(cards.map((c) => [String(c.device.id), c.last_completed]));
   const live = h("section", { class: "panel", id: "run-live", hidden: true, "aria-live": "polite" });
   // ?session=ID: a reload (or the overview's link) reconnects to a session's live progress.
   const sid = q.get("session");
@@ -54,13 +56,11 @@ export async function runPage(q) {
   };
 
   // The device's defaults; without one, what its newest session used; else the first.
-  const applyDefaults = async () => {
+  // Synchronous, so a choice made right after the device's is never overwritten.
+  const applyDefaults = () => {
     const d = active.find((x) => String(x.id) === device.value);
     if (!d) return;
-    let last = null;
-    if (!(d.default_phantom_id && d.default_protocol_name && d.default_profile_name)) {
-      try { last = items(await get(`sessions${qs({ device_id: d.id, limit: 1 })}`))[0] ?? null; } catch { last = null; }
-    }
+    const last = lastOf.get(String(d.id)) ?? null;
     const said = [];
     if (pick(phantom, d.default_phantom_id)) said.push("phantom");
     else if (!pick(phantom, last?.phantom_id)) phantom.selectedIndex = 0;
@@ -69,7 +69,7 @@ export async function runPage(q) {
     if (pick(profile, d.default_profile_name)) said.push("profile");
     else if (!pick(profile, last?.profile_name)) pick(profile, "srs");
     source.textContent = said.length ? `The device's default ${said.join(", ")}.` : (last ? "As in the device's last session." : "");
-    await showDuration();
+    showDuration();
   };
   device.addEventListener("change", applyDefaults);
   protocol.addEventListener("change", showDuration);
