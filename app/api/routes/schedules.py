@@ -20,6 +20,7 @@ from pydantic import BaseModel, Field, StrictBool, StrictInt
 
 from app.api.deps import DbSession, Physicist, Viewer
 from app.api.errors import ApiError
+from app.api.openapi import errors
 from app.api.routes._crud import get_or_404
 from app.api.schemas import Id, Name, Out, Patch, ShortText, Strict, Version
 from app.core.duration import ACCEL_TIME_S, STRUT_SPEED_MM_S, expected_duration
@@ -189,7 +190,8 @@ def due_answer(db: DbSession, request: Request, device_id: int | None = None) ->
     return {"timezone": tz, "today": today, "now": now, "summary": summary, "items": out}
 
 
-@router.get("/due", response_model=DueOut, summary="What QA is due, per device and schedule")
+@router.get("/due", response_model=DueOut, summary="What QA is due, per device and schedule",
+            responses=errors(s404="The device named by device_id does not exist"))  # fmt: skip
 def due(
     request: Request,
     db: DbSession,
