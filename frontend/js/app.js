@@ -6,6 +6,7 @@ import { overviewPage } from "./pages/overview.js";
 import { runPage } from "./pages/run.js";
 import { sessionPage } from "./pages/session.js";
 import { sessionsPage } from "./pages/sessions.js";
+import { schedulesPage } from "./pages/schedules.js";
 import { trendsPage } from "./pages/trends.js";
 import { importPage } from "./pages/import.js";
 import { adminPage } from "./pages/admin.js";
@@ -18,6 +19,7 @@ const ROUTES = [
   [/^\/sessions$/, "sessions", (_, q) => sessionsPage(q)],
   [/^\/sessions\/([^/]+)$/, "sessions", (m) => sessionPage(decodeURIComponent(m[1]))],
   [/^\/devices\/([^/]+)\/trends$/, "overview", (m, q) => trendsPage(decodeURIComponent(m[1]), q)],
+  [/^\/devices\/([^/]+)\/schedules$/, "overview", (m) => schedulesPage(decodeURIComponent(m[1]))],
   [/^\/import$/, "import", (_, q) => importPage(q)],
   [/^\/admin$/, "admin", () => adminPage()],
 ];

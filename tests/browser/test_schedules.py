@@ -193,3 +193,43 @@ def test_an_overdue_schedule_is_on_the_overview(dash: Dashboard, db: Database) -
     )
     assert re.fullmatch(r"\d+ overdue( · \d+ [a-z ]+)* · \d+ unreviewed", line.inner_text())
     dash.shot("overview-overdue")
+
+
+def test_schedules_and_defaults_are_edited_on_the_device_page(dash: Dashboard, setup: dict) -> None:
+    dev = next(d for d in dash.api("devices")["items"] if d["name"] == "Weekly AlignRT")
+    [sch] = dash.api(f"devices/{dev['id']}/schedules")
+    page = dash.page
+    dash.goto("/")
+    page.click(f".card[data-device-id='{dev['id']}'] a.schedules-link")
+    page.wait_for_url(f"**/#/devices/{dev['id']}/schedules")
+    row = page.locator(f"tr[data-schedule-id='{sch['id']}']")
+    expect(row.locator(".status[data-status='overdue']")).to_have_text("◷overdue")
+    # A wider window: the same QA is now due, not overdue.
+    row.locator(".s-window").fill("5")
+    row.locator(".s-save").click()
+    expect(row.locator(".status[data-status='pending']")).to_have_text("○due")
+    assert dash.api(f"schedules/{sch['id']}")["window_days"] == 5
+    assert dash.api(f"due?device_id={dev['id']}")["items"][0]["status"] == "due"
+    # A bad value is refused with the server's words, and nothing is added.
+    new = page.locator("tr[data-schedule-id='new']")
+    new.locator(".s-kind").select_option("interval")
+    new.locator(".s-every").fill("400")
+    new.locator(".s-add").click()
+    expect(new.locator(".error")).to_contain_text("every_n_days")
+    assert len(dash.api(f"devices/{dev['id']}/schedules")) == 1
+    new.locator(".s-every").fill("14")
+    new.locator(".s-add").click()
+    expect(page.locator("#device-schedules tbody tr")).to_have_count(3)
+    kinds = [(s["kind"], s["every_n_days"]) for s in dash.api(f"devices/{dev['id']}/schedules")]
+    assert kinds == [("weekly", None), ("interval", 14)]
+    # The run-form defaults, saved here, are what the run form then proposes.
+    page.select_option("#def-phantom", str(setup["phantom"]["id"]))
+    page.select_option("#def-profile", "conventional")
+    page.click("#def-save")
+    expect(page.locator("#def-saved")).to_be_visible()
+    got = dash.api(f"devices/{dev['id']}")
+    assert (got["default_phantom_id"], got["default_profile_name"]) == (
+        setup["phantom"]["id"], "conventional")  # fmt: skip
+    dash.goto(f"/run?device={dev['id']}")
+    expect(page.locator("#run-profile")).to_have_value("conventional")
+    assert page.locator("#run-phantom").input_value() == str(setup["phantom"]["id"])

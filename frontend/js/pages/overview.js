@@ -90,6 +90,7 @@ function deviceCard(d) {
     h("div", { class: "links" },
       h("a", { href: `#/run?device=${d.id}` }, "Run daily QA"),
       h("a", { href: `#/devices/${d.id}/trends` }, "Trends"),
+      h("a", { href: `#/devices/${d.id}/schedules`, class: "schedules-link" }, "Schedules"),
       h("a", { href: `#/import?device=${d.id}` }, "Import")));
 }
 
