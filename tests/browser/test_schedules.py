@@ -106,6 +106,7 @@ def test_the_run_form_uses_the_device_defaults_and_reconnects_after_a_reload(
         timeout=60_000,
     )
     assert page.locator("#run-start").is_disabled()
+    page.once("dialog", lambda d: d.accept())  # the abort asks for confirmation
     page.click("#run-abort")
     expect(page.locator("#run-live")).to_contain_text("aborted", timeout=60_000)
     assert dash.api(f"sessions/{sid}")["status"] == "aborted"
