@@ -202,13 +202,19 @@ def test_overview_summary_and_running_session(api: Api) -> None:
     _session(api, a, 3.0, verdict="action")  # overdue, last verdict action, unreviewed
     _session(api, b, 0.0, verdict="tolerance")  # done today
     run = _session(api, b, 0.0, status="running", verdict=None)
+    retired = _device(api, "c: retired", active=False)  # overdue and action, but retired
+    _session(api, retired, 9.0, verdict="action")
     body = api.get("/api/v1/overview", "viewer").json()
     assert body["summary"] == {"overdue": 1, "due": 0, "action": 1, "tolerance": 1,
-                               "running": 1, "unreviewed": 2}  # fmt: skip
+                               "running": 1, "unreviewed": 3}  # fmt: skip
+    active_only = api.get("/api/v1/overview?active=true", "viewer").json()["summary"]
+    assert active_only == body["summary"] | {"unreviewed": 2}
     items = {e["device"]["id"]: e for e in body["items"]}
     assert items[a]["due_status"] == "overdue" and items[a]["running"] is None
     assert items[a]["last_completed"]["verdict"] == "action"  # shown although not done today
     assert items[b]["due_status"] == "upcoming" and items[b]["running"]["id"] == run
+    assert items[b]["done_today"] is True and items[a]["done_today"] is False
+    assert items[retired]["due"] == [] and items[retired]["due_status"] is None
 
 
 def test_device_defaults(api: Api) -> None:

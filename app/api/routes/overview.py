@@ -46,7 +46,7 @@ def overview(
     Each item also has ``due`` (its schedules' states, as in ``GET /due``), ``due_status``
     (the worst of them), ``done_today`` (a completed session on the clinic's ``today``) and
     ``running`` (its newest queued, running or analyzing session, or null). ``summary`` counts the
-    devices shown: ``overdue`` and ``due`` (devices with a schedule in that state),
+    active devices shown: ``overdue`` and ``due`` (devices with a schedule in that state),
     ``action`` and ``tolerance`` (by their last completed verdict), ``running``, and
     ``unreviewed`` (sessions of those devices whose current result awaits sign-off)."""
     since = utcnow() - dt.timedelta(days=days)
@@ -60,7 +60,8 @@ def overview(
     spark = repo.worst_of_trends(db, ids, SPARK_METRICS, since)
     tz = str(getattr(request.app.state.settings, "timezone", "UTC"))
     due: dict[int, list[dict[str, Any]]] = {i: [] for i in ids}
-    for item in sched.due_items(db, tz=tz, device_ids=ids, include_inactive=True):
+    # A retired device is not due: its due list stays empty and it counts in no summary.
+    for item in sched.due_items(db, tz=tz, device_ids=ids):
         due[item.device_id].append(item.to_dict())
     running: dict[int, QASession] = {}
     if ids:
@@ -91,12 +92,13 @@ def overview(
         states = {d["status"] for d in due[device_id]}
         return next((k for k in ("overdue", "due", "upcoming") if k in states), None)
 
+    in_use = [d.id for d in devices if d.active]
     summary = {
         "overdue": sum(1 for i in ids if worst(i) == "overdue"),
         "due": sum(1 for i in ids if worst(i) == "due"),
-        "action": sum(1 for i in ids if i in latest_out and latest_out[i].verdict == "action"),
+        "action": sum(1 for i in in_use if i in latest_out and latest_out[i].verdict == "action"),
         "tolerance": sum(
-            1 for i in ids if i in latest_out and latest_out[i].verdict == "tolerance"
+            1 for i in in_use if i in latest_out and latest_out[i].verdict == "tolerance"
         ),
         "running": len(running),
         "unreviewed": unreviewed,
