@@ -280,3 +280,25 @@ def test_sessions_filter_by_status_and_verdict(api: Api) -> None:
     assert r.status_code == 422 and r.json()["code"] == "validation_error"
     with api.db.session() as s:
         assert s.get(QASession, failed).status == "failed"
+
+
+def test_the_clinic_time_zone_is_a_setting(db_url: str) -> None:
+    from zoneinfo import ZoneInfo
+
+    from pydantic import ValidationError
+
+    from app.settings import Settings
+    from tests.api.conftest import api_for
+
+    with pytest.raises(ValidationError, match="unknown time zone 'Mars/Olympus'"):
+        Settings(timezone="Mars/Olympus")
+    # UTC+14: its calendar day is often not UTC's; the answer is on the clinic's day.
+    zone = "Pacific/Kiritimati"
+    for api in api_for(Settings(database_url=db_url, start_worker=False, timezone=zone)):
+        dev = _device(api, "far east")
+        _session(api, dev, 1.0)  # a day ago: due today there, whatever UTC's date
+        due = _due(api)
+        today = dt.datetime.now(ZoneInfo(zone)).date()
+        assert (due["timezone"], dt.date.fromisoformat(due["today"])) == (zone, today)
+        [item] = due["items"]
+        assert item["status"] == "due" and item["due_date"] == today.isoformat()
