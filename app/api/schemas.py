@@ -24,9 +24,34 @@ from pydantic import (
     model_validator,
 )
 
+from app.contracts.result import ResultDocument
 from app.core.text import check_text
+from app.core.vocab import CalibrationMethod, DeviceKind, Reference, VerdictStatus
+from app.storage.vocab import (
+    Attachment,
+    ReviewDecision,
+    ReviewState,
+    Role,
+    SessionSource,
+    SessionStatus,
+    TokenKind,
+)
 
-__all__ = ["check_text"]
+# The vocabularies are re-exported: the routes take them from here with the schemas.
+__all__ = [
+    "Attachment",
+    "CalibrationMethod",
+    "DeviceKind",
+    "Reference",
+    "ReviewDecision",
+    "ReviewState",
+    "Role",
+    "SessionSource",
+    "SessionStatus",
+    "TokenKind",
+    "VerdictStatus",
+    "check_text",
+]
 
 T = TypeVar("T")
 
@@ -107,6 +132,14 @@ ShortText = Annotated[
     AfterValidator(check_text),
     _TEXT_SCHEMA,
 ]
+#: A reason or comment of a few sentences.
+ReasonText = Annotated[
+    str,
+    _at_most(500),
+    StringConstraints(strip_whitespace=True, max_length=500),
+    AfterValidator(check_text),
+    _TEXT_SCHEMA,
+]
 UrlText = Annotated[
     str,
     _at_most(300),
@@ -157,14 +190,8 @@ def _iso_datetime(value: Any) -> Any:
 
 
 Timestamp = Annotated[dt.datetime, BeforeValidator(_iso_datetime), AfterValidator(_representable)]
-Role = Literal["viewer", "operator", "physicist", "admin"]
-DeviceKind = Literal["ir", "surface"]
-Method = Literal["joint", "sequential"]
-Reference = Literal["achieved", "intended"]
-ReviewState = Literal["unreviewed", "approved", "rejected"]
-SessionStatus = Literal[
-    "queued", "running", "analyzing", "completed", "failed", "aborted", "interrupted"
-]
+#: The analysis method, by the name the API has always used.
+Method = CalibrationMethod
 
 
 class Strict(BaseModel):
@@ -213,12 +240,16 @@ class DeviceIn(Strict):
     )
     axis_mapping: FreeObject | None = None
     qa_frequency_days: int | None = Field(default=None, ge=1, le=3660)
+    default_phantom_id: Id | None = Field(default=None, description="the run form's phantom")
+    default_protocol_name: Name | None = Field(default=None, description="the run form's protocol")
+    default_profile_name: Name | None = Field(default=None, description="the run form's profile")
 
 
 class DevicePatch(Patch):
     nullable_fields: ClassVar[frozenset[str]] = frozenset(
-        {"tracker_source", "axis_mapping", "qa_frequency_days"}
-    )
+        {"tracker_source", "axis_mapping", "qa_frequency_days", "default_phantom_id",
+         "default_protocol_name", "default_profile_name"}
+    )  # fmt: skip
     name: Name | None = None
     kind: DeviceKind | None = None
     vendor: ShortText | None = None
@@ -229,12 +260,15 @@ class DevicePatch(Patch):
     tracker_source: UrlText | None = None
     axis_mapping: FreeObject | None = None
     qa_frequency_days: int | None = Field(default=None, ge=1, le=3660)
+    default_phantom_id: Id | None = None
+    default_protocol_name: Name | None = None
+    default_profile_name: Name | None = None
 
 
 class DeviceOut(Out):
     id: int
     name: str
-    kind: str
+    kind: DeviceKind
     vendor: str
     model: str
     serial: str
@@ -244,6 +278,9 @@ class DeviceOut(Out):
     axis_mapping: dict[str, Any] | None
     qa_frequency_days: int | None
     created_at: dt.datetime
+    default_phantom_id: int | None = None
+    default_protocol_name: str | None = None
+    default_profile_name: str | None = None
 
 
 # --------------------------------------------------------------------------- phantoms
@@ -256,7 +293,7 @@ class PhantomIn(Strict):
     geometry: FreeObject | None = None
     active: StrictBool = True
     #: ``agent``: a room agent beside the phantom runs its sessions (``trackqa agent``)
-    attachment: Literal["server", "agent"] = "server"
+    attachment: Attachment = Attachment.SERVER
 
 
 class PhantomPatch(Patch):
@@ -266,7 +303,7 @@ class PhantomPatch(Patch):
     port_url: UrlText | None = None
     geometry: FreeObject | None = None
     active: StrictBool | None = None
-    attachment: Literal["server", "agent"] | None = None
+    attachment: Attachment | None = None
 
 
 class PhantomOut(Out):
@@ -277,7 +314,7 @@ class PhantomOut(Out):
     geometry: dict[str, Any] | None
     active: bool
     created_at: dt.datetime
-    attachment: str = "server"
+    attachment: Attachment = Attachment.SERVER
     agent_seen_at: dt.datetime | None = None
 
 
@@ -302,9 +339,9 @@ class SessionCreate(Strict):
     protocol_version: Version | None = None
     profile: Name = "srs"
     profile_version: Version | None = None
-    method: Method = "joint"
+    method: Method = Method.JOINT
     reference: Reference = Field(
-        default="achieved",
+        default=Reference.ACHIEVED,
         description="measure against the achieved pose (encoder read-back) or the command",
     )
     conditions: FreeObject = Field(
@@ -317,6 +354,8 @@ class ReanalyzeIn(Strict):
     reference: Reference | None = None
     profile: Name | None = None
     profile_version: Version | None = None
+    #: why the session is analysed again; kept in the audit log and the result history
+    reason: ReasonText | None = None
 
 
 class SessionOut(Out):
@@ -333,13 +372,13 @@ class SessionOut(Out):
     finished_at: dt.datetime | None
     conditions: dict[str, Any]
     analysis_options: dict[str, Any]
-    status: str
+    status: SessionStatus
     failure_reason: str | None
     progress: dict[str, Any] | None
-    source: str
+    source: SessionSource
     idempotency_key: str | None = None
     requested_by_name: str | None = None
-    verdict: str | None = None
+    verdict: VerdictStatus | None = None
     result_id: int | None = None
     #: the current result's review state; null while the session has no result
     review: ReviewState | None = None
@@ -356,7 +395,7 @@ ReviewText = Annotated[
 
 
 class ReviewIn(Strict):
-    decision: Literal["approve", "reject"]
+    decision: Literal[ReviewDecision.APPROVE, ReviewDecision.REJECT]
     comment: ReviewText = Field(default="", description="required when rejecting")
     result_id: Id | None = Field(
         default=None, description="the result you reviewed; 409 if it is no longer current"
@@ -374,8 +413,8 @@ class ReviewOut(Out):
     session_id: int
     user_id: int
     user_name: str
-    user_role: str
-    decision: str
+    user_role: Role
+    decision: ReviewDecision
     comment: str
     own_work: bool
     result_sha256: str | None
@@ -388,9 +427,9 @@ class ResultSummaryOut(Out):
     created_at: dt.datetime
     created_by_id: int | None
     software_version: str
-    method: str
-    reference: str
-    verdict_status: str
+    method: CalibrationMethod
+    reference: Reference
+    verdict_status: VerdictStatus
     profile_name: str
     profile_version: int
     is_current: bool
@@ -399,8 +438,29 @@ class ResultSummaryOut(Out):
     content_sha256: str | None = None
 
 
+class ResultHistoryOut(Out):
+    """One analysis of a session, as the result page's history lists it."""
+
+    id: int
+    session_id: int
+    created_at: dt.datetime
+    created_by_id: int | None
+    created_by_name: str | None
+    method: str
+    reference: str
+    profile_name: str
+    profile_version: int
+    verdict_status: str
+    software_version: str
+    #: the current result: the one the result page and ``GET /sessions/{id}/result`` show
+    is_current: bool
+    content_sha256: str | None
+    #: the reason given for a reanalysis (null for the first analysis)
+    reason: str | None
+
+
 class ResultOut(ResultSummaryOut):
-    document: dict[str, Any]
+    document: ResultDocument
     protocol_snapshot: dict[str, Any] | None
     profile_snapshot: dict[str, Any]
 
@@ -425,7 +485,7 @@ class UserPatch(Patch):
 class UserOut(Out):
     id: int
     name: str
-    role: str
+    role: Role
     active: bool
     may_approve_own: bool = False
     created_at: dt.datetime
@@ -441,7 +501,7 @@ class TokenOut(Out):
     id: int
     user_id: int
     prefix: str
-    kind: str
+    kind: TokenKind
     name: str | None
     created_at: dt.datetime
     expires_at: dt.datetime | None
@@ -515,5 +575,5 @@ class PasswordIn(Strict):
 class MeOut(BaseModel):
     id: int
     name: str
-    role: str
+    role: Role
     auth: Literal["bearer", "cookie"]

@@ -15,6 +15,7 @@ from __future__ import annotations
 from typing import Any, TypeVar
 
 from sqlalchemy import func, select
+from sqlalchemy import update as sql_update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
@@ -96,6 +97,19 @@ def update(s: Session, row: M, changes: dict[str, Any], *, user_id: int | None) 
     return row
 
 
+def check_device_defaults(s: Session, values: dict[str, Any]) -> None:
+    """The run-form defaults must name a phantom, protocol and profile that exist
+    (InvalidError, a 422)."""
+    pid = values.get("default_phantom_id")
+    if pid is not None and s.get(Phantom, pid) is None:
+        raise repo.InvalidError(f"default_phantom_id: phantom {pid} does not exist")
+    for key, model, what in (("default_protocol_name", ProtocolVersion, "protocol"),
+                             ("default_profile_name", ProfileVersion, "profile")):  # fmt: skip
+        name = values.get(key)
+        if name is not None and s.scalar(select(model.id).where(model.name == name)) is None:
+            raise repo.InvalidError(f"{key}: unknown {what} {name!r}")
+
+
 def sessions_using(s: Session, row: Device | Phantom) -> int:
     col = QASession.device_id if isinstance(row, Device) else QASession.phantom_id
     return int(s.scalar(select(func.count()).select_from(QASession).where(col == row.id)) or 0)
@@ -111,6 +125,13 @@ def delete(s: Session, row: Device | Phantom, *, user_id: int | None) -> None:
             "must keep it, so deactivate it instead of deleting it"
         )
     ident, name = row.id, row.name
+    if isinstance(row, Phantom):
+        # No foreign key holds a device's default phantom (migration 0007): clear it here.
+        s.execute(
+            sql_update(Device)
+            .where(Device.default_phantom_id == ident)
+            .values(default_phantom_id=None)
+        )
     s.delete(row)
     _flush(s, f"{entity} {name!r}")
     audit(s, f"{entity}.delete", entity, ident, user_id=user_id, detail={"name": name})

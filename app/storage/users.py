@@ -29,8 +29,10 @@ from sqlalchemy.orm import Session
 
 from app.storage import repository as repo
 from app.storage.audit import audit
-from app.storage.models import ROLES, ApiToken, LoginAttempt, User, utcnow
+from app.storage.models import ApiToken, LoginAttempt, User, utcnow
+from app.storage.vocab import Role
 
+ROLES = tuple(str(r) for r in Role)
 MIN_PASSWORD_CHARS = 10
 MAX_PASSWORD_CHARS = 200
 WINDOW = dt.timedelta(minutes=15)

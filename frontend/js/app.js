@@ -13,13 +13,17 @@ const sessionPage = lazy("session", "sessionPage");
 const trendsPage = lazy("trends", "trendsPage");
 const importPage = lazy("import", "importPage");
 const adminPage = lazy("admin", "adminPage");
+const sessionsPage = lazy("sessions", "sessionsPage");
+const schedulesPage = lazy("schedules", "schedulesPage");
 
 // [pattern, nav item, tab title, render, role needed]
 const ROUTES = [
   [/^\/?$/, "overview", "Overview", () => overviewPage()],
   [/^\/run$/, "run", "Run daily QA", (_, q) => runPage(q), "operator"],
-  [/^\/sessions\/([^/]+)$/, "overview", (m) => `Session ${decodeURIComponent(m[1])}`, (m) => sessionPage(decodeURIComponent(m[1]))],
+  [/^\/sessions$/, "sessions", "Sessions", (_, q) => sessionsPage(q)],
+  [/^\/sessions\/([^/]+)$/, "sessions", (m) => `Session ${decodeURIComponent(m[1])}`, (m) => sessionPage(decodeURIComponent(m[1]))],
   [/^\/devices\/([^/]+)\/trends$/, "overview", "Trends", (m, q) => trendsPage(decodeURIComponent(m[1]), q)],
+  [/^\/devices\/([^/]+)\/schedules$/, "overview", "Schedules", (m) => schedulesPage(decodeURIComponent(m[1]))],
   [/^\/import$/, "import", "Import", (_, q) => importPage(q), "operator"],
   [/^\/admin$/, "admin", "Admin", () => adminPage()],
 ];

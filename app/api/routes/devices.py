@@ -54,6 +54,7 @@ def create_device(body: DeviceIn, db: DbSession, user: Physicist) -> Device:
     (``invalid_tracker_source``, ``invalid_axis_mapping``)."""
     check_tracker_source(body.tracker_source)
     check_axis_mapping(body.axis_mapping, body.kind)
+    catalogue.check_device_defaults(db, body.model_dump())
     dev = catalogue.create(db, Device, body.model_dump(), user_id=user.id)
     db.commit()
     return dev
@@ -70,6 +71,7 @@ def get_device(device_id: Id, db: DbSession, _: Viewer) -> Device:
 def update_device(device_id: Id, body: DevicePatch, db: DbSession, user: Physicist) -> Device:
     dev = repo.get(db, Device, device_id)
     changes: dict[str, Any] = body.model_dump(exclude_unset=True)
+    catalogue.check_device_defaults(db, changes)
     if "tracker_source" in changes:
         check_tracker_source(changes["tracker_source"])
     if "axis_mapping" in changes or "kind" in changes:

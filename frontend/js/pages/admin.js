@@ -4,8 +4,9 @@
 import { del, get, items, patch, post, put, qs } from "../api.js";
 import { errorBox, fmtTime, h, loading, mount } from "../ui.js";
 import { state } from "../state.js";
+import { Attachment, DeviceKind, Role } from "../vocab.js";
 
-const ROLES = ["viewer", "operator", "physicist", "admin"];
+const ROLES = [...Role];
 
 export async function adminPage() {
   tokenNote.replaceChildren();
@@ -99,7 +100,7 @@ async function devicesPanel(body, reload) {
         h("span", { class: "actions" }, activeToggle("devices", d, reload), deleteButton("devices", d, reload))])),
     h("p", { class: "muted small" }, "A device that sessions were recorded on cannot be deleted, because its records must keep it: deactivate it instead."),
     ...devices.map((d) => h("details", { class: "edit", "data-device": d.id }, h("summary", {}, `Edit ${d.name}`),
-      smallForm([["name", "Name", "text", d.name], ["kind", "Kind", ["ir", "surface"], d.kind], ["vendor", "Vendor", "text", d.vendor],
+      smallForm([["name", "Name", "text", d.name], ["kind", "Kind", [...DeviceKind], d.kind], ["vendor", "Vendor", "text", d.vendor],
         ["model", "Model", "text", d.model], ["serial", "Serial", "text", d.serial], ["room", "Room", "text", d.room],
         ["tracker_source", "Tracker source", "text", d.tracker_source ?? ""],
         ["qa_frequency_days", "QA every (days)", "number", d.qa_frequency_days ?? 1],
@@ -110,7 +111,7 @@ async function devicesPanel(body, reload) {
         reload();
       }))),
     h("h3", {}, "Add a device"),
-    smallForm([["name", "Name"], ["kind", "Kind", ["ir", "surface"], "ir"], ["vendor", "Vendor"], ["model", "Model"], ["serial", "Serial"],
+    smallForm([["name", "Name"], ["kind", "Kind", [...DeviceKind], "ir"], ["vendor", "Vendor"], ["model", "Model"], ["serial", "Serial"],
       ["room", "Room"], ["tracker_source", "Tracker source", "text", "sim:polaris-like"], ["qa_frequency_days", "QA every (days)", "number", 1],
       ["axis_mapping", "Axis mapping (optional)", "text", ""]],
     "Add device", async (v) => {
@@ -130,11 +131,11 @@ async function phantomsPanel(body, reload) {
       h("span", { class: "actions" }, activeToggle("phantoms", p, reload), deleteButton("phantoms", p, reload))])),
     ...phantoms.map((p) => h("details", { class: "edit", "data-phantom": p.id }, h("summary", {}, `Edit ${p.name}`),
       smallForm([["name", "Name", "text", p.name], ["driver", "Driver", "text", p.driver], ["port_url", "Port URL", "text", p.port_url],
-        ["attachment", "Run by", ["server", "agent"], p.attachment ?? "server"]],
+        ["attachment", "Run by", [...Attachment], p.attachment ?? "server"]],
       "Save", async (v) => { await patch(`phantoms/${p.id}`, v); reload(); }))),
     h("h3", {}, "Add a phantom"),
     smallForm([["name", "Name"], ["driver", "Driver", "text", "hexapod"], ["port_url", "Port URL", "text", "sim://"],
-      ["attachment", "Run by", ["server", "agent"], "server"]],
+      ["attachment", "Run by", [...Attachment], "server"]],
     "Add phantom", async (v) => { await post("phantoms", v); reload(); }, { id: "add-phantom" }));
 }
 
