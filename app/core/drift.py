@@ -21,7 +21,7 @@ radiotherapy quality assurance", Med. Phys. 32 (2005) 2777-2786).
 Defaults are Montgomery's: ``lam = 0.2, L = 3`` (``ewma_width``) and ``k = 0.5, h = 4``
 (in-control average run lengths of several hundred points, a one-sigma shift caught in
 about ten).
-A point's ``drift`` flag is any of the three signals. numpy only.
+A point's ``drift`` flag is any of the three signals. numpy and scipy only.
 """
 
 from __future__ import annotations
@@ -30,6 +30,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.signal import lfilter
 
 #: d2 for moving ranges of two consecutive points (Montgomery, Appendix VI)
 D2_MR2 = 1.128
@@ -117,25 +118,41 @@ def estimate_baseline(values: Sequence[float] | np.ndarray) -> Baseline:
 
 
 def ewma(x: np.ndarray, start: float, lam: float) -> np.ndarray:
-    """The EWMA statistic ``z_i`` with ``z_0 = start``."""
-    z = np.empty_like(x, dtype=float)
-    prev = start
-    for i, v in enumerate(x):
-        prev = lam * v + (1.0 - lam) * prev
-        z[i] = prev
+    """The EWMA statistic ``z_i`` with ``z_0 = start``.
+
+    The recursion is a first-order linear filter, ``b = [lam], a = [1, -(1 - lam)]``:
+    ``lfilter`` evaluates ``lam x_i + (1 - lam) z_{i-1}`` with the same two products and
+    one sum per point, so it gives the loop's numbers bit for bit, without the loop.
+    """
+    x = np.asarray(x, dtype=float)
+    if x.size == 0:
+        return np.empty(0)
+    z, _ = lfilter([lam], [1.0, -(1.0 - lam)], x, zi=[(1.0 - lam) * start])
     return z
 
 
 def cusum(x: np.ndarray, target: float, k_abs: float) -> tuple[np.ndarray, np.ndarray]:
-    """Tabular CUSUM ``(C+, C-)`` around ``target`` with slack ``k_abs`` (in x's units)."""
-    pos = np.empty_like(x, dtype=float)
-    neg = np.empty_like(x, dtype=float)
+    """Tabular CUSUM ``(C+, C-)`` around ``target`` with slack ``k_abs`` (in x's units).
+
+    The clamp at zero makes it non-linear, so it stays a loop, over Python floats (numpy
+    scalars are several times slower per operation); a cumulative-sum rewrite would round
+    differently.
+    """
+    hi = target + k_abs
+    lo = target - k_abs
+    pos: list[float] = []
+    neg: list[float] = []
     cp = cn = 0.0
-    for i, v in enumerate(x):
-        cp = max(0.0, v - (target + k_abs) + cp)
-        cn = max(0.0, (target - k_abs) - v + cn)
-        pos[i], neg[i] = cp, cn
-    return pos, neg
+    for v in np.asarray(x, dtype=float).tolist():
+        cp = v - hi + cp
+        if cp <= 0.0:  # as max(0.0, cp): a -0.0 becomes 0.0
+            cp = 0.0
+        cn = lo - v + cn
+        if cn <= 0.0:
+            cn = 0.0
+        pos.append(cp)
+        neg.append(cn)
+    return np.array(pos, dtype=float), np.array(neg, dtype=float)
 
 
 def detect_drift(

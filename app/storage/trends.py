@@ -14,15 +14,17 @@ hospital system asking with the same parameters sees the same flags as the chart
 from __future__ import annotations
 
 import datetime as dt
+import re
 from collections.abc import Iterator, Sequence
 from typing import Any
 
-from sqlalchemy import select, true
+from sqlalchemy import Select, Text, cast, select, true
 from sqlalchemy.orm import Session
 
 from app.core.drift import DriftSettings, detect_drift, estimate_baseline
 from app.storage import repository as repo
-from app.storage.models import AnalysisResult, QASession, ResultPose
+from app.storage.db import safe_json_loads
+from app.storage.models import SIX_AXES, AnalysisResult, Device, QASession, ResultPose
 
 #: Pawlicki et al. (2005) build their limits on 20 or more in-control sessions.
 DEFAULT_BASELINE_N = 20
@@ -51,9 +53,15 @@ def drift_trend(
     baseline_sessions: Sequence[int] | None = None,
     settings: DriftSettings | None = None,
 ) -> dict[str, Any]:
-    """The trend answer: ``repository.trends`` points plus ``status``, ``drift``,
-    ``in_baseline``, ``ewma``, ``cusum_pos`` and ``cusum_neg`` per point, and the top-level
-    ``baseline``, ``control_limits`` and ``drift_settings``."""
+    """The trend answer: the points of ``repository.trends`` plus ``status``, ``drift``,
+    ``drift_rules``, ``in_baseline``, ``ewma``, ``cusum_pos`` and ``cusum_neg`` per point,
+    and the top-level ``baseline``, ``control_limits`` and ``drift_settings``.
+
+    The shown points are read by the same query as ``repository.trends`` but built as the
+    answer's dicts directly, and the charts' results are written into them from plain
+    lists: a ten-year trend is thousands of points, and per-point objects and numpy
+    scalars were most of its time.
+    """
     if baseline_sessions:
         if len(baseline_sessions) > MAX_BASELINE_SESSIONS:
             raise repo.InvalidError(f"at most {MAX_BASELINE_SESSIONS} baseline sessions")
@@ -63,9 +71,8 @@ def drift_trend(
     if not 2 <= n_wanted <= MAX_BASELINE_SESSIONS:
         raise repo.InvalidError(f"baseline_n must be 2 to {MAX_BASELINE_SESSIONS}")
     st = settings or DriftSettings()
-    trend = repo.trends(s, device_id, metric, since=since, until=until)  # checks the metric
-    answer = trend.to_dict()
-    shown: list[dict[str, Any]] = answer["points"]
+    m, unit = _checked_metric(s, device_id, metric)
+    shown = _shown_points(s, device_id, metric, m, unit, since, until)
     # The charts need every earlier value too, but only the value: one light query.
     prior = [] if since is None else _values_before(s, device_id, metric, since)
     n_prior = len(prior)
@@ -86,7 +93,7 @@ def drift_trend(
     else:
         base_idx = valued[:n_wanted]
         kind = "first_n"
-    ends = _times(s, trend, [ids[i] for i in base_idx[:1] + base_idx[-1:]])
+    ends = _times(s, shown, n_prior, [i for i in base_idx[:1] + base_idx[-1:]], ids)
 
     baseline: dict[str, Any] = {
         "kind": kind,
@@ -101,11 +108,6 @@ def drift_trend(
         "complete": len(base_idx) >= (2 if baseline_sessions else n_wanted),
     }
     control_limits: dict[str, float] | None = None
-    for p in shown:
-        p["status"] = metric_status(p["value"], p["tolerance"], p["action"])
-        p.update(
-            drift=None, drift_rules=[], in_baseline=False, ewma=None, cusum_pos=None, cusum_neg=None
-        )
     if baseline["complete"]:
         b = estimate_baseline([values[i] for i in base_idx])
         baseline.update(mean=b.mean, sigma=b.sigma)
@@ -118,36 +120,156 @@ def drift_trend(
         for i in base_idx:
             if i >= n_prior:
                 shown[i - n_prior]["drift"] = False
-        rules = (("shewhart", result.shewhart), ("ewma", result.ewma_signal),
-                 ("cusum", result.cusum_signal))  # fmt: skip
         first_shown = next((j for j, i in enumerate(watched) if i >= n_prior), len(watched))
-        for j in range(first_shown, len(watched)):
-            shown[watched[j] - n_prior].update(
-                drift=bool(result.drift[j]),
-                ewma=float(result.ewma[j]),
-                cusum_pos=float(result.cusum_pos[j]),
-                cusum_neg=float(result.cusum_neg[j]),
-                drift_rules=[name for name, hit in rules if hit[j]],
-            )
+        cut = slice(first_shown, None)
+        for i, drift, z, cp, cn, she, ew, cu in zip(
+            watched[cut],
+            result.drift[cut].tolist(),
+            result.ewma[cut].tolist(),
+            result.cusum_pos[cut].tolist(),
+            result.cusum_neg[cut].tolist(),
+            result.shewhart[cut].tolist(),
+            result.ewma_signal[cut].tolist(),
+            result.cusum_signal[cut].tolist(),
+            strict=True,
+        ):
+            p = shown[i - n_prior]
+            p["drift"] = drift
+            p["ewma"] = z
+            p["cusum_pos"] = cp
+            p["cusum_neg"] = cn
+            if drift:
+                p["drift_rules"] = [
+                    name for name, hit in (("shewhart", she), ("ewma", ew), ("cusum", cu)) if hit
+                ]
     for i in base_idx:
         if i >= n_prior:
             shown[i - n_prior]["in_baseline"] = True
 
-    flagged = [p for p in answer["points"] if p["drift"]]
-    answer.update(
-        baseline=baseline,
-        control_limits=control_limits,
-        drift_settings={
+    newest = shown[-1] if shown else None
+    flagged = next((p["session_id"] for p in shown if p["drift"]), None)
+    return {
+        "device_id": device_id,
+        "metric": metric,
+        "unit": unit,
+        "tolerance": newest["tolerance"] if newest else None,
+        "action": newest["action"] if newest else None,
+        "profile": newest["profile"] if newest else None,
+        "points": shown,
+        "baseline": baseline,
+        "control_limits": control_limits,
+        "drift_settings": {
             "ewma_lambda": st.ewma_lambda,
             "ewma_width": st.ewma_width,
             "cusum_k": st.cusum_k,
             "cusum_h": st.cusum_h,
             "shewhart_width": st.shewhart_width,
         },
-        first_drift_session_id=flagged[0]["session_id"] if flagged else None,
-        n_drift=len(flagged),
+        "first_drift_session_id": flagged,
+        "n_drift": sum(1 for p in shown if p["drift"]),
+    }
+
+
+def _checked_metric(s: Session, device_id: int, metric: str) -> tuple[re.Match[str], str | None]:
+    """The metric's parts and unit, refused and 404'd exactly as ``repository.trends`` does."""
+    m = repo._METRIC_RE.match(metric or "")
+    axis = (m.group("axis") or m.group("taxis") or m.group("paxis")) if m else None
+    if m is None or (axis is not None and axis not in SIX_AXES):
+        raise repo.InvalidError(
+            f"unknown metric {metric!r}; use e.g. max_rmse.si_mm, table_i.lr5.si_mm, "
+            "pose.E-iso-none.rmse.yaw_deg or calibration.lever_arm_mm "
+            f"(axes: {', '.join(SIX_AXES)})"
+        )
+    repo.get(s, Device, device_id)
+    return m, repo._unit(metric)
+
+
+def _with_value(m: re.Match[str], metric: str, cols: list[Any]) -> Select[Any]:
+    """``select(*cols, value)`` joined to the current results, the value extracted by the
+    database as in ``repository.trends`` (a pose column, or JSON_EXTRACT / ->>)."""
+    pose_id = m.group("pose")
+    if pose_id is not None:
+        col = getattr(ResultPose, f"{m.group('what')}_{m.group('paxis')}")
+        q = select(*cols, col).join(AnalysisResult, AnalysisResult.session_id == QASession.id)
+        return q.join(
+            ResultPose,
+            (ResultPose.result_id == AnalysisResult.id) & (ResultPose.pose_id == pose_id),
+        )
+    return select(*cols, AnalysisResult.summary[metric].as_float()).join(
+        AnalysisResult, AnalysisResult.session_id == QASession.id
     )
-    return answer
+
+
+def _shown_points(
+    s: Session,
+    device_id: int,
+    metric: str,
+    m: re.Match[str],
+    unit: str | None,
+    since: dt.datetime | None,
+    until: dt.datetime | None,
+) -> list[dict[str, Any]]:
+    """The points of ``repository.trends(...).to_dict()`` with the drift fields unset."""
+    q = _with_value(
+        m,
+        metric,
+        [
+            QASession.id,
+            AnalysisResult.id,
+            QASession.created_at,
+            AnalysisResult.verdict_status,
+            # As text: a history repeats a few conditions, each decoded once below.
+            cast(QASession.conditions, Text),
+            AnalysisResult.profile_name,
+            AnalysisResult.profile_version,
+        ],
+    ).where(QASession.device_id == device_id, AnalysisResult.is_current == true())
+    if since is not None:
+        q = q.where(QASession.created_at >= since)
+    if until is not None:
+        q = q.where(QASession.created_at < until)
+    rows = s.execute(q.order_by(QASession.created_at, QASession.id, AnalysisResult.id)).all()
+
+    levels: dict[tuple[str, int], tuple[float | None, float | None]] = {}
+    for name, version in {(r[5], r[6]) for r in rows}:
+        snap = s.scalar(
+            select(AnalysisResult.profile_snapshot)
+            .where(AnalysisResult.profile_name == name, AnalysisResult.profile_version == version)
+            .limit(1)
+        )
+        levels[(name, version)] = repo._levels(snap or {}, unit)
+    decoded: dict[str | None, dict[str, Any]] = {}
+    points: list[dict[str, Any]] = []
+    append = points.append
+    for sid, rid, at, verdict, conditions_text, pname, pversion, value in rows:
+        tol, act = levels[(pname, pversion)]
+        conditions = decoded.get(conditions_text)
+        if conditions is None:
+            conditions = decoded[conditions_text] = safe_json_loads(conditions_text or "{}") or {}
+        if value is not None:
+            value = float(value)
+        append(
+            {
+                "session_id": sid,
+                "result_id": rid,
+                "at": at.isoformat(),
+                "value": value,
+                "verdict": verdict,
+                "conditions": conditions,
+                "profile": pname,
+                "profile_version": pversion,
+                "tolerance": tol,
+                "action": act,
+                "status": metric_status(value, tol, act),
+                "drift": None,
+                "drift_rules": [],
+                "in_baseline": False,
+                "ewma": None,
+                "cusum_pos": None,
+                "cusum_neg": None,
+            }
+        )
+    return points
 
 
 def _values_before(
@@ -156,41 +278,31 @@ def _values_before(
     """``(session_id, value)`` of the device's current results before ``before``, in
     trend order, read with the same SQL extraction as :func:`repository.trends`."""
     m = repo._METRIC_RE.match(metric)
-    assert m is not None  # repository.trends checked it
-    pose_id = m.group("pose")
-    if pose_id is not None:
-        col = getattr(ResultPose, f"{m.group('what')}_{m.group('paxis')}")
-        q = select(QASession.id, col).join(
-            AnalysisResult, AnalysisResult.session_id == QASession.id
-        )
-        q = q.join(
-            ResultPose,
-            (ResultPose.result_id == AnalysisResult.id) & (ResultPose.pose_id == pose_id),
-        )
-    else:
-        q = select(QASession.id, AnalysisResult.summary[metric].as_float()).join(
-            AnalysisResult, AnalysisResult.session_id == QASession.id
-        )
-    q = q.where(
+    assert m is not None  # _checked_metric checked it
+    q = _with_value(m, metric, [QASession.id]).where(
         QASession.device_id == device_id,
         AnalysisResult.is_current == true(),
         QASession.created_at < before,
-    ).order_by(QASession.created_at, QASession.id, AnalysisResult.id)
+    )
+    q = q.order_by(QASession.created_at, QASession.id, AnalysisResult.id)
     # Ids and values only: decoding thousands of timestamps and building a dict per row
     # was most of the cost; the baseline's first and last times are read by _times.
     return [(sid, None if v is None else float(v)) for sid, v in s.execute(q)]
 
 
-def _times(s: Session, trend: repo.Trend, session_ids: list[int]) -> list[str]:
-    """ISO times of a few sessions (the baseline's first and last), shown or earlier."""
-    shown = {p.session_id: p.at.isoformat() for p in trend.points}
-    missing = [sid for sid in session_ids if sid not in shown]
+def _times(
+    s: Session, shown: list[dict[str, Any]], n_prior: int, idx: list[int], ids: list[int]
+) -> list[str]:
+    """ISO times of the points at ``idx`` (the baseline's first and last), shown or
+    earlier (these are read by id)."""
+    missing = [ids[i] for i in idx if i < n_prior]
+    earlier: dict[int, str] = {}
     if missing:
         rows = s.execute(
             select(QASession.id, QASession.created_at).where(QASession.id.in_(missing))
         ).all()
-        shown.update({sid: t.isoformat() for sid, t in rows})
-    return [shown[sid] for sid in session_ids]
+        earlier = {sid: t.isoformat() for sid, t in rows}
+    return [earlier[ids[i]] if i < n_prior else shown[i - n_prior]["at"] for i in idx]
 
 
 def trend_csv_rows(answer: dict[str, Any]) -> Iterator[list[str]]:
@@ -251,8 +363,6 @@ def trend_csv_rows(answer: dict[str, Any]) -> Iterator[list[str]]:
 def trend_metrics(s: Session, device_id: int) -> dict[str, Any]:
     """The metric names a device's newest current result offers: its summary names, and
     the evaluation pose ids for ``pose.<id>.rmse.<axis>`` / ``pose.<id>.error.<axis>``."""
-    from app.storage.models import Device
-
     repo.get(s, Device, device_id)
     row = s.execute(
         select(AnalysisResult.id, AnalysisResult.summary)

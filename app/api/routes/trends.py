@@ -14,8 +14,9 @@ from collections.abc import Iterator
 from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Query
-from fastapi.responses import JSONResponse, StreamingResponse
+from fastapi.responses import Response, StreamingResponse
 from pydantic import BaseModel, Field
+from pydantic_core import to_json
 
 from app.api.deps import DbSession, Viewer
 from app.api.openapi import errors
@@ -176,8 +177,11 @@ def device_trend(
     top level repeats the newest point's levels and gives the ``baseline`` and
     ``control_limits`` (docs/method.md, "Trends and drift")."""
     # Already plain JSON types: skip FastAPI's per-value re-encoding of every point (the
-    # response model documents the answer; tests validate answers against it).
-    return JSONResponse(_answer(db, device_id, metric, from_, to, baseline_n, baseline_sessions))
+    # response model documents the answer; tests validate answers against it), and write
+    # it with pydantic-core's serialiser, several times faster than json.dumps on a
+    # ten-year trend's thousands of points.
+    answer = _answer(db, device_id, metric, from_, to, baseline_n, baseline_sessions)
+    return Response(to_json(answer), media_type="application/json")
 
 
 def _csv_stream(answer: dict[str, Any]) -> Iterator[bytes]:
