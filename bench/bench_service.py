@@ -8,8 +8,9 @@
 * Import throughput in frames/s: a ``paper-2016`` recording through
   ``POST /devices/{id}/imports`` (CSV parse, storage, analysis), and through
   ``import_session`` directly.
-* The drift charts of a year-long trend (``app.storage.trends``) against the plain trend
-  (``repository.trends``) on the same ten-year history, as a ratio.
+* The drift charts of a year-long and of the ten-year trend (``app.storage.trends``)
+  against the plain year-long trend (``repository.trends``) on the same history, as
+  ratios; the ten-year trend's HTTP latency beside the year-long one's.
 * The demo backfill of ``trackqa serve --demo`` (3 devices × about 60 days), on SQLite.
 
 ``TRACKQA_BENCH_DATABASE_URL`` points it at another (empty) database, e.g. PostgreSQL;
@@ -220,6 +221,8 @@ def run() -> dict[str, Any]:
             for name, fn in (
                 ("plain", lambda: repo.trends(s, dev, "max_rmse.si_mm", since=since).to_dict()),
                 ("drift", lambda: drift_trend(s, dev, "max_rmse.si_mm", since=since)),
+                # The whole history shown: 3,650 points with their flags.
+                ("drift_10y", lambda: drift_trend(s, dev, "max_rmse.si_mm")),
             ):
                 fn()
                 t0 = time.perf_counter()
@@ -230,6 +233,8 @@ def run() -> dict[str, Any]:
             "plain_ms": 1000 * timed["plain"],
             "drift_ms": 1000 * timed["drift"],
             "ratio": timed["drift"] / timed["plain"],
+            "drift_10y_ms": 1000 * timed["drift_10y"],
+            "ratio_10y": timed["drift_10y"] / timed["plain"],
         }
         db.dispose()
 
@@ -247,10 +252,14 @@ def run() -> dict[str, Any]:
             n_points = len(r.json()["points"])
             if not 360 <= n_points <= 366:
                 raise RuntimeError(f"a year-long trend has {n_points} points")
+            n_all = len(client.get(trend_url.split("&from=")[0], headers=headers).json()["points"])
+            if n_all != N_YEARS * 365:
+                raise RuntimeError(f"a ten-year trend has {n_all} points")
             cases = {
                 "device list": "/api/v1/devices",
                 "session result (paper-2016)": f"/api/v1/sessions/{outcome.session_id}/result",
                 f"year-long trend ({n_points} points)": trend_url,
+                f"ten-year trend ({n_all} points)": trend_url.split("&from=")[0],
             }
             for name, path in cases.items():
                 _time(client, path, headers, 5)  # warm-up
@@ -306,6 +315,8 @@ def run() -> dict[str, Any]:
     v = out["drift_trend"]
     print(f"  year-long trend with drift flags         {v['ratio']:.1f} x the plain trend "
           f"({v['drift_ms']:.1f} ms against {v['plain_ms']:.1f} ms)")  # fmt: skip
+    print(f"  ten-year trend with drift flags          {v['ratio_10y']:.1f} x the plain "
+          f"year-long trend ({v['drift_10y_ms']:.1f} ms)")  # fmt: skip
     v = out["demo_backfill"]
     print(f"  demo backfill (serve --demo)             {v['sessions']} sessions in {v['s']:.1f} s")
     return out
