@@ -20,12 +20,13 @@ from sqlalchemy import func, select
 from app.core.analysis import TrackingQA
 from app.core.protocols import get_protocol
 from app.core.simulator import TRACKER_PRESETS, simulate_session
+from app.core.vocab import AXES
 from app.jobs.worker import PhantomBusyError, SessionWorker, import_session
 from app.storage import leases
 from app.storage import repository as repo
 from app.storage.audit import document_sha256
 from app.storage.db import Database
-from app.storage.models import SIX_AXES, AuditEvent, Device, Phantom, PoseBlock, QASession, utcnow
+from app.storage.models import AuditEvent, Device, Phantom, PoseBlock, QASession, utcnow
 from tests.db_factories import add_device, add_phantom
 from tests.storage.test_rawcodec import assert_bit_exact
 
@@ -342,7 +343,7 @@ def test_import_analyses_like_the_cli_and_is_idempotent(db: Database) -> None:
         conditions={"room_lights": "on"}, source_format="csv",
     )  # fmt: skip
     assert first.created and first.status == "completed" and first.result_id is not None
-    expected = TrackingQA(sim.poses, sim.frames, profile="srs", method="joint").results().to_dict()
+    expected = TrackingQA(sim.poses, sim.frames).analyze(profile="srs", method="joint").to_dict()
     expected["content_sha256"] = document_sha256(expected)
     with db.session() as s:
         res = repo.current_result(s, first.session_id)
@@ -450,6 +451,6 @@ def test_full_paper_protocol_through_the_worker(db: Database, worker: SessionWor
     # Table I, and passes SRS
     assert res.document["reference"] == "achieved"
     assert res.verdict_status == "ok"
-    got = [res.document["evaluation"]["max_rmse"][a] for a in SIX_AXES]
-    for axis, value, ref in zip(SIX_AXES, got, TABLE_I_POLARIS, strict=True):
+    got = [res.document["evaluation"]["max_rmse"][a] for a in AXES]
+    for axis, value, ref in zip(AXES, got, TABLE_I_POLARIS, strict=True):
         assert 0.5 * ref < value < 1.7 * ref, (axis, value, ref)

@@ -38,6 +38,7 @@ from app.api.schemas import FreeObject, Id, Method, SessionOut, Version, check_t
 from app.importers.push import json_nesting_depth
 from app.storage import repository as repo
 from app.storage.models import Device, QASession
+from app.storage.vocab import SessionStatus
 
 router = APIRouter(tags=["imports"])
 FORMATS = ("trackqa", "plus", "alignrt", "csv")
@@ -200,7 +201,7 @@ async def import_session(
     columns: Annotated[str | None, Form()] = None,
     profile: Annotated[str, Form()] = "srs",
     profile_version: Annotated[Version | None, Form()] = None,
-    method: Annotated[Method, Form()] = "joint",
+    method: Annotated[Method, Form()] = Method.JOINT,
     protocol: Annotated[str | None, Form()] = None,
     conditions: Annotated[str | None, Form()] = None,
     time_offset_s: Annotated[
@@ -331,7 +332,7 @@ def _import(
         if not outcome.created:  # a concurrent retry with the same key stored it first
             return _replay(db, sess, fingerprint)
         body = session_out(db, [sess])[0]
-    if outcome.status != "completed":
+    if outcome.status != SessionStatus.COMPLETED:
         return error_response(
             422,
             f"session {outcome.session_id} stored, but its analysis failed: "
