@@ -22,9 +22,10 @@ from sqlalchemy import Select, Text, cast, select, true
 from sqlalchemy.orm import Session
 
 from app.core.drift import DriftSettings, detect_drift, estimate_baseline
+from app.core.vocab import AXES
 from app.storage import repository as repo
 from app.storage.db import safe_json_loads
-from app.storage.models import SIX_AXES, AnalysisResult, Device, QASession, ResultPose
+from app.storage.models import AnalysisResult, Device, QASession, ResultPose
 
 #: Pawlicki et al. (2005) build their limits on 20 or more in-control sessions.
 DEFAULT_BASELINE_N = 20
@@ -174,11 +175,11 @@ def _checked_metric(s: Session, device_id: int, metric: str) -> tuple[re.Match[s
     """The metric's parts and unit, refused and 404'd exactly as ``repository.trends`` does."""
     m = repo._METRIC_RE.match(metric or "")
     axis = (m.group("axis") or m.group("taxis") or m.group("paxis")) if m else None
-    if m is None or (axis is not None and axis not in SIX_AXES):
+    if m is None or (axis is not None and axis not in AXES):
         raise repo.InvalidError(
             f"unknown metric {metric!r}; use e.g. max_rmse.si_mm, table_i.lr5.si_mm, "
             "pose.E-iso-none.rmse.yaw_deg or calibration.lever_arm_mm "
-            f"(axes: {', '.join(SIX_AXES)})"
+            f"(axes: {', '.join(AXES)})"
         )
     repo.get(s, Device, device_id)
     return m, repo._unit(metric)
