@@ -44,6 +44,11 @@ class ImportFormatError(ValueError):
         where = file if row is None else f"{file}:{row}"
         super().__init__(f"{where}: {self.msg}")
 
+    @property
+    def message(self) -> str:
+        """The problem without its place (``msg``)."""
+        return self.msg
+
 
 @dataclass(frozen=True)
 class ImportResult:
@@ -155,13 +160,13 @@ def import_frames(
     # the project's own format
     if mapping is not None:
         raise ImportFormatError(label, None, "an axis mapping does not apply to trackqa frames")
-    from app.importers.csvfiles import CsvFormatError, parse_frames_csv
+    from app.importers.csvfiles import load_frames_csv
 
-    decode_text(raw, label)  # empty and binary input get this module's messages
     try:
-        frames = parse_frames_csv(raw, name=label)
-    except CsvFormatError as exc:
-        raise ImportFormatError(exc.file, exc.row, exc.message) from exc
+        frames = load_frames_csv(raw, name=label)
+    except ImportFormatError:
+        decode_text(raw, label)  # empty and binary input get this module's messages
+        raise
     return ImportResult(frames=frames, n_invalid=int((~frames.valid).sum()))
 
 

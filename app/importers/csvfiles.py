@@ -10,10 +10,15 @@
 
     t_s,x_mm,y_mm,z_mm,qw,qx,qy,qz,valid[,host_time_s,device_frame]
 
-Rows are numbered as lines of the file (the header is row 1). Every problem is a
-:class:`CsvFormatError` whose ``str`` is one line, ``FILE:ROW: problem``. The frame
-reader parses with numpy in one pass (a million frames in about a second) and only falls
-back to a line-by-line scan to say precisely what is wrong with a file that failed.
+Rows are numbered as lines of the file (the header is row 1). Every problem is an
+:class:`~app.importers.ImportFormatError` (also called ``CsvFormatError`` here) whose
+``str`` is one line, ``FILE:ROW: problem``.
+
+There is one frame reader, :func:`load_frames_csv`, for a path, text, bytes or a binary
+file. It parses with Apache Arrow's multithreaded CSV reader (``pyarrow.csv``) straight
+into float64 columns, checks every rule vectorised in one pass, and only when either step
+finds a problem re-scans the input with the exact line-by-line reader, which names the
+row and the problem (or, for input Arrow is stricter about, such as ``1_000``, reads it).
 """
 
 from __future__ import annotations
@@ -31,6 +36,7 @@ from numpy.typing import NDArray
 
 from app.core.data import PHASES, FrameSet, PoseTable
 from app.core.transforms import AXES
+from app.importers import MAX_MESSAGE_CHARS, ImportFormatError
 
 #: A pose id is stored in a 100-character column.
 MAX_POSE_ID_CHARS = 100
@@ -44,22 +50,8 @@ QUAT_NORM_TOLERANCE = 1e-3
 PathOrText = str | bytes | os.PathLike[str]
 
 
-class CsvFormatError(ValueError):
-    """A problem in a session file, located by file name and row (line) number."""
-
-    def __init__(self, file: str, row: int | None, message: str) -> None:
-        self.file = file
-        self.row = row
-        self.message = message
-        super().__init__(str(self))
-
-    def __str__(self) -> str:
-        where = f"{self.file}:{self.row}" if self.row is not None else self.file
-        return f"{where}: {bounded(self.message)}"
-
-
-#: An error message quotes at most this much of the input.
-MAX_MESSAGE_CHARS = 240
+#: One error class for every importer: ``FILE:ROW: problem`` (kept under its old name too).
+CsvFormatError = ImportFormatError
 
 
 def bounded(text: str, limit: int = MAX_MESSAGE_CHARS) -> str:
@@ -302,27 +294,117 @@ def write_poses_csv(path: str | os.PathLike[str], poses: PoseTable) -> None:
 
 def parse_frames_csv(text: str | bytes, name: str = "frames.csv") -> FrameSet:
     """Parse ``frames.csv`` text into a :class:`FrameSet`, checking every rule."""
+    return load_frames_csv(text.encode("utf-8") if isinstance(text, str) else text, name)
+
+
+def _parse_frames_exact(text: str | bytes, name: str = "frames.csv") -> FrameSet:
+    """The exact reader: every rule, and the row and problem of the first one broken."""
     text = _decode(text, name) if isinstance(text, bytes) else _normalise(text, name)
     cols = _header(text, name, FRAME_COLUMNS, FRAME_OPTIONAL_COLUMNS)
     body_start = text.find("\n")
     body = "" if body_start < 0 else text[body_start + 1 :]
     if not body.strip():
         raise CsvFormatError(name, 2, "no frames (the file has only a header)")
-    body_core = body.rstrip("\n")
-    data: NDArray[np.float64] | None = None
-    # Fast path: a clean file (no blank lines inside, no empty fields) in one numpy call.
-    if "\n\n" not in body_core and ",," not in body_core and not body_core.startswith(","):
+    data, rows = _parse_body(body, name, len(cols), 2, True)
+    return _frames_from_columns(_by_column(data, cols), rows, name)
+
+
+FrameSource = bytes | os.PathLike[str] | BinaryIO
+
+
+def load_frames_csv(source: FrameSource, name: str = "frames.csv") -> FrameSet:
+    """``frames.csv`` from bytes, a path or a binary file, checking every rule.
+
+    Arrow parses and the rules are checked vectorised; a problem anywhere sends the input
+    to the exact reader, which raises ``FILE:ROW: problem`` for the first rule broken.
+    """
+    if isinstance(source, bytes | bytearray | memoryview):
+        raw = bytes(source)
+        head = raw[: raw.find(b"\n") + 1] if b"\n" in raw else raw
+        fast = _fast_frames(raw, head, name)
+        return fast if fast is not None else _parse_frames_exact(raw, name)
+    if isinstance(source, os.PathLike):
         try:
-            data = np.loadtxt(
-                io.StringIO(body_core), delimiter=",", dtype=np.float64, ndmin=2, comments=None
-            )
-        except ValueError:
-            data = None
-    if data is None or data.shape[1] != len(cols):
-        data, rows = _scan_frames(body, name, len(cols))
-    else:
-        rows = np.arange(2, 2 + len(data))
-    return _frames_from_array(data, rows, cols, name)
+            f = open(source, "rb")  # noqa: SIM115 (closed below)
+        except FileNotFoundError:
+            raise CsvFormatError(name, None, "file not found") from None
+        except IsADirectoryError:
+            raise CsvFormatError(name, None, "is a directory, not a file") from None
+        except OSError as exc:
+            raise CsvFormatError(name, None, f"cannot read: {exc.strerror or exc}") from None
+        with f:
+            return load_frames_csv(f, name)
+    start = source.tell()
+    head = source.readline(MAX_HEADER_BYTES)
+    source.seek(start)
+    fast = _fast_frames(source, head, name)
+    if fast is not None:
+        return fast
+    source.seek(start)
+    return _parse_frames_stream_exact(source, name)
+
+
+class _RescanError(Exception):
+    """The fast path found a problem; the exact reader will say which and where."""
+
+
+def _fast_frames(source: bytes | BinaryIO, head: bytes, name: str) -> FrameSet | None:
+    """Frames parsed by Arrow and checked, or None when anything needs the exact reader."""
+    head = head.removeprefix(b"\xef\xbb\xbf")
+    if b"\r" in head:
+        head = head[: head.index(b"\r")]
+    try:
+        cols = _header(_decode(head, name), name, FRAME_COLUMNS, FRAME_OPTIONAL_COLUMNS)
+    except CsvFormatError:
+        return None
+    columns = _arrow_columns(source, cols)
+    if columns is None:
+        return None
+    try:
+        return _frames_from_columns(columns, None, name)
+    except _RescanError:
+        return None
+
+
+def _arrow_columns(source: bytes | BinaryIO, cols: list[str]) -> dict[str, NDArray] | None:
+    """The data lines as float64 columns (empty fields NaN), or None if Arrow refuses them.
+
+    Quoting is off and only an empty field is missing, so Arrow accepts no text that the
+    exact reader would refuse; what it refuses (``1_000``, stray text) goes there.
+    """
+    import pyarrow as pa
+    import pyarrow.csv as pacsv
+
+    try:
+        table = pacsv.read_csv(
+            pa.py_buffer(source) if isinstance(source, bytes) else source,
+            # one thread: as fast as loadtxt twice over, and steady on a busy machine
+            read_options=pacsv.ReadOptions(column_names=cols, skip_rows=1, use_threads=False),
+            parse_options=pacsv.ParseOptions(
+                quote_char=False, double_quote=False, escape_char=False, ignore_empty_lines=True
+            ),
+            convert_options=pacsv.ConvertOptions(
+                column_types=dict.fromkeys(cols, pa.float64()),
+                null_values=[""],
+                strings_can_be_null=False,
+                quoted_strings_can_be_null=False,
+            ),
+        )
+    except (pa.ArrowException, ValueError):
+        return None
+    if table.num_rows == 0:
+        return None
+    out = {}
+    for c in cols:
+        arr = np.asarray(table.column(c).to_numpy(), dtype=np.float64)
+        # one chunk is Arrow's own read-only buffer; FrameSet arrays are ordinary ones
+        out[c] = arr if arr.flags.writeable else arr.copy()
+    del table
+    return out
+
+
+def _by_column(data: NDArray[np.float64], cols: list[str]) -> dict[str, NDArray]:
+    return {c: data[:, i] for i, c in enumerate(cols)}
 
 
 def _scan_frames(
@@ -389,10 +471,15 @@ def _parse_body(
 
 
 def parse_frames_csv_file(file: BinaryIO, name: str = "frames.csv") -> FrameSet:
-    """Parse ``frames.csv`` from a binary file a chunk at a time, checking every rule.
+    """Parse ``frames.csv`` from a binary file, checking every rule (:func:`load_frames_csv`)."""
+    return load_frames_csv(file, name)
 
-    The same result and the same errors as :func:`parse_frames_csv`, but memory grows with
-    the frames parsed, not with copies of the text: an upload is read from its spooled
+
+def _parse_frames_stream_exact(file: BinaryIO, name: str = "frames.csv") -> FrameSet:
+    """The exact reader over a binary file, a chunk at a time.
+
+    The same result and the same errors as :func:`_parse_frames_exact`, but memory grows
+    with the frames parsed, not with copies of the text: an upload is read from its spooled
     temporary file in :data:`STREAM_CHUNK_BYTES` steps cut at line ends.
     """
     head = file.readline(MAX_HEADER_BYTES)
@@ -443,27 +530,33 @@ def parse_frames_csv_file(file: BinaryIO, name: str = "frames.csv") -> FrameSet:
         raise CsvFormatError(name, 2, "no frames (the file has only a header)")
     data = np.concatenate(datas) if len(datas) > 1 else datas[0]
     del datas
-    return _frames_from_array(data, np.concatenate(rows), cols, name)
+    return _frames_from_columns(_by_column(data, cols), np.concatenate(rows), name)
 
 
-def _frames_from_array(
-    data: NDArray[np.float64], rows: NDArray[np.int64], cols: list[str], name: str
+def _frames_from_columns(
+    col: dict[str, NDArray[np.float64]], rows: NDArray[np.int64] | None, name: str
 ) -> FrameSet:
-    col = {c: data[:, i] for i, c in enumerate(cols)}
+    """Check every frame rule in one vectorised pass and build the :class:`FrameSet`.
+
+    ``rows`` are the line numbers for messages; without them (the fast path) a problem
+    raises :class:`_RescanError` so that the exact reader can locate it.
+    """
+
+    def row(k: int) -> int:
+        if rows is None:
+            raise _RescanError
+        return int(rows[k])
+
     t = col["t_s"]
     bad = ~np.isfinite(t)
     if bad.any():
         k = _first_true(bad)
-        raise CsvFormatError(
-            name, int(rows[k]), f"t_s is {float(t[k])!r}; every frame needs a time"
-        )
+        raise CsvFormatError(name, row(k), f"t_s is {float(t[k])!r}; every frame needs a time")
     raw_valid = col["valid"]
     bad = ~((raw_valid == 0) | (raw_valid == 1))
     if bad.any():
         k = _first_true(bad)
-        raise CsvFormatError(
-            name, int(rows[k]), f"valid must be 0 or 1, got {float(raw_valid[k])!r}"
-        )
+        raise CsvFormatError(name, row(k), f"valid must be 0 or 1, got {float(raw_valid[k])!r}")
     valid = raw_valid == 1
     dt = np.diff(t)
     if (dt <= 0).any():
@@ -471,37 +564,42 @@ def _frames_from_array(
         problem = "duplicated timestamp" if dt[k - 1] == 0 else "timestamps go backwards"
         raise CsvFormatError(
             name,
-            int(rows[k]),
+            row(k),
             f"{problem}: t_s {float(t[k])!r} after {float(t[k - 1])!r} (must increase)",
         )
     position = np.column_stack([col["x_mm"], col["y_mm"], col["z_mm"]])
     quat = np.column_stack([col["qw"], col["qx"], col["qy"], col["qz"]])
-    finite = np.isfinite(position).all(axis=1) & np.isfinite(quat).all(axis=1)
+    # sum of squares: NaN or inf anywhere in a row makes it non-finite
+    norm = np.sqrt(np.einsum("ij,ij->i", quat, quat))
+    finite = np.isfinite(np.einsum("ij,ij->i", position, position)) & np.isfinite(norm)
     bad = valid & ~finite
     if bad.any():
         k = _first_true(bad)
-        raise CsvFormatError(name, int(rows[k]), "NaN or missing value in a frame marked valid")
-    norm = np.linalg.norm(quat, axis=1)
+        raise CsvFormatError(name, row(k), "NaN or missing value in a frame marked valid")
     bad = valid & (np.abs(norm - 1.0) > QUAT_NORM_TOLERANCE)
     if bad.any():
         k = _first_true(bad)
         raise CsvFormatError(
-            name, int(rows[k]), f"quaternion norm is {norm[k]:.6g}, expected 1 (qw,qx,qy,qz)"
+            name, row(k), f"quaternion norm is {norm[k]:.6g}, expected 1 (qw,qx,qy,qz)"
         )
     return FrameSet(
-        t_s=t.copy(),
+        t_s=np.ascontiguousarray(t),
         position_mm=position,
         quat_wxyz=quat,
         valid=valid,
-        host_time_s=col["host_time_s"].copy() if "host_time_s" in col else None,
-        device_frame=col["device_frame"].copy() if "device_frame" in col else None,
+        host_time_s=np.ascontiguousarray(col["host_time_s"]) if "host_time_s" in col else None,
+        device_frame=np.ascontiguousarray(col["device_frame"]) if "device_frame" in col else None,
     )
 
 
 def read_frames_csv(path_or_text: PathOrText, name: str | None = None) -> FrameSet:
     """Read ``frames.csv`` from a path (or from CSV text/bytes; see :func:`_load`)."""
-    text, display = _load(path_or_text, name, "frames.csv")
-    return parse_frames_csv(text, display)
+    if isinstance(path_or_text, bytes):
+        return load_frames_csv(path_or_text, name or "frames.csv")
+    if isinstance(path_or_text, str) and ("\n" in path_or_text or path_or_text == ""):
+        return parse_frames_csv(path_or_text, name or "frames.csv")
+    path = Path(path_or_text)
+    return load_frames_csv(path, name or path.name)
 
 
 _FRAME_FORMATS = ["%.6f", "%.6f", "%.6f", "%.6f", "%.9f", "%.9f", "%.9f", "%.9f", "%d"]
