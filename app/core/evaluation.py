@@ -24,10 +24,13 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
+from app.core import quaternion as quat
 from app.core.calibration import Calibration, frames_of, window_indices
 from app.core.data import PHASES, FrameSet, PoseTable
 from app.core.protocols import angular_state, position_key, table_i_group
 from app.core.transforms import AXES, EULER_SEQ
+
+assert EULER_SEQ == "xyz", "the quaternion fast path computes extrinsic xyz angles"
 
 EVALUATION = PHASES[2]
 #: Availability (valid / expected frames) below which a pose is reported as dropout.
@@ -199,11 +202,36 @@ def frame_errors(
     """Per-frame measured translation (n, 3) and six-axis error (n, 6) against
     ``reference[owner]``.
 
-    Written so that only two Rotation products run per frame: with ``v = R_AM^T R_AH δ_HN``,
+    Written so that only two rotation products run per frame: with ``v = R_AM^T R_AH δ_HN``,
     ``(R_HH'_meas − I) δ_HN = R_HA R_AM' v − δ_HN``, and the error rotation, in the room
     frame H, is ``R_HH'_meas R_ref^T = R_HA R_AM' (R_AM^T R_AH R_ref^T)`` with the last
-    factor per pose.
+    factor per pose. The per-frame products run on plain quaternion arrays
+    (:mod:`app.core.quaternion`); :func:`frame_errors_reference` is the same with scipy's
+    ``Rotation`` throughout, and the tests hold the two together.
     """
+    c = calibration
+    q = quat.normalised(quat_wxyz)
+    v = (c.R_AM.inv() * c.R_AH).apply(c.delta_HN_mm)
+    w = quat.rotate(q, v)
+    delta = (position_mm - c.delta_AM_mm - w) @ c.R_HA.as_matrix().T + c.delta_HN_mm
+    R_ref = Rotation.from_euler(EULER_SEQ, reference[:, 3:], degrees=True)
+    right = (c.R_AM.inv() * c.R_AH * R_ref.inv()).as_quat(scalar_first=True)
+    left = c.R_HA.as_quat(scalar_first=True)
+    E = quat.multiply(left, quat.multiply(q, right[owner]))
+    err = np.empty((len(owner), 6))
+    err[:, :3] = delta - reference[owner, :3]
+    err[:, 3:] = quat.as_euler_xyz_deg(E)
+    return delta, err
+
+
+def frame_errors_reference(
+    calibration: Calibration,
+    position_mm: NDArray[np.float64],
+    quat_wxyz: NDArray[np.float64],
+    reference: NDArray[np.float64],
+    owner: NDArray[np.int64],
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """:func:`frame_errors` written with scipy ``Rotation`` only: the reference path."""
     R_AMp = Rotation.from_quat(quat_wxyz, scalar_first=True)
     c = calibration
     v = (c.R_AM.inv() * c.R_AH).apply(c.delta_HN_mm)
@@ -246,7 +274,9 @@ def calibration_error_covariance(
         return None
     m = len(position_mm)
     owner = np.arange(m)
-    # Forward differences: the error is smooth in the parameters and h is tiny.
+    # Forward differences: the error is smooth in the parameters and h is tiny. One frame
+    # per pose, so the scipy reference path: dividing by h magnifies any rounding change.
+    frame_errors = frame_errors_reference
     base = frame_errors(calibration, position_mm, quat_wxyz, reference, owner)[1]
     cols = []
     for k in range(12):

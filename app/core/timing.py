@@ -34,9 +34,8 @@ from numpy.typing import NDArray
 from scipy.fft import next_fast_len
 from scipy.ndimage import uniform_filter1d
 from scipy.optimize import minimize_scalar
-from scipy.signal import correlation_lags
-from scipy.spatial.transform import Rotation
 
+from app.core import quaternion as quat
 from app.core.data import FrameSet, PoseTable
 from app.core.transforms import rotation_from_angles_deg
 
@@ -104,10 +103,10 @@ def measured_speed_profile(
     keep = np.concatenate([[True], np.diff(t) > 0])
     t = t[keep]
     pos = frames.position_mm[ok][order][keep]
-    rot = Rotation.from_quat(frames.quat_wxyz[ok][order][keep][:, [1, 2, 3, 0]])
+    q = quat.normalised(frames.quat_wxyz[ok][order][keep])
     # Rotation relative to the first frame, in the marker's own frame: its angle and rate
-    # do not depend on the unknown extrinsics.
-    rel_deg = np.degrees((rot[0].inv() * rot).as_rotvec())
+    # do not depend on the unknown extrinsics. (Rotation(q[0]).inv() * Rotation(q).)
+    rel_deg = np.degrees(quat.as_rotvec(quat.multiply(quat.conjugate(q[0]), q)))
     grid = t[0] + np.arange(int(np.floor((t[-1] - t[0]) / dt_s)) + 1) * dt_s
     series = np.column_stack(
         [np.interp(grid, t, pos[:, k]) for k in range(3)]
@@ -216,7 +215,7 @@ def estimate_time_offset(
     max_move = max(float(np.median(gaps)), 2 * dt)
     move_grid = np.unique(np.geomspace(max(2 * dt, 0.1), max_move, 8))
 
-    lags = correlation_lags(n_a, len(mb), mode="full")
+    lags = np.arange(1 - len(mb), n_a)  # scipy.signal.correlation_lags(n_a, len(mb), "full")
     offsets = ta - tb + lags * dt
     inside = np.abs(offsets) <= max_offset_s
     if not inside.any():
@@ -364,9 +363,11 @@ def dwell_motion(poses: PoseTable, frames: FrameSet) -> DwellMotion:
     starts = np.concatenate([[0], np.cumsum(n.astype(int))[:-1]])
     have = n > 0
     first[have] = idx[starts[have]]
-    R = Rotation.from_quat(frames.quat_wxyz[idx], scalar_first=True)
-    R0 = Rotation.from_quat(frames.quat_wxyz[first[owner]], scalar_first=True)
-    x = np.column_stack([frames.position_mm[idx], np.degrees((R * R0.inv()).as_rotvec())])  # (k, 6)
+    q0 = np.zeros((m, 4))
+    q0[have] = quat.conjugate(quat.normalised(frames.quat_wxyz[first[have]]))
+    # (Rotation(q) * Rotation(q_first).inv()).as_rotvec(), on quaternion arrays
+    rel = quat.multiply(quat.normalised(frames.quat_wxyz[idx]), q0[owner])
+    x = np.column_stack([frames.position_mm[idx], np.degrees(quat.as_rotvec(rel))])  # (k, 6)
     t = frames.t_s[idx]
 
     def s(w: NDArray[np.float64]) -> NDArray[np.float64]:

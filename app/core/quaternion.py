@@ -1,0 +1,90 @@
+"""Plain-numpy unit-quaternion products for the per-frame hot paths.
+
+scipy's ``Rotation`` stays the reference everywhere; these few functions do the same
+sums on ``(n, 4)`` scalar-first arrays without building million-element ``Rotation``
+stacks (a product there costs several times a numpy quaternion product). Each is tested
+against ``Rotation`` over random rotations (tests/core/test_quaternion.py) to ~1e-12.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+Quat = NDArray[np.float64]  # (..., 4) as w, x, y, z
+
+
+def normalised(q: Quat) -> Quat:
+    """``q`` scaled to unit length, as ``Rotation.from_quat`` does."""
+    q = np.asarray(q, dtype=float)
+    return q / np.sqrt(np.einsum("...i,...i->...", q, q))[..., None]
+
+
+def multiply(p: Quat, q: Quat) -> Quat:
+    """The Hamilton product ``p ⊗ q`` (the rotation ``q`` first, then ``p``), broadcast."""
+    p = np.asarray(p, dtype=float)
+    q = np.asarray(q, dtype=float)
+    pw, px, py, pz = np.moveaxis(p, -1, 0)
+    qw, qx, qy, qz = np.moveaxis(q, -1, 0)
+    return np.stack(
+        [
+            pw * qw - px * qx - py * qy - pz * qz,
+            pw * qx + px * qw + py * qz - pz * qy,
+            pw * qy - px * qz + py * qw + pz * qx,
+            pw * qz + px * qy - py * qx + pz * qw,
+        ],
+        axis=-1,
+    )
+
+
+def conjugate(q: Quat) -> Quat:
+    """The inverse of a unit quaternion."""
+    return np.asarray(q, dtype=float) * np.array([1.0, -1.0, -1.0, -1.0])
+
+
+def rotate(q: Quat, v: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``v`` (…, 3) rotated by the unit quaternions ``q`` (…, 4), broadcast."""
+    q = np.asarray(q, dtype=float)
+    w = q[..., :1]
+    u = q[..., 1:]
+    t = 2.0 * np.cross(u, v)
+    return v + w * t + np.cross(u, t)
+
+
+def as_euler_xyz_deg(q: Quat) -> NDArray[np.float64]:
+    """Extrinsic ``"xyz"`` Euler angles in degrees (``Rotation.as_euler("xyz", degrees=True)``).
+
+    From the rotation matrix ``Rz(c) Ry(b) Rx(a)``: ``a = atan2(R21, R22)``,
+    ``b = atan2(−R20, √(R21² + R22²))``, ``c = atan2(R10, R00)``; near ``b = ±90°`` (gimbal
+    lock) ``a`` and ``c`` are split differently than scipy splits them.
+    """
+    q = np.asarray(q, dtype=float)
+    w, x, y, z = np.moveaxis(q, -1, 0)
+    s = w * w + x * x + y * y + z * z  # tolerate a not quite unit q, as the matrix would
+    r00 = s - 2.0 * (y * y + z * z)
+    r10 = 2.0 * (x * y + w * z)
+    r20 = 2.0 * (x * z - w * y)
+    r21 = 2.0 * (y * z + w * x)
+    r22 = s - 2.0 * (x * x + y * y)
+    out = np.empty((*q.shape[:-1], 3))
+    out[..., 0] = np.arctan2(r21, r22)
+    out[..., 1] = np.arctan2(-r20, np.hypot(r21, r22))
+    out[..., 2] = np.arctan2(r10, r00)
+    return np.degrees(out, out=out)
+
+
+def as_rotvec(q: Quat) -> NDArray[np.float64]:
+    """Rotation vectors in radians (``Rotation.as_rotvec``), by scipy's own formula."""
+    q = np.asarray(q, dtype=float)
+    q = np.where(q[..., :1] < 0, -q, q)  # the angle in [0, π]
+    u = q[..., 1:]
+    norm_u = np.sqrt(np.einsum("...i,...i->...", u, u))
+    angle = 2.0 * np.arctan2(norm_u, q[..., 0])
+    small = angle <= 1e-3
+    with np.errstate(invalid="ignore", divide="ignore"):
+        scale = np.where(
+            small,
+            2.0 + angle**2 / 12.0 + 7.0 * angle**4 / 2880.0,
+            angle / np.sin(angle / 2.0),
+        )
+    return scale[..., None] * u
