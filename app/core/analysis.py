@@ -221,11 +221,10 @@ class TrackingQA:
             k = int(np.flatnonzero(np.diff(frames.t_s) <= 0)[0]) + 1
             raise AnalysisError(f"frame {k}: frame times must strictly increase")
         v = frames.valid
-        finite = np.isfinite(frames.position_mm).all(axis=1) & np.isfinite(frames.quat_wxyz).all(
-            axis=1
-        )
-        norm = np.linalg.norm(np.where(np.isfinite(frames.quat_wxyz), frames.quat_wxyz, 0), axis=1)
-        bad = v & (~finite | (np.abs(norm - 1.0) > 1e-3))
+        q = frames.quat_wxyz
+        # NaN or inf in q makes its norm fail the test, so one pass over q checks both
+        unit = np.abs(np.sqrt(np.einsum("ij,ij->i", q, q)) - 1.0) <= 1e-3
+        bad = v & ~(unit & np.isfinite(frames.position_mm).all(axis=1))
         if bad.any():
             k = int(np.flatnonzero(bad)[0])
             raise AnalysisError(

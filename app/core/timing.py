@@ -223,8 +223,13 @@ def estimate_time_offset(
 
     # The measured profile's spectrum once; each filter then costs one rfft and one irfft
     # (``correlate(a, b) = convolve(a, b[::-1])``, the lags of ``correlation_lags``).
+    # Only the lags inside ±max_offset_s are used, so the circular convolution need not be
+    # padded to the full length: it is exact at output k when nfft ≥ n_a + n_b − 1 − k
+    # (no wrapped term) and k < nfft, which for a ±30 s window halves the transforms.
     n_full = n_a + len(mb) - 1
-    nfft = next_fast_len(n_full, real=True)
+    k_in = np.flatnonzero(inside)
+    k0, k1 = int(k_in[0]), int(k_in[-1])
+    nfft = next_fast_len(max(n_full - k0, k1 + 1), real=True)
     spec_b = np.fft.rfft(mb[::-1], nfft)
 
     def score(
@@ -234,8 +239,9 @@ def estimate_time_offset(
         a = intended_profile(poses, ta, n_a, dt, move_s, steps, smooth_s, alpha, shape, floor)
         ma = a - a.mean()
         norm_a = float(np.sqrt(np.sum(ma * ma)))
-        c = np.fft.irfft(np.fft.rfft(ma, nfft) * spec_b, nfft)[:n_full] / (norm_a * norm_b)
-        c = np.where(inside, c, -np.inf)
+        c = np.full(n_full, -np.inf)
+        window = np.fft.irfft(np.fft.rfft(ma, nfft) * spec_b, nfft)[k0 : k1 + 1]
+        c[k0 : k1 + 1] = window / (norm_a * norm_b)
         k = int(np.argmax(c))
         peak, frac = float(c[k]), 0.0
         if 0 < k < len(c) - 1 and np.isfinite(c[k - 1]) and np.isfinite(c[k + 1]):

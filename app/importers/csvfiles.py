@@ -333,7 +333,13 @@ def load_frames_csv(source: FrameSource, name: str = "frames.csv") -> FrameSet:
         except OSError as exc:
             raise CsvFormatError(name, None, f"cannot read: {exc.strerror or exc}") from None
         with f:
-            return load_frames_csv(f, name)
+            head = f.readline(MAX_HEADER_BYTES)
+        # Arrow reads a path itself, in C++, without a Python file in between
+        fast = _fast_frames(os.fspath(source), head, name)
+        if fast is not None:
+            return fast
+        with open(source, "rb") as f:
+            return _parse_frames_stream_exact(f, name)
     start = source.tell()
     head = source.readline(MAX_HEADER_BYTES)
     source.seek(start)
@@ -348,7 +354,7 @@ class _RescanError(Exception):
     """The fast path found a problem; the exact reader will say which and where."""
 
 
-def _fast_frames(source: bytes | BinaryIO, head: bytes, name: str) -> FrameSet | None:
+def _fast_frames(source: bytes | str | BinaryIO, head: bytes, name: str) -> FrameSet | None:
     """Frames parsed by Arrow and checked, or None when anything needs the exact reader."""
     head = head.removeprefix(b"\xef\xbb\xbf")
     if b"\r" in head:
@@ -366,7 +372,7 @@ def _fast_frames(source: bytes | BinaryIO, head: bytes, name: str) -> FrameSet |
         return None
 
 
-def _arrow_columns(source: bytes | BinaryIO, cols: list[str]) -> dict[str, NDArray] | None:
+def _arrow_columns(source: bytes | str | BinaryIO, cols: list[str]) -> dict[str, NDArray] | None:
     """The data lines as float64 columns (empty fields NaN), or None if Arrow refuses them.
 
     Quoting is off and only an empty field is missing, so Arrow accepts no text that the
@@ -571,7 +577,7 @@ def _frames_from_columns(
     quat = np.column_stack([col["qw"], col["qx"], col["qy"], col["qz"]])
     # sum of squares: NaN or inf anywhere in a row makes it non-finite
     norm = np.sqrt(np.einsum("ij,ij->i", quat, quat))
-    finite = np.isfinite(np.einsum("ij,ij->i", position, position)) & np.isfinite(norm)
+    finite = np.isfinite(position).all(axis=1) & np.isfinite(norm)
     bad = valid & ~finite
     if bad.any():
         k = _first_true(bad)
