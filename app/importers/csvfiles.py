@@ -623,6 +623,7 @@ def frames_csv_rows(frames: FrameSet, optional: Sequence[str] = ()) -> Iterator[
     """``frames.csv`` data lines (no header) in chunks of :data:`CSV_CHUNK_ROWS`."""
     cols = frames_csv_columns(optional)
     fmt = _FRAME_FORMATS + [_OPTIONAL_FORMATS[c] for c in cols[len(FRAME_COLUMNS) :]]
+    line = ",".join(fmt) + "\n"
     for start in range(0, len(frames), CSV_CHUNK_ROWS):
         sl = slice(start, start + CSV_CHUNK_ROWS)
         parts: list[NDArray[np.float64]] = [
@@ -632,9 +633,10 @@ def frames_csv_rows(frames: FrameSet, optional: Sequence[str] = ()) -> Iterator[
             frames.valid[sl].astype(float)[:, None],
         ]
         parts += [getattr(frames, c)[sl, None] for c in cols[len(FRAME_COLUMNS) :]]
-        out = io.StringIO()
-        np.savetxt(out, np.hstack(parts), fmt=fmt, delimiter=",")
-        yield out.getvalue()
+        block = np.hstack(parts)
+        # One %-format over the whole block: the text np.savetxt writes, without its
+        # Python loop over rows.
+        yield (line * len(block)) % tuple(block.ravel().tolist())
 
 
 def frames_csv_text(frames: FrameSet) -> str:
