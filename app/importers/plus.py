@@ -18,6 +18,7 @@ because every key is parsed regardless of where it stands.
 from __future__ import annotations
 
 import re
+from collections.abc import Callable
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -163,6 +164,55 @@ def import_plus(raw: bytes, name: str, *, transform: str | None = None) -> Impor
     if frame_ids != list(range(n)):
         gap = next(i for i, f in enumerate(frame_ids) if f != i)
         raise ImportFormatError(name, None, f"frame {gap:04d} is missing from the sequence")
+    statuses = fields.get(tfield + "Status", {})
+    numbers = fields.get("FrameNumber")
+    mats = _column(fields, tfield, n, 16, name).reshape(n, 4, 4)
+    t_s = _column(fields, "Timestamp", n, 1, name)[:, 0]
+    device_frame = (
+        np.arange(n, dtype=float)
+        if numbers is None
+        else _column(fields, "FrameNumber", n, 1, name)[:, 0]
+    )
+    status = np.array([statuses.get(i, (0, "OK"))[1].upper() for i in range(n)])
+    lines = {"matrix": matrices, "stamp": stamps, "status": statuses}
+    first_frame_line = min(ln for f in fields.values() for ln, _ in f.values())
+    return _finish(
+        name,
+        header,
+        names,
+        chosen,
+        mats,
+        t_s,
+        device_frame,
+        status,
+        lambda kind, i: lines[kind][i],
+        first_frame_line,
+    )
+
+
+class _RescanError(Exception):
+    """The fast path met something the exact reader must judge (and locate)."""
+
+
+def _finish(
+    name: str,
+    header: dict[str, tuple[int, str]],
+    names: list[str],
+    chosen: str,
+    mats: np.ndarray,
+    t_s: np.ndarray,
+    device_frame: np.ndarray,
+    status: np.ndarray,
+    line_of: Callable[[str, int], tuple[int, str]],
+    first_frame_line: int,
+) -> ImportResult:
+    """The checks and the frames, given the parsed columns of the chosen transform.
+
+    ``line_of(kind, i)`` is the line number and text of frame ``i``'s ``matrix``, ``stamp``
+    or ``status`` field, for messages (the fast path raises :class:`_RescanError` there).
+    """
+    n = len(t_s)
+    tfield = chosen + _SUFFIX
     dim = header.get("DimSize")
     if dim is not None:
         declared = dim[1].split()
@@ -175,21 +225,10 @@ def import_plus(raw: bytes, name: str, *, transform: str | None = None) -> Impor
                 f"DimSize declares {int(float(declared[-1]))} frames but the header holds {n} "
                 "(truncated or edited file?)",
             )
-
-    statuses = fields.get(tfield + "Status", {})
-    numbers = fields.get("FrameNumber")
-    mats = _column(fields, tfield, n, 16, name).reshape(n, 4, 4)
-    t_s = _column(fields, "Timestamp", n, 1, name)[:, 0]
-    device_frame = (
-        np.arange(n, dtype=float)
-        if numbers is None
-        else _column(fields, "FrameNumber", n, 1, name)[:, 0]
-    )
-    status = np.array([statuses.get(i, (0, "OK"))[1].upper() for i in range(n)])
     unknown = ~np.isin(status, ["OK", "INVALID"])
     if unknown.any():
         i = int(np.argmax(unknown))
-        lineno, text = statuses[i]
+        lineno, text = line_of("status", i)
         raise ImportFormatError(
             name, lineno, f"frame {i:04d} status {text!r}: expected OK or INVALID"
         )
@@ -199,7 +238,7 @@ def import_plus(raw: bytes, name: str, *, transform: str | None = None) -> Impor
         i = int(np.argmax(np.diff(t_s) < 0)) + 1
         raise ImportFormatError(
             name,
-            stamps[i][0],
+            line_of("stamp", i)[0],
             f"frame {i:04d} Timestamp {t_s[i]:g} s is earlier than the frame before",
         )
     bottom_bad = np.abs(mats[:, 3, :] - [0.0, 0.0, 0.0, 1.0]).max(axis=1) > 1e-6
@@ -214,7 +253,7 @@ def import_plus(raw: bytes, name: str, *, transform: str | None = None) -> Impor
             if reflection[i]
             else "not a rotation (rows not orthonormal)"
         )
-        raise ImportFormatError(name, matrices[i][0], f"frame {i:04d} {tfield} is {why}")
+        raise ImportFormatError(name, line_of("matrix", i)[0], f"frame {i:04d} {tfield} is {why}")
 
     # Invalid frames may hold anything (PLUS often writes identity or zeros); they keep
     # their position and get a NaN orientation when it is not a rotation.
@@ -229,7 +268,6 @@ def import_plus(raw: bytes, name: str, *, transform: str | None = None) -> Impor
         valid=valid,
         device_frame=device_frame,
     )
-    first_frame_line = min(ln for f in fields.values() for ln, _ in f.values())
     style = "dimsize-first" if dim is not None and dim[0] < first_frame_line else "frames-first"
     return ImportResult(
         frames=frames,
