@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import re
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -117,7 +118,20 @@ def import_plus(raw: bytes, name: str, *, transform: str | None = None) -> Impor
     ``transform`` is the name without the ``Transform`` suffix (``ProbeToTracker``); a
     trailing ``Transform`` is accepted too. Without it, the file's
     ``DefaultFrameTransformName`` is used, or the only transform the file has.
+
+    The header is tokenised by Arrow's CSV reader (``=`` as the delimiter) and its fields
+    are parsed column by column in C++; anything unusual (a duplicated or missing frame,
+    a bad number, a broken rule) sends the file to the exact line-by-line reader, which
+    says what and where.
     """
+    fast = _import_plus_fast(raw, name, transform)
+    if fast is not None:
+        return fast
+    return _import_plus_exact(raw, name, transform=transform)
+
+
+def _import_plus_exact(raw: bytes, name: str, *, transform: str | None = None) -> ImportResult:
+    """The line-by-line reader: every rule, with the line of the first one broken."""
     lines, ended = _header_text(raw, name)
     if not ended:
         if not any(ln.lstrip().startswith(("ObjectType", "Seq_Frame")) for ln in lines):
@@ -192,6 +206,180 @@ def import_plus(raw: bytes, name: str, *, transform: str | None = None) -> Impor
 
 class _RescanError(Exception):
     """The fast path met something the exact reader must judge (and locate)."""
+
+
+#: Bytes of the header Arrow tokenises at a time: memory stays bounded by the columns.
+FAST_BLOCK_BYTES = 16 * 1024 * 1024
+_FRAME_KEY_RE2 = r"^Seq_Frame(?P<i>[0-9]+)_(?P<f>[0-9A-Za-z_]+)$"
+
+
+class _Field:
+    """One per-frame field gathered over the batches: frame indices and parsed values."""
+
+    def __init__(self) -> None:
+        self.index: list[np.ndarray] = []
+        self.values: list[np.ndarray] = []
+        self.ok = True  # every value parsed
+
+
+def _numbers_of(values: Any, count: int) -> np.ndarray | None:
+    """``count`` finite numbers per row of an Arrow string array, or None."""
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    parts = pc.utf8_split_whitespace(values)
+    if not pc.all(pc.equal(pc.list_value_length(parts), count)).as_py():
+        return None
+    try:
+        flat = pc.cast(pc.list_flatten(parts), pa.float64()).to_numpy(zero_copy_only=False)
+    except (pa.ArrowInvalid, pa.ArrowNotImplementedError):
+        return None
+    if not np.isfinite(flat).all():
+        return None
+    return flat.reshape(-1, count)
+
+
+def _import_plus_fast(raw: bytes, name: str, transform: str | None) -> ImportResult | None:
+    """The whole import through Arrow, or None when the exact reader must look."""
+    import pyarrow as pa
+    import pyarrow.compute as pc
+    import pyarrow.csv as pacsv
+
+    match = re.search(rb"(?m)^[ \t]*ElementDataFile[ \t]*=[^\n]*", raw)
+    if match is None:
+        return None
+    end = match.start()
+    if end == 0 or raw.find(b"\x00", 0, end) >= 0:
+        return None
+    if int(np.frombuffer(raw, dtype=np.uint8, count=end).max()) >= 128:
+        return None  # not ASCII
+    try:
+        reader = pacsv.open_csv(
+            pa.py_buffer(memoryview(raw)[:end]),
+            read_options=pacsv.ReadOptions(
+                column_names=["key", "value"], use_threads=False, block_size=FAST_BLOCK_BYTES
+            ),
+            parse_options=pacsv.ParseOptions(
+                delimiter="=", quote_char=False, double_quote=False, escape_char=False
+            ),
+            convert_options=pacsv.ConvertOptions(
+                column_types={"key": pa.string(), "value": pa.string()},
+                strings_can_be_null=False,
+            ),
+        )
+        header: dict[str, tuple[int, str]] = {}
+        fields: dict[str, _Field] = {}
+        seen = 0
+        first_frame = -1
+        for batch in reader:
+            key = pc.utf8_trim_whitespace(batch.column(0))
+            value = pc.utf8_trim_whitespace(batch.column(1))
+            if pc.any(pc.equal(pc.utf8_length(key), 0)).as_py():
+                return None
+            ext = pc.extract_regex(key, _FRAME_KEY_RE2)
+            is_frame = pc.is_valid(ext).to_numpy(zero_copy_only=False)
+            rest = np.flatnonzero(~is_frame)
+            if len(rest):
+                ks = key.take(pa.array(rest)).to_pylist()
+                vs = value.take(pa.array(rest)).to_pylist()
+                for j, k, v in zip(rest, ks, vs, strict=True):
+                    header[k] = (seen + int(j), v)
+            if is_frame.any():
+                if first_frame < 0:
+                    first_frame = seen + int(np.argmax(is_frame))
+                mask = pa.array(is_frame)
+                fr = ext.filter(mask)
+                idx = pc.cast(fr.field("i"), pa.int64()).to_numpy(zero_copy_only=False)
+                vals = value.filter(mask)
+                enc = pc.dictionary_encode(fr.field("f"))
+                codes = enc.indices.to_numpy(zero_copy_only=False)
+                for code, fname in enumerate(enc.dictionary.to_pylist()):
+                    sel = codes == code
+                    f = fields.setdefault(fname, _Field())
+                    f.index.append(idx[sel])
+                    if not f.ok:
+                        continue
+                    v = vals.filter(pa.array(sel))
+                    if fname.endswith(_SUFFIX) and fname != _SUFFIX:
+                        parsed = _numbers_of(v, 16)
+                    elif fname in ("Timestamp", "FrameNumber"):
+                        parsed = _numbers_of(v, 1)
+                    elif fname.endswith(_SUFFIX + "Status"):
+                        upper = pc.utf8_upper(v)
+                        ok = pc.equal(upper, "OK").to_numpy(zero_copy_only=False)
+                        bad = pc.equal(upper, "INVALID").to_numpy(zero_copy_only=False)
+                        parsed = ok if (ok | bad).all() else None
+                    else:
+                        continue
+                    if parsed is None:
+                        f.ok = False
+                    else:
+                        f.values.append(parsed)
+            seen += batch.num_rows
+    except (pa.ArrowInvalid, pa.ArrowNotImplementedError, ValueError):
+        return None
+    if not fields:
+        return None
+    index = {k: np.concatenate(f.index) for k, f in fields.items()}
+    n = max(int(i.max()) for i in index.values()) + 1
+    covered = np.zeros(n, dtype=bool)
+    for i in index.values():
+        if i.min() < 0 or (len(i) > 1 and not (np.diff(i) > 0).all()):
+            return None  # duplicated or out of order: the exact reader says which
+        covered[i] = True
+    if not covered.all():
+        return None
+    names = available_transforms(fields)  # type: ignore[arg-type]
+    chosen = _choose_transform(name, header, names, transform)
+    tfield = chosen + _SUFFIX
+
+    def column(fname: str) -> np.ndarray | None:
+        f = fields.get(fname)
+        if f is None or not f.ok or len(index[fname]) != n:
+            return None
+        return np.concatenate(f.values)
+
+    mats = column(tfield)
+    t_s = column("Timestamp")
+    if mats is None or t_s is None:
+        return None
+    device_frame = np.arange(n, dtype=float)
+    if "FrameNumber" in fields:
+        numbers = column("FrameNumber")
+        if numbers is None:
+            return None
+        device_frame = numbers[:, 0]
+    status = np.full(n, "OK", dtype="<U7")
+    sf = fields.get(tfield + "Status")
+    if sf is not None:
+        if not sf.ok:
+            return None
+        ok = np.concatenate(sf.values)
+        status[index[tfield + "Status"][~ok]] = "INVALID"
+    dim = header.get("DimSize")
+    if dim is not None:
+        declared = dim[1].split()
+        if not declared or not _is_float(declared[-1]) or int(float(declared[-1])) != n:
+            return None
+
+    def line_of(kind: str, i: int) -> tuple[int, str]:
+        raise _RescanError
+
+    try:
+        return _finish(
+            name,
+            header,
+            names,
+            chosen,
+            mats.reshape(n, 4, 4),
+            t_s[:, 0].copy(),
+            device_frame,
+            status,
+            line_of,
+            first_frame,
+        )
+    except _RescanError:
+        return None
 
 
 def _finish(

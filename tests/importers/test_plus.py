@@ -210,3 +210,57 @@ def test_non_ascii_header_is_refused_precisely() -> None:
     with pytest.raises(ImportFormatError) as exc:
         import_frames("plus", raw, name="p.mha")
     assert exc.value.row == 9 and "0xe9" in str(exc.value)
+
+
+# --------------------------------------------------------------------------- fast path
+
+FAST_CASES = [
+    ("SyntheticTrackerBuffer20.igs.mha", None),
+    ("Prostate10_tracker.igs.mha", None),
+    ("SlidingProbeTrackingData.igs.mha", "ProbeToTracker"),
+    ("SlidingProbeTrackingData.igs.mha", "NeedleToTracker"),
+    ("SlidingProbeTrackingData.igs.mha", "ReferenceToTracker"),
+]
+
+
+@pytest.mark.parametrize(("name", "transform"), FAST_CASES)
+def test_the_arrow_parse_equals_the_exact_reader(name: str, transform: str | None) -> None:
+    from app.importers import plus
+
+    raw = (PLUS_DIR / name).read_bytes()
+    fast = plus._import_plus_fast(raw, name, transform)
+    assert fast is not None, "the shipped recordings are clean: the fast path must take them"
+    exact = plus._import_plus_exact(raw, name, transform=transform)
+    for col in ("t_s", "position_mm", "quat_wxyz", "valid", "device_frame"):
+        np.testing.assert_array_equal(getattr(fast.frames, col), getattr(exact.frames, col))
+    assert fast.meta == exact.meta and fast.n_invalid == exact.n_invalid
+
+
+def test_a_broken_file_gets_the_exact_readers_message() -> None:
+    """Each flaw makes the fast path step aside; the message names the line as before."""
+    from app.importers import plus
+
+    text = (PLUS_DIR / "SyntheticTrackerBuffer20.igs.mha").read_text()
+    lines = text.split("\n")
+    at = next(i for i, ln in enumerate(lines) if "Frame0003_ToolToTrackerTransform =" in ln)
+    variants = {
+        "bad number": [*lines[:at], lines[at].replace("33", "3x3"), *lines[at + 1 :]],
+        "duplicated": [*lines[: at + 1], lines[at], *lines[at + 1 :]],
+        "backwards": [
+            ln.replace("Timestamp = 2.5", "Timestamp = 0.5") if "Frame0003_Timestamp" in ln else ln
+            for ln in lines
+        ],
+        "bad status": [
+            ln.replace("Status = OK", "Status = MAYBE") if "Frame0004_" in ln else ln
+            for ln in lines
+        ],
+    }
+    for what, ls in variants.items():
+        raw = "\n".join(ls).encode()
+        assert plus._import_plus_fast(raw, "f.mha", None) is None, what
+        with pytest.raises(ImportFormatError) as fast_err:
+            import_frames("plus", raw, name="f.mha")
+        with pytest.raises(ImportFormatError) as exact_err:
+            plus._import_plus_exact(raw, "f.mha")
+        assert str(fast_err.value) == str(exact_err.value), what
+        assert isinstance(fast_err.value.row, int), (what, str(fast_err.value))
