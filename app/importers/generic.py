@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import csv
 import io
+from collections.abc import Callable
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -140,20 +141,40 @@ def import_generic_csv(
         axis_map = parse_mapping(mapping, DEVICE_AXES)
     except MappingError as exc:
         raise ImportFormatError(name, None, str(exc)) from exc
+    fast = _arrow_import(raw, name, spec, axis_map)
+    if fast is not None:
+        return fast
     text = decode_text(raw, name)
     first = text.split("\n", 1)[0]
-    sep = spec.get("sep")
-    delimiter = (
-        _SEPARATORS[sep]
-        if sep
-        else "\t"
-        if "\t" in first
-        else ";"
-        if first.count(";") > first.count(",")
-        else ","
-    )
+    delimiter = _delimiter(spec, first)
     rows = list(csv.reader(io.StringIO(text), delimiter=delimiter))
     header = [c.strip() for c in rows[0]]
+    numeric, valid_col = _columns_of(spec, header, name)
+
+    body = [(ln, r) for ln, r in enumerate(rows[1:], start=2) if any(c.strip() for c in r)]
+    if not body:
+        raise ImportFormatError(name, 1, "no data rows after the header")
+    width = max([*numeric, valid_col or 0]) + 1
+    fast_values = _fast_values(body, numeric, valid_col, width)
+    if fast_values is not None:
+        values, valid = fast_values
+    else:
+        values, valid = _scan_values(body, numeric, valid_col, width, header, name)
+    lines = np.array([ln for ln, _ in body])
+    return _build(values, valid, lambda k: int(lines[k]), spec, axis_map, name)
+
+
+def _delimiter(spec: dict[str, str], first: str) -> str:
+    sep = spec.get("sep")
+    if sep:
+        return _SEPARATORS[sep]
+    if "\t" in first:
+        return "\t"
+    return ";" if first.count(";") > first.count(",") else ","
+
+
+def _columns_of(spec: dict[str, str], header: list[str], name: str) -> tuple[list[int], int | None]:
+    """The file's column indices for the numbers (t, then position/orientation) and valid."""
     lookup = {c: j for j, c in enumerate(header)}
     lookup_ci = {c.lower(): j for j, c in enumerate(header)}
 
@@ -177,28 +198,104 @@ def import_generic_csv(
     else:
         rot_keys = ("qw", "qx", "qy", "qz") if kind == "quaternion" else ("rx", "ry", "rz")
         numeric = [col(k) for k in ("t", "x", "y", "z", *rot_keys)]
-    valid_col = col("valid") if "valid" in spec else None
+    return numeric, (col("valid") if "valid" in spec else None)
 
-    body = [(ln, r) for ln, r in enumerate(rows[1:], start=2) if any(c.strip() for c in r)]
-    if not body:
-        raise ImportFormatError(name, 1, "no data rows after the header")
-    width = max([*numeric, valid_col or 0]) + 1
-    fast = _fast_values(body, numeric, valid_col, width)
-    if fast is not None:
-        values, valid = fast
+
+class _RescanError(Exception):
+    """The fast path met a problem; the exact reader will say which and where."""
+
+
+def _arrow_import(
+    raw: bytes, name: str, spec: dict[str, str], axis_map: AxisMapping
+) -> ImportResult | None:
+    """The import with Arrow's CSV reader, or None when the exact reader must look.
+
+    Only a clean file takes this path: every row as wide as the header, no blank row,
+    every number one Arrow parses, every validity flag known, and no rule broken.
+    """
+    import pyarrow as pa
+    import pyarrow.compute as pc
+    import pyarrow.csv as pacsv
+
+    cut = raw.find(b"\n")
+    if cut <= 0 or raw.find(b"\x00") >= 0:
+        return None
+    try:
+        first = raw[:cut].decode("utf-8").removeprefix("\ufeff").rstrip("\r")
+    except UnicodeDecodeError:
+        return None
+    delimiter = _delimiter(spec, first)
+    try:
+        header = [c.strip() for c in next(csv.reader([first], delimiter=delimiter))]
+        numeric, valid_col = _columns_of(spec, header, name)
+    except (ImportFormatError, csv.Error, StopIteration):
+        return None
+    names = [f"c{j}" for j in range(len(header))]
+    wanted = [names[j] for j in numeric]
+    types = dict.fromkeys(wanted, pa.float64())
+    if valid_col is not None:
+        types[names[valid_col]] = pa.string()
+    try:
+        table = pacsv.read_csv(
+            pa.py_buffer(raw),
+            read_options=pacsv.ReadOptions(column_names=names, skip_rows=1, use_threads=False),
+            parse_options=pacsv.ParseOptions(delimiter=delimiter, newlines_in_values=False),
+            convert_options=pacsv.ConvertOptions(
+                column_types=types,
+                include_columns=list(dict.fromkeys([*wanted, *types])),
+                null_values=[""],
+                strings_can_be_null=False,
+            ),
+        )
+    except (pa.ArrowInvalid, pa.ArrowNotImplementedError, ValueError):
+        return None
+    n = table.num_rows
+    if n == 0:
+        return None
+    values = np.column_stack([table.column(c).to_numpy() for c in wanted]).astype(float)
+    if valid_col is None:
+        valid = np.ones(n, dtype=bool)
     else:
-        values, valid = _scan_values(body, numeric, valid_col, width, header, name)
-    lines = np.array([ln for ln, _ in body])
+        flags = pc.utf8_lower(pc.utf8_trim_whitespace(table.column(names[valid_col])))
+        is_true = pc.is_in(flags, value_set=pa.array(sorted(_TRUE))).to_numpy()
+        is_false = pc.is_in(flags, value_set=pa.array(sorted(_FALSE))).to_numpy()
+        if not (is_true | is_false).all():
+            return None
+        valid = np.asarray(is_true, dtype=bool)
+    del table
+    # the exact reader's rules: a time in every row, finite numbers in the valid ones
+    if not np.isfinite(values[:, 0]).all() or not np.isfinite(values[valid]).all():
+        return None
+
+    def line_of(k: int) -> int:
+        raise _RescanError
+
+    try:
+        return _build(values, valid, line_of, spec, axis_map, name)
+    except _RescanError:
+        return None
+
+
+def _build(
+    values: np.ndarray,
+    valid: np.ndarray,
+    line_of: Callable[[int], int],
+    spec: dict[str, str],
+    axis_map: AxisMapping,
+    name: str,
+) -> ImportResult:
+    """Frames from the parsed numbers, checking the rules; ``line_of(k)`` locates row k."""
+    kind = spec["_kind"]
     t_s = values[:, 0] * (1e-3 if spec.get("time_unit") == "ms" else 1.0)
     if not np.isfinite(t_s).all():
         k = int(np.argmax(~np.isfinite(t_s)))
-        raise ImportFormatError(name, int(lines[k]), "time must be a finite number")
+        raise ImportFormatError(name, line_of(k), "time must be a finite number")
     if np.any(np.diff(t_s) < 0):
         k = int(np.argmax(np.diff(t_s) < 0)) + 1
-        raise ImportFormatError(name, int(lines[k]), "time goes backwards")
+        raise ImportFormatError(name, line_of(k), "time goes backwards")
     to_mm = _UNIT_TO_MM[spec.get("unit", "mm")]
 
-    n = len(body)
+    n = len(values)
     quat = np.full((n, 4), np.nan)
     if kind == "matrix":
         mats = values[:, 1:].reshape(n, 4, 4)
@@ -208,7 +305,7 @@ def import_generic_csv(
         if bad.any():
             k = int(np.argmax(bad))
             why = "a reflection (det < 0)" if reflection[k] else "not a rotation"
-            raise ImportFormatError(name, int(lines[k]), f"the 4x4 matrix is {why}")
+            raise ImportFormatError(name, line_of(k), f"the 4x4 matrix is {why}")
         rot_ok = ok
         if ok.any():
             quat[ok] = Rotation.from_matrix(mats[ok, :3, :3]).as_quat()[:, [3, 0, 1, 2]]
@@ -221,9 +318,7 @@ def import_generic_csv(
             bad = valid & (np.abs(norm - 1.0) > QUAT_NORM_TOL)
             if bad.any():
                 k = int(np.argmax(bad))
-                raise ImportFormatError(
-                    name, int(lines[k]), f"quaternion norm {norm[k]:.6g} is not 1"
-                )
+                raise ImportFormatError(name, line_of(k), f"quaternion norm {norm[k]:.6g} is not 1")
             rot_ok &= norm > 0
             quat[rot_ok] = rot[rot_ok] / norm[rot_ok, None]
         else:

@@ -146,3 +146,69 @@ def test_empty_cells_allowed_only_in_invalid_rows() -> None:
     assert f.valid.tolist() == [True, False] and np.isnan(f.position_mm[1]).all()
     with pytest.raises(ImportFormatError, match=r"g\.csv:3: column 'state': 'maybe'"):
         import_frames("csv", text.replace("MISSING", "maybe"), columns=spec, name="g.csv")
+
+
+def _exact(raw: bytes, spec: str, mapping: str | None = None):
+    """The import with the Arrow path switched off: the exact reader alone."""
+    from app.importers import generic
+
+    saved = generic._arrow_import
+    generic._arrow_import = lambda *a: None
+    try:
+        return generic.import_generic_csv(raw, "g.csv", columns=spec, mapping=mapping)
+    finally:
+        generic._arrow_import = saved
+
+
+def test_the_arrow_path_equals_the_exact_reader() -> None:
+    from app.importers import generic
+
+    q = R.as_quat()
+    valid = np.where(np.arange(N) % 5 == 2, "invalid", "OK")
+    quat_text = _csv(["t", "x", "y", "z", "qw", "qx", "qy", "qz"], [T, P, q[:, [3]], q[:, :3]])
+    lines = quat_text.splitlines()
+    with_flags = "\n".join(
+        [lines[0] + ",state"] + [f"{ln},{v}" for ln, v in zip(lines[1:], valid, strict=True)]
+    )
+    mats = np.tile(np.eye(4), (N, 1, 1))
+    mats[:, :3, :3] = R.as_matrix()
+    mats[:, :3, 3] = P
+    matrix_text = _csv(["t"] + [f"m{i}" for i in range(16)], [T, mats.reshape(N, 16)], sep="\t")
+    euler_text = _csv(["t", "x", "y", "z", "a", "b", "c"], [T, P, R.as_euler("xyz", True)])
+    cases = [
+        (quat_text, "t=t,x=x,y=y,z=z,qw=qw,qx=qx,qy=qy,qz=qz", None),
+        (with_flags, "t=t,x=x,y=y,z=z,qw=qw,qx=qx,qy=qy,qz=qz,valid=state", "x=-Y,y=X,z=Z"),
+        (matrix_text, "t=t,matrix=m0,unit=cm", None),
+        (euler_text, "t=t,x=x,y=y,z=z,rx=a,ry=b,rz=c,time_unit=ms", None),
+    ]
+    for text, spec, mapping in cases:
+        raw = text.encode()
+        parsed = generic.parse_columns(spec)
+        axis_map = generic.parse_mapping(mapping, generic.DEVICE_AXES)
+        fast = generic._arrow_import(raw, "g.csv", parsed, axis_map)
+        assert fast is not None, spec
+        exact = _exact(raw, spec, mapping)
+        for col in ("t_s", "position_mm", "quat_wxyz", "valid"):
+            np.testing.assert_array_equal(getattr(fast.frames, col), getattr(exact.frames, col))
+        assert fast.meta == exact.meta and fast.warnings == exact.warnings
+
+
+def test_a_flawed_csv_gets_the_exact_readers_message() -> None:
+    q = R.as_quat()
+    text = _csv(["t", "x", "y", "z", "qw", "qx", "qy", "qz"], [T, P, q[:, [3]], q[:, :3]])
+    lines = text.splitlines()
+    spec = "t=t,x=x,y=y,z=z,qw=qw,qx=qx,qy=qy,qz=qz"
+    variants = {
+        "bad number": [*lines[:5], lines[5].replace(",", ",x", 1), *lines[6:]],
+        "backwards": [*lines[:5], lines[3], *lines[5:]],
+        "short row": [*lines[:5], "1,2,3", *lines[5:]],
+        "not unit": [*lines[:5], "9," + ",".join(["2"] * 7), *lines[6:]],
+    }
+    for what, ls in variants.items():
+        raw = ("\n".join(ls) + "\n").encode()
+        with pytest.raises(ImportFormatError) as got:
+            import_frames("csv", raw, columns=spec, name="g.csv")
+        with pytest.raises(ImportFormatError) as want:
+            _exact(raw, spec)
+        assert str(got.value) == str(want.value), what
+        assert isinstance(got.value.row, int), (what, str(got.value))
