@@ -25,8 +25,10 @@ class Settings(BaseSettings):
     port: int = Field(default=8000, ge=0, le=65535)
     #: Origins allowed by CORS, comma separated in the environment; empty keeps CORS off.
     cors_origins: Annotated[list[str], NoDecode] = Field(default_factory=list)
-    #: Largest multipart upload (an import of a long session's frames), in bytes.
-    max_upload_bytes: int = Field(default=64 * 1024 * 1024, gt=0)
+    #: Largest multipart upload (an import of a long session's frames), in bytes. 1 GiB is
+    #: about 10M frames of frames.csv (46 h at 60 fps) or 3M of a PLUS file; the body is
+    #: spooled to disk, parsed as a stream, and refused unread without a valid token.
+    max_upload_bytes: int = Field(default=1024 * 1024 * 1024, gt=0)
     #: Largest JSON body (an HTTP-push batch is the biggest legitimate one), in bytes.
     max_json_bytes: int = Field(default=8 * 1024 * 1024, gt=0)
     #: How many times faster than real time simulated hardware (a ``sim://`` phantom with a

@@ -379,16 +379,24 @@ class SessionService:
                 if prior is None:
                     raise
                 return _outcome(s, prior, created=False)
-        self.analyze(sid, user_id=requested_by_id)
+        # The frames are in memory already, and stored losslessly: no need to decode them.
+        self.analyze(sid, user_id=requested_by_id, frames=frames)
         with self.db.session() as s:
             return _outcome(s, repo.get(s, QASession, sid), created=True)
 
-    def analyze(self, session_id: int, user_id: int | None = None) -> int | None:
+    def analyze(
+        self,
+        session_id: int,
+        user_id: int | None = None,
+        frames: FrameSet | None = None,
+    ) -> int | None:
         """Analyse a stored session → ``completed`` with a result, or ``failed`` with the
-        reason; returns the result id. The computation holds no database connection."""
+        reason; returns the result id. The computation holds no database connection.
+        ``frames`` are the session's frames exactly as just stored, to save decoding them
+        again (the poses are always read back, as stored)."""
         result_id: int | None = None
         try:
-            document, method, protocol_snapshot = self._compute(session_id)
+            document, method, protocol_snapshot = self._compute(session_id, frames)
         except repo.RepositoryError as exc:
             status, reason = "failed", str(exc)
         except Exception as exc:  # never leave a session "analyzing" behind
@@ -411,10 +419,15 @@ class SessionService:
         self.publish(session_id, event)
         return result_id
 
-    def _compute(self, session_id: int) -> tuple[dict[str, Any], str, dict[str, Any] | None]:
+    def _compute(
+        self, session_id: int, frames: FrameSet | None = None
+    ) -> tuple[dict[str, Any], str, dict[str, Any] | None]:
         with self.db.session() as s:
             sess = repo.get(s, QASession, session_id)
-            poses, frames = repo.load_raw(s, session_id)
+            if frames is None:
+                poses, frames = repo.load_raw(s, session_id)
+            else:
+                poses = repo.load_poses(s, session_id)
             if len(poses) == 0:
                 raise repo.ConflictError(f"session {session_id} has no poses to analyse")
             profile = repo.resolve_profile(s, sess.profile_name, sess.profile_version)

@@ -148,9 +148,10 @@ async def import_session(
     poses_raw = await poses.read(MAX_POSES_BYTES + 1)
     if len(poses_raw) > MAX_POSES_BYTES:
         raise ApiError(413, f"poses.csv is larger than {MAX_POSES_BYTES} bytes", "file_too_large")
-    # The project's frames.csv is parsed from the spooled upload a chunk at a time; the
-    # other formats are read whole (within the upload limit).
-    frames_raw: bytes | BinaryIO = frames.file if fmt == "trackqa" else await frames.read()
+    # The upload stays in its spooled temporary file: frames.csv is parsed from it as a
+    # stream, the other formats are read whole only in the worker thread, under the limit
+    # on concurrent analyses.
+    frames_raw: BinaryIO = frames.file
     return await _limited(
         request,
         _import,
@@ -201,7 +202,7 @@ def _parse(
         else:
             frame_set = import_frames(
                 fmt,
-                frames_file[1],
+                frames_file[1].read(),
                 transform=opts["transform"],
                 mapping=_mapping(opts["mapping"], device) if fmt != "plus" else None,
                 columns=opts["columns"],
