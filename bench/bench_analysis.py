@@ -231,9 +231,16 @@ IMPORT = r"""
 import sys, time, resource
 from pathlib import Path
 kind, path = sys.argv[1], sys.argv[2]
-t0 = time.perf_counter()
+import pyarrow as pa, pyarrow.csv as pc
+from app.importers import import_frames
+import app.importers.generic, app.importers.plus
+def rss_mib():
+    for line in open("/proc/self/status"):
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+before = rss_mib()
+t0 = time.perf_counter()  # the parse itself, after the imports
 if kind == "parse":
-    import pyarrow as pa, pyarrow.csv as pc
     sep = "=" if path.endswith(".mha") else ","
     pc.read_csv(
         path,
@@ -246,15 +253,15 @@ if kind == "parse":
         ),
     )
 else:
-    from app.importers import import_frames
     cols = "t=t_s,x=x_mm,y=y_mm,z=z_mm,qw=qw,qx=qx,qy=qy,qz=qz,valid=valid"
     kw = {"columns": cols} if kind == "csv" else {}
     r = import_frames(kind, Path(path), **kw)
-print(time.perf_counter() - t0, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
+peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+print(time.perf_counter() - t0, peak, peak - before)
 """
 
 
-def _import_child(kind: str, path: Path) -> tuple[float, float]:
+def _import_child(kind: str, path: Path) -> tuple[float, float, float]:
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     out = subprocess.run(
         [sys.executable, "-c", IMPORT, kind, str(path)],
@@ -265,8 +272,8 @@ def _import_child(kind: str, path: Path) -> tuple[float, float]:
     )
     if out.returncode != 0:
         raise RuntimeError(out.stderr[-600:])
-    sec, rss = out.stdout.split()
-    return float(sec), float(rss)
+    sec, rss, grown = out.stdout.split()
+    return float(sec), float(rss), float(grown)
 
 
 def importers(tmp: Path) -> None:
@@ -278,10 +285,12 @@ def importers(tmp: Path) -> None:
     plus_path = tmp / "recording.igs.mha"
     _plus_file(s.frames, plus_path)
     n = len(s.frames)
-    print(f"  import_frames on {n:,} frames (in-process time after imports; peak RSS of the child)")
+    print(f"  import_frames on {n:,} frames (time after the imports; peak RSS of the child)")
     print("  baseline: Arrow's CSV reader tokenising the same file (',' or '=' fields)")
+    print("  RSS/file: peak RSS of the import child / file size; growth/file: its growth over")
+    print("  the RSS after the imports (the interpreter, numpy, scipy, Arrow) / file size")
     print(f"  {'format':<8} {'MiB':>6} {'parse s':>8} {'import s':>9} {'ratio':>6} "
-          f"{'frames/s':>11} {'RSS/file':>9}")  # fmt: skip
+          f"{'frames/s':>11} {'RSS/file':>9} {'growth/file':>12}")  # fmt: skip
     for kind, path in (("csv", csv_path), ("plus", plus_path)):
         size = path.stat().st_size / 2**20
         try:
@@ -292,8 +301,9 @@ def importers(tmp: Path) -> None:
             continue
         sec = min(r[0] for r in runs)
         rss = max(r[1] for r in runs)
+        grown = max(r[2] for r in runs)
         print(f"  {kind:<8} {size:>6.0f} {base:>8.2f} {sec:>9.2f} {sec / base:>6.2f} "
-              f"{n / sec:>11,.0f} {rss / size:>9.2f}")  # fmt: skip
+              f"{n / sec:>11,.0f} {rss / size:>9.2f} {grown / size:>12.2f}")  # fmt: skip
 
 
 def run() -> None:

@@ -385,7 +385,9 @@ def _arrow_columns(source: bytes | str | BinaryIO, cols: list[str]) -> dict[str,
         table = pacsv.read_csv(
             pa.py_buffer(source) if isinstance(source, bytes) else source,
             # one thread: as fast as loadtxt twice over, and steady on a busy machine
-            read_options=pacsv.ReadOptions(column_names=cols, skip_rows=1, use_threads=False),
+            read_options=pacsv.ReadOptions(
+                column_names=cols, skip_rows=1, use_threads=False, block_size=1 << 24
+            ),
             parse_options=pacsv.ParseOptions(
                 quote_char=False, double_quote=False, escape_char=False, ignore_empty_lines=True
             ),

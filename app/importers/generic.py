@@ -238,7 +238,9 @@ def _arrow_import(
     try:
         table = pacsv.read_csv(
             pa.py_buffer(raw),
-            read_options=pacsv.ReadOptions(column_names=names, skip_rows=1, use_threads=False),
+            read_options=pacsv.ReadOptions(
+                column_names=names, skip_rows=1, use_threads=False, block_size=1 << 24
+            ),
             parse_options=pacsv.ParseOptions(delimiter=delimiter, newlines_in_values=False),
             convert_options=pacsv.ConvertOptions(
                 column_types=types,
@@ -252,7 +254,9 @@ def _arrow_import(
     n = table.num_rows
     if n == 0:
         return None
-    values = np.column_stack([table.column(c).to_numpy() for c in wanted]).astype(float)
+    values = np.empty((n, len(wanted)))
+    for j, c in enumerate(wanted):  # one copy per column, straight into place
+        values[:, j] = table.column(c).to_numpy()
     if valid_col is None:
         valid = np.ones(n, dtype=bool)
     else:
