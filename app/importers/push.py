@@ -22,12 +22,15 @@ Every refusal is an :class:`~app.importers.ImportFormatError` naming the frame a
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
+import operator
 import re
 from typing import Any
 
 import numpy as np
+import orjson
 
 from app.core.data import FrameSet
 from app.core.text import check_text
@@ -50,6 +53,7 @@ MAX_DEPTH = 8
 
 _JSON_STRING_RE = re.compile(rb'"[^"\\]*(?:\\.[^"\\]*)*"', re.DOTALL)
 _NON_BRACKETS = bytes(b for b in range(256) if b not in b"[]{}")
+_NON_STRUCTURE = bytes(b for b in range(256) if b not in b'[]{}"\\')
 
 
 def json_nesting_depth(raw: bytes | str) -> int:
@@ -59,7 +63,13 @@ def json_nesting_depth(raw: bytes | str) -> int:
     megabyte of ``[`` is refused before ``json.loads`` recurses into it.
     """
     data = raw.encode("utf-8", "surrogatepass") if isinstance(raw, str) else bytes(raw)
-    brackets = _JSON_STRING_RE.sub(b"", data).translate(None, _NON_BRACKETS)
+    structure = data.translate(None, _NON_STRUCTURE)
+    if b"\\" not in structure:
+        # No escapes: every quote opens or closes a string, so what lies between the odd
+        # and even quotes is string text (the common case, without a regex over the text).
+        brackets = b"".join(structure.split(b'"')[::2])
+    else:
+        brackets = _JSON_STRING_RE.sub(b"", data).translate(None, _NON_BRACKETS)
     if not brackets:
         return 0
     codes = np.frombuffer(brackets, dtype=np.uint8)
@@ -77,7 +87,10 @@ def _number(value: Any, where: str, name: str, *, nullable: bool) -> float:
     if isinstance(value, bool) or not isinstance(value, int | float):
         got = "null" if value is None else f"{type(value).__name__} {json.dumps(value)[:30]}"
         raise ImportFormatError(name, where, f"must be a number, got {got}")
-    v = float(value)
+    try:
+        v = float(value)
+    except OverflowError:  # an integer beyond any float
+        v = math.inf
     if not math.isfinite(v):
         raise ImportFormatError(name, where, "must be finite")
     return v
@@ -108,7 +121,12 @@ def parse_push_batch(
         if json_nesting_depth(raw) > MAX_DEPTH:
             raise ImportFormatError(name, None, f"batch is nested deeper than {MAX_DEPTH} levels")
         try:
-            doc = json.loads(raw.decode("utf-8"), parse_constant=_reject_constant)
+            doc = orjson.loads(raw)
+        except orjson.JSONDecodeError:
+            doc = None  # the standard parser says why, or reads what orjson refuses
+        try:
+            if doc is None:
+                doc = json.loads(raw.decode("utf-8"), parse_constant=_reject_constant)
         except RecursionError:
             raise ImportFormatError(name, None, "batch is nested too deeply") from None
         except UnicodeDecodeError as exc:
@@ -140,6 +158,64 @@ def parse_push_batch(
             name, "frames", f"has {n} frames, more than the limit of {max_frames} per batch"
         )
 
+    fast = _clean_columns(frames)
+    if fast is not None:
+        t_s, pose, valid, device_frame, has_device_frame = fast
+    else:
+        t_s, pose, valid, device_frame, has_device_frame = _scan_frames(frames, name)
+    return _checked(
+        t_s, pose, valid, device_frame, has_device_frame, received_at_s, after_t_s, name
+    )
+
+
+_NUMBER_TYPES = frozenset((int, float))
+
+
+def _clean_columns(frames: list[Any]) -> tuple[np.ndarray, ...] | None:
+    """The columns of a batch in one go, or None when the frame-by-frame scan must look.
+
+    Clean means: every frame an object with the same known keys, ``t_s`` and all seven
+    pose numbers among them, every value a finite JSON number (no null, no bool, no
+    string) and ``valid`` 0 or 1 — exactly what the scan accepts without a message.
+    """
+    first = frames[0]
+    if not isinstance(first, dict):
+        return None
+    keys = tuple(first)
+    if not (set(keys) <= FRAME_KEYS and "t_s" in keys and all(k in keys for k in POSE_KEYS)):
+        return None
+    if not all(type(f) is dict and f.keys() == first.keys() for f in frames):
+        return None
+    try:
+        rows = list(map(operator.itemgetter(*keys), frames))
+        if not set(map(type, itertools.chain.from_iterable(rows))) <= _NUMBER_TYPES:
+            return None
+        table = np.array(rows, dtype=float)
+    except (OverflowError, TypeError, ValueError):
+        return None
+    if not np.isfinite(table).all():
+        return None
+    col = {k: table[:, j] for j, k in enumerate(keys)}
+    n = len(frames)
+    if "valid" in col:
+        v = col["valid"]
+        if not ((v == 0) | (v == 1)).all():
+            return None
+        valid = v == 1
+    else:
+        valid = np.ones(n, dtype=bool)
+    t_s = np.ascontiguousarray(col["t_s"])
+    if (np.abs(t_s) > MAX_ABS_TIME_S).any():
+        return None
+    pose = np.column_stack([col[k] for k in POSE_KEYS])
+    has = "device_frame" in col
+    device_frame = np.ascontiguousarray(col["device_frame"]) if has else np.full(n, np.nan)
+    return t_s, pose, valid, device_frame, np.full(n, has)
+
+
+def _scan_frames(frames: list[Any], name: str) -> tuple[np.ndarray, ...]:
+    """Frame by frame, raising the precise error for the first bad field."""
+    n = len(frames)
     t_s = np.empty(n)
     pose = np.empty((n, 7))
     valid = np.ones(n, dtype=bool)
@@ -169,7 +245,21 @@ def parse_push_batch(
         if "device_frame" in f:
             device_frame[i] = _number(f["device_frame"], f"{at}.device_frame", name, nullable=False)
             has_device_frame[i] = True
+    return t_s, pose, valid, device_frame, has_device_frame
 
+
+def _checked(
+    t_s: np.ndarray,
+    pose: np.ndarray,
+    valid: np.ndarray,
+    device_frame: np.ndarray,
+    has_device_frame: np.ndarray,
+    received_at_s: float | None,
+    after_t_s: float | None,
+    name: str,
+) -> FrameSet:
+    """The rules across frames (range, unit quaternion, time order) and the FrameSet."""
+    n = len(t_s)
     if has_device_frame.any() and not has_device_frame.all():
         i = int(np.argmin(has_device_frame))
         raise ImportFormatError(

@@ -123,3 +123,84 @@ def test_range_and_order() -> None:
 def test_size_limits() -> None:
     assert "more than the limit of 3 per batch" in _err(_batch(5), max_frames=3)
     assert "more than the limit of 100" in _err(_batch(5), max_bytes=100)
+
+
+def test_clean_batches_take_the_column_path_and_equal_the_scan() -> None:
+    from app.importers import push
+
+    rng = np.random.default_rng(4)
+    q = rng.normal(size=(50, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    frames = [
+        {"t_s": 0.1 * i, "x_mm": float(rng.normal()), "y_mm": 2, "z_mm": -3.5,
+         "qw": float(q[i, 0]), "qx": float(q[i, 1]), "qy": float(q[i, 2]), "qz": float(q[i, 3]),
+         "valid": i % 7 != 3, "device_frame": i}
+        for i in range(50)
+    ]  # fmt: skip
+    assert push._clean_columns(frames) is None  # bool valid: the scan decides
+    for f in frames:
+        f["valid"] = int(f["valid"])
+    cols = push._clean_columns(frames)
+    assert cols is not None
+    scanned = push._scan_frames(frames, "push")
+    for a, b in zip(cols, scanned, strict=True):
+        np.testing.assert_array_equal(a, b)
+    got = parse_push_batch({"frames": frames})
+    assert got.valid.sum() == 50 - 7 and got.device_frame.tolist() == list(range(50))
+
+
+def test_a_flawed_batch_still_names_the_frame_and_field() -> None:
+    good = {"t_s": 0.0, "x_mm": 1, "y_mm": 2, "z_mm": 3, "qw": 1, "qx": 0, "qy": 0, "qz": 0}
+    cases = [
+        ({**good, "x_mm": "1"}, "frames[1].x_mm"),
+        ({**good, "x_mm": None}, "frames[1].x_mm"),
+        ({**good, "valid": 2}, "frames[1].valid"),
+        ({**good, "t_s": 10**400}, "frames[1].t_s"),
+    ]
+    for bad, where in cases:
+        batch = {"frames": [good, {**bad, "t_s": bad["t_s"] if bad["t_s"] else 1.0}]}
+        with pytest.raises(ImportFormatError) as ei:
+            parse_push_batch(json.dumps(batch))
+        assert str(ei.value).startswith(f"push:{where}:"), str(ei.value)
+
+
+@pytest.mark.parametrize(
+    "text",
+    [
+        '{"a": "[[[[", "b": [1, [2, {"c": "}}"}]]}',
+        '{"a": "x\\\\"[[[", "b": [[[]]]}',
+        '[[["\\\\\\\\"]]]',
+        '{"frames": []}',
+        "[" * 50 + "]" * 50,
+        '"[[[["',
+    ],
+)
+def test_nesting_depth_ignores_brackets_in_strings(text: str) -> None:
+    from app.importers import push
+
+    data = text.encode()
+    want_brackets = push._JSON_STRING_RE.sub(b"", data).translate(None, push._NON_BRACKETS)
+    want = 0
+    depth = 0
+    for c in want_brackets:
+        depth += 1 if c in b"[{" else -1
+        want = max(want, depth)
+    assert push.json_nesting_depth(text) == want
+    try:
+        json.loads(text)
+    except ValueError:
+        return
+    assert want >= 0
+
+
+def test_push_batches_parse_the_same_through_orjson_and_json() -> None:
+    frames = [
+        {"t_s": i * 0.5, "x_mm": 1e-300, "y_mm": -0.0, "z_mm": 1234,
+         "qw": 1, "qx": 0.0, "qy": 0, "qz": 0e0, "valid": 1}
+        for i in range(5)
+    ]  # fmt: skip
+    text = json.dumps({"frames": frames, "device": "caf\u00e9"})
+    got = parse_push_batch(text)
+    want = parse_push_batch(json.loads(text))
+    for col in ("t_s", "position_mm", "quat_wxyz", "valid"):
+        np.testing.assert_array_equal(getattr(got, col), getattr(want, col))
