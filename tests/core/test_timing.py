@@ -106,3 +106,27 @@ def test_data_that_cannot_be_aligned() -> None:
     flat = replace(poses, intended=np.zeros_like(poses.intended))
     with pytest.raises(TimeAlignmentError, match="never move"):
         estimate_time_offset(flat, frames)
+
+
+def test_the_shortened_transform_gives_the_fully_padded_correlation(monkeypatch) -> None:
+    """Only lags within ±max_offset_s are read, so the FFT is shorter than the full
+    convolution; padding it to the full length must change nothing but rounding."""
+    from scipy.fft import next_fast_len
+
+    from app.core import timing
+    from app.core.protocols import get_protocol
+    from app.core.simulator import simulate_session
+
+    s = simulate_session(get_protocol("daily-quick"), "polaris-like", seed=5)
+    frames = s.frames.shifted(-1.7)
+    for max_offset in (3.0, 30.0):
+        short = timing.estimate_time_offset(s.poses, frames, max_offset_s=max_offset)
+        monkeypatch.setattr(
+            timing, "next_fast_len", lambda n, real=True: next_fast_len(4 * n, real=real)
+        )
+        full = timing.estimate_time_offset(s.poses, frames, max_offset_s=max_offset)
+        monkeypatch.undo()
+        assert abs(short.offset_s - full.offset_s) < 1e-9
+        assert abs(short.correlation - full.correlation) < 1e-12
+        assert abs(short.second_correlation - full.second_correlation) < 1e-12
+        assert abs(short.offset_s - 1.7) < 0.1
