@@ -95,15 +95,19 @@ def measured_speed_profile(
     ok = (
         frames.valid & np.isfinite(frames.position_mm).all(1) & np.isfinite(frames.quat_wxyz).all(1)
     )
-    t = frames.t_s[ok]
+    sel = np.flatnonzero(ok)
+    t = frames.t_s[sel]
     if len(t) < 10:
         raise TimeAlignmentError(f"only {len(t)} valid frames: too few to align clocks")
-    order = np.argsort(t, kind="stable")
-    t = t[order]
-    keep = np.concatenate([[True], np.diff(t) > 0])
-    t = t[keep]
-    pos = frames.position_mm[ok][order][keep]
-    q = quat.normalised(frames.quat_wxyz[ok][order][keep])
+    step = np.diff(t)
+    if not (step > 0).all():  # loaded frames always increase; others are sorted first
+        order = np.argsort(t, kind="stable")
+        sel, t = sel[order], t[order]
+        keep = np.concatenate([[True], np.diff(t) > 0])
+        sel, t = sel[keep], t[keep]
+    # one gather per array, by the combined index
+    pos = frames.position_mm[sel]
+    q = quat.normalised(frames.quat_wxyz[sel])
     # Rotation relative to the first frame, in the marker's own frame: its angle and rate
     # do not depend on the unknown extrinsics. (Rotation(q[0]).inv() * Rotation(q).)
     rel_deg = np.degrees(quat.as_rotvec(quat.multiply(quat.conjugate(q[0]), q)))
