@@ -31,13 +31,19 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 N_MAIN = 1_000_000
 LINEAR_SIZES = (10_000, 100_000, 500_000, 1_000_000, 2_000_000)
-WARM_RUNS = 3
+WARM_RUNS = 2
 
+# Each child reports its own peak RSS (VmHWM) at exit: the rusage of a child also counts
+# the pages it shared with this (large) parent before exec.
+HWM = (
+    "import atexit, sys; atexit.register(lambda: sys.stderr.write('VmHWM ' + next("
+    "l.split()[1] for l in open('/proc/self/status') if l.startswith('VmHWM')) + chr(10)))"
+)
 BASELINE = (
-    "import sys, numpy, scipy.spatial.transform; "
+    f"{HWM}; import numpy, scipy.spatial.transform; "
     "numpy.loadtxt(sys.argv[1], delimiter=',', skiprows=1)"
 )
-CLI = "import sys; from app.cli import main; sys.argv[0] = 'trackqa'; sys.exit(main())"
+CLI = f"{HWM}; from app.cli import main; sys.argv[0] = 'trackqa'; sys.exit(main())"
 
 
 def _child(code: str, *args: str) -> tuple[float, float, float]:
@@ -60,7 +66,8 @@ def _child(code: str, *args: str) -> tuple[float, float, float]:
     err = proc.stderr.read().decode() if proc.stderr else ""
     if proc.returncode != 0:
         raise RuntimeError(f"child failed ({proc.returncode}): {err[-500:]}")
-    return wall, usage.ru_utime + usage.ru_stime, usage.ru_maxrss / 1024
+    hwm = [ln.split()[1] for ln in err.splitlines() if ln.startswith("VmHWM ")]
+    return wall, usage.ru_utime + usage.ru_stime, int(hwm[-1]) / 1024
 
 
 def _session(n_frames: int):
