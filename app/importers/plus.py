@@ -188,7 +188,7 @@ def _import_plus_exact(raw: bytes, name: str, *, transform: str | None = None) -
         else _column(fields, "FrameNumber", n, 1, name)[:, 0]
     )
     status = np.array([statuses.get(i, (0, "OK"))[1].upper() for i in range(n)])
-    lines = {"matrix": matrices, "stamp": stamps, "status": statuses}
+    located = {"matrix": matrices, "stamp": stamps, "status": statuses}
     first_frame_line = min(ln for f in fields.values() for ln, _ in f.values())
     return _finish(
         name,
@@ -199,7 +199,7 @@ def _import_plus_exact(raw: bytes, name: str, *, transform: str | None = None) -
         t_s,
         device_frame,
         status,
-        lambda kind, i: lines[kind][i],
+        lambda kind, i: located[kind][i],
         first_frame_line,
     )
 
