@@ -60,20 +60,47 @@ def _bulk_history(
     n_devices: int = N_DEVICES,
     n_years: int = N_YEARS,
     full_documents: bool = False,
+    copies: bool = False,
 ) -> tuple[list[int], int]:
     """20 devices × 10 years of daily completed sessions with results, inserted in bulk.
 
     With ``full_documents`` every result keeps the whole daily-quick document (about 22 kB,
-    as a real history has), else only its verdict.
+    as a real history has), else only its verdict. Results reference the stored protocol
+    and profile versions, as the service stores them; ``copies`` repeats both in every
+    row instead, as results did before migration 0010.
     """
-    from sqlalchemy import insert
+    from sqlalchemy import insert, select
 
     from app.core.protocols import get_protocol
-    from app.storage.models import AnalysisResult, Device, QASession
+    from app.storage.models import (
+        AnalysisResult,
+        Device,
+        ProfileVersion,
+        ProtocolVersion,
+        QASession,
+    )
 
     doc, summary = _daily_summary_template()
     profile = doc["profile"]
     protocol_snapshot = get_protocol("daily-quick").to_dict()
+    with db.session() as s:
+        protocol_ref = s.scalar(
+            select(ProtocolVersion.id).where(
+                ProtocolVersion.name == "daily-quick", ProtocolVersion.version == 1
+            )
+        )
+        profile_ref = s.scalar(
+            select(ProfileVersion.id).where(
+                ProfileVersion.name == profile["name"],
+                ProfileVersion.version == profile["version"],
+            )
+        )
+    refs = (
+        {"protocol_snapshot": protocol_snapshot, "profile_snapshot": profile}
+        if copies or protocol_ref is None or profile_ref is None
+        else {"protocol_snapshot": None, "profile_snapshot": None,
+              "protocol_version_id": protocol_ref, "profile_version_id": profile_ref}
+    )  # fmt: skip
     days = n_years * 365
     rng = np.random.default_rng(7)
     keys = list(summary)
@@ -126,14 +153,47 @@ def _bulk_history(
                      else {"schema": doc["schema"], "verdict": {"status": status}}
                  ),
                  "summary": values, "verdict_status": status, "profile_name": "srs",
-                 "profile_version": 1, "protocol_snapshot": protocol_snapshot,
-                 "profile_snapshot": profile, "is_current": True}
+                 "profile_version": 1, **refs, "is_current": True}
             )  # fmt: skip
             if len(sessions) >= BATCH:
                 flush()
     if sessions:
         flush()
     return list(range(1, n_devices + 1)), sid
+
+
+def _db_sizes(db: Any, tmp: Path) -> dict[str, float]:
+    """The vacuumed SQLite file per result, and the same for one year of the old layout
+    (snapshots copied into every result), measured in the same run as the baseline."""
+    import sqlite3
+
+    from sqlalchemy.engine import make_url
+
+    from app.storage.db import Database, init_db
+
+    def vacuumed(url: str) -> int:
+        path = str(make_url(url).database)
+        with sqlite3.connect(path) as conn:
+            conn.execute("VACUUM")
+        return os.path.getsize(path)
+
+    with db.session() as s:
+        from sqlalchemy import func, select
+
+        from app.storage.models import AnalysisResult
+
+        n = int(s.scalar(select(func.count()).select_from(AnalysisResult)) or 0)
+    size = vacuumed(db.url)
+    old_url = f"sqlite:///{tmp / 'copies.db'}"
+    init_db(old_url)
+    old = Database(old_url)
+    try:
+        _, n_old = _bulk_history(old, dt.datetime.now(dt.UTC).date(), n_years=1, copies=True)
+    finally:
+        old.dispose()
+    per_old = vacuumed(old_url) / n_old
+    return {"mb": size / 1e6, "bytes_per_result": size / n,
+            "copies_bytes_per_result": per_old, "ratio": (size / n) / per_old}  # fmt: skip
 
 
 def _fix_sequences(db: Any) -> None:
@@ -188,6 +248,8 @@ def run() -> dict[str, Any]:
             "sessions": n_sessions,
             "s": time.perf_counter() - t0,
         }
+        if db.dialect == "sqlite":
+            out["db_size"] = _db_sizes(db, Path(tmp))
 
         # One realistic full-size result, and the import throughput without HTTP.
         sim = simulate_session(get_protocol("paper-2016"), "polaris-like", seed=3)
@@ -277,6 +339,13 @@ def run() -> dict[str, Any]:
         print(
             f"  {name.replace('_', ' '):<40} {v['frames_per_s']:9.0f} frames/s "
             f"({v['frames']} frames in {v['s']:.2f} s)"
+        )
+    if "db_size" in out:
+        v = out["db_size"]
+        print(
+            f"  database (SQLite, vacuumed)              {v['mb']:.0f} MB, "
+            f"{v['bytes_per_result']:.0f} B per result; with copied snapshots "
+            f"{v['copies_bytes_per_result']:.0f} B per result: ratio {v['ratio']:.2f}"
         )
     v = out["demo_backfill"]
     print(f"  demo backfill (serve --demo)             {v['sessions']} sessions in {v['s']:.1f} s")

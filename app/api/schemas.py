@@ -15,6 +15,7 @@ from typing import Annotated, Any, ClassVar, Generic, Literal, TypeVar
 
 from pydantic import (
     AfterValidator,
+    AliasChoices,
     BaseModel,
     BeforeValidator,
     ConfigDict,
@@ -399,8 +400,14 @@ class ResultSummaryOut(Out):
 
 class ResultOut(ResultSummaryOut):
     document: dict[str, Any]
-    protocol_snapshot: dict[str, Any] | None
-    profile_snapshot: dict[str, Any]
+    #: The protocol and profile the result was computed with (stored as a reference to
+    #: an immutable version, or as a copy when it is not one).
+    protocol_snapshot: dict[str, Any] | None = Field(
+        validation_alias=AliasChoices("protocol_definition", "protocol_snapshot")
+    )
+    profile_snapshot: dict[str, Any] = Field(
+        validation_alias=AliasChoices("profile_definition", "profile_snapshot")
+    )
 
 
 # --------------------------------------------------------------------------- users, tokens, audit

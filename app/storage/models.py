@@ -360,16 +360,39 @@ class AnalysisResult(Base):
     verdict_status: Mapped[str] = mapped_column(String(20))
     profile_name: Mapped[str] = mapped_column(String(100))
     profile_version: Mapped[int] = mapped_column(Integer)
+    #: A copy of the protocol / profile only when it is not a stored version; otherwise
+    #: JSON null and the ``*_version_id`` reference (versions are append-only, migration
+    #: 0010). Read :attr:`protocol_definition` / :attr:`profile_definition`.
     protocol_snapshot: Mapped[dict[str, Any] | None]
-    profile_snapshot: Mapped[dict[str, Any]]
+    profile_snapshot: Mapped[dict[str, Any] | None] = mapped_column(nullable=False)
     is_current: Mapped[bool] = mapped_column(Boolean, default=True)
     #: SHA-256 of the canonical JSON of ``document`` without its own ``content_sha256``
     content_sha256: Mapped[str | None] = mapped_column(String(64))
+    protocol_version_id: Mapped[int | None] = mapped_column(ForeignKey("protocol_versions.id"))
+    profile_version_id: Mapped[int | None] = mapped_column(ForeignKey("profile_versions.id"))
 
     session: Mapped[QASession] = relationship(back_populates="results")
+    protocol_version_row: Mapped[ProtocolVersion | None] = relationship()
+    profile_version_row: Mapped[ProfileVersion | None] = relationship()
     poses: Mapped[list[ResultPose]] = relationship(
         back_populates="result", order_by="ResultPose.id", cascade="all, delete-orphan"
     )
+
+    @property
+    def protocol_definition(self) -> dict[str, Any] | None:
+        """The protocol the result was computed with: the copy, or the referenced version."""
+        if self.protocol_snapshot is not None:
+            return self.protocol_snapshot
+        row = self.protocol_version_row
+        return None if row is None else row.definition
+
+    @property
+    def profile_definition(self) -> dict[str, Any]:
+        """The tolerance profile the verdict used: the copy, or the referenced version."""
+        if self.profile_snapshot is not None:
+            return self.profile_snapshot
+        row = self.profile_version_row
+        return {} if row is None else row.definition
 
 
 class ResultPose(Base):
@@ -524,17 +547,26 @@ class ImmutableRowError(RuntimeError):
     """An attempt to change raw data or the audit log."""
 
 
-_NEVER_DELETED = (PoseBlock, AuditEvent, AnalysisResult, ResultPose)
+_NEVER_DELETED = (
+    PoseBlock,
+    AuditEvent,
+    AnalysisResult,
+    ResultPose,
+    ProtocolVersion,
+    ProfileVersion,
+)
+_NEVER_MODIFIED = PoseBlock | AuditEvent | ResultPose | ProtocolVersion | ProfileVersion
 
 
 @event.listens_for(Session, "before_flush")
 def _refuse_immutable_changes(session: Session, flush_context: Any, instances: Any) -> None:
-    """Raw data, results and audit events are written once: refuse updates and deletes.
+    """Raw data, results, audit events and protocol / profile versions (which results
+    reference) are written once: refuse updates and deletes.
 
     The one exception is a result's ``is_current`` flag.
     """
     for obj in session.dirty:
-        if isinstance(obj, PoseBlock | AuditEvent | ResultPose) and session.is_modified(obj):
+        if isinstance(obj, _NEVER_MODIFIED) and session.is_modified(obj):
             raise ImmutableRowError(f"{type(obj).__name__} rows are never modified once written")
         if isinstance(obj, AnalysisResult):
             state = inspect(obj)

@@ -643,6 +643,16 @@ def save_result(
         .where(AnalysisResult.session_id == session_id, AnalysisResult.is_current.is_(True))
         .values(is_current=False)
     )
+    sess = get(s, QASession, session_id)
+    protocol_ref = (
+        _stored_version(s, ProtocolVersion, sess.protocol_name, sess.protocol_version,
+                        protocol_snapshot)
+        if protocol_snapshot is not None and sess.protocol_name is not None
+        else None
+    )  # fmt: skip
+    profile_name = str(verdict.get("profile") or profile.get("name") or "")
+    profile_version = int(verdict.get("profile_version") or profile.get("version") or 1)
+    profile_ref = _stored_version(s, ProfileVersion, profile_name, profile_version, profile)
     res = AnalysisResult(
         session_id=session_id,
         created_at=created_at or utcnow(),
@@ -653,10 +663,13 @@ def save_result(
         document=document,
         summary=summarize(document),
         verdict_status=status,
-        profile_name=str(verdict.get("profile") or profile.get("name") or ""),
-        profile_version=int(verdict.get("profile_version") or profile.get("version") or 1),
-        protocol_snapshot=protocol_snapshot,
-        profile_snapshot=profile,
+        profile_name=profile_name,
+        profile_version=profile_version,
+        # A stored version is referenced, not copied (migration 0010).
+        protocol_snapshot=None if protocol_ref is not None else protocol_snapshot,
+        protocol_version_id=protocol_ref,
+        profile_snapshot=None if profile_ref is not None else profile,
+        profile_version_id=profile_ref,
         is_current=True,
         content_sha256=content_sha256,
     )
@@ -678,6 +691,28 @@ def save_result(
         },
     )
     return res
+
+
+def _stored_version(
+    s: Session,
+    model: type[ProtocolVersion] | type[ProfileVersion],
+    name: str,
+    version: int | None,
+    definition: dict[str, Any],
+) -> int | None:
+    """The id of the stored version whose definition is exactly ``definition``, or None."""
+    if version is None:
+        return None
+    row = s.execute(
+        select(model.id, model.definition).where(model.name == name, model.version == version)
+    ).first()
+    if row is None or _canonical(row.definition) != _canonical(definition):
+        return None
+    return int(row.id)
+
+
+def _canonical(value: Any) -> str:
+    return json.dumps(_jsonable(value), sort_keys=True, separators=(",", ":"))
 
 
 def _result_pose(p: dict[str, Any]) -> ResultPose:
@@ -955,11 +990,14 @@ def trends(
 
     snapshots: dict[tuple[str, int], tuple[float | None, float | None]] = {}
     for name, version in {(r[5], r[6]) for r in rows}:
-        snap = s.scalar(
-            select(AnalysisResult.profile_snapshot)
+        # The result's own copy, or the stored version it references (migration 0010).
+        row = s.execute(
+            select(AnalysisResult.profile_snapshot, ProfileVersion.definition)
+            .outerjoin(ProfileVersion, ProfileVersion.id == AnalysisResult.profile_version_id)
             .where(AnalysisResult.profile_name == name, AnalysisResult.profile_version == version)
             .limit(1)
-        )
+        ).first()
+        snap = None if row is None else (row[0] if row[0] is not None else row[1])
         snapshots[(name, version)] = _levels(snap or {}, unit)
 
     trend = Trend(device_id=device_id, metric=metric, unit=unit)

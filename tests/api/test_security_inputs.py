@@ -414,13 +414,16 @@ def test_a_bad_row_already_stored_cannot_break_a_list(world: World, db_url: str)
             text(f"UPDATE {ses_t} SET conditions = :v WHERE id = :i"),
             {"v": '{"\\udfff": "x\\ud800"}', "i": world.session},
         )
-        row = s.execute(  # the version /profiles lists: the newest of srs
-            text(f"SELECT id FROM {prof_t} WHERE name = 'srs' ORDER BY version DESC LIMIT 1")
+        newest = s.execute(  # versions are append-only: the bad one is a new, newest row
+            text(f"SELECT MAX(version) FROM {prof_t} WHERE name = 'srs'")
         ).scalar()
         s.execute(
-            text(f"UPDATE {prof_t} SET definition = :v WHERE id = :i"),
+            text(
+                f"INSERT INTO {prof_t} (name, version, definition, builtin, created_at) "
+                "VALUES ('srs', :n, :v, false, CURRENT_TIMESTAMP)"
+            ),
             {"v": json.dumps({**_profile(world), "name": "srs", "description": "\ud800"}),
-             "i": row},
+             "n": newest + 1},
         )  # fmt: skip
         if db_url.startswith("sqlite"):
             # SQLite keeps any bytes as TEXT: invalid UTF-8 in a plain column

@@ -46,7 +46,7 @@ def test_seed_demo_backfills_history_and_is_idempotent(db: Database) -> None:
         # judged like a live acquisition: against the achieved pose, and a re-analysis knows it
         assert stored.document["reference"] == "achieved" == some.analysis_options["reference"]
         redo = repo.run_analysis(
-            poses, frames, profile=stored.profile_snapshot, options=some.analysis_options
+            poses, frames, profile=stored.profile_definition, options=some.analysis_options
         )
         assert redo["evaluation"]["max_rmse"] == stored.document["evaluation"]["max_rmse"]
 

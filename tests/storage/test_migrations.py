@@ -107,6 +107,9 @@ def test_raw_blocks_and_audit_are_immutable(db: Database) -> None:
         ("UPDATE pose_blocks SET n_frames = 7", "pose_blocks rows are never updated"),
         ("UPDATE audit_events SET action = 'x'", "audit_events rows are never updated"),
         ("DELETE FROM audit_events", "audit_events rows are never deleted"),
+        # versions are referenced by results instead of copied (0010): they never change
+        ("UPDATE protocol_versions SET definition = '{}'", "protocol_versions rows are never"),
+        ("DELETE FROM profile_versions", "profile_versions rows are never deleted"),
     ):
         with db.engine.connect() as conn, pytest.raises(DBAPIError, match=verb):
             conn.execute(text(sql))

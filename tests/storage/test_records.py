@@ -18,19 +18,28 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from sqlalchemy import text
+from sqlalchemy import select, text
 from sqlalchemy.engine import make_url
 from sqlalchemy.exc import DBAPIError
 
 from app.storage import repository as repo
 from app.storage.audit import document_sha256, event_hash, verify_audit_log
 from app.storage.db import Database, init_db
-from app.storage.models import AnalysisResult, AuditEvent, Device, ImmutableRowError
+from app.storage.models import (
+    AnalysisResult,
+    AuditEvent,
+    Device,
+    ImmutableRowError,
+    ProtocolVersion,
+)
 from tests.db_factories import add_device
 
 REPO = Path(__file__).resolve().parents[2]
 TRACKQA = [sys.executable, "-c", "import sys; from app.cli import main; sys.exit(main())"]
-TABLES = ("audit_events", "pose_blocks", "analysis_results", "result_poses", "qa_sessions")
+TABLES = (
+    "audit_events", "pose_blocks", "analysis_results", "result_poses", "qa_sessions",
+    "protocol_versions", "profile_versions",
+)  # fmt: skip
 
 
 def _document(status: str, pose_status: str) -> dict[str, Any]:
@@ -103,9 +112,20 @@ ATTACKS_BOTH = [
     ("DELETE FROM audit_events", "audit_events rows are never deleted"),
     ("UPDATE audit_events SET action = 'x'", "audit_events rows are never updated"),
     ("DELETE FROM qa_sessions", "never deleted"),  # the cascade reaches the raw blocks
+    # results reference these versions instead of copying them (migration 0010)
+    ("UPDATE protocol_versions SET definition = '{}'", "protocol_versions rows are never upd"),
+    ("DELETE FROM protocol_versions", "protocol_versions rows are never deleted"),
+    ("UPDATE profile_versions SET version = version + 100", "profile_versions rows are never"),
+    ("DELETE FROM profile_versions", "profile_versions rows are never deleted"),
+    ("UPDATE analysis_results SET profile_version_id = 1", "analysis_results rows are never"),
 ]
 
 ATTACKS_SQLITE = [
+    (
+        "INSERT OR REPLACE INTO profile_versions (id, name, version, definition, builtin, "
+        "created_at) SELECT id, name, version, '{}', builtin, created_at FROM profile_versions",
+        "profile_versions rows are never replaced",
+    ),
     # REPLACE deletes the row it collides with, without firing DELETE triggers by default.
     (
         "INSERT OR REPLACE INTO audit_events (id, at, action, entity, detail, hash) "
@@ -120,8 +140,8 @@ ATTACKS_SQLITE = [
     (
         "INSERT OR REPLACE INTO analysis_results SELECT id, session_id, created_at, created_by_id,"
         " software_version, method, reference, document, summary, 'ok', profile_name, "
-        "profile_version, protocol_snapshot, profile_snapshot, is_current, content_sha256 "
-        "FROM analysis_results",
+        "profile_version, protocol_snapshot, profile_snapshot, is_current, content_sha256, "
+        "protocol_version_id, profile_version_id FROM analysis_results",
         "analysis_results rows are never (replaced|updated)",
     ),
     (
@@ -139,6 +159,7 @@ ATTACKS_SQLITE = [
 ]
 
 ATTACKS_POSTGRES = [
+    ("TRUNCATE protocol_versions CASCADE", "rows are never truncated"),
     ("TRUNCATE audit_events", "audit_events rows are never truncated"),
     ("TRUNCATE pose_blocks", "pose_blocks rows are never truncated"),
     ("TRUNCATE result_poses, analysis_results CASCADE", "rows are never truncated"),
@@ -167,6 +188,11 @@ def test_every_attack_on_the_records_is_refused_and_changes_nothing(db: Database
         s.rollback()
         s.delete(s.get(AnalysisResult, ids["first"]))
         with pytest.raises(ImmutableRowError, match="never deleted"):
+            s.flush()
+        s.rollback()
+        version = s.scalars(select(ProtocolVersion).limit(1)).one()
+        version.definition = {"name": "edited"}
+        with pytest.raises(ImmutableRowError, match="ProtocolVersion rows are never modified"):
             s.flush()
     assert _snapshot(db) == before
 

@@ -141,8 +141,13 @@ def test_new_result_keeps_the_old_one(db: Database) -> None:
         assert results[0].document["evaluation"]["max_rmse"]["si_mm"] == 0.1
         assert results[0].verdict_status == "ok" and results[1].verdict_status == "tolerance"
         assert repo.current_result(s, sid).id == second_id
+        # a profile and a protocol that are no stored version are copied
         assert results[0].profile_snapshot == SRS_SNAPSHOT
+        assert results[0].profile_version_id is None
+        assert results[0].profile_definition == SRS_SNAPSHOT
         assert results[0].protocol_snapshot == {"name": "x"}
+        assert results[0].protocol_version_id is None
+        assert results[0].protocol_definition == {"name": "x"}
         rows = s.scalars(select(ResultPose).where(ResultPose.result_id == first_id)).all()
         by_id = {r.pose_id: r for r in rows}
         assert by_id["E-lr+5-none"].rmse_si_mm == 0.1 and by_id["E-lr+5-none"].group == "lr5"
@@ -335,8 +340,11 @@ def test_reanalysis_adds_a_result_and_keeps_the_old_one(db: Database) -> None:
         assert results[0].document == first_doc  # untouched
         assert results[0].method == "joint" and results[1].method == "sequential"
         assert results[1].document["calibration"]["method"] == "sequential"
-        assert results[0].protocol_snapshot == get_protocol("daily-quick").to_dict()
-        assert results[0].profile_snapshot["name"] == "srs"
+        # stored versions are referenced, not copied (migration 0010)
+        assert results[0].protocol_snapshot is None and results[0].protocol_version_id
+        assert results[0].protocol_definition == get_protocol("daily-quick").to_dict()
+        assert results[0].profile_snapshot is None and results[0].profile_version_id
+        assert results[0].profile_definition["name"] == "srs"
         # the stored calibration recovered the simulator's hidden extrinsics
         truth, cal = sim.truth["extrinsics"], results[0].document["calibration"]
         np.testing.assert_allclose(cal["delta_AM_mm"], truth["delta_AM_mm"], atol=0.1)
