@@ -231,14 +231,7 @@ def _shown_points(
         q = q.where(QASession.created_at < until)
     rows = s.execute(q.order_by(QASession.created_at, QASession.id, AnalysisResult.id)).all()
 
-    levels: dict[tuple[str, int], tuple[float | None, float | None]] = {}
-    for name, version in {(r[5], r[6]) for r in rows}:
-        snap = s.scalar(
-            select(AnalysisResult.profile_snapshot)
-            .where(AnalysisResult.profile_name == name, AnalysisResult.profile_version == version)
-            .limit(1)
-        )
-        levels[(name, version)] = repo._levels(snap or {}, unit)
+    levels = repo.profile_levels(s, {(str(r[5]), int(r[6])) for r in rows}, unit)
     decoded: dict[str | None, dict[str, Any]] = {}
     points: list[dict[str, Any]] = []
     append = points.append

@@ -148,7 +148,9 @@ def _check_rate(s: Session, username: str, client: str | None, now: dt.datetime)
     )
     if last_ok is not None and last_ok > since:
         since = last_ok
-    checks = [(LoginAttempt.username, username, MAX_FAILURES_PER_USER, "user name", since)]
+    checks: list[tuple[Any, str, int, str, dt.datetime]] = [
+        (LoginAttempt.username, username, MAX_FAILURES_PER_USER, "user name", since)
+    ]
     if client:
         checks.append(
             (LoginAttempt.client, client, MAX_FAILURES_PER_CLIENT, "address", now - WINDOW)
@@ -177,7 +179,7 @@ def password_login(s: Session, username: str, password: str, client: str | None)
     user = find_user(s, username)
     stored = user.password_hash if user is not None and user.password_hash else None
     try:
-        ok = _hasher.verify(stored or _dummy_hash(), password)
+        ok: bool = _hasher.verify(stored or _dummy_hash(), password)
     except (VerificationError, InvalidHashError):
         ok = False
     if user is None:
