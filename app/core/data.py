@@ -12,6 +12,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 PHASES: tuple[str, ...] = ("calibration-translation", "calibration-rotation", "evaluation")
+#: ``PoseTable.extra`` keys of a runner's per-pose move times (command sent, settled).
+MOVE_TIME_KEYS: tuple[str, str] = ("t_move_s", "t_settled_s")
 
 
 @dataclass(frozen=True)
@@ -126,6 +128,10 @@ class PoseTable:
         return np.array([p == phase for p in self.phase], dtype=bool)
 
     def shifted(self, offset_s: float) -> PoseTable:
+        extra = dict(self.extra)
+        for key in MOVE_TIME_KEYS:  # a runner's move times are on the windows' clock
+            if key in extra:
+                extra[key] = np.asarray(extra[key], dtype=float) + offset_s
         return PoseTable(
             pose_id=self.pose_id,
             phase=self.phase,
@@ -133,5 +139,18 @@ class PoseTable:
             t_start_s=self.t_start_s + offset_s,
             t_end_s=self.t_end_s + offset_s,
             achieved=self.achieved,
-            extra=dict(self.extra),
+            extra=extra,
         )
+
+    def move_times(self) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
+        """(move start, move settled) per pose, when a runner recorded them all; else None."""
+        t0, t1 = (self.extra.get(k) for k in MOVE_TIME_KEYS)
+        if t0 is None or t1 is None:
+            return None
+        a = np.asarray(t0, dtype=float).reshape(-1)
+        b = np.asarray(t1, dtype=float).reshape(-1)
+        if a.shape != (len(self),) or b.shape != a.shape:
+            return None
+        if not (np.isfinite(a).all() and np.isfinite(b).all() and np.all(b >= a)):
+            return None
+        return a, b

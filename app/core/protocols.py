@@ -23,6 +23,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from app.core.data import PHASES
+from app.core.dwell import AdaptiveDwell, DwellError
 from app.core.transforms import AXES
 
 CAL_T, CAL_R, EVAL = PHASES
@@ -108,6 +109,9 @@ class Protocol:
     settle_margin_s: float = 1.0
     builtin: bool = False
     meta: dict[str, Any] = field(default_factory=dict)
+    #: None: every dwell lasts its fixed ``dwell_s``. Otherwise a live run ends each dwell
+    #: once the pose's mean is known well enough (app.core.dwell); imports are unaffected.
+    adaptive_dwell: AdaptiveDwell | None = None
 
     def __post_init__(self) -> None:
         validate_protocol(self)
@@ -126,8 +130,15 @@ class Protocol:
         return tuple(p for p in self.poses if p.phase == phase)
 
     def nominal_duration_s(self, move_s: float = 2.0) -> float:
-        """Dwell, settle margin and an assumed move time, summed: for ETAs before a run."""
-        return sum(self.dwell_of(p) + self.settle_margin_s + move_s for p in self.poses)
+        """Dwell, settle margin and an assumed move time, summed: for ETAs before a run.
+        An adaptive dwell counts at its maximum (the longest the run can take)."""
+        return sum(self.max_dwell_of(p) + self.settle_margin_s + move_s for p in self.poses)
+
+    def max_dwell_of(self, pose: ProtocolPose) -> float:
+        """The longest a pose's dwell can last."""
+        if self.adaptive_dwell is not None:
+            return self.adaptive_dwell.max_dwell_s
+        return self.dwell_of(pose)
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -138,7 +149,7 @@ class Protocol:
             "settle_margin_s": self.settle_margin_s,
             "builtin": self.builtin,
             "poses": [{k: v for k, v in asdict(p).items() if v is not None} for p in self.poses],
-        }
+        } | ({"adaptive_dwell": self.adaptive_dwell.to_dict()} if self.adaptive_dwell else {})
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> Protocol:
@@ -177,6 +188,12 @@ class Protocol:
         version = data.get("version", 1)
         if not isinstance(version, int) or isinstance(version, bool) or version < 1:
             raise ProtocolError("protocol 'version' must be a positive integer")
+        adaptive = None
+        if data.get("adaptive_dwell") is not None:
+            try:
+                adaptive = AdaptiveDwell.from_dict(data["adaptive_dwell"])
+            except (DwellError, TypeError) as exc:
+                raise ProtocolError(str(exc)) from None
         return cls(
             name=name,
             poses=tuple(poses),
@@ -184,6 +201,7 @@ class Protocol:
             description=str(data.get("description", "")),
             dwell_s=_number(data.get("dwell_s", 15.0), "dwell_s"),
             settle_margin_s=_number(data.get("settle_margin_s", 1.0), "settle_margin_s"),
+            adaptive_dwell=adaptive,
         )
 
 

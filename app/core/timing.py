@@ -152,6 +152,7 @@ def intended_profile(
     alpha: float = 0.0,
     shape: str = "box",
     floor: float = 0.0,
+    moves: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None,
 ) -> NDArray[np.float64]:
     """The expected speed: one pulse of area ``steps[k]`` per move, starting at each
     ``t_end[k−1]`` and lasting ``move_s·max((1 − α) + α·step/largest step, floor)`` (at
@@ -162,11 +163,28 @@ def intended_profile(
     Each sample is the average over its own interval ``[t_i − dt/2, t_i + dt/2]`` (the
     pulse's cumulative share at the two ends), so an edge between samples is split between
     them and the profile has no half-sample bias.
+
+    With ``moves`` (a runner's per-pose move start and settled times, see
+    :meth:`PoseTable.move_times`) each pulse is centred on its own recorded move, and
+    ``move_s`` is the pulse's width as a share of that move's duration: the width absorbs
+    the difference between the assumed and the real speed profile without moving the
+    centre, so the phantom's response time is never mistaken for a clock offset. (Without
+    them, a box anchored at the dwell's end and fitted narrower than a smooth move puts its
+    centre early: on a runner's recording, where a hexapod's move lasts as long as its
+    longest strut stroke, that read as a consistent −0.21 s.)
     """
     start = poses.t_end_s[:-1]
     gap = np.maximum(poses.t_start_s[1:] - start, dt_s)
-    share = (1.0 - alpha) + alpha * steps / max(float(steps.max()), 1e-12)
-    dur = np.minimum(np.clip(move_s * np.maximum(share, floor), 2 * dt_s, None), gap)
+    if moves is not None:
+        t_go, t_done = moves[0][1:], moves[1][1:]
+        dur = np.clip(move_s * (t_done - t_go), 2 * dt_s, None)
+        start = 0.5 * (t_go + t_done) - 0.5 * dur
+        gap = dur
+        raw = dur
+    else:
+        share = (1.0 - alpha) + alpha * steps / max(float(steps.max()), 1e-12)
+        raw = move_s * np.maximum(share, floor)
+    dur = np.minimum(np.clip(raw, 2 * dt_s, None), gap)
     cdf = SHAPES[shape]
     L = int(np.ceil(float(dur.max()) / dt_s)) + 2
     j0 = np.floor((start - t0_s) / dt_s + 0.5).astype(np.int64)
@@ -216,6 +234,13 @@ def estimate_time_offset(
     max_move = max(float(np.median(gaps)), 2 * dt)
     move_grid = np.unique(np.geomspace(max(2 * dt, 0.1), max_move, 8))
 
+    # A runner's recorded moves: the pulses' centres are known, only their width (a share
+    # of each move) is fitted.
+    moves = poses.move_times()
+    if moves is not None:
+        move_grid = np.geomspace(0.2, 1.0, 8)
+        max_move = 1.0
+
     lags = correlation_lags(n_a, len(mb), mode="full")
     offsets = ta - tb + lags * dt
     inside = np.abs(offsets) <= max_offset_s
@@ -232,7 +257,9 @@ def estimate_time_offset(
         move_s: float, alpha: float = 0.0, shape: str = "box", floor: float = 0.0
     ) -> tuple[float, float, float, NDArray[np.float64], tuple[float, str, float]]:
         """(refined peak value, move_s, refined peak index, correlation, (α, shape, floor))."""
-        a = intended_profile(poses, ta, n_a, dt, move_s, steps, smooth_s, alpha, shape, floor)
+        a = intended_profile(
+            poses, ta, n_a, dt, move_s, steps, smooth_s, alpha, shape, floor, moves=moves
+        )
         ma = a - a.mean()
         norm_a = float(np.sqrt(np.sum(ma * ma)))
         c = np.fft.irfft(np.fft.rfft(ma, nfft) * spec_b, nfft)[:n_full] / (norm_a * norm_b)
@@ -251,7 +278,7 @@ def estimate_time_offset(
     # grid over all three, then a bounded 1-D search of the duration at the best shape and
     # α. Each candidate is one matched filter (one FFT). It matters: the filter locks onto
     # the centre of each move, so a wrong duration biases the offset by half the error.
-    lo = max(2 * dt, 0.1)
+    lo = float(move_grid[0]) if moves is not None else max(2 * dt, 0.1)
     ratio = (max_move / lo) ** (1 / 7) if max_move > lo else 1.0
     # Each shape is refined on its own: a bell tolerates a wrong duration better than a
     # box, so on the coarse grid alone it could win where a box at the right duration
@@ -262,7 +289,7 @@ def estimate_time_offset(
             (
                 score(float(m), a, sh, fl)
                 for m in move_grid
-                for a in ALPHAS
+                for a in ((0.0,) if moves is not None else ALPHAS)
                 for fl in (FLOORS if a > 0 else (0.0,))
             ),
             key=lambda r: r[0],
@@ -270,7 +297,10 @@ def estimate_time_offset(
         alpha, _, floor = coarse[4]
         fit = minimize_scalar(
             lambda m, a=alpha, sh=sh, fl=floor: -score(float(m), a, sh, fl)[0],
-            bounds=(max(coarse[1] / ratio, dt), min(coarse[1] * ratio, max_move) + 1e-9),
+            bounds=(
+                max(coarse[1] / ratio, dt if moves is None else 0.05),
+                min(coarse[1] * ratio, max_move) + 1e-9,
+            ),
             method="bounded",
             options={"xatol": 1e-3},
         )

@@ -5,6 +5,10 @@ stamped on the runner's clock, the clock every tracker source stamps its frames 
 waiting goes through the injected clock, so a simulated clock runs a 30-minute protocol in
 seconds while real hardware runs in real time.
 
+With a protocol's adaptive dwell (:mod:`app.core.dwell`) each dwell ends once the pose's
+mean is known to its target standard error (or at the maximum dwell, or when tracking is
+lost); every record says why its dwell ended, and when its move began and settled.
+
 Whatever happens, the data so far is kept: ``stop()`` (from any thread) or Ctrl-C stops
 the phantom and ends the run ``aborted``; a phantom fault, a lost port or a broken tracker
 stream ends it ``failed`` with the reason. Only poses whose dwell completed enter
@@ -23,7 +27,9 @@ from numpy.typing import NDArray
 
 from app.core.clock import Clock, RealClock
 from app.core.data import FrameSet, PoseTable
+from app.core.dwell import AdaptiveDwell, dwell_decision, dwell_state
 from app.core.protocols import Protocol
+from app.core.tolerances import SRS
 from app.hardware.phantom.base import KinematicLimitError, Phantom, PhantomError, PhantomFault
 from app.hardware.trackers.base import TrackerError, TrackerSource
 
@@ -53,6 +59,9 @@ class PoseRecord:
     t_start_s: float
     t_end_s: float
     frames: FrameSet  # every frame received since the previous record
+    dwell_end: str = "fixed"  # why the dwell ended: app.core.dwell.DWELL_END_REASONS
+    t_move_s: float = float("nan")  # the move command was sent
+    t_settled_s: float = float("nan")  # the phantom reported it had settled
 
 
 @dataclass
@@ -68,8 +77,16 @@ class RunResult:
 
 
 def pose_table(records: list[PoseRecord], protocol: Protocol | None = None) -> PoseTable:
-    """The :class:`PoseTable` of some completed poses (intended and achieved)."""
-    extra = {"protocol": {"name": protocol.name, "version": protocol.version}} if protocol else {}
+    """The :class:`PoseTable` of some completed poses (intended and achieved).
+
+    ``extra`` carries, per pose, why its dwell ended (``dwell_end``) and when its move began
+    and settled (``t_move_s``, ``t_settled_s``), on the clock of the dwell windows."""
+    extra: dict[str, object] = (
+        {"protocol": {"name": protocol.name, "version": protocol.version}} if protocol else {}
+    )
+    extra["dwell_end"] = tuple(r.dwell_end for r in records)
+    extra["t_move_s"] = np.array([r.t_move_s for r in records], dtype=float)
+    extra["t_settled_s"] = np.array([r.t_settled_s for r in records], dtype=float)
     return PoseTable(
         pose_id=tuple(r.pose_id for r in records),
         phase=tuple(r.phase for r in records),
@@ -86,6 +103,10 @@ class TrajectoryRunner:
 
     ``settle_timeout_s`` bounds each wait for the phantom to settle (on the clock);
     ``tick_s`` is how often waits check for ``stop()`` and report progress.
+    ``dwell_targets`` are the (mm, degrees) standard-error targets of an adaptive dwell;
+    by default the protocol's target fraction of the ``srs`` profile's tolerances (the
+    acquisition job passes the session's profile). ``check_s`` is how often an adaptive
+    dwell reads the tracker and decides.
     """
 
     def __init__(
@@ -100,6 +121,8 @@ class TrajectoryRunner:
         settle_timeout_s: float = 60.0,
         tick_s: float = 0.5,
         nominal_move_s: float = 2.0,
+        dwell_targets: tuple[float, float] | None = None,
+        check_s: float = 0.1,
     ) -> None:
         self.phantom = phantom
         self.tracker = tracker
@@ -118,6 +141,14 @@ class TrajectoryRunner:
         self._t_end = 0.0
         self._moved = False
         self._moves: list[float] = []
+        self._dwells: list[float] = []
+        self.check_s = check_s
+        self.adaptive: AdaptiveDwell | None = protocol.adaptive_dwell
+        if dwell_targets is None and self.adaptive is not None:
+            dwell_targets = self.adaptive.targets(
+                SRS.translation_tolerance_mm, SRS.rotation_tolerance_deg
+            )
+        self.dwell_targets = dwell_targets
 
     # -- control -----------------------------------------------------------------------
     def stop(self, reason: str = "stopped by the operator") -> None:
@@ -195,16 +226,26 @@ class TrajectoryRunner:
         t_move = self.clock.now()
         self.phantom.move_to(pose.vector)
         achieved = self.phantom.wait_settled(self.settle_timeout_s)
-        self._moves.append(self.clock.now() - t_move)
+        t_settled = self.clock.now()
+        self._moves.append(t_settled - t_move)
         self._emit(k + 1, "settling")
         if not self._wait(self.protocol.settle_margin_s, k, "settling"):
             return
         t_start = self.clock.now()
         self._emit(k + 1, "dwell")
-        if not self._wait(self.protocol.dwell_of(pose), k, "dwell"):
-            return
+        if self.adaptive is None:
+            if not self._wait(self.protocol.dwell_of(pose), k, "dwell"):
+                return
+            reason = "fixed"
+            parts = [self.tracker.read()]
+        else:
+            got = self._adaptive_dwell(t_start, k)
+            if got is None:
+                return
+            reason, parts = got
         t_end = self.clock.now()
-        frames = self.tracker.read()
+        self._dwells.append(t_end - t_start)
+        frames = FrameSet.concatenate(parts)
         self._frames.append(frames)
         rec = PoseRecord(
             index=k,
@@ -215,10 +256,36 @@ class TrajectoryRunner:
             t_start_s=t_start,
             t_end_s=t_end,
             frames=frames,
+            dwell_end=reason,
+            t_move_s=t_move,
+            t_settled_s=t_settled,
         )
         self._records.append(rec)
         if self.on_pose is not None:
             self.on_pose(rec)
+
+    def _adaptive_dwell(self, t_start: float, k: int) -> tuple[str, list[FrameSet]] | None:
+        """Dwell until :func:`app.core.dwell.dwell_decision` says why to stop; (reason,
+        frames read since the previous pose), or None when stopped meanwhile."""
+        assert self.adaptive is not None and self.dwell_targets is not None
+        policy, (target_mm, target_deg) = self.adaptive, self.dwell_targets
+        parts = [self.tracker.read()]  # everything up to the dwell's start (the move)
+        last_emit = self.clock.now()
+        while not self._stop.is_set():
+            self.clock.sleep(min(self.check_s, self.tick_s))
+            now = self.clock.now()
+            parts.append(self.tracker.read())
+            window = FrameSet.concatenate(parts)
+            state = dwell_state(
+                window.t_s, window.position_mm, window.quat_wxyz, window.valid, t_start, now
+            )
+            reason = dwell_decision(state, policy, target_mm, target_deg)
+            if reason is not None:
+                return reason, parts
+            if now - last_emit >= self.tick_s:
+                last_emit = now
+                self._emit(k + 1, "dwell")
+        return None
 
     def _wait(self, dt_s: float, k: int, state: str) -> bool:
         """Sleep ``dt_s`` on the clock in ticks; False when stopped meanwhile."""
@@ -237,7 +304,11 @@ class TrajectoryRunner:
         poses = self.protocol.poses
         move = float(np.mean(self._moves)) if self._moves else self._move_s
         margin = self.protocol.settle_margin_s
-        rest = sum(self.protocol.dwell_of(p) + margin + move for p in poses[k:])
+        if self.adaptive is not None and self._dwells:  # adaptive: the dwells so far
+            dwell = float(np.mean(self._dwells))
+            rest = len(poses[k:]) * (dwell + margin + move)
+        else:
+            rest = sum(self.protocol.max_dwell_of(p) + margin + move for p in poses[k:])
         if state in ("completed", "aborted", "failed"):
             return 0.0
         return rest if state in ("checking", "moving") else rest - move

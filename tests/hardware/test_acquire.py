@@ -19,6 +19,7 @@ from app.core.analysis import TrackingQA
 from app.core.clock import RealClock, SimClock
 from app.core.protocols import get_protocol
 from app.core.simulator import simulate_session
+from app.core.timing import estimate_time_offset
 from app.hardware.phantom import PhantomSimulator, SerialPhantom, open_phantom
 from app.hardware.runner import TrajectoryRunner
 from app.hardware.trackers import open_tracker
@@ -51,10 +52,18 @@ def test_paper_2016_acquisition_then_analysis(preset: str) -> None:
     finally:
         phantom.close()
     assert res.status == "completed" and len(res.poses) == len(PAPER) == 112
-    # Phantom and tracker share one clock here, so the true offset is 0 and is given: this
-    # test is about the acquisition path. (The estimator reads about -0.21 s on runner
-    # recordings, against ~0 on simulated sessions; that bias is tracked separately.)
-    doc = TrackingQA(res.poses, res.frames, profile="srs", time_offset_s=0.0).analyze().to_dict()
+    # Phantom and tracker share one clock, so the true offset is 0. The analysis estimates
+    # it (auto mode) from the runner's recorded moves: the phantom's response time (moves
+    # of 0.3-3 s, each as long as its longest strut stroke) is not read as a clock offset.
+    doc = TrackingQA(res.poses, res.frames, profile="srs").analyze().to_dict()
+    timing = doc["timing"]
+    assert timing["source"] == "estimated" and timing["reliable"], timing
+    assert abs(timing["estimated_offset_s"]) < 0.05, timing
+    assert not timing["applied"] and timing["time_offset_s"] == 0.0
+    assert res.poses.move_times() is not None
+    if preset == "polaris-like":  # a real offset on the same recording is still found
+        late = estimate_time_offset(res.poses, res.frames.shifted(0.6))
+        assert late.reliable and abs(late.offset_s + 0.6) < 0.05, late
 
     # the calibration finds the tracker's hidden extrinsics
     truth = tracker.extrinsics  # type: ignore[attr-defined]
