@@ -95,9 +95,18 @@ class AnalysisResult:
     protocol: dict[str, Any] | None
     timing: dict[str, Any] | None = None
     warnings: list[dict[str, Any]] | None = None
+    #: pose id → why its dwell ended (a live run's, app.core.dwell); None for imports
+    dwell_end: dict[str, str] | None = None
 
     def to_dict(self) -> dict[str, Any]:
         ev = self.evaluation
+        doc = self._document(ev)
+        if self.dwell_end is not None:
+            for entry in doc["evaluation"]["poses"]:
+                entry["dwell_end"] = self.dwell_end.get(entry["pose_id"])
+        return doc
+
+    def _document(self, ev: Evaluation) -> dict[str, Any]:
         return _clean(
             {
                 "schema": SCHEMA,
@@ -397,6 +406,12 @@ class TrackingQA:
         self._calibration_check(cal, ev, verdict, warnings)
         self._pose_warnings(ev, verdict, motion, warnings)
         proto = self.poses.extra.get("protocol")
+        ends = self.poses.extra.get("dwell_end")
+        dwell_end = (
+            dict(zip(self.poses.pose_id, map(str, ends), strict=True))
+            if isinstance(ends, tuple | list) and len(ends) == len(self.poses)
+            else None
+        )
         self._result = AnalysisResult(
             calibration=cal,
             evaluation=ev,
@@ -407,6 +422,7 @@ class TrackingQA:
             protocol=dict(proto) if isinstance(proto, dict) else None,
             timing=timing,
             warnings=warnings,
+            dwell_end=dwell_end,
         )
         return self._result
 

@@ -37,7 +37,7 @@ from scipy.spatial.transform import Rotation
 #: Why a dwell ended.
 DWELL_END_REASONS: tuple[str, ...] = ("target", "max_dwell", "lost_tracking", "fixed")
 #: Default target: this share of the profile's per-axis tolerance, as a standard error.
-DEFAULT_TARGET_FRACTION = 0.02
+DEFAULT_TARGET_FRACTION = 0.025
 MAX_RHO = 0.9
 
 
@@ -126,7 +126,7 @@ def _lag1(x: NDArray[np.float64]) -> float:
     """Mean lag-1 autocorrelation over the columns of ``x`` (n, k)."""
     d = x - x.mean(axis=0)
     den = np.sum(d * d, axis=0)
-    ok = den > 0
+    ok = den > len(x) * 1e-18  # a column that does not vary (SD below 1e-9) says nothing
     if not ok.any() or len(x) < 3:
         return 0.0
     num = np.sum(d[1:] * d[:-1], axis=0)

@@ -10,6 +10,7 @@ Built in (method notes, section 3):
   translations: centre and the 8 corners of the 15 mm cube; ±3° about each axis), then
   evaluates the isocentre with no rotation and 1° of each rotation, and ±5 mm along each
   axis with no rotation: the SRS subset the ``srs`` profile judges. 5 s dwell.
+* ``paper-2016-adaptive``: the seed's poses with adaptive dwell (app.core.dwell).
 """
 
 from __future__ import annotations
@@ -330,8 +331,25 @@ def _daily_quick() -> Protocol:
     )
 
 
+def _paper_2016_adaptive() -> Protocol:
+    base = _paper_2016(False)
+    return Protocol(
+        name="paper-2016-adaptive",
+        description=(
+            "The seed's poses with adaptive dwell: each dwell ends once the pose's mean is "
+            f"known to {AdaptiveDwell().target_fraction:g} × the profile's tolerance "
+            "(standard error, every axis), after at least 2 s and 10 frames, at most 15 s."
+        ),
+        poses=base.poses,
+        dwell_s=15.0,
+        builtin=True,
+        adaptive_dwell=AdaptiveDwell(),
+    )
+
+
 BUILTIN_PROTOCOLS: dict[str, Protocol] = {
-    p.name: p for p in (_paper_2016(False), _paper_2016(True), _daily_quick())
+    p.name: p
+    for p in (_paper_2016(False), _paper_2016(True), _daily_quick(), _paper_2016_adaptive())
 }
 
 

@@ -122,7 +122,7 @@ class TrajectoryRunner:
         tick_s: float = 0.5,
         nominal_move_s: float = 2.0,
         dwell_targets: tuple[float, float] | None = None,
-        check_s: float = 0.1,
+        check_s: float = 0.25,
     ) -> None:
         self.phantom = phantom
         self.tracker = tracker
@@ -266,13 +266,16 @@ class TrajectoryRunner:
 
     def _adaptive_dwell(self, t_start: float, k: int) -> tuple[str, list[FrameSet]] | None:
         """Dwell until :func:`app.core.dwell.dwell_decision` says why to stop; (reason,
-        frames read since the previous pose), or None when stopped meanwhile."""
+        frames read since the previous pose), or None when stopped meanwhile.
+
+        Nothing is decided before the minimum dwell. After it, the next check comes when
+        the frames so far predict the target (half that wait, at least ``check_s``, at most
+        half of ``lost_after_s`` so a loss of tracking is seen in time)."""
         assert self.adaptive is not None and self.dwell_targets is not None
         policy, (target_mm, target_deg) = self.adaptive, self.dwell_targets
         parts = [self.tracker.read()]  # everything up to the dwell's start (the move)
-        last_emit = self.clock.now()
-        while not self._stop.is_set():
-            self.clock.sleep(min(self.check_s, self.tick_s))
+        wait_s = policy.min_dwell_s
+        while self._wait(wait_s, k, "dwell"):
             now = self.clock.now()
             parts.append(self.tracker.read())
             window = FrameSet.concatenate(parts)
@@ -282,9 +285,14 @@ class TrajectoryRunner:
             reason = dwell_decision(state, policy, target_mm, target_deg)
             if reason is not None:
                 return reason, parts
-            if now - last_emit >= self.tick_s:
-                last_emit = now
-                self._emit(k + 1, "dwell")
+            wait_s = self.check_s
+            if state.n_valid >= 2 and np.isfinite(state.se_mm) and state.elapsed_s > 0:
+                excess = max(state.se_mm / target_mm, state.se_deg / target_deg) ** 2
+                rate = state.n_eff / state.elapsed_s  # effective frames per second
+                if rate > 0:
+                    wait_s = max(wait_s, 0.5 * state.n_eff * (excess - 1.0) / rate)
+            wait_s = min(wait_s, 0.5 * policy.lost_after_s, policy.max_dwell_s - state.elapsed_s)
+            wait_s = max(wait_s, 1e-3)
         return None
 
     def _wait(self, dt_s: float, k: int, state: str) -> bool:
