@@ -11,13 +11,15 @@ Built in (method notes, section 3):
   evaluates the isocentre with no rotation and 1° of each rotation, and ±5 mm along each
   axis with no rotation: the SRS subset the ``srs`` profile judges. 5 s dwell.
 * ``paper-2016-adaptive``: the seed's poses with adaptive dwell (app.core.dwell).
+* ``paper-2016-crb``: the seed's evaluation after a calibration designed from the
+  Cramér–Rao bound (app.core.design): the lever arm about 3× better, in less time.
 """
 
 from __future__ import annotations
 
 import itertools
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -331,6 +333,52 @@ def _daily_quick() -> Protocol:
     )
 
 
+#: The calibration of ``paper-2016-crb`` (docs/method.md, "A calibration designed from the
+#: Cramér–Rao bound"): the centre and 8 corners of the 15 mm cube for 8 s each, then 5° of
+#: tilt (pitch or roll) combined with 6° of yaw, in all four sign pairs, for 25 s each.
+CRB_TILT_DEG = 5.0
+CRB_YAW_DEG = 6.0
+CRB_TRANSLATION_DWELL_S = 8.0
+CRB_ROTATION_DWELL_S = 25.0
+
+
+def crb_calibration() -> list[ProtocolPose]:
+    """The calibration poses designed from the Cramér–Rao bound (see ``paper-2016-crb``).
+
+    The lever arm's information grows with the square of the rotation angle, so the time
+    goes into rotations as large as the trackers still see (a surface system loses the
+    surface beyond about 5.5° of tilt, and an earlier generation beyond 8° of yaw). A
+    rotation combining a tilt with a yaw informs as much as the two apart, in one dwell;
+    the four sign pairs cancel each other's cross terms. The translations only need to fix
+    ``R_HA`` and ``δ_AM``, which the orientations of every pose help with: short dwells."""
+    out = [
+        replace(p, dwell_s=CRB_TRANSLATION_DWELL_S) for p in _cal_translations(corners_only=True)
+    ]
+    k = 0
+    for tilt in ("pitch", "roll"):
+        for s_tilt in (1.0, -1.0):
+            for s_yaw in (1.0, -1.0):
+                k += 1
+                kw = {f"{tilt}_deg": s_tilt * CRB_TILT_DEG, "yaw_deg": s_yaw * CRB_YAW_DEG}
+                out.append(ProtocolPose(f"CR{k:02d}", CAL_R, dwell_s=CRB_ROTATION_DWELL_S, **kw))
+    return out
+
+
+def _paper_2016_crb() -> Protocol:
+    evals = [p for p in _paper_2016(False).poses if p.phase == EVAL]
+    return Protocol(
+        name="paper-2016-crb",
+        description=(
+            "The seed's 91 evaluation poses after a calibration designed from the "
+            "Cramér–Rao bound: 9 translations (8 s) and 8 rotations of 5° tilt with 6° yaw "
+            "(25 s); the lever arm about 3× better than the seed's, in less time."
+        ),
+        poses=tuple(crb_calibration() + evals),
+        dwell_s=15.0,
+        builtin=True,
+    )
+
+
 def _paper_2016_adaptive() -> Protocol:
     base = _paper_2016(False)
     return Protocol(
@@ -349,7 +397,13 @@ def _paper_2016_adaptive() -> Protocol:
 
 BUILTIN_PROTOCOLS: dict[str, Protocol] = {
     p.name: p
-    for p in (_paper_2016(False), _paper_2016(True), _daily_quick(), _paper_2016_adaptive())
+    for p in (
+        _paper_2016(False),
+        _paper_2016(True),
+        _daily_quick(),
+        _paper_2016_adaptive(),
+        _paper_2016_crb(),
+    )
 }
 
 
