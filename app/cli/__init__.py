@@ -46,12 +46,12 @@ def load_protocol(spec: str) -> Protocol:
 def build_parser() -> argparse.ArgumentParser:
     # Each command module defines ``register(subparsers)``; a command sets ``func(args) -> int``.
     # Imported here, since they import this module's helpers.
-    from app.cli import agent, analysis, audit, hardware, importers, service
+    from app.cli import agent, analysis, audit, hardware, importers, protocol, service
 
     parser = argparse.ArgumentParser(prog="trackqa", description=__doc__)
     parser.add_argument("--version", action="version", version=f"trackqa {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for module in (analysis, audit, hardware, importers, service, agent):
+    for module in (analysis, audit, hardware, importers, service, agent, protocol):
         module.register(sub)
     return parser
 
