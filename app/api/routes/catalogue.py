@@ -11,9 +11,11 @@ from __future__ import annotations
 import json
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Body
+from fastapi import APIRouter, Body, Query
+from pydantic import BaseModel
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
@@ -164,3 +166,75 @@ def _routes(kind: Kind, plural: str) -> None:
 
 _routes(PROTOCOLS, "protocols")
 _routes(PROFILES, "profiles")
+
+
+# ------------------------------------------------------------------------ prediction
+
+
+class PredictedPoseOut(BaseModel):
+    pose_id: str
+    n_frames: float
+    u_calibration: dict[str, float]
+    u_error: dict[str, float]
+
+
+class PredictedEvaluationOut(BaseModel):
+    poses: list[PredictedPoseOut]
+    max_u_error: dict[str, float]
+
+
+class ProtocolPredictionOut(BaseModel):
+    """``app.core.design.ProtocolPrediction.to_dict()``: 1σ uncertainties (mm, degrees)."""
+
+    protocol: dict[str, Any]
+    tracker: dict[str, Any]
+    profile: str
+    n_setups: int
+    phantom_error: dict[str, float]
+    calibration: dict[str, float]
+    calibration_axes: dict[str, list[float]]
+    evaluation: PredictedEvaluationOut
+    time_s: dict[str, float]
+
+
+@lru_cache(maxsize=64)
+def _predict(protocol_json: str, tracker: str, profile_json: str) -> dict[str, Any]:
+    """The prediction of a stored (immutable) protocol version; cached, as it costs ~0.5 s."""
+    from app.core.design import predict_protocol
+    from app.core.protocols import Protocol
+    from app.core.tolerances import ToleranceProfile
+
+    protocol = Protocol.from_dict(json.loads(protocol_json))
+    profile = ToleranceProfile.from_dict(json.loads(profile_json))
+    return predict_protocol(protocol, tracker, profile).to_dict()
+
+
+@router.get(
+    "/protocols/{name}/predict",
+    response_model=ProtocolPredictionOut,
+    name="predict_protocol",
+)
+def predict(
+    name: NameParam,
+    db: DbSession,
+    _: Viewer,
+    tracker: Annotated[str, Query(max_length=100)] = "polaris-like",
+    profile: Annotated[str, Query(max_length=100)] = "srs",
+    version: Annotated[int | None, Query(ge=1, le=2**31 - 1)] = None,
+) -> Any:
+    """What the protocol will measure with a tracker preset before it runs: the Cramér–Rao
+    bound of its calibration, that uncertainty at every evaluation pose, and the session
+    time (docs/method.md)."""
+    from app.core.simulator import TRACKER_PRESETS
+
+    if tracker not in TRACKER_PRESETS:
+        raise ApiError(
+            422,
+            f"unknown tracker preset {tracker!r}; built in: {', '.join(TRACKER_PRESETS)}",
+            "validation_error",
+        )
+    proto = repo.resolve_protocol(db, name, version)
+    prof = repo.resolve_profile(db, profile)
+    return _predict(
+        json.dumps(proto.to_dict(), sort_keys=True), tracker, json.dumps(prof.to_dict())
+    )
