@@ -295,7 +295,8 @@ class SessionRun:
             block_body(
                 len(self.bodies), rec.frames, pose_id=rec.pose_id, phase=rec.phase,
                 intended=rec.intended, achieved=rec.achieved,
-                t_start_s=rec.t_start_s, t_end_s=rec.t_end_s,
+                t_start_s=rec.t_start_s, t_end_s=rec.t_end_s, dwell_end=rec.dwell_end,
+                t_move_s=rec.t_move_s, t_settled_s=rec.t_settled_s,
             )
         )  # fmt: skip
         self._n_saved += len(rec.frames)

@@ -22,6 +22,7 @@ import base64
 import contextlib
 import hashlib
 import json
+import math
 import os
 from pathlib import Path
 from typing import Any
@@ -59,6 +60,9 @@ def block_body(
     achieved: Any = None,
     t_start_s: float | None = None,
     t_end_s: float | None = None,
+    dwell_end: str | None = None,
+    t_move_s: float | None = None,
+    t_settled_s: float | None = None,
 ) -> dict[str, Any]:
     """The upload body of one block (without ``agent_id``): frames as a base64 rawcodec
     blob (lossless, bit for bit), with its SHA-256."""
@@ -71,6 +75,12 @@ def block_body(
         "achieved": None if achieved is None else [float(x) for x in achieved],
         "t_start_s": None if t_start_s is None else float(t_start_s),
         "t_end_s": None if t_end_s is None else float(t_end_s),
+        **({"dwell_end": dwell_end} if dwell_end is not None else {}),
+        **{
+            k: float(v)
+            for k, v in (("t_move_s", t_move_s), ("t_settled_s", t_settled_s))
+            if v is not None and math.isfinite(v)
+        },
         "n_frames": len(frames),
         "frames": base64.b64encode(blob).decode("ascii"),
         "sha256": hashlib.sha256(blob).hexdigest(),

@@ -145,6 +145,7 @@ class AcquisitionJob:
                 "geometry": phantom_row.geometry,
                 "tracker_spec": str(device.tracker_source),
                 "device_id": device.id,
+                "profile": repo.resolve_profile(s, sess.profile_name, sess.profile_version),
             }
             with self._lock:
                 reason = self.abort_reason
@@ -186,9 +187,17 @@ class AcquisitionJob:
             except (PhantomError, TrackerError, ValueError, OSError) as exc:
                 self.service.finish(sid, "failed", f"cannot open the hardware: {exc}")
                 return
+            protocol, profile = setup["protocol"], setup["profile"]
+            targets = (  # an adaptive dwell's standard-error targets, from the session's profile
+                protocol.adaptive_dwell.targets(
+                    profile.translation_tolerance_mm, profile.rotation_tolerance_deg
+                )
+                if protocol.adaptive_dwell is not None
+                else None
+            )
             runner = TrajectoryRunner(
-                phantom, tracker, setup["protocol"], clock=clock,
-                on_progress=self.on_progress, on_pose=self.on_pose,
+                phantom, tracker, protocol, clock=clock,
+                on_progress=self.on_progress, on_pose=self.on_pose, dwell_targets=targets,
             )  # fmt: skip
             with self._lock:
                 self.runner = runner
@@ -249,6 +258,9 @@ class AcquisitionJob:
                 achieved=rec.achieved,
                 t_start_s=rec.t_start_s,
                 t_end_s=rec.t_end_s,
+                dwell_end=rec.dwell_end,
+                t_move_s=rec.t_move_s,
+                t_settled_s=rec.t_settled_s,
             )
         self._n_saved += len(rec.frames)
 

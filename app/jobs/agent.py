@@ -89,6 +89,9 @@ class Block:
     achieved: tuple[float, ...] | None = None
     t_start_s: float | None = None
     t_end_s: float | None = None
+    dwell_end: str | None = None
+    t_move_s: float | None = None
+    t_settled_s: float | None = None
 
 
 def decode_block_frames(blob: bytes, n_frames: int) -> FrameSet:
@@ -314,6 +317,8 @@ class AgentSessions:
                             s, session_id, frames, pose_id=block.pose_id, phase=block.phase,
                             intended=block.intended, achieved=block.achieved,
                             t_start_s=block.t_start_s, t_end_s=block.t_end_s, index=block.seq,
+                            dwell_end=block.dwell_end, t_move_s=block.t_move_s,
+                            t_settled_s=block.t_settled_s,
                         )  # fmt: skip
                 except IntegrityError:  # a concurrent repeat stored it first: look again
                     if attempt == 0:

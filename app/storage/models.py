@@ -320,6 +320,10 @@ class PoseBlock(Base):
     achieved_yaw_deg: Mapped[float | None]
     t_start_s: Mapped[float | None]
     t_end_s: Mapped[float | None]
+    #: a live run's: why the dwell ended (app.core.dwell), when the move began and settled
+    dwell_end: Mapped[str | None] = mapped_column(String(20))
+    t_move_s: Mapped[float | None]
+    t_settled_s: Mapped[float | None]
     n_frames: Mapped[int] = mapped_column(Integer)
     frames: Mapped[bytes]
     created_at: Mapped[dt.datetime] = _created()

@@ -423,6 +423,9 @@ def save_pose_block(
     t_start_s: float | None = None,
     t_end_s: float | None = None,
     index: int | None = None,
+    dwell_end: str | None = None,
+    t_move_s: float | None = None,
+    t_settled_s: float | None = None,
 ) -> PoseBlock:
     """Write one block of raw data: a pose (or, with ``pose_id`` None, orphan frames).
 
@@ -446,6 +449,9 @@ def save_pose_block(
         phase=phase,
         t_start_s=_opt_float(t_start_s),
         t_end_s=_opt_float(t_end_s),
+        dwell_end=_dwell_end(dwell_end),
+        t_move_s=_opt_float(t_move_s),
+        t_settled_s=_opt_float(t_settled_s),
         n_frames=len(frames),
         frames=encode_frames(frames),
         **kw,
@@ -453,6 +459,14 @@ def save_pose_block(
     s.add(block)
     s.flush()
     return block
+
+
+def _dwell_end(reason: str | None) -> str | None:
+    from app.core.dwell import DWELL_END_REASONS
+
+    if reason is not None and reason not in DWELL_END_REASONS:
+        raise InvalidError(f"dwell_end must be one of {', '.join(DWELL_END_REASONS)}")
+    return reason
 
 
 def split_frames(poses: PoseTable, frames: FrameSet) -> list[slice]:
@@ -561,6 +575,10 @@ def _poses_of(sess: QASession, blocks: list[PoseBlock]) -> PoseTable:
     extra: dict[str, object] = {}
     if sess.protocol_name is not None:
         extra["protocol"] = {"name": sess.protocol_name, "version": sess.protocol_version}
+    if pose_blocks and all(b.dwell_end is not None for b in pose_blocks):  # a live run's
+        extra["dwell_end"] = tuple(str(b.dwell_end) for b in pose_blocks)
+        extra["t_move_s"] = np.array([_nan(b.t_move_s) for b in pose_blocks], dtype=float)
+        extra["t_settled_s"] = np.array([_nan(b.t_settled_s) for b in pose_blocks], dtype=float)
     poses = PoseTable(
         pose_id=tuple(str(b.pose_id) for b in pose_blocks),
         phase=tuple(str(b.phase) for b in pose_blocks),

@@ -180,6 +180,10 @@ def finished_session(dash: Dashboard) -> int:
     page.wait_for_selector("#run-device")
     page.select_option("#run-device", str(devices[0]["id"]))
     page.select_option("#run-protocol", "daily-quick")
+    # the form shows the protocol's predicted uncertainty and time for this tracker
+    page.wait_for_function(
+        "document.querySelector('#run-predict')?.textContent.includes('lever arm')"
+    )
     page.check("#lights-off")
     page.fill("#run-notes", "browser test")
     # Record every value the progress bar takes, from the first event on.

@@ -60,6 +60,10 @@ class BlockIn(Strict):
     achieved: Six | None = None
     t_start_s: float | None = None
     t_end_s: float | None = None
+    #: why the dwell ended (app.core.dwell.DWELL_END_REASONS), when the move began and settled
+    dwell_end: Literal["target", "max_dwell", "lost_tracking", "fixed"] | None = None
+    t_move_s: float | None = None
+    t_settled_s: float | None = None
     n_frames: int = Field(ge=0, le=MAX_BLOCK_FRAMES)
     #: base64 of the :mod:`app.storage.rawcodec` blob
     frames: str = Field(min_length=1, max_length=MAX_BLOB_CHARS)
@@ -152,7 +156,7 @@ async def upload_block(
     assert tok.phantom_id is not None
     if seq != body.seq:
         return error_response(422, f"path seq {seq} != body seq {body.seq}", "validation_error")
-    for name in ("t_start_s", "t_end_s"):
+    for name in ("t_start_s", "t_end_s", "t_move_s", "t_settled_s"):
         v = getattr(body, name)
         if v is not None and abs(v) > 1e12:
             return error_response(422, f"{name} is out of range", "validation_error")
@@ -176,6 +180,9 @@ async def upload_block(
         achieved=None if body.achieved is None else tuple(body.achieved),
         t_start_s=body.t_start_s,
         t_end_s=body.t_end_s,
+        dwell_end=body.dwell_end,
+        t_move_s=body.t_move_s,
+        t_settled_s=body.t_settled_s,
     )
     out = await _call(
         agent_sessions(request).upload, session_id, tok.phantom_id, body.agent_id, block

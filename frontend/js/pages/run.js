@@ -50,6 +50,21 @@ export async function runPage(q) {
       h("label", { class: "inline", for: "lights-off" }, lightsOff, "Off"))),
   h("div", { class: "row" }, h("label", { class: "grow" }, "Notes", notes), startBtn),
   err);
+  // What the chosen protocol will measure with this tracker (the Cramér–Rao prediction).
+  const predict = h("p", { id: "run-predict", class: "muted" });
+  const showPrediction = async () => {
+    const d = devices.find((x) => String(x.id) === device.value) || {};
+    const src = String(d.tracker_source || "");
+    const tracker = src.startsWith("sim:") ? src.slice(4) : d.kind === "surface" ? "hd-surface-like" : "polaris-like";
+    try {
+      const p = await get(`protocols/${encodeURIComponent(protocol.value)}/predict?tracker=${encodeURIComponent(tracker)}&profile=${encodeURIComponent(profile.value)}`);
+      const w = p.evaluation.max_u_error, mm = Math.max(w.lr_mm, w.si_mm, w.ap_mm), deg = Math.max(w.pitch_deg, w.roll_deg, w.yaw_deg);
+      predict.textContent = `Predicted (${tracker}): lever arm ±${p.calibration.delta_HN_mm.toFixed(2)} mm, worst pose ±${mm.toFixed(3)} mm / ±${deg.toFixed(3)}° (1σ), about ${fmtDuration(p.time_s.total)}.`;
+    } catch { predict.textContent = ""; }
+  };
+  [device, protocol, profile].forEach((el) => el.addEventListener("change", showPrediction));
+  form.insertBefore(predict, err);
+  showPrediction();
   mount(h("h1", {}, "Run daily QA"), form, live);
   device.focus();
 }

@@ -235,6 +235,7 @@ function reanalyzePanel(id) {
 
 function posesPanel(r) {
   const poses = r.evaluation?.poses ?? [];
+  const dwell = poses.some((p) => p.dwell_end); // live runs say why each dwell ended
   const untracked = poses.filter((p) => !p.tracked);
   return h("section", { class: "panel", id: "poses" },
     h("h2", {}, "Evaluation poses"),
@@ -243,11 +244,12 @@ function posesPanel(r) {
       : h("p", { class: "muted small", id: "untracked" }, "Every evaluation pose was tracked."),
     h("details", {}, h("summary", {}, `All ${poses.length} evaluation poses`),
       h("div", { class: "table-wrap" }, h("table", {},
-        h("thead", {}, h("tr", {}, ["Pose", "Position", "State", "Frames (valid/expected)", "Availability (%)"].map((t) => h("th", {}, t)),
+        h("thead", {}, h("tr", {}, ["Pose", "Position", "State", "Frames (valid/expected)", "Availability (%)", ...(dwell ? ["Dwell ended"] : [])].map((t) => h("th", {}, t)),
           AXES.map((a) => h("th", {}, `Error ${AXIS_LABEL[a]}`)), h("th", {}, "Status"))),
         h("tbody", {}, poses.map((p) => h("tr", { class: p.tracked ? "" : "untracked" },
           h("td", {}, p.pose_id), h("td", {}, p.position), h("td", {}, p.angular_state),
           h("td", { class: "num" }, `${p.n_frames}/${p.n_expected ?? p.n_total}`), h("td", { class: "num" }, fmtNum(100 * (p.availability ?? p.valid_fraction), 1)),
+          dwell ? h("td", { class: "dwell-end" }, (p.dwell_end ?? "—").replace("_", " ")) : null,
           AXES.map((a) => h("td", { class: "num" }, fmtNum(p.error?.[a]))),
           h("td", {}, p.tracked ? (p.status ? statusBadge(p.status) : statusBadge("none")) : statusBadge("action", "untracked")))))))));
 }
