@@ -50,6 +50,9 @@ SHAPE_MARGIN = 0.004
 #: ... and the shortest move as a share of the longest.
 FLOORS: tuple[float, ...] = (0.25,)
 MAX_SECOND_RATIO = 0.95
+#: How much better (in correlation) pulses at the dwells' ends must fit than pulses on a
+#: runner's recorded moves to be used instead.
+MOVES_MARGIN = 0.02
 
 
 class TimeAlignmentError(ValueError):
@@ -67,6 +70,9 @@ class TimeOffset:
     grid_dt_s: float
     n_frames_used: int
     max_offset_s: float
+    #: "recorded": pulses centred on a runner's recorded moves; "assumed": starting at each
+    #: dwell's end, duration fitted
+    moves: str = "assumed"
 
     @property
     def reliable(self) -> bool:
@@ -76,8 +82,8 @@ class TimeOffset:
             and self.second_correlation < MAX_SECOND_RATIO * self.correlation
         )
 
-    def to_dict(self) -> dict[str, float | int | bool]:
-        d: dict[str, float | int | bool] = dict(asdict(self))
+    def to_dict(self) -> dict[str, float | int | bool | str]:
+        d: dict[str, float | int | bool | str] = dict(asdict(self))
         d["reliable"] = self.reliable
         return d
 
@@ -212,7 +218,34 @@ def estimate_time_offset(
 
     Raises :class:`TimeAlignmentError` when the data cannot determine it. Check
     :attr:`TimeOffset.reliable` before trusting the result blindly.
+
+    When the pose table carries a runner's recorded moves, the pulses are centred on them
+    (see :func:`intended_profile`), unless pulses starting at each dwell's end fit clearly
+    better (by :data:`MOVES_MARGIN` in correlation): a tracker that only sees the
+    phantom's read-back when it is read shows every move as a step at the read, not where
+    the platform moved.
     """
+    kw: dict[str, Any] = dict(
+        grid_dt_s=grid_dt_s, smooth_s=smooth_s, weight_mm_per_deg=weight_mm_per_deg
+    )
+    moves = poses.move_times()
+    if moves is None:
+        return _estimate(poses, frames, max_offset_s, None, **kw)
+    centred = _estimate(poses, frames, max_offset_s, moves, **kw)
+    free = _estimate(poses, frames, max_offset_s, None, **kw)
+    return free if free.correlation > centred.correlation + MOVES_MARGIN else centred
+
+
+def _estimate(
+    poses: PoseTable,
+    frames: FrameSet,
+    max_offset_s: float,
+    moves: tuple[NDArray[np.float64], NDArray[np.float64]] | None,
+    *,
+    grid_dt_s: float | None,
+    smooth_s: float,
+    weight_mm_per_deg: float,
+) -> TimeOffset:
     if not max_offset_s > 0:
         raise ValueError("max_offset_s must be positive")
     if len(poses) < 3:
@@ -236,7 +269,6 @@ def estimate_time_offset(
 
     # A runner's recorded moves: the pulses' centres are known, only their width (a share
     # of each move) is fitted.
-    moves = poses.move_times()
     if moves is not None:
         move_grid = np.geomspace(0.2, 1.0, 8)
         max_move = 1.0
@@ -326,6 +358,7 @@ def estimate_time_offset(
         grid_dt_s=dt,
         n_frames_used=n_used,
         max_offset_s=float(max_offset_s),
+        moves="recorded" if moves is not None else "assumed",
     )
 
 

@@ -246,6 +246,10 @@ def test_result_page_draws_the_3d_plot_and_the_coloured_rmse_table(
     dash.goto(f"/sessions/{finished_session}")
     page.wait_for_function("document.getElementById('plot3d')?.data")
     assert page.locator("#state-tabs button").all_inner_texts()[0] == "No rotation"
+    # a live run says why each dwell ended (daily-quick: fixed dwells)
+    assert {p["dwell_end"] for p in poses} == {"fixed"}
+    assert page.locator("#poses td.dwell-end").count() == len(poses)
+    assert set(page.locator("#poses td.dwell-end").all_text_contents()) == {"fixed"}
     assert len(states) == page.locator("#state-tabs button").count() > 1
     for state in states:
         page.click(f"#state-tabs button[data-state='{state}']")
