@@ -213,7 +213,27 @@ HOSTILE: dict[str, tuple[Any, int, str]] = {
     "bad agent id": (lambda: _mutate(agent_id="x; DROP TABLE"), 422, "validation_error"),
     "negative count": (lambda: _mutate(n_frames=-1), 422, "validation_error"),
     "control chars": (lambda: _mutate(pose_id="CT01\x00"), 422, "validation_error"),
+    "unknown dwell end": (lambda: _mutate(dwell_end="bored"), 422, "validation_error"),
+    "huge move time": (lambda: _mutate(t_move_s=-1e300), 422, "validation_error"),
+    "move time not a number": (lambda: _mutate(t_settled_s="soon"), 422, "validation_error"),
 }
+
+
+def test_a_block_keeps_why_its_dwell_ended_and_its_move_times(setup: Setup) -> None:
+    pose = PROTOCOL.poses[0]
+    body = block_body(
+        0, frames(50, seed=0), pose_id=pose.pose_id, phase=pose.phase, intended=pose.vector,
+        achieved=pose.vector, t_start_s=3.0, t_end_s=8.0, dwell_end="target",
+        t_move_s=0.5, t_settled_s=2.0,
+    )  # fmt: skip
+    assert setup.put(0, body).status_code == 201
+    with setup.api.db.session() as s:
+        (block,) = repo.get(s, QASession, setup.sid).pose_blocks
+        assert (block.dwell_end, block.t_move_s, block.t_settled_s) == ("target", 0.5, 2.0)
+        poses = repo.load_poses(s, setup.sid)
+    assert poses.extra["dwell_end"] == ("target",)
+    times = poses.move_times()
+    assert times is not None and [list(t) for t in times] == [[0.5], [2.0]]
 
 
 @pytest.mark.parametrize("case", sorted(HOSTILE))
