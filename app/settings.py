@@ -12,6 +12,7 @@ from typing import Annotated
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
+#: The embedded default; production sets ``TRACKQA_DATABASE_URL`` to a PostgreSQL URL.
 DEFAULT_DATABASE_URL = "sqlite:///./trackqa.db"
 #: Demo sessions run this many times faster than real time: daily-quick in a few seconds.
 DEMO_SIM_SPEED = 60.0
@@ -42,6 +43,9 @@ class Settings(BaseSettings):
     cookie_max_age_s: int = Field(default=12 * 3600, gt=0)
     #: The site (hospital, department) named on every session report.
     site_name: str = Field(default="", max_length=200)
+    #: The clinic's time zone (IANA name, e.g. ``Europe/Berlin``): QA due dates are its
+    #: calendar dates, so a daily QA done at 23:30 local time counts for that day.
+    timezone: str = "UTC"
     #: Start the background session worker (tests of the pure API may turn it off).
     start_worker: bool = True
     #: uvicorn worker processes for ``trackqa serve``.
@@ -91,6 +95,18 @@ class Settings(BaseSettings):
             )
         return value
 
+    @field_validator("timezone")
+    @classmethod
+    def _known_zone(cls, value: str) -> str:
+        from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
+
+        try:
+            ZoneInfo(value)
+        except (ZoneInfoNotFoundError, ValueError):
+            raise ValueError(f"unknown time zone {value!r}; use an IANA name such as "
+                             "Europe/Berlin") from None  # fmt: skip
+        return value
+
     @field_validator("phantom_hosts", mode="before")
     @classmethod
     def _split_hosts(cls, value: object) -> object:
@@ -117,3 +133,9 @@ class Settings(BaseSettings):
         if ":" in host and not host.startswith("["):
             host = f"[{host}]"
         return f"http://{host}:{self.port}"
+
+
+def database_url(given: str | None = None) -> str:
+    """``given`` (a ``--db`` option), else the configured one (``TRACKQA_DATABASE_URL``,
+    else :data:`DEFAULT_DATABASE_URL`): for commands that need only the database."""
+    return given or Settings().database_url

@@ -42,7 +42,7 @@ def _run(protocol: Protocol, preset: str, seed: int) -> tuple[float, np.ndarray,
         res = TrajectoryRunner(phantom, tracker, protocol, clock=clock).run()
     finally:
         phantom.close()
-    doc = TrackingQA(res.poses, res.frames, profile="srs").analyze().to_dict()
+    doc = TrackingQA(res.poses, res.frames).analyze(profile="srs").to_dict()
     ev = [p for p in doc["evaluation"]["poses"] if p["tracked"]]
     u = np.median([[p["u_error"][a] for a in AXES] for p in ev], axis=0)
     se = np.median([[p["sd"][a] / np.sqrt(p["n_frames"]) for a in AXES] for p in ev], axis=0)

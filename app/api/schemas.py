@@ -24,9 +24,34 @@ from pydantic import (
     model_validator,
 )
 
+from app.contracts.result import ResultDocument
 from app.core.text import check_text
+from app.core.vocab import CalibrationMethod, DeviceKind, Reference, VerdictStatus
+from app.storage.vocab import (
+    Attachment,
+    ReviewDecision,
+    ReviewState,
+    Role,
+    SessionSource,
+    SessionStatus,
+    TokenKind,
+)
 
-__all__ = ["check_text"]
+# The vocabularies are re-exported: the routes take them from here with the schemas.
+__all__ = [
+    "Attachment",
+    "CalibrationMethod",
+    "DeviceKind",
+    "Reference",
+    "ReviewDecision",
+    "ReviewState",
+    "Role",
+    "SessionSource",
+    "SessionStatus",
+    "TokenKind",
+    "VerdictStatus",
+    "check_text",
+]
 
 T = TypeVar("T")
 
@@ -163,14 +188,8 @@ def _iso_datetime(value: Any) -> Any:
 
 
 Timestamp = Annotated[dt.datetime, BeforeValidator(_iso_datetime), AfterValidator(_representable)]
-Role = Literal["viewer", "operator", "physicist", "admin"]
-DeviceKind = Literal["ir", "surface"]
-Method = Literal["joint", "sequential"]
-Reference = Literal["achieved", "intended"]
-ReviewState = Literal["unreviewed", "approved", "rejected"]
-SessionStatus = Literal[
-    "queued", "running", "analyzing", "completed", "failed", "aborted", "interrupted"
-]
+#: The analysis method, by the name the API has always used.
+Method = CalibrationMethod
 
 
 class Strict(BaseModel):
@@ -219,12 +238,16 @@ class DeviceIn(Strict):
     )
     axis_mapping: FreeObject | None = None
     qa_frequency_days: int | None = Field(default=None, ge=1, le=3660)
+    default_phantom_id: Id | None = Field(default=None, description="the run form's phantom")
+    default_protocol_name: Name | None = Field(default=None, description="the run form's protocol")
+    default_profile_name: Name | None = Field(default=None, description="the run form's profile")
 
 
 class DevicePatch(Patch):
     nullable_fields: ClassVar[frozenset[str]] = frozenset(
-        {"tracker_source", "axis_mapping", "qa_frequency_days"}
-    )
+        {"tracker_source", "axis_mapping", "qa_frequency_days", "default_phantom_id",
+         "default_protocol_name", "default_profile_name"}
+    )  # fmt: skip
     name: Name | None = None
     kind: DeviceKind | None = None
     vendor: ShortText | None = None
@@ -235,12 +258,15 @@ class DevicePatch(Patch):
     tracker_source: UrlText | None = None
     axis_mapping: FreeObject | None = None
     qa_frequency_days: int | None = Field(default=None, ge=1, le=3660)
+    default_phantom_id: Id | None = None
+    default_protocol_name: Name | None = None
+    default_profile_name: Name | None = None
 
 
 class DeviceOut(Out):
     id: int
     name: str
-    kind: str
+    kind: DeviceKind
     vendor: str
     model: str
     serial: str
@@ -250,6 +276,9 @@ class DeviceOut(Out):
     axis_mapping: dict[str, Any] | None
     qa_frequency_days: int | None
     created_at: dt.datetime
+    default_phantom_id: int | None = None
+    default_protocol_name: str | None = None
+    default_profile_name: str | None = None
 
 
 # --------------------------------------------------------------------------- phantoms
@@ -262,7 +291,7 @@ class PhantomIn(Strict):
     geometry: FreeObject | None = None
     active: StrictBool = True
     #: ``agent``: a room agent beside the phantom runs its sessions (``trackqa agent``)
-    attachment: Literal["server", "agent"] = "server"
+    attachment: Attachment = Attachment.SERVER
 
 
 class PhantomPatch(Patch):
@@ -272,7 +301,7 @@ class PhantomPatch(Patch):
     port_url: UrlText | None = None
     geometry: FreeObject | None = None
     active: StrictBool | None = None
-    attachment: Literal["server", "agent"] | None = None
+    attachment: Attachment | None = None
 
 
 class PhantomOut(Out):
@@ -283,7 +312,7 @@ class PhantomOut(Out):
     geometry: dict[str, Any] | None
     active: bool
     created_at: dt.datetime
-    attachment: str = "server"
+    attachment: Attachment = Attachment.SERVER
     agent_seen_at: dt.datetime | None = None
 
 
@@ -308,9 +337,9 @@ class SessionCreate(Strict):
     protocol_version: Version | None = None
     profile: Name = "srs"
     profile_version: Version | None = None
-    method: Method = "joint"
+    method: Method = Method.JOINT
     reference: Reference = Field(
-        default="achieved",
+        default=Reference.ACHIEVED,
         description="measure against the achieved pose (encoder read-back) or the command",
     )
     conditions: FreeObject = Field(
@@ -341,13 +370,13 @@ class SessionOut(Out):
     finished_at: dt.datetime | None
     conditions: dict[str, Any]
     analysis_options: dict[str, Any]
-    status: str
+    status: SessionStatus
     failure_reason: str | None
     progress: dict[str, Any] | None
-    source: str
+    source: SessionSource
     idempotency_key: str | None = None
     requested_by_name: str | None = None
-    verdict: str | None = None
+    verdict: VerdictStatus | None = None
     result_id: int | None = None
     #: the current result's review state; null while the session has no result
     review: ReviewState | None = None
@@ -364,7 +393,7 @@ ReviewText = Annotated[
 
 
 class ReviewIn(Strict):
-    decision: Literal["approve", "reject"]
+    decision: Literal[ReviewDecision.APPROVE, ReviewDecision.REJECT]
     comment: ReviewText = Field(default="", description="required when rejecting")
     result_id: Id | None = Field(
         default=None, description="the result you reviewed; 409 if it is no longer current"
@@ -382,8 +411,8 @@ class ReviewOut(Out):
     session_id: int
     user_id: int
     user_name: str
-    user_role: str
-    decision: str
+    user_role: Role
+    decision: ReviewDecision
     comment: str
     own_work: bool
     result_sha256: str | None
@@ -396,9 +425,9 @@ class ResultSummaryOut(Out):
     created_at: dt.datetime
     created_by_id: int | None
     software_version: str
-    method: str
-    reference: str
-    verdict_status: str
+    method: CalibrationMethod
+    reference: Reference
+    verdict_status: VerdictStatus
     profile_name: str
     profile_version: int
     is_current: bool
@@ -429,7 +458,7 @@ class ResultHistoryOut(Out):
 
 
 class ResultOut(ResultSummaryOut):
-    document: dict[str, Any]
+    document: ResultDocument
     protocol_snapshot: dict[str, Any] | None
     profile_snapshot: dict[str, Any]
 
@@ -454,7 +483,7 @@ class UserPatch(Patch):
 class UserOut(Out):
     id: int
     name: str
-    role: str
+    role: Role
     active: bool
     may_approve_own: bool = False
     created_at: dt.datetime
@@ -470,7 +499,7 @@ class TokenOut(Out):
     id: int
     user_id: int
     prefix: str
-    kind: str
+    kind: TokenKind
     name: str | None
     created_at: dt.datetime
     expires_at: dt.datetime | None
@@ -510,5 +539,5 @@ class LoginIn(Strict):
 class MeOut(BaseModel):
     id: int
     name: str
-    role: str
+    role: Role
     auth: Literal["bearer", "cookie"]

@@ -29,14 +29,12 @@ from sqlalchemy.orm import Session
 
 from app import __version__
 from app.core.data import FrameSet, PoseTable
+from app.core.jsonsafe import plain_json
 from app.core.protocols import BUILTIN_PROTOCOLS, Protocol, ProtocolError
+from app.core.vocab import AXES, VerdictStatus
 from app.storage.audit import audit, document_sha256
 from app.storage.db import SURROGATE_ESCAPE_RE, safe_json_loads
 from app.storage.models import (
-    ACTIVE_STATUSES,
-    SESSION_SOURCES,
-    SESSION_STATUSES,
-    SIX_AXES,
     AnalysisResult,
     AuditEvent,
     Base,
@@ -49,14 +47,19 @@ from app.storage.models import (
     utcnow,
 )
 from app.storage.rawcodec import decode_frames, encode_frames
+from app.storage.vocab import (
+    ACTIVE_STATUSES,
+    TERMINAL_STATUSES,
+    SessionSource,
+    SessionStatus,
+)
 
 if TYPE_CHECKING:
     from app.core.tolerances import ToleranceProfile
 
 M = TypeVar("M", bound=Base)
 
-#: Statuses after which a session's job is over.
-TERMINAL_STATUSES = tuple(s for s in SESSION_STATUSES if s not in ACTIVE_STATUSES)
+__all__ = ["TERMINAL_STATUSES"]  # re-exported: spelt in app.storage.vocab
 
 
 class RepositoryError(Exception):
@@ -247,12 +250,12 @@ def add_profile_version(
 def list_versions(
     s: Session, model: type[ProtocolVersion] | type[ProfileVersion], *, latest_only: bool = False
 ) -> list[Any]:
-    rows = list(s.scalars(select(model).order_by(model.name, model.version)))
+    rows: list[Any] = list(s.scalars(select(model).order_by(model.name, model.version)))
     if not latest_only:
         return rows
     newest: dict[str, Any] = {}
     for r in rows:
-        newest[r.name] = r
+        newest[r.name] = r  # a ProtocolVersion or ProfileVersion
     return list(newest.values())
 
 
@@ -271,15 +274,15 @@ def create_session(
     requested_by_id: int | None = None,
     conditions: dict[str, Any] | None = None,
     analysis_options: dict[str, Any] | None = None,
-    source: str = "acquisition",
-    status: str = "queued",
+    source: str = SessionSource.ACQUISITION,
+    status: str = SessionStatus.QUEUED,
     idempotency_key: str | None = None,
     created_at: dt.datetime | None = None,
 ) -> QASession:
-    if source not in SESSION_SOURCES:
-        raise InvalidError(f"source must be one of {', '.join(SESSION_SOURCES)}, got {source!r}")
-    if status not in SESSION_STATUSES:
-        raise InvalidError(f"status must be one of {', '.join(SESSION_STATUSES)}, got {status!r}")
+    if source not in tuple(SessionSource):
+        raise InvalidError(f"source must be one of {', '.join(SessionSource)}, got {source!r}")
+    if status not in tuple(SessionStatus):
+        raise InvalidError(f"status must be one of {', '.join(SessionStatus)}, got {status!r}")
     get(s, Device, device_id)
     row = QASession(
         device_id=device_id,
@@ -289,8 +292,8 @@ def create_session(
         profile_name=profile_name,
         profile_version=profile_version,
         requested_by_id=requested_by_id,
-        conditions=_jsonable(conditions or {}),
-        analysis_options=_jsonable(analysis_options or {}),
+        conditions=plain_json(conditions or {}),
+        analysis_options=plain_json(analysis_options or {}),
         source=source,
         status=status,
         idempotency_key=idempotency_key,
@@ -317,19 +320,19 @@ def set_status(
     progress: dict[str, Any] | None = None,
 ) -> QASession:
     """Move a session to ``status``; stamps ``started_at`` / ``finished_at`` as it goes."""
-    if status not in SESSION_STATUSES:
+    if status not in tuple(SessionStatus):
         raise InvalidError(f"unknown session status {status!r}")
     row = get(s, QASession, session_id)
     now = utcnow()
     row.status = status
-    if status == "running" and row.started_at is None:
+    if status == SessionStatus.RUNNING and row.started_at is None:
         row.started_at = now
     if status in TERMINAL_STATUSES:
         row.finished_at = now
     if reason is not None:
         row.failure_reason = reason
     if progress is not None:
-        row.progress = _jsonable(progress)
+        row.progress = plain_json(progress)
     s.flush()
     return row
 
@@ -344,6 +347,7 @@ def list_sessions(
     until: dt.datetime | None = None,
     source: str | None = None,
     review: str | None = None,
+    verdict: str | None = None,
     limit: int = 50,
     offset: int = 0,
 ) -> Page:
@@ -358,10 +362,10 @@ def list_sessions(
         q = q.where(QASession.phantom_id == phantom_id)
     if status is not None:
         statuses = [status] if isinstance(status, str) else list(status)
-        bad = sorted(set(statuses) - set(SESSION_STATUSES))
+        bad = sorted(set(statuses) - set(tuple(SessionStatus)))
         if bad:
             raise InvalidError(
-                f"unknown session status {bad[0]!r}; expected one of {', '.join(SESSION_STATUSES)}"
+                f"unknown session status {bad[0]!r}; expected one of {', '.join(SessionStatus)}"
             )
         q = q.where(QASession.status.in_(statuses))
     if since is not None:
@@ -374,6 +378,15 @@ def list_sessions(
         from app.storage.reviews import review_condition
 
         q = q.where(review_condition(review))
+    if verdict is not None:  # the current result's verdict
+        if verdict not in set(VerdictStatus):
+            raise InvalidError(f"unknown verdict {verdict!r}; expected ok, tolerance or action")
+        q = q.where(
+            select(AnalysisResult.id)
+            .where(AnalysisResult.session_id == QASession.id, AnalysisResult.is_current.is_(True),
+                   AnalysisResult.verdict_status == verdict)
+            .exists()
+        )  # fmt: skip
     return _page(s, q, QASession.created_at.desc(), limit, offset, tiebreak=QASession.id.desc())
 
 
@@ -440,7 +453,7 @@ def save_pose_block(
         index = 0 if current is None else current + 1
     kw: dict[str, Any] = {}
     for prefix, vec in (("intended", intended), ("achieved", achieved)):
-        for axis, v in zip(SIX_AXES, _six(vec), strict=True):
+        for axis, v in zip(AXES, _six(vec), strict=True):
             kw[f"{prefix}_{axis}"] = v
     block = PoseBlock(
         session_id=session_id,
@@ -565,7 +578,7 @@ def _poses_of(sess: QASession, blocks: list[PoseBlock]) -> PoseTable:
     pose_blocks = [b for b in blocks if b.pose_id is not None]
 
     def six(b: PoseBlock, prefix: str) -> list[float]:
-        vals = [getattr(b, f"{prefix}_{a}") for a in SIX_AXES]
+        vals = [getattr(b, f"{prefix}_{a}") for a in AXES]
         return [math.nan if v is None else v for v in vals]
 
     n = len(pose_blocks)
@@ -644,10 +657,10 @@ def save_result(
     created_at: dt.datetime | None = None,
 ) -> AnalysisResult:
     """Store an analysis document as the session's current result; older ones stay."""
-    document = _jsonable(document)
+    document = plain_json(document)
     verdict = document.get("verdict") or {}
     status = verdict.get("status")
-    if status not in ("ok", "tolerance", "action"):
+    if status not in tuple(VerdictStatus):
         raise InvalidError(f"result document has no valid verdict status (got {status!r})")
     profile = document.get("profile") or {}
     cal = document.get("calibration") or {}
@@ -702,7 +715,7 @@ def _result_pose(p: dict[str, Any]) -> ResultPose:
     kw: dict[str, Any] = {}
     for what in ("rmse", "error"):
         values = p.get(what) or {}
-        for axis in SIX_AXES:
+        for axis in AXES:
             v = values.get(axis)
             kw[f"{what}_{axis}"] = (
                 float(v) if isinstance(v, int | float) and math.isfinite(v) else None
@@ -774,9 +787,7 @@ def run_analysis(
     from app.core.analysis import TrackingQA
 
     opts = dict(options or {})
-    qa = TrackingQA(
-        poses,
-        frames,
+    res = TrackingQA(poses, frames).analyze(
         profile=profile,
         method=opts.get("method", "joint"),
         min_valid_fraction=(
@@ -785,8 +796,7 @@ def run_analysis(
         reference=opts.get("reference", "intended"),
         time_offset_s=None if opts.get("time_offset_s") is None else float(opts["time_offset_s"]),
     )
-    qa.analyze()
-    return qa.results().to_dict()
+    return res.to_dict()
 
 
 ANALYSIS_OPTIONS = ("method", "reference", "min_valid_fraction", "time_offset_s")
@@ -928,11 +938,11 @@ def trends(
     """
     m = _METRIC_RE.match(metric or "")
     axis = (m.group("axis") or m.group("taxis") or m.group("paxis")) if m else None
-    if m is None or (axis is not None and axis not in SIX_AXES):
+    if m is None or (axis is not None and axis not in AXES):
         raise InvalidError(
             f"unknown metric {metric!r}; use e.g. max_rmse.si_mm, table_i.lr5.si_mm, "
             "pose.E-iso-none.rmse.yaw_deg or calibration.lever_arm_mm "
-            f"(axes: {', '.join(SIX_AXES)})"
+            f"(axes: {', '.join(AXES)})"
         )
     get(s, Device, device_id)
     unit = _unit(metric)
@@ -970,10 +980,12 @@ def trends(
         q = q.where(QASession.created_at >= since)
     if until is not None:
         q = q.where(QASession.created_at < until)
-    rows = s.execute(q.order_by(QASession.created_at, QASession.id, AnalysisResult.id)).all()
+    rows: list[Any] = list(
+        s.execute(q.order_by(QASession.created_at, QASession.id, AnalysisResult.id)).all()
+    )
 
     snapshots: dict[tuple[str, int], tuple[float | None, float | None]] = {}
-    for name, version in {(r[5], r[6]) for r in rows}:
+    for name, version in {(str(r[5]), int(r[6])) for r in rows}:
         snap = s.scalar(
             select(AnalysisResult.profile_snapshot)
             .where(AnalysisResult.profile_name == name, AnalysisResult.profile_version == version)
@@ -1009,7 +1021,7 @@ def trends(
 
 
 def latest_sessions(
-    s: Session, device_ids: Sequence[int], status: str = "completed"
+    s: Session, device_ids: Sequence[int], status: str = SessionStatus.COMPLETED
 ) -> dict[int, QASession]:
     """Each device's newest session with ``status`` (newest ``created_at``, then id), in one
     query for all devices."""
@@ -1065,25 +1077,3 @@ def worst_of_trends(
 
 
 # --------------------------------------------------------------------------- helpers
-
-
-def _jsonable(value: Any) -> Any:
-    """``value`` with numpy scalars/arrays turned into Python ones and NaN/inf into None.
-
-    JSON has no NaN; PostgreSQL's json type rejects it. Documents store "not measured" as
-    null, as the result document's schema says.
-    """
-    if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return _jsonable(value.tolist())
-    if isinstance(value, np.bool_):
-        return bool(value)
-    if isinstance(value, np.integer):
-        return int(value)
-    if isinstance(value, float | np.floating):
-        f = float(value)
-        return f if math.isfinite(f) else None
-    return value

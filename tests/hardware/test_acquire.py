@@ -55,7 +55,7 @@ def test_paper_2016_acquisition_then_analysis(preset: str) -> None:
     # Phantom and tracker share one clock, so the true offset is 0. The analysis estimates
     # it (auto mode) from the runner's recorded moves: the phantom's response time (moves
     # of 0.3-3 s, each as long as its longest strut stroke) is not read as a clock offset.
-    doc = TrackingQA(res.poses, res.frames, profile="srs").analyze().to_dict()
+    doc = TrackingQA(res.poses, res.frames).analyze(profile="srs").to_dict()
     timing = doc["timing"]
     assert timing["source"] == "estimated" and timing["reliable"], timing
     assert abs(timing["estimated_offset_s"]) < 0.05, timing
@@ -74,7 +74,7 @@ def test_paper_2016_acquisition_then_analysis(preset: str) -> None:
 
     # verdict and RMSE as the preset's own simulated session gives them, and near Table I
     ref = simulate_session(PAPER, preset, seed=11)
-    ref_doc = TrackingQA(ref.poses, ref.frames, profile="srs", time_offset_s=0.0).analyze()
+    ref_doc = TrackingQA(ref.poses, ref.frames).analyze(profile="srs", time_offset_s=0.0)
     ref_doc = ref_doc.to_dict()
     assert doc["verdict"]["status"] == ref_doc["verdict"]["status"] == "ok"
     got, want = max_rmse(doc), max_rmse(ref_doc)

@@ -46,7 +46,7 @@ def test_ir_dwells_end_at_the_target() -> None:
     policy = SMALL.adaptive_dwell
     assert policy is not None
     assert dwell.min() >= policy.min_dwell_s and dwell.max() < policy.max_dwell_s / 3
-    doc = TrackingQA(res.poses, res.frames, profile="srs").analyze().to_dict()
+    doc = TrackingQA(res.poses, res.frames).analyze(profile="srs").to_dict()
     assert {p["dwell_end"] for p in doc["evaluation"]["poses"]} == {"target"}
     assert doc["verdict"]["status"] == "ok" and not doc["timing"]["applied"]
 
@@ -57,7 +57,7 @@ def test_surface_dwells_end_at_the_maximum_or_lost_tracking() -> None:
     lost = {k for k, v in ends.items() if v == "lost_tracking"}
     assert lost == {"E-lr+10-pitch5", "E-lr-10-roll5"}  # beyond the HD preset's tilt limit
     assert Counter(ends.values())["max_dwell"] == len(SMALL) - 2
-    doc = TrackingQA(res.poses, res.frames, profile="srs").analyze().to_dict()
+    doc = TrackingQA(res.poses, res.frames).analyze(profile="srs").to_dict()
     assert set(doc["evaluation"]["untracked"]) == lost
     by_id = {p["pose_id"]: p for p in doc["evaluation"]["poses"]}
     assert by_id["E-lr+10-pitch5"]["dwell_end"] == "lost_tracking"
@@ -83,5 +83,5 @@ def test_a_fixed_protocol_records_fixed_dwells() -> None:
     assert set(res.poses.extra["dwell_end"]) == {"fixed"}
     dwell = res.poses.t_end_s - res.poses.t_start_s
     assert dwell == pytest.approx(3.0, abs=1e-6)
-    doc = TrackingQA(res.poses, res.frames, profile="srs").analyze().to_dict()
+    doc = TrackingQA(res.poses, res.frames).analyze(profile="srs").to_dict()
     assert {p["dwell_end"] for p in doc["evaluation"]["poses"]} == {"fixed"}
