@@ -5,8 +5,8 @@ the result shows which. The move times let the clock-offset estimator centre eac
 where it really was, so the phantom's response time is not read as a clock offset.
 Plain ``ADD COLUMN`` (no batch copy): the table's append-only triggers stay in place.
 
-Revision ID: 0007
-Revises: 0006
+Revision ID: 0008
+Revises: 0007
 Create Date: 2026-12-16 11:45:00.000000
 """
 
@@ -17,8 +17,8 @@ from collections.abc import Sequence
 import sqlalchemy as sa
 from alembic import op
 
-revision: str = "0007"
-down_revision: str | None = "0006"
+revision: str = "0008"
+down_revision: str | None = "0007"
 branch_labels: str | Sequence[str] | None = None
 depends_on: str | Sequence[str] | None = None
 
