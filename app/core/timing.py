@@ -34,9 +34,8 @@ from numpy.typing import NDArray
 from scipy.fft import next_fast_len
 from scipy.ndimage import uniform_filter1d
 from scipy.optimize import minimize_scalar
-from scipy.signal import correlation_lags
-from scipy.spatial.transform import Rotation
 
+from app.core import quaternion as quat
 from app.core.data import FrameSet, PoseTable
 from app.core.transforms import rotation_from_angles_deg
 
@@ -102,18 +101,22 @@ def measured_speed_profile(
     ok = (
         frames.valid & np.isfinite(frames.position_mm).all(1) & np.isfinite(frames.quat_wxyz).all(1)
     )
-    t = frames.t_s[ok]
+    sel = np.flatnonzero(ok)
+    t = frames.t_s[sel]
     if len(t) < 10:
         raise TimeAlignmentError(f"only {len(t)} valid frames: too few to align clocks")
-    order = np.argsort(t, kind="stable")
-    t = t[order]
-    keep = np.concatenate([[True], np.diff(t) > 0])
-    t = t[keep]
-    pos = frames.position_mm[ok][order][keep]
-    rot = Rotation.from_quat(frames.quat_wxyz[ok][order][keep][:, [1, 2, 3, 0]])
+    step = np.diff(t)
+    if not (step > 0).all():  # loaded frames always increase; others are sorted first
+        order = np.argsort(t, kind="stable")
+        sel, t = sel[order], t[order]
+        keep = np.concatenate([[True], np.diff(t) > 0])
+        sel, t = sel[keep], t[keep]
+    # one gather per array, by the combined index
+    pos = frames.position_mm[sel]
+    q = quat.normalised(frames.quat_wxyz[sel])
     # Rotation relative to the first frame, in the marker's own frame: its angle and rate
-    # do not depend on the unknown extrinsics.
-    rel_deg = np.degrees((rot[0].inv() * rot).as_rotvec())
+    # do not depend on the unknown extrinsics. (Rotation(q[0]).inv() * Rotation(q).)
+    rel_deg = np.degrees(quat.as_rotvec(quat.multiply(quat.conjugate(q[0]), q)))
     grid = t[0] + np.arange(int(np.floor((t[-1] - t[0]) / dt_s)) + 1) * dt_s
     series = np.column_stack(
         [np.interp(grid, t, pos[:, k]) for k in range(3)]
@@ -273,7 +276,7 @@ def _estimate(
         move_grid = np.geomspace(0.2, 1.0, 8)
         max_move = 1.0
 
-    lags = correlation_lags(n_a, len(mb), mode="full")
+    lags = np.arange(1 - len(mb), n_a)  # scipy.signal.correlation_lags(n_a, len(mb), "full")
     offsets = ta - tb + lags * dt
     inside = np.abs(offsets) <= max_offset_s
     if not inside.any():
@@ -281,8 +284,13 @@ def _estimate(
 
     # The measured profile's spectrum once; each filter then costs one rfft and one irfft
     # (``correlate(a, b) = convolve(a, b[::-1])``, the lags of ``correlation_lags``).
+    # Only the lags inside ±max_offset_s are used, so the circular convolution need not be
+    # padded to the full length: it is exact at output k when nfft ≥ n_a + n_b − 1 − k
+    # (no wrapped term) and k < nfft, which for a ±30 s window halves the transforms.
     n_full = n_a + len(mb) - 1
-    nfft = next_fast_len(n_full, real=True)
+    k_in = np.flatnonzero(inside)
+    k0, k1 = int(k_in[0]), int(k_in[-1])
+    nfft = next_fast_len(max(n_full - k0, k1 + 1), real=True)
     spec_b = np.fft.rfft(mb[::-1], nfft)
 
     def score(
@@ -294,8 +302,9 @@ def _estimate(
         )
         ma = a - a.mean()
         norm_a = float(np.sqrt(np.sum(ma * ma)))
-        c = np.fft.irfft(np.fft.rfft(ma, nfft) * spec_b, nfft)[:n_full] / (norm_a * norm_b)
-        c = np.where(inside, c, -np.inf)
+        c = np.full(n_full, -np.inf)
+        window = np.fft.irfft(np.fft.rfft(ma, nfft) * spec_b, nfft)[k0 : k1 + 1]
+        c[k0 : k1 + 1] = window / (norm_a * norm_b)
         k = int(np.argmax(c))
         peak, frac = float(c[k]), 0.0
         if 0 < k < len(c) - 1 and np.isfinite(c[k - 1]) and np.isfinite(c[k + 1]):
@@ -427,9 +436,11 @@ def dwell_motion(poses: PoseTable, frames: FrameSet) -> DwellMotion:
     starts = np.concatenate([[0], np.cumsum(n.astype(int))[:-1]])
     have = n > 0
     first[have] = idx[starts[have]]
-    R = Rotation.from_quat(frames.quat_wxyz[idx], scalar_first=True)
-    R0 = Rotation.from_quat(frames.quat_wxyz[first[owner]], scalar_first=True)
-    x = np.column_stack([frames.position_mm[idx], np.degrees((R * R0.inv()).as_rotvec())])  # (k, 6)
+    q0 = np.zeros((m, 4))
+    q0[have] = quat.conjugate(quat.normalised(frames.quat_wxyz[first[have]]))
+    # (Rotation(q) * Rotation(q_first).inv()).as_rotvec(), on quaternion arrays
+    rel = quat.multiply(quat.normalised(frames.quat_wxyz[idx]), q0[owner])
+    x = np.column_stack([frames.position_mm[idx], np.degrees(quat.as_rotvec(rel))])  # (k, 6)
     t = frames.t_s[idx]
 
     def s(w: NDArray[np.float64]) -> NDArray[np.float64]:
