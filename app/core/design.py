@@ -156,13 +156,14 @@ def calibration_covariance(
         R_ref=R_ref,
         pos=pos,
         rot=rot,
-        Wp=_whitening(cp, n, pose_scatter_mm),  # type: ignore[arg-type]
-        Wr=_whitening(cr, n, math.radians(pose_scatter_deg)),  # type: ignore[arg-type]
+        Wp=_whitening(cp, n, pose_scatter_mm),
+        Wr=_whitening(cr, n, math.radians(pose_scatter_deg)),
     )
     x = np.concatenate([np.zeros(3), d_AM, d_HN, np.zeros(3)])
     every = np.ones(len(ref), dtype=bool)
     J = _jacobian(lambda z: model.residuals(z, every), x, slice(0, 12), 1e-6)
-    return np.linalg.inv(J.T @ J)
+    cov: NDArray[np.float64] = np.linalg.inv(J.T @ J).astype(np.float64)
+    return cov
 
 
 def _block_norms(cov: NDArray[np.float64]) -> tuple[dict[str, float], dict[str, list[float]]]:
