@@ -10,19 +10,23 @@ Built in (method notes, section 3):
   translations: centre and the 8 corners of the 15 mm cube; ±3° about each axis), then
   evaluates the isocentre with no rotation and 1° of each rotation, and ±5 mm along each
   axis with no rotation: the SRS subset the ``srs`` profile judges. 5 s dwell.
+* ``paper-2016-adaptive``: the seed's poses with adaptive dwell (app.core.dwell).
+* ``paper-2016-crb``: the seed's evaluation after a calibration designed from the
+  Cramér–Rao bound (app.core.design): the lever arm about 3× better, in less time.
 """
 
 from __future__ import annotations
 
 import itertools
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from app.core.data import PHASES
+from app.core.dwell import AdaptiveDwell, DwellError
 from app.core.transforms import AXES
 
 CAL_T, CAL_R, EVAL = PHASES
@@ -108,6 +112,9 @@ class Protocol:
     settle_margin_s: float = 1.0
     builtin: bool = False
     meta: dict[str, Any] = field(default_factory=dict)
+    #: None: every dwell lasts its fixed ``dwell_s``. Otherwise a live run ends each dwell
+    #: once the pose's mean is known well enough (app.core.dwell); imports are unaffected.
+    adaptive_dwell: AdaptiveDwell | None = None
 
     def __post_init__(self) -> None:
         validate_protocol(self)
@@ -126,8 +133,15 @@ class Protocol:
         return tuple(p for p in self.poses if p.phase == phase)
 
     def nominal_duration_s(self, move_s: float = 2.0) -> float:
-        """Dwell, settle margin and an assumed move time, summed: for ETAs before a run."""
-        return sum(self.dwell_of(p) + self.settle_margin_s + move_s for p in self.poses)
+        """Dwell, settle margin and an assumed move time, summed: for ETAs before a run.
+        An adaptive dwell counts at its maximum (the longest the run can take)."""
+        return sum(self.max_dwell_of(p) + self.settle_margin_s + move_s for p in self.poses)
+
+    def max_dwell_of(self, pose: ProtocolPose) -> float:
+        """The longest a pose's dwell can last."""
+        if self.adaptive_dwell is not None:
+            return self.adaptive_dwell.max_dwell_s
+        return self.dwell_of(pose)
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -138,7 +152,7 @@ class Protocol:
             "settle_margin_s": self.settle_margin_s,
             "builtin": self.builtin,
             "poses": [{k: v for k, v in asdict(p).items() if v is not None} for p in self.poses],
-        }
+        } | ({"adaptive_dwell": self.adaptive_dwell.to_dict()} if self.adaptive_dwell else {})
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> Protocol:
@@ -177,6 +191,12 @@ class Protocol:
         version = data.get("version", 1)
         if not isinstance(version, int) or isinstance(version, bool) or version < 1:
             raise ProtocolError("protocol 'version' must be a positive integer")
+        adaptive = None
+        if data.get("adaptive_dwell") is not None:
+            try:
+                adaptive = AdaptiveDwell.from_dict(data["adaptive_dwell"])
+            except (DwellError, TypeError) as exc:
+                raise ProtocolError(str(exc)) from None
         return cls(
             name=name,
             poses=tuple(poses),
@@ -184,6 +204,7 @@ class Protocol:
             description=str(data.get("description", "")),
             dwell_s=_number(data.get("dwell_s", 15.0), "dwell_s"),
             settle_margin_s=_number(data.get("settle_margin_s", 1.0), "settle_margin_s"),
+            adaptive_dwell=adaptive,
         )
 
 
@@ -312,8 +333,77 @@ def _daily_quick() -> Protocol:
     )
 
 
+#: The calibration of ``paper-2016-crb`` (docs/method.md, "A calibration designed from the
+#: Cramér–Rao bound"): the centre and 8 corners of the 15 mm cube for 8 s each, then 5° of
+#: tilt (pitch or roll) combined with 6° of yaw, in all four sign pairs, for 25 s each.
+CRB_TILT_DEG = 5.0
+CRB_YAW_DEG = 6.0
+CRB_TRANSLATION_DWELL_S = 8.0
+CRB_ROTATION_DWELL_S = 25.0
+
+
+def crb_calibration() -> list[ProtocolPose]:
+    """The calibration poses designed from the Cramér–Rao bound (see ``paper-2016-crb``).
+
+    The lever arm's information grows with the square of the rotation angle, so the time
+    goes into rotations as large as the trackers still see (a surface system loses the
+    surface beyond about 5.5° of tilt, and an earlier generation beyond 8° of yaw). A
+    rotation combining a tilt with a yaw informs as much as the two apart, in one dwell;
+    the four sign pairs cancel each other's cross terms. The translations only need to fix
+    ``R_HA`` and ``δ_AM``, which the orientations of every pose help with: short dwells."""
+    out = [
+        replace(p, dwell_s=CRB_TRANSLATION_DWELL_S) for p in _cal_translations(corners_only=True)
+    ]
+    k = 0
+    for tilt in ("pitch", "roll"):
+        for s_tilt in (1.0, -1.0):
+            for s_yaw in (1.0, -1.0):
+                k += 1
+                kw = {f"{tilt}_deg": s_tilt * CRB_TILT_DEG, "yaw_deg": s_yaw * CRB_YAW_DEG}
+                out.append(ProtocolPose(f"CR{k:02d}", CAL_R, dwell_s=CRB_ROTATION_DWELL_S, **kw))
+    return out
+
+
+def _paper_2016_crb() -> Protocol:
+    evals = [p for p in _paper_2016(False).poses if p.phase == EVAL]
+    return Protocol(
+        name="paper-2016-crb",
+        description=(
+            "The seed's 91 evaluation poses after a calibration designed from the "
+            "Cramér–Rao bound: 9 translations (8 s) and 8 rotations of 5° tilt with 6° yaw "
+            "(25 s); the lever arm about 3× better than the seed's, in less time."
+        ),
+        poses=tuple(crb_calibration() + evals),
+        dwell_s=15.0,
+        builtin=True,
+    )
+
+
+def _paper_2016_adaptive() -> Protocol:
+    base = _paper_2016(False)
+    return Protocol(
+        name="paper-2016-adaptive",
+        description=(
+            "The seed's poses with adaptive dwell: each dwell ends once the pose's mean is "
+            f"known to {AdaptiveDwell().target_fraction:g} × the profile's tolerance "
+            "(standard error, every axis), after at least 2 s and 10 frames, at most 15 s."
+        ),
+        poses=base.poses,
+        dwell_s=15.0,
+        builtin=True,
+        adaptive_dwell=AdaptiveDwell(),
+    )
+
+
 BUILTIN_PROTOCOLS: dict[str, Protocol] = {
-    p.name: p for p in (_paper_2016(False), _paper_2016(True), _daily_quick())
+    p.name: p
+    for p in (
+        _paper_2016(False),
+        _paper_2016(True),
+        _daily_quick(),
+        _paper_2016_adaptive(),
+        _paper_2016_crb(),
+    )
 }
 
 

@@ -182,6 +182,10 @@ def finished_session(dash: Dashboard) -> int:
     page.wait_for_selector("#run-device")
     page.select_option("#run-device", str(devices[0]["id"]))
     page.select_option("#run-protocol", "daily-quick")
+    # the form shows the protocol's predicted uncertainty and time for this tracker
+    page.wait_for_function(
+        "document.querySelector('#run-predict')?.textContent.includes('lever arm')"
+    )
     page.check("#lights-off")
     page.fill("#run-notes", "browser test")
     # Record every value the progress bar takes, from the first event on.
@@ -244,6 +248,10 @@ def test_result_page_draws_the_3d_plot_and_the_coloured_rmse_table(
     dash.goto(f"/sessions/{finished_session}")
     page.wait_for_function("document.getElementById('plot3d')?.data")
     assert page.locator("#state-tabs button").all_inner_texts()[0] == "No rotation"
+    # a live run says why each dwell ended (daily-quick: fixed dwells)
+    assert {p["dwell_end"] for p in poses} == {"fixed"}
+    assert page.locator("#poses td.dwell-end").count() == len(poses)
+    assert set(page.locator("#poses td.dwell-end").all_text_contents()) == {"fixed"}
     assert len(states) == page.locator("#state-tabs button").count() > 1
     for state in states:
         page.click(f"#state-tabs button[data-state='{state}']")
