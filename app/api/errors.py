@@ -180,7 +180,7 @@ async def _repository_error(_: Request, exc: Exception) -> JSONResponse:
     if isinstance(exc, repo.NotFoundError):
         return error_response(404, str(exc), "not_found")
     if isinstance(exc, repo.ConflictError):
-        return error_response(409, str(exc), "conflict")
+        return error_response(409, str(exc), exc.code)
     return error_response(422, str(exc), "validation_error")
 
 

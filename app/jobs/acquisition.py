@@ -43,7 +43,7 @@ def _geometry(data: dict[str, Any] | None) -> Any:
 
 
 def _slice_frames(frames: FrameSet, start: int) -> FrameSet:
-    return repo._take(frames, slice(start, len(frames)))
+    return repo.take_frames(frames, slice(start, len(frames)))
 
 
 class AcquisitionJob:

@@ -31,6 +31,7 @@ from sqlalchemy import select
 
 from app.core.protocols import get_protocol
 from app.core.simulator import TRACKER_PRESETS, Extrinsics, TrackerPreset, simulate_session
+from app.jobs.analysis import run_analysis
 from app.storage import repository as repo
 from app.storage.db import Database
 from app.storage.models import Device, Phantom, QASession
@@ -178,7 +179,7 @@ def _store_day(
     key: str,
 ) -> None:
     options = {"reference": "achieved"}  # as a live acquisition is analysed
-    document = repo.run_analysis(sim.poses, sim.frames, profile=spec.profile, options=options)
+    document = run_analysis(sim.poses, sim.frames, profile=spec.profile, options=options)
     duration = dt.timedelta(seconds=float(sim.frames.t_s[-1] - sim.frames.t_s[0]))
     with db.transaction() as s:
         profile = repo.resolve_profile(s, spec.profile)

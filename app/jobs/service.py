@@ -34,6 +34,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from app.core.data import FrameSet, PoseTable
+from app.jobs.analysis import ANALYSIS_OPTIONS, analyze_session, run_analysis
 from app.jobs.events import FINAL_STATUSES, EventHub, Subscription, status_event
 from app.storage import leases
 from app.storage import repository as repo
@@ -451,7 +452,7 @@ class SessionService:
                 raise repo.ConflictError(f"session {session_id} has no poses to analyse")
             profile = repo.resolve_profile(s, sess.profile_name, sess.profile_version)
             options = {
-                k: v for k, v in (sess.analysis_options or {}).items() if k in repo.ANALYSIS_OPTIONS
+                k: v for k, v in (sess.analysis_options or {}).items() if k in ANALYSIS_OPTIONS
             }
             protocol_snapshot = None
             if sess.protocol_name is not None:
@@ -462,18 +463,19 @@ class SessionService:
                 except repo.NotFoundError:
                     protocol_snapshot = None
         try:
-            document = repo.run_analysis(poses, frames, profile, options)
+            document = run_analysis(poses, frames, profile, options)
         except (ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:
             raise repo.InvalidError(f"session {session_id}: analysis failed: {exc}") from None
         return document, options.get("method", "joint"), protocol_snapshot
 
     def reanalyze(self, session_id: int, **kwargs: Any) -> int:
-        """A new result for a stored session (``repository.analyze_session``); returns its id."""
+        """A new result for a stored session (:func:`app.jobs.analysis.analyze_session`);
+        returns its id."""
         with self.db.transaction() as s:
             sess = repo.get(s, QASession, session_id)
             if sess.status in ACTIVE_STATUSES:
                 raise repo.ConflictError(f"session {session_id} is still {sess.status}")
-            res = repo.analyze_session(s, session_id, **kwargs)
+            res = analyze_session(s, session_id, **kwargs)
             return res.id
 
     # -- recovery ----------------------------------------------------------------------------

@@ -283,5 +283,6 @@ class SessionWorker:
         return self.service.import_session(**kwargs)
 
     def reanalyze(self, session_id: int, **kwargs: Any) -> int:
-        """A new result for a stored session (``repository.analyze_session``); returns its id."""
+        """A new result for a stored session (:func:`app.jobs.analysis.analyze_session`);
+        returns its id."""
         return self.service.reanalyze(session_id, **kwargs)

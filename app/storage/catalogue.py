@@ -36,7 +36,7 @@ def _flush(s: Session, what: str) -> None:
         if "unique" in text or "duplicate" in text:
             raise repo.ConflictError(f"{what}: that name is taken") from None
         if "foreign key" in text or "restrict" in text:
-            raise repo.ConflictError(
+            raise repo.InUseError(
                 f"{what} is used by sessions; deactivate it instead of deleting it"
             ) from None
         raise repo.ConflictError(f"{what} conflicts with existing data") from None
@@ -58,7 +58,7 @@ def list_devices(
         q = q.where(Device.kind == kind)
     if active is not None:
         q = q.where(Device.active == active)
-    return repo._page(s, q, Device.name, limit, offset, tiebreak=Device.id)
+    return repo.page(s, q, Device.name, limit, offset, tiebreak=Device.id)
 
 
 def list_phantoms(
@@ -67,7 +67,7 @@ def list_phantoms(
     q = select(Phantom)
     if active is not None:
         q = q.where(Phantom.active == active)
-    return repo._page(s, q, Phantom.name, limit, offset, tiebreak=Phantom.id)
+    return repo.page(s, q, Phantom.name, limit, offset, tiebreak=Phantom.id)
 
 
 def _entity(row: Device | Phantom) -> str:
@@ -120,7 +120,7 @@ def delete(s: Session, row: Device | Phantom, *, user_id: int | None) -> None:
     entity = _entity(row)
     n = sessions_using(s, row)
     if n:
-        raise repo.ConflictError(
+        raise repo.InUseError(
             f"{entity} {row.name!r} is used by {n} session{'s' if n != 1 else ''}; its records "
             "must keep it, so deactivate it instead of deleting it"
         )

@@ -173,7 +173,7 @@ def drift_trend(
 
 def _checked_metric(s: Session, device_id: int, metric: str) -> tuple[re.Match[str], str | None]:
     """The metric's parts and unit, refused and 404'd exactly as ``repository.trends`` does."""
-    m = repo._METRIC_RE.match(metric or "")
+    m = repo.METRIC_RE.match(metric or "")
     axis = (m.group("axis") or m.group("taxis") or m.group("paxis")) if m else None
     if m is None or (axis is not None and axis not in AXES):
         raise repo.InvalidError(
@@ -182,7 +182,7 @@ def _checked_metric(s: Session, device_id: int, metric: str) -> tuple[re.Match[s
             f"(axes: {', '.join(AXES)})"
         )
     repo.get(s, Device, device_id)
-    return m, repo._unit(metric)
+    return m, repo.metric_unit(metric)
 
 
 def _with_value(m: re.Match[str], metric: str, cols: list[Any]) -> Select[Any]:
@@ -271,7 +271,7 @@ def _values_before(
 ) -> list[tuple[int, float | None]]:
     """``(session_id, value)`` of the device's current results before ``before``, in
     trend order, read with the same SQL extraction as :func:`repository.trends`."""
-    m = repo._METRIC_RE.match(metric)
+    m = repo.METRIC_RE.match(metric)
     assert m is not None  # _checked_metric checked it
     q = _with_value(m, metric, [QASession.id]).where(
         QASession.device_id == device_id,

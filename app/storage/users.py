@@ -68,7 +68,7 @@ class TooManyAttemptsError(Exception):
 
 
 def list_users(s: Session, *, limit: int = 100, offset: int = 0) -> repo.Page:
-    return repo._page(s, select(User), User.name, limit, offset, tiebreak=User.id)
+    return repo.page(s, select(User), User.name, limit, offset, tiebreak=User.id)
 
 
 def find_user(s: Session, name: str) -> User | None:
@@ -209,7 +209,7 @@ def list_tokens(
         q = q.where(ApiToken.user_id == user_id)
     if not include_revoked:
         q = q.where(ApiToken.revoked_at.is_(None))
-    return repo._page(s, q, ApiToken.id, limit, offset)
+    return repo.page(s, q, ApiToken.id, limit, offset)
 
 
 def revoke_token(s: Session, tok: ApiToken, *, by_id: int | None) -> None:

@@ -25,7 +25,7 @@ from app.core.data import FrameSet
 from app.hardware.phantom.simulator import PhantomSimulator
 from app.storage import repository as repo
 from app.storage.db import Database
-from app.storage.models import Phantom, User
+from app.storage.models import Phantom, QASession, User
 from app.storage.rawcodec import decode_frames
 
 REPO = Path(__file__).resolve().parents[2]
@@ -164,7 +164,7 @@ class Stack:
 
     def n_blocks(self, sid: int) -> int:
         with self.db.session() as s:
-            return len(repo.get(s, repo.QASession, sid).pose_blocks)
+            return len(repo.get(s, QASession, sid).pose_blocks)
 
     def wait(self, cond: object, timeout_s: float, what: str, poll_s: float = 0.05) -> float:
         """Wait for ``cond()``; returns the seconds it took."""

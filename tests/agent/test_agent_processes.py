@@ -110,9 +110,9 @@ def test_a_restarted_agent_sends_its_journal_and_ends_the_dead_run_at_once(
 
 
 def _prefix(local, server):  # type: ignore[no-untyped-def]
-    from app.storage.repository import _take
+    from app.storage.repository import take_frames
 
-    return _take(local, slice(0, len(server)))
+    return take_frames(local, slice(0, len(server)))
 
 
 @pytest.fixture

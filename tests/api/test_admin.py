@@ -250,7 +250,7 @@ def test_deleting_a_device_in_use_is_refused_and_changes_nothing(api: Api) -> No
         )  # fmt: skip
     before = _actions(api)
     r = api.delete(f"/api/v1/devices/{dev['id']}", "physicist")
-    assert r.status_code == 409 and r.json()["code"] == "conflict"
+    assert r.status_code == 409 and r.json()["code"] == "in_use"
     assert "1 session" in r.json()["detail"] and "deactivate" in r.json()["detail"]
     r = api.delete(f"/api/v1/phantoms/{ph.json()['id']}", "physicist")
     assert r.status_code == 409 and "deactivate" in r.json()["detail"]

@@ -16,6 +16,7 @@ import numpy as np
 
 from app.core.protocols import get_protocol
 from app.core.simulator import simulate_session
+from app.jobs.analysis import analyze_session
 from app.storage import repository as repo
 from app.storage.audit import document_sha256, verify_audit_log
 from app.storage.db import Database
@@ -99,7 +100,7 @@ def test_parallel_reanalysis_leaves_exactly_one_current_result(db_url: str) -> N
             repo.save_raw(s, sess.id, sim.poses, sim.frames)
             sid = sess.id
         with db.transaction() as s:
-            first = repo.analyze_session(s, sid).id
+            first = analyze_session(s, sid).id
         tokens, _ = make_tokens(db)
         auth = {"Authorization": f"Bearer {tokens['physicist']}"}
         with _serve(db_url) as (base, _lines, _proc):

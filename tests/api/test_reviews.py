@@ -13,6 +13,7 @@ from sqlalchemy.exc import DBAPIError, IntegrityError
 
 from app.core.protocols import BUILTIN_PROTOCOLS
 from app.core.simulator import SimulatedSession, simulate_session
+from app.jobs.analysis import analyze_session
 from app.storage import repository as repo
 from app.storage.models import ImmutableRowError, ResultReview
 from tests.api.conftest import Api
@@ -46,7 +47,7 @@ def _session(
         )
         repo.save_raw(s, sess.id, rec.poses, rec.frames)
         if analysed:
-            repo.analyze_session(s, sess.id)
+            analyze_session(s, sess.id)
         return sess.id
 
 

@@ -7,6 +7,7 @@ import datetime as dt
 import numpy as np
 from sqlalchemy import func, select
 
+from app.jobs.analysis import run_analysis
 from app.jobs.demo import DEMO_DEVICES, seed_demo
 from app.storage import repository as repo
 from app.storage.db import Database
@@ -45,7 +46,7 @@ def test_seed_demo_backfills_history_and_is_idempotent(db: Database) -> None:
         assert len(poses) == 25 and len(frames) > 1000
         # judged like a live acquisition: against the achieved pose, and a re-analysis knows it
         assert stored.document["reference"] == "achieved" == some.analysis_options["reference"]
-        redo = repo.run_analysis(
+        redo = run_analysis(
             poses, frames, profile=stored.profile_definition, options=some.analysis_options
         )
         assert redo["evaluation"]["max_rmse"] == stored.document["evaluation"]["max_rmse"]

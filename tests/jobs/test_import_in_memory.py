@@ -9,6 +9,7 @@ import numpy as np
 
 from app.core.protocols import get_protocol
 from app.core.simulator import simulate_session
+from app.jobs.analysis import analyze_session
 from app.jobs.worker import import_session
 from app.storage import repository as repo
 from app.storage.db import Database
@@ -26,7 +27,7 @@ def test_in_memory_analysis_equals_the_analysis_of_what_was_stored(db: Database)
     with db.transaction() as s:
         first = repo.current_result(s, out.session_id)
         assert first is not None
-        again = repo.analyze_session(s, out.session_id)  # from the decoded blocks
+        again = analyze_session(s, out.session_id)  # from the decoded blocks
         assert again.id != first.id
         assert again.document == first.document
         assert first.document["evaluation"]["poses"][0]["n_frames"] > 0

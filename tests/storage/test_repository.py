@@ -13,6 +13,7 @@ from sqlalchemy.exc import IntegrityError
 from app.core.data import FrameSet, PoseTable
 from app.core.protocols import get_protocol
 from app.core.simulator import simulate_session
+from app.jobs.analysis import analyze_session
 from app.storage import repository as repo
 from app.storage.db import Database
 from app.storage.models import AnalysisResult, ProtocolVersion, ResultPose
@@ -107,7 +108,7 @@ def test_pose_blocks_written_one_by_one_load_back(db: Database) -> None:
             repo.save_pose_block(
                 s,
                 sid,
-                repo._take(sim.frames, slices[k]),
+                repo.take_frames(sim.frames, slices[k]),
                 pose_id=sim.poses.pose_id[k],
                 phase=sim.poses.phase[k],
                 intended=sim.poses.intended[k],
@@ -119,7 +120,7 @@ def test_pose_blocks_written_one_by_one_load_back(db: Database) -> None:
             partial, _ = repo.load_raw(s, sid)
         assert len(partial) == k + 1
     with db.transaction() as s:
-        repo.save_pose_block(s, sid, repo._take(sim.frames, slices[-1]))  # orphan tail
+        repo.save_pose_block(s, sid, repo.take_frames(sim.frames, slices[-1]))  # orphan tail
     with db.session() as s:
         poses, frames = repo.load_raw(s, sid)
     assert_poses_equal(sim.poses, poses)
@@ -328,10 +329,10 @@ def test_reanalysis_adds_a_result_and_keeps_the_old_one(db: Database) -> None:
         sid = _session(s, add_device(s).id, protocol_name="daily-quick", protocol_version=1).id
         repo.save_raw(s, sid, sim.poses, sim.frames)
     with db.transaction() as s:
-        first = repo.analyze_session(s, sid)
+        first = analyze_session(s, sid)
         first_id, first_doc = first.id, first.document
     with db.transaction() as s:
-        second = repo.analyze_session(s, sid, method="sequential")
+        second = analyze_session(s, sid, method="sequential")
         second_id = second.id
     with db.session() as s:
         results = repo.list_results(s, sid)
@@ -366,7 +367,7 @@ def test_analysis_failure_is_a_clear_error(db: Database) -> None:
         sid = _session(s, add_device(s).id).id
         repo.save_raw(s, sid, sim.poses, late)
     with db.session() as s, pytest.raises(repo.InvalidError, match="no frames in its dwell"):
-        repo.analyze_session(s, sid)
+        analyze_session(s, sid)
 
 
 def test_results_stored_under_schema_1_stay_readable_and_keep_their_verdict(
@@ -401,7 +402,7 @@ def test_results_stored_under_schema_1_stay_readable_and_keep_their_verdict(
         repo.save_raw(s, sid, sim.poses, sim.frames)
         old_id = repo.save_result(s, sid, old).id
     with db.transaction() as s:
-        repo.analyze_session(s, sid, profile_name="srs", profile_version=2)
+        analyze_session(s, sid, profile_name="srs", profile_version=2)
     with db.session() as s:
         first, second = repo.list_results(s, sid)
         assert first.id == old_id and first.verdict_status == "action"

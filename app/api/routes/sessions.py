@@ -37,6 +37,7 @@ from app.api.schemas import (
 )
 from app.contracts.result import ResultDocument
 from app.core.vocab import VerdictStatus
+from app.jobs.analysis import analyze_session
 from app.storage import repository as repo
 from app.storage.audit import audit
 from app.storage.models import AnalysisResult, Device, Phantom, QASession, User
@@ -343,7 +344,7 @@ def reanalyze(
     sess = get_session_or_404(db, session_id)
     if sess.status in ACTIVE_STATUSES:
         raise ApiError(409, f"session {session_id} is still {sess.status}", "conflict")
-    res = repo.analyze_session(
+    res = analyze_session(
         db,
         session_id,
         method=body.method,

@@ -1,0 +1,164 @@
+"""QA sessions: creation, status, listing, the idempotency key."""
+
+from __future__ import annotations
+
+import datetime as dt
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, Any
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from app.core.jsonsafe import plain_json
+from app.core.vocab import VerdictStatus
+from app.storage.models import (
+    AnalysisResult,
+    Device,
+    QASession,
+    utcnow,
+)
+from app.storage.repository.base import InvalidError, Page, get, page
+from app.storage.vocab import (
+    ACTIVE_STATUSES,
+    TERMINAL_STATUSES,
+    SessionSource,
+    SessionStatus,
+)
+
+if TYPE_CHECKING:
+    pass
+
+
+def create_session(
+    s: Session,
+    *,
+    device_id: int,
+    profile_name: str,
+    profile_version: int,
+    phantom_id: int | None = None,
+    protocol_name: str | None = None,
+    protocol_version: int | None = None,
+    requested_by_id: int | None = None,
+    conditions: dict[str, Any] | None = None,
+    analysis_options: dict[str, Any] | None = None,
+    source: str = SessionSource.ACQUISITION,
+    status: str = SessionStatus.QUEUED,
+    idempotency_key: str | None = None,
+    created_at: dt.datetime | None = None,
+) -> QASession:
+    if source not in tuple(SessionSource):
+        raise InvalidError(f"source must be one of {', '.join(SessionSource)}, got {source!r}")
+    if status not in tuple(SessionStatus):
+        raise InvalidError(f"status must be one of {', '.join(SessionStatus)}, got {status!r}")
+    get(s, Device, device_id)
+    row = QASession(
+        device_id=device_id,
+        phantom_id=phantom_id,
+        protocol_name=protocol_name,
+        protocol_version=protocol_version,
+        profile_name=profile_name,
+        profile_version=profile_version,
+        requested_by_id=requested_by_id,
+        conditions=plain_json(conditions or {}),
+        analysis_options=plain_json(analysis_options or {}),
+        source=source,
+        status=status,
+        idempotency_key=idempotency_key,
+        created_at=created_at or utcnow(),
+        progress=None,
+    )
+    s.add(row)
+    s.flush()
+    return row
+
+
+def find_session_by_idempotency_key(s: Session, device_id: int, key: str) -> QASession | None:
+    """The session an earlier request with this ``Idempotency-Key`` created for this device."""
+    q = select(QASession).where(QASession.device_id == device_id, QASession.idempotency_key == key)
+    return s.scalars(q).first()
+
+
+def set_status(
+    s: Session,
+    session_id: int,
+    status: str,
+    *,
+    reason: str | None = None,
+    progress: dict[str, Any] | None = None,
+) -> QASession:
+    """Move a session to ``status``; stamps ``started_at`` / ``finished_at`` as it goes."""
+    if status not in tuple(SessionStatus):
+        raise InvalidError(f"unknown session status {status!r}")
+    row = get(s, QASession, session_id)
+    now = utcnow()
+    row.status = status
+    if status == SessionStatus.RUNNING and row.started_at is None:
+        row.started_at = now
+    if status in TERMINAL_STATUSES:
+        row.finished_at = now
+    if reason is not None:
+        row.failure_reason = reason
+    if progress is not None:
+        row.progress = plain_json(progress)
+    s.flush()
+    return row
+
+
+def list_sessions(
+    s: Session,
+    *,
+    device_id: int | None = None,
+    phantom_id: int | None = None,
+    status: str | Sequence[str] | None = None,
+    since: dt.datetime | None = None,
+    until: dt.datetime | None = None,
+    source: str | None = None,
+    review: str | None = None,
+    verdict: str | None = None,
+    limit: int = 50,
+    offset: int = 0,
+) -> Page:
+    """Sessions newest first, filtered; ``since`` is inclusive, ``until`` exclusive.
+
+    ``review`` (``unreviewed``, ``approved``, ``rejected``) keeps sessions whose current
+    result is in that review state (see :mod:`app.storage.reviews`)."""
+    q = select(QASession)
+    if device_id is not None:
+        q = q.where(QASession.device_id == device_id)
+    if phantom_id is not None:
+        q = q.where(QASession.phantom_id == phantom_id)
+    if status is not None:
+        statuses = [status] if isinstance(status, str) else list(status)
+        bad = sorted(set(statuses) - set(tuple(SessionStatus)))
+        if bad:
+            raise InvalidError(
+                f"unknown session status {bad[0]!r}; expected one of {', '.join(SessionStatus)}"
+            )
+        q = q.where(QASession.status.in_(statuses))
+    if since is not None:
+        q = q.where(QASession.created_at >= since)
+    if until is not None:
+        q = q.where(QASession.created_at < until)
+    if source is not None:
+        q = q.where(QASession.source == source)
+    if review is not None:
+        from app.storage.reviews import review_condition
+
+        q = q.where(review_condition(review))
+    if verdict is not None:  # the current result's verdict
+        if verdict not in set(VerdictStatus):
+            raise InvalidError(f"unknown verdict {verdict!r}; expected ok, tolerance or action")
+        q = q.where(
+            select(AnalysisResult.id)
+            .where(AnalysisResult.session_id == QASession.id, AnalysisResult.is_current.is_(True),
+                   AnalysisResult.verdict_status == verdict)
+            .exists()
+        )  # fmt: skip
+    return page(s, q, QASession.created_at.desc(), limit, offset, tiebreak=QASession.id.desc())
+
+
+def active_session_on_phantom(s: Session, phantom_id: int) -> QASession | None:
+    q = select(QASession).where(
+        QASession.phantom_id == phantom_id, QASession.status.in_(ACTIVE_STATUSES)
+    )
+    return s.scalars(q.limit(1)).first()

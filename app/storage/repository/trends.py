@@ -1,0 +1,261 @@
+"""Trends of one metric over a device's results, and the overview's latest data."""
+
+from __future__ import annotations
+
+import datetime as dt
+import re
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
+
+from sqlalchemy import Text, cast, func, select, true
+from sqlalchemy.orm import Session
+
+from app.core.vocab import AXES
+from app.storage.db import safe_json_loads
+from app.storage.models import (
+    AnalysisResult,
+    Device,
+    ProfileVersion,
+    QASession,
+    ResultPose,
+)
+from app.storage.repository.base import InvalidError, get
+from app.storage.vocab import (
+    SessionStatus,
+)
+
+if TYPE_CHECKING:
+    pass
+
+
+METRIC_RE = re.compile(
+    r"^(?:max_rmse\.(?P<axis>[a-z_]+)"
+    r"|table_i\.(?P<group>[a-z0-9_+\-.]+)\.(?P<taxis>[a-z_]+)"
+    r"|pose\.(?P<pose>[^.]+(?:\.[^.]+)*?)\.(?P<what>rmse|error)\.(?P<paxis>[a-z_]+)"
+    r"|(?P<other>(?:calibration|verdict|evaluation)\.[a-z_.]+|time_offset_s))$"
+)
+
+
+@dataclass
+class TrendPoint:
+    session_id: int
+    result_id: int
+    at: dt.datetime
+    value: float | None
+    verdict: str
+    conditions: dict[str, Any]
+    profile: str
+    profile_version: int
+    tolerance: float | None
+    action: float | None
+
+    def to_dict(self) -> dict[str, Any]:
+        d = self.__dict__.copy()
+        d["at"] = self.at.isoformat()
+        return d
+
+
+@dataclass
+class Trend:
+    device_id: int
+    metric: str
+    unit: str | None
+    points: list[TrendPoint] = field(default_factory=list)
+    #: the newest point's profile levels (each point also carries its own)
+    tolerance: float | None = None
+    action: float | None = None
+    profile: str | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "device_id": self.device_id,
+            "metric": self.metric,
+            "unit": self.unit,
+            "tolerance": self.tolerance,
+            "action": self.action,
+            "profile": self.profile,
+            "points": [p.to_dict() for p in self.points],
+        }
+
+
+def metric_unit(metric: str) -> str | None:
+    for u in ("mm", "deg", "s"):
+        if metric.endswith(f"_{u}"):
+            return u
+    return None
+
+
+def _levels(snapshot: dict[str, Any], unit: str | None) -> tuple[float | None, float | None]:
+    if unit == "mm":
+        return snapshot.get("translation_tolerance_mm"), snapshot.get("translation_action_mm")
+    if unit == "deg":
+        return snapshot.get("rotation_tolerance_deg"), snapshot.get("rotation_action_deg")
+    return None, None
+
+
+def profile_levels(
+    s: Session, profiles: set[tuple[str, int]], unit: str | None
+) -> dict[tuple[str, int], tuple[float | None, float | None]]:
+    """The (tolerance, action) levels of each (profile name, version) for a unit."""
+    out: dict[tuple[str, int], tuple[float | None, float | None]] = {}
+    for name, version in profiles:
+        # The result's own copy, or the stored version it references (migration 0009).
+        row = s.execute(
+            select(AnalysisResult.profile_snapshot, ProfileVersion.definition)
+            .outerjoin(ProfileVersion, ProfileVersion.id == AnalysisResult.profile_version_id)
+            .where(AnalysisResult.profile_name == name, AnalysisResult.profile_version == version)
+            .limit(1)
+        ).first()
+        snap = None if row is None else (row[0] if row[0] is not None else row[1])
+        out[(name, version)] = _levels(snap or {}, unit)
+    return out
+
+
+def trends(
+    s: Session,
+    device_id: int,
+    metric: str,
+    *,
+    since: dt.datetime | None = None,
+    until: dt.datetime | None = None,
+    include_not_current: bool = False,
+) -> Trend:
+    """A metric of a device's current results over time, oldest first.
+
+    ``metric`` is a summary name (see :func:`summarize`: ``max_rmse.si_mm``,
+    ``table_i.lr5.si_mm``, ...) or a pose's value, ``pose.<pose_id>.rmse.<axis>`` /
+    ``pose.<pose_id>.error.<axis>``. Each point has the session time, the verdict, the
+    session's conditions and the tolerance/action levels of the profile it was judged with.
+    """
+    m = METRIC_RE.match(metric or "")
+    axis = (m.group("axis") or m.group("taxis") or m.group("paxis")) if m else None
+    if m is None or (axis is not None and axis not in AXES):
+        raise InvalidError(
+            f"unknown metric {metric!r}; use e.g. max_rmse.si_mm, table_i.lr5.si_mm, "
+            "pose.E-iso-none.rmse.yaw_deg or calibration.lever_arm_mm "
+            f"(axes: {', '.join(AXES)})"
+        )
+    get(s, Device, device_id)
+    unit = metric_unit(metric)
+    cols = [
+        QASession.id,
+        AnalysisResult.id,
+        QASession.created_at,
+        AnalysisResult.verdict_status,
+        # As text: a history repeats a few conditions, each decoded once below.
+        cast(QASession.conditions, Text),
+        AnalysisResult.profile_name,
+        AnalysisResult.profile_version,
+    ]
+    pose_id = m.group("pose")
+    if pose_id is not None:
+        col = getattr(ResultPose, f"{m.group('what')}_{axis}")
+        q = (
+            select(*cols, col)
+            .join(AnalysisResult, AnalysisResult.session_id == QASession.id)
+            .join(
+                ResultPose,
+                (ResultPose.result_id == AnalysisResult.id) & (ResultPose.pose_id == pose_id),
+            )
+        )
+    else:
+        # The database extracts the one number (JSON_EXTRACT / ->>): decoding every
+        # result's whole summary in Python was most of a long trend's time.
+        q = select(*cols, AnalysisResult.summary[metric].as_float()).join(
+            AnalysisResult, AnalysisResult.session_id == QASession.id
+        )
+    q = q.where(QASession.device_id == device_id)
+    if not include_not_current:
+        q = q.where(AnalysisResult.is_current == true())  # "= true" can use the index
+    if since is not None:
+        q = q.where(QASession.created_at >= since)
+    if until is not None:
+        q = q.where(QASession.created_at < until)
+    rows: list[Any] = list(
+        s.execute(q.order_by(QASession.created_at, QASession.id, AnalysisResult.id)).all()
+    )
+
+    snapshots = profile_levels(s, {(str(r[5]), int(r[6])) for r in rows}, unit)
+
+    trend = Trend(device_id=device_id, metric=metric, unit=unit)
+    decoded: dict[str | None, dict[str, Any]] = {}
+    for sid, rid, at, verdict, conditions_text, pname, pversion, value in rows:
+        tol, act = snapshots[(pname, pversion)]
+        conditions = decoded.get(conditions_text)
+        if conditions is None:
+            conditions = decoded[conditions_text] = safe_json_loads(conditions_text or "{}") or {}
+        trend.points.append(
+            TrendPoint(
+                session_id=sid,
+                result_id=rid,
+                at=at,
+                value=None if value is None else float(value),
+                verdict=verdict,
+                conditions=conditions,
+                profile=pname,
+                profile_version=pversion,
+                tolerance=tol,
+                action=act,
+            )
+        )
+    if trend.points:
+        last = trend.points[-1]
+        trend.tolerance, trend.action, trend.profile = last.tolerance, last.action, last.profile
+    return trend
+
+
+def latest_sessions(
+    s: Session, device_ids: Sequence[int], status: str = SessionStatus.COMPLETED
+) -> dict[int, QASession]:
+    """Each device's newest session with ``status`` (newest ``created_at``, then id), in one
+    query for all devices."""
+    if not device_ids:
+        return {}
+    rank = (
+        func.row_number()
+        .over(
+            partition_by=QASession.device_id,
+            order_by=(QASession.created_at.desc(), QASession.id.desc()),
+        )
+        .label("rank")
+    )
+    ranked = (
+        select(QASession.id, rank)
+        .where(QASession.device_id.in_(device_ids), QASession.status == status)
+        .subquery()
+    )
+    q = select(QASession).join(ranked, ranked.c.id == QASession.id).where(ranked.c.rank == 1)
+    return {row.device_id: row for row in s.scalars(q)}
+
+
+def worst_of_trends(
+    s: Session, device_ids: Sequence[int], metrics: Sequence[str], since: dt.datetime
+) -> dict[int, list[dict[str, Any]]]:
+    """Per device, the largest of ``metrics`` (summary names) in each current result of a
+    session created at or after ``since``, oldest first: ``{session_id, at, value}``.
+
+    What the overview's sparklines draw, for every device in one query instead of one
+    trend request per device and metric. Sessions with none of the metrics are left out.
+    """
+    if not device_ids:
+        return {}
+    values = [AnalysisResult.summary[m].as_float() for m in metrics]
+    q = (
+        select(QASession.device_id, QASession.id, QASession.created_at, *values)
+        .join(AnalysisResult, AnalysisResult.session_id == QASession.id)
+        .where(
+            QASession.device_id.in_(device_ids),
+            QASession.created_at >= since,
+            AnalysisResult.is_current == true(),
+        )
+        .order_by(QASession.created_at, QASession.id, AnalysisResult.id)
+    )
+    out: dict[int, list[dict[str, Any]]] = {d: [] for d in device_ids}
+    for device_id, session_id, at, *vals in s.execute(q):
+        present = [v for v in vals if v is not None]
+        if present:
+            out[device_id].append(
+                {"session_id": session_id, "at": at.isoformat(), "value": max(present)}
+            )
+    return out
