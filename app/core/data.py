@@ -156,3 +156,20 @@ class PoseTable:
         if not (np.isfinite(a).all() and np.isfinite(b).all() and np.all(b >= a)):
             return None
         return a, b
+
+    def recorded_moves(
+        self,
+    ) -> tuple[tuple[str, ...], NDArray[np.float64], NDArray[np.float64]] | None:
+        """(``dwell_end``, ``t_move_s``, ``t_settled_s``) per pose as a runner records them,
+        or None when ``extra`` lacks any of the three. Unlike :meth:`move_times` the times
+        may hold NaN ("not recorded"): this is what is stored and written, not what is used.
+        """
+        ends = self.extra.get("dwell_end")
+        t0, t1 = (self.extra.get(k) for k in MOVE_TIME_KEYS)
+        if not isinstance(ends, tuple | list) or len(ends) != len(self) or t0 is None or t1 is None:
+            return None
+        a = np.asarray(t0, dtype=float).reshape(-1)
+        b = np.asarray(t1, dtype=float).reshape(-1)
+        if a.shape != (len(self),) or b.shape != a.shape:
+            return None
+        return tuple(str(e) for e in ends), a, b

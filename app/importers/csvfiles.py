@@ -4,7 +4,11 @@
 
     pose_id,phase,lr_mm,si_mm,ap_mm,pitch_deg,roll_deg,yaw_deg,t_start_s,t_end_s
     [,achieved_lr_mm,achieved_si_mm,achieved_ap_mm,achieved_pitch_deg,achieved_roll_deg,
-     achieved_yaw_deg]
+     achieved_yaw_deg][,dwell_end,t_move_s,t_settled_s]
+
+The last three are a runner's record of each pose (why its dwell ended; when its move was
+sent and when it settled, on the clock of the dwell windows). They come as all three or
+none, and are read into ``PoseTable.extra`` as a stored session's pose blocks give them.
 
 ``frames.csv``::
 
@@ -34,7 +38,8 @@ from typing import BinaryIO
 import numpy as np
 from numpy.typing import NDArray
 
-from app.core.data import PHASES, FrameSet, PoseTable
+from app.core.data import MOVE_TIME_KEYS, PHASES, FrameSet, PoseTable
+from app.core.dwell import DWELL_END_REASONS
 from app.core.transforms import AXES
 from app.importers import MAX_MESSAGE_CHARS, ImportFormatError
 
@@ -42,6 +47,8 @@ from app.importers import MAX_MESSAGE_CHARS, ImportFormatError
 MAX_POSE_ID_CHARS = 100
 POSE_COLUMNS: tuple[str, ...] = ("pose_id", "phase", *AXES, "t_start_s", "t_end_s")
 ACHIEVED_COLUMNS: tuple[str, ...] = tuple(f"achieved_{a}" for a in AXES)
+#: A runner's per-pose record: why the dwell ended, when the move was sent and settled.
+MOVE_COLUMNS: tuple[str, ...] = ("dwell_end", *MOVE_TIME_KEYS)
 FRAME_COLUMNS: tuple[str, ...] = ("t_s", "x_mm", "y_mm", "z_mm", "qw", "qx", "qy", "qz", "valid")
 FRAME_OPTIONAL_COLUMNS: tuple[str, ...] = ("host_time_s", "device_frame")
 #: A valid frame's quaternion must be a unit quaternion to this tolerance.
@@ -160,7 +167,7 @@ def parse_poses_csv(text: str | bytes, name: str = "poses.csv") -> PoseTable:
     """Parse ``poses.csv`` text. ``PoseTable.extra`` records ``source`` and each pose's
     ``rows`` (line numbers), so later errors can point at the file."""
     text = _decode(text, name) if isinstance(text, bytes) else _normalise(text, name)
-    cols = _header(text, name, POSE_COLUMNS, ACHIEVED_COLUMNS)
+    cols = _header(text, name, POSE_COLUMNS, ACHIEVED_COLUMNS + MOVE_COLUMNS)
     has_achieved = any(c in cols for c in ACHIEVED_COLUMNS)
     if has_achieved:
         missing = [c for c in ACHIEVED_COLUMNS if c not in cols]
@@ -168,12 +175,24 @@ def parse_poses_csv(text: str | bytes, name: str = "poses.csv") -> PoseTable:
             raise CsvFormatError(
                 name, 1, f"missing column {missing[0]!r} (achieved_* columns come as all six)"
             )
+    has_moves = any(c in cols for c in MOVE_COLUMNS)
+    if has_moves:
+        missing = [c for c in MOVE_COLUMNS if c not in cols]
+        if missing:
+            raise CsvFormatError(
+                name,
+                1,
+                f"missing column {missing[0]!r} (dwell_end, t_move_s and t_settled_s "
+                "come as all three)",
+            )
     index = {c: i for i, c in enumerate(cols)}
     ids: list[str] = []
     phases: list[str] = []
     intended: list[list[float]] = []
     achieved: list[list[float]] = []
     windows: list[tuple[float, float]] = []
+    ends: list[str] = []
+    moves: list[tuple[float, float]] = []
     rows: list[int] = []
     seen: dict[str, int] = {}
     lines = text.split("\n")
@@ -231,6 +250,10 @@ def parse_poses_csv(text: str | bytes, name: str = "poses.csv") -> PoseTable:
                     name, lineno, "achieved pose is partly missing: give all six values or none"
                 )
             achieved.append(ach)
+        if has_moves:
+            prev_end = windows[-1][1] if windows else None
+            ends.append(_dwell_end_field(record[index["dwell_end"]], name, lineno))
+            moves.append(_move_fields(record, index, name, lineno, (t0, t1), prev_end))
         ids.append(pid)
         phases.append(phase)
         intended.append(vals)
@@ -239,6 +262,12 @@ def parse_poses_csv(text: str | bytes, name: str = "poses.csv") -> PoseTable:
     if not ids:
         raise CsvFormatError(name, 2, "no poses (the file has only a header)")
     w = np.array(windows, dtype=float)
+    extra: dict[str, object] = {"source": name, "rows": tuple(rows)}
+    if has_moves:  # as app.storage.repository.load_raw gives a live session's
+        m = np.array(moves, dtype=float)
+        extra["dwell_end"] = tuple(ends)
+        extra[MOVE_TIME_KEYS[0]] = m[:, 0].copy()
+        extra[MOVE_TIME_KEYS[1]] = m[:, 1].copy()
     return PoseTable(
         pose_id=tuple(ids),
         phase=tuple(phases),
@@ -246,8 +275,64 @@ def parse_poses_csv(text: str | bytes, name: str = "poses.csv") -> PoseTable:
         t_start_s=w[:, 0].copy(),
         t_end_s=w[:, 1].copy(),
         achieved=np.array(achieved, dtype=float) if has_achieved else None,
-        extra={"source": name, "rows": tuple(rows)},
+        extra=extra,
     )
+
+
+def _dwell_end_field(value: str, name: str, row: int) -> str:
+    v = value.strip()
+    if v not in DWELL_END_REASONS:
+        what = "empty dwell_end" if not v else f"dwell_end {bounded(v, 40)!r} is unknown"
+        raise CsvFormatError(name, row, f"{what}; expected one of {', '.join(DWELL_END_REASONS)}")
+    return v
+
+
+def _move_fields(
+    record: list[str],
+    index: dict[str, int],
+    name: str,
+    row: int,
+    window: tuple[float, float],
+    prev_end: float | None,
+) -> tuple[float, float]:
+    """A pose's (t_move_s, t_settled_s), both empty (not recorded: NaN) or both given.
+
+    A runner sends the move after the previous dwell ends and starts the dwell after the
+    move has settled, so ``prev t_end_s ≤ t_move_s ≤ t_settled_s ≤ t_start_s``.
+    """
+    c_move, c_settled = MOVE_TIME_KEYS
+    raw = [record[index[c]].strip() for c in MOVE_TIME_KEYS]
+    if raw[0] == "" and raw[1] == "":
+        return math.nan, math.nan
+    if raw[0] == "" or raw[1] == "":
+        gone = c_move if raw[0] == "" else c_settled
+        raise CsvFormatError(
+            name, row, f"empty {gone}: give both move times ({c_move}, {c_settled}) or neither"
+        )
+    t_move, t_settled = (_float_field(v, name, row, c, False) for v, c in zip(raw, MOVE_TIME_KEYS))
+    for c, v in ((c_move, t_move), (c_settled, t_settled)):
+        if not math.isfinite(v):
+            raise CsvFormatError(name, row, f"{c} is {v!r}; move times must be finite")
+        if v < 0:
+            raise CsvFormatError(
+                name, row, f"{c} {v!r} is negative; move times are seconds on the acquisition clock"
+            )
+    if t_settled < t_move:
+        raise CsvFormatError(
+            name, row, f"{c_settled} {t_settled!r} is before {c_move} {t_move!r}: a move "
+            "settles after it is sent",
+        )  # fmt: skip
+    if t_settled > window[0]:
+        raise CsvFormatError(
+            name, row, f"{c_settled} {t_settled!r} is after t_start_s {window[0]!r}: the dwell "
+            "starts once the move has settled",
+        )  # fmt: skip
+    if prev_end is not None and t_move < prev_end:
+        raise CsvFormatError(
+            name, row, f"{c_move} {t_move!r} is before the previous pose's t_end_s "
+            f"{prev_end!r}: a move is sent after the previous dwell ends",
+        )  # fmt: skip
+    return t_move, t_settled
 
 
 def read_poses_csv(path_or_text: PathOrText, name: str | None = None) -> PoseTable:
@@ -274,6 +359,9 @@ def poses_csv_text(poses: PoseTable, for_spreadsheet: bool = False) -> str:
     out = io.StringIO()
     w = csv.writer(out, lineterminator="\n")
     header = list(POSE_COLUMNS) + (list(ACHIEVED_COLUMNS) if poses.achieved is not None else [])
+    moves = poses.recorded_moves()
+    if moves is not None:
+        header += list(MOVE_COLUMNS)
     w.writerow(header)
     for i in range(len(poses)):
         row: list[str] = [text(poses.pose_id[i]), text(poses.phase[i])]
@@ -281,6 +369,9 @@ def poses_csv_text(poses: PoseTable, for_spreadsheet: bool = False) -> str:
         row += [repr(float(poses.t_start_s[i])), repr(float(poses.t_end_s[i]))]
         if poses.achieved is not None:
             row += ["" if not np.isfinite(v) else repr(float(v)) for v in poses.achieved[i]]
+        if moves is not None:
+            row.append(text(moves[0][i]))
+            row += ["" if not np.isfinite(v[i]) else repr(float(v[i])) for v in moves[1:]]
         w.writerow(row)
     return out.getvalue()
 

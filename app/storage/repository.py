@@ -527,6 +527,7 @@ def save_raw(s: Session, session_id: int, poses: PoseTable, frames: FrameSet) ->
     if existing:
         raise ConflictError(f"session {session_id} already has raw data; it is never rewritten")
     slices = split_frames(poses, frames)
+    moves = poses.recorded_moves()  # a runner's record, kept as a live session keeps it
     blocks = []
     for k in range(len(poses)):
         blocks.append(
@@ -541,6 +542,9 @@ def save_raw(s: Session, session_id: int, poses: PoseTable, frames: FrameSet) ->
                 t_start_s=float(poses.t_start_s[k]),
                 t_end_s=float(poses.t_end_s[k]),
                 index=k,
+                dwell_end=None if moves is None else moves[0][k],
+                t_move_s=None if moves is None else float(moves[1][k]),
+                t_settled_s=None if moves is None else float(moves[2][k]),
             )
         )
     tail = slices[-1]
