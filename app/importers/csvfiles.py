@@ -309,7 +309,8 @@ def _move_fields(
         raise CsvFormatError(
             name, row, f"empty {gone}: give both move times ({c_move}, {c_settled}) or neither"
         )
-    t_move, t_settled = (_float_field(v, name, row, c, False) for v, c in zip(raw, MOVE_TIME_KEYS))
+    t_move = _float_field(raw[0], name, row, c_move, False)
+    t_settled = _float_field(raw[1], name, row, c_settled, False)
     for c, v in ((c_move, t_move), (c_settled, t_settled)):
         if not math.isfinite(v):
             raise CsvFormatError(name, row, f"{c} is {v!r}; move times must be finite")
