@@ -242,3 +242,74 @@ def test_generic_csv_import_matches_the_project_format(
         data={"format": "csv", "columns": "t=Nope"},
     )  # fmt: skip
     assert r.status_code == 422 and r.json()["detail"].startswith("vendor.csv")
+
+
+@pytest.fixture(scope="module")
+def acquired(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """``trackqa acquire``: paper-2016 from the simulated phantom behind its socket, driven
+    by the serial driver, with the polaris-like tracker watching it (virtual time)."""
+    out = tmp_path_factory.mktemp("acquired")
+    assert cli_main(["acquire", "--phantom", "sim://?seed=3", "--tracker", "sim:polaris-like",
+                     "--protocol", "paper-2016", "--out", str(out), "--speed", "max",
+                     "--seed", "8", "--quiet"]) == 0  # fmt: skip
+    return out
+
+
+def test_acquired_files_import_with_their_move_times(
+    api: Api, acquired: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from app.storage import repository as repo
+
+    file_poses = parse_poses_csv((acquired / "poses.csv").read_bytes())
+    assert file_poses.move_times() is not None
+    dev = _device(api)
+    r = _upload(api, dev, acquired)
+    assert r.status_code == 201 and r.json()["status"] == "completed", r.text
+    sid = r.json()["id"]
+    doc = api.get(f"/api/v1/sessions/{sid}/result", "viewer").json()
+    # the import analyses exactly as the files do
+    assert doc == _cli_json(capsys, acquired)
+    timing = doc["timing"]
+    assert timing["reliable"] and abs(timing["estimated_offset_s"]) < 0.05, timing
+    assert timing["applied"] is False and timing["time_offset_s"] == 0.0
+    assert {p["dwell_end"] for p in doc["evaluation"]["poses"]} == {"fixed"}
+
+    # stored in the pose blocks as a live session's are, and given back bit-exactly
+    with api.db.session() as s:
+        stored, _ = repo.load_raw(s, sid)
+    assert stored.extra["dwell_end"] == file_poses.extra["dwell_end"]
+    for key in ("t_move_s", "t_settled_s"):
+        np.testing.assert_array_equal(stored.extra[key], file_poses.extra[key])
+    exported = api.get(f"/api/v1/sessions/{sid}/poses.csv", "viewer").text
+    assert exported == (acquired / "poses.csv").read_text()
+
+    # the same files without the columns: the phantom's lag reads as a clock offset again
+    old = acquired / "old"
+    old.mkdir(exist_ok=True)
+    lines = (acquired / "poses.csv").read_text().splitlines()
+    assert lines[0].endswith(",dwell_end,t_move_s,t_settled_s")
+    (old / "poses.csv").write_text("\n".join(ln.rsplit(",", 3)[0] for ln in lines) + "\n")
+    (old / "frames.csv").write_bytes((acquired / "frames.csv").read_bytes())
+    r = _upload(api, dev, old)
+    assert r.status_code == 201, r.text
+    lagged = api.get(f"/api/v1/sessions/{r.json()['id']}/result", "viewer").json()["timing"]
+    assert lagged["applied"] and lagged["time_offset_s"] < -0.1, lagged
+
+
+def test_import_refuses_hostile_move_times(api: Api, acquired: Path) -> None:
+    lines = (acquired / "poses.csv").read_text().splitlines()
+    cells = lines[5].split(",")
+    cells[-1] = "inf"  # pose 5's t_settled_s, on line 6 of the file
+    bad = "\n".join([*lines[:5], ",".join(cells), *lines[6:]]) + "\n"
+    dev = _device(api)
+    r = api.post(
+        f"/api/v1/devices/{dev}/imports", "operator",
+        files={"poses": ("poses.csv", bad.encode(), "text/csv"),
+               "frames": ("frames.csv", (acquired / "frames.csv").read_bytes(), "text/csv")},
+    )  # fmt: skip
+    assert r.status_code == 422, r.text
+    assert r.json() == {
+        "detail": "poses.csv:6: t_settled_s is inf; move times must be finite",
+        "code": "bad_file",
+    }
+    assert api.get(f"/api/v1/sessions?device_id={dev}", "viewer").json()["total"] == 0

@@ -104,6 +104,12 @@ def test_acquire_cli_then_analyze(tmp_path: Path) -> None:
     assert poses.achieved is not None and len(poses) == 112
     assert 0 < np.abs(poses.achieved - poses.intended).max() < 0.2
     assert len(frames) == meta["n_frames"] and frames.device_frame is not None
+    # the runner's record of every pose: why its dwell ended, when its move ran
+    assert poses.extra["dwell_end"] == ("fixed",) * 112
+    moves = poses.move_times()
+    assert moves is not None
+    assert np.all(poses.t_end_s[:-1] <= moves[0][1:]) and np.all(moves[1] <= poses.t_start_s)
+    assert 0.3 < np.median(moves[1] - moves[0]) < 3.0  # a hexapod's moves take time
 
     ana = subprocess.run(
         [*CLI, "analyze", str(out / "poses.csv"), str(out / "frames.csv"), "--json"],
@@ -112,6 +118,14 @@ def test_acquire_cli_then_analyze(tmp_path: Path) -> None:
     assert ana.returncode == 0, ana.stderr
     doc = json.loads(ana.stdout)
     assert doc["verdict"]["status"] == "ok"
+    # One clock for phantom and tracker: the true offset is 0. Centred on the recorded
+    # moves, the phantom's response time is not read as an offset (it was -0.21 s, applied).
+    timing = doc["timing"]
+    assert timing["source"] == "estimated" and timing["reliable"], timing
+    assert abs(timing["estimated_offset_s"]) < 0.05, timing
+    assert timing["applied"] is False and timing["time_offset_s"] == 0.0 == doc["time_offset_s"]
+    assert not [w for w in doc["warnings"] if w["code"].startswith("clock_offset")]
+    assert "not applied" in ana.stderr
     truth = meta["simulated_truth"]["extrinsics"]
     np.testing.assert_allclose(doc["calibration"]["delta_HN_mm"], truth["delta_HN_mm"], atol=1.5)
     assert np.all(max_rmse(doc)[:3] < 0.4) and np.all(max_rmse(doc)[3:] < 0.12)
