@@ -23,7 +23,14 @@ from app.core.timing import estimate_time_offset
 from app.hardware.phantom import PhantomSimulator, SerialPhantom, open_phantom
 from app.hardware.runner import TrajectoryRunner
 from app.hardware.trackers import open_tracker
-from app.importers.csvfiles import read_frames_csv, read_poses_csv
+from app.importers.csvfiles import (
+    frames_csv_text,
+    parse_frames_csv,
+    parse_poses_csv,
+    poses_csv_text,
+    read_frames_csv,
+    read_poses_csv,
+)
 
 pytestmark = pytest.mark.timeout(120)
 PAPER = get_protocol("paper-2016")
@@ -61,6 +68,25 @@ def test_paper_2016_acquisition_then_analysis(preset: str) -> None:
     assert abs(timing["estimated_offset_s"]) < 0.05, timing
     assert not timing["applied"] and timing["time_offset_s"] == 0.0
     assert res.poses.move_times() is not None
+    # Written as trackqa acquire writes the files and read back, it analyses the same (the
+    # poses bit-exactly; frames.csv rounds times to 1 µs and positions to 1 nm).
+    file_doc = (
+        TrackingQA(
+            parse_poses_csv(poses_csv_text(res.poses)),
+            parse_frames_csv(frames_csv_text(res.frames)),
+        )
+        .analyze(profile="srs")
+        .to_dict()
+    )
+    file_timing = file_doc["timing"]
+    assert file_timing["estimated_offset_s"] == pytest.approx(
+        timing["estimated_offset_s"], abs=1e-6
+    )
+    for key in ("applied", "reliable", "source", "time_offset_s"):
+        assert file_timing[key] == timing[key], key
+    assert file_doc["warnings"] == doc["warnings"]
+    assert file_doc["verdict"]["status"] == doc["verdict"]["status"]
+    np.testing.assert_allclose(max_rmse(file_doc), max_rmse(doc), atol=1e-6)
     if preset == "polaris-like":  # a real offset on the same recording is still found
         late = estimate_time_offset(res.poses, res.frames.shifted(0.6))
         assert late.reliable and abs(late.offset_s + 0.6) < 0.05, late
