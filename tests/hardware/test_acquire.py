@@ -23,7 +23,14 @@ from app.core.timing import estimate_time_offset
 from app.hardware.phantom import PhantomSimulator, SerialPhantom, open_phantom
 from app.hardware.runner import TrajectoryRunner
 from app.hardware.trackers import open_tracker
-from app.importers.csvfiles import read_frames_csv, read_poses_csv
+from app.importers.csvfiles import (
+    frames_csv_text,
+    parse_frames_csv,
+    parse_poses_csv,
+    poses_csv_text,
+    read_frames_csv,
+    read_poses_csv,
+)
 
 pytestmark = pytest.mark.timeout(120)
 PAPER = get_protocol("paper-2016")
@@ -61,6 +68,25 @@ def test_paper_2016_acquisition_then_analysis(preset: str) -> None:
     assert abs(timing["estimated_offset_s"]) < 0.05, timing
     assert not timing["applied"] and timing["time_offset_s"] == 0.0
     assert res.poses.move_times() is not None
+    # Written as trackqa acquire writes the files and read back, it analyses the same (the
+    # poses bit-exactly; frames.csv rounds times to 1 µs and positions to 1 nm).
+    file_doc = (
+        TrackingQA(
+            parse_poses_csv(poses_csv_text(res.poses)),
+            parse_frames_csv(frames_csv_text(res.frames)),
+        )
+        .analyze(profile="srs")
+        .to_dict()
+    )
+    file_timing = file_doc["timing"]
+    assert file_timing["estimated_offset_s"] == pytest.approx(
+        timing["estimated_offset_s"], abs=1e-6
+    )
+    for key in ("applied", "reliable", "source", "time_offset_s"):
+        assert file_timing[key] == timing[key], key
+    assert file_doc["warnings"] == doc["warnings"]
+    assert file_doc["verdict"]["status"] == doc["verdict"]["status"]
+    np.testing.assert_allclose(max_rmse(file_doc), max_rmse(doc), atol=1e-6)
     if preset == "polaris-like":  # a real offset on the same recording is still found
         late = estimate_time_offset(res.poses, res.frames.shifted(0.6))
         assert late.reliable and abs(late.offset_s + 0.6) < 0.05, late
@@ -104,6 +130,12 @@ def test_acquire_cli_then_analyze(tmp_path: Path) -> None:
     assert poses.achieved is not None and len(poses) == 112
     assert 0 < np.abs(poses.achieved - poses.intended).max() < 0.2
     assert len(frames) == meta["n_frames"] and frames.device_frame is not None
+    # the runner's record of every pose: why its dwell ended, when its move ran
+    assert poses.extra["dwell_end"] == ("fixed",) * 112
+    moves = poses.move_times()
+    assert moves is not None
+    assert np.all(poses.t_end_s[:-1] <= moves[0][1:]) and np.all(moves[1] <= poses.t_start_s)
+    assert 0.3 < np.median(moves[1] - moves[0]) < 3.0  # a hexapod's moves take time
 
     ana = subprocess.run(
         [*CLI, "analyze", str(out / "poses.csv"), str(out / "frames.csv"), "--json"],
@@ -112,6 +144,14 @@ def test_acquire_cli_then_analyze(tmp_path: Path) -> None:
     assert ana.returncode == 0, ana.stderr
     doc = json.loads(ana.stdout)
     assert doc["verdict"]["status"] == "ok"
+    # One clock for phantom and tracker: the true offset is 0. Centred on the recorded
+    # moves, the phantom's response time is not read as an offset (it was -0.21 s, applied).
+    timing = doc["timing"]
+    assert timing["source"] == "estimated" and timing["reliable"], timing
+    assert abs(timing["estimated_offset_s"]) < 0.05, timing
+    assert timing["applied"] is False and timing["time_offset_s"] == 0.0 == doc["time_offset_s"]
+    assert not [w for w in doc["warnings"] if w["code"].startswith("clock_offset")]
+    assert "not applied" in ana.stderr
     truth = meta["simulated_truth"]["extrinsics"]
     np.testing.assert_allclose(doc["calibration"]["delta_HN_mm"], truth["delta_HN_mm"], atol=1.5)
     assert np.all(max_rmse(doc)[:3] < 0.4) and np.all(max_rmse(doc)[3:] < 0.12)
