@@ -1,8 +1,9 @@
 """``trackqa schema``: the published contracts, generated from the code.
 
 ``trackqa schema result`` prints the JSON Schema of the result document (the same text as
-docs/result-schema.json); ``trackqa schema vocab-js`` prints the frontend's vocabulary
-module (frontend/js/vocab.js), made from the API's OpenAPI schema.
+docs/result-schema.json); ``trackqa schema trends`` that of the trends answer, drift flags
+included (docs/trends-schema.json); ``trackqa schema vocab-js`` prints the frontend's
+vocabulary module (frontend/js/vocab.js), made from the API's OpenAPI schema.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ def register(subparsers: Any) -> None:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("which", choices=("result", "vocab-js"), help="what to print")
+    p.add_argument("which", choices=("result", "trends", "vocab-js"), help="what to print")
     p.set_defaults(func=_cmd_schema)
 
 
@@ -30,9 +31,19 @@ def result_schema_text() -> str:
     return json.dumps(result_json_schema(), indent=2, ensure_ascii=False) + "\n"
 
 
+def trends_schema_text() -> str:
+    """The trends answer's JSON Schema as the text docs/trends-schema.json holds."""
+    from app.api.routes.trends import TrendOut
+
+    schema = TrendOut.model_json_schema(mode="serialization")
+    return json.dumps(schema, indent=2, ensure_ascii=False) + "\n"
+
+
 def _cmd_schema(args: argparse.Namespace) -> int:
     if args.which == "result":
         print(result_schema_text(), end="")
+    elif args.which == "trends":
+        print(trends_schema_text(), end="")
     else:
         from app.api.vocab_js import vocab_js
 

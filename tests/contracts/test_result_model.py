@@ -99,3 +99,14 @@ def test_the_published_schema_is_the_code_s() -> None:
 def test_the_cli_prints_the_schema(capsys: pytest.CaptureFixture[str]) -> None:
     assert cli_main(["schema", "result"]) == 0
     assert json.loads(capsys.readouterr().out) == result_json_schema()
+
+
+def test_the_published_trends_schema_is_the_code_s() -> None:
+    from app.cli.schema import trends_schema_text
+
+    published = (ROOT / "docs" / "trends-schema.json").read_text(encoding="utf-8")
+    assert published == trends_schema_text(), "regenerate: trackqa schema trends"
+    schema = json.loads(published)
+    point = schema["$defs"]["TrendPointOut"]["properties"]
+    assert {"value", "status", "drift"} <= set(point)
+    assert {"baseline", "control_limits", "points"} <= set(schema["properties"])
