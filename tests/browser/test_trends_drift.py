@@ -109,3 +109,23 @@ def test_device_picker_and_metric_names(dash: Dashboard) -> None:
     page.select_option("#trend-device", str(ir["id"]))
     page.wait_for_url(f"**/#/devices/{ir['id']}/trends**")
     page.wait_for_function(f"document.querySelector('h1')?.textContent.includes({IR!r})")
+
+
+def test_the_trends_filters_are_kept_in_the_url(dash: Dashboard) -> None:
+    devices = wait_for_demo(dash)
+    hd = _device(devices, HD)
+    dash.goto(f"/devices/{hd['id']}/trends")
+    _plot(dash, "max_rmse.si_mm")
+    dash.page.select_option("#trend-metric", "max_rmse.lr_mm")
+    dash.page.fill("#trend-baseline-n", "12")
+    dash.page.dispatch_event("#trend-baseline-n", "change")
+    _plot(dash, "max_rmse.lr_mm")
+    url = dash.page.evaluate("location.hash")
+    assert "metric=max_rmse.lr_mm" in url and "baseline_n=12" in url
+    # A reload (or the link sent to a colleague) shows the same chart and baseline.
+    dash.page.reload()
+    el = _plot(dash, "max_rmse.lr_mm")
+    assert dash.page.input_value("#trend-metric") == "max_rmse.lr_mm"
+    assert dash.page.input_value("#trend-baseline-n") == "12"
+    assert "baseline_n=12" in (el.get_attribute("data-query") or "")
+    assert dash.page.locator(".trend-plot").count() == 1

@@ -56,13 +56,25 @@ export async function trendsPage(deviceId, q) {
     const n = Math.round(Number(baseN.value));
     return Number.isFinite(n) && n >= 2 ? { baseline_n: n } : {};
   };
+  // The filters live in the URL (without a new history entry), so a reload or a shared
+  // link shows the same charts.
+  const remember = () => {
+    const p = new URLSearchParams();
+    const m = metric.value === "custom" ? custom.value.trim() : metric.value;
+    if (m && m !== "six") p.set("metric", m);
+    for (const [k, el] of [["from", from], ["to", to]]) if (el.value) p.set(k, el.value);
+    if (baseIds.value.trim()) p.set("baseline_sessions", baseIds.value.trim());
+    else if (baseN.value) p.set("baseline_n", baseN.value);
+    history.replaceState(history.state, "", `#/devices/${deviceId}/trends?${p}`);
+  };
   const redraw = () => draw(deviceId, chosen(), from.value, to.value, baseline(), out);
-  metric.addEventListener("change", () => { custom.hidden = metric.value !== "custom"; if (metric.value !== "custom") redraw(); });
-  for (const el of [custom, from, to, baseN, baseIds]) el.addEventListener("change", redraw);
+  const changed = () => { remember(); return redraw(); };
+  metric.addEventListener("change", () => { custom.hidden = metric.value !== "custom"; if (metric.value !== "custom") changed(); });
+  for (const el of [custom, from, to, baseN, baseIds]) el.addEventListener("change", changed);
   const nameList = h("details", { class: "small", id: "trend-metric-list" },
     h("summary", {}, `Metric names (${names.metrics.length}, plus pose.<id>.rmse.<axis> and pose.<id>.error.<axis> for ${names.pose_ids.length} poses)`),
     h("ul", { class: "small" }, names.metrics.map((m) => h("li", {}, h("button", { type: "button", class: "link", "data-metric": m,
-      onclick: () => { metric.value = "custom"; custom.hidden = false; custom.value = m; redraw(); } }, m)))));
+      onclick: () => { metric.value = "custom"; custom.hidden = false; custom.value = m; changed(); } }, m)))));
   mount(
     h("h1", {}, `Trends · ${device.name}`),
     h("div", { class: "panel row" }, h("label", {}, "Device", picker), h("label", {}, "Metric", metric), custom, list,
