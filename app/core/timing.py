@@ -52,6 +52,9 @@ MAX_SECOND_RATIO = 0.95
 #: How much better (in correlation) pulses at the dwells' ends must fit than pulses on a
 #: runner's recorded moves to be used instead.
 MOVES_MARGIN = 0.02
+#: Correlate over the moves' segments (True), over the whole session (False), or whichever
+#: costs less (None). Both give the same figures; tests compare them.
+SEGMENTS: bool | None = None
 
 
 class TimeAlignmentError(ValueError):
@@ -118,16 +121,21 @@ def measured_speed_profile(
     # do not depend on the unknown extrinsics. (Rotation(q[0]).inv() * Rotation(q).)
     rel_deg = np.degrees(quat.as_rotvec(quat.multiply(quat.conjugate(q[0]), q)))
     grid = t[0] + np.arange(int(np.floor((t[-1] - t[0]) / dt_s)) + 1) * dt_s
-    series = np.column_stack(
-        [np.interp(grid, t, pos[:, k]) for k in range(3)]
-        + [np.interp(grid, t, rel_deg[:, k]) for k in range(3)]
-    )
     width = max(1, round(smooth_s / dt_s))
-    series = uniform_filter1d(series, size=width, axis=0, mode="nearest")
-    vel = np.gradient(series, dt_s, axis=0)
-    speed = np.linalg.norm(vel[:, :3], axis=1) + weight_mm_per_deg * np.linalg.norm(
-        vel[:, 3:], axis=1
-    )
+    # One component at a time (resampled, smoothed, differentiated), summing the squares:
+    # the same figures as on an (n, 6) array, without its copies.
+    squares = []
+    for part in (pos, rel_deg):
+        total = np.zeros(len(grid))
+        for k in range(3):
+            v = np.gradient(
+                uniform_filter1d(np.interp(grid, t, part[:, k]), size=width, mode="nearest"),
+                dt_s,
+            )
+            total += v * v
+        squares.append(total)
+    del pos, rel_deg
+    speed = np.sqrt(squares[0]) + weight_mm_per_deg * np.sqrt(squares[1])
     return float(grid[0]), speed, len(t)
 
 
@@ -182,6 +190,27 @@ def intended_profile(
     centre early: on a runner's recording, where a hexapod's move lasts as long as its
     longest strut stroke, that read as a consistent −0.21 s.)
     """
+    j0, w = _pulses(poses, t0_s, dt_s, move_s, steps, alpha, shape, floor, moves)
+    J = j0[:, None] + np.arange(w.shape[1])[None, :]
+    inside = (J >= 0) & (n > J)
+    sig = np.bincount(J[inside], weights=w[inside], minlength=n)[:n]
+    width = max(1, round(smooth_s / dt_s))
+    return uniform_filter1d(sig, size=width, mode="nearest")
+
+
+def _pulses(
+    poses: PoseTable,
+    t0_s: float,
+    dt_s: float,
+    move_s: float,
+    steps: NDArray[np.float64],
+    alpha: float,
+    shape: str,
+    floor: float,
+    moves: tuple[NDArray[np.float64], NDArray[np.float64]] | None,
+) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+    """The unsmoothed pulses of :func:`intended_profile`: move ``k`` puts ``w[k, i]`` on
+    grid sample ``j0[k] + i`` (samples outside the grid are dropped by the caller)."""
     start = poses.t_end_s[:-1]
     gap = np.maximum(poses.t_start_s[1:] - start, dt_s)
     if moves is not None:
@@ -201,11 +230,7 @@ def intended_profile(
     lo_t = t0_s + (J - 0.5) * dt_s
     tau_lo = np.clip((lo_t - start[:, None]) / dur[:, None], 0.0, 1.0)
     tau_hi = np.clip((lo_t + dt_s - start[:, None]) / dur[:, None], 0.0, 1.0)
-    w = steps[:, None] * (cdf(tau_hi) - cdf(tau_lo)) / dt_s
-    inside = (J >= 0) & (n > J)
-    sig = np.bincount(J[inside], weights=w[inside], minlength=n)[:n]
-    width = max(1, round(smooth_s / dt_s))
-    return uniform_filter1d(sig, size=width, mode="nearest")
+    return j0, steps[:, None] * (cdf(tau_hi) - cdf(tau_lo)) / dt_s
 
 
 def estimate_time_offset(
@@ -228,27 +253,6 @@ def estimate_time_offset(
     phantom's read-back when it is read shows every move as a step at the read, not where
     the platform moved.
     """
-    kw: dict[str, Any] = dict(
-        grid_dt_s=grid_dt_s, smooth_s=smooth_s, weight_mm_per_deg=weight_mm_per_deg
-    )
-    moves = poses.move_times()
-    if moves is None:
-        return _estimate(poses, frames, max_offset_s, None, **kw)
-    centred = _estimate(poses, frames, max_offset_s, moves, **kw)
-    free = _estimate(poses, frames, max_offset_s, None, **kw)
-    return free if free.correlation > centred.correlation + MOVES_MARGIN else centred
-
-
-def _estimate(
-    poses: PoseTable,
-    frames: FrameSet,
-    max_offset_s: float,
-    moves: tuple[NDArray[np.float64], NDArray[np.float64]] | None,
-    *,
-    grid_dt_s: float | None,
-    smooth_s: float,
-    weight_mm_per_deg: float,
-) -> TimeOffset:
     if not max_offset_s > 0:
         raise ValueError("max_offset_s must be positive")
     if len(poses) < 3:
@@ -257,10 +261,158 @@ def _estimate(
     if not (steps > 1e-6).any():
         raise TimeAlignmentError("the poses never move: nothing to align")
     dt = grid_dt_s if grid_dt_s is not None else _grid_dt(frames.t_s)
-    tb, measured, n_used = measured_speed_profile(frames, dt, smooth_s, weight_mm_per_deg)
+    # the measured side does not depend on the pulses: made once for both candidates
+    measured = measured_speed_profile(frames, dt, smooth_s, weight_mm_per_deg)
+    args = (poses, measured, steps, dt, max_offset_s, smooth_s)
+    moves = poses.move_times()
+    if moves is None:
+        return _estimate(*args, None)
+    centred = _estimate(*args, moves)
+    free = _estimate(*args, None)
+    return free if free.correlation > centred.correlation + MOVES_MARGIN else centred
+
+
+class _Correlator:
+    """The normalised cross-correlation of intended profiles with the measured one, at the
+    lags within ±max_offset_s only: ``correlate(a − ā, b − b̄, "full")[k0 : k1 + 1]``
+    divided by both norms, as :func:`scipy.signal.correlate` would give it.
+
+    The intended profile is flat (zero) except near each move, so the correlation is a sum
+    over the moves' segments: each segment of ``a`` against the stretch of ``b`` it can
+    meet at those lags, one short FFT per move, summed in the frequency domain before one
+    inverse transform. The mean ``ā`` enters through a cumulative sum of ``b``. This is
+    exact, not an approximation; where the segments would cost more than transforming the
+    whole session (few long moves, or a very wide lag window) it uses the full FFT.
+    """
+
+    def __init__(
+        self,
+        poses: PoseTable,
+        mb: NDArray[np.float64],
+        n_a: int,
+        k0: int,
+        k1: int,
+        dt_s: float,
+        smooth_s: float,
+        moves: tuple[NDArray[np.float64], NDArray[np.float64]] | None,
+    ) -> None:
+        self.mb, self.n_a, self.k0, self.k1 = mb, n_a, k0, k1
+        n_b = len(mb)
+        self.norm_b = float(np.sqrt(np.sum(mb * mb)))
+        self.width = max(1, round(smooth_s / dt_s))
+        self.segments = False
+        # Where each move's pulse can lie, whatever the fitted duration: from the dwell's
+        # end to the next dwell's start, or over a runner's recorded move (a pulse is at
+        # most the move long, and at least two samples, centred on it).
+        if moves is None:
+            lo_t = poses.t_end_s[:-1]
+            hi_t = lo_t + np.maximum(poses.t_start_s[1:] - lo_t, dt_s)
+        else:
+            mid = 0.5 * (moves[0][1:] + moves[1][1:])
+            half = 0.5 * np.maximum(moves[1][1:] - moves[0][1:], 2 * dt_s)
+            lo_t, hi_t = mid - half, mid + half
+        t0 = poses.t_end_s[0] - 1.0  # the intended grid's origin (see _estimate)
+        # beyond the samples a pulse can touch, the smoothing's reach and one sample more
+        pad = self.width // 2 + 2
+        s = np.floor((lo_t - t0) / dt_s).astype(np.int64) - 1 - pad
+        e = np.ceil((hi_t - t0) / dt_s).astype(np.int64) + 2 + pad
+        n_lags = k1 - k0 + 1
+        seg_len = int((e - s).max())
+        n_fft = next_fast_len(seg_len + n_lags - 1, real=True)
+        n_full = n_a + n_b - 1
+        cheaper = len(s) * n_fft < 0.5 * next_fast_len(max(n_full - k0, k1 + 1), real=True)
+        use = cheaper if SEGMENTS is None else SEGMENTS
+        if s.min() < 0 or s.max() + seg_len > n_a or not use:
+            self.n_fft = next_fast_len(max(n_full - k0, k1 + 1), real=True)
+            self.spec_b = np.fft.rfft(mb[::-1], self.n_fft)
+            return
+        self.segments = True
+        self.start, self.seg_len, self.n_fft, self.pad = s, seg_len, n_fft, pad
+        # lag = k − (n_b − 1); segment r meets b[start_r + i − lag] for i < seg_len
+        lag_hi = k1 - (n_b - 1)
+        idx = (s - lag_hi)[:, None] + np.arange(seg_len + n_lags - 1)[None, :]
+        ok = (idx >= 0) & (idx < n_b)
+        win = np.where(ok, mb[np.clip(idx, 0, n_b - 1)], 0.0)
+        self.spec_w = np.fft.rfft(win, n_fft, axis=1)
+        # segments may overlap (short dwells): the profile's sums are taken on their union
+        cells = s[:, None] + np.arange(seg_len)[None, :]
+        union, self.cell = np.unique(cells, return_inverse=True)
+        self.cell = self.cell.reshape(-1)
+        self.n_union = len(union)
+        # Σ b over the overlap of b with a shifted by each lag: the mean of a times this
+        cs = np.concatenate([[0.0], np.cumsum(mb)])
+        lags = np.arange(k0, k1 + 1) - (n_b - 1)
+        lo = np.clip(-lags, 0, n_b)
+        hi = np.clip(n_a - lags, 0, n_b)
+        self.sum_b = np.where(hi > lo, cs[hi] - cs[np.minimum(lo, hi)], 0.0)
+
+    def __call__(
+        self,
+        poses: PoseTable,
+        t0_s: float,
+        dt_s: float,
+        move_s: float,
+        steps: NDArray[np.float64],
+        smooth_s: float,
+        alpha: float,
+        shape: str,
+        floor: float,
+        moves: tuple[NDArray[np.float64], NDArray[np.float64]] | None,
+    ) -> NDArray[np.float64]:
+        """The normalised correlation at ``k0 … k1`` of this candidate's intended profile."""
+        if self.segments:
+            j0, w = _pulses(poses, t0_s, dt_s, move_s, steps, alpha, shape, floor, moves)
+            local = (j0 - self.start)[:, None] + np.arange(w.shape[1])[None, :]
+            ok = (local >= self.pad) & (local < self.seg_len - self.pad)
+            if not np.any(w[~ok]):  # every pulse inside its segment (always, by design)
+                return self._segments(local, ok, w)
+        a = intended_profile(
+            poses, t0_s, self.n_a, dt_s, move_s, steps, smooth_s, alpha, shape, floor, moves
+        )
+        ma = a - a.mean()
+        norm_a = float(np.sqrt(np.sum(ma * ma)))
+        n_fft = (
+            self.n_fft
+            if not self.segments
+            else next_fast_len(self.n_a + len(self.mb) - 1 - self.k0, real=True)
+        )
+        spec_b = np.fft.rfft(self.mb[::-1], n_fft) if self.segments else self.spec_b
+        window = np.fft.irfft(np.fft.rfft(ma, n_fft) * spec_b, n_fft)[self.k0 : self.k1 + 1]
+        out: NDArray[np.float64] = window / (norm_a * self.norm_b)
+        return out
+
+    def _segments(
+        self, local: NDArray[np.int64], ok: NDArray[np.bool_], w: NDArray[np.float64]
+    ) -> NDArray[np.float64]:
+        m, n = len(self.start), self.seg_len
+        rows = np.broadcast_to(np.arange(m)[:, None], local.shape)
+        sig = np.bincount(rows[ok] * n + local[ok], weights=w[ok], minlength=m * n)
+        # each segment ends in zeros at least the smoothing's reach long, so smoothing it
+        # alone gives the session's smoothed profile there
+        a = uniform_filter1d(sig.reshape(m, n), size=self.width, axis=1, mode="nearest")
+        cells = np.bincount(self.cell, weights=a.reshape(-1), minlength=self.n_union)
+        mean_a = float(cells.sum()) / self.n_a
+        ss = float(np.sum((cells - mean_a) ** 2)) + (self.n_a - self.n_union) * mean_a**2
+        norm_a = float(np.sqrt(ss))
+        spec = np.einsum("ij,ij->j", self.spec_w, np.conj(np.fft.rfft(a, self.n_fft, axis=1)))
+        n_lags = self.k1 - self.k0 + 1
+        corr = np.fft.irfft(spec, self.n_fft)[:n_lags][::-1]
+        out: NDArray[np.float64] = (corr - mean_a * self.sum_b) / (norm_a * self.norm_b)
+        return out
+
+
+def _estimate(
+    poses: PoseTable,
+    measured_profile: tuple[float, NDArray[np.float64], int],
+    steps: NDArray[np.float64],
+    dt: float,
+    max_offset_s: float,
+    smooth_s: float,
+    moves: tuple[NDArray[np.float64], NDArray[np.float64]] | None,
+) -> TimeOffset:
+    tb, measured, n_used = measured_profile
     mb = measured - measured.mean()
-    norm_b = float(np.sqrt(np.sum(mb * mb)))
-    if norm_b == 0:
+    if not np.any(mb):
         raise TimeAlignmentError("the frames show no motion at all")
 
     # Intended profile on its own grid, wide enough for every lag within ±max_offset_s.
@@ -276,48 +428,34 @@ def _estimate(
         move_grid = np.geomspace(0.2, 1.0, 8)
         max_move = 1.0
 
-    lags = np.arange(1 - len(mb), n_a)  # scipy.signal.correlation_lags(n_a, len(mb), "full")
-    offsets = ta - tb + lags * dt
-    inside = np.abs(offsets) <= max_offset_s
-    if not inside.any():
-        raise TimeAlignmentError("the frames and poses do not overlap within max_offset_s")
-
-    # The measured profile's spectrum once; each filter then costs one rfft and one irfft
-    # (``correlate(a, b) = convolve(a, b[::-1])``, the lags of ``correlation_lags``).
-    # Only the lags inside ±max_offset_s are used, so the circular convolution need not be
-    # padded to the full length: it is exact at output k when nfft ≥ n_a + n_b − 1 − k
-    # (no wrapped term) and k < nfft, which for a ±30 s window halves the transforms.
+    # the lags of scipy.signal.correlation_lags(n_a, len(mb), "full"): lag[k] = k − n_b + 1
     n_full = n_a + len(mb) - 1
-    k_in = np.flatnonzero(inside)
+    offsets = ta - tb + (np.arange(n_full) + 1 - len(mb)) * dt
+    k_in = np.flatnonzero(np.abs(offsets) <= max_offset_s)
+    if len(k_in) == 0:
+        raise TimeAlignmentError("the frames and poses do not overlap within max_offset_s")
     k0, k1 = int(k_in[0]), int(k_in[-1])
-    nfft = next_fast_len(max(n_full - k0, k1 + 1), real=True)
-    spec_b = np.fft.rfft(mb[::-1], nfft)
+    correlate = _Correlator(poses, mb, n_a, k0, k1, dt, smooth_s, moves)
 
     def score(
         move_s: float, alpha: float = 0.0, shape: str = "box", floor: float = 0.0
     ) -> tuple[float, float, float, NDArray[np.float64], tuple[float, str, float]]:
-        """(refined peak value, move_s, refined peak index, correlation, (α, shape, floor))."""
-        a = intended_profile(
-            poses, ta, n_a, dt, move_s, steps, smooth_s, alpha, shape, floor, moves=moves
-        )
-        ma = a - a.mean()
-        norm_a = float(np.sqrt(np.sum(ma * ma)))
-        c = np.full(n_full, -np.inf)
-        window = np.fft.irfft(np.fft.rfft(ma, nfft) * spec_b, nfft)[k0 : k1 + 1]
-        c[k0 : k1 + 1] = window / (norm_a * norm_b)
-        k = int(np.argmax(c))
-        peak, frac = float(c[k]), 0.0
-        if 0 < k < len(c) - 1 and np.isfinite(c[k - 1]) and np.isfinite(c[k + 1]):
-            denom = c[k - 1] - 2 * c[k] + c[k + 1]
+        """(refined peak value, move_s, refined peak index, correlation at k0 … k1,
+        (α, shape, floor))."""
+        c = correlate(poses, ta, dt, move_s, steps, smooth_s, alpha, shape, floor, moves)
+        i = int(np.argmax(c))
+        peak, frac = float(c[i]), 0.0
+        if 0 < i < len(c) - 1:
+            denom = c[i - 1] - 2 * c[i] + c[i + 1]
             if denom < 0:
-                frac = float(np.clip(0.5 * (c[k - 1] - c[k + 1]) / denom, -0.5, 0.5))
-                peak = float(c[k] - 0.25 * (c[k - 1] - c[k + 1]) * frac)
-        return peak, move_s, k + frac, c, (alpha, shape, floor)
+                frac = float(np.clip(0.5 * (c[i - 1] - c[i + 1]) / denom, -0.5, 0.5))
+                peak = float(c[i] - 0.25 * (c[i - 1] - c[i + 1]) * frac)
+        return peak, move_s, k0 + i + frac, c, (alpha, shape, floor)
 
     # The moves: constant speed or a minimum-jerk bell; constant duration (α = 0) or
     # longer the larger the step (α → 1: velocity-limited); and the longest move. A coarse
     # grid over all three, then a bounded 1-D search of the duration at the best shape and
-    # α. Each candidate is one matched filter (one FFT). It matters: the filter locks onto
+    # α. Each candidate is one matched filter. It matters: the filter locks onto
     # the centre of each move, so a wrong duration biases the offset by half the error.
     lo = float(move_grid[0]) if moves is not None else max(2 * dt, 0.1)
     ratio = (max_move / lo) ** (1 / 7) if max_move > lo else 1.0
@@ -354,11 +492,11 @@ def _estimate(
     if per_shape["bell"][0] > best[0] + SHAPE_MARGIN:
         best = per_shape["bell"]
     peak, move_s, kf, c, _ = best
-    offset = ta - tb + float(np.interp(kf, np.arange(len(lags)), lags)) * dt
+    offset = ta - tb + (kf + 1 - len(mb)) * dt
 
     period = float(np.median(poses.t_end_s[1:] - poses.t_end_s[:-1]))
-    far = np.abs(np.arange(len(c)) - kf) * dt > 0.5 * period
-    second = float(np.max(c[far & np.isfinite(c)])) if (far & np.isfinite(c)).any() else -1.0
+    far = np.abs(np.arange(k0, k1 + 1) - kf) * dt > 0.5 * period
+    second = float(np.max(c[far])) if far.any() else -1.0
     return TimeOffset(
         offset_s=float(offset),
         correlation=peak,
