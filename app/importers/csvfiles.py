@@ -450,57 +450,127 @@ def _fast_frames(source: bytes | str | BinaryIO, head: bytes, name: str) -> Fram
     """Frames parsed by Arrow and checked, or None when anything needs the exact reader."""
     head = head.removeprefix(b"\xef\xbb\xbf")
     if b"\r" in head:
+        if head.index(b"\r") != len(head) - 2:  # a lone CR ends a line: pieces cut at LF
+            return None
         head = head[: head.index(b"\r")]
     try:
         cols = _header(_decode(head, name), name, FRAME_COLUMNS, FRAME_OPTIONAL_COLUMNS)
     except CsvFormatError:
         return None
-    columns = _arrow_columns(source, cols)
-    if columns is None:
-        return None
     try:
-        return _frames_from_columns(columns, None, name)
+        return _arrow_frames(source, cols, name)
     except _RescanError:
         return None
 
 
-def _arrow_columns(source: bytes | str | BinaryIO, cols: list[str]) -> dict[str, NDArray] | None:
-    """The data lines as float64 columns (empty fields NaN), or None if Arrow refuses them.
+#: Bytes of text Arrow parses at a time: small, so that the text never sits in memory
+#: beside the arrays (each piece's columns are copied straight into the frame arrays).
+ARROW_PIECE_BYTES = 1 << 20
+
+
+def _pieces(source: bytes | str | BinaryIO) -> Iterator[bytes | memoryview]:
+    """The data lines of ``source`` (the header skipped) in pieces cut at line ends."""
+    if isinstance(source, bytes):
+        at = source.find(b"\n") + 1
+        view = memoryview(source)
+        while at < len(source):
+            cut = source.rfind(b"\n", at, at + ARROW_PIECE_BYTES) + 1
+            end = cut if cut > at else min(source.find(b"\n", at) + 1 or len(source), len(source))
+            yield view[at:end]
+            at = end
+        return
+    if isinstance(source, str):
+        with open(source, "rb") as f:
+            yield from _pieces(f)
+        return
+    source.readline(MAX_HEADER_BYTES)
+    pending = b""
+    while True:
+        chunk = source.read(ARROW_PIECE_BYTES)
+        data = pending + chunk
+        if chunk:
+            cut = data.rfind(b"\n") + 1
+            data, pending = data[:cut], data[cut:]
+        if data:
+            yield data
+        if not chunk:
+            return
+
+
+def _row_bound(source: bytes | str | BinaryIO) -> int:
+    """An upper bound on the data rows of ``source``: its newlines, plus one."""
+    if isinstance(source, bytes):
+        return source.count(b"\n") + 1
+    if isinstance(source, str):
+        with open(source, "rb") as f:
+            return _row_bound(f)
+    start = source.tell()
+    n = 1
+    while chunk := source.read(STREAM_CHUNK_BYTES):
+        n += chunk.count(b"\n")
+    source.seek(start)
+    return n
+
+
+def _arrow_frames(source: bytes | str | BinaryIO, cols: list[str], name: str) -> FrameSet:
+    """The data lines parsed by Arrow, a piece at a time, into the frame arrays, checked.
 
     Quoting is off and only an empty field is missing, so Arrow accepts no text that the
-    exact reader would refuse; what it refuses (``1_000``, stray text) goes there.
+    exact reader would refuse; what it refuses (``1_000``, stray text), and every broken
+    rule, raises :class:`_RescanError` for the exact reader to name. Arrow parses each
+    piece on this thread (its own streaming reader reads ahead on others, whose memory
+    arenas keep about the file's size).
     """
     import pyarrow as pa
     import pyarrow.csv as pacsv
 
+    if not isinstance(source, bytes | str) and not source.seekable():
+        raise _RescanError
+    cap = _row_bound(source)
+    t = np.empty(cap)
+    position = np.empty((cap, 3))
+    quat = np.empty((cap, 4))
+    valid = np.empty(cap, dtype=bool)
+    extras = {c: np.empty(cap) for c in FRAME_OPTIONAL_COLUMNS if c in cols}
+    targets = {"t_s": t, "x_mm": position[:, 0], "y_mm": position[:, 1], "z_mm": position[:, 2]}
+    targets |= {c: quat[:, i] for i, c in enumerate(("qw", "qx", "qy", "qz"))} | extras
+    options = {
+        "read_options": pacsv.ReadOptions(
+            column_names=cols, use_threads=False, block_size=2 * ARROW_PIECE_BYTES
+        ),
+        "parse_options": pacsv.ParseOptions(
+            quote_char=False, double_quote=False, escape_char=False, ignore_empty_lines=True
+        ),
+        "convert_options": pacsv.ConvertOptions(
+            column_types=dict.fromkeys(cols, pa.float64()),
+            null_values=[""],
+            strings_can_be_null=False,
+            quoted_strings_can_be_null=False,
+        ),
+    }
+    k = 0
     try:
-        table = pacsv.read_csv(
-            pa.py_buffer(source) if isinstance(source, bytes) else source,
-            # one thread: as fast as loadtxt twice over, and steady on a busy machine
-            read_options=pacsv.ReadOptions(
-                column_names=cols, skip_rows=1, use_threads=False, block_size=1 << 24
-            ),
-            parse_options=pacsv.ParseOptions(
-                quote_char=False, double_quote=False, escape_char=False, ignore_empty_lines=True
-            ),
-            convert_options=pacsv.ConvertOptions(
-                column_types=dict.fromkeys(cols, pa.float64()),
-                null_values=[""],
-                strings_can_be_null=False,
-                quoted_strings_can_be_null=False,
-            ),
-        )
+        for piece in _pieces(source):
+            table = pacsv.read_csv(pa.py_buffer(piece), **options)
+            end = k + table.num_rows
+            if end > cap:
+                raise _RescanError
+            for c in cols:
+                values = table.column(c).to_numpy()  # a null is NaN
+                if c == "valid":
+                    if not ((values == 0) | (values == 1)).all():
+                        raise _RescanError
+                    valid[k:end] = values == 1
+                else:
+                    targets[c][k:end] = values
+            k = end
     except (pa.ArrowException, ValueError):
-        return None
-    if table.num_rows == 0:
-        return None
-    out = {}
-    for c in cols:
-        arr = np.asarray(table.column(c).to_numpy(), dtype=np.float64)
-        # one chunk is Arrow's own read-only buffer; FrameSet arrays are ordinary ones
-        out[c] = arr if arr.flags.writeable else arr.copy()
-    del table
-    return out
+        raise _RescanError from None
+    if k == 0:
+        raise _RescanError
+    return _frame_rules(
+        t[:k], position[:k], quat[:k], valid[:k], {c: v[:k] for c, v in extras.items()}, None, name
+    )
 
 
 def _by_column(data: NDArray[np.float64], cols: list[str]) -> dict[str, NDArray]:
@@ -657,7 +727,30 @@ def _frames_from_columns(
     if bad.any():
         k = _first_true(bad)
         raise CsvFormatError(name, row(k), f"valid must be 0 or 1, got {float(raw_valid[k])!r}")
-    valid = raw_valid == 1
+    position = np.column_stack([col["x_mm"], col["y_mm"], col["z_mm"]])
+    quat = np.column_stack([col["qw"], col["qx"], col["qy"], col["qz"]])
+    extras = {c: np.ascontiguousarray(col[c]) for c in FRAME_OPTIONAL_COLUMNS if c in col}
+    return _frame_rules(np.ascontiguousarray(t), position, quat, raw_valid == 1, extras, rows, name)
+
+
+def _frame_rules(
+    t: NDArray[np.float64],
+    position: NDArray[np.float64],
+    quat: NDArray[np.float64],
+    valid: NDArray[np.bool_],
+    extras: dict[str, NDArray[np.float64]],
+    rows: NDArray[np.int64] | None,
+    name: str,
+) -> FrameSet:
+    """The rules past finite times and 0/1 flags, on the frame arrays themselves."""
+
+    def row(k: int) -> int:
+        if rows is None:
+            raise _RescanError
+        return int(rows[k])
+
+    if rows is None and not np.isfinite(t).all():  # the exact reader checked it first
+        raise _RescanError
     dt = np.diff(t)
     if (dt <= 0).any():
         k = _first_true(dt <= 0) + 1
@@ -667,8 +760,7 @@ def _frames_from_columns(
             row(k),
             f"{problem}: t_s {float(t[k])!r} after {float(t[k - 1])!r} (must increase)",
         )
-    position = np.column_stack([col["x_mm"], col["y_mm"], col["z_mm"]])
-    quat = np.column_stack([col["qw"], col["qx"], col["qy"], col["qz"]])
+    del dt
     # sum of squares: NaN or inf anywhere in a row makes it non-finite
     norm = np.sqrt(np.einsum("ij,ij->i", quat, quat))
     finite = np.isfinite(position).all(axis=1) & np.isfinite(norm)
@@ -683,12 +775,12 @@ def _frames_from_columns(
             name, row(k), f"quaternion norm is {norm[k]:.6g}, expected 1 (qw,qx,qy,qz)"
         )
     return FrameSet(
-        t_s=np.ascontiguousarray(t),
+        t_s=t,
         position_mm=position,
         quat_wxyz=quat,
         valid=valid,
-        host_time_s=np.ascontiguousarray(col["host_time_s"]) if "host_time_s" in col else None,
-        device_frame=np.ascontiguousarray(col["device_frame"]) if "device_frame" in col else None,
+        host_time_s=extras.get("host_time_s"),
+        device_frame=extras.get("device_frame"),
     )
 
 

@@ -1,0 +1,81 @@
+"""frames.csv read by Arrow a piece at a time: the exact reader's arrays and errors."""
+
+from __future__ import annotations
+
+import io
+
+import numpy as np
+import pytest
+
+from app.core.protocols import get_protocol
+from app.core.simulator import simulate_session
+from app.importers import csvfiles
+from app.importers.csvfiles import (
+    CsvFormatError,
+    _parse_frames_exact,
+    frames_csv_text,
+    load_frames_csv,
+)
+
+
+@pytest.fixture(scope="module")
+def text() -> str:
+    s = simulate_session(get_protocol("daily-quick"), "polaris-like", seed=3)
+    body = frames_csv_text(s.frames)
+    lines = body.split("\n")
+    lines.insert(40, "")  # a blank line, which the row numbers count
+    lines[50] = lines[50].split(",", 1)[0] + ",,,,,,,,0,7"  # an invalid frame, no values
+    return "\n".join(lines)
+
+
+def _same(a: csvfiles.FrameSet, b: csvfiles.FrameSet) -> None:
+    for k in ("t_s", "position_mm", "quat_wxyz", "valid", "device_frame"):
+        np.testing.assert_array_equal(getattr(a, k), getattr(b, k), err_msg=k)
+
+
+@pytest.mark.parametrize("kind", ["bytes", "path", "file", "crlf"])
+def test_pieces_give_the_exact_readers_arrays(
+    monkeypatch: pytest.MonkeyPatch, tmp_path, text: str, kind: str
+) -> None:
+    monkeypatch.setattr(csvfiles, "ARROW_PIECE_BYTES", 997)  # many pieces, cut anywhere
+    fast_used: list[bool] = []
+    real = csvfiles._arrow_frames
+
+    def spy(*args, **kw):  # type: ignore[no-untyped-def]
+        out = real(*args, **kw)
+        fast_used.append(True)
+        return out
+
+    monkeypatch.setattr(csvfiles, "_arrow_frames", spy)
+    data = (text.replace("\n", "\r\n") if kind == "crlf" else text).encode()
+    exact = _parse_frames_exact(data)
+    assert not exact.valid[48] and np.isnan(exact.position_mm[48]).all()
+    if kind in ("bytes", "crlf"):
+        got = load_frames_csv(data)
+    elif kind == "path":
+        (tmp_path / "frames.csv").write_bytes(data)
+        got = load_frames_csv(tmp_path / "frames.csv")
+    else:
+        got = load_frames_csv(io.BytesIO(data))
+    _same(got, exact)
+    assert fast_used == [True]
+
+
+def test_a_problem_in_a_late_piece_is_named_by_its_row(
+    monkeypatch: pytest.MonkeyPatch, text: str
+) -> None:
+    monkeypatch.setattr(csvfiles, "ARROW_PIECE_BYTES", 997)
+    lines = text.split("\n")
+    lines[300] = lines[300].replace(",1,", ",1e,", 1)
+    with pytest.raises(CsvFormatError) as ei:
+        load_frames_csv("\n".join(lines).encode(), "frames.csv")
+    assert str(ei.value).startswith("frames.csv:301: "), ei.value
+
+
+def test_a_lone_cr_in_the_header_line_is_left_to_the_exact_reader(text: str) -> None:
+    """A CR alone ends a line, so the header is only what comes before it."""
+    head, rest = text.split("\n", 1)
+    data = (head + "\r0.0,1,2\n" + rest).encode()
+    with pytest.raises(CsvFormatError) as ei:
+        load_frames_csv(data, "frames.csv")
+    assert str(ei.value).startswith("frames.csv:2: "), ei.value
