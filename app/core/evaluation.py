@@ -28,6 +28,7 @@ from app.core import quaternion as quat
 from app.core.calibration import Calibration, frames_of, window_indices
 from app.core.data import PHASES, FrameSet, PoseTable
 from app.core.protocols import angular_state, position_key, table_i_group
+from app.core.timing import pose_batches
 from app.core.transforms import AXES, EULER_SEQ
 
 assert EULER_SEQ == "xyz", "the quaternion fast path computes extrinsic xyz angles"
@@ -288,6 +289,13 @@ def calibration_error_covariance(
     return np.einsum("mik,kl,mjl->mij", J, C, J)
 
 
+def _per_pose(owner: NDArray[np.int64], x: NDArray[np.float64], m: int) -> NDArray[np.float64]:
+    """(m, k) sums of the columns of ``x`` (n, k) by ``owner``."""
+    return np.stack(
+        [np.bincount(owner, weights=x[:, j], minlength=m) for j in range(x.shape[1])], 1
+    )
+
+
 def evaluate(
     poses: PoseTable,
     frames: FrameSet,
@@ -315,23 +323,46 @@ def evaluate(
     m = len(sel)
     ref = ref_all[sel]
     lo, hi = window_indices(poses, frames)
-    idx, owner = frames_of(lo, hi, sel)
     n_total = np.maximum(hi[sel] - lo[sel], 0).astype(np.int64)
-    ok = frames.valid[idx]
-    idx, owner = idx[ok], owner[ok]
-    n = np.bincount(owner, minlength=m).astype(np.int64)
-    delta, err = frame_errors(
-        calibration, frames.position_mm[idx], frames.quat_wxyz[idx], ref, owner
-    )
+    n = np.zeros(m, dtype=np.int64)
+    mean, rmse, sd = np.zeros((m, 6)), np.zeros((m, 6)), np.zeros((m, 6))
+    t_sum = np.zeros((m, 3))
+    first, last, inner = np.full(m, np.inf), np.full(m, -np.inf), np.zeros(m)
+    rep = np.zeros(m, dtype=np.int64)  # each pose's first valid frame
+    # A batch of poses at a time: every figure is per pose, so the batches give the same
+    # sums in the same order as all frames at once, without a million-row temporary.
+    for group in pose_batches(n_total):
+        gm = len(group)
+        idx, owner = frames_of(lo, hi, sel[group])
+        ok = frames.valid[idx]
+        idx, owner = idx[ok], owner[ok]
+        ng = np.bincount(owner, minlength=gm).astype(np.int64)
+        delta, err = frame_errors(
+            calibration, frames.position_mm[idx], frames.quat_wxyz[idx], ref[group], owner
+        )
 
-    def per_pose(x: NDArray[np.float64]) -> NDArray[np.float64]:
-        return np.stack([np.bincount(owner, weights=x[:, k], minlength=m) for k in range(6)], 1)
-
+        with np.errstate(invalid="ignore", divide="ignore"):
+            mean_g = _per_pose(owner, err, gm) / ng[:, None]
+            rmse[group] = np.sqrt(_per_pose(owner, err**2, gm) / ng[:, None])
+            dev = err - mean_g[owner]
+            sd[group] = np.sqrt(_per_pose(owner, dev**2, gm) / (ng[:, None] - 1))
+        mean[group] = mean_g
+        n[group] = ng
+        t_sum[group] = _per_pose(owner, delta, gm)
+        del delta, err, dev
+        if len(idx):
+            t = frames.t_s[idx]
+            fg, lg, ig = np.full(gm, np.inf), np.full(gm, -np.inf), np.zeros(gm)
+            np.minimum.at(fg, owner, t)
+            np.maximum.at(lg, owner, t)
+            same = owner[1:] == owner[:-1]
+            if same.any():
+                np.maximum.at(ig, owner[1:][same], np.diff(t)[same])
+            first[group], last[group], inner[group] = fg, lg, ig
+            starts = np.concatenate([[0], np.cumsum(ng)[:-1]])
+            have_g = ng > 0
+            rep[group[have_g]] = idx[starts[have_g]]
     with np.errstate(invalid="ignore", divide="ignore"):
-        mean = per_pose(err) / n[:, None]
-        rmse = np.sqrt(per_pose(err**2) / n[:, None])
-        dev = err - mean[owner]
-        sd = np.sqrt(per_pose(dev**2) / (n[:, None] - 1))
         vf = np.where(n_total > 0, n / np.maximum(n_total, 1), 0.0)
     sd[n < 2] = np.nan
     mean[n == 0] = np.nan
@@ -339,8 +370,7 @@ def evaluate(
     measured = np.full((m, 6), np.nan)
     have = n > 0
     if have.any():
-        t_sum = np.stack([np.bincount(owner, weights=delta[:, k], minlength=m) for k in range(3)])
-        measured[have, :3] = t_sum.T[have] / n[have, None]
+        measured[have, :3] = t_sum[have] / n[have, None]
         R_ref = Rotation.from_euler(EULER_SEQ, ref[have, 3:], degrees=True)
         R_mean_err = Rotation.from_euler(EULER_SEQ, mean[have, 3:], degrees=True)
         measured[have, 3:] = (R_mean_err * R_ref).as_euler(EULER_SEQ, degrees=True)
@@ -355,17 +385,8 @@ def evaluate(
     )
     availability = np.minimum(n / n_expected, 1.0)
     # The longest stretch of the window without a valid frame (its edges included).
-    t = frames.t_s[idx]
     gap = dwell.astype(float).copy()
-    if len(idx):
-        first = np.full(m, np.inf)
-        last = np.full(m, -np.inf)
-        np.minimum.at(first, owner, t)
-        np.maximum.at(last, owner, t)
-        inner = np.zeros(m)
-        same = owner[1:] == owner[:-1]
-        if same.any():
-            np.maximum.at(inner, owner[1:][same], np.diff(t)[same])
+    if have.any():
         edge = np.maximum(first - poses.t_start_s[sel], poses.t_end_s[sel] - last)
         gap = np.where(have, np.maximum(inner, np.maximum(edge, 0.0)), gap)
     lost_reason: list[str | None] = []
@@ -392,10 +413,8 @@ def evaluate(
     cov[:, range(6), range(6)] = np.nan_to_num(var_frames, nan=0.0) + scatter**2
     u_cal = np.zeros((m, 6))
     if have.any():
-        starts = np.concatenate([[0], np.cumsum(n)[:-1]])
-        rep = idx[starts[have]]
         c_cal = calibration_error_covariance(
-            calibration, frames.position_mm[rep], frames.quat_wxyz[rep], ref[have]
+            calibration, frames.position_mm[rep[have]], frames.quat_wxyz[rep[have]], ref[have]
         )
         if c_cal is not None:
             cov[have] += c_cal

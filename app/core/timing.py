@@ -55,6 +55,9 @@ MOVES_MARGIN = 0.02
 #: Correlate over the moves' segments (True), over the whole session (False), or whichever
 #: costs less (None). Both give the same figures; tests compare them.
 SEGMENTS: bool | None = None
+#: Frames handled at once by the per-frame passes (clock offset, dwell motion, evaluation):
+#: their temporaries stay a few MB however long the session.
+BATCH_FRAMES = 1 << 16
 
 
 class TimeAlignmentError(ValueError):
@@ -114,29 +117,33 @@ def measured_speed_profile(
         sel, t = sel[order], t[order]
         keep = np.concatenate([[True], np.diff(t) > 0])
         sel, t = sel[keep], t[keep]
-    # one gather per array, by the combined index
-    pos = frames.position_mm[sel]
-    q = quat.normalised(frames.quat_wxyz[sel])
     # Rotation relative to the first frame, in the marker's own frame: its angle and rate
     # do not depend on the unknown extrinsics. (Rotation(q[0]).inv() * Rotation(q).)
-    rel_deg = np.degrees(quat.as_rotvec(quat.multiply(quat.conjugate(q[0]), q)))
+    # Per component, and the quaternion sums a batch of frames at a time.
+    del step, ok
+    q0 = quat.conjugate(quat.normalised(frames.quat_wxyz[sel[:1]]))[0]
+    rel_deg = np.empty((3, len(sel)))
+    for b in range(0, len(sel), BATCH_FRAMES):
+        q = quat.normalised(frames.quat_wxyz[sel[b : b + BATCH_FRAMES]])
+        rel_deg[:, b : b + BATCH_FRAMES] = np.degrees(quat.as_rotvec(quat.multiply(q0, q))).T
     grid = t[0] + np.arange(int(np.floor((t[-1] - t[0]) / dt_s)) + 1) * dt_s
     width = max(1, round(smooth_s / dt_s))
     # One component at a time (resampled, smoothed, differentiated), summing the squares:
     # the same figures as on an (n, 6) array, without its copies.
     squares = []
-    for part in (pos, rel_deg):
+    for part in range(2):
         total = np.zeros(len(grid))
         for k in range(3):
+            fp = frames.position_mm[sel, k] if part == 0 else rel_deg[k]
             v = np.gradient(
-                uniform_filter1d(np.interp(grid, t, part[:, k]), size=width, mode="nearest"),
-                dt_s,
+                uniform_filter1d(np.interp(grid, t, fp), size=width, mode="nearest"), dt_s
             )
             total += v * v
         squares.append(total)
-    del pos, rel_deg
+    t_grid0 = float(grid[0])
+    del rel_deg, grid
     speed = np.sqrt(squares[0]) + weight_mm_per_deg * np.sqrt(squares[1])
-    return float(grid[0]), speed, len(t)
+    return t_grid0, speed, len(t)
 
 
 def _step_sizes(poses: PoseTable, weight_mm_per_deg: float) -> NDArray[np.float64]:
@@ -525,6 +532,27 @@ def describe_offset(offset_s: float) -> str:
 
 # ----------------------------------------------------------------------------- motion
 
+
+def pose_batches(
+    counts: NDArray[np.int64], max_frames: int | None = None
+) -> list[NDArray[np.int64]]:
+    """Consecutive poses (positions into ``counts``, each pose's frames) in batches of at
+    most ``max_frames`` frames (:data:`BATCH_FRAMES`); a longer pose is a batch alone.
+
+    Per-pose sums over a batch are the sums over all frames, term for term."""
+    limit = BATCH_FRAMES if max_frames is None else max_frames
+    out: list[NDArray[np.int64]] = []
+    start, total = 0, 0
+    for i, c in enumerate(np.asarray(counts, dtype=np.int64).tolist()):
+        if i > start and total + c > limit:
+            out.append(np.arange(start, i))
+            start, total = i, 0
+        total += c
+    if len(counts) > start:
+        out.append(np.arange(start, len(counts)))
+    return out
+
+
 #: Threshold on the sum of squared z-scores of the within-dwell trend of the six pose
 #: components (χ² with 6 degrees of freedom: p ≈ 3·10⁻⁶ per pose for white noise).
 MOTION_CHI2 = 36.0
@@ -544,6 +572,49 @@ class DwellMotion:
     moving: NDArray[np.bool_]
 
 
+def _window_trends(
+    frames: FrameSet, lo: NDArray[np.int64], counts: NDArray[np.int64]
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Per window (frames ``lo[j] … lo[j] + counts[j] − 1``): the valid frames' count,
+    ``Σ(t − t̄)²``, the fitted slopes of the six components and their residual variances."""
+    m = len(lo)
+    owner = np.repeat(np.arange(m), counts)
+    idx = np.repeat(lo, counts) + (
+        np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
+    )
+    ok = frames.valid[idx]
+    idx, owner = idx[ok], owner[ok]
+    n = np.bincount(owner, minlength=m).astype(float)
+    if len(idx) == 0:
+        return n, np.zeros(m), np.zeros((m, 6)), np.zeros((m, 6))
+    first = np.full(m, -1)
+    starts = np.concatenate([[0], np.cumsum(n.astype(int))[:-1]])
+    have = n > 0
+    first[have] = idx[starts[have]]
+    q0 = np.zeros((m, 4))
+    q0[have] = quat.conjugate(quat.normalised(frames.quat_wxyz[first[have]]))
+    # (Rotation(q) * Rotation(q_first).inv()).as_rotvec(), on quaternion arrays
+    rel = quat.multiply(quat.normalised(frames.quat_wxyz[idx]), q0[owner])
+    x = np.column_stack([frames.position_mm[idx], np.degrees(quat.as_rotvec(rel))])  # (k, 6)
+    del rel
+    t = frames.t_s[idx]
+
+    def s(w: NDArray[np.float64]) -> NDArray[np.float64]:
+        return np.bincount(owner, weights=w, minlength=m).astype(float)
+
+    with np.errstate(invalid="ignore", divide="ignore"):
+        t_bar = s(t) / n
+        dt = t - t_bar[owner]
+        sxx = s(dt**2)
+        x_bar = np.stack([s(x[:, k]) for k in range(6)], 1) / n[:, None]
+        dx = x - x_bar[owner]
+        sxy = np.stack([s(dt * dx[:, k]) for k in range(6)], 1)
+        syy = np.stack([s(dx[:, k] ** 2) for k in range(6)], 1)
+        slope = sxy / sxx[:, None]
+        resid = np.clip(syy - slope**2 * sxx[:, None], 0, None) / (n[:, None] - 2)
+    return n, sxx, slope, resid
+
+
 def dwell_motion(poses: PoseTable, frames: FrameSet) -> DwellMotion:
     """Detect motion inside each dwell window, on the raw tracker frames.
 
@@ -560,40 +631,18 @@ def dwell_motion(poses: PoseTable, frames: FrameSet) -> DwellMotion:
     lo = np.searchsorted(frames.t_s, poses.t_start_s, side="left")
     hi = np.searchsorted(frames.t_s, poses.t_end_s, side="right")
     counts = np.maximum(hi - lo, 0)
-    owner = np.repeat(np.arange(m), counts)
-    idx = np.repeat(lo, counts) + (
-        np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
-    )
-    ok = frames.valid[idx]
-    idx, owner = idx[ok], owner[ok]
-    n = np.bincount(owner, minlength=m).astype(float)
+    n = np.zeros(m)
+    sxx = np.zeros(m)
+    slope = np.zeros((m, 6))
+    resid = np.zeros((m, 6))
+    # A batch of poses at a time (every sum is per pose: the same terms in the same order)
+    for group in pose_batches(counts):
+        n[group], sxx[group], slope[group], resid[group] = _window_trends(
+            frames, lo[group], counts[group]
+        )
     zeros = np.zeros(m)
-    if len(idx) == 0:
+    if not n.any():
         return DwellMotion(zeros, zeros.copy(), zeros.copy(), np.zeros(m, dtype=bool))
-    first = np.full(m, -1)
-    starts = np.concatenate([[0], np.cumsum(n.astype(int))[:-1]])
-    have = n > 0
-    first[have] = idx[starts[have]]
-    q0 = np.zeros((m, 4))
-    q0[have] = quat.conjugate(quat.normalised(frames.quat_wxyz[first[have]]))
-    # (Rotation(q) * Rotation(q_first).inv()).as_rotvec(), on quaternion arrays
-    rel = quat.multiply(quat.normalised(frames.quat_wxyz[idx]), q0[owner])
-    x = np.column_stack([frames.position_mm[idx], np.degrees(quat.as_rotvec(rel))])  # (k, 6)
-    t = frames.t_s[idx]
-
-    def s(w: NDArray[np.float64]) -> NDArray[np.float64]:
-        return np.bincount(owner, weights=w, minlength=m).astype(float)
-
-    with np.errstate(invalid="ignore", divide="ignore"):
-        t_bar = s(t) / n
-        dt = t - t_bar[owner]
-        sxx = s(dt**2)
-        x_bar = np.stack([s(x[:, k]) for k in range(6)], 1) / n[:, None]
-        dx = x - x_bar[owner]
-        sxy = np.stack([s(dt * dx[:, k]) for k in range(6)], 1)
-        syy = np.stack([s(dx[:, k] ** 2) for k in range(6)], 1)
-        slope = sxy / sxx[:, None]
-        resid = np.clip(syy - slope**2 * sxx[:, None], 0, None) / (n[:, None] - 2)
     enough = n >= MOTION_MIN_FRAMES
     if not enough.any():
         return DwellMotion(zeros, zeros.copy(), zeros.copy(), np.zeros(m, dtype=bool))
