@@ -130,20 +130,36 @@ def measured_speed_profile(
     width = max(1, round(smooth_s / dt_s))
     # One component at a time (resampled, smoothed, differentiated), summing the squares:
     # the same figures as on an (n, 6) array, without its copies.
+    # Two work arrays are reused throughout: fresh memory is slow to touch the first time.
+    smooth = np.empty(len(grid))
+    v = np.empty(len(grid))
     squares = []
     for part in range(2):
         total = np.zeros(len(grid))
         for k in range(3):
             fp = frames.position_mm[sel, k] if part == 0 else rel_deg[k]
-            v = np.gradient(
-                uniform_filter1d(np.interp(grid, t, fp), size=width, mode="nearest"), dt_s
-            )
-            total += v * v
+            uniform_filter1d(np.interp(grid, t, fp), size=width, mode="nearest", output=smooth)
+            del fp
+            _gradient(smooth, dt_s, v)
+            np.multiply(v, v, out=v)
+            total += v
         squares.append(total)
+    del smooth, v
     t_grid0 = float(grid[0])
     del rel_deg, grid
     speed = np.sqrt(squares[0]) + weight_mm_per_deg * np.sqrt(squares[1])
     return t_grid0, speed, len(t)
+
+
+def _gradient(f: NDArray[np.float64], dx: float, out: NDArray[np.float64]) -> None:
+    """``np.gradient(f, dx)`` of a 1-D array (first-order edges), written into ``out``."""
+    if len(f) < 2:
+        out[:] = np.gradient(f, dx)  # raises, as np.gradient does on one sample
+        return
+    np.subtract(f[2:], f[:-2], out=out[1:-1])
+    out[1:-1] /= 2.0 * dx
+    out[0] = (f[1] - f[0]) / dx
+    out[-1] = (f[-1] - f[-2]) / dx
 
 
 def _step_sizes(poses: PoseTable, weight_mm_per_deg: float) -> NDArray[np.float64]:
