@@ -218,7 +218,7 @@ def frame_errors(
     R_ref = Rotation.from_euler(EULER_SEQ, reference[:, 3:], degrees=True)
     right = (c.R_AM.inv() * c.R_AH * R_ref.inv()).as_quat(scalar_first=True)
     left = c.R_HA.as_quat(scalar_first=True)
-    E = quat.multiply(left, quat.multiply(q, right[owner]))
+    E = quat.sandwich(left, q, right, owner)  # left ⊗ q ⊗ right[owner]
     err = np.empty((len(owner), 6))
     err[:, :3] = delta - reference[owner, :3]
     err[:, 3:] = quat.as_euler_xyz_deg(E)

@@ -34,6 +34,41 @@ def multiply(p: Quat, q: Quat) -> Quat:
     return out
 
 
+def left_matrix(p: Quat) -> NDArray[np.float64]:
+    """The 4×4 matrix ``L`` of one quaternion with ``p ⊗ q = L @ q``."""
+    w, x, y, z = np.asarray(p, dtype=float)
+    return np.array([[w, -x, -y, -z], [x, w, -z, y], [y, z, w, -x], [z, -y, x, w]])
+
+
+def right_matrix(r: Quat) -> NDArray[np.float64]:
+    """The 4×4 matrix ``R`` of one quaternion with ``q ⊗ r = R @ q``."""
+    w, x, y, z = np.asarray(r, dtype=float)
+    return np.array([[w, -x, -y, -z], [x, w, z, -y], [y, -z, w, x], [z, y, -x, w]])
+
+
+def sandwich(p: Quat, q: Quat, r: Quat, owner: NDArray[np.int64]) -> Quat:
+    """``p ⊗ q[i] ⊗ r[owner[i]]`` for one ``p`` (4,), frames ``q`` (n, 4) and a few ``r``
+    (m, 4): one 4×4 matrix per ``r``, applied to its frames as a matrix product (runs of
+    equal ``owner`` are slices; the evaluation's frames come sorted by pose)."""
+    q = np.asarray(q, dtype=float)
+    owner = np.asarray(owner)
+    out = np.empty(q.shape)
+    if len(q) == 0:
+        return out
+    lm = left_matrix(p)
+    mats = [(lm @ right_matrix(rk)).T for rk in np.asarray(r, dtype=float)]
+    if np.all(owner[1:] >= owner[:-1]):
+        ks, starts = np.unique(owner, return_index=True)
+        ends = np.append(starts[1:], len(owner))
+        for k, a, b in zip(ks.tolist(), starts.tolist(), ends.tolist(), strict=True):
+            np.matmul(q[a:b], mats[k], out=out[a:b])
+    else:
+        for k in np.unique(owner).tolist():
+            at = owner == k
+            out[at] = q[at] @ mats[k]
+    return out
+
+
 def conjugate(q: Quat) -> Quat:
     """The inverse of a unit quaternion."""
     return np.asarray(q, dtype=float) * np.array([1.0, -1.0, -1.0, -1.0])

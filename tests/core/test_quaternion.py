@@ -161,3 +161,16 @@ def test_whole_analysis_with_the_reference_path_agrees_to_1e9(monkeypatch) -> No
     worst = max(abs(a[k] - b[k]) for k in a)
     assert worst <= 1e-9, worst
     assert fast["verdict"] == ref["verdict"]
+
+
+@settings(max_examples=100, deadline=None)
+@given(raw_quats, raw_quats, st.booleans())
+def test_sandwich_is_two_rotation_products(q: np.ndarray, r: np.ndarray, ordered: bool) -> None:
+    """p ⊗ q[i] ⊗ r[owner[i]] by one 4×4 matrix per r, sorted owners or not."""
+    q, r = quat.normalised(q), quat.normalised(r)
+    p = quat.normalised(np.array([0.3, -0.5, 0.7, 0.1]))
+    owner = np.random.default_rng(len(q)).integers(0, len(r), len(q))
+    if ordered:
+        owner.sort()
+    want = (_rot(p[None]) * _rot(q) * _rot(r[owner])).as_quat(scalar_first=True)
+    _same_rotation(quat.sandwich(p, q, r, owner), want)
