@@ -27,6 +27,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 N_MAIN = 1_000_000
@@ -107,18 +108,21 @@ def _pair(poses: Path, frames: Path, runs: int) -> dict[str, list[tuple[float, f
 STAGES = r"""
 import json, resource, sys, time
 t = {}
-t0 = time.perf_counter()
+def clocks(): return time.perf_counter(), time.process_time()
+w0, c0 = clocks()
 from app.cli import build_parser  # what the console script imports before any work
 import app.cli.analysis
 build_parser()
-t["imports at start-up"] = time.perf_counter() - t0
+w1, c1 = clocks()
+t["imports at start-up"] = (w1 - w0, c1 - c0)
 from pathlib import Path
+from typing import Any
 from app.core import calibration, evaluation, timing
 from app.core.analysis import TrackingQA
 from app.importers.csvfiles import read_frames_csv, read_poses_csv
-from app.storage.audit import document_sha256
+from app.reports import document_sha256
 def stage(name, fn):
-    s = time.perf_counter(); r = fn(); t[name] = time.perf_counter() - s; return r
+    w, c = clocks(); r = fn(); w1, c1 = clocks(); t[name] = (w1 - w, c1 - c); return r
 poses = stage("read poses.csv", lambda: read_poses_csv(Path(sys.argv[1])))
 frames = stage("read frames.csv (Arrow) + frame rules", lambda: read_frames_csv(Path(sys.argv[2])))
 qa = TrackingQA(poses, frames)
@@ -129,7 +133,9 @@ cal = stage("calibration (joint)", lambda: calibration.calibrate(poses, frames, 
 stage("evaluation", lambda: evaluation.evaluate(poses, frames, cal))
 res = stage("the whole analyze()", lambda: TrackingQA(poses, frames).analyze())
 def doc():
-    d = res.to_dict(); d["content_sha256"] = document_sha256(d)
+    from app.contracts.result import ResultDocument
+    d = ResultDocument.model_validate(res.to_dict()).to_dict()
+    d["content_sha256"] = document_sha256(d)
     return json.dumps(d, indent=2, allow_nan=False)
 stage("result document + JSON", doc)
 t["peak RSS MiB"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
@@ -137,7 +143,7 @@ print(json.dumps(t))
 """
 
 
-def _stages(poses: Path, frames: Path) -> dict[str, float]:
+def _stages(poses: Path, frames: Path) -> dict[str, Any]:
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     out = subprocess.run(
         [sys.executable, "-c", STAGES, str(poses), str(frames)],
@@ -173,11 +179,15 @@ def analysis_vs_read(tmp: Path) -> None:
     st = _stages(poses, frames)
     rss = st.pop("peak RSS MiB")
     whole = st.pop("the whole analyze()")
-    print("  stages (one child process, seconds; the analyze() parts run again inside it):")
-    for name, sec in st.items():
-        print(f"    {name:<40} {sec:>7.3f}")
-    print(f"    {'the whole analyze()':<40} {whole:>7.3f}")
-    print(f"    {'peak RSS of the stage run':<40} {rss:>7.0f} MiB")
+    base = statistics.median(x[1] for x in runs["read"][1:])
+    print("  stages (one child process; the analyze() parts run again inside it, warm;")
+    print("  'x base' = the stage's CPU over the warm baseline's whole-process CPU):")
+    print(f"    {'stage':<40} {'wall s':>7} {'CPU s':>7} {'x base':>7}")
+    for name, (wall, cpu) in st.items():
+        print(f"    {name:<40} {wall:>7.3f} {cpu:>7.3f} {cpu / base:>7.2f}")
+    print(f"    {'the whole analyze()':<40} {whole[0]:>7.3f} {whole[1]:>7.3f} "
+          f"{whole[1] / base:>7.2f}")  # fmt: skip
+    print(f"    {'peak RSS of the stage run':<40} {rss:>7.0f} MiB = {rss / size_mib:.2f}x the file")
 
 
 def linearity(tmp: Path) -> None:
@@ -237,6 +247,7 @@ def _plus_file(frames, out: Path) -> None:
 IMPORT = r"""
 import sys, time, resource
 from pathlib import Path
+from typing import Any
 kind, path = sys.argv[1], sys.argv[2]
 import pyarrow as pa, pyarrow.csv as pc
 from app.importers import import_frames

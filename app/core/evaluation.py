@@ -351,17 +351,19 @@ def evaluate(
         t_sum[group] = _per_pose(owner, delta, gm)
         del delta, err, dev
         if len(idx):
+            # Each pose's frames are one run of increasing times: its first and last
+            # frames and the longest step inside the run.
             t = frames.t_s[idx]
-            fg, lg, ig = np.full(gm, np.inf), np.full(gm, -np.inf), np.zeros(gm)
-            np.minimum.at(fg, owner, t)
-            np.maximum.at(lg, owner, t)
-            same = owner[1:] == owner[:-1]
-            if same.any():
-                np.maximum.at(ig, owner[1:][same], np.diff(t)[same])
-            first[group], last[group], inner[group] = fg, lg, ig
             starts = np.concatenate([[0], np.cumsum(ng)[:-1]])
             have_g = ng > 0
-            rep[group[have_g]] = idx[starts[have_g]]
+            a, b = starts[have_g], starts[have_g] + ng[have_g]
+            first[group[have_g]], last[group[have_g]] = t[a], t[b - 1]
+            two = ng >= 2
+            if two.any():
+                step = np.append(np.diff(t), 0.0)
+                bounds = np.column_stack([starts[two], starts[two] + ng[two] - 1]).ravel()
+                inner[group[two]] = np.maximum.reduceat(step, bounds)[::2]
+            rep[group[have_g]] = idx[a]
     with np.errstate(invalid="ignore", divide="ignore"):
         vf = np.where(n_total > 0, n / np.maximum(n_total, 1), 0.0)
     sd[n < 2] = np.nan
