@@ -289,11 +289,15 @@ def calibration_error_covariance(
     return np.einsum("mik,kl,mjl->mij", J, C, J)
 
 
-def _per_pose(owner: NDArray[np.int64], x: NDArray[np.float64], m: int) -> NDArray[np.float64]:
-    """(m, k) sums of the columns of ``x`` (n, k) by ``owner``."""
-    return np.stack(
-        [np.bincount(owner, weights=x[:, j], minlength=m) for j in range(x.shape[1])], 1
-    )
+def _per_pose(counts: NDArray[np.int64], x: NDArray[np.float64]) -> NDArray[np.float64]:
+    """(m, k) sums of the rows of ``x`` (n, k), which come as runs of ``counts`` rows per
+    pose (frames sorted by pose): one reduction over each run, all columns at once."""
+    out = np.zeros((len(counts), x.shape[1]))
+    have = counts > 0
+    if have.any():
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        out[have] = np.add.reduceat(x, starts[have], axis=0)
+    return out
 
 
 def evaluate(
@@ -342,13 +346,13 @@ def evaluate(
         )
 
         with np.errstate(invalid="ignore", divide="ignore"):
-            mean_g = _per_pose(owner, err, gm) / ng[:, None]
-            rmse[group] = np.sqrt(_per_pose(owner, err**2, gm) / ng[:, None])
+            mean_g = _per_pose(ng, err) / ng[:, None]
+            rmse[group] = np.sqrt(_per_pose(ng, err**2) / ng[:, None])
             dev = err - mean_g[owner]
-            sd[group] = np.sqrt(_per_pose(owner, dev**2, gm) / (ng[:, None] - 1))
+            sd[group] = np.sqrt(_per_pose(ng, dev**2) / (ng[:, None] - 1))
         mean[group] = mean_g
         n[group] = ng
-        t_sum[group] = _per_pose(owner, delta, gm)
+        t_sum[group] = _per_pose(ng, delta)
         del delta, err, dev
         if len(idx):
             # Each pose's frames are one run of increasing times: its first and last
