@@ -26,6 +26,7 @@ value more than half a pose period away from the peak) says how clear it is.
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -424,6 +425,33 @@ class _Correlator:
         return out
 
 
+def _lag_window(
+    shift_s: float, n_b: int, n_full: int, dt: float, max_offset_s: float
+) -> tuple[int, int] | None:
+    """The first and last k in ``[0, n_full)`` whose offset ``shift_s + (k + 1 − n_b)·dt``
+    is within ±max_offset_s (offsets grow with k, so they are one run), or None.
+
+    Found from the bounds and checked with the same sum, as the mask over every k would
+    be, without arrays the length of the full correlation."""
+
+    def inside(k: int) -> bool:
+        return abs(shift_s + float(k + 1 - n_b) * dt) <= max_offset_s
+
+    k0 = min(max(math.ceil((-max_offset_s - shift_s) / dt) + n_b - 1, 0), n_full - 1)
+    while k0 > 0 and inside(k0 - 1):
+        k0 -= 1
+    while k0 < n_full and not inside(k0):
+        k0 += 1
+    if k0 == n_full:
+        return None
+    k1 = min(max(math.floor((max_offset_s - shift_s) / dt) + n_b - 1, k0), n_full - 1)
+    while k1 + 1 < n_full and inside(k1 + 1):
+        k1 += 1
+    while not inside(k1):
+        k1 -= 1
+    return k0, k1
+
+
 def _estimate(
     poses: PoseTable,
     measured_profile: tuple[float, NDArray[np.float64], int],
@@ -453,11 +481,10 @@ def _estimate(
 
     # the lags of scipy.signal.correlation_lags(n_a, len(mb), "full"): lag[k] = k − n_b + 1
     n_full = n_a + len(mb) - 1
-    offsets = ta - tb + (np.arange(n_full) + 1 - len(mb)) * dt
-    k_in = np.flatnonzero(np.abs(offsets) <= max_offset_s)
-    if len(k_in) == 0:
+    window = _lag_window(ta - tb, len(mb), n_full, dt, max_offset_s)
+    if window is None:
         raise TimeAlignmentError("the frames and poses do not overlap within max_offset_s")
-    k0, k1 = int(k_in[0]), int(k_in[-1])
+    k0, k1 = window
     correlate = _Correlator(poses, mb, n_a, k0, k1, dt, smooth_s, moves)
 
     def score(

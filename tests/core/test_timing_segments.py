@@ -95,3 +95,19 @@ def test_segments_with_recorded_moves(monkeypatch: pytest.MonkeyPatch) -> None:
     found = estimate_time_offset(poses, frames)
     _agree(found, ref)
     assert abs(found.offset_s - 0.6) < 0.05
+
+
+def test_lag_window_is_the_mask_over_every_lag() -> None:
+    """The lags within ±max_offset_s, found from the bounds, are those the mask over all
+    n_a + n_b − 1 lags of the full correlation selects (edges to the last rounding)."""
+    rng = np.random.default_rng(0)
+    for _ in range(3000):
+        n_b, n_a = int(rng.integers(1, 300)), int(rng.integers(1, 300))
+        n_full = n_a + n_b - 1
+        dt = float(rng.choice([0.1, 1 / 60, 0.05, 0.0123]))
+        limit = float(rng.choice([rng.uniform(0.01, 30), 3.0, dt * rng.integers(1, 50)]))
+        shift = float(rng.choice([rng.uniform(-40, 40), -dt * rng.integers(0, 300), 0.0]))
+        offsets = shift + (np.arange(n_full) + 1 - n_b) * dt
+        k = np.flatnonzero(np.abs(offsets) <= limit)
+        want = None if len(k) == 0 else (int(k[0]), int(k[-1]))
+        assert timing._lag_window(shift, n_b, n_full, dt, limit) == want
