@@ -17,8 +17,9 @@ extrinsics (the tracker's frame A and the marker's mounting):
   step, ``|Δt| + w·|Δθ|``; the move's duration is unknown, so it is fitted (a small grid of
   durations, each a matched filter) together with the offset.
 
-The profiles are correlated with ``scipy.signal.correlate`` (FFT) over lags within
-``±max_offset_s``; the peak is refined to sub-sample precision by a parabola through the
+The profiles are correlated (as ``scipy.signal.correlate`` would, normalised) over lags
+within ``±max_offset_s``, over each move's segment only (see :class:`_Correlator`: exact,
+since the intended profile is zero between moves); the peak is refined to sub-sample precision by a parabola through the
 three samples around it. Because the steps differ in size, the correlation has one clear
 peak rather than a comb at multiples of the dwell period; ``second_correlation`` (the best
 value more than half a pose period away from the peak) says how clear it is.
