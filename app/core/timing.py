@@ -19,10 +19,11 @@ extrinsics (the tracker's frame A and the marker's mounting):
 
 The profiles are correlated (as ``scipy.signal.correlate`` would, normalised) over lags
 within ``±max_offset_s``, over each move's segment only (see :class:`_Correlator`: exact,
-since the intended profile is zero between moves); the peak is refined to sub-sample precision by a parabola through the
-three samples around it. Because the steps differ in size, the correlation has one clear
-peak rather than a comb at multiples of the dwell period; ``second_correlation`` (the best
-value more than half a pose period away from the peak) says how clear it is.
+since the intended profile is zero between moves); the peak is refined to sub-sample
+precision by a parabola through the three samples around it. Because the steps differ in
+size, the correlation has one clear peak rather than a comb at multiples of the dwell
+period; ``second_correlation`` (the best value more than half a pose period away from the
+peak) says how clear it is.
 """
 
 from __future__ import annotations
