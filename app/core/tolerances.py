@@ -118,41 +118,18 @@ class ToleranceProfile:
             ("translation_tolerance_mm", "translation_action_mm", "mm"),
             ("rotation_tolerance_deg", "rotation_action_deg", "deg"),
         ):
-            t, a = getattr(self, tol), getattr(self, act)
-            for k, v in ((tol, t), (act, a)):
-                if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
-                    raise ToleranceError(f"profile {self.name!r}: {k} must be a finite number")
-                if v <= 0:
-                    raise ToleranceError(f"profile {self.name!r}: {k} must be positive")
-            if a < t:
-                raise ToleranceError(
-                    f"profile {self.name!r}: {act} ({a:g} {unit}) is below {tol} ({t:g} {unit})"
-                )
+            self._check_limit_pair(tol, act, unit)
         for k in ("workspace_translation_mm", "workspace_rotation_deg"):
-            v = getattr(self, k)
-            if v is None:
-                continue
-            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
-                raise ToleranceError(f"profile {self.name!r}: {k} must be a number or null")
-            if v < 0:
+            v = self._number_or_none(k)
+            if v is not None and v < 0:
                 raise ToleranceError(f"profile {self.name!r}: {k} must not be negative")
         for tol, act, unit in _OPTIONAL_LIMITS:
-            t, a = getattr(self, tol), getattr(self, act)
-            if (t is None) != (a is None):
+            if (getattr(self, tol) is None) != (getattr(self, act) is None):
                 raise ToleranceError(
                     f"profile {self.name!r}: give both {tol} and {act}, or neither"
                 )
-            if t is None:
-                continue
-            for k, v in ((tol, t), (act, a)):
-                if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
-                    raise ToleranceError(f"profile {self.name!r}: {k} must be a finite number")
-                if v <= 0:
-                    raise ToleranceError(f"profile {self.name!r}: {k} must be positive")
-            if a < t:
-                raise ToleranceError(
-                    f"profile {self.name!r}: {act} ({a:g} {unit}) is below {tol} ({t:g} {unit})"
-                )
+            if getattr(self, tol) is not None:
+                self._check_limit_pair(tol, act, unit)
         if (
             isinstance(self.min_frames, bool)
             or not isinstance(self.min_frames, int)
@@ -164,17 +141,34 @@ class ToleranceProfile:
             ("min_availability", 1.0),
             ("max_calibration_uncertainty_fraction", 10.0),
         ):
-            v = getattr(self, k)
-            if v is None:
-                continue
-            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
-                raise ToleranceError(f"profile {self.name!r}: {k} must be a number or null")
-            if not 0 < v <= hi:
+            v = self._number_or_none(k)
+            if v is not None and not 0 < v <= hi:
                 raise ToleranceError(f"profile {self.name!r}: {k} must be in (0, {hi:g}]")
         if self.metric not in METRICS:
             raise ToleranceError(
                 f"profile {self.name!r}: metric must be one of {', '.join(METRICS)}"
             )
+
+    def _check_limit_pair(self, tol: str, act: str, unit: str) -> None:
+        """Both limits finite and positive, and the action level not below the tolerance."""
+        t, a = getattr(self, tol), getattr(self, act)
+        for k, v in ((tol, t), (act, a)):
+            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+                raise ToleranceError(f"profile {self.name!r}: {k} must be a finite number")
+            if v <= 0:
+                raise ToleranceError(f"profile {self.name!r}: {k} must be positive")
+        if a < t:
+            raise ToleranceError(
+                f"profile {self.name!r}: {act} ({a:g} {unit}) is below {tol} ({t:g} {unit})"
+            )
+
+    def _number_or_none(self, k: str) -> float | None:
+        v = getattr(self, k)
+        if v is None:
+            return None
+        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+            raise ToleranceError(f"profile {self.name!r}: {k} must be a number or null")
+        return float(v)
 
     # ------------------------------------------------------------------ judging
 
@@ -428,68 +422,89 @@ _V2_FIELDS: tuple[str, ...] = (
     "max_calibration_uncertainty_fraction",
 )
 
-SRS = ToleranceProfile(
-    name="srs",
-    version=2,
-    translation_tolerance_mm=0.5,
-    translation_action_mm=1.0,
-    rotation_tolerance_deg=0.25,
-    rotation_action_deg=0.5,
-    workspace_translation_mm=5.0,
-    workspace_rotation_deg=1.0,
-    metric="accuracy",
-    translation_vector_tolerance_mm=0.5,
-    translation_vector_action_mm=1.0,
-    rotation_angle_tolerance_deg=0.25,
-    rotation_angle_action_deg=0.5,
-    precision_translation_tolerance_mm=0.75,
-    precision_translation_action_mm=1.0,
-    precision_rotation_tolerance_deg=0.375,
-    precision_rotation_action_deg=0.5,
-    min_frames=3,
-    max_gap_fraction=0.5,
-    min_availability=0.5,
-    max_calibration_uncertainty_fraction=0.5,
-    description=(
-        "Stereotactic radiosurgery: judges the seed's SRS subset, poses within 5 mm and 1°. "
-        "Accuracy (mean error per axis, 3D length, rotation angle) and precision (per-frame "
-        "SD) are judged separately."
-    ),
-    basis=(
-        "TG-42: 1-2 mm SRS end to end, so the camera must stay sub-mm (seed, Sec. 4); the "
-        "millimetre is a distance in space, hence the 3D limit beside the per-axis ones. "
-        "MPPG 9.a: SRS positioning 1 mm, couch 1 mm / 0.5°. TG-142: SRS 1 mm, couch 0.5°. "
-        "Precision: a single frame's ±2 SD band within 1.5 mm (tolerance) or 2 mm (action)."
-    ),
-)
+#: The built-in limits, one row per profile: accuracy (per axis, and the 3D length and the
+#: rotation angle from version 2), precision (per-frame SD, version 2) and the workspace.
+_BUILTIN_LIMITS: dict[str, dict[str, float | None]] = {
+    "srs": {
+        "tolerance_mm": 0.5,
+        "action_mm": 1.0,
+        "tolerance_deg": 0.25,
+        "action_deg": 0.5,
+        "precision_tolerance_mm": 0.75,
+        "precision_action_mm": 1.0,
+        "precision_tolerance_deg": 0.375,
+        "precision_action_deg": 0.5,
+        "workspace_mm": 5.0,
+        "workspace_deg": 1.0,
+    },
+    "conventional": {
+        "tolerance_mm": 1.0,
+        "action_mm": 2.0,
+        "tolerance_deg": 0.5,
+        "action_deg": 1.0,
+        "precision_tolerance_mm": 1.5,
+        "precision_action_mm": 2.0,
+        "precision_tolerance_deg": 0.75,
+        "precision_action_deg": 1.0,
+        "workspace_mm": None,
+        "workspace_deg": None,
+    },
+}
 
-CONVENTIONAL = ToleranceProfile(
-    name="conventional",
-    version=2,
-    translation_tolerance_mm=1.0,
-    translation_action_mm=2.0,
-    rotation_tolerance_deg=0.5,
-    rotation_action_deg=1.0,
-    workspace_translation_mm=None,
-    workspace_rotation_deg=None,
-    metric="accuracy",
-    translation_vector_tolerance_mm=1.0,
-    translation_vector_action_mm=2.0,
-    rotation_angle_tolerance_deg=0.5,
-    rotation_angle_action_deg=1.0,
-    precision_translation_tolerance_mm=1.5,
-    precision_translation_action_mm=2.0,
-    precision_rotation_tolerance_deg=0.75,
-    precision_rotation_action_deg=1.0,
-    min_frames=3,
-    max_gap_fraction=0.5,
-    min_availability=0.5,
-    max_calibration_uncertainty_fraction=0.5,
-    description="Conventional fractionation: judges every evaluation pose.",
-    basis=(
-        "TG-142 daily localisation 2 mm for non-SRS; couch 2 mm / 1°. Precision: a single "
-        "frame's ±2 SD band within 3 mm (tolerance) or 4 mm (action)."
-    ),
+
+def _builtin(name: str, version: int, description: str, basis: str = "") -> ToleranceProfile:
+    """Built-in profile ``name`` as ``version`` defined it: version 1 compares per-axis RMSE
+    only; version 2 judges accuracy and precision (``metric="accuracy"``)."""
+    lim = _BUILTIN_LIMITS[name]
+    common: dict[str, Any] = {
+        "name": name,
+        "version": version,
+        "translation_tolerance_mm": lim["tolerance_mm"],
+        "translation_action_mm": lim["action_mm"],
+        "rotation_tolerance_deg": lim["tolerance_deg"],
+        "rotation_action_deg": lim["action_deg"],
+        "workspace_translation_mm": lim["workspace_mm"],
+        "workspace_rotation_deg": lim["workspace_deg"],
+        "description": description,
+        "basis": basis,
+    }
+    if version == 1:
+        return ToleranceProfile(**common, metric="rmse")
+    return ToleranceProfile(
+        **common,
+        metric="accuracy",
+        translation_vector_tolerance_mm=lim["tolerance_mm"],
+        translation_vector_action_mm=lim["action_mm"],
+        rotation_angle_tolerance_deg=lim["tolerance_deg"],
+        rotation_angle_action_deg=lim["action_deg"],
+        precision_translation_tolerance_mm=lim["precision_tolerance_mm"],
+        precision_translation_action_mm=lim["precision_action_mm"],
+        precision_rotation_tolerance_deg=lim["precision_tolerance_deg"],
+        precision_rotation_action_deg=lim["precision_action_deg"],
+        min_frames=3,
+        max_gap_fraction=0.5,
+        min_availability=0.5,
+        max_calibration_uncertainty_fraction=0.5,
+    )
+
+
+SRS = _builtin(
+    "srs",
+    2,
+    "Stereotactic radiosurgery: judges the seed's SRS subset, poses within 5 mm and 1°. "
+    "Accuracy (mean error per axis, 3D length, rotation angle) and precision (per-frame "
+    "SD) are judged separately.",
+    "TG-42: 1-2 mm SRS end to end, so the camera must stay sub-mm (seed, Sec. 4); the "
+    "millimetre is a distance in space, hence the 3D limit beside the per-axis ones. "
+    "MPPG 9.a: SRS positioning 1 mm, couch 1 mm / 0.5°. TG-142: SRS 1 mm, couch 0.5°. "
+    "Precision: a single frame's ±2 SD band within 1.5 mm (tolerance) or 2 mm (action).",
+)
+CONVENTIONAL = _builtin(
+    "conventional",
+    2,
+    "Conventional fractionation: judges every evaluation pose.",
+    "TG-142 daily localisation 2 mm for non-SRS; couch 2 mm / 1°. Precision: a single "
+    "frame's ±2 SD band within 3 mm (tolerance) or 4 mm (action).",
 )
 
 BUILTIN_PROFILES: dict[str, ToleranceProfile] = {p.name: p for p in (SRS, CONVENTIONAL)}
@@ -497,29 +512,9 @@ BUILTIN_PROFILES: dict[str, ToleranceProfile] = {p.name: p for p in (SRS, CONVEN
 #: The built-in profiles as version 1 defined them (per-axis RMSE, lost tracking below a
 #: valid fraction of 0.8): results judged with them keep their snapshot; these are for
 #: comparison and tests.
-SRS_V1 = ToleranceProfile(
-    name="srs",
-    version=1,
-    translation_tolerance_mm=0.5,
-    translation_action_mm=1.0,
-    rotation_tolerance_deg=0.25,
-    rotation_action_deg=0.5,
-    workspace_translation_mm=5.0,
-    workspace_rotation_deg=1.0,
-    metric="rmse",
-    description="Stereotactic radiosurgery (version 1: per-axis RMSE).",
-)
-CONVENTIONAL_V1 = ToleranceProfile(
-    name="conventional",
-    version=1,
-    translation_tolerance_mm=1.0,
-    translation_action_mm=2.0,
-    rotation_tolerance_deg=0.5,
-    rotation_action_deg=1.0,
-    workspace_translation_mm=None,
-    workspace_rotation_deg=None,
-    metric="rmse",
-    description="Conventional fractionation (version 1: per-axis RMSE).",
+SRS_V1 = _builtin("srs", 1, "Stereotactic radiosurgery (version 1: per-axis RMSE).")
+CONVENTIONAL_V1 = _builtin(
+    "conventional", 1, "Conventional fractionation (version 1: per-axis RMSE)."
 )
 
 
