@@ -16,18 +16,16 @@ baseline measured in the same run.
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from app.core.analysis import TrackingQA
-from app.core.calibration import calibrate
 from app.core.clock import SimClock
 from app.core.design import predict_protocol
 from app.core.protocols import Protocol, get_protocol
-from app.core.simulator import TrackerPreset, simulate_session
 from app.core.transforms import AXES
 from app.hardware.phantom import open_phantom
 from app.hardware.runner import TrajectoryRunner
 from app.hardware.trackers import open_tracker
+from tests.monte_carlo import IR, SURFACE, calibration_only, monte_carlo
 
 SEEDS_RUN = (11, 12)
 SEEDS_MC = range(100)
@@ -73,44 +71,15 @@ def _adaptive() -> None:
     print("    worst over the six axes; goal at IR noise: time ratio <= 1/3 at equal u_error)")
 
 
-SURFACE = TrackerPreset(
-    name="surface-noise", kind="surface", frame_rate_hz=4.0,
-    position_noise_mm=(0.3, 0.3, 0.3), rotation_noise_deg=(0.06, 0.06, 0.06),
-)  # fmt: skip
-IR = TrackerPreset(
-    name="ir-noise", kind="ir", frame_rate_hz=8.0,
-    position_noise_mm=(0.05, 0.05, 0.05), rotation_noise_deg=(0.03, 0.03, 0.03),
-)  # fmt: skip
-
-
-def _calibration_only(name: str) -> Protocol:
-    p = get_protocol(name)
-    return Protocol(name=p.name, poses=tuple(q for q in p.poses if q.phase != "evaluation"))
-
-
-def _monte_carlo(protocol: Protocol, preset: TrackerPreset) -> dict[str, float]:
-    e_hn, e_ha = [], []
-    for seed in SEEDS_MC:
-        sim = simulate_session(protocol, preset, seed=seed)
-        cal = calibrate(sim.poses, sim.frames, method="joint")
-        truth = sim.truth["extrinsics"]
-        e_hn.append(cal.delta_HN_mm - np.asarray(truth["delta_HN_mm"]))
-        e_ha.append(np.degrees((cal.R_HA * Rotation.from_matrix(truth["R_HA"]).inv()).as_rotvec()))
-    return {
-        "delta_HN_mm": float(np.sqrt(np.mean(np.sum(np.square(e_hn), axis=1)))),
-        "R_HA_deg": float(np.sqrt(np.mean(np.sum(np.square(e_ha), axis=1)))),
-    }
-
-
 def _designed() -> None:
-    seed, crb = _calibration_only("paper-2016"), _calibration_only("paper-2016-crb")
+    seed, crb = calibration_only("paper-2016"), calibration_only("paper-2016-crb")
     print("   calibration designed from the Cramér–Rao bound vs the seed's 15 + 6 poses:")
     print("   noise    protocol         δ_HN pred  δ_HN MC  MC/pred   R_HA pred  R_HA MC  cal. min")
     for label, preset in (("surface", SURFACE), ("IR", IR)):
         out = {}
         for p in (seed, crb):
             pred = predict_protocol(p, preset)
-            mc = _monte_carlo(p, preset)
+            mc = monte_carlo(p, preset, SEEDS_MC)
             out[p.name] = (pred, mc)
             hn_p, hn_m = pred.calibration["delta_HN_mm"], mc["delta_HN_mm"]
             print(
