@@ -18,28 +18,24 @@ buys; the goal is a first load under 1 s on localhost.
 
 from __future__ import annotations
 
-import os
 import re
 import shutil
-import socket
 import statistics
 import subprocess
-import sys
 import tempfile
-import threading
-import time
-import urllib.request
-from collections.abc import Iterator
-from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-CHROMIUM = os.environ.get("TRACKQA_CHROMIUM", "/usr/bin/chromium")
-ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-        "--disable-component-update", "--disable-sync"]  # fmt: skip
+from tests.live_servers import (
+    CHROMIUM,
+    CHROMIUM_ARGS,
+    chromium_missing,
+    demo_server,
+    trackqa_command,
+)
+
 REPEATS = 3
 GOAL_S = 1.0
-_LOGIN = re.compile(r"(https?://\S+\?token=\S+)")
 
 #: page -> (hash path, JS expression true once the content is shown)
 _SHOWN = "document.querySelector('#main h1') && !document.querySelector('#main .loading')"
@@ -61,58 +57,9 @@ def _pages(device: int, session: int) -> dict[str, tuple[str, str]]:
     }
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def _trackqa() -> list[str]:
-    script = Path(sys.executable).with_name("trackqa")
-    return [str(script)] if script.exists() else [sys.executable, "-m", "app.cli"]
-
-
-@contextmanager
-def _server(tmp: Path) -> Iterator[tuple[str, str, list[str]]]:
-    """``trackqa serve --demo``; yields (base URL, database URL, its output lines)."""
-    port = _free_port()
-    db_url = f"sqlite:///{tmp / 'pages.db'}"
-    env = {k: v for k, v in os.environ.items() if k != "TRACKQA_DATABASE_URL"}
-    proc = subprocess.Popen(
-        [*_trackqa(), "serve", "--demo", "--port", str(port), "--db", db_url],
-        cwd=tmp, env={**env, "PYTHONUNBUFFERED": "1"}, text=True,
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-    )  # fmt: skip
-    out: list[str] = []
-
-    def pump() -> None:
-        assert proc.stdout is not None
-        for line in proc.stdout:
-            out.append(line)
-
-    threading.Thread(target=pump, daemon=True).start()
-    base = f"http://127.0.0.1:{port}"
-    try:
-        deadline = time.monotonic() + 180
-        while not any("demo data ready" in line for line in out):
-            if proc.poll() is not None or time.monotonic() > deadline:
-                raise RuntimeError("trackqa serve --demo did not get ready:\n" + "".join(out[-30:]))
-            time.sleep(0.3)
-        with urllib.request.urlopen(f"{base}/api/v1/health", timeout=5):
-            pass
-        yield base, db_url, out
-    finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=5)
-
-
 def _admin_token(db_url: str) -> str:
     done = subprocess.run(
-        [*_trackqa(), "user", "add", "bench-pages", "--role", "admin", "--db", db_url],
+        [*trackqa_command(), "user", "add", "bench-pages", "--role", "admin", "--db", db_url],
         check=True, capture_output=True, text=True, timeout=60,
     )  # fmt: skip
     return done.stdout.strip().splitlines()[-1]
@@ -160,17 +107,25 @@ def _median(runs: list[dict[str, Any]]) -> dict[str, Any]:
 
 
 def run() -> dict[str, Any]:
-    if not (os.path.isfile(CHROMIUM) and os.access(CHROMIUM, os.X_OK)):
-        print(f"   skipped: {CHROMIUM} is missing (Debian's chromium package)")
+    missing = chromium_missing()
+    if missing:
+        print(f"   skipped: {missing}")
         return {}
     from playwright.sync_api import sync_playwright
 
     tmp = Path(tempfile.mkdtemp(prefix="trackqa-bench-pages-"))
     results: dict[str, dict[str, Any]] = {}
     try:
-        with _server(tmp) as (base, db_url, _), sync_playwright() as pw:
-            token = _admin_token(db_url)
-            browser = pw.chromium.launch(executable_path=CHROMIUM, args=ARGS, headless=True)
+        ready = re.compile("demo data ready")
+        with (
+            demo_server(tmp, db_name="pages.db", ready=ready, timeout_s=180) as srv,
+            sync_playwright() as pw,
+        ):
+            base = srv.base_url
+            token = _admin_token(srv.db_url)
+            browser = pw.chromium.launch(
+                executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True
+            )
             try:
                 # The readiness probes are strings evaluated in the page, which the CSP
                 # forbids; bypass_csp lets them run and changes nothing that is loaded.

@@ -20,7 +20,7 @@ import pytest
 
 from app.storage.db import Database
 from tests.api.conftest import make_tokens
-from tests.api.serve import serve
+from tests.live_servers import serve
 
 CONFIG = Path(__file__).with_name("schemathesis.toml")
 #: Test cases per operation and phase; with ~47 operations this is about 1,500 requests.

@@ -31,7 +31,7 @@ from app.settings import Settings
 from app.storage.db import Database
 from app.storage.repository import load_raw
 from tests.api.conftest import Api, make_tokens
-from tests.api.serve import serve, trackqa_command
+from tests.live_servers import serve, trackqa_command
 
 EVIL = "http://evil.example"
 

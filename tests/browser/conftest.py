@@ -6,130 +6,43 @@ closed networks). When it is missing these tests fail with a message; they never
 
 from __future__ import annotations
 
-import os
-import re
-import socket
-import subprocess
-import sys
-import threading
 import time
-import urllib.request
 from collections.abc import Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from urllib.parse import urlsplit
 
 import pytest
 
-CHROMIUM = os.environ.get("TRACKQA_CHROMIUM", "/usr/bin/chromium")
-CHROMIUM_ARGS = [
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-]
+from tests.live_servers import (
+    CHROMIUM,
+    CHROMIUM_ARGS,
+    DemoServer,
+    chromium_missing,
+    demo_server,
+    trackqa_command,
+)
+
 REPO = Path(__file__).resolve().parents[2]
 SCREENSHOTS = REPO / "test-artifacts" / "screenshots"
-LOGIN_URL_RE = re.compile(r"(https?://[^\s]+\?token=[^\s]+)")
-STARTUP_TIMEOUT_S = 60.0
 DEMO_TIMEOUT_S = 120.0
+#: The browser tests' server (``tests.live_servers.DemoServer``).
+Server = DemoServer
+_trackqa = trackqa_command
 
 pytestmark = pytest.mark.browser
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def _trackqa() -> list[str]:
-    script = Path(sys.executable).with_name("trackqa")
-    return [str(script)] if script.exists() else [sys.executable, "-m", "app.cli"]
-
-
-@dataclass
-class Server:
-    base_url: str
-    login_url: str
-    db_url: str
-    tmp: Path
-    proc: subprocess.Popen[str]
-    output: list[str] = field(default_factory=list)
-
-    @property
-    def netloc(self) -> str:
-        return urlsplit(self.base_url).netloc
-
-    def log(self) -> str:
-        return "".join(self.output[-60:])
-
-
 @pytest.fixture(scope="session")
 def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
-    tmp = tmp_path_factory.mktemp("serve")
-    port = _free_port()
-    db_url = f"sqlite:///{tmp / 'trackqa.db'}"
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    env.pop("TRACKQA_DATABASE_URL", None)
-    proc = subprocess.Popen(
-        [*_trackqa(), "serve", "--demo", "--port", str(port), "--db", db_url],
-        cwd=tmp,
-        env=env,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-    )
-    output: list[str] = []
-    found = threading.Event()
-    login: list[str] = []
-
-    def pump() -> None:
-        assert proc.stdout is not None
-        for line in proc.stdout:
-            output.append(line)
-            m = LOGIN_URL_RE.search(line)
-            if m and not login:
-                login.append(m.group(1))
-                found.set()
-
-    threading.Thread(target=pump, daemon=True).start()
-    srv = Server(f"http://127.0.0.1:{port}", "", db_url, tmp, proc, output)
-    try:
-        deadline = time.monotonic() + STARTUP_TIMEOUT_S
-        while not found.wait(0.2):
-            if proc.poll() is not None or time.monotonic() > deadline:
-                pytest.fail(f"trackqa serve printed no login URL; its output:\n{srv.log()}")
-        srv.login_url = login[0]
-        while True:
-            try:
-                with urllib.request.urlopen(f"{srv.base_url}/api/v1/health", timeout=2) as r:
-                    if r.status == 200:
-                        break
-            except OSError:
-                pass
-            if proc.poll() is not None or time.monotonic() > deadline:
-                pytest.fail(f"trackqa serve did not answer /api/v1/health:\n{srv.log()}")
-            time.sleep(0.2)
+    with demo_server(tmp_path_factory.mktemp("serve")) as srv:
         yield srv
-    finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=5)
 
 
 @pytest.fixture(scope="session")
 def browser() -> Iterator[object]:
-    if not (os.path.isfile(CHROMIUM) and os.access(CHROMIUM, os.X_OK)):
-        pytest.fail(
-            f"{CHROMIUM} is missing: install Debian's 'chromium' package "
-            "(`make test` does it when run as root), or set TRACKQA_CHROMIUM"
-        )
+    missing = chromium_missing()
+    if missing:
+        pytest.fail(f"{missing} (`make test` does it when run as root), or set TRACKQA_CHROMIUM")
     from playwright.sync_api import sync_playwright
 
     with sync_playwright() as pw:

@@ -4,10 +4,8 @@ from __future__ import annotations
 
 import os
 import re
-import signal
 import socket
 import subprocess
-import sys
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -17,16 +15,7 @@ import httpx
 
 from app.api.deps import find_token
 from app.storage.db import Database
-
-REPO = Path(__file__).resolve().parents[2]
-#: The console script's entry point, run by this interpreter.
-TRACKQA = [sys.executable, "-c", "import sys; from app.cli import main; sys.exit(main())"]
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+from tests.live_servers import REPO, TRACKQA, free_port, stop_process, wait_until_healthy
 
 
 def _trackqa(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
@@ -45,7 +34,7 @@ def _serve(
     db_url: str, *extra: str, env: dict[str, str] | None = None
 ) -> Iterator[tuple[str, list[str], subprocess.Popen[str]]]:
     """Start ``trackqa serve``; yields its base URL, the lines printed before it answered."""
-    port = _free_port()
+    port = free_port()
     proc = subprocess.Popen(
         [*TRACKQA, "serve", "--port", str(port), "--db", db_url, *extra],
         stdout=subprocess.PIPE,
@@ -67,22 +56,10 @@ def _serve(
             if line.startswith("trackqa ") and "service on" in line:
                 break  # the login URL, if any, follows on the next two lines
         assert lines, "serve printed nothing"
-        for _ in range(400):
-            try:
-                if httpx.get(f"{base}/api/v1/health", timeout=1).status_code == 200:
-                    break
-            except httpx.TransportError:
-                time.sleep(0.05)
-        else:
-            raise AssertionError("the server did not answer")
+        wait_until_healthy(base, proc, log=lambda: "\n".join(lines))
         yield base, lines, proc
     finally:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(10)
+        stop_process(proc)
 
 
 def _read_login_url(proc: subprocess.Popen[str], lines: list[str]) -> str | None:
