@@ -11,8 +11,11 @@ import datetime as dt
 import json
 import math
 import re
+from collections.abc import Iterator
+from dataclasses import dataclass
 from typing import Annotated, Any, ClassVar, Generic, Literal, TypeVar
 
+from annotated_types import GroupedMetadata
 from pydantic import (
     AfterValidator,
     AliasChoices,
@@ -119,35 +122,28 @@ def _at_most(n: int) -> BeforeValidator:
     return BeforeValidator(check)
 
 
-Name = Annotated[
-    str,
-    _at_most(100),
-    StringConstraints(strip_whitespace=True, min_length=1, max_length=100),
-    AfterValidator(check_text),
-    _NAME_SCHEMA,
-]
-ShortText = Annotated[
-    str,
-    _at_most(100),
-    StringConstraints(strip_whitespace=True, max_length=100),
-    AfterValidator(check_text),
-    _TEXT_SCHEMA,
-]
+@dataclass(frozen=True)
+class _Text(GroupedMetadata):
+    """A stripped, clean string of at most ``max_chars`` characters as sent; a ``name``
+    is not empty and has a non-space (the schema's pattern says so)."""
+
+    max_chars: int
+    name: bool = False
+
+    def __iter__(self) -> Iterator[Any]:
+        yield _at_most(self.max_chars)
+        yield StringConstraints(
+            strip_whitespace=True, min_length=1 if self.name else None, max_length=self.max_chars
+        )
+        yield AfterValidator(check_text)
+        yield _NAME_SCHEMA if self.name else _TEXT_SCHEMA
+
+
+Name = Annotated[str, _Text(100, name=True)]
+ShortText = Annotated[str, _Text(100)]
 #: A reason or comment of a few sentences.
-ReasonText = Annotated[
-    str,
-    _at_most(500),
-    StringConstraints(strip_whitespace=True, max_length=500),
-    AfterValidator(check_text),
-    _TEXT_SCHEMA,
-]
-UrlText = Annotated[
-    str,
-    _at_most(300),
-    StringConstraints(strip_whitespace=True, min_length=1, max_length=300),
-    AfterValidator(check_text),
-    _NAME_SCHEMA,
-]
+ReasonText = Annotated[str, _Text(500)]
+UrlText = Annotated[str, _Text(300, name=True)]
 
 
 FreeObject = Annotated[dict[str, Any], AfterValidator(_bounded_object)]
