@@ -101,6 +101,14 @@ class Base(DeclarativeBase):
     }
 
 
+def _unique_where(name: str, *columns: str, where: str) -> Index:
+    """A partial unique index, the same on both engines: the database itself keeps the
+    rule, whichever process writes."""
+    return Index(
+        name, *columns, unique=True, sqlite_where=text(where), postgresql_where=text(where)
+    )
+
+
 def _created() -> Mapped[dt.datetime]:
     return mapped_column(default=utcnow)
 
@@ -366,13 +374,7 @@ class AnalysisResult(Base):
     __table_args__ = (
         Index("ix_analysis_results_session_current", "session_id", "is_current"),
         # At most one current result per session, whatever the concurrency.
-        Index(
-            "ux_analysis_results_one_current",
-            "session_id",
-            unique=True,
-            sqlite_where=text("is_current"),
-            postgresql_where=text("is_current"),
-        ),
+        _unique_where("ux_analysis_results_one_current", "session_id", where="is_current"),
     )
 
     id: Mapped[int] = mapped_column(primary_key=True)
@@ -473,12 +475,8 @@ class ResultReview(Base):
     __tablename__ = "result_reviews"
     __table_args__ = (
         Index("ix_result_reviews_session", "session_id"),
-        Index(
-            "ux_result_reviews_one_signoff",
-            "result_id",
-            unique=True,
-            sqlite_where=text("decision IN ('approve', 'reject')"),
-            postgresql_where=text("decision IN ('approve', 'reject')"),
+        _unique_where(
+            "ux_result_reviews_one_signoff", "result_id", where="decision IN ('approve', 'reject')"
         ),
     )
 
