@@ -68,28 +68,21 @@ def positions_figure(poses: list[dict[str, Any]], state: str, magnification: flo
         err = " ".join(f"{_LABEL[a]} {e[a]:+.3f}" for a in TRANSLATION_AXES if e.get(a) is not None)
         return f"{plot_text(p['pose_id'])}<br>error (mm): {err or 'not tracked'}"
 
-    fig = go.Figure()
-    fig.add_trace(
-        go.Scatter3d(
-            **coords(mine, 0.0),
+    def markers(points: list[dict[str, Any]], scale: float, name: str, **marker: Any) -> Any:
+        return go.Scatter3d(
+            **coords(points, scale),
             mode="markers",
-            name="intended",
-            marker={"symbol": "x", "size": 4, "color": "#24292f"},
-            text=[hover(p) for p in mine],
+            name=name,
+            marker=marker,
+            text=[hover(p) for p in points],
             hoverinfo="text",
         )
-    )
+
+    fig = go.Figure()
+    fig.add_trace(markers(mine, 0.0, "intended", symbol="x", size=4, color="#24292f"))
     if tracked:
-        fig.add_trace(
-            go.Scatter3d(
-                **coords(tracked, k),
-                mode="markers",
-                name=f"measured, errors × {k:g}",
-                marker={"symbol": "circle-open", "size": 5, "color": "#1f6feb"},
-                text=[hover(p) for p in tracked],
-                hoverinfo="text",
-            )
-        )
+        measured = f"measured, errors × {k:g}"
+        fig.add_trace(markers(tracked, k, measured, symbol="circle-open", size=5, color="#1f6feb"))
         seg: dict[str, list[float | None]] = {"x": [], "y": [], "z": []}
         a0, a1 = coords(tracked, 0.0), coords(tracked, k)
         for i in range(len(tracked)):
@@ -105,16 +98,7 @@ def positions_figure(poses: list[dict[str, Any]], state: str, magnification: flo
             )
         )
     if lost:
-        fig.add_trace(
-            go.Scatter3d(
-                **coords(lost, 0.0),
-                mode="markers",
-                name="untracked",
-                marker={"symbol": "diamond", "size": 5, "color": "#cf222e"},
-                text=[hover(p) for p in lost],
-                hoverinfo="text",
-            )
-        )
+        fig.add_trace(markers(lost, 0.0, "untracked", symbol="diamond", size=5, color="#cf222e"))
     fig.update_layout(
         title=f"Intended vs measured positions · {plot_text(state)} · errors × {k:g}",
         scene={"xaxis_title": "LR (mm)", "yaxis_title": "SI (mm)", "zaxis_title": "AP (mm)"},

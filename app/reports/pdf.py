@@ -376,25 +376,23 @@ def write_pdf(
         )
     )
     story.append(vt)
+
+    def bullets(title: str, style: str, items: list[str], empty: str) -> None:
+        story.append(
+            p(title, ParagraphStyle(style, parent=base, fontName=_FONT_BOLD, spaceBefore=4))
+        )
+        story.extend(p(f"• {t}", small) for t in items)
+        if not items:
+            story.append(p(empty, small))
+
     reasons = verdict.get("reasons") or []
-    story.append(
-        p("Reasons", ParagraphStyle("h3", parent=base, fontName=_FONT_BOLD, spaceBefore=4))
-    )
-    if reasons:
-        for r in reasons:
-            story.append(p(f"• {r.get('message', '')}", small))
-    else:
-        story.append(p("Every judged pose is inside the tolerance.", small))
+    bullets(
+        "Reasons", "h3", [r.get("message", "") for r in reasons],
+        "Every judged pose is inside the tolerance.",
+    )  # fmt: skip
     warnings = doc.get("warnings")
     if isinstance(warnings, list):
-        story.append(
-            p("Warnings", ParagraphStyle("h3w", parent=base, fontName=_FONT_BOLD, spaceBefore=4))
-        )
-        if warnings:
-            for w in warnings:
-                story.append(p(f"• {_warning_text(w)}", small))
-        else:
-            story.append(p("None.", small))
+        bullets("Warnings", "h3w", [_warning_text(w) for w in warnings], "None.")
 
     # --- sign-off
     story.append(p("Review and sign-off", h2))
