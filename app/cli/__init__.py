@@ -19,6 +19,15 @@ class CliError(Exception):
     """An error the user can fix; printed as one line, without a traceback."""
 
 
+def db_option(p: argparse.ArgumentParser) -> None:
+    """The ``--db URL`` option of every command that opens the database."""
+    p.add_argument(
+        "--db",
+        metavar="URL",
+        help="database URL (default TRACKQA_DATABASE_URL, else sqlite:///./trackqa.db)",
+    )
+
+
 def read_json_file(path: str) -> Any:
     """The parsed content of a JSON file given on the command line, or a one-line CliError."""
     try:

@@ -12,7 +12,7 @@ import argparse
 import sys
 from typing import Any
 
-from app.cli import CliError
+from app.cli import CliError, db_option
 
 
 def register(subparsers: Any) -> None:
@@ -24,11 +24,7 @@ def register(subparsers: Any) -> None:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    verify.add_argument(
-        "--db",
-        metavar="URL",
-        help="database URL (default TRACKQA_DATABASE_URL, else sqlite:///./trackqa.db)",
-    )
+    db_option(verify)
     verify.set_defaults(func=_verify)
 
 

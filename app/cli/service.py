@@ -12,7 +12,7 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from typing import Any
 
-from app.cli import CliError
+from app.cli import CliError, db_option
 from app.storage.vocab import Role
 
 
@@ -27,7 +27,7 @@ def register(subparsers: Any) -> None:
     )
     serve.add_argument("--host", help="address to bind (default 127.0.0.1, TRACKQA_HOST)")
     serve.add_argument("--port", type=int, help="port (default 8000, TRACKQA_PORT; 0 = any)")
-    _db_option(serve)
+    db_option(serve)
     serve.add_argument(
         "--demo",
         action="store_true",
@@ -51,7 +51,7 @@ def register(subparsers: Any) -> None:
     add.add_argument("name")
     add.add_argument("--role", required=True, choices=list(Role))
     add.add_argument("--token-name", default="cli", help="label of the first token")
-    _db_option(add)
+    db_option(add)
     add.set_defaults(func=_user_add)
     pw = user_sub.add_parser(
         "set-password",
@@ -60,10 +60,10 @@ def register(subparsers: Any) -> None:
     pw.add_argument("name")
     pw.add_argument("--stdin", action="store_true", help="read the password from standard input")
     pw.add_argument("--clear", action="store_true", help="remove the password (tokens only)")
-    _db_option(pw)
+    db_option(pw)
     pw.set_defaults(func=_user_set_password)
     lst = user_sub.add_parser("list", help="list users and their live tokens")
-    _db_option(lst)
+    db_option(lst)
     lst.set_defaults(func=_user_list)
 
     token = subparsers.add_parser("token", help="manage API tokens")
@@ -75,20 +75,12 @@ def register(subparsers: Any) -> None:
         "--agent", action="store_true", help="a room agent's token, scoped to --phantom"
     )
     issue.add_argument("--phantom", metavar="NAME", help="the agent's phantom (with --agent)")
-    _db_option(issue)
+    db_option(issue)
     issue.set_defaults(func=_token_issue)
     revoke = token_sub.add_parser("revoke", help="revoke a token by id or by its prefix")
     revoke.add_argument("token", help="token id (from `user list`) or the token's first characters")
-    _db_option(revoke)
+    db_option(revoke)
     revoke.set_defaults(func=_token_revoke)
-
-
-def _db_option(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
-        "--db",
-        metavar="URL",
-        help="database URL (default TRACKQA_DATABASE_URL, else sqlite:///./trackqa.db)",
-    )
 
 
 def _settings(args: argparse.Namespace, **extra: Any) -> Any:
