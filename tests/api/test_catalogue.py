@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from app.api.routes.push import PushHub
-from app.cli import main as cli_main
 from app.settings import Settings
 from tests.api.conftest import Api, api_for
+from tests.recordings import simulate_recording
 
 
 def test_builtins_are_listed(api: Api) -> None:
@@ -45,8 +45,7 @@ def test_new_profile_version_is_used_by_reanalysis_and_trends(api: Api, tmp_path
     assert api.get("/api/v1/profiles/srs").json()["version"] == 3
 
     # An import judged with the new version fails it; the old version is still there.
-    assert cli_main(["simulate", "--tracker", "polaris-like", "--protocol", "daily-quick",
-                     "--seed", "5", "--out", str(tmp_path)]) == 0  # fmt: skip
+    simulate_recording(tmp_path, seed=5)
     dev = api.post("/api/v1/devices", "physicist", json={"name": "d", "kind": "ir"}).json()["id"]
     files = {n: (f"{n}.csv", (tmp_path / f"{n}.csv").read_bytes()) for n in ("poses", "frames")}
     sess = api.post(f"/api/v1/devices/{dev}/imports", "operator", files=files).json()

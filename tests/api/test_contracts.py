@@ -11,6 +11,7 @@ from app.core.vocab import Axis, Phase, VerdictStatus
 from app.storage.audit import document_sha256
 from app.storage.vocab import TERMINAL_STATUSES, ReviewState, Role, SessionStatus
 from tests.api.conftest import Api
+from tests.recordings import simulate_recording
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -57,8 +58,7 @@ def test_the_frontend_vocabulary_is_generated_from_the_schema(api: Api, capsys) 
 
 
 def test_a_served_result_is_the_model_and_keeps_its_hash(api: Api, tmp_path: Path) -> None:
-    assert cli_main(["simulate", "--tracker", "polaris-like", "--protocol", "daily-quick",
-                     "--seed", "5", "--out", str(tmp_path)]) == 0  # fmt: skip
+    simulate_recording(tmp_path, seed=5)
     dev = api.post("/api/v1/devices", "physicist", json={"name": "cam", "kind": "ir"}).json()
     files = {n: (n, (tmp_path / n).read_bytes(), "text/csv") for n in ("poses.csv", "frames.csv")}
     r = api.post(f"/api/v1/devices/{dev['id']}/imports", "operator", files={

@@ -10,15 +10,14 @@ from pathlib import Path
 
 import pytest
 
-from app.cli import main as cli_main
 from tests.api.conftest import Api
+from tests.recordings import simulate_recording
 
 
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("recorded")
-    assert cli_main(["simulate", "--tracker", "polaris-like", "--protocol", "daily-quick",
-                     "--seed", "5", "--out", str(out)]) == 0  # fmt: skip
+    simulate_recording(out, seed=5)
     return out
 
 

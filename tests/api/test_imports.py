@@ -11,14 +11,14 @@ import pytest
 from app.cli import main as cli_main
 from app.importers.csvfiles import parse_frames_csv, parse_poses_csv
 from tests.api.conftest import Api
+from tests.recordings import simulate_recording
 
 
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory: pytest.TempPathFactory) -> dict[str, object]:
     """A simulated daily-quick session (polaris-like) and the CLI's analysis of it."""
     out = tmp_path_factory.mktemp("recorded")
-    assert cli_main(["simulate", "--tracker", "polaris-like", "--protocol", "daily-quick",
-                     "--seed", "11", "--out", str(out)]) == 0  # fmt: skip
+    simulate_recording(out, seed=11)
     return {"dir": out, "truth": json.loads((out / "truth.json").read_text())}
 
 

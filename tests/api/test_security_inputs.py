@@ -27,10 +27,10 @@ from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 from sqlalchemy import text
 
-from app.cli import main as cli_main
 from app.settings import Settings
 from app.storage.models import Device, ProfileVersion, QASession
 from tests.api.conftest import Api, api_for
+from tests.recordings import simulate_recording
 
 #: ``st.text()`` with nothing excluded: its default leaves out surrogates (category Cs),
 #: which are exactly what broke the lists.
@@ -53,8 +53,7 @@ LISTS = (
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("recorded-sec")
-    assert cli_main(["simulate", "--tracker", "polaris-like", "--protocol", "daily-quick",
-                     "--seed", "3", "--out", str(out)]) == 0  # fmt: skip
+    simulate_recording(out, seed=3)
     return out
 
 

@@ -20,7 +20,6 @@ import httpx
 import numpy as np
 import pytest
 
-from app.cli import main as cli_main
 from app.importers.csvfiles import (
     CsvFormatError,
     frames_csv_text,
@@ -32,6 +31,7 @@ from app.storage.db import Database
 from app.storage.repository import load_raw
 from tests.api.conftest import Api, make_tokens
 from tests.live_servers import serve, trackqa_command
+from tests.recordings import simulate_recording
 
 EVIL = "http://evil.example"
 
@@ -39,8 +39,7 @@ EVIL = "http://evil.example"
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("recorded")
-    assert cli_main(["simulate", "--tracker", "polaris-like", "--protocol", "daily-quick",
-                     "--seed", "5", "--out", str(out)]) == 0  # fmt: skip
+    simulate_recording(out, seed=5)
     return out
 
 

@@ -12,13 +12,13 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from app.cli import main
+from tests.recordings import simulate_recording
 
 
 @pytest.fixture(scope="module")
 def session_dir(tmp_path_factory):
     out = tmp_path_factory.mktemp("sim")
-    assert main(["simulate", "--tracker", "polaris-like", "--protocol", "daily-quick",
-                 "--seed", "3", "--out", str(out)]) == 0  # fmt: skip
+    simulate_recording(out, seed=3)
     return out
 
 

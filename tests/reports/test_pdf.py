@@ -20,6 +20,7 @@ from app.core.protocols import BUILTIN_PROTOCOLS
 from app.core.simulator import simulate_session
 from app.reports import canonical_json, document_sha256
 from app.reports.pdf import ReportContext, pdf_bytes
+from tests.recordings import simulate_recording
 
 
 @pytest.fixture(scope="module")
@@ -129,8 +130,7 @@ def test_later_fields_are_shown_when_present(qa: TrackingQA) -> None:
 
 def test_cli_analyze_pdf(qa: TrackingQA, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     d = tmp_path / "sim"
-    assert main(["simulate", "--tracker", "polaris-like", "--protocol", "daily-quick",
-                 "--seed", "3", "--out", str(d)]) == 0  # fmt: skip
+    simulate_recording(d, seed=3)
     capsys.readouterr()
     pdf = tmp_path / "out.pdf"
     rc = main(["analyze", str(d / "poses.csv"), str(d / "frames.csv"), "--json",
