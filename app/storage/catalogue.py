@@ -22,6 +22,7 @@ from sqlalchemy.orm import Session
 from app.storage import repository as repo
 from app.storage.audit import audit
 from app.storage.models import Device, Phantom, ProfileVersion, ProtocolVersion, QASession
+from app.storage.repository.base import where_given
 
 M = TypeVar("M", Device, Phantom)
 
@@ -51,22 +52,16 @@ def list_devices(
     limit: int = 100,
     offset: int = 0,
 ) -> repo.Page:
-    q = select(Device)
-    if room is not None:
-        q = q.where(Device.room == room)
-    if kind is not None:
-        q = q.where(Device.kind == kind)
-    if active is not None:
-        q = q.where(Device.active == active)
+    q = where_given(
+        select(Device), (Device.room, room), (Device.kind, kind), (Device.active, active)
+    )
     return repo.page(s, q, Device.name, limit, offset, tiebreak=Device.id)
 
 
 def list_phantoms(
     s: Session, *, active: bool | None = None, limit: int = 100, offset: int = 0
 ) -> repo.Page:
-    q = select(Phantom)
-    if active is not None:
-        q = q.where(Phantom.active == active)
+    q = where_given(select(Phantom), (Phantom.active, active))
     return repo.page(s, q, Phantom.name, limit, offset, tiebreak=Phantom.id)
 
 

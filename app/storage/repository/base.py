@@ -80,20 +80,33 @@ def list_audit(
     offset: int = 0,
 ) -> Page:
     """Audit events, newest first; ``since`` inclusive, ``until`` exclusive."""
-    q = select(AuditEvent)
-    if action is not None:
-        q = q.where(AuditEvent.action == action)
-    if since is not None:
-        q = q.where(AuditEvent.at >= since)
-    if until is not None:
-        q = q.where(AuditEvent.at < until)
-    if entity is not None:
-        q = q.where(AuditEvent.entity == entity)
-    if entity_id is not None:
-        q = q.where(AuditEvent.entity_id == str(entity_id))
-    if user_id is not None:
-        q = q.where(AuditEvent.user_id == user_id)
+    q = where_given(
+        select(AuditEvent),
+        (AuditEvent.action, action),
+        (AuditEvent.entity, entity),
+        (AuditEvent.entity_id, None if entity_id is None else str(entity_id)),
+        (AuditEvent.user_id, user_id),
+    )
+    q = in_window(q, AuditEvent.at, since, until)
     return page(s, q, AuditEvent.id.desc(), limit, offset)
+
+
+def where_given(q: Any, *filters: tuple[Any, Any]) -> Any:
+    """``q`` narrowed to ``column == value`` for each ``(column, value)`` whose value is
+    given: a list's optional filters, where None means "any"."""
+    for column, value in filters:
+        if value is not None:
+            q = q.where(column == value)
+    return q
+
+
+def in_window(q: Any, column: Any, since: Any | None, until: Any | None) -> Any:
+    """``q`` narrowed to ``since <= column < until``, either bound optional."""
+    if since is not None:
+        q = q.where(column >= since)
+    if until is not None:
+        q = q.where(column < until)
+    return q
 
 
 def page(

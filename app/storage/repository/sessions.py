@@ -17,7 +17,7 @@ from app.storage.models import (
     QASession,
     utcnow,
 )
-from app.storage.repository.base import InvalidError, Page, get, page
+from app.storage.repository.base import InvalidError, Page, get, in_window, page, where_given
 from app.storage.vocab import (
     ACTIVE_STATUSES,
     TERMINAL_STATUSES,
@@ -122,11 +122,13 @@ def list_sessions(
 
     ``review`` (``unreviewed``, ``approved``, ``rejected``) keeps sessions whose current
     result is in that review state (see :mod:`app.storage.reviews`)."""
-    q = select(QASession)
-    if device_id is not None:
-        q = q.where(QASession.device_id == device_id)
-    if phantom_id is not None:
-        q = q.where(QASession.phantom_id == phantom_id)
+    q = where_given(
+        select(QASession),
+        (QASession.device_id, device_id),
+        (QASession.phantom_id, phantom_id),
+        (QASession.source, source),
+    )
+    q = in_window(q, QASession.created_at, since, until)
     if status is not None:
         statuses = [status] if isinstance(status, str) else list(status)
         bad = sorted(set(statuses) - set(tuple(SessionStatus)))
@@ -135,12 +137,6 @@ def list_sessions(
                 f"unknown session status {bad[0]!r}; expected one of {', '.join(SessionStatus)}"
             )
         q = q.where(QASession.status.in_(statuses))
-    if since is not None:
-        q = q.where(QASession.created_at >= since)
-    if until is not None:
-        q = q.where(QASession.created_at < until)
-    if source is not None:
-        q = q.where(QASession.source == source)
     if review is not None:
         from app.storage.reviews import review_condition
 
