@@ -2,10 +2,8 @@
 
 from __future__ import annotations
 
-import math
 from collections import Counter
 
-import pytest
 from sqlalchemy import select
 
 from app.core.protocols import get_protocol
@@ -14,14 +12,6 @@ from app.storage import repository as repo
 from app.storage.db import Database
 from app.storage.models import PoseBlock, QASession
 from tests.db_factories import add_device, add_phantom
-
-
-@pytest.fixture
-def worker(db: Database):  # type: ignore[no-untyped-def]
-    w = SessionWorker(db, sim_speed=math.inf)
-    w.start()
-    yield w
-    w.shutdown()
 
 
 def _run(db: Database, worker: SessionWorker, protocol: str, profile: str = "srs") -> int:

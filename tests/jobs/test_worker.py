@@ -60,14 +60,6 @@ def _wait_for(sub, pred, timeout_s: float = 60.0):  # type: ignore[no-untyped-de
     raise AssertionError("the expected event never came")
 
 
-@pytest.fixture
-def worker(db: Database):  # type: ignore[no-untyped-def]
-    w = SessionWorker(db, sim_speed=math.inf)
-    w.start()
-    yield w
-    w.shutdown()
-
-
 def test_full_simulated_session(db: Database, worker: SessionWorker) -> None:
     did, pid = _catalogue(db)
     protocol = get_protocol("daily-quick")
