@@ -34,6 +34,8 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
+from app.core.jsonsafe import check_fields
+
 #: Why a dwell ended.
 DWELL_END_REASONS: tuple[str, ...] = ("target", "max_dwell", "lost_tracking", "fixed")
 #: Default target: this share of the profile's per-axis tolerance, as a standard error.
@@ -98,12 +100,9 @@ class AdaptiveDwell:
 
     @classmethod
     def from_dict(cls, data: Any) -> AdaptiveDwell:
-        if not isinstance(data, dict):
-            raise DwellError("adaptive dwell must be an object")
-        unknown = sorted(set(data) - set(cls.__dataclass_fields__))
-        if unknown:
-            raise DwellError(f"adaptive dwell: unknown field {unknown[0]!r}")
-        kw = dict(data)
+        not_object = "adaptive dwell must be an object"
+        fields = cls.__dataclass_fields__
+        kw = dict(check_fields(data, fields, "adaptive dwell", DwellError, not_object))
         for k, v in kw.items():  # ints are fine where floats are meant (JSON has one number)
             if k != "min_frames" and isinstance(v, int) and not isinstance(v, bool):
                 kw[k] = float(v)

@@ -1,8 +1,10 @@
-"""The one JSON cleaner: documents, records and audit details all pass through it."""
+"""JSON in and out: the one cleaner that documents, records and audit details all pass
+through, and the one check of an object's field names that user definitions pass."""
 
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 from typing import Any
 
 import numpy as np
@@ -29,3 +31,21 @@ def plain_json(value: Any) -> Any:
     if isinstance(value, str):
         return str(value)  # a StrEnum member or numpy string becomes a plain str
     return value
+
+
+def check_fields(
+    data: Any,
+    allowed: Iterable[str],
+    what: str,
+    error: type[Exception] = ValueError,
+    not_object: str | None = None,
+) -> dict[str, Any]:
+    """``data`` if it is an object with no field outside ``allowed``; else ``error`` with
+    ``not_object`` (default "a WHAT must be an object") or "WHAT: unknown field 'x'",
+    naming the first unknown field in sorted order so the message is stable."""
+    if not isinstance(data, dict):
+        raise error(not_object or f"a {what} must be an object")
+    unknown = sorted(set(data) - set(allowed))
+    if unknown:
+        raise error(f"{what}: unknown field {unknown[0]!r}")
+    return data

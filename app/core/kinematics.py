@@ -23,6 +23,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial.transform import Rotation
 
+from app.core.jsonsafe import check_fields
 from app.core.transforms import AXES, rotation_from_angles_deg, rt_to_pose6
 
 
@@ -124,12 +125,7 @@ class PhantomGeometry:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> PhantomGeometry:
-        if not isinstance(data, dict):
-            raise ValueError("a phantom geometry must be an object")
-        known = set(cls.__dataclass_fields__)
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise ValueError(f"phantom geometry: unknown field {unknown[0]!r}")
+        check_fields(data, cls.__dataclass_fields__, "phantom geometry")
         kwargs: dict[str, Any] = {}
         for k, v in data.items():
             if k == "name":

@@ -27,6 +27,7 @@ from numpy.typing import NDArray
 
 from app.core.data import PHASES
 from app.core.dwell import AdaptiveDwell, DwellError
+from app.core.jsonsafe import check_fields
 from app.core.transforms import AXES
 
 CAL_T, CAL_R, EVAL = PHASES
@@ -168,11 +169,7 @@ class Protocol:
         poses = []
         allowed = {"pose_id", "phase", "dwell_s", *AXES}
         for i, rp in enumerate(raw_poses):
-            if not isinstance(rp, dict):
-                raise ProtocolError(f"pose {i}: must be an object")
-            unknown = sorted(set(rp) - allowed)
-            if unknown:
-                raise ProtocolError(f"pose {i}: unknown field {unknown[0]!r}")
+            check_fields(rp, allowed, f"pose {i}", ProtocolError, f"pose {i}: must be an object")
             kwargs: dict[str, Any] = {}
             for k in AXES:
                 kwargs[k] = _number(rp.get(k, 0.0), f"pose {i}: {k}")

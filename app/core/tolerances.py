@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
+from app.core.jsonsafe import check_fields
 from app.core.transforms import AXES, ROTATION_AXES, TRANSLATION_AXES
 from app.core.vocab import VerdictStatus
 
@@ -321,12 +322,7 @@ class ToleranceProfile:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> ToleranceProfile:
-        if not isinstance(data, dict):
-            raise ToleranceError("a tolerance profile must be an object")
-        fields = set(cls.__dataclass_fields__)
-        unknown = sorted(set(data) - fields)
-        if unknown:
-            raise ToleranceError(f"tolerance profile: unknown field {unknown[0]!r}")
+        check_fields(data, cls.__dataclass_fields__, "tolerance profile", ToleranceError)
         required = [
             "name",
             "translation_tolerance_mm",
