@@ -73,6 +73,16 @@ def _frames(rows: list[str], header: str = FRAMES_HEADER) -> str:
 GOOD = "0.0,1,2,3,1,0,0,0,1"
 
 
+def _assert_one_line_error(parse, text, name, row, fragment):
+    """``parse`` refuses ``text`` with one line that names the file and the row."""
+    with pytest.raises(CsvFormatError) as ei:
+        parse(text, name=name)
+    msg = str(ei.value)
+    assert msg.startswith(f"{name}:{row}: "), msg
+    assert fragment in msg
+    assert "\n" not in msg
+
+
 @pytest.mark.parametrize(
     ("text", "row", "fragment"),
     [
@@ -93,12 +103,7 @@ GOOD = "0.0,1,2,3,1,0,0,0,1"
     ],
 )
 def test_frames_errors(text, row, fragment):
-    with pytest.raises(CsvFormatError) as ei:
-        parse_frames_csv(text, name="frames.csv")
-    msg = str(ei.value)
-    assert msg.startswith(f"frames.csv:{row}: "), msg
-    assert fragment in msg
-    assert "\n" not in msg
+    _assert_one_line_error(parse_frames_csv, text, "frames.csv", row, fragment)
 
 
 def test_row_numbers_survive_blank_lines():
@@ -131,12 +136,7 @@ P2 = "CT02,calibration-translation,7.5,0,0,0,0,0,3,4"
     ],
 )
 def test_poses_errors(text, row, fragment):
-    with pytest.raises(CsvFormatError) as ei:
-        parse_poses_csv(text, name="poses.csv")
-    msg = str(ei.value)
-    assert msg.startswith(f"poses.csv:{row}: "), msg
-    assert fragment in msg
-    assert "\n" not in msg
+    _assert_one_line_error(parse_poses_csv, text, "poses.csv", row, fragment)
 
 
 def test_missing_file_is_a_one_line_error(tmp_path):
