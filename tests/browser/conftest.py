@@ -76,6 +76,12 @@ class Dashboard:
         SCREENSHOTS.mkdir(parents=True, exist_ok=True)
         self.page.screenshot(path=str(SCREENSHOTS / f"{name}.png"), full_page=True)
 
+    def shot_wide(self, name: str) -> None:
+        """A screenshot at 1920 × 1080, then back to the tests' 1280 × 800."""
+        self.page.set_viewport_size({"width": 1920, "height": 1080})
+        self.shot(name)
+        self.page.set_viewport_size({"width": 1280, "height": 800})
+
 
 @pytest.fixture(scope="session")
 def dash(server: Server, browser: object) -> Iterator[Dashboard]:

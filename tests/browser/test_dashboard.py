@@ -146,9 +146,7 @@ def test_overview_lists_every_demo_device_with_a_status(dash: Dashboard) -> None
     page.select_option("#filter-kind", "")
     assert visible.count() == len(devices)
     dash.shot("overview-1280")
-    page.set_viewport_size({"width": 1920, "height": 1080})
-    dash.shot("overview-1920")
-    page.set_viewport_size({"width": 1280, "height": 800})
+    dash.shot_wide("overview-1920")
 
 
 def test_the_overview_loads_with_at_most_three_api_requests(dash: Dashboard) -> None:
@@ -303,9 +301,7 @@ def test_result_page_draws_the_3d_plot_and_the_coloured_rmse_table(
         r = dash.context.request.get(dash.server.base_url + href)
         assert r.ok, href
     dash.shot("session-result")
-    page.set_viewport_size({"width": 1920, "height": 1080})
-    dash.shot("session-result-1920")
-    page.set_viewport_size({"width": 1280, "height": 800})
+    dash.shot_wide("session-result-1920")
 
 
 def test_a_tolerance_session_has_amber_cells_with_an_icon(dash: Dashboard) -> None:

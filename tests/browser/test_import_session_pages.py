@@ -36,14 +36,18 @@ def _done(dash: Dashboard) -> int:
     return int(done.get_attribute("data-session-id"))
 
 
+def _open_import(dash: Dashboard, ready: str) -> object:
+    """The import page for the first demo device, once ``ready`` (a selector) is shown."""
+    devices = wait_for_demo(dash)
+    dash.goto(f"/import?device={devices[0]['id']}")
+    dash.page.wait_for_selector(ready)
+    return dash.page
+
+
 def test_an_import_retried_with_a_changed_option_is_a_new_session(
     dash: Dashboard, recording: Path
 ) -> None:
-    devices = wait_for_demo(dash)
-    dev = devices[0]["id"]
-    dash.goto(f"/import?device={dev}")
-    page = dash.page
-    page.wait_for_selector("#import-profile")
+    page = _open_import(dash, "#import-profile")
     _submit(dash, recording / "poses.csv", recording / "frames.csv")
     first = _done(dash)
     # The same click again: the first session, said so.
@@ -76,7 +80,6 @@ def test_an_import_retried_with_a_changed_option_is_a_new_session(
 def test_a_failed_import_links_its_session_and_the_time_offset_field(
     dash: Dashboard, recording: Path, tmp_path: Path
 ) -> None:
-    devices = wait_for_demo(dash)
     lines = (recording / "frames.csv").read_text().splitlines()
     rows = [r.split(",") for r in lines[1:]]
     shifted = tmp_path / "frames-late.csv"
@@ -84,9 +87,7 @@ def test_a_failed_import_links_its_session_and_the_time_offset_field(
         "\n".join([lines[0]] + [",".join([repr(float(r[0]) + 50_000.0), *r[1:]]) for r in rows])
         + "\n"
     )
-    dash.goto(f"/import?device={devices[0]['id']}")
-    page = dash.page
-    page.wait_for_selector("#import-time-offset")
+    page = _open_import(dash, "#import-time-offset")
     _submit(dash, recording / "poses.csv", shifted)
     err = page.locator("#import-result .error")
     err.wait_for(timeout=60_000)
@@ -110,11 +111,7 @@ def test_a_failed_import_links_its_session_and_the_time_offset_field(
 def test_history_reanalysis_and_3d_plot_on_the_result_page(
     dash: Dashboard, recording: Path
 ) -> None:
-    devices = wait_for_demo(dash)
-    dev = devices[0]["id"]
-    dash.goto(f"/import?device={dev}")
-    page = dash.page
-    page.wait_for_selector("#import-method")
+    page = _open_import(dash, "#import-method")
     page.select_option("#import-method", "sequential")
     page.fill("#import-time-offset", "0")
     _submit(dash, recording / "poses.csv", recording / "frames.csv")
