@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import replace
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, TypeVar
 
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
@@ -17,6 +17,8 @@ from app.storage.repository.base import InvalidError, NotFoundError
 
 if TYPE_CHECKING:
     from app.core.tolerances import ToleranceProfile
+
+V = TypeVar("V", ProtocolVersion, ProfileVersion)
 
 
 def _builtin_profiles() -> dict[str, ToleranceProfile]:
@@ -56,6 +58,29 @@ def _latest(
         else q.order_by(model.version.desc())
     )
     return s.scalars(q.limit(1)).first()
+
+
+def _next_version(
+    s: Session, model: type[ProtocolVersion] | type[ProfileVersion], name: str
+) -> int:
+    return (s.scalar(select(func.max(model.version)).where(model.name == name)) or 0) + 1
+
+
+def _add_version(
+    s: Session,
+    model: type[V],
+    name: str,
+    version: int,
+    definition: dict[str, Any],
+    user_id: int | None,
+) -> V:
+    """Store a user-made (not built-in) version row."""
+    row = model(
+        name=name, version=version, definition=definition, builtin=False, created_by_id=user_id
+    )
+    s.add(row)
+    s.flush()
+    return row
 
 
 def resolve_protocol(s: Session, name: str, version: int | None = None) -> Protocol:
@@ -98,20 +123,9 @@ def add_protocol_version(
         p = Protocol.from_dict({**definition, "version": 1})
     except ProtocolError as exc:
         raise InvalidError(str(exc)) from None
-    current = s.scalar(
-        select(func.max(ProtocolVersion.version)).where(ProtocolVersion.name == p.name)
-    )
-    version = (current or 0) + 1
-    row = ProtocolVersion(
-        name=p.name,
-        version=version,
-        definition={**p.to_dict(), "version": version, "builtin": False},
-        builtin=False,
-        created_by_id=user_id,
-    )
-    s.add(row)
-    s.flush()
-    return row
+    version = _next_version(s, ProtocolVersion, p.name)
+    definition = {**p.to_dict(), "version": version, "builtin": False}
+    return _add_version(s, ProtocolVersion, p.name, version, definition, user_id)
 
 
 def add_profile_version(
@@ -123,22 +137,12 @@ def add_profile_version(
     name = definition.get("name") if isinstance(definition, dict) else None
     if not isinstance(name, str) or not name.strip():
         raise InvalidError("profile 'name' must be a non-empty string")
-    current = s.scalar(select(func.max(ProfileVersion.version)).where(ProfileVersion.name == name))
-    version = (current or 0) + 1
+    version = _next_version(s, ProfileVersion, name)
     try:
         prof = ToleranceProfile.from_dict({**definition, "version": version})
     except (ValueError, TypeError, KeyError) as exc:
         raise InvalidError(f"invalid tolerance profile: {exc}") from None
-    row = ProfileVersion(
-        name=prof.name,
-        version=version,
-        definition=prof.to_dict(),
-        builtin=False,
-        created_by_id=user_id,
-    )
-    s.add(row)
-    s.flush()
-    return row
+    return _add_version(s, ProfileVersion, prof.name, version, prof.to_dict(), user_id)
 
 
 def list_versions(
