@@ -155,6 +155,8 @@ MAX_ID = 2**31 - 1
 MAX_LIMIT = 500
 Id = Annotated[int, Field(ge=1, le=MAX_ID, description="a row id")]
 Offset = Annotated[int, Field(ge=0, le=MAX_ID, description="rows to skip")]
+#: The rows one page holds (the default is the route's: ``limit: Limit = 100``).
+Limit = Annotated[int, Field(ge=1, le=MAX_LIMIT)]
 Version = Annotated[int, Field(ge=1, le=MAX_ID)]
 
 

@@ -7,7 +7,7 @@ from typing import Annotated
 from fastapi import APIRouter, Query
 
 from app.api.deps import DbSession, Physicist
-from app.api.schemas import MAX_LIMIT, AuditOut, Id, Offset, Page, SafeText, Timestamp
+from app.api.schemas import AuditOut, Id, Limit, Offset, Page, SafeText, Timestamp
 from app.storage import repository as repo
 
 router = APIRouter(tags=["audit"])
@@ -23,7 +23,7 @@ def list_audit(
     entity_id: Annotated[SafeText | None, Query(max_length=60)] = None,
     from_: Annotated[Timestamp | None, Query(alias="from")] = None,
     to: Timestamp | None = None,
-    limit: int = Query(default=100, ge=1, le=MAX_LIMIT),
+    limit: Limit = 100,
     offset: Offset = 0,
 ) -> repo.Page:
     return repo.list_audit(

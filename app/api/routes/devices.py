@@ -9,12 +9,12 @@ from fastapi import APIRouter, Query, Response
 from app.api.deps import DbSession, Physicist, Viewer
 from app.api.openapi import errors
 from app.api.schemas import (
-    MAX_LIMIT,
     DeviceIn,
     DeviceKind,
     DeviceOut,
     DevicePatch,
     Id,
+    Limit,
     Offset,
     Page,
     SafeText,
@@ -34,7 +34,7 @@ def list_devices(
     room: Annotated[SafeText | None, Query(max_length=100)] = None,
     kind: DeviceKind | None = None,
     active: bool | None = None,
-    limit: int = Query(default=100, ge=1, le=MAX_LIMIT),
+    limit: Limit = 100,
     offset: Offset = 0,
 ) -> repo.Page:
     return catalogue.list_devices(

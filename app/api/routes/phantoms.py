@@ -4,12 +4,12 @@ from __future__ import annotations
 
 from typing import Any
 
-from fastapi import APIRouter, Query, Request, Response
+from fastapi import APIRouter, Request, Response
 
 from app.api.deps import DbSession, Physicist, Viewer
 from app.api.errors import ApiError
 from app.api.openapi import errors
-from app.api.schemas import MAX_LIMIT, Id, Offset, Page, PhantomIn, PhantomOut, PhantomPatch
+from app.api.schemas import Id, Limit, Offset, Page, PhantomIn, PhantomOut, PhantomPatch
 from app.storage import catalogue
 from app.storage import repository as repo
 from app.storage.models import Phantom
@@ -22,7 +22,7 @@ def list_phantoms(
     db: DbSession,
     _: Viewer,
     active: bool | None = None,
-    limit: int = Query(default=100, ge=1, le=MAX_LIMIT),
+    limit: Limit = 100,
     offset: Offset = 0,
 ) -> repo.Page:
     return catalogue.list_phantoms(db, active=active, limit=limit, offset=offset)

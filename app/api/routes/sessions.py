@@ -23,8 +23,8 @@ from app.api.deps import DbSession, Operator, Physicist, Viewer
 from app.api.errors import ApiError, not_found
 from app.api.openapi import errors
 from app.api.schemas import (
-    MAX_LIMIT,
     Id,
+    Limit,
     Offset,
     Page,
     ReanalyzeIn,
@@ -159,7 +159,7 @@ def list_sessions(
     verdict: Annotated[str | None, Query(pattern="^(ok|tolerance|action)$")] = None,
     from_: Annotated[Timestamp | None, Query(alias="from")] = None,
     to: Timestamp | None = None,
-    limit: int = Query(default=50, ge=1, le=MAX_LIMIT),
+    limit: Limit = 50,
     offset: Offset = 0,
 ) -> dict[str, Any]:
     """Filters: device, phantom, status (repeatable), source, ``from`` ≤ created < ``to``,

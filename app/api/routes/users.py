@@ -4,14 +4,14 @@ from __future__ import annotations
 
 import datetime as dt
 
-from fastapi import APIRouter, Query, Request, Response
+from fastapi import APIRouter, Request, Response
 
 from app.api.deps import Admin, DbSession
 from app.api.errors import ApiError
 from app.api.openapi import errors
 from app.api.schemas import (
-    MAX_LIMIT,
     Id,
+    Limit,
     Offset,
     Page,
     PasswordIn,
@@ -36,7 +36,7 @@ router = APIRouter(tags=["users and tokens"])
 def list_users(
     db: DbSession,
     _: Admin,
-    limit: int = Query(default=100, ge=1, le=MAX_LIMIT),
+    limit: Limit = 100,
     offset: Offset = 0,
 ) -> repo.Page:
     return store.list_users(db, limit=limit, offset=offset)
@@ -96,7 +96,7 @@ def list_tokens(
     _: Admin,
     user_id: Id | None = None,
     include_revoked: bool = False,
-    limit: int = Query(default=100, ge=1, le=MAX_LIMIT),
+    limit: Limit = 100,
     offset: Offset = 0,
 ) -> repo.Page:
     return store.list_tokens(
