@@ -411,16 +411,16 @@ def test_trends_draw_bands_and_points_and_a_click_opens_the_session(dash: Dashbo
         )
         unit = "°" if axis.endswith("_deg") else "mm"
         assert unit in el.evaluate("e => e.layout.yaxis.title.text")
-    # Lights on and off differ by marker symbol, verdicts by colour.
     # Lights off draws the verdict's shape open; verdicts differ by shape and colour.
     groups = page.locator(".trend-plot").first.evaluate(
         "e => e.data.filter(t => t.meta === 'points')"
         ".map(t => [t.name, t.marker.symbol, t.marker.color])"
     )
     shape = {"ok": "circle", "tolerance": "triangle-up", "action": "x"}
+    suffix = {"lights on": "", "lights off": "-open", "lights unknown": "-dot"}
     for name, symbol, _ in groups:
         verdict, lights = name.split(" · ")
-        assert symbol == shape[verdict] + ("-open" if lights == "lights off" else "")
+        assert symbol == shape[verdict] + suffix[lights]
     assert any(n.endswith("lights off") for n, _, _ in groups)
     assert any(n.endswith("lights on") for n, _, _ in groups)
     assert len({c for _, _, c in groups}) == len({n.split(" · ")[0] for n, _, _ in groups})
