@@ -82,6 +82,7 @@ def _bulk_history(
         ProtocolVersion,
         QASession,
     )
+    from app.storage.repository import save_result_metrics
 
     doc, summary = _daily_summary_template()
     profile = doc["profile"]
@@ -126,6 +127,8 @@ def _bulk_history(
         with db.transaction() as s:
             s.execute(insert(QASession), sessions)
             s.execute(insert(AnalysisResult), results)
+            # What save_result writes beside each result: the rows trends read.
+            save_result_metrics(s, {r["id"]: r["summary"] for r in results})
         sessions.clear()
         results.clear()
 

@@ -458,6 +458,34 @@ class ResultPose(Base):
     result: Mapped[AnalysisResult] = relationship(back_populates="poses")
 
 
+class MetricName(Base):
+    """The summary metric names (``max_rmse.si_mm``, ...), numbered once: a
+    :class:`ResultMetric` row stores the number, a third of the size of the name."""
+
+    __tablename__ = "metric_names"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    name: Mapped[str] = mapped_column(String(200), unique=True)
+
+
+class ResultMetric(Base):
+    """One number of a result's ``summary``, written with the result (append-only).
+
+    Trends read the metric through this primary key instead of extracting it from each
+    result's JSON summary: on a ten-year history that extraction was most of the query.
+    Without a rowid on SQLite, the table is the key itself.
+    """
+
+    __tablename__ = "result_metrics"
+    __table_args__ = {"sqlite_with_rowid": False}  # noqa: RUF012 (read once by SQLAlchemy)
+
+    result_id: Mapped[int] = mapped_column(
+        ForeignKey("analysis_results.id", ondelete="CASCADE"), primary_key=True
+    )
+    metric_id: Mapped[int] = mapped_column(ForeignKey("metric_names.id"), primary_key=True)
+    value: Mapped[float]
+
+
 # --------------------------------------------------------------------------- reviews
 
 
@@ -581,10 +609,15 @@ _NEVER_DELETED = (
     AuditEvent,
     AnalysisResult,
     ResultPose,
+    ResultMetric,
+    MetricName,
     ProtocolVersion,
     ProfileVersion,
 )
-_NEVER_MODIFIED = PoseBlock | AuditEvent | ResultPose | ProtocolVersion | ProfileVersion
+_NEVER_MODIFIED = (
+    PoseBlock | AuditEvent | ResultPose | ResultMetric | MetricName
+    | ProtocolVersion | ProfileVersion
+)  # fmt: skip
 
 
 @event.listens_for(Session, "before_flush")

@@ -1,9 +1,10 @@
 """Trends with a baseline, control limits and drift flags (``app.core.drift``).
 
-:func:`drift_trend` reads the shown points with :func:`repository.trends` (the value is
-extracted by the database) and runs the SPC charts over the device's whole history up to
-``until``: an EWMA or a CUSUM at a date depends on every earlier point, and the baseline is
-the device's *first* sessions, so neither may change when the shown date range does. The
+:func:`drift_trend` reads the shown points from the rows of ``repository.trends`` (each
+value read by key from ``result_metrics`` or ``result_poses``) and runs the SPC charts
+over the device's whole history up to ``until``: an EWMA or a CUSUM at a date depends on
+every earlier point, and the baseline is the device's *first* sessions, so neither may
+change when the shown date range does. The
 points before ``since`` are read by a lighter query (session ids and values only).
 
 The baseline is not stored: it is the first ``baseline_n`` sessions with a value, or the
@@ -18,13 +19,11 @@ import re
 from collections.abc import Iterator, Sequence
 from typing import Any
 
-from sqlalchemy import Select, Text, cast, select, true
+from sqlalchemy import select, true
 from sqlalchemy.orm import Session
 
 from app.core.drift import DriftSettings, detect_drift, estimate_baseline
-from app.core.vocab import AXES
 from app.storage import repository as repo
-from app.storage.db import safe_json_loads
 from app.storage.models import AnalysisResult, Device, QASession, ResultPose
 
 #: Pawlicki et al. (2005) build their limits on 20 or more in-control sessions.
@@ -58,8 +57,8 @@ def drift_trend(
     ``drift_rules``, ``in_baseline``, ``ewma``, ``cusum_pos`` and ``cusum_neg`` per point,
     and the top-level ``baseline``, ``control_limits`` and ``drift_settings``.
 
-    The shown points are read by the same query as ``repository.trends`` but built as the
-    answer's dicts directly, and the charts' results are written into them from plain
+    The shown points are read from the same rows as ``repository.trends`` but built as
+    the answer's dicts directly, and the charts' results are written into them from plain
     lists: a ten-year trend is thousands of points, and per-point objects and numpy
     scalars were most of its time.
     """
@@ -72,10 +71,10 @@ def drift_trend(
     if not 2 <= n_wanted <= MAX_BASELINE_SESSIONS:
         raise repo.InvalidError(f"baseline_n must be 2 to {MAX_BASELINE_SESSIONS}")
     st = settings or DriftSettings()
-    m, unit = _checked_metric(s, device_id, metric)
+    m, unit = repo.check_metric(s, device_id, metric)
     shown = _shown_points(s, device_id, metric, m, unit, since, until)
     # The charts need every earlier value too, but only the value: one light query.
-    prior = [] if since is None else _values_before(s, device_id, metric, since)
+    prior = [] if since is None else _values_before(s, device_id, metric, m, since)
     n_prior = len(prior)
     ids = [sid for sid, _ in prior] + [p["session_id"] for p in shown]
     values = [v for _, v in prior] + [p["value"] for p in shown]
@@ -171,36 +170,6 @@ def drift_trend(
     }
 
 
-def _checked_metric(s: Session, device_id: int, metric: str) -> tuple[re.Match[str], str | None]:
-    """The metric's parts and unit, refused and 404'd exactly as ``repository.trends`` does."""
-    m = repo.METRIC_RE.match(metric or "")
-    axis = (m.group("axis") or m.group("taxis") or m.group("paxis")) if m else None
-    if m is None or (axis is not None and axis not in AXES):
-        raise repo.InvalidError(
-            f"unknown metric {metric!r}; use e.g. max_rmse.si_mm, table_i.lr5.si_mm, "
-            "pose.E-iso-none.rmse.yaw_deg or calibration.lever_arm_mm "
-            f"(axes: {', '.join(AXES)})"
-        )
-    repo.get(s, Device, device_id)
-    return m, repo.metric_unit(metric)
-
-
-def _with_value(m: re.Match[str], metric: str, cols: list[Any]) -> Select[Any]:
-    """``select(*cols, value)`` joined to the current results, the value extracted by the
-    database as in ``repository.trends`` (a pose column, or JSON_EXTRACT / ->>)."""
-    pose_id = m.group("pose")
-    if pose_id is not None:
-        col = getattr(ResultPose, f"{m.group('what')}_{m.group('paxis')}")
-        q = select(*cols, col).join(AnalysisResult, AnalysisResult.session_id == QASession.id)
-        return q.join(
-            ResultPose,
-            (ResultPose.result_id == AnalysisResult.id) & (ResultPose.pose_id == pose_id),
-        )
-    return select(*cols, AnalysisResult.summary[metric].as_float()).join(
-        AnalysisResult, AnalysisResult.session_id == QASession.id
-    )
-
-
 def _shown_points(
     s: Session,
     device_id: int,
@@ -210,70 +179,40 @@ def _shown_points(
     since: dt.datetime | None,
     until: dt.datetime | None,
 ) -> list[dict[str, Any]]:
-    """The points of ``repository.trends(...).to_dict()`` with the drift fields unset."""
-    q = _with_value(
-        m,
-        metric,
-        [
-            QASession.id,
-            AnalysisResult.id,
-            QASession.created_at,
-            AnalysisResult.verdict_status,
-            # As text: a history repeats a few conditions, each decoded once below.
-            cast(QASession.conditions, Text),
-            AnalysisResult.profile_name,
-            AnalysisResult.profile_version,
-        ],
-    ).where(QASession.device_id == device_id, AnalysisResult.is_current == true())
-    if since is not None:
-        q = q.where(QASession.created_at >= since)
-    if until is not None:
-        q = q.where(QASession.created_at < until)
-    rows = s.execute(q.order_by(QASession.created_at, QASession.id, AnalysisResult.id)).all()
-
-    levels = repo.profile_levels(s, {(str(r[5]), int(r[6])) for r in rows}, unit)
-    decoded: dict[str | None, dict[str, Any]] = {}
-    points: list[dict[str, Any]] = []
-    append = points.append
-    for sid, rid, at, verdict, conditions_text, pname, pversion, value in rows:
-        tol, act = levels[(pname, pversion)]
-        conditions = decoded.get(conditions_text)
-        if conditions is None:
-            conditions = decoded[conditions_text] = safe_json_loads(conditions_text or "{}") or {}
-        if value is not None:
-            value = float(value)
-        append(
-            {
-                "session_id": sid,
-                "result_id": rid,
-                "at": at.isoformat(),
-                "value": value,
-                "verdict": verdict,
-                "conditions": conditions,
-                "profile": pname,
-                "profile_version": pversion,
-                "tolerance": tol,
-                "action": act,
-                "status": metric_status(value, tol, act),
-                "drift": None,
-                "drift_rules": [],
-                "in_baseline": False,
-                "ewma": None,
-                "cusum_pos": None,
-                "cusum_neg": None,
-            }
+    """The points of ``repository.trends(...).to_dict()`` plus ``status``, with the drift
+    fields unset; from the same rows (``repository.trend_rows``)."""
+    return [
+        {
+            "session_id": sid,
+            "result_id": rid,
+            "at": at.isoformat(),
+            "value": value,
+            "verdict": verdict,
+            "conditions": conditions,
+            "profile": pname,
+            "profile_version": pversion,
+            "tolerance": tol,
+            "action": act,
+            "status": metric_status(value, tol, act),
+            "drift": None,
+            "drift_rules": [],
+            "in_baseline": False,
+            "ewma": None,
+            "cusum_pos": None,
+            "cusum_neg": None,
+        }
+        for sid, rid, at, verdict, conditions, pname, pversion, tol, act, value in repo.trend_rows(
+            s, device_id, metric, m, unit, since=since, until=until
         )
-    return points
+    ]
 
 
 def _values_before(
-    s: Session, device_id: int, metric: str, before: dt.datetime
+    s: Session, device_id: int, metric: str, m: re.Match[str], before: dt.datetime
 ) -> list[tuple[int, float | None]]:
     """``(session_id, value)`` of the device's current results before ``before``, in
-    trend order, read with the same SQL extraction as :func:`repository.trends`."""
-    m = repo.METRIC_RE.match(metric)
-    assert m is not None  # _checked_metric checked it
-    q = _with_value(m, metric, [QASession.id]).where(
+    trend order, read by the same keys as ``repository.trend_rows``."""
+    q = repo.with_metric_value(s, m, metric, [QASession.id]).where(
         QASession.device_id == device_id,
         AnalysisResult.is_current == true(),
         QASession.created_at < before,

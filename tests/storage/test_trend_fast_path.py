@@ -158,7 +158,14 @@ def _random_history(db: Database) -> tuple[int, list[int], set[int]]:
                  "profile_name": name, "profile_version": version,
                  "profile_snapshot": snaps[(name, version)], "is_current": True}
             )  # fmt: skip
-        s.execute(insert(AnalysisResult), results)
+        rids = s.scalars(
+            insert(AnalysisResult).returning(AnalysisResult.id, sort_by_parameter_order=True),
+            results,
+        ).all()
+        # Written in bulk here, so their metric rows too (save_result writes them itself).
+        repo.save_result_metrics(
+            s, {rid: r["summary"] for rid, r in zip(rids, results, strict=True)}
+        )
     return dev, ids, {ids[d] for d in missing}
 
 

@@ -6,9 +6,11 @@ import datetime as dt
 import json
 import math
 import re
+from collections.abc import Iterable
 from typing import TYPE_CHECKING, Any
 
-from sqlalchemy import Text, cast, select, update
+from sqlalchemy import Text, cast, insert, select, update
+from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.orm import Session
 
 from app import __version__
@@ -18,9 +20,11 @@ from app.storage.audit import audit, document_sha256
 from app.storage.db import SURROGATE_ESCAPE_RE, safe_json_loads
 from app.storage.models import (
     AnalysisResult,
+    MetricName,
     ProfileVersion,
     ProtocolVersion,
     QASession,
+    ResultMetric,
     ResultPose,
     utcnow,
 )
@@ -126,6 +130,7 @@ def save_result(
     res.poses = [_result_pose(p) for p in (document.get("evaluation") or {}).get("poses") or []]
     s.add(res)
     s.flush()
+    save_result_metrics(s, {res.id: res.summary})
     audit(
         s,
         "result.create",
@@ -141,6 +146,52 @@ def save_result(
         },
     )
     return res
+
+
+def metric_ids(s: Session, names: Iterable[str]) -> dict[str, int]:
+    """The numbers of metric names, numbering the new ones.
+
+    Two writers may meet a new name at once: each inserts it with ``ON CONFLICT DO
+    NOTHING`` and then reads the one number the database kept.
+    """
+    wanted = set(names)
+    if not wanted:
+        return {}
+    found = dict(
+        s.execute(select(MetricName.name, MetricName.id).where(MetricName.name.in_(wanted))).all()
+    )
+    missing = sorted(wanted - found.keys())
+    if missing:
+        dialect = postgresql if s.get_bind().dialect.name == "postgresql" else sqlite
+        s.execute(
+            dialect.insert(MetricName)
+            .values([{"name": n} for n in missing])
+            .on_conflict_do_nothing(index_elements=["name"])
+        )
+        found.update(
+            s.execute(
+                select(MetricName.name, MetricName.id).where(MetricName.name.in_(missing))
+            ).all()
+        )
+    return {str(k): int(v) for k, v in found.items()}
+
+
+def save_result_metrics(s: Session, summaries: dict[int, dict[str, Any]]) -> None:
+    """Write ``result_metrics`` for results (``{result_id: summary}``): the rows trends
+    read. Numbers only, as :func:`summarize` writes them."""
+    numbers = {
+        rid: {k: float(v) for k, v in (summary or {}).items()
+              if isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)}
+        for rid, summary in summaries.items()
+    }  # fmt: skip
+    ids = metric_ids(s, {k for values in numbers.values() for k in values})
+    rows = [
+        {"result_id": rid, "metric_id": ids[k], "value": v}
+        for rid, values in numbers.items()
+        for k, v in values.items()
+    ]
+    if rows:
+        s.execute(insert(ResultMetric), rows)
 
 
 def _stored_version(

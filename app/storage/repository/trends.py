@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import datetime as dt
 import re
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
-from sqlalchemy import Text, cast, func, select, true
+from sqlalchemy import Select, Text, cast, func, select, true
 from sqlalchemy.orm import Session
 
 from app.core.vocab import AXES
@@ -16,8 +16,10 @@ from app.storage.db import safe_json_loads
 from app.storage.models import (
     AnalysisResult,
     Device,
+    MetricName,
     ProfileVersion,
     QASession,
+    ResultMetric,
     ResultPose,
 )
 from app.storage.repository.base import InvalidError, get
@@ -112,6 +114,114 @@ def profile_levels(
     return out
 
 
+#: One row of :func:`trend_rows`: session id, result id, session time, verdict, the
+#: session's conditions, profile name and version, its tolerance and action levels, value.
+TrendRow = tuple[
+    int, int, dt.datetime, str, dict[str, Any], str, int, float | None, float | None, float | None
+]
+
+
+def check_metric(s: Session, device_id: int, metric: str) -> tuple[re.Match[str], str | None]:
+    """The metric's parts and unit; an unknown metric is refused (422), an unknown device
+    is 404."""
+    m = METRIC_RE.match(metric or "")
+    axis = (m.group("axis") or m.group("taxis") or m.group("paxis")) if m else None
+    if m is None or (axis is not None and axis not in AXES):
+        raise InvalidError(
+            f"unknown metric {metric!r}; use e.g. max_rmse.si_mm, table_i.lr5.si_mm, "
+            "pose.E-iso-none.rmse.yaw_deg or calibration.lever_arm_mm "
+            f"(axes: {', '.join(AXES)})"
+        )
+    get(s, Device, device_id)
+    return m, metric_unit(metric)
+
+
+def with_metric_value(s: Session, m: re.Match[str], metric: str, cols: list[Any]) -> Select[Any]:
+    """``select(*cols, value)`` over sessions joined to their results, with the metric's
+    value of each result read by key: a pose column of ``result_poses`` (results without
+    the pose are left out), or the ``result_metrics`` row (null when the result has no
+    such number). Nothing is extracted from JSON."""
+    pose_id = m.group("pose")
+    q = select(*cols)
+    if pose_id is not None:
+        col = getattr(ResultPose, f"{m.group('what')}_{m.group('paxis')}")
+        return (
+            q.add_columns(col)
+            .join(AnalysisResult, AnalysisResult.session_id == QASession.id)
+            .join(
+                ResultPose,
+                (ResultPose.result_id == AnalysisResult.id) & (ResultPose.pose_id == pose_id),
+            )
+        )
+    # The name's number first: a literal key lets every engine plan a primary-key lookup.
+    metric_id = s.scalar(select(MetricName.id).where(MetricName.name == metric))
+    return (
+        q.add_columns(ResultMetric.value)
+        .join(AnalysisResult, AnalysisResult.session_id == QASession.id)
+        .outerjoin(
+            ResultMetric,
+            (ResultMetric.result_id == AnalysisResult.id)
+            & (ResultMetric.metric_id == (-1 if metric_id is None else metric_id)),
+        )
+    )
+
+
+def trend_rows(
+    s: Session,
+    device_id: int,
+    metric: str,
+    m: re.Match[str],
+    unit: str | None,
+    *,
+    since: dt.datetime | None = None,
+    until: dt.datetime | None = None,
+    include_not_current: bool = False,
+) -> Iterator[TrendRow]:
+    """The rows of a trend (``m``, ``unit`` from :func:`check_metric`), oldest first:
+    what :func:`trends` and ``app.storage.trends.drift_trend`` build their points from.
+
+    A generator over the cursor: a ten-year trend is thousands of rows, and holding each
+    as a database row and a tuple beside the caller's point kept them alive through the
+    garbage collector's passes, a third of the request's time.
+    """
+    q = with_metric_value(
+        s,
+        m,
+        metric,
+        [
+            QASession.id,
+            AnalysisResult.id,
+            QASession.created_at,
+            AnalysisResult.verdict_status,
+            # As text: a history repeats a few conditions, each decoded once below.
+            cast(QASession.conditions, Text),
+            AnalysisResult.profile_name,
+            AnalysisResult.profile_version,
+        ],
+    ).where(QASession.device_id == device_id)
+    if not include_not_current:
+        q = q.where(AnalysisResult.is_current == true())  # "= true" can use the index
+    if since is not None:
+        q = q.where(QASession.created_at >= since)
+    if until is not None:
+        q = q.where(QASession.created_at < until)
+    q = q.order_by(QASession.created_at, QASession.id, AnalysisResult.id)
+
+    levels: dict[tuple[str, int], tuple[float | None, float | None]] = {}
+    decoded: dict[str | None, dict[str, Any]] = {}
+    # Core execution: plain columns need none of the ORM's row loading.
+    for sid, rid, at, verdict, conditions_text, pname, pversion, value in s.connection().execute(q):
+        conditions = decoded.get(conditions_text)
+        if conditions is None:
+            conditions = decoded[conditions_text] = safe_json_loads(conditions_text or "{}") or {}
+        key = (pname, pversion)
+        level = levels.get(key)
+        if level is None:  # a history has a few profile versions: one look-up each
+            level = levels[key] = profile_levels(s, {key}, unit)[key]
+        yield (sid, rid, at, verdict, conditions, pname, pversion, level[0], level[1],
+               None if value is None else float(value))  # fmt: skip
+
+
 def trends(
     s: Session,
     device_id: int,
@@ -128,77 +238,16 @@ def trends(
     ``pose.<pose_id>.error.<axis>``. Each point has the session time, the verdict, the
     session's conditions and the tolerance/action levels of the profile it was judged with.
     """
-    m = METRIC_RE.match(metric or "")
-    axis = (m.group("axis") or m.group("taxis") or m.group("paxis")) if m else None
-    if m is None or (axis is not None and axis not in AXES):
-        raise InvalidError(
-            f"unknown metric {metric!r}; use e.g. max_rmse.si_mm, table_i.lr5.si_mm, "
-            "pose.E-iso-none.rmse.yaw_deg or calibration.lever_arm_mm "
-            f"(axes: {', '.join(AXES)})"
-        )
-    get(s, Device, device_id)
-    unit = metric_unit(metric)
-    cols = [
-        QASession.id,
-        AnalysisResult.id,
-        QASession.created_at,
-        AnalysisResult.verdict_status,
-        # As text: a history repeats a few conditions, each decoded once below.
-        cast(QASession.conditions, Text),
-        AnalysisResult.profile_name,
-        AnalysisResult.profile_version,
-    ]
-    pose_id = m.group("pose")
-    if pose_id is not None:
-        col = getattr(ResultPose, f"{m.group('what')}_{axis}")
-        q = (
-            select(*cols, col)
-            .join(AnalysisResult, AnalysisResult.session_id == QASession.id)
-            .join(
-                ResultPose,
-                (ResultPose.result_id == AnalysisResult.id) & (ResultPose.pose_id == pose_id),
-            )
-        )
-    else:
-        # The database extracts the one number (JSON_EXTRACT / ->>): decoding every
-        # result's whole summary in Python was most of a long trend's time.
-        q = select(*cols, AnalysisResult.summary[metric].as_float()).join(
-            AnalysisResult, AnalysisResult.session_id == QASession.id
-        )
-    q = q.where(QASession.device_id == device_id)
-    if not include_not_current:
-        q = q.where(AnalysisResult.is_current == true())  # "= true" can use the index
-    if since is not None:
-        q = q.where(QASession.created_at >= since)
-    if until is not None:
-        q = q.where(QASession.created_at < until)
-    rows: list[Any] = list(
-        s.execute(q.order_by(QASession.created_at, QASession.id, AnalysisResult.id)).all()
-    )
-
-    snapshots = profile_levels(s, {(str(r[5]), int(r[6])) for r in rows}, unit)
-
+    m, unit = check_metric(s, device_id, metric)
+    rows = trend_rows(
+        s, device_id, metric, m, unit,
+        since=since, until=until, include_not_current=include_not_current,
+    )  # fmt: skip
     trend = Trend(device_id=device_id, metric=metric, unit=unit)
-    decoded: dict[str | None, dict[str, Any]] = {}
-    for sid, rid, at, verdict, conditions_text, pname, pversion, value in rows:
-        tol, act = snapshots[(pname, pversion)]
-        conditions = decoded.get(conditions_text)
-        if conditions is None:
-            conditions = decoded[conditions_text] = safe_json_loads(conditions_text or "{}") or {}
-        trend.points.append(
-            TrendPoint(
-                session_id=sid,
-                result_id=rid,
-                at=at,
-                value=None if value is None else float(value),
-                verdict=verdict,
-                conditions=conditions,
-                profile=pname,
-                profile_version=pversion,
-                tolerance=tol,
-                action=act,
-            )
-        )
+    trend.points = [
+        TrendPoint(sid, rid, at, value, verdict, conditions, pname, pversion, tol, act)
+        for sid, rid, at, verdict, conditions, pname, pversion, tol, act, value in rows
+    ]
     if trend.points:
         last = trend.points[-1]
         trend.tolerance, trend.action, trend.profile = last.tolerance, last.action, last.profile
@@ -240,22 +289,26 @@ def worst_of_trends(
     """
     if not device_ids:
         return {}
-    values = [AnalysisResult.summary[m].as_float() for m in metrics]
+    # Read only: a name no result has yet is simply not there.
+    metric_ids = list(s.scalars(select(MetricName.id).where(MetricName.name.in_(metrics))))
+    if not metric_ids:
+        return {d: [] for d in device_ids}
     q = (
-        select(QASession.device_id, QASession.id, QASession.created_at, *values)
+        select(
+            QASession.device_id, QASession.id, QASession.created_at, func.max(ResultMetric.value)
+        )
         .join(AnalysisResult, AnalysisResult.session_id == QASession.id)
+        .join(ResultMetric, ResultMetric.result_id == AnalysisResult.id)
         .where(
             QASession.device_id.in_(device_ids),
             QASession.created_at >= since,
             AnalysisResult.is_current == true(),
+            ResultMetric.metric_id.in_(metric_ids),
         )
+        .group_by(QASession.device_id, QASession.id, QASession.created_at, AnalysisResult.id)
         .order_by(QASession.created_at, QASession.id, AnalysisResult.id)
     )
     out: dict[int, list[dict[str, Any]]] = {d: [] for d in device_ids}
-    for device_id, session_id, at, *vals in s.execute(q):
-        present = [v for v in vals if v is not None]
-        if present:
-            out[device_id].append(
-                {"session_id": session_id, "at": at.isoformat(), "value": max(present)}
-            )
+    for device_id, session_id, at, value in s.execute(q):
+        out[device_id].append({"session_id": session_id, "at": at.isoformat(), "value": value})
     return out
