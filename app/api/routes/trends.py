@@ -9,11 +9,13 @@ stored: the same query gives a hospital system the same flags as the chart.
 from __future__ import annotations
 
 import csv
+import datetime as dt
 import io
 from collections.abc import Iterator
+from dataclasses import dataclass
 from typing import Annotated, Any, Literal
 
-from fastapi import APIRouter, Query
+from fastapi import APIRouter, Depends, Query
 from fastapi.responses import Response, StreamingResponse
 from pydantic import BaseModel, Field
 from pydantic_core import to_json
@@ -135,23 +137,39 @@ BaselineSessions = Annotated[
 ]
 
 
-def _answer(
-    db: Any,
-    device_id: int,
-    metric: str,
-    from_: Any,
-    to: Any,
-    baseline_n: int | None,
-    baseline_sessions: list[int] | None,
-) -> dict[str, Any]:
+@dataclass(frozen=True)
+class TrendQuery:
+    """The query parameters both trend routes take."""
+
+    metric: str
+    from_: dt.datetime | None
+    to: dt.datetime | None
+    baseline_n: int | None
+    baseline_sessions: list[int] | None
+
+
+def trend_query(
+    metric: MetricParam = "max_rmse.si_mm",
+    from_: Annotated[Timestamp | None, Query(alias="from")] = None,
+    to: Timestamp | None = None,
+    baseline_n: BaselineN = None,
+    baseline_sessions: BaselineSessions = None,
+) -> TrendQuery:
+    return TrendQuery(metric, from_, to, baseline_n, baseline_sessions)
+
+
+TrendParams = Annotated[TrendQuery, Depends(trend_query)]
+
+
+def _answer(db: Any, device_id: int, q: TrendQuery) -> dict[str, Any]:
     return trend_store.drift_trend(
         db,
         device_id,
-        metric,
-        since=from_,
-        until=to,
-        baseline_n=baseline_n,
-        baseline_sessions=baseline_sessions,
+        q.metric,
+        since=q.from_,
+        until=q.to,
+        baseline_n=q.baseline_n,
+        baseline_sessions=q.baseline_sessions,
     )
 
 
@@ -161,16 +179,7 @@ def _answer(
     summary="A metric over time, with tolerance levels, baseline and drift flags",
     responses=errors(),
 )
-def device_trend(
-    device_id: Id,
-    db: DbSession,
-    _: Viewer,
-    metric: MetricParam = "max_rmse.si_mm",
-    from_: Annotated[Timestamp | None, Query(alias="from")] = None,
-    to: Timestamp | None = None,
-    baseline_n: BaselineN = None,
-    baseline_sessions: BaselineSessions = None,
-) -> Any:
+def device_trend(device_id: Id, db: DbSession, _: Viewer, q: TrendParams) -> Any:
     """Points (oldest first) with the session time ``at``, ``value``, the session's
     ``verdict``, the metric's own ``status``, ``conditions``, ``session_id``, the judging
     profile's ``tolerance`` and ``action`` levels, and the SPC charts' ``drift`` flag; the
@@ -180,7 +189,7 @@ def device_trend(
     # response model documents the answer; tests validate answers against it), and write
     # it with pydantic-core's serialiser, several times faster than json.dumps on a
     # ten-year trend's thousands of points.
-    answer = _answer(db, device_id, metric, from_, to, baseline_n, baseline_sessions)
+    answer = _answer(db, device_id, q)
     return Response(to_json(answer), media_type="application/json")
 
 
@@ -202,21 +211,12 @@ def _csv_stream(answer: dict[str, Any]) -> Iterator[bytes]:
     responses={200: {"content": {"text/csv": {}}}, **errors()},
     summary="The trend as CSV (streamed; formula-like text cells are neutralised)",
 )
-def device_trend_csv(
-    device_id: Id,
-    db: DbSession,
-    _: Viewer,
-    metric: MetricParam = "max_rmse.si_mm",
-    from_: Annotated[Timestamp | None, Query(alias="from")] = None,
-    to: Timestamp | None = None,
-    baseline_n: BaselineN = None,
-    baseline_sessions: BaselineSessions = None,
-) -> StreamingResponse:
+def device_trend_csv(device_id: Id, db: DbSession, _: Viewer, q: TrendParams) -> StreamingResponse:
     """The same points and flags as ``/trends``, one row each. Text cells a spreadsheet
     would run as a formula get a leading ``'``; numbers are written as numbers."""
-    answer = _answer(db, device_id, metric, from_, to, baseline_n, baseline_sessions)
+    answer = _answer(db, device_id, q)
     db.close()  # the answer is in memory: no connection is held while streaming
-    safe = "".join(c if c.isalnum() or c in "._-" else "_" for c in metric)[:80]
+    safe = "".join(c if c.isalnum() or c in "._-" else "_" for c in q.metric)[:80]
     return StreamingResponse(
         _csv_stream(answer),
         media_type="text/csv; charset=utf-8",
