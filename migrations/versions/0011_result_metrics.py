@@ -103,22 +103,19 @@ def upgrade() -> None:
         sa.PrimaryKeyConstraint("id", name=op.f("pk_metric_names")),
         sa.UniqueConstraint("name", name=op.f("uq_metric_names_name")),
     )
+    results_fk = sa.ForeignKey(
+        "analysis_results.id",
+        name=op.f("fk_result_metrics_result_id_analysis_results"),
+        ondelete="CASCADE",
+    )
+    names_fk = sa.ForeignKey(
+        "metric_names.id", name=op.f("fk_result_metrics_metric_id_metric_names")
+    )
     op.create_table(
         "result_metrics",
-        sa.Column("result_id", sa.Integer(), nullable=False),
-        sa.Column("metric_id", sa.Integer(), nullable=False),
+        sa.Column("result_id", sa.Integer(), results_fk, nullable=False),
+        sa.Column("metric_id", sa.Integer(), names_fk, nullable=False),
         sa.Column("value", sa.Double(), nullable=False),
-        sa.ForeignKeyConstraint(
-            ["result_id"],
-            ["analysis_results.id"],
-            name=op.f("fk_result_metrics_result_id_analysis_results"),
-            ondelete="CASCADE",
-        ),
-        sa.ForeignKeyConstraint(
-            ["metric_id"],
-            ["metric_names.id"],
-            name=op.f("fk_result_metrics_metric_id_metric_names"),
-        ),
         sa.PrimaryKeyConstraint("result_id", "metric_id", name=op.f("pk_result_metrics")),
         sqlite_with_rowid=False,
     )

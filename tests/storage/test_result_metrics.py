@@ -4,10 +4,9 @@ migration 0011 and append-only like the result; trends and the overview read the
 from __future__ import annotations
 
 import datetime as dt
-import json
 
 import pytest
-from sqlalchemy import select, text
+from sqlalchemy import insert, select, text
 from sqlalchemy.exc import DBAPIError
 
 from app.core.analysis import TrackingQA
@@ -15,7 +14,7 @@ from app.core.protocols import get_protocol
 from app.core.simulator import simulate_session
 from app.storage import repository as repo
 from app.storage.db import Database, alembic_config, init_db
-from app.storage.models import ImmutableRowError, MetricName, ResultMetric
+from app.storage.models import AnalysisResult, ImmutableRowError, MetricName, ResultMetric
 from tests.db_factories import add_device, fake_document
 
 UTC = dt.UTC
@@ -64,45 +63,61 @@ def test_save_result_writes_every_summary_number(db: Database) -> None:
         }
 
 
-def test_result_metrics_are_append_only(db: Database) -> None:
+def _one_result(db: Database) -> list[tuple[int, int, float]]:
     with db.transaction() as s:
         dev = add_device(s).id
-        sid = _session(s, dev, dt.datetime(2026, 3, 1, tzinfo=UTC))
-        repo.save_result(s, sid, fake_document([0.1] * 6))
+        repo.save_result(s, _session(s, dev, dt.datetime(2026, 3, 1, tzinfo=UTC)),
+                         fake_document([0.1] * 6))  # fmt: skip
+    return _all_rows(db)
+
+
+def _all_rows(db: Database) -> list[tuple[int, int, float]]:
+    key = (ResultMetric.result_id, ResultMetric.metric_id)
     with db.session() as s:
-        order = (ResultMetric.result_id, ResultMetric.metric_id)
-        before = list(s.execute(select(*order, ResultMetric.value).order_by(*order)))
-        assert len(before) > 6
-        row = s.scalars(select(ResultMetric).limit(1)).one()
-        row.value = 9.0
-        with pytest.raises(ImmutableRowError):
+        return [tuple(r) for r in s.execute(select(*key, ResultMetric.value).order_by(*key))]
+
+
+def test_the_orm_refuses_to_change_metric_rows(db: Database) -> None:
+    before = _one_result(db)
+    with db.session() as s:
+        s.scalars(select(ResultMetric).limit(1)).one().value = 9.0
+        with pytest.raises(ImmutableRowError, match="never modified"):
             s.flush()
         s.rollback()
-        name = s.scalars(select(MetricName).limit(1)).one()
-        s.delete(name)
-        with pytest.raises(ImmutableRowError):
+        s.delete(s.scalars(select(MetricName).limit(1)).one())
+        with pytest.raises(ImmutableRowError, match="never deleted"):
             s.flush()
-        s.rollback()
-    # Below the ORM the database refuses too, on both engines.
-    for sql, verb in (
-        ("UPDATE result_metrics SET value = 9", "result_metrics rows are never updated"),
-        ("DELETE FROM result_metrics", "result_metrics rows are never deleted"),
-        ("UPDATE metric_names SET name = 'x'", "metric_names rows are never updated"),
-        ("DELETE FROM metric_names", "metric_names rows are never deleted"),
-    ):
-        with db.engine.connect() as conn, pytest.raises(DBAPIError, match=verb):
-            conn.execute(text(sql))
-    if db.dialect == "sqlite":
-        with db.engine.connect() as conn, pytest.raises(DBAPIError, match="never replaced"):
-            conn.execute(
-                text("INSERT OR REPLACE INTO result_metrics (result_id, metric_id, value) "
-                     "SELECT result_id, metric_id, 7.0 FROM result_metrics LIMIT 1")
-            )  # fmt: skip
-    else:
-        with db.engine.connect() as conn, pytest.raises(DBAPIError, match="never truncated"):
-            conn.execute(text("TRUNCATE result_metrics"))
-    with db.session() as s:
-        assert list(s.execute(select(*order, ResultMetric.value).order_by(*order))) == before
+    assert _all_rows(db) == before
+
+
+_REFUSED = {
+    "update": "UPDATE result_metrics SET value = 9",
+    "delete": "DELETE FROM result_metrics",
+    "update a name": "UPDATE metric_names SET name = 'x'",
+    "delete a name": "DELETE FROM metric_names",
+    # The engine's own way of removing rows without DELETE triggers.
+    "replace or truncate": {
+        "sqlite": "INSERT OR REPLACE INTO result_metrics (result_id, metric_id, value) "
+        "SELECT result_id, metric_id, 7.0 FROM result_metrics LIMIT 1",
+        "postgresql": "TRUNCATE result_metrics",
+    },
+}
+_REFUSAL = {
+    "update": "result_metrics rows are never updated",
+    "delete": "result_metrics rows are never deleted",
+    "update a name": "metric_names rows are never updated",
+    "delete a name": "metric_names rows are never deleted",
+    "replace or truncate": "result_metrics rows are never (replaced|truncated)",
+}
+
+
+@pytest.mark.parametrize("what", list(_REFUSED))
+def test_the_database_refuses_to_change_metric_rows(db: Database, what: str) -> None:
+    sql = _REFUSED[what]
+    before = _one_result(db)
+    with db.engine.connect() as conn, pytest.raises(DBAPIError, match=_REFUSAL[what]):
+        conn.execute(text(sql if isinstance(sql, str) else sql[db.dialect]))
+    assert _all_rows(db) == before
 
 
 # Summaries as an older version stored them: numbers (awkward ones too), and entries that
@@ -122,53 +137,44 @@ def test_0011_backfills_the_results_stored_before_it(empty_db_url: str) -> None:
     command.upgrade(alembic_config(empty_db_url), "0010")
     db = Database(empty_db_url)
     try:
-        with db.engine.begin() as conn:
-            conn.execute(text("INSERT INTO devices (id, name, kind, vendor, model, serial, room, "
-                              "active, created_at) VALUES (1, 'd', 'ir', '', '', '', '', true, "
-                              "'2026-01-01 00:00:00')"))  # fmt: skip
-            for i, summary in enumerate(_OLD_SUMMARIES, start=1):
-                conn.execute(
-                    text("INSERT INTO qa_sessions (id, device_id, profile_name, "
-                         "profile_version, created_at, conditions, analysis_options, status, "
-                         "source) VALUES (:id, 1, 'srs', 1, :at, '{}', '{}', 'completed', "
-                         "'import')"),
-                    {"id": i, "at": f"2026-01-0{i} 07:30:00"},
-                )  # fmt: skip
-                conn.execute(
-                    text("INSERT INTO analysis_results (id, session_id, created_at, "
-                         "software_version, method, reference, document, summary, "
-                         "verdict_status, profile_name, profile_version, profile_snapshot, "
-                         "is_current) VALUES (:id, :id, :at, '0.1', 'joint', 'intended', "
-                         "'{}', :summary, 'ok', 'srs', 1, '{}', true)"),
-                    {"id": i, "at": f"2026-01-0{i} 07:34:00", "summary": json.dumps(summary)},
-                )  # fmt: skip
-            if db.dialect == "postgresql":  # explicit ids above: move the sequences on
-                for table in ("devices", "qa_sessions", "analysis_results"):
-                    conn.execute(text(f"SELECT setval(pg_get_serial_sequence('{table}', 'id'), "
-                                      f"(SELECT MAX(id) FROM {table}))"))  # fmt: skip
+        with db.transaction() as s:
+            dev = add_device(s).id
+            t0 = dt.datetime(2026, 1, 1, 7, 30, tzinfo=UTC)
+            sids = [_session(s, dev, t0 + dt.timedelta(days=i)) for i in range(len(_OLD_SUMMARIES))]
+            # As the results were stored before 0011: the rows alone, no metric rows.
+            rids = s.scalars(
+                insert(AnalysisResult).returning(AnalysisResult.id, sort_by_parameter_order=True),
+                [
+                    {"session_id": sid, "software_version": "0.1", "method": "joint",
+                     "document": {}, "summary": summary, "verdict_status": "ok",
+                     "profile_name": "srs", "profile_version": 1, "profile_snapshot": {},
+                     "is_current": True}
+                    for sid, summary in zip(sids, _OLD_SUMMARIES, strict=True)
+                ],
+            ).all()  # fmt: skip
         init_db(empty_db_url)  # 0010 -> head
-        for i, summary in enumerate(_OLD_SUMMARIES, start=1):
+        for rid, summary in zip(rids, _OLD_SUMMARIES, strict=True):
             numbers = (
                 {k: float(v) for k, v in summary.items()
                  if isinstance(v, int | float) and not isinstance(v, bool)}
                 if isinstance(summary, dict) else {}
             )  # fmt: skip
-            assert _stored(db, i) == numbers, i
+            assert _stored(db, rid) == numbers, rid
         with db.session() as s:
-            got = [p.value for p in repo.trends(s, 1, "max_rmse.si_mm").points]
+            got = [p.value for p in repo.trends(s, dev, "max_rmse.si_mm").points]
             assert got == [0.30000000000000004, 1.7976931348623157e308, 2.0**-30, None, None]
-            assert [p.value for p in repo.trends(s, 1, "table_i.lr5.si_mm").points][2] == (
+            assert [p.value for p in repo.trends(s, dev, "table_i.lr5.si_mm").points][2] == (
                 123456789.0
             )
             since = dt.datetime(2025, 12, 31, tzinfo=UTC)
-            spark = repo.worst_of_trends(s, [1], ["max_rmse.si_mm", "max_rmse.lr_mm"], since)
-            assert [p["value"] for p in spark[1]] == [
+            spark = repo.worst_of_trends(s, [dev], ["max_rmse.si_mm", "max_rmse.lr_mm"], since)
+            assert [p["value"] for p in spark[dev]] == [
                 0.30000000000000004, 1.7976931348623157e308, 2.0**-30,
             ]  # fmt: skip
         with db.transaction() as s:  # a result written after the upgrade joins them
-            repo.save_result(s, _session(s, 1, dt.datetime(2026, 1, 9, tzinfo=UTC)),
+            repo.save_result(s, _session(s, dev, dt.datetime(2026, 1, 9, tzinfo=UTC)),
                              fake_document([0.1, 0.25, 0.3, 0.01, 0.02, 0.03]))  # fmt: skip
         with db.session() as s:
-            assert repo.trends(s, 1, "max_rmse.si_mm").points[-1].value == 0.25
+            assert repo.trends(s, dev, "max_rmse.si_mm").points[-1].value == 0.25
     finally:
         db.dispose()

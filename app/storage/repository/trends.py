@@ -227,9 +227,9 @@ def trends(
     device_id: int,
     metric: str,
     *,
+    include_not_current: bool = False,
     since: dt.datetime | None = None,
     until: dt.datetime | None = None,
-    include_not_current: bool = False,
 ) -> Trend:
     """A metric of a device's current results over time, oldest first.
 
