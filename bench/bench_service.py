@@ -1,8 +1,8 @@
 """Service benchmark: API latency on a large database, and import throughput.
 
-* Latency, p50 and p95, through the real app (``create_app``) and an HTTP test client, of
-  the device list, one session's result document (a full ``paper-2016`` analysis) and a
-  year-long trend, with 20 devices × 10 years of daily sessions and results in the
+* Latency, p50 and p95, and CPU time per request, through the real app (``create_app``)
+  and an HTTP test client, of the device list, one session's result document (a full
+  ``paper-2016`` analysis), a year-long and the ten-year trend and the overview, with 20 devices × 10 years of daily sessions and results in the
   database (inserted in bulk; the historical result documents are trimmed to their
   verdict, while their summaries, which the trends read, are complete).
 * Import throughput in frames/s: a ``paper-2016`` recording through
@@ -218,15 +218,18 @@ def _fix_sequences(db: Any) -> None:
             )
 
 
-def _time(client: Any, url: str, headers: dict[str, str], n: int) -> list[float]:
+def _time(client: Any, url: str, headers: dict[str, str], n: int) -> tuple[list[float], float]:
+    """Wall times of ``n`` requests, and the process's CPU seconds per request (client
+    and server share the process; on a loaded machine CPU time is the steadier figure)."""
     out = []
+    c0 = time.process_time()
     for _ in range(n):
         t0 = time.perf_counter()
         r = client.get(url, headers=headers)
         out.append(time.perf_counter() - t0)
         if r.status_code != 200:
             raise RuntimeError(f"GET {url}: {r.status_code} {r.text[:200]}")
-    return out
+    return out, (time.process_time() - c0) / n
 
 
 def run() -> dict[str, Any]:
@@ -290,16 +293,19 @@ def run() -> dict[str, Any]:
                 ("drift_10y", lambda: drift_trend(s, dev, "max_rmse.si_mm")),
             ):
                 fn()
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.process_time()
                 for _ in range(20):
                     fn()
                 timed[name] = (time.perf_counter() - t0) / 20
+                timed[f"{name}_cpu"] = (time.process_time() - c0) / 20
         out["drift_trend"] = {
             "plain_ms": 1000 * timed["plain"],
             "drift_ms": 1000 * timed["drift"],
             "ratio": timed["drift"] / timed["plain"],
             "drift_10y_ms": 1000 * timed["drift_10y"],
             "ratio_10y": timed["drift_10y"] / timed["plain"],
+            "drift_10y_cpu_ms": 1000 * timed["drift_10y_cpu"],
+            "ratio_10y_cpu": timed["drift_10y_cpu"] / timed["plain_cpu"],
         }
         db.dispose()
 
@@ -325,10 +331,13 @@ def run() -> dict[str, Any]:
                 "session result (paper-2016)": f"/api/v1/sessions/{outcome.session_id}/result",
                 f"year-long trend ({n_points} points)": trend_url,
                 f"ten-year trend ({n_all} points)": trend_url.split("&from=")[0],
+                # The overview page's one data request: every device's card and sparkline.
+                f"overview ({N_DEVICES} devices)": "/api/v1/overview",
             }
             for name, path in cases.items():
                 _time(client, path, headers, 5)  # warm-up
-                out[name] = _percentiles(_time(client, path, headers, N_REQUESTS))
+                samples, cpu_s = _time(client, path, headers, N_REQUESTS)
+                out[name] = {**_percentiles(samples), "cpu_ms": 1000 * cpu_s}
 
             # Import over HTTP: CSV upload, parse, store, analyse.
             files = {
@@ -370,7 +379,8 @@ def run() -> dict[str, Any]:
           f"(bulk insert {out['bulk_insert']['s']:.1f} s), {N_REQUESTS} requests each")  # fmt: skip
     for name, v in out.items():
         if "p50_ms" in v:
-            print(f"  GET {name:<36} p50 {v['p50_ms']:7.2f} ms   p95 {v['p95_ms']:7.2f} ms")
+            print(f"  GET {name:<36} p50 {v['p50_ms']:7.2f} ms   p95 {v['p95_ms']:7.2f} ms"
+                  f"   CPU {v['cpu_ms']:7.2f} ms")  # fmt: skip
     for name in ("import_http", "import_direct"):
         v = out[name]
         print(
@@ -381,7 +391,8 @@ def run() -> dict[str, Any]:
     print(f"  year-long trend with drift flags         {v['ratio']:.1f} x the plain trend "
           f"({v['drift_ms']:.1f} ms against {v['plain_ms']:.1f} ms)")  # fmt: skip
     print(f"  ten-year trend with drift flags          {v['ratio_10y']:.1f} x the plain "
-          f"year-long trend ({v['drift_10y_ms']:.1f} ms)")  # fmt: skip
+          f"year-long trend ({v['drift_10y_ms']:.1f} ms); CPU {v['ratio_10y_cpu']:.1f} x "
+          f"({v['drift_10y_cpu_ms']:.1f} ms)")  # fmt: skip
     if "db_size" in out:
         v = out["db_size"]
         print(

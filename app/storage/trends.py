@@ -185,7 +185,7 @@ def _shown_points(
         {
             "session_id": sid,
             "result_id": rid,
-            "at": at.isoformat(),
+            "at": at,
             "value": value,
             "verdict": verdict,
             "conditions": conditions,

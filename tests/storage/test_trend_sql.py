@@ -15,6 +15,7 @@ from app.core.analysis import TrackingQA
 from app.core.protocols import get_protocol
 from app.core.simulator import simulate_session
 from app.storage import repository as repo
+from app.storage import trends as trend_store
 from app.storage.db import Database
 from app.storage.models import AnalysisResult, QASession
 from tests.db_factories import add_device, fake_document
@@ -114,3 +115,30 @@ def test_sql_extracted_trend_sees_every_result_when_asked(db: Database) -> None:
         every = repo.trends(s, dev, "max_rmse.si_mm", include_not_current=True)
         assert [p.value for p in every.points] == [0.25, 0.125, 0.375]
         assert [p.value for p in repo.trends(s, dev, "max_rmse.si_mm").points] == [0.375]
+
+
+def test_trend_times_are_written_by_the_database_as_isoformat_writes_them(db: Database) -> None:
+    """The points' ``at`` is formatted in SQL (``iso_utc``): it must be exactly
+    ``datetime.isoformat()`` of the stored UTC time, with and without microseconds, and
+    from a time given in another zone."""
+    plus_two = dt.timezone(dt.timedelta(hours=2))
+    times = [
+        dt.datetime(2024, 2, 29, 23, 59, 59, tzinfo=UTC),
+        dt.datetime(2025, 1, 1, 0, 0, 0, 1, tzinfo=UTC),
+        dt.datetime(2025, 6, 30, 12, 0, 0, 999999, tzinfo=UTC),
+        dt.datetime(2025, 7, 1, 1, 30, 0, 500000, tzinfo=plus_two),  # 23:30:00.5 UTC
+        dt.datetime(2026, 12, 31, 23, 59, 59, 120000, tzinfo=UTC),
+    ]
+    with db.transaction() as s:
+        dev = add_device(s).id
+        for at in times:
+            repo.save_result(s, _session(s, dev, at).id, fake_document([0.1] * 6))
+    expected = [at.astimezone(UTC).isoformat() for at in sorted(times)]
+    assert expected[3] == "2025-06-30T23:30:00.500000+00:00"
+    with db.session() as s:
+        plain = repo.trends(s, dev, "max_rmse.si_mm")
+        assert [p.at for p in plain.points] == sorted(times)
+        assert [p["at"] for p in plain.to_dict()["points"]] == expected
+        assert [p["at"] for p in trend_store.drift_trend(s, dev, "max_rmse.si_mm")["points"]] == (
+            expected
+        )

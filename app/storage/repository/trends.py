@@ -8,8 +8,10 @@ from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
-from sqlalchemy import Select, Text, cast, func, select, true
+from sqlalchemy import Select, String, Text, cast, func, select, true
+from sqlalchemy.ext.compiler import compiles
 from sqlalchemy.orm import Session
+from sqlalchemy.sql.functions import FunctionElement
 
 from app.core.vocab import AXES
 from app.storage.db import safe_json_loads
@@ -29,6 +31,36 @@ from app.storage.vocab import (
 
 if TYPE_CHECKING:
     pass
+
+
+class iso_utc(FunctionElement[str]):  # noqa: N801 (an SQL function, named as one)
+    """A UTC timestamp column as ``datetime.isoformat()`` writes it (``…T07:30:00+00:00``,
+    ``.ffffff`` only when there are microseconds), made by the database: parsing and
+    formatting thousands of timestamps in Python was a fifth of a long trend's time."""
+
+    type = String()
+    inherit_cache = True
+    name = "iso_utc"
+
+
+@compiles(iso_utc, "sqlite")
+def _iso_utc_sqlite(element: iso_utc, compiler: Any, **kw: Any) -> str:
+    # Stored as naive UTC text, "YYYY-MM-DD HH:MM:SS.ffffff" (or without the fraction).
+    c = compiler.process(element.clauses, **kw)
+    return (
+        f"(substr({c}, 1, 10) || 'T' || substr({c}, 12, 8) || CASE WHEN substr({c}, 21) "
+        f"IN ('', '000000') THEN '' ELSE '.' || substr({c}, 21) END || '+00:00')"
+    )
+
+
+@compiles(iso_utc, "postgresql")
+def _iso_utc_postgresql(element: iso_utc, compiler: Any, **kw: Any) -> str:
+    c = f"(({compiler.process(element.clauses, **kw)}) AT TIME ZONE 'UTC')"
+    return (
+        f"(to_char({c}, 'YYYY-MM-DD\"T\"HH24:MI:SS') || CASE WHEN "
+        f"mod(CAST(date_part('microseconds', {c}) AS bigint), 1000000) = 0 THEN '' "
+        f"ELSE to_char({c}, '.US') END || '+00:00')"
+    )
 
 
 METRIC_RE = re.compile(
@@ -114,10 +146,11 @@ def profile_levels(
     return out
 
 
-#: One row of :func:`trend_rows`: session id, result id, session time, verdict, the
-#: session's conditions, profile name and version, its tolerance and action levels, value.
+#: One row of :func:`trend_rows`: session id, result id, session time (ISO 8601, as
+#: ``isoformat``), verdict, the session's conditions, profile name and version, its
+#: tolerance and action levels, value.
 TrendRow = tuple[
-    int, int, dt.datetime, str, dict[str, Any], str, int, float | None, float | None, float | None
+    int, int, str, str, dict[str, Any], str, int, float | None, float | None, float | None
 ]
 
 
@@ -191,7 +224,7 @@ def trend_rows(
         [
             QASession.id,
             AnalysisResult.id,
-            QASession.created_at,
+            iso_utc(QASession.created_at),
             AnalysisResult.verdict_status,
             # As text: a history repeats a few conditions, each decoded once below.
             cast(QASession.conditions, Text),
@@ -245,7 +278,18 @@ def trends(
     )  # fmt: skip
     trend = Trend(device_id=device_id, metric=metric, unit=unit)
     trend.points = [
-        TrendPoint(sid, rid, at, value, verdict, conditions, pname, pversion, tol, act)
+        TrendPoint(
+            sid,
+            rid,
+            dt.datetime.fromisoformat(at),
+            value,
+            verdict,
+            conditions,
+            pname,
+            pversion,
+            tol,
+            act,
+        )
         for sid, rid, at, verdict, conditions, pname, pversion, tol, act, value in rows
     ]
     if trend.points:
