@@ -142,3 +142,26 @@ def test_trend_times_are_written_by_the_database_as_isoformat_writes_them(db: Da
         assert [p["at"] for p in trend_store.drift_trend(s, dev, "max_rmse.si_mm")["points"]] == (
             expected
         )
+
+
+def test_latest_sessions_is_each_devices_newest_with_the_status(db: Database) -> None:
+    """The overview's "last completed": newest ``created_at``, then the larger id on a tie;
+    other statuses, other devices and devices without one are left out."""
+    base = dt.datetime(2026, 5, 1, 7, 30, tzinfo=UTC)
+    with db.transaction() as s:
+        a, b, c = (add_device(s, name).id for name in ("a", "b", "c"))
+        for day in range(5):
+            _session(s, a, base + dt.timedelta(days=day))
+        tie = [_session(s, b, base + dt.timedelta(days=9)).id for _ in range(2)]
+        _session(s, b, base + dt.timedelta(days=1))
+        newest_a = _session(s, a, base + dt.timedelta(days=7)).id
+        for dev in (a, c):  # newer, but not completed
+            repo.create_session(
+                s, device_id=dev, profile_name="srs", profile_version=1, source="import",
+                status="failed", created_at=base + dt.timedelta(days=20),
+            )  # fmt: skip
+    with db.session() as s:
+        got = repo.latest_sessions(s, [a, b, c])
+        assert {k: v.id for k, v in got.items()} == {a: newest_a, b: max(tie)}
+        assert {k: v.id for k, v in repo.latest_sessions(s, [b]).items()} == {b: max(tie)}
+        assert repo.latest_sessions(s, []) == {}

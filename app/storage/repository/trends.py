@@ -305,20 +305,17 @@ def latest_sessions(
     query for all devices."""
     if not device_ids:
         return {}
-    rank = (
-        func.row_number()
-        .over(
-            partition_by=QASession.device_id,
-            order_by=(QASession.created_at.desc(), QASession.id.desc()),
-        )
-        .label("rank")
+    # Per device, the first row of a backward walk of ix_qa_sessions_device_created: a
+    # window over every session of every device read a ten-year history each time.
+    newest = (
+        select(QASession.id)
+        .where(QASession.device_id == Device.id, QASession.status == status)
+        .order_by(QASession.created_at.desc(), QASession.id.desc())
+        .limit(1)
+        .correlate(Device)
+        .scalar_subquery()
     )
-    ranked = (
-        select(QASession.id, rank)
-        .where(QASession.device_id.in_(device_ids), QASession.status == status)
-        .subquery()
-    )
-    q = select(QASession).join(ranked, ranked.c.id == QASession.id).where(ranked.c.rank == 1)
+    q = select(QASession).where(QASession.id.in_(select(newest).where(Device.id.in_(device_ids))))
     return {row.device_id: row for row in s.scalars(q)}
 
 
