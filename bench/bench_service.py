@@ -2,9 +2,10 @@
 
 * Latency, p50 and p95, and CPU time per request, through the real app (``create_app``)
   and an HTTP test client, of the device list, one session's result document (a full
-  ``paper-2016`` analysis), a year-long and the ten-year trend and the overview, with 20 devices × 10 years of daily sessions and results in the
-  database (inserted in bulk; the historical result documents are trimmed to their
-  verdict, while their summaries, which the trends read, are complete).
+  ``paper-2016`` analysis), a year-long and the ten-year trend and the overview, with
+  20 devices × 10 years of daily sessions and results in the database (inserted in bulk,
+  with their ``result_metrics`` rows; the historical result documents are trimmed to
+  their verdict, while their summaries, which the trends read, are complete).
 * Import throughput in frames/s: a ``paper-2016`` recording through
   ``POST /devices/{id}/imports`` (CSV parse, storage, analysis), and through
   ``import_session`` directly.
@@ -21,6 +22,7 @@ from __future__ import annotations
 
 import copy
 import datetime as dt
+import gc
 import os
 import tempfile
 import time
@@ -282,6 +284,10 @@ def run() -> dict[str, Any]:
         from app.storage import repository as repo
         from app.storage.trends import drift_trend
 
+        # As the server does once started (app.api._freeze_startup_objects): what the
+        # set-up made stays out of the collector's passes, so they time the request alone.
+        gc.collect()
+        gc.freeze()
         since = dt.datetime.now(dt.UTC) - dt.timedelta(days=365)
         dev = device_ids[N_DEVICES // 2]
         timed: dict[str, float] = {}

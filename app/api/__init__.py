@@ -11,6 +11,7 @@ at once.
 
 from __future__ import annotations
 
+import gc
 import logging
 import threading
 from collections.abc import AsyncIterator
@@ -106,6 +107,24 @@ def _seed_demo_in_background(app: FastAPI) -> threading.Thread:
     return thread
 
 
+_frozen = False
+
+
+def _freeze_startup_objects() -> None:
+    """Move what start-up allocated (modules, models, schemas) out of the garbage
+    collector's view, once per process (``gc.freeze``).
+
+    A request that builds thousands of objects (a ten-year trend) triggers full
+    collections, and each one walked every object the imports had made: a fifth of such
+    a request's CPU time. Those objects live as long as the process anyway.
+    """
+    global _frozen
+    if not _frozen:
+        gc.collect()
+        gc.freeze()
+        _frozen = True
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or Settings()
 
@@ -130,6 +149,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.state.demo_thread = _seed_demo_in_background(app) if seed else None
         if settings.demo and not seed:
             app.state.demo_status = "ready"
+        _freeze_startup_objects()
         try:
             yield
         finally:
