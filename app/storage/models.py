@@ -364,7 +364,17 @@ class AnalysisResult(Base):
 
     __tablename__ = "analysis_results"
     __table_args__ = (
-        Index("ix_analysis_results_session_current", "session_id", "is_current"),
+        # Covering what a trend reads of each result (migration 0011): the trend's rows
+        # are found without reading the result rows, with their documents, at all.
+        Index(
+            "ix_analysis_results_trend",
+            "session_id",
+            "is_current",
+            "id",
+            "verdict_status",
+            "profile_name",
+            "profile_version",
+        ),
         # At most one current result per session, whatever the concurrency.
         Index(
             "ux_analysis_results_one_current",

@@ -6,7 +6,10 @@ index can serve an open set of metric names. ``result_metrics`` holds one row pe
 and metric, keyed (result_id, metric_id), written with the result; ``metric_names``
 numbers the names once, so a row is a few bytes instead of repeating the name.
 
-Both are append-only like the results they belong to: no UPDATE, no DELETE, no TRUNCATE
+The index a trend finds its results by now covers what it reads of them (verdict,
+profile), so the result rows, with their documents, are not read.
+
+Both new tables are append-only like the results they belong to: no UPDATE, no DELETE, no TRUNCATE
 (PostgreSQL), and on SQLite no REPLACE of a metric row. Existing results are backfilled
 here from their summaries, with the database's own JSON functions (numbers only, as
 ``summarize`` writes them; a summary that is not a JSON object adds nothing).
@@ -81,6 +84,10 @@ WHERE json_typeof(j.value) = 'number'
 """
 
 
+_TREND_INDEX = ["session_id", "is_current", "id", "verdict_status", "profile_name",
+                "profile_version"]  # fmt: skip
+
+
 def _backfill(dialect: str) -> None:
     entries = _PG_ENTRIES if dialect == "postgresql" else _SQLITE_ENTRIES
     op.execute(
@@ -120,6 +127,10 @@ def upgrade() -> None:
         sqlite_with_rowid=False,
     )
     _backfill(dialect)
+    # What a trend reads of each result, covered by the index it finds them with (it
+    # starts with the old index's columns, which it replaces).
+    op.create_index("ix_analysis_results_trend", "analysis_results", _TREND_INDEX)
+    op.drop_index("ix_analysis_results_session_current", table_name="analysis_results")
     if dialect == "postgresql":
         for name, (table, when, level) in _PG_TRIGGERS.items():
             op.execute(
@@ -132,6 +143,10 @@ def upgrade() -> None:
 
 
 def downgrade() -> None:
+    op.create_index(
+        "ix_analysis_results_session_current", "analysis_results", ["session_id", "is_current"]
+    )
+    op.drop_index("ix_analysis_results_trend", table_name="analysis_results")
     # Dropping a table drops its triggers on both engines.
     op.drop_table("result_metrics")
     op.drop_table("metric_names")
