@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from typing import Any
 from zoneinfo import ZoneInfo
 
-from sqlalchemy import func, select
+from sqlalchemy import null, select, union_all
 from sqlalchemy.orm import Session
 
 from app.core.schedule import ScheduleError, ScheduleRule, due_state_at, validate_rule
@@ -28,6 +28,7 @@ from app.core.text import check_text
 from app.storage import repository as repo
 from app.storage.audit import audit
 from app.storage.models import Device, QASession, Schedule, utcnow
+from app.storage.vocab import SessionStatus
 
 #: The fields a client may set.
 FIELDS = ("name", "kind", "every_n_days", "window_days", "protocol_name", "active")
@@ -145,37 +146,45 @@ class DueItem:
 def _last_done(
     s: Session, device_ids: Sequence[int]
 ) -> dict[tuple[int, str | None], tuple[dt.datetime, int]]:
-    """Newest completed session per (device, protocol) and per device (protocol key None):
-    its ``created_at`` and id."""
+    """Newest completed session per device (protocol key None) and per device and protocol
+    of its active schedules: its ``created_at`` and id, in one query.
+
+    Each newest row is the first of a backward walk of ``ix_qa_sessions_device_created``
+    (newest ``created_at``, then id): a window over every completed session of every device
+    read the whole history (ten years of daily QA) on each call.
+    """
     if not device_ids:
         return {}
-    rank = func.row_number().over(
-        partition_by=(QASession.device_id, QASession.protocol_name),
-        order_by=(QASession.created_at.desc(), QASession.id.desc()),
-    )
-    ranked = (
-        select(
-            QASession.device_id,
-            QASession.protocol_name,
-            QASession.created_at,
-            QASession.id,
-            rank.label("rank"),
+
+    def newest(device_id: Any, protocol: Any = None) -> Any:
+        q = select(QASession.id).where(
+            QASession.device_id == device_id, QASession.status == SessionStatus.COMPLETED
         )
-        .where(QASession.device_id.in_(device_ids), QASession.status == "completed")
+        if protocol is not None:
+            q = q.where(QASession.protocol_name == protocol)
+        return q.order_by(QASession.created_at.desc(), QASession.id.desc()).limit(1)
+
+    keys = [select(Device.id.label("device_id"), null().label("protocol"),
+                   newest(Device.id).correlate(Device).scalar_subquery().label("sid"))
+            .where(Device.id.in_(list(device_ids)))]  # fmt: skip
+    pairs = (
+        select(Schedule.device_id, Schedule.protocol_name)
+        .where(Schedule.device_id.in_(list(device_ids)), Schedule.active.is_(True),
+               Schedule.protocol_name.is_not(None))
+        .distinct()
         .subquery()
-    )
+    )  # fmt: skip
+    keys.append(select(pairs.c.device_id, pairs.c.protocol_name,
+                       newest(pairs.c.device_id, pairs.c.protocol_name)
+                       .correlate(pairs).scalar_subquery().label("sid")))  # fmt: skip
+    found = union_all(*keys).subquery()
     rows = s.execute(
-        select(ranked.c.device_id, ranked.c.protocol_name, ranked.c.created_at, ranked.c.id)
-        .where(ranked.c.rank == 1)
+        select(found.c.device_id, found.c.protocol, QASession.created_at, QASession.id)
+        .join(QASession, QASession.id == found.c.sid)
     ).all()  # fmt: skip
     out: dict[tuple[int, str | None], tuple[dt.datetime, int]] = {}
     for device_id, protocol, at, sid in rows:
-        at = at if at.tzinfo else at.replace(tzinfo=dt.UTC)
-        if protocol is not None:
-            out[(device_id, protocol)] = (at, sid)
-        best = out.get((device_id, None))
-        if best is None or (at, sid) > best:
-            out[(device_id, None)] = (at, sid)
+        out[(device_id, protocol)] = (at if at.tzinfo else at.replace(tzinfo=dt.UTC), sid)
     return out
 
 
