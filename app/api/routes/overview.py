@@ -12,7 +12,7 @@ from zoneinfo import ZoneInfo
 
 from fastapi import APIRouter, Query, Request
 from fastapi.responses import JSONResponse
-from sqlalchemy import func, select
+from sqlalchemy import select
 
 from app.api.deps import DbSession, Viewer
 from app.api.routes.sessions import session_out
@@ -21,7 +21,7 @@ from app.core.schedule import local_date
 from app.storage import repository as repo
 from app.storage import schedules as sched
 from app.storage.models import Device, QASession, utcnow
-from app.storage.reviews import review_condition
+from app.storage.reviews import unreviewed_count
 from app.storage.vocab import ACTIVE_STATUSES
 
 router = APIRouter(tags=["overview"])
@@ -72,15 +72,9 @@ def overview(
         )
         running = {r.device_id: r for r in db.scalars(in_progress)}  # the newest wins
     running_out = dict(zip(running, session_out(db, list(running.values())), strict=True))
-    unreviewed = (
-        db.scalar(
-            select(func.count())
-            .select_from(QASession)
-            .where(QASession.device_id.in_(ids), review_condition("unreviewed"))
-        )
-        if ids
-        else 0
-    ) or 0
+    # Every device listed (no filter, none cut off by the limit): no device join needed.
+    every_device = active is None and len(devices) < MAX_LIMIT
+    unreviewed = unreviewed_count(db, None if every_device else ids)
 
     today = utcnow().astimezone(ZoneInfo(tz)).date()
 
