@@ -1,7 +1,8 @@
 """``GET /api/v1/overview``: every device's card on the overview page, in one answer.
 
 The page used to ask, per device, for its newest completed session and three 30-day
-trends: 1 + 4 × devices requests. This answers with the same data in three queries.
+trends: 1 + 4 × devices requests. This answers with the same data in a fixed number
+of queries, none per device.
 """
 
 from __future__ import annotations
