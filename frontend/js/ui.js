@@ -30,6 +30,17 @@ export function statusBadge(status, label) {
     h("span", { "aria-hidden": "true" }, s.icon), label || s.text);
 }
 
+// A session's life status as a badge. A status is not a verdict, so it never takes a
+// verdict's colours: a failure is red, an aborted or interrupted session (stopped by someone,
+// or by the server going down) is neutral grey, never a tolerance's amber; one still in
+// progress is "pending". The badge says the status in words; data-session-status names it.
+const SESSION_LOOK = { completed: "ok", failed: "failed", aborted: "none", interrupted: "none" };
+export function sessionStatusBadge(status, label = status) {
+  const badge = statusBadge(SESSION_LOOK[status] ?? "pending", label);
+  badge.dataset.sessionStatus = status ?? "";
+  return badge;
+}
+
 export function loading(text = "Loading…") {
   return h("p", { class: "loading", role: "status" }, text);
 }

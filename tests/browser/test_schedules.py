@@ -15,7 +15,7 @@ import re
 from collections.abc import Iterator
 
 import pytest
-from playwright.sync_api import expect
+from playwright.sync_api import Page, expect
 
 from app.storage import repository as repo
 from app.storage.db import Database
@@ -158,6 +158,68 @@ def test_the_sessions_page_finds_failed_and_aborted_sessions(
     page.wait_for_url("**/#/sessions")
     page.wait_for_selector("#sessions-table")
     assert page.locator("#f-device").input_value() == ""
+
+
+# The badge colours of app.css: --none-bg (neutral), --tol-bg (tolerance), --act-bg (red).
+_NEUTRAL_BG, _TOLERANCE_BG, _RED_BG = (
+    "rgb(234, 238, 242)",
+    "rgb(255, 248, 197)",
+    "rgb(255, 235, 233)",
+)
+
+
+def _badge_look(page: Page, selector: str) -> tuple[str, str]:
+    el = page.locator(selector).first
+    el.wait_for()
+    return el.get_attribute("class") or "", el.evaluate("e => getComputedStyle(e).backgroundColor")
+
+
+def test_an_aborted_session_is_never_styled_as_a_tolerance(
+    dash: Dashboard, setup: dict, db: Database
+) -> None:
+    """Aborted and interrupted are neutral and failed is red, on the sessions list, the session
+    page and the run page; the device's overview card is not a tolerance either."""
+    dev, aborted = setup["device"], setup.get("aborted")
+    assert aborted, "the run-form test aborts a session first"
+    with db.transaction() as s:
+        interrupted = repo.create_session(
+            s, device_id=dev["id"], profile_name="srs", profile_version=1, source="import",
+            status="interrupted", created_at=utcnow() - dt.timedelta(hours=1),
+        ).id  # fmt: skip
+    page = dash.page
+    dash.goto(f"/sessions?device={dev['id']}")
+    page.wait_for_selector("#sessions-table")
+    looks = {}
+    for row in page.locator("#sessions-table tbody tr").all():
+        status = row.get_attribute("data-status")
+        badge = row.locator("[data-session-status]")
+        looks[status] = (
+            badge.get_attribute("class"),
+            badge.evaluate("e => getComputedStyle(e).backgroundColor"),
+        )
+    assert looks == {
+        "aborted": ("status none", _NEUTRAL_BG),
+        "interrupted": ("status none", _NEUTRAL_BG),
+        "failed": ("status failed", _RED_BG),
+    }
+    for sid in (aborted, interrupted):
+        dash.goto(f"/sessions/{sid}")
+        assert _badge_look(page, "main h1 + p [data-session-status]") == (
+            "status none",
+            _NEUTRAL_BG,
+        )
+        expect(page.locator("#no-result")).to_have_class("notice")
+    # The run page that reopens a finished session (#/run?session=) shows the same badge.
+    dash.goto(f"/run?session={aborted}")
+    assert _badge_look(page, "#run-live [data-session-status]") == ("status none", _NEUTRAL_BG)
+    # The overview: the device's last sessions were aborted, interrupted, failed; it has no
+    # QA today, which is "not done today", not a tolerance.
+    dash.goto("/")
+    card = page.locator(f"#device-cards .card[data-device-id='{dev['id']}']")
+    expect(card).to_have_attribute("data-status", "pending")
+    cls, bg = _badge_look(page, f"#device-cards .card[data-device-id='{dev['id']}'] .status")
+    assert "tolerance" not in (card.get_attribute("class") or "") and bg != _TOLERANCE_BG
+    assert (cls, bg) == ("status pending", _NEUTRAL_BG)
 
 
 def test_an_overdue_schedule_is_on_the_overview(dash: Dashboard, db: Database) -> None:

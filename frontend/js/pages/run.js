@@ -1,6 +1,6 @@
 // Run daily QA: choose the set-up, start, follow the SSE progress stream, abort, then go to the result.
 import { API, get, items, post, qs } from "../api.js";
-import { errorBox, fmtDuration, h, mount, statusBadge } from "../ui.js";
+import { errorBox, fmtDuration, h, mount, sessionStatusBadge } from "../ui.js";
 import { FINAL } from "../model.js";
 
 const opt = (value, text, selected) => h("option", { value, selected: selected || undefined }, text);
@@ -128,7 +128,7 @@ export async function runPage(q) {
     if (FINAL.has(resumed.status)) {
       live.hidden = false;
       live.replaceChildren(h("h2", {}, `Session ${resumed.id}`),
-        h("p", {}, statusBadge(resumed.status === "completed" ? "ok" : "failed", resumed.status)),
+        h("p", {}, sessionStatusBadge(resumed.status)),
         h("p", {}, h("a", { href: `#/sessions/${resumed.id}` }, "Open the session")));
     } else {
       startBtn.disabled = true;
@@ -146,7 +146,7 @@ export function follow(session, live, onEnd = () => {}) {
   const track = h("div", { class: "progress", role: "progressbar", id: "run-progress", "aria-valuemin": 0,
     "aria-valuemax": 100, "aria-valuenow": 0, "aria-label": "Session progress" }, bar);
   const text = h("p", { id: "run-progress-text" }, "Queued…");
-  const statusEl = h("p", {}, statusBadge("pending", "queued"));
+  const statusEl = h("p", {}, sessionStatusBadge("queued"));
   const err = h("div");
   const abort = h("button", { class: "danger", type: "button", id: "run-abort", onclick: async () => {
     if (!window.confirm(`Abort session ${session.id}? The phantom stops; the data received so far is kept.`)) return;
@@ -171,7 +171,7 @@ export function follow(session, live, onEnd = () => {}) {
       if (window.location.hash === target) window.dispatchEvent(new HashChangeEvent("hashchange"));
       else window.location.hash = target;
     } else {
-      statusEl.replaceChildren(statusBadge(status === "failed" ? "failed" : "none", status));
+      statusEl.replaceChildren(sessionStatusBadge(status));
       if (reason) err.replaceChildren(errorBox(new Error(reason)));
       live.append(h("p", {}, h("a", { href: `#/sessions/${session.id}` }, "Open the session")));
     }
@@ -180,7 +180,7 @@ export function follow(session, live, onEnd = () => {}) {
     let d;
     try { d = JSON.parse(ev.data); } catch { return; }
     const status = d.status;
-    if (status) statusEl.replaceChildren(statusBadge(status === "completed" ? "ok" : "pending", status));
+    if (status) statusEl.replaceChildren(sessionStatusBadge(status));
     const { k, n } = d;
     if (Number.isFinite(k) && Number.isFinite(n) && n > 0) {
       const pct = Math.round((100 * k) / n);

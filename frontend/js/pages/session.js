@@ -1,7 +1,7 @@
 // Session result: verdict, 3D intended-vs-measured plot, Table I, calibration, poses, downloads.
 import { API, ApiError, get, items, post } from "../api.js";
 import { glossary } from "../help.js";
-import { AXES, AXIS_LABEL, classify, current, errorBox, fmtNum, fmtTime, h, levelsFor, mount, plot, plotText, statusBadge, STATUS } from "../ui.js";
+import { AXES, AXIS_LABEL, classify, current, errorBox, fmtNum, fmtTime, h, levelsFor, mount, plot, plotText, sessionStatusBadge, statusBadge, STATUS } from "../ui.js";
 import { FINAL, sessionOperator, sessionTime } from "../model.js";
 import { state } from "../state.js";
 import { follow } from "./run.js";
@@ -20,7 +20,7 @@ export async function sessionPage(id) {
       device ? h("a", { href: `#/devices/${device.id}/trends` }, device.name) : `device ${session.device_id}`,
       session.source === "import" ? "imported" : null,
       session.protocol_name ? `${session.protocol_name} v${session.protocol_version}` : null,
-      sessionStatusBadge(session.status), fmtTime(sessionTime(session)), `by ${sessionOperator(session)}`,
+      sessionStatusBadge(session.status, `status ${session.status}`), fmtTime(sessionTime(session)), `by ${sessionOperator(session)}`,
       session.conditions?.room_lights ? `room lights ${session.conditions.room_lights}` : null,
       session.conditions?.notes || null,
     ].filter(Boolean).flatMap((x, i) => (i ? [" · ", x] : [x]))));
@@ -52,13 +52,6 @@ export async function sessionPage(id) {
     historyPanel(history), posesPanel(result));
   hookPrint();
   if (gen === current()) await drawPlot(result);
-}
-
-// A session's status as a badge: a failure is red, an aborted or interrupted session is
-// neutral (it is not a tolerance), a finished one is plain.
-function sessionStatusBadge(status) {
-  const look = { failed: "failed", completed: "ok" }[status] ?? "none";
-  return statusBadge(look, `status ${status}`);
 }
 
 function verdictPanel(r) {

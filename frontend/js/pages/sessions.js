@@ -3,7 +3,7 @@
 // URL (#/sessions?device=1&status=failed&...), so a filtered list can be bookmarked,
 // reloaded and sent to a colleague.
 import { get, items, qs } from "../api.js";
-import { errorBox, fmtTime, h, mount, statusBadge } from "../ui.js";
+import { errorBox, fmtTime, h, mount, sessionStatusBadge, statusBadge } from "../ui.js";
 import { sessionOperator } from "../model.js";
 import { reviewBadge } from "./review.js";
 
@@ -23,8 +23,6 @@ const dayStart = (d, plusDays = 0) => {
   const [y, m, dd] = d.split("-").map(Number);
   return new Date(y, m - 1, dd + plusDays).toISOString();
 };
-
-const STATUS_LOOK = { completed: "ok", failed: "action", interrupted: "action", aborted: "none" };
 
 export async function sessionsPage(q) {
   const devices = items(await get("devices?limit=500"));
@@ -83,7 +81,7 @@ export async function sessionsPage(q) {
       h("td", {}, h("a", { href: ["queued", "running", "analyzing"].includes(s.status) ? `#/run?session=${s.id}` : `#/sessions/${s.id}` }, `#${s.id}`)),
       h("td", {}, byId.get(s.device_id) ?? `device ${s.device_id}`),
       h("td", {}, fmtTime(s.started_at ?? s.created_at)),
-      h("td", {}, statusBadge(STATUS_LOOK[s.status] ?? "pending", s.status)),
+      h("td", {}, sessionStatusBadge(s.status)),
       h("td", {}, s.verdict ? statusBadge(s.verdict) : "—"),
       h("td", {}, s.review ? reviewBadge(s.review) : "—"),
       h("td", {}, s.source),
