@@ -22,6 +22,7 @@ RUN pip install -e .
 COPY alembic.ini ./
 COPY migrations ./migrations
 COPY frontend ./frontend
+COPY vendor ./vendor
 COPY docker/prestart.sh /usr/local/bin/trackqa-prestart
 COPY docker/agent-init.sh /usr/local/bin/trackqa-agent-init
 COPY docker/agent-start.sh /usr/local/bin/trackqa-agent

@@ -1,7 +1,9 @@
 """Serve the static dashboard in ``frontend/`` and the bundled plotly.js, without auth.
 
-Hospital networks are often closed, so nothing is fetched from a CDN: plotly.js comes from
-the ``plotly`` Python package's own ``package_data/plotly.min.js``.
+Hospital networks are often closed, so nothing is fetched from a CDN. The dashboard draws
+with two partial plotly.js bundles kept in ``vendor/plotly.js/`` (basic: 2D scatter;
+gl3d: adds scatter3d), a quarter and a third of the full bundle, which the ``plotly``
+Python package ships as ``package_data/plotly.min.js`` and which is still served.
 """
 
 from __future__ import annotations
@@ -15,6 +17,11 @@ from fastapi import APIRouter, FastAPI, HTTPException, Request
 from fastapi.responses import FileResponse, Response
 
 FRONTEND_DIR = Path(__file__).resolve().parents[2] / "frontend"
+VENDOR_DIR = Path(__file__).resolve().parents[2] / "vendor" / "plotly.js"
+#: The plotly.js release of the partial bundles in ``VENDOR_DIR`` (its README says how to update).
+PLOTLY_PARTIAL_VERSION = "4.1.1"
+#: The partial bundles by the name they are served under.
+PLOTLY_PARTIALS = ("plotly-basic.min.js", "plotly-gl3d.min.js")
 _CONTENT_TYPES = {
     ".html": "text/html; charset=utf-8",
     ".js": "text/javascript; charset=utf-8",
@@ -73,11 +80,12 @@ _gz_lock = threading.Lock()
 _gz: dict[str, bytes] = {}
 
 
-def plotly_gzip() -> bytes:
-    """plotly.min.js gzipped once per process (4.8 MB to about 1.4 MB): compressing it per
-    request would cost more time than the transfer saves on a local network."""
+def plotly_gzip(bundle: Path | None = None) -> bytes:
+    """A plotly.js bundle gzipped once per process (the full one: 4.8 MB to about 1.4 MB):
+    compressing it per request would cost more time than the transfer saves on a local
+    network."""
     with _gz_lock:
-        path = str(plotly_bundle_path())
+        path = str(bundle or plotly_bundle_path())
         if path not in _gz:
             _gz[path] = gzip.compress(Path(path).read_bytes(), compresslevel=9, mtime=0)
         return _gz[path]
@@ -91,18 +99,28 @@ def _accepts_gzip(request: Request) -> bool:
     return False
 
 
-@router.get("/vendor/plotly.min.js")
-def plotly_js(request: Request) -> Response:
-    """Only the pages with plots load it (frontend/js/ui.js ``loadPlotly``)."""
+def _bundle(request: Request, path: Path) -> Response:
     if _accepts_gzip(request):
         return Response(
-            plotly_gzip(),
+            plotly_gzip(path),
             media_type=_CONTENT_TYPES[".js"],
             headers={**_PLOTLY_CACHE, "Content-Encoding": "gzip"},
         )
-    return FileResponse(
-        plotly_bundle_path(), media_type=_CONTENT_TYPES[".js"], headers=_PLOTLY_CACHE
-    )
+    return FileResponse(path, media_type=_CONTENT_TYPES[".js"], headers=_PLOTLY_CACHE)
+
+
+@router.get("/vendor/plotly.min.js")
+def plotly_js(request: Request) -> Response:
+    """The full bundle of the ``plotly`` package; the dashboard itself loads the partial ones."""
+    return _bundle(request, plotly_bundle_path())
+
+
+@router.get("/vendor/{name}")
+def plotly_partial_js(request: Request, name: str) -> Response:
+    """Only the pages with plots load one (frontend/js/ui.js ``loadPlotly``)."""
+    if name not in PLOTLY_PARTIALS or not (VENDOR_DIR / name).is_file():
+        raise HTTPException(status_code=404, detail=f"not found: /vendor/{name[:100]}")
+    return _bundle(request, VENDOR_DIR / name)
 
 
 @router.get("/favicon.ico")
