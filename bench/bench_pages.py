@@ -3,9 +3,12 @@
 A real ``trackqa serve --demo`` process on a free local port; Playwright drives Debian's
 Chromium and measures through a Chrome DevTools Protocol session (``Network.*`` events):
 
-* **time**: from navigation start until the page shows its content (its own marker
-  element, and no "Loading…"; plots drawn where the page has them), read as the page's
-  ``performance.now()``;
+* **time**: from navigation start until the page is usable, read as the page's
+  ``performance.now()`` in the first animation frame where it is: its content is shown (its
+  own marker element, and no "Loading…") and, on a page with plots, its first plot and
+  every plot that is in the first screen (1280 × 800) are drawn. Plots below the first
+  screen may still be drawing then (the pages draw them in turn, when the browser is
+  idle), and a page's later requests (an event stream, prints' copies) are not waited for;
 * **bytes**: the sum of ``encodedDataLength`` over every response of the load, i.e. what
   crossed the wire, headers included;
 * **requests**, and whether plotly.js was among them.
@@ -45,11 +48,25 @@ _LOGIN = re.compile(r"(https?://\S+\?token=\S+)")
 _SHOWN = "document.querySelector('#main h1') && !document.querySelector('#main .loading')"
 
 
+#: true once the page's first plot and every plot in the first screen are drawn (a plot
+#: that says "no data" in words counts as drawn)
+_PLOTTED = """(() => {
+  const plots = [...document.querySelectorAll('#main .plot, #main .spark')];
+  const drawn = (p) => p.querySelector('.main-svg') || p.textContent.trim();
+  const shown = (p) => { const r = p.getBoundingClientRect();
+    return r.width > 0 && r.top < window.innerHeight && r.bottom > 0; };
+  return plots.length > 0 && drawn(plots[0]) && plots.filter(shown).every(drawn);
+})()"""
+
+
 def _pages(device: int, session: int) -> dict[str, tuple[str, str]]:
-    plotted = "document.querySelector('.js-plotly-plot .main-svg')"
+    plotted = _PLOTTED
     return {
         "sign-in": ("/", "document.querySelector('#token-input')"),
-        "overview": ("/", f"{_SHOWN} && document.querySelector('#device-cards .card')"),
+        "overview": (
+            "/",
+            f"{_SHOWN} && document.querySelector('#device-cards .card') && {plotted}",
+        ),
         "run": ("/run", f"{_SHOWN} && document.querySelector('#run-start')"),
         "import": ("/import", f"{_SHOWN} && document.querySelector('#import-submit')"),
         "admin": ("/admin", f"{_SHOWN} && document.querySelector('#admin-users table')"),

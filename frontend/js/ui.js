@@ -106,23 +106,55 @@ export function mount(...children) {
 }
 export const current = () => generation;
 
-// plotly.js is loaded on the first plot, so pages without plots never download it.
-const PLOTLY_URL = "/vendor/plotly.min.js";
-let plotlyLoading = null;
-export function loadPlotly() {
-  if (window.Plotly) return Promise.resolve(window.Plotly);
-  plotlyLoading ??= new Promise((resolve, reject) => {
-    const script = h("script", { src: PLOTLY_URL });
-    script.addEventListener("load", () => window.Plotly
-      ? resolve(window.Plotly) : reject(new Error(`${PLOTLY_URL} did not define Plotly`)));
+// plotly.js is loaded on the first plot, so pages without plots never download it. Two
+// partial bundles of one release: "basic" (2D scatter: sparklines, trends) and "gl3d" (adds
+// scatter3d: the session page). The full bundle is 4.8 MB and took about a second to
+// evaluate before any plot could be drawn; gl3d includes scatter, so it serves both.
+const BUNDLES = { basic: "/vendor/plotly-basic.min.js", gl3d: "/vendor/plotly-gl3d.min.js" };
+const bundles = {}; // kind -> Promise<Plotly>
+let richest = null; // the gl3d instance once there: window.Plotly stays the one that can do most
+function loadBundle(kind) {
+  const url = BUNDLES[kind];
+  bundles[kind] ??= new Promise((resolve, reject) => {
+    const script = h("script", { src: url });
+    // The load event follows the script's own run, so window.Plotly is this bundle's.
+    script.addEventListener("load", () => {
+      const Plotly = window.Plotly;
+      if (!Plotly) { reject(new Error(`${url} did not define Plotly`)); return; }
+      if (kind === "gl3d") richest = Plotly;
+      else if (richest) window.Plotly = richest;
+      resolve(Plotly);
+    });
     script.addEventListener("error", () => {
-      plotlyLoading = null;  // a later plot may try again
+      delete bundles[kind]; // a later plot may try again
       script.remove();
-      reject(new Error(`plotly.js did not load from ${PLOTLY_URL}`));
+      reject(new Error(`plotly.js did not load from ${url}`));
     });
     document.head.append(script);
   });
-  return plotlyLoading;
+  return bundles[kind];
+}
+export function loadPlotly(kind = "basic") {
+  if (!BUNDLES[kind]) return Promise.reject(new Error(`no plotly.js bundle "${kind}"`));
+  if (kind === "basic" && bundles.gl3d) return bundles.gl3d;
+  return loadBundle(kind);
+}
+
+// Draw plots in turn, those in the first screen first, yielding a frame after each so the
+// first plot shows before the others are drawn; the rest follow when the browser is idle.
+// ``jobs`` are [element, () => Promise]; a job is skipped once the page has been left.
+export async function drawInTurn(jobs) {
+  const gen = current();
+  const inView = (el) => { const r = el.getBoundingClientRect(); return r.top < window.innerHeight && r.bottom > 0; };
+  const order = [...jobs.filter(([el]) => inView(el)), ...jobs.filter(([el]) => !inView(el))];
+  const nextFrame = () => new Promise((resolve) => requestAnimationFrame(() => setTimeout(resolve, 0)));
+  const idle = () => new Promise((resolve) => (window.requestIdleCallback ?? setTimeout)(resolve, { timeout: 200 }));
+  for (const [i, [el, job]] of order.entries()) {
+    if (gen !== current()) return;
+    if (i > 0) await (inView(el) ? nextFrame() : idle());
+    if (gen !== current()) return;
+    await job();
+  }
 }
 
 // Plotly reads a subset of HTML in text; uploaded strings (pose ids) must stay text.
@@ -140,9 +172,10 @@ export const PLOT_PRIVACY = {
   modeBarButtonsToRemove: ["sendDataToCloud", "editInChartStudio"],
 };
 
-// A Plotly.newPlot once the bundle is there; errors surface in place.
+// A Plotly.newPlot once the bundle is there; errors surface in place. Plots with a 3D
+// trace need the "gl3d" bundle.
 export async function plot(el, data, layout, config = {}) {
-  const Plotly = await loadPlotly();
+  const Plotly = await loadPlotly(data.some((t) => String(t.type).endsWith("3d")) ? "gl3d" : "basic");
   return Plotly.newPlot(el, data, { margin: { l: 60, r: 20, t: 30, b: 50 }, ...layout },
     { responsive: true, ...config, ...PLOT_PRIVACY });
 }

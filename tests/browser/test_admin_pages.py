@@ -208,12 +208,12 @@ def test_plotly_loads_only_on_pages_with_plots_and_travels_compressed(
             page.goto(f"{dash.server.base_url}/#{path}")
             _settle(page)
         assert not [u for u in seen if "plotly" in u], "plotly.js loaded on a page without plots"
-        with page.expect_response(lambda r: r.url.endswith("/vendor/plotly.min.js")) as got:
+        with page.expect_response(lambda r: r.url.endswith("/vendor/plotly-basic.min.js")) as got:
             page.goto(f"{dash.server.base_url}/#/devices/{world['device']}/trends")
         resp = got.value
         assert resp.headers.get("content-encoding") == "gzip"
         sizes = resp.request.sizes()
-        assert sizes["responseBodySize"] < 2_000_000, sizes  # 4.8 MB uncompressed
+        assert sizes["responseBodySize"] < 500_000, sizes  # 1.2 MB uncompressed
         css = ctx.request.get(f"{dash.server.base_url}/css/app.css",
                               headers={"Accept-Encoding": "gzip"})  # fmt: skip
         assert css.headers.get("content-encoding") == "gzip"

@@ -637,7 +637,8 @@ def test_no_request_leaves_the_server(dash: Dashboard) -> None:
         u for u in dash.requests if not u.startswith("data:") and origin(u) != dash.server.netloc
     ]
     assert not foreign, f"requests to other hosts: {foreign[:5]}"
-    assert any(u.endswith("/vendor/plotly.min.js") for u in dash.requests)
+    assert any(u.endswith("/vendor/plotly-basic.min.js") for u in dash.requests)
+    assert any(u.endswith("/vendor/plotly-gl3d.min.js") for u in dash.requests)
     # The tests provoke some HTTP errors on purpose (404, 422); the browser logs those. Any
     # other console error or an uncaught exception is a bug of the page.
     http = "Failed to load resource: the server responded with a status of"

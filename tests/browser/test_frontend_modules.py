@@ -14,7 +14,7 @@ def test_a_page_without_plots_does_not_download_plotly(dash: Dashboard) -> None:
     try:
         page.goto(f"{dash.server.base_url}/#/admin")
         page.wait_for_selector("#admin-devices table")
-        assert not any(u.endswith("/vendor/plotly.min.js") for u in seen), seen
+        assert not [u for u in seen if "plotly" in u], seen
         assert page.evaluate("typeof window.Plotly") == "undefined"
         # The first plot loads it, once, and a second call reuses the same promise.
         same = page.evaluate(
@@ -26,7 +26,7 @@ def test_a_page_without_plots_does_not_download_plotly(dash: Dashboard) -> None:
             }"""
         )
         assert same is True
-        assert sum(u.endswith("/vendor/plotly.min.js") for u in seen) == 1
+        assert sum(u.endswith("/vendor/plotly-basic.min.js") for u in seen) == 1
     finally:
         page.close()
 

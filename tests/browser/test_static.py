@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gzip
 import re
 from pathlib import Path
 
@@ -9,7 +10,14 @@ import pytest
 from fastapi import FastAPI
 from fastapi.testclient import TestClient
 
-from app.api.frontend import FRONTEND_DIR, mount_frontend, plotly_bundle_path
+from app.api.frontend import (
+    FRONTEND_DIR,
+    PLOTLY_PARTIAL_VERSION,
+    PLOTLY_PARTIALS,
+    VENDOR_DIR,
+    mount_frontend,
+    plotly_bundle_path,
+)
 
 
 @pytest.fixture(scope="module")
@@ -43,6 +51,35 @@ def test_plotly_comes_from_the_installed_package(client: TestClient) -> None:
     assert r.headers["content-type"].startswith("text/javascript")
     assert r.content == plotly_bundle_path().read_bytes()
     assert "plotly.js" in r.text[:400]
+
+
+@pytest.mark.parametrize(
+    ("name", "kind"), [("plotly-basic.min.js", "basic"), ("plotly-gl3d.min.js", "gl3d")]
+)
+def test_the_partial_plotly_bundles_are_served_compressed_and_are_the_named_release(
+    client: TestClient, name: str, kind: str
+) -> None:
+    assert name in PLOTLY_PARTIALS
+    raw = (VENDOR_DIR / name).read_bytes()
+    assert f"plotly.js ({kind} - minified) v{PLOTLY_PARTIAL_VERSION}" in raw[:200].decode()
+    r = client.get(f"/vendor/{name}", headers={"Accept-Encoding": "identity"})
+    assert r.status_code == 200 and r.headers["content-type"].startswith("text/javascript")
+    assert r.content == raw and "content-encoding" not in r.headers
+    # Pre-compressed: the body on the wire is gzip of the file, well under half its size.
+    with client.stream("GET", f"/vendor/{name}", headers={"Accept-Encoding": "gzip"}) as z:
+        wire = b"".join(z.iter_raw())
+        assert z.headers["content-encoding"] == "gzip"
+    assert gzip.decompress(wire) == raw and len(wire) < len(raw) / 2
+
+
+@pytest.mark.parametrize(
+    "path",
+    ["/vendor/README.md", "/vendor/LICENSE", "/vendor/..%2F..%2Fpyproject.toml", "/vendor/x.js"],
+)
+def test_only_the_plotly_bundles_are_served_from_vendor(client: TestClient, path: str) -> None:
+    r = client.get(path)
+    assert r.status_code == 404, r.text[:200]
+    assert "pyproject" not in r.text or "not found" in r.text
 
 
 @pytest.mark.parametrize(

@@ -2,11 +2,12 @@
 // verdict, what is due, a running session and a sparkline. One request (GET /overview)
 // brings every card's data; due dates are the server's (GET /due), never computed here.
 import { get, items, qs } from "../api.js";
-import { current, errorBox, fmtTime, h, loading, localStamp, mount, plot, statusBadge } from "../ui.js";
+import { current, errorBox, fmtTime, h, loadPlotly, loading, localStamp, mount, plot, statusBadge } from "../ui.js";
 import { sessionOperator, sessionTime, sessionVerdict, trendPoints } from "../model.js";
 import { reviewQueue } from "./review.js";
 
 export async function overviewPage() {
+  loadPlotly().catch(() => {}); // for the sparklines, fetched while the data comes
   const answer = await get(`overview${qs({ days: 30 })}`);
   const entries = items(answer).filter((e) => e.device.active !== false);
   const devices = entries.map((e) => e.device);

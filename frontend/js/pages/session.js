@@ -1,7 +1,7 @@
 // Session result: verdict, 3D intended-vs-measured plot, Table I, calibration, poses, downloads.
 import { API, ApiError, get, items, post } from "../api.js";
 import { glossary } from "../help.js";
-import { AXES, AXIS_LABEL, classify, current, errorBox, fmtNum, fmtTime, h, levelsFor, mount, plot, plotText, sessionStatusBadge, statusBadge, STATUS } from "../ui.js";
+import { AXES, AXIS_LABEL, classify, current, errorBox, fmtNum, fmtTime, h, levelsFor, loadPlotly, mount, plot, plotText, sessionStatusBadge, statusBadge, STATUS } from "../ui.js";
 import { FINAL, sessionOperator, sessionTime } from "../model.js";
 import { state } from "../state.js";
 import { follow } from "./run.js";
@@ -13,7 +13,16 @@ const STATE_LABEL = { none: "No rotation", pitch1: "Pitch 1°", pitch5: "Pitch 5
 
 export async function sessionPage(id) {
   const session = await get(`sessions/${id}`);
-  const device = await get(`devices/${session.device_id}`).catch(() => null);
+  // A result's page needs plotly.js (gl3d) and five answers: all are fetched at once.
+  const done = session.status === "completed";
+  if (done) loadPlotly("gl3d").catch(() => {}); // the plot reports a failure in place
+  const settle = (p) => p.then((value) => ({ value }), (error) => ({ error }));
+  const deviceP = get(`devices/${session.device_id}`).catch(() => null);
+  const resultP = done ? settle(get(`sessions/${id}/result`)) : null;
+  const reviewP = done ? settle(reviewPanel(session, () => sessionPage(id))) : null;
+  const historyP = done ? get(`sessions/${id}/history`).catch(() => []) : null;
+  const profilesP = done ? get("profiles").then(items).catch(() => []) : null;
+  const device = await deviceP;
   const head = h("div", { class: "panel" },
     h("h1", {}, `Session ${session.id}`),
     h("p", { class: "muted" }, [
@@ -37,16 +46,15 @@ export async function sessionPage(id) {
     mount(head, box, downloads(id));
     return;
   }
-  let result;
-  try {
-    result = await get(`sessions/${id}/result`);
-  } catch (e) {
-    if (e instanceof ApiError) { mount(head, errorBox(e), downloads(id)); return; }
-    throw e;
+  const answer = await resultP;
+  if (answer.error) {
+    if (answer.error instanceof ApiError) { mount(head, errorBox(answer.error), downloads(id)); return; }
+    throw answer.error;
   }
-  const review = await reviewPanel(session, () => sessionPage(id));
-  const history = await get(`sessions/${id}/history`).catch(() => []);
-  const profiles = await get("profiles").then(items).catch(() => []);
+  const result = answer.value;
+  const reviewed = await reviewP;
+  if (reviewed.error) throw reviewed.error;
+  const [review, history, profiles] = [reviewed.value, await historyP, await profilesP];
   const gen = mount(head, verdictPanel(result), review, plotPanel(result), tablePanel(result),
     h("div", { class: "grid2" }, calibrationPanel(result), h("div", {}, downloads(id, true), reanalyzePanel(id, result, profiles))),
     historyPanel(history), posesPanel(result));

@@ -1,7 +1,7 @@
 // Device history: time series per metric with tolerance/action bands, the SPC baseline and
 // control limits, and the server's drift flags; click a point to open its session.
 import { API, get, items, qs } from "../api.js";
-import { AXES, AXIS_LABEL, current, errorBox, fmtNum, fmtTime, h, loading, localDate, localStamp, mount, plot, statusBadge } from "../ui.js";
+import { AXES, AXIS_LABEL, current, drawInTurn, errorBox, fmtNum, fmtTime, h, loadPlotly, loading, localDate, localStamp, mount, plot, statusBadge } from "../ui.js";
 import { lightsOf, trendLevels } from "../model.js";
 
 const SIX = AXES.map((a) => `max_rmse.${a}`);
@@ -21,6 +21,7 @@ const pointsOf = (answer) => (answer?.points ?? []).filter((p) => p.value !== nu
 }));
 
 export async function trendsPage(deviceId, q) {
+  loadPlotly().catch(() => {}); // fetched and evaluated while the data comes; a plot reports a failure
   const [device, devices, names] = await Promise.all([
     get(`devices/${deviceId}`), get("devices").then(items), get(`devices/${deviceId}/trend-metrics`).catch(() => ({ metrics: [], pose_ids: [] })),
   ]);
@@ -115,7 +116,7 @@ async function draw(deviceId, metrics, from, to, baseline, out) {
   if (metrics.length > 1) out.children[1].style.gridTemplateColumns = "repeat(auto-fill, minmax(min(520px, 100%), 1fr))";
   out.append(sessionList(answers[0]));
   const range = from && to ? [`${from} 00:00:00`, `${to} 23:59:59`] : undefined;
-  await Promise.all(answers.map((a, i) => drawOne(divs[i], metrics[i], a, range)));
+  await drawInTurn(answers.map((a, i) => [divs[i], () => drawOne(divs[i], metrics[i], a, range)]));
 }
 
 // One line above the charts: which metrics drift, since which session. Hospital systems
