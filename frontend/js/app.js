@@ -144,7 +144,17 @@ export function route() {
   mount(h("h1", {}, "Not found"), errorBox(new Error(`no page at #${path}`)), h("a", { href: "#/" }, "Back to the overview"));
 }
 
+// The module of the page the address names, fetched while the sign-in is checked.
+const FIRST_PAGE = [[/^\/?$/, "overview"], [/^\/run$/, "run"], [/^\/sessions$/, "sessions"], [/^\/sessions\/[^/]+$/, "session"],
+  [/^\/devices\/[^/]+\/trends$/, "trends"], [/^\/devices\/[^/]+\/schedules$/, "schedules"], [/^\/import$/, "import"], [/^\/admin$/, "admin"]];
+function preloadFirstPage() {
+  const path = (window.location.hash.replace(/^#/, "") || "/").split("?")[0];
+  const file = FIRST_PAGE.find(([re]) => re.test(path))?.[1];
+  if (file) import(`./pages/${file}.js`).catch(() => {}); // the route reports a failure
+}
+
 async function start() {
+  preloadFirstPage();
   window.addEventListener("hashchange", route);
   // The skip link focuses the content without touching the hash, which is the router's.
   document.querySelector(".skip").addEventListener("click", (ev) => {

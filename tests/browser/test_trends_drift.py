@@ -129,3 +129,41 @@ def test_the_trends_filters_are_kept_in_the_url(dash: Dashboard) -> None:
     assert dash.page.input_value("#trend-baseline-n") == "12"
     assert "baseline_n=12" in (el.get_attribute("data-query") or "")
     assert dash.page.locator(".trend-plot").count() == 1
+
+
+def test_every_trend_plot_is_drawn_those_in_view_first(dash: Dashboard) -> None:
+    """The six charts are drawn in turn, those in the first screen first; the others follow
+    without any scrolling (the page draws them when the browser is idle)."""
+    devices = wait_for_demo(dash)
+    hd = _device(devices, HD)
+    page = dash.context.new_page()
+    page.set_viewport_size({"width": 1280, "height": 700})
+    # The order in which the charts get their data-points (set once a chart is drawn).
+    page.add_init_script(
+        """window.__drawn = [];
+        new MutationObserver((ms) => {
+          for (const m of ms) window.__drawn.push(m.target.dataset.metric);
+        }).observe(document, {subtree: true, attributes: true, attributeFilter: ['data-points']})
+        """
+    )
+    try:
+        page.goto(f"{dash.server.base_url}/#/devices/{hd['id']}/trends")
+        page.wait_for_function(
+            "document.querySelectorAll('.trend-plot[data-points] .main-svg').length === 6",
+            timeout=60_000,
+        )
+        assert page.evaluate("window.scrollY") == 0
+        drawn = page.evaluate("window.__drawn")
+        in_view = page.evaluate(
+            """[...document.querySelectorAll('.trend-plot')].filter((e) => {
+                const r = e.getBoundingClientRect(); return r.top < innerHeight && r.bottom > 0;
+            }).map((e) => e.dataset.metric)"""
+        )
+        everything = [
+            f"max_rmse.{a}" for a in ("lr_mm", "si_mm", "ap_mm", "pitch_deg", "roll_deg", "yaw_deg")
+        ]
+        assert sorted(drawn) == sorted(everything), drawn  # each once
+        assert 0 < len(in_view) < 6, in_view  # the test needs charts below the first screen
+        assert drawn[: len(in_view)] == in_view, (drawn, in_view)
+    finally:
+        page.close()
