@@ -149,7 +149,8 @@ def test_every_trend_plot_is_drawn_those_in_view_first(dash: Dashboard) -> None:
     try:
         page.goto(f"{dash.server.base_url}/#/devices/{hd['id']}/trends")
         page.wait_for_function(
-            "document.querySelectorAll('.trend-plot[data-points] .main-svg').length === 6",
+            "[...document.querySelectorAll('.trend-plot')].filter("
+            "(e) => e.dataset.points && e.querySelector('.main-svg')).length === 6",
             timeout=60_000,
         )
         assert page.evaluate("window.scrollY") == 0
