@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import datetime as dt
 import re
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
 import pytest
 from playwright.sync_api import Page, expect
@@ -186,8 +186,22 @@ def test_an_aborted_session_is_never_styled_as_a_tolerance(
             s, device_id=dev["id"], profile_name="srs", profile_version=1, source="import",
             status="interrupted", created_at=utcnow() - dt.timedelta(hours=1),
         ).id  # fmt: skip
-    page = dash.page
-    dash.goto(f"/sessions?device={dev['id']}")
+    # A page of its own: the next test opens "#/" on dash.page, which must then be a load.
+    page = dash.context.new_page()
+
+    def goto(path: str) -> None:
+        page.goto(f"{dash.server.base_url}/#{path}")
+
+    try:
+        _check_session_badges(page, goto, dev, aborted, interrupted)
+    finally:
+        page.close()
+
+
+def _check_session_badges(
+    page: Page, goto: Callable[[str], None], dev: dict, aborted: int, interrupted: int
+) -> None:
+    goto(f"/sessions?device={dev['id']}")
     page.wait_for_selector("#sessions-table")
     looks = {}
     for row in page.locator("#sessions-table tbody tr").all():
@@ -203,18 +217,18 @@ def test_an_aborted_session_is_never_styled_as_a_tolerance(
         "failed": ("status failed", _RED_BG),
     }
     for sid in (aborted, interrupted):
-        dash.goto(f"/sessions/{sid}")
+        goto(f"/sessions/{sid}")
         assert _badge_look(page, "main h1 + p [data-session-status]") == (
             "status none",
             _NEUTRAL_BG,
         )
         expect(page.locator("#no-result")).to_have_class("notice")
     # The run page that reopens a finished session (#/run?session=) shows the same badge.
-    dash.goto(f"/run?session={aborted}")
+    goto(f"/run?session={aborted}")
     assert _badge_look(page, "#run-live [data-session-status]") == ("status none", _NEUTRAL_BG)
     # The overview: the device's last sessions were aborted, interrupted, failed; it has no
     # QA today, which is "not done today", not a tolerance.
-    dash.goto("/")
+    goto("/")
     card = page.locator(f"#device-cards .card[data-device-id='{dev['id']}']")
     expect(card).to_have_attribute("data-status", "pending")
     cls, bg = _badge_look(page, f"#device-cards .card[data-device-id='{dev['id']}'] .status")
