@@ -21,22 +21,18 @@ const pointsOf = (answer) => (answer?.points ?? []).filter((p) => p.value !== nu
 }));
 
 export async function trendsPage(deviceId, q) {
-  loadPlotly().catch(() => {}); // fetched and evaluated while the data comes; a plot reports a failure
-  const [device, devices, names] = await Promise.all([
+  // The charts' answers depend only on the address: they are asked for at once, beside the
+  // device, the picker's list and the metric names. plotly.js first: evaluating it is the
+  // longest wait, and the browser opens only six connections at a time.
+  loadPlotly().catch(() => {}); // a plot reports a failure
+  const meta = Promise.all([
     get(`devices/${deviceId}`), get("devices").then(items), get(`devices/${deviceId}/trend-metrics`).catch(() => ({ metrics: [], pose_ids: [] })),
   ]);
-  const keep = () => { const p = new URLSearchParams(q); p.delete("device"); return p.toString(); };
-  const picker = h("select", { id: "trend-device", "aria-label": "Device" },
-    devices.map((d) => h("option", { value: d.id, selected: d.id === device.id || undefined }, d.name)));
-  picker.addEventListener("change", () => { window.location.hash = `#/devices/${picker.value}/trends${keep() ? `?${keep()}` : ""}`; });
   const wanted = q.get("metric");
   const metric = h("select", { id: "trend-metric" },
     h("option", { value: "six" }, "The six maximal RMSEs"),
     SIX.map((m) => h("option", { value: m }, `Max RMSE ${AXIS_LABEL[m.split(".")[1]]}`)),
     h("option", { value: "custom" }, "Other metric…"));
-  const list = h("datalist", { id: "trend-metric-names" },
-    names.metrics.map((m) => h("option", { value: m })),
-    names.pose_ids.flatMap((p) => AXES.map((a) => h("option", { value: `pose.${p}.rmse.${a}` }))));
   const custom = h("input", { id: "trend-custom", "aria-label": "Metric name", list: "trend-metric-names", placeholder: "e.g. table_i.lr5.si_mm", hidden: true, size: 28 });
   if (wanted && wanted !== "six") {
     if (SIX.includes(wanted)) metric.value = wanted;
@@ -68,7 +64,17 @@ export async function trendsPage(deviceId, q) {
     else if (baseN.value) p.set("baseline_n", baseN.value);
     history.replaceState(history.state, "", `#/devices/${deviceId}/trends?${p}`);
   };
-  const redraw = () => draw(deviceId, chosen(), from.value, to.value, baseline(), out);
+  const redraw = (answers) => draw(deviceId, chosen(), from.value, to.value, baseline(), out, answers);
+  const first = fetchTrends(deviceId, chosen(), from.value, to.value, baseline());
+  first.catch(() => {}); // draw() shows a failure in place
+  const [device, devices, names] = await meta;
+  const keep = () => { const p = new URLSearchParams(q); p.delete("device"); return p.toString(); };
+  const picker = h("select", { id: "trend-device", "aria-label": "Device" },
+    devices.map((d) => h("option", { value: d.id, selected: d.id === device.id || undefined }, d.name)));
+  picker.addEventListener("change", () => { window.location.hash = `#/devices/${picker.value}/trends${keep() ? `?${keep()}` : ""}`; });
+  const list = h("datalist", { id: "trend-metric-names" },
+    names.metrics.map((m) => h("option", { value: m })),
+    names.pose_ids.flatMap((p) => AXES.map((a) => h("option", { value: `pose.${p}.rmse.${a}` }))));
   const changed = () => { remember(); return redraw(); };
   metric.addEventListener("change", () => { custom.hidden = metric.value !== "custom"; if (metric.value !== "custom") changed(); });
   for (const el of [custom, from, to, baseN, baseIds]) el.addEventListener("change", changed);
@@ -86,24 +92,30 @@ export async function trendsPage(deviceId, q) {
       h("span", { class: "small muted" }, "Drift (◯ purple ring) is flagged by Shewhart 3σ, EWMA (λ 0.2, 3σ) or CUSUM (k 0.5σ, h 4σ) against the baseline's mean and moving-range σ; the dashed lines are the baseline mean and its 3σ limits.")),
     h("p", { class: "small muted" }, "Status of the metric shown, by shape and colour: ● ok (green), ▲ tolerance (amber), ✖ action (red) · filled: room lights on, open: lights off · click a point to open its session"),
     nameList, out);
-  await redraw();
+  await redraw(first);
 }
 
-async function draw(deviceId, metrics, from, to, baseline, out) {
+// The query of one metric's trend: the date inputs are local calendar days; the API wants instants.
+function trendQuery(m, from, to, baseline) {
+  const since = from ? new Date(`${from}T00:00:00`).toISOString() : undefined;
+  const until = to ? new Date(`${to}T23:59:59.999`).toISOString() : undefined;
+  const base = qs({ metric: m, from: since, to: until, baseline_n: baseline.baseline_n });
+  const extra = (baseline.baseline_sessions ?? []).map((id) => `baseline_sessions=${encodeURIComponent(id)}`).join("&");
+  return extra ? `${base}${base ? "&" : "?"}${extra}` : base;
+}
+
+const fetchTrends = (deviceId, metrics, from, to, baseline) =>
+  Promise.all(metrics.map((m) => get(`devices/${deviceId}/trends${trendQuery(m, from, to, baseline)}`)));
+
+// ``prefetched``: the answers for these very arguments, asked for earlier.
+async function draw(deviceId, metrics, from, to, baseline, out, prefetched) {
   out.replaceChildren(loading());
   const gen = current();
   if (!metrics.length) { out.replaceChildren(h("p", { class: "muted" }, "Enter a metric name.")); return; }
-  // The date inputs are local calendar days; the API wants instants.
-  const since = from ? new Date(`${from}T00:00:00`).toISOString() : undefined;
-  const until = to ? new Date(`${to}T23:59:59.999`).toISOString() : undefined;
-  const query = (m) => {
-    const base = qs({ metric: m, from: since, to: until, baseline_n: baseline.baseline_n });
-    const extra = (baseline.baseline_sessions ?? []).map((id) => `baseline_sessions=${encodeURIComponent(id)}`).join("&");
-    return extra ? `${base}${base ? "&" : "?"}${extra}` : base;
-  };
+  const query = (m) => trendQuery(m, from, to, baseline);
   let answers;
   try {
-    answers = await Promise.all(metrics.map((m) => get(`devices/${deviceId}/trends${query(m)}`)));
+    answers = await (prefetched ?? fetchTrends(deviceId, metrics, from, to, baseline));
   } catch (e) {
     if (gen === current()) out.replaceChildren(errorBox(e));
     return;
