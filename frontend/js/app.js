@@ -1,6 +1,6 @@
 // Entry point: trade a one-time ?token= for the session cookie, then route on the hash.
 import { ApiError, get, post } from "./api.js";
-import { errorBox, h, loading, mount } from "./ui.js";
+import { errorBox, h, loadPlotly, loading, mount } from "./ui.js";
 import { loadUserNames } from "./model.js";
 import { state } from "./state.js";
 
@@ -144,12 +144,15 @@ export function route() {
   mount(h("h1", {}, "Not found"), errorBox(new Error(`no page at #${path}`)), h("a", { href: "#/" }, "Back to the overview"));
 }
 
-// The module of the page the address names, fetched while the sign-in is checked.
-const FIRST_PAGE = [[/^\/?$/, "overview"], [/^\/run$/, "run"], [/^\/sessions$/, "sessions"], [/^\/sessions\/[^/]+$/, "session"],
-  [/^\/devices\/[^/]+\/trends$/, "trends"], [/^\/devices\/[^/]+\/schedules$/, "schedules"], [/^\/import$/, "import"], [/^\/admin$/, "admin"]];
+// The module of the page the address names, fetched while the sign-in is checked; for a
+// link straight to a session or a device's trends, its plotly.js bundle too (evaluating it
+// is the longest wait of those pages; "/" may be the sign-in form, so not there).
+const FIRST_PAGE = [[/^\/?$/, "overview"], [/^\/run$/, "run"], [/^\/sessions$/, "sessions"], [/^\/sessions\/[^/]+$/, "session", "gl3d"],
+  [/^\/devices\/[^/]+\/trends$/, "trends", "basic"], [/^\/devices\/[^/]+\/schedules$/, "schedules"], [/^\/import$/, "import"], [/^\/admin$/, "admin"]];
 function preloadFirstPage() {
   const path = (window.location.hash.replace(/^#/, "") || "/").split("?")[0];
-  const file = FIRST_PAGE.find(([re]) => re.test(path))?.[1];
+  const [, file, bundle] = FIRST_PAGE.find(([re]) => re.test(path)) ?? [];
+  if (bundle) loadPlotly(bundle).catch(() => {}); // a plot reports a failure
   if (file) import(`./pages/${file}.js`).catch(() => {}); // the route reports a failure
 }
 
