@@ -8,15 +8,18 @@ Chromium and measures through a Chrome DevTools Protocol session (``Network.*`` 
   own marker element, and no "Loading…") and, on a page with plots, its first plot and
   every plot that is in the first screen (1280 × 800) are drawn. Plots below the first
   screen may still be drawing then (the pages draw them in turn, when the browser is
-  idle), and a page's later requests (an event stream, prints' copies) are not waited for;
+  idle), and what a page does afterwards (the 3D plot's PNG copy for printing) is not
+  waited for;
 * **bytes**: the sum of ``encodedDataLength`` over every response of the load, i.e. what
   crossed the wire, headers included;
 * **requests**, and whether plotly.js was among them.
 
-The browser cache is cleared and disabled over CDP before each load. Each page is loaded
-``REPEATS`` times and the median is shown. The baseline of the same run is the same load
-with ``Accept-Encoding: identity`` (no compression), so the ratios say what compression
-buys; the goal is a first load under 1 s on localhost.
+The browser cache is cleared and disabled over CDP before each load. Chromium runs with
+``--disable-gpu``, so WebGL (the session page's 3D plot) is drawn by its software
+renderer: that plot's cost here is CPU time, and more than on a workstation with a GPU.
+Each page is loaded ``REPEATS`` times and the median is shown. The baseline of the same
+run is the same load with ``Accept-Encoding: identity`` (no compression), so the ratios
+say what compression buys; the goal is a first load under 1 s on localhost.
 """
 
 from __future__ import annotations
@@ -86,7 +89,8 @@ def _free_port() -> int:
 
 def _trackqa() -> list[str]:
     script = Path(sys.executable).with_name("trackqa")
-    return [str(script)] if script.exists() else [sys.executable, "-m", "app.cli"]
+    main = "import sys; from app.cli import main; sys.exit(main())"  # app.cli has no __main__
+    return [str(script)] if script.exists() else [sys.executable, "-c", main]
 
 
 @contextmanager
