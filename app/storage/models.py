@@ -101,6 +101,14 @@ class Base(DeclarativeBase):
     }
 
 
+def _unique_where(name: str, *columns: str, where: str) -> Index:
+    """A partial unique index, the same on both engines: the database itself keeps the
+    rule, whichever process writes."""
+    return Index(
+        name, *columns, unique=True, sqlite_where=text(where), postgresql_where=text(where)
+    )
+
+
 def _created() -> Mapped[dt.datetime]:
     return mapped_column(default=utcnow)
 
@@ -364,15 +372,19 @@ class AnalysisResult(Base):
 
     __tablename__ = "analysis_results"
     __table_args__ = (
-        Index("ix_analysis_results_session_current", "session_id", "is_current"),
-        # At most one current result per session, whatever the concurrency.
+        # Covering what a trend reads of each result (migration 0011): the trend's rows
+        # are found without reading the result rows, with their documents, at all.
         Index(
-            "ux_analysis_results_one_current",
+            "ix_analysis_results_trend",
             "session_id",
-            unique=True,
-            sqlite_where=text("is_current"),
-            postgresql_where=text("is_current"),
+            "is_current",
+            "id",
+            "verdict_status",
+            "profile_name",
+            "profile_version",
         ),
+        # At most one current result per session, whatever the concurrency.
+        _unique_where("ux_analysis_results_one_current", "session_id", where="is_current"),
     )
 
     id: Mapped[int] = mapped_column(primary_key=True)
@@ -458,6 +470,34 @@ class ResultPose(Base):
     result: Mapped[AnalysisResult] = relationship(back_populates="poses")
 
 
+class MetricName(Base):
+    """The summary metric names (``max_rmse.si_mm``, ...), numbered once: a
+    :class:`ResultMetric` row stores the number, a third of the size of the name."""
+
+    __tablename__ = "metric_names"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    name: Mapped[str] = mapped_column(String(200), unique=True)
+
+
+class ResultMetric(Base):
+    """One number of a result's ``summary``, written with the result (append-only).
+
+    Trends read the metric through this primary key instead of extracting it from each
+    result's JSON summary: on a ten-year history that extraction was most of the query.
+    Without a rowid on SQLite, the table is the key itself.
+    """
+
+    __tablename__ = "result_metrics"
+    __table_args__ = {"sqlite_with_rowid": False}  # noqa: RUF012 (read once by SQLAlchemy)
+
+    result_id: Mapped[int] = mapped_column(
+        ForeignKey("analysis_results.id", ondelete="CASCADE"), primary_key=True
+    )
+    metric_id: Mapped[int] = mapped_column(ForeignKey("metric_names.id"), primary_key=True)
+    value: Mapped[float]
+
+
 # --------------------------------------------------------------------------- reviews
 
 
@@ -473,12 +513,8 @@ class ResultReview(Base):
     __tablename__ = "result_reviews"
     __table_args__ = (
         Index("ix_result_reviews_session", "session_id"),
-        Index(
-            "ux_result_reviews_one_signoff",
-            "result_id",
-            unique=True,
-            sqlite_where=text("decision IN ('approve', 'reject')"),
-            postgresql_where=text("decision IN ('approve', 'reject')"),
+        _unique_where(
+            "ux_result_reviews_one_signoff", "result_id", where="decision IN ('approve', 'reject')"
         ),
     )
 
@@ -581,10 +617,15 @@ _NEVER_DELETED = (
     AuditEvent,
     AnalysisResult,
     ResultPose,
+    ResultMetric,
+    MetricName,
     ProtocolVersion,
     ProfileVersion,
 )
-_NEVER_MODIFIED = PoseBlock | AuditEvent | ResultPose | ProtocolVersion | ProfileVersion
+_NEVER_MODIFIED = (
+    PoseBlock | AuditEvent | ResultPose | ResultMetric | MetricName
+    | ProtocolVersion | ProfileVersion
+)  # fmt: skip
 
 
 @event.listens_for(Session, "before_flush")
