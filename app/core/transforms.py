@@ -61,11 +61,68 @@ def check_rotation_matrices(
 
     Returns ``(ok, reflection)``: ``ok`` is finite, orthonormal within ``tol`` and det > 0;
     ``reflection`` is orthonormal with det < 0 (a handedness change no rotation can fix).
+    The Gram matrix and the determinant are written out per entry: on a million matrices
+    that is several times faster than a stacked ``@`` and ``np.linalg.det``.
     """
     m = np.asarray(mats, dtype=float).reshape(-1, 3, 3)
     finite = np.isfinite(m).all(axis=(1, 2))
-    safe = np.where(finite[:, None, None], m, 0.0)
-    dev = np.abs(safe @ np.swapaxes(safe, 1, 2) - np.eye(3)).max(axis=(1, 2))
+    safe = np.where(finite[:, None, None], m, 0.0) if not finite.all() else m
+    rows = [safe[:, i, :] for i in range(3)]
+    dev = np.zeros(len(safe))
+    for i in range(3):
+        for j in range(i, 3):
+            g = np.einsum("nk,nk->n", rows[i], rows[j])
+            np.maximum(dev, np.abs(g - 1.0) if i == j else np.abs(g), out=dev)
     ortho = finite & (dev <= tol)
-    det = np.linalg.det(safe)
+    det = np.einsum("nk,nk->n", rows[0], np.cross(rows[1], rows[2]))
     return ortho & (det > 0), ortho & (det < 0)
+
+
+def quat_wxyz_from_matrices(mats: ArrayLike, max_iterations: int = 6) -> NDArray[np.float64]:
+    """Scalar-first unit quaternions of (n, 3, 3) near-rotation matrices (det > 0).
+
+    The same rotation as ``Rotation.from_matrix`` (tested against it): scipy first
+    replaces a matrix that is not orthonormal to 1e-12 by its polar factor ``U Vᵀ`` (an
+    SVD per matrix), then converts. Here Shepperd's conversion of the matrix itself starts
+    a power iteration on Davenport's K matrix, whose top eigenvector is the quaternion of
+    that same nearest rotation (eigenvalues 3, -1, -1, -1 for an exact rotation, so each
+    step, shifted by +1, shrinks the error by about the matrix's deviation; it stops once a
+    step changes nothing). Only numpy elementwise sums: a fraction of the SVD's time.
+    """
+    m = np.asarray(mats, dtype=float).reshape(-1, 9)
+    # contiguous entries: every sum below then streams through memory once
+    m00, m01, m02, m10, m11, m12, m20, m21, m22 = np.ascontiguousarray(m.T)
+    trace = m00 + m11 + m22
+    # Davenport's K (for q = w, x, y, z) plus the identity: diagonal d, off-diagonal o.
+    d = (trace + 1, m00 - m11 - m22 + 1, m11 - m00 - m22 + 1, m22 - m00 - m11 + 1)
+    o01, o02, o03 = m21 - m12, m02 - m20, m10 - m01
+    o12, o13, o23 = m01 + m10, m02 + m20, m12 + m21
+    # Shepperd's start: the column of K + I with the largest diagonal entry.
+    choice = np.argmax(np.stack(d, axis=1), axis=1)
+    cols = ((d[0], o01, o02, o03), (o01, d[1], o12, o13), (o02, o12, d[2], o23))
+    cols += ((o03, o13, o23, d[3]),)
+    w, x, y, z = (np.choose(choice, [c[i] for c in cols]) for i in range(4))
+    norm = np.sqrt(w * w + x * x + y * y + z * z)
+    w, x, y, z = w / norm, x / norm, y / norm, z / norm
+    for _ in range(max_iterations):
+        w1, x1, y1, z1 = (
+            d[0] * w + o01 * x + o02 * y + o03 * z,
+            o01 * w + d[1] * x + o12 * y + o13 * z,
+            o02 * w + o12 * x + d[2] * y + o23 * z,
+            o03 * w + o13 * x + o23 * y + d[3] * z,
+        )
+        norm = np.sqrt(w1 * w1 + x1 * x1 + y1 * y1 + z1 * z1)
+        w1, x1, y1, z1 = w1 / norm, x1 / norm, y1 / norm, z1 / norm
+        step = max(
+            float(np.abs(a - b).max(initial=0.0))
+            for a, b in zip((w, x, y, z), (w1, x1, y1, z1), strict=True)
+        )
+        w, x, y, z = w1, x1, y1, z1
+        if step <= 1e-15:  # converged to rounding (one or two steps for recorded data)
+            break
+    q = np.stack([w, x, y, z], axis=1)
+    # scipy's sign: its largest component of x, y, z, w (first on ties) is positive.
+    big = np.argmax(np.abs(q[:, [1, 2, 3, 0]]), axis=1)
+    flip = np.take_along_axis(q[:, [1, 2, 3, 0]], big[:, None], axis=1)[:, 0] < 0
+    q[flip] *= -1.0
+    return q

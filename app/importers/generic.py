@@ -32,7 +32,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from app.core.data import FrameSet
-from app.core.transforms import check_rotation_matrices
+from app.core.transforms import check_rotation_matrices, quat_wxyz_from_matrices
 from app.importers import ImportFormatError, ImportResult, decode_text
 from app.importers.mapping import AxisMapping, MappingError, parse_mapping
 
@@ -312,7 +312,7 @@ def _build(
             raise ImportFormatError(name, line_of(k), f"the 4x4 matrix is {why}")
         rot_ok = ok
         if ok.any():
-            quat[ok] = Rotation.from_matrix(mats[ok, :3, :3]).as_quat()[:, [3, 0, 1, 2]]
+            quat[ok] = quat_wxyz_from_matrices(mats[ok, :3, :3])
     else:
         pos = values[:, 1:4] * to_mm
         rot = values[:, 4:]

@@ -22,14 +22,42 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from app.core.data import FrameSet
-from app.core.transforms import check_rotation_matrices
+from app.core.transforms import check_rotation_matrices, quat_wxyz_from_matrices
 from app.importers import ImportFormatError, ImportResult
 
 _FRAME_KEY = re.compile(r"Seq_Frame(\d+)_(\w+)\Z")
 _END_KEY = "ElementDataFile"
+_END_LINE = re.compile(rb"(?m)^[ \t]*ElementDataFile[ \t]*=[^\n]*")
+#: Lines holding the end key but not as a ``Key =`` line, looked at one by one before the
+#: search hands over to the (slower, but linear) regular expression.
+_END_TRIES = 64
+
+
+def _end_line(raw: bytes) -> tuple[int, int] | None:
+    """(start, end) of the first ``ElementDataFile = ...`` line, as ``_END_LINE`` finds it.
+
+    ``bytes.find`` jumps to each occurrence of the key at memory speed; the regular
+    expression has to try every line start of a header of hundreds of megabytes.
+    """
+    pos = 0
+    for _ in range(_END_TRIES):
+        k = raw.find(b"ElementDataFile", pos)
+        if k < 0:
+            return None
+        start = raw.rfind(b"\n", 0, k) + 1
+        match = _END_LINE.match(raw, start)
+        if match is not None:
+            return match.start(), match.end()
+        nl = raw.find(b"\n", k)
+        if nl < 0:
+            return None
+        pos = nl + 1
+    match = _END_LINE.search(raw, pos)
+    return None if match is None else (match.start(), match.end())
+
+
 _SUFFIX = "Transform"
 
 
@@ -41,8 +69,8 @@ def _header_text(raw: bytes, name: str) -> tuple[list[str], bool]:
     """
     if not raw.strip():
         raise ImportFormatError(name, None, "file is empty")
-    match = re.search(rb"(?m)^[ \t]*ElementDataFile[ \t]*=[^\n]*", raw)
-    head = raw[: match.end()] if match else raw
+    match = _end_line(raw)
+    head = raw[: match[1]] if match else raw
     if b"\x00" in head:
         line = head[: head.index(b"\x00")].count(b"\n") + 1
         raise ImportFormatError(
@@ -245,10 +273,10 @@ def _import_plus_fast(raw: bytes, name: str, transform: str | None) -> ImportRes
     import pyarrow.compute as pc
     import pyarrow.csv as pacsv
 
-    match = re.search(rb"(?m)^[ \t]*ElementDataFile[ \t]*=[^\n]*", raw)
+    match = _end_line(raw)
     if match is None:
         return None
-    end = match.start()
+    end = match[0]
     if end == 0 or raw.find(b"\x00", 0, end) >= 0:
         return None
     if int(np.frombuffer(raw, dtype=np.uint8, count=end).max()) >= 128:
@@ -349,13 +377,13 @@ def _import_plus_fast(raw: bytes, name: str, transform: str | None) -> ImportRes
         if numbers is None:
             return None
         device_frame = numbers[:, 0]
-    status = np.full(n, "OK", dtype="<U7")
+    status = np.ones(n, dtype=bool)  # already checked: every status is OK or INVALID
     sf = fields.get(tfield + "Status")
     if sf is not None:
         if not sf.ok:
             return None
         ok = np.concatenate(sf.values)
-        status[index[tfield + "Status"][~ok]] = "INVALID"
+        status[index[tfield + "Status"][~ok]] = False
     dim = header.get("DimSize")
     if dim is not None:
         declared = dim[1].split()
@@ -398,6 +426,8 @@ def _finish(
 
     ``line_of(kind, i)`` is the line number and text of frame ``i``'s ``matrix``, ``stamp``
     or ``status`` field, for messages (the fast path raises :class:`_RescanError` there).
+    ``status`` holds the status words, or (from the fast path, which has checked them)
+    whether each frame is valid.
     """
     n = len(t_s)
     tfield = chosen + _SUFFIX
@@ -413,14 +443,17 @@ def _finish(
                 f"DimSize declares {int(float(declared[-1]))} frames but the header holds {n} "
                 "(truncated or edited file?)",
             )
-    unknown = ~np.isin(status, ["OK", "INVALID"])
-    if unknown.any():
-        i = int(np.argmax(unknown))
-        lineno, text = line_of("status", i)
-        raise ImportFormatError(
-            name, lineno, f"frame {i:04d} status {text!r}: expected OK or INVALID"
-        )
-    valid = status == "OK"
+    if status.dtype == bool:  # the fast path has checked the words already
+        valid = status
+    else:
+        unknown = ~np.isin(status, ["OK", "INVALID"])
+        if unknown.any():
+            i = int(np.argmax(unknown))
+            lineno, text = line_of("status", i)
+            raise ImportFormatError(
+                name, lineno, f"frame {i:04d} status {text!r}: expected OK or INVALID"
+            )
+        valid = status == "OK"
 
     if np.any(np.diff(t_s) < 0):
         i = int(np.argmax(np.diff(t_s) < 0)) + 1
@@ -447,8 +480,7 @@ def _finish(
     # their position and get a NaN orientation when it is not a rotation.
     quat = np.full((n, 4), np.nan)
     if ok.any():
-        xyzw = Rotation.from_matrix(mats[ok, :3, :3]).as_quat()
-        quat[ok] = xyzw[:, [3, 0, 1, 2]]
+        quat[ok] = quat_wxyz_from_matrices(mats[ok, :3, :3])
     frames = FrameSet(
         t_s=t_s,
         position_mm=mats[:, :3, 3].copy(),
