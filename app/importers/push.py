@@ -22,7 +22,6 @@ Every refusal is an :class:`~app.importers.ImportFormatError` naming the frame a
 
 from __future__ import annotations
 
-import itertools
 import json
 import math
 import operator
@@ -169,14 +168,18 @@ def parse_push_batch(
 
 
 _NUMBER_TYPES = frozenset((int, float))
+_POSE_TYPES = frozenset((int, float, type(None)))  # null: only in an invalid frame
+_VALID_TYPES = frozenset((int, bool))
 
 
 def _clean_columns(frames: list[Any]) -> tuple[np.ndarray, ...] | None:
     """The columns of a batch in one go, or None when the frame-by-frame scan must look.
 
     Clean means: every frame an object with the same known keys, ``t_s`` and all seven
-    pose numbers among them, every value a finite JSON number (no null, no bool, no
-    string) and ``valid`` 0 or 1 — exactly what the scan accepts without a message.
+    pose numbers among them, every value a finite JSON number, ``valid`` 0, 1, true or
+    false, and ``null`` only for the pose numbers of an invalid frame — exactly what the
+    scan accepts without a message. The columns are checked by type (C-level ``map``
+    over each column) and converted by numpy, never frame by frame in Python.
     """
     first = frames[0]
     if not isinstance(first, dict):
@@ -184,19 +187,29 @@ def _clean_columns(frames: list[Any]) -> tuple[np.ndarray, ...] | None:
     keys = tuple(first)
     if not (set(keys) <= FRAME_KEYS and "t_s" in keys and all(k in keys for k in POSE_KEYS)):
         return None
-    if not all(type(f) is dict and f.keys() == first.keys() for f in frames):
+    if set(map(type, frames)) != {dict}:
         return None
+    if not all(map(first.keys().__eq__, map(dict.keys, frames))):
+        return None
+    n = len(frames)
     try:
-        rows = list(map(operator.itemgetter(*keys), frames))
-        if not set(map(type, itertools.chain.from_iterable(rows))) <= _NUMBER_TYPES:
-            return None
-        table = np.array(rows, dtype=float)
+        columns = list(zip(*map(operator.itemgetter(*keys), frames), strict=True))
+        col: dict[str, np.ndarray] = {}
+        nulls = False
+        for k, values in zip(keys, columns, strict=True):
+            types = set(map(type, values))
+            allowed = _POSE_TYPES if k in POSE_KEYS else _VALID_TYPES if k == "valid" else None
+            if not types <= (allowed or _NUMBER_TYPES):
+                return None
+            if type(None) in types:
+                nulls = True
+                cells = np.array(values, dtype=object)
+                cells[cells == None] = math.nan  # noqa: E711 (elementwise, not identity)
+                col[k] = cells.astype(float)
+            else:
+                col[k] = np.array(values, dtype=float)
     except (OverflowError, TypeError, ValueError):
         return None
-    if not np.isfinite(table).all():
-        return None
-    col = {k: table[:, j] for j, k in enumerate(keys)}
-    n = len(frames)
     if "valid" in col:
         v = col["valid"]
         if not ((v == 0) | (v == 1)).all():
@@ -204,12 +217,22 @@ def _clean_columns(frames: list[Any]) -> tuple[np.ndarray, ...] | None:
         valid = v == 1
     else:
         valid = np.ones(n, dtype=bool)
-    t_s = np.ascontiguousarray(col["t_s"])
-    if (np.abs(t_s) > MAX_ABS_TIME_S).any():
+    t_s = col["t_s"]
+    if not np.isfinite(t_s).all() or (np.abs(t_s) > MAX_ABS_TIME_S).any():
         return None
     pose = np.column_stack([col[k] for k in POSE_KEYS])
+    finite = np.isfinite(pose)
+    # orjson and the standard parser refuse NaN and Infinity, so a NaN here was a null
+    # (allowed in an invalid frame) and an infinity an overflowing number (refused)
+    if nulls:
+        if np.isinf(pose).any() or not finite[valid].all():
+            return None
+    elif not finite.all():
+        return None
     has = "device_frame" in col
-    device_frame = np.ascontiguousarray(col["device_frame"]) if has else np.full(n, np.nan)
+    if has and not np.isfinite(col["device_frame"]).all():
+        return None
+    device_frame = col["device_frame"] if has else np.full(n, np.nan)
     return t_s, pose, valid, device_frame, np.full(n, has)
 
 

@@ -137,16 +137,39 @@ def test_clean_batches_take_the_column_path_and_equal_the_scan() -> None:
          "valid": i % 7 != 3, "device_frame": i}
         for i in range(50)
     ]  # fmt: skip
-    assert push._clean_columns(frames) is None  # bool valid: the scan decides
-    for f in frames:
-        f["valid"] = int(f["valid"])
-    cols = push._clean_columns(frames)
-    assert cols is not None
-    scanned = push._scan_frames(frames, "push")
-    for a, b in zip(cols, scanned, strict=True):
-        np.testing.assert_array_equal(a, b)
+    # valid as true/false, as 0/1, and invalid frames with null poses (what a tracker
+    # sends when it loses the marker): all on the column path, equal to the scan
+    variants = [frames, [{**f, "valid": int(f["valid"])} for f in frames]]
+    nulls = [dict(f) for f in variants[1]]
+    for f in nulls:
+        if not f["valid"]:
+            f.update(dict.fromkeys(push.POSE_KEYS))
+    variants.append(nulls)
+    for batch in variants:
+        cols = push._clean_columns(batch)
+        assert cols is not None
+        scanned = push._scan_frames(batch, "push")
+        for a, b in zip(cols, scanned, strict=True):
+            np.testing.assert_array_equal(a, b)
+    assert np.isnan(push._clean_columns(nulls)[1][3]).all()  # frame 3 is invalid
     got = parse_push_batch({"frames": frames})
     assert got.valid.sum() == 50 - 7 and got.device_frame.tolist() == list(range(50))
+    # what the scan refuses never passes the column path
+    refused = [
+        [{**nulls[0], "x_mm": None}, *nulls[1:]],  # null in a valid frame
+        [{**nulls[0], "t_s": None}, *nulls[1:]],
+        [{**nulls[0], "valid": None}, *nulls[1:]],
+        [{**nulls[0], "device_frame": None}, *nulls[1:]],
+        [{**nulls[0], "x_mm": True}, *nulls[1:]],  # a bool where a number belongs
+        [{**nulls[0], "valid": 2}, *nulls[1:]],
+        [{**nulls[0], "qw": "1"}, *nulls[1:]],
+        [{**nulls[0], "z_mm": 10**400}, *nulls[1:]],
+        [{**nulls[3], "z_mm": 10**400}, *nulls[:3], *nulls[4:]],  # even in an invalid one
+    ]
+    for batch in refused:
+        assert push._clean_columns(batch) is None
+        with pytest.raises(ImportFormatError):
+            push._scan_frames(batch, "push")
 
 
 def test_a_flawed_batch_still_names_the_frame_and_field() -> None:
