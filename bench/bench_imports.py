@@ -120,9 +120,9 @@ def _push_bodies(frames: Any) -> list[bytes]:
 def run() -> None:
     import sys
 
+    from app.hardware.trackers.push import MAX_BUFFERED_FRAMES
     from bench.bench_analysis import _plus_file, _session
     from bench.bench_load import REPO, _cpu_s, _server
-    from app.hardware.trackers.push import MAX_BUFFERED_FRAMES
 
     sys.path.insert(0, str(REPO))
     from app.importers import import_frames
@@ -202,6 +202,7 @@ def run() -> None:
                 rows.append(("push (10k / batch)", push_bytes / 2**20, wall, cpu, base["push"]))
         for what, mib, wall, cpu, parse in rows:
             rate = n / wall
+            goal = rate / GOAL_FRAMES_PER_S
             print(f"  {what:<22} {mib:>6.0f} {wall:>7.2f} {cpu:>13.2f} {rate:>10,.0f} "
-                  f"{rate / GOAL_FRAMES_PER_S:>6.2f} {parse:>8.2f} {wall / parse:>6.2f}")  # fmt: skip
+                  f"{goal:>6.2f} {parse:>8.2f} {wall / parse:>6.2f}")  # fmt: skip
         print(json.dumps({"n_frames": n, "push_devices": n_push_devices}))

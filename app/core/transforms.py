@@ -99,8 +99,12 @@ def quat_wxyz_from_matrices(mats: ArrayLike, max_iterations: int = 6) -> NDArray
     o12, o13, o23 = m01 + m10, m02 + m20, m12 + m21
     # Shepperd's start: the column of K + I with the largest diagonal entry.
     choice = np.argmax(np.stack(d, axis=1), axis=1)
-    cols = ((d[0], o01, o02, o03), (o01, d[1], o12, o13), (o02, o12, d[2], o23))
-    cols += ((o03, o13, o23, d[3]),)
+    cols = (
+        (d[0], o01, o02, o03),
+        (o01, d[1], o12, o13),
+        (o02, o12, d[2], o23),
+        (o03, o13, o23, d[3]),
+    )
     w, x, y, z = (np.choose(choice, [c[i] for c in cols]) for i in range(4))
     norm = np.sqrt(w * w + x * x + y * y + z * z)
     w, x, y, z = w / norm, x / norm, y / norm, z / norm
