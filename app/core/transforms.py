@@ -78,6 +78,11 @@ def check_rotation_matrices(
     return ortho & (det > 0), ortho & (det < 0)
 
 
+#: Matrices converted at a time: the dozens of temporaries stay in the CPU's cache and the
+#: memory used is bounded whatever the recording's length.
+QUAT_CHUNK = 1 << 15
+
+
 def quat_wxyz_from_matrices(mats: ArrayLike, max_iterations: int = 6) -> NDArray[np.float64]:
     """Scalar-first unit quaternions of (n, 3, 3) near-rotation matrices (det > 0).
 
@@ -89,7 +94,15 @@ def quat_wxyz_from_matrices(mats: ArrayLike, max_iterations: int = 6) -> NDArray
     step, shifted by +1, shrinks the error by about the matrix's deviation; it stops once a
     step changes nothing). Only numpy elementwise sums: a fraction of the SVD's time.
     """
-    m = np.asarray(mats, dtype=float).reshape(-1, 9)
+    m = np.asarray(mats, dtype=float).reshape(-1, 3, 3)
+    out = np.empty((len(m), 4))
+    for s in range(0, len(m), QUAT_CHUNK):
+        out[s : s + QUAT_CHUNK] = _quat_chunk(m[s : s + QUAT_CHUNK], max_iterations)
+    return out
+
+
+def _quat_chunk(mats: NDArray[np.float64], max_iterations: int) -> NDArray[np.float64]:
+    m = mats.reshape(-1, 9)
     # contiguous entries: every sum below then streams through memory once
     m00, m01, m02, m10, m11, m12, m20, m21, m22 = np.ascontiguousarray(m.T)
     trace = m00 + m11 + m22

@@ -312,7 +312,7 @@ def _build(
             raise ImportFormatError(name, line_of(k), f"the 4x4 matrix is {why}")
         rot_ok = ok
         if ok.any():
-            quat[ok] = quat_wxyz_from_matrices(mats[ok, :3, :3])
+            quat[ok] = quat_wxyz_from_matrices(mats[:, :3, :3] if ok.all() else mats[ok, :3, :3])
     else:
         pos = values[:, 1:4] * to_mm
         rot = values[:, 4:]

@@ -365,7 +365,9 @@ def _import_plus_fast(raw: bytes, name: str, transform: str | None) -> ImportRes
         f = fields.get(fname)
         if f is None or not f.ok or len(index[fname]) != n:
             return None
-        return np.concatenate(f.values)
+        out = np.concatenate(f.values)
+        f.values.clear()  # the batches' parts are not kept beside the whole column
+        return out
 
     mats = column(tfield)
     t_s = column("Timestamp")
@@ -480,7 +482,7 @@ def _finish(
     # their position and get a NaN orientation when it is not a rotation.
     quat = np.full((n, 4), np.nan)
     if ok.any():
-        quat[ok] = quat_wxyz_from_matrices(mats[ok, :3, :3])
+        quat[ok] = quat_wxyz_from_matrices(mats[:, :3, :3] if ok.all() else mats[ok, :3, :3])
     frames = FrameSet(
         t_s=t_s,
         position_mm=mats[:, :3, 3].copy(),

@@ -58,3 +58,14 @@ def test_check_rotation_matrices_sorts_rotations_reflections_and_junk() -> None:
     assert refl.tolist() == [False, True, False, False, False, False]
     dev = np.abs(slightly_off @ slightly_off.T - np.eye(3)).max()
     assert 5e-3 < dev < 1e-2  # within the tolerance, so accepted above
+
+
+def test_chunks_join_seamlessly(monkeypatch: pytest.MonkeyPatch) -> None:
+    from app.core import transforms
+
+    mats = Rotation.random(1000, random_state=5).as_matrix() + 1e-6
+    whole = quat_wxyz_from_matrices(mats)
+    monkeypatch.setattr(transforms, "QUAT_CHUNK", 7)
+    np.testing.assert_allclose(quat_wxyz_from_matrices(mats), whole, atol=1e-15, rtol=0)
+    np.testing.assert_allclose(whole, _scipy_wxyz(mats), atol=1e-12, rtol=0)
+    assert quat_wxyz_from_matrices(np.zeros((0, 3, 3))).shape == (0, 4)
