@@ -10,8 +10,9 @@ child process and compares it with a baseline child measured in the same run:
 3. Linearity: the analysis/read ratio and seconds per million frames from 10k to 2M
    frames (5M frames would take minutes to simulate and write here; 2M is the top).
 4. ``import_frames`` for ``--format plus`` and ``--format csv`` on about 1M frames, against
-   the fastest parse of the same file (Arrow's CSV reader tokenising it), and peak RSS
-   against the file size.
+   the fastest parse of the same file (Arrow's CSV reader tokenising it), in wall and in
+   CPU seconds, and peak RSS against the file size. The same imports through a real
+   server over HTTP, and HTTP push, are in ``bench_imports``.
 
 Figures are ratios; nothing is asserted.
 """
@@ -247,6 +248,7 @@ def rss_mib():
             return int(line.split()[1]) / 1024
 before = rss_mib()
 t0 = time.perf_counter()  # the parse itself, after the imports
+c0 = time.process_time()
 if kind == "parse":
     sep = "=" if path.endswith(".mha") else ","
     pc.read_csv(
@@ -264,11 +266,12 @@ else:
     kw = {"columns": cols} if kind == "csv" else {}
     r = import_frames(kind, Path(path), **kw)
 peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-print(time.perf_counter() - t0, peak, peak - before)
+print(time.perf_counter() - t0, peak, peak - before, time.process_time() - c0)
 """
 
 
-def _import_child(kind: str, path: Path) -> tuple[float, float, float]:
+def _import_child(kind: str, path: Path) -> tuple[float, float, float, float]:
+    """(wall s, peak RSS MiB, RSS growth MiB, CPU s) of one import (or parse) child."""
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     out = subprocess.run(
         [sys.executable, "-c", IMPORT, kind, str(path)],
@@ -279,8 +282,8 @@ def _import_child(kind: str, path: Path) -> tuple[float, float, float]:
     )
     if out.returncode != 0:
         raise RuntimeError(out.stderr[-600:])
-    sec, rss, grown = out.stdout.split()
-    return float(sec), float(rss), float(grown)
+    sec, rss, grown, cpu = out.stdout.split()
+    return float(sec), float(rss), float(grown), float(cpu)
 
 
 def importers(tmp: Path) -> None:
@@ -296,21 +299,26 @@ def importers(tmp: Path) -> None:
     print("  baseline: Arrow's CSV reader tokenising the same file (',' or '=' fields)")
     print("  RSS/file: peak RSS of the import child / file size; growth/file: its growth over")
     print("  the RSS after the imports (the interpreter, numpy, scipy, Arrow) / file size")
+    print("  CPU ratio: the same with CPU seconds (steadier than wall time on a shared machine)")
     print(f"  {'format':<8} {'MiB':>6} {'parse s':>8} {'import s':>9} {'ratio':>6} "
-          f"{'frames/s':>11} {'RSS/file':>9} {'growth/file':>12}")  # fmt: skip
+          f"{'CPU ratio':>10} {'frames/s':>11} {'RSS/file':>9} {'growth/file':>12}")  # fmt: skip
     for kind, path in (("csv", csv_path), ("plus", plus_path)):
         size = path.stat().st_size / 2**20
         try:
-            base = min(_import_child("parse", path)[0] for _ in range(2))
+            parses = [_import_child("parse", path) for _ in range(2)]
             runs = [_import_child(kind, path) for _ in range(2)]
         except RuntimeError as exc:
             print(f"  {kind:<8} failed: {exc}")
             continue
+        base = min(r[0] for r in parses)
+        base_cpu = min(r[3] for r in parses)
+        cpu = min(r[3] for r in runs)
         sec = min(r[0] for r in runs)
         rss = max(r[1] for r in runs)
         grown = max(r[2] for r in runs)
         print(f"  {kind:<8} {size:>6.0f} {base:>8.2f} {sec:>9.2f} {sec / base:>6.2f} "
-              f"{n / sec:>11,.0f} {rss / size:>9.2f} {grown / size:>12.2f}")  # fmt: skip
+              f"{cpu / base_cpu:>10.2f} {n / sec:>11,.0f} {rss / size:>9.2f} "
+              f"{grown / size:>12.2f}")  # fmt: skip
 
 
 def run() -> None:
