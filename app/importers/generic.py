@@ -235,6 +235,9 @@ def _arrow_import(
     types = dict.fromkeys(wanted, pa.float64())
     if valid_col is not None:
         types[names[valid_col]] = pa.string()
+    # glibc's allocator, not Arrow's default pool (mimalloc gives memory back to the
+    # system and faults it in again, which cost more than the parse here)
+    pool = pa.system_memory_pool()
     try:
         table = pacsv.read_csv(
             pa.py_buffer(raw),
@@ -248,6 +251,7 @@ def _arrow_import(
                 null_values=[""],
                 strings_can_be_null=False,
             ),
+            memory_pool=pool,
         )
     except (pa.ArrowInvalid, pa.ArrowNotImplementedError, ValueError):
         return None
@@ -260,7 +264,10 @@ def _arrow_import(
     if valid_col is None:
         valid = np.ones(n, dtype=bool)
     else:
-        flags = pc.utf8_lower(pc.utf8_trim_whitespace(table.column(names[valid_col])))
+        flags = pc.utf8_lower(
+            pc.utf8_trim_whitespace(table.column(names[valid_col]), memory_pool=pool),
+            memory_pool=pool,
+        )
         is_true = pc.is_in(flags, value_set=pa.array(sorted(_TRUE))).to_numpy()
         is_false = pc.is_in(flags, value_set=pa.array(sorted(_FALSE))).to_numpy()
         if not (is_true | is_false).all():

@@ -250,16 +250,18 @@ class _Field:
         self.ok = True  # every value parsed
 
 
-def _numbers_of(values: Any, count: int) -> np.ndarray | None:
+def _numbers_of(values: Any, count: int, pool: Any) -> np.ndarray | None:
     """``count`` finite numbers per row of an Arrow string array, or None."""
     import pyarrow as pa
     import pyarrow.compute as pc
 
-    parts = pc.utf8_split_whitespace(values)
+    parts = pc.utf8_split_whitespace(values, memory_pool=pool)
     if not pc.all(pc.equal(pc.list_value_length(parts), count)).as_py():
         return None
     try:
-        flat = pc.cast(pc.list_flatten(parts), pa.float64()).to_numpy(zero_copy_only=False)
+        flat = pc.cast(
+            pc.list_flatten(parts, memory_pool=pool), pa.float64(), memory_pool=pool
+        ).to_numpy(zero_copy_only=False)
     except (pa.ArrowInvalid, pa.ArrowNotImplementedError):
         return None
     if not np.isfinite(flat).all():
@@ -282,6 +284,9 @@ def _import_plus_fast(raw: bytes, name: str, transform: str | None) -> ImportRes
     if int(np.frombuffer(raw, dtype=np.uint8, count=end).max()) >= 128:
         return None  # not ASCII
     try:
+        # glibc's allocator, not Arrow's default pool: mimalloc hands the batches' memory
+        # back to the system and faults it in again, which doubled the CPU time here
+        pool = pa.system_memory_pool()
         reader = pacsv.open_csv(
             pa.py_buffer(memoryview(raw)[:end]),
             read_options=pacsv.ReadOptions(
@@ -294,17 +299,18 @@ def _import_plus_fast(raw: bytes, name: str, transform: str | None) -> ImportRes
                 column_types={"key": pa.string(), "value": pa.string()},
                 strings_can_be_null=False,
             ),
+            memory_pool=pool,
         )
         header: dict[str, tuple[int, str]] = {}
         fields: dict[str, _Field] = {}
         seen = 0
         first_frame = -1
         for batch in reader:
-            key = pc.utf8_trim_whitespace(batch.column(0))
-            value = pc.utf8_trim_whitespace(batch.column(1))
+            key = pc.utf8_trim_whitespace(batch.column(0), memory_pool=pool)
+            value = pc.utf8_trim_whitespace(batch.column(1), memory_pool=pool)
             if pc.any(pc.equal(pc.utf8_length(key), 0)).as_py():
                 return None
-            ext = pc.extract_regex(key, _FRAME_KEY_RE2)
+            ext = pc.extract_regex(key, _FRAME_KEY_RE2, memory_pool=pool)
             is_frame = pc.is_valid(ext).to_numpy(zero_copy_only=False)
             rest = np.flatnonzero(~is_frame)
             if len(rest):
@@ -316,9 +322,9 @@ def _import_plus_fast(raw: bytes, name: str, transform: str | None) -> ImportRes
                 if first_frame < 0:
                     first_frame = seen + int(np.argmax(is_frame))
                 mask = pa.array(is_frame)
-                fr = ext.filter(mask)
+                fr = pc.filter(ext, mask, memory_pool=pool)
                 idx = pc.cast(fr.field("i"), pa.int64()).to_numpy(zero_copy_only=False)
-                vals = value.filter(mask)
+                vals = pc.filter(value, mask, memory_pool=pool)
                 enc = pc.dictionary_encode(fr.field("f"))
                 codes = enc.indices.to_numpy(zero_copy_only=False)
                 for code, fname in enumerate(enc.dictionary.to_pylist()):
@@ -327,11 +333,11 @@ def _import_plus_fast(raw: bytes, name: str, transform: str | None) -> ImportRes
                     f.index.append(idx[sel])
                     if not f.ok:
                         continue
-                    v = vals.filter(pa.array(sel))
+                    v = pc.filter(vals, pa.array(sel), memory_pool=pool)
                     if fname.endswith(_SUFFIX) and fname != _SUFFIX:
-                        parsed = _numbers_of(v, 16)
+                        parsed = _numbers_of(v, 16, pool)
                     elif fname in ("Timestamp", "FrameNumber"):
-                        parsed = _numbers_of(v, 1)
+                        parsed = _numbers_of(v, 1, pool)
                     elif fname.endswith(_SUFFIX + "Status"):
                         upper = pc.utf8_upper(v)
                         ok = pc.equal(upper, "OK").to_numpy(zero_copy_only=False)
