@@ -264,3 +264,27 @@ def test_a_broken_file_gets_the_exact_readers_message() -> None:
             plus._import_plus_exact(raw, "f.mha")
         assert str(fast_err.value) == str(exact_err.value), what
         assert isinstance(fast_err.value.row, int), (what, str(fast_err.value))
+
+
+def test_end_of_header_found_as_the_regular_expression_finds_it() -> None:
+    """``_end_line`` jumps with ``bytes.find``; it must pick the line the regex picks."""
+    import re
+
+    from app.importers import plus
+
+    regex = re.compile(rb"(?m)^[ \t]*ElementDataFile[ \t]*=[^\n]*")
+    decoy = b"Comment = see ElementDataFile = LOCAL below\n"
+    cases = [
+        b"ObjectType = Image\nElementDataFile = LOCAL\n\x00\x01",
+        b"ObjectType = Image\n  \tElementDataFile\t= LOCAL\r\nrest",
+        b"A = 1\n" + decoy + b"ElementDataFileX = 1\nElementDataFile = LOCAL",
+        b"ElementDataFile = LOCAL",
+        b"A = ElementDataFile\nB = 2\n",  # never at a line start
+        b"ElementDataFile LOCAL\nElementDataFile = LOCAL\n",  # the first has no '='
+        decoy * (plus._END_TRIES + 5) + b" ElementDataFile = LOCAL\nmore",  # the fallback
+        decoy * (plus._END_TRIES + 5),
+        b"",
+    ]
+    for raw in cases:
+        m = regex.search(raw)
+        assert plus._end_line(raw) == (None if m is None else (m.start(), m.end())), raw[:80]
