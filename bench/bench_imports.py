@@ -5,7 +5,8 @@ A ``trackqa serve`` process (one worker, a temporary SQLite database) receives:
 * ``POST /api/v1/devices/{id}/imports``: a ``paper-2016`` recording of about 1M frames as
   ``frames.csv`` (``format=trackqa``) and as a PLUS ``.igs.mha`` (``format=plus``), with
   its ``poses.csv``. The request is the whole import: upload, parse, storage of the raw
-  data, analysis and the answer.
+  data, analysis and the answer. The server's first import (cold) is shown beside the
+  warm ones.
 * ``POST /api/v1/devices/{id}/frames``: the same frames as ``trackqa.push/1`` batches of
   10,000 frames, one keep-alive connection, spread over several devices (a device holds
   at most ``MAX_BUFFERED_FRAMES`` unread frames).
@@ -159,12 +160,19 @@ def run() -> None:
         print(f"  {n:,} frames, one server process (SQLite), real HTTP on 127.0.0.1")
         print("  baseline: the parse of the same file / batches alone, in the bench process")
         print(f"  goal: ≥ {GOAL_FRAMES_PER_S:,} frames/s")
-        print(f"  {'request':<22} {'MiB':>6} {'wall s':>7} {'server CPU s':>13} "
+        print(f"  {'request':<26} {'MiB':>6} {'wall s':>7} {'server CPU s':>13} "
               f"{'frames/s':>10} {'/goal':>6} {'parse s':>8} {'ratio':>6}")  # fmt: skip
         with _server(f"sqlite:///{tmp / 'imports.db'}", 1, tmp) as (host, port, pgid):
             conn = http.client.HTTPConnection(host, port, timeout=600)
             rows: list[tuple[str, float, float, float, float]] = []
-            for fmt, fname in (("trackqa", "frames.csv"), ("plus", "recording.igs.mha")):
+            # The server's first import also pays for its lazy imports and for faulting in
+            # its memory for the first time (seconds here): cold, beside the warm ones.
+            imports = (
+                ("trackqa", "frames.csv", "cold"),
+                ("trackqa", "frames.csv", "warm"),
+                ("plus", "recording.igs.mha", "warm"),
+            )
+            for fmt, fname, when in imports:
                 data = (tmp / fname).read_bytes()
                 body, ctype = _multipart(
                     {"format": fmt, "profile": "srs"},
@@ -180,7 +188,8 @@ def run() -> None:
                 if status != 201:
                     print(f"  multipart {fmt:<12} failed: {status} {answer[:300]!r}")
                     continue
-                rows.append((f"multipart {fmt}", len(data) / 2**20, wall, cpu, base[fmt]))
+                what = f"multipart {fmt} ({when})"
+                rows.append((what, len(data) / 2**20, wall, cpu, base[fmt]))
             push_bytes = sum(len(b) for b in bodies)
             cpu0 = _cpu_s(pgid, None)
             t0 = time.perf_counter()
@@ -199,10 +208,10 @@ def run() -> None:
             if failed:
                 print(f"  push failed: {failed}")
             else:
-                rows.append(("push (10k / batch)", push_bytes / 2**20, wall, cpu, base["push"]))
+                rows.append(("push (10k/batch, warm)", push_bytes / 2**20, wall, cpu, base["push"]))
         for what, mib, wall, cpu, parse in rows:
             rate = n / wall
             goal = rate / GOAL_FRAMES_PER_S
-            print(f"  {what:<22} {mib:>6.0f} {wall:>7.2f} {cpu:>13.2f} {rate:>10,.0f} "
+            print(f"  {what:<26} {mib:>6.0f} {wall:>7.2f} {cpu:>13.2f} {rate:>10,.0f} "
                   f"{goal:>6.2f} {parse:>8.2f} {wall / parse:>6.2f}")  # fmt: skip
         print(json.dumps({"n_frames": n, "push_devices": n_push_devices}))
