@@ -25,7 +25,7 @@ from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
 from app.core import quaternion as quat
-from app.core.calibration import Calibration, frames_of, window_indices
+from app.core.calibration import Calibration, window_indices
 from app.core.data import PHASES, FrameSet, PoseTable
 from app.core.protocols import angular_state, position_key, table_i_group
 from app.core.timing import pose_batches
@@ -212,16 +212,22 @@ def frame_errors(
     """
     c = calibration
     q = quat.normalised(quat_wxyz)
+    n = len(owner)
     v = (c.R_AM.inv() * c.R_AH).apply(c.delta_HN_mm)
-    w = quat.rotate(q, v)
-    delta = (position_mm - c.delta_AM_mm - w) @ c.R_HA.as_matrix().T + c.delta_HN_mm
+    # The per-frame sums on contiguous component rows (the same operations as on the
+    # columns, term for term, so the same bits), not on strided (n, k) columns.
+    qw, ux, uy, uz = np.ascontiguousarray(q.T)
+    p = np.ascontiguousarray(np.asarray(position_mm, dtype=float).T)
+    p -= np.asarray(c.delta_AM_mm, dtype=float)[:, None]
+    p -= quat.rotate_rows((qw, ux, uy, uz), v)
+    delta = p.T @ c.R_HA.as_matrix().T + c.delta_HN_mm
     R_ref = Rotation.from_euler(EULER_SEQ, reference[:, 3:], degrees=True)
     right = (c.R_AM.inv() * c.R_AH * R_ref.inv()).as_quat(scalar_first=True)
     left = c.R_HA.as_quat(scalar_first=True)
     E = quat.sandwich(left, q, right, owner)  # left ⊗ q ⊗ right[owner]
-    err = np.empty((len(owner), 6))
-    err[:, :3] = delta - reference[owner, :3]
-    err[:, 3:] = quat.as_euler_xyz_deg(E)
+    err = np.empty((n, 6))
+    np.subtract(delta, reference[owner, :3], out=err[:, :3])
+    err[:, 3:] = quat.euler_xyz_deg_rows(np.ascontiguousarray(E.T)).T
     return delta, err
 
 
@@ -300,6 +306,13 @@ def _per_pose(counts: NDArray[np.int64], x: NDArray[np.float64]) -> NDArray[np.f
     return out
 
 
+def _valid_rows(
+    valid: NDArray[np.bool_], lo: NDArray[np.int64], hi: NDArray[np.int64]
+) -> list[NDArray[np.int64]]:
+    """The valid rows of each window ``[lo, hi)``, one index array per window."""
+    return [a + np.flatnonzero(valid[a:b]) for a, b in zip(lo.tolist(), hi.tolist(), strict=True)]
+
+
 def evaluate(
     poses: PoseTable,
     frames: FrameSet,
@@ -337,23 +350,25 @@ def evaluate(
     # sums in the same order as all frames at once, without a million-row temporary.
     for group in pose_batches(n_total):
         gm = len(group)
-        idx, owner = frames_of(lo, hi, sel[group])
-        ok = frames.valid[idx]
-        idx, owner = idx[ok], owner[ok]
-        ng = np.bincount(owner, minlength=gm).astype(np.int64)
+        # The valid frames of each window, pose after pose (no index of every row).
+        idx = _valid_rows(frames.valid, lo[sel[group]], hi[sel[group]])
+        ng = np.array([len(i) for i in idx], dtype=np.int64)
+        idx = np.concatenate(idx) if idx else np.zeros(0, dtype=np.int64)
+        owner = np.repeat(np.arange(gm), ng)
         delta, err = frame_errors(
             calibration, frames.position_mm[idx], frames.quat_wxyz[idx], ref[group], owner
         )
 
         with np.errstate(invalid="ignore", divide="ignore"):
             mean_g = _per_pose(ng, err) / ng[:, None]
-            rmse[group] = np.sqrt(_per_pose(ng, err**2) / ng[:, None])
-            dev = err - mean_g[owner]
-            sd[group] = np.sqrt(_per_pose(ng, dev**2) / (ng[:, None] - 1))
+            sq = np.multiply(err, err)
+            rmse[group] = np.sqrt(_per_pose(ng, sq) / ng[:, None])
+            dev = np.subtract(err, np.repeat(mean_g, ng, axis=0), out=err)
+            sd[group] = np.sqrt(_per_pose(ng, np.multiply(dev, dev, out=sq)) / (ng[:, None] - 1))
         mean[group] = mean_g
         n[group] = ng
         t_sum[group] = _per_pose(ng, delta)
-        del delta, err, dev
+        del delta, err, dev, sq
         if len(idx):
             # Each pose's frames are one run of increasing times: its first and last
             # frames and the longest step inside the run.

@@ -83,6 +83,43 @@ def rotate(q: Quat, v: NDArray[np.float64]) -> NDArray[np.float64]:
     return v + w * t + np.cross(u, t)
 
 
+def rotate_rows(
+    q_rows: tuple[NDArray[np.float64], ...] | NDArray[np.float64], v: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """One vector ``v`` (3,) rotated by each of ``n`` unit quaternions given as component
+    rows ``(w, x, y, z)``, each (n,) contiguous: a (3, n) array. The sums of
+    :func:`rotate` (``v + w t + u × t`` with ``t = 2 u × v``), term for term."""
+    w, x, y, z = q_rows
+    v0, v1, v2 = (float(c) for c in np.asarray(v, dtype=float))
+    t0 = 2.0 * (y * v2 - z * v1)
+    t1 = 2.0 * (z * v0 - x * v2)
+    t2 = 2.0 * (x * v1 - y * v0)
+    out = np.empty((3, len(w)))
+    np.add(v0 + w * t0, y * t2 - z * t1, out=out[0])
+    np.add(v1 + w * t1, z * t0 - x * t2, out=out[1])
+    np.add(v2 + w * t2, x * t1 - y * t0, out=out[2])
+    return out
+
+
+def euler_xyz_deg_rows(q_rows: NDArray[np.float64]) -> NDArray[np.float64]:
+    """:func:`as_euler_xyz_deg` of quaternions given as (4, n) component rows: a (3, n)
+    array, the same sums on contiguous rows (the per-frame path's layout)."""
+    w, x, y, z = q_rows
+    ww, xx, yy, zz = w * w, x * x, y * y, z * z
+    s = ww + xx + yy + zz
+    r21 = 2.0 * (y * z + w * x)
+    r22 = s - 2.0 * (xx + yy)
+    out = np.empty((3, len(w)))
+    np.arctan2(r21, r22, out=out[0])
+    r20 = 2.0 * (x * z - w * y)
+    np.negative(r20, out=r20)
+    np.arctan2(r20, np.hypot(r21, r22, out=r21), out=out[1])
+    r10 = 2.0 * (x * y + w * z)
+    r00 = np.subtract(s, 2.0 * (yy + zz), out=s)
+    np.arctan2(r10, r00, out=out[2])
+    return np.degrees(out, out=out)
+
+
 def as_euler_xyz_deg(q: Quat) -> NDArray[np.float64]:
     """Extrinsic ``"xyz"`` Euler angles in degrees (``Rotation.as_euler("xyz", degrees=True)``).
 

@@ -174,3 +174,31 @@ def test_sandwich_is_two_rotation_products(q: np.ndarray, r: np.ndarray, ordered
         owner.sort()
     want = (_rot(p[None]) * _rot(q) * _rot(r[owner])).as_quat(scalar_first=True)
     _same_rotation(quat.sandwich(p, q, r, owner), want)
+
+
+@settings(max_examples=200, deadline=None)
+@given(raw_quats, st.floats(-2000, 2000), st.floats(-2000, 2000), st.floats(-2000, 2000))
+def test_rotate_rows_is_apply_and_rotate_bit_for_bit(
+    q: np.ndarray, x: float, y: float, z: float
+) -> None:
+    """The evaluation's component-row layout: same rotation as scipy, same bits as rotate."""
+    q = quat.normalised(q)
+    v = np.array([x, y, z])
+    got = quat.rotate_rows(np.ascontiguousarray(q.T), v).T
+    scale = max(1.0, float(np.linalg.norm(v)))
+    np.testing.assert_allclose(got, _rot(q).apply(v), atol=TOL * scale, rtol=0)
+    np.testing.assert_array_equal(got, quat.rotate(q, v))
+
+
+@settings(max_examples=200, deadline=None)
+@given(raw_quats)
+def test_euler_rows_are_as_euler_and_the_column_form_bit_for_bit(q: np.ndarray) -> None:
+    q = quat.normalised(q)
+    got = quat.euler_xyz_deg_rows(np.ascontiguousarray(q.T)).T
+    np.testing.assert_array_equal(got, quat.as_euler_xyz_deg(q))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        want = _rot(q).as_euler("xyz", degrees=True)
+    keep = np.abs(want[:, 1]) < 89.9
+    diff = (got - want + 180.0) % 360.0 - 180.0
+    np.testing.assert_allclose(diff[keep], 0.0, atol=1e-10)
