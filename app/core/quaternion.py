@@ -120,6 +120,34 @@ def euler_xyz_deg_rows(q_rows: NDArray[np.float64]) -> NDArray[np.float64]:
     return np.degrees(out, out=out)
 
 
+def multiply_rows(p_rows: NDArray[np.float64], q_rows: NDArray[np.float64]) -> NDArray[np.float64]:
+    """:func:`multiply` on (4, n) component rows (either may be (4, 1)): a (4, n) array."""
+    pw, px, py, pz = p_rows
+    qw, qx, qy, qz = q_rows
+    out = np.empty(np.broadcast_shapes(np.shape(p_rows), np.shape(q_rows)))
+    out[0] = pw * qw - px * qx - py * qy - pz * qz
+    out[1] = pw * qx + px * qw + py * qz - pz * qy
+    out[2] = pw * qy - px * qz + py * qw + pz * qx
+    out[3] = pw * qz + px * qy - py * qx + pz * qw
+    return out
+
+
+def rotvec_rows(q_rows: NDArray[np.float64]) -> NDArray[np.float64]:
+    """:func:`as_rotvec` of (4, n) component rows: a (3, n) array, the same sums."""
+    q = np.where(q_rows[:1] < 0, -q_rows, q_rows)  # the angle in [0, π]
+    x, y, z = q[1], q[2], q[3]
+    norm_u = np.sqrt(x * x + y * y + z * z)
+    angle = 2.0 * np.arctan2(norm_u, q[0])
+    small = angle <= 1e-3
+    with np.errstate(invalid="ignore", divide="ignore"):
+        scale = np.where(
+            small,
+            2.0 + angle**2 / 12.0 + 7.0 * angle**4 / 2880.0,
+            angle / np.sin(angle / 2.0),
+        )
+    return np.multiply(q[1:], scale, out=q[1:])
+
+
 def as_euler_xyz_deg(q: Quat) -> NDArray[np.float64]:
     """Extrinsic ``"xyz"`` Euler angles in degrees (``Rotation.as_euler("xyz", degrees=True)``).
 

@@ -623,24 +623,31 @@ def _window_trends(
     """Per window (frames ``lo[j] … lo[j] + counts[j] − 1``): the valid frames' count,
     ``Σ(t − t̄)²``, the fitted slopes of the six components and their residual variances."""
     m = len(lo)
-    owner = np.repeat(np.arange(m), counts)
-    idx = np.repeat(lo, counts) + (
-        np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
-    )
-    ok = frames.valid[idx]
-    idx, owner = idx[ok], owner[ok]
-    n = np.bincount(owner, minlength=m).astype(float)
+    # The valid frames of each window, window after window (no index of every row).
+    rows = [
+        a + np.flatnonzero(frames.valid[a : a + c])
+        for a, c in zip(lo.tolist(), counts.tolist(), strict=True)
+    ]
+    k = np.array([len(r) for r in rows], dtype=np.int64)
+    idx = np.concatenate(rows) if rows else np.zeros(0, dtype=np.int64)
+    owner = np.repeat(np.arange(m), k)
+    n = k.astype(float)
     if len(idx) == 0:
         return n, np.zeros(m), np.zeros((m, 6)), np.zeros((m, 6))
     first = np.full(m, -1)
-    starts = np.concatenate([[0], np.cumsum(n.astype(int))[:-1]])
-    have = n > 0
+    starts = np.concatenate([[0], np.cumsum(k)[:-1]])
+    have = k > 0
     first[have] = idx[starts[have]]
     q0 = np.zeros((m, 4))
     q0[have] = quat.conjugate(quat.normalised(frames.quat_wxyz[first[have]]))
-    # (Rotation(q) * Rotation(q_first).inv()).as_rotvec(), on quaternion arrays
-    rel = quat.multiply(quat.normalised(frames.quat_wxyz[idx]), q0[owner])
-    x = np.column_stack([frames.position_mm[idx], np.degrees(quat.as_rotvec(rel))])  # (k, 6)
+    # (Rotation(q) * Rotation(q_first).inv()).as_rotvec(), on quaternion component rows
+    # (contiguous: the same sums as on (k, 4) columns, term for term)
+    q = np.ascontiguousarray(quat.normalised(frames.quat_wxyz[idx]).T)
+    rel = quat.multiply_rows(q, np.repeat(q0, k, axis=0).T)
+    del q
+    x = np.empty((6, len(idx)))  # the six components as rows
+    x[:3] = frames.position_mm[idx].T
+    np.degrees(quat.rotvec_rows(rel), out=x[3:])
     del rel
     t = frames.t_s[idx]
 
@@ -651,10 +658,10 @@ def _window_trends(
         t_bar = s(t) / n
         dt = t - t_bar[owner]
         sxx = s(dt**2)
-        x_bar = np.stack([s(x[:, k]) for k in range(6)], 1) / n[:, None]
-        dx = x - x_bar[owner]
-        sxy = np.stack([s(dt * dx[:, k]) for k in range(6)], 1)
-        syy = np.stack([s(dx[:, k] ** 2) for k in range(6)], 1)
+        x_bar = np.stack([s(x[j]) for j in range(6)], 1) / n[:, None]
+        dx = np.subtract(x, np.repeat(x_bar, k, axis=0).T, out=x)
+        sxy = np.stack([s(dt * dx[j]) for j in range(6)], 1)
+        syy = np.stack([s(dx[j] ** 2) for j in range(6)], 1)
         slope = sxy / sxx[:, None]
         resid = np.clip(syy - slope**2 * sxx[:, None], 0, None) / (n[:, None] - 2)
     return n, sxx, slope, resid

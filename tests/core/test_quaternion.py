@@ -202,3 +202,20 @@ def test_euler_rows_are_as_euler_and_the_column_form_bit_for_bit(q: np.ndarray) 
     keep = np.abs(want[:, 1]) < 89.9
     diff = (got - want + 180.0) % 360.0 - 180.0
     np.testing.assert_allclose(diff[keep], 0.0, atol=1e-10)
+
+
+@settings(max_examples=200, deadline=None)
+@given(raw_quats, raw_quats)
+def test_row_product_and_rotvec_are_rotation_and_the_column_forms_bit_for_bit(
+    p: np.ndarray, q: np.ndarray
+) -> None:
+    """The dwell-motion path: (q ⊗ p*) as rotation vectors, on component rows."""
+    n = min(len(p), len(q))
+    p, q = quat.normalised(p[:n]), quat.normalised(q[:n])
+    rel = quat.multiply_rows(np.ascontiguousarray(q.T), quat.conjugate(p).T)
+    np.testing.assert_array_equal(rel.T, quat.multiply(q, quat.conjugate(p)))
+    got = quat.rotvec_rows(rel.copy()).T
+    np.testing.assert_array_equal(got, quat.as_rotvec(rel.T))
+    keep = np.abs(rel[0]) > 1e-9  # at 180° v and −v are one rotation
+    want = (_rot(q) * _rot(p).inv()).as_rotvec()
+    np.testing.assert_allclose(got[keep], want[keep], atol=1e-11, rtol=0)
