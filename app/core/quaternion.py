@@ -175,7 +175,8 @@ def as_rotvec(q: Quat) -> NDArray[np.float64]:
     q = np.asarray(q, dtype=float)
     q = np.where(q[..., :1] < 0, -q, q)  # the angle in [0, π]
     u = q[..., 1:]
-    norm_u = np.sqrt(np.einsum("...i,...i->...", u, u))
+    x, y, z = (u[..., i] for i in range(3))
+    norm_u = np.sqrt(x * x + y * y + z * z)  # as rotvec_rows sums it (einsum may not)
     angle = 2.0 * np.arctan2(norm_u, q[..., 0])
     small = angle <= 1e-3
     with np.errstate(invalid="ignore", divide="ignore"):

@@ -124,11 +124,13 @@ def measured_speed_profile(
     # do not depend on the unknown extrinsics. (Rotation(q[0]).inv() * Rotation(q).)
     # Per component, and the quaternion sums a batch of frames at a time.
     del step, ok
-    q0 = quat.conjugate(quat.normalised(frames.quat_wxyz[sel[:1]]))[0]
+    # On contiguous component rows: the same sums as on (n, 4) columns, term for term.
+    q0 = quat.conjugate(quat.normalised(frames.quat_wxyz[sel[:1]]))[0][:, None]
     rel_deg = np.empty((3, len(sel)))
     for b in range(0, len(sel), BATCH_FRAMES):
-        q = quat.normalised(frames.quat_wxyz[sel[b : b + BATCH_FRAMES]])
-        rel_deg[:, b : b + BATCH_FRAMES] = np.degrees(quat.as_rotvec(quat.multiply(q0, q))).T
+        q = np.ascontiguousarray(quat.normalised(frames.quat_wxyz[sel[b : b + BATCH_FRAMES]]).T)
+        rel = quat.rotvec_rows(quat.multiply_rows(q0, q))
+        np.degrees(rel, out=rel_deg[:, b : b + BATCH_FRAMES])
     grid = t[0] + np.arange(int(np.floor((t[-1] - t[0]) / dt_s)) + 1) * dt_s
     width = max(1, round(smooth_s / dt_s))
     # One component at a time (resampled, smoothed, differentiated), summing the squares:
