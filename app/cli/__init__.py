@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -65,7 +66,27 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def fresh_memory_without_hugepage_advice() -> bool:
+    """Stop numpy advising huge pages for its large arrays, unless the user chose
+    (``NUMPY_MADVISE_HUGEPAGE`` set). True when this call switched the advice off.
+
+    With the kernel's usual ``transparent_hugepage/defrag = madvise``, a fault in memory
+    advised so waits for a synchronous compaction when no huge page is free (numpy issue
+    31590): a one-shot command that fills a few hundred MB of fresh arrays spent about a
+    second of system time there, more than in its own sums.
+    """
+    if "NUMPY_MADVISE_HUGEPAGE" in os.environ:
+        return False
+    try:
+        from numpy._core.multiarray import _set_madvise_hugepage
+    except ImportError:  # another numpy: its own default stands
+        return False
+    _set_madvise_hugepage(False)
+    return True
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    fresh_memory_without_hugepage_advice()
     parser = build_parser()
     args = parser.parse_args(argv)
     func: Callable[[argparse.Namespace], int] | None = getattr(args, "func", None)

@@ -170,3 +170,20 @@ def test_simulate_a_user_protocol(tmp_path, capsys):
         main(["simulate", "--protocol", str(tmp_path / "broken.json"), "--out", str(tmp_path)]) == 2
     )
     assert "broken.json:1: not JSON" in capsys.readouterr().err
+
+
+def test_the_cli_switches_numpy_hugepage_advice_off_unless_the_user_chose(monkeypatch) -> None:
+    from numpy._core.multiarray import _get_madvise_hugepage, _set_madvise_hugepage
+
+    from app.cli import fresh_memory_without_hugepage_advice
+
+    before = _set_madvise_hugepage(True)
+    try:
+        monkeypatch.setenv("NUMPY_MADVISE_HUGEPAGE", "1")
+        assert fresh_memory_without_hugepage_advice() is False
+        assert _get_madvise_hugepage() is True  # the user's choice stands
+        monkeypatch.delenv("NUMPY_MADVISE_HUGEPAGE")
+        assert fresh_memory_without_hugepage_advice() is True
+        assert _get_madvise_hugepage() is False
+    finally:
+        _set_madvise_hugepage(before)
