@@ -110,12 +110,14 @@ def measured_speed_profile(
     ok = (
         frames.valid & np.isfinite(frames.position_mm).all(1) & np.isfinite(frames.quat_wxyz).all(1)
     )
-    sel = np.flatnonzero(ok)
-    t = frames.t_s[sel]
+    # Every frame usable (the usual case): views of the frame arrays, not gathered copies.
+    sel: NDArray[np.int64] | None = None if ok.all() else np.flatnonzero(ok)
+    t = frames.t_s if sel is None else frames.t_s[sel]
     if len(t) < 10:
         raise TimeAlignmentError(f"only {len(t)} valid frames: too few to align clocks")
     step = np.diff(t)
     if not (step > 0).all():  # loaded frames always increase; others are sorted first
+        sel = np.arange(len(t)) if sel is None else sel
         order = np.argsort(t, kind="stable")
         sel, t = sel[order], t[order]
         keep = np.concatenate([[True], np.diff(t) > 0])
@@ -124,11 +126,15 @@ def measured_speed_profile(
     # do not depend on the unknown extrinsics. (Rotation(q[0]).inv() * Rotation(q).)
     # Per component, and the quaternion sums a batch of frames at a time.
     del step, ok
+
+    def rows(a: int, b: int) -> NDArray[np.float64]:
+        return frames.quat_wxyz[a:b] if sel is None else frames.quat_wxyz[sel[a:b]]
+
     # On contiguous component rows: the same sums as on (n, 4) columns, term for term.
-    q0 = quat.conjugate(quat.normalised(frames.quat_wxyz[sel[:1]]))[0][:, None]
-    rel_deg = np.empty((3, len(sel)))
-    for b in range(0, len(sel), BATCH_FRAMES):
-        q = np.ascontiguousarray(quat.normalised(frames.quat_wxyz[sel[b : b + BATCH_FRAMES]]).T)
+    q0 = quat.conjugate(quat.normalised(rows(0, 1)))[0][:, None]
+    rel_deg = np.empty((3, len(t)))
+    for b in range(0, len(t), BATCH_FRAMES):
+        q = np.ascontiguousarray(quat.normalised(rows(b, b + BATCH_FRAMES)).T)
         rel = quat.rotvec_rows(quat.multiply_rows(q0, q))
         np.degrees(rel, out=rel_deg[:, b : b + BATCH_FRAMES])
     grid = t[0] + np.arange(int(np.floor((t[-1] - t[0]) / dt_s)) + 1) * dt_s
@@ -142,7 +148,10 @@ def measured_speed_profile(
     for part in range(2):
         total = np.zeros(len(grid))
         for k in range(3):
-            fp = frames.position_mm[sel, k] if part == 0 else rel_deg[k]
+            if part == 1:
+                fp = rel_deg[k]
+            else:
+                fp = frames.position_mm[:, k] if sel is None else frames.position_mm[sel, k]
             uniform_filter1d(np.interp(grid, t, fp), size=width, mode="nearest", output=smooth)
             del fp
             _gradient(smooth, dt_s, v)

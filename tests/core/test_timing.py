@@ -130,3 +130,24 @@ def test_the_shortened_transform_gives_the_fully_padded_correlation(monkeypatch)
         assert abs(short.correlation - full.correlation) < 1e-12
         assert abs(short.second_correlation - full.second_correlation) < 1e-12
         assert abs(short.offset_s - 1.7) < 0.1
+
+
+def test_the_profile_of_all_valid_frames_is_the_one_with_an_invalid_frame_left_out() -> None:
+    """All frames usable: views of the frame arrays. With one unusable frame: gathered
+    copies. The same frames give the same profile, bit for bit, either way."""
+    from app.core.timing import measured_speed_profile
+
+    s = simulate_session(get_protocol("paper-2016"), "polaris-like", seed=3)
+    f = s.frames
+    keep = f.valid
+    every = FrameSet(f.t_s[keep], f.position_mm[keep], f.quat_wxyz[keep], f.valid[keep])
+    mid = len(every) // 2
+    t = np.insert(every.t_s, mid, (every.t_s[mid - 1] + every.t_s[mid]) / 2)
+    position = np.insert(every.position_mm, mid, np.nan, axis=0)
+    quat = np.insert(every.quat_wxyz, mid, [1.0, 0, 0, 0], axis=0)
+    valid = np.insert(every.valid, mid, False)
+    holed = FrameSet(t, position, quat, valid)
+    a = measured_speed_profile(every, 0.05, 0.2, 1.0)
+    b = measured_speed_profile(holed, 0.05, 0.2, 1.0)
+    assert a[0] == b[0] and a[2] == b[2] == len(every)
+    np.testing.assert_array_equal(a[1], b[1])
