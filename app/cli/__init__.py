@@ -78,7 +78,9 @@ def fresh_memory_without_hugepage_advice() -> bool:
     if "NUMPY_MADVISE_HUGEPAGE" in os.environ:
         return False
     try:
-        from numpy._core.multiarray import _set_madvise_hugepage
+        from numpy._core.multiarray import (  # type: ignore[attr-defined]
+            _set_madvise_hugepage,
+        )
     except ImportError:  # another numpy: its own default stands
         return False
     _set_madvise_hugepage(False)

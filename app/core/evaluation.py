@@ -351,9 +351,10 @@ def evaluate(
     for group in pose_batches(n_total):
         gm = len(group)
         # The valid frames of each window, pose after pose (no index of every row).
-        idx = _valid_rows(frames.valid, lo[sel[group]], hi[sel[group]])
-        ng = np.array([len(i) for i in idx], dtype=np.int64)
-        idx = np.concatenate(idx) if idx else np.zeros(0, dtype=np.int64)
+        runs = _valid_rows(frames.valid, lo[sel[group]], hi[sel[group]])
+        ng = np.array([len(r) for r in runs], dtype=np.int64)
+        idx = np.concatenate(runs) if runs else np.zeros(0, dtype=np.int64)
+        del runs
         owner = np.repeat(np.arange(gm), ng)
         delta, err = frame_errors(
             calibration, frames.position_mm[idx], frames.quat_wxyz[idx], ref[group], owner
