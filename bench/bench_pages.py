@@ -3,17 +3,23 @@
 A real ``trackqa serve --demo`` process on a free local port; Playwright drives Debian's
 Chromium and measures through a Chrome DevTools Protocol session (``Network.*`` events):
 
-* **time**: from navigation start until the page shows its content (its own marker
-  element, and no "Loading…"; plots drawn where the page has them), read as the page's
-  ``performance.now()``;
+* **time**: from navigation start until the page is usable, read as the page's
+  ``performance.now()`` in the first animation frame where it is: its content is shown (its
+  own marker element, and no "Loading…") and, on a page with plots, its first plot and
+  every plot that is in the first screen (1280 × 800) are drawn. Plots below the first
+  screen may still be drawing then (the pages draw them in turn, when the browser is
+  idle), and what a page does afterwards (the 3D plot's PNG copy for printing) is not
+  waited for;
 * **bytes**: the sum of ``encodedDataLength`` over every response of the load, i.e. what
   crossed the wire, headers included;
 * **requests**, and whether plotly.js was among them.
 
-The browser cache is cleared and disabled over CDP before each load. Each page is loaded
-``REPEATS`` times and the median is shown. The baseline of the same run is the same load
-with ``Accept-Encoding: identity`` (no compression), so the ratios say what compression
-buys; the goal is a first load under 1 s on localhost.
+The browser cache is cleared and disabled over CDP before each load. Chromium runs with
+``--disable-gpu``, so WebGL (the session page's 3D plot) is drawn by its software
+renderer: that plot's cost here is CPU time, and more than on a workstation with a GPU.
+Each page is loaded ``REPEATS`` times and the median is shown. The baseline of the same
+run is the same load with ``Accept-Encoding: identity`` (no compression), so the ratios
+say what compression buys; the goal is a first load under 1 s on localhost.
 """
 
 from __future__ import annotations
@@ -41,11 +47,25 @@ GOAL_S = 1.0
 _SHOWN = "document.querySelector('#main h1') && !document.querySelector('#main .loading')"
 
 
+#: true once the page's first plot and every plot in the first screen are drawn (a plot
+#: that says "no data" in words counts as drawn)
+_PLOTTED = """(() => {
+  const plots = [...document.querySelectorAll('#main .plot, #main .spark')];
+  const drawn = (p) => p.querySelector('.main-svg') || p.textContent.trim();
+  const shown = (p) => { const r = p.getBoundingClientRect();
+    return r.width > 0 && r.top < window.innerHeight && r.bottom > 0; };
+  return plots.length > 0 && drawn(plots[0]) && plots.filter(shown).every(drawn);
+})()"""
+
+
 def _pages(device: int, session: int) -> dict[str, tuple[str, str]]:
-    plotted = "document.querySelector('.js-plotly-plot .main-svg')"
+    plotted = _PLOTTED
     return {
         "sign-in": ("/", "document.querySelector('#token-input')"),
-        "overview": ("/", f"{_SHOWN} && document.querySelector('#device-cards .card')"),
+        "overview": (
+            "/",
+            f"{_SHOWN} && document.querySelector('#device-cards .card') && {plotted}",
+        ),
         "run": ("/run", f"{_SHOWN} && document.querySelector('#run-start')"),
         "import": ("/import", f"{_SHOWN} && document.querySelector('#import-submit')"),
         "admin": ("/admin", f"{_SHOWN} && document.querySelector('#admin-users table')"),

@@ -32,7 +32,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from app.core.data import FrameSet
-from app.core.transforms import check_rotation_matrices
+from app.core.transforms import check_rotation_matrices, quat_wxyz_from_matrices
 from app.importers import ImportFormatError, ImportResult, decode_text
 from app.importers.mapping import AxisMapping, MappingError, parse_mapping
 
@@ -235,6 +235,9 @@ def _arrow_import(
     types = dict.fromkeys(wanted, pa.float64())
     if valid_col is not None:
         types[names[valid_col]] = pa.string()
+    # glibc's allocator, not Arrow's default pool (mimalloc gives memory back to the
+    # system and faults it in again, which cost more than the parse here)
+    pool = pa.system_memory_pool()
     try:
         table = pacsv.read_csv(
             pa.py_buffer(raw),
@@ -248,6 +251,7 @@ def _arrow_import(
                 null_values=[""],
                 strings_can_be_null=False,
             ),
+            memory_pool=pool,
         )
     except (pa.ArrowInvalid, pa.ArrowNotImplementedError, ValueError):
         return None
@@ -260,7 +264,10 @@ def _arrow_import(
     if valid_col is None:
         valid = np.ones(n, dtype=bool)
     else:
-        flags = pc.utf8_lower(pc.utf8_trim_whitespace(table.column(names[valid_col])))
+        flags = pc.utf8_lower(
+            pc.utf8_trim_whitespace(table.column(names[valid_col]), memory_pool=pool),
+            memory_pool=pool,
+        )
         is_true = pc.is_in(flags, value_set=pa.array(sorted(_TRUE))).to_numpy()
         is_false = pc.is_in(flags, value_set=pa.array(sorted(_FALSE))).to_numpy()
         if not (is_true | is_false).all():
@@ -312,7 +319,7 @@ def _build(
             raise ImportFormatError(name, line_of(k), f"the 4x4 matrix is {why}")
         rot_ok = ok
         if ok.any():
-            quat[ok] = Rotation.from_matrix(mats[ok, :3, :3]).as_quat()[:, [3, 0, 1, 2]]
+            quat[ok] = quat_wxyz_from_matrices(mats[:, :3, :3] if ok.all() else mats[ok, :3, :3])
     else:
         pos = values[:, 1:4] * to_mm
         rot = values[:, 4:]

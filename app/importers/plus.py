@@ -22,14 +22,42 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from app.core.data import FrameSet
-from app.core.transforms import check_rotation_matrices
+from app.core.transforms import check_rotation_matrices, quat_wxyz_from_matrices
 from app.importers import ImportFormatError, ImportResult
 
 _FRAME_KEY = re.compile(r"Seq_Frame(\d+)_(\w+)\Z")
 _END_KEY = "ElementDataFile"
+_END_LINE = re.compile(rb"(?m)^[ \t]*ElementDataFile[ \t]*=[^\n]*")
+#: Lines holding the end key but not as a ``Key =`` line, looked at one by one before the
+#: search hands over to the (slower, but linear) regular expression.
+_END_TRIES = 64
+
+
+def _end_line(raw: bytes) -> tuple[int, int] | None:
+    """(start, end) of the first ``ElementDataFile = ...`` line, as ``_END_LINE`` finds it.
+
+    ``bytes.find`` jumps to each occurrence of the key at memory speed; the regular
+    expression has to try every line start of a header of hundreds of megabytes.
+    """
+    pos = 0
+    for _ in range(_END_TRIES):
+        k = raw.find(b"ElementDataFile", pos)
+        if k < 0:
+            return None
+        start = raw.rfind(b"\n", 0, k) + 1
+        match = _END_LINE.match(raw, start)
+        if match is not None:
+            return match.start(), match.end()
+        nl = raw.find(b"\n", k)
+        if nl < 0:
+            return None
+        pos = nl + 1
+    match = _END_LINE.search(raw, pos)
+    return None if match is None else (match.start(), match.end())
+
+
 _SUFFIX = "Transform"
 
 
@@ -41,8 +69,8 @@ def _header_text(raw: bytes, name: str) -> tuple[list[str], bool]:
     """
     if not raw.strip():
         raise ImportFormatError(name, None, "file is empty")
-    match = re.search(rb"(?m)^[ \t]*ElementDataFile[ \t]*=[^\n]*", raw)
-    head = raw[: match.end()] if match else raw
+    match = _end_line(raw)
+    head = raw[: match[1]] if match else raw
     if b"\x00" in head:
         line = head[: head.index(b"\x00")].count(b"\n") + 1
         raise ImportFormatError(
@@ -222,16 +250,18 @@ class _Field:
         self.ok = True  # every value parsed
 
 
-def _numbers_of(values: Any, count: int) -> np.ndarray | None:
+def _numbers_of(values: Any, count: int, pool: Any) -> np.ndarray | None:
     """``count`` finite numbers per row of an Arrow string array, or None."""
     import pyarrow as pa
     import pyarrow.compute as pc
 
-    parts = pc.utf8_split_whitespace(values)
+    parts = pc.utf8_split_whitespace(values, memory_pool=pool)
     if not pc.all(pc.equal(pc.list_value_length(parts), count)).as_py():
         return None
     try:
-        flat = pc.cast(pc.list_flatten(parts), pa.float64()).to_numpy(zero_copy_only=False)
+        flat = pc.cast(
+            pc.list_flatten(parts, memory_pool=pool), pa.float64(), memory_pool=pool
+        ).to_numpy(zero_copy_only=False)
     except (pa.ArrowInvalid, pa.ArrowNotImplementedError):
         return None
     if not np.isfinite(flat).all():
@@ -245,15 +275,18 @@ def _import_plus_fast(raw: bytes, name: str, transform: str | None) -> ImportRes
     import pyarrow.compute as pc
     import pyarrow.csv as pacsv
 
-    match = re.search(rb"(?m)^[ \t]*ElementDataFile[ \t]*=[^\n]*", raw)
+    match = _end_line(raw)
     if match is None:
         return None
-    end = match.start()
+    end = match[0]
     if end == 0 or raw.find(b"\x00", 0, end) >= 0:
         return None
     if int(np.frombuffer(raw, dtype=np.uint8, count=end).max()) >= 128:
         return None  # not ASCII
     try:
+        # glibc's allocator, not Arrow's default pool: mimalloc hands the batches' memory
+        # back to the system and faults it in again, which doubled the CPU time here
+        pool = pa.system_memory_pool()
         reader = pacsv.open_csv(
             pa.py_buffer(memoryview(raw)[:end]),
             read_options=pacsv.ReadOptions(
@@ -266,17 +299,18 @@ def _import_plus_fast(raw: bytes, name: str, transform: str | None) -> ImportRes
                 column_types={"key": pa.string(), "value": pa.string()},
                 strings_can_be_null=False,
             ),
+            memory_pool=pool,
         )
         header: dict[str, tuple[int, str]] = {}
         fields: dict[str, _Field] = {}
         seen = 0
         first_frame = -1
         for batch in reader:
-            key = pc.utf8_trim_whitespace(batch.column(0))
-            value = pc.utf8_trim_whitespace(batch.column(1))
+            key = pc.utf8_trim_whitespace(batch.column(0), memory_pool=pool)
+            value = pc.utf8_trim_whitespace(batch.column(1), memory_pool=pool)
             if pc.any(pc.equal(pc.utf8_length(key), 0)).as_py():
                 return None
-            ext = pc.extract_regex(key, _FRAME_KEY_RE2)
+            ext = pc.extract_regex(key, _FRAME_KEY_RE2, memory_pool=pool)
             is_frame = pc.is_valid(ext).to_numpy(zero_copy_only=False)
             rest = np.flatnonzero(~is_frame)
             if len(rest):
@@ -288,9 +322,9 @@ def _import_plus_fast(raw: bytes, name: str, transform: str | None) -> ImportRes
                 if first_frame < 0:
                     first_frame = seen + int(np.argmax(is_frame))
                 mask = pa.array(is_frame)
-                fr = ext.filter(mask)
+                fr = pc.filter(ext, mask, memory_pool=pool)
                 idx = pc.cast(fr.field("i"), pa.int64()).to_numpy(zero_copy_only=False)
-                vals = value.filter(mask)
+                vals = pc.filter(value, mask, memory_pool=pool)
                 enc = pc.dictionary_encode(fr.field("f"))
                 codes = enc.indices.to_numpy(zero_copy_only=False)
                 for code, fname in enumerate(enc.dictionary.to_pylist()):
@@ -299,11 +333,11 @@ def _import_plus_fast(raw: bytes, name: str, transform: str | None) -> ImportRes
                     f.index.append(idx[sel])
                     if not f.ok:
                         continue
-                    v = vals.filter(pa.array(sel))
+                    v = pc.filter(vals, pa.array(sel), memory_pool=pool)
                     if fname.endswith(_SUFFIX) and fname != _SUFFIX:
-                        parsed = _numbers_of(v, 16)
+                        parsed = _numbers_of(v, 16, pool)
                     elif fname in ("Timestamp", "FrameNumber"):
-                        parsed = _numbers_of(v, 1)
+                        parsed = _numbers_of(v, 1, pool)
                     elif fname.endswith(_SUFFIX + "Status"):
                         upper = pc.utf8_upper(v)
                         ok = pc.equal(upper, "OK").to_numpy(zero_copy_only=False)
@@ -337,7 +371,9 @@ def _import_plus_fast(raw: bytes, name: str, transform: str | None) -> ImportRes
         f = fields.get(fname)
         if f is None or not f.ok or len(index[fname]) != n:
             return None
-        return np.concatenate(f.values)
+        out = np.concatenate(f.values)
+        f.values.clear()  # the batches' parts are not kept beside the whole column
+        return out
 
     mats = column(tfield)
     t_s = column("Timestamp")
@@ -349,13 +385,13 @@ def _import_plus_fast(raw: bytes, name: str, transform: str | None) -> ImportRes
         if numbers is None:
             return None
         device_frame = numbers[:, 0]
-    status = np.full(n, "OK", dtype="<U7")
+    status = np.ones(n, dtype=bool)  # already checked: every status is OK or INVALID
     sf = fields.get(tfield + "Status")
     if sf is not None:
         if not sf.ok:
             return None
         ok = np.concatenate(sf.values)
-        status[index[tfield + "Status"][~ok]] = "INVALID"
+        status[index[tfield + "Status"][~ok]] = False
     dim = header.get("DimSize")
     if dim is not None:
         declared = dim[1].split()
@@ -398,6 +434,8 @@ def _finish(
 
     ``line_of(kind, i)`` is the line number and text of frame ``i``'s ``matrix``, ``stamp``
     or ``status`` field, for messages (the fast path raises :class:`_RescanError` there).
+    ``status`` holds the status words, or (from the fast path, which has checked them)
+    whether each frame is valid.
     """
     n = len(t_s)
     tfield = chosen + _SUFFIX
@@ -413,14 +451,17 @@ def _finish(
                 f"DimSize declares {int(float(declared[-1]))} frames but the header holds {n} "
                 "(truncated or edited file?)",
             )
-    unknown = ~np.isin(status, ["OK", "INVALID"])
-    if unknown.any():
-        i = int(np.argmax(unknown))
-        lineno, text = line_of("status", i)
-        raise ImportFormatError(
-            name, lineno, f"frame {i:04d} status {text!r}: expected OK or INVALID"
-        )
-    valid = status == "OK"
+    if status.dtype == bool:  # the fast path has checked the words already
+        valid = status
+    else:
+        unknown = ~np.isin(status, ["OK", "INVALID"])
+        if unknown.any():
+            i = int(np.argmax(unknown))
+            lineno, text = line_of("status", i)
+            raise ImportFormatError(
+                name, lineno, f"frame {i:04d} status {text!r}: expected OK or INVALID"
+            )
+        valid = status == "OK"
 
     if np.any(np.diff(t_s) < 0):
         i = int(np.argmax(np.diff(t_s) < 0)) + 1
@@ -447,8 +488,7 @@ def _finish(
     # their position and get a NaN orientation when it is not a rotation.
     quat = np.full((n, 4), np.nan)
     if ok.any():
-        xyzw = Rotation.from_matrix(mats[ok, :3, :3]).as_quat()
-        quat[ok] = xyzw[:, [3, 0, 1, 2]]
+        quat[ok] = quat_wxyz_from_matrices(mats[:, :3, :3] if ok.all() else mats[ok, :3, :3])
     frames = FrameSet(
         t_s=t_s,
         position_mm=mats[:, :3, 3].copy(),
