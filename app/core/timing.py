@@ -122,21 +122,7 @@ def measured_speed_profile(
         sel, t = sel[order], t[order]
         keep = np.concatenate([[True], np.diff(t) > 0])
         sel, t = sel[keep], t[keep]
-    # Rotation relative to the first frame, in the marker's own frame: its angle and rate
-    # do not depend on the unknown extrinsics. (Rotation(q[0]).inv() * Rotation(q).)
-    # Per component, and the quaternion sums a batch of frames at a time.
     del step, ok
-
-    def rows(a: int, b: int) -> NDArray[np.float64]:
-        return frames.quat_wxyz[a:b] if sel is None else frames.quat_wxyz[sel[a:b]]
-
-    # On contiguous component rows: the same sums as on (n, 4) columns, term for term.
-    q0 = quat.conjugate(quat.normalised(rows(0, 1)))[0][:, None]
-    rel_deg = np.empty((3, len(t)))
-    for b in range(0, len(t), BATCH_FRAMES):
-        q = np.ascontiguousarray(quat.normalised(rows(b, b + BATCH_FRAMES)).T)
-        rel = quat.rotvec_rows(quat.multiply_rows(q0, q))
-        np.degrees(rel, out=rel_deg[:, b : b + BATCH_FRAMES])
     grid = t[0] + np.arange(int(np.floor((t[-1] - t[0]) / dt_s)) + 1) * dt_s
     width = max(1, round(smooth_s / dt_s))
     # One component at a time (resampled, smoothed, differentiated), summing the squares:
@@ -145,7 +131,13 @@ def measured_speed_profile(
     smooth = np.empty(len(grid))
     v = np.empty(len(grid))
     squares = []
+    rel_deg = np.empty((3, 0))
     for part in range(2):
+        if part == 1:
+            # made only now, and the index of the frames dropped: the peak of this pass
+            # holds the positions' work or the rotations', not both
+            rel_deg = _relative_rotation_deg(frames, sel, len(t))
+            sel = None
         total = np.zeros(len(grid))
         for k in range(3):
             if part == 1:
@@ -163,6 +155,26 @@ def measured_speed_profile(
     del rel_deg, grid
     speed = np.sqrt(squares[0]) + weight_mm_per_deg * np.sqrt(squares[1])
     return t_grid0, speed, len(t)
+
+
+def _relative_rotation_deg(
+    frames: FrameSet, sel: NDArray[np.int64] | None, n: int
+) -> NDArray[np.float64]:
+    """(3, n) rotation vectors (deg) of the frames ``sel`` (all when None) relative to the
+    first, in the marker's own frame: their angle and rate do not depend on the unknown
+    extrinsics. (``Rotation(q[0]).inv() * Rotation(q)``.) A batch of frames at a time,
+    on contiguous component rows: the same sums as on (n, 4) columns, term for term."""
+
+    def rows(a: int, b: int) -> NDArray[np.float64]:
+        return frames.quat_wxyz[a:b] if sel is None else frames.quat_wxyz[sel[a:b]]
+
+    q0 = quat.conjugate(quat.normalised(rows(0, 1)))[0][:, None]
+    out = np.empty((3, n))
+    for b in range(0, n, BATCH_FRAMES):
+        q = np.ascontiguousarray(quat.normalised(rows(b, b + BATCH_FRAMES)).T)
+        rel = quat.rotvec_rows(quat.multiply_rows(q0, q))
+        np.degrees(rel, out=out[:, b : b + BATCH_FRAMES])
+    return out
 
 
 def _gradient(f: NDArray[np.float64], dx: float, out: NDArray[np.float64]) -> None:
