@@ -83,6 +83,71 @@ def rotate(q: Quat, v: NDArray[np.float64]) -> NDArray[np.float64]:
     return v + w * t + np.cross(u, t)
 
 
+def rotate_rows(
+    q_rows: tuple[NDArray[np.float64], ...] | NDArray[np.float64], v: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """One vector ``v`` (3,) rotated by each of ``n`` unit quaternions given as component
+    rows ``(w, x, y, z)``, each (n,) contiguous: a (3, n) array. The sums of
+    :func:`rotate` (``v + w t + u × t`` with ``t = 2 u × v``), term for term."""
+    w, x, y, z = q_rows
+    v0, v1, v2 = (float(c) for c in np.asarray(v, dtype=float))
+    t0 = 2.0 * (y * v2 - z * v1)
+    t1 = 2.0 * (z * v0 - x * v2)
+    t2 = 2.0 * (x * v1 - y * v0)
+    out = np.empty((3, len(w)))
+    np.add(v0 + w * t0, y * t2 - z * t1, out=out[0])
+    np.add(v1 + w * t1, z * t0 - x * t2, out=out[1])
+    np.add(v2 + w * t2, x * t1 - y * t0, out=out[2])
+    return out
+
+
+def euler_xyz_deg_rows(q_rows: NDArray[np.float64]) -> NDArray[np.float64]:
+    """:func:`as_euler_xyz_deg` of quaternions given as (4, n) component rows: a (3, n)
+    array, the same sums on contiguous rows (the per-frame path's layout)."""
+    w, x, y, z = q_rows
+    ww, xx, yy, zz = w * w, x * x, y * y, z * z
+    s = ww + xx + yy + zz
+    r21 = 2.0 * (y * z + w * x)
+    r22 = s - 2.0 * (xx + yy)
+    out = np.empty((3, len(w)))
+    np.arctan2(r21, r22, out=out[0])
+    r20 = 2.0 * (x * z - w * y)
+    np.negative(r20, out=r20)
+    np.arctan2(r20, np.hypot(r21, r22, out=r21), out=out[1])
+    r10 = 2.0 * (x * y + w * z)
+    r00 = np.subtract(s, 2.0 * (yy + zz), out=s)
+    np.arctan2(r10, r00, out=out[2])
+    return np.degrees(out, out=out)
+
+
+def multiply_rows(p_rows: NDArray[np.float64], q_rows: NDArray[np.float64]) -> NDArray[np.float64]:
+    """:func:`multiply` on (4, n) component rows (either may be (4, 1)): a (4, n) array."""
+    pw, px, py, pz = p_rows
+    qw, qx, qy, qz = q_rows
+    out = np.empty(np.broadcast_shapes(np.shape(p_rows), np.shape(q_rows)))
+    out[0] = pw * qw - px * qx - py * qy - pz * qz
+    out[1] = pw * qx + px * qw + py * qz - pz * qy
+    out[2] = pw * qy - px * qz + py * qw + pz * qx
+    out[3] = pw * qz + px * qy - py * qx + pz * qw
+    return out
+
+
+def rotvec_rows(q_rows: NDArray[np.float64]) -> NDArray[np.float64]:
+    """:func:`as_rotvec` of (4, n) component rows: a (3, n) array, the same sums."""
+    q = np.where(q_rows[:1] < 0, -q_rows, q_rows)  # the angle in [0, π]
+    x, y, z = q[1], q[2], q[3]
+    norm_u = np.sqrt(x * x + y * y + z * z)
+    angle = 2.0 * np.arctan2(norm_u, q[0])
+    small = angle <= 1e-3
+    with np.errstate(invalid="ignore", divide="ignore"):
+        scale = np.where(
+            small,
+            2.0 + angle**2 / 12.0 + 7.0 * angle**4 / 2880.0,
+            angle / np.sin(angle / 2.0),
+        )
+    return np.multiply(q[1:], scale, out=q[1:])
+
+
 def as_euler_xyz_deg(q: Quat) -> NDArray[np.float64]:
     """Extrinsic ``"xyz"`` Euler angles in degrees (``Rotation.as_euler("xyz", degrees=True)``).
 
@@ -110,7 +175,8 @@ def as_rotvec(q: Quat) -> NDArray[np.float64]:
     q = np.asarray(q, dtype=float)
     q = np.where(q[..., :1] < 0, -q, q)  # the angle in [0, π]
     u = q[..., 1:]
-    norm_u = np.sqrt(np.einsum("...i,...i->...", u, u))
+    x, y, z = (u[..., i] for i in range(3))
+    norm_u = np.sqrt(x * x + y * y + z * z)  # as rotvec_rows sums it (einsum may not)
     angle = 2.0 * np.arctan2(norm_u, q[..., 0])
     small = angle <= 1e-3
     with np.errstate(invalid="ignore", divide="ignore"):

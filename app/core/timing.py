@@ -110,25 +110,19 @@ def measured_speed_profile(
     ok = (
         frames.valid & np.isfinite(frames.position_mm).all(1) & np.isfinite(frames.quat_wxyz).all(1)
     )
-    sel = np.flatnonzero(ok)
-    t = frames.t_s[sel]
+    # Every frame usable (the usual case): views of the frame arrays, not gathered copies.
+    sel: NDArray[np.int64] | None = None if ok.all() else np.flatnonzero(ok)
+    t = frames.t_s if sel is None else frames.t_s[sel]
     if len(t) < 10:
         raise TimeAlignmentError(f"only {len(t)} valid frames: too few to align clocks")
     step = np.diff(t)
     if not (step > 0).all():  # loaded frames always increase; others are sorted first
+        sel = np.arange(len(t)) if sel is None else sel
         order = np.argsort(t, kind="stable")
         sel, t = sel[order], t[order]
         keep = np.concatenate([[True], np.diff(t) > 0])
         sel, t = sel[keep], t[keep]
-    # Rotation relative to the first frame, in the marker's own frame: its angle and rate
-    # do not depend on the unknown extrinsics. (Rotation(q[0]).inv() * Rotation(q).)
-    # Per component, and the quaternion sums a batch of frames at a time.
     del step, ok
-    q0 = quat.conjugate(quat.normalised(frames.quat_wxyz[sel[:1]]))[0]
-    rel_deg = np.empty((3, len(sel)))
-    for b in range(0, len(sel), BATCH_FRAMES):
-        q = quat.normalised(frames.quat_wxyz[sel[b : b + BATCH_FRAMES]])
-        rel_deg[:, b : b + BATCH_FRAMES] = np.degrees(quat.as_rotvec(quat.multiply(q0, q))).T
     grid = t[0] + np.arange(int(np.floor((t[-1] - t[0]) / dt_s)) + 1) * dt_s
     width = max(1, round(smooth_s / dt_s))
     # One component at a time (resampled, smoothed, differentiated), summing the squares:
@@ -137,10 +131,19 @@ def measured_speed_profile(
     smooth = np.empty(len(grid))
     v = np.empty(len(grid))
     squares = []
+    rel_deg = np.empty((3, 0))
     for part in range(2):
+        if part == 1:
+            # made only now, and the index of the frames dropped: the peak of this pass
+            # holds the positions' work or the rotations', not both
+            rel_deg = _relative_rotation_deg(frames, sel, len(t))
+            sel = None
         total = np.zeros(len(grid))
         for k in range(3):
-            fp = frames.position_mm[sel, k] if part == 0 else rel_deg[k]
+            if part == 1:
+                fp = rel_deg[k]
+            else:
+                fp = frames.position_mm[:, k] if sel is None else frames.position_mm[sel, k]
             uniform_filter1d(np.interp(grid, t, fp), size=width, mode="nearest", output=smooth)
             del fp
             _gradient(smooth, dt_s, v)
@@ -152,6 +155,26 @@ def measured_speed_profile(
     del rel_deg, grid
     speed = np.sqrt(squares[0]) + weight_mm_per_deg * np.sqrt(squares[1])
     return t_grid0, speed, len(t)
+
+
+def _relative_rotation_deg(
+    frames: FrameSet, sel: NDArray[np.int64] | None, n: int
+) -> NDArray[np.float64]:
+    """(3, n) rotation vectors (deg) of the frames ``sel`` (all when None) relative to the
+    first, in the marker's own frame: their angle and rate do not depend on the unknown
+    extrinsics. (``Rotation(q[0]).inv() * Rotation(q)``.) A batch of frames at a time,
+    on contiguous component rows: the same sums as on (n, 4) columns, term for term."""
+
+    def rows(a: int, b: int) -> NDArray[np.float64]:
+        return frames.quat_wxyz[a:b] if sel is None else frames.quat_wxyz[sel[a:b]]
+
+    q0 = quat.conjugate(quat.normalised(rows(0, 1)))[0][:, None]
+    out = np.empty((3, n))
+    for b in range(0, n, BATCH_FRAMES):
+        q = np.ascontiguousarray(quat.normalised(rows(b, b + BATCH_FRAMES)).T)
+        rel = quat.rotvec_rows(quat.multiply_rows(q0, q))
+        np.degrees(rel, out=out[:, b : b + BATCH_FRAMES])
+    return out
 
 
 def _gradient(f: NDArray[np.float64], dx: float, out: NDArray[np.float64]) -> None:
@@ -346,7 +369,11 @@ class _Correlator:
         seg_len = int((e - s).max())
         n_fft = next_fast_len(seg_len + n_lags - 1, real=True)
         n_full = n_a + n_b - 1
-        cheaper = len(s) * n_fft < 0.5 * next_fast_len(max(n_full - k0, k1 + 1), real=True)
+        # The full path transforms forward and back and smooths the whole session at every
+        # call; the segments take one batched forward transform of short rows (cheaper per
+        # sample than one long mixed-radix transform) and one short inverse: at 500k frames
+        # 111 segments of 3,840 against 506,250 samples ran 5x faster.
+        cheaper = len(s) * n_fft < 2.0 * next_fast_len(max(n_full - k0, k1 + 1), real=True)
         use = cheaper if SEGMENTS is None else SEGMENTS
         if s.min() < 0 or s.max() + seg_len > n_a or not use:
             self.n_fft = next_fast_len(max(n_full - k0, k1 + 1), real=True)
@@ -623,24 +650,31 @@ def _window_trends(
     """Per window (frames ``lo[j] … lo[j] + counts[j] − 1``): the valid frames' count,
     ``Σ(t − t̄)²``, the fitted slopes of the six components and their residual variances."""
     m = len(lo)
-    owner = np.repeat(np.arange(m), counts)
-    idx = np.repeat(lo, counts) + (
-        np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
-    )
-    ok = frames.valid[idx]
-    idx, owner = idx[ok], owner[ok]
-    n = np.bincount(owner, minlength=m).astype(float)
+    # The valid frames of each window, window after window (no index of every row).
+    rows = [
+        a + np.flatnonzero(frames.valid[a : a + c])
+        for a, c in zip(lo.tolist(), counts.tolist(), strict=True)
+    ]
+    k = np.array([len(r) for r in rows], dtype=np.int64)
+    idx = np.concatenate(rows) if rows else np.zeros(0, dtype=np.int64)
+    owner = np.repeat(np.arange(m), k)
+    n = k.astype(float)
     if len(idx) == 0:
         return n, np.zeros(m), np.zeros((m, 6)), np.zeros((m, 6))
     first = np.full(m, -1)
-    starts = np.concatenate([[0], np.cumsum(n.astype(int))[:-1]])
-    have = n > 0
+    starts = np.concatenate([[0], np.cumsum(k)[:-1]])
+    have = k > 0
     first[have] = idx[starts[have]]
     q0 = np.zeros((m, 4))
     q0[have] = quat.conjugate(quat.normalised(frames.quat_wxyz[first[have]]))
-    # (Rotation(q) * Rotation(q_first).inv()).as_rotvec(), on quaternion arrays
-    rel = quat.multiply(quat.normalised(frames.quat_wxyz[idx]), q0[owner])
-    x = np.column_stack([frames.position_mm[idx], np.degrees(quat.as_rotvec(rel))])  # (k, 6)
+    # (Rotation(q) * Rotation(q_first).inv()).as_rotvec(), on quaternion component rows
+    # (contiguous: the same sums as on (k, 4) columns, term for term)
+    q = np.ascontiguousarray(quat.normalised(frames.quat_wxyz[idx]).T)
+    rel = quat.multiply_rows(q, np.repeat(q0, k, axis=0).T)
+    del q
+    x = np.empty((6, len(idx)))  # the six components as rows
+    x[:3] = frames.position_mm[idx].T
+    np.degrees(quat.rotvec_rows(rel), out=x[3:])
     del rel
     t = frames.t_s[idx]
 
@@ -651,10 +685,10 @@ def _window_trends(
         t_bar = s(t) / n
         dt = t - t_bar[owner]
         sxx = s(dt**2)
-        x_bar = np.stack([s(x[:, k]) for k in range(6)], 1) / n[:, None]
-        dx = x - x_bar[owner]
-        sxy = np.stack([s(dt * dx[:, k]) for k in range(6)], 1)
-        syy = np.stack([s(dx[:, k] ** 2) for k in range(6)], 1)
+        x_bar = np.stack([s(x[j]) for j in range(6)], 1) / n[:, None]
+        dx = np.subtract(x, np.repeat(x_bar, k, axis=0).T, out=x)
+        sxy = np.stack([s(dt * dx[j]) for j in range(6)], 1)
+        syy = np.stack([s(dx[j] ** 2) for j in range(6)], 1)
         slope = sxy / sxx[:, None]
         resid = np.clip(syy - slope**2 * sxx[:, None], 0, None) / (n[:, None] - 2)
     return n, sxx, slope, resid
