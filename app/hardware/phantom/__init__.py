@@ -29,17 +29,9 @@ from urllib.parse import unquote, urlsplit
 
 from app.core.clock import Clock
 from app.core.kinematics import PhantomGeometry
-from app.hardware.phantom.base import (
-    FAULT_CODES,
-    KinematicsError,
-    Phantom,
-    PhantomDisconnected,
-    PhantomError,
-    PhantomFault,
-    PhantomLimitError,
-    PhantomStatus,
-    PhantomTimeout,
-)
+from app.hardware.phantom import base
+from app.hardware.phantom.base import *  # noqa: F403  (the interface, re-exported as listed there)
+from app.hardware.phantom.base import Phantom, PhantomError
 from app.hardware.phantom.serial_driver import SerialPhantom
 from app.hardware.phantom.simulator import PhantomSimulator, parse_faults
 from app.hardware.phantom.urls import (
@@ -51,22 +43,14 @@ from app.hardware.phantom.urls import (
 
 __all__ = [
     "DRIVERS",
-    "FAULT_CODES",
-    "KinematicsError",
-    "Phantom",
-    "PhantomDisconnected",
-    "PhantomError",
-    "PhantomFault",
-    "PhantomLimitError",
     "PhantomSimulator",
-    "PhantomStatus",
-    "PhantomTimeout",
     "PhantomUrlError",
     "SerialPhantom",
     "check_phantom_url",
     "is_simulated",
     "open_phantom",
 ]
+__all__ += base.__all__
 
 #: URL scheme → factory ``(url, geometry, clock) -> Phantom`` for vendor drivers.
 DRIVERS: dict[str, Callable[[str, PhantomGeometry, Clock | None], Phantom]] = {}
