@@ -23,6 +23,7 @@ from app.hardware.phantom import PhantomSimulator
 from app.settings import Settings
 from app.storage.models import Phantom
 from tests.api.conftest import Api, api_for
+from tests.recordings import TWO_POSES
 
 BAD_URLS = [
     "spy:///dev/null?file=/tmp/trackqa-victim",
@@ -182,16 +183,7 @@ def test_listed_loopback_host_runs_a_session_on_the_real_simulator(api_hosts: Ap
     host, port = sim.serve_tcp("127.0.0.1", 0)
     try:
         dev = _device(api)
-        proto = {
-            "name": "two-poses",
-            "dwell_s": 0.3,
-            "settle_margin_s": 0.0,
-            "poses": [
-                {"pose_id": "A", "phase": "evaluation", "lr_mm": 2.0},
-                {"pose_id": "B", "phase": "evaluation", "yaw_deg": 1.0},
-            ],
-        }
-        assert api.post("/api/v1/protocols", "physicist", json=proto).status_code == 201
+        assert api.post("/api/v1/protocols", "physicist", json=TWO_POSES).status_code == 201
         r = api.post(
             "/api/v1/phantoms",
             "physicist",

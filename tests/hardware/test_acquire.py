@@ -31,6 +31,7 @@ from app.importers.csvfiles import (
     read_frames_csv,
     read_poses_csv,
 )
+from tests.recordings import TWO_POSES
 
 pytestmark = pytest.mark.timeout(120)
 PAPER = get_protocol("paper-2016")
@@ -245,19 +246,7 @@ def test_acquire_from_a_socket_phantom_with_a_json_protocol(tmp_path: Path, caps
     # --speed; the sim: tracker then watches the encoder read-back. The simulator runs its
     # moves 20 times faster so that this stays short.
     proto_file = tmp_path / "two.json"
-    proto_file.write_text(
-        json.dumps(
-            {
-                "name": "two-poses",
-                "dwell_s": 0.3,
-                "settle_margin_s": 0.0,
-                "poses": [
-                    {"pose_id": "A", "phase": "evaluation", "lr_mm": 2.0},
-                    {"pose_id": "B", "phase": "evaluation", "yaw_deg": 1.0},
-                ],
-            }
-        )
-    )
+    proto_file.write_text(json.dumps(TWO_POSES))
     sim = PhantomSimulator(speed=20.0, seed=4)
     host, port = sim.serve_tcp()
     url = f"socket://{host}:{port}"
