@@ -160,6 +160,11 @@ def _patch(path: str, field: str, wrap: Callable[[str], Any] = lambda s: s) -> C
     return run
 
 
+def _post(path: str, body: Callable[[World, str], Any]) -> Case:
+    """POST ``body(world, s)`` to a fixed ``path`` as admin."""
+    return lambda w, s: _send_json(w.api, "POST", path, body(w, s))
+
+
 def _form(field: str) -> Case:
     return lambda w, s: _import(w, **{field: _raw(s)})
 
@@ -190,51 +195,30 @@ CASES: dict[str, Case] = {
         f"phantom.patch.{f}": _patch("/api/v1/phantoms/{phantom}", f)
         for f in ("name", "driver", "port_url")
     },
-    "protocol.name": lambda w, s: _send_json(
-        w.api, "POST", "/api/v1/protocols", {**_protocol(w), "name": s}
+    "protocol.name": _post("/api/v1/protocols", lambda w, s: {**_protocol(w), "name": s}),
+    "protocol.description": _post("/api/v1/protocols", lambda w, s: _protocol(w, description=s)),
+    "protocol.pose_id": _post("/api/v1/protocols", lambda w, s: _protocol(w, pose_id=s)),
+    "profile.name": _post("/api/v1/profiles", lambda w, s: {**_profile(w), "name": s}),
+    "profile.description": _post("/api/v1/profiles", lambda w, s: _profile(w, description=s)),
+    "profile.basis": _post("/api/v1/profiles", lambda w, s: _profile(w, basis=s)),
+    "profile.version.description": _post(
+        "/api/v1/profiles/srs/versions", lambda w, s: {**_profile(w, description=s), "name": "srs"}
     ),
-    "protocol.description": lambda w, s: _send_json(
-        w.api, "POST", "/api/v1/protocols", _protocol(w, description=s)
+    "user.name": _post("/api/v1/users", lambda w, s: {"name": s, "role": "viewer"}),
+    "user.token_name": _post(
+        "/api/v1/users", lambda w, s: {"name": w.uniq("u"), "role": "viewer", "token_name": s}
     ),
-    "protocol.pose_id": lambda w, s: _send_json(
-        w.api, "POST", "/api/v1/protocols", _protocol(w, pose_id=s)
+    "token.name": _post(
+        "/api/v1/tokens", lambda w, s: {"user_id": w.api.users["viewer"], "name": s}
     ),
-    "profile.name": lambda w, s: _send_json(
-        w.api, "POST", "/api/v1/profiles", {**_profile(w), "name": s}
-    ),
-    "profile.description": lambda w, s: _send_json(
-        w.api, "POST", "/api/v1/profiles", _profile(w, description=s)
-    ),
-    "profile.basis": lambda w, s: _send_json(
-        w.api, "POST", "/api/v1/profiles", _profile(w, basis=s)
-    ),
-    "profile.version.description": lambda w, s: _send_json(
-        w.api,
-        "POST",
-        "/api/v1/profiles/srs/versions",
-        {**_profile(w, description=s), "name": "srs"},
-    ),
-    "user.name": lambda w, s: _send_json(
-        w.api, "POST", "/api/v1/users", {"name": s, "role": "viewer"}
-    ),
-    "user.token_name": lambda w, s: _send_json(
-        w.api, "POST", "/api/v1/users", {"name": w.uniq("u"), "role": "viewer", "token_name": s}
-    ),
-    "token.name": lambda w, s: _send_json(
-        w.api, "POST", "/api/v1/tokens", {"user_id": w.api.users["viewer"], "name": s}
-    ),
-    "login.token": lambda w, s: _send_json(w.api, "POST", "/api/v1/auth/login", {"token": s}),
-    "session.protocol": lambda w, s: _send_json(
-        w.api,
-        "POST",
+    "login.token": _post("/api/v1/auth/login", lambda w, s: {"token": s}),
+    "session.protocol": _post(
         "/api/v1/sessions",
-        {"device_id": w.device, "phantom_id": w.phantom, "protocol": s},
+        lambda w, s: {"device_id": w.device, "phantom_id": w.phantom, "protocol": s},
     ),
-    "session.conditions": lambda w, s: _send_json(
-        w.api,
-        "POST",
+    "session.conditions": _post(
         "/api/v1/sessions",
-        {"device_id": w.device, "phantom_id": w.phantom, "conditions": {s: s}},
+        lambda w, s: {"device_id": w.device, "phantom_id": w.phantom, "conditions": {s: s}},
     ),
     "reanalyze.profile": lambda w, s: _send_json(
         w.api, "POST", f"/api/v1/sessions/{w.session}/reanalyze", {"profile": s}
