@@ -23,35 +23,30 @@ def register(sub: Any) -> None:
             "buffered on local disk until the server acknowledges it."
         ),
     )
-    env = os.environ.get
-    p.add_argument("--server", default=env("TRACKQA_AGENT_SERVER"), help="the server's base URL")
-    p.add_argument(
+    _option(p, "--server", "the server's base URL")
+    _option(
+        p,
         "--token",
-        default=env("TRACKQA_AGENT_TOKEN"),
-        help="the agent token (`trackqa token issue --agent --phantom NAME`); "
-        "or TRACKQA_AGENT_TOKEN",
+        "the agent token (`trackqa token issue --agent --phantom NAME`); or TRACKQA_AGENT_TOKEN",
     )
-    p.add_argument("--phantom", default=env("TRACKQA_AGENT_PHANTOM"), help="the phantom's name")
-    p.add_argument(
+    _option(p, "--phantom", "the phantom's name")
+    _option(
+        p,
         "--port",
-        default=env("TRACKQA_AGENT_PORT"),
-        help="the phantom's port here: /dev/ttyUSB0, sim://, or socket://HOST:PORT to a "
+        "the phantom's port here: /dev/ttyUSB0, sim://, or socket://HOST:PORT to a "
         "host listed in TRACKQA_PHANTOM_HOSTS",
     )
-    p.add_argument(
-        "--tracker",
-        default=env("TRACKQA_AGENT_TRACKER"),
-        help="the tracker source here: sim:polaris-like, igtl://HOST:PORT/Device",
-    )
-    p.add_argument(
+    _option(p, "--tracker", "the tracker source here: sim:polaris-like, igtl://HOST:PORT/Device")
+    _option(
+        p,
         "--state-dir",
-        default=env("TRACKQA_AGENT_STATE_DIR", "./trackqa-agent"),
-        help="where the journals of recorded data are kept (default ./trackqa-agent)",
+        "where the journals of recorded data are kept (default ./trackqa-agent)",
+        default="./trackqa-agent",
     )
     p.add_argument(
         "--speed",
         type=float,
-        default=float(env("TRACKQA_AGENT_SPEED", "1")),
+        default=float(os.environ.get(_env_var("speed"), "1")),
         help="virtual-time speed-up with a sim: tracker (demos, tests); real hardware runs at 1",
     )
     p.add_argument("--seed", type=int, default=None, help="the simulated tracker's seed")
@@ -62,12 +57,24 @@ def register(sub: Any) -> None:
     p.set_defaults(func=_cmd_agent)
 
 
+def _env_var(name: str) -> str:
+    """Each option's environment variable: ``--state-dir`` → ``TRACKQA_AGENT_STATE_DIR``."""
+    return "TRACKQA_AGENT_" + name.replace("-", "_").upper()
+
+
+def _option(p: argparse.ArgumentParser, flag: str, help: str, default: str | None = None) -> None:
+    """A string option whose default comes from its environment variable."""
+    p.add_argument(
+        flag, default=os.environ.get(_env_var(flag.removeprefix("--")), default), help=help
+    )
+
+
 def _cmd_agent(args: argparse.Namespace) -> int:
     from app.agent import AgentConfig, AgentRefusedError, RoomAgent
 
     for name in ("server", "token", "phantom", "port", "tracker"):
         if not getattr(args, name):
-            raise CliError(f"--{name} is required (or TRACKQA_AGENT_{name.upper()})")
+            raise CliError(f"--{name} is required (or {_env_var(name)})")
     if not args.server.startswith(("http://", "https://")):
         raise CliError(f"--server {args.server!r}: expected http://HOST:PORT or https://...")
     if not (args.speed > 0 and args.speed < float("inf")):
