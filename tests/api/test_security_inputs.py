@@ -132,24 +132,23 @@ def _frames(w: World, s: str) -> httpx.Response:
 Case = Callable[[World, str], httpx.Response]
 
 
-def _device_case(field: str, wrap: Callable[[str], Any] = lambda s: s) -> Case:
-    def run(w: World, s: str) -> httpx.Response:
-        body = {"name": w.uniq("dev"), "kind": "ir", field: wrap(s)}
-        if field == "name":
-            body["name"] = s
-        return _send_json(w.api, "POST", "/api/v1/devices", body)
+def _post(path: str, body: Callable[[World, str], Any]) -> Case:
+    """POST ``body(world, s)`` to a fixed ``path`` as admin."""
+    return lambda w, s: _send_json(w.api, "POST", path, body(w, s))
 
-    return run
+
+def _device_case(field: str, wrap: Callable[[str], Any] = lambda s: s) -> Case:
+    # ``field`` comes last, so it also overrides the fresh name.
+    return _post(
+        "/api/v1/devices", lambda w, s: {"name": w.uniq("dev"), "kind": "ir", field: wrap(s)}
+    )
 
 
 def _phantom_case(field: str, wrap: Callable[[str], Any] = lambda s: s) -> Case:
-    def run(w: World, s: str) -> httpx.Response:
-        body = {"name": w.uniq("ph"), "port_url": "sim://", field: wrap(s)}
-        if field == "name":
-            body["name"] = s
-        return _send_json(w.api, "POST", "/api/v1/phantoms", body)
-
-    return run
+    return _post(
+        "/api/v1/phantoms",
+        lambda w, s: {"name": w.uniq("ph"), "port_url": "sim://", field: wrap(s)},
+    )
 
 
 def _patch(path: str, field: str, wrap: Callable[[str], Any] = lambda s: s) -> Case:
@@ -158,11 +157,6 @@ def _patch(path: str, field: str, wrap: Callable[[str], Any] = lambda s: s) -> C
         return _send_json(w.api, "PATCH", url, {field: wrap(s)})
 
     return run
-
-
-def _post(path: str, body: Callable[[World, str], Any]) -> Case:
-    """POST ``body(world, s)`` to a fixed ``path`` as admin."""
-    return lambda w, s: _send_json(w.api, "POST", path, body(w, s))
 
 
 def _form(field: str) -> Case:
@@ -174,8 +168,8 @@ CASES: dict[str, Case] = {
         f"device.{f}": _device_case(f)
         for f in ("name", "vendor", "model", "serial", "room", "tracker_source")
     },
-    "device.unknown_key": lambda w, s: _send_json(
-        w.api, "POST", "/api/v1/devices", {"name": w.uniq("dev"), "kind": "ir", s: 1}
+    "device.unknown_key": _post(
+        "/api/v1/devices", lambda w, s: {"name": w.uniq("dev"), "kind": "ir", s: 1}
     ),
     "user.patch.unknown_key": lambda w, s: _send_json(
         w.api, "PATCH", f"/api/v1/users/{w.api.users['viewer']}", {s: None}
