@@ -32,6 +32,7 @@ import io
 import math
 import os
 from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 from typing import BinaryIO
 
@@ -69,6 +70,19 @@ def bounded(text: str, limit: int = MAX_MESSAGE_CHARS) -> str:
 # --------------------------------------------------------------------------- helpers
 
 
+@contextmanager
+def _reading(name: str) -> Iterator[None]:
+    """A file that cannot be opened or read, as a :class:`CsvFormatError` naming it."""
+    try:
+        yield
+    except FileNotFoundError:
+        raise CsvFormatError(name, None, "file not found") from None
+    except IsADirectoryError:
+        raise CsvFormatError(name, None, "is a directory, not a file") from None
+    except OSError as exc:
+        raise CsvFormatError(name, None, f"cannot read: {exc.strerror or exc}") from None
+
+
 def _load(source: PathOrText, name: str | None, default_name: str) -> tuple[str, str]:
     """Text and display name of a path, or of literal CSV text/bytes.
 
@@ -80,14 +94,8 @@ def _load(source: PathOrText, name: str | None, default_name: str) -> tuple[str,
         return source, name or default_name
     path = Path(source)
     display = name or path.name
-    try:
+    with _reading(display):
         data = path.read_bytes()
-    except FileNotFoundError:
-        raise CsvFormatError(display, None, "file not found") from None
-    except IsADirectoryError:
-        raise CsvFormatError(display, None, "is a directory, not a file") from None
-    except OSError as exc:
-        raise CsvFormatError(display, None, f"cannot read: {exc.strerror or exc}") from None
     return _decode(data, display), display
 
 
@@ -416,14 +424,8 @@ def load_frames_csv(source: FrameSource, name: str = "frames.csv") -> FrameSet:
         fast = _fast_frames(raw, head, name)
         return fast if fast is not None else _parse_frames_exact(raw, name)
     if isinstance(source, os.PathLike):
-        try:
+        with _reading(name):
             f = open(source, "rb")  # noqa: SIM115 (closed below)
-        except FileNotFoundError:
-            raise CsvFormatError(name, None, "file not found") from None
-        except IsADirectoryError:
-            raise CsvFormatError(name, None, "is a directory, not a file") from None
-        except OSError as exc:
-            raise CsvFormatError(name, None, f"cannot read: {exc.strerror or exc}") from None
         with f:
             head = f.readline(MAX_HEADER_BYTES)
         # Arrow reads a path itself, in C++, without a Python file in between
