@@ -29,12 +29,17 @@ def _plot(dash: Dashboard, metric: str):  # type: ignore[no-untyped-def]
     return el
 
 
+def _trend(dash: Dashboard, device: dict, metric: str):  # type: ignore[no-untyped-def]
+    """Open ``device``'s trends: ``metric``'s plot, and the API answer it was drawn from."""
+    dash.goto(f"/devices/{device['id']}/trends")
+    el = _plot(dash, metric)
+    return el, dash.api(f"devices/{device['id']}/trends{el.get_attribute('data-query')}")
+
+
 def test_the_hd_units_drift_is_flagged_before_the_tolerance(dash: Dashboard) -> None:
     devices = wait_for_demo(dash)
     hd = _device(devices, HD)
-    dash.goto(f"/devices/{hd['id']}/trends")
-    el = _plot(dash, "max_rmse.si_mm")
-    answer = dash.api(f"devices/{hd['id']}/trends{el.get_attribute('data-query')}")
+    el, answer = _trend(dash, hd, "max_rmse.si_mm")
     first = answer["first_drift_session_id"]
     assert first is not None, "the HD unit's SI drift is not flagged"
     pts = answer["points"]
@@ -68,9 +73,7 @@ def test_the_hd_units_drift_is_flagged_before_the_tolerance(dash: Dashboard) -> 
 def test_points_are_coloured_by_the_metric_and_the_axis_fits_the_data(dash: Dashboard) -> None:
     devices = wait_for_demo(dash)
     hd = _device(devices, HD)
-    dash.goto(f"/devices/{hd['id']}/trends")
-    el = _plot(dash, "max_rmse.lr_mm")
-    answer = dash.api(f"devices/{hd['id']}/trends{el.get_attribute('data-query')}")
+    el, answer = _trend(dash, hd, "max_rmse.lr_mm")
     drawn = el.evaluate(
         "e => e.data.filter(t => t.meta === 'points')"
         ".flatMap(t => t.customdata.map(id => [id, t.name.split(' · ')[0], t.marker.color]))"
@@ -84,9 +87,7 @@ def test_points_are_coloured_by_the_metric_and_the_axis_fits_the_data(dash: Dash
 
     # The IR unit's 0.1 mm data is not flattened under a 1.3 x action axis.
     ir = _device(devices, IR)
-    dash.goto(f"/devices/{ir['id']}/trends")
-    el = _plot(dash, "max_rmse.si_mm")
-    answer = dash.api(f"devices/{ir['id']}/trends{el.get_attribute('data-query')}")
+    el, answer = _trend(dash, ir, "max_rmse.si_mm")
     lo, hi = el.evaluate("e => e.layout.yaxis.range")
     values = [p["value"] for p in answer["points"]]
     assert hi < answer["tolerance"]
