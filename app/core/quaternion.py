@@ -135,17 +135,23 @@ def multiply_rows(p_rows: NDArray[np.float64], q_rows: NDArray[np.float64]) -> N
 def rotvec_rows(q_rows: NDArray[np.float64]) -> NDArray[np.float64]:
     """:func:`as_rotvec` of (4, n) component rows: a (3, n) array, the same sums."""
     q = np.where(q_rows[:1] < 0, -q_rows, q_rows)  # the angle in [0, π]
-    x, y, z = q[1], q[2], q[3]
-    norm_u = np.sqrt(x * x + y * y + z * z)
-    angle = 2.0 * np.arctan2(norm_u, q[0])
+    scale = _rotvec_scale(q[0], q[1], q[2], q[3])
+    return np.multiply(q[1:], scale, out=q[1:])
+
+
+def _rotvec_scale(
+    w: NDArray[np.float64], x: NDArray[np.float64], y: NDArray[np.float64], z: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """angle / sin(angle / 2) of quaternions with ``w ≥ 0``, by scipy's series near 0."""
+    norm_u = np.sqrt(x * x + y * y + z * z)  # summed term by term (einsum's order differs)
+    angle = 2.0 * np.arctan2(norm_u, w)
     small = angle <= 1e-3
     with np.errstate(invalid="ignore", divide="ignore"):
-        scale = np.where(
+        return np.where(
             small,
             2.0 + angle**2 / 12.0 + 7.0 * angle**4 / 2880.0,
             angle / np.sin(angle / 2.0),
         )
-    return np.multiply(q[1:], scale, out=q[1:])
 
 
 def as_euler_xyz_deg(q: Quat) -> NDArray[np.float64]:
@@ -175,14 +181,5 @@ def as_rotvec(q: Quat) -> NDArray[np.float64]:
     q = np.asarray(q, dtype=float)
     q = np.where(q[..., :1] < 0, -q, q)  # the angle in [0, π]
     u = q[..., 1:]
-    x, y, z = (u[..., i] for i in range(3))
-    norm_u = np.sqrt(x * x + y * y + z * z)  # as rotvec_rows sums it (einsum may not)
-    angle = 2.0 * np.arctan2(norm_u, q[..., 0])
-    small = angle <= 1e-3
-    with np.errstate(invalid="ignore", divide="ignore"):
-        scale = np.where(
-            small,
-            2.0 + angle**2 / 12.0 + 7.0 * angle**4 / 2880.0,
-            angle / np.sin(angle / 2.0),
-        )
+    scale = _rotvec_scale(q[..., 0], u[..., 0], u[..., 1], u[..., 2])
     return scale[..., None] * u
