@@ -109,6 +109,7 @@ def parse_push_batch(
     ``received_at_s`` (host clock) becomes every frame's ``host_time_s``; ``after_t_s`` is
     the last ``t_s`` already accepted for this session, so batches cannot overlap.
     """
+    fast: tuple[np.ndarray, ...] | None = None
     if isinstance(data, dict):
         doc: Any = data
     else:
@@ -117,12 +118,16 @@ def parse_push_batch(
             raise ImportFormatError(
                 name, None, f"batch is {len(raw)} bytes, more than the limit of {max_bytes}"
             )
-        if json_nesting_depth(raw) > MAX_DEPTH:
-            raise ImportFormatError(name, None, f"batch is nested deeper than {MAX_DEPTH} levels")
+        # orjson stops at 1024 levels by itself, so it may read first. A clean batch is
+        # three levels deep by construction; anything else is measured before it can get
+        # any other answer, so the deep batch is refused for its depth, as always.
         try:
             doc = orjson.loads(raw)
         except orjson.JSONDecodeError:
             doc = None  # the standard parser says why, or reads what orjson refuses
+        fast = _shallow_columns(doc, max_frames)
+        if fast is None and json_nesting_depth(raw) > MAX_DEPTH:
+            raise ImportFormatError(name, None, f"batch is nested deeper than {MAX_DEPTH} levels")
         try:
             if doc is None:
                 doc = json.loads(raw.decode("utf-8"), parse_constant=_reject_constant)
@@ -157,7 +162,8 @@ def parse_push_batch(
             name, "frames", f"has {n} frames, more than the limit of {max_frames} per batch"
         )
 
-    fast = _clean_columns(frames)
+    if fast is None:
+        fast = _clean_columns(frames)
     if fast is not None:
         t_s, pose, valid, device_frame, has_device_frame = fast
     else:
@@ -165,6 +171,22 @@ def parse_push_batch(
     return _checked(
         t_s, pose, valid, device_frame, has_device_frame, received_at_s, after_t_s, name
     )
+
+
+def _shallow_columns(doc: Any, max_frames: int) -> tuple[np.ndarray, ...] | None:
+    """The clean columns of a parsed batch, when they also prove it three levels deep.
+
+    The batch's own values other than ``frames`` are scalars and every frame is an object
+    of numbers (:func:`_clean_columns`), so nothing nests further. None otherwise.
+    """
+    if not isinstance(doc, dict):
+        return None
+    frames = doc.get("frames")
+    if not isinstance(frames, list) or not 0 < len(frames) <= max_frames:
+        return None
+    if any(isinstance(v, list | dict) for k, v in doc.items() if k != "frames"):
+        return None
+    return _clean_columns(frames)
 
 
 _NUMBER_TYPES = frozenset((int, float))
@@ -189,26 +211,25 @@ def _clean_columns(frames: list[Any]) -> tuple[np.ndarray, ...] | None:
         return None
     if set(map(type, frames)) != {dict}:
         return None
-    if not all(map(first.keys().__eq__, map(dict.keys, frames))):
+    # Every frame holds the first frame's keys (a missing one is a KeyError below) and no
+    # more of them (same length), so all key sets are equal. One list per column, not a
+    # tuple per frame: ten thousand small tracked objects would wake the garbage collector.
+    if set(map(len, frames)) != {len(keys)}:
         return None
     n = len(frames)
     try:
-        columns = list(zip(*map(operator.itemgetter(*keys), frames), strict=True))
         col: dict[str, np.ndarray] = {}
         nulls = False
-        for k, values in zip(keys, columns, strict=True):
+        for k in keys:
+            values = list(map(operator.itemgetter(k), frames))
             types = set(map(type, values))
             allowed = _POSE_TYPES if k in POSE_KEYS else _VALID_TYPES if k == "valid" else None
             if not types <= (allowed or _NUMBER_TYPES):
                 return None
-            if type(None) in types:
-                nulls = True
-                cells = np.array(values, dtype=object)
-                cells[cells == None] = math.nan  # noqa: E711 (elementwise, not identity)
-                col[k] = cells.astype(float)
-            else:
-                col[k] = np.array(values, dtype=float)
-    except (OverflowError, TypeError, ValueError):
+            # numpy turns a null into NaN itself, in the same C loop as the numbers
+            nulls = nulls or type(None) in types
+            col[k] = np.array(values, dtype=float)
+    except (KeyError, OverflowError, TypeError, ValueError):
         return None
     if "valid" in col:
         v = col["valid"]

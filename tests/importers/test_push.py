@@ -227,3 +227,38 @@ def test_push_batches_parse_the_same_through_orjson_and_json() -> None:
     want = parse_push_batch(json.loads(text))
     for col in ("t_s", "position_mm", "quat_wxyz", "valid"):
         np.testing.assert_array_equal(getattr(got, col), getattr(want, col))
+
+
+def test_frames_with_other_keys_of_the_same_count_leave_the_column_path() -> None:
+    from app.importers import push
+
+    good = {"t_s": 0.0, "x_mm": 1, "y_mm": 2, "z_mm": 3, "qw": 1, "qx": 0, "qy": 0, "qz": 0}
+    swapped = {k: v for k, v in good.items() if k != "qz"} | {"t_s": 1.0, "device_frame": 7}
+    extra = {**good, "t_s": 1.0, "device_frame": 7}
+    reordered = dict(reversed(list({**good, "t_s": 1.0}.items())))
+    assert push._clean_columns([good, swapped]) is None  # same count, qz swapped out
+    assert push._clean_columns([good, extra]) is None  # one key more
+    assert "push:frames[1]: qz is missing from a valid frame" in _err({"frames": [good, swapped]})
+    assert "frames[0]: device_frame is missing" in _err({"frames": [good, extra]})
+    # the same keys in another order are still clean, and read by name
+    cols = push._clean_columns([good, reordered])
+    assert cols is not None
+    np.testing.assert_array_equal(cols[1][1], [1, 2, 3, 1, 0, 0, 0])
+
+
+@pytest.mark.parametrize("where", ["frame value", "device", "extra key", "schema"])
+def test_a_deep_batch_is_refused_for_its_depth_even_when_it_parses(where: str) -> None:
+    """orjson reads the batch first; a deep one still gets the depth answer, never another."""
+    deep = "[" * 20 + "1" + "]" * 20
+    frame = '{"t_s": 1.0, "x_mm": 1, "y_mm": 2, "z_mm": 3, "qw": 1, "qx": 0, "qy": 0, "qz": 0}'
+    texts = {
+        "frame value": '{"frames": [' + frame.replace('"x_mm": 1', f'"x_mm": {deep}') + "]}",
+        "device": '{"device": ' + deep + ', "frames": [' + frame + "]}",
+        "extra key": '{"bogus": ' + deep + ', "frames": [' + frame + "]}",
+        "schema": '{"schema": ' + deep + ', "frames": [' + frame + "]}",
+    }
+    json.loads(texts[where])  # valid JSON: only the depth is wrong
+    with pytest.raises(ImportFormatError, match="nested deeper than 8 levels"):
+        parse_push_batch(texts[where])
+    shallow = '{"schema": "trackqa.push/1", "device": "d", "frames": [' + frame + "]}"
+    assert len(parse_push_batch(shallow)) == 1
