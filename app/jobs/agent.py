@@ -41,7 +41,14 @@ from app.storage import leases
 from app.storage import repository as repo
 from app.storage.db import Database
 from app.storage.models import Phantom, PoseBlock, QASession, SessionLease, utcnow
-from app.storage.rawcodec import _HEADER, MAGIC, RawCodecError, decode_frames, encode_frames
+from app.storage.rawcodec import (
+    _HEADER,
+    MAGIC,
+    RawCodecError,
+    decode_frames,
+    encode_frames,
+    same_frames,
+)
 from app.storage.vocab import Attachment, SessionSource, SessionStatus
 
 log = logging.getLogger(__name__)
@@ -294,7 +301,7 @@ class AgentSessions:
                     )
                 ).first()
                 if existing is not None:
-                    if existing.frames == blob and existing.pose_id == block.pose_id:
+                    if existing.pose_id == block.pose_id and same_frames(existing.frames, blob):
                         return {"seq": block.seq, "stored": False, "n_frames": existing.n_frames}
                     raise AgentError(
                         409, "conflict",

@@ -29,8 +29,10 @@ from app.core.data import FrameSet
 MAGIC = b"TQF1"
 _HEADER = struct.Struct("<4sBQ")
 _ZLIB, _HOST, _DEVICE = 1, 2, 4
-#: zlib level: 6 is the usual speed/size balance; raw data is written once.
-ZLIB_LEVEL = 6
+#: zlib level. The byte planes leave zlib little to find beyond the runs of equal bytes:
+#: level 1 writes a blob 1% larger than level 6 in half the time (a third of an import's
+#: storage CPU). Decoding does not depend on it, so blobs of either level read alike.
+ZLIB_LEVEL = 1
 
 
 class RawCodecError(ValueError):
@@ -114,4 +116,15 @@ def optional_columns(header: bytes) -> tuple[str, ...]:
         raise RawCodecError(f"not a trackqa frame blob (magic {magic!r})")
     return tuple(
         name for bit, name in ((_HOST, "host_time_s"), (_DEVICE, "device_frame")) if flags & bit
+    )
+
+
+def same_frames(blob: bytes, other: bytes) -> bool:
+    """Whether two blobs hold the same frames, bit for bit, whatever zlib level wrote them.
+
+    A blob stored by an earlier version (another level) is re-encoded at today's level,
+    which is exact, so equal frames give equal bytes.
+    """
+    return blob == other or encode_frames(decode_frames(blob)) == encode_frames(
+        decode_frames(other)
     )

@@ -219,6 +219,28 @@ HOSTILE: dict[str, tuple[Any, int, str]] = {
 }
 
 
+def test_a_repeat_matches_a_block_stored_at_another_zlib_level(
+    setup: Setup, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A retry that spans an upgrade (the block was stored at zlib level 6) is the same
+    block, not a conflict: the frames are compared, not the compressed bytes."""
+    from app.storage import rawcodec
+    from app.storage.models import PoseBlock
+
+    fs = frames(50, seed=0)
+    monkeypatch.setattr(rawcodec, "ZLIB_LEVEL", 6)  # the earlier version stores it
+    assert setup.put(0, pose_body(0, fs=fs)).status_code == 201
+    earlier = encode_frames(fs)
+    monkeypatch.undo()
+    with setup.api.db.session() as s:
+        stored = s.get(PoseBlock, repo.get(s, QASession, setup.sid).pose_blocks[0].id)
+        assert stored is not None and stored.frames == earlier != encode_frames(fs)
+    r = setup.put(0, pose_body(0, fs=fs))
+    assert r.status_code == 200 and r.json()["stored"] is False
+    r = setup.put(0, pose_body(0, fs=frames(50, seed=99)))
+    assert r.status_code == 409 and r.json()["code"] == "conflict"
+
+
 def test_a_block_keeps_why_its_dwell_ended_and_its_move_times(setup: Setup) -> None:
     pose = PROTOCOL.poses[0]
     body = block_body(

@@ -97,3 +97,21 @@ def test_corrupt_blobs_are_refused() -> None:
     # a well-formed zlib stream of the wrong length
     with pytest.raises(RawCodecError, match="expected"):
         decode_frames(blob[:13] + zlib.compress(b"\x00" * 7))
+
+
+def test_blobs_of_another_zlib_level_hold_the_same_frames(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A blob an earlier version wrote at level 6 reads the same and compares equal."""
+    from app.storage import rawcodec
+
+    sim = simulate_session(get_protocol("paper-2016"), "polaris-like", seed=5)
+    today = encode_frames(sim.frames)
+    monkeypatch.setattr(rawcodec, "ZLIB_LEVEL", 6)
+    earlier = encode_frames(sim.frames)
+    monkeypatch.undo()
+    assert earlier != today  # other bytes ...
+    assert_bit_exact(decode_frames(earlier), decode_frames(today))  # ... the same frames
+    assert rawcodec.same_frames(earlier, today) and rawcodec.same_frames(today, earlier)
+    nasty = _nasty_frames(50, True, True)
+    assert rawcodec.same_frames(encode_frames(nasty), encode_frames(nasty, compress=False))
+    other = _nasty_frames(50, True, True, seed=1)
+    assert not rawcodec.same_frames(encode_frames(nasty), encode_frames(other))
