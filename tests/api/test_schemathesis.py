@@ -58,8 +58,10 @@ def test_schemathesis_finds_nothing(db_url: str, tmp_path: Path) -> None:
             "examples,coverage,fuzzing,stateful",
             "--max-examples",
             str(MAX_EXAMPLES),
+            # one worker: hypothesis parses its filters' source, and two threads parsing at
+            # once can trip CPython 3.11's "AST constructor recursion depth mismatch"
             "--workers",
-            "2",
+            "1",
             "--generation-deterministic",
             # strings as UTF-8 can carry them: no lone surrogates
             "--generation-codec",
