@@ -48,7 +48,12 @@ async function whoAmI() {
     if (e instanceof ApiError && e.status === 401) state.user = null;
     else throw e;
   }
-  if (state.user) await loadUserNames(state.user.role);
+  // Sessions come with their operator's name; the user list only fills in older answers,
+  // so it is asked for once the page has been drawn and the browser is idle.
+  if (state.user) {
+    const role = state.user.role;
+    (window.requestIdleCallback ?? setTimeout)(() => loadUserNames(role).catch(() => {}), { timeout: 3000 });
+  }
   // The shell hides what the role cannot do (CSS keys on data-role); the server decides.
   if (state.user) document.body.dataset.role = state.user.role;
   else delete document.body.dataset.role;
@@ -145,9 +150,10 @@ export function route() {
 }
 
 // The module of the page the address names, fetched while the sign-in is checked; for a
-// link straight to a session or a device's trends, its plotly.js bundle too (evaluating it
-// is the longest wait of those pages; "/" may be the sign-in form, so not there).
-const FIRST_PAGE = [[/^\/?$/, "overview"], [/^\/run$/, "run"], [/^\/sessions$/, "sessions"], [/^\/sessions\/[^/]+$/, "session", "gl3d"],
+// link straight to a device's trends, its plotly.js bundle too (evaluating it is the
+// longest wait of that page; "/" may be the sign-in form, so not there). A session's first
+// screen has no plot: its 3D plot fetches gl3d after it (pages/session.js).
+const FIRST_PAGE = [[/^\/?$/, "overview"], [/^\/run$/, "run"], [/^\/sessions$/, "sessions"], [/^\/sessions\/[^/]+$/, "session"],
   [/^\/devices\/[^/]+\/trends$/, "trends", "basic"], [/^\/devices\/[^/]+\/schedules$/, "schedules"], [/^\/import$/, "import"], [/^\/admin$/, "admin"]];
 function preloadFirstPage() {
   const path = (window.location.hash.replace(/^#/, "") || "/").split("?")[0];

@@ -105,6 +105,15 @@ def dash(server: Server, browser: object) -> Iterator[Dashboard]:
         context.close()
 
 
+def show_3d(page: object) -> None:
+    """Scroll a result page's 3D plot into view, as a reader does, and wait until it is drawn
+    (it is below the first screen and drawn only when it comes into view)."""
+    page.wait_for_selector("#plot3d")
+    page.locator("#plot3d").scroll_into_view_if_needed()
+    # A selector, not a JavaScript predicate, so that it also works under the page's CSP.
+    page.wait_for_selector("#plot3d[data-drawn] .main-svg")
+
+
 def wait_for_demo(d: Dashboard) -> list[dict]:
     """Wait until the demo backfill is done (the server logs it), then list the devices."""
     deadline = time.monotonic() + DEMO_TIMEOUT_S

@@ -14,7 +14,7 @@ from collections.abc import Iterator
 
 import pytest
 
-from tests.browser.conftest import DEMO_TIMEOUT_S, Server, _trackqa
+from tests.browser.conftest import DEMO_TIMEOUT_S, Server, _trackqa, show_3d
 
 pytestmark = pytest.mark.browser
 # Predicates are functions, not expression strings: Playwright evaluates a string with
@@ -88,7 +88,7 @@ def test_pages_work_under_the_csp_with_no_violation(server: Server, guarded: dic
     page.goto(f"{base}/#/devices/{devices[0]['id']}/trends")
     page.wait_for_function(_ANY_TREND)
     page.goto(f"{base}/#/sessions/{done[0]['id']}")
-    page.wait_for_function("() => document.getElementById('plot3d')?.data")
+    show_3d(page)
     for where in ("/admin", "/import", "/run"):
         page.goto(f"{base}/#{where}")
         page.wait_for_selector("main h1, main h2")

@@ -15,7 +15,7 @@ from urllib.parse import urlsplit
 import pytest
 from playwright.sync_api import expect
 
-from tests.browser.conftest import Dashboard, _trackqa, wait_for_demo
+from tests.browser.conftest import Dashboard, _trackqa, show_3d, wait_for_demo
 
 pytestmark = pytest.mark.browser
 
@@ -132,7 +132,7 @@ def test_overview_lists_every_demo_device_with_a_status(dash: Dashboard) -> None
     _check_overview(dash, devices)
     page = dash.page
     page.wait_for_function(
-        "[...document.querySelectorAll('.spark')].every(s => s.querySelector('.main-svg'))"
+        "[...document.querySelectorAll('.spark')].every(s => s.querySelector('svg polyline'))"
     )
     # The room filter hides the cards of other rooms.
     rooms = sorted({d["room"] for d in devices if d["room"]})
@@ -236,6 +236,36 @@ def test_overview_shows_the_verdict_of_todays_run(dash: Dashboard, finished_sess
     assert card.get_attribute("data-status") == s["verdict"]
 
 
+def test_the_3d_plot_is_drawn_when_asked_for_not_in_the_first_screen(
+    dash: Dashboard, finished_session: int
+) -> None:
+    """The first screen is the verdict and Table I; the WebGL plot waits below it until it
+    is scrolled to or asked for, then shows the demo session's poses of its first state."""
+    page = dash.page
+    result = dash.api(f"sessions/{finished_session}/result")
+    poses = [p for p in result["evaluation"]["poses"] if p["angular_state"] == "none"]
+    tracked = [p for p in poses if p["tracked"]]
+    dash.goto(f"/sessions/{finished_session}")
+    page.wait_for_selector("#rmse-table")
+    page.wait_for_selector("#plot3d .plot-pending")
+    assert page.evaluate("document.getElementById('plot-panel').getBoundingClientRect().top") > 800
+    page.wait_for_timeout(500)  # time enough to draw by mistake
+    assert page.locator("#plot3d[data-drawn]").count() == 0
+    assert page.evaluate("document.getElementById('plot3d').data") is None
+    page.click("#show-3d")
+    page.wait_for_selector("#plot3d[data-drawn='none'] .main-svg")
+    top = page.evaluate("document.getElementById('plot-panel').getBoundingClientRect().top")
+    assert 0 <= top < 800, "the button brings the plot into view"
+    assert page.locator("#plot3d .plot-pending").count() == 0
+    traces = page.evaluate(
+        "document.getElementById('plot3d').data.map(t => ({type: t.type, n: t.x.length}))"
+    )
+    assert {t["type"] for t in traces} == {"scatter3d"}
+    assert len(traces) == 4 + (1 if len(tracked) < len(poses) else 0), traces
+    assert traces[0]["n"] == len(poses) > 0 and traces[1]["n"] == len(tracked)
+    assert traces[2]["n"] == 3 * len(tracked)
+
+
 def test_result_page_draws_the_3d_plot_and_the_coloured_rmse_table(
     dash: Dashboard, finished_session: int
 ) -> None:
@@ -244,7 +274,7 @@ def test_result_page_draws_the_3d_plot_and_the_coloured_rmse_table(
     poses = result["evaluation"]["poses"]
     states = list(dict.fromkeys(p["angular_state"] for p in poses))
     dash.goto(f"/sessions/{finished_session}")
-    page.wait_for_function("document.getElementById('plot3d')?.data")
+    show_3d(page)
     assert page.locator("#state-tabs button").all_inner_texts()[0] == "No rotation"
     # a live run says why each dwell ended (daily-quick: fixed dwells)
     assert {p["dwell_end"] for p in poses} == {"fixed"}
@@ -633,7 +663,8 @@ def test_no_request_leaves_the_server(dash: Dashboard) -> None:
         u for u in dash.requests if not u.startswith("data:") and origin(u) != dash.server.netloc
     ]
     assert not foreign, f"requests to other hosts: {foreign[:5]}"
-    assert any(u.endswith("/vendor/plotly-basic.min.js") for u in dash.requests)
+    # plotly.js too comes from the server (the overview's sparklines need none; the result
+    # page's 3D plot needs gl3d; test_admin_pages sees the trends page fetch basic).
     assert any(u.endswith("/vendor/plotly-gl3d.min.js") for u in dash.requests)
     # The tests provoke some HTTP errors on purpose (404, 422); the browser logs those. Any
     # other console error or an uncaught exception is a bug of the page.

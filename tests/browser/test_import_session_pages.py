@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.browser.conftest import Dashboard, _trackqa, wait_for_demo
+from tests.browser.conftest import Dashboard, _trackqa, show_3d, wait_for_demo
 
 pytestmark = pytest.mark.browser
 
@@ -117,7 +117,7 @@ def test_history_reanalysis_and_3d_plot_on_the_result_page(
     _submit(dash, recording / "poses.csv", recording / "frames.csv")
     sid = _done(dash)
     dash.goto(f"/sessions/{sid}")
-    page.wait_for_function("document.getElementById('plot3d')?.data")
+    show_3d(page)
     assert page.locator("#result-history tbody tr").count() == 1
     # Magnification: the axes say what it does; below 1 is refused, not drawn.
     title = page.evaluate("document.getElementById('plot3d').layout.scene.xaxis.title.text")

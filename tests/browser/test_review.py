@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import pytest
 from pypdf import PdfReader
 
-from tests.browser.conftest import SCREENSHOTS, Server, _trackqa
+from tests.browser.conftest import SCREENSHOTS, Server, _trackqa, show_3d
 
 pytestmark = pytest.mark.browser
 
@@ -186,8 +186,12 @@ def test_printing_the_result_page_shows_the_record_not_the_controls(
     page = second.page
     page.goto(f"{second.base}/#/sessions/{session_by_runner}")
     # Selectors, not wait_for_function: the page's CSP forbids the eval that polling needs.
-    page.wait_for_selector("#plot3d .main-svg")
+    show_3d(page)
+    # The paper copy of the 3D plot is taken when printing starts, not with every draw.
+    assert page.locator("#plot3d-print").count() == 0
+    page.evaluate("() => window.dispatchEvent(new Event('beforeprint'))")
     page.wait_for_selector("#plot3d-print[src^='data:image/png']", state="attached")
+    assert page.locator("#plot3d-unprinted").count() == 0
     page.emulate_media(media="print")
     try:
         img = page.locator("#plot3d-print")

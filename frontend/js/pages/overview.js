@@ -1,13 +1,17 @@
 // Overview: a summary line, then one card per device with today's status, its last
 // verdict, what is due, a running session and a sparkline. One request (GET /overview)
 // brings every card's data; due dates are the server's (GET /due), never computed here.
+// The sparklines are a few lines of SVG, not plotly.js: a 48-px line needs no axes or
+// zoom, and the overview, the page opened most, then loads no plotting library at all.
 import { get, items, qs } from "../api.js";
-import { current, errorBox, fmtTime, h, loadPlotly, loading, localStamp, mount, plot, statusBadge } from "../ui.js";
+import { current, errorBox, fmtNum, fmtTime, h, loading, mount, statusBadge } from "../ui.js";
 import { sessionOperator, sessionTime, sessionVerdict, trendPoints } from "../model.js";
 import { reviewQueue } from "./review.js";
 
 export async function overviewPage() {
-  loadPlotly().catch(() => {}); // for the sparklines, fetched while the data comes
+  // The review queue is asked for beside the cards, not after them.
+  const queueP = get(`sessions${qs({ review: "unreviewed", limit: 10 })}`);
+  queueP.catch(() => {}); // the queue's panel shows a failure
   const answer = await get(`overview${qs({ days: 30 })}`);
   const entries = items(answer).filter((e) => e.device.active !== false);
   const devices = entries.map((e) => e.device);
@@ -37,8 +41,8 @@ export async function overviewPage() {
     queue,
   );
   const gen = current();
-  reviewQueue(devices).then((panel) => { if (gen === current()) queue.replaceChildren(panel); });
-  await Promise.all(cards.map((c, i) => fillCard(c, entries[i], gen)));
+  reviewQueue(devices, queueP).then((panel) => { if (gen === current()) queue.replaceChildren(panel); });
+  for (const [i, c] of cards.entries()) fillCard(c, entries[i], gen);
 }
 
 // "2 overdue · 1 action · 3 unreviewed": what needs attention, each part a link.
@@ -95,7 +99,7 @@ function deviceCard(d) {
       h("a", { href: `#/import?device=${d.id}` }, "Import")));
 }
 
-async function fillCard(card, entry, gen) {
+function fillCard(card, entry, gen) {
   const slot = card.querySelector(".status-slot");
   const d = entry.device;
   try {
@@ -117,23 +121,46 @@ async function fillCard(card, entry, gen) {
     card.querySelector(".running").replaceChildren(run
       ? h("a", { href: `#/run?session=${run.id}`, "data-running": run.id }, `Session ${run.id} is ${run.status}…`)
       : "");
-    await sparkline(card.querySelector(".spark"), entry, gen);
+    sparkline(card.querySelector(".spark"), entry);
   } catch (e) {
     if (gen === current()) slot.replaceChildren(errorBox(e));
   }
 }
 
-async function sparkline(el, entry, gen) {
-  // The server sends the worst of LR/SI/AP per session, oldest first.
+const SVG_NS = "http://www.w3.org/2000/svg";
+function svg(tag, attrs, ...children) {
+  const el = document.createElementNS(SVG_NS, tag);
+  for (const [k, v] of Object.entries(attrs)) el.setAttribute(k, v);
+  el.append(...children);
+  return el;
+}
+
+// The worst translational RMSE per session, oldest first (the server's), as a line scaled
+// to its own range, with that range in mm beside it. Each session is a strip that names its
+// date and value on hover.
+function sparkline(el, entry) {
   const pts = trendPoints({ points: entry.spark ?? [] });
-  if (gen !== current()) return;
   if (!pts.length) {
     el.replaceChildren(h("span", { class: "muted small" }, "No trend data"));
     return;
   }
-  await plot(el, [{ x: pts.map((p) => localStamp(p.t)), y: pts.map((p) => p.value), type: "scatter", mode: "lines",
-    line: { width: 1.5, color: "#1f6feb" }, hovertemplate: "%{x}<br>%{y:.3f} mm<extra></extra>" }],
-  { margin: { l: 44, r: 4, t: 4, b: 4 }, height: 48, width: el.clientWidth || undefined, showlegend: false,
-    xaxis: { visible: false }, yaxis: { title: { text: "" }, ticksuffix: " mm", nticks: 3, tickfont: { size: 9 } } },
-  { staticPlot: false, displayModeBar: false });
+  const W = 100;
+  const H = 40;
+  const ys = pts.map((p) => p.value);
+  const lo = Math.min(...ys);
+  const hi = Math.max(...ys);
+  const span = hi - lo || Math.abs(hi) || 1;
+  const x = (i) => (pts.length === 1 ? W / 2 : (i / (pts.length - 1)) * W);
+  const y = (v) => (H - 4 - ((v - lo) / span) * (H - 8)).toFixed(2);
+  const line = pts.length === 1 ? `0,${y(pts[0].value)} ${W},${y(pts[0].value)}` : pts.map((p, i) => `${x(i).toFixed(2)},${y(p.value)}`).join(" ");
+  const step = W / pts.length;
+  const strips = pts.map((p, i) => svg("rect", { x: Math.max(0, x(i) - step / 2).toFixed(2), y: 0, width: step.toFixed(2), height: H, fill: "transparent" },
+    svg("title", {}, `${fmtTime(p.t)}: ${fmtNum(p.value)} mm (session ${p.session_id})`)));
+  el.dataset.points = String(pts.length);
+  el.replaceChildren(
+    h("div", { class: "spark-axis", "aria-hidden": "true" }, h("span", {}, `${fmtNum(hi, 2)} mm`), h("span", {}, `${fmtNum(lo, 2)} mm`)),
+    svg("svg", { viewBox: `0 0 ${W} ${H}`, preserveAspectRatio: "none", role: "img",
+      "aria-label": `${pts.length} sessions, ${fmtNum(lo)} to ${fmtNum(hi)} mm, last ${fmtNum(ys[ys.length - 1])} mm` },
+    svg("polyline", { points: line, fill: "none", stroke: "#1f6feb", "stroke-width": 1.5, "vector-effect": "non-scaling-stroke", "stroke-linejoin": "round" }),
+    ...strips));
 }

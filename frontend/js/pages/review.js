@@ -84,11 +84,12 @@ export async function reviewPanel(session, reload) {
 }
 
 // The overview's queue of results waiting for sign-off, newest first.
-export async function reviewQueue(devices) {
+// ``asked``: the answer of GET /sessions?review=unreviewed&limit=10, when already asked for.
+export async function reviewQueue(devices, asked = null) {
   const names = new Map(devices.map((d) => [d.id, d.name]));
   const panel = h("section", { class: "panel", id: "review-queue" }, h("h2", {}, "Unreviewed"));
   try {
-    const page = await get(`sessions${qs({ review: "unreviewed", limit: 10 })}`);
+    const page = await (asked ?? get(`sessions${qs({ review: "unreviewed", limit: 10 })}`));
     const list = items(page);
     const total = page?.total ?? list.length;
     panel.dataset.total = String(total);
@@ -105,28 +106,29 @@ export async function reviewQueue(devices) {
   return panel;
 }
 
-// Printing: a WebGL plot prints blank, so keep a PNG of the current view beside it; the
-// print style shows the image instead of the canvas. Refreshed after each draw and camera move.
-let printTimer = null;
-export function keepPrintCopy(el) {
-  if (!el || !window.Plotly || !el.data) return;
+// Printing: a WebGL plot prints blank, so the print style shows a PNG copy of the current
+// view instead. The copy is taken as printing starts ("beforeprint"), not after every draw and
+// camera move: it cost a few hundred ms of the page's first load. The 3D scene reads back its
+// own canvas synchronously, so the copy is there before the page is laid out for paper; the
+// legend (SVG) is not in it, and the text under the plot says what the symbols are.
+export function copy3dForPrint() {
+  const el = document.getElementById("plot3d");
+  const scene = el?._fullLayout?.scene?._scene;
+  if (!el || !el.dataset.drawn || typeof scene?.toImage !== "function") return false;
   let img = document.getElementById("plot3d-print");
   if (!img) {
     img = h("img", { id: "plot3d-print", class: "print-only", alt: "3D plot of intended and measured positions (static copy for printing)" });
     el.after(img);
   }
-  const refresh = () => {
-    clearTimeout(printTimer);
-    printTimer = setTimeout(async () => {
-      try {
-        img.src = await window.Plotly.toImage(el, { format: "png", width: 900, height: 640 });
-        img.dataset.state = el.dataset.state ?? "";
-      } catch { /* the screen plot is still there */ }
-    }, 150);
-  };
-  // Plotly.purge drops listeners, and each draw purges first: hook every new plot.
-  el.on?.("plotly_relayout", refresh);
-  refresh();
+  try {
+    img.src = scene.toImage("png");
+    img.dataset.state = el.dataset.state ?? "";
+  } catch {
+    img.remove();
+    return false;
+  }
+  document.getElementById("plot3d-unprinted")?.remove();
+  return true;
 }
 
 // Closed <details> print closed; open them for the paper copy and restore afterwards.
@@ -136,6 +138,7 @@ export function hookPrint() {
   printHooked = true;
   const opened = [];
   window.addEventListener("beforeprint", () => {
+    copy3dForPrint();
     for (const d of document.querySelectorAll("main details:not([open]):not(.no-print)")) { d.open = true; opened.push(d); }
   });
   window.addEventListener("afterprint", () => { while (opened.length) opened.pop().open = false; });

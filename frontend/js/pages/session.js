@@ -1,11 +1,14 @@
-// Session result: verdict, 3D intended-vs-measured plot, Table I, calibration, poses, downloads.
+// Session result: verdict, Table I, review, the 3D intended-vs-measured plot, calibration,
+// poses, downloads. The first screen is words and tables; the 3D plot (WebGL, the page's one
+// slow part: drawn in software where there is no GPU) is drawn when it comes into view, or
+// at once when asked for (the verdict's "3D plot" button, a tab, Print).
 import { API, ApiError, get, items, post } from "../api.js";
 import { glossary } from "../help.js";
 import { AXES, AXIS_LABEL, classify, current, errorBox, fmtNum, fmtTime, h, levelsFor, loadPlotly, mount, plot, plotText, sessionStatusBadge, statusBadge, STATUS } from "../ui.js";
 import { FINAL, sessionOperator, sessionTime } from "../model.js";
 import { state } from "../state.js";
 import { follow } from "./run.js";
-import { hookPrint, keepPrintCopy, reviewPanel } from "./review.js";
+import { hookPrint, reviewPanel } from "./review.js";
 
 // The seed's angular states, in its order; a result may hold only some of them.
 const STATE_ORDER = ["none", "pitch1", "pitch5", "roll1", "roll5", "yaw1", "yaw5"];
@@ -13,9 +16,8 @@ const STATE_LABEL = { none: "No rotation", pitch1: "Pitch 1°", pitch5: "Pitch 5
 
 export async function sessionPage(id) {
   const session = await get(`sessions/${id}`);
-  // A result's page needs plotly.js (gl3d) and five answers: all are fetched at once.
+  // A result's page needs five answers: all are fetched at once.
   const done = session.status === "completed";
-  if (done) loadPlotly("gl3d").catch(() => {}); // the plot reports a failure in place
   const settle = (p) => p.then((value) => ({ value }), (error) => ({ error }));
   const deviceP = get(`devices/${session.device_id}`).catch(() => null);
   const resultP = done ? settle(get(`sessions/${id}/result`)) : null;
@@ -55,11 +57,11 @@ export async function sessionPage(id) {
   const reviewed = await reviewP;
   if (reviewed.error) throw reviewed.error;
   const [review, history, profiles] = [reviewed.value, await historyP, await profilesP];
-  const gen = mount(head, verdictPanel(result), review, plotPanel(result), tablePanel(result),
+  const gen = mount(head, verdictPanel(result), tablePanel(result), review, plotPanel(result),
     h("div", { class: "grid2" }, calibrationPanel(result), h("div", {}, downloads(id, true), reanalyzePanel(id, result, profiles))),
     historyPanel(history), posesPanel(result));
   hookPrint();
-  if (gen === current()) await drawPlot(result);
+  drawWhenSeen(result, gen);
 }
 
 function verdictPanel(r) {
@@ -76,7 +78,13 @@ function verdictPanel(r) {
     v.reasons?.length
       ? h("ul", { class: "reasons", id: "verdict-reasons" }, v.reasons.map((x) => h("li", {}, statusBadge(x.level), " ", x.message)))
       : h("p", { class: "muted" }, "Every judged pose is inside the tolerance."),
-    warningsList(r));
+    warningsList(r),
+    h("p", { class: "no-print" }, h("button", { type: "button", id: "show-3d",
+      onclick: () => {
+        document.getElementById("plot-panel")?.scrollIntoView({ block: "start" });
+        if (!document.getElementById("plot3d")?.dataset.state) drawPlot(r);
+      } },
+    "3D plot of intended vs measured ↓")));
 }
 
 // Warnings (result schema 2): what the analysis did or doubts, beside the verdict. Older
@@ -142,10 +150,12 @@ function plotPanel(r) {
       } }, STATE_LABEL[s] ?? s)));
   const factor = h("input", { type: "number", id: "magnify", min: 1, max: 1000, step: "any", value: 20, style: "width: 6em",
     "aria-describedby": "magnify-help", onchange: () => { if (magnification() !== null) drawPlot(r); } });
-  return h("section", { class: "panel" },
+  return h("section", { class: "panel", id: "plot-panel" },
     h("h2", {}, "Intended vs measured positions"),
     h("div", { class: "row" }, tabs, h("label", { class: "inline" }, "Magnify errors ×", factor)),
-    h("div", { class: "plot plot3d", id: "plot3d", role: "img", "aria-label": "3D plot of intended and measured positions in mm" }),
+    h("div", { class: "plot plot3d", id: "plot3d", role: "img", "aria-label": "3D plot of intended and measured positions in mm" },
+      h("p", { class: "muted plot-pending" }, "The 3D plot is drawn when it comes into view.")),
+    h("p", { class: "print-only muted", id: "plot3d-unprinted" }, "The 3D plot was not drawn before printing: use the page's Print button, or scroll to the plot and print again."),
     h("p", { class: "small muted", id: "magnify-help" }, "×: intended position · o: intended position + error × the factor (at least 1) · red: error vector × the factor. The axes are in mm of the phantom; only the errors are magnified."));
 }
 
@@ -161,7 +171,38 @@ function magnification() {
   return ok ? v : null;
 }
 
-async function drawPlot(r) {
+// Draw the 3D plot once it comes near the screen. When the first screen is shown and the
+// browser is idle, plotly.js (gl3d) is fetched and evaluated, so the draw does not wait for it.
+function drawWhenSeen(r, gen) {
+  const el = document.getElementById("plot3d");
+  if (!el || gen !== current()) return;
+  const idle = window.requestIdleCallback ?? ((f) => setTimeout(f, 200));
+  idle(() => { if (gen === current()) loadPlotly("gl3d").catch(() => {}); }, { timeout: 2000 }); // a draw reports a failure
+  const seen = new IntersectionObserver((entries) => {
+    if (!entries.some((e) => e.isIntersecting)) return;
+    seen.disconnect();
+    if (gen === current() && !el.dataset.state) drawPlot(r);
+  }, { rootMargin: "100px 0px" });
+  seen.observe(el);
+  // Print asks for the plot too: the paper copy is an image of it (review.js).
+  print3d = () => (el.dataset.drawn ? Promise.resolve() : drawPlot(r));
+}
+let print3d = null;
+export const drawForPrint = () => (document.getElementById("plot3d") && print3d ? print3d() : Promise.resolve());
+
+// The draw in flight, so that a tab, the button and the observer do not draw twice at once.
+let drawing = null;
+function drawPlot(r) {
+  const gen = current();
+  const run = async () => {
+    await drawing?.catch(() => {});
+    if (gen === current()) await drawNow(r); // not once the page has been left
+  };
+  drawing = run();
+  return drawing;
+}
+
+async function drawNow(r) {
   const el = document.getElementById("plot3d");
   if (!el) return;
   const stateName = document.querySelector("#state-tabs [aria-pressed='true']")?.dataset.state;
@@ -170,17 +211,23 @@ async function drawPlot(r) {
   if (!stateName) { el.replaceChildren(h("p", { class: "muted" }, "No evaluation poses in this result.")); return; }
   el.dataset.state = stateName;
   el.dataset.factor = String(factor);
+  const pending = el.querySelector(".plot-pending");
+  if (pending) pending.textContent = "Drawing the 3D plot…";
   const axis = (t) => ({ title: { text: `${t} (mm; errors ×${factor})` } });
   // The camera the user left stays put across angular-state tabs and magnifications.
   const camera = el._fullLayout?.scene?.camera;
   try {
+    await loadPlotly("gl3d");
+    if (!el.isConnected) return;
     if (window.Plotly && el.data) window.Plotly.purge(el);
+    el.querySelector(".plot-pending")?.remove();
+    delete el.dataset.drawn;
     await plot(el, plotTraces(r, stateName, factor), {
       margin: { l: 0, r: 0, t: 10, b: 0 }, legend: { x: 0, y: 1 },
       scene: { xaxis: axis("LR"), yaxis: axis("SI"), zaxis: axis("AP"), aspectmode: "cube", ...(camera ? { camera: structuredClone(camera) } : {}) },
       uirevision: "keep",
     });
-    keepPrintCopy(el);
+    el.dataset.drawn = stateName;
   } catch (e) {
     el.replaceChildren(errorBox(e));
   }
@@ -260,7 +307,7 @@ function downloads(id, hasResult = false) {
   return h("section", { class: "panel", id: "downloads" }, h("h2", {}, "Downloads"),
     h("div", { class: "row" },
       hasResult ? a("report.pdf", `session-${id}-report.pdf`, "Report (PDF)", { id: "report-pdf", class: "button primary" }) : null,
-      hasResult ? h("button", { type: "button", id: "print-page", onclick: () => window.print() }, "Print") : null,
+      hasResult ? h("button", { type: "button", id: "print-page", onclick: () => drawForPrint().finally(() => window.print()) }, "Print") : null,
       hasResult ? a("result", `session-${id}-result.json`, "Result JSON") : null, a("frames.csv", `session-${id}-frames.csv`, "frames.csv"), a("poses.csv", `session-${id}-poses.csv`, "poses.csv")));
 }
 

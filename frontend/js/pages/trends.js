@@ -25,8 +25,11 @@ export async function trendsPage(deviceId, q) {
   // device, the picker's list and the metric names. plotly.js first: evaluating it is the
   // longest wait, and the browser opens only six connections at a time.
   loadPlotly().catch(() => {}); // a plot reports a failure
+  // The device is one of the picker's list (asked for on its own only beyond its first page).
+  const listP = get("devices").then(items);
   const meta = Promise.all([
-    get(`devices/${deviceId}`), get("devices").then(items), get(`devices/${deviceId}/trend-metrics`).catch(() => ({ metrics: [], pose_ids: [] })),
+    listP.then((list) => list.find((d) => String(d.id) === String(deviceId)) ?? get(`devices/${deviceId}`)),
+    listP, get(`devices/${deviceId}/trend-metrics`).catch(() => ({ metrics: [], pose_ids: [] })),
   ]);
   const wanted = q.get("metric");
   const metric = h("select", { id: "trend-metric" },
