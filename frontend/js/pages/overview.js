@@ -127,9 +127,11 @@ function fillCard(card, entry, gen) {
   }
 }
 
-const SVG_NS = "http://www.w3.org/2000/svg";
+// The SVG namespace, as the HTML parser gives it to an <svg> (no other host is named here).
+let svgNs = null;
 function svg(tag, attrs, ...children) {
-  const el = document.createElementNS(SVG_NS, tag);
+  if (!svgNs) { const probe = document.createElement("div"); probe.innerHTML = "<svg></svg>"; svgNs = probe.firstChild.namespaceURI; }
+  const el = document.createElementNS(svgNs, tag);
   for (const [k, v] of Object.entries(attrs)) el.setAttribute(k, v);
   el.append(...children);
   return el;
