@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import os
-from collections.abc import Iterator
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 import pytest
@@ -28,22 +29,17 @@ G = PhantomGeometry()
 
 
 @pytest.fixture
-def rig() -> Iterator:
+def rig(close_after: Callable[[Any], Any]) -> Callable[..., tuple[PhantomSimulator, SerialPhantom]]:
     """``rig(faults=...)`` → (simulator, driver) over ``socket://``, on one SimClock."""
-    made: list[tuple[PhantomSimulator, SerialPhantom]] = []
 
     def make(faults: str | None = None, seed: int = 7, **kw: object):
         clock = SimClock()
-        sim = PhantomSimulator(G, clock=clock, seed=seed, faults=faults)
+        sim = close_after(PhantomSimulator(G, clock=clock, seed=seed, faults=faults))
         host, port = sim.serve_tcp()
-        drv = SerialPhantom(f"socket://{host}:{port}", G, clock=clock, reply_timeout_s=0.2, **kw)
-        made.append((sim, drv))
-        return sim, drv
+        url = f"socket://{host}:{port}"
+        return sim, close_after(SerialPhantom(url, G, clock=clock, reply_timeout_s=0.2, **kw))
 
-    yield make
-    for sim, drv in made:
-        drv.close()
-        sim.close()
+    return make
 
 
 def test_move_settle_and_achieved_pose(rig) -> None:

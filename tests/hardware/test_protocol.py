@@ -5,7 +5,8 @@ from __future__ import annotations
 import functools
 import socket
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 import pytest
@@ -162,19 +163,15 @@ class ScriptedDevice:
 
 
 @pytest.fixture
-def device_factory() -> Iterator:
-    made: list[tuple[ScriptedDevice, SerialPhantom]] = []
-
+def device_factory(
+    close_after: Callable[[Any], Any],
+) -> Callable[..., tuple[ScriptedDevice, SerialPhantom]]:
     def make(replies: list[bytes | None], **kw: object) -> tuple[ScriptedDevice, SerialPhantom]:
-        dev = ScriptedDevice(replies)
-        drv = SerialPhantom(f"socket://127.0.0.1:{dev.port}", reply_timeout_s=0.2, **kw)
-        made.append((dev, drv))
-        return dev, drv
+        dev = close_after(ScriptedDevice(replies))
+        url = f"socket://127.0.0.1:{dev.port}"
+        return dev, close_after(SerialPhantom(url, reply_timeout_s=0.2, **kw))
 
-    yield make
-    for dev, drv in made:
-        drv.close()
-        dev.close()
+    return make
 
 
 @pytest.mark.timeout(20)
