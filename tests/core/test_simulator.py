@@ -15,13 +15,7 @@ from app.core.simulator import (
     TrackerSimulator,
     simulate_session,
 )
-
-#: Seed Table I, maximal RMSE (mm, deg): LR, SI, AP, pitch, roll, yaw.
-TABLE_I = {
-    "polaris-like": [0.18, 0.25, 0.07, 0.05, 0.05, 0.09],
-    "hd-surface-like": [0.46, 0.60, 0.54, 0.06, 0.11, 0.08],
-    "legacy-surface-like": [0.69, 0.74, 0.47, 0.28, 0.19, 0.18],
-}
+from tests.paper import TABLE_I_MAX
 
 
 def perfect(kind: str) -> TrackerPreset:
@@ -113,7 +107,7 @@ def test_presets_reproduce_table_i():
     translation axes, and over the rotation axes)."""
     proto = get_protocol("paper-2016")
     summary = {}
-    for name, table in TABLE_I.items():
+    for name, table in TABLE_I_MAX.items():
         mx = np.mean(
             [
                 TrackingQA(*_session(proto, name, seed)).analyze().evaluation.max_rmse

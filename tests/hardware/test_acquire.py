@@ -31,16 +31,12 @@ from app.importers.csvfiles import (
     read_frames_csv,
     read_poses_csv,
 )
+from tests.paper import TABLE_I_MAX
 from tests.recordings import TWO_POSES
 
 pytestmark = pytest.mark.timeout(120)
 PAPER = get_protocol("paper-2016")
 AXES6 = ("lr_mm", "si_mm", "ap_mm", "pitch_deg", "roll_deg", "yaw_deg")
-#: the seed's Table I, maximal RMSE (method notes, section 3)
-TABLE_I = {
-    "polaris-like": (0.18, 0.25, 0.07, 0.05, 0.05, 0.09),
-    "hd-surface-like": (0.46, 0.60, 0.54, 0.06, 0.11, 0.08),
-}
 #: the installed console script (``pip install -e .`` puts it beside the interpreter)
 CLI = [str(Path(sys.executable).with_name("trackqa"))]
 ENV = {**os.environ, "COLUMNS": "120"}
@@ -107,7 +103,7 @@ def test_paper_2016_acquisition_then_analysis(preset: str) -> None:
     got, want = max_rmse(doc), max_rmse(ref_doc)
     tol = np.array([0.12] * 3 + [0.03] * 3)
     assert np.all(np.abs(got - want) <= tol), (got, want)
-    assert np.all(np.abs(got - np.array(TABLE_I[preset])) <= tol), got
+    assert np.all(np.abs(got - np.array(TABLE_I_MAX[preset])) <= tol), got
     # the surface tracker loses the same poses (it sees the same achieved motion)
     assert doc["evaluation"]["untracked"] == ref_doc["evaluation"]["untracked"]
     if preset == "hd-surface-like":

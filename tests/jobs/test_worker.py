@@ -28,6 +28,7 @@ from app.storage.audit import document_sha256
 from app.storage.db import Database
 from app.storage.models import AuditEvent, Device, Phantom, PoseBlock, QASession, utcnow
 from tests.db_factories import add_device, add_phantom
+from tests.paper import TABLE_I_MAX
 from tests.storage.test_rawcodec import assert_bit_exact
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -423,10 +424,6 @@ def test_submit_a_created_session_then_reanalyze(db: Database, worker: SessionWo
     assert row.status == "failed" and f"busy with session {blocker}" in row.failure_reason
 
 
-#: The seed's Table I, maximal RMSE of the IR marker tracker (mm, mm, mm, °, °, °).
-TABLE_I_POLARIS = (0.18, 0.25, 0.07, 0.05, 0.05, 0.09)
-
-
 def test_full_paper_protocol_through_the_worker(db: Database, worker: SessionWorker) -> None:
     did, pid = _catalogue(db)
     sess = worker.start_acquisition(device_id=did, phantom_id=pid, protocol_name="paper-2016")
@@ -444,5 +441,5 @@ def test_full_paper_protocol_through_the_worker(db: Database, worker: SessionWor
     assert res.document["reference"] == "achieved"
     assert res.verdict_status == "ok"
     got = [res.document["evaluation"]["max_rmse"][a] for a in AXES]
-    for axis, value, ref in zip(AXES, got, TABLE_I_POLARIS, strict=True):
+    for axis, value, ref in zip(AXES, got, TABLE_I_MAX["polaris-like"], strict=True):
         assert 0.5 * ref < value < 1.7 * ref, (axis, value, ref)
