@@ -17,9 +17,11 @@ from scipy.spatial.transform import Rotation
 from app.cli import main
 from app.core.analysis import TrackingQA
 from app.core.clock import RealClock, SimClock
+from app.core.data import FrameSet, PoseTable
 from app.core.protocols import get_protocol
 from app.core.simulator import simulate_session
 from app.core.timing import estimate_time_offset
+from app.core.vocab import AXES
 from app.hardware.phantom import PhantomSimulator, SerialPhantom, open_phantom
 from app.hardware.runner import TrajectoryRunner
 from app.hardware.trackers import open_tracker
@@ -36,14 +38,18 @@ from tests.recordings import TWO_POSES
 
 pytestmark = pytest.mark.timeout(120)
 PAPER = get_protocol("paper-2016")
-AXES6 = ("lr_mm", "si_mm", "ap_mm", "pitch_deg", "roll_deg", "yaw_deg")
 #: the installed console script (``pip install -e .`` puts it beside the interpreter)
 CLI = [str(Path(sys.executable).with_name("trackqa"))]
 ENV = {**os.environ, "COLUMNS": "120"}
 
 
+def read_run(out: Path) -> tuple[PoseTable, FrameSet]:
+    """The poses.csv and frames.csv that ``trackqa acquire`` wrote to ``out``."""
+    return read_poses_csv(out / "poses.csv"), read_frames_csv(out / "frames.csv")
+
+
 def max_rmse(doc: dict) -> np.ndarray:
-    return np.array([doc["evaluation"]["max_rmse"][k] for k in AXES6])
+    return np.array([doc["evaluation"]["max_rmse"][k] for k in AXES])
 
 
 @pytest.mark.parametrize("preset", ["polaris-like", "hd-surface-like"])
@@ -122,8 +128,7 @@ def test_acquire_cli_then_analyze(tmp_path: Path) -> None:
     assert "112/112" in acq.stderr  # the progress bar
     meta = json.loads((out / "acquisition.json").read_text())
     assert meta["status"] == "completed" and meta["n_poses"] == 112
-    poses = read_poses_csv(out / "poses.csv")
-    frames = read_frames_csv(out / "frames.csv")
+    poses, frames = read_run(out)
     assert poses.achieved is not None and len(poses) == 112
     assert 0 < np.abs(poses.achieved - poses.intended).max() < 0.2
     assert len(frames) == meta["n_frames"] and frames.device_frame is not None
@@ -170,8 +175,8 @@ def test_acquire_ctrl_c_stops_the_phantom_and_keeps_the_files(tmp_path: Path) ->
                 break
             time.sleep(0.05)
         assert proc.poll() is None, proc.communicate()
-        partial = read_poses_csv(out / "poses.csv")
-        assert len(partial) >= 2 and len(read_frames_csv(out / "frames.csv")) > 0
+        partial, partial_frames = read_run(out)
+        assert len(partial) >= 2 and len(partial_frames) > 0
         proc.send_signal(signal.SIGINT)
         stdout, stderr = proc.communicate(timeout=30)
     finally:
@@ -182,8 +187,7 @@ def test_acquire_ctrl_c_stops_the_phantom_and_keeps_the_files(tmp_path: Path) ->
     assert "interrupted at pose" in stderr
     meta = json.loads((out / "acquisition.json").read_text())
     assert meta["status"] == "aborted" and 0 < meta["n_poses"] < 112
-    poses = read_poses_csv(out / "poses.csv")
-    frames = read_frames_csv(out / "frames.csv")
+    poses, frames = read_run(out)
     assert len(poses) == meta["n_poses"] and len(frames) == meta["n_frames"] > 0
     assert frames.t_s[-1] >= poses.t_end_s[-1]
     assert poses.pose_id[: len(partial)] == partial.pose_id
@@ -258,8 +262,7 @@ def test_acquire_from_a_socket_phantom_with_a_json_protocol(tmp_path: Path, caps
         assert capsys.readouterr().out.startswith("completed: 2 of 2 poses")
     finally:
         sim.close()
-    poses = read_poses_csv(tmp_path / "run" / "poses.csv")
-    frames = read_frames_csv(tmp_path / "run" / "frames.csv")
+    poses, frames = read_run(tmp_path / "run")
     assert poses.pose_id == ("A", "B")
     np.testing.assert_allclose(poses.achieved, [[2, 0, 0, 0, 0, 0], [0, 0, 0, 0, 0, 1]], atol=0.2)
     assert len(frames) >= 2 * 0.3 * 8
