@@ -1,6 +1,6 @@
 // Entry point: trade a one-time ?token= for the session cookie, then route on the hash.
 import { ApiError, get, post } from "./api.js";
-import { errorBox, h, loadPlotly, loading, mount } from "./ui.js";
+import { errorBox, h, loading, mount } from "./ui.js";
 import { loadUserNames } from "./model.js";
 import { state } from "./state.js";
 
@@ -149,21 +149,7 @@ export function route() {
   mount(h("h1", {}, "Not found"), errorBox(new Error(`no page at #${path}`)), h("a", { href: "#/" }, "Back to the overview"));
 }
 
-// The module of the page the address names, fetched while the sign-in is checked; for a
-// link straight to a device's trends, its plotly.js bundle too (evaluating it is the
-// longest wait of that page; "/" may be the sign-in form, so not there). A session's first
-// screen has no plot: its 3D plot fetches gl3d after it (pages/session.js).
-const FIRST_PAGE = [[/^\/?$/, "overview"], [/^\/run$/, "run"], [/^\/sessions$/, "sessions"], [/^\/sessions\/[^/]+$/, "session"],
-  [/^\/devices\/[^/]+\/trends$/, "trends", "basic"], [/^\/devices\/[^/]+\/schedules$/, "schedules"], [/^\/import$/, "import"], [/^\/admin$/, "admin"]];
-function preloadFirstPage() {
-  const path = (window.location.hash.replace(/^#/, "") || "/").split("?")[0];
-  const [, file, bundle] = FIRST_PAGE.find(([re]) => re.test(path)) ?? [];
-  if (bundle) loadPlotly(bundle).catch(() => {}); // a plot reports a failure
-  if (file) import(`./pages/${file}.js`).catch(() => {}); // the route reports a failure
-}
-
 async function start() {
-  preloadFirstPage();
   window.addEventListener("hashchange", route);
   // The skip link focuses the content without touching the hash, which is the router's.
   document.querySelector(".skip").addEventListener("click", (ev) => {
