@@ -11,6 +11,7 @@ import csv
 import datetime as dt
 import subprocess
 from urllib.parse import urlsplit
+from zoneinfo import ZoneInfo
 
 import pytest
 from playwright.sync_api import expect
@@ -39,16 +40,19 @@ def _items(x: object) -> list[dict]:
     return x["items"] if isinstance(x, dict) else x  # type: ignore[index,return-value]
 
 
-def _expected_status(device: dict, newest: dict | None, now: dt.datetime) -> str:
-    """Today's status by the rule the overview documents (local calendar days)."""
-    if newest is None:
+def _expected_status(device: dict, newest: dict | None, due: dict) -> str:
+    """Today's status by the rule the overview documents: overdue when one of the device's
+    schedules is past its due window (the server's due list, ``GET /due``); else the verdict
+    of its newest completed session if that ran today, in the clinic's time zone; else
+    not done today."""
+    if any(x["device_id"] == device["id"] and x["status"] == "overdue" for x in due["items"]):
         return "overdue"
-    stamp = newest["finished_at"] or newest["started_at"] or newest["created_at"]
-    day = dt.datetime.fromisoformat(stamp).astimezone().date()
-    days = (now.astimezone().date() - day).days
-    if days <= 0:
-        return newest["verdict"]
-    return "overdue" if days > (device["qa_frequency_days"] or 1) else "pending"
+    if newest is not None:
+        stamp = newest["finished_at"] or newest["started_at"] or newest["created_at"]
+        day = dt.datetime.fromisoformat(stamp).astimezone(ZoneInfo(due["timezone"])).date()
+        if day.isoformat() == due["today"]:
+            return newest["verdict"]
+    return "pending"
 
 
 def _check_overview(dash: Dashboard, devices: list[dict]) -> None:
@@ -59,12 +63,13 @@ def _check_overview(dash: Dashboard, devices: list[dict]) -> None:
         "[...document.querySelectorAll('#device-cards .card')].every(c => c.dataset.status)"
     )
     assert page.locator("#device-cards .card").count() == len(devices)
+    due = dash.api("due")
     for dev in devices:
         card = page.locator(f".card[data-device-id='{dev['id']}']")
         assert card.locator("h2").inner_text() == dev["name"]
         listed = _items(dash.api(f"sessions?device_id={dev['id']}&status=completed&limit=1"))
         newest = listed[0] if listed else None
-        want = _expected_status(dev, newest, dt.datetime.now(dt.UTC))
+        want = _expected_status(dev, newest, due)
         assert card.get_attribute("data-status") == want, dev["name"]
         # The badge carries a word, not only a colour.
         assert STATUS_WORD[want] in card.locator(".status").inner_text()
@@ -131,9 +136,13 @@ def test_overview_lists_every_demo_device_with_a_status(dash: Dashboard) -> None
     devices = wait_for_demo(dash)
     _check_overview(dash, devices)
     page = dash.page
+    # Every card has its line, or says in words that it has none (a device other tests add).
     page.wait_for_function(
-        "[...document.querySelectorAll('.spark')].every(s => s.querySelector('svg polyline'))"
+        "[...document.querySelectorAll('.spark')].every(s => s.querySelector('svg polyline')"
+        " || s.textContent.includes('No trend data'))"
     )
+    demo = [d for d in devices if d["name"].endswith("(simulated)")]
+    assert page.locator(".spark svg polyline").count() >= len(demo) >= 3
     # The room filter hides the cards of other rooms.
     rooms = sorted({d["room"] for d in devices if d["room"]})
     assert len(rooms) > 1, "the demo devices stand in different rooms"
@@ -376,7 +385,8 @@ def test_reanalyze_adds_a_result_and_keeps_the_old_one(
 
 
 def test_abort_stops_a_running_session_and_says_so(dash: Dashboard) -> None:
-    devices = wait_for_demo(dash)
+    # A demo device (other test files add devices without a tracker or with busy phantoms).
+    devices = [d for d in wait_for_demo(dash) if d["name"].endswith("(simulated)")]
     dash.goto(f"/run?device={devices[-1]['id']}")
     page = dash.page
     page.wait_for_selector("#run-device")
