@@ -171,8 +171,9 @@ function magnification() {
   return ok ? v : null;
 }
 
-// Draw the 3D plot once it comes near the screen. When the first screen is shown and the
-// browser is idle, plotly.js (gl3d) is fetched and evaluated, so the draw does not wait for it.
+// Draw the 3D plot once any of it is on the screen (at once if it is there from the start,
+// as on a tall screen). When the first screen is shown and the browser is idle, plotly.js
+// (gl3d) is fetched and evaluated, so the draw does not wait for it.
 function drawWhenSeen(r, gen) {
   const el = document.getElementById("plot3d");
   if (!el || gen !== current()) return;
@@ -182,7 +183,7 @@ function drawWhenSeen(r, gen) {
     if (!entries.some((e) => e.isIntersecting)) return;
     seen.disconnect();
     if (gen === current() && !el.dataset.state) drawPlot(r);
-  }, { rootMargin: "100px 0px" });
+  });
   seen.observe(el);
   // Print asks for the plot too: the paper copy is an image of it (review.js).
   print3d = () => (el.dataset.drawn ? Promise.resolve() : drawPlot(r));
