@@ -1,6 +1,6 @@
 // Entry point: trade a one-time ?token= for the session cookie, then route on the hash.
 import { ApiError, get, post } from "./api.js";
-import { errorBox, h, loading, mount } from "./ui.js";
+import { errorBox, h, loadPlotly, loading, mount } from "./ui.js";
 import { loadUserNames } from "./model.js";
 import { state } from "./state.js";
 
@@ -149,7 +149,23 @@ export function route() {
   mount(h("h1", {}, "Not found"), errorBox(new Error(`no page at #${path}`)), h("a", { href: "#/" }, "Back to the overview"));
 }
 
+// A link straight to a device's trends: its data and plotly.js are asked for while the
+// sign-in is checked (the data first, then the bundle, whose evaluation fills the wait).
+// Not with a one-time ?token=, whose cookie does not exist yet.
+function prefetchFirstPage() {
+  if (new URL(window.location.href).searchParams.has("token")) return null;
+  const [path, query = ""] = (window.location.hash.replace(/^#/, "") || "/").split("?");
+  const m = path.match(/^\/devices\/([^/]+)\/trends$/);
+  if (!m) return null;
+  return import("./pages/trends.js").then((mod) => {
+    mod.prefetchTrends(decodeURIComponent(m[1]), new URLSearchParams(query));
+    loadPlotly().catch(() => {}); // a plot reports a failure
+    return mod;
+  }).catch(() => null); // the route reports a failure
+}
+
 async function start() {
+  const early = prefetchFirstPage();
   window.addEventListener("hashchange", route);
   // The skip link focuses the content without touching the hash, which is the router's.
   document.querySelector(".skip").addEventListener("click", (ev) => {
@@ -168,6 +184,7 @@ async function start() {
     mount(h("h1", {}, "Error"), errorBox(e));
     return;
   }
+  if (!state.user) early?.then((mod) => mod?.dropPrefetch());
   route();
 }
 

@@ -303,3 +303,33 @@ def test_admin_changes_a_role_and_deactivates(dash: Dashboard) -> None:
         f"{dash.server.base_url}/api/v1/auth/me", headers={"Authorization": f"Bearer {token}"}
     )
     assert r.status == 401
+
+
+def test_a_trends_link_opened_signed_out_asks_for_sign_in_then_draws(
+    dash: Dashboard, world: dict
+) -> None:
+    """The shell asks for a trends link's data while it checks the sign-in; signed out,
+    those answers are refused (401) and dropped, so the chart after signing in is drawn from
+    answers asked for again, for the same address."""
+    ctx = _context(dash)
+    try:
+        page = ctx.new_page()
+        token = _user(dash, "tess", "viewer")
+        asked: list[str] = []
+        page.on("request", lambda r: asked.append(r.url))
+        page.goto(
+            f"{dash.server.base_url}/#/devices/{world['device']}/trends?metric=max_rmse.si_mm"
+        )
+        page.wait_for_selector("#token-input")
+        refused = [u for u in asked if "/trends?" in u]
+        assert len(refused) == 1, asked  # asked for before the sign-in was known
+        page.fill("#token-input", token)
+        page.click("#token-submit")
+        page.wait_for_selector(".trend-plot[data-metric='max_rmse.si_mm'][data-points] .main-svg")
+        assert len([u for u in asked if "/trends?" in u]) == 2, "asked for again once signed in"
+        plot = page.locator(".trend-plot")
+        want = dash.api(f"devices/{world['device']}/trends{plot.get_attribute('data-query')}")
+        shown = plot.get_attribute("data-points")
+        assert int(shown) == sum(p["value"] is not None for p in want["points"]) > 0
+    finally:
+        ctx.close()

@@ -20,17 +20,8 @@ const pointsOf = (answer) => (answer?.points ?? []).filter((p) => p.value !== nu
   lights: lightsOf(p), drift: p.drift, rules: p.drift_rules ?? [], in_baseline: p.in_baseline,
 }));
 
-export async function trendsPage(deviceId, q) {
-  // The charts' answers depend only on the address: they are asked for at once, beside the
-  // device, the picker's list and the metric names. plotly.js first: evaluating it is the
-  // longest wait, and the browser opens only six connections at a time.
-  loadPlotly().catch(() => {}); // a plot reports a failure
-  // The device is one of the picker's list (asked for on its own only beyond its first page).
-  const listP = get("devices").then(items);
-  const meta = Promise.all([
-    listP.then((list) => list.find((d) => String(d.id) === String(deviceId)) ?? get(`devices/${deviceId}`)),
-    listP, get(`devices/${deviceId}/trend-metrics`).catch(() => ({ metrics: [], pose_ids: [] })),
-  ]);
+// The filters, as the address gives them: the form's inputs, and what they ask for.
+function filters(q) {
   const wanted = q.get("metric");
   const metric = h("select", { id: "trend-metric" },
     h("option", { value: "six" }, "The six maximal RMSEs"),
@@ -45,7 +36,6 @@ export async function trendsPage(deviceId, q) {
   const to = h("input", { type: "date", id: "trend-to", value: q.get("to") ?? localDate(new Date()) });
   const baseN = h("input", { type: "number", id: "trend-baseline-n", min: 2, max: 500, step: 1, value: q.get("baseline_n") ?? 20, style: "width: 5em" });
   const baseIds = h("input", { id: "trend-baseline-sessions", placeholder: "e.g. 12, 13, 15", value: q.get("baseline_sessions") ?? "", size: 16 });
-  const out = h("div", { id: "trend-plots" });
   const chosen = () => {
     if (metric.value === "custom") return [custom.value.trim()].filter(Boolean);
     return metric.value === "six" ? SIX : [metric.value];
@@ -56,6 +46,45 @@ export async function trendsPage(deviceId, q) {
     const n = Math.round(Number(baseN.value));
     return Number.isFinite(n) && n >= 2 ? { baseline_n: n } : {};
   };
+  return { metric, custom, from, to, baseN, baseIds, chosen, baseline };
+}
+
+// The page's first requests: the charts' answers depend only on the address, and are asked
+// for beside the device, the picker's list and the metric names. The device is one of the
+// picker's list (asked for on its own only beyond its first page).
+function firstRequests(deviceId, f) {
+  const listP = get("devices").then(items);
+  const meta = Promise.all([
+    listP.then((list) => list.find((d) => String(d.id) === String(deviceId)) ?? get(`devices/${deviceId}`)),
+    listP, get(`devices/${deviceId}/trend-metrics`).catch(() => ({ metrics: [], pose_ids: [] })),
+  ]);
+  const first = fetchTrends(deviceId, f.chosen(), f.from.value, f.to.value, f.baseline());
+  meta.catch(() => {}); // the page reports a failure when it reads them
+  first.catch(() => {}); // draw() shows a failure in place
+  return { meta, first };
+}
+
+// A link straight to a device's trends: the shell asks for the page's data while it checks
+// the sign-in (app.js), and the page takes those answers if it opens at once for the same
+// address; the shell drops them when nobody is signed in.
+let early = null;
+export function prefetchTrends(deviceId, q) {
+  early = { key: `${deviceId}?${q}`, at: Date.now(), ...firstRequests(deviceId, filters(q)) };
+}
+export function dropPrefetch() { early = null; }
+function takePrefetch(deviceId, q) {
+  const e = early;
+  early = null;
+  return e && e.key === `${deviceId}?${q}` && Date.now() - e.at < 10_000 ? e : null;
+}
+
+export async function trendsPage(deviceId, q) {
+  // plotly.js first: evaluating it is the longest wait (the shell may have started it).
+  loadPlotly().catch(() => {}); // a plot reports a failure
+  const f = filters(q);
+  const { metric, custom, from, to, baseN, baseIds, chosen, baseline } = f;
+  const { meta, first } = takePrefetch(deviceId, q) ?? firstRequests(deviceId, f);
+  const out = h("div", { id: "trend-plots" });
   // The filters live in the URL (without a new history entry), so a reload or a shared
   // link shows the same charts.
   const remember = () => {
@@ -68,8 +97,6 @@ export async function trendsPage(deviceId, q) {
     history.replaceState(history.state, "", `#/devices/${deviceId}/trends?${p}`);
   };
   const redraw = (answers) => draw(deviceId, chosen(), from.value, to.value, baseline(), out, answers);
-  const first = fetchTrends(deviceId, chosen(), from.value, to.value, baseline());
-  first.catch(() => {}); // draw() shows a failure in place
   const [device, devices, names] = await meta;
   const keep = () => { const p = new URLSearchParams(q); p.delete("device"); return p.toString(); };
   const picker = h("select", { id: "trend-device", "aria-label": "Device" },
