@@ -4,10 +4,11 @@ from __future__ import annotations
 
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Query, Response
+from fastapi import APIRouter, Query
 
 from app.api.deps import DbSession, Physicist, Viewer
 from app.api.openapi import errors
+from app.api.routes.items import add_item_routes
 from app.api.schemas import (
     DeviceIn,
     DeviceKind,
@@ -60,11 +61,6 @@ def create_device(body: DeviceIn, db: DbSession, user: Physicist) -> Device:
     return dev
 
 
-@router.get("/{device_id}", response_model=DeviceOut, summary="One device")
-def get_device(device_id: Id, db: DbSession, _: Viewer) -> Device:
-    return repo.get(db, Device, device_id)
-
-
 @router.patch(
     "/{device_id}", responses=errors(409), response_model=DeviceOut, summary="Change a device"
 )
@@ -82,15 +78,4 @@ def update_device(device_id: Id, body: DevicePatch, db: DbSession, user: Physici
     return dev
 
 
-@router.delete(
-    "/{device_id}",
-    status_code=204,
-    responses=errors(s409="Sessions refer to the device: deactivate it instead"),
-    summary="Delete a device without sessions",
-)
-def delete_device(device_id: Id, db: DbSession, user: Physicist) -> Response:
-    """A device that sessions were recorded on is kept for their records: 409 ``conflict``,
-    deactivate it instead (``PATCH {"active": false}``)."""
-    catalogue.delete(db, repo.get(db, Device, device_id), user_id=user.id)
-    db.commit()
-    return Response(status_code=204)
+add_item_routes(router, Device, DeviceOut, noun="device", used_by="sessions were recorded on")

@@ -4,11 +4,12 @@ from __future__ import annotations
 
 from typing import Any
 
-from fastapi import APIRouter, Request, Response
+from fastapi import APIRouter, Request
 
 from app.api.deps import DbSession, Physicist, Viewer
 from app.api.errors import ApiError
 from app.api.openapi import errors
+from app.api.routes.items import add_item_routes
 from app.api.schemas import Id, Limit, Offset, Page, PhantomIn, PhantomOut, PhantomPatch
 from app.storage import catalogue
 from app.storage import repository as repo
@@ -67,11 +68,6 @@ def create_phantom(body: PhantomIn, request: Request, db: DbSession, user: Physi
     return ph
 
 
-@router.get("/{phantom_id}", response_model=PhantomOut, summary="One phantom")
-def get_phantom(phantom_id: Id, db: DbSession, _: Viewer) -> Phantom:
-    return repo.get(db, Phantom, phantom_id)
-
-
 @router.patch(
     "/{phantom_id}", responses=errors(409), response_model=PhantomOut, summary="Change a phantom"
 )
@@ -87,15 +83,4 @@ def update_phantom(
     return ph
 
 
-@router.delete(
-    "/{phantom_id}",
-    status_code=204,
-    responses=errors(s409="Sessions refer to the phantom: deactivate it instead"),
-    summary="Delete a phantom without sessions",
-)
-def delete_phantom(phantom_id: Id, db: DbSession, user: Physicist) -> Response:
-    """A phantom that sessions ran on is kept for their records: 409 ``conflict``,
-    deactivate it instead (``PATCH {"active": false}``)."""
-    catalogue.delete(db, repo.get(db, Phantom, phantom_id), user_id=user.id)
-    db.commit()
-    return Response(status_code=204)
+add_item_routes(router, Phantom, PhantomOut, noun="phantom", used_by="sessions ran on")
