@@ -41,22 +41,6 @@ from app.storage.vocab import (
     TokenKind,
 )
 
-# The vocabularies are re-exported: the routes take them from here with the schemas.
-__all__ = [
-    "Attachment",
-    "CalibrationMethod",
-    "DeviceKind",
-    "Reference",
-    "ReviewDecision",
-    "ReviewState",
-    "Role",
-    "SessionSource",
-    "SessionStatus",
-    "TokenKind",
-    "VerdictStatus",
-    "check_text",
-]
-
 T = TypeVar("T")
 
 _MAX_FREE_JSON_BYTES = 16_384

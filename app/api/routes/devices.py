@@ -11,7 +11,6 @@ from app.api.openapi import errors
 from app.api.routes.items import add_item_routes
 from app.api.schemas import (
     DeviceIn,
-    DeviceKind,
     DeviceOut,
     DevicePatch,
     Id,
@@ -21,6 +20,7 @@ from app.api.schemas import (
     SafeText,
 )
 from app.api.validation import check_axis_mapping, check_tracker_source
+from app.core.vocab import DeviceKind
 from app.storage import catalogue
 from app.storage import repository as repo
 from app.storage.models import Device

@@ -34,7 +34,8 @@ from app.api.deps import DbSession, Operator
 from app.api.errors import ApiError, error_response, not_found
 from app.api.openapi import ErrorOut, errors
 from app.api.routes.sessions import session_out
-from app.api.schemas import FreeObject, Id, Method, SessionOut, Version, check_text
+from app.api.schemas import FreeObject, Id, Method, SessionOut, Version
+from app.core.text import check_text
 from app.importers.push import json_nesting_depth
 from app.storage import repository as repo
 from app.storage.models import Device, QASession
