@@ -34,6 +34,7 @@ from typing import Any
 import httpx
 
 from app.agent.journal import SessionJournal, block_body, pending_journals
+from app.storage.rawcodec import pose_block_fields
 
 log = logging.getLogger("trackqa.agent")
 
@@ -291,14 +292,7 @@ class SessionRun:
 
     # -- the run -----------------------------------------------------------------------
     def on_pose(self, rec: Any) -> None:
-        self.record(
-            block_body(
-                len(self.bodies), rec.frames, pose_id=rec.pose_id, phase=rec.phase,
-                intended=rec.intended, achieved=rec.achieved,
-                t_start_s=rec.t_start_s, t_end_s=rec.t_end_s, dwell_end=rec.dwell_end,
-                t_move_s=rec.t_move_s, t_settled_s=rec.t_settled_s,
-            )
-        )  # fmt: skip
+        self.record(block_body(len(self.bodies), rec.frames, **pose_block_fields(rec)))
         self._n_saved += len(rec.frames)
 
     def run(self) -> RunStats:

@@ -29,6 +29,7 @@ from app.jobs.service import SessionService
 from app.storage import leases
 from app.storage import repository as repo
 from app.storage.models import QASession
+from app.storage.rawcodec import pose_block_fields
 from app.storage.vocab import ACTIVE_STATUSES, SessionStatus
 
 log = logging.getLogger(__name__)
@@ -251,20 +252,7 @@ class AcquisitionJob:
     # -- runner callbacks (the job thread) -------------------------------------------------
     def on_pose(self, rec: Any) -> None:
         with self.db.transaction() as s:
-            repo.save_pose_block(
-                s,
-                self.session_id,
-                rec.frames,
-                pose_id=rec.pose_id,
-                phase=rec.phase,
-                intended=rec.intended,
-                achieved=rec.achieved,
-                t_start_s=rec.t_start_s,
-                t_end_s=rec.t_end_s,
-                dwell_end=rec.dwell_end,
-                t_move_s=rec.t_move_s,
-                t_settled_s=rec.t_settled_s,
-            )
+            repo.save_pose_block(s, self.session_id, rec.frames, **pose_block_fields(rec))
         self._n_saved += len(rec.frames)
 
     def on_progress(self, ev: Any) -> None:

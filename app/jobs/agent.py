@@ -27,6 +27,7 @@ import datetime as dt
 import logging
 import threading
 import zlib
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -47,6 +48,7 @@ from app.storage.rawcodec import (
     RawCodecError,
     decode_frames,
     encode_frames,
+    pose_block_fields,
     same_frames,
 )
 from app.storage.vocab import Attachment, SessionSource, SessionStatus
@@ -93,8 +95,8 @@ class Block:
     n_frames: int
     pose_id: str | None = None
     phase: str | None = None
-    intended: tuple[float, ...] | None = None
-    achieved: tuple[float, ...] | None = None
+    intended: Sequence[float] | None = None
+    achieved: Sequence[float] | None = None
     t_start_s: float | None = None
     t_end_s: float | None = None
     dwell_end: str | None = None
@@ -323,12 +325,8 @@ class AgentSessions:
                 try:
                     with s.begin_nested():
                         repo.save_pose_block(
-                            s, session_id, frames, pose_id=block.pose_id, phase=block.phase,
-                            intended=block.intended, achieved=block.achieved,
-                            t_start_s=block.t_start_s, t_end_s=block.t_end_s, index=block.seq,
-                            dwell_end=block.dwell_end, t_move_s=block.t_move_s,
-                            t_settled_s=block.t_settled_s,
-                        )  # fmt: skip
+                            s, session_id, frames, index=block.seq, **pose_block_fields(block)
+                        )
                 except IntegrityError:  # a concurrent repeat stored it first: look again
                     if attempt == 0:
                         continue

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import struct
 import zlib
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -128,3 +129,24 @@ def same_frames(blob: bytes, other: bytes) -> bool:
     return blob == other or encode_frames(decode_frames(blob)) == encode_frames(
         decode_frames(other)
     )
+
+
+#: What a pose block records beside its frames. A runner's ``PoseRecord``, the room
+#: agent's upload and its checked ``Block`` all carry these attributes, and
+#: ``repository.save_pose_block`` and the agent's ``block_body`` take them as keywords.
+POSE_BLOCK_FIELDS = (
+    "pose_id",
+    "phase",
+    "intended",
+    "achieved",
+    "t_start_s",
+    "t_end_s",
+    "dwell_end",
+    "t_move_s",
+    "t_settled_s",
+)
+
+
+def pose_block_fields(record: object) -> dict[str, Any]:
+    """``record``'s :data:`POSE_BLOCK_FIELDS` as keyword arguments, passed on as they are."""
+    return {name: getattr(record, name) for name in POSE_BLOCK_FIELDS}

@@ -28,6 +28,7 @@ from app.api.openapi import errors
 from app.api.schemas import MAX_ID, Name, Strict
 from app.core.text import check_text
 from app.jobs.agent import MAX_BLOCK_FRAMES, MAX_BLOCKS, AgentError, AgentSessions, Block
+from app.storage.rawcodec import pose_block_fields
 from app.storage.vocab import SessionStatus
 
 router = APIRouter(prefix="/agent", tags=["agent"])
@@ -176,20 +177,7 @@ async def upload_block(
         return error_response(422, "frames is not valid base64", "invalid_frames")
     if hashlib.sha256(blob).hexdigest() != body.sha256:
         return error_response(422, "frames do not match their sha256", "checksum_mismatch")
-    block = Block(
-        seq=body.seq,
-        frames_blob=blob,
-        n_frames=body.n_frames,
-        pose_id=body.pose_id,
-        phase=body.phase,
-        intended=None if body.intended is None else tuple(body.intended),
-        achieved=None if body.achieved is None else tuple(body.achieved),
-        t_start_s=body.t_start_s,
-        t_end_s=body.t_end_s,
-        dwell_end=body.dwell_end,
-        t_move_s=body.t_move_s,
-        t_settled_s=body.t_settled_s,
-    )
+    block = Block(seq=body.seq, frames_blob=blob, n_frames=body.n_frames, **pose_block_fields(body))
     out = await _call(
         agent_sessions(request).upload, session_id, tok.phantom_id, body.agent_id, block
     )
