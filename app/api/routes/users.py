@@ -5,6 +5,7 @@ from __future__ import annotations
 import datetime as dt
 
 from fastapi import APIRouter, Request, Response
+from sqlalchemy.orm import Session
 
 from app.api.deps import Admin, DbSession
 from app.api.errors import ApiError
@@ -32,6 +33,18 @@ from app.storage.models import ApiToken, User, utcnow
 router = APIRouter(tags=["users and tokens"])
 
 
+def _issue_api_token(
+    db: Session, user: User, admin: User, name: str | None, expires_at: dt.datetime | None = None
+) -> tuple[str, ApiToken]:
+    """An API token for ``user``, audited as issued by ``admin``; the secret is shown once."""
+    secret, tok = issue_token(db, user, kind="api", name=name, expires_at=expires_at)
+    audit(
+        db, "token.issue", "token", tok.id, user_id=admin.id,
+        detail={"user": user.name, "kind": "api"},
+    )  # fmt: skip
+    return secret, tok
+
+
 @router.get("/users", response_model=Page[UserOut], summary="List users")
 def list_users(
     db: DbSession,
@@ -52,11 +65,7 @@ def list_users(
 def create_user(body: UserIn, db: DbSession, admin: Admin) -> UserCreated:
     """Creates the user and a first API token; the token is shown only in this answer."""
     user = store.create_user(db, body.name, body.role, by_id=admin.id)
-    secret, tok = issue_token(db, user, kind="api", name=body.token_name or "default")
-    audit(
-        db, "token.issue", "token", tok.id, user_id=admin.id,
-        detail={"user": user.name, "kind": "api"},
-    )  # fmt: skip
+    secret, _ = _issue_api_token(db, user, admin, body.token_name or "default")
     db.commit()
     return UserCreated(user=UserOut.model_validate(user), token=secret)
 
@@ -114,11 +123,7 @@ def list_tokens(
 def create_token(body: TokenIn, db: DbSession, admin: Admin) -> TokenCreated:
     user = repo.get(db, User, body.user_id)
     expires = utcnow() + dt.timedelta(days=body.expires_in_days) if body.expires_in_days else None
-    secret, tok = issue_token(db, user, kind="api", name=body.name, expires_at=expires)
-    audit(
-        db, "token.issue", "token", tok.id, user_id=admin.id,
-        detail={"user": user.name, "kind": "api"},
-    )  # fmt: skip
+    secret, tok = _issue_api_token(db, user, admin, body.name, expires_at=expires)
     db.commit()
     return TokenCreated(token=secret, info=TokenOut.model_validate(tok))
 
