@@ -21,6 +21,7 @@ import logging
 import math
 import threading
 import time
+from dataclasses import dataclass
 from typing import Any
 
 from app.core.clock import Clock, RealClock, ScaledClock, SimClock
@@ -47,12 +48,29 @@ def _slice_frames(frames: FrameSet, start: int) -> FrameSet:
     return repo.take_frames(frames, slice(start, len(frames)))
 
 
+@dataclass(frozen=True)
+class JobOptions:
+    """What every acquisition job of a worker shares (:class:`~app.jobs.worker.SessionWorker`
+    holds one and hands it to each job).
+
+    ``sim_speed`` accelerates simulated hardware (a ``sim://`` phantom with a ``sim:``
+    tracker; ``math.inf`` jumps through every wait). ``tracker_seed`` fixes the simulated
+    tracker's randomness (None: the session id). ``phantom_hosts``: the hosts a network
+    phantom may be on. ``push_hub``: the frames posted over HTTP, for ``push:`` trackers.
+    """
+
+    sim_speed: float = 1.0
+    tracker_seed: int | None = None
+    progress_interval_s: float = 0.5
+    phantom_hosts: tuple[str, ...] = ()
+    push_hub: Any = None
+
+
 class AcquisitionJob:
     """Runs one queued session in its own thread; ``stop(reason)`` from any thread.
 
-    ``sim_speed`` accelerates simulated hardware (a ``sim://`` phantom with a ``sim:``
-    tracker; ``math.inf`` jumps through every wait). ``interrupted`` tells whether a stop
-    comes from the server shutting down (the session then ends ``interrupted``).
+    ``shutting_down()`` tells whether a stop comes from the server shutting down (the
+    session then ends ``interrupted``).
     """
 
     def __init__(
@@ -60,23 +78,16 @@ class AcquisitionJob:
         service: SessionService,
         session_id: int,
         phantom_id: int,
+        options: JobOptions,
         *,
-        sim_speed: float = 1.0,
-        tracker_seed: int | None = None,
-        progress_interval_s: float = 0.5,
-        push_hub: Any = None,
-        phantom_hosts: tuple[str, ...] = (),
         shutting_down: Any = None,
     ) -> None:
         self.service = service
         self.db = service.db
         self.session_id = session_id
         self.phantom_id = phantom_id
-        self.sim_speed = sim_speed
-        self.seed = tracker_seed if tracker_seed is not None else session_id
-        self.progress_interval_s = progress_interval_s
-        self.push_hub = push_hub
-        self.phantom_hosts = phantom_hosts
+        self.options = options
+        self.seed = options.tracker_seed if options.tracker_seed is not None else session_id
         self._shutting_down = shutting_down or (lambda: False)
         self._lock = threading.Lock()
         self.runner: Any = None
@@ -126,11 +137,11 @@ class AcquisitionJob:
                     self.service.finish(sid, SessionStatus.FAILED, reason)
 
     def _clock(self, simulated: bool) -> Clock:
-        if not simulated or self.sim_speed == 1.0:
+        if not simulated or self.options.sim_speed == 1.0:
             return RealClock()
-        if math.isinf(self.sim_speed):
+        if math.isinf(self.options.sim_speed):
             return SimClock()
-        return ScaledClock(self.sim_speed)
+        return ScaledClock(self.options.sim_speed)
 
     def _begin(self) -> tuple[str, Any] | None:
         """Read the session's set-up and mark it running; None if stopped before it began."""
@@ -182,11 +193,11 @@ class AcquisitionJob:
             try:
                 phantom = open_phantom(
                     setup["port_url"], _geometry(setup["geometry"]), clock=clock,
-                    allowed_hosts=self.phantom_hosts,
+                    allowed_hosts=self.options.phantom_hosts,
                 )  # fmt: skip
                 tracker = open_tracker(
                     spec, phantom=phantom, clock=clock, seed=self.seed,
-                    push_hub=self.push_hub, device_id=setup["device_id"],
+                    push_hub=self.options.push_hub, device_id=setup["device_id"],
                 )  # fmt: skip
             except (PhantomError, TrackerError, ValueError, OSError) as exc:
                 self.service.finish(sid, SessionStatus.FAILED, f"cannot open the hardware: {exc}")
@@ -270,7 +281,7 @@ class AcquisitionJob:
         self.service.publish(self.session_id, event)
         key = (ev.k, ev.state)
         now = time.monotonic()
-        if key != self._last_key or now - self._last_t >= self.progress_interval_s * 4:
+        if key != self._last_key or now - self._last_t >= self.options.progress_interval_s * 4:
             self._last_key, self._last_t = key, now
             with self.db.transaction() as s:
                 row = repo.get(s, QASession, self.session_id)

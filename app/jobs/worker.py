@@ -36,7 +36,7 @@ from collections.abc import Collection
 from typing import Any
 
 from app.hardware.trackers.push import PushHub
-from app.jobs.acquisition import AcquisitionJob
+from app.jobs.acquisition import AcquisitionJob, JobOptions
 from app.jobs.events import FINAL_STATUSES, EventHub, EventRelay, Subscription, status_event
 from app.jobs.service import (
     PHANTOM_BUSY_STATUSES,
@@ -93,19 +93,23 @@ class SessionWorker:
         if not 0 < heartbeat_s < lease_ttl_s:
             raise ValueError("heartbeat_s must be positive and shorter than lease_ttl_s")
         self.db = db
-        self.sim_speed = float(sim_speed)
-        self.tracker_seed = tracker_seed
-        self.progress_interval_s = progress_interval_s
         self.heartbeat_s = heartbeat_s
         self.poll_s = poll_s
-        #: Hosts a network phantom may be on (``TRACKQA_PHANTOM_HOSTS``); none by default.
-        self.phantom_hosts = tuple(phantom_hosts)
         self.hub = EventHub()
         self.owner = new_owner()
         self.service = SessionService(db, self.hub, owner=self.owner, lease_ttl_s=lease_ttl_s)
         self.relay = EventRelay(db, self.hub, self.owner)
         #: Frames posted over HTTP, per device; ``push:`` sessions record from it.
         self.push_hub = PushHub()
+        #: What every job gets; network phantoms only on ``phantom_hosts`` (none by default,
+        #: ``TRACKQA_PHANTOM_HOSTS``).
+        self.job_options = JobOptions(
+            sim_speed=float(sim_speed),
+            tracker_seed=tracker_seed,
+            progress_interval_s=progress_interval_s,
+            phantom_hosts=tuple(phantom_hosts),
+            push_hub=self.push_hub,
+        )
         self._lock = threading.Lock()
         self._jobs: dict[int, AcquisitionJob] = {}
         self._shutting_down = False
@@ -232,11 +236,7 @@ class SessionWorker:
             self.service,
             session_id,
             phantom_id,
-            sim_speed=self.sim_speed,
-            tracker_seed=self.tracker_seed,
-            progress_interval_s=self.progress_interval_s,
-            push_hub=self.push_hub,
-            phantom_hosts=self.phantom_hosts,
+            self.job_options,
             shutting_down=lambda: self._shutting_down,
         )
         with self._lock:
