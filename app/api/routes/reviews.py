@@ -19,10 +19,11 @@ from fastapi import APIRouter, Request, Response
 from app.api.deps import DbSession, Operator, Physicist, Viewer, audit_refusal
 from app.api.errors import ApiError, not_found
 from app.api.openapi import errors
+from app.api.routes.sessions import get_session_or_404
 from app.api.schemas import CommentIn, Id, ReviewIn, ReviewOut
 from app.storage import repository as repo
 from app.storage import reviews
-from app.storage.models import Device, Phantom, QASession, ResultReview, User
+from app.storage.models import Device, Phantom, ResultReview, User
 
 router = APIRouter(prefix="/sessions", tags=["review and reports"])
 
@@ -89,8 +90,7 @@ def comment_session(
     summary="Every review record of this session's results, oldest first",
 )
 def list_session_reviews(session_id: Id, db: DbSession, _: Viewer) -> list[ResultReview]:
-    if db.get(QASession, session_id) is None:
-        raise not_found("session", session_id)
+    get_session_or_404(db, session_id)
     return reviews.list_reviews(db, session_id)
 
 
@@ -103,9 +103,7 @@ def list_session_reviews(session_id: Id, db: DbSession, _: Viewer) -> list[Resul
 def session_report(session_id: Id, request: Request, db: DbSession, _: Viewer) -> Response:
     from app.reports.pdf import ReportContext, Review, pdf_bytes
 
-    sess = db.get(QASession, session_id)
-    if sess is None:
-        raise not_found("session", session_id)
+    sess = get_session_or_404(db, session_id)
     res = repo.current_result(db, session_id)
     if res is None:
         raise ApiError(
