@@ -2,6 +2,9 @@
 
 Both are catalogue rows (:mod:`app.storage.catalogue`) that sessions refer to, so their
 ``GET /{id}`` and ``DELETE /{id}`` are the same code, declared here once per router.
+
+No ``from __future__ import annotations`` here: FastAPI reads the handlers' annotations
+at run time, and the path parameter's type is made inside :func:`add_item_routes`.
 """
 
 from typing import Annotated, Any
