@@ -29,6 +29,7 @@ peak) says how clear it is.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -123,58 +124,101 @@ def measured_speed_profile(
         keep = np.concatenate([[True], np.diff(t) > 0])
         sel, t = sel[keep], t[keep]
     del step, ok
-    grid = t[0] + np.arange(int(np.floor((t[-1] - t[0]) / dt_s)) + 1) * dt_s
+    n_grid = int(np.floor((t[-1] - t[0]) / dt_s)) + 1
     width = max(1, round(smooth_s / dt_s))
     # One component at a time (resampled, smoothed, differentiated), summing the squares:
-    # the same figures as on an (n, 6) array, without its copies.
-    # Two work arrays are reused throughout: fresh memory is slow to touch the first time.
-    smooth = np.empty(len(grid))
-    v = np.empty(len(grid))
-    squares = []
-    rel_deg = np.empty((3, 0))
-    for part in range(2):
-        if part == 1:
-            # made only now, and the index of the frames dropped: the peak of this pass
-            # holds the positions' work or the rotations', not both
-            rel_deg = _relative_rotation_deg(frames, sel, len(t))
-            sel = None
-        total = np.zeros(len(grid))
-        for k in range(3):
-            if part == 1:
-                fp = rel_deg[k]
-            else:
-                fp = frames.position_mm[:, k] if sel is None else frames.position_mm[sel, k]
-            uniform_filter1d(np.interp(grid, t, fp), size=width, mode="nearest", output=smooth)
-            del fp
-            _gradient(smooth, dt_s, v)
-            np.multiply(v, v, out=v)
-            total += v
-        squares.append(total)
-    del smooth, v
-    t_grid0 = float(grid[0])
-    del rel_deg, grid
-    speed = np.sqrt(squares[0]) + weight_mm_per_deg * np.sqrt(squares[1])
-    return t_grid0, speed, len(t)
+    # the same figures as on an (n, 6) array, without its copies. The grid is resampled a
+    # stretch at a time (np.interp on the frames that stretch reaches: the same interval,
+    # slope and sum for every sample), so no grid of times is held, and the rotations,
+    # whose three rows are the largest work array, go first, before the positions' sums.
+    smooth = np.empty(n_grid)
+    rel_deg = [np.empty(n_grid) for _ in range(3)]
+    _resample_rotations_deg(frames, sel, t, dt_s, rel_deg)
+    squares_deg = _speed_squares(rel_deg, width, dt_s, smooth)
+    del rel_deg
+    squares_mm: NDArray[np.float64] | None = None
+    work = np.empty(n_grid)
+    for k in range(3):
+        for i0, i1, lo, hi in _grid_stretches(t, dt_s, n_grid):
+            rows = slice(lo, hi) if sel is None else sel[lo:hi]
+            work[i0:i1] = np.interp(_grid(t, dt_s, i0, i1), t[lo:hi], frames.position_mm[rows, k])
+        squares_mm = _speed_squares([work], width, dt_s, smooth, squares_mm)
+        if k == 0:  # the first component's squares hold the sum
+            work = np.empty(n_grid)
+    assert squares_mm is not None
+    del smooth, work
+    # sqrt(mm²) + w·sqrt(deg²), in place
+    speed = np.sqrt(squares_mm, out=squares_mm)
+    speed += np.multiply(np.sqrt(squares_deg, out=squares_deg), weight_mm_per_deg, out=squares_deg)
+    return float(_grid(t, dt_s, 0, 1)[0]), speed, len(t)
 
 
-def _relative_rotation_deg(
-    frames: FrameSet, sel: NDArray[np.int64] | None, n: int
+def _grid(t: NDArray[np.float64], dt_s: float, i0: int, i1: int) -> NDArray[np.float64]:
+    """Samples ``i0 … i1 − 1`` of the uniform grid ``t[0] + i·dt`` (the same values as the
+    whole grid's)."""
+    grid: NDArray[np.float64] = t[0] + np.arange(i0, i1) * dt_s
+    return grid
+
+
+def _grid_stretches(
+    t: NDArray[np.float64], dt_s: float, n_grid: int
+) -> Iterator[tuple[int, int, int, int]]:
+    """(i0, i1, lo, hi): grid samples ``i0 … i1 − 1`` lie within frames ``lo … hi − 1``
+    (at least two, unless there is one), :data:`BATCH_FRAMES` samples at a time."""
+    n = len(t)
+    for i0 in range(0, n_grid, BATCH_FRAMES):
+        i1 = min(i0 + BATCH_FRAMES, n_grid)
+        first, last = _grid(t, dt_s, i0, i0 + 1)[0], _grid(t, dt_s, i1 - 1, i1)[0]
+        lo = max(int(np.searchsorted(t, first, side="right")) - 1, 0)
+        hi = min(max(int(np.searchsorted(t, last, side="left")), lo + 1), n - 1) + 1
+        yield i0, i1, lo, hi
+
+
+def _speed_squares(
+    rows: list[NDArray[np.float64]],
+    width: int,
+    dt_s: float,
+    smooth: NDArray[np.float64],
+    total: NDArray[np.float64] | None = None,
 ) -> NDArray[np.float64]:
-    """(3, n) rotation vectors (deg) of the frames ``sel`` (all when None) relative to the
-    first, in the marker's own frame: their angle and rate do not depend on the unknown
-    extrinsics. (``Rotation(q[0]).inv() * Rotation(q)``.) A batch of frames at a time,
-    on contiguous component rows: the same sums as on (n, 4) columns, term for term."""
+    """``total`` plus the squared derivative of each of ``rows`` (components on the grid,
+    overwritten) smoothed; ``smooth`` is the work array. Without ``total`` the first
+    row holds the sum (``0 + x`` is ``x``: the same figures as a sum started at zero)."""
+    for row in rows:
+        uniform_filter1d(row, size=width, mode="nearest", output=smooth)
+        _gradient(smooth, dt_s, row)
+        np.multiply(row, row, out=row)
+        if total is None:
+            total = row
+        else:
+            total += row
+    assert total is not None
+    return total
+
+
+def _resample_rotations_deg(
+    frames: FrameSet,
+    sel: NDArray[np.int64] | None,
+    t: NDArray[np.float64],
+    dt_s: float,
+    out: list[NDArray[np.float64]],
+) -> None:
+    """``out`` (three grid rows): the rotation vectors (deg) of the frames ``sel`` (all when
+    None) relative to the first, in the marker's own frame, resampled on the grid: their
+    angle and rate do not depend on the unknown extrinsics. (``Rotation(q[0]).inv() *
+    Rotation(q)``.) A stretch of frames at a time, on contiguous component rows: the same
+    sums as on (n, 4) columns, term for term."""
 
     def rows(a: int, b: int) -> NDArray[np.float64]:
         return frames.quat_wxyz[a:b] if sel is None else frames.quat_wxyz[sel[a:b]]
 
     q0 = quat.conjugate(quat.normalised(rows(0, 1)))[0][:, None]
-    out = np.empty((3, n))
-    for b in range(0, n, BATCH_FRAMES):
-        q = np.ascontiguousarray(quat.normalised(rows(b, b + BATCH_FRAMES)).T)
-        rel = quat.rotvec_rows(quat.multiply_rows(q0, q))
-        np.degrees(rel, out=out[:, b : b + BATCH_FRAMES])
-    return out
+    for i0, i1, lo, hi in _grid_stretches(t, dt_s, len(out[0])):
+        q = np.ascontiguousarray(quat.normalised(rows(lo, hi)).T)
+        rel = np.degrees(quat.rotvec_rows(quat.multiply_rows(q0, q)))
+        grid = _grid(t, dt_s, i0, i1)
+        for k in range(3):
+            out[k][i0:i1] = np.interp(grid, t[lo:hi], rel[k])
 
 
 def _gradient(f: NDArray[np.float64], dx: float, out: NDArray[np.float64]) -> None:
