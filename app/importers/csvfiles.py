@@ -550,10 +550,13 @@ def _arrow_frames(source: bytes | str | BinaryIO, cols: list[str], name: str) ->
             quoted_strings_can_be_null=False,
         ),
     }
+    # malloc's pool: what a piece's table frees is there for the numpy arrays that follow
+    # (Arrow's own allocator keeps it for Arrow)
+    pool = pa.system_memory_pool()
     k = 0
     try:
         for piece in _pieces(source):
-            table = pacsv.read_csv(pa.py_buffer(piece), **options)
+            table = pacsv.read_csv(pa.py_buffer(piece), **options, memory_pool=pool)
             end = k + table.num_rows
             if end > cap:
                 raise _RescanError
@@ -565,14 +568,44 @@ def _arrow_frames(source: bytes | str | BinaryIO, cols: list[str], name: str) ->
                     valid[k:end] = values == 1
                 else:
                     targets[c][k:end] = values
+            del table
+            if _breaks_rules(t, position, quat, valid, k, end):
+                raise _RescanError
             k = end
     except (pa.ArrowException, ValueError):
         raise _RescanError from None
     if k == 0:
         raise _RescanError
-    return _frame_rules(
-        t[:k], position[:k], quat[:k], valid[:k], {c: v[:k] for c, v in extras.items()}, None, name
+    return FrameSet(
+        t_s=t[:k],
+        position_mm=position[:k],
+        quat_wxyz=quat[:k],
+        valid=valid[:k],
+        host_time_s=extras["host_time_s"][:k] if "host_time_s" in extras else None,
+        device_frame=extras["device_frame"][:k] if "device_frame" in extras else None,
     )
+
+
+def _breaks_rules(
+    t: NDArray[np.float64],
+    position: NDArray[np.float64],
+    quat: NDArray[np.float64],
+    valid: NDArray[np.bool_],
+    a: int,
+    b: int,
+) -> bool:
+    """Whether rows ``a … b − 1`` (and the step from row ``a − 1``) break a rule of
+    :func:`_frame_rules`: checked on each piece as it is parsed, while it is in cache, with
+    temporaries the size of a piece rather than of the file."""
+    if not np.isfinite(t[a:b]).all():
+        return True
+    if (np.diff(t[max(a - 1, 0) : b]) <= 0).any():
+        return True
+    q = quat[a:b]
+    norm = np.sqrt(np.einsum("ij,ij->i", q, q))
+    ok = valid[a:b]
+    finite = np.isfinite(position[a:b]).all(axis=1) & np.isfinite(norm)
+    return bool((ok & ~finite).any() or (ok & (np.abs(norm - 1.0) > QUAT_NORM_TOLERANCE)).any())
 
 
 def _by_column(data: NDArray[np.float64], cols: list[str]) -> dict[str, NDArray]:

@@ -79,3 +79,38 @@ def test_a_lone_cr_in_the_header_line_is_left_to_the_exact_reader(text: str) -> 
     with pytest.raises(CsvFormatError) as ei:
         load_frames_csv(data, "frames.csv")
     assert str(ei.value).startswith("frames.csv:2: "), ei.value
+
+
+def _piece_starts(data: bytes, piece: int) -> list[int]:
+    """The 1-based file rows that begin a piece, as ``_pieces`` cuts ``data``."""
+    starts, row = [], 2
+    for chunk in csvfiles._pieces(data):
+        starts.append(row)
+        row += bytes(chunk).count(b"\n")
+    return starts
+
+
+@pytest.mark.parametrize(
+    ("edit", "problem"),
+    [
+        (lambda f, prev: ",".join([prev[0], *f[1:]]), "duplicated timestamp"),
+        (lambda f, prev: ",".join([str(float(prev[0]) - 0.5), *f[1:]]), "timestamps go back"),
+        (lambda f, prev: ",".join([*f[:4], "2.0", *f[5:]]), "quaternion norm is"),
+        (lambda f, prev: ",".join([f[0], "", *f[2:8], "1", *f[9:]]), "NaN or missing value"),
+        (lambda f, prev: ",".join([f[0], *f[1:8], "0.5", *f[9:]]), "valid must be 0 or 1"),
+    ],
+)
+def test_a_rule_broken_on_a_pieces_first_row_is_named(
+    monkeypatch: pytest.MonkeyPatch, text: str, edit, problem: str
+) -> None:  # type: ignore[no-untyped-def]
+    """The rules are checked piece by piece: the step from the last row of one piece to
+    the first of the next is checked too, and the exact reader names the row."""
+    monkeypatch.setattr(csvfiles, "ARROW_PIECE_BYTES", 997)
+    lines = text.split("\n")
+    row = next(r for r in _piece_starts(text.encode(), 997) if r > 200)
+    fields, prev = lines[row - 1].split(","), lines[row - 2].split(",")
+    assert fields[8] == "1" and prev[0]  # a valid frame after a frame with a time
+    lines[row - 1] = edit(fields, prev)
+    with pytest.raises(CsvFormatError) as ei:
+        load_frames_csv("\n".join(lines).encode(), "frames.csv")
+    assert str(ei.value).startswith(f"frames.csv:{row}: {problem}"), ei.value
