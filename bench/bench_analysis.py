@@ -111,9 +111,10 @@ import json, resource, sys, time
 t = {}
 def clocks(): return time.perf_counter(), time.process_time()
 w0, c0 = clocks()
-from app.cli import build_parser, fresh_memory_without_hugepage_advice
+from app.cli import build_parser, freed_memory_kept_for_reuse, fresh_memory_without_hugepage_advice
 import app.cli.analysis  # what the console script imports and sets before any work
 fresh_memory_without_hugepage_advice()
+freed_memory_kept_for_reuse()
 build_parser()
 w1, c1 = clocks()
 t["imports at start-up"] = (w1 - w0, c1 - c0)

@@ -87,6 +87,38 @@ def fresh_memory_without_hugepage_advice() -> bool:
     return True
 
 
+#: glibc's mallopt(3) parameters, and the values a one-shot command sets (see below).
+M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
+ONE_SHOT_MMAP_THRESHOLD_BYTES = 16 << 20
+ONE_SHOT_TRIM_THRESHOLD_BYTES = 32 << 20
+
+
+def freed_memory_kept_for_reuse() -> bool:
+    """Let glibc's malloc keep freed blocks of up to 16 MiB for the next ones, for a
+    one-shot command (``trackqa analyze``; a server's policy stays glibc's), unless the
+    user chose (``MALLOC_MMAP_THRESHOLD_`` or ``MALLOC_TRIM_THRESHOLD_`` set). True when
+    this call set them.
+
+    By default a block above a threshold that glibc moves as blocks are freed is mapped
+    fresh and unmapped when freed, and the heap's top is given back above twice that: an
+    analysis making and dropping many arrays of a few MB then faults every page of each
+    in again (167,000 faults, 0.3 s of system time, at 1M frames). Fixed thresholds of
+    16 and 32 MiB take a third of the faults with the same peak RSS; blocks larger than
+    16 MiB (the frame arrays) are still mapped and given back whole.
+    """
+    if "MALLOC_MMAP_THRESHOLD_" in os.environ or "MALLOC_TRIM_THRESHOLD_" in os.environ:
+        return False
+    try:
+        import ctypes
+
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError):  # not glibc: its own allocator's policy stands
+        return False
+    mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
+    ok = mallopt(M_MMAP_THRESHOLD, ONE_SHOT_MMAP_THRESHOLD_BYTES) == 1
+    return mallopt(M_TRIM_THRESHOLD, ONE_SHOT_TRIM_THRESHOLD_BYTES) == 1 and ok
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     fresh_memory_without_hugepage_advice()
     parser = build_parser()

@@ -10,7 +10,7 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from app.cli import CliError, load_protocol, read_json_file
+from app.cli import CliError, freed_memory_kept_for_reuse, load_protocol, read_json_file
 from app.core.analysis import AnalysisError, AnalysisResult, TrackingQA
 from app.core.calibration import METHODS
 from app.core.data import FrameSet, PoseTable
@@ -170,6 +170,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 
 
 def _cmd_analyze(args: argparse.Namespace) -> int:
+    freed_memory_kept_for_reuse()
     profile = _profile(args.profile)
     if args.min_valid_fraction is not None and not (0.0 <= args.min_valid_fraction <= 1.0):
         raise CliError("--min-valid-fraction must be between 0 and 1")

@@ -187,3 +187,43 @@ def test_the_cli_switches_numpy_hugepage_advice_off_unless_the_user_chose(monkey
         assert _get_madvise_hugepage() is False
     finally:
         _set_madvise_hugepage(before)
+
+
+FAULTS_CHILD = r"""
+import resource, sys
+import numpy as np
+from app.cli import freed_memory_kept_for_reuse, fresh_memory_without_hugepage_advice
+fresh_memory_without_hugepage_advice()  # as the CLI: pages of 4 KiB, counted one by one
+print(freed_memory_kept_for_reuse())
+def cycle():  # two 12 MB arrays made and dropped, as an analysis's temporaries are
+    a = np.ones(1_500_000); b = np.ones(1_500_000); del a, b
+cycle()
+before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+for _ in range(10):
+    cycle()
+print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+"""
+
+
+def test_an_analysis_keeps_freed_blocks_for_the_next_unless_the_user_chose(tmp_path) -> None:
+    """glibc maps a block of a size just freed afresh, and faults its pages in again, each
+    time; with the one-shot thresholds the second cycle reuses the first's memory. Page
+    faults are counted in real child processes (a count, not a speed)."""
+    import os
+    import subprocess
+    import sys
+
+    def child(**env: str) -> tuple[str, int]:
+        e = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_")} | env
+        out = subprocess.run(
+            [sys.executable, "-c", FAULTS_CHILD], env=e, capture_output=True, text=True, check=True
+        ).stdout.split()
+        return out[0], int(out[1])
+
+    chose, faults_chosen = child(MALLOC_TRIM_THRESHOLD_=str(128 * 1024))
+    assert chose == "False"  # the user's setting stands
+    kept, faults_kept = child()
+    assert kept == "True"
+    pages = 10 * 2 * 12_000_000 // 4096
+    assert faults_chosen > pages / 2, faults_chosen  # glibc maps each cycle afresh
+    assert faults_kept < pages / 20, (faults_kept, faults_chosen)
