@@ -499,21 +499,6 @@ def _pieces(source: bytes | str | BinaryIO) -> Iterator[bytes | memoryview]:
             return
 
 
-def _row_bound(source: bytes | str | BinaryIO) -> int:
-    """An upper bound on the data rows of ``source``: its newlines, plus one."""
-    if isinstance(source, bytes):
-        return source.count(b"\n") + 1
-    if isinstance(source, str):
-        with open(source, "rb") as f:
-            return _row_bound(f)
-    start = source.tell()
-    n = 1
-    while chunk := source.read(STREAM_CHUNK_BYTES):
-        n += chunk.count(b"\n")
-    source.seek(start)
-    return n
-
-
 def _arrow_frames(source: bytes | str | BinaryIO, cols: list[str], name: str) -> FrameSet:
     """The data lines parsed by Arrow, a piece at a time, into the frame arrays, checked.
 
@@ -528,14 +513,7 @@ def _arrow_frames(source: bytes | str | BinaryIO, cols: list[str], name: str) ->
 
     if not isinstance(source, bytes | str) and not source.seekable():
         raise _RescanError
-    cap = _row_bound(source)
-    t = np.empty(cap)
-    position = np.empty((cap, 3))
-    quat = np.empty((cap, 4))
-    valid = np.empty(cap, dtype=bool)
-    extras = {c: np.empty(cap) for c in FRAME_OPTIONAL_COLUMNS if c in cols}
-    targets = {"t_s": t, "x_mm": position[:, 0], "y_mm": position[:, 1], "z_mm": position[:, 2]}
-    targets |= {c: quat[:, i] for i, c in enumerate(("qw", "qx", "qy", "qz"))} | extras
+    arrays = _FrameArrays(cols, _bytes_left(source))
     options = {
         "read_options": pacsv.ReadOptions(
             column_names=cols, use_threads=False, block_size=2 * ARROW_PIECE_BYTES
@@ -558,32 +536,99 @@ def _arrow_frames(source: bytes | str | BinaryIO, cols: list[str], name: str) ->
         for piece in _pieces(source):
             table = pacsv.read_csv(pa.py_buffer(piece), **options, memory_pool=pool)
             end = k + table.num_rows
-            if end > cap:
-                raise _RescanError
+            arrays.make_room(k, end, len(piece))
+            a = arrays
             for c in cols:
                 values = table.column(c).to_numpy()  # a null is NaN
                 if c == "valid":
                     if not ((values == 0) | (values == 1)).all():
                         raise _RescanError
-                    valid[k:end] = values == 1
+                    a.valid[k:end] = values == 1
                 else:
-                    targets[c][k:end] = values
+                    a.targets[c][k:end] = values
             del table
-            if _breaks_rules(t, position, quat, valid, k, end):
+            if _breaks_rules(a.t, a.position, a.quat, a.valid, k, end):
                 raise _RescanError
             k = end
     except (pa.ArrowException, ValueError):
         raise _RescanError from None
     if k == 0:
         raise _RescanError
+    extras = arrays.extras
     return FrameSet(
-        t_s=t[:k],
-        position_mm=position[:k],
-        quat_wxyz=quat[:k],
-        valid=valid[:k],
+        t_s=arrays.t[:k],
+        position_mm=arrays.position[:k],
+        quat_wxyz=arrays.quat[:k],
+        valid=arrays.valid[:k],
         host_time_s=extras["host_time_s"][:k] if "host_time_s" in extras else None,
         device_frame=extras["device_frame"][:k] if "device_frame" in extras else None,
     )
+
+
+#: Rows made room for beyond the estimate from the rows per byte so far (a share of it).
+ROOM_MARGIN = 0.25
+
+
+class _FrameArrays:
+    """The frame arrays being filled, sized from the bytes still to come at the rows per
+    byte parsed so far (with :data:`ROOM_MARGIN`), not from a first pass counting lines.
+
+    Rows never filled are memory never touched, so not resident. Should the later rows be
+    much shorter than the first ones, the arrays are made again, larger, and the rows so
+    far copied over.
+    """
+
+    t: NDArray[np.float64]
+    position: NDArray[np.float64]
+    quat: NDArray[np.float64]
+    valid: NDArray[np.bool_]
+    extras: dict[str, NDArray[np.float64]]
+    targets: dict[str, NDArray[np.float64]]
+
+    def __init__(self, cols: list[str], bytes_left: int) -> None:
+        self.cols = [c for c in FRAME_OPTIONAL_COLUMNS if c in cols]
+        self.bytes_left, self.bytes_done = bytes_left, 0
+        self.cap = 0
+        self._allocate(0, 0)
+
+    def _allocate(self, cap: int, keep: int) -> None:
+        """Arrays of ``cap`` rows, holding the first ``keep`` rows of the current ones."""
+        new = [np.empty(cap), np.empty((cap, 3)), np.empty((cap, 4)), np.empty(cap, bool)]
+        new += [np.empty(cap) for _ in self.cols]
+        if keep:
+            old = [self.t, self.position, self.quat, self.valid, *self.extras.values()]
+            for a, b in zip(old, new, strict=True):
+                b[:keep] = a[:keep]
+            del old
+        self.cap = cap
+        self.t, self.position, self.quat, self.valid = new[:4]
+        self.extras = dict(zip(self.cols, new[4:], strict=True))
+        q, p = self.quat, self.position
+        self.targets = {"t_s": self.t, "x_mm": p[:, 0], "y_mm": p[:, 1], "z_mm": p[:, 2]}
+        self.targets |= {c: q[:, i] for i, c in enumerate(("qw", "qx", "qy", "qz"))}
+        self.targets |= self.extras
+
+    def make_room(self, k: int, end: int, piece_bytes: int) -> None:
+        """Room for rows up to ``end`` (rows ``0 … k − 1`` are filled), the piece just
+        parsed being ``piece_bytes`` long."""
+        self.bytes_left = max(self.bytes_left - piece_bytes, 0)
+        self.bytes_done += piece_bytes
+        if end <= self.cap:
+            return
+        per_byte = end / max(self.bytes_done, 1)
+        self._allocate(end + math.ceil(self.bytes_left * per_byte * (1 + ROOM_MARGIN)) + 64, k)
+
+
+def _bytes_left(source: bytes | str | BinaryIO) -> int:
+    """The bytes of ``source`` from here on (a path's size; the header included)."""
+    if isinstance(source, bytes):
+        return len(source)
+    if isinstance(source, str):
+        return os.path.getsize(source)
+    start = source.tell()
+    end = source.seek(0, os.SEEK_END)
+    source.seek(start)
+    return end - start
 
 
 def _breaks_rules(

@@ -114,3 +114,28 @@ def test_a_rule_broken_on_a_pieces_first_row_is_named(
     with pytest.raises(CsvFormatError) as ei:
         load_frames_csv("\n".join(lines).encode(), "frames.csv")
     assert str(ei.value).startswith(f"frames.csv:{row}: {problem}"), ei.value
+
+
+def test_arrays_made_again_when_later_rows_are_shorter(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The arrays are sized from the rows per byte so far: long rows first and short ones
+    after make them grow, several times, and the rows already read are kept."""
+    monkeypatch.setattr(csvfiles, "ARROW_PIECE_BYTES", 997)
+    long = [
+        f"{i * 0.01:.20f},{i:.20f},2.00000000000000000000,3.0000000000000000000,"
+        "1.000000000000000000,0.0000000000000000,0.000000000000000000,0.00000000000000,1"
+        for i in range(40)
+    ]
+    short = [f"{0.4 + i * 0.01:.2f},,,,,,,,0" for i in range(3000)]
+    data = ("\n".join([",".join(csvfiles.FRAME_COLUMNS), *long, *short]) + "\n").encode()
+    caps: list[int] = []
+    real = csvfiles._FrameArrays._allocate
+
+    def spy(self, cap: int, keep: int) -> None:  # type: ignore[no-untyped-def]
+        caps.append(cap)
+        real(self, cap, keep)
+
+    monkeypatch.setattr(csvfiles._FrameArrays, "_allocate", spy)
+    got = load_frames_csv(data)
+    assert len(caps) > 3 and caps == sorted(caps), caps  # grown more than once
+    _same(got, _parse_frames_exact(data))
+    assert got.valid[:40].all() and not got.valid[40:].any() and len(got) == 3040
