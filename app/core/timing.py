@@ -112,7 +112,9 @@ def measured_speed_profile(
         frames.valid & np.isfinite(frames.position_mm).all(1) & np.isfinite(frames.quat_wxyz).all(1)
     )
     # Every frame usable (the usual case): views of the frame arrays, not gathered copies.
-    sel: NDArray[np.int64] | None = None if ok.all() else np.flatnonzero(ok)
+    sel: NDArray[np.integer] | None = None if ok.all() else np.flatnonzero(ok)
+    if sel is not None and len(ok) < 2**31:
+        sel = sel.astype(np.int32)  # half the index's memory; the same rows
     t = frames.t_s if sel is None else frames.t_s[sel]
     if len(t) < 10:
         raise TimeAlignmentError(f"only {len(t)} valid frames: too few to align clocks")
@@ -161,13 +163,13 @@ def _grid(t: NDArray[np.float64], dt_s: float, i0: int, i1: int) -> NDArray[np.f
 
 
 def _grid_stretches(
-    t: NDArray[np.float64], dt_s: float, n_grid: int
+    t: NDArray[np.float64], dt_s: float, n_grid: int, step: int = BATCH_FRAMES
 ) -> Iterator[tuple[int, int, int, int]]:
     """(i0, i1, lo, hi): grid samples ``i0 … i1 − 1`` lie within frames ``lo … hi − 1``
-    (at least two, unless there is one), :data:`BATCH_FRAMES` samples at a time."""
+    (at least two, unless there is one), ``step`` samples at a time."""
     n = len(t)
-    for i0 in range(0, n_grid, BATCH_FRAMES):
-        i1 = min(i0 + BATCH_FRAMES, n_grid)
+    for i0 in range(0, n_grid, step):
+        i1 = min(i0 + step, n_grid)
         first, last = _grid(t, dt_s, i0, i0 + 1)[0], _grid(t, dt_s, i1 - 1, i1)[0]
         lo = max(int(np.searchsorted(t, first, side="right")) - 1, 0)
         hi = min(max(int(np.searchsorted(t, last, side="left")), lo + 1), n - 1) + 1
@@ -198,7 +200,7 @@ def _speed_squares(
 
 def _resample_rotations_deg(
     frames: FrameSet,
-    sel: NDArray[np.int64] | None,
+    sel: NDArray[np.integer] | None,
     t: NDArray[np.float64],
     dt_s: float,
     out: list[NDArray[np.float64]],
@@ -213,7 +215,8 @@ def _resample_rotations_deg(
         return frames.quat_wxyz[a:b] if sel is None else frames.quat_wxyz[sel[a:b]]
 
     q0 = quat.conjugate(quat.normalised(rows(0, 1)))[0][:, None]
-    for i0, i1, lo, hi in _grid_stretches(t, dt_s, len(out[0])):
+    # shorter stretches: the quaternion work of one is a dozen arrays of its frames
+    for i0, i1, lo, hi in _grid_stretches(t, dt_s, len(out[0]), BATCH_FRAMES // 4):
         q = np.ascontiguousarray(quat.normalised(rows(lo, hi)).T)
         rel = np.degrees(quat.rotvec_rows(quat.multiply_rows(q0, q)))
         grid = _grid(t, dt_s, i0, i1)
