@@ -36,7 +36,7 @@ from app.core.calibration import (
     calibrate,
     window_indices,
 )
-from app.core.data import FrameSet, PoseTable
+from app.core.data import FrameSet, PoseTable, finite_rows
 from app.core.evaluation import EVALUATION, Z95, Evaluation, evaluate
 from app.core.jsonsafe import plain_json
 from app.core.timing import (
@@ -294,7 +294,7 @@ class TrackingQA:
         q = frames.quat_wxyz
         # NaN or inf in q makes its norm fail the test, so one pass over q checks both
         unit = np.abs(np.sqrt(np.einsum("ij,ij->i", q, q)) - 1.0) <= 1e-3
-        bad = v & ~(unit & np.isfinite(frames.position_mm).all(axis=1))
+        bad = v & ~(unit & finite_rows(frames.position_mm))
         if bad.any():
             k = int(np.flatnonzero(bad)[0])
             raise AnalysisError(

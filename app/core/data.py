@@ -18,6 +18,15 @@ __all__ = ["PHASES", "FrameSet", "PoseTable"]  # PHASES re-exported: spelt in ap
 MOVE_TIME_KEYS: tuple[str, str] = ("t_move_s", "t_settled_s")
 
 
+def finite_rows(a: NDArray[np.float64]) -> NDArray[np.bool_]:
+    """``np.isfinite(a).all(axis=1)`` of an (n, k) array, a column at a time: the same
+    flags, without a reduction over a short last axis (4x slower on a million rows)."""
+    out = np.isfinite(a[:, 0])
+    for j in range(1, a.shape[1]):
+        out &= np.isfinite(a[:, j])
+    return out
+
+
 @dataclass(frozen=True)
 class FrameSet:
     """Timestamped 6DOF tracker frames, in the tracker's own frame A.

@@ -144,14 +144,14 @@ def _rotvec_scale(
 ) -> NDArray[np.float64]:
     """angle / sin(angle / 2) of quaternions with ``w ≥ 0``, by scipy's series near 0."""
     norm_u = np.sqrt(x * x + y * y + z * z)  # summed term by term (einsum's order differs)
-    angle = 2.0 * np.arctan2(norm_u, w)
+    angle = np.asarray(2.0 * np.arctan2(norm_u, w))
     small = angle <= 1e-3
     with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(
-            small,
-            2.0 + angle**2 / 12.0 + 7.0 * angle**4 / 2880.0,
-            angle / np.sin(angle / 2.0),
-        )
+        scale: NDArray[np.float64] = np.asarray(angle / np.sin(angle / 2.0))
+    if small.any():  # the series only where it is used: the same values, elementwise
+        a = angle[small]
+        scale[small] = 2.0 + a**2 / 12.0 + 7.0 * a**4 / 2880.0
+    return scale
 
 
 def as_euler_xyz_deg(q: Quat) -> NDArray[np.float64]:

@@ -40,7 +40,7 @@ from scipy.ndimage import uniform_filter1d
 from scipy.optimize import minimize_scalar
 
 from app.core import quaternion as quat
-from app.core.data import FrameSet, PoseTable
+from app.core.data import FrameSet, PoseTable, finite_rows
 from app.core.transforms import rotation_from_angles_deg
 
 #: mm of motion that one degree of rotation counts as: a marker ~57 mm from the axis.
@@ -108,9 +108,7 @@ def measured_speed_profile(
     frames: FrameSet, dt_s: float, smooth_s: float, weight_mm_per_deg: float
 ) -> tuple[float, NDArray[np.float64], int]:
     """(start time, speed samples on the grid, frames used) of the valid frames."""
-    ok = (
-        frames.valid & np.isfinite(frames.position_mm).all(1) & np.isfinite(frames.quat_wxyz).all(1)
-    )
+    ok = frames.valid & finite_rows(frames.position_mm) & finite_rows(frames.quat_wxyz)
     # Every frame usable (the usual case): views of the frame arrays, not gathered copies.
     sel: NDArray[np.integer] | None = None if ok.all() else np.flatnonzero(ok)
     if sel is not None and len(ok) < 2**31:

@@ -39,7 +39,7 @@ from typing import BinaryIO
 import numpy as np
 from numpy.typing import NDArray
 
-from app.core.data import MOVE_TIME_KEYS, PHASES, FrameSet, PoseTable
+from app.core.data import MOVE_TIME_KEYS, PHASES, FrameSet, PoseTable, finite_rows
 from app.core.dwell import DWELL_END_REASONS
 from app.core.transforms import AXES
 from app.importers import MAX_MESSAGE_CHARS, ImportFormatError
@@ -649,7 +649,7 @@ def _breaks_rules(
     q = quat[a:b]
     norm = np.sqrt(np.einsum("ij,ij->i", q, q))
     ok = valid[a:b]
-    finite = np.isfinite(position[a:b]).all(axis=1) & np.isfinite(norm)
+    finite = finite_rows(position[a:b]) & np.isfinite(norm)
     return bool((ok & ~finite).any() or (ok & (np.abs(norm - 1.0) > QUAT_NORM_TOLERANCE)).any())
 
 
@@ -843,7 +843,7 @@ def _frame_rules(
     del dt
     # sum of squares: NaN or inf anywhere in a row makes it non-finite
     norm = np.sqrt(np.einsum("ij,ij->i", quat, quat))
-    finite = np.isfinite(position).all(axis=1) & np.isfinite(norm)
+    finite = finite_rows(position) & np.isfinite(norm)
     bad = valid & ~finite
     if bad.any():
         k = _first_true(bad)

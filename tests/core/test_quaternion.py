@@ -219,3 +219,31 @@ def test_row_product_and_rotvec_are_rotation_and_the_column_forms_bit_for_bit(
     keep = np.abs(rel[0]) > 1e-9  # at 180° v and −v are one rotation
     want = (_rot(q) * _rot(p).inv()).as_rotvec()
     np.testing.assert_allclose(got[keep], want[keep], atol=1e-11, rtol=0)
+
+
+def test_rotvec_of_a_mix_of_tiny_and_large_rotations_and_of_one() -> None:
+    """The series near 0 is taken only where the angle is small: each element as
+    Rotation gives it, in any mix, and for a single quaternion (a 0-d angle)."""
+    rng = np.random.default_rng(11)
+    rv = rng.normal(0, 1e-5, (600, 3))
+    rv[::3] = rng.normal(0, 1.0, (200, 3))  # every third one large
+    rv[5] = 0.0  # the identity: the general formula is 0/0 there
+    q = Rotation.from_rotvec(rv).as_quat(scalar_first=True)
+    ref = _rot(q).as_rotvec()
+    assert np.abs(quat.as_rotvec(q) - ref).max() < TOL
+    assert np.abs(quat.rotvec_rows(np.ascontiguousarray(q.T)).T - ref).max() < TOL
+    assert np.all(quat.as_rotvec(q[5]) == 0.0) and quat.as_rotvec(q[5]).shape == (3,)
+    assert np.abs(quat.as_rotvec(q[0]) - ref[0]).max() < TOL
+
+
+@given(
+    arrays(
+        np.float64,
+        st.tuples(st.integers(0, 30), st.integers(1, 5)),
+        elements=st.sampled_from([0.0, 1.5, -2.0, np.nan, np.inf, -np.inf]),
+    )
+)
+def test_finite_rows_flags_the_rows_isfinite_all_flags(a: np.ndarray) -> None:
+    from app.core.data import finite_rows
+
+    np.testing.assert_array_equal(finite_rows(a), np.isfinite(a).all(axis=1))
