@@ -103,7 +103,7 @@ def freed_memory_kept_for_reuse() -> bool:
     fresh and unmapped when freed, and the heap's top is given back above twice that: an
     analysis making and dropping many arrays of a few MB then faults every page of each
     in again (167,000 faults, 0.3 s of system time, at 1M frames). Fixed thresholds of
-    16 and 32 MiB take a third of the faults with the same peak RSS; blocks larger than
+    16 and 32 MiB leave 40 % of the faults, with the same peak RSS; blocks larger than
     16 MiB (the frame arrays) are still mapped and given back whole.
     """
     if "MALLOC_MMAP_THRESHOLD_" in os.environ or "MALLOC_TRIM_THRESHOLD_" in os.environ:
