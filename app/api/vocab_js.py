@@ -26,6 +26,8 @@ ENUMS: tuple[str, ...] = (
     "CalibrationMethod",
     "Reference",
     "Phase",
+    "ScheduleKind",
+    "DueStatus",
 )
 
 HEADER = """\

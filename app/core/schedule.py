@@ -19,13 +19,12 @@ from __future__ import annotations
 import calendar
 import datetime as dt
 from dataclasses import dataclass
-from typing import Literal
 from zoneinfo import ZoneInfo
 
-ScheduleKind = Literal["daily", "weekly", "monthly", "interval"]
-DueStatus = Literal["upcoming", "due", "overdue"]
-SCHEDULE_KINDS: tuple[str, ...] = ("daily", "weekly", "monthly", "interval")
-DUE_STATUSES: tuple[str, ...] = ("upcoming", "due", "overdue")
+from app.core.vocab import DueStatus, ScheduleKind
+
+SCHEDULE_KINDS: tuple[ScheduleKind, ...] = tuple(ScheduleKind)
+DUE_STATUSES: tuple[DueStatus, ...] = tuple(DueStatus)
 #: ``every_n_days`` of an ``interval`` schedule: at least daily, at most once a year.
 MIN_EVERY_N_DAYS = 1
 MAX_EVERY_N_DAYS = 366
@@ -56,7 +55,7 @@ class DueState:
     due_date: dt.date
     #: the last day of the due window; overdue after it
     window_end: dt.date
-    status: str
+    status: DueStatus
     #: days past ``window_end`` (0 unless overdue)
     days_overdue: int
 
@@ -66,7 +65,7 @@ def validate_rule(kind: object, every_n_days: object, window_days: object) -> No
         raise ScheduleError(
             f"unknown schedule kind {kind!r}; expected one of {', '.join(SCHEDULE_KINDS)}"
         )
-    if kind == "interval":
+    if kind == ScheduleKind.INTERVAL:
         if type(every_n_days) is not int:
             raise ScheduleError("an 'interval' schedule needs every_n_days (a whole number)")
         if not MIN_EVERY_N_DAYS <= every_n_days <= MAX_EVERY_N_DAYS:
@@ -90,11 +89,11 @@ def add_months(d: dt.date, months: int) -> dt.date:
 
 def next_due(rule: ScheduleRule, last_done: dt.date) -> dt.date:
     """The due date after QA done on ``last_done``."""
-    if rule.kind == "daily":
+    if rule.kind == ScheduleKind.DAILY:
         return last_done + dt.timedelta(days=1)
-    if rule.kind == "weekly":
+    if rule.kind == ScheduleKind.WEEKLY:
         return last_done + dt.timedelta(days=7)
-    if rule.kind == "monthly":
+    if rule.kind == ScheduleKind.MONTHLY:
         return add_months(last_done, 1)
     assert rule.every_n_days is not None
     return last_done + dt.timedelta(days=rule.every_n_days)
@@ -113,11 +112,11 @@ def due_state(rule: ScheduleRule, last_done: dt.date | None, start: dt.date,
     due = start if last_done is None else next_due(rule, last_done)
     window_end = due + dt.timedelta(days=rule.window_days)
     if today < due:
-        status = "upcoming"
+        status = DueStatus.UPCOMING
     elif today <= window_end:
-        status = "due"
+        status = DueStatus.DUE
     else:
-        status = "overdue"
+        status = DueStatus.OVERDUE
     overdue = max(0, (today - window_end).days)
     return DueState(today, last_done, due, window_end, status, overdue)
 

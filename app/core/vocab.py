@@ -77,3 +77,24 @@ class Reference(Vocab):
 
     INTENDED = "intended"
     ACHIEVED = "achieved"
+
+
+class ScheduleKind(Vocab):
+    """How often a device's QA is due: daily, weekly, monthly or every N days."""
+
+    DAILY = "daily"
+    WEEKLY = "weekly"
+    MONTHLY = "monthly"
+    INTERVAL = "interval"
+
+
+class DueStatus(Vocab):
+    """A schedule's state on a given day, from best to worst."""
+
+    UPCOMING = "upcoming"
+    DUE = "due"
+    OVERDUE = "overdue"
+
+
+#: The due states, worst first: the order of due lists and summaries.
+DUE_WORST_FIRST: tuple[DueStatus, ...] = tuple(reversed(DueStatus))

@@ -25,6 +25,7 @@ from sqlalchemy.orm import Session
 
 from app.core.schedule import ScheduleError, ScheduleRule, due_state_at, validate_rule
 from app.core.text import check_text
+from app.core.vocab import ScheduleKind
 from app.storage import repository as repo
 from app.storage.audit import audit
 from app.storage.models import Device, QASession, Schedule, utcnow
@@ -90,7 +91,11 @@ def update_schedule(s: Session, schedule_id: int, changes: dict[str, Any], *,
         raise repo.InvalidError(f"unknown schedule field {unknown[0]!r}")
     before = _config(sch)
     after = {**before, **changes}
-    if "kind" in changes and changes["kind"] != "interval" and "every_n_days" not in changes:
+    if (
+        "kind" in changes
+        and changes["kind"] != ScheduleKind.INTERVAL
+        and "every_n_days" not in changes
+    ):
         after["every_n_days"] = None
     _check(after)
     for key, value in after.items():
@@ -215,8 +220,8 @@ def due_items(s: Session, *, tz: str = "UTC", now: dt.datetime | None = None,
         items: list[tuple[int | None, str, str, int | None, int, str | None, dt.datetime]]
         if rows is None:  # the implicit schedule: every qa_frequency_days days
             n = d.qa_frequency_days or 1
-            items = [(None, "", "daily" if n == 1 else "interval", None if n == 1 else n, 0,
-                      None, d.created_at)]  # fmt: skip
+            implicit = ScheduleKind.DAILY if n == 1 else ScheduleKind.INTERVAL
+            items = [(None, "", implicit, None if n == 1 else n, 0, None, d.created_at)]
         else:
             items = [(r.id, r.name, r.kind, r.every_n_days, r.window_days, r.protocol_name,
                       r.created_at) for r in rows if r.active]  # fmt: skip

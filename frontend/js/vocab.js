@@ -12,6 +12,8 @@ export const Attachment = Object.freeze(["server", "agent"]);
 export const CalibrationMethod = Object.freeze(["joint", "sequential"]);
 export const Reference = Object.freeze(["intended", "achieved"]);
 export const Phase = Object.freeze(["calibration-translation", "calibration-rotation", "evaluation"]);
+export const ScheduleKind = Object.freeze(["daily", "weekly", "monthly", "interval"]);
+export const DueStatus = Object.freeze(["upcoming", "due", "overdue"]);
 /** Statuses a session ends in. */
 export const TERMINAL_STATUSES = Object.freeze(["completed", "failed", "aborted", "interrupted"]);
 /** The six-vector's components, in order. */

@@ -19,6 +19,7 @@ from app.api.deps import DbSession, Viewer
 from app.api.routes.sessions import session_out
 from app.api.schemas import MAX_LIMIT, DeviceOut
 from app.core.schedule import local_date
+from app.core.vocab import DUE_WORST_FIRST, DueStatus, VerdictStatus
 from app.storage import repository as repo
 from app.storage import schedules as sched
 from app.storage.models import Device, QASession, utcnow
@@ -85,16 +86,18 @@ def overview(
 
     def worst(device_id: int) -> str | None:
         states = {d["status"] for d in due[device_id]}
-        return next((k for k in ("overdue", "due", "upcoming") if k in states), None)
+        return next((k for k in DUE_WORST_FIRST if k in states), None)
+
+    def verdict_of(device_id: int) -> str | None:
+        out = latest_out.get(device_id)
+        return None if out is None else out.verdict
 
     in_use = [d.id for d in devices if d.active]
     summary = {
-        "overdue": sum(1 for i in ids if worst(i) == "overdue"),
-        "due": sum(1 for i in ids if worst(i) == "due"),
-        "action": sum(1 for i in in_use if i in latest_out and latest_out[i].verdict == "action"),
-        "tolerance": sum(
-            1 for i in in_use if i in latest_out and latest_out[i].verdict == "tolerance"
-        ),
+        DueStatus.OVERDUE: sum(1 for i in ids if worst(i) == DueStatus.OVERDUE),
+        DueStatus.DUE: sum(1 for i in ids if worst(i) == DueStatus.DUE),
+        VerdictStatus.ACTION: sum(1 for i in in_use if verdict_of(i) == VerdictStatus.ACTION),
+        VerdictStatus.TOLERANCE: sum(1 for i in in_use if verdict_of(i) == VerdictStatus.TOLERANCE),
         "running": len(running),
         "unreviewed": unreviewed,
     }

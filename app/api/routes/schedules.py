@@ -13,7 +13,7 @@
 from __future__ import annotations
 
 import datetime as dt
-from typing import Annotated, Any, ClassVar, Literal
+from typing import Annotated, Any, ClassVar
 
 from fastapi import APIRouter, Query, Request, Response
 from pydantic import BaseModel, Field, StrictBool, StrictInt
@@ -25,13 +25,13 @@ from app.api.schemas import Id, Name, Out, Patch, ShortText, Strict, Version
 from app.core.duration import ACCEL_TIME_S, STRUT_SPEED_MM_S, expected_duration
 from app.core.kinematics import PhantomGeometry
 from app.core.schedule import MAX_EVERY_N_DAYS, MAX_WINDOW_DAYS
+from app.core.vocab import DUE_WORST_FIRST, DueStatus, ScheduleKind
 from app.storage import repository as repo
 from app.storage import schedules as store
 from app.storage.models import Device, Phantom, Schedule, utcnow
 
 router = APIRouter(tags=["schedules"])
 
-Kind = Literal["daily", "weekly", "monthly", "interval"]
 EveryN = Annotated[StrictInt, Field(ge=1, le=MAX_EVERY_N_DAYS, description="interval only")]
 Window = Annotated[
     StrictInt, Field(ge=0, le=MAX_WINDOW_DAYS, description="days after the due date before overdue")
@@ -40,7 +40,7 @@ Window = Annotated[
 
 class ScheduleIn(Strict):
     name: ShortText = ""
-    kind: Kind
+    kind: ScheduleKind
     every_n_days: EveryN | None = None
     window_days: Window = 0
     protocol_name: Name | None = Field(
@@ -52,7 +52,7 @@ class ScheduleIn(Strict):
 class SchedulePatch(Patch):
     nullable_fields: ClassVar[frozenset[str]] = frozenset({"every_n_days", "protocol_name"})
     name: ShortText | None = None
-    kind: Kind | None = None
+    kind: ScheduleKind | None = None
     every_n_days: EveryN | None = None
     window_days: Window | None = None
     protocol_name: Name | None = None
@@ -72,9 +72,6 @@ class ScheduleOut(Out):
     updated_at: dt.datetime | None
 
 
-DueStatus = Literal["upcoming", "due", "overdue"]
-
-
 class DueItemOut(BaseModel):
     device_id: int
     device_name: str
@@ -82,7 +79,7 @@ class DueItemOut(BaseModel):
                                     "and is due every qa_frequency_days days (1)")  # fmt: skip
     implicit: bool
     name: str
-    kind: Kind
+    kind: ScheduleKind
     every_n_days: int | None
     window_days: int
     protocol_name: str | None
@@ -182,7 +179,7 @@ def due_answer(db: DbSession, request: Request, device_id: int | None = None) ->
     items = store.due_items(db, tz=tz, now=now,
                             device_ids=None if device_id is None else [device_id])  # fmt: skip
     out = [i.to_dict() for i in items]
-    summary = {k: sum(1 for i in items if i.status == k) for k in ("overdue", "due", "upcoming")}
+    summary = {k: sum(1 for i in items if i.status == k) for k in DUE_WORST_FIRST}
     from zoneinfo import ZoneInfo
 
     today = now.astimezone(ZoneInfo(tz)).date()
@@ -206,7 +203,7 @@ def due(
     if device_id is not None:
         repo.get(db, Device, device_id)
     answer = due_answer(db, request, device_id)
-    order = {"overdue": 0, "due": 1, "upcoming": 2}
+    order = {s: n for n, s in enumerate(DUE_WORST_FIRST)}
     items = sorted(answer["items"], key=lambda i: (order[i["status"]], i["due_date"]))
     if status:
         items = [i for i in items if i["status"] in status]
