@@ -126,8 +126,36 @@ def import_frames(
     surface-system and generic formats; ``columns`` is the generic CSV column mapping.
     ``name`` labels messages (defaults to the file name). Raises :class:`ImportFormatError`.
     """
-    raw, label = read_input(data, name)
+    from app.importers.pieces import no_hugepage_advice
+
+    with no_hugepage_advice():
+        return _import_frames(
+            fmt, data, transform=transform, mapping=mapping, columns=columns, name=name
+        )
+
+
+def _import_frames(
+    fmt: str,
+    data: bytes | str | Path,
+    *,
+    transform: str | None,
+    mapping: str | dict[str, str] | None,
+    columns: str | dict[str, str] | None,
+    name: str | None,
+) -> ImportResult:
     fmt = fmt.strip().lower()
+    if isinstance(data, Path) and fmt in ("plus", "csv"):
+        # these read a file in pieces: the whole text is never held beside its columns
+        label = name or data.name
+        try:
+            data.open("rb").close()
+        except OSError as exc:
+            raise ImportFormatError(
+                label, None, f"cannot read file: {exc.strerror or exc}"
+            ) from exc
+        raw: bytes | Path = data
+    else:
+        raw, label = read_input(data, name)
     if fmt not in FORMATS:
         raise ImportFormatError(
             label, None, f"unknown format {fmt!r}; expected one of {', '.join(FORMATS)}"
@@ -150,6 +178,7 @@ def import_frames(
         if fmt == "alignrt":
             from app.importers.alignrt import import_alignrt
 
+            assert isinstance(raw, bytes)
             return import_alignrt(raw, label, mapping=mapping)
         if fmt == "csv":
             from app.importers.generic import import_generic_csv
@@ -158,6 +187,7 @@ def import_frames(
     except csv.Error as exc:  # e.g. a field over the csv module's limit: one huge line
         raise ImportFormatError(label, None, f"not a readable CSV file ({exc})") from None
     # the project's own format
+    assert isinstance(raw, bytes)
     if mapping is not None:
         raise ImportFormatError(label, None, "an axis mapping does not apply to trackqa frames")
     from app.importers.csvfiles import load_frames_csv

@@ -26,15 +26,19 @@ from __future__ import annotations
 
 import csv
 import io
+import itertools
 from collections.abc import Callable
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
 from app.core.data import FrameSet
 from app.core.transforms import check_rotation_matrices, quat_wxyz_from_matrices
-from app.importers import ImportFormatError, ImportResult, decode_text
+from app.importers import ImportFormatError, ImportResult, decode_text, read_input
 from app.importers.mapping import AxisMapping, MappingError, parse_mapping
+from app.importers.pieces import LineTooLongError, line_pieces, size_of
 
 DEVICE_AXES: tuple[str, ...] = ("X", "Y", "Z")
 DEFAULT_COLUMNS = "t=t_s,x=x_mm,y=y_mm,z=z_mm,qw=qw,qx=qx,qy=qy,qz=qz"
@@ -127,7 +131,7 @@ def _parse_valid(cell: str) -> bool | None:
 
 
 def import_generic_csv(
-    raw: bytes,
+    raw: bytes | Path,
     name: str,
     *,
     columns: str | dict[str, str] | None = None,
@@ -144,6 +148,8 @@ def import_generic_csv(
     fast = _arrow_import(raw, name, spec, axis_map)
     if fast is not None:
         return fast
+    if isinstance(raw, Path):
+        raw = read_input(raw, name)[0]
     text = decode_text(raw, name)
     first = text.split("\n", 1)[0]
     delimiter = _delimiter(spec, first)
@@ -206,43 +212,84 @@ class _RescanError(Exception):
 
 
 def _arrow_import(
-    raw: bytes, name: str, spec: dict[str, str], axis_map: AxisMapping
+    raw: bytes | Path, name: str, spec: dict[str, str], axis_map: AxisMapping
 ) -> ImportResult | None:
     """The import with Arrow's CSV reader, or None when the exact reader must look.
 
     Only a clean file takes this path: every row as wide as the header, no blank row,
-    every number one Arrow parses, every validity flag known, and no rule broken.
+    every number one Arrow parses, every validity flag known, and no rule broken. The
+    file is parsed in pieces (read from disk one at a time for a ``Path``), each piece's
+    numbers copied straight into one preallocated table.
     """
+    import pyarrow as pa
+
+    try:
+        return _arrow_pieces(raw, name, spec, axis_map)
+    except (pa.ArrowInvalid, pa.ArrowNotImplementedError, ValueError, LineTooLongError, OSError):
+        return None
+
+
+def _arrow_pieces(
+    raw: bytes | Path, name: str, spec: dict[str, str], axis_map: AxisMapping
+) -> ImportResult | None:
     import pyarrow as pa
     import pyarrow.compute as pc
     import pyarrow.csv as pacsv
 
-    cut = raw.find(b"\n")
-    if cut <= 0 or raw.find(b"\x00") >= 0:
-        return None
-    try:
-        first = raw[:cut].decode("utf-8").removeprefix("\ufeff").rstrip("\r")
-    except UnicodeDecodeError:
-        return None
-    delimiter = _delimiter(spec, first)
-    try:
-        header = [c.strip() for c in next(csv.reader([first], delimiter=delimiter))]
-        numeric, valid_col = _columns_of(spec, header, name)
-    except (ImportFormatError, csv.Error, StopIteration):
-        return None
-    names = [f"c{j}" for j in range(len(header))]
-    wanted = [names[j] for j in numeric]
-    types = dict.fromkeys(wanted, pa.float64())
-    if valid_col is not None:
-        types[names[valid_col]] = pa.string()
     # glibc's allocator, not Arrow's default pool (mimalloc gives memory back to the
     # system and faults it in again, which cost more than the parse here)
     pool = pa.system_memory_pool()
-    try:
+    size = size_of(raw)
+    values: _Table | None = None
+    flags: list[np.ndarray] = []
+    names: list[str] = []
+    wanted: list[str] = []
+    types: dict[str, Any] = {}
+    valid_col: int | None = None
+    true_set = pa.array(sorted(_TRUE))
+    false_set = pa.array(sorted(_FALSE))
+    for piece in line_pieces(raw):
+        a = np.frombuffer(piece, dtype=np.uint8)
+        if len(a) and a.min() == 0:
+            return None  # a NUL byte: the exact reader names its line
+        skip = 0
+        if values is None:  # the first piece: the header line
+            cut = bytes(piece[: min(len(piece), 1 << 20)]).find(b"\n")
+            if cut <= 0:
+                return None
+            try:
+                first = bytes(piece[:cut]).decode("utf-8").removeprefix("\ufeff").rstrip("\r")
+            except UnicodeDecodeError:
+                return None
+            delimiter = _delimiter(spec, first)
+            try:
+                header = [c.strip() for c in next(csv.reader([first], delimiter=delimiter))]
+                numeric, valid_col = _columns_of(spec, header, name)
+            except (ImportFormatError, csv.Error, StopIteration):
+                return None
+            names = [f"c{j}" for j in range(len(header))]
+            wanted = [names[j] for j in numeric]
+            types = dict.fromkeys(wanted, pa.float64())
+            if valid_col is not None:
+                types[names[valid_col]] = pa.string()
+            # rows in the file, estimated from the first piece's bytes per row
+            rows_here = max(bytes(piece).count(b"\n"), 1)
+            est = int(rows_here * size / max(len(piece), 1) * 1.1) + 64
+            # time, position, orientation apart (each its own array, made the frames in
+            # place by ``_build``), or time and the 16 matrix entries
+            bounds = (0, 1, 4, len(wanted)) if spec["_kind"] != "matrix" else (0, 1, len(wanted))
+            pairs = list(itertools.pairwise(bounds))
+            tables = [_Table(est, b - a) for a, b in pairs]
+            slots = [(i, j - a) for i, (a, b) in enumerate(pairs) for j in range(a, b)]
+            values = tables[0]
+            skip = 1
         table = pacsv.read_csv(
-            pa.py_buffer(raw),
+            pa.py_buffer(piece),
             read_options=pacsv.ReadOptions(
-                column_names=names, skip_rows=1, use_threads=False, block_size=1 << 24
+                column_names=names,
+                skip_rows=skip,
+                use_threads=False,
+                block_size=max(len(piece) + 1, 1 << 16),
             ),
             parse_options=pacsv.ParseOptions(delimiter=delimiter, newlines_in_values=False),
             convert_options=pacsv.ConvertOptions(
@@ -253,51 +300,140 @@ def _arrow_import(
             ),
             memory_pool=pool,
         )
-    except (pa.ArrowInvalid, pa.ArrowNotImplementedError, ValueError):
+        k = table.num_rows
+        if k == 0:
+            continue
+        outs = [tb.reserve(k) for tb in tables]
+        for (i, j), c in zip(slots, wanted, strict=True):  # one copy per column, into place
+            outs[i][:, j] = table.column(c).to_numpy()
+        for tb in tables:
+            tb.commit(k)
+        del outs
+        if valid_col is not None:
+            cells = pc.utf8_lower(
+                pc.utf8_trim_whitespace(table.column(names[valid_col]), memory_pool=pool),
+                memory_pool=pool,
+            )
+            is_true = pc.is_in(cells, value_set=true_set).to_numpy()
+            is_false = pc.is_in(cells, value_set=false_set).to_numpy()
+            if not (is_true | is_false).all():
+                return None
+            flags.append(np.asarray(is_true, dtype=bool))
+        del table
+    if values is None or values.n == 0:
         return None
-    n = table.num_rows
-    if n == 0:
-        return None
-    values = np.empty((n, len(wanted)))
-    for j, c in enumerate(wanted):  # one copy per column, straight into place
-        values[:, j] = table.column(c).to_numpy()
-    if valid_col is None:
-        valid = np.ones(n, dtype=bool)
-    else:
-        flags = pc.utf8_lower(
-            pc.utf8_trim_whitespace(table.column(names[valid_col]), memory_pool=pool),
-            memory_pool=pool,
-        )
-        is_true = pc.is_in(flags, value_set=pa.array(sorted(_TRUE))).to_numpy()
-        is_false = pc.is_in(flags, value_set=pa.array(sorted(_FALSE))).to_numpy()
-        if not (is_true | is_false).all():
-            return None
-        valid = np.asarray(is_true, dtype=bool)
-    del table
+    parts = [t.take() for t in tables]
+    del tables
+    n = len(parts[0])
+    valid = np.ones(n, dtype=bool) if valid_col is None else np.concatenate(flags)
+    flags.clear()
     # the exact reader's rules: a time in every row, finite numbers in the valid ones
-    if not np.isfinite(values[:, 0]).all() or not np.isfinite(values[valid]).all():
+    if not np.isfinite(parts[0]).all():
         return None
+    for part in parts[1:]:
+        if valid.all():
+            if not np.isfinite(part).all():
+                return None
+        elif not np.isfinite(part[valid]).all():
+            return None
+    numbers: np.ndarray | tuple[np.ndarray, np.ndarray, np.ndarray] = (
+        (parts[0][:, 0], parts[1], parts[2]) if len(parts) == 3 else np.hstack(parts)
+    )
+    del parts
 
     def line_of(k: int) -> int:
         raise _RescanError
 
     try:
-        return _build(values, valid, line_of, spec, axis_map, name)
+        return _build(numbers, valid, line_of, spec, axis_map, name)
     except _RescanError:
         return None
 
 
+class _Table:
+    """A growing (n, width) float table filled in place (no concatenation doubles it).
+
+    Its capacity starts at an estimate of the file's rows; pages never written are never
+    faulted in, so an estimate on the high side costs address space, not memory.
+    """
+
+    def __init__(self, capacity: int, width: int) -> None:
+        self.data = np.empty((min(max(capacity, 16), 1 << 24), width))
+        self.n = 0
+
+    def reserve(self, k: int) -> np.ndarray:
+        if self.n + k > len(self.data):
+            grown = np.empty((max(2 * len(self.data), self.n + k), self.data.shape[1]))
+            grown[: self.n] = self.data[: self.n]
+            self.data = grown
+        return self.data[self.n : self.n + k]
+
+    def commit(self, k: int) -> None:
+        self.n += k
+
+    def take(self) -> np.ndarray:
+        """The rows filled, as the table's own array cut to size (no copy: the unused
+        capacity is handed back). The table is not used afterwards."""
+        data, self.data = self.data, np.empty((0, self.data.shape[1]))
+        # no view of ``data`` is left (``reserve``'s are gone), so it may shrink in place
+        data.resize((self.n, data.shape[1]), refcheck=False)
+        return data
+
+
+#: Rows computed at a time where a whole-table temporary would cost memory, not speed.
+_ROWS_AT_A_TIME = 1 << 16
+
+
+def _scaled(block: np.ndarray, factor: float) -> np.ndarray:
+    """``block * factor`` as a new contiguous array, computed in place."""
+    out = np.array(block, dtype=float)
+    if factor != 1.0:
+        out *= factor
+    return out
+
+
+def _negative_zero(a: np.ndarray) -> bool:
+    zero = a == 0.0
+    return bool(zero.any() and np.signbit(a[zero]).any())
+
+
+def _row_norms(rot: np.ndarray, rot_ok: np.ndarray) -> np.ndarray:
+    """``np.linalg.norm(np.where(rot_ok[:, None], rot, 0.0), axis=1)``, the same numbers,
+    computed a block of rows at a time instead of with two whole-table temporaries."""
+    out = np.empty(len(rot))
+    for s in range(0, len(rot), _ROWS_AT_A_TIME):
+        part = slice(s, s + _ROWS_AT_A_TIME)
+        out[part] = np.linalg.norm(np.where(rot_ok[part, None], rot[part], 0.0), axis=1)
+    return out
+
+
 def _build(
-    values: np.ndarray,
+    values: np.ndarray | tuple[np.ndarray, np.ndarray, np.ndarray],
     valid: np.ndarray,
     line_of: Callable[[int], int],
     spec: dict[str, str],
     axis_map: AxisMapping,
     name: str,
 ) -> ImportResult:
-    """Frames from the parsed numbers, checking the rules; ``line_of(k)`` locates row k."""
+    """Frames from the parsed numbers, checking the rules; ``line_of(k)`` locates row k.
+
+    ``values`` is the (n, columns) table, or (for the quaternion and Euler layouts) its
+    time, position and orientation columns as three arrays of the caller's that may be
+    overwritten: the frames are then made in them, without a copy.
+    """
     kind = spec["_kind"]
-    t_s = values[:, 0] * (1e-3 if spec.get("time_unit") == "ms" else 1.0)
+    owned = isinstance(values, tuple)
+    if isinstance(values, tuple):
+        t_raw, pos_raw, rot = values
+    else:
+        t_raw, pos_raw, rot = values[:, 0], values[:, 1:4], values[:, 4:]
+    factor = 1e-3 if spec.get("time_unit") == "ms" else 1.0
+    if owned:
+        t_s = t_raw
+        if factor != 1.0:
+            t_s *= factor
+    else:
+        t_s = t_raw * factor
     if not np.isfinite(t_s).all():
         k = int(np.argmax(~np.isfinite(t_s)))
         raise ImportFormatError(name, line_of(k), "time must be a finite number")
@@ -306,9 +442,10 @@ def _build(
         raise ImportFormatError(name, line_of(k), "time goes backwards")
     to_mm = _UNIT_TO_MM[spec.get("unit", "mm")]
 
-    n = len(values)
-    quat = np.full((n, 4), np.nan)
+    n = len(t_s)
     if kind == "matrix":
+        assert not isinstance(values, tuple)
+        quat = np.full((n, 4), np.nan)
         mats = values[:, 1:].reshape(n, 4, 4)
         pos = mats[:, :3, 3] * to_mm
         ok, reflection = check_rotation_matrices(mats[:, :3, :3])
@@ -321,23 +458,43 @@ def _build(
         if ok.any():
             quat[ok] = quat_wxyz_from_matrices(mats[:, :3, :3] if ok.all() else mats[ok, :3, :3])
     else:
-        pos = values[:, 1:4] * to_mm
-        rot = values[:, 4:]
+        if owned:
+            pos = pos_raw
+            if to_mm != 1.0:
+                pos *= to_mm
+        else:
+            pos = _scaled(pos_raw, to_mm)
         rot_ok = np.isfinite(rot).all(axis=1)
         if kind == "quaternion":
-            norm = np.linalg.norm(np.where(rot_ok[:, None], rot, 0.0), axis=1)
+            norm = _row_norms(rot, rot_ok)
             bad = valid & (np.abs(norm - 1.0) > QUAT_NORM_TOL)
             if bad.any():
                 k = int(np.argmax(bad))
                 raise ImportFormatError(name, line_of(k), f"quaternion norm {norm[k]:.6g} is not 1")
             rot_ok &= norm > 0
-            quat[rot_ok] = rot[rot_ok] / norm[rot_ok, None]
+            if owned:  # normalised in place: the orientation columns become the quaternions
+                quat = rot
+                np.divide(rot, norm[:, None], out=quat, where=rot_ok[:, None])
+                quat[~rot_ok] = np.nan
+            else:
+                quat = np.full((n, 4), np.nan)
+                np.divide(rot, norm[:, None], out=quat, where=rot_ok[:, None])
         else:
+            quat = np.full((n, 4), np.nan)
             seq = spec.get("euler", "xyz")
             if rot_ok.any():
                 r = Rotation.from_euler(seq, rot[rot_ok], degrees=True)
                 quat[rot_ok] = r.as_quat()[:, [3, 0, 1, 2]]
-    position_mm = axis_map.apply_positions(pos)
+    position_mm = pos
+    # ``p @ I`` is ``p`` itself for finite numbers, except that a -0.0 beside a
+    # non-negative number becomes +0.0: only then, or with NaN (which the product spreads
+    # over the row), or for a real mapping is the product taken, in place, a block of
+    # rows at a time (each row's product is independent of the others)
+    if not (axis_map.is_identity and np.isfinite(pos).all() and not _negative_zero(pos)):
+        for s in range(0, n, _ROWS_AT_A_TIME):
+            position_mm[s : s + _ROWS_AT_A_TIME] = axis_map.apply_positions(
+                pos[s : s + _ROWS_AT_A_TIME]
+            )
     if not axis_map.is_identity and rot_ok.any():
         r = Rotation.from_quat(quat[rot_ok][:, [1, 2, 3, 0]])
         quat[rot_ok] = axis_map.apply_rotations(r).as_quat()[:, [3, 0, 1, 2]]

@@ -18,14 +18,16 @@ because every key is parsed regardless of where it stands.
 from __future__ import annotations
 
 import re
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from app.core.data import FrameSet
 from app.core.transforms import check_rotation_matrices, quat_wxyz_from_matrices
-from app.importers import ImportFormatError, ImportResult
+from app.importers import ImportFormatError, ImportResult, read_input
+from app.importers.pieces import LineTooLongError, is_ascii_text, line_pieces, size_of
 
 _FRAME_KEY = re.compile(r"Seq_Frame(\d+)_(\w+)\Z")
 _END_KEY = "ElementDataFile"
@@ -140,7 +142,7 @@ def available_transforms(fields: dict[str, dict[int, tuple[int, str]]]) -> list[
     return sorted(k[: -len(_SUFFIX)] for k in fields if k.endswith(_SUFFIX) and k != _SUFFIX)
 
 
-def import_plus(raw: bytes, name: str, *, transform: str | None = None) -> ImportResult:
+def import_plus(raw: bytes | Path, name: str, *, transform: str | None = None) -> ImportResult:
     """Read one transform of a PLUS sequence metafile into frames.
 
     ``transform`` is the name without the ``Transform`` suffix (``ProbeToTracker``); a
@@ -150,11 +152,13 @@ def import_plus(raw: bytes, name: str, *, transform: str | None = None) -> Impor
     The header is tokenised by Arrow's CSV reader (``=`` as the delimiter) and its fields
     are parsed column by column in C++; anything unusual (a duplicated or missing frame,
     a bad number, a broken rule) sends the file to the exact line-by-line reader, which
-    says what and where.
+    says what and where. A file (``Path``) is read in pieces, never held whole.
     """
     fast = _import_plus_fast(raw, name, transform)
     if fast is not None:
         return fast
+    if isinstance(raw, Path):
+        raw = read_input(raw, name)[0]
     return _import_plus_exact(raw, name, transform=transform)
 
 
@@ -209,6 +213,7 @@ def _import_plus_exact(raw: bytes, name: str, *, transform: str | None = None) -
     statuses = fields.get(tfield + "Status", {})
     numbers = fields.get("FrameNumber")
     mats = _column(fields, tfield, n, 16, name).reshape(n, 4, 4)
+    rot = np.ascontiguousarray(mats[:, :3, :3])
     t_s = _column(fields, "Timestamp", n, 1, name)[:, 0]
     device_frame = (
         np.arange(n, dtype=float)
@@ -223,7 +228,9 @@ def _import_plus_exact(raw: bytes, name: str, *, transform: str | None = None) -
         header,
         names,
         chosen,
-        mats,
+        rot,
+        mats[:, :3, 3],
+        mats[:, 3, :],
         t_s,
         device_frame,
         status,
@@ -239,19 +246,160 @@ class _RescanError(Exception):
 #: Bytes of the header Arrow tokenises at a time: memory stays bounded by the columns.
 FAST_BLOCK_BYTES = 16 * 1024 * 1024
 _FRAME_KEY_RE2 = r"^Seq_Frame(?P<i>[0-9]+)_(?P<f>[0-9A-Za-z_]+)$"
+_PREFIX = "Seq_Frame"
+#: Frame-index digits the vectorised key check reads (longer ones go to the regex).
+_MAX_DIGITS = 15
+#: Keys of the first piece looked at in Python to learn the per-frame field names.
+_SAMPLE_KEYS = 256
 
 
 class _Field:
-    """One per-frame field gathered over the batches: frame indices and parsed values."""
+    """One per-frame field gathered over the pieces: frame indices and parsed values."""
 
-    def __init__(self) -> None:
+    def __init__(self, kind: str, parse: bool) -> None:
+        self.kind = kind  # "matrix", "number", "status" or "other"
         self.index: list[np.ndarray] = []
         self.values: list[np.ndarray] = []
-        self.ok = True  # every value parsed
+        self.matrices: tuple[_Rows, _Rows] | None = None
+        self.ok = parse  # every value parsed (False: not parsed, or one did not parse)
+
+
+class _Rows:
+    """A growing (n, width) float array: filled in place, so no concatenation doubles it.
+
+    Its capacity starts at an estimate of the file's frames; pages never written are never
+    faulted in, so an estimate on the high side costs address space, not memory.
+    """
+
+    def __init__(self, capacity: int, width: int) -> None:
+        self.data = np.empty((max(capacity, 16), width))
+        self.n = 0
+
+    def reserve(self, k: int) -> np.ndarray:
+        """The next ``k`` rows, to be filled and then taken with :meth:`commit`."""
+        if self.n + k > len(self.data):
+            grown = np.empty((max(2 * len(self.data), self.n + k), self.data.shape[1]))
+            grown[: self.n] = self.data[: self.n]
+            self.data = grown
+        return self.data[self.n : self.n + k]
+
+    def commit(self, k: int) -> None:
+        self.n += k
+
+    def view(self) -> np.ndarray:
+        return self.data[: self.n]
+
+
+def _field_kind(fname: str) -> str:
+    if fname.endswith(_SUFFIX) and fname != _SUFFIX:
+        return "matrix"
+    if fname in ("Timestamp", "FrameNumber"):
+        return "number"
+    if fname.endswith(_SUFFIX + "Status"):
+        return "status"
+    return "other"
+
+
+def _offsets(arr: Any) -> tuple[np.ndarray, np.ndarray]:
+    """(offsets, data bytes) of an Arrow string array, as numpy views."""
+    bufs = arr.buffers()
+    offs = np.frombuffer(bufs[1], dtype=np.int32, count=len(arr) + 1, offset=arr.offset * 4)
+    data = np.frombuffer(bufs[2], dtype=np.uint8) if bufs[2] is not None else np.zeros(0, np.uint8)
+    return offs, data
+
+
+def _frame_index(
+    offs: np.ndarray, data: np.ndarray, rows: np.ndarray, tail: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """For keys ``Seq_Frame<digits>_<field>`` plus ``tail`` bytes (their end already
+    matched): which rows have only digits between the prefix and the field, and their
+    frame index. Keys are taken by their number of digits, a few groups in a recording."""
+    start = offs[rows] + len(_PREFIX)
+    digits = offs[rows + 1] - start - tail
+    ok = np.zeros(len(rows), dtype=bool)
+    index = np.zeros(len(rows), dtype=np.int64)
+    counts = np.bincount(np.clip(digits, 0, _MAX_DIGITS + 1), minlength=_MAX_DIGITS + 2)
+    for width in np.flatnonzero(counts[1 : _MAX_DIGITS + 1]) + 1:
+        sel = np.flatnonzero(digits == width)
+        d = data[start[sel, None] + np.arange(width)] - np.uint8(48)  # wraps below '0'
+        ok[sel] = (d <= 9).all(axis=1)
+        # at most 15 digits: exact in float64, and a BLAS product
+        index[sel] = (d.astype(np.float64) @ (10.0 ** np.arange(width - 1, -1, -1))).astype(
+            np.int64
+        )
+    return ok, index
+
+
+#: Where each of a row-major 4x4 matrix's 16 numbers goes: (rotation, 9 wide) or
+#: (translation and last row, 7 wide), so that the rotations are one contiguous stack.
+_MATRIX_SLOTS = [(0, 0), (0, 1), (0, 2), (1, 0), (0, 3), (0, 4), (0, 5), (1, 1)]
+_MATRIX_SLOTS += [(0, 6), (0, 7), (0, 8), (1, 2), (1, 3), (1, 4), (1, 5), (1, 6)]
+
+
+def _matrices_of(values: Any, pool: Any, dest: tuple[_Rows, _Rows]) -> bool:
+    """16 finite numbers per value of an Arrow string array, appended to ``dest`` (the
+    rotations and the rest, ``_MATRIX_SLOTS``); False when a value is not that.
+
+    The usual layout (``Key = n n ... n``, one space apart) is tokenised by Arrow's CSV
+    reader: each value's leading space becomes a newline, making the values' bytes a
+    space-separated table. Anything else (several spaces, a trailing one) is split on
+    whitespace instead.
+    """
+    import pyarrow as pa
+    import pyarrow.csv as pacsv
+
+    k = len(values)
+    offs, data = _offsets(values)
+    lo, hi = int(offs[0]), int(offs[-1])
+    starts = offs[:-1] - lo
+    if hi > lo and (np.diff(offs) > 1).all():
+        text = data[lo:hi].copy()
+        if (text[starts] == 32).all():
+            text[starts] = 10
+            try:
+                table = pacsv.read_csv(
+                    pa.py_buffer(text[1:]),
+                    read_options=pacsv.ReadOptions(
+                        column_names=[f"c{i}" for i in range(16)],
+                        use_threads=False,
+                        block_size=max(len(text), 1 << 16),
+                    ),
+                    parse_options=pacsv.ParseOptions(
+                        delimiter=" ", quote_char=False, double_quote=False, escape_char=False
+                    ),
+                    convert_options=pacsv.ConvertOptions(
+                        column_types={f"c{i}": pa.float64() for i in range(16)},
+                        null_values=[],
+                        quoted_strings_can_be_null=False,
+                    ),
+                    memory_pool=pool,
+                )
+            except (pa.ArrowInvalid, pa.ArrowNotImplementedError):
+                table = None
+            if table is not None and table.num_rows == k:
+                out = (dest[0].reserve(k), dest[1].reserve(k))
+                for i, (part, j) in enumerate(_MATRIX_SLOTS):
+                    out[part][:, j] = table.column(i).to_numpy()
+                del table, text
+                if not (np.isfinite(out[0]).all() and np.isfinite(out[1]).all()):
+                    return False
+                dest[0].commit(k)
+                dest[1].commit(k)
+                return True
+    import pyarrow.compute as pc
+
+    parsed = _numbers_of(pc.utf8_trim_whitespace(values, memory_pool=pool), 16, pool)
+    if parsed is None:
+        return False
+    for i, (part, j) in enumerate(_MATRIX_SLOTS):
+        dest[part].reserve(k)[:, j] = parsed[:, i]
+    dest[0].commit(k)
+    dest[1].commit(k)
+    return True
 
 
 def _numbers_of(values: Any, count: int, pool: Any) -> np.ndarray | None:
-    """``count`` finite numbers per row of an Arrow string array, or None."""
+    """``count`` finite numbers per row of an Arrow string array (trimmed), or None."""
     import pyarrow as pa
     import pyarrow.compute as pc
 
@@ -269,28 +417,127 @@ def _numbers_of(values: Any, count: int, pool: Any) -> np.ndarray | None:
     return flat.reshape(-1, count)
 
 
-def _import_plus_fast(raw: bytes, name: str, transform: str | None) -> ImportResult | None:
-    """The whole import through Arrow, or None when the exact reader must look."""
+def _number_of(values: Any, pool: Any) -> np.ndarray | None:
+    """One finite number per value (surrounding spaces allowed), or None."""
     import pyarrow as pa
     import pyarrow.compute as pc
-    import pyarrow.csv as pacsv
 
-    match = _end_line(raw)
-    if match is None:
+    try:
+        out = pc.cast(
+            pc.utf8_trim_whitespace(values, memory_pool=pool), pa.float64(), memory_pool=pool
+        ).to_numpy(zero_copy_only=False)
+    except (pa.ArrowInvalid, pa.ArrowNotImplementedError):
         return None
-    end = match[0]
-    if end == 0 or raw.find(b"\x00", 0, end) >= 0:
-        return None
-    if int(np.frombuffer(raw, dtype=np.uint8, count=end).max()) >= 128:
-        return None  # not ASCII
+    return out if np.isfinite(out).all() else None
+
+
+def _header_pieces(data: bytes | Path) -> Iterator[memoryview]:
+    """The header's text up to its ``ElementDataFile`` line, in line-aligned pieces.
+
+    Raises :class:`_RescanError` when the file has no such line, or binary or non-ASCII
+    bytes before it (the exact reader names them).
+    """
+    if isinstance(data, Path):
+        total = 0
+        for piece in line_pieces(data, FAST_BLOCK_BYTES):
+            # a piece views the bytes it was cut from, from its start
+            match = _end_line(piece.obj)  # type: ignore[arg-type]
+            ends = match is not None and match[0] < len(piece)
+            if ends:
+                piece = piece[: match[0]]  # type: ignore[index]
+            if not is_ascii_text(piece):
+                raise _RescanError
+            total += len(piece)
+            if len(piece):
+                yield piece
+            if ends:
+                if total == 0:
+                    raise _RescanError
+                return
+        raise _RescanError  # never reached the end line
+    match = _end_line(data)
+    if match is None or match[0] == 0:
+        raise _RescanError
+    for piece in line_pieces(data, FAST_BLOCK_BYTES, end=match[0]):
+        if not is_ascii_text(piece):
+            raise _RescanError
+        yield piece
+
+
+def _import_plus_fast(raw: bytes | Path, name: str, transform: str | None) -> ImportResult | None:
+    """The whole import through Arrow and numpy, or None when the exact reader must look.
+
+    The header is read in pieces (straight from disk for a file). Each piece is tokenised
+    by Arrow's CSV reader (``=`` as the delimiter); each per-frame key is matched to the
+    field names already seen by its suffix, checked to be ``Seq_Frame<digits>_`` and its
+    frame index read, all vectorised (the regular expression only for keys no known name
+    fits); then each field's values are parsed column by column.
+    """
+    import pyarrow as pa
+
     try:
         # glibc's allocator, not Arrow's default pool: mimalloc hands the batches' memory
         # back to the system and faults it in again, which doubled the CPU time here
         pool = pa.system_memory_pool()
-        reader = pacsv.open_csv(
-            pa.py_buffer(memoryview(raw)[:end]),
+        state = _FastState(size_of(raw), transform)
+        for piece in _header_pieces(raw):
+            if not state.read(piece, pool):
+                return None
+    except (_RescanError, LineTooLongError, OSError, pa.ArrowInvalid, pa.ArrowNotImplementedError):
+        return None
+    except ValueError:
+        return None
+    return state.finish(name, transform)
+
+
+class _FastState:
+    """What the fast path has gathered over the pieces so far."""
+
+    def __init__(self, size: int, transform: str | None) -> None:
+        self.size = size
+        self.wanted = transform
+        self.header: dict[str, tuple[int, str]] = {}
+        self.fields: dict[str, _Field] = {}
+        self.names: list[str] = []  # field names in the order first seen
+        self.seen = 0  # rows read so far
+        self.first_frame = -1
+        self.tail = ""  # what follows the field name in a key before '=' (usually " ")
+
+    def _add_field(self, fname: str) -> _Field:
+        f = self.fields.get(fname)
+        if f is None:
+            kind = _field_kind(fname)
+            parse = True
+            if kind == "matrix":
+                chosen = self._chosen_transform()
+                parse = chosen is None or chosen == fname
+            f = self.fields[fname] = _Field(kind, parse)
+            self.names.append(fname)
+        return f
+
+    def _chosen_transform(self) -> str | None:
+        """The transform field the import will take, when already known (else None)."""
+        wanted = self.wanted
+        if wanted is None:
+            default = self.header.get("DefaultFrameTransformName")
+            if default is None:
+                return None
+            wanted = default[1].strip()
+        wanted = wanted.strip()
+        return wanted if wanted.endswith(_SUFFIX) else wanted + _SUFFIX
+
+    def read(self, piece: memoryview, pool: Any) -> bool:
+        """Take one piece; False when the exact reader must judge the file."""
+        import pyarrow as pa
+        import pyarrow.compute as pc
+        import pyarrow.csv as pacsv
+
+        table = pacsv.read_csv(
+            pa.py_buffer(piece),
             read_options=pacsv.ReadOptions(
-                column_names=["key", "value"], use_threads=False, block_size=FAST_BLOCK_BYTES
+                column_names=["key", "value"],
+                use_threads=False,
+                block_size=max(len(piece) + 1, 1 << 16),
             ),
             parse_options=pacsv.ParseOptions(
                 delimiter="=", quote_char=False, double_quote=False, escape_char=False
@@ -301,121 +548,167 @@ def _import_plus_fast(raw: bytes, name: str, transform: str | None) -> ImportRes
             ),
             memory_pool=pool,
         )
-        header: dict[str, tuple[int, str]] = {}
-        fields: dict[str, _Field] = {}
-        seen = 0
-        first_frame = -1
-        for batch in reader:
-            key = pc.utf8_trim_whitespace(batch.column(0), memory_pool=pool)
-            value = pc.utf8_trim_whitespace(batch.column(1), memory_pool=pool)
-            if pc.any(pc.equal(pc.utf8_length(key), 0)).as_py():
-                return None
-            ext = pc.extract_regex(key, _FRAME_KEY_RE2, memory_pool=pool)
+        m = table.num_rows
+        if m == 0:
+            return True
+        key = table.column(0).combine_chunks()
+        value = table.column(1).combine_chunks()
+        del table
+        offs, data = _offsets(key)
+        prefix = pc.starts_with(key, _PREFIX).to_numpy(zero_copy_only=False)
+        if not self.names and prefix.any():
+            # learn the field names (and the spacing before '=') from the first keys;
+            # the rest are matched by their ending, vectorised
+            sample = key.take(pa.array(np.flatnonzero(prefix)[:_SAMPLE_KEYS])).to_pylist()
+            for k in sample:
+                fm = _FRAME_KEY.match(k.strip())
+                if fm:
+                    self._add_field(fm.group(2))
+            self.tail = " " if all(k.endswith(" ") and not k.endswith("  ") for k in sample) else ""
+        code = np.full(m, -1, dtype=np.int32)
+        index = np.zeros(m, dtype=np.int64)
+        for c, fname in enumerate(self.names):
+            cand = prefix & (code < 0)
+            ending = "_" + fname + self.tail
+            cand &= pc.ends_with(key, ending).to_numpy(zero_copy_only=False)
+            rows = np.flatnonzero(cand)
+            if not len(rows):
+                continue
+            ok, idx = _frame_index(offs, data, rows, len(ending))
+            code[rows[ok]] = c
+            index[rows[ok]] = idx[ok]
+        rest = np.flatnonzero(code < 0)
+        if len(rest):
+            keys = pc.utf8_trim_whitespace(key.take(pa.array(rest)), memory_pool=pool)
+            if pc.any(pc.equal(pc.utf8_length(keys), 0)).as_py():
+                return False
+            ext = pc.extract_regex(keys, _FRAME_KEY_RE2, memory_pool=pool)
             is_frame = pc.is_valid(ext).to_numpy(zero_copy_only=False)
-            rest = np.flatnonzero(~is_frame)
-            if len(rest):
-                ks = key.take(pa.array(rest)).to_pylist()
-                vs = value.take(pa.array(rest)).to_pylist()
-                for j, k, v in zip(rest, ks, vs, strict=True):
-                    header[k] = (seen + int(j), v)
+            head = rest[~is_frame]
+            if len(head):
+                ks = keys.filter(pa.array(~is_frame)).to_pylist()
+                vs = pc.utf8_trim_whitespace(value.take(pa.array(head))).to_pylist()
+                for j, k, v in zip(head, ks, vs, strict=True):
+                    self.header[k] = (self.seen + int(j), v)
             if is_frame.any():
-                if first_frame < 0:
-                    first_frame = seen + int(np.argmax(is_frame))
-                mask = pa.array(is_frame)
-                fr = pc.filter(ext, mask, memory_pool=pool)
-                idx = pc.cast(fr.field("i"), pa.int64()).to_numpy(zero_copy_only=False)
-                vals = pc.filter(value, mask, memory_pool=pool)
+                fr = ext.filter(pa.array(is_frame))
+                rows = rest[is_frame]
+                index[rows] = pc.cast(fr.field("i"), pa.int64()).to_numpy(zero_copy_only=False)
                 enc = pc.dictionary_encode(fr.field("f"))
                 codes = enc.indices.to_numpy(zero_copy_only=False)
-                for code, fname in enumerate(enc.dictionary.to_pylist()):
-                    sel = codes == code
-                    f = fields.setdefault(fname, _Field())
-                    f.index.append(idx[sel])
-                    if not f.ok:
-                        continue
-                    v = pc.filter(vals, pa.array(sel), memory_pool=pool)
-                    if fname.endswith(_SUFFIX) and fname != _SUFFIX:
-                        parsed = _numbers_of(v, 16, pool)
-                    elif fname in ("Timestamp", "FrameNumber"):
-                        parsed = _numbers_of(v, 1, pool)
-                    elif fname.endswith(_SUFFIX + "Status"):
-                        upper = pc.utf8_upper(v)
-                        ok = pc.equal(upper, "OK").to_numpy(zero_copy_only=False)
-                        bad = pc.equal(upper, "INVALID").to_numpy(zero_copy_only=False)
-                        parsed = ok if (ok | bad).all() else None
-                    else:
-                        continue
-                    if parsed is None:
-                        f.ok = False
-                    else:
-                        f.values.append(parsed)
-            seen += batch.num_rows
-    except (pa.ArrowInvalid, pa.ArrowNotImplementedError, ValueError):
-        return None
-    if not fields:
-        return None
-    index = {k: np.concatenate(f.index) for k, f in fields.items()}
-    n = max(int(i.max()) for i in index.values()) + 1
-    covered = np.zeros(n, dtype=bool)
-    for i in index.values():
-        if i.min() < 0 or (len(i) > 1 and not (np.diff(i) > 0).all()):
-            return None  # duplicated or out of order: the exact reader says which
-        covered[i] = True
-    if not covered.all():
-        return None
-    names = available_transforms(fields)  # type: ignore[arg-type]
-    chosen = _choose_transform(name, header, names, transform)
-    tfield = chosen + _SUFFIX
+                for j, fname in enumerate(enc.dictionary.to_pylist()):
+                    self._add_field(fname)
+                    code[rows[codes == j]] = self.names.index(fname)
+        frames = code >= 0
+        if self.first_frame < 0 and frames.any():
+            self.first_frame = self.seen + int(np.argmax(frames))
+        for c in np.unique(code[frames]).tolist():
+            fname = self.names[c]
+            f = self.fields[fname]
+            sel = code == c
+            f.index.append(index[sel])
+            if not f.ok or f.kind == "other":
+                continue
+            v = pc.filter(value, pa.array(sel), memory_pool=pool)
+            parsed: np.ndarray | None = None
+            if f.kind == "matrix":
+                if f.matrices is None:
+                    # frames in the file, estimated from this piece's share of it
+                    est = int(len(v) * self.size / max(len(piece), 1) * 1.1) + 64
+                    f.matrices = (_Rows(min(est, 1 << 22), 9), _Rows(min(est, 1 << 22), 7))
+                if _matrices_of(v, pool, f.matrices):
+                    continue
+            elif f.kind == "number":
+                parsed = _number_of(v, pool)
+                if parsed is not None:
+                    f.values.append(parsed)
+            else:
+                upper = pc.utf8_upper(pc.utf8_trim_whitespace(v, memory_pool=pool))
+                ok = pc.equal(upper, "OK").to_numpy(zero_copy_only=False)
+                bad = pc.equal(upper, "INVALID").to_numpy(zero_copy_only=False)
+                parsed = ok if (ok | bad).all() else None
+                if parsed is not None:
+                    f.values.append(parsed)
+            if parsed is None:
+                f.ok = False
+                f.matrices = None
+                f.values.clear()
+        self.seen += m
+        return True
 
-    def column(fname: str) -> np.ndarray | None:
-        f = fields.get(fname)
-        if f is None or not f.ok or len(index[fname]) != n:
+    def finish(self, name: str, transform: str | None) -> ImportResult | None:
+        fields = self.fields
+        if not fields:
             return None
-        out = np.concatenate(f.values)
-        f.values.clear()  # the batches' parts are not kept beside the whole column
-        return out
+        index = {k: np.concatenate(f.index) for k, f in fields.items()}
+        n = max(int(i.max()) for i in index.values()) + 1
+        covered = np.zeros(n, dtype=bool)
+        for i in index.values():
+            if i.min() < 0 or (len(i) > 1 and not (np.diff(i) > 0).all()):
+                return None  # duplicated or out of order: the exact reader says which
+            covered[i] = True
+        if not covered.all():
+            return None
+        header = self.header
+        names = available_transforms(fields)  # type: ignore[arg-type]
+        chosen = _choose_transform(name, header, names, transform)
+        tfield = chosen + _SUFFIX
 
-    mats = column(tfield)
-    t_s = column("Timestamp")
-    if mats is None or t_s is None:
-        return None
-    device_frame = np.arange(n, dtype=float)
-    if "FrameNumber" in fields:
-        numbers = column("FrameNumber")
-        if numbers is None:
-            return None
-        device_frame = numbers[:, 0]
-    status = np.ones(n, dtype=bool)  # already checked: every status is OK or INVALID
-    sf = fields.get(tfield + "Status")
-    if sf is not None:
-        if not sf.ok:
-            return None
-        ok = np.concatenate(sf.values)
-        status[index[tfield + "Status"][~ok]] = False
-    dim = header.get("DimSize")
-    if dim is not None:
-        declared = dim[1].split()
-        if not declared or not _is_float(declared[-1]) or int(float(declared[-1])) != n:
-            return None
+        def column(fname: str) -> np.ndarray | None:
+            f = fields.get(fname)
+            if f is None or not f.ok or len(index[fname]) != n:
+                return None
+            out = np.concatenate(f.values)
+            f.values.clear()  # the pieces' parts are not kept beside the whole column
+            return out
 
-    def line_of(kind: str, i: int) -> tuple[int, str]:
-        raise _RescanError
+        f = fields.get(tfield)
+        if f is None or f.matrices is None or not f.ok or f.matrices[0].n != n:
+            return None
+        rot, rest = (r.view() for r in f.matrices)
+        t_s = column("Timestamp")
+        if t_s is None:
+            return None
+        device_frame = np.arange(n, dtype=float)
+        if "FrameNumber" in fields:
+            numbers = column("FrameNumber")
+            if numbers is None:
+                return None
+            device_frame = numbers
+        status = np.ones(n, dtype=bool)  # already checked: every status is OK or INVALID
+        sf = fields.get(tfield + "Status")
+        if sf is not None:
+            if not sf.ok:
+                return None
+            ok = np.concatenate(sf.values)
+            status[index[tfield + "Status"][~ok]] = False
+        dim = header.get("DimSize")
+        if dim is not None:
+            declared = dim[1].split()
+            if not declared or not _is_float(declared[-1]) or int(float(declared[-1])) != n:
+                return None
 
-    try:
-        return _finish(
-            name,
-            header,
-            names,
-            chosen,
-            mats.reshape(n, 4, 4),
-            t_s[:, 0].copy(),
-            device_frame,
-            status,
-            line_of,
-            first_frame,
-        )
-    except _RescanError:
-        return None
+        def line_of(kind: str, i: int) -> tuple[int, str]:
+            raise _RescanError
+
+        fields.clear()
+        try:
+            return _finish(
+                name,
+                header,
+                names,
+                chosen,
+                rot.reshape(n, 3, 3),
+                rest[:, :3],
+                rest[:, 3:],
+                t_s,
+                device_frame,
+                status,
+                line_of,
+                self.first_frame,
+            )
+        except _RescanError:
+            return None
 
 
 def _finish(
@@ -423,7 +716,9 @@ def _finish(
     header: dict[str, tuple[int, str]],
     names: list[str],
     chosen: str,
-    mats: np.ndarray,
+    rot: np.ndarray,
+    trans_mm: np.ndarray,
+    bottom: np.ndarray,
     t_s: np.ndarray,
     device_frame: np.ndarray,
     status: np.ndarray,
@@ -470,8 +765,10 @@ def _finish(
             line_of("stamp", i)[0],
             f"frame {i:04d} Timestamp {t_s[i]:g} s is earlier than the frame before",
         )
-    bottom_bad = np.abs(mats[:, 3, :] - [0.0, 0.0, 0.0, 1.0]).max(axis=1) > 1e-6
-    ok, reflection = check_rotation_matrices(mats[:, :3, :3])
+    bottom_bad = np.abs(bottom[:, 3] - 1.0) > 1e-6  # one column at a time: no (n, 4) copy
+    for j in range(3):
+        bottom_bad |= np.abs(bottom[:, j]) > 1e-6
+    ok, reflection = check_rotation_matrices(rot)
     bad = valid & (~ok | bottom_bad)
     if bad.any():
         i = int(np.argmax(bad))
@@ -486,12 +783,15 @@ def _finish(
 
     # Invalid frames may hold anything (PLUS often writes identity or zeros); they keep
     # their position and get a NaN orientation when it is not a rotation.
-    quat = np.full((n, 4), np.nan)
-    if ok.any():
-        quat[ok] = quat_wxyz_from_matrices(mats[:, :3, :3] if ok.all() else mats[ok, :3, :3])
+    if ok.all():
+        quat = quat_wxyz_from_matrices(rot)
+    else:
+        quat = np.full((n, 4), np.nan)
+        if ok.any():
+            quat[ok] = quat_wxyz_from_matrices(rot[ok])
     frames = FrameSet(
         t_s=t_s,
-        position_mm=mats[:, :3, 3].copy(),
+        position_mm=np.array(trans_mm, dtype=float),  # a copy, not a view of the parse
         quat_wxyz=quat,
         valid=valid,
         device_frame=device_frame,

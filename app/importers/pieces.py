@@ -1,0 +1,120 @@
+"""A recording read in line-aligned pieces, from memory or straight from disk.
+
+The fast importers hand each piece to Arrow's CSV reader on its own, so a file on disk is
+never held whole in memory beside the columns parsed from it (a PLUS recording's text is
+several times the size of its numbers), and an upload already in memory is sliced
+without a copy.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+
+#: Bytes read (or sliced) at a time.
+PIECE_BYTES = 16 * 1024 * 1024
+#: A line longer than this many pieces ends the fast path (the exact reader judges it).
+MAX_LINE_PIECES = 4
+
+
+class LineTooLongError(Exception):
+    """A line longer than ``MAX_LINE_PIECES`` pieces: not for the fast path."""
+
+
+@contextlib.contextmanager
+def no_hugepage_advice() -> Iterator[None]:
+    """numpy's huge-page advice off while an import fills its arrays, then as it was.
+
+    With the kernel's usual ``transparent_hugepage/defrag = madvise`` a fault in memory
+    so advised waits for a synchronous compaction when no huge page is free (numpy issue
+    31590): on a busy machine that cost an import of a million frames over a second of
+    system time, a third of the whole. The console script switches the advice off for
+    good (``app.cli``); this does the same for the importers called as a library. The
+    setting is process-wide: a concurrent thread may see it off meanwhile, which only
+    changes how its memory is faulted in. ``NUMPY_MADVISE_HUGEPAGE`` set keeps the
+    user's choice.
+    """
+    if "NUMPY_MADVISE_HUGEPAGE" in os.environ:
+        yield
+        return
+    try:
+        from numpy._core.multiarray import (  # type: ignore[attr-defined]
+            _set_madvise_hugepage,
+        )
+    except ImportError:  # another numpy: its own default stands
+        yield
+        return
+    previous = _set_madvise_hugepage(False)
+    try:
+        yield
+    finally:
+        if previous:
+            _set_madvise_hugepage(True)
+
+
+def is_ascii_text(piece: memoryview) -> bool:
+    """No NUL byte and nothing above 127 (two vectorised passes)."""
+    if not len(piece):
+        return True
+    a = np.frombuffer(piece, dtype=np.uint8)
+    return bool(a.min() > 0 and a.max() < 128)
+
+
+def size_of(data: bytes | memoryview | Path) -> int:
+    """Bytes in ``data`` (a file's size on disk)."""
+    return data.stat().st_size if isinstance(data, Path) else len(data)
+
+
+def line_pieces(
+    data: bytes | Path, piece_bytes: int | None = None, end: int | None = None
+) -> Iterator[memoryview]:
+    """``data`` in pieces that each end just after a newline (the last one may not).
+
+    ``end`` stops in-memory data there, as if it ended there.
+    Bytes in memory are sliced (memoryviews, no copy); a file is read piece by piece.
+    Raises :class:`LineTooLongError` for a line longer than ``MAX_LINE_PIECES`` pieces and lets
+    ``OSError`` through.
+    """
+    if piece_bytes is None:
+        piece_bytes = PIECE_BYTES
+    longest = MAX_LINE_PIECES * piece_bytes
+    if not isinstance(data, Path):
+        view = memoryview(data)
+        n = len(data) if end is None else end
+        pos = 0
+        while pos < n:
+            stop = pos + piece_bytes
+            if stop >= n:
+                stop = n
+            else:
+                stop = data.rfind(b"\n", pos, stop) + 1
+                if stop <= pos:  # a line longer than a piece
+                    stop = data.find(b"\n", pos, pos + longest) + 1
+                    if stop <= 0:
+                        if n - pos > longest:
+                            raise LineTooLongError
+                        stop = n
+            yield view[pos:stop]
+            pos = stop
+        return
+    with data.open("rb") as f:
+        carry = b""
+        while True:
+            block = f.read(piece_bytes)
+            if not block:
+                if carry:
+                    yield memoryview(carry)
+                return
+            buf = carry + block if carry else block
+            cut = buf.rfind(b"\n") + 1
+            if cut == 0:
+                if len(buf) > longest:
+                    raise LineTooLongError
+                carry = buf
+                continue
+            carry = buf[cut:]
+            yield memoryview(buf)[:cut]
