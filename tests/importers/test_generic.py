@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -212,3 +214,49 @@ def test_a_flawed_csv_gets_the_exact_readers_message() -> None:
             _exact(raw, spec)
         assert str(got.value) == str(want.value), what
         assert isinstance(got.value.row, int), (what, str(got.value))
+
+
+def test_a_file_read_in_pieces_equals_the_exact_reader(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """From disk in small pieces (and from memory): the same frames as the exact reader,
+    and a flaw in a later piece still gets the exact reader's message."""
+    from app.importers import pieces
+
+    monkeypatch.setattr(pieces, "PIECE_BYTES", 200)
+    q = R.as_quat()
+    valid = np.where(np.arange(N) % 5 == 2, "invalid", "OK")
+    text = _csv(["t", "x", "y", "z", "qw", "qx", "qy", "qz"], [T, P, q[:, [3]], q[:, :3]])
+    lines = text.splitlines()
+    text = "\n".join(
+        [lines[0] + ",state"] + [f"{ln},{v}" for ln, v in zip(lines[1:], valid, strict=True)]
+    )
+    spec = "t=t,x=x,y=y,z=z,qw=qw,qx=qx,qy=qy,qz=qz,valid=state"
+    for mapping in (None, "x=-Y,y=X,z=Z"):
+        path = tmp_path / "g.csv"
+        path.write_text(text)
+        exact = _exact(text.encode(), spec, mapping)
+        for source in (path, text.encode()):
+            got = import_frames("csv", source, columns=spec, mapping=mapping, name="g.csv")
+            for col in ("t_s", "position_mm", "quat_wxyz", "valid"):
+                np.testing.assert_array_equal(getattr(got.frames, col), getattr(exact.frames, col))
+    lines = text.split("\n")
+    for what, bad in {
+        "bad number": lines[20].replace(",", ",x", 1),
+        "NUL": lines[20] + "\x00",
+        "unknown flag": lines[20].replace(",OK", ",maybe"),
+    }.items():
+        path.write_text("\n".join([*lines[:20], bad, *lines[21:]]))
+        with pytest.raises(ImportFormatError) as got_err:
+            import_frames("csv", path, columns=spec, name="g.csv")
+        with pytest.raises(ImportFormatError) as want:
+            _exact(path.read_bytes(), spec)
+        assert str(got_err.value) == str(want.value), what
+        assert got_err.value.row == 21, (what, str(got_err.value))
+
+
+def test_a_missing_file_is_named(tmp_path: Path) -> None:
+    with pytest.raises(ImportFormatError, match=r"nope\.csv: cannot read file"):
+        import_frames("csv", tmp_path / "nope.csv")
+    with pytest.raises(ImportFormatError, match=r"nope\.mha: cannot read file"):
+        import_frames("plus", tmp_path / "nope.mha")

@@ -288,3 +288,104 @@ def test_end_of_header_found_as_the_regular_expression_finds_it() -> None:
     for raw in cases:
         m = regex.search(raw)
         assert plus._end_line(raw) == (None if m is None else (m.start(), m.end())), raw[:80]
+
+
+def _one_space_recording(n: int, seed: int = 3) -> str:
+    """A recording in the layout PLUS writes (one space apart), with an INVALID frame
+    holding zeros, a field met only halfway (its keys go to the regular expression), a
+    spacing the suffix match does not expect, and frame indices of four and five digits."""
+    rng = np.random.default_rng(seed)
+    mats = np.tile(np.eye(4), (n, 1, 1))
+    mats[:, :3, :3] = Rotation.random(n, random_state=rng).as_matrix()
+    mats[:, :3, 3] = rng.uniform(-300, 300, (n, 3))
+    mats[7] = 0.0
+    lines = [
+        "ObjectType = Image",
+        "NDims = 3",
+        f"DimSize = 1 1 {n}",
+        "DefaultFrameTransformName = ToolToTrackerTransform",
+    ]
+    for i in range(n):
+        f = f"Seq_Frame{i:04d}"  # five digits from frame 10000 on
+        mat = " ".join(f"{v:.9g}" for v in mats[i].ravel())
+        lines.append(f"{f}_FrameNumber = {i + 9990}")
+        lines.append(f"{f}_ToolToTrackerTransform = {mat}")
+        lines.append(f"{f}_ToolToTrackerTransformStatus = {'INVALID' if i == 7 else 'OK'}")
+        if i == 11:
+            lines.append(f"{f}_Timestamp= {i / 60:.6f}")  # no space before '='
+        else:
+            lines.append(f"{f}_Timestamp = {i / 60:.6f}")
+        if i >= n // 2:
+            lines.append(f"{f}_UnfilteredTimestamp = {i / 60:.6f}")
+    lines.append("ElementDataFile = LOCAL")
+    return "\n".join(lines) + "\n"
+
+
+@pytest.mark.parametrize("piece_bytes", [97, 1000, 1 << 24])
+def test_the_fast_path_from_disk_in_pieces_equals_the_exact_reader(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, piece_bytes: int
+) -> None:
+    """A file is read in pieces (lines cut nowhere): the frames are the exact reader's,
+    from the real recordings and from one in PLUS's one-space layout, which the fast path
+    tokenises with Arrow's CSV reader."""
+    from app.importers import plus
+
+    monkeypatch.setattr(plus, "FAST_BLOCK_BYTES", piece_bytes)
+    generated = tmp_path / "generated.igs.mha"
+    generated.write_text(_one_space_recording(10_050 if piece_bytes > 1000 else 300))
+    cases = [*((PLUS_DIR / name, t) for name, t in FAST_CASES), (generated, None)]
+    for path, transform in cases:
+        raw = path.read_bytes()
+        exact = plus._import_plus_exact(raw, path.name, transform=transform)
+        for source in (path, raw):
+            fast = plus._import_plus_fast(source, path.name, transform)
+            assert fast is not None, (path.name, type(source))
+            for col in ("t_s", "position_mm", "quat_wxyz", "valid", "device_frame"):
+                np.testing.assert_array_equal(
+                    getattr(fast.frames, col), getattr(exact.frames, col), err_msg=col
+                )
+            assert fast.meta == exact.meta and fast.n_invalid == exact.n_invalid
+    # the generated file's INVALID frame of zeros: kept, with a NaN orientation
+    got = import_frames("plus", generated)
+    assert not got.frames.valid[7] and np.isnan(got.frames.quat_wxyz[7]).all()
+
+
+def test_keys_that_only_look_like_frame_keys_stay_header_keys(tmp_path: Path) -> None:
+    """``Seq_Frame+1_...`` or ``Seq_FrameX_...`` are not frame keys for the exact reader;
+    the vectorised key check must not read them as frames either."""
+    from app.importers import plus
+
+    text = _one_space_recording(40)
+    odd = "Seq_Frame+1_Timestamp = 5\nSeq_Frame1a_Timestamp = 5\nSeq_Frame_Timestamp = 5\n"
+    text = text.replace("ElementDataFile", odd + "ElementDataFile")
+    raw = text.encode()
+    fast = plus._import_plus_fast(raw, "odd.mha", None)
+    exact = plus._import_plus_exact(raw, "odd.mha")
+    assert fast is not None
+    np.testing.assert_array_equal(fast.frames.t_s, exact.frames.t_s)
+    np.testing.assert_array_equal(fast.frames.quat_wxyz, exact.frames.quat_wxyz)
+
+
+def test_a_flaw_in_a_later_piece_gets_the_exact_readers_message(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from app.importers import plus
+
+    monkeypatch.setattr(plus, "FAST_BLOCK_BYTES", 512)
+    lines = _one_space_recording(60).split("\n")
+    at = next(i for i, ln in enumerate(lines) if ln.startswith("Seq_Frame0050_ToolToTracker"))
+    variants = {
+        "bad number": lines[at].replace(" 0 0 0 1", " 0 0 0 x1"),
+        "short matrix": lines[at].replace(" 0 0 0 1", " 0 0 1"),
+        "two spaces": lines[at].replace(" 0 0 0 1", "  0 0 0 1.5"),
+        "non-ascii": lines[at].replace(" 0 0 0 1", " 0 0 0 1\u00e9"),
+    }
+    for what, line in variants.items():
+        path = tmp_path / "f.mha"
+        path.write_bytes("\n".join([*lines[:at], line, *lines[at + 1 :]]).encode())
+        with pytest.raises(ImportFormatError) as got:
+            import_frames("plus", path, name="f.mha")
+        with pytest.raises(ImportFormatError) as want:
+            plus._import_plus_exact(path.read_bytes(), "f.mha")
+        assert str(got.value) == str(want.value), what
+        assert got.value.row == at + 1, (what, str(got.value))
