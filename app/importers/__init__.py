@@ -19,7 +19,7 @@ from __future__ import annotations
 import csv
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 from app.core.data import FrameSet
 
@@ -111,7 +111,7 @@ def decode_text(raw: bytes, name: str) -> str:
 
 def import_frames(
     fmt: str,
-    data: bytes | str | Path,
+    data: bytes | str | Path | BinaryIO,
     *,
     transform: str | None = None,
     mapping: str | dict[str, str] | None = None,
@@ -125,6 +125,10 @@ def import_frames(
     axis and sign mapping (``"x=-LAT,y=LNG,z=VRT"``, :mod:`app.importers.mapping`) for the
     surface-system and generic formats; ``columns`` is the generic CSV column mapping.
     ``name`` labels messages (defaults to the file name). Raises :class:`ImportFormatError`.
+
+    ``data`` may also be an open binary file (an upload's spooled file), read from its
+    start: the ``plus`` and ``csv`` formats read it (as a ``Path``) in pieces, the others
+    whole.
     """
     from app.importers.pieces import no_hugepage_advice
 
@@ -136,13 +140,15 @@ def import_frames(
 
 def _import_frames(
     fmt: str,
-    data: bytes | str | Path,
+    data: bytes | str | Path | BinaryIO,
     *,
     transform: str | None,
     mapping: str | dict[str, str] | None,
     columns: str | dict[str, str] | None,
     name: str | None,
 ) -> ImportResult:
+    from app.importers.pieces import is_stream
+
     fmt = fmt.strip().lower()
     if isinstance(data, Path) and fmt in ("plus", "csv"):
         # these read a file in pieces: the whole text is never held beside its columns
@@ -153,9 +159,15 @@ def _import_frames(
             raise ImportFormatError(
                 label, None, f"cannot read file: {exc.strerror or exc}"
             ) from exc
-        raw: bytes | Path = data
+        raw: bytes | Path | BinaryIO = data
+    elif is_stream(data) and fmt in ("plus", "csv"):
+        label = name or "<upload>"
+        raw = data  # type: ignore[assignment]
+    elif is_stream(data):
+        data.seek(0)  # type: ignore[union-attr]
+        raw, label = read_input(data.read(), name)  # type: ignore[union-attr]
     else:
-        raw, label = read_input(data, name)
+        raw, label = read_input(data, name)  # type: ignore[arg-type]
     if fmt not in FORMATS:
         raise ImportFormatError(
             label, None, f"unknown format {fmt!r}; expected one of {', '.join(FORMATS)}"

@@ -38,7 +38,7 @@ from app.core.data import FrameSet
 from app.core.transforms import check_rotation_matrices, quat_wxyz_from_matrices
 from app.importers import ImportFormatError, ImportResult, decode_text, read_input
 from app.importers.mapping import AxisMapping, MappingError, parse_mapping
-from app.importers.pieces import LineTooLongError, line_pieces, size_of
+from app.importers.pieces import LineTooLongError, Source, line_pieces, read_all, size_of
 
 DEVICE_AXES: tuple[str, ...] = ("X", "Y", "Z")
 DEFAULT_COLUMNS = "t=t_s,x=x_mm,y=y_mm,z=z_mm,qw=qw,qx=qx,qy=qy,qz=qz"
@@ -131,7 +131,7 @@ def _parse_valid(cell: str) -> bool | None:
 
 
 def import_generic_csv(
-    raw: bytes | Path,
+    raw: Source,
     name: str,
     *,
     columns: str | dict[str, str] | None = None,
@@ -150,6 +150,8 @@ def import_generic_csv(
         return fast
     if isinstance(raw, Path):
         raw = read_input(raw, name)[0]
+    elif not isinstance(raw, bytes):
+        raw = read_all(raw)
     text = decode_text(raw, name)
     first = text.split("\n", 1)[0]
     delimiter = _delimiter(spec, first)
@@ -212,13 +214,13 @@ class _RescanError(Exception):
 
 
 def _arrow_import(
-    raw: bytes | Path, name: str, spec: dict[str, str], axis_map: AxisMapping
+    raw: Source, name: str, spec: dict[str, str], axis_map: AxisMapping
 ) -> ImportResult | None:
     """The import with Arrow's CSV reader, or None when the exact reader must look.
 
     Only a clean file takes this path: every row as wide as the header, no blank row,
     every number one Arrow parses, every validity flag known, and no rule broken. The
-    file is parsed in pieces (read from disk one at a time for a ``Path``), each piece's
+    file is parsed in pieces (read one at a time from a ``Path`` or an open file), each piece's
     numbers copied straight into one preallocated table.
     """
     import pyarrow as pa
@@ -230,7 +232,7 @@ def _arrow_import(
 
 
 def _arrow_pieces(
-    raw: bytes | Path, name: str, spec: dict[str, str], axis_map: AxisMapping
+    raw: Source, name: str, spec: dict[str, str], axis_map: AxisMapping
 ) -> ImportResult | None:
     import pyarrow as pa
     import pyarrow.compute as pc

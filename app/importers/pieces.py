@@ -12,6 +12,7 @@ import contextlib
 import os
 from collections.abc import Iterator
 from pathlib import Path
+from typing import BinaryIO
 
 import numpy as np
 
@@ -64,13 +65,42 @@ def is_ascii_text(piece: memoryview) -> bool:
     return bool(a.min() > 0 and a.max() < 128)
 
 
-def size_of(data: bytes | memoryview | Path) -> int:
-    """Bytes in ``data`` (a file's size on disk)."""
-    return data.stat().st_size if isinstance(data, Path) else len(data)
+#: What the fast importers read: bytes in memory, a file on disk, or an open binary file
+#: (an upload's spooled temporary file), read from its start.
+Source = bytes | Path | BinaryIO
+
+
+def is_stream(data: object) -> bool:
+    """An open binary file (not bytes, text or a path)."""
+    return not isinstance(data, bytes | bytearray | memoryview | str | Path) and callable(
+        getattr(data, "read", None)
+    )
+
+
+def size_of(data: Source) -> int:
+    """Bytes in ``data`` (a file's size)."""
+    if isinstance(data, Path):
+        return data.stat().st_size
+    if isinstance(data, bytes):
+        return len(data)
+    pos = data.tell()
+    end = data.seek(0, os.SEEK_END)
+    data.seek(pos)
+    return end
+
+
+def read_all(data: Source) -> bytes:
+    """The whole of ``data`` as bytes (for the exact readers)."""
+    if isinstance(data, bytes):
+        return data
+    if isinstance(data, Path):
+        return data.read_bytes()
+    data.seek(0)
+    return data.read()
 
 
 def line_pieces(
-    data: bytes | Path, piece_bytes: int | None = None, end: int | None = None
+    data: Source, piece_bytes: int | None = None, end: int | None = None
 ) -> Iterator[memoryview]:
     """``data`` in pieces that each end just after a newline (the last one may not).
 
@@ -82,7 +112,7 @@ def line_pieces(
     if piece_bytes is None:
         piece_bytes = PIECE_BYTES
     longest = MAX_LINE_PIECES * piece_bytes
-    if not isinstance(data, Path):
+    if isinstance(data, bytes):
         view = memoryview(data)
         n = len(data) if end is None else end
         pos = 0
@@ -101,20 +131,28 @@ def line_pieces(
             yield view[pos:stop]
             pos = stop
         return
-    with data.open("rb") as f:
-        carry = b""
-        while True:
-            block = f.read(piece_bytes)
-            if not block:
-                if carry:
-                    yield memoryview(carry)
-                return
-            buf = carry + block if carry else block
-            cut = buf.rfind(b"\n") + 1
-            if cut == 0:
-                if len(buf) > longest:
-                    raise LineTooLongError
-                carry = buf
-                continue
-            carry = buf[cut:]
-            yield memoryview(buf)[:cut]
+    if isinstance(data, Path):
+        with data.open("rb") as f:
+            yield from _file_pieces(f, piece_bytes, longest)
+    else:
+        data.seek(0)
+        yield from _file_pieces(data, piece_bytes, longest)
+
+
+def _file_pieces(f: BinaryIO, piece_bytes: int, longest: int) -> Iterator[memoryview]:
+    carry = b""
+    while True:
+        block = f.read(piece_bytes)
+        if not block:
+            if carry:
+                yield memoryview(carry)
+            return
+        buf = carry + block if carry else block
+        cut = buf.rfind(b"\n") + 1
+        if cut == 0:
+            if len(buf) > longest:
+                raise LineTooLongError
+            carry = buf
+            continue
+        carry = buf[cut:]
+        yield memoryview(buf)[:cut]

@@ -27,7 +27,14 @@ import numpy as np
 from app.core.data import FrameSet
 from app.core.transforms import check_rotation_matrices, quat_wxyz_from_matrices
 from app.importers import ImportFormatError, ImportResult, read_input
-from app.importers.pieces import LineTooLongError, is_ascii_text, line_pieces, size_of
+from app.importers.pieces import (
+    LineTooLongError,
+    Source,
+    is_ascii_text,
+    line_pieces,
+    read_all,
+    size_of,
+)
 
 _FRAME_KEY = re.compile(r"Seq_Frame(\d+)_(\w+)\Z")
 _END_KEY = "ElementDataFile"
@@ -142,7 +149,7 @@ def available_transforms(fields: dict[str, dict[int, tuple[int, str]]]) -> list[
     return sorted(k[: -len(_SUFFIX)] for k in fields if k.endswith(_SUFFIX) and k != _SUFFIX)
 
 
-def import_plus(raw: bytes | Path, name: str, *, transform: str | None = None) -> ImportResult:
+def import_plus(raw: Source, name: str, *, transform: str | None = None) -> ImportResult:
     """Read one transform of a PLUS sequence metafile into frames.
 
     ``transform`` is the name without the ``Transform`` suffix (``ProbeToTracker``); a
@@ -152,13 +159,16 @@ def import_plus(raw: bytes | Path, name: str, *, transform: str | None = None) -
     The header is tokenised by Arrow's CSV reader (``=`` as the delimiter) and its fields
     are parsed column by column in C++; anything unusual (a duplicated or missing frame,
     a bad number, a broken rule) sends the file to the exact line-by-line reader, which
-    says what and where. A file (``Path``) is read in pieces, never held whole.
+    says what and where. A file (a ``Path`` or an open binary file) is read in pieces,
+    never held whole.
     """
     fast = _import_plus_fast(raw, name, transform)
     if fast is not None:
         return fast
     if isinstance(raw, Path):
         raw = read_input(raw, name)[0]
+    elif not isinstance(raw, bytes):
+        raw = read_all(raw)
     return _import_plus_exact(raw, name, transform=transform)
 
 
@@ -431,13 +441,13 @@ def _number_of(values: Any, pool: Any) -> np.ndarray | None:
     return out if np.isfinite(out).all() else None
 
 
-def _header_pieces(data: bytes | Path) -> Iterator[memoryview]:
+def _header_pieces(data: Source) -> Iterator[memoryview]:
     """The header's text up to its ``ElementDataFile`` line, in line-aligned pieces.
 
     Raises :class:`_RescanError` when the file has no such line, or binary or non-ASCII
     bytes before it (the exact reader names them).
     """
-    if isinstance(data, Path):
+    if not isinstance(data, bytes):
         total = 0
         for piece in line_pieces(data, FAST_BLOCK_BYTES):
             # a piece views the bytes it was cut from, from its start
@@ -464,7 +474,7 @@ def _header_pieces(data: bytes | Path) -> Iterator[memoryview]:
         yield piece
 
 
-def _import_plus_fast(raw: bytes | Path, name: str, transform: str | None) -> ImportResult | None:
+def _import_plus_fast(raw: Source, name: str, transform: str | None) -> ImportResult | None:
     """The whole import through Arrow and numpy, or None when the exact reader must look.
 
     The header is read in pieces (straight from disk for a file). Each piece is tokenised

@@ -389,3 +389,34 @@ def test_a_flaw_in_a_later_piece_gets_the_exact_readers_message(
             plus._import_plus_exact(path.read_bytes(), "f.mha")
         assert str(got.value) == str(want.value), what
         assert got.value.row == at + 1, (what, str(got.value))
+
+
+def test_an_open_file_is_read_in_pieces_from_its_start(tmp_path: Path) -> None:
+    """An upload's spooled file, wherever its position: the same frames as from bytes."""
+    import tempfile
+
+    from app.importers import plus
+
+    raw = SLIDING.read_bytes()
+    want = import_frames("plus", raw, transform="ProbeToTracker", name="s.mha")
+    with tempfile.SpooledTemporaryFile(max_size=1024) as f:
+        f.write(raw)  # past max_size: on disk, like a large upload
+        got = import_frames("plus", f, transform="ProbeToTracker", name="s.mha")
+        np.testing.assert_array_equal(got.frames.quat_wxyz, want.frames.quat_wxyz)
+        f.seek(0)
+        f.write(
+            raw.replace(
+                b"ProbeToTrackerTransformStatus = OK", b"ProbeToTrackerTransformStatus = NO", 1
+            )
+        )
+        with pytest.raises(ImportFormatError) as err:
+            import_frames("plus", f, transform="ProbeToTracker", name="s.mha")
+        with pytest.raises(ImportFormatError) as exact:
+            plus._import_plus_exact(
+                raw.replace(
+                    b"ProbeToTrackerTransformStatus = OK", b"ProbeToTrackerTransformStatus = NO", 1
+                ),
+                "s.mha",
+                transform="ProbeToTracker",
+            )
+        assert str(err.value) == str(exact.value)

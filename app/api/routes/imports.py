@@ -217,9 +217,9 @@ async def import_session(
     poses_raw = await poses.read(MAX_POSES_BYTES + 1)
     if len(poses_raw) > MAX_POSES_BYTES:
         raise ApiError(413, f"poses.csv is larger than {MAX_POSES_BYTES} bytes", "file_too_large")
-    # The upload stays in its spooled temporary file: frames.csv is parsed from it as a
-    # stream, the other formats are read whole only in the worker thread, under the limit
-    # on concurrent analyses.
+    # The upload stays in its spooled temporary file: frames.csv, PLUS and generic CSV are
+    # parsed from it in pieces, the other formats are read whole only in the worker
+    # thread, under the limit on concurrent analyses.
     frames_raw: BinaryIO = frames.file
     return await _limited(
         request,
@@ -270,9 +270,11 @@ def _parse(
         if fmt == "trackqa":
             frame_set = parse_frames_csv_file(frames_file[1], name=frames_file[0])
         else:
+            # the spooled upload itself: PLUS and generic CSV read it in pieces, the
+            # others whole
             frame_set = import_frames(
                 fmt,
-                frames_file[1].read(),
+                frames_file[1],
                 transform=opts["transform"],
                 mapping=_mapping(opts["mapping"], device) if fmt != "plus" else None,
                 columns=opts["columns"],
