@@ -340,69 +340,27 @@ def _frame_index(
     return ok, index
 
 
-#: Where each of a row-major 4x4 matrix's 16 numbers goes: (rotation, 9 wide) or
-#: (translation and last row, 7 wide), so that the rotations are one contiguous stack.
-_MATRIX_SLOTS = [(0, 0), (0, 1), (0, 2), (1, 0), (0, 3), (0, 4), (0, 5), (1, 1)]
-_MATRIX_SLOTS += [(0, 6), (0, 7), (0, 8), (1, 2), (1, 3), (1, 4), (1, 5), (1, 6)]
+#: Columns of a row-major 4x4 matrix's 16 numbers: the rotation, then the translation
+#: and the last row (stored apart, so that the rotations are one contiguous stack).
+_ROTATION_COLS = [0, 1, 2, 4, 5, 6, 8, 9, 10]
+_OTHER_COLS = [3, 7, 11, 12, 13, 14, 15]
 
 
 def _matrices_of(values: Any, pool: Any, dest: tuple[_Rows, _Rows]) -> bool:
     """16 finite numbers per value of an Arrow string array, appended to ``dest`` (the
-    rotations and the rest, ``_MATRIX_SLOTS``); False when a value is not that.
+    rotations and the rest); False when a value is not that.
 
-    The usual layout (``Key = n n ... n``, one space apart) is tokenised by Arrow's CSV
-    reader: each value's leading space becomes a newline, making the values' bytes a
-    space-separated table. Anything else (several spaces, a trailing one) is split on
-    whitespace instead.
+    Split on ASCII whitespace only, which Python's ``str.split`` also splits on: a value
+    with any other separator fails here and goes to the exact reader.
     """
-    import pyarrow as pa
-    import pyarrow.csv as pacsv
-
-    k = len(values)
-    offs, data = _offsets(values)
-    lo, hi = int(offs[0]), int(offs[-1])
-    starts = offs[:-1] - lo
-    if hi > lo and (np.diff(offs) > 1).all():
-        text = data[lo:hi].copy()
-        if (text[starts] == 32).all():
-            text[starts] = 10
-            try:
-                table = pacsv.read_csv(
-                    pa.py_buffer(text[1:]),
-                    read_options=pacsv.ReadOptions(
-                        column_names=[f"c{i}" for i in range(16)],
-                        use_threads=False,
-                        block_size=max(len(text), 1 << 16),
-                    ),
-                    parse_options=pacsv.ParseOptions(
-                        delimiter=" ", quote_char=False, double_quote=False, escape_char=False
-                    ),
-                    convert_options=pacsv.ConvertOptions(
-                        column_types={f"c{i}": pa.float64() for i in range(16)},
-                        null_values=[],
-                        quoted_strings_can_be_null=False,
-                    ),
-                    memory_pool=pool,
-                )
-            except (pa.ArrowInvalid, pa.ArrowNotImplementedError):
-                table = None
-            if table is not None and table.num_rows == k:
-                out = (dest[0].reserve(k), dest[1].reserve(k))
-                for i, (part, j) in enumerate(_MATRIX_SLOTS):
-                    out[part][:, j] = table.column(i).to_numpy()
-                del table, text
-                if not (np.isfinite(out[0]).all() and np.isfinite(out[1]).all()):
-                    return False
-                dest[0].commit(k)
-                dest[1].commit(k)
-                return True
     import pyarrow.compute as pc
 
-    parsed = _numbers_of(pc.utf8_trim_whitespace(values, memory_pool=pool), 16, pool)
+    k = len(values)
+    parsed = _numbers_of(pc.ascii_trim_whitespace(values, memory_pool=pool), 16, pool)
     if parsed is None:
         return False
-    for i, (part, j) in enumerate(_MATRIX_SLOTS):
-        dest[part].reserve(k)[:, j] = parsed[:, i]
+    dest[0].reserve(k)[:] = parsed[:, _ROTATION_COLS]
+    dest[1].reserve(k)[:] = parsed[:, _OTHER_COLS]
     dest[0].commit(k)
     dest[1].commit(k)
     return True
@@ -413,7 +371,7 @@ def _numbers_of(values: Any, count: int, pool: Any) -> np.ndarray | None:
     import pyarrow as pa
     import pyarrow.compute as pc
 
-    parts = pc.utf8_split_whitespace(values, memory_pool=pool)
+    parts = pc.ascii_split_whitespace(values, memory_pool=pool)
     if not pc.all(pc.equal(pc.list_value_length(parts), count)).as_py():
         return None
     try:
@@ -434,7 +392,7 @@ def _number_of(values: Any, pool: Any) -> np.ndarray | None:
 
     try:
         out = pc.cast(
-            pc.utf8_trim_whitespace(values, memory_pool=pool), pa.float64(), memory_pool=pool
+            pc.ascii_trim_whitespace(values, memory_pool=pool), pa.float64(), memory_pool=pool
         ).to_numpy(zero_copy_only=False)
     except (pa.ArrowInvalid, pa.ArrowNotImplementedError):
         return None
@@ -633,7 +591,7 @@ class _FastState:
                 if parsed is not None:
                     f.values.append(parsed)
             else:
-                upper = pc.utf8_upper(pc.utf8_trim_whitespace(v, memory_pool=pool))
+                upper = pc.ascii_upper(pc.ascii_trim_whitespace(v, memory_pool=pool))
                 ok = pc.equal(upper, "OK").to_numpy(zero_copy_only=False)
                 bad = pc.equal(upper, "INVALID").to_numpy(zero_copy_only=False)
                 parsed = ok if (ok | bad).all() else None
