@@ -326,8 +326,7 @@ def test_the_fast_path_from_disk_in_pieces_equals_the_exact_reader(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, piece_bytes: int
 ) -> None:
     """A file is read in pieces (lines cut nowhere): the frames are the exact reader's,
-    from the real recordings and from one in PLUS's one-space layout, which the fast path
-    tokenises with Arrow's CSV reader."""
+    from the real recordings and from one in PLUS's one-space layout."""
     from app.importers import plus
 
     monkeypatch.setattr(plus, "FAST_BLOCK_BYTES", piece_bytes)
