@@ -14,6 +14,10 @@ A ``trackqa serve`` process (one worker, a temporary SQLite database) receives:
 Each rate is printed in frames/s beside the server's CPU seconds, and as a ratio against a
 baseline measured in the same run, in this process: the parse of the same file (or of the
 same batches) alone. The issue's goal is ≥ 300k frames/s for both. Nothing is asserted.
+
+Then where a multipart import's server CPU goes, measured in this process on the same
+files: the parse, the encoding of the raw blocks (``rawcodec``, most of the storage's
+CPU: its zlib pass) and the analysis the import runs (``TrackingQA.analyze``).
 ``TRACKQA_BENCH_IMPORT_FRAMES`` sets the size (default 1,000,000).
 """
 
@@ -215,3 +219,37 @@ def run() -> None:
             print(f"  {what:<26} {mib:>6.0f} {wall:>7.2f} {cpu:>13.2f} {rate:>10,.0f} "
                   f"{goal:>6.2f} {parse:>8.2f} {wall / parse:>6.2f}")  # fmt: skip
         print(json.dumps({"n_frames": n, "push_devices": n_push_devices}))
+        _split(tmp)
+
+
+def _split(tmp: Path) -> None:
+    """CPU seconds of an import's parts, in this process (see the module docstring)."""
+    from app.core.analysis import TrackingQA
+    from app.importers import import_frames
+    from app.importers.csvfiles import parse_frames_csv_file, parse_poses_csv
+    from app.storage.rawcodec import encode_frames
+    from app.storage.repository.raw import split_frames, take_frames
+
+    poses = parse_poses_csv((tmp / "poses.csv").read_bytes(), name="poses.csv")
+
+    def trackqa() -> Any:
+        with (tmp / "frames.csv").open("rb") as f:
+            return parse_frames_csv_file(f, name="frames.csv")
+
+    def plus() -> Any:
+        with (tmp / "recording.igs.mha").open("rb") as f:
+            return import_frames("plus", f, name="recording.igs.mha").frames
+
+    print("  server CPU of an import, by part (CPU s, in this process)")
+    print(f"  {'format':<10} {'parse':>7} {'encode':>7} {'analyse':>8} {'sum':>6} {'frames/s':>10}")
+    for fmt, parse in (("trackqa", trackqa), ("plus", plus)):
+        c0 = time.process_time()
+        frames = parse()
+        c1 = time.process_time()
+        for sl in split_frames(poses, frames):
+            encode_frames(take_frames(frames, sl))
+        c2 = time.process_time()
+        TrackingQA(poses, frames).analyze(profile="srs", method="joint")
+        c3 = time.process_time()
+        print(f"  {fmt:<10} {c1 - c0:>7.2f} {c2 - c1:>7.2f} {c3 - c2:>8.2f} {c3 - c0:>6.2f} "
+              f"{len(frames) / (c3 - c0):>10,.0f}")  # fmt: skip

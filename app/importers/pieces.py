@@ -17,7 +17,7 @@ from typing import BinaryIO
 import numpy as np
 
 #: Bytes read (or sliced) at a time.
-PIECE_BYTES = 16 * 1024 * 1024
+PIECE_BYTES = 4 * 1024 * 1024
 #: A line longer than this many pieces ends the fast path (the exact reader judges it).
 MAX_LINE_PIECES = 4
 

@@ -254,7 +254,7 @@ class _RescanError(Exception):
 
 
 #: Bytes of the header Arrow tokenises at a time: memory stays bounded by the columns.
-FAST_BLOCK_BYTES = 16 * 1024 * 1024
+FAST_BLOCK_BYTES = 4 * 1024 * 1024
 _FRAME_KEY_RE2 = r"^Seq_Frame(?P<i>[0-9]+)_(?P<f>[0-9A-Za-z_]+)$"
 _PREFIX = "Seq_Frame"
 #: Frame-index digits the vectorised key check reads (longer ones go to the regex).
