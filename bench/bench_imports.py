@@ -17,8 +17,7 @@ same batches) alone. The issue's goal is ≥ 300k frames/s for both. Nothing is 
 
 Then where a multipart import's server CPU goes, measured in this process on the same
 files: the parse, the encoding of the raw blocks (``rawcodec``, most of the storage's
-CPU: its zlib pass, on a few threads as ``save_raw`` runs it; CPU and wall seconds) and
-the analysis the import runs (``TrackingQA.analyze``). frames/s there is per CPU second.
+CPU: its zlib pass) and the analysis the import runs (``TrackingQA.analyze``).
 ``TRACKQA_BENCH_IMPORT_FRAMES`` sets the size (default 1,000,000).
 """
 
@@ -228,7 +227,8 @@ def _split(tmp: Path) -> None:
     from app.core.analysis import TrackingQA
     from app.importers import import_frames
     from app.importers.csvfiles import parse_frames_csv_file, parse_poses_csv
-    from app.storage.repository.raw import _encoded, split_frames
+    from app.storage.rawcodec import encode_frames
+    from app.storage.repository.raw import split_frames, take_frames
 
     poses = parse_poses_csv((tmp / "poses.csv").read_bytes(), name="poses.csv")
 
@@ -241,15 +241,15 @@ def _split(tmp: Path) -> None:
             return import_frames("plus", f, name="recording.igs.mha").frames
 
     print("  server CPU of an import, by part (CPU s, in this process)")
-    print(f"  {'format':<10} {'parse':>7} {'encode':>7} {'(wall)':>7} {'analyse':>8} {'sum':>6} "
-          f"{'frames/s':>10}")  # fmt: skip
+    print(f"  {'format':<10} {'parse':>7} {'encode':>7} {'analyse':>8} {'sum':>6} {'frames/s':>10}")
     for fmt, parse in (("trackqa", trackqa), ("plus", plus)):
         c0 = time.process_time()
         frames = parse()
-        c1, w1 = time.process_time(), time.perf_counter()
-        _encoded(frames, split_frames(poses, frames))  # on a few threads, as save_raw does
-        c2, w2 = time.process_time(), time.perf_counter()
+        c1 = time.process_time()
+        for sl in split_frames(poses, frames):
+            encode_frames(take_frames(frames, sl))
+        c2 = time.process_time()
         TrackingQA(poses, frames).analyze(profile="srs", method="joint")
         c3 = time.process_time()
-        print(f"  {fmt:<10} {c1 - c0:>7.2f} {c2 - c1:>7.2f} {w2 - w1:>7.2f} {c3 - c2:>8.2f} "
-              f"{c3 - c0:>6.2f} {len(frames) / (c3 - c0):>10,.0f}")  # fmt: skip
+        print(f"  {fmt:<10} {c1 - c0:>7.2f} {c2 - c1:>7.2f} {c3 - c2:>8.2f} {c3 - c0:>6.2f} "
+              f"{len(frames) / (c3 - c0):>10,.0f}")  # fmt: skip

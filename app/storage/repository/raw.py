@@ -4,9 +4,7 @@ from __future__ import annotations
 
 import itertools
 import math
-import os
 from collections.abc import Sequence
-from concurrent.futures import ThreadPoolExecutor
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -42,12 +40,10 @@ def save_pose_block(
     dwell_end: str | None = None,
     t_move_s: float | None = None,
     t_settled_s: float | None = None,
-    blob: bytes | None = None,
 ) -> PoseBlock:
     """Write one block of raw data: a pose (or, with ``pose_id`` None, orphan frames).
 
     ``index`` defaults to the next free one. The block is never updated afterwards.
-    ``blob`` is ``encode_frames(frames)`` when the caller has it already.
     """
     if pose_id is not None and (phase is None or intended is None):
         raise InvalidError(f"pose {pose_id!r}: a pose block needs its phase and intended pose")
@@ -71,7 +67,7 @@ def save_pose_block(
         t_move_s=_opt_float(t_move_s),
         t_settled_s=_opt_float(t_settled_s),
         n_frames=len(frames),
-        frames=encode_frames(frames) if blob is None else blob,
+        frames=encode_frames(frames),
         **kw,
     )
     s.add(block)
@@ -124,14 +120,12 @@ def save_raw(s: Session, session_id: int, poses: PoseTable, frames: FrameSet) ->
     slices = split_frames(poses, frames)
     moves = poses.recorded_moves()  # a runner's record, kept as a live session keeps it
     blocks = []
-    blobs = _encoded(frames, slices)
     for k in range(len(poses)):
         blocks.append(
             save_pose_block(
                 s,
                 session_id,
                 take_frames(frames, slices[k]),
-                blob=blobs[k],
                 pose_id=poses.pose_id[k],
                 phase=poses.phase[k],
                 intended=poses.intended[k],
@@ -146,31 +140,8 @@ def save_raw(s: Session, session_id: int, poses: PoseTable, frames: FrameSet) ->
         )
     tail = slices[-1]
     if tail.stop > tail.start:
-        blocks.append(
-            save_pose_block(
-                s, session_id, take_frames(frames, tail), index=len(poses), blob=blobs[-1]
-            )
-        )
+        blocks.append(save_pose_block(s, session_id, take_frames(frames, tail), index=len(poses)))
     return blocks
-
-
-#: Frames from which a recording's blocks are compressed on several threads.
-PARALLEL_ENCODE_FRAMES = 200_000
-
-
-def _encoded(frames: FrameSet, slices: list[slice]) -> list[bytes]:
-    """``encode_frames`` of each slice, in order; a long recording's on a few threads.
-
-    zlib releases the GIL while it compresses, most of the encoding's time, so the blocks
-    of a long import are compressed side by side; the bytes are the same as one at a
-    time. Only CPU work runs on the threads: the database stays with the caller's session.
-    """
-    parts = [take_frames(frames, sl) for sl in slices]
-    workers = min(4, os.cpu_count() or 1)
-    if len(frames) < PARALLEL_ENCODE_FRAMES or workers < 2 or len(slices) < 2:
-        return [encode_frames(p) for p in parts]
-    with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="rawcodec") as pool:
-        return list(pool.map(encode_frames, parts))
 
 
 def raw_size_bytes(s: Session, session_id: int) -> int:
