@@ -49,11 +49,14 @@ export function errorBox(err) {
   return h("div", { class: "error", role: "alert" }, err?.message || String(err));
 }
 
+// One formatter for every call: toLocaleString with options builds a new one each time,
+// which cost about a millisecond per row of a long table.
+const TIME_FORMAT = new Intl.DateTimeFormat(undefined, { year: "numeric", month: "short", day: "2-digit", hour: "2-digit", minute: "2-digit" });
 export function fmtTime(iso) {
   if (!iso) return "—";
   const d = new Date(iso);
   if (Number.isNaN(d.getTime())) return String(iso);
-  return d.toLocaleString(undefined, { year: "numeric", month: "short", day: "2-digit", hour: "2-digit", minute: "2-digit" });
+  return TIME_FORMAT.format(d);
 }
 
 // Plotly shows date strings as written, so times are handed over in local time.

@@ -108,10 +108,14 @@ export async function trendsPage(deviceId, q) {
   const changed = () => { remember(); return redraw(); };
   metric.addEventListener("change", () => { custom.hidden = metric.value !== "custom"; if (metric.value !== "custom") changed(); });
   for (const el of [custom, from, to, baseN, baseIds]) el.addEventListener("change", changed);
+  // Built when first opened, like the session list: a hundred buttons nobody sees at first.
   const nameList = h("details", { class: "small", id: "trend-metric-list" },
-    h("summary", {}, `Metric names (${names.metrics.length}, plus pose.<id>.rmse.<axis> and pose.<id>.error.<axis> for ${names.pose_ids.length} poses)`),
-    h("ul", { class: "small" }, names.metrics.map((m) => h("li", {}, h("button", { type: "button", class: "link", "data-metric": m,
+    h("summary", {}, `Metric names (${names.metrics.length}, plus pose.<id>.rmse.<axis> and pose.<id>.error.<axis> for ${names.pose_ids.length} poses)`));
+  nameList.addEventListener("toggle", () => {
+    if (!nameList.open || nameList.querySelector("ul")) return;
+    nameList.append(h("ul", { class: "small" }, names.metrics.map((m) => h("li", {}, h("button", { type: "button", class: "link", "data-metric": m,
       onclick: () => { metric.value = "custom"; custom.hidden = false; custom.value = m; changed(); } }, m)))));
+  });
   mount(
     h("h1", {}, `Trends · ${device.name}`),
     h("div", { class: "panel row" }, h("label", {}, "Device", picker), h("label", {}, "Metric", metric), custom, list,
@@ -184,16 +188,22 @@ function driftNote(answer, metric) {
   return h("p", { class: "small muted drift-note", "data-metric": metric, "data-first-drift": answer.first_drift_session_id ?? "" }, text);
 }
 
-// The same sessions as links, so that every point is reachable from the keyboard too.
+// The same sessions as links, so that every point is reachable from the keyboard too. The
+// list starts closed, so its table is built when it is first opened, not before the charts.
 function sessionList(answer) {
   const pts = pointsOf(answer).reverse();
-  return h("details", { class: "panel", id: "trend-sessions" }, h("summary", {}, `${pts.length} sessions in this range (newest first)`),
-    h("div", { class: "table-wrap" }, h("table", {},
-      h("thead", {}, h("tr", {}, ["Session", "Date", `Status of ${answer.metric}`, "Verdict", "Drift", "Room lights"].map((t) => h("th", {}, t)))),
-      h("tbody", {}, pts.map((p) => h("tr", { "data-drift": String(p.drift) }, h("td", {}, h("a", { href: `#/sessions/${p.session_id}` }, `#${p.session_id}`)),
-        h("td", {}, fmtTime(p.t)), h("td", {}, statusBadge(p.status)), h("td", {}, statusBadge(p.verdict)),
-        h("td", {}, p.in_baseline ? "baseline" : p.drift ? `flagged (${p.rules.join(", ")})` : p.drift === false ? "—" : "not assessed"),
-        h("td", {}, p.lights)))))));
+  const details = h("details", { class: "panel", id: "trend-sessions" }, h("summary", {}, `${pts.length} sessions in this range (newest first)`));
+  details.addEventListener("toggle", () => { if (details.open && !details.querySelector("table")) details.append(sessionTable(answer, pts)); });
+  return details;
+}
+
+function sessionTable(answer, pts) {
+  return h("div", { class: "table-wrap" }, h("table", {},
+    h("thead", {}, h("tr", {}, ["Session", "Date", `Status of ${answer.metric}`, "Verdict", "Drift", "Room lights"].map((t) => h("th", {}, t)))),
+    h("tbody", {}, pts.map((p) => h("tr", { "data-drift": String(p.drift) }, h("td", {}, h("a", { href: `#/sessions/${p.session_id}` }, `#${p.session_id}`)),
+      h("td", {}, fmtTime(p.t)), h("td", {}, statusBadge(p.status)), h("td", {}, statusBadge(p.verdict)),
+      h("td", {}, p.in_baseline ? "baseline" : p.drift ? `flagged (${p.rules.join(", ")})` : p.drift === false ? "—" : "not assessed"),
+      h("td", {}, p.lights))))));
 }
 
 // The y range: the data and the control limits, with a margin; never the action level alone.
