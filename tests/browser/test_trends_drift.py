@@ -169,3 +169,39 @@ def test_every_trend_plot_is_drawn_those_in_view_first(dash: Dashboard) -> None:
         assert drawn[: len(in_view)] == in_view, (drawn, in_view)
     finally:
         page.close()
+
+
+def test_titles_and_the_session_list_are_html_built_from_the_answer(dash: Dashboard) -> None:
+    """Each chart's title is a heading beside it (plotly draws no title or legend), and the
+    closed session list, built when first opened, lists the answer's points newest first
+    with their drift flags."""
+    devices = wait_for_demo(dash)
+    hd = _device(devices, HD)
+    el, answer = _trend(dash, hd, "max_rmse.si_mm")
+    page = dash.page
+    panel = page.locator(".panel", has=el)
+    assert panel.locator("h3.trend-title").inner_text() == "Max RMSE SI (mm)"
+    assert el.evaluate("e => [e.layout.showlegend, e.layout.title?.text ?? '']") == [False, ""]
+    assert el.locator(".legend").count() == 0
+    assert "drift flagged" in page.locator("#trend-key").inner_text()
+
+    # Built on opening: its rows are the answer's points of the first chart, newest first.
+    first = page.locator(".trend-plot").first
+    first_answer = dash.api(f"devices/{hd['id']}/trends{first.get_attribute('data-query')}")
+    sessions = page.locator("#trend-sessions")
+    assert sessions.locator("table").count() == 0
+    sessions.locator("summary").click()
+    rows = sessions.locator("tbody tr")
+    rows.first.wait_for()
+    pts = [p for p in first_answer["points"] if p["value"] is not None][::-1]
+    assert rows.count() == len(pts) > 0
+    links = sessions.locator("tbody tr td:first-child a").evaluate_all(
+        "as => as.map(a => a.getAttribute('href'))"
+    )
+    assert links == [f"#/sessions/{p['session_id']}" for p in pts]
+    flags = rows.evaluate_all("rs => rs.map(r => r.dataset.drift)")
+    assert flags == [{True: "true", False: "false", None: "null"}[p["drift"]] for p in pts]
+    # A second opening does not build it again.
+    sessions.locator("summary").click()
+    sessions.locator("summary").click()
+    assert sessions.locator("table").count() == 1

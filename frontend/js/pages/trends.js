@@ -124,7 +124,7 @@ export async function trendsPage(deviceId, q) {
       h("label", {}, "Baseline: first N sessions", baseN),
       h("label", {}, "or these sessions", baseIds),
       h("span", { class: "small muted" }, "Drift (◯ purple ring) is flagged by Shewhart 3σ, EWMA (λ 0.2, 3σ) or CUSUM (k 0.5σ, h 4σ) against the baseline's mean and moving-range σ; the dashed lines are the baseline mean and its 3σ limits.")),
-    h("p", { class: "small muted" }, "Status of the metric shown, by shape and colour: ● ok (green), ▲ tolerance (amber), ✖ action (red) · filled: room lights on, open: lights off · click a point to open its session"),
+    h("p", { class: "small muted", id: "trend-key" }, "Key, the status of the metric shown by shape and colour: ● ok (green), ▲ tolerance (amber), ✖ action (red) · filled: room lights on, open: lights off, with a dot: lights not recorded · ◯ purple ring: drift flagged · shaded bands: ok, tolerance and action levels · click a point to open its session"),
     nameList, out);
   await redraw(first);
 }
@@ -156,7 +156,9 @@ async function draw(deviceId, metrics, from, to, baseline, out, prefetched) {
   }
   if (gen !== current()) return;
   const divs = metrics.map((m) => h("div", { class: "plot trend-plot", "data-metric": m, "data-query": query(m), role: "img", "aria-label": `Trend of ${m}` }));
-  const panels = metrics.map((m, i) => h("div", { class: "panel" }, divs[i], driftNote(answers[i], m),
+  // The title and the key are HTML beside the chart, not plotly's: a plotly title and
+  // legend are measured and laid out on every draw, a third of a chart's first draw.
+  const panels = metrics.map((m, i) => h("div", { class: "panel" }, h("h3", { class: "trend-title" }, labelOf(m, answers[i])), divs[i], driftNote(answers[i], m),
     h("a", { class: "button small trend-csv", href: `${API}/devices/${deviceId}/trends.csv${query(m)}`, download: "", "data-metric": m }, "CSV")));
   out.replaceChildren(driftSummary(answers, metrics), h("div", { class: metrics.length > 1 ? "cards" : "" }, panels));
   if (metrics.length > 1) out.children[1].style.gridTemplateColumns = "repeat(auto-fill, minmax(min(520px, 100%), 1fr))";
@@ -218,14 +220,21 @@ export function yRange(values, limits) {
   return [lo, hi];
 }
 
+// A chart's title and y-axis title, with its unit.
+function labelOf(metric, answer) {
+  const axis = metric.split(".").pop();
+  const unit = trendLevels(answer).unit || (axis.endsWith("_deg") ? "°" : "mm");
+  const prefix = metric.slice(0, metric.length - axis.length - 1);
+  return !AXIS_LABEL[axis] ? `${metric} (${unit})`
+    : prefix === "max_rmse" ? `Max RMSE ${AXIS_LABEL[axis]}` : `${prefix} · ${AXIS_LABEL[axis]}`;
+}
+
 async function drawOne(el, metric, answer, range) {
   const pts = pointsOf(answer);
   const lv = trendLevels(answer);
   const axis = metric.split(".").pop();
   const unit = lv.unit || (axis.endsWith("_deg") ? "°" : "mm");
-  const prefix = metric.slice(0, metric.length - axis.length - 1);
-  const label = !AXIS_LABEL[axis] ? `${metric} (${unit})`
-    : prefix === "max_rmse" ? `Max RMSE ${AXIS_LABEL[axis]}` : `${prefix} · ${AXIS_LABEL[axis]}`;
+  const label = labelOf(metric, answer);
   if (!pts.length) {
     el.replaceChildren(h("p", { class: "muted" }, `${label}: no sessions in this range.`));
     return;
@@ -264,10 +273,10 @@ async function drawOne(el, metric, answer, range) {
   if (lv.tol !== null) note(Math.min(lv.tol, yhi), lv.tol > yhi ? `tolerance ${lv.tol} ${unit} (above)` : `tolerance ${lv.tol} ${unit}`);
   if (lv.act !== null && lv.act <= yhi) note(lv.act, `action ${lv.act} ${unit}`);
   await plot(el, traces, {
-    title: { text: label, font: { size: 14 } }, height: 320, shapes, annotations,
+    height: 310, shapes, annotations, showlegend: false,
     xaxis: { title: { text: "Session date (local time)" }, type: "date", range },
     yaxis: { title: { text: label }, range: [ylo, yhi] },
-    legend: { orientation: "h", y: -0.3 }, margin: { l: 60, r: 10, t: 36, b: 60 },
+    margin: { l: 60, r: 10, t: 22, b: 50 },  // t: room for a level's note above the plot
   });
   el.dataset.points = String(pts.length);
   el.dataset.bands = String(shapes.filter((s) => s.type === "rect").length);
