@@ -183,6 +183,9 @@ def test_titles_and_the_session_list_are_html_built_from_the_answer(dash: Dashbo
     assert panel.locator("h3.trend-title").inner_text() == "Max RMSE SI (mm)"
     assert el.evaluate("e => [e.layout.showlegend, e.layout.title?.text ?? '']") == [False, ""]
     assert el.locator(".legend").count() == 0
+    assert el.get_attribute("data-points") == str(
+        sum(p["value"] is not None for p in answer["points"])
+    )
     assert "drift flagged" in page.locator("#trend-key").inner_text()
 
     # Built on opening: its rows are the answer's points of the first chart, newest first.
