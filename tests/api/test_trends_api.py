@@ -7,7 +7,7 @@ import csv
 import datetime as dt
 import io
 
-from app.api.routes.trends import TrendMetricsOut, TrendOut
+from app.api.routes.trends import MAX_BATCH_METRICS, TrendBatchOut, TrendMetricsOut, TrendOut
 from app.storage import repository as repo
 from tests.api.conftest import Api
 from tests.db_factories import add_device, fake_document
@@ -78,3 +78,49 @@ def test_metric_names(api: Api) -> None:
     dev, _ = _history(api)
     m = TrendMetricsOut.model_validate(api.get(f"/api/v1/devices/{dev}/trend-metrics").json())
     assert "max_rmse.si_mm" in m.metrics and "E-iso-none" in m.pose_ids
+
+
+def test_a_batch_answers_each_metric_as_the_single_route_does(api: Api) -> None:
+    dev, ids = _history(api)
+    metrics = ["max_rmse.si_mm", "max_rmse.lr_mm", "max_rmse.si_mm"]
+    q = "&".join(f"metric={m}" for m in metrics) + "&baseline_n=20&from=2026-01-01T00:00:00Z"
+    r = api.get(f"/api/v1/devices/{dev}/trends/batch?{q}", "viewer")
+    assert r.status_code == 200, r.text
+    batch = TrendBatchOut.model_validate(r.json())
+    assert batch.device_id == dev and [t.metric for t in batch.trends] == metrics
+    for m, got in zip(metrics, r.json()["trends"], strict=True):
+        one = api.get(f"/api/v1/devices/{dev}/trends?metric={m}&baseline_n=20"
+                      "&from=2026-01-01T00:00:00Z")  # fmt: skip
+        assert got == one.json()
+    si = batch.trends[0]
+    assert [p.session_id for p in si.points] == ids
+    assert [p.drift for p in si.points].index(True) == 26 and si.first_drift_session_id == ids[26]
+    assert [p.value for p in batch.trends[1].points] == [0.1] * len(SERIES)
+    assert "TrendBatchOut" in api.get("/api/v1/openapi.json").json()["components"]["schemas"]
+
+
+def test_a_batch_refuses_what_the_single_route_refuses_and_too_many_metrics(api: Api) -> None:
+    dev, ids = _history(api)
+    base = f"/api/v1/devices/{dev}/trends/batch"
+    too_many = "&".join(["metric=max_rmse.si_mm"] * (MAX_BATCH_METRICS + 1))
+    for q in (
+        "",
+        "?metric=",
+        f"?{too_many}",
+        "?metric=" + "x" * 201,
+        "?metric=max_rmse.si_mm&baseline_n=1",
+        "?metric=max_rmse.si_mm&metric=a%00b",
+    ):
+        r = api.get(base + q)
+        assert r.status_code == 422, (q[:80], r.text[:200])
+        assert set(r.json()) >= {"detail", "code"}
+    # One metric the device lacks refuses the whole batch, with the single route's answer.
+    bad = "max_rmse.nope_mm"
+    one = api.get(f"/api/v1/devices/{dev}/trends?metric={bad}")
+    r = api.get(f"{base}?metric=max_rmse.si_mm&metric={bad}")
+    assert one.status_code >= 400 and (r.status_code, r.json()) == (one.status_code, one.json())
+    r = api.get(f"{base}?metric=max_rmse.si_mm&baseline_sessions=99999")
+    assert r.status_code == 422 and "99999" in r.json()["detail"]
+    r = api.get("/api/v1/devices/999/trends/batch?metric=max_rmse.si_mm")
+    assert r.status_code == 404 and r.json()["code"]
+    assert ids

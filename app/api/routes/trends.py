@@ -1,6 +1,7 @@
 """``GET /api/v1/devices/{id}/trends``: one metric of a device's results over time, with a
-baseline, control limits and a drift flag per point (``app.storage.trends``); its CSV
-export and the list of metric names.
+baseline, control limits and a drift flag per point (``app.storage.trends``); several
+metrics' answers in one request (``/trends/batch``), the CSV export and the list of metric
+names.
 
 The baseline is chosen per request (``baseline_n`` or ``baseline_sessions``), never
 stored: the same query gives a hospital system the same flags as the chart.
@@ -17,7 +18,7 @@ from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Depends, Query
 from fastapi.responses import Response, StreamingResponse
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, Field, StringConstraints
 from pydantic_core import to_json
 
 from app.api.deps import DbSession, Viewer
@@ -103,6 +104,11 @@ class TrendOut(BaseModel):
     n_drift: int
 
 
+class TrendBatchOut(BaseModel):
+    device_id: int
+    trends: list[TrendOut] = Field(description="one answer per metric, in the order asked")
+
+
 class TrendMetricsOut(BaseModel):
     device_id: int
     metrics: list[str]
@@ -118,6 +124,17 @@ MetricParam = Annotated[
             "pose.<pose_id>.error.<axis>, calibration.lever_arm_mm, ... "
             "(axes lr_mm si_mm ap_mm pitch_deg roll_deg yaw_deg)"
         ),
+    ),
+]
+#: At most this many metrics in one batch (the page asks for six).
+MAX_BATCH_METRICS = 12
+BatchMetrics = Annotated[
+    list[Annotated[SafeText, StringConstraints(min_length=1, max_length=200)]],
+    Query(
+        alias="metric",
+        min_length=1,
+        max_length=MAX_BATCH_METRICS,
+        description=f"the metric names, repeated (1 to {MAX_BATCH_METRICS}), as in /trends",
     ),
 ]
 BaselineN = Annotated[
@@ -191,6 +208,34 @@ def device_trend(device_id: Id, db: DbSession, _: Viewer, q: TrendParams) -> Any
     # ten-year trend's thousands of points.
     answer = _answer(db, device_id, q)
     return Response(to_json(answer), media_type="application/json")
+
+
+@router.get(
+    "/devices/{device_id}/trends/batch",
+    response_model=TrendBatchOut,
+    summary="Several metrics over time in one request, each as /trends answers it",
+    responses=errors(),
+)
+def device_trend_batch(
+    device_id: Id,
+    db: DbSession,
+    _: Viewer,
+    metrics: BatchMetrics,
+    from_: Annotated[Timestamp | None, Query(alias="from")] = None,
+    to: Timestamp | None = None,
+    baseline_n: BaselineN = None,
+    baseline_sessions: BaselineSessions = None,
+) -> Any:
+    """The answers of ``/trends`` for each ``metric`` (repeated) with the same range and
+    baseline, in one transaction: the trends page's six charts in one request. Any metric
+    the device lacks, or a bad baseline, refuses the whole batch as ``/trends`` would."""
+    answers = [
+        _answer(db, device_id, TrendQuery(m, from_, to, baseline_n, baseline_sessions))
+        for m in metrics
+    ]
+    return Response(
+        to_json({"device_id": device_id, "trends": answers}), media_type="application/json"
+    )
 
 
 def _csv_stream(answer: dict[str, Any]) -> Iterator[bytes]:
