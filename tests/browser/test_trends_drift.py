@@ -208,3 +208,29 @@ def test_titles_and_the_session_list_are_html_built_from_the_answer(dash: Dashbo
     sessions.locator("summary").click()
     sessions.locator("summary").click()
     assert sessions.locator("table").count() == 1
+
+
+def test_the_six_charts_are_asked_for_in_one_request(dash: Dashboard) -> None:
+    devices = wait_for_demo(dash)
+    hd = _device(devices, HD)
+    page = dash.context.new_page()
+    asked: list[str] = []
+    page.on("request", lambda r: asked.append(r.url) if "/api/v1/devices/" in r.url else None)
+    try:
+        page.goto(f"{dash.server.base_url}/#/devices/{hd['id']}/trends")
+        page.wait_for_function(
+            "document.querySelectorAll('.trend-plot[data-points]').length === 6", timeout=60_000
+        )
+        charts = [u for u in asked if "/trends" in u]
+        assert len(charts) == 1 and "/trends/batch?" in charts[0], asked
+        # Each chart is drawn from the batch's answer for its own metric.
+        for el in page.locator(".trend-plot").all():
+            answer = dash.api(f"devices/{hd['id']}/trends{el.get_attribute('data-query')}")
+            assert el.get_attribute("data-points") == str(
+                sum(p["value"] is not None for p in answer["points"])
+            )
+            assert el.get_attribute("data-drift") == str(
+                sum(bool(p["drift"]) for p in answer["points"])
+            )
+    finally:
+        page.close()

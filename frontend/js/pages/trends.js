@@ -138,8 +138,13 @@ function trendQuery(m, from, to, baseline) {
   return extra ? `${base}${base ? "&" : "?"}${extra}` : base;
 }
 
-const fetchTrends = (deviceId, metrics, from, to, baseline) =>
-  Promise.all(metrics.map((m) => get(`devices/${deviceId}/trends${trendQuery(m, from, to, baseline)}`)));
+// Several metrics in one request (the batch route answers each as /trends does).
+function fetchTrends(deviceId, metrics, from, to, baseline) {
+  if (metrics.length === 1) return get(`devices/${deviceId}/trends${trendQuery(metrics[0], from, to, baseline)}`).then((a) => [a]);
+  const rest = trendQuery(metrics[0], from, to, baseline).replace(/^\?metric=[^&]*/, "");
+  const names = metrics.map((m) => `metric=${encodeURIComponent(m)}`).join("&");
+  return get(`devices/${deviceId}/trends/batch?${names}${rest}`).then((b) => b.trends);
+}
 
 // ``prefetched``: the answers for these very arguments, asked for earlier.
 async function draw(deviceId, metrics, from, to, baseline, out, prefetched) {
