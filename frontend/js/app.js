@@ -2,7 +2,7 @@
 import { ApiError, get, post } from "./api.js";
 import { errorBox, h, loadPlotly, loading, mount } from "./ui.js";
 import { loadUserNames } from "./model.js";
-import { state } from "./state.js";
+import { atLeast, state } from "./state.js";
 
 // Each page's module loads when the page is first opened, so a first visit fetches only
 // the shell and the page it shows.
@@ -27,8 +27,7 @@ const ROUTES = [
   [/^\/import$/, "import", "Import", (_, q) => importPage(q), "operator"],
   [/^\/admin$/, "admin", "Admin", () => adminPage()],
 ];
-const RANK = { viewer: 0, operator: 1, physicist: 2, admin: 3 };
-const mayDo = (role) => !role || (RANK[state.user?.role] ?? -1) >= RANK[role];
+const mayDo = (role) => !role || atLeast(role);
 const setTitle = (what) => { document.title = `${what} · trackqa`; };
 
 async function login() {

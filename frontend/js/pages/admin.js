@@ -2,22 +2,24 @@
 // every edit), users and tokens. Every change is checked and audited by the server; this
 // page only asks and shows its answer.
 import { del, get, items, patch, post, put, qs } from "../api.js";
-import { errorBox, fmtTime, h, loading, mount } from "../ui.js";
-import { state } from "../state.js";
+import { current, errorBox, fmtTime, h, loading, mount } from "../ui.js";
+import { atLeast, state } from "../state.js";
 import { Attachment, DeviceKind, Role } from "../vocab.js";
 
 const ROLES = [...Role];
 
 export async function adminPage() {
+  const ours = current(); // the navigation this render belongs to
   tokenNote.replaceChildren();
   const role = state.user?.role;
-  if (role !== "physicist" && role !== "admin") {
+  if (!atLeast("physicist")) {
     mount(h("h1", {}, "Admin"), errorBox(new Error(`The admin pages are for physicists and admins; you are signed in as ${role}.`)));
     return;
   }
   const sections = [section("Devices", devicesPanel), section("Phantoms", phantomsPanel),
     section("Protocols", protocolsPanel), section("Tolerance profiles", profilesPanel)];
   if (role === "admin") sections.push(section("Users and tokens", usersPanel));
+  if (ours !== current()) return; // the user has moved on: do not cover the newer page
   mount(h("h1", {}, "Admin"), ...sections.map((s) => s.el));
   await Promise.all(sections.map((s) => s.load()));
 }

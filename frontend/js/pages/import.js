@@ -1,6 +1,6 @@
 // Import recorded data: the CSV pair, PLUS .igs.mha or AlignRT deltas, with the device's mapping.
 import { API, ApiError, get, items } from "../api.js";
-import { AXES, AXIS_LABEL, errorBox, fmtNum, h, loading, mount, STATUS } from "../ui.js";
+import { AXES, AXIS_LABEL, current, errorBox, fmtNum, h, loading, mount, STATUS } from "../ui.js";
 
 const FORMATS = [
   ["trackqa", "trackqa CSV pair (poses.csv + frames.csv)"],
@@ -9,6 +9,7 @@ const FORMATS = [
 ];
 
 export async function importPage(q) {
+  const ours = current(); // the navigation this render belongs to
   const [devices, profiles] = await Promise.all([get("devices"), get("profiles")]).then((xs) => xs.map(items));
   const wanted = q.get("device");
   const device = h("select", { id: "import-device", name: "device", required: true },
@@ -77,6 +78,7 @@ export async function importPage(q) {
   offsetHelp,
   mappingNote,
   h("div", { class: "row" }, h("label", {}, "Poses (poses.csv)", poses), h("label", {}, "Frames (frames.csv, .igs.mha or AlignRT .txt)", frames), submit));
+  if (ours !== current()) return; // the user has moved on: do not cover the newer page
   mount(h("h1", {}, "Import recorded data"), form, out);
   showFields();
 }

@@ -9,6 +9,7 @@ import { sessionOperator, sessionTime, sessionVerdict, trendPoints } from "../mo
 import { reviewQueue } from "./review.js";
 
 export async function overviewPage() {
+  const ours = current(); // the navigation this render belongs to
   // The review queue is asked for beside the cards, not after them.
   const queueP = get(`sessions${qs({ review: "unreviewed", limit: 10 })}`);
   queueP.catch(() => {}); // the queue's panel shows a failure
@@ -33,6 +34,7 @@ export async function overviewPage() {
   kind.addEventListener("change", applyFilter);
   grid.append(...cards);
   const queue = h("div", { id: "review-queue-slot" });
+  if (ours !== current()) return; // the user has moved on: do not cover the newer page
   mount(
     h("h1", {}, "Devices"),
     summaryLine(answer.summary),

@@ -3,11 +3,7 @@
 import { ApiError, get, items, post, qs } from "../api.js";
 import { errorBox, fmtTime, h } from "../ui.js";
 import { sessionOperator, sessionTime } from "../model.js";
-import { state } from "../state.js";
-import { Role } from "../vocab.js";
-
-// Roles come from the API's schema, least privileged first.
-const atLeast = (role) => Role.indexOf(state.user?.role) >= Role.indexOf(role);
+import { atLeast } from "../state.js";
 
 export const REVIEW = {
   unreviewed: { icon: "○", text: "Unreviewed", cls: "none" },

@@ -1,11 +1,12 @@
 // Run daily QA: choose the set-up, start, follow the SSE progress stream, abort, then go to the result.
 import { API, get, items, post, qs } from "../api.js";
-import { errorBox, fmtDuration, h, mount, sessionStatusBadge } from "../ui.js";
+import { current, errorBox, fmtDuration, h, mount, sessionStatusBadge } from "../ui.js";
 import { FINAL } from "../model.js";
 
 const opt = (value, text, selected) => h("option", { value, selected: selected || undefined }, text);
 
 export async function runPage(q) {
+  const ours = current(); // the navigation this render belongs to
   const [devices, phantoms, protocols, profiles, cards] = await Promise.all([
     get("devices"), get("phantoms"), get("protocols"), get("profiles"), get("overview?days=1"),
   ]).then((xs) => xs.map(items));
@@ -119,6 +120,7 @@ export async function runPage(q) {
   [device, protocol, profile].forEach((el) => el.addEventListener("change", showPrediction));
   form.insertBefore(predict, err);
   showPrediction();
+  if (ours !== current()) return; // the user has moved on: do not cover the newer page
   mount(h("h1", {}, "Run daily QA"), form, live);
   if (resumed) {
     pick(phantom, resumed.phantom_id);

@@ -2,7 +2,7 @@
 // schedules (daily, weekly, monthly, every N days, with a due window). Physicists and
 // admins change them; the server checks every value and audits every change.
 import { del, get, items, patch, post } from "../api.js";
-import { errorBox, h, mount, statusBadge } from "../ui.js";
+import { current, errorBox, h, mount, statusBadge } from "../ui.js";
 import { state } from "../state.js";
 
 const KINDS = [["daily", "Daily"], ["weekly", "Weekly"], ["monthly", "Monthly"], ["interval", "Every N days"]];
@@ -12,6 +12,7 @@ const DUE_LOOK = { overdue: "overdue", due: "pending", upcoming: "ok" };
 const opt = (value, text, selected) => h("option", { value, selected: selected || undefined }, text);
 
 export async function schedulesPage(deviceId) {
+  const ours = current(); // the navigation this render belongs to
   const id = encodeURIComponent(deviceId);
   const [device, schedules, phantoms, protocols, profiles, due] = await Promise.all([
     get(`devices/${id}`), get(`devices/${id}/schedules`), get("phantoms?limit=500"),
@@ -83,6 +84,7 @@ export async function schedulesPage(deviceId) {
   };
   const list = items(schedules);
   const implicit = !list.length && items(due)[0];
+  if (ours !== current()) return; // the user has moved on: do not cover the newer page
   mount(
     h("h1", {}, `${device.name}: QA set-up`),
     defaults,

@@ -6,7 +6,8 @@ import { API, ApiError, get, items, post } from "../api.js";
 import { glossary } from "../help.js";
 import { AXES, AXIS_LABEL, classify, current, errorBox, fmtNum, fmtTime, h, levelsFor, loadPlotly, mount, plot, plotText, sessionStatusBadge, statusBadge, STATUS } from "../ui.js";
 import { FINAL, sessionOperator, sessionTime } from "../model.js";
-import { state } from "../state.js";
+import { atLeast } from "../state.js";
+import { CalibrationMethod } from "../vocab.js";
 import { follow } from "./run.js";
 import { hookPrint, reviewPanel } from "./review.js";
 
@@ -15,6 +16,7 @@ const STATE_ORDER = ["none", "pitch1", "pitch5", "roll1", "roll5", "yaw1", "yaw5
 const STATE_LABEL = { none: "No rotation", pitch1: "Pitch 1°", pitch5: "Pitch 5°", roll1: "Roll 1°", roll5: "Roll 5°", yaw1: "Yaw 1°", yaw5: "Yaw 5°" };
 
 export async function sessionPage(id) {
+  const ours = current(); // the navigation this render belongs to
   const session = await get(`sessions/${id}`);
   // A result's page needs five answers: all are fetched at once.
   const done = session.status === "completed";
@@ -37,6 +39,7 @@ export async function sessionPage(id) {
     ].filter(Boolean).flatMap((x, i) => (i ? [" · ", x] : [x]))));
   if (!FINAL.has(session.status)) {
     const live = h("section", { class: "panel", id: "run-live", "aria-live": "polite" });
+    if (ours !== current()) return; // the user has moved on: do not cover the newer page
     mount(head, live);
     follow(session, live);
     return;
@@ -45,18 +48,20 @@ export async function sessionPage(id) {
     const text = `This session is ${session.status}${session.failure_reason ? `: ${session.failure_reason}` : ""}; it has no result.`;
     // Only a failure is an error; an aborted or interrupted session is a neutral notice.
     const box = session.status === "failed" ? errorBox(new Error(text)) : h("p", { class: "notice", id: "no-result", "data-status": session.status }, text);
+    if (ours !== current()) return; // the user has moved on: do not cover the newer page
     mount(head, box, downloads(id));
     return;
   }
   const answer = await resultP;
   if (answer.error) {
-    if (answer.error instanceof ApiError) { mount(head, errorBox(answer.error), downloads(id)); return; }
+    if (answer.error instanceof ApiError) { if (ours === current()) mount(head, errorBox(answer.error), downloads(id)); return; }
     throw answer.error;
   }
   const result = answer.value;
   const reviewed = await reviewP;
   if (reviewed.error) throw reviewed.error;
   const [review, history, profiles] = [reviewed.value, await historyP, await profilesP];
+  if (ours !== current()) return; // the user has moved on: do not cover the newer page
   const gen = mount(head, verdictPanel(result), tablePanel(result), review, plotPanel(result),
     h("div", { class: "grid2" }, calibrationPanel(result), h("div", {}, downloads(id, true), reanalyzePanel(id, result, profiles))),
     historyPanel(history), posesPanel(result));
@@ -313,10 +318,9 @@ function downloads(id, hasResult = false) {
 }
 
 function reanalyzePanel(id, result, profiles) {
-  const role = state.user?.role;
-  if (role !== "physicist" && role !== "admin") return null;
+  if (!atLeast("physicist")) return null;
   const opt = (v, text, sel) => h("option", { value: v, selected: sel || undefined }, text);
-  const method = h("select", { id: "reanalyze-method" }, ["joint", "sequential"].map((m) => opt(m, m, m === result.calibration?.method)));
+  const method = h("select", { id: "reanalyze-method" }, CalibrationMethod.map((m) => opt(m, m, m === result.calibration?.method)));
   const reference = h("select", { id: "reanalyze-reference" },
     opt("intended", "intended (the protocol's poses)", result.reference === "intended"),
     opt("achieved", "achieved (the phantom's encoder read-back)", result.reference === "achieved"));

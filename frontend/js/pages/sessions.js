@@ -3,13 +3,11 @@
 // URL (#/sessions?device=1&status=failed&...), so a filtered list can be bookmarked,
 // reloaded and sent to a colleague.
 import { get, items, qs } from "../api.js";
-import { errorBox, fmtTime, h, mount, sessionStatusBadge, statusBadge } from "../ui.js";
-import { sessionOperator } from "../model.js";
+import { current, errorBox, fmtTime, h, mount, sessionStatusBadge, statusBadge } from "../ui.js";
+import { FINAL, sessionOperator } from "../model.js";
 import { reviewBadge } from "./review.js";
+import { ReviewState, SessionStatus, VerdictStatus } from "../vocab.js";
 
-const STATUSES = ["queued", "running", "analyzing", "completed", "failed", "aborted", "interrupted"];
-const VERDICTS = ["ok", "tolerance", "action"];
-const REVIEWS = ["unreviewed", "approved", "rejected"];
 const PAGE = 50;
 // Filters of the URL and the API parameter each one becomes.
 const FILTERS = { device: "device_id", status: "status", verdict: "verdict", review: "review", from: "from", to: "to" };
@@ -25,13 +23,14 @@ const dayStart = (d, plusDays = 0) => {
 };
 
 export async function sessionsPage(q) {
+  const ours = current(); // the navigation this render belongs to
   const devices = items(await get("devices?limit=500"));
   const byId = new Map(devices.map((d) => [d.id, d.name]));
   const device = h("select", { id: "f-device", name: "device" }, opt("", "All devices"),
     devices.map((d) => opt(d.id, d.name, String(d.id) === q.get("device"))));
-  const status = choice("f-status", "Any status", STATUSES, q.get("status"));
-  const verdict = choice("f-verdict", "Any verdict", VERDICTS, q.get("verdict"));
-  const review = choice("f-review", "Any review state", REVIEWS, q.get("review"));
+  const status = choice("f-status", "Any status", SessionStatus, q.get("status"));
+  const verdict = choice("f-verdict", "Any verdict", VerdictStatus, q.get("verdict"));
+  const review = choice("f-review", "Any review state", ReviewState, q.get("review"));
   const from = h("input", { type: "date", id: "f-from", value: q.get("from") ?? "" });
   const to = h("input", { type: "date", id: "f-to", value: q.get("to") ?? "" });
   const fields = { device, status, verdict, review, from, to };
@@ -53,6 +52,7 @@ export async function sessionsPage(q) {
     params[api] = k === "from" ? dayStart(v) : k === "to" ? dayStart(v, 1) : v;  // "to" includes its day
   }
   const out = h("div", { id: "sessions-list" });
+  if (ours !== current()) return; // the user has moved on: do not cover the newer page
   mount(
     h("h1", {}, "Sessions"),
     h("form", { class: "panel row", id: "sessions-filters", onsubmit: (ev) => { ev.preventDefault(); go(); } },
@@ -78,7 +78,7 @@ export async function sessionsPage(q) {
     h("thead", {}, h("tr", {}, ["Session", "Device", "Started", "Status", "Verdict", "Review", "Source", "By", "Reason"]
       .map((c) => h("th", { scope: "col" }, c)))),
     h("tbody", {}, rows.map((s) => h("tr", { "data-session-id": s.id, "data-status": s.status },
-      h("td", {}, h("a", { href: ["queued", "running", "analyzing"].includes(s.status) ? `#/run?session=${s.id}` : `#/sessions/${s.id}` }, `#${s.id}`)),
+      h("td", {}, h("a", { href: !FINAL.has(s.status) ? `#/run?session=${s.id}` : `#/sessions/${s.id}` }, `#${s.id}`)),
       h("td", {}, byId.get(s.device_id) ?? `device ${s.device_id}`),
       h("td", {}, fmtTime(s.started_at ?? s.created_at)),
       h("td", {}, sessionStatusBadge(s.status)),
