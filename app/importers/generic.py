@@ -38,7 +38,14 @@ from app.core.data import FrameSet
 from app.core.transforms import check_rotation_matrices, quat_wxyz_from_matrices
 from app.importers import ImportFormatError, ImportResult, decode_text, read_input
 from app.importers.mapping import AxisMapping, MappingError, parse_mapping
-from app.importers.pieces import LineTooLongError, Source, line_pieces, read_all, size_of
+from app.importers.pieces import (
+    GrowingRows,
+    LineTooLongError,
+    Source,
+    line_pieces,
+    read_all,
+    size_of,
+)
 
 DEVICE_AXES: tuple[str, ...] = ("X", "Y", "Z")
 DEFAULT_COLUMNS = "t=t_s,x=x_mm,y=y_mm,z=z_mm,qw=qw,qx=qx,qy=qy,qz=qz"
@@ -242,7 +249,7 @@ def _arrow_pieces(
     # system and faults it in again, which cost more than the parse here)
     pool = pa.system_memory_pool()
     size = size_of(raw)
-    values: _Table | None = None
+    values: GrowingRows | None = None
     flags: list[np.ndarray] = []
     names: list[str] = []
     wanted: list[str] = []
@@ -281,7 +288,7 @@ def _arrow_pieces(
             # place by ``_build``), or time and the 16 matrix entries
             bounds = (0, 1, 4, len(wanted)) if spec["_kind"] != "matrix" else (0, 1, len(wanted))
             pairs = list(itertools.pairwise(bounds))
-            tables = [_Table(est, b - a) for a, b in pairs]
+            tables = [GrowingRows(est, b - a) for a, b in pairs]
             slots = [(i, j - a) for i, (a, b) in enumerate(pairs) for j in range(a, b)]
             values = tables[0]
             skip = 1
@@ -350,36 +357,6 @@ def _arrow_pieces(
         return _build(numbers, valid, line_of, spec, axis_map, name)
     except _RescanError:
         return None
-
-
-class _Table:
-    """A growing (n, width) float table filled in place (no concatenation doubles it).
-
-    Its capacity starts at an estimate of the file's rows; pages never written are never
-    faulted in, so an estimate on the high side costs address space, not memory.
-    """
-
-    def __init__(self, capacity: int, width: int) -> None:
-        self.data = np.empty((min(max(capacity, 16), 1 << 24), width))
-        self.n = 0
-
-    def reserve(self, k: int) -> np.ndarray:
-        if self.n + k > len(self.data):
-            grown = np.empty((max(2 * len(self.data), self.n + k), self.data.shape[1]))
-            grown[: self.n] = self.data[: self.n]
-            self.data = grown
-        return self.data[self.n : self.n + k]
-
-    def commit(self, k: int) -> None:
-        self.n += k
-
-    def take(self) -> np.ndarray:
-        """The rows filled, as the table's own array cut to size (no copy: the unused
-        capacity is handed back). The table is not used afterwards."""
-        data, self.data = self.data, np.empty((0, self.data.shape[1]))
-        # no view of ``data`` is left (``reserve``'s are gone), so it may shrink in place
-        data.resize((self.n, data.shape[1]), refcheck=False)
-        return data
 
 
 #: Rows computed at a time where a whole-table temporary would cost memory, not speed.

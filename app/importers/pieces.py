@@ -156,3 +156,41 @@ def _file_pieces(f: BinaryIO, piece_bytes: int, longest: int) -> Iterator[memory
             continue
         carry = buf[cut:]
         yield memoryview(buf)[:cut]
+
+
+class GrowingRows:
+    """A growing (n, width) float array filled in place, so no concatenation doubles it.
+
+    Its capacity starts at an estimate of the file's rows (at most ``MAX_FIRST_ROWS``);
+    pages never written are never faulted in, so an estimate on the high side costs address
+    space, not memory.
+    """
+
+    MAX_FIRST_ROWS = 1 << 24
+
+    def __init__(self, capacity: int, width: int) -> None:
+        self.data = np.empty((min(max(capacity, 16), self.MAX_FIRST_ROWS), width))
+        self.n = 0
+
+    def reserve(self, k: int) -> np.ndarray:
+        """The next ``k`` rows, to be filled and then counted with :meth:`commit`."""
+        if self.n + k > len(self.data):
+            grown = np.empty((max(2 * len(self.data), self.n + k), self.data.shape[1]))
+            grown[: self.n] = self.data[: self.n]
+            self.data = grown
+        return self.data[self.n : self.n + k]
+
+    def commit(self, k: int) -> None:
+        self.n += k
+
+    def view(self) -> np.ndarray:
+        """The rows filled so far (a view)."""
+        return self.data[: self.n]
+
+    def take(self) -> np.ndarray:
+        """The rows filled, as the table's own array cut to size (no copy: the unused
+        capacity is handed back). The table is not used afterwards."""
+        data, self.data = self.data, np.empty((0, self.data.shape[1]))
+        # no view of ``data`` is left (``reserve``'s are gone), so it may shrink in place
+        data.resize((self.n, data.shape[1]), refcheck=False)
+        return data

@@ -28,6 +28,7 @@ from app.core.data import FrameSet
 from app.core.transforms import check_rotation_matrices, quat_wxyz_from_matrices
 from app.importers import ImportFormatError, ImportResult, read_input
 from app.importers.pieces import (
+    GrowingRows,
     LineTooLongError,
     Source,
     is_ascii_text,
@@ -270,34 +271,8 @@ class _Field:
         self.kind = kind  # "matrix", "number", "status" or "other"
         self.index: list[np.ndarray] = []
         self.values: list[np.ndarray] = []
-        self.matrices: tuple[_Rows, _Rows] | None = None
+        self.matrices: tuple[GrowingRows, GrowingRows] | None = None
         self.ok = parse  # every value parsed (False: not parsed, or one did not parse)
-
-
-class _Rows:
-    """A growing (n, width) float array: filled in place, so no concatenation doubles it.
-
-    Its capacity starts at an estimate of the file's frames; pages never written are never
-    faulted in, so an estimate on the high side costs address space, not memory.
-    """
-
-    def __init__(self, capacity: int, width: int) -> None:
-        self.data = np.empty((max(capacity, 16), width))
-        self.n = 0
-
-    def reserve(self, k: int) -> np.ndarray:
-        """The next ``k`` rows, to be filled and then taken with :meth:`commit`."""
-        if self.n + k > len(self.data):
-            grown = np.empty((max(2 * len(self.data), self.n + k), self.data.shape[1]))
-            grown[: self.n] = self.data[: self.n]
-            self.data = grown
-        return self.data[self.n : self.n + k]
-
-    def commit(self, k: int) -> None:
-        self.n += k
-
-    def view(self) -> np.ndarray:
-        return self.data[: self.n]
 
 
 def _field_kind(fname: str) -> str:
@@ -346,7 +321,7 @@ _ROTATION_COLS = [0, 1, 2, 4, 5, 6, 8, 9, 10]
 _OTHER_COLS = [3, 7, 11, 12, 13, 14, 15]
 
 
-def _matrices_of(values: Any, pool: Any, dest: tuple[_Rows, _Rows]) -> bool:
+def _matrices_of(values: Any, pool: Any, dest: tuple[GrowingRows, GrowingRows]) -> bool:
     """16 finite numbers per value of an Arrow string array, appended to ``dest`` (the
     rotations and the rest); False when a value is not that.
 
@@ -583,7 +558,8 @@ class _FastState:
                 if f.matrices is None:
                     # frames in the file, estimated from this piece's share of it
                     est = int(len(v) * self.size / max(len(piece), 1) * 1.1) + 64
-                    f.matrices = (_Rows(min(est, 1 << 22), 9), _Rows(min(est, 1 << 22), 7))
+                    est = min(est, 1 << 22)
+                    f.matrices = (GrowingRows(est, 9), GrowingRows(est, 7))
                 if _matrices_of(v, pool, f.matrices):
                     continue
             elif f.kind == "number":
