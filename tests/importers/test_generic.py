@@ -162,16 +162,24 @@ def _exact(raw: bytes, spec: str, mapping: str | None = None):
         generic._arrow_import = saved
 
 
+def _quat_csv(with_state: bool = False) -> str:
+    """T, P and R as a quaternion CSV; with a ``state`` column, every fifth frame from the
+    third on flagged ``invalid``."""
+    q = R.as_quat()
+    text = _csv(["t", "x", "y", "z", "qw", "qx", "qy", "qz"], [T, P, q[:, [3]], q[:, :3]])
+    if not with_state:
+        return text
+    valid = np.where(np.arange(N) % 5 == 2, "invalid", "OK")
+    lines = text.splitlines()
+    return "\n".join(
+        [lines[0] + ",state"] + [f"{ln},{v}" for ln, v in zip(lines[1:], valid, strict=True)]
+    )
+
+
 def test_the_arrow_path_equals_the_exact_reader() -> None:
     from app.importers import generic
 
-    q = R.as_quat()
-    valid = np.where(np.arange(N) % 5 == 2, "invalid", "OK")
-    quat_text = _csv(["t", "x", "y", "z", "qw", "qx", "qy", "qz"], [T, P, q[:, [3]], q[:, :3]])
-    lines = quat_text.splitlines()
-    with_flags = "\n".join(
-        [lines[0] + ",state"] + [f"{ln},{v}" for ln, v in zip(lines[1:], valid, strict=True)]
-    )
+    quat_text, with_flags = _quat_csv(), _quat_csv(with_state=True)
     mats = np.tile(np.eye(4), (N, 1, 1))
     mats[:, :3, :3] = R.as_matrix()
     mats[:, :3, 3] = P
@@ -224,13 +232,7 @@ def test_a_file_read_in_pieces_equals_the_exact_reader(
     from app.importers import pieces
 
     monkeypatch.setattr(pieces, "PIECE_BYTES", 200)
-    q = R.as_quat()
-    valid = np.where(np.arange(N) % 5 == 2, "invalid", "OK")
-    text = _csv(["t", "x", "y", "z", "qw", "qx", "qy", "qz"], [T, P, q[:, [3]], q[:, :3]])
-    lines = text.splitlines()
-    text = "\n".join(
-        [lines[0] + ",state"] + [f"{ln},{v}" for ln, v in zip(lines[1:], valid, strict=True)]
-    )
+    text = _quat_csv(with_state=True)
     spec = "t=t,x=x,y=y,z=z,qw=qw,qx=qx,qy=qy,qz=qz,valid=state"
     for mapping in (None, "x=-Y,y=X,z=Z"):
         path = tmp_path / "g.csv"
