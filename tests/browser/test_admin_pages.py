@@ -203,8 +203,8 @@ def test_plotly_loads_only_on_pages_with_plots_and_travels_compressed(
         seen: list[str] = []
         page.on("request", lambda r: seen.append(r.url))
         _token_sign_in(page, dash.server.base_url, token, "/admin")
-        # (The overview draws sparklines, so it is a page with plots.)
-        for path in ("/admin", "/import", "/run"):
+        # The overview's sparklines are SVG lines: it loads no plotly.js either.
+        for path in ("/admin", "/import", "/run", "/"):
             page.goto(f"{dash.server.base_url}/#{path}")
             _settle(page)
         assert not [u for u in seen if "plotly" in u], "plotly.js loaded on a page without plots"
