@@ -262,10 +262,12 @@ def rss_mib():
 before = rss_mib()
 t0 = time.perf_counter()  # the parse itself, after the imports
 c0 = time.process_time()
-if kind == "parse":
+if kind.startswith("parse"):
     sep = "=" if path.endswith(".mha") else ","
+    pool = pa.system_memory_pool() if kind == "parse-system" else pa.default_memory_pool()
     pc.read_csv(
         path,
+        memory_pool=pool,
         read_options=pc.ReadOptions(use_threads=False, autogenerate_column_names=True),
         parse_options=pc.ParseOptions(
             delimiter=sep, quote_char=False, invalid_row_handler=lambda r: "skip"
@@ -309,7 +311,8 @@ def importers(tmp: Path) -> None:
     _plus_file(s.frames, plus_path)
     n = len(s.frames)
     print(f"  import_frames on {n:,} frames (time after the imports; peak RSS of the child)")
-    print("  baseline: Arrow's CSV reader tokenising the same file (',' or '=' fields)")
+    print("  baseline: Arrow's CSV reader tokenising the same file (',' or '=' fields),")
+    print("  the faster of its default memory pool and the system allocator")
     print("  RSS/file: peak RSS of the import child / file size; growth/file: its growth over")
     print("  the RSS after the imports (the interpreter, numpy, scipy, Arrow) / file size")
     print("  CPU ratio: the same with CPU seconds (steadier than wall time on a shared machine)")
@@ -318,7 +321,9 @@ def importers(tmp: Path) -> None:
     for kind, path in (("csv", csv_path), ("plus", plus_path)):
         size = path.stat().st_size / 2**20
         try:
-            parses = [_import_child("parse", path) for _ in range(2)]
+            # the fastest parse: Arrow's default memory pool and the system allocator
+            # (which the importers use), each twice
+            parses = [_import_child(p, path) for p in ("parse", "parse-system") * 2]
             runs = [_import_child(kind, path) for _ in range(2)]
         except RuntimeError as exc:
             print(f"  {kind:<8} failed: {exc}")
