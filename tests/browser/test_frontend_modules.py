@@ -47,3 +47,27 @@ def test_uploaded_pose_ids_stay_text_in_plotly_hover(dash: Dashboard) -> None:
     )
     escaped = '&lt;img src=x onerror="window.__pwned=1">&amp;amp;'
     assert [t.split(":")[0].split("<br>")[0] for t in texts] == [escaped] * 3
+
+
+def test_a_page_that_answers_late_does_not_cover_the_page_navigated_to(dash: Dashboard) -> None:
+    """The overview's data is held back 2 s (a route in the browser delays the real
+    server's answer; nothing is faked): a click on Sessions meanwhile shows the sessions
+    page, and the overview's late render does not replace it."""
+    page = dash.context.new_page()
+    release: list[object] = []
+    page.route("**/api/v1/overview?*", lambda route: release.append(route))
+    try:
+        page.goto(f"{dash.server.base_url}/#/")
+        page.wait_for_function("() => document.querySelector('#main .loading')")
+        page.wait_for_timeout(300)
+        assert release, "the overview asked for its data"
+        page.click("nav [data-nav='sessions']")
+        page.wait_for_selector("#sessions-table")
+        for route in release:
+            route.continue_()  # the overview's answer arrives now, after the navigation
+        page.wait_for_timeout(2000)
+        assert page.locator("#main h1").inner_text() == "Sessions"
+        assert page.locator("#sessions-table").count() == 1
+        assert page.locator("#device-cards").count() == 0
+    finally:
+        page.close()

@@ -79,6 +79,7 @@ function takePrefetch(deviceId, q) {
 }
 
 export async function trendsPage(deviceId, q) {
+  const ours = current(); // the navigation this render belongs to
   // plotly.js first: evaluating it is the longest wait (the shell may have started it).
   loadPlotly().catch(() => {}); // a plot reports a failure
   const f = filters(q);
@@ -116,6 +117,7 @@ export async function trendsPage(deviceId, q) {
     nameList.append(h("ul", { class: "small" }, names.metrics.map((m) => h("li", {}, h("button", { type: "button", class: "link", "data-metric": m,
       onclick: () => { metric.value = "custom"; custom.hidden = false; custom.value = m; changed(); } }, m)))));
   });
+  if (ours !== current()) return; // the user has moved on: do not cover the newer page
   mount(
     h("h1", {}, `Trends · ${device.name}`),
     h("div", { class: "panel row" }, h("label", {}, "Device", picker), h("label", {}, "Metric", metric), custom, list,
