@@ -155,6 +155,22 @@ def cusum(x: np.ndarray, target: float, k_abs: float) -> tuple[np.ndarray, np.nd
     return np.array(pos, dtype=float), np.array(neg, dtype=float)
 
 
+#: Units in the last place, at the series' magnitude, below which no departure is real.
+ROUNDING_ULPS = 16
+
+
+def rounding_sigma(centre: float, values: np.ndarray) -> float:
+    """The smallest sigma the charts use: ``ROUNDING_ULPS`` units in the last place of the
+    largest magnitude among ``centre`` and ``values`` (0.0 for an all-zero series).
+
+    A mean of twenty 0.1s is 0.10000000000000002, and an EWMA of a constant drifts by an
+    ulp or two; against a zero sigma those would be infinite departures. Sixteen ulps is
+    about 3.6e-15 of the value: far below any tracker's resolution, far above rounding.
+    """
+    scale = max(abs(centre), float(np.max(np.abs(values))) if values.size else 0.0)
+    return ROUNDING_ULPS * float(np.finfo(float).eps) * scale
+
+
 def detect_drift(
     values: Sequence[float] | np.ndarray,
     baseline: Baseline,
@@ -162,13 +178,17 @@ def detect_drift(
 ) -> DriftResult:
     """Shewhart, EWMA and CUSUM of ``values`` (finite, in order) against ``baseline``.
 
-    With ``sigma == 0`` (a constant baseline) any departure from the centre signals.
+    With ``sigma == 0`` (a constant baseline) any departure from the centre signals, but
+    not one within the arithmetic's own rounding: the charts use ``sigma`` no smaller than
+    :func:`rounding_sigma` of the values, so a constant series is never flagged because
+    its float mean or EWMA differs from its values in the last bits.
     """
     st = settings or DriftSettings()
     x = np.asarray(values, dtype=float)
     if x.ndim != 1 or not np.all(np.isfinite(x)):
         raise ValueError("values must be a finite 1-D series")
-    mu, sigma = baseline.mean, baseline.sigma
+    mu = baseline.mean
+    sigma = max(baseline.sigma, rounding_sigma(mu, x))
     lam = st.ewma_lambda
     z = ewma(x, mu, lam)
     i = np.arange(1, x.size + 1)

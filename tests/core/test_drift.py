@@ -76,3 +76,23 @@ def test_settings_are_checked() -> None:
         DriftSettings(cusum_h=-1.0)
     with pytest.raises(ValueError):
         detect_drift([1.0, float("inf")], Baseline(0.0, 1.0, 2))
+
+
+@pytest.mark.parametrize("value", [0.1, 0.3, 0.7, 123.456, 0.0])
+def test_a_constant_series_is_never_flagged(value: float) -> None:
+    # The float mean of twenty 0.1s is 0.10000000000000002 and the baseline sigma is 0:
+    # without a rounding floor every point was a Shewhart and CUSUM signal.
+    x = np.full(40, value)
+    base = estimate_baseline(x[:20])
+    assert base.sigma == 0.0
+    r = detect_drift(x, base)
+    assert r.first_drift is None
+    assert not (r.shewhart.any() or r.ewma_signal.any() or r.cusum_signal.any())
+
+
+def test_a_constant_baseline_still_flags_a_real_step() -> None:
+    x = np.full(40, 0.1)
+    x[30:] += 1e-9  # a nanometre: far below a tracker's resolution, far above rounding
+    r = detect_drift(x, estimate_baseline(x[:20]))
+    assert r.first_drift == 30
+    assert r.shewhart[30:].all() and not r.shewhart[:30].any()
