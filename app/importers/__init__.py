@@ -91,6 +91,18 @@ def read_input(data: bytes | str | Path, name: str | None) -> tuple[bytes, str]:
     raise TypeError(f"data must be bytes, str or Path, not {type(data).__name__}")
 
 
+def whole_input(data: bytes | Path | BinaryIO, name: str) -> bytes:
+    """All of ``data``, for an exact (whole-file) reader after the fast path declined: a
+    file through :func:`read_input` (its message when it cannot be read), an open file
+    from its start."""
+    if isinstance(data, Path):
+        return read_input(data, name)[0]
+    if isinstance(data, bytes):
+        return data
+    data.seek(0)
+    return data.read()
+
+
 def decode_text(raw: bytes, name: str) -> str:
     """Decode a text format strictly: binary junk gets a message naming the line."""
     if not raw.strip():

@@ -28,7 +28,6 @@ import csv
 import io
 import itertools
 from collections.abc import Callable
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -36,14 +35,13 @@ from scipy.spatial.transform import Rotation
 
 from app.core.data import FrameSet
 from app.core.transforms import check_rotation_matrices, quat_wxyz_from_matrices
-from app.importers import ImportFormatError, ImportResult, decode_text, read_input
+from app.importers import ImportFormatError, ImportResult, decode_text, whole_input
 from app.importers.mapping import AxisMapping, MappingError, parse_mapping
 from app.importers.pieces import (
     GrowingRows,
     LineTooLongError,
     Source,
     line_pieces,
-    read_all,
     size_of,
 )
 
@@ -155,11 +153,7 @@ def import_generic_csv(
     fast = _arrow_import(raw, name, spec, axis_map)
     if fast is not None:
         return fast
-    if isinstance(raw, Path):
-        raw = read_input(raw, name)[0]
-    elif not isinstance(raw, bytes):
-        raw = read_all(raw)
-    text = decode_text(raw, name)
+    text = decode_text(whole_input(raw, name), name)
     first = text.split("\n", 1)[0]
     delimiter = _delimiter(spec, first)
     rows = list(csv.reader(io.StringIO(text), delimiter=delimiter))

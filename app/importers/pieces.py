@@ -89,16 +89,6 @@ def size_of(data: Source) -> int:
     return end
 
 
-def read_all(data: Source) -> bytes:
-    """The whole of ``data`` as bytes (for the exact readers)."""
-    if isinstance(data, bytes):
-        return data
-    if isinstance(data, Path):
-        return data.read_bytes()
-    data.seek(0)
-    return data.read()
-
-
 def line_pieces(
     data: Source, piece_bytes: int | None = None, end: int | None = None
 ) -> Iterator[memoryview]:

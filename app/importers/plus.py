@@ -19,21 +19,19 @@ from __future__ import annotations
 
 import re
 from collections.abc import Callable, Iterator
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from app.core.data import FrameSet
 from app.core.transforms import check_rotation_matrices, quat_wxyz_from_matrices
-from app.importers import ImportFormatError, ImportResult, read_input
+from app.importers import ImportFormatError, ImportResult, whole_input
 from app.importers.pieces import (
     GrowingRows,
     LineTooLongError,
     Source,
     is_ascii_text,
     line_pieces,
-    read_all,
     size_of,
 )
 
@@ -166,11 +164,7 @@ def import_plus(raw: Source, name: str, *, transform: str | None = None) -> Impo
     fast = _import_plus_fast(raw, name, transform)
     if fast is not None:
         return fast
-    if isinstance(raw, Path):
-        raw = read_input(raw, name)[0]
-    elif not isinstance(raw, bytes):
-        raw = read_all(raw)
-    return _import_plus_exact(raw, name, transform=transform)
+    return _import_plus_exact(whole_input(raw, name), name, transform=transform)
 
 
 def _import_plus_exact(raw: bytes, name: str, *, transform: str | None = None) -> ImportResult:
