@@ -1,12 +1,18 @@
 // Entry point: trade a one-time ?token= for the session cookie, then route on the hash.
 import { ApiError, get, post } from "./api.js";
-import { errorBox, h, loadPlotly, loading, mount } from "./ui.js";
+import { current, errorBox, h, loadPlotly, loading, mount } from "./ui.js";
 import { loadUserNames } from "./model.js";
 import { atLeast, state } from "./state.js";
 
 // Each page's module loads when the page is first opened, so a first visit fetches only
 // the shell and the page it shows.
-const lazy = (file, name) => (...args) => import(`./pages/${file}.js`).then((m) => m[name](...args));
+// A page module is fetched on its first visit. A page whose module arrives after the user
+// has moved on is not started: it would note the newer navigation as its own and could
+// then cover the page the user is on.
+const lazy = (file, name) => (...args) => {
+  const gen = current();
+  return import(`./pages/${file}.js`).then((m) => (gen === current() ? m[name](...args) : undefined));
+};
 const overviewPage = lazy("overview", "overviewPage");
 const runPage = lazy("run", "runPage");
 const sessionPage = lazy("session", "sessionPage");

@@ -71,3 +71,28 @@ def test_a_page_that_answers_late_does_not_cover_the_page_navigated_to(dash: Das
         assert page.locator("#device-cards").count() == 0
     finally:
         page.close()
+
+
+def test_a_page_module_that_arrives_late_does_not_start(dash: Dashboard) -> None:
+    """The overview's module is held back (a browser route delays the real file): the user
+    moves on to Sessions meanwhile, and the overview, once its module arrives, neither
+    starts nor covers the sessions page. A fresh context, so no cache serves the module."""
+    context = dash.context.browser.new_context(viewport={"width": 1280, "height": 800})
+    context.add_cookies(dash.context.cookies())
+    held: list[object] = []
+    context.route("**/js/pages/overview.js", lambda route: held.append(route))
+    try:
+        page = context.new_page()
+        page.goto(f"{dash.server.base_url}/#/")
+        page.wait_for_function("() => document.querySelector('#main .loading')")
+        page.wait_for_timeout(300)
+        assert held, "the overview's module was asked for"
+        page.evaluate("() => { window.location.hash = '#/sessions'; }")
+        page.wait_for_selector("#sessions-table")
+        for route in held:
+            route.continue_()  # the module arrives now, after the navigation
+        page.wait_for_timeout(2000)
+        assert page.locator("#main h1").inner_text() == "Sessions"
+        assert page.locator("#device-cards").count() == 0
+    finally:
+        context.close()
