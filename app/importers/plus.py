@@ -420,11 +420,81 @@ def _import_plus_fast(raw: Source, name: str, transform: str | None) -> ImportRe
         for piece in _header_pieces(raw):
             if not state.read(piece, pool):
                 return None
+        if not state.flush(pool):
+            return None
     except (_RescanError, LineTooLongError, OSError, pa.ArrowInvalid, pa.ArrowNotImplementedError):
         return None
     except ValueError:
         return None
     return state.finish(name, transform)
+
+
+#: A frame key in the layout PLUS writes, as its line starts: one space either side of '='.
+_LAYOUT_KEY = re.compile(rb"Seq_Frame[0-9]+_([0-9A-Za-z_]+) = ")
+_LAYOUT_LINE = re.compile(rb"Seq_Frame([0-9]+)_([0-9A-Za-z_]+) = ([^\n]*)\n")
+#: Bytes at the start of a piece looked at to learn the layout or find a frame's start.
+_LAYOUT_BYTES = 1 << 16
+_DIGITS = re.compile(rb"Seq_Frame([0-9]+)_")
+
+
+class _Layout:
+    """The fields of one frame in order, with the tokens of each value, as the first
+    frame shows them; the CSV columns of a frame's lines joined into one row."""
+
+    def __init__(self, names: list[str], kinds: list[str], tokens: list[int]) -> None:
+        import pyarrow as pa
+
+        self.names = names
+        self.kinds = kinds
+        self.value_cols: list[list[str]] = []  # each field's value columns
+        self.types: dict[str, Any] = {}
+        j = 0
+        for kind, t in zip(kinds, tokens, strict=True):
+            # a key, '=', then the value's tokens; the keys and '=' are checked in the text
+            self.value_cols.append([f"c{k}" for k in range(j + 2, j + 2 + t)])
+            number = kind in ("matrix", "number")
+            for k in range(j + 2, j + 2 + t):
+                self.types[f"c{k}"] = pa.float64() if number else pa.string()
+            j += 2 + t
+        self.columns = [f"c{k}" for k in range(j)]
+        self.included = [c for cols in self.value_cols for c in cols]
+
+    @staticmethod
+    def learn(head: bytes, state: _FastState) -> _Layout | bool:
+        """The layout of the frame ``head`` starts with, or False when it is not regular
+        (a line not ``Seq_Frame<digits>_<Field> = value``, a field twice, a value that is
+        not what its kind needs); its fields are then known to ``state``."""
+        pos = 0
+        digits = None
+        names: list[str] = []
+        values: list[bytes] = []
+        while True:
+            m = _LAYOUT_LINE.match(head, pos)
+            if m is None:
+                return False
+            if digits is not None and m.group(1) != digits:
+                break
+            digits = m.group(1)
+            names.append(m.group(2).decode())
+            values.append(m.group(3))
+            pos = m.end()
+        if len(set(names)) != len(names) or len(digits or b"") > _MAX_DIGITS:
+            return False
+        state.tail = " "  # keys in this layout end with one space before '='
+        kinds: list[str] = []
+        tokens: list[int] = []
+        for fname, value in zip(names, values, strict=True):
+            f = state._add_field(fname)
+            t = len(value.split(b" "))
+            kind = f.kind
+            if kind == "matrix" and not f.ok:
+                kind = "other"  # not the transform taken: its tokens are only checked
+            need = {"matrix": 16, "number": 1, "status": 1}.get(kind)
+            if need is not None and t != need:
+                return False
+            kinds.append(kind)
+            tokens.append(t)
+        return _Layout(names, kinds, tokens)
 
 
 class _FastState:
@@ -439,6 +509,8 @@ class _FastState:
         self.seen = 0  # rows read so far
         self.first_frame = -1
         self.tail = ""  # what follows the field name in a key before '=' (usually " ")
+        self.layout: _Layout | bool | None = None  # False: the file does not follow one
+        self.carry = b""  # the lines of a frame the last piece cut
 
     def _add_field(self, fname: str) -> _Field:
         f = self.fields.get(fname)
@@ -464,7 +536,237 @@ class _FastState:
         return wanted if wanted.endswith(_SUFFIX) else wanted + _SUFFIX
 
     def read(self, piece: memoryview, pool: Any) -> bool:
-        """Take one piece; False when the exact reader must judge the file."""
+        """Take one piece; False when the exact reader must judge the file.
+
+        Whole frames in the regular layout go to :meth:`_read_frames` (one CSV row per
+        frame); what it declines, and every other line, to :meth:`_read_lines`. The lines
+        of a frame cut by the piece's end wait for the next piece.
+        """
+        if self.layout is False:
+            return self._read_lines(piece, pool)
+        if self.carry:
+            carry, self.carry = self.carry, b""
+            cut = self._next_frame(piece)
+            if cut is None:
+                if not self._read_lines(memoryview(carry), pool):
+                    return False
+            else:
+                if not self._read_part(memoryview(carry + piece[:cut].tobytes()), pool, False):
+                    return False
+                piece = piece[cut:]
+        return self._read_part(piece, pool, True)
+
+    def flush(self, pool: Any) -> bool:
+        """Read the lines still waiting for a next piece (the file has ended)."""
+        carry, self.carry = self.carry, b""
+        return self._read_lines(memoryview(carry), pool) if carry else True
+
+    def _next_frame(self, piece: memoryview) -> int | None:
+        """Offset of the first of the piece's first few lines that starts a frame in the
+        layout (its first field), or None."""
+        assert self.layout
+        first = self.layout.names[0].encode()
+        head = piece[:_LAYOUT_BYTES].tobytes()
+        pos = 0
+        for _ in range(len(self.layout.names)):
+            m = _LAYOUT_KEY.match(head, pos)
+            if m is not None and m.group(1) == first:
+                return pos
+            nl = head.find(b"\n", pos)
+            if nl < 0:
+                return None
+            pos = nl + 1
+        return None
+
+    def _read_part(self, piece: memoryview, pool: Any, keep_tail: bool) -> bool:
+        if not len(piece):
+            return True
+        if self.layout is None:
+            head = piece[:_LAYOUT_BYTES].tobytes()
+            at = 0 if head.startswith(_PREFIX.encode()) else head.find(b"\n" + _PREFIX.encode()) + 1
+            if at <= 0:  # no frame yet (or too far in): the header, line by line
+                return self._read_lines(piece, pool)
+            if not self._read_lines(piece[:at], pool):
+                return False
+            piece = piece[at:]
+            self.layout = _Layout.learn(piece[:_LAYOUT_BYTES].tobytes(), self)
+            if not self.layout:
+                return self._read_lines(piece, pool)
+        k0 = self._next_frame(piece)
+        if k0 is None:
+            return self._read_lines(piece, pool)
+        if k0 and not self._read_lines(piece[:k0], pool):
+            return False
+        piece = piece[k0:]
+        a = np.frombuffer(piece, dtype=np.uint8)
+        nl = np.flatnonzero(a == 10)
+        starts = np.empty(len(nl) + 1, dtype=np.int64)  # line starts, and the end
+        starts[0] = 0
+        starts[1:] = nl + 1
+        n_fields = len(self.layout.names)  # type: ignore[union-attr]
+        line = 0
+        while (nf := (len(nl) - line) // n_fields) > 0:
+            took = self._read_frames(a, starts, line, nf, pool)
+            if not took:  # the rest of the whole frames line by line
+                stop = line + nf * n_fields
+                if not self._read_lines(piece[starts[line] : starts[stop]], pool):
+                    return False
+                line = stop
+                break
+            line += took * n_fields
+        tail = piece[starts[line] :]
+        if not len(tail):
+            return True
+        if keep_tail and line:
+            self.carry = tail.tobytes()
+            return True
+        return self._read_lines(tail, pool)
+
+    def _read_frames(self, a: np.ndarray, starts: np.ndarray, line: int, nf: int, pool: Any) -> int:
+        """Up to ``nf`` whole frames in the layout from line ``line`` of ``a`` (lines
+        starting at ``starts``), read as one CSV row each: how many, 0 when the first is
+        not in the layout (nothing taken then).
+
+        Each line is checked to start with its ``Seq_Frame<digits>_<Field> = `` (the first
+        frame's digit count; the frame's digits in every line), as byte windows at the line
+        starts; the frames up to the first that is not are taken. Their lines are joined
+        with spaces and tokenised with ' ' as the delimiter, only the values converted, by
+        Arrow's CSV reader. As no value token is a key or '=' (numbers, the status words
+        and the other fields' tokens are checked), each line's key and '=' are in their
+        own columns: the values are those the exact reader splits from each line.
+        """
+        import pyarrow as pa
+        import pyarrow.compute as pc
+        import pyarrow.csv as pacsv
+
+        lay = self.layout
+        assert isinstance(lay, _Layout)
+        n_fields = len(lay.names)
+        ls = starts[line : line + nf * n_fields].reshape(nf, n_fields)
+        m = _DIGITS.match(a[ls[0, 0] : ls[0, 0] + 64].tobytes())
+        if m is None or len(m.group(1)) > _MAX_DIGITS:
+            return 0
+        w = len(m.group(1))
+        p = len(_PREFIX)
+        good = None  # per frame, worked out only when a check over all of them fails
+        digits = np.zeros((nf, w), dtype=np.uint8)
+        for c, fname in enumerate(lay.names):
+            tmpl = np.frombuffer(f"{_PREFIX}{'0' * w}_{fname} = ".encode(), dtype=np.uint8)
+            size = len(tmpl)
+            if len(a) < size:
+                return 0
+            # a window past the end is clipped to the piece's last bytes: a line end there
+            win = np.lib.stride_tricks.sliding_window_view(a, size)[
+                np.minimum(ls[:, c], len(a) - size)
+            ]
+            # zero where the template's byte is; a digit's value where its '0' is (a byte
+            # xor 48 is at most 9 only for '0'..'9')
+            diff = win ^ tmpl
+            head, found, tail = diff[:, :p], diff[:, p : p + w], diff[:, p + w :]
+            if c == 0:
+                digits = found
+                ok = not head.any() and not tail.any() and bool((found <= 9).all())
+            else:
+                ok = not head.any() and not tail.any() and np.array_equal(found, digits)
+            if not ok:
+                rows = ~head.any(axis=1) & ~tail.any(axis=1)
+                rows &= (found <= 9).all(axis=1) if c == 0 else (found == digits).all(axis=1)
+                good = rows if good is None else good & rows
+        took = nf if good is None else int(np.argmin(good)) if not good.all() else nf
+        if not took:
+            return 0
+        index = (digits[:took].astype(np.float64) @ (10.0 ** np.arange(w - 1, -1, -1))).astype(
+            np.int64
+        )
+        start = int(ls[0, 0])
+        stop = int(starts[line + took * n_fields])
+        buf = a[start:stop].copy()  # the input is never written to
+        if n_fields > 1:  # each frame's lines joined by spaces
+            buf[ls[:took, 1:].ravel() - 1 - start] = 32
+        try:
+            table = pacsv.read_csv(
+                pa.py_buffer(buf),
+                read_options=pacsv.ReadOptions(
+                    column_names=lay.columns,
+                    use_threads=False,
+                    block_size=max(len(buf) + 1, 1 << 16),
+                ),
+                parse_options=pacsv.ParseOptions(
+                    delimiter=" ", quote_char=False, double_quote=False, escape_char=False
+                ),
+                convert_options=pacsv.ConvertOptions(
+                    column_types=lay.types,
+                    include_columns=lay.included,
+                    null_values=[],
+                    strings_can_be_null=False,
+                    quoted_strings_can_be_null=False,
+                    check_utf8=False,  # the piece is ASCII
+                ),
+                memory_pool=pool,
+            )
+        except (pa.ArrowInvalid, pa.ArrowNotImplementedError):
+            return 0
+        del buf
+        if table.num_rows != took:
+            return 0
+
+        def col(name: str) -> Any:
+            c = table.column(name)
+            return c.chunk(0) if c.num_chunks == 1 else c.combine_chunks()
+
+        taken: list[tuple[_Field, Any]] = []
+        for c, fname in enumerate(lay.names):
+            f = self.fields[fname]
+            cols = lay.value_cols[c]
+            kind = lay.kinds[c]
+            if kind == "matrix":
+                arrays = [col(j).to_numpy(zero_copy_only=False) for j in cols]
+                if not all(np.isfinite(v).all() for v in arrays):
+                    return 0
+                taken.append((f, arrays))
+            elif kind == "number":
+                v = col(cols[0]).to_numpy(zero_copy_only=False)
+                if not np.isfinite(v).all():
+                    return 0
+                taken.append((f, v))
+            elif kind == "status":
+                upper = pc.ascii_upper(pc.ascii_trim_whitespace(col(cols[0]), memory_pool=pool))
+                ok = pc.equal(upper, "OK").to_numpy(zero_copy_only=False)
+                if not (ok | pc.equal(upper, "INVALID").to_numpy(zero_copy_only=False)).all():
+                    return 0
+                taken.append((f, ok))
+            else:  # not read, but none of its tokens may pass for a key or '='
+                for j in cols:
+                    v = col(j)
+                    if (
+                        pc.any(pc.starts_with(v, "Seq_Fram")).as_py()
+                        or pc.any(pc.equal(v, "=")).as_py()
+                    ):
+                        return 0
+                taken.append((f, None))
+        for f, v in taken:
+            f.index.append(index)
+            if v is None or not f.ok:
+                continue
+            if isinstance(v, list):
+                if f.matrices is None:
+                    est = min(int(took * self.size / max(stop - start, 1) * 1.1) + 64, 1 << 22)
+                    f.matrices = (GrowingRows(est, 9), GrowingRows(est, 7))
+                for dest, which in zip(f.matrices, (_ROTATION_COLS, _OTHER_COLS), strict=True):
+                    rows = dest.reserve(took)
+                    for k, j in enumerate(which):
+                        rows[:, k] = v[j]
+                    dest.commit(took)
+            else:
+                f.values.append(v)
+        if self.first_frame < 0:
+            self.first_frame = self.seen
+        self.seen += took * n_fields
+        return took
+
+    def _read_lines(self, piece: memoryview, pool: Any) -> bool:
+        """Take any lines: Arrow's CSV reader with '=' as the delimiter, keys matched
+        vectorised (the regular expression where no known field name fits)."""
         import pyarrow as pa
         import pyarrow.compute as pc
         import pyarrow.csv as pacsv
