@@ -368,8 +368,36 @@ def _number_of(values: Any, pool: Any) -> np.ndarray | None:
     return out if np.isfinite(out).all() else None
 
 
-def _header_pieces(data: Source) -> Iterator[memoryview]:
-    """The header's text up to its ``ElementDataFile`` line, in line-aligned pieces.
+def _newlines(piece: memoryview) -> np.ndarray:
+    return np.flatnonzero(np.frombuffer(piece, dtype=np.uint8) == 10)
+
+
+def _end_in_piece(raw: bytes, n: int, nl: np.ndarray) -> tuple[int, int] | None:
+    """``_end_line(raw)`` for a line starting in ``raw[:n]`` (newlines at ``nl``), else None.
+
+    Only lines starting with 'E', a space or a tab can be the end line: their first bytes
+    are compared at once, and only those few lines tried.
+    """
+    a = np.frombuffer(raw, dtype=np.uint8, count=n)
+    starts = np.empty(len(nl) + 1, dtype=np.int64)
+    starts[0] = 0
+    starts[1:] = nl + 1
+    starts = starts[starts < n]
+    first = a[starts]
+    tries = starts[(first == ord("E")) | (first == ord(" ")) | (first == ord("\t"))]
+    if len(tries) > _END_TRIES:
+        match = _end_line(raw)
+        return match if match is not None and match[0] < n else None
+    for at in tries.tolist():
+        m = _END_LINE.match(raw, at)
+        if m is not None:
+            return m.start(), m.end()
+    return None
+
+
+def _header_pieces(data: Source) -> Iterator[tuple[memoryview, np.ndarray]]:
+    """The header's text up to its ``ElementDataFile`` line, in line-aligned pieces, each
+    with the offsets of its newlines.
 
     Raises :class:`_RescanError` when the file has no such line, or binary or non-ASCII
     bytes before it (the exact reader names them).
@@ -377,16 +405,18 @@ def _header_pieces(data: Source) -> Iterator[memoryview]:
     if not isinstance(data, bytes):
         total = 0
         for piece in line_pieces(data, FAST_BLOCK_BYTES):
+            nl = _newlines(piece)
             # a piece views the bytes it was cut from, from its start
-            match = _end_line(piece.obj)  # type: ignore[arg-type]
-            ends = match is not None and match[0] < len(piece)
-            if ends:
+            match = _end_in_piece(piece.obj, len(piece), nl)  # type: ignore[arg-type]
+            ends = match is not None
+            if match is not None:
                 piece = piece[: match[0]]  # type: ignore[index]
+                nl = nl[nl < match[0]]
             if not is_ascii_text(piece):
                 raise _RescanError
             total += len(piece)
             if len(piece):
-                yield piece
+                yield piece, nl
             if ends:
                 if total == 0:
                     raise _RescanError
@@ -398,7 +428,12 @@ def _header_pieces(data: Source) -> Iterator[memoryview]:
     for piece in line_pieces(data, FAST_BLOCK_BYTES, end=match[0]):
         if not is_ascii_text(piece):
             raise _RescanError
-        yield piece
+        yield piece, _newlines(piece)
+
+
+def _after(nl: np.ndarray, k: int) -> np.ndarray:
+    """The newline offsets ``nl`` of a piece, for the piece cut at ``k``."""
+    return nl[np.searchsorted(nl, k) :] - k
 
 
 def _import_plus_fast(raw: Source, name: str, transform: str | None) -> ImportResult | None:
@@ -417,8 +452,8 @@ def _import_plus_fast(raw: Source, name: str, transform: str | None) -> ImportRe
         # back to the system and faults it in again, which doubled the CPU time here
         pool = pa.system_memory_pool()
         state = _FastState(size_of(raw), transform)
-        for piece in _header_pieces(raw):
-            if not state.read(piece, pool):
+        for piece, nl in _header_pieces(raw):
+            if not state.read(piece, nl, pool):
                 return None
         if not state.flush(pool):
             return None
@@ -452,9 +487,10 @@ class _Layout:
         for kind, t in zip(kinds, tokens, strict=True):
             # a key, '=', then the value's tokens; the keys and '=' are checked in the text
             self.value_cols.append([f"c{k}" for k in range(j + 2, j + 2 + t)])
-            number = kind in ("matrix", "number")
+            # a status word is read as a bool: "OK" or "INVALID", any other fails the block
+            typ = {"matrix": pa.float64(), "number": pa.float64(), "status": pa.bool_()}
             for k in range(j + 2, j + 2 + t):
-                self.types[f"c{k}"] = pa.float64() if number else pa.string()
+                self.types[f"c{k}"] = typ.get(kind, pa.string())
             j += 2 + t
         self.columns = [f"c{k}" for k in range(j)]
         self.included = [c for cols in self.value_cols for c in cols]
@@ -535,8 +571,9 @@ class _FastState:
         wanted = wanted.strip()
         return wanted if wanted.endswith(_SUFFIX) else wanted + _SUFFIX
 
-    def read(self, piece: memoryview, pool: Any) -> bool:
-        """Take one piece; False when the exact reader must judge the file.
+    def read(self, piece: memoryview, nl: np.ndarray, pool: Any) -> bool:
+        """Take one piece (its newlines at ``nl``); False when the exact reader must judge
+        the file.
 
         Whole frames in the regular layout go to :meth:`_read_frames` (one CSV row per
         frame); what it declines, and every other line, to :meth:`_read_lines`. The lines
@@ -551,10 +588,12 @@ class _FastState:
                 if not self._read_lines(memoryview(carry), pool):
                     return False
             else:
-                if not self._read_part(memoryview(carry + piece[:cut].tobytes()), pool, False):
+                joined = memoryview(carry + piece[:cut].tobytes())
+                if not self._read_part(joined, _newlines(joined), pool, False):
                     return False
                 piece = piece[cut:]
-        return self._read_part(piece, pool, True)
+                nl = _after(nl, cut)
+        return self._read_part(piece, nl, pool, True)
 
     def flush(self, pool: Any) -> bool:
         """Read the lines still waiting for a next piece (the file has ended)."""
@@ -578,7 +617,7 @@ class _FastState:
             pos = nl + 1
         return None
 
-    def _read_part(self, piece: memoryview, pool: Any, keep_tail: bool) -> bool:
+    def _read_part(self, piece: memoryview, nl: np.ndarray, pool: Any, keep_tail: bool) -> bool:
         if not len(piece):
             return True
         if self.layout is None:
@@ -589,6 +628,7 @@ class _FastState:
             if not self._read_lines(piece[:at], pool):
                 return False
             piece = piece[at:]
+            nl = _after(nl, at)
             self.layout = _Layout.learn(piece[:_LAYOUT_BYTES].tobytes(), self)
             if not self.layout:
                 return self._read_lines(piece, pool)
@@ -598,8 +638,8 @@ class _FastState:
         if k0 and not self._read_lines(piece[:k0], pool):
             return False
         piece = piece[k0:]
+        nl = _after(nl, k0)
         a = np.frombuffer(piece, dtype=np.uint8)
-        nl = np.flatnonzero(a == 10)
         starts = np.empty(len(nl) + 1, dtype=np.int64)  # line starts, and the end
         starts[0] = 0
         starts[1:] = nl + 1
@@ -701,6 +741,8 @@ class _FastState:
                     strings_can_be_null=False,
                     quoted_strings_can_be_null=False,
                     check_utf8=False,  # the piece is ASCII
+                    true_values=["OK"],
+                    false_values=["INVALID"],
                 ),
                 memory_pool=pool,
             )
@@ -721,20 +763,17 @@ class _FastState:
             kind = lay.kinds[c]
             if kind == "matrix":
                 arrays = [col(j).to_numpy(zero_copy_only=False) for j in cols]
-                if not all(np.isfinite(v).all() for v in arrays):
+                # NaN and inf carry into a sum (a huge finite sum only declines the block)
+                if not all(np.isfinite(v.sum()) for v in arrays):
                     return 0
                 taken.append((f, arrays))
             elif kind == "number":
                 v = col(cols[0]).to_numpy(zero_copy_only=False)
-                if not np.isfinite(v).all():
+                if not np.isfinite(v.sum()):
                     return 0
                 taken.append((f, v))
             elif kind == "status":
-                upper = pc.ascii_upper(pc.ascii_trim_whitespace(col(cols[0]), memory_pool=pool))
-                ok = pc.equal(upper, "OK").to_numpy(zero_copy_only=False)
-                if not (ok | pc.equal(upper, "INVALID").to_numpy(zero_copy_only=False)).all():
-                    return 0
-                taken.append((f, ok))
+                taken.append((f, col(cols[0]).to_numpy(zero_copy_only=False)))
             else:  # not read, but none of its tokens may pass for a key or '='
                 for j in cols:
                     v = col(j)
