@@ -287,7 +287,15 @@ def test_end_of_header_found_as_the_regular_expression_finds_it() -> None:
     ]
     for raw in cases:
         m = regex.search(raw)
-        assert plus._end_line(raw) == (None if m is None else (m.start(), m.end())), raw[:80]
+        want = None if m is None else (m.start(), m.end())
+        assert plus._end_line(raw) == want, raw[:80]
+        # the pieces' search tries only the lines that can start with the key
+        piece = memoryview(raw)
+        assert plus._end_in_piece(raw, len(raw), plus._newlines(piece)) == want, raw[:80]
+        if want is not None and want[0] > 0:  # a piece ending before it does not see it
+            cut = raw.rfind(b"\n", 0, want[0]) + 1
+            nl = plus._newlines(piece[:cut])
+            assert plus._end_in_piece(raw, cut, nl) is None, raw[:80]
 
 
 def _one_space_recording(n: int, seed: int = 3) -> str:
@@ -419,3 +427,140 @@ def test_an_open_file_is_read_in_pieces_from_its_start(tmp_path: Path) -> None:
                 transform="ProbeToTracker",
             )
         assert str(err.value) == str(exact.value)
+
+
+def _frames_read_regularly(monkeypatch: pytest.MonkeyPatch) -> list[int]:
+    """Frames each call of the regular-layout reader took (a spy on the real method)."""
+    from app.importers import plus
+
+    taken: list[int] = []
+    real = plus._FastState._read_frames
+
+    def spy(self: plus._FastState, *args: object) -> int:
+        n = real(self, *args)  # type: ignore[arg-type]
+        taken.append(n)
+        return n
+
+    monkeypatch.setattr(plus._FastState, "_read_frames", spy)
+    return taken
+
+
+def _assert_same_as_exact(source: object, raw: bytes, name: str) -> None:
+    from app.importers import plus
+
+    fast = plus._import_plus_fast(source, name, None)  # type: ignore[arg-type]
+    exact = plus._import_plus_exact(raw, name)
+    assert fast is not None, name
+    for col in ("t_s", "position_mm", "quat_wxyz", "valid", "device_frame"):
+        np.testing.assert_array_equal(
+            getattr(fast.frames, col), getattr(exact.frames, col), err_msg=col
+        )
+    assert fast.meta == exact.meta and fast.n_invalid == exact.n_invalid
+
+
+def test_frames_in_plus_layout_are_read_as_rows_and_equal_the_exact_reader(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A recording as PLUS writes it goes to the one-row-per-frame reader, across piece
+    ends and the step from four to five digits, and gives the exact reader's frames."""
+    from app.importers import plus
+
+    monkeypatch.setattr(plus, "FAST_BLOCK_BYTES", 64 * 1024)
+    taken = _frames_read_regularly(monkeypatch)
+    text = _one_space_recording(12_000).replace(
+        "Seq_Frame0011_Timestamp=", "Seq_Frame0011_Timestamp ="
+    )
+    text = text.replace("_UnfilteredTimestamp", "_Unfiltered")  # still in every later frame
+    path = tmp_path / "regular.igs.mha"
+    path.write_text(text)
+    _assert_same_as_exact(path, text.encode(), "regular.igs.mha")
+    # the first half as rows; the second half (one more field) line by line
+    assert sum(taken) >= 6_000 - 1, sum(taken)
+
+
+IRREGULAR = {
+    "no space before '='": ("Seq_Frame0040_Timestamp =", "Seq_Frame0040_Timestamp="),
+    "two spaces after '='": ("Seq_Frame0041_Timestamp = ", "Seq_Frame0041_Timestamp =  "),
+    "a trailing space": (
+        "Seq_Frame0042_ToolToTrackerTransformStatus = OK",
+        "Seq_Frame0042_ToolToTrackerTransformStatus = OK ",
+    ),
+    "a lower-case status": (
+        "Seq_Frame0043_ToolToTrackerTransformStatus = OK",
+        "Seq_Frame0043_ToolToTrackerTransformStatus = ok",
+    ),
+    "a tab between numbers": (
+        "Seq_Frame0044_ToolToTrackerTransform = ",
+        "Seq_Frame0044_ToolToTrackerTransform =\t",
+    ),
+    "fields swapped": (
+        "Seq_Frame0045_ToolToTrackerTransformStatus = OK\nSeq_Frame0045_Timestamp = 0.750000\n",
+        "Seq_Frame0045_Timestamp = 0.750000\nSeq_Frame0045_ToolToTrackerTransformStatus = OK\n",
+    ),
+    "a header key between frames": (
+        "Seq_Frame0046_FrameNumber",
+        "Comment = between frames\nSeq_Frame0046_FrameNumber",
+    ),
+    "an empty line": ("Seq_Frame0047_Timestamp", "\nSeq_Frame0047_Timestamp"),
+    "a key with a sign": (
+        "Seq_Frame0048_FrameNumber",
+        "Seq_Frame+0048_FrameNumber = 1\nSeq_Frame0048_FrameNumber",
+    ),
+    "CR LF": ("Seq_Frame0049_Timestamp = 0.816667\n", "Seq_Frame0049_Timestamp = 0.816667\r\n"),
+}
+
+
+@pytest.mark.parametrize("what", sorted(IRREGULAR))
+def test_frames_out_of_the_layout_import_as_the_exact_reader_reads_them(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, what: str
+) -> None:
+    """A frame that is not in the layout the first frame showed is read line by line
+    (the rows before and after it still as rows): the frames are the exact reader's."""
+    from app.importers import plus
+
+    monkeypatch.setattr(plus, "FAST_BLOCK_BYTES", 4096)
+    taken = _frames_read_regularly(monkeypatch)
+    text = _one_space_recording(200).replace(
+        "Seq_Frame0011_Timestamp=", "Seq_Frame0011_Timestamp ="
+    )
+    old, new = IRREGULAR[what]
+    assert text.count(old) == 1, what
+    raw = text.replace(old, new).encode()
+    path = tmp_path / "odd.igs.mha"
+    path.write_bytes(raw)
+    _assert_same_as_exact(path, raw, "odd.igs.mha")
+    assert sum(taken) >= 50, (what, sum(taken))
+
+
+def test_tokens_that_look_like_keys_or_equals_signs_are_not_read_as_rows(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A field no one reads whose value is a key, or '=', could shift a frame's tokens
+    into the wrong columns: such frames go line by line (a second '=' on a line, to the
+    exact reader), and the frames are the exact reader's."""
+    from app.importers import plus
+
+    text = _one_space_recording(100).replace(
+        "Seq_Frame0011_Timestamp=", "Seq_Frame0011_Timestamp ="
+    )
+    monkeypatch.setattr(plus, "FAST_BLOCK_BYTES", 1 << 20)
+    # without such a token frames 0-50 are read as rows (then each has a field more)
+    for value, rows in (("x", 51), ("Seq_Frame0030_Timestamp", 0), ("=", None)):
+        out = []
+        for ln in text.split("\n"):
+            out.append(ln)
+            if "_ToolToTrackerTransformStatus = " in ln:
+                i = ln[len("Seq_Frame") : ln.index("_", len("Seq_Frame"))]
+                out.append(f"Seq_Frame{i}_Note = {value if i == '0030' else 'x'}")
+        raw = "\n".join(out).encode()
+        path = tmp_path / "tokens.igs.mha"
+        path.write_bytes(raw)
+        taken = _frames_read_regularly(monkeypatch)
+        if rows is None:
+            got = import_frames("plus", path, name="tokens.igs.mha")
+            want = plus._import_plus_exact(raw, "tokens.igs.mha")
+            np.testing.assert_array_equal(got.frames.quat_wxyz, want.frames.quat_wxyz)
+            np.testing.assert_array_equal(got.frames.t_s, want.frames.t_s)
+        else:
+            _assert_same_as_exact(path, raw, "tokens.igs.mha")
+            assert taken[0] == rows, (value, taken)
