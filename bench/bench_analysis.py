@@ -107,7 +107,7 @@ def _pair(poses: Path, frames: Path, runs: int) -> dict[str, list[tuple[float, f
 
 
 STAGES = r"""
-import json, resource, sys, time
+import json, sys, time
 t = {}
 def clocks(): return time.perf_counter(), time.process_time()
 w0, c0 = clocks()
@@ -141,7 +141,9 @@ def doc():
     d["content_sha256"] = document_sha256(d)
     return json.dumps(d, indent=2, allow_nan=False)
 stage("result document + JSON", doc)
-t["peak RSS MiB"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+t["peak RSS MiB"] = next(  # VmHWM: ru_maxrss would count the parent's pages before exec
+    int(ln.split()[1]) for ln in open("/proc/self/status") if ln.startswith("VmHWM")
+) / 1024
 print(json.dumps(t))
 """
 
@@ -248,7 +250,7 @@ def _plus_file(frames, out: Path) -> None:
 
 
 IMPORT = r"""
-import sys, time, resource
+import sys, time
 from pathlib import Path
 from typing import Any
 kind, path = sys.argv[1], sys.argv[2]
@@ -280,7 +282,9 @@ else:
     cols = "t=t_s,x=x_mm,y=y_mm,z=z_mm,qw=qw,qx=qx,qy=qy,qz=qz,valid=valid"
     kw = {"columns": cols} if kind == "csv" else {}
     r = import_frames(kind, Path(path), **kw)
-peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+# VmHWM, not ru_maxrss: after exec, ru_maxrss still counts the (large) parent's pages
+peak = next(int(ln.split()[1]) for ln in open("/proc/self/status") if ln.startswith("VmHWM"))
+peak /= 1024
 print(time.perf_counter() - t0, peak, peak - before, time.process_time() - c0)
 """
 
