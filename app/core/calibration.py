@@ -115,18 +115,6 @@ def window_indices(
     return lo.astype(np.int64), hi.astype(np.int64)
 
 
-def frames_of(
-    lo: NDArray[np.int64], hi: NDArray[np.int64], select: NDArray[np.int64]
-) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
-    """Frame indices of the selected poses' windows and, for each, the position of its
-    pose in ``select``. Vectorised: no loop over frames."""
-    counts = np.maximum(hi[select] - lo[select], 0)
-    owner = np.repeat(np.arange(len(select)), counts)
-    starts = np.repeat(lo[select], counts)
-    offsets = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
-    return starts + offsets, owner
-
-
 @dataclass(frozen=True)
 class PoseMeans:
     """Per-pose means of the valid frames of some poses (the calibration's input)."""
@@ -142,50 +130,64 @@ class PoseMeans:
     noise: FrameNoise
 
 
+def _valid_rows(frames: FrameSet, lo: int, hi: int) -> slice | NDArray[np.intp]:
+    """The valid frames of the window ``lo … hi − 1``: a slice when all are valid."""
+    if hi <= lo:
+        return slice(lo, lo)
+    ok = frames.valid[lo:hi]
+    return slice(lo, hi) if ok.all() else np.flatnonzero(ok) + lo
+
+
+def _row_count(rows: slice | NDArray[np.intp]) -> int:
+    return rows.stop - rows.start if isinstance(rows, slice) else len(rows)
+
+
 def pose_means(
     poses: PoseTable,
     frames: FrameSet,
     select: NDArray[np.int64],
     reference: NDArray[np.float64],
 ) -> PoseMeans:
-    """Mean position and orientation of each selected pose, and the pooled frame noise."""
+    """Mean position and orientation of each selected pose, and the pooled frame noise.
+
+    One pose's frames at a time, so the working memory is one dwell's, not a gathered
+    copy of every calibration frame: the means are the same sums in the same order as a
+    ``bincount`` over all of them; the pooled covariances are summed pose by pose.
+    """
     lo, hi = window_indices(poses, frames)
-    idx, owner = frames_of(lo, hi, select)
-    ok = frames.valid[idx]
-    idx, owner = idx[ok], owner[ok]
     m = len(select)
-    n_valid = np.bincount(owner, minlength=m).astype(np.int64)
     n_total = np.maximum(hi[select] - lo[select], 0).astype(np.int64)
-    pos = frames.position_mm[idx]
-    sums = np.stack([np.bincount(owner, weights=pos[:, k], minlength=m) for k in range(3)], 1)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        mean_pos = sums / n_valid[:, None]
-    quats = frames.quat_wxyz[idx]
+    rows_of = [_valid_rows(frames, int(lo[j]), int(hi[j])) for j in select]
+    n_valid = np.array([_row_count(r) for r in rows_of], dtype=np.int64)
+    mean_pos = np.full((m, 3), np.nan)
     have = np.flatnonzero(n_valid > 0)
-    rotation: Rotation | None = None
+    dof = int(n_valid.sum()) - len(have)
+    means: list[Rotation] = []
+    cov_pos = np.zeros((3, 3))
+    cov_rot = np.zeros((3, 3))
+    for r in have:
+        rows = rows_of[r]
+        pos = frames.position_mm[rows]
+        # bincount's sequential sum, as one over every pose gives it per pose
+        zeros = np.zeros(len(pos), dtype=np.intp)
+        sums = np.array([np.bincount(zeros, weights=pos[:, k], minlength=1)[0] for k in range(3)])
+        mean_pos[r] = sums / n_valid[r]
+        rot_frames = Rotation.from_quat(frames.quat_wxyz[rows], scalar_first=True)
+        mean = rot_frames.mean()
+        means.append(mean)
+        if dof >= 3:
+            dev_p = pos - mean_pos[r]
+            dev_r = (rot_frames * mean.inv()).as_rotvec()
+            cov_pos += dev_p.T @ dev_p
+            cov_rot += dev_r.T @ dev_r
+    rotation = Rotation.concatenate(means) if means else None
     noise_pos: NDArray[np.float64] | None = None
     noise_rot: NDArray[np.float64] | None = None
-    cov_pos: NDArray[np.float64] | None = None
-    cov_rot: NDArray[np.float64] | None = None
-    if len(have):
-        # One Rotation.mean per pose (poses, not frames, are looped over).
-        bounds = np.concatenate([[0], np.cumsum(n_valid)])
-        means = [
-            Rotation.from_quat(quats[bounds[j] : bounds[j + 1]], scalar_first=True).mean()
-            for j in have
-        ]
-        rotation = Rotation.concatenate(means)
-        dof = len(idx) - len(have)
-        if dof >= 3:
-            dev_p = pos - mean_pos[owner]
-            slot = np.full(m, -1)
-            slot[have] = np.arange(len(have))
-            R_frames = Rotation.from_quat(quats, scalar_first=True)
-            dev_r = (R_frames * rotation[slot[owner]].inv()).as_rotvec()
-            cov_pos = dev_p.T @ dev_p / dof
-            cov_rot = dev_r.T @ dev_r / dof
-            noise_pos = np.sqrt(np.diag(cov_pos))
-            noise_rot = np.rad2deg(np.sqrt(np.diag(cov_rot)))
+    if means and dof >= 3:
+        cov_pos /= dof
+        cov_rot /= dof
+        noise_pos = np.sqrt(np.diag(cov_pos))
+        noise_rot = np.rad2deg(np.sqrt(np.diag(cov_rot)))
     if noise_pos is None or noise_rot is None or np.any(noise_pos <= 0) or np.any(noise_rot <= 0):
         noise = FrameNoise(
             np.full(3, DEFAULT_NOISE_MM), np.full(3, DEFAULT_NOISE_DEG), estimated=False
