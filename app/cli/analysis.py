@@ -104,7 +104,8 @@ def _profile(spec: str) -> ToleranceProfile | str:
 def _read(poses_path: str, frames_path: str) -> tuple[PoseTable, FrameSet]:
     try:
         poses = read_poses_csv(Path(poses_path), name=poses_path)
-        frames = read_frames_csv(Path(frames_path), name=frames_path)
+        # the analysis uses no provenance column: parsed and checked, not kept
+        frames = read_frames_csv(Path(frames_path), name=frames_path, provenance=False)
     except CsvFormatError as exc:
         raise CliError(str(exc)) from None
     return poses, frames
@@ -186,6 +187,8 @@ def _cmd_analyze(args: argparse.Namespace) -> int:
         min_valid_fraction=args.min_valid_fraction,
         time_offset_s=offset,
     )
+    # the report needs only the result: the frames' memory is for the document's now
+    del poses, frames
     timing = res.timing or {}
     if timing.get("source") == "estimated":
         est = timing.get("estimated_offset_s")

@@ -36,10 +36,11 @@ from app.core.calibration import (
     calibrate,
     window_indices,
 )
-from app.core.data import FrameSet, PoseTable, finite_rows
+from app.core.data import FrameSet, PoseTable, finite_rows, first_non_increasing
 from app.core.evaluation import EVALUATION, Z95, Evaluation, evaluate
 from app.core.jsonsafe import plain_json
 from app.core.timing import (
+    BATCH_FRAMES,
     MIN_APPLIED_OFFSET_S,
     DwellMotion,
     TimeAlignmentError,
@@ -150,6 +151,22 @@ class AnalysisResult:
 
     def report_text(self) -> str:
         return _report(self)
+
+
+def _first_broken_valid_frame(frames: FrameSet) -> int | None:
+    """The first frame marked valid that holds NaN or a non-unit quaternion, or None.
+
+    A block of frames at a time, so the temporaries are a block's, not the session's.
+    """
+    for s in range(0, len(frames), BATCH_FRAMES):
+        part = slice(s, s + BATCH_FRAMES)
+        q = frames.quat_wxyz[part]
+        # NaN or inf in q makes its norm fail the test, so one pass over q checks both
+        unit = np.abs(np.sqrt(np.einsum("ij,ij->i", q, q)) - 1.0) <= 1e-3
+        bad = frames.valid[part] & ~(unit & finite_rows(frames.position_mm[part]))
+        if bad.any():
+            return s + int(np.flatnonzero(bad)[0])
+    return None
 
 
 class TrackingQA:
@@ -287,18 +304,13 @@ class TrackingQA:
         if not np.all(np.isfinite(frames.t_s)):
             k = int(np.flatnonzero(~np.isfinite(frames.t_s))[0])
             raise AnalysisError(f"frame {k}: time is not a finite number")
-        if len(frames) > 1 and np.any(np.diff(frames.t_s) <= 0):
-            k = int(np.flatnonzero(np.diff(frames.t_s) <= 0)[0]) + 1
-            raise AnalysisError(f"frame {k}: frame times must strictly increase")
-        v = frames.valid
-        q = frames.quat_wxyz
-        # NaN or inf in q makes its norm fail the test, so one pass over q checks both
-        unit = np.abs(np.sqrt(np.einsum("ij,ij->i", q, q)) - 1.0) <= 1e-3
-        bad = v & ~(unit & finite_rows(frames.position_mm))
-        if bad.any():
-            k = int(np.flatnonzero(bad)[0])
+        step = first_non_increasing(frames.t_s)
+        if step is not None:
+            raise AnalysisError(f"frame {step}: frame times must strictly increase")
+        broken = _first_broken_valid_frame(frames)
+        if broken is not None:
             raise AnalysisError(
-                f"frame {k} (t = {frames.t_s[k]:g} s) is marked valid but holds NaN or a "
+                f"frame {broken} (t = {frames.t_s[broken]:g} s) is marked valid but holds NaN or a "
                 "non-unit quaternion"
             )
         for phase in (CAL_T, CAL_R, EVALUATION):

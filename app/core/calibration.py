@@ -28,7 +28,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import brentq, least_squares
 from scipy.spatial.transform import Rotation
 
-from app.core.data import PHASES, FrameSet, PoseTable
+from app.core.data import PHASES, FrameSet, PoseTable, first_non_increasing
 from app.core.transforms import AXES, EULER_SEQ, pose6_dict
 from app.core.vocab import CalibrationMethod
 
@@ -108,7 +108,7 @@ def window_indices(
 ) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
     """``[lo, hi)`` frame index range of each pose's dwell window (both ends inclusive in
     time). Frames must be sorted by time."""
-    if len(frames) > 1 and not np.all(np.diff(frames.t_s) > 0):
+    if first_non_increasing(frames.t_s) is not None:
         raise ValueError("frame times must strictly increase")
     lo = np.searchsorted(frames.t_s, poses.t_start_s, side="left")
     hi = np.searchsorted(frames.t_s, poses.t_end_s, side="right")

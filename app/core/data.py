@@ -27,6 +27,21 @@ def finite_rows(a: NDArray[np.float64]) -> NDArray[np.bool_]:
     return out
 
 
+#: Rows a whole-session check takes at a time: its temporaries stay below a megabyte.
+CHECK_ROWS = 1 << 16
+
+
+def first_non_increasing(t: NDArray[np.float64]) -> int | None:
+    """The first ``k`` with ``t[k] <= t[k − 1]`` (or NaN beside it), or None when ``t``
+    strictly increases: ``np.diff(t) <= 0`` a block at a time, without its full arrays."""
+    for s in range(1, len(t), CHECK_ROWS):
+        e = min(s + CHECK_ROWS, len(t))
+        ok = t[s:e] > t[s - 1 : e - 1]
+        if not ok.all():
+            return s + int(np.argmin(ok))
+    return None
+
+
 @dataclass(frozen=True)
 class FrameSet:
     """Timestamped 6DOF tracker frames, in the tracker's own frame A.

@@ -258,7 +258,7 @@ def estimate_frame_rate(frames: FrameSet) -> float:
     rows and to a few long gaps). NaN with fewer than two frames."""
     if len(frames) < 2:
         return float("nan")
-    step = float(np.median(np.diff(frames.t_s)))
+    step = float(np.median(np.diff(frames.t_s), overwrite_input=True))
     return 1.0 / step if step > 0 else float("nan")
 
 

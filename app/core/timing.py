@@ -29,7 +29,6 @@ peak) says how clear it is.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -99,8 +98,9 @@ class TimeOffset:
 
 def _grid_dt(t: NDArray[np.float64]) -> float:
     step = np.diff(t)
-    step = step[step > 0]
-    period = float(np.median(step)) if len(step) else 0.05
+    if not (step > 0).all():
+        step = step[step > 0]
+    period = float(np.median(step, overwrite_input=True)) if len(step) else 0.05
     return float(np.clip(period, 0.01, 0.1))
 
 
@@ -126,31 +126,44 @@ def measured_speed_profile(
     del step, ok
     n_grid = int(np.floor((t[-1] - t[0]) / dt_s)) + 1
     width = max(1, round(smooth_s / dt_s))
-    # One component at a time (resampled, smoothed, differentiated), summing the squares:
-    # the same figures as on an (n, 6) array, without its copies. The grid is resampled a
-    # stretch at a time (np.interp on the frames that stretch reaches: the same interval,
-    # slope and sum for every sample), so no grid of times is held, and the rotations,
-    # whose three rows are the largest work array, go first, before the positions' sums.
-    smooth = np.empty(n_grid)
-    rel_deg = [np.empty(n_grid) for _ in range(3)]
-    _resample_rotations_deg(frames, sel, t, dt_s, rel_deg)
-    squares_deg = _speed_squares(rel_deg, width, dt_s, smooth)
-    del rel_deg
-    squares_mm: NDArray[np.float64] | None = None
-    work = np.empty(n_grid)
-    for k in range(3):
-        for i0, i1, lo, hi in _grid_stretches(t, dt_s, n_grid):
-            rows = slice(lo, hi) if sel is None else sel[lo:hi]
-            work[i0:i1] = np.interp(_grid(t, dt_s, i0, i1), t[lo:hi], frames.position_mm[rows, k])
-        squares_mm = _speed_squares([work], width, dt_s, smooth, squares_mm)
-        if k == 0:  # the first component's squares hold the sum
-            work = np.empty(n_grid)
-    assert squares_mm is not None
-    del smooth, work
-    # sqrt(mm²) + w·sqrt(deg²), in place
-    speed = np.sqrt(squares_mm, out=squares_mm)
-    speed += np.multiply(np.sqrt(squares_deg, out=squares_deg), weight_mm_per_deg, out=squares_deg)
+    # A stretch of the grid at a time, each with a margin beyond the smoothing's and the
+    # derivative's reach: resampled (np.interp on the frames it reaches: the same interval
+    # and slope for every sample as on the whole grid), smoothed, differentiated and
+    # summed in squares, so only the speed itself is held at the grid's length. Only the
+    # smoothing's running sum restarts at each stretch (a rounding difference, ~1e-16).
+    speed = np.empty(n_grid)
+    halo = width // 2 + 2
+    step = BATCH_FRAMES // 4  # the quaternion work is a dozen arrays of its frames
+    q0 = quat.conjugate(quat.normalised(_quat_rows(frames, sel, 0, 1)))[0][:, None]
+    for i0 in range(0, n_grid, step):
+        i1 = min(i0 + step, n_grid)
+        a, b = max(i0 - halo, 0), min(i1 + halo, n_grid)
+        lo, hi = _frames_reaching(t, dt_s, a, b)
+        grid = _grid(t, dt_s, a, b)
+        q = np.ascontiguousarray(quat.normalised(_quat_rows(frames, sel, lo, hi)).T)
+        rel_deg = np.degrees(quat.rotvec_rows(quat.multiply_rows(q0, q)))
+        del q
+        smooth = np.empty(b - a)
+        rows = [np.interp(grid, t[lo:hi], rel_deg[k]) for k in range(3)]
+        squares_deg = _speed_squares(rows, width, dt_s, smooth)
+        del rel_deg, rows
+        positions = slice(lo, hi) if sel is None else sel[lo:hi]
+        rows = [np.interp(grid, t[lo:hi], frames.position_mm[positions, k]) for k in range(3)]
+        squares_mm = _speed_squares(rows, width, dt_s, smooth)
+        del rows
+        # sqrt(mm²) + w·sqrt(deg²)
+        inner = slice(i0 - a, i1 - a)
+        out = speed[i0:i1]
+        np.sqrt(squares_mm[inner], out=out)
+        out += np.sqrt(squares_deg[inner]) * weight_mm_per_deg
     return float(_grid(t, dt_s, 0, 1)[0]), speed, len(t)
+
+
+def _quat_rows(
+    frames: FrameSet, sel: NDArray[np.integer] | None, a: int, b: int
+) -> NDArray[np.float64]:
+    """Quaternions of the usable frames ``a … b − 1`` (``sel`` the usable rows; all if None)."""
+    return frames.quat_wxyz[a:b] if sel is None else frames.quat_wxyz[sel[a:b]]
 
 
 def _grid(t: NDArray[np.float64], dt_s: float, i0: int, i1: int) -> NDArray[np.float64]:
@@ -160,18 +173,14 @@ def _grid(t: NDArray[np.float64], dt_s: float, i0: int, i1: int) -> NDArray[np.f
     return grid
 
 
-def _grid_stretches(
-    t: NDArray[np.float64], dt_s: float, n_grid: int, step: int = BATCH_FRAMES
-) -> Iterator[tuple[int, int, int, int]]:
-    """(i0, i1, lo, hi): grid samples ``i0 … i1 − 1`` lie within frames ``lo … hi − 1``
-    (at least two, unless there is one), ``step`` samples at a time."""
+def _frames_reaching(t: NDArray[np.float64], dt_s: float, i0: int, i1: int) -> tuple[int, int]:
+    """(lo, hi): grid samples ``i0 … i1 − 1`` lie within frames ``lo … hi − 1`` (at least
+    two, unless there is one)."""
     n = len(t)
-    for i0 in range(0, n_grid, step):
-        i1 = min(i0 + step, n_grid)
-        first, last = _grid(t, dt_s, i0, i0 + 1)[0], _grid(t, dt_s, i1 - 1, i1)[0]
-        lo = max(int(np.searchsorted(t, first, side="right")) - 1, 0)
-        hi = min(max(int(np.searchsorted(t, last, side="left")), lo + 1), n - 1) + 1
-        yield i0, i1, lo, hi
+    first, last = _grid(t, dt_s, i0, i0 + 1)[0], _grid(t, dt_s, i1 - 1, i1)[0]
+    lo = max(int(np.searchsorted(t, first, side="right")) - 1, 0)
+    hi = min(max(int(np.searchsorted(t, last, side="left")), lo + 1), n - 1) + 1
+    return lo, hi
 
 
 def _speed_squares(
@@ -194,32 +203,6 @@ def _speed_squares(
             total += row
     assert total is not None
     return total
-
-
-def _resample_rotations_deg(
-    frames: FrameSet,
-    sel: NDArray[np.integer] | None,
-    t: NDArray[np.float64],
-    dt_s: float,
-    out: list[NDArray[np.float64]],
-) -> None:
-    """``out`` (three grid rows): the rotation vectors (deg) of the frames ``sel`` (all when
-    None) relative to the first, in the marker's own frame, resampled on the grid: their
-    angle and rate do not depend on the unknown extrinsics. (``Rotation(q[0]).inv() *
-    Rotation(q)``.) A stretch of frames at a time, on contiguous component rows: the same
-    sums as on (n, 4) columns, term for term."""
-
-    def rows(a: int, b: int) -> NDArray[np.float64]:
-        return frames.quat_wxyz[a:b] if sel is None else frames.quat_wxyz[sel[a:b]]
-
-    q0 = quat.conjugate(quat.normalised(rows(0, 1)))[0][:, None]
-    # shorter stretches: the quaternion work of one is a dozen arrays of its frames
-    for i0, i1, lo, hi in _grid_stretches(t, dt_s, len(out[0]), BATCH_FRAMES // 4):
-        q = np.ascontiguousarray(quat.normalised(rows(lo, hi)).T)
-        rel = np.degrees(quat.rotvec_rows(quat.multiply_rows(q0, q)))
-        grid = _grid(t, dt_s, i0, i1)
-        for k in range(3):
-            out[k][i0:i1] = np.interp(grid, t[lo:hi], rel[k])
 
 
 def _gradient(f: NDArray[np.float64], dx: float, out: NDArray[np.float64]) -> None:
@@ -355,8 +338,11 @@ def estimate_time_offset(
     if not (steps > 1e-6).any():
         raise TimeAlignmentError("the poses never move: nothing to align")
     dt = grid_dt_s if grid_dt_s is not None else _grid_dt(frames.t_s)
-    # the measured side does not depend on the pulses: made once for both candidates
+    # the measured side does not depend on the pulses: made once for both candidates, and
+    # centred in place (the correlation's only use of it)
     measured = measured_speed_profile(frames, dt, smooth_s, weight_mm_per_deg)
+    speed = measured[1]
+    speed -= speed.mean()
     args = (poses, measured, steps, dt, max_offset_s, smooth_s)
     moves = poses.move_times()
     if moves is None:
@@ -392,7 +378,7 @@ class _Correlator:
     ) -> None:
         self.mb, self.n_a, self.k0, self.k1 = mb, n_a, k0, k1
         n_b = len(mb)
-        self.norm_b = float(np.sqrt(np.sum(mb * mb)))
+        self.norm_b = float(np.sqrt(np.dot(mb, mb)))  # no temporary the length of mb
         self.width = max(1, round(smooth_s / dt_s))
         self.segments = False
         # Where each move's pulse can lie, whatever the fitted duration: from the dwell's
@@ -438,11 +424,11 @@ class _Correlator:
         self.cell = self.cell.reshape(-1)
         self.n_union = len(union)
         # Σ b over the overlap of b with a shifted by each lag: the mean of a times this
-        cs = np.concatenate([[0.0], np.cumsum(mb)])
         lags = np.arange(k0, k1 + 1) - (n_b - 1)
         lo = np.clip(-lags, 0, n_b)
         hi = np.clip(n_a - lags, 0, n_b)
-        self.sum_b = np.where(hi > lo, cs[hi] - cs[np.minimum(lo, hi)], 0.0)
+        cs_hi, cs_lo = _prefix_sums_at(mb, hi), _prefix_sums_at(mb, np.minimum(lo, hi))
+        self.sum_b = np.where(hi > lo, cs_hi - cs_lo, 0.0)
 
     def __call__(
         self,
@@ -499,6 +485,22 @@ class _Correlator:
         return out
 
 
+def _prefix_sums_at(x: NDArray[np.float64], at: NDArray[np.int64]) -> NDArray[np.float64]:
+    """``cs[at]`` of ``cs = [0, *np.cumsum(x)]``, a block at a time: each block starts from
+    the running sum, so these are the same sequential sums, without ``cs`` itself."""
+    out = np.zeros(len(at))
+    carry = 0.0
+    for s in range(0, len(x), BATCH_FRAMES):
+        e = min(s + BATCH_FRAMES, len(x))
+        block = x[s:e].copy()
+        block[0] += carry
+        c = np.cumsum(block)
+        carry = float(c[-1])
+        hit = (at > s) & (at <= e)
+        out[hit] = c[at[hit] - s - 1]
+    return out
+
+
 def _lag_window(
     shift_s: float, n_b: int, n_full: int, dt: float, max_offset_s: float
 ) -> tuple[int, int] | None:
@@ -528,15 +530,14 @@ def _lag_window(
 
 def _estimate(
     poses: PoseTable,
-    measured_profile: tuple[float, NDArray[np.float64], int],
+    measured_profile: tuple[float, NDArray[np.float64], int],  # the speed centred
     steps: NDArray[np.float64],
     dt: float,
     max_offset_s: float,
     smooth_s: float,
     moves: tuple[NDArray[np.float64], NDArray[np.float64]] | None,
 ) -> TimeOffset:
-    tb, measured, n_used = measured_profile
-    mb = measured - measured.mean()
+    tb, mb, n_used = measured_profile
     if not np.any(mb):
         raise TimeAlignmentError("the frames show no motion at all")
 

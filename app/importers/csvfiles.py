@@ -28,6 +28,7 @@ row and the problem (or, for input Arrow is stricter about, such as ``1_000``, r
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import math
 import os
@@ -412,43 +413,57 @@ def _parse_frames_exact(text: str | bytes, name: str = "frames.csv") -> FrameSet
 FrameSource = bytes | os.PathLike[str] | BinaryIO
 
 
-def load_frames_csv(source: FrameSource, name: str = "frames.csv") -> FrameSet:
+def load_frames_csv(
+    source: FrameSource, name: str = "frames.csv", *, provenance: bool = True
+) -> FrameSet:
     """``frames.csv`` from bytes, a path or a binary file, checking every rule.
 
     Arrow parses and the rules are checked vectorised; a problem anywhere sends the input
     to the exact reader, which raises ``FILE:ROW: problem`` for the first rule broken.
+    ``provenance=False`` parses and checks the optional provenance columns
+    (:data:`FRAME_OPTIONAL_COLUMNS`) but does not keep them: the analysis never uses
+    them, and on a long session they are a tenth of its memory.
     """
     if isinstance(source, bytes | bytearray | memoryview):
         raw = bytes(source)
         head = raw[: raw.find(b"\n") + 1] if b"\n" in raw else raw
-        fast = _fast_frames(raw, head, name)
-        return fast if fast is not None else _parse_frames_exact(raw, name)
+        fast = _fast_frames(raw, head, name, provenance)
+        return fast if fast is not None else _kept(_parse_frames_exact(raw, name), provenance)
     if isinstance(source, os.PathLike):
         with _reading(name):
             f = open(source, "rb")  # noqa: SIM115 (closed below)
         with f:
             head = f.readline(MAX_HEADER_BYTES)
         # Arrow reads a path itself, in C++, without a Python file in between
-        fast = _fast_frames(os.fspath(source), head, name)
+        fast = _fast_frames(os.fspath(source), head, name, provenance)
         if fast is not None:
             return fast
         with open(source, "rb") as f:
-            return _parse_frames_stream_exact(f, name)
+            return _kept(_parse_frames_stream_exact(f, name), provenance)
     start = source.tell()
     head = source.readline(MAX_HEADER_BYTES)
     source.seek(start)
-    fast = _fast_frames(source, head, name)
+    fast = _fast_frames(source, head, name, provenance)
     if fast is not None:
         return fast
     source.seek(start)
-    return _parse_frames_stream_exact(source, name)
+    return _kept(_parse_frames_stream_exact(source, name), provenance)
+
+
+def _kept(frames: FrameSet, provenance: bool) -> FrameSet:
+    """``frames``, without the provenance columns unless ``provenance``."""
+    if provenance:
+        return frames
+    return dataclasses.replace(frames, host_time_s=None, device_frame=None)
 
 
 class _RescanError(Exception):
     """The fast path found a problem; the exact reader will say which and where."""
 
 
-def _fast_frames(source: bytes | str | BinaryIO, head: bytes, name: str) -> FrameSet | None:
+def _fast_frames(
+    source: bytes | str | BinaryIO, head: bytes, name: str, provenance: bool = True
+) -> FrameSet | None:
     """Frames parsed by Arrow and checked, or None when anything needs the exact reader."""
     head = head.removeprefix(b"\xef\xbb\xbf")
     if b"\r" in head:
@@ -460,7 +475,7 @@ def _fast_frames(source: bytes | str | BinaryIO, head: bytes, name: str) -> Fram
     except CsvFormatError:
         return None
     try:
-        return _arrow_frames(source, cols, name)
+        return _arrow_frames(source, cols, name, provenance)
     except _RescanError:
         return None
 
@@ -499,7 +514,9 @@ def _pieces(source: bytes | str | BinaryIO) -> Iterator[bytes | memoryview]:
             return
 
 
-def _arrow_frames(source: bytes | str | BinaryIO, cols: list[str], name: str) -> FrameSet:
+def _arrow_frames(
+    source: bytes | str | BinaryIO, cols: list[str], name: str, provenance: bool = True
+) -> FrameSet:
     """The data lines parsed by Arrow, a piece at a time, into the frame arrays, checked.
 
     Quoting is off and only an empty field is missing, so Arrow accepts no text that the
@@ -513,7 +530,7 @@ def _arrow_frames(source: bytes | str | BinaryIO, cols: list[str], name: str) ->
 
     if not isinstance(source, bytes | str) and not source.seekable():
         raise _RescanError
-    arrays = _FrameArrays(cols, _bytes_left(source))
+    arrays = _FrameArrays(cols if provenance else list(FRAME_COLUMNS), _bytes_left(source))
     options = {
         "read_options": pacsv.ReadOptions(
             column_names=cols, use_threads=False, block_size=2 * ARROW_PIECE_BYTES
@@ -539,13 +556,13 @@ def _arrow_frames(source: bytes | str | BinaryIO, cols: list[str], name: str) ->
             arrays.make_room(k, end, len(piece))
             a = arrays
             for c in cols:
-                values = table.column(c).to_numpy()  # a null is NaN
                 if c == "valid":
+                    values = table.column(c).to_numpy()
                     if not ((values == 0) | (values == 1)).all():
                         raise _RescanError
                     a.valid[k:end] = values == 1
-                else:
-                    a.targets[c][k:end] = values
+                elif c in a.targets:  # else provenance parsed (so checked), not kept
+                    a.targets[c][k:end] = table.column(c).to_numpy()  # a null is NaN
             del table
             if _breaks_rules(a.t, a.position, a.quat, a.valid, k, end):
                 raise _RescanError
@@ -864,14 +881,17 @@ def _frame_rules(
     )
 
 
-def read_frames_csv(path_or_text: PathOrText, name: str | None = None) -> FrameSet:
-    """Read ``frames.csv`` from a path (or from CSV text/bytes; see :func:`_load`)."""
+def read_frames_csv(
+    path_or_text: PathOrText, name: str | None = None, *, provenance: bool = True
+) -> FrameSet:
+    """Read ``frames.csv`` from a path (or from CSV text/bytes; see :func:`_load`);
+    ``provenance`` as in :func:`load_frames_csv`."""
     if isinstance(path_or_text, bytes):
-        return load_frames_csv(path_or_text, name or "frames.csv")
+        return load_frames_csv(path_or_text, name or "frames.csv", provenance=provenance)
     if isinstance(path_or_text, str) and ("\n" in path_or_text or path_or_text == ""):
-        return parse_frames_csv(path_or_text, name or "frames.csv")
+        return _kept(parse_frames_csv(path_or_text, name or "frames.csv"), provenance)
     path = Path(path_or_text)
-    return load_frames_csv(path, name or path.name)
+    return load_frames_csv(path, name or path.name, provenance=provenance)
 
 
 _FRAME_FORMATS = ["%.6f", "%.6f", "%.6f", "%.6f", "%.9f", "%.9f", "%.9f", "%.9f", "%d"]

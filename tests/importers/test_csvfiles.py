@@ -175,6 +175,38 @@ def test_columns_by_name_in_any_order_with_provenance():
     assert f.device_frame.tolist() == [17.0, 18.0] and f.host_time_s.tolist() == [100.25, 100.5]
 
 
+def test_without_provenance_the_same_frames_and_the_same_checks(tmp_path, session):
+    """``provenance=False`` (what ``trackqa analyze`` reads) keeps every frame column as
+    read with it, drops only the provenance columns, and still refuses a bad one with
+    the same message, on the fast path and on the exact one (a file Arrow declines)."""
+    path = tmp_path / "frames.csv"
+    write_frames_csv(path, session.frames)
+    full = read_frames_csv(path)
+    lean = read_frames_csv(path, provenance=False)
+    assert full.device_frame is not None and lean.device_frame is None
+    assert lean.host_time_s is None
+    for k in ("t_s", "position_mm", "quat_wxyz", "valid"):
+        np.testing.assert_array_equal(getattr(lean, k), getattr(full, k))
+    text = path.read_text().splitlines()
+    assert text[0].endswith(",device_frame")
+    row = text[3].split(",")
+    row[-1] = "frame7"  # not a number, in a column the analysis never reads
+    bad = tmp_path / "bad.csv"
+    bad.write_text("\n".join([*text[:3], ",".join(row), *text[4:]]) + "\n")
+    with pytest.raises(CsvFormatError) as kept:
+        read_frames_csv(bad)
+    with pytest.raises(CsvFormatError) as lean_error:
+        read_frames_csv(bad, provenance=False)
+    assert str(lean_error.value) == str(kept.value)
+    assert str(kept.value).startswith("bad.csv:4: ")
+    # old Mac line ends: Arrow declines them, the exact reader reads them
+    mac = ("\r".join(text[:20]) + "\r").encode()
+    assert read_frames_csv(mac).device_frame is not None
+    exact = read_frames_csv(mac, provenance=False)
+    assert exact.device_frame is None and len(exact) == 19
+    np.testing.assert_array_equal(exact.t_s, full.t_s[:19])
+
+
 def test_errors_print_plain_numbers_not_numpy_reprs(tmp_path):
     """Messages said ``np.float64(2.0)`` (numpy 2's repr); they say ``2.0``."""
     cases = [
