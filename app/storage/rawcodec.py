@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+from zlib_ng import zlib_ng
 
 from app.core.data import FrameSet
 
@@ -33,6 +34,8 @@ _ZLIB, _HOST, _DEVICE = 1, 2, 4
 #: zlib level. The byte planes leave zlib little to find beyond the runs of equal bytes:
 #: level 1 writes a blob 1% larger than level 6 in half the time (a third of an import's
 #: storage CPU). Decoding does not depend on it, so blobs of either level read alike.
+#: zlib-ng writes them: the same format, read by the stdlib's zlib, in 0.35 s of CPU for
+#: a million frames where the stdlib took 0.81 s (the blob is 6% larger).
 ZLIB_LEVEL = 1
 
 
@@ -63,7 +66,7 @@ def encode_frames(frames: FrameSet, compress: bool = True) -> bytes:
     valid = np.ascontiguousarray(frames.valid, dtype=bool).view(np.uint8)
     body = np.ascontiguousarray(planes).tobytes() + valid.tobytes()
     if compress:
-        body = zlib.compress(body, ZLIB_LEVEL)
+        body = zlib_ng.compress(body, ZLIB_LEVEL)
     return _HEADER.pack(MAGIC, flags, n) + body
 
 

@@ -115,3 +115,14 @@ def test_blobs_of_another_zlib_level_hold_the_same_frames(monkeypatch: pytest.Mo
     assert rawcodec.same_frames(encode_frames(nasty), encode_frames(nasty, compress=False))
     other = _nasty_frames(50, True, True, seed=1)
     assert not rawcodec.same_frames(encode_frames(nasty), encode_frames(other))
+
+
+def test_a_blob_is_a_standard_zlib_stream() -> None:
+    """zlib-ng writes the blobs; the stdlib's zlib (and any other zlib) reads them."""
+    frames = _nasty_frames(5000, host=True, device=True, seed=3)
+    blob = encode_frames(frames)
+    plain = encode_frames(frames, compress=False)
+    assert blob[:4] == plain[:4] == b"TQF1" and blob[5:13] == plain[5:13]
+    assert zlib.decompress(blob[13:]) == plain[13:]
+    assert len(blob) < len(plain)
+    assert_bit_exact(frames, decode_frames(blob))
