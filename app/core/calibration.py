@@ -28,6 +28,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import brentq, least_squares
 from scipy.spatial.transform import Rotation
 
+from app.core import quaternion as quat
 from app.core.data import PHASES, FrameSet, PoseTable, first_non_increasing
 from app.core.transforms import AXES, EULER_SEQ, pose6_dict
 from app.core.vocab import CalibrationMethod
@@ -152,7 +153,9 @@ def pose_means(
 
     One pose's frames at a time, so the working memory is one dwell's, not a gathered
     copy of every calibration frame: the means are the same sums in the same order as a
-    ``bincount`` over all of them; the pooled covariances are summed pose by pose.
+    ``bincount`` over all of them; the pooled covariances are summed pose by pose, the
+    rotation deviations by the quaternion fast path (tests/core/test_blockwise.py holds
+    them to scipy ``Rotation``).
     """
     lo, hi = window_indices(poses, frames)
     m = len(select)
@@ -172,14 +175,17 @@ def pose_means(
         zeros = np.zeros(len(pos), dtype=np.intp)
         sums = np.array([np.bincount(zeros, weights=pos[:, k], minlength=1)[0] for k in range(3)])
         mean_pos[r] = sums / n_valid[r]
-        rot_frames = Rotation.from_quat(frames.quat_wxyz[rows], scalar_first=True)
-        mean = rot_frames.mean()
+        q = frames.quat_wxyz[rows]
+        mean = Rotation.from_quat(q, scalar_first=True).mean()
         means.append(mean)
         if dof >= 3:
             dev_p = pos - mean_pos[r]
-            dev_r = (rot_frames * mean.inv()).as_rotvec()
+            # (Rotation(q) * mean.inv()).as_rotvec(), on quaternion component rows
+            rows_q = np.ascontiguousarray(quat.normalised(q).T)
+            inv = quat.conjugate(mean.as_quat(scalar_first=True))[:, None]
+            dev_r = quat.rotvec_rows(quat.multiply_rows(rows_q, inv))
             cov_pos += dev_p.T @ dev_p
-            cov_rot += dev_r.T @ dev_r
+            cov_rot += dev_r @ dev_r.T
     rotation = Rotation.concatenate(means) if means else None
     noise_pos: NDArray[np.float64] | None = None
     noise_rot: NDArray[np.float64] | None = None

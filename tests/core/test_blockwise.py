@@ -101,7 +101,8 @@ def test_first_non_increasing_finds_the_first_bad_step(at, kind) -> None:
 
 
 def _pose_means_whole(poses, frames, select):
-    """The per-pose means and pooled covariances from every frame gathered at once."""
+    """The per-pose means and pooled covariances from every frame gathered at once, with
+    scipy ``Rotation`` for the rotation deviations (the reference for the fast path)."""
     lo, hi = window_indices(poses, frames)
     idx = np.concatenate([np.arange(lo[j], hi[j]) for j in select])
     owner = np.concatenate([np.full(max(hi[j] - lo[j], 0), r) for r, j in enumerate(select)])
