@@ -90,12 +90,14 @@ def size_of(data: Source) -> int:
 
 
 def line_pieces(
-    data: Source, piece_bytes: int | None = None, end: int | None = None
+    data: Source, piece_bytes: int | None = None, end: int | None = None, reuse: bool = False
 ) -> Iterator[memoryview]:
     """``data`` in pieces that each end just after a newline (the last one may not).
 
     ``end`` stops in-memory data there, as if it ended there.
-    Bytes in memory are sliced (memoryviews, no copy); a file is read piece by piece.
+    Bytes in memory are sliced (memoryviews, no copy); a file is read piece by piece,
+    with ``reuse`` into one buffer: each piece is then valid only until the next is
+    asked for (no new memory to fault in for every piece of a large file).
     Raises :class:`LineTooLongError` for a line longer than ``MAX_LINE_PIECES`` pieces and lets
     ``OSError`` through.
     """
@@ -121,12 +123,13 @@ def line_pieces(
             yield view[pos:stop]
             pos = stop
         return
+    read = _reused_pieces if reuse else _file_pieces
     if isinstance(data, Path):
         with data.open("rb") as f:
-            yield from _file_pieces(f, piece_bytes, longest)
+            yield from read(f, piece_bytes, longest)
     else:
         data.seek(0)
-        yield from _file_pieces(data, piece_bytes, longest)
+        yield from read(data, piece_bytes, longest)
 
 
 def _file_pieces(f: BinaryIO, piece_bytes: int, longest: int) -> Iterator[memoryview]:
@@ -184,3 +187,29 @@ class GrowingRows:
         # no view of ``data`` is left (``reserve``'s are gone), so it may shrink in place
         data.resize((self.n, data.shape[1]), refcheck=False)
         return data
+
+
+def _reused_pieces(f: BinaryIO, piece_bytes: int, longest: int) -> Iterator[memoryview]:
+    """``_file_pieces`` read into one buffer, the cut line moved to its front."""
+    buf = bytearray(2 * piece_bytes)
+    have = 0  # bytes at the front carried over from the last read
+    while True:
+        if len(buf) - have < piece_bytes:  # a line longer than a piece: a larger buffer
+            grown = bytearray(2 * (have + piece_bytes))
+            grown[:have] = buf[:have]
+            buf = grown
+        n = f.readinto(memoryview(buf)[have : have + piece_bytes])  # type: ignore[attr-defined]
+        if not n:
+            if have:
+                yield memoryview(buf)[:have]
+            return
+        total = have + n
+        cut = buf.rfind(b"\n", 0, total) + 1
+        if cut == 0:
+            if total > longest:
+                raise LineTooLongError
+            have = total
+            continue
+        yield memoryview(buf)[:cut]
+        buf[: total - cut] = buf[cut:total]
+        have = total - cut

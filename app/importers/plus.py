@@ -404,7 +404,8 @@ def _header_pieces(data: Source) -> Iterator[tuple[memoryview, np.ndarray]]:
     """
     if not isinstance(data, bytes):
         total = 0
-        for piece in line_pieces(data, FAST_BLOCK_BYTES):
+        # each piece is done with before the next is read: one buffer serves them all
+        for piece in line_pieces(data, FAST_BLOCK_BYTES, reuse=True):
             nl = _newlines(piece)
             # a piece views the bytes it was cut from, from its start
             match = _end_in_piece(piece.obj, len(piece), nl)  # type: ignore[arg-type]
