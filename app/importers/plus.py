@@ -471,6 +471,8 @@ _LAYOUT_LINE = re.compile(rb"Seq_Frame([0-9]+)_([0-9A-Za-z_]+) = ([^\n]*)\n")
 #: Bytes at the start of a piece looked at to learn the layout or find a frame's start.
 _LAYOUT_BYTES = 1 << 16
 _DIGITS = re.compile(rb"Seq_Frame([0-9]+)_")
+#: Blocks each piece's frames are cut into for Arrow's CSV reader to convert in parallel.
+_CSV_BLOCKS = 4
 
 
 class _Layout:
@@ -729,8 +731,9 @@ class _FastState:
                 pa.py_buffer(buf),
                 read_options=pacsv.ReadOptions(
                     column_names=lay.columns,
-                    use_threads=False,
-                    block_size=max(len(buf) + 1, 1 << 16),
+                    # a few blocks converted on Arrow's threads: the rows stay in order
+                    use_threads=True,
+                    block_size=max(len(buf) // _CSV_BLOCKS + 1, 1 << 16),
                 ),
                 parse_options=pacsv.ParseOptions(
                     delimiter=" ", quote_char=False, double_quote=False, escape_char=False
@@ -754,8 +757,7 @@ class _FastState:
             return 0
 
         def col(name: str) -> Any:
-            c = table.column(name)
-            return c.chunk(0) if c.num_chunks == 1 else c.combine_chunks()
+            return table.column(name).combine_chunks()
 
         taken: list[tuple[_Field, Any]] = []
         for c, fname in enumerate(lay.names):
