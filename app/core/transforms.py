@@ -54,6 +54,10 @@ def pose6_dict(values: ArrayLike) -> dict[str, float]:
 ORTHONORMAL_TOL = 1e-2
 
 
+#: Matrices checked at a time: the temporaries of a million stay in the CPU's cache.
+CHECK_CHUNK = 1 << 15
+
+
 def check_rotation_matrices(
     mats: ArrayLike, tol: float = ORTHONORMAL_TOL
 ) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
@@ -65,6 +69,13 @@ def check_rotation_matrices(
     that is several times faster than a stacked ``@`` and ``np.linalg.det``.
     """
     m = np.asarray(mats, dtype=float).reshape(-1, 3, 3)
+    if len(m) > CHECK_CHUNK:  # row by row the same sums: chunks only keep them in cache
+        ok = np.empty(len(m), dtype=bool)
+        reflection = np.empty(len(m), dtype=bool)
+        for s in range(0, len(m), CHECK_CHUNK):
+            part = slice(s, s + CHECK_CHUNK)
+            ok[part], reflection[part] = check_rotation_matrices(m[part], tol)
+        return ok, reflection
     finite = np.isfinite(m).all(axis=(1, 2))
     safe = np.where(finite[:, None, None], m, 0.0) if not finite.all() else m
     rows = [safe[:, i, :] for i in range(3)]

@@ -69,3 +69,22 @@ def test_chunks_join_seamlessly(monkeypatch: pytest.MonkeyPatch) -> None:
     np.testing.assert_allclose(quat_wxyz_from_matrices(mats), whole, atol=1e-15, rtol=0)
     np.testing.assert_allclose(whole, _scipy_wxyz(mats), atol=1e-12, rtol=0)
     assert quat_wxyz_from_matrices(np.zeros((0, 3, 3))).shape == (0, 4)
+
+
+def test_a_stack_checked_in_chunks_is_judged_as_each_matrix_alone() -> None:
+    """Past ``CHECK_CHUNK`` matrices the check runs chunk by chunk: the same verdicts as
+    for the matrices one at a time (rotations, reflections, stretched and NaN ones)."""
+    from app.core.transforms import CHECK_CHUNK
+
+    rng = np.random.default_rng(12)
+    n = 2 * CHECK_CHUNK + 7
+    mats = Rotation.random(n, random_state=rng).as_matrix()
+    mats[::5] *= 1 + rng.normal(0, 0.01, (len(mats[::5]), 1, 1))  # some past the tolerance
+    mats[::9, 0] *= -1  # reflections
+    mats[CHECK_CHUNK] = np.nan  # the first of a chunk
+    ok, refl = check_rotation_matrices(mats)
+    picks = [*rng.choice(n, 300, replace=False).tolist(), CHECK_CHUNK, CHECK_CHUNK - 1, n - 1]
+    for i in picks:
+        one_ok, one_refl = check_rotation_matrices(mats[i : i + 1])
+        assert (ok[i], refl[i]) == (one_ok[0], one_refl[0]), i
+    assert 0 < ok.sum() < n and refl.any() and not ok[CHECK_CHUNK]
