@@ -471,6 +471,8 @@ _LAYOUT_LINE = re.compile(rb"Seq_Frame([0-9]+)_([0-9A-Za-z_]+) = ([^\n]*)\n")
 #: Bytes at the start of a piece looked at to learn the layout or find a frame's start.
 _LAYOUT_BYTES = 1 << 16
 _DIGITS = re.compile(rb"Seq_Frame([0-9]+)_")
+#: A matrix line's last eight bytes when its last row is "0 0 0 1", as one word.
+_LAST_ROW = np.frombuffer(b" 0 0 0 1", dtype=np.uint64)[0]
 #: Blocks each piece's frames are cut into for Arrow's CSV reader to convert in parallel.
 _CSV_BLOCKS = 4
 
@@ -479,7 +481,9 @@ class _Layout:
     """The fields of one frame in order, with the tokens of each value, as the first
     frame shows them; the CSV columns of a frame's lines joined into one row."""
 
-    def __init__(self, names: list[str], kinds: list[str], tokens: list[int]) -> None:
+    def __init__(
+        self, names: list[str], kinds: list[str], tokens: list[int], short: bool = False
+    ) -> None:
         import pyarrow as pa
 
         self.names = names
@@ -489,14 +493,21 @@ class _Layout:
         j = 0
         for kind, t in zip(kinds, tokens, strict=True):
             # a key, '=', then the value's tokens; the keys and '=' are checked in the text
-            self.value_cols.append([f"c{k}" for k in range(j + 2, j + 2 + t)])
+            read = t
+            if short and kind == "matrix":  # "0_0_0_1" for the last row: one unread token
+                t, read = 13, 12
+            self.value_cols.append([f"c{k}" for k in range(j + 2, j + 2 + read)])
             # a status word is read as a bool: "OK" or "INVALID", any other fails the block
             typ = {"matrix": pa.float64(), "number": pa.float64(), "status": pa.bool_()}
-            for k in range(j + 2, j + 2 + t):
+            for k in range(j + 2, j + 2 + read):
                 self.types[f"c{k}"] = typ.get(kind, pa.string())
             j += 2 + t
         self.columns = [f"c{k}" for k in range(j)]
         self.included = [c for cols in self.value_cols for c in cols]
+        #: The same frames with each matrix's last row "0 0 0 1" seen in the text, joined
+        #: to one token that is not converted.
+        self.short = _Layout(names, kinds, tokens, True) if not short else None
+        self.matrices = [c for c, kind in enumerate(kinds) if kind == "matrix"]
 
     @staticmethod
     def learn(head: bytes, state: _FastState) -> _Layout | bool:
@@ -726,6 +737,24 @@ class _FastState:
         buf = a[start:stop].copy()  # the input is never written to
         if n_fields > 1:  # each frame's lines joined by spaces
             buf[ls[:took, 1:].ravel() - 1 - start] = 32
+        # matrices whose last row is " 0 0 0 1" (what PLUS writes): that row is known, and
+        # joined by '_' into one token the reader does not convert
+        ends = [
+            starts[line + 1 + c : line + took * n_fields + 1 : n_fields] - 1 for c in lay.matrices
+        ]
+        if ends and all(
+            len(e)
+            and int(e[0]) >= 8
+            and (
+                np.lib.stride_tricks.sliding_window_view(a, 8)[e - 8].view(np.uint64) == _LAST_ROW
+            ).all()
+            for e in ends
+        ):
+            for e in ends:
+                for back in (6, 4, 2):
+                    buf[e - back - start] = 95
+            lay = lay.short  # type: ignore[assignment]
+            assert lay is not None
         try:
             table = pacsv.read_csv(
                 pa.py_buffer(buf),
@@ -769,6 +798,8 @@ class _FastState:
                 # NaN and inf carry into a sum (a huge finite sum only declines the block)
                 if not all(np.isfinite(v.sum()) for v in arrays):
                     return 0
+                if len(arrays) == 12:  # the last row, seen in the text
+                    arrays += [0.0, 0.0, 0.0, 1.0]
                 taken.append((f, arrays))
             elif kind == "number":
                 v = col(cols[0]).to_numpy(zero_copy_only=False)

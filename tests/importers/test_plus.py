@@ -479,6 +479,11 @@ def test_frames_in_plus_layout_are_read_as_rows_and_equal_the_exact_reader(
 
 
 IRREGULAR = {
+    # still in the layout, but the last row is not the "0 0 0 1" the reader joins unread
+    "a last row written 0 0 0 1.0": (
+        " 0 0 0 1\nSeq_Frame0039_ToolToTrackerTransformStatus",
+        " 0 0 0 1.0\nSeq_Frame0039_ToolToTrackerTransformStatus",
+    ),
     "no space before '='": ("Seq_Frame0040_Timestamp =", "Seq_Frame0040_Timestamp="),
     "two spaces after '='": ("Seq_Frame0041_Timestamp = ", "Seq_Frame0041_Timestamp =  "),
     "a trailing space": (
