@@ -473,6 +473,8 @@ _LAYOUT_BYTES = 1 << 16
 _DIGITS = re.compile(rb"Seq_Frame([0-9]+)_")
 #: A matrix line's last eight bytes when its last row is "0 0 0 1", as one word.
 _LAST_ROW = np.frombuffer(b" 0 0 0 1", dtype=np.uint64)[0]
+#: Runs of frames in the layout read from one piece before the rest goes line by line.
+_MAX_RUNS = 8
 #: Blocks each piece's frames are cut into for Arrow's CSV reader to convert in parallel.
 _CSV_BLOCKS = 4
 
@@ -659,8 +661,12 @@ class _FastState:
         starts[1:] = nl + 1
         n_fields = len(self.layout.names)  # type: ignore[union-attr]
         line = 0
+        runs = 0
         while (nf := (len(nl) - line) // n_fields) > 0:
-            took = self._read_frames(a, starts, line, nf, pool)
+            runs += 1
+            # a new run at each change of digit count or frame out of the layout; past a
+            # few, the rest of the piece goes line by line (no CSV call per frame)
+            took = self._read_frames(a, starts, line, nf, pool) if runs <= _MAX_RUNS else 0
             if not took:  # the rest of the whole frames line by line
                 stop = line + nf * n_fields
                 if not self._read_lines(piece[starts[line] : starts[stop]], pool):

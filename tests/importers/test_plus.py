@@ -569,3 +569,31 @@ def test_tokens_that_look_like_keys_or_equals_signs_are_not_read_as_rows(
         else:
             _assert_same_as_exact(path, raw, "tokens.igs.mha")
             assert taken[0] == rows, (value, taken)
+
+
+def test_frames_whose_digit_count_changes_every_frame_do_not_cost_a_read_each(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Each change of digit count starts a new run of rows; a file that changes it at
+    every frame must not make one CSV call per frame: past a few runs a piece goes line
+    by line. The frames are still the exact reader's."""
+    import re
+
+    from app.importers import plus
+
+    monkeypatch.setattr(plus, "FAST_BLOCK_BYTES", 64 * 1024)
+    text = _one_space_recording(3000).replace(
+        "Seq_Frame0011_Timestamp=", "Seq_Frame0011_Timestamp ="
+    )
+    text = re.sub(
+        r"Seq_Frame(\d+)_",
+        lambda m: f"Seq_Frame{int(m.group(1)):0{1 + int(m.group(1)) % 7}d}_",
+        text,
+    )
+    path = tmp_path / "digits.igs.mha"
+    path.write_text(text)
+    taken = _frames_read_regularly(monkeypatch)
+    _assert_same_as_exact(path, text.encode(), "digits.igs.mha")
+    pieces = path.stat().st_size // (64 * 1024) + 1
+    assert len(taken) <= 2 * pieces * (plus._MAX_RUNS + 1), (len(taken), pieces)
+    assert sum(taken) > 0
