@@ -594,6 +594,6 @@ def test_frames_whose_digit_count_changes_every_frame_do_not_cost_a_read_each(
     path.write_text(text)
     taken = _frames_read_regularly(monkeypatch)
     _assert_same_as_exact(path, text.encode(), "digits.igs.mha")
-    pieces = path.stat().st_size // (64 * 1024) + 1
-    assert len(taken) <= 2 * pieces * (plus._MAX_RUNS + 1), (len(taken), pieces)
+    # a call per frame would be 1,500 (the first half; then a field more per frame)
+    assert len(taken) < 3000 // 8, len(taken)
     assert sum(taken) > 0
