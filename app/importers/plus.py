@@ -372,8 +372,9 @@ def _newlines(piece: memoryview) -> np.ndarray:
     return np.flatnonzero(np.frombuffer(piece, dtype=np.uint8) == 10)
 
 
-def _end_in_piece(raw: bytes, n: int, nl: np.ndarray) -> tuple[int, int] | None:
-    """``_end_line(raw)`` for a line starting in ``raw[:n]`` (newlines at ``nl``), else None.
+def _end_in_piece(raw: bytes | bytearray, n: int, nl: np.ndarray) -> tuple[int, int] | None:
+    """``_end_line(raw[:n])`` (newlines at ``nl``): what follows ``n`` is not looked at (in
+    a reused buffer it is left over from an earlier piece).
 
     Only lines starting with 'E', a space or a tab can be the end line: their first bytes
     are compared at once, and only those few lines tried.
@@ -386,10 +387,9 @@ def _end_in_piece(raw: bytes, n: int, nl: np.ndarray) -> tuple[int, int] | None:
     first = a[starts]
     tries = starts[(first == ord("E")) | (first == ord(" ")) | (first == ord("\t"))]
     if len(tries) > _END_TRIES:
-        match = _end_line(raw)
-        return match if match is not None and match[0] < n else None
+        return _end_line(bytes(raw[:n]))
     for at in tries.tolist():
-        m = _END_LINE.match(raw, at)
+        m = _END_LINE.match(raw, at, n)
         if m is not None:
             return m.start(), m.end()
     return None

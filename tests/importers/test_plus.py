@@ -283,6 +283,8 @@ def test_end_of_header_found_as_the_regular_expression_finds_it() -> None:
         b"ElementDataFile LOCAL\nElementDataFile = LOCAL\n",  # the first has no '='
         decoy * (plus._END_TRIES + 5) + b" ElementDataFile = LOCAL\nmore",  # the fallback
         decoy * (plus._END_TRIES + 5),
+        b"A = 1\nElementDataF",  # cut short
+        b" x\n" * (plus._END_TRIES + 5) + b"ElementDataF",  # cut short, past the tries
         b"",
     ]
     for raw in cases:
@@ -292,6 +294,12 @@ def test_end_of_header_found_as_the_regular_expression_finds_it() -> None:
         # the pieces' search tries only the lines that can start with the key
         piece = memoryview(raw)
         assert plus._end_in_piece(raw, len(raw), plus._newlines(piece)) == want, raw[:80]
+        # bytes past the piece's end (left in a reused buffer) are not looked at, even
+        # where they would finish a cut line
+        for more in (b"\nElementDataFile = LOCAL\n", b"ile = LOCAL\n"):
+            stale = bytearray(raw + more)
+            got = plus._end_in_piece(stale, len(raw), plus._newlines(piece))
+            assert got == want, raw[:80]
         if want is not None and want[0] > 0:  # a piece ending before it does not see it
             cut = raw.rfind(b"\n", 0, want[0]) + 1
             nl = plus._newlines(piece[:cut])
