@@ -440,11 +440,13 @@ def _after(nl: np.ndarray, k: int) -> np.ndarray:
 def _import_plus_fast(raw: Source, name: str, transform: str | None) -> ImportResult | None:
     """The whole import through Arrow and numpy, or None when the exact reader must look.
 
-    The header is read in pieces (straight from disk for a file). Each piece is tokenised
-    by Arrow's CSV reader (``=`` as the delimiter); each per-frame key is matched to the
-    field names already seen by its suffix, checked to be ``Seq_Frame<digits>_`` and its
-    frame index read, all vectorised (the regular expression only for keys no known name
-    fits); then each field's values are parsed column by column.
+    The header is read in pieces (straight from disk for a file). Whole frames in the
+    layout the first frame shows are read one frame per CSV row (``_read_frames``); the
+    rest of each piece is tokenised by Arrow's CSV reader with ``=`` as the delimiter,
+    each per-frame key matched to the field names already seen by its suffix, checked to
+    be ``Seq_Frame<digits>_`` and its frame index read, all vectorised (the regular
+    expression only for keys no known name fits), then each field's values parsed column
+    by column (``_read_lines``).
     """
     import pyarrow as pa
 
