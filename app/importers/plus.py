@@ -710,30 +710,36 @@ class _FastState:
             return 0
         w = len(m.group(1))
         p = len(_PREFIX)
+        # each line's first bytes against its key, all lines in one (frames, fields, bytes)
+        # gather; past each key the bytes do not count, and the digits are compared to
+        # the frame's first line
+        keys = [f"{_PREFIX}{'0' * w}_{fname} = ".encode() for fname in lay.names]
+        size = max(len(k) for k in keys)
+        if len(a) < size:
+            return 0
+        tmpl = np.zeros((n_fields, size), dtype=np.uint8)
+        care = np.zeros((n_fields, size), dtype=np.uint8)
+        for c, k in enumerate(keys):
+            tmpl[c, : len(k)] = np.frombuffer(k, dtype=np.uint8)
+            care[c, : len(k)] = 255
+        care[:, p : p + w] = 0
+        edge = len(a) - size
+        win = np.lib.stride_tricks.sliding_window_view(a, size)[np.minimum(ls, edge)]
+        over = ls > edge
+        if over.any():  # the last lines, shorter than the longest key: padded with zeros
+            tail = np.zeros(2 * size, dtype=np.uint8)
+            tail[:size] = a[edge:]
+            r, c = np.nonzero(over)
+            win[r, c] = np.lib.stride_tricks.sliding_window_view(tail, size)[ls[r, c] - edge]
+        found = win[:, :, p : p + w]
+        digits = found[:, 0] - np.uint8(48)  # wraps below '0'
+        same = found == found[:, :1]
+        np.bitwise_xor(win, tmpl, out=win)
+        np.bitwise_and(win, care, out=win)
         good = None  # per frame, worked out only when a check over all of them fails
-        digits = np.zeros((nf, w), dtype=np.uint8)
-        for c, fname in enumerate(lay.names):
-            tmpl = np.frombuffer(f"{_PREFIX}{'0' * w}_{fname} = ".encode(), dtype=np.uint8)
-            size = len(tmpl)
-            if len(a) < size:
-                return 0
-            # a window past the end is clipped to the piece's last bytes: a line end there
-            win = np.lib.stride_tricks.sliding_window_view(a, size)[
-                np.minimum(ls[:, c], len(a) - size)
-            ]
-            # zero where the template's byte is; a digit's value where its '0' is (a byte
-            # xor 48 is at most 9 only for '0'..'9')
-            diff = win ^ tmpl
-            head, found, tail = diff[:, :p], diff[:, p : p + w], diff[:, p + w :]
-            if c == 0:
-                digits = found
-                ok = not head.any() and not tail.any() and bool((found <= 9).all())
-            else:
-                ok = not head.any() and not tail.any() and np.array_equal(found, digits)
-            if not ok:
-                rows = ~head.any(axis=1) & ~tail.any(axis=1)
-                rows &= (found <= 9).all(axis=1) if c == 0 else (found == digits).all(axis=1)
-                good = rows if good is None else good & rows
+        if not ((digits <= 9).all() and same.all() and not win.any()):
+            good = (digits <= 9).all(axis=1)
+            good &= same.all(axis=(1, 2)) & ~win.any(axis=(1, 2))
         took = nf if good is None else int(np.argmin(good)) if not good.all() else nf
         if not took:
             return 0
