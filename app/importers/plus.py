@@ -565,6 +565,7 @@ class _FastState:
         self.tail = ""  # what follows the field name in a key before '=' (usually " ")
         self.layout: _Layout | bool | None = None  # False: the file does not follow one
         self.carry = b""  # the lines of a frame the last piece cut
+        self.buf = np.empty(0, dtype=np.uint8)  # the frames' text, joined into rows
 
     def _add_field(self, fname: str) -> _Field:
         f = self.fields.get(fname)
@@ -748,7 +749,10 @@ class _FastState:
         )
         start = int(ls[0, 0])
         stop = int(starts[line + took * n_fields])
-        buf = a[start:stop].copy()  # the input is never written to
+        if len(self.buf) < stop - start:  # one buffer for every piece: no new pages
+            self.buf = np.empty(max(stop - start, 2 * len(self.buf)), dtype=np.uint8)
+        buf = self.buf[: stop - start]
+        buf[:] = a[start:stop]  # a copy: the input is never written to
         if n_fields > 1:  # each frame's lines joined by spaces
             buf[ls[:took, 1:].ravel() - 1 - start] = 32
         # matrices whose last row is " 0 0 0 1" (what PLUS writes): that row is known, and
@@ -799,8 +803,13 @@ class _FastState:
         if table.num_rows != took:
             return 0
 
-        def col(name: str) -> Any:
-            return table.column(name).combine_chunks()
+        def col(name: str) -> list[np.ndarray]:
+            """A column's blocks as numpy arrays (numbers: views, not copies)."""
+            return [b.to_numpy(zero_copy_only=False) for b in table.column(name).chunks]
+
+        def finite(blocks: list[np.ndarray]) -> bool:
+            # NaN and inf carry into a sum (a huge finite sum only declines the block)
+            return all(np.isfinite(b.sum()) for b in blocks)
 
         taken: list[tuple[_Field, Any]] = []
         for c, fname in enumerate(lay.names):
@@ -808,23 +817,22 @@ class _FastState:
             cols = lay.value_cols[c]
             kind = lay.kinds[c]
             if kind == "matrix":
-                arrays = [col(j).to_numpy(zero_copy_only=False) for j in cols]
-                # NaN and inf carry into a sum (a huge finite sum only declines the block)
-                if not all(np.isfinite(v.sum()) for v in arrays):
+                arrays: list[Any] = [col(j) for j in cols]
+                if not all(finite(v) for v in arrays):
                     return 0
                 if len(arrays) == 12:  # the last row, seen in the text
                     arrays += [0.0, 0.0, 0.0, 1.0]
                 taken.append((f, arrays))
             elif kind == "number":
-                v = col(cols[0]).to_numpy(zero_copy_only=False)
-                if not np.isfinite(v.sum()):
+                v = col(cols[0])
+                if not finite(v):
                     return 0
-                taken.append((f, v))
+                taken.append((f, tuple(v)))
             elif kind == "status":
-                taken.append((f, col(cols[0]).to_numpy(zero_copy_only=False)))
+                taken.append((f, tuple(col(cols[0]))))
             else:  # not read, but none of its tokens may pass for a key or '='
                 for j in cols:
-                    v = col(j)
+                    v = table.column(j)
                     if (
                         pc.any(pc.starts_with(v, "Seq_Fram")).as_py()
                         or pc.any(pc.equal(v, "=")).as_py()
@@ -842,10 +850,16 @@ class _FastState:
                 for dest, which in zip(f.matrices, (_ROTATION_COLS, _OTHER_COLS), strict=True):
                     rows = dest.reserve(took)
                     for k, j in enumerate(which):
-                        rows[:, k] = v[j]
+                        if isinstance(v[j], float):
+                            rows[:, k] = v[j]
+                            continue
+                        at = 0
+                        for block in v[j]:
+                            rows[at : at + len(block), k] = block
+                            at += len(block)
                     dest.commit(took)
             else:
-                f.values.append(v)
+                f.values.extend(v)
         if self.first_frame < 0:
             self.first_frame = self.seen
         self.seen += took * n_fields
