@@ -981,10 +981,20 @@ class _FastState:
         fields = self.fields
         if not fields:
             return None
-        index = {k: np.concatenate(f.index) for k, f in fields.items()}
-        n = max(int(i.max()) for i in index.values()) + 1
+        # fields read as rows share their blocks' frame indices: joined and checked once
+        joined: dict[tuple[int, ...], np.ndarray] = {}
+        index: dict[str, np.ndarray] = {}
+        for k, f in fields.items():
+            if not f.index:
+                return None
+            ids = tuple(map(id, f.index))
+            if ids not in joined:
+                joined[ids] = np.concatenate(f.index)
+            index[k] = joined[ids]
+        distinct = list(joined.values())
+        n = max(int(i.max()) for i in distinct) + 1
         covered = np.zeros(n, dtype=bool)
-        for i in index.values():
+        for i in distinct:
             if i.min() < 0 or (len(i) > 1 and not (np.diff(i) > 0).all()):
                 return None  # duplicated or out of order: the exact reader says which
             covered[i] = True
