@@ -411,7 +411,7 @@ def _header_pieces(data: Source) -> Iterator[tuple[memoryview, np.ndarray]]:
             match = _end_in_piece(piece.obj, len(piece), nl)  # type: ignore[arg-type]
             ends = match is not None
             if match is not None:
-                piece = piece[: match[0]]  # type: ignore[index]
+                piece = piece[: match[0]]
                 nl = nl[nl < match[0]]
             if not is_ascii_text(piece):
                 raise _RescanError
@@ -622,7 +622,7 @@ class _FastState:
     def _next_frame(self, piece: memoryview) -> int | None:
         """Offset of the first of the piece's first few lines that starts a frame in the
         layout (its first field), or None."""
-        assert self.layout
+        assert isinstance(self.layout, _Layout)
         first = self.layout.names[0].encode()
         head = piece[:_LAYOUT_BYTES].tobytes()
         pos = 0
@@ -730,8 +730,10 @@ class _FastState:
         if over.any():  # the last lines, shorter than the longest key: padded with zeros
             tail = np.zeros(2 * size, dtype=np.uint8)
             tail[:size] = a[edge:]
-            r, c = np.nonzero(over)
-            win[r, c] = np.lib.stride_tricks.sliding_window_view(tail, size)[ls[r, c] - edge]
+            frame, field = np.nonzero(over)
+            win[frame, field] = np.lib.stride_tricks.sliding_window_view(tail, size)[
+                ls[frame, field] - edge
+            ]
         found = win[:, :, p : p + w]
         digits = found[:, 0] - np.uint8(48)  # wraps below '0'
         same = found == found[:, :1]
@@ -771,8 +773,8 @@ class _FastState:
             for e in ends:
                 for back in (6, 4, 2):
                     buf[e - back - start] = 95
-            lay = lay.short  # type: ignore[assignment]
-            assert lay is not None
+            assert lay.short is not None
+            lay = lay.short
         try:
             table = pacsv.read_csv(
                 pa.py_buffer(buf),
@@ -849,13 +851,13 @@ class _FastState:
                     f.matrices = (GrowingRows(est, 9), GrowingRows(est, 7))
                 for dest, which in zip(f.matrices, (_ROTATION_COLS, _OTHER_COLS), strict=True):
                     rows = dest.reserve(took)
-                    for k, j in enumerate(which):
-                        if isinstance(v[j], float):
-                            rows[:, k] = v[j]
+                    for slot, number in enumerate(which):
+                        if isinstance(v[number], float):
+                            rows[:, slot] = v[number]
                             continue
                         at = 0
-                        for block in v[j]:
-                            rows[at : at + len(block), k] = block
+                        for block in v[number]:
+                            rows[at : at + len(block), slot] = block
                             at += len(block)
                     dest.commit(took)
             else:
@@ -984,12 +986,12 @@ class _FastState:
         # fields read as rows share their blocks' frame indices: joined and checked once
         joined: dict[tuple[int, ...], np.ndarray] = {}
         index: dict[str, np.ndarray] = {}
-        for k, f in fields.items():
-            if not f.index:
+        for k, fld in fields.items():
+            if not fld.index:
                 return None
-            ids = tuple(map(id, f.index))
+            ids = tuple(map(id, fld.index))
             if ids not in joined:
-                joined[ids] = np.concatenate(f.index)
+                joined[ids] = np.concatenate(fld.index)
             index[k] = joined[ids]
         distinct = list(joined.values())
         n = max(int(i.max()) for i in distinct) + 1
