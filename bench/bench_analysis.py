@@ -7,8 +7,8 @@ child process and compares it with a baseline child measured in the same run:
    numpy and scipy's ``Rotation`` and runs ``numpy.loadtxt`` on the same ``frames.csv``:
    the cold first run beside the median of warm runs, and peak RSS against the file size.
 2. The stages of that analysis, in one child process (seconds and share).
-3. Linearity: the analysis/read ratio and seconds per million frames from 10k to 2M
-   frames (5M frames would take minutes to simulate and write here; 2M is the top).
+3. Linearity: the analysis/read ratio, CPU seconds per million frames and peak RSS from
+   10k to 5M frames.
 4. ``import_frames`` for ``--format plus`` and ``--format csv`` on about 1M frames, against
    the fastest parse of the same file (Arrow's CSV reader tokenising it), in wall and in
    CPU seconds, and peak RSS against the file size. The same imports through a real
@@ -32,7 +32,7 @@ from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 N_MAIN = 1_000_000
-LINEAR_SIZES = (10_000, 100_000, 500_000, 1_000_000, 2_000_000)
+LINEAR_SIZES = (10_000, 100_000, 500_000, 1_000_000, 2_000_000, 5_000_000)
 WARM_RUNS = 2
 
 # Each child reports its own peak RSS (VmHWM) at exit: the rusage of a child also counts
@@ -73,12 +73,15 @@ def _child(code: str, *args: str) -> tuple[float, float, float]:
 
 
 def _session(n_frames: int):
-    """paper-2016 at 60 frames/s with dwells long enough for about ``n_frames`` frames."""
+    """paper-2016 at 60 frames/s with dwells long enough for about ``n_frames`` frames
+    (at 120 frames/s beyond 2M frames, where 60 would need dwells over the 600 s a
+    protocol allows)."""
     from app.core.protocols import Protocol, get_protocol
     from app.core.simulator import TRACKER_PRESETS, simulate_session
 
     proto = get_protocol("paper-2016")
-    preset = dataclasses.replace(TRACKER_PRESETS["polaris-like"], frame_rate_hz=60.0)
+    rate_hz = 60.0 if n_frames <= 2_000_000 else 120.0
+    preset = dataclasses.replace(TRACKER_PRESETS["polaris-like"], frame_rate_hz=rate_hz)
     per_pose_s = n_frames / preset.frame_rate_hz / len(proto)
     dwell = max(per_pose_s - proto.settle_margin_s - 2.0, 1.0)
     long = Protocol(
@@ -198,7 +201,7 @@ def analysis_vs_read(tmp: Path) -> None:
 def linearity(tmp: Path) -> None:
     print("  linearity (warm, median of 2; ratios = analyze / baseline in the same run):")
     print(f"  {'frames':>10} {'base CPU s':>10} {'CPU s':>7} {'ratio':>6} {'CPU s/M':>8} "
-          f"{'wall ratio':>10} {'RSS MiB':>8}")  # fmt: skip
+          f"{'wall ratio':>10} {'RSS MiB':>8} {'RSS/file':>8}")  # fmt: skip
     for size in LINEAR_SIZES:
         poses, frames, n = _write_session(size, tmp / f"lin{size}")
         _pair(poses, frames, 1)  # warm the page cache
@@ -206,8 +209,9 @@ def linearity(tmp: Path) -> None:
         r = [statistics.median(x[k] for x in runs["read"]) for k in (0, 1)]
         a = [statistics.median(x[k] for x in runs["analyze"]) for k in (0, 1)]
         rss = max(x[2] for x in runs["analyze"])
+        size_mib = frames.stat().st_size / 2**20
         print(f"  {n:>10,} {r[1]:>10.2f} {a[1]:>7.2f} {a[1] / r[1]:>6.2f} {a[1] / n * 1e6:>8.2f} "
-              f"{a[0] / r[0]:>10.2f} {rss:>8.0f}")  # fmt: skip
+              f"{a[0] / r[0]:>10.2f} {rss:>8.0f} {rss / size_mib:>8.2f}")  # fmt: skip
         for p in (poses, frames):
             p.unlink()
 
