@@ -65,16 +65,35 @@ def check_rotation_matrices(
     that is several times faster than a stacked ``@`` and ``np.linalg.det``.
     """
     m = np.asarray(mats, dtype=float).reshape(-1, 3, 3)
-    finite = np.isfinite(m).all(axis=(1, 2))
-    safe = np.where(finite[:, None, None], m, 0.0) if not finite.all() else m
-    rows = [safe[:, i, :] for i in range(3)]
-    dev = np.zeros(len(safe))
+    ok = np.empty(len(m), dtype=bool)
+    reflection = np.empty(len(m), dtype=bool)
+    for s in range(0, len(m), QUAT_CHUNK):  # a block at a time: its temporaries in cache
+        part = slice(s, s + QUAT_CHUNK)
+        ok[part], reflection[part] = _check_block(m[part], tol)
+    return ok, reflection
+
+
+def _check_block(m: NDArray[np.float64], tol: float) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
+    a = [[m[:, i, j] for j in range(3)] for i in range(3)]
+    finite = np.isfinite(a[0][0])
+    for i in range(3):
+        for j in range(3):
+            if i or j:
+                finite &= np.isfinite(a[i][j])
+    if not finite.all():
+        a = [[np.where(finite, x, 0.0) for x in row] for row in a]
+    dev = np.zeros(len(m))
     for i in range(3):
         for j in range(i, 3):
-            g = np.einsum("nk,nk->n", rows[i], rows[j])
+            g = a[i][0] * a[j][0] + a[i][1] * a[j][1] + a[i][2] * a[j][2]
             np.maximum(dev, np.abs(g - 1.0) if i == j else np.abs(g), out=dev)
     ortho = finite & (dev <= tol)
-    det = np.einsum("nk,nk->n", rows[0], np.cross(rows[1], rows[2]))
+    # row 0 · (row 1 × row 2), by cofactors
+    det = (
+        a[0][0] * (a[1][1] * a[2][2] - a[1][2] * a[2][1])
+        - a[0][1] * (a[1][0] * a[2][2] - a[1][2] * a[2][0])
+        + a[0][2] * (a[1][0] * a[2][1] - a[1][1] * a[2][0])
+    )
     return ortho & (det > 0), ortho & (det < 0)
 
 

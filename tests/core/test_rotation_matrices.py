@@ -69,3 +69,28 @@ def test_chunks_join_seamlessly(monkeypatch: pytest.MonkeyPatch) -> None:
     np.testing.assert_allclose(quat_wxyz_from_matrices(mats), whole, atol=1e-15, rtol=0)
     np.testing.assert_allclose(whole, _scipy_wxyz(mats), atol=1e-12, rtol=0)
     assert quat_wxyz_from_matrices(np.zeros((0, 3, 3))).shape == (0, 4)
+
+
+def test_matrix_checks_in_blocks_are_the_whole_array_checks(monkeypatch) -> None:
+    """Blocks of 7 over 1000 matrices of every kind give what the plain definitions give:
+    orthonormal (Gram matrix within the tolerance) and the sign of ``np.linalg.det``."""
+    from app.core import transforms
+
+    rng = np.random.default_rng(3)
+    mats = Rotation.random(1000, random_state=6).as_matrix()
+    mats[::5] = mats[::5] @ np.diag([1.0, -1.0, 1.0])  # reflections
+    mats[1::9, 0, 2] += 0.01  # off by more than the tolerance
+    mats[2::13, 1, 1] = rng.choice([np.nan, np.inf, -np.inf], size=len(mats[2::13]))
+    mats[3::17] = 0.0
+    gram = mats @ np.swapaxes(mats, 1, 2)
+    with np.errstate(invalid="ignore"):
+        dev = np.abs(gram - np.eye(3)).max(axis=(1, 2))
+        ortho = np.isfinite(mats).all(axis=(1, 2)) & (dev <= transforms.ORTHONORMAL_TOL)
+        det = np.linalg.det(np.where(np.isfinite(mats), mats, 0.0))
+    monkeypatch.setattr(transforms, "QUAT_CHUNK", 7)
+    ok, refl = check_rotation_matrices(mats)
+    np.testing.assert_array_equal(ok, ortho & (det > 0))
+    np.testing.assert_array_equal(refl, ortho & (det < 0))
+    assert 0 < refl.sum() < ok.sum() < len(mats) - 100
+    empty = check_rotation_matrices(np.zeros((0, 3, 3)))
+    assert empty[0].shape == empty[1].shape == (0,)
