@@ -71,20 +71,26 @@ def test_chunks_join_seamlessly(monkeypatch: pytest.MonkeyPatch) -> None:
     assert quat_wxyz_from_matrices(np.zeros((0, 3, 3))).shape == (0, 4)
 
 
-def test_a_stack_checked_in_chunks_is_judged_as_each_matrix_alone() -> None:
-    """Past ``CHECK_CHUNK`` matrices the check runs chunk by chunk: the same verdicts as
-    for the matrices one at a time (rotations, reflections, stretched and NaN ones)."""
-    from app.core.transforms import CHECK_CHUNK
+def test_matrix_checks_in_blocks_are_the_whole_array_checks(monkeypatch) -> None:
+    """Blocks of 7 over 1000 matrices of every kind give what the plain definitions give:
+    orthonormal (Gram matrix within the tolerance) and the sign of ``np.linalg.det``."""
+    from app.core import transforms
 
-    rng = np.random.default_rng(12)
-    n = 2 * CHECK_CHUNK + 7
-    mats = Rotation.random(n, random_state=rng).as_matrix()
-    mats[::5] *= 1 + rng.normal(0, 0.01, (len(mats[::5]), 1, 1))  # some past the tolerance
-    mats[::9, 0] *= -1  # reflections
-    mats[CHECK_CHUNK] = np.nan  # the first of a chunk
+    rng = np.random.default_rng(3)
+    mats = Rotation.random(1000, random_state=6).as_matrix()
+    mats[::5] = mats[::5] @ np.diag([1.0, -1.0, 1.0])  # reflections
+    mats[1::9, 0, 2] += 0.01  # off by more than the tolerance
+    mats[2::13, 1, 1] = rng.choice([np.nan, np.inf, -np.inf], size=len(mats[2::13]))
+    mats[3::17] = 0.0
+    gram = mats @ np.swapaxes(mats, 1, 2)
+    with np.errstate(invalid="ignore"):
+        dev = np.abs(gram - np.eye(3)).max(axis=(1, 2))
+        ortho = np.isfinite(mats).all(axis=(1, 2)) & (dev <= transforms.ORTHONORMAL_TOL)
+        det = np.linalg.det(np.where(np.isfinite(mats), mats, 0.0))
+    monkeypatch.setattr(transforms, "QUAT_CHUNK", 7)
     ok, refl = check_rotation_matrices(mats)
-    picks = [*rng.choice(n, 300, replace=False).tolist(), CHECK_CHUNK, CHECK_CHUNK - 1, n - 1]
-    for i in picks:
-        one_ok, one_refl = check_rotation_matrices(mats[i : i + 1])
-        assert (ok[i], refl[i]) == (one_ok[0], one_refl[0]), i
-    assert 0 < ok.sum() < n and refl.any() and not ok[CHECK_CHUNK]
+    np.testing.assert_array_equal(ok, ortho & (det > 0))
+    np.testing.assert_array_equal(refl, ortho & (det < 0))
+    assert 0 < refl.sum() < ok.sum() < len(mats) - 100
+    empty = check_rotation_matrices(np.zeros((0, 3, 3)))
+    assert empty[0].shape == empty[1].shape == (0,)
