@@ -191,6 +191,9 @@ class GrowingRows:
 
 def _reused_pieces(f: BinaryIO, piece_bytes: int, longest: int) -> Iterator[memoryview]:
     """``_file_pieces`` read into one buffer, the cut line moved to its front."""
+    if not callable(getattr(f, "readinto", None)):  # a stream that only reads
+        yield from _file_pieces(f, piece_bytes, longest)
+        return
     buf = bytearray(2 * piece_bytes)
     have = 0  # bytes at the front carried over from the last read
     while True:

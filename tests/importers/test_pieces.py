@@ -40,3 +40,24 @@ def test_a_line_past_the_limit_stops_the_reused_reader_too(tmp_path: Path) -> No
     for reuse in (False, True):
         with pytest.raises(LineTooLongError):
             list(line_pieces(path, 1000, reuse=reuse))
+
+
+def test_a_stream_without_readinto_is_read_fresh(tmp_path: Path) -> None:
+    """A file-like object that only has ``read`` (and ``seek``) still gives its pieces."""
+    raw = _text(5)
+
+    class ReadOnly:
+        def __init__(self, data: bytes) -> None:
+            self.data, self.pos = data, 0
+
+        def seek(self, pos: int, whence: int = 0) -> int:
+            self.pos = pos
+            return pos
+
+        def read(self, n: int) -> bytes:
+            out = self.data[self.pos : self.pos + n]
+            self.pos += len(out)
+            return out
+
+    got = [bytes(p) for p in line_pieces(ReadOnly(raw), 1000, reuse=True)]  # type: ignore[arg-type]
+    assert b"".join(got) == raw and all(p.endswith(b"\n") for p in got[:-1])
