@@ -475,6 +475,9 @@ _LAYOUT_BYTES = 1 << 16
 _DIGITS = re.compile(rb"Seq_Frame([0-9]+)_")
 #: A matrix line's last eight bytes when its last row is "0 0 0 1", as one word.
 _LAST_ROW = np.frombuffer(b" 0 0 0 1", dtype=np.uint64)[0]
+#: Header lines read in Python: printable ASCII, tabs and newlines, at most this many bytes.
+_PLAIN = re.compile(rb"[\x20-\x7e\t\n]*\Z")
+_PLAIN_BYTES = 1 << 14
 #: Runs of frames in the layout read from one piece before the rest goes line by line.
 _MAX_RUNS = 8
 #: Blocks each piece's frames are cut into for Arrow's CSV reader to convert in parallel.
@@ -699,7 +702,6 @@ class _FastState:
         own columns: the values are those the exact reader splits from each line.
         """
         import pyarrow as pa
-        import pyarrow.compute as pc
         import pyarrow.csv as pacsv
 
         lay = self.layout
@@ -833,6 +835,8 @@ class _FastState:
             elif kind == "status":
                 taken.append((f, tuple(col(cols[0]))))
             else:  # not read, but none of its tokens may pass for a key or '='
+                import pyarrow.compute as pc
+
                 for j in cols:
                     v = table.column(j)
                     if (
@@ -867,9 +871,36 @@ class _FastState:
         self.seen += took * n_fields
         return took
 
+    def _plain_header(self, piece: memoryview) -> bool | None:
+        """A few header lines without a frame key, read in Python as :meth:`_read_lines`
+        reads them, or None when they are not that plain (printable ASCII and tabs, one
+        '=' per line): Arrow's compute functions are then not even imported."""
+        if len(piece) > _PLAIN_BYTES:
+            return None
+        text = piece.tobytes()
+        if _PREFIX.encode() in text or not _PLAIN.match(text):
+            return None
+        rows = []
+        for line in text.split(b"\n"):
+            if not line:
+                continue  # as Arrow's reader skips empty lines
+            key, sep, value = line.partition(b"=")
+            key = key.strip(b" \t")
+            if not sep or not key or b"=" in value:
+                return None
+            rows.append((key.decode(), value.strip(b" \t").decode()))
+        for j, (key_text, value_text) in enumerate(rows):
+            self.header[key_text] = (self.seen + j, value_text)
+        self.seen += len(rows)
+        return True
+
     def _read_lines(self, piece: memoryview, pool: Any) -> bool:
         """Take any lines: Arrow's CSV reader with '=' as the delimiter, keys matched
         vectorised (the regular expression where no known field name fits)."""
+        plain = self._plain_header(piece)
+        if plain is not None:
+            return plain
+
         import pyarrow as pa
         import pyarrow.compute as pc
         import pyarrow.csv as pacsv

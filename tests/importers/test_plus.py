@@ -605,3 +605,41 @@ def test_frames_whose_digit_count_changes_every_frame_do_not_cost_a_read_each(
     # a call per frame would be 1,500 (the first half; then a field more per frame)
     assert len(taken) < 3000 // 8, len(taken)
     assert sum(taken) > 0
+
+
+HEADERS = [
+    b"ObjectType = Image\nNDims = 3\nDimSize = 1 1 20\n",
+    b"  Spaced Key\t=\t value with  spaces \t\n\n\nElementType=MET_UCHAR\nNDims = 3\nNDims = 4",
+    b"Comment = \nEmpty =\n",
+    b"Two = equals = signs\n",  # Arrow's reader refuses it
+    b"No equals sign\n",
+    b" = no key\n",
+    b"CR = LF\r\nNext = 1\r\n",  # not plain: Arrow reads it
+    b"Vertical = tab\x0b\n",  # not plain either
+]
+
+
+@pytest.mark.parametrize("text", HEADERS)
+def test_header_lines_read_in_python_as_arrows_reader_reads_them(
+    text: bytes, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A few plain header lines are read without Arrow; what they give (the keys, values
+    and line counts, or a refusal) is what the Arrow reader gives."""
+    import pyarrow as pa
+
+    from app.importers import plus
+
+    def read(state: plus._FastState) -> object:
+        try:
+            return state._read_lines(memoryview(text), pa.system_memory_pool())
+        except pa.ArrowInvalid:
+            return "refused"
+
+    plain = plus._FastState(len(text), None)
+    got = read(plain)
+    arrow = plus._FastState(len(text), None)
+    monkeypatch.setattr(plus._FastState, "_plain_header", lambda self, piece: None)
+    want = read(arrow)
+    assert got == want, text
+    if want is True:
+        assert plain.header == arrow.header and plain.seen == arrow.seen, text
