@@ -640,6 +640,9 @@ class _FastState:
         return None
 
     def _read_part(self, piece: memoryview, nl: np.ndarray, pool: Any, keep_tail: bool) -> bool:
+        """Lines before the first frame's start, then runs of whole frames as rows, then
+        the rest: kept for the next piece (``keep_tail``) when frames were read, else read
+        line by line. The layout is learnt from the file's first frame."""
         if not len(piece):
             return True
         if self.layout is None:
