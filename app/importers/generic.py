@@ -251,6 +251,7 @@ def _arrow_pieces(
     valid_col: int | None = None
     true_set = pa.array(sorted(_TRUE))
     false_set = pa.array(sorted(_FALSE))
+    digit_set = pa.array(["0", "1"])  # the usual flags, which need no trimming
     for piece in line_pieces(raw):
         a = np.frombuffer(piece, dtype=np.uint8)
         if len(a) and a.min() == 0:
@@ -313,10 +314,12 @@ def _arrow_pieces(
             tb.commit(k)
         del outs
         if valid_col is not None:
-            cells = pc.utf8_lower(
-                pc.utf8_trim_whitespace(table.column(names[valid_col]), memory_pool=pool),
-                memory_pool=pool,
-            )
+            cells = table.column(names[valid_col])
+            if not pc.all(pc.is_in(cells, value_set=digit_set)).as_py():
+                # other spellings (" OK", "True"): trimmed and lower-cased first
+                cells = pc.utf8_lower(
+                    pc.utf8_trim_whitespace(cells, memory_pool=pool), memory_pool=pool
+                )
             is_true = pc.is_in(cells, value_set=true_set).to_numpy()
             is_false = pc.is_in(cells, value_set=false_set).to_numpy()
             if not (is_true | is_false).all():
@@ -376,7 +379,12 @@ def _row_norms(rot: np.ndarray, rot_ok: np.ndarray) -> np.ndarray:
     out = np.empty(len(rot))
     for s in range(0, len(rot), _ROWS_AT_A_TIME):
         part = slice(s, s + _ROWS_AT_A_TIME)
-        out[part] = np.linalg.norm(np.where(rot_ok[part, None], rot[part], 0.0), axis=1)
+        block = rot[part] if rot_ok[part].all() else np.where(rot_ok[part, None], rot[part], 0.0)
+        # the squares summed in the reduction's own order, a column at a time
+        acc = block[:, 0] * block[:, 0]
+        for j in range(1, block.shape[1]):
+            acc += block[:, j] * block[:, j]
+        out[part] = np.sqrt(acc)
     return out
 
 

@@ -185,9 +185,15 @@ def test_the_arrow_path_equals_the_exact_reader() -> None:
     mats[:, :3, 3] = P
     matrix_text = _csv(["t"] + [f"m{i}" for i in range(16)], [T, mats.reshape(N, 16)], sep="\t")
     euler_text = _csv(["t", "x", "y", "z", "a", "b", "c"], [T, P, R.as_euler("xyz", True)])
+    # the usual 0/1 flags (read as they are), and 0/1 beside other spellings (trimmed)
+    digits = with_flags.replace(",invalid", ",0").replace(",OK", ",1")
+    mixed = digits.replace(",1\n", ", True \n", 3)
+    assert mixed.count(" True ") == 3 and ",0\n" in digits
     cases = [
         (quat_text, "t=t,x=x,y=y,z=z,qw=qw,qx=qx,qy=qy,qz=qz", None),
         (with_flags, "t=t,x=x,y=y,z=z,qw=qw,qx=qx,qy=qy,qz=qz,valid=state", "x=-Y,y=X,z=Z"),
+        (digits, "t=t,x=x,y=y,z=z,qw=qw,qx=qx,qy=qy,qz=qz,valid=state", None),
+        (mixed, "t=t,x=x,y=y,z=z,qw=qw,qx=qx,qy=qy,qz=qz,valid=state", None),
         (matrix_text, "t=t,matrix=m0,unit=cm", None),
         (euler_text, "t=t,x=x,y=y,z=z,rx=a,ry=b,rz=c,time_unit=ms", None),
     ]
