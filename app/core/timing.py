@@ -141,6 +141,9 @@ def measured_speed_profile(
         lo, hi = _frames_reaching(t, dt_s, a, b)
         grid = _grid(t, dt_s, a, b)
         q = np.ascontiguousarray(quat.normalised(_quat_rows(frames, sel, lo, hi)).T)
+        # rotation vectors relative to the first frame, in the marker's own frame
+        # (Rotation(q[0]).inv() * Rotation(q)): their rate does not depend on the
+        # unknown extrinsics
         rel_deg = np.degrees(quat.rotvec_rows(quat.multiply_rows(q0, q)))
         del q
         smooth = np.empty(b - a)
