@@ -478,6 +478,8 @@ _LAST_ROW = np.frombuffer(b" 0 0 0 1", dtype=np.uint64)[0]
 #: Header lines read in Python: printable ASCII, tabs and newlines, at most this many bytes.
 _PLAIN = re.compile(rb"[\x20-\x7e\t\n]*\Z")
 _PLAIN_BYTES = 1 << 14
+#: Bytes of key windows per byte of piece at most (PLUS's keys: about half a byte).
+_WINDOW_BYTES_PER_BYTE = 4
 #: Runs of frames in the layout read from one piece before the rest goes line by line.
 _MAX_RUNS = 8
 #: Blocks each piece's frames are cut into for Arrow's CSV reader to convert in parallel.
@@ -721,8 +723,8 @@ class _FastState:
         # the frame's first line
         keys = [f"{_PREFIX}{'0' * w}_{fname} = ".encode() for fname in lay.names]
         size = max(len(k) for k in keys)
-        if len(a) < size:
-            return 0
+        if len(a) < size or nf * n_fields * size > _WINDOW_BYTES_PER_BYTE * len(a):
+            return 0  # a tiny piece, or keys so long their windows would outgrow it
         tmpl = np.zeros((n_fields, size), dtype=np.uint8)
         care = np.zeros((n_fields, size), dtype=np.uint8)
         for c, k in enumerate(keys):

@@ -643,3 +643,36 @@ def test_header_lines_read_in_python_as_arrows_reader_reads_them(
     assert got == want, text
     if want is True:
         assert plain.header == arrow.header and plain.seen == arrow.seen, text
+
+
+def test_long_field_names_do_not_make_the_key_windows_outgrow_the_piece(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Every line's window is as long as the longest key: with many fields and one very
+    long name, the windows of a piece would be hundreds of times the piece. The reader
+    declines such frames (read line by line) and the frames are the exact reader's."""
+    import tracemalloc
+
+    from app.importers import plus
+
+    monkeypatch.setattr(plus, "FAST_BLOCK_BYTES", 1 << 20)
+    lines = ["ObjectType = Image"]
+    long_name = "L" * 8000
+    for i in range(40):
+        f = f"Seq_Frame{i:04d}"
+        lines.append(f"{f}_ToolToTrackerTransform = 1 0 0 {i} 0 1 0 0 0 0 1 0 0 0 0 1")
+        lines.append(f"{f}_Timestamp = {i / 10}")
+        lines += [f"{f}_F{k} = {k}" for k in range(200)]
+        lines.append(f"{f}_{long_name} = x")
+    lines.append("ElementDataFile = LOCAL")
+    raw = ("\n".join(lines) + "\n").encode()
+    path = tmp_path / "long.igs.mha"
+    path.write_bytes(raw)
+    tracemalloc.start()
+    try:
+        _assert_same_as_exact(path, raw, "long.igs.mha")
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    # unbounded, the windows of 203 lines of 8 kB per frame took 75 MB here
+    assert peak < 40 * len(raw), (peak, len(raw))
