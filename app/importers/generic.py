@@ -236,7 +236,6 @@ def _arrow_pieces(
     raw: Source, name: str, spec: dict[str, str], axis_map: AxisMapping
 ) -> ImportResult | None:
     import pyarrow as pa
-    import pyarrow.compute as pc
     import pyarrow.csv as pacsv
 
     # glibc's allocator, not Arrow's default pool (mimalloc gives memory back to the
@@ -249,9 +248,6 @@ def _arrow_pieces(
     wanted: list[str] = []
     types: dict[str, Any] = {}
     valid_col: int | None = None
-    true_set = pa.array(sorted(_TRUE))
-    false_set = pa.array(sorted(_FALSE))
-    digit_set = pa.array(["0", "1"])  # the usual flags, which need no trimming
     for piece in line_pieces(raw):
         a = np.frombuffer(piece, dtype=np.uint8)
         if len(a) and a.min() == 0:
@@ -315,16 +311,20 @@ def _arrow_pieces(
         del outs
         if valid_col is not None:
             cells = table.column(names[valid_col])
-            if not pc.all(pc.is_in(cells, value_set=digit_set)).as_py():
-                # other spellings (" OK", "True"): trimmed and lower-cased first
+            digits = _digit_flags(cells)
+            if digits is not None:
+                flags.append(digits)
+            else:  # other spellings (" OK", "True"): trimmed and lower-cased, then looked up
+                import pyarrow.compute as pc
+
                 cells = pc.utf8_lower(
                     pc.utf8_trim_whitespace(cells, memory_pool=pool), memory_pool=pool
                 )
-            is_true = pc.is_in(cells, value_set=true_set).to_numpy()
-            is_false = pc.is_in(cells, value_set=false_set).to_numpy()
-            if not (is_true | is_false).all():
-                return None
-            flags.append(np.asarray(is_true, dtype=bool))
+                is_true = pc.is_in(cells, value_set=pa.array(sorted(_TRUE))).to_numpy()
+                is_false = pc.is_in(cells, value_set=pa.array(sorted(_FALSE))).to_numpy()
+                if not (is_true | is_false).all():
+                    return None
+                flags.append(np.asarray(is_true, dtype=bool))
         del table
     if values is None or values.n == 0:
         return None
@@ -354,6 +354,27 @@ def _arrow_pieces(
         return _build(numbers, valid, line_of, spec, axis_map, name)
     except _RescanError:
         return None
+
+
+def _digit_flags(cells: Any) -> np.ndarray | None:
+    """The flags of a string column holding only ``0`` and ``1`` (the usual spelling),
+    read from its buffers without a string kernel; None when any cell is spelt otherwise."""
+    parts = []
+    for chunk in cells.chunks:
+        n = len(chunk)
+        if n == 0:
+            continue
+        if chunk.null_count:
+            return None
+        _, offsets_buf, data_buf = chunk.buffers()
+        offsets = np.frombuffer(offsets_buf, dtype=np.int32, count=n + 1, offset=4 * chunk.offset)
+        if not (np.diff(offsets) == 1).all():
+            return None
+        chars = np.frombuffer(data_buf, dtype=np.uint8)[offsets[:-1]]
+        if not ((chars == ord("0")) | (chars == ord("1"))).all():
+            return None
+        parts.append(chars == ord("1"))
+    return np.concatenate(parts) if parts else np.zeros(0, dtype=bool)
 
 
 #: Rows computed at a time where a whole-table temporary would cost memory, not speed.

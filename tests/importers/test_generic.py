@@ -268,3 +268,18 @@ def test_a_missing_file_is_named(tmp_path: Path) -> None:
         import_frames("csv", tmp_path / "nope.csv")
     with pytest.raises(ImportFormatError, match=r"nope\.mha: cannot read file"):
         import_frames("plus", tmp_path / "nope.mha")
+
+
+def test_digit_flags_are_read_from_the_buffers_or_declined() -> None:
+    """0/1 cells are read from the string column's buffers (sliced chunks too); any other
+    spelling, a longer cell or a null sends the column to the trimming lookup (None)."""
+    import pyarrow as pa
+
+    from app.importers.generic import _digit_flags
+
+    sliced = pa.array(["0", "1", "0", "0"]).slice(1, 2)
+    col = pa.chunked_array([pa.array(["1", "0", "1"]), sliced, pa.array([], pa.string())])
+    assert _digit_flags(col).tolist() == [True, False, True, True, False]
+    for cells in (["1", "ok"], ["1", "2"], ["1", "10"], ["1", " 1"], ["1", None], ["", "1"]):
+        assert _digit_flags(pa.chunked_array([pa.array(cells, pa.string())])) is None, cells
+    assert _digit_flags(pa.chunked_array([], pa.string())).tolist() == []
