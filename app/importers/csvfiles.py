@@ -440,6 +440,10 @@ def load_frames_csv(
             return fast
         with open(source, "rb") as f:
             return _kept(_parse_frames_stream_exact(f, name), provenance)
+    if not source.seekable():  # a pipe: read once, then as bytes
+        with _reading(name):
+            data = source.read()
+        return load_frames_csv(data, name, provenance=provenance)
     start = source.tell()
     head = source.readline(MAX_HEADER_BYTES)
     source.seek(start)

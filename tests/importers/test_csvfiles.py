@@ -220,3 +220,29 @@ def test_errors_print_plain_numbers_not_numpy_reprs(tmp_path):
         with pytest.raises(CsvFormatError) as ei:
             read_frames_csv(path)
         assert expected in str(ei.value) and "np." not in str(ei.value)
+
+
+def test_frames_from_a_pipe_are_the_frames_from_its_bytes(session) -> None:
+    """An unseekable stream (a pipe, ``sys.stdin.buffer``) is read once and parsed as
+    bytes; it raised ``OSError: Illegal seek``."""
+    import os
+    import threading
+
+    from app.importers.csvfiles import load_frames_csv
+
+    data = frames_csv_text(session.frames).encode()
+    r, w = os.pipe()
+
+    def write() -> None:
+        with os.fdopen(w, "wb") as out:
+            out.write(data)
+
+    writer = threading.Thread(target=write)
+    writer.start()
+    with os.fdopen(r, "rb") as pipe:
+        assert not pipe.seekable()
+        got = load_frames_csv(pipe, name="stdin")
+    writer.join()
+    want = load_frames_csv(data)
+    for k in ("t_s", "position_mm", "quat_wxyz", "valid", "device_frame"):
+        np.testing.assert_array_equal(getattr(got, k), getattr(want, k))
