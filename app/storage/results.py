@@ -55,7 +55,7 @@ def result_history(s: Session, session_id: int) -> list[dict[str, Any]]:
     )  # fmt: skip
     out = []
     for row in rows:
-        item = dict(zip(keys, row, strict=True))
+        item: dict[str, Any] = dict(zip(keys, row, strict=True))
         item["session_id"] = session_id
         item["reason"] = reasons.get(item["id"])
         out.append(item)

@@ -77,7 +77,7 @@ def drift_trend(
     prior = [] if since is None else _values_before(s, device_id, metric, m, since)
     n_prior = len(prior)
     ids = [sid for sid, _ in prior] + [p["session_id"] for p in shown]
-    values = [v for _, v in prior] + [p["value"] for p in shown]
+    values: list[float | None] = [v for _, v in prior] + [p["value"] for p in shown]
     valued = [i for i, v in enumerate(values) if v is not None]
 
     if baseline_sessions:
@@ -109,13 +109,13 @@ def drift_trend(
     }
     control_limits: dict[str, float] | None = None
     if baseline["complete"]:
-        b = estimate_baseline([values[i] for i in base_idx])
+        b = estimate_baseline(_numbers(values, base_idx))
         baseline.update(mean=b.mean, sigma=b.sigma)
         # Phase II: the charts watch the points after the baseline, starting from its
         # centre; the baseline's own points are in control by definition.
         last = base_idx[-1]
         watched = [i for i in valued if i > last]
-        result = detect_drift([values[i] for i in watched], b, st)
+        result = detect_drift(_numbers(values, watched), b, st)
         control_limits = result.control_limits()
         for i in base_idx:
             if i >= n_prior:
@@ -205,6 +205,11 @@ def _shown_points(
             s, device_id, metric, m, unit, since=since, until=until
         )
     ]
+
+
+def _numbers(values: list[float | None], idx: list[int]) -> list[float]:
+    """The values at ``idx``, which are drawn from the indices of known values."""
+    return [v for i in idx if (v := values[i]) is not None]
 
 
 def _values_before(

@@ -169,7 +169,7 @@ def check_metric(s: Session, device_id: int, metric: str) -> tuple[re.Match[str]
     return m, metric_unit(metric)
 
 
-def with_metric_value(s: Session, m: re.Match[str], metric: str, cols: list[Any]) -> Select[Any]:
+def with_metric_value(s: Session, m: re.Match[str], metric: str, cols: list[Any]) -> Select:
     """``select(*cols, value)`` over sessions joined to their results, with the metric's
     value of each result read by key: a pose column of ``result_poses`` (results without
     the pose are left out), or the ``result_metrics`` row (null when the result has no
