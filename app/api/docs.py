@@ -11,7 +11,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from fastapi import APIRouter, HTTPException
-from fastapi.responses import FileResponse, HTMLResponse, Response
+from fastapi.responses import FileResponse, HTMLResponse, RedirectResponse, Response
 
 DOCS_PATH = "/api/v1/docs"
 OPENAPI_URL = "/api/v1/openapi.json"
@@ -53,6 +53,12 @@ def swagger_ui_dir() -> Path:
     import fastapi_offline
 
     return Path(fastapi_offline.__file__).resolve().parent / "static"
+
+
+@router.get("/docs")
+def docs_redirect() -> RedirectResponse:
+    """Where FastAPI apps usually keep their docs; this one keeps them under the API's prefix."""
+    return RedirectResponse(DOCS_PATH, status_code=308)
 
 
 @router.get(DOCS_PATH)

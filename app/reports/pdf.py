@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
+from app import __version__
 from app.core.vocab import AXES
 from app.reports import document_sha256
 
@@ -597,7 +598,8 @@ def write_pdf(
                 p("Software and integrity", h2),
                 kv(
                     [
-                        ("Software", f"trackqa {doc.get('software_version', '—')}"),
+                        ("Analysed by", f"trackqa {doc.get('software_version', '—')}"),
+                        ("Report drawn by", f"trackqa {__version__}"),
                         ("Result schema", str(doc.get("schema", "—"))),
                         ("Rotation convention", str(doc.get("euler_convention", "—"))),
                         ("Result id", str(ctx.result_id) if ctx.result_id is not None else "—"),
@@ -622,7 +624,10 @@ def write_pdf(
         canvas.drawString(15 * mm, A4[1] - 10 * mm, header)
         canvas.drawRightString(A4[0] - 15 * mm, 8 * mm, f"page {d.page}")
         canvas.drawString(
-            15 * mm, 8 * mm, f"sha256 {digest[:16]}… · trackqa {doc.get('software_version', '')}"
+            15 * mm,
+            8 * mm,
+            f"sha256 {digest[:16]}… · analysed by trackqa {doc.get('software_version', '')}"
+            f" · drawn by trackqa {__version__}",
         )
         canvas.restoreState()
 

@@ -18,6 +18,7 @@ from app.api.errors import ApiError
 from app.api.openapi import errors
 from app.api.schemas import LoginIn, MeOut
 from app.api.tokens import issue_token
+from app.resources import installed_command
 from app.storage import users as store
 from app.storage.audit import audit
 from app.storage.models import ApiToken, User, utcnow
@@ -51,7 +52,8 @@ def _password_login(db: DbSession, request: Request, username: str, password: st
         raise ApiError(
             429,
             f"too many failed sign-ins for this {exc.scope}; try again in "
-            f"{exc.retry_after_s} s, or ask an admin for a login link (trackqa token issue)",
+            f"{exc.retry_after_s} s, or ask an admin for a login link; an admin can make one "
+            f"on the server with `{installed_command()} token issue NAME`",
             "too_many_attempts",
             {"Retry-After": str(exc.retry_after_s)},
         ) from None
