@@ -1,28 +1,37 @@
 # trackqa service image. Build from the repository root:
 #   docker build -f docker/Dockerfile -t trackqa .
-FROM python:3.12-slim
+# Two stages: the first builds the wheel and exports the locked dependencies with their
+# hashes; the second installs exactly those into a venv and carries no source tree.
 
+FROM python:3.11-slim AS build
+ENV PIP_DISABLE_PIP_VERSION_CHECK=1 PIP_NO_CACHE_DIR=1 UV_PYTHON_DOWNLOADS=never
+COPY tools/uv-requirements.txt /tmp/uv-requirements.txt
+RUN pip install --quiet --require-hashes --no-deps -r /tmp/uv-requirements.txt
+WORKDIR /src
+COPY pyproject.toml uv.lock README.md LICENSE ./
+COPY app ./app
+COPY frontend ./frontend
+COPY migrations ./migrations
+COPY vendor ./vendor
+COPY docs/examples ./docs/examples
+RUN uv build --wheel --out-dir /dist \
+ && uv export --frozen --no-dev --no-emit-project --quiet --output-file /dist/requirements.txt
+
+FROM python:3.11-slim
 ENV PYTHONDONTWRITEBYTECODE=1 \
     PYTHONUNBUFFERED=1 \
-    PIP_NO_CACHE_DIR=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1
-
-WORKDIR /opt/trackqa
 
 # An unprivileged user; "dialout" lets it open serial phantoms passed in with --device.
 RUN useradd --system --create-home --home-dir /var/lib/trackqa --shell /usr/sbin/nologin \
         --groups dialout trackqa
 
-# Dependencies first, so that code changes do not reinstall numpy and friends.
-COPY pyproject.toml README.md ./
-COPY app ./app
-# Editable: the service finds migrations/ and frontend/ beside the app package.
-RUN pip install -e .
+COPY --from=build /dist /tmp/dist
+COPY docker/install.sh /usr/local/bin/trackqa-install
+RUN trackqa-install /opt/trackqa /tmp/dist/requirements.txt /tmp/dist/trackqa-*.whl \
+ && rm -rf /tmp/dist
+ENV PATH=/opt/trackqa/bin:$PATH
 
-COPY alembic.ini ./
-COPY migrations ./migrations
-COPY frontend ./frontend
-COPY vendor ./vendor
 COPY docker/prestart.sh /usr/local/bin/trackqa-prestart
 COPY docker/agent-init.sh /usr/local/bin/trackqa-agent-init
 COPY docker/agent-start.sh /usr/local/bin/trackqa-agent
@@ -30,6 +39,7 @@ RUN chmod 0755 /usr/local/bin/trackqa-prestart /usr/local/bin/trackqa-agent-init
         /usr/local/bin/trackqa-agent
 
 USER trackqa
+WORKDIR /var/lib/trackqa
 # Inside a container the service must listen on all interfaces; publish the port on the
 # host's loopback only (see compose.yaml) unless a reverse proxy sits in front.
 ENV TRACKQA_HOST=0.0.0.0 \

@@ -4,12 +4,11 @@
 # no database access: an admin issues the token (`trackqa token issue --agent --phantom
 # NAME`) and gives it to the room's agent (TRACKQA_AGENT_TOKEN).
 set -eu
-cd /opt/trackqa
 : "${TRACKQA_DATABASE_URL:?TRACKQA_DATABASE_URL must be set}"
 : "${TRACKQA_AGENT_PHANTOM:?TRACKQA_AGENT_PHANTOM must be set}"
 TOKEN_FILE="${TRACKQA_AGENT_TOKEN_FILE:-/run/trackqa-agent/token}"
 
-alembic upgrade head
+trackqa db upgrade
 python - "$TOKEN_FILE" <<'PY'
 import os
 import shutil

@@ -2,7 +2,6 @@
 # Container start-up: wait for the database, apply the migrations, then serve.
 # Extra arguments go to `trackqa serve` (e.g. --demo).
 set -eu
-cd /opt/trackqa
 
 : "${TRACKQA_DATABASE_URL:?TRACKQA_DATABASE_URL must be set}"
 WAIT_S="${TRACKQA_DB_WAIT_S:-60}"
@@ -35,6 +34,6 @@ print("trackqa: database is up")
 PY
 
 echo "trackqa: applying migrations"
-alembic upgrade head
+trackqa db upgrade
 
 exec trackqa serve --host "${TRACKQA_HOST:-0.0.0.0}" --port "${TRACKQA_PORT:-8000}" "$@"

@@ -239,15 +239,21 @@ def demo_server(
     db_name: str = "trackqa.db",
     ready: re.Pattern[str] = LOGIN_URL_RE,
     timeout_s: float = STARTUP_TIMEOUT_S,
+    command: list[str] | None = None,
+    env: dict[str, str] | None = None,
 ) -> Iterator[DemoServer]:
     """``trackqa serve --demo`` on a SQLite file in ``tmp``, yielded once a printed line
-    matches ``ready`` (by default the login URL) and ``/api/v1/health`` answers."""
+    matches ``ready`` (by default the login URL) and ``/api/v1/health`` answers.
+
+    ``command`` is another ``trackqa`` (an installed wheel's), ``env`` its whole environment.
+    """
     port = free_port()
     db_url = f"sqlite:///{tmp / db_name}"
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    env.pop("TRACKQA_DATABASE_URL", None)
+    if env is None:
+        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        env.pop("TRACKQA_DATABASE_URL", None)
     proc = subprocess.Popen(
-        [*trackqa_command(), "serve", "--demo", "--port", str(port), "--db", db_url],
+        [*(command or trackqa_command()), "serve", "--demo", "--port", str(port), "--db", db_url],
         cwd=tmp,
         env=env,
         stdout=subprocess.PIPE,

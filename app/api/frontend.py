@@ -16,8 +16,10 @@ from pathlib import Path
 from fastapi import APIRouter, FastAPI, HTTPException, Request
 from fastapi.responses import FileResponse, Response
 
-FRONTEND_DIR = Path(__file__).resolve().parents[2] / "frontend"
-VENDOR_DIR = Path(__file__).resolve().parents[2] / "vendor" / "plotly.js"
+from app.resources import Asset, asset_dir
+
+FRONTEND_DIR = asset_dir(Asset.FRONTEND)
+VENDOR_DIR = asset_dir(Asset.PLOTLY)
 #: The plotly.js release of the partial bundles in ``VENDOR_DIR`` (its README says how to update).
 PLOTLY_PARTIAL_VERSION = "4.1.1"
 #: The partial bundles by the name they are served under.

@@ -56,12 +56,32 @@ def load_protocol(spec: str) -> Protocol:
 def build_parser() -> argparse.ArgumentParser:
     # Each command module defines ``register(subparsers)``; a command sets ``func(args) -> int``.
     # Imported here, since they import this module's helpers.
-    from app.cli import agent, analysis, audit, hardware, importers, protocol, schema, service
+    from app.cli import (
+        agent,
+        analysis,
+        audit,
+        database,
+        hardware,
+        importers,
+        protocol,
+        schema,
+        service,
+    )
 
     parser = argparse.ArgumentParser(prog="trackqa", description=__doc__)
     parser.add_argument("--version", action="version", version=f"trackqa {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for module in (analysis, audit, hardware, importers, service, agent, schema, protocol):
+    for module in (
+        analysis,
+        audit,
+        database,
+        hardware,
+        importers,
+        service,
+        agent,
+        schema,
+        protocol,
+    ):
         module.register(sub)
     return parser
 

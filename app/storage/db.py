@@ -29,6 +29,8 @@ from sqlalchemy import Engine, create_engine, event
 from sqlalchemy.engine import make_url
 from sqlalchemy.orm import Session, sessionmaker
 
+from app.resources import Asset, MissingAssetError, asset_dir
+
 #: How long a SQLite writer waits for another one before giving up (the worker and the API
 #: write from different threads).
 SQLITE_BUSY_TIMEOUT_MS = 30_000
@@ -185,16 +187,11 @@ class Database:
 
 
 def migrations_dir() -> Path:
-    """The Alembic script directory: ``migrations/`` at the top of the source tree."""
-    candidates = [Path(__file__).resolve().parents[2] / "migrations", Path.cwd() / "migrations"]
-    for c in candidates:
-        if (c / "env.py").is_file():
-            return c
-    raise DatabaseError(
-        "cannot find the migrations/ directory (looked in "
-        + ", ".join(str(c) for c in candidates)
-        + ")"
-    )
+    """The Alembic script directory shipped with the package (:mod:`app.resources`)."""
+    try:
+        return asset_dir(Asset.MIGRATIONS)
+    except MissingAssetError as exc:
+        raise DatabaseError(str(exc)) from exc
 
 
 def alembic_config(url: str) -> Any:
@@ -232,3 +229,15 @@ def downgrade_db(url: str, revision: str = "base") -> None:
     from alembic import command
 
     command.downgrade(alembic_config(url), revision)
+
+
+def current_revision(url: str) -> str | None:
+    """The Alembic revision the database at ``url`` is at, or ``None`` before any migration."""
+    from alembic.runtime.migration import MigrationContext
+
+    engine = make_engine(url)
+    try:
+        with engine.connect() as conn:
+            return MigrationContext.configure(conn).get_current_revision()
+    finally:
+        engine.dispose()
