@@ -27,6 +27,9 @@ def finite_rows(a: NDArray[np.float64]) -> NDArray[np.bool_]:
     return out
 
 
+#: The optional per-frame columns of a :class:`FrameSet`, carried through untouched.
+PROVENANCE: tuple[str, ...] = ("host_time_s", "device_frame", "frame_status")
+
 #: Rows a whole-session check takes at a time: its temporaries stay below a megabyte.
 CHECK_ROWS = 1 << 16
 
@@ -50,7 +53,9 @@ class FrameSet:
     ``position_mm`` is ``δ_AM'`` (n, 3); ``quat_wxyz`` is ``R_AM'`` as scalar-first unit
     quaternions (n, 4); an invalid frame may hold NaN. ``host_time_s`` and
     ``device_frame`` are optional provenance (host receive time, the device's own
-    timestamp or frame number) and are carried through untouched.
+    timestamp or frame number) and are carried through untouched; so is ``frame_status``,
+    why the tracker said a frame is valid or not, as the index of each frame's status in
+    :data:`app.core.vocab.FRAME_STATUSES` (a tracker that says so: NDI's port status).
     """
 
     t_s: NDArray[np.float64]
@@ -59,6 +64,7 @@ class FrameSet:
     valid: NDArray[np.bool_]
     host_time_s: NDArray[np.float64] | None = None
     device_frame: NDArray[np.float64] | None = None
+    frame_status: NDArray[np.float64] | None = None
 
     def __post_init__(self) -> None:
         n = len(self.t_s)
@@ -69,7 +75,7 @@ class FrameSet:
             )
         if self.valid.shape != (n,):
             raise ValueError(f"valid has shape {self.valid.shape}, expected ({n},)")
-        for name in ("host_time_s", "device_frame"):
+        for name in PROVENANCE:
             extra = getattr(self, name)
             if extra is not None and extra.shape != (n,):
                 raise ValueError(f"{name} has shape {extra.shape}, expected ({n},)")
@@ -104,6 +110,7 @@ class FrameSet:
             valid=np.concatenate([p.valid for p in parts]),
             host_time_s=opt("host_time_s"),
             device_frame=opt("device_frame"),
+            frame_status=opt("frame_status"),
         )
 
     def shifted(self, offset_s: float) -> FrameSet:
@@ -115,6 +122,7 @@ class FrameSet:
             valid=self.valid,
             host_time_s=self.host_time_s,
             device_frame=self.device_frame,
+            frame_status=self.frame_status,
         )
 
 

@@ -491,4 +491,5 @@ def drop_frames(frames: FrameSet, drop: NDArray[np.bool_]) -> FrameSet:
         valid=frames.valid[keep],
         host_time_s=opt(frames.host_time_s),
         device_frame=opt(frames.device_frame),
+        frame_status=opt(frames.frame_status),
     )

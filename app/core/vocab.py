@@ -98,3 +98,22 @@ class DueStatus(Vocab):
 
 #: The due states, worst first: the order of due lists and summaries.
 DUE_WORST_FIRST: tuple[DueStatus, ...] = tuple(reversed(DueStatus))
+
+
+class FrameStatus(Vocab):
+    """Why a tracker frame is valid or not, as the tracker said it (kept per frame).
+
+    A frame counts as valid only when it is ``ok``: an IR tracker still reports a pose for
+    a tool outside its characterised volume (``out_of_volume``) or partly inside it
+    (``partially_in_volume``), and that pose is kept but never measured with.
+    """
+
+    OK = "ok"
+    MISSING = "missing"
+    DISABLED = "disabled"
+    OUT_OF_VOLUME = "out_of_volume"
+    PARTIALLY_IN_VOLUME = "partially_in_volume"
+
+
+#: Frame statuses in code order: a stored status is its index here.
+FRAME_STATUSES: tuple[FrameStatus, ...] = tuple(FrameStatus)

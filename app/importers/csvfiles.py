@@ -12,7 +12,11 @@ none, and are read into ``PoseTable.extra`` as a stored session's pose blocks gi
 
 ``frames.csv``::
 
-    t_s,x_mm,y_mm,z_mm,qw,qx,qy,qz,valid[,host_time_s,device_frame]
+    t_s,x_mm,y_mm,z_mm,qw,qx,qy,qz,valid[,host_time_s,device_frame][,frame_status]
+
+``frame_status`` is why the tracker said a frame is valid or not, as a code: the index in
+:data:`app.core.vocab.FRAME_STATUSES` (0 ok, 1 missing, 2 disabled, 3 out of volume,
+4 partially in volume).
 
 Rows are numbered as lines of the file (the header is row 1). Every problem is an
 :class:`~app.importers.ImportFormatError` (also called ``CsvFormatError`` here) whose
@@ -43,6 +47,7 @@ from numpy.typing import NDArray
 from app.core.data import MOVE_TIME_KEYS, PHASES, FrameSet, PoseTable, finite_rows
 from app.core.dwell import DWELL_END_REASONS
 from app.core.transforms import AXES
+from app.core.vocab import FRAME_STATUSES
 from app.importers import MAX_MESSAGE_CHARS, ImportFormatError
 
 #: A pose id is stored in a 100-character column.
@@ -52,7 +57,7 @@ ACHIEVED_COLUMNS: tuple[str, ...] = tuple(f"achieved_{a}" for a in AXES)
 #: A runner's per-pose record: why the dwell ended, when the move was sent and settled.
 MOVE_COLUMNS: tuple[str, ...] = ("dwell_end", *MOVE_TIME_KEYS)
 FRAME_COLUMNS: tuple[str, ...] = ("t_s", "x_mm", "y_mm", "z_mm", "qw", "qx", "qy", "qz", "valid")
-FRAME_OPTIONAL_COLUMNS: tuple[str, ...] = ("host_time_s", "device_frame")
+FRAME_OPTIONAL_COLUMNS: tuple[str, ...] = ("host_time_s", "device_frame", "frame_status")
 #: A valid frame's quaternion must be a unit quaternion to this tolerance.
 QUAT_NORM_TOLERANCE = 1e-3
 
@@ -458,7 +463,7 @@ def _kept(frames: FrameSet, provenance: bool) -> FrameSet:
     """``frames``, without the provenance columns unless ``provenance``."""
     if provenance:
         return frames
-    return dataclasses.replace(frames, host_time_s=None, device_frame=None)
+    return dataclasses.replace(frames, host_time_s=None, device_frame=None, frame_status=None)
 
 
 class _RescanError(Exception):
@@ -583,6 +588,7 @@ def _arrow_frames(
         valid=arrays.valid[:k],
         host_time_s=extras["host_time_s"][:k] if "host_time_s" in extras else None,
         device_frame=extras["device_frame"][:k] if "device_frame" in extras else None,
+        frame_status=_statuses(extras, arrays.valid[:k], k),
     )
 
 
@@ -875,6 +881,23 @@ def _frame_rules(
         raise CsvFormatError(
             name, row(k), f"quaternion norm is {norm[k]:.6g}, expected 1 (qw,qx,qy,qz)"
         )
+    codes = extras.get("frame_status")
+    if codes is not None:
+        bad = ~np.isin(codes, np.arange(len(FRAME_STATUSES)))
+        if bad.any():
+            k = _first_true(bad)
+            known = ", ".join(f"{i} {v}" for i, v in enumerate(FRAME_STATUSES))
+            raise CsvFormatError(
+                name, row(k), f"frame_status {float(codes[k])!r} is not a code ({known})"
+            )
+        bad = valid & (codes != 0)
+        if bad.any():
+            k = _first_true(bad)
+            raise CsvFormatError(
+                name,
+                row(k),
+                f"a frame marked valid has frame_status {FRAME_STATUSES[int(codes[k])]}",
+            )
     return FrameSet(
         t_s=t,
         position_mm=position,
@@ -882,6 +905,7 @@ def _frame_rules(
         valid=valid,
         host_time_s=extras.get("host_time_s"),
         device_frame=extras.get("device_frame"),
+        frame_status=extras.get("frame_status"),
     )
 
 
@@ -899,7 +923,7 @@ def read_frames_csv(
 
 
 _FRAME_FORMATS = ["%.6f", "%.6f", "%.6f", "%.6f", "%.9f", "%.9f", "%.9f", "%.9f", "%d"]
-_OPTIONAL_FORMATS = {"host_time_s": "%.6f", "device_frame": "%.17g"}
+_OPTIONAL_FORMATS = {"host_time_s": "%.6f", "device_frame": "%.17g", "frame_status": "%d"}
 #: Rows formatted per numpy call when streaming, so memory stays bounded.
 CSV_CHUNK_ROWS = 20_000
 
@@ -938,3 +962,16 @@ def frames_csv_text(frames: FrameSet) -> str:
 
 def write_frames_csv(path: str | os.PathLike[str], frames: FrameSet) -> None:
     Path(path).write_text(frames_csv_text(frames), encoding="utf-8")
+
+
+def _statuses(
+    extras: dict[str, NDArray[np.float64]], valid: NDArray[np.bool_], k: int
+) -> NDArray[np.float64] | None:
+    """The fast path's ``frame_status`` column, when every code is a known one and only
+    ``ok`` frames are marked valid (else the exact reader names the row)."""
+    if "frame_status" not in extras:
+        return None
+    codes = extras["frame_status"][:k]
+    if not np.isin(codes, np.arange(len(FRAME_STATUSES))).all() or (valid & (codes != 0)).any():
+        raise _RescanError
+    return codes

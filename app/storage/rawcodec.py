@@ -3,10 +3,11 @@
 Layout (little-endian)::
 
     magic  b"TQF1"
-    flags  uint8   bit0 zlib, bit1 host_time_s present, bit2 device_frame present
+    flags  uint8   bit0 zlib, bit1 host_time_s present, bit2 device_frame present,
+                   bit3 frame_status present
     n      uint64  number of frames
     body   (zlib-compressed if bit0) the byte planes of the float64 columns
-           t_s, x, y, z, qw, qx, qy, qz, [host_time_s], [device_frame]
+           t_s, x, y, z, qw, qx, qy, qz, [host_time_s], [device_frame], [frame_status]
            then valid as n uint8
 
 Every float64 column is stored bit for bit (NaN payloads, signed zeros and all). To make
@@ -27,10 +28,12 @@ from numpy.typing import NDArray
 from zlib_ng import zlib_ng
 
 from app.core.data import FrameSet
+from app.core.vocab import FRAME_STATUSES
 
 MAGIC = b"TQF1"
 _HEADER = struct.Struct("<4sBQ")
-_ZLIB, _HOST, _DEVICE = 1, 2, 4
+_ZLIB, _HOST, _DEVICE, _STATUS = 1, 2, 4, 8
+_OPTIONAL = ((_HOST, "host_time_s"), (_DEVICE, "device_frame"), (_STATUS, "frame_status"))
 #: zlib level. The byte planes leave zlib little to find beyond the runs of equal bytes:
 #: level 1 writes a blob 1% larger than level 6 in half the time (a third of an import's
 #: storage CPU). Decoding does not depend on it, so blobs of either level read alike.
@@ -45,18 +48,16 @@ class RawCodecError(ValueError):
 
 def _columns(frames: FrameSet) -> list[NDArray[np.float64]]:
     cols = [frames.t_s, *frames.position_mm.T, *frames.quat_wxyz.T]
-    if frames.host_time_s is not None:
-        cols.append(frames.host_time_s)
-    if frames.device_frame is not None:
-        cols.append(frames.device_frame)
+    cols += [getattr(frames, name) for _, name in _OPTIONAL if getattr(frames, name) is not None]
     return [np.ascontiguousarray(c, dtype="<f8") for c in cols]
 
 
 def encode_frames(frames: FrameSet, compress: bool = True) -> bytes:
     """Encode ``frames`` losslessly; see the module docstring for the layout."""
     n = len(frames)
-    flags = (_ZLIB if compress else 0) | (_HOST if frames.host_time_s is not None else 0)
-    flags |= _DEVICE if frames.device_frame is not None else 0
+    flags = _ZLIB if compress else 0
+    for bit, name in _OPTIONAL:
+        flags |= bit if getattr(frames, name) is not None else 0
     cols = _columns(frames)
     bits = np.stack([c.view("<u8") for c in cols]) if n else np.zeros((len(cols), 0), "<u8")
     delta = bits.copy()
@@ -83,7 +84,9 @@ def decode_frames(blob: bytes) -> FrameSet:
             body = zlib.decompress(body)
         except zlib.error as exc:
             raise RawCodecError(f"corrupt frame blob: {exc}") from None
-    k = 8 + bool(flags & _HOST) + bool(flags & _DEVICE)
+    if flags & ~(_ZLIB | _HOST | _DEVICE | _STATUS):
+        raise RawCodecError(f"frame blob has unknown flags {flags:#04x}")
+    k = 8 + sum(bool(flags & bit) for bit, _ in _OPTIONAL)
     expected = k * n * 8 + n
     if len(body) != expected:
         raise RawCodecError(f"frame blob holds {len(body)} bytes, expected {expected}")
@@ -97,6 +100,9 @@ def decode_frames(blob: bytes) -> FrameSet:
     extra = iter(cols[8:])
     host = next(extra).copy() if flags & _HOST else None
     device = next(extra).copy() if flags & _DEVICE else None
+    status = next(extra).copy() if flags & _STATUS else None
+    if status is not None and not np.isin(status, np.arange(len(FRAME_STATUSES))).all():
+        raise RawCodecError("frame blob has a frame status that is not a known code")
     return FrameSet(
         t_s=cols[0].copy(),
         position_mm=np.ascontiguousarray(cols[1:4].T),
@@ -104,6 +110,7 @@ def decode_frames(blob: bytes) -> FrameSet:
         valid=valid_raw.astype(bool),
         host_time_s=host,
         device_frame=device,
+        frame_status=status,
     )
 
 
@@ -118,9 +125,7 @@ def optional_columns(header: bytes) -> tuple[str, ...]:
     magic, flags, _ = _HEADER.unpack_from(header)
     if magic != MAGIC:
         raise RawCodecError(f"not a trackqa frame blob (magic {magic!r})")
-    return tuple(
-        name for bit, name in ((_HOST, "host_time_s"), (_DEVICE, "device_frame")) if flags & bit
-    )
+    return tuple(name for bit, name in _OPTIONAL if flags & bit)
 
 
 def same_frames(blob: bytes, other: bytes) -> bool:

@@ -109,6 +109,7 @@ def take_frames(frames: FrameSet, sl: slice) -> FrameSet:
         valid=frames.valid[sl],
         host_time_s=None if frames.host_time_s is None else frames.host_time_s[sl],
         device_frame=None if frames.device_frame is None else frames.device_frame[sl],
+        frame_status=None if frames.frame_status is None else frames.frame_status[sl],
     )
 
 
