@@ -18,6 +18,7 @@ from app.core.kinematics import PhantomGeometry
 from app.core.protocols import Protocol
 from app.hardware.phantom.base import FAULT_CODES
 from app.hardware.phantom.simulator import FAULT_SYNTAX
+from app.hardware.trackers.ndi_sim import FAULT_SYNTAX as NDI_FAULTS
 
 # --------------------------------------------------------------------------- phantom-sim
 
@@ -67,6 +68,82 @@ def _cmd_phantom_sim(args: argparse.Namespace) -> int:
     return 0
 
 
+# --------------------------------------------------------------------------- ndi-sim
+
+
+def _listen_address(url: str, scheme: str, option: str) -> tuple[str, int]:
+    prefix = f"{scheme}://"
+    host, _, port_text = (
+        url[len(prefix) :].rpartition(":") if url.startswith(prefix) else ("", "", "")
+    )
+    if not host or not port_text.isdigit() or int(port_text) > 65535:
+        raise CliError(f"{option} {url!r}: expected {prefix}HOST:PORT")
+    return host, int(port_text)
+
+
+def _cmd_ndi_sim(args: argparse.Namespace) -> int:
+    from app.hardware.phantom.simulator import PhantomSimulator
+    from app.hardware.trackers.ndi_sim import NDIEmulator, parse_faults
+
+    speed = _parse_speed(args.speed)
+    if not math.isfinite(speed):
+        raise CliError("--speed: a number; two processes cannot share virtual time")
+    try:
+        faults = parse_faults(args.fault)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    clock: Clock = ScaledClock(speed) if speed != 1.0 else RealClock()
+    phantom = None
+    if args.phantom_listen or args.phantom_pty:
+        phantom = PhantomSimulator(
+            _load_geometry(args.geometry), clock=clock, seed=args.phantom_seed
+        )
+    try:
+        emulator = NDIEmulator(
+            phantom, preset=args.preset, seed=args.seed, clock=clock, tools=args.tools,
+            faults=faults, latency_s=args.latency_ms / 1000.0,
+        )  # fmt: skip
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    try:
+        try:
+            if args.pty:
+                where = "ndi:" + emulator.serve_pty()
+            else:
+                h, p = emulator.serve_tcp(*_listen_address(args.listen, "tcp", "--listen"))
+                where = f"ndi://{h}:{p}"
+            lines = [where]
+            if phantom is not None and args.phantom_pty:
+                lines.append(phantom.serve_pty())
+            elif phantom is not None:
+                ph, pp = phantom.serve_tcp(
+                    *_listen_address(args.phantom_listen, "socket", "--phantom-listen")
+                )
+                lines.append(f"socket://{ph}:{pp}")
+        except OSError as exc:
+            raise CliError(f"cannot listen: {exc}") from None
+        print("\n".join(lines), flush=True)
+        print(
+            f"NDI tracker emulator serving on {where} (speed {speed:g}, preset {args.preset}"
+            + (f", phantom on {lines[1]}" if len(lines) > 1 else ", no phantom")
+            + "); Ctrl-C to stop",
+            file=sys.stderr,
+            flush=True,
+        )
+        done = threading.Event()
+        signal.signal(signal.SIGTERM, lambda *_: done.set())
+        try:
+            while not done.wait(0.5):
+                pass
+        except KeyboardInterrupt:
+            pass
+    finally:
+        emulator.close()
+        if phantom is not None:
+            phantom.close()
+    return 0
+
+
 # --------------------------------------------------------------------------- acquire
 
 
@@ -103,7 +180,12 @@ def _cmd_acquire(args: argparse.Namespace) -> int:
     from app.hardware.phantom import PhantomError, check_phantom_url, is_simulated, open_phantom
     from app.hardware.phantom.urls import hosts_from_environment, parse_host_list
     from app.hardware.runner import ProgressEvent, TrajectoryRunner
-    from app.hardware.trackers import TrackerError, is_simulated_tracker, open_tracker
+    from app.hardware.trackers import (
+        TrackerError,
+        is_simulated_tracker,
+        open_tracker,
+        tracker_hosts_from_environment,
+    )
     from app.importers.csvfiles import frames_csv_text, poses_csv_text
 
     try:
@@ -115,11 +197,18 @@ def _cmd_acquire(args: argparse.Namespace) -> int:
     geometry = _load_geometry(args.geometry)
     simulated = is_simulated(args.phantom) and is_simulated_tracker(args.tracker)
     speed = _parse_speed(args.speed)
-    if speed != 1.0 and not simulated:
+    # an ndi: tracker may be trackqa's emulator: both devices must then say they are
+    # simulators once opened, before anything moves
+    emulated = args.tracker.startswith("ndi:") and not is_simulated(args.phantom)
+    if speed != 1.0 and not simulated and not (emulated and math.isfinite(speed)):
         raise CliError(
-            "--speed applies only to simulated hardware (a sim:// phantom and a sim: tracker); "
-            "real hardware runs in real time"
+            "--speed applies only to simulated hardware (a sim:// phantom and a sim: tracker, "
+            "or trackqa ndi-sim with the phantom it serves); real hardware runs in real time"
         )
+    try:
+        tracker_hosts = (*tracker_hosts_from_environment(), *parse_host_list(args.tracker_host))
+    except PhantomError as exc:
+        raise CliError(f"--tracker-host: {exc}") from None
     out = Path(args.out)
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -145,9 +234,15 @@ def _cmd_acquire(args: argparse.Namespace) -> int:
                     f"phantom reports {status}: {FAULT_CODES.get(status.fault_code, 'unknown')}; "
                     "check it, then run again with --reset to clear the latch"
                 )
-            tracker = open_tracker(args.tracker, phantom=phantom, clock=clock, seed=args.seed)
+            tracker = open_tracker(
+                args.tracker, phantom=phantom, clock=clock, seed=args.seed,
+                allowed_hosts=tracker_hosts,
+                rom_dir=Path(args.rom_dir) if args.rom_dir else None,
+            )  # fmt: skip
         except (PhantomError, TrackerError) as exc:
             raise CliError(str(exc)) from None
+        if speed != 1.0 and not simulated:
+            _check_emulated(phantom, ident, tracker)
         try:
             result = _run_with_progress(
                 TrajectoryRunner,
@@ -179,6 +274,7 @@ def _cmd_acquire(args: argparse.Namespace) -> int:
             "geometry": geometry.to_dict(),
         },
         "tracker": {"spec": args.tracker, "seed": args.seed},
+        "simulated": bool(simulated or getattr(tracker, "emulated", False)),
         "speed": "max" if speed == math.inf else speed,
         "time_base": (
             "t_s and the dwell windows are seconds on the acquisition clock"
@@ -190,6 +286,9 @@ def _cmd_acquire(args: argparse.Namespace) -> int:
         "n_valid_frames": int(result.frames.valid.sum()),
         "duration_s": result.ended_s - result.started_s,
     }
+    stream = getattr(tracker, "stream_detail", None)
+    if stream is not None:
+        meta["tracker"]["stream"] = stream()
     truth = getattr(tracker, "extrinsics", None)
     if truth is not None:
         meta["simulated_truth"] = {
@@ -208,6 +307,26 @@ def _cmd_acquire(args: argparse.Namespace) -> int:
     if result.status == "completed":
         return 0
     return 130 if result.reason.startswith("interrupted") else 1
+
+
+def _check_emulated(phantom: Any, ident: str, tracker: Any) -> None:
+    """Refuse ``--speed`` unless the phantom and the tracker both say they are simulators."""
+    from app.hardware.phantom.simulator import FIRMWARE
+    from app.hardware.trackers import TrackerError
+
+    try:
+        tracker.start()
+    except TrackerError as exc:
+        tracker.close()
+        raise CliError(str(exc)) from None
+    if FIRMWARE not in ident or not getattr(tracker, "emulated", False):
+        tracker.close()
+        version = (getattr(tracker, "version", "") or "?").splitlines()[:3]
+        raise CliError(
+            "--speed applies only to simulated hardware; the phantom says "
+            f"{ident!r} and the tracker {' / '.join(version)!r}: real hardware runs in "
+            "real time"
+        )
 
 
 def _write_atomic(path: Path, text: str) -> None:
@@ -321,6 +440,36 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--geometry", metavar="FILE.json", help="phantom geometry (default built in)")
     p.set_defaults(func=_cmd_phantom_sim)
 
+    n = subparsers.add_parser(
+        "ndi-sim",
+        help="emulate an NDI Polaris Vega on TCP or a pty, watching a simulated phantom",
+        description=(
+            "Emulate an NDI Polaris Vega/Spectra speaking the Combined API subset of "
+            "docs/ndi-protocol.md. With --phantom-listen (or --phantom-pty) it also serves "
+            "the simulated phantom its tool is on, so that `trackqa acquire --phantom "
+            "socket://... --tracker ndi://...` runs a whole session against it. Prints the "
+            "tracker's URL, then the phantom's."
+        ),
+    )
+    nwhere = n.add_mutually_exclusive_group(required=True)
+    nwhere.add_argument("--listen", metavar="tcp://HOST:PORT", help="TCP address (port 0: any)")
+    nwhere.add_argument("--pty", action="store_true", help="serve on a new pty; prints its path")
+    nph = n.add_mutually_exclusive_group()
+    nph.add_argument("--phantom-listen", metavar="socket://HOST:PORT", help="serve the phantom")
+    nph.add_argument("--phantom-pty", action="store_true", help="serve the phantom on a pty")
+    n.add_argument(
+        "--speed", default=None, metavar="K",
+        help="run the clock K times faster (give trackqa acquire the same --speed)",
+    )  # fmt: skip
+    n.add_argument("--seed", type=int, default=None, help="seed of the tracker's noise and set-up")
+    n.add_argument("--phantom-seed", type=int, default=None, help="seed of the actuator errors")
+    n.add_argument("--preset", default="polaris-like", help="tracker preset (noise, set-up)")
+    n.add_argument("--tools", type=int, default=1, help="tools tracked (1: the phantom's)")
+    n.add_argument("--latency-ms", type=float, default=0.0, help="pose latency of each frame")
+    n.add_argument("--fault", action="append", default=[], help=f"inject a fault: {NDI_FAULTS}")
+    n.add_argument("--geometry", metavar="FILE.json", help="phantom geometry (default built in)")
+    n.set_defaults(func=_cmd_ndi_sim)
+
     a = subparsers.add_parser(
         "acquire",
         help="run a protocol on a phantom while recording a tracker",
@@ -344,8 +493,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "(repeatable)",
     )
     a.add_argument(
-        "--tracker", required=True, metavar="SOURCE", help="sim:<preset> or igtl://host:port/Dev"
-    )
+        "--tracker", required=True, metavar="SOURCE",
+        help="sim:<preset>, igtl://host:port/Dev, ndi://HOST:PORT?rom=FILE.rom (HOST given "
+        "with --tracker-host) or ndi:/dev/ttyUSB0?rom=FILE.rom",
+    )  # fmt: skip
+    a.add_argument(
+        "--tracker-host", action="append", default=[], metavar="HOST[:PORT]",
+        help="a host an ndi:// tracker may be on, besides TRACKQA_TRACKER_HOSTS (repeatable)",
+    )  # fmt: skip
+    a.add_argument(
+        "--rom-dir", metavar="DIR",
+        help="where an ndi: tracker's ROM files are (default TRACKQA_NDI_ROM_DIR, or here)",
+    )  # fmt: skip
     a.add_argument(
         "--protocol", required=True, metavar="NAME", help="built-in name or a .json file"
     )

@@ -136,6 +136,8 @@ class PhantomSimulator:
         self._pending: tuple[float, int] | None = None  # (time, code) a fault will latch
         self.commands_received = 0
         self.moves_received = 0
+        #: changes whenever the motion history does (a move, a stop, a stall)
+        self.motion_version = 0
         #: the latest raw lines received, in order (for tests and debugging)
         self.received: deque[bytes] = deque(maxlen=100_000)
         self._servers: list[threading.Thread] = []
@@ -167,6 +169,7 @@ class PhantomSimulator:
 
     def _cut(self, t: float) -> None:
         self._tcut[-1] = min(self._tcut[-1], t)
+        self.motion_version += 1
 
     def _state(self, t: float) -> tuple[str, int]:
         if self._pending is not None and t >= self._pending[0]:
@@ -195,6 +198,7 @@ class PhantomSimulator:
         self._L0.append(start)
         self._L1.append(actual)
         self._stalled = False
+        self.motion_version += 1
 
     # -- protocol ----------------------------------------------------------------------
     def handle_line(self, raw: bytes) -> bytes | None:
@@ -273,9 +277,11 @@ class PhantomSimulator:
         t0, t1 = self._t0[-1], self._t1[-1]
         for f in self.faults:
             if f.kind == "stall" and f.hits(m):
+                self.motion_version += 1
                 self._tcut[-1] = t0 + 0.4 * (t1 - t0)
                 self._stalled = True
             elif f.kind == "fault" and f.hits(m):
+                self.motion_version += 1
                 self._tcut[-1] = t0 + 0.5 * (t1 - t0)
                 self._pending = (self._tcut[-1], f.code)
         return "ACK MOVE"

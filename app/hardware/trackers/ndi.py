@@ -239,6 +239,9 @@ class NDISource:
         self.overflowed = 0
         self.restarts = 0
         self.n_frames = 0
+        #: camera frames between two recorded ones that no poll fetched (the host's
+        #: shortfall, not the tracker's: the frame numbers say they were made)
+        self.missed = 0
         self._roms = [read_rom(self.rom_dir, name) for name in spec.roms]
         self._proc: subprocess.Popen[bytes] | None = None
         self._queue: deque[tuple[Any, ...]] = deque(maxlen=MAX_QUEUED)
@@ -369,6 +372,7 @@ class NDISource:
             self._anchor = None
             step = 1
         self._last_raw = raw
+        self.missed += step - 1 if step > 1 else 0
         self._unwrapped += step
         if self._anchor is None:
             self._anchor = (now, self._unwrapped)
@@ -436,6 +440,7 @@ class NDISource:
             "version": self.version.splitlines()[:4],
             "emulated": self.emulated,
             "frames": self.n_frames,
+            "frames_not_fetched": self.missed,
             "bad_crc_replies": self.bad_crc,
             "restarts": self.restarts,
             "overflowed": self.overflowed,

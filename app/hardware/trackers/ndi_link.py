@@ -38,6 +38,8 @@ from typing import Any
 FRAME = struct.Struct("<dB3xII8f")
 HEAD = struct.Struct("<cI")
 MAX_MESSAGE_BYTES = 1 << 16
+#: A frame period below which polls are not paced by sleeping.
+MIN_SLEEP_PERIOD_S = 0.004
 
 #: error kinds the parent turns into words
 KINDS = ("connect", "busy", "no_answer", "rom", "protocol", "closed", "internal")
@@ -217,12 +219,14 @@ class Link:
             else:
                 status, values = 1, tuple(float(v) for v in xf)
             port = int(get_port(self.dev, c_handle))
-            if frame != last:
+            new = frame != last
+            if new:
                 _send(out, b"F", FRAME.pack(t, status, port, frame, *values))
                 last = frame
-                time.sleep(0.5 * period_s)
-            else:
-                time.sleep(period_s / 10)
+            # half a frame after a new one, then a tenth at a time; a faster clock than
+            # the OS's sleep granularity polls back to back
+            if period_s > MIN_SLEEP_PERIOD_S:
+                time.sleep(period_s * (0.5 if new else 0.1))
 
     def close(self) -> None:
         if self.dev is not None:

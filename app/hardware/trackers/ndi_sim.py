@@ -47,6 +47,8 @@ FREEZE_TAG = "trackqa ndi-sim 1"
 EMULATOR_MARK = "trackqa ndi-sim"
 FRAME_RATE_HZ = 60.0
 SERIAL_NUMBER = "TQ-000001"
+#: Frames of the phantom's tool observed at once, ahead of the camera's clock.
+BATCH_FRAMES = 30
 
 #: Frame faults count frames since TSTART; reply faults count tracking replies (BX, TX).
 FRAME_FAULTS = ("missing", "oov", "partial")
@@ -168,7 +170,10 @@ class NDIEmulator:
         self._fds: list[int] = []
         self._client_active = threading.Event()
         self._client_gone = threading.Event()
-        self._last_pose: tuple[np.ndarray, np.ndarray] | None = None
+        self._batch: (
+            tuple[int | None, int, list[tuple[bool, tuple[float, ...], tuple[float, ...]]]] | None
+        ) = None
+        self._fk_cache: dict[bytes, np.ndarray] = {}
 
     @property
     def extrinsics(self) -> dict[str, object]:
@@ -185,30 +190,48 @@ class NDIEmulator:
         return self._t0 + (frame - self.start_frame) / self.frame_rate_hz
 
     def _phantom_frame(self, frame: int) -> tuple[bool, tuple[float, ...], tuple[float, ...]]:
-        t = self.frame_time(frame) - self.latency_s
-        pose = self._pose_at(t)
-        fs = self.tracker.observe(np.array([t]), pose)
-        return (
-            bool(fs.valid[0]),
-            tuple(float(q) for q in fs.quat_wxyz[0]),
-            tuple(float(p) for p in fs.position_mm[0]),
-        )
+        """What the camera sees of the phantom's tool in ``frame``.
 
-    def _pose_at(self, t: float) -> np.ndarray:
-        """The phantom's true pose6 (1, 6) at ``t``; the forward kinematics is solved once
-        per set of strut lengths (they hold still for a whole dwell)."""
+        Frames are observed :data:`BATCH_FRAMES` at a time, ahead, from the phantom's motion
+        history as it stands; a new move changes the history and so drops the batch."""
         sim = getattr(self.phantom, "simulator", self.phantom)
+        version = getattr(sim, "motion_version", None)
+        batch = self._batch
+        if (
+            batch is None
+            or version is None
+            or version != batch[0]
+            or not batch[1] <= frame < batch[1] + len(batch[2])
+        ):
+            frames = frame + np.arange(BATCH_FRAMES if version is not None else 1)
+            t = self._t0 + (frames - self.start_frame) / self.frame_rate_hz - self.latency_s
+            fs = self.tracker.observe(t, self._poses_at(sim, t))
+            rows = [
+                (bool(v), tuple(float(x) for x in q), tuple(float(x) for x in p))
+                for v, q, p in zip(fs.valid, fs.quat_wxyz, fs.position_mm, strict=True)
+            ]
+            batch = self._batch = (version, frame, rows)
+        return batch[2][frame - batch[1]]
+
+    def _poses_at(self, sim: object, t: np.ndarray) -> np.ndarray:
+        """The phantom's true pose6 (n, 6) at times ``t``; the forward kinematics is
+        solved once per set of strut lengths (they hold still for a whole dwell)."""
         if isinstance(sim, PhantomSimulator):
-            lengths = sim.lengths_at(np.array([t]))
-            if self._last_pose is not None and np.array_equal(self._last_pose[0], lengths):
-                return self._last_pose[1]
-            pose = forward_kinematics(sim.geometry, lengths)
-            self._last_pose = (lengths, pose)
-            return pose
+            lengths = sim.lengths_at(t)
+            uniq, inverse = np.unique(lengths, axis=0, return_inverse=True)
+            keys = [row.tobytes() for row in uniq]
+            todo = [i for i, k in enumerate(keys) if k not in self._fk_cache]
+            if todo:
+                if len(self._fk_cache) > 4096:
+                    self._fk_cache.clear()
+                solved = forward_kinematics(sim.geometry, uniq[todo])
+                self._fk_cache.update(zip((keys[i] for i in todo), solved, strict=True))
+            poses = np.array([self._fk_cache[k] for k in keys])
+            return poses[np.asarray(inverse).reshape(-1)]
         true_pose_at = getattr(sim, "true_pose_at", None)
         if true_pose_at is not None:
-            return np.asarray(true_pose_at(np.array([t])), dtype=float).reshape(1, 6)
-        return np.zeros((1, 6))
+            return np.asarray(true_pose_at(t), dtype=float).reshape(-1, 6)
+        return np.zeros((len(t), 6))
 
     def _static_frame(self, tool: int) -> tuple[bool, tuple[float, ...], tuple[float, ...]]:
         base = np.array([150.0 * (tool - 1), -80.0, -1800.0])
