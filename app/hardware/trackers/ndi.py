@@ -371,6 +371,8 @@ class NDISource:
             self.restarts += 1
             self._anchor = None
             step = 1
+        if self._last_raw is None:
+            self._unwrapped = raw  # the camera's own number; later ones count on from it
         self._last_raw = raw
         self.missed += step - 1 if step > 1 else 0
         self._unwrapped += step

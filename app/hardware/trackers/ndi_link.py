@@ -213,12 +213,14 @@ class Link:
             if err != self.nd.NDI_OKAY:
                 raise self._failure(err, cmd)
             xf = get_transform(self.dev, c_handle)
-            frame = int(get_frame(self.dev, c_handle))
+            frame = int(get_frame(self.dev, c_handle)) & 0xFFFFFFFF
             if isinstance(xf, str):
                 status, values = (2 if xf == "MISSING" else 4), nan8
             else:
                 status, values = 1, tuple(float(v) for v in xf)
-            port = int(get_port(self.dev, c_handle))
+            # ndicapi sign-extends each byte of a BX port status: with bit 0x80 set the
+            # upper bytes read as ones. The bits trackqa reads are in the low byte.
+            port = int(get_port(self.dev, c_handle)) & 0xFFFFFFFF
             new = frame != last
             if new:
                 _send(out, b"F", FRAME.pack(t, status, port, frame, *values))
