@@ -77,6 +77,11 @@ class Settings(BaseSettings):
     #: Hosts (``host`` or ``host:port``, comma separated) that ``socket://`` and
     #: ``rfc2217://`` phantoms may connect to. Empty: network phantoms are refused.
     phantom_hosts: Annotated[list[str], NoDecode] = Field(default_factory=list)
+    #: Hosts that ``ndi://`` trackers may connect to, as for phantoms. Empty: network
+    #: trackers are refused (a serial ``ndi:/dev/...`` needs no entry).
+    tracker_hosts: Annotated[list[str], NoDecode] = Field(default_factory=list)
+    #: Where ``ndi:`` trackers' ROM files (``?rom=NAME.rom``) are read from.
+    ndi_rom_dir: str = "."
 
     @field_validator("cors_origins", mode="before")
     @classmethod
@@ -109,7 +114,7 @@ class Settings(BaseSettings):
                              "Europe/Berlin") from None  # fmt: skip
         return value
 
-    @field_validator("phantom_hosts", mode="before")
+    @field_validator("phantom_hosts", "tracker_hosts", mode="before")
     @classmethod
     def _split_hosts(cls, value: object) -> object:
         if isinstance(value, str):

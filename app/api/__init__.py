@@ -83,6 +83,8 @@ def _start_worker(app: FastAPI, settings: Settings) -> Any:
         lease_ttl_s=settings.lease_ttl_s,
         heartbeat_s=settings.heartbeat_s,
         phantom_hosts=settings.phantom_hosts,
+        tracker_hosts=settings.tracker_hosts,
+        ndi_rom_dir=settings.ndi_rom_dir,
     )
     recovered = worker.start()
     if recovered:

@@ -1,7 +1,7 @@
 """Checks of what an admin types in, answered in words a physicist reads, not field names.
 
-* a device's tracker source: ``sim:<preset>``, ``igtl://host:port/DeviceName`` or ``push:``,
-  checked without opening anything;
+* a device's tracker source: ``sim:<preset>``, ``igtl://host:port/DeviceName``,
+  ``ndi://host:port?rom=…`` (a listed host) or ``push:``, checked without opening anything;
 * a device's axis mapping, against the axes its kind reports in (surface imaging: LAT,
   LNG, VRT; an IR tracker or a generic CSV: X, Y, Z);
 * a protocol's poses, against the strut stroke of a phantom (app/core/kinematics.py).
@@ -9,6 +9,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Collection
 from typing import Any
 
 import numpy as np
@@ -23,13 +24,33 @@ from app.importers.mapping import MappingError, parse_mapping
 
 _SOURCE_HELP = (
     "use sim:polaris-like (a simulated tracker), igtl://host:18944/ToolToTracker "
-    "(an OpenIGTLink server such as PLUS) or push: (frames sent to the service over HTTP)"
+    "(an OpenIGTLink server such as PLUS), ndi://host:8765?rom=tool.rom or "
+    "ndi:/dev/ttyUSB0?rom=tool.rom (an NDI Polaris) or push: (frames sent to the service "
+    "over HTTP)"
 )
 
 
-def check_tracker_source(spec: str | None) -> None:
-    """422 ``invalid_tracker_source`` unless ``spec`` names a tracker source trackqa opens."""
+def check_tracker_source(
+    spec: str | None, tracker_hosts: Collection[str] = (), rom_dir: str | None = None
+) -> None:
+    """422 ``invalid_tracker_source`` unless ``spec`` names a tracker source trackqa opens.
+
+    An ``ndi://`` tracker's host must be in ``tracker_hosts`` and its ROM files in
+    ``rom_dir`` (when given), as the service will open them."""
     if spec is None:
+        return
+    if spec.startswith("ndi:"):
+        from pathlib import Path
+
+        from app.hardware.trackers.ndi import parse_ndi_url, read_rom
+
+        try:
+            parsed = parse_ndi_url(spec, tracker_hosts)  # parses only; opens nothing
+            if rom_dir is not None:
+                for name in parsed.roms:
+                    read_rom(Path(rom_dir), name)
+        except TrackerError as exc:
+            raise ApiError(422, f"Tracker source: {exc}", "invalid_tracker_source") from None
         return
     if spec.startswith("sim:"):
         preset = spec[len("sim:") :]

@@ -22,6 +22,7 @@ import math
 import threading
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 from app.core.clock import Clock, RealClock, ScaledClock, SimClock
@@ -44,6 +45,17 @@ def _geometry(data: dict[str, Any] | None) -> Any:
     return PhantomGeometry.from_dict(data)
 
 
+def _emulated(phantom: Any, tracker: Any) -> bool:
+    """Whether the phantom and the ``ndi:`` tracker both say they are trackqa's simulators
+    (the tracker is started to ask it; the runner's own ``start()`` is then a no-op)."""
+    from app.hardware.phantom.simulator import FIRMWARE
+
+    if FIRMWARE not in phantom.identify():
+        return False
+    tracker.start()
+    return bool(getattr(tracker, "emulated", False))
+
+
 def _slice_frames(frames: FrameSet, start: int) -> FrameSet:
     return repo.take_frames(frames, slice(start, len(frames)))
 
@@ -57,6 +69,8 @@ class JobOptions:
     tracker; ``math.inf`` jumps through every wait). ``tracker_seed`` fixes the simulated
     tracker's randomness (None: the session id). ``phantom_hosts``: the hosts a network
     phantom may be on. ``push_hub``: the frames posted over HTTP, for ``push:`` trackers.
+    ``sim_speed`` also accelerates ``trackqa ndi-sim`` and the phantom it serves, once both
+    have said they are simulators (anything else is reopened in real time).
     """
 
     sim_speed: float = 1.0
@@ -64,6 +78,9 @@ class JobOptions:
     progress_interval_s: float = 0.5
     phantom_hosts: tuple[str, ...] = ()
     push_hub: Any = None
+    #: the hosts ``ndi://`` trackers may reach, and where their ROM files are
+    tracker_hosts: tuple[str, ...] = ()
+    ndi_rom_dir: str = "."
 
 
 class AcquisitionJob:
@@ -173,9 +190,9 @@ class AcquisitionJob:
         return None if reason is not None else (SessionStatus.RUNNING, setup)
 
     def _acquire_and_analyze(self) -> None:
-        from app.hardware.phantom import PhantomError, is_simulated, open_phantom
+        from app.hardware.phantom import PhantomError, is_simulated
         from app.hardware.runner import TrajectoryRunner
-        from app.hardware.trackers import TrackerError, is_simulated_tracker, open_tracker
+        from app.hardware.trackers import TrackerError, is_simulated_tracker
 
         begun = self._begin()
         if begun is None:
@@ -188,17 +205,28 @@ class AcquisitionJob:
         # Virtual seconds per wall second: the ETA a person waits is eta_s / speed.
         self._speed = math.inf if isinstance(clock, SimClock) else getattr(clock, "speed", 1.0)
 
+        # trackqa ndi-sim with the phantom it serves: accelerated once both say so
+        maybe_emulated = (
+            not simulated
+            and spec.startswith("ndi:")
+            and self.options.sim_speed != 1.0
+            and math.isfinite(self.options.sim_speed)
+        )
+        if maybe_emulated:
+            clock = ScaledClock(self.options.sim_speed)
+            self._speed = self.options.sim_speed
+
         phantom = tracker = None
         try:
             try:
-                phantom = open_phantom(
-                    setup["port_url"], _geometry(setup["geometry"]), clock=clock,
-                    allowed_hosts=self.options.phantom_hosts,
-                )  # fmt: skip
-                tracker = open_tracker(
-                    spec, phantom=phantom, clock=clock, seed=self.seed,
-                    push_hub=self.options.push_hub, device_id=setup["device_id"],
-                )  # fmt: skip
+                phantom, tracker = self._open(setup, spec, clock)
+                if maybe_emulated and not _emulated(phantom, tracker):
+                    for part in (tracker, phantom):
+                        with contextlib.suppress(Exception):
+                            part.close()
+                    phantom = tracker = None
+                    clock, self._speed = RealClock(), 1.0  # real hardware: real time
+                    phantom, tracker = self._open(setup, spec, clock)
             except (PhantomError, TrackerError, ValueError, OSError) as exc:
                 self.service.finish(sid, SessionStatus.FAILED, f"cannot open the hardware: {exc}")
                 return
@@ -234,6 +262,14 @@ class AcquisitionJob:
             if tracker is not None:
                 with contextlib.suppress(Exception):
                     tracker.close()
+                stream = getattr(tracker, "stream_detail", None)
+                if stream is not None:  # an ndi: stream: the tracker, polls not fetched
+                    detail = stream()
+                    with contextlib.suppress(Exception), self.db.transaction() as s:
+                        repo.audit(s, "session.tracker", "session", sid, detail=detail)
+                        if detail.get("emulated"):  # trackqa ndi-sim: simulated data
+                            marked = {"tracker": spec, "emulator": detail["version"]}
+                            repo.audit(s, "session.simulated", "session", sid, detail=marked)
                 push_detail = getattr(tracker, "audit_detail", None)
                 if push_detail is not None:  # offset and set-aside count of a push: stream
                     with contextlib.suppress(Exception), self.db.transaction() as s:
@@ -259,6 +295,26 @@ class AcquisitionJob:
             event = self.service.set_status(s, sid, SessionStatus.ANALYZING)
         self.service.publish(sid, event)
         self.service.analyze(sid)
+
+    def _open(self, setup: dict[str, Any], spec: str, clock: Clock) -> tuple[Any, Any]:
+        from app.hardware.phantom import open_phantom
+        from app.hardware.trackers import open_tracker
+
+        phantom = open_phantom(
+            setup["port_url"], _geometry(setup["geometry"]), clock=clock,
+            allowed_hosts=self.options.phantom_hosts,
+        )  # fmt: skip
+        try:
+            tracker = open_tracker(
+                spec, phantom=phantom, clock=clock, seed=self.seed,
+                push_hub=self.options.push_hub, device_id=setup["device_id"],
+                allowed_hosts=self.options.tracker_hosts,
+                rom_dir=Path(self.options.ndi_rom_dir),
+            )  # fmt: skip
+        except BaseException:
+            phantom.close()
+            raise
+        return phantom, tracker
 
     # -- runner callbacks (the job thread) -------------------------------------------------
     def on_pose(self, rec: Any) -> None:

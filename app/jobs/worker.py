@@ -87,6 +87,8 @@ class SessionWorker:
         heartbeat_s: float = 0.25,
         poll_s: float = 0.2,
         phantom_hosts: Collection[str] = (),
+        tracker_hosts: Collection[str] = (),
+        ndi_rom_dir: str = ".",
     ) -> None:
         if not sim_speed > 0:
             raise ValueError("sim_speed must be positive")
@@ -109,6 +111,8 @@ class SessionWorker:
             progress_interval_s=progress_interval_s,
             phantom_hosts=tuple(phantom_hosts),
             push_hub=self.push_hub,
+            tracker_hosts=tuple(tracker_hosts),
+            ndi_rom_dir=ndi_rom_dir,
         )
         self._lock = threading.Lock()
         self._jobs: dict[int, AcquisitionJob] = {}

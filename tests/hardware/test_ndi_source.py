@@ -59,6 +59,19 @@ def _collect(src: NDISource, n: int) -> FrameSet:
     return FrameSet.concatenate(parts)
 
 
+def _assert_frame_clock(frames: FrameSet) -> None:
+    """t_s is the frame number's time, 1/60 s a frame, from an origin that only moves
+    earlier (the fastest delivery so far), never by the host's delays of one frame."""
+    assert frames.device_frame is not None and frames.host_time_s is not None
+    assert np.all(np.diff(frames.t_s) > 0)
+    origin = frames.t_s - frames.device_frame / 60.0
+    assert np.all(np.diff(origin) <= 1e-6)  # (large frame numbers: float rounding)
+    assert origin[0] - origin[-1] < 0.1
+    # after the first frames, no frame is stamped later than it arrived
+    late = frames.t_s[30:] - frames.host_time_s[30:]
+    assert late.max() <= 1e-6
+
+
 def _statuses(frames: FrameSet) -> list[str]:
     assert frames.frame_status is not None
     return [FRAME_STATUSES[int(c)] for c in frames.frame_status]
@@ -77,8 +90,7 @@ def test_frames_over_tcp_are_the_emulators_with_timing_from_frame_numbers(
     # consecutive frame numbers, unwrapped past 2**32 (the camera started 30 frames short)
     steps = np.diff(frames.device_frame)
     assert np.all(steps >= 1) and frames.device_frame[-1] > 2**32
-    # the time is the frame number's: exactly 1/60 s a frame, whatever the host's delays
-    np.testing.assert_allclose(np.diff(frames.t_s), steps / 60.0, rtol=0, atol=1e-9)
+    _assert_frame_clock(frames)
     assert src.missed == int((steps - 1).sum())
     # valid but for the preset's rare dropouts, which the camera reports as missing
     assert set(_statuses(frames)) <= {"ok", "missing"} and frames.valid.mean() > 0.95
@@ -137,8 +149,7 @@ def test_the_source_over_a_pty_with_a_scaled_clock(
     frames = _collect(src, 120)
     assert frames.valid.mean() > 0.95
     assert frames.device_frame is not None
-    # 60 frames per second of the shared (virtual) clock
-    np.testing.assert_allclose(np.diff(frames.t_s), np.diff(frames.device_frame) / 60, atol=1e-9)
+    _assert_frame_clock(frames)  # on the shared, virtual clock
     # the INIT, COMM to 115200 and the ROM upload arrived as on a serial line
     sent = b"".join(emu.received)
     assert b"INIT:E3A5\r" in sent and b"COMM:50000" in sent and sent.count(b"PVWR:") == 16

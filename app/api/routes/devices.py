@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Query
+from fastapi import APIRouter, Query, Request
 
 from app.api.deps import DbSession, Physicist, Viewer
 from app.api.openapi import errors
@@ -24,6 +24,13 @@ from app.core.vocab import DeviceKind
 from app.storage import catalogue
 from app.storage import repository as repo
 from app.storage.models import Device
+
+
+def _tracker_rules(request: Request) -> tuple[tuple[str, ...], str]:
+    """The hosts ``ndi://`` trackers may reach and where their ROM files are."""
+    settings = request.app.state.settings
+    return tuple(settings.tracker_hosts), settings.ndi_rom_dir
+
 
 router = APIRouter(prefix="/devices", tags=["devices"])
 
@@ -50,10 +57,10 @@ def list_devices(
     responses=errors(409),
     summary="Register a device",
 )
-def create_device(body: DeviceIn, db: DbSession, user: Physicist) -> Device:
+def create_device(body: DeviceIn, db: DbSession, user: Physicist, request: Request) -> Device:
     """The tracker source and the axis mapping are checked here, with messages in words
     (``invalid_tracker_source``, ``invalid_axis_mapping``)."""
-    check_tracker_source(body.tracker_source)
+    check_tracker_source(body.tracker_source, *_tracker_rules(request))
     check_axis_mapping(body.axis_mapping, body.kind)
     catalogue.check_device_defaults(db, body.model_dump())
     dev = catalogue.create(db, Device, body.model_dump(), user_id=user.id)
@@ -64,12 +71,14 @@ def create_device(body: DeviceIn, db: DbSession, user: Physicist) -> Device:
 @router.patch(
     "/{device_id}", responses=errors(409), response_model=DeviceOut, summary="Change a device"
 )
-def update_device(device_id: Id, body: DevicePatch, db: DbSession, user: Physicist) -> Device:
+def update_device(
+    device_id: Id, body: DevicePatch, db: DbSession, user: Physicist, request: Request
+) -> Device:
     dev = repo.get(db, Device, device_id)
     changes: dict[str, Any] = body.model_dump(exclude_unset=True)
     catalogue.check_device_defaults(db, changes)
     if "tracker_source" in changes:
-        check_tracker_source(changes["tracker_source"])
+        check_tracker_source(changes["tracker_source"], *_tracker_rules(request))
     if "axis_mapping" in changes or "kind" in changes:
         mapping = changes.get("axis_mapping", dev.axis_mapping)
         check_axis_mapping(mapping, changes.get("kind", dev.kind))

@@ -10,10 +10,12 @@ to it (docs/importers.md, "NDI trackers"):
   is kept per frame in ``FrameSet.frame_status``. The pose of an out-of-volume frame is
   kept as received.
 * **Timing.** ``device_frame`` is the tracker's frame number (unwrapped past 2³²) and
-  ``t_s`` is derived from it: ``t_s = t₀ + (frame − frame₀) / 60 Hz``, with ``t₀`` the
-  receive time of the first frame on the injected clock. A poll between two camera frames
-  returns the same frame again: it is not a new frame and is not recorded. A frame number
-  that goes backwards (the camera restarted) starts a new anchor.
+  ``t_s`` is derived from it: ``t_s = t₀ + (frame − frame₀) / 60 Hz`` on the injected
+  clock, with ``t₀`` the earliest time the frames' arrivals allow (the least receive time
+  less the frames since ``frame₀``, so the fastest delivery sets it, not the first). A
+  poll between two camera frames returns the same frame again: it is not a new frame and
+  is not recorded. A frame number that goes backwards (the camera restarted) starts a new
+  anchor.
 * **No shell ping**: a TCP connect to the tracker's own port, with a timeout.
 * **Clear errors** for a wrong ROM, a busy port, and a tracker that does not answer (at
   start and while tracking: no frame for ``timeout_s`` ends the stream with an error).
@@ -376,9 +378,18 @@ class NDISource:
         self._last_raw = raw
         self.missed += step - 1 if step > 1 else 0
         self._unwrapped += step
+        # t₀ is the earliest time the frame numbers allow: the least (receive time − frames
+        # since the anchor × period) so far, lowered by at most half a period a frame so
+        # that t_s keeps increasing; one late first frame does not offset the session.
         if self._anchor is None:
             self._anchor = (now, self._unwrapped)
-        t = self._anchor[0] + (self._unwrapped - self._anchor[1]) * self.period_s
+        since = (self._unwrapped - self._anchor[1]) * self.period_s
+        if now - since < self._anchor[0]:
+            self._anchor = (
+                max(now - since, self._anchor[0] - 0.5 * self.period_s),
+                self._anchor[1],
+            )
+        t = self._anchor[0] + since
         code = _CODE[frame_status(status, port)]
         with self._lock:
             if len(self._queue) == self._queue.maxlen:
