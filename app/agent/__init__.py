@@ -370,6 +370,7 @@ class SessionRun:
         from app.hardware.phantom import PhantomError, open_phantom
         from app.hardware.runner import TrajectoryRunner
         from app.hardware.trackers import TrackerError, is_simulated_tracker, open_tracker
+        from app.hardware.trackers.ndi import emulated_hardware
 
         cfg = self.agent.cfg
         protocol = Protocol.from_dict(self.claim["protocol"])
@@ -379,7 +380,8 @@ class SessionRun:
             else None
         )
         clock: Clock = RealClock()
-        if cfg.speed != 1.0 and is_simulated_tracker(cfg.tracker):
+        emulated = cfg.tracker.startswith("ndi:")  # trackqa ndi-sim, once it says so
+        if cfg.speed != 1.0 and (is_simulated_tracker(cfg.tracker) or emulated):
             clock = ScaledClock(cfg.speed)
         seed = cfg.seed if cfg.seed is not None else int(self.claim.get("seed", self.sid))
         phantom = tracker = None
@@ -387,6 +389,12 @@ class SessionRun:
             try:
                 phantom = open_phantom(cfg.port_url, geometry, clock=clock)
                 tracker = open_tracker(cfg.tracker, phantom=phantom, clock=clock, seed=seed)
+                if emulated and cfg.speed != 1.0 and not emulated_hardware(phantom, tracker):
+                    return "failed", (
+                        f"the agent runs --speed {cfg.speed:g} only against trackqa's "
+                        "simulators, and this phantom or tracker is real hardware: run it "
+                        "without --speed"
+                    )
             except (PhantomError, TrackerError, ValueError, OSError) as exc:
                 return "failed", f"the agent cannot open the hardware: {exc}"
             runner = TrajectoryRunner(phantom, tracker, protocol, clock=clock, on_pose=self.on_pose)

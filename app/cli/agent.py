@@ -36,7 +36,12 @@ def register(sub: Any) -> None:
         "the phantom's port here: /dev/ttyUSB0, sim://, or socket://HOST:PORT to a "
         "host listed in TRACKQA_PHANTOM_HOSTS",
     )
-    _option(p, "--tracker", "the tracker source here: sim:polaris-like, igtl://HOST:PORT/Device")
+    _option(
+        p,
+        "--tracker",
+        "the tracker source here: sim:polaris-like, igtl://HOST:PORT/Device, "
+        "ndi://HOST:PORT?rom=FILE.rom (HOST in TRACKQA_TRACKER_HOSTS) or ndi:/dev/ttyUSB0?rom=…",
+    )
     _option(
         p,
         "--state-dir",
@@ -47,7 +52,8 @@ def register(sub: Any) -> None:
         "--speed",
         type=float,
         default=float(os.environ.get(_env_var("speed"), "1")),
-        help="virtual-time speed-up with a sim: tracker (demos, tests); real hardware runs at 1",
+        help="virtual-time speed-up with a sim: tracker, or trackqa ndi-sim and its phantom "
+        "(demos, tests); real hardware runs at 1",
     )
     p.add_argument("--seed", type=int, default=None, help="the simulated tracker's seed")
     p.add_argument("--poll", type=float, default=1.0, help="seconds between claim polls")
@@ -79,8 +85,10 @@ def _cmd_agent(args: argparse.Namespace) -> int:
         raise CliError(f"--server {args.server!r}: expected http://HOST:PORT or https://...")
     if not (args.speed > 0 and args.speed < float("inf")):
         raise CliError("--speed must be a positive number")
-    if args.speed != 1.0 and not args.tracker.startswith("sim:"):
-        raise CliError("--speed applies only to a simulated (sim:) tracker")
+    if args.speed != 1.0 and not args.tracker.startswith(("sim:", "ndi:")):
+        raise CliError(
+            "--speed applies only to a simulated (sim:) tracker or trackqa ndi-sim (ndi:)"
+        )
     if not args.poll > 0:
         raise CliError("--poll must be positive")
     from app.hardware.phantom.urls import (

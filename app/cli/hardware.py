@@ -311,15 +311,15 @@ def _cmd_acquire(args: argparse.Namespace) -> int:
 
 def _check_emulated(phantom: Any, ident: str, tracker: Any) -> None:
     """Refuse ``--speed`` unless the phantom and the tracker both say they are simulators."""
-    from app.hardware.phantom.simulator import FIRMWARE
     from app.hardware.trackers import TrackerError
+    from app.hardware.trackers.ndi import emulated_hardware
 
     try:
-        tracker.start()
+        ok = emulated_hardware(phantom, tracker)
     except TrackerError as exc:
         tracker.close()
         raise CliError(str(exc)) from None
-    if FIRMWARE not in ident or not getattr(tracker, "emulated", False):
+    if not ok:
         tracker.close()
         version = (getattr(tracker, "version", "") or "?").splitlines()[:3]
         raise CliError(

@@ -21,14 +21,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--format",
         required=True,
-        choices=("plus", "alignrt", "csv", "trackqa"),
+        choices=("plus", "alignrt", "csv", "trackqa", "ndi"),
         help="plus: .igs.mha; alignrt: real-time deltas; csv: generic CSV (see --columns)",
     )
     p.add_argument("file", type=Path, metavar="FILE")
     p.add_argument(
         "--transform",
         metavar="NAME",
-        help="PLUS transform, without the 'Transform' suffix, e.g. ProbeToTracker",
+        help="PLUS transform, without the 'Transform' suffix, e.g. ProbeToTracker; or an NDI "
+        "export's tool, by its port handle (e.g. 0A)",
     )
     p.add_argument(
         "--mapping",

@@ -9,7 +9,8 @@ Formats (docs/importers.md):
 * ``plus``: PLUS toolkit sequence metafiles (``.igs.mha``), :mod:`app.importers.plus`;
 * ``alignrt``: AlignRT real-time deltas, :mod:`app.importers.alignrt`;
 * ``csv``: generic CSV with a column mapping, :mod:`app.importers.generic`;
-* ``trackqa``: the project's own ``frames.csv``, :mod:`app.importers.csvfiles`.
+* ``trackqa``: the project's own ``frames.csv``, :mod:`app.importers.csvfiles`;
+* ``ndi``: NDI Track and NDI sample-application CSV exports, :mod:`app.importers.ndi_csv`.
 
 HTTP-push batches are validated by :func:`app.importers.push.parse_push_batch`.
 """
@@ -23,7 +24,7 @@ from typing import Any, BinaryIO
 
 from app.core.data import FrameSet
 
-FORMATS: tuple[str, ...] = ("plus", "alignrt", "csv", "trackqa")
+FORMATS: tuple[str, ...] = ("plus", "alignrt", "csv", "trackqa", "ndi")
 #: An error message quotes at most this many characters of the input.
 MAX_MESSAGE_CHARS = 240
 
@@ -133,7 +134,8 @@ def import_frames(
     """Import tracker frames from a recorded file.
 
     ``fmt`` is one of :data:`FORMATS`. ``transform`` picks the PLUS transform by name,
-    without the ``Transform`` suffix (``"ProbeToTracker"``). ``mapping`` is the per-device
+    without the ``Transform`` suffix (``"ProbeToTracker"``), or an NDI export's tool by its
+    port handle (``"0A"``). ``mapping`` is the per-device
     axis and sign mapping (``"x=-LAT,y=LNG,z=VRT"``, :mod:`app.importers.mapping`) for the
     surface-system and generic formats; ``columns`` is the generic CSV column mapping.
     ``name`` labels messages (defaults to the file name). Raises :class:`ImportFormatError`.
@@ -184,8 +186,10 @@ def _import_frames(
         raise ImportFormatError(
             label, None, f"unknown format {fmt!r}; expected one of {', '.join(FORMATS)}"
         )
-    if transform is not None and fmt != "plus":
-        raise ImportFormatError(label, None, "--transform only applies to the plus format")
+    if transform is not None and fmt not in ("plus", "ndi"):
+        raise ImportFormatError(
+            label, None, "--transform only applies to the plus format (and ndi's tool)"
+        )
     if columns is not None and fmt != "csv":
         raise ImportFormatError(label, None, "a column mapping only applies to the csv format")
     if fmt == "plus":
@@ -198,6 +202,16 @@ def _import_frames(
         from app.importers.plus import import_plus
 
         return import_plus(raw, label, transform=transform)
+    if fmt == "ndi":
+        if mapping is not None:
+            raise ImportFormatError(label, None, "an axis mapping does not apply to NDI exports")
+        from app.importers.ndi_csv import import_ndi_csv
+
+        assert isinstance(raw, bytes)
+        try:
+            return import_ndi_csv(raw, label, tool=transform)
+        except csv.Error as exc:
+            raise ImportFormatError(label, None, f"not a readable CSV file ({exc})") from None
     try:
         if fmt == "alignrt":
             from app.importers.alignrt import import_alignrt

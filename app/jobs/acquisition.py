@@ -45,17 +45,6 @@ def _geometry(data: dict[str, Any] | None) -> Any:
     return PhantomGeometry.from_dict(data)
 
 
-def _emulated(phantom: Any, tracker: Any) -> bool:
-    """Whether the phantom and the ``ndi:`` tracker both say they are trackqa's simulators
-    (the tracker is started to ask it; the runner's own ``start()`` is then a no-op)."""
-    from app.hardware.phantom.simulator import FIRMWARE
-
-    if FIRMWARE not in phantom.identify():
-        return False
-    tracker.start()
-    return bool(getattr(tracker, "emulated", False))
-
-
 def _slice_frames(frames: FrameSet, start: int) -> FrameSet:
     return repo.take_frames(frames, slice(start, len(frames)))
 
@@ -193,6 +182,7 @@ class AcquisitionJob:
         from app.hardware.phantom import PhantomError, is_simulated
         from app.hardware.runner import TrajectoryRunner
         from app.hardware.trackers import TrackerError, is_simulated_tracker
+        from app.hardware.trackers.ndi import emulated_hardware
 
         begun = self._begin()
         if begun is None:
@@ -220,7 +210,7 @@ class AcquisitionJob:
         try:
             try:
                 phantom, tracker = self._open(setup, spec, clock)
-                if maybe_emulated and not _emulated(phantom, tracker):
+                if maybe_emulated and not emulated_hardware(phantom, tracker):
                     for part in (tracker, phantom):
                         with contextlib.suppress(Exception):
                             part.close()

@@ -2,8 +2,9 @@
 
 Multipart form: ``poses`` (the project's ``poses.csv``) and ``frames`` (a file in
 ``format``: ``trackqa`` = the project's ``frames.csv``, ``plus`` = PLUS ``.igs.mha``,
-``alignrt`` = AlignRT real-time deltas, ``csv`` = generic CSV with ``columns``), plus the
-optional fields ``transform`` (PLUS), ``mapping`` (axis mapping; defaults to the device's),
+``alignrt`` = AlignRT real-time deltas, ``csv`` = generic CSV with ``columns``, ``ndi`` =
+an NDI Track or sample-application export), plus the optional fields ``transform`` (PLUS;
+an NDI export's port handle), ``mapping`` (axis mapping; defaults to the device's),
 ``columns``, ``profile``, ``profile_version``, ``method``, ``protocol`` and
 ``conditions`` (a JSON object).
 
@@ -42,7 +43,7 @@ from app.storage.models import Device, QASession
 from app.storage.vocab import SessionStatus
 
 router = APIRouter(tags=["imports"])
-FORMATS = ("trackqa", "plus", "alignrt", "csv")
+FORMATS = ("trackqa", "plus", "alignrt", "csv", "ndi")
 MAX_KEY_LENGTH = 200
 #: A protocol has at most a few thousand poses; a bigger poses.csv is not one.
 MAX_POSES_BYTES = 4 * 1024 * 1024

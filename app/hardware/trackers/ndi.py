@@ -465,3 +465,15 @@ class NDISource:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def emulated_hardware(phantom: Any, tracker: Any) -> bool:
+    """Whether the phantom and the ``ndi:`` tracker both say they are trackqa's simulators
+    (``trackqa ndi-sim`` and the phantom it serves): only then may they run on a faster
+    clock. The tracker is started to ask it; a later ``start()`` does nothing."""
+    from app.hardware.phantom.simulator import FIRMWARE
+
+    if FIRMWARE not in phantom.identify():
+        return False
+    tracker.start()
+    return bool(getattr(tracker, "emulated", False))
