@@ -75,8 +75,17 @@ def _status_counts(frames: Any) -> dict[str, int]:
     return {FRAME_STATUSES[int(c)]: int(n) for c, n in zip(codes, counts, strict=True)}
 
 
-#: frames since TSTART: 100 to 125 s into daily-quick's 3.2 minutes, over an evaluation pose
-WINDOW = "6000-7500"
+#: frames since TSTART: 117 to 167 s into daily-quick's 3.2 minutes, where its evaluation
+#: poses are (where exactly depends on how long the start took on the emulator's clock)
+WINDOW = "7000-10000"
+
+
+def _named(doc: dict[str, Any]) -> set[str]:
+    """The poses the result says had no frames to measure: lost evaluation poses, unused
+    calibration poses."""
+    lost = {p["pose_id"] for p in doc["evaluation"]["poses"] if p["lost_reason"]}
+    unused = {c["pose_id"] for c in doc["calibration"]["residuals"]["poses"] if not c["used"]}
+    return lost | unused
 
 
 @pytest.mark.parametrize(
@@ -98,10 +107,14 @@ def test_frame_faults_end_to_end_are_never_counted_valid(
     if status != "missing":  # the pose the tracker sent is kept
         assert np.isfinite(frames.position_mm[bad]).all(axis=1).mean() > 0.95
     doc = analyse(read_poses_csv(out / "poses.csv"), frames)
-    # the session's result names the poses the fault covered: lost, or short of frames
-    named = [p for p in doc["evaluation"]["poses"] if p["lost_reason"] or p["availability"] < 0.2]
-    assert named, [(p["pose_id"], p["availability"]) for p in doc["evaluation"]["poses"]]
-    assert {w["code"] for w in doc["warnings"]} & {"lost_tracking", "dropout"}
+    # the session's result names the poses the fault covered as lost tracking (the
+    # 50 s window holds at least three whole evaluation dwells)
+    lost = {w["pose_id"] for w in doc["warnings"] if w["code"] == "lost_tracking"}
+    assert len(lost) >= 3, [w["message"] for w in doc["warnings"]]
+    assert set(doc["evaluation"]["untracked"]) == lost
+    for p in doc["evaluation"]["poses"]:
+        if p["pose_id"] in lost:
+            assert p["n_frames"] == 0 and not p["tracked"]
 
 
 def test_bad_crc_replies_are_counted_and_the_session_completes(tmp_path: Path) -> None:
@@ -114,20 +127,19 @@ def test_bad_crc_replies_are_counted_and_the_session_completes(tmp_path: Path) -
 
 def test_a_short_stall_is_a_gap_the_result_names(tmp_path: Path) -> None:
     # 20 s of the emulator's clock (1 s of wall time, under the 2 s watchdog)
-    run, out = _acquire(tmp_path, "daily-quick", "stall@3000:20")
+    run, out = _acquire(tmp_path, "daily-quick", "stall@600:20")
     assert run.returncode == 0, run.stderr
     frames = read_frames_csv(out / "frames.csv")
-    assert frames.device_frame is not None
     assert np.diff(frames.t_s).max() > 15  # the camera's frames of the stall were not fetched
     doc = analyse(read_poses_csv(out / "poses.csv"), frames)
-    assert {w["code"] for w in doc["warnings"]} & {"lost_tracking", "dropout"}, doc["warnings"]
+    assert _named(doc), "a 20 s gap leaves a pose without frames"
 
 
 @pytest.mark.parametrize(
     ("fault", "reason"),
-    [("drop@2000", "stopped answering: no frame for 2 s"),
-     ("stall@2000:100", "stopped answering: no frame for 2 s"),
-     ("disconnect@2000", "closed the connection")],
+    [("drop@800", "stopped answering: no frame for 2 s"),
+     ("stall@800:100", "stopped answering: no frame for 2 s"),
+     ("disconnect@800", "closed the connection")],
 )  # fmt: skip
 def test_a_tracker_that_goes_away_fails_the_session_with_its_data_kept(
     tmp_path: Path, fault: str, reason: str

@@ -40,6 +40,8 @@ HEAD = struct.Struct("<cI")
 MAX_MESSAGE_BYTES = 1 << 16
 #: A frame period below which polls are not paced by sleeping.
 MIN_SLEEP_PERIOD_S = 0.004
+#: The pause between two polls, as a share of the camera's frame period.
+POLL_FRACTION = 0.1
 
 #: error kinds the parent turns into words
 KINDS = ("connect", "busy", "no_answer", "rom", "protocol", "closed", "internal")
@@ -221,14 +223,14 @@ class Link:
             # ndicapi sign-extends each byte of a BX port status: with bit 0x80 set the
             # upper bytes read as ones. The bits trackqa reads are in the low byte.
             port = int(get_port(self.dev, c_handle)) & 0xFFFFFFFF
-            new = frame != last
-            if new:
+            if frame != last:
                 _send(out, b"F", FRAME.pack(t, status, port, frame, *values))
                 last = frame
-            # half a frame after a new one, then a tenth at a time; a faster clock than
-            # the OS's sleep granularity polls back to back
+            # a tenth of a frame between polls, so that a reply late by most of a frame
+            # still leaves time to fetch the next; a faster clock than the OS's sleep
+            # granularity polls back to back
             if period_s > MIN_SLEEP_PERIOD_S:
-                time.sleep(period_s * (0.5 if new else 0.1))
+                time.sleep(period_s * POLL_FRACTION)
 
     def close(self) -> None:
         if self.dev is not None:
