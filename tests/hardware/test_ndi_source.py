@@ -312,6 +312,7 @@ def test_a_disconnect_is_named(roms: Path, close_after: Callable[[Any], Any]) ->
     [
         ("ndi://vega:8765", "give the tool's ROM file"),
         ("ndi://vega:99999?rom=a.rom", "port must be"),
+        ("ndi://vega:0?rom=a.rom", "port must be"),
         ("ndi://:8765?rom=a.rom", "needs a host"),
         ("ndi://u:p@vega?rom=a.rom", "user name"),
         ("ndi://vega/x?rom=a.rom", "no path"),

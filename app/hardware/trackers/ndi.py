@@ -113,9 +113,12 @@ def parse_ndi_url(url: str, allowed_hosts: Collection[str] | None = None) -> NDI
         if parts.path not in ("", "/"):
             raise TrackerError("ndi://HOST:PORT takes no path; the options follow '?'")
         try:
-            host, port = parts.hostname, parts.port or DEFAULT_PORT
+            host, given = parts.hostname, parts.port
         except ValueError:
-            raise TrackerError("ndi://: the port must be a number in 1..65535") from None
+            given = -1
+        if given is not None and not 1 <= given <= 65535:
+            raise TrackerError("ndi://: the port must be a number in 1..65535")
+        port = DEFAULT_PORT if given is None else given
         if not host:
             raise TrackerError("ndi://HOST:PORT needs a host")
         if allowed_hosts is not None:
