@@ -246,3 +246,37 @@ def test_frames_from_a_pipe_are_the_frames_from_its_bytes(session) -> None:
     want = load_frames_csv(data)
     for k in ("t_s", "position_mm", "quat_wxyz", "valid", "device_frame"):
         np.testing.assert_array_equal(getattr(got, k), getattr(want, k))
+
+
+def test_frame_status_column_round_trips_and_is_checked() -> None:
+    import dataclasses
+
+    from app.importers import ImportFormatError
+    from app.importers.csvfiles import frames_csv_text, parse_frames_csv, read_frames_csv
+
+    head = "t_s,x_mm,y_mm,z_mm,qw,qx,qy,qz,valid,host_time_s,device_frame,frame_status\n"
+    rows = [
+        "0.0,1,2,3,1,0,0,0,1,0.0,100,0",
+        "0.1,1,2,3,1,0,0,0,0,0.1,101,3",
+        "0.2,,,,,,,,0,0.2,102,1",
+    ]
+    text = head + "\n".join(rows) + "\n"
+    for frames in (parse_frames_csv(text), read_frames_csv(text.encode())):  # exact, fast
+        assert frames.frame_status is not None
+        assert frames.frame_status.tolist() == [0.0, 3.0, 1.0]
+        assert frames.valid.tolist() == [True, False, False]
+    back = parse_frames_csv(frames_csv_text(frames))
+    assert back.frame_status is not None and back.frame_status.tolist() == [0.0, 3.0, 1.0]
+    no_status = dataclasses.replace(frames, frame_status=None)
+    assert "frame_status" not in frames_csv_text(no_status).partition("\n")[0]
+    for bad, problem in (
+        (rows[1].replace(",3", ",9"), "frame_status 9.0 is not a code"),
+        (
+            rows[1].replace(",0,0.1", ",1,0.1"),
+            "a frame marked valid has frame_status out_of_volume",
+        ),
+    ):
+        for reader in (parse_frames_csv, lambda t: read_frames_csv(t.encode())):
+            with pytest.raises(ImportFormatError, match=problem) as info:
+                reader(head + rows[0] + "\n" + bad + "\n")
+            assert str(info.value).startswith("frames.csv:3: ")

@@ -19,7 +19,7 @@ def _bits(a: np.ndarray | None) -> bytes | None:
 
 def assert_bit_exact(a: FrameSet, b: FrameSet) -> None:
     assert len(a) == len(b)
-    for name in ("t_s", "position_mm", "quat_wxyz", "host_time_s", "device_frame"):
+    for name in ("t_s", "position_mm", "quat_wxyz", "host_time_s", "device_frame", "frame_status"):
         assert _bits(getattr(a, name)) == _bits(getattr(b, name)), name
     assert b.valid.dtype == np.bool_
     np.testing.assert_array_equal(a.valid, b.valid)
@@ -126,3 +126,33 @@ def test_a_blob_is_a_standard_zlib_stream() -> None:
     assert zlib.decompress(blob[13:]) == plain[13:]
     assert len(blob) < len(plain)
     assert_bit_exact(frames, decode_frames(blob))
+
+
+def test_frame_statuses_round_trip_and_unknown_codes_or_flags_are_refused() -> None:
+    import dataclasses
+    import struct
+
+    from app.storage.rawcodec import HEADER_BYTES, optional_columns
+
+    base = _nasty_frames(50, host=True, device=True, seed=3)
+    codes = np.where(base.valid, 0.0, np.arange(50) % 4 + 1.0)
+    frames = dataclasses.replace(base, frame_status=codes)
+    for compress in (True, False):
+        blob = encode_frames(frames, compress=compress)
+        back = decode_frames(blob)
+        assert_bit_exact(frames, back)
+        assert back.frame_status is not None
+        np.testing.assert_array_equal(back.frame_status, codes)
+        assert optional_columns(blob[:HEADER_BYTES]) == (
+            "host_time_s", "device_frame", "frame_status",
+        )  # fmt: skip
+    # a blob of the previous layout (no frame_status) reads as before
+    assert decode_frames(encode_frames(base)).frame_status is None
+    bad = encode_frames(dataclasses.replace(frames, frame_status=codes + 10), compress=False)
+    with pytest.raises(RawCodecError, match="frame status that is not a known code"):
+        decode_frames(bad)
+    blob = encode_frames(frames, compress=False)
+    magic, flags, n = struct.unpack_from("<4sBQ", blob)
+    forged = struct.pack("<4sBQ", magic, flags | 0x40, n) + blob[HEADER_BYTES:]
+    with pytest.raises(RawCodecError, match="unknown flags"):
+        decode_frames(forged)
