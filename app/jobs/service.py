@@ -38,7 +38,7 @@ from app.jobs.analysis import ANALYSIS_OPTIONS, analyze_session, run_analysis
 from app.jobs.events import FINAL_STATUSES, EventHub, Subscription, status_event
 from app.storage import leases
 from app.storage import repository as repo
-from app.storage.db import Database
+from app.storage.db import Database, affected_rows
 from app.storage.models import Device, Phantom, QASession
 from app.storage.vocab import ACTIVE_STATUSES, Attachment, SessionSource, SessionStatus
 
@@ -125,11 +125,13 @@ class SessionService:
         with self.db.transaction() as s:
             # The conditional UPDATE takes the row (PostgreSQL) or the write lock (SQLite)
             # first, so a concurrent reaper and this job cannot both end the session.
-            claimed = s.execute(
-                update(QASession)
-                .where(QASession.id == session_id, QASession.status.in_(ACTIVE_STATUSES))
-                .values(status=QASession.status)
-            ).rowcount  # type: ignore[attr-defined]  # DML gives a CursorResult
+            claimed = affected_rows(
+                s.execute(
+                    update(QASession)
+                    .where(QASession.id == session_id, QASession.status.in_(ACTIVE_STATUSES))
+                    .values(status=QASession.status)
+                )
+            )
             if claimed != 1:
                 log.warning("session %s already ended: not marking it %s", session_id, status)
                 return False

@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from sqlalchemy import Engine, create_engine, event
-from sqlalchemy.engine import make_url
+from sqlalchemy.engine import CursorResult, make_url
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.resources import Asset, MissingAssetError, asset_dir
@@ -184,6 +184,14 @@ class Database:
 
     def __repr__(self) -> str:
         return f"Database({self.engine.url.render_as_string(hide_password=True)!r})"
+
+
+def affected_rows(result: object) -> int:
+    """The rows a DML statement matched. ``Session.execute`` gives DML a ``CursorResult``,
+    which SQLAlchemy 2.0 and 2.1 type differently; this holds on both."""
+    if not isinstance(result, CursorResult):
+        raise TypeError(f"not the result of a DML statement: {type(result).__name__}")
+    return int(result.rowcount)
 
 
 def migrations_dir() -> Path:

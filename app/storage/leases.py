@@ -28,6 +28,7 @@ from sqlalchemy import delete, func, select, update
 from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.orm import Session
 
+from app.storage.db import affected_rows
 from app.storage.models import (
     PoseBlock,
     QASession,
@@ -148,7 +149,7 @@ def hand_over(
             expires_at=now + dt.timedelta(seconds=ttl_s),
         )
     )
-    return res.rowcount == 1  # type: ignore[attr-defined]  # DML gives a CursorResult
+    return affected_rows(res) == 1
 
 
 def _gone(owner: str) -> str:
@@ -185,7 +186,7 @@ def request_abort(s: Session, session_id: int, reason: str, now: dt.datetime | N
             abort_requested_at=func.coalesce(SessionLease.abort_requested_at, now),
         )
     )
-    return res.rowcount == 1  # type: ignore[attr-defined]  # DML gives a CursorResult
+    return affected_rows(res) == 1
 
 
 def interrupt(s: Session, session_id: int, why: str) -> bool:
@@ -228,7 +229,7 @@ def reap_expired(s: Session, now: dt.datetime | None = None) -> list[int]:
         gone = s.execute(
             delete(SessionLease).where(SessionLease.id == lease_id, SessionLease.expires_at < now)
         )
-        if gone.rowcount == 1 and interrupt(s, sid, _gone(owner)):  # type: ignore[attr-defined]  # DML gives a CursorResult
+        if affected_rows(gone) == 1 and interrupt(s, sid, _gone(owner)):
             marked.append(sid)
     return marked
 
@@ -272,4 +273,4 @@ def events_since(
 
 def prune_events(s: Session, older_than_s: float = 600.0) -> int:
     cutoff = utcnow() - dt.timedelta(seconds=older_than_s)
-    return s.execute(delete(SessionEvent).where(SessionEvent.at < cutoff)).rowcount or 0  # type: ignore[attr-defined]  # DML gives a CursorResult
+    return affected_rows(s.execute(delete(SessionEvent).where(SessionEvent.at < cutoff)))

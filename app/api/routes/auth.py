@@ -21,6 +21,7 @@ from app.api.tokens import issue_token
 from app.resources import installed_command
 from app.storage import users as store
 from app.storage.audit import audit
+from app.storage.db import affected_rows
 from app.storage.models import ApiToken, User, utcnow
 
 router = APIRouter(prefix="/auth", tags=["auth"])
@@ -97,12 +98,14 @@ def login(body: LoginIn, request: Request, response: Response, db: DbSession) ->
         if tok.one_time:
             # Consume the one-time token atomically: of parallel logins with it, only the
             # one whose conditional UPDATE changes the row wins (the row or write lock).
-            won = db.execute(
-                update(ApiToken)
-                .where(ApiToken.id == tok.id, ApiToken.revoked_at.is_(None))
-                .values(revoked_at=now, last_used_at=now)
-                .execution_options(synchronize_session=False)
-            ).rowcount  # type: ignore[attr-defined]  # DML gives a CursorResult
+            won = affected_rows(
+                db.execute(
+                    update(ApiToken)
+                    .where(ApiToken.id == tok.id, ApiToken.revoked_at.is_(None))
+                    .values(revoked_at=now, last_used_at=now)
+                    .execution_options(synchronize_session=False)
+                )
+            )
             if won != 1:
                 raise _refuse_login(db, request, "one-time token already used", token_id=tok.id)
         else:

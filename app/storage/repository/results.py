@@ -157,9 +157,10 @@ def metric_ids(s: Session, names: Iterable[str]) -> dict[str, int]:
     wanted = set(names)
     if not wanted:
         return {}
-    found = dict(
-        s.execute(select(MetricName.name, MetricName.id).where(MetricName.name.in_(wanted))).all()
-    )
+    query = select(MetricName.name, MetricName.id)
+    found: dict[str, int] = {
+        name: i for name, i in s.execute(query.where(MetricName.name.in_(wanted)))
+    }
     missing = sorted(wanted - found.keys())
     if missing:
         dialect = postgresql if s.get_bind().dialect.name == "postgresql" else sqlite
@@ -168,11 +169,7 @@ def metric_ids(s: Session, names: Iterable[str]) -> dict[str, int]:
             .values([{"name": n} for n in missing])
             .on_conflict_do_nothing(index_elements=["name"])
         )
-        found.update(
-            s.execute(
-                select(MetricName.name, MetricName.id).where(MetricName.name.in_(missing))
-            ).all()
-        )
+        found.update({name: i for name, i in s.execute(query.where(MetricName.name.in_(missing)))})
     return {str(k): int(v) for k, v in found.items()}
 
 
