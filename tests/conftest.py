@@ -45,6 +45,19 @@ settings.register_profile("ci", derandomize=True, print_blob=True)
 if os.environ.get("CI"):
     settings.load_profile("ci")
 
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    # A deprecated use of starlette (plain httpx in its TestClient) fails the test. The
+    # warning class exists from starlette 1.0; the lowest allowed starlette has none.
+    import starlette.exceptions
+
+    if hasattr(starlette.exceptions, "StarletteDeprecationWarning"):
+        config.addinivalue_line(
+            "filterwarnings", "error::starlette.exceptions.StarletteDeprecationWarning"
+        )
+
+
 _TEMPLATE_DB = "trackqa_template"
 _counter = itertools.count(1)
 
