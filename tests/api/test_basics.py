@@ -30,6 +30,17 @@ def test_openapi_schema_is_served(api: Api) -> None:
     assert docs.status_code == 200 and "/api/v1/openapi.json" in docs.text
 
 
+def test_docs_where_fastapi_apps_keep_them_redirect_to_the_api_docs(api: Api) -> None:
+    r = api.client.get("/docs", follow_redirects=False)
+    assert r.status_code == 308 and r.headers["location"] == "/api/v1/docs"
+
+
+def test_health_reports_the_one_version(api: Api) -> None:
+    from app import __version__
+
+    assert api.client.get("/api/v1/health").json()["version"] == __version__
+
+
 def test_device_crud_and_audit(api: Api) -> None:
     r = api.post("/api/v1/devices", "physicist", json=DEVICE)
     assert r.status_code == 201, r.text
