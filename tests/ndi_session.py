@@ -1,12 +1,13 @@
 """A whole session against ``trackqa ndi-sim``, and the same seeds through ``sim:``.
 
 ``trackqa ndi-sim`` runs as its own process, serving the emulated Vega and the simulated
-phantom its tool is on. Both run :data:`SPEED` times faster than real time, the most a
-2-core machine shared with other work keeps polling at: at that speed the host fetches a
-share of the camera's 60 frames a second (the source counts the rest, which the frame
-numbers say were made), still several times the 8 a second of the ``sim:`` preset. So
-the comparison analyses with a low ``min_valid_fraction``: availability here measures the
-accelerated host, not the tracker.
+phantom its tool is on. Both run :data:`SPEED` times faster than real time, so that a
+32-minute protocol takes under two: the camera then makes 1,200 frames a wall second, and
+the host fetches the share that its polls keep up with (a third through ``trackqa
+acquire``, a tenth beside a worker's database writes, on a 2-core machine shared with
+other work; the source counts the rest, which the frame numbers say were made). So the
+comparison analyses with a low ``min_valid_fraction``: availability here measures the
+accelerated host, not the tracker; everything else is compared as measured.
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ TRACKER_SEED = 8
 PHANTOM_SEED = 3
 ROM = b"NDI\x00" + bytes(range(120))
 #: the analysis of an accelerated run: see the module docstring
-MIN_VALID_FRACTION = 0.1
+MIN_VALID_FRACTION = 0.02
 CLI = [sys.executable, "-c", "import sys; from app.cli import main; sys.exit(main())"]
 
 

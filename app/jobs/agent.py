@@ -44,8 +44,10 @@ from app.storage.db import Database
 from app.storage.models import Phantom, PoseBlock, QASession, SessionLease, utcnow
 from app.storage.rawcodec import (
     _HEADER,
+    KNOWN_FLAGS,
     MAGIC,
     RawCodecError,
+    body_bytes,
     decode_frames,
     encode_frames,
     pose_block_fields,
@@ -115,7 +117,7 @@ def decode_block_frames(blob: bytes, n_frames: int) -> FrameSet:
     if len(blob) < _HEADER.size:
         raise AgentError(422, "invalid_frames", f"frame blob too short ({len(blob)} bytes)")
     magic, flags, n = _HEADER.unpack_from(blob)
-    if magic != MAGIC or flags & ~0b111:
+    if magic != MAGIC or flags & ~KNOWN_FLAGS:
         raise AgentError(422, "invalid_frames", "not a trackqa frame blob")
     if n != n_frames:
         raise AgentError(
@@ -124,8 +126,7 @@ def decode_block_frames(blob: bytes, n_frames: int) -> FrameSet:
     if n > MAX_BLOCK_FRAMES:
         raise AgentError(413, "too_large", f"{n} frames in one block; at most {MAX_BLOCK_FRAMES}")
     if flags & 1:
-        k = 8 + bool(flags & 2) + bool(flags & 4)
-        expected = k * n * 8 + n
+        expected = body_bytes(flags, n)
         d = zlib.decompressobj()
         try:
             body = d.decompress(blob[_HEADER.size :], expected + 1)
@@ -145,6 +146,8 @@ def decode_block_frames(blob: bytes, n_frames: int) -> FrameSet:
         np.all(np.isfinite(frames.position_mm[v])) and np.all(np.isfinite(frames.quat_wxyz[v]))
     ):
         raise AgentError(422, "invalid_frames", "a valid frame has a non-finite value")
+    if frames.frame_status is not None and np.any(frames.frame_status[v] != 0):
+        raise AgentError(422, "invalid_frames", "a valid frame has a frame status other than ok")
     return frames
 
 

@@ -84,7 +84,7 @@ def decode_frames(blob: bytes) -> FrameSet:
             body = zlib.decompress(body)
         except zlib.error as exc:
             raise RawCodecError(f"corrupt frame blob: {exc}") from None
-    if flags & ~(_ZLIB | _HOST | _DEVICE | _STATUS):
+    if flags & ~KNOWN_FLAGS:
         raise RawCodecError(f"frame blob has unknown flags {flags:#04x}")
     k = 8 + sum(bool(flags & bit) for bit, _ in _OPTIONAL)
     expected = k * n * 8 + n
@@ -112,6 +112,15 @@ def decode_frames(blob: bytes) -> FrameSet:
         device_frame=device,
         frame_status=status,
     )
+
+
+#: Every flag a blob may carry.
+KNOWN_FLAGS = _ZLIB | _HOST | _DEVICE | _STATUS
+
+
+def body_bytes(flags: int, n: int) -> int:
+    """The size of an uncompressed body of ``n`` frames with these ``flags``."""
+    return (8 + sum(bool(flags & bit) for bit, _ in _OPTIONAL)) * n * 8 + n
 
 
 #: Bytes of a blob's header: enough for :func:`optional_columns`.

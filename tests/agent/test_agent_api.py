@@ -178,6 +178,22 @@ def _bad_frames(kind: str) -> dict[str, Any]:
     return body
 
 
+def _status_frames(valid_with: float) -> dict[str, Any]:
+    """Frames with NDI's reasons: a valid frame whose status says otherwise is hostile."""
+    import dataclasses
+
+    fs = frames(20)
+    codes = np.where(fs.valid, 0.0, 3.0)
+    codes[int(np.argmax(fs.valid))] = valid_with
+    return pose_body(0, fs=dataclasses.replace(fs, frame_status=codes))
+
+
+def _unknown_flag() -> dict[str, Any]:
+    blob = bytearray(encode_frames(frames(20)))
+    blob[4] |= 0x80
+    return _blob_body(bytes(blob), 20)
+
+
 def _zip_bomb() -> dict[str, Any]:
     # 10 frames announced, 64 MiB of zeros inside: refused without inflating it all
     body = zlib.compress(b"\0" * (64 << 20), 9)
@@ -203,6 +219,9 @@ HOSTILE: dict[str, tuple[Any, int, str]] = {
     "count mismatch": (lambda: _mutate(n_frames=21), 422, "invalid_frames"),
     "not base64": (lambda: _mutate(frames="%%%%"), 422, "invalid_frames"),
     "not a blob": (lambda: _blob_body(b"GIF89a" + b"\0" * 20, 0), 422, "invalid_frames"),
+    "an unknown blob flag": (_unknown_flag, 422, "invalid_frames"),
+    "a valid frame out of volume": (lambda: _status_frames(3.0), 422, "invalid_frames"),
+    "an unknown frame status": (lambda: _status_frames(0.5), 422, "invalid_frames"),
     "checksum": (lambda: _mutate(sha256="0" * 64), 422, "checksum_mismatch"),
     "five-vector": (lambda: _mutate(intended=[0, 0, 0, 0, 0]), 422, "validation_error"),
     "huge time": (lambda: _mutate(t_start_s=1e300), 422, "validation_error"),
