@@ -253,6 +253,13 @@ def test_admin_deletes_refusals_and_checks_in_words(dash: Dashboard, world: dict
     expect(err).to_contain_text("Axis mapping:")
     expect(err).to_contain_text("LAT is used twice")
     assert "axis_mapping" not in err.inner_text()
+    # An NDI tracker on a host nobody listed is refused as a phantom's would be.
+    form.locator("select[name='kind']").select_option("ir")
+    form.locator("input[name='axis_mapping']").fill("")
+    form.locator("input[name='tracker_source']").fill("ndi://vega.example.org?rom=probe.rom")
+    form.locator("button[type='submit']").click()
+    expect(err).to_contain_text("Tracker source:")
+    expect(err).to_contain_text("tracker host 'vega.example.org' is not in TRACKQA_TRACKER_HOSTS")
 
 
 def test_admin_uploads_a_protocol_and_sees_an_out_of_reach_refusal(

@@ -155,6 +155,29 @@ def test_the_source_over_a_pty_with_a_scaled_clock(
     assert b"INIT:E3A5\r" in sent and b"COMM:50000" in sent and sent.count(b"PVWR:") == 16
 
 
+def test_two_tools_loaded_and_the_chosen_one_recorded(
+    roms: Path, close_after: Callable[[Any], Any]
+) -> None:
+    phantom = close_after(PhantomSimulator(seed=3))
+    emu, url = _emulator(close_after, phantom=phantom, tools=2)
+    marker = _source(f"{url}?rom=probe.rom&rom=ref.rom", roms, close_after)
+    marker.start()
+    on_phantom = _collect(marker, 20)
+    marker.close()
+    ref = _source(f"{url}?rom=probe.rom&rom=ref.rom&tool=ref.rom", roms, close_after)
+    ref.start()
+    reference = _collect(ref, 20)
+    # both tools were loaded and enabled each time; tool 2 is the emulator's fixed array
+    assert b"".join(emu.received).count(b"PENA:") == 4
+    truth = emu.tracker.extrinsics.delta_AM_mm
+    ok = on_phantom.valid
+    np.testing.assert_allclose(on_phantom.position_mm[ok].mean(axis=0), truth, atol=0.2)
+    np.testing.assert_allclose(
+        reference.position_mm.mean(axis=0), [150.0, -80.0, -1800.0], atol=0.1
+    )
+    np.testing.assert_allclose(reference.quat_wxyz, np.tile([1.0, 0, 0, 0], (len(reference), 1)))
+
+
 def test_frame_status_rules() -> None:
     assert frame_status(1, 0x31) == "ok"
     assert frame_status(1, 0x71) == "out_of_volume"
