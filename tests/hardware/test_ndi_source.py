@@ -3,6 +3,7 @@ socket and a real pty; validity and its reasons, timing from frame numbers, erro
 
 from __future__ import annotations
 
+import contextlib
 import socket
 import threading
 import time
@@ -281,6 +282,52 @@ def test_a_tracker_that_does_not_answer_is_named_without_hanging_the_process(
         src.start()
     assert time.monotonic() - t0 < 10
     assert ticks > 50
+
+
+_PARENT = r"""
+import sys, threading, time
+from pathlib import Path
+from app.hardware.trackers.ndi import NDISource, parse_ndi_url
+src = NDISource(parse_ndi_url(sys.argv[1], None), rom_dir=Path(sys.argv[2]))
+threading.Thread(target=src.start, daemon=True).start()
+while src._proc is None:
+    time.sleep(0.01)
+print(src._proc.pid, flush=True)
+time.sleep(60)
+"""
+
+
+def test_the_ndicapi_child_dies_with_its_parent(roms: Path, silent_server: int) -> None:
+    """A parent killed while ndicapi waits for a silent tracker leaves no process behind."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    url = f"ndi://127.0.0.1:{silent_server}?rom=probe.rom"
+    parent = subprocess.Popen(
+        [sys.executable, "-c", _PARENT, url, str(roms)], stdout=subprocess.PIPE, text=True
+    )
+    try:
+        assert parent.stdout is not None
+        child = int(parent.stdout.readline())
+        time.sleep(0.5)  # the child is in INIT's recv() by now
+        os.kill(child, 0)  # alive
+        parent.send_signal(signal.SIGKILL)
+        parent.wait(10)
+        deadline = time.monotonic() + WAIT_S
+        while time.monotonic() < deadline:
+            try:
+                os.kill(child, 0)
+            except ProcessLookupError:
+                return
+            with contextlib.suppress(ChildProcessError):
+                os.waitpid(child, os.WNOHANG)
+            time.sleep(0.05)
+        pytest.fail("the ndicapi child outlived its parent")
+    finally:
+        if parent.poll() is None:
+            parent.kill()
 
 
 # --------------------------------------------------------------------------- faults

@@ -27,6 +27,7 @@ import math
 import os
 import re
 import select
+import signal
 import socket
 import struct
 import sys
@@ -245,7 +246,19 @@ class Link:
             self.lock_fd = None
 
 
+def _die_with_parent() -> None:
+    """On Linux, be killed when the parent dies, even while ndicapy waits in a recv()."""
+    if sys.platform.startswith("linux"):
+        with contextlib.suppress(Exception):
+            import ctypes
+
+            ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+            if os.getppid() == 1:  # the parent died before the call
+                os._exit(1)
+
+
 def main() -> int:
+    _die_with_parent()
     out = sys.stdout.buffer
     line = sys.stdin.buffer.readline(MAX_MESSAGE_BYTES)
     try:
