@@ -12,7 +12,7 @@ from app.cli import CliError
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "import-frames",
-        help="convert a PLUS, AlignRT or generic CSV recording into frames.csv",
+        help="convert a PLUS, AlignRT, NDI or generic CSV recording into frames.csv",
         description=(
             "Convert a tracker recording into frames.csv (t_s,x_mm,...,valid). "
             "Formats and options: docs/importers.md."
@@ -22,7 +22,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--format",
         required=True,
         choices=("plus", "alignrt", "csv", "trackqa", "ndi"),
-        help="plus: .igs.mha; alignrt: real-time deltas; csv: generic CSV (see --columns)",
+        help="plus: .igs.mha; alignrt: real-time deltas; csv: generic CSV (see --columns); "
+        "ndi: an NDI Track or sample-application CSV export",
     )
     p.add_argument("file", type=Path, metavar="FILE")
     p.add_argument(
