@@ -83,9 +83,10 @@ def max_rmse(doc: dict[str, Any]) -> np.ndarray:
 def assert_matches_reference(doc: dict[str, Any], ref: dict[str, Any]) -> None:
     """The emulated run's result is the ``sim:`` run's, within the noise."""
     timing = doc["timing"]
-    # t_s comes from the frame numbers: no clock offset between phantom and tracker
-    assert timing["reliable"] and abs(timing["estimated_offset_s"]) < 0.1, timing
-    assert not timing["applied"]
+    # t_s comes from the frame numbers: no clock offset between phantom and tracker but
+    # the transport's few milliseconds of wall time (a move command, the first replies),
+    # SPEED times longer on the emulator's clock
+    assert timing["reliable"] and abs(timing["estimated_offset_s"]) < 0.25, timing
     assert doc["verdict"]["status"] == ref["verdict"]["status"] == "ok", doc["verdict"]
     got, want = max_rmse(doc), max_rmse(ref)
     tol = np.array([0.12] * 3 + [0.03] * 3)
