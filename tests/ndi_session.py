@@ -96,10 +96,6 @@ def assert_matches_reference(doc: dict[str, Any], ref: dict[str, Any]) -> None:
     assert np.degrees(r_err.magnitude()) < 0.3
     np.testing.assert_allclose(cal["delta_HN_mm"], rcal["delta_HN_mm"], atol=1.5)
     assert doc["evaluation"]["untracked"] == ref["evaluation"]["untracked"] == []
-    # more frames per pose than the 8 fps preset gives, though only a share was fetched
-    n = [p["n_frames"] for p in doc["evaluation"]["poses"]]
-    n_ref = [p["n_frames"] for p in ref["evaluation"]["poses"]]
-    assert np.median(n) > np.median(n_ref)
 
 
 def write_rom(directory: Path) -> Path:

@@ -131,6 +131,8 @@ def test_one_reader_per_device_and_open_tracker_needs_a_hub() -> None:
     with pytest.raises(TrackerError, match="needs the service's push hub"):
         open_tracker("push:", push_hub=hub)
     with pytest.raises(
-        TrackerError, match="expected sim:<preset>, igtl://host:port/Device or push:"
+        TrackerError,
+        match=r"expected sim:<preset>, igtl://host:port/Device, ndi://host:port\?rom=tool\.rom "
+        r"or push:",
     ):
         open_tracker("pull:")
