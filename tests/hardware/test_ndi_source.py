@@ -435,3 +435,67 @@ def test_open_tracker_reads_the_host_list_from_the_environment(
     assert isinstance(src, NDISource) and src.rom_dir == roms
     with pytest.raises(TrackerError, match="not in TRACKQA_TRACKER_HOSTS"):
         open_tracker("ndi://other.example.org?rom=probe.rom")
+
+
+# --------------------------------------------------------------------------- CLI
+
+
+class _RealLookingVega(NDIEmulator):
+    """An emulator whose VER does not say so: to the source, a real camera."""
+
+    def _version(self, p: str) -> str:
+        return "Polaris Vega Control Firmware\nFreeze Tag: Polaris Vega 010.000\n"
+
+
+def test_speed_is_refused_unless_both_devices_say_they_are_simulators(
+    roms: Path,
+    close_after: Callable[[Any], Any],
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    from app.cli import main
+    from app.hardware.phantom import SerialPhantom
+    from app.hardware.trackers.ndi import emulated_hardware
+
+    phantom = close_after(PhantomSimulator(speed=20.0, seed=4))
+    ph_host, ph_port = phantom.serve_tcp()
+    vega = close_after(_RealLookingVega(phantom, seed=1))
+    host, port = vega.serve_tcp()
+    args = [
+        "acquire", "--phantom", f"socket://{ph_host}:{ph_port}", "--phantom-host", ph_host,
+        "--tracker", f"ndi://{host}:{port}?rom=probe.rom", "--tracker-host", host,
+        "--rom-dir", str(roms), "--protocol", "daily-quick", "--out", str(tmp_path / "run"),
+        "--speed", "10", "--quiet",
+    ]  # fmt: skip
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert "--speed applies only to simulated hardware" in err and "Polaris Vega 010" in err
+    assert phantom.moves_received == 0  # refused before anything moved
+    # the helper the worker and the agent use says the same
+    drv = close_after(SerialPhantom(f"socket://{ph_host}:{ph_port}"))
+    src = _source(f"ndi://{host}:{port}?rom=probe.rom", roms, close_after)
+    assert emulated_hardware(drv, src) is False
+    _, url = _emulator(close_after)
+    src2 = _source(f"{url}?rom=probe.rom", roms, close_after)
+    assert emulated_hardware(drv, src2) is True
+
+
+@pytest.mark.parametrize(
+    ("args", "problem"),
+    [
+        (["--listen", "udp://127.0.0.1:1"], "expected tcp://HOST:PORT"),
+        (["--listen", "tcp://127.0.0.1:99999"], "expected tcp://HOST:PORT"),
+        (["--pty", "--phantom-listen", "http://x:1"], "expected socket://HOST:PORT"),
+        (["--pty", "--fault", "boom@1"], "bad fault 'boom@1'"),
+        (["--pty", "--speed", "max"], "two processes cannot share virtual time"),
+        (["--pty", "--tools", "9"], "1 to 6 tools"),
+        (["--pty", "--preset", "nope"], "unknown tracker preset"),
+    ],
+)
+def test_ndi_sim_command_errors(
+    args: list[str], problem: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from app.cli import main
+
+    assert main(["ndi-sim", *args]) == 2
+    assert problem in capsys.readouterr().err
