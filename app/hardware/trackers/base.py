@@ -2,8 +2,9 @@
 
 Every source stamps ``t_s`` on the clock it was given, the same clock the trajectory
 runner uses for the dwell windows, and keeps provenance beside it: ``host_time_s`` (when
-the host received the frame) and ``device_frame`` (the device's own timestamp or frame
-number, when it has one).
+the host received the frame), ``device_frame`` (the device's own timestamp or frame
+number, when it has one) and ``frame_status`` (why the device said a frame is valid or not,
+when it says so).
 """
 
 from __future__ import annotations
