@@ -340,9 +340,7 @@ class NDIEmulator:
             return ndi.encode_reply(f"{free:02X}")
         if name in ("PHF", "PVWR", "PINIT", "PENA", "PDIS"):
             return self._port_command(name, p)
-        if name == "TSTART":
-            if not self._handles:
-                pass  # a camera starts tracking with no tool; BX then lists none
+        if name == "TSTART":  # with no tool loaded too: BX then lists none
             self._tracking = True
             self._tstart_frame = self.frame_now()
             return ok
