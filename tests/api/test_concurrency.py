@@ -149,8 +149,9 @@ def test_a_second_process_leaves_a_running_session_alone_and_abort_works_through
 ) -> None:
     st = setup
     with (
-        # slow enough (daily-quick takes ~35 s) to outlast the second process's start-up
-        ServerProcess(st.url, sim_speed=6.0) as a,
+        # slow enough (daily-quick takes ~50 s) to outlast the second process's start-up,
+        # which takes over 30 s on a loaded two-core machine
+        ServerProcess(st.url, sim_speed=4.0) as a,
         httpx.Client(base_url=a.base_url, timeout=60) as ca,
     ):
         r = _start(ca, st)
