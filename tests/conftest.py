@@ -46,7 +46,6 @@ if os.environ.get("CI"):
     settings.load_profile("ci")
 
 
-
 def pytest_configure(config: pytest.Config) -> None:
     # A deprecated use of starlette (plain httpx in its TestClient) fails the test. The
     # warning class exists from starlette 1.0; the lowest allowed starlette has none.
