@@ -31,11 +31,12 @@ _SOURCE_HELP = (
 
 
 def check_tracker_source(
-    spec: str | None, tracker_hosts: Collection[str] = (), rom_dir: str | None = None
+    spec: str | None, allowed_hosts: Collection[str] = (), rom_dir: str | None = None
 ) -> None:
     """422 ``invalid_tracker_source`` unless ``spec`` names a tracker source trackqa opens.
 
-    An ``ndi://`` tracker's host must be in ``tracker_hosts`` and its ROM files in
+    An ``ndi://`` tracker's host must be in ``allowed_hosts`` (``TRACKQA_TRACKER_HOSTS``)
+    and its ROM files in
     ``rom_dir`` (when given), as the service will open them."""
     if spec is None:
         return
@@ -45,7 +46,7 @@ def check_tracker_source(
         from app.hardware.trackers.ndi import parse_ndi_url, read_rom
 
         try:
-            parsed = parse_ndi_url(spec, tracker_hosts)  # parses only; opens nothing
+            parsed = parse_ndi_url(spec, allowed_hosts)  # parses only; opens nothing
             if rom_dir is not None:
                 for name in parsed.roms:
                     read_rom(Path(rom_dir), name)
