@@ -36,8 +36,7 @@ def check_tracker_source(
     """422 ``invalid_tracker_source`` unless ``spec`` names a tracker source trackqa opens.
 
     An ``ndi://`` tracker's host must be in ``allowed_hosts`` (``TRACKQA_TRACKER_HOSTS``)
-    and its ROM files in
-    ``rom_dir`` (when given), as the service will open them."""
+    and its ROM files in ``rom_dir`` (when given), as the service will open them."""
     if spec is None:
         return
     if spec.startswith("ndi:"):
