@@ -123,8 +123,10 @@ def test_align_to_poses_recovers_and_applies_the_offset(tmp_path: Path) -> None:
 
 
 def test_dispatch_errors() -> None:
-    with pytest.raises(ImportFormatError, match="unknown format 'ndi'"):
-        import_frames("ndi", b"x", name="f")
+    with pytest.raises(ImportFormatError, match="unknown format 'vicon'"):
+        import_frames("vicon", b"x", name="f")
+    with pytest.raises(ImportFormatError, match="f:1: not an NDI CSV export"):
+        import_frames("ndi", b"x", name="f")  # a format now, with its own words
     with pytest.raises(ImportFormatError, match="--transform only applies to the plus format"):
         import_frames("alignrt", b"x", transform="A", name="f")
     with pytest.raises(ImportFormatError, match="column mapping only applies to the csv format"):
