@@ -12,7 +12,7 @@ from app.cli import CliError
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "import-frames",
-        help="convert a PLUS, AlignRT or generic CSV recording into frames.csv",
+        help="convert a PLUS, AlignRT, NDI or generic CSV recording into frames.csv",
         description=(
             "Convert a tracker recording into frames.csv (t_s,x_mm,...,valid). "
             "Formats and options: docs/importers.md."
@@ -21,14 +21,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--format",
         required=True,
-        choices=("plus", "alignrt", "csv", "trackqa"),
-        help="plus: .igs.mha; alignrt: real-time deltas; csv: generic CSV (see --columns)",
+        choices=("plus", "alignrt", "csv", "trackqa", "ndi"),
+        help="plus: .igs.mha; alignrt: real-time deltas; csv: generic CSV (see --columns); "
+        "ndi: an NDI Track or sample-application CSV export",
     )
     p.add_argument("file", type=Path, metavar="FILE")
     p.add_argument(
         "--transform",
         metavar="NAME",
-        help="PLUS transform, without the 'Transform' suffix, e.g. ProbeToTracker",
+        help="PLUS transform, without the 'Transform' suffix, e.g. ProbeToTracker; or an NDI "
+        "export's tool, by its port handle (e.g. 0A)",
     )
     p.add_argument(
         "--mapping",
