@@ -260,13 +260,12 @@ def silent_server() -> Iterator[int]:
 
 
 def test_a_tracker_that_does_not_answer_is_named_without_hanging_the_process(
-    roms: Path, silent_server: int, monkeypatch: pytest.MonkeyPatch
+    roms: Path, silent_server: int
 ) -> None:
-    import app.hardware.trackers.ndi as ndi_module
-
-    monkeypatch.setattr(ndi_module, "START_TIMEOUT_S", 1.5)
     src = NDISource(
-        parse_ndi_url(f"ndi://127.0.0.1:{silent_server}?rom=probe.rom", None), rom_dir=roms
+        parse_ndi_url(f"ndi://127.0.0.1:{silent_server}?rom=probe.rom", None),
+        rom_dir=roms,
+        start_timeout_s=1.5,
     )
     ticks = 0
 
@@ -346,7 +345,11 @@ def test_a_dropped_reply_ends_the_stream_with_an_error_after_the_frames(
             parts.append(src.read())
             time.sleep(0.05)
     got = FrameSet.concatenate(parts)
-    assert 10 <= len(got) < 40  # the frames of the 39 replies before it, each once
+    # The frames of the replies before it are kept, each once. How many camera frames those
+    # replies spanned depends on how fast the host polled, so only the bounds are fixed.
+    assert 1 <= len(got) < 40
+    assert got.device_frame is not None
+    assert len(np.unique(got.device_frame)) == len(got)
 
 
 def test_a_bad_crc_costs_one_reply_and_a_short_stall_a_gap(

@@ -234,8 +234,11 @@ class NDISource:
         *,
         rom_dir: Path | None = None,
         frame_rate_hz: float = FRAME_RATE_HZ,
+        start_timeout_s: float = START_TIMEOUT_S,
     ) -> None:
         self.spec = spec
+        #: how long INIT, the ROMs and TSTART may take before the tracker is named silent
+        self.start_timeout_s = start_timeout_s
         self.clock: Clock = clock or RealClock()
         self.rom_dir = rom_dir if rom_dir is not None else rom_dir_from_environment()
         self.period_s = 1.0 / frame_rate_hz
@@ -296,9 +299,9 @@ class NDISource:
         self._proc.stdin.flush()
         self._thread = threading.Thread(target=self._reader, daemon=True, name="ndi-reader")
         self._thread.start()
-        if not self._ready.wait(START_TIMEOUT_S) and self._error is None:
+        if not self._ready.wait(self.start_timeout_s) and self._error is None:
             self._fail(
-                f"{self.spec.where} did not finish starting within {START_TIMEOUT_S:g} s "
+                f"{self.spec.where} did not finish starting within {self.start_timeout_s:g} s "
                 "(INIT, the ROMs, TSTART): is it an NDI tracker, and is it answering?"
             )
         if self._error is not None:
@@ -326,9 +329,11 @@ class NDISource:
         buf = bytearray()
         head = ndi_link.HEAD
         while True:
-            timeout = self.spec.timeout_s if self._ready.is_set() else START_TIMEOUT_S
+            timeout = self.spec.timeout_s if self._ready.is_set() else self.start_timeout_s
             r, _, _ = select.select([fd], [], [], timeout)
             if not r:
+                if not self._ready.is_set():
+                    continue  # start() names a tracker that never finished starting
                 if not self._closing:
                     self._fail(
                         f"{self.spec.where} stopped answering: no frame for "
