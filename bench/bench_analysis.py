@@ -124,7 +124,7 @@ t["imports at start-up"] = (w1 - w0, c1 - c0)
 from pathlib import Path
 from typing import Any
 from app.core import calibration, evaluation, timing
-from app.core.analysis import TrackingQA
+from app.qa import TrackingQA
 from app.importers.csvfiles import read_frames_csv, read_poses_csv
 from app.reports import document_sha256
 def stage(name, fn):

@@ -15,7 +15,6 @@ from pathlib import Path
 
 import numpy as np
 
-from app.core.analysis import TrackingQA
 from app.core.calibration import FrameNoise, calibrate, cramer_rao_bound, window_indices
 from app.core.protocols import Protocol, get_protocol
 from app.core.simulator import TRACKER_PRESETS, Extrinsics, TrackerPreset, simulate_session
@@ -25,6 +24,7 @@ from app.importers.csvfiles import (
     write_frames_csv,
     write_poses_csv,
 )
+from app.qa import TrackingQA
 
 N_FRAMES = 1_000_000
 

@@ -12,13 +12,13 @@ import time
 
 import numpy as np
 
-from app.core.analysis import TrackingQA
 from app.core.clock import SimClock
 from app.core.kinematics import PhantomGeometry, forward_kinematics, inverse_kinematics
 from app.core.protocols import get_protocol
 from app.hardware.phantom import open_phantom
 from app.hardware.runner import TrajectoryRunner
 from app.hardware.trackers import open_tracker
+from app.qa import TrackingQA
 
 
 def _kinematics() -> None:

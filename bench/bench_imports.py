@@ -224,9 +224,9 @@ def run() -> None:
 
 def _split(tmp: Path) -> None:
     """CPU seconds of an import's parts, in this process (see the module docstring)."""
-    from app.core.analysis import TrackingQA
     from app.importers import import_frames
     from app.importers.csvfiles import parse_frames_csv_file, parse_poses_csv
+    from app.qa import TrackingQA
     from app.storage.rawcodec import encode_frames
     from app.storage.repository.raw import split_frames, take_frames
 

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from app.core.analysis import TrackingQA
 from app.core.clock import SimClock
 from app.core.design import predict_protocol
 from app.core.protocols import Protocol, get_protocol
@@ -25,6 +24,7 @@ from app.core.transforms import AXES
 from app.hardware.phantom import open_phantom
 from app.hardware.runner import TrajectoryRunner
 from app.hardware.trackers import open_tracker
+from app.qa import TrackingQA
 from tests.monte_carlo import IR, SURFACE, calibration_only, monte_carlo
 
 SEEDS_RUN = (11, 12)

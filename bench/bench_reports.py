@@ -11,9 +11,9 @@ from __future__ import annotations
 import io
 import time
 
-from app.core.analysis import TrackingQA
 from app.core.protocols import BUILTIN_PROTOCOLS
 from app.core.simulator import simulate_session
+from app.qa import TrackingQA
 
 
 def _best(fn, repeat: int = 3) -> float:  # type: ignore[no-untyped-def]

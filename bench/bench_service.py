@@ -48,9 +48,9 @@ def _percentiles(samples_s: list[float]) -> dict[str, float]:
 
 def _daily_summary_template() -> tuple[dict[str, Any], dict[str, Any]]:
     """A real daily-quick result document and its summary, to vary per day."""
-    from app.core.analysis import TrackingQA
     from app.core.protocols import get_protocol
     from app.core.simulator import simulate_session
+    from app.qa import TrackingQA
     from app.storage.repository import summarize
 
     sim = simulate_session(get_protocol("daily-quick"), "polaris-like", seed=1)

@@ -191,8 +191,8 @@ def test_installed_migrations_are_the_shipped_history(installed: Installed) -> N
 def test_installed_analyze_gives_the_checkouts_result_on_the_shipped_example(
     installed: Installed,
 ) -> None:
-    from app.core.analysis import TrackingQA
     from app.importers.csvfiles import read_frames_csv, read_poses_csv
+    from app.qa import TrackingQA
 
     example = installed.data_dir / "examples" / "daily-quick"
     out = installed.run("analyze", str(example / "poses.csv"), str(example / "frames.csv"),

@@ -11,7 +11,6 @@ from pathlib import Path
 from typing import Any
 
 from app.cli import CliError, freed_memory_kept_for_reuse, load_protocol, read_json_file
-from app.core.analysis import AnalysisError, AnalysisResult, TrackingQA
 from app.core.calibration import METHODS
 from app.core.data import FrameSet, PoseTable
 from app.core.protocols import BUILTIN_PROTOCOLS
@@ -24,6 +23,7 @@ from app.importers.csvfiles import (
     write_frames_csv,
     write_poses_csv,
 )
+from app.qa import AnalysisError, AnalysisResult, TrackingQA
 
 
 def register(sub: Any) -> None:

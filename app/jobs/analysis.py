@@ -35,8 +35,8 @@ def run_analysis(
     profile: ToleranceProfile | str = "srs",
     options: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """Run :class:`~app.core.analysis.TrackingQA` exactly as ``trackqa analyze`` does."""
-    from app.core.analysis import TrackingQA
+    """Run :class:`~app.qa.TrackingQA` exactly as ``trackqa analyze`` does."""
+    from app.qa import TrackingQA
 
     opts = dict(options or {})
     res = TrackingQA(poses, frames).analyze(

@@ -13,9 +13,9 @@ from pydantic import ValidationError
 from app.cli import main as cli_main
 from app.cli.schema import result_schema_text
 from app.contracts.result import ResultDocument, result_json_schema
-from app.core.analysis import TrackingQA
 from app.core.protocols import get_protocol
 from app.core.simulator import drop_frames, simulate_session
+from app.qa import TrackingQA
 from app.storage.audit import canonical_json
 
 ROOT = Path(__file__).resolve().parents[2]

@@ -8,10 +8,10 @@ import json
 import numpy as np
 import pytest
 
-from app.core.analysis import AnalysisError, TrackingQA
 from app.core.protocols import Protocol, ProtocolPose, get_protocol
 from app.core.simulator import TrackerPreset, drop_frames, simulate_session
 from app.core.transforms import AXES
+from app.qa import AnalysisError, TrackingQA
 
 DAILY = get_protocol("daily-quick")
 SIX = set(AXES)

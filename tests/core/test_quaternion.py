@@ -19,11 +19,11 @@ from scipy.spatial.transform import Rotation
 
 from app.core import evaluation
 from app.core import quaternion as quat
-from app.core.analysis import TrackingQA
 from app.core.calibration import calibrate
 from app.core.protocols import get_protocol
 from app.core.simulator import simulate_session
 from app.importers import import_frames
+from app.qa import TrackingQA
 
 PLUS_DIR = Path(__file__).resolve().parents[1] / "data" / "plus"
 TOL = 1e-12

@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from app.core.analysis import TrackingQA
 from app.core.protocols import get_protocol
 from app.core.simulator import (
     TRACKER_PRESETS,
@@ -15,6 +14,7 @@ from app.core.simulator import (
     TrackerSimulator,
     simulate_session,
 )
+from app.qa import TrackingQA
 from tests.paper import TABLE_I_MAX
 
 

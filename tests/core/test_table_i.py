@@ -13,10 +13,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from app.core.analysis import TrackingQA
 from app.core.protocols import get_protocol
 from app.core.simulator import simulate_session
 from app.core.transforms import AXES
+from app.qa import TrackingQA
 from tests.paper import TABLE_I
 
 #: Why a cell is outside 0.8-1.25x.

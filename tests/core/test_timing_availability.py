@@ -8,10 +8,10 @@ import dataclasses
 import numpy as np
 import pytest
 
-from app.core.analysis import AnalysisError, TrackingQA
 from app.core.protocols import get_protocol
 from app.core.simulator import TrackerPreset, drop_frames, simulate_session
 from app.core.timing import describe_offset, dwell_motion
+from app.qa import AnalysisError, TrackingQA
 
 DAILY = get_protocol("daily-quick")
 PAPER = get_protocol("paper-2016")

@@ -16,9 +16,9 @@ import pytest
 from pypdf import PdfReader
 
 from app.contracts.result import ResultDocument
-from app.core.analysis import AnalysisError, TrackingQA
 from app.core.protocols import get_protocol
 from app.core.simulator import simulate_session
+from app.qa import AnalysisError, TrackingQA
 from app.reports.figures import MAGNIFICATION
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -103,9 +103,9 @@ def test_from_demo_is_a_session_to_try(session) -> None:
     assert qa.results_data().verdict.status == "ok"
 
 
-def test_the_core_imports_neither_pydantic_nor_plotly() -> None:
+def test_the_facade_imports_neither_pydantic_nor_plotly() -> None:
     code = (
-        "import sys, app.core.analysis; "
+        "import sys, app.qa; "
         "bad = sorted(m for m in ('pydantic', 'plotly', 'app.contracts', 'app.reports') "
         "if m in sys.modules); print(bad); sys.exit(1 if bad else 0)"
     )

@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from app.core.analysis import AnalysisError, TrackingQA
 from app.core.calibration import CalibrationError, _Model, _whitening, calibrate
 from app.core.protocols import Protocol, ProtocolPose, get_protocol
 from app.core.simulator import TrackerPreset, simulate_session
 from app.core.tolerances import SRS, fmt_vs
+from app.qa import AnalysisError, TrackingQA
 
 PAPER = get_protocol("paper-2016")
 CAL_POSES = tuple(q for q in PAPER.poses if q.phase != "evaluation")

@@ -15,7 +15,6 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from app.cli import main
-from app.core.analysis import TrackingQA
 from app.core.clock import RealClock, SimClock
 from app.core.data import FrameSet, PoseTable
 from app.core.protocols import get_protocol
@@ -33,6 +32,7 @@ from app.importers.csvfiles import (
     read_frames_csv,
     read_poses_csv,
 )
+from app.qa import TrackingQA
 from tests.paper import TABLE_I_MAX
 from tests.recordings import TWO_POSES
 

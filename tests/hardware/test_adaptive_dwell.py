@@ -6,7 +6,6 @@ from collections import Counter
 
 import pytest
 
-from app.core.analysis import TrackingQA
 from app.core.clock import SimClock
 from app.core.dwell import AdaptiveDwell
 from app.core.protocols import Protocol, get_protocol
@@ -14,6 +13,7 @@ from app.core.tolerances import CONVENTIONAL
 from app.hardware.phantom import open_phantom
 from app.hardware.runner import TrajectoryRunner
 from app.hardware.trackers import open_tracker
+from app.qa import TrackingQA
 
 ADAPTIVE = get_protocol("paper-2016-adaptive")
 EVAL_IDS = (

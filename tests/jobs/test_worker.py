@@ -17,11 +17,11 @@ import pytest
 from scipy.spatial.transform import Rotation
 from sqlalchemy import func, select
 
-from app.core.analysis import TrackingQA
 from app.core.protocols import get_protocol
 from app.core.simulator import TRACKER_PRESETS, simulate_session
 from app.core.vocab import AXES
 from app.jobs.worker import PhantomBusyError, SessionWorker, import_session
+from app.qa import TrackingQA
 from app.storage import leases
 from app.storage import repository as repo
 from app.storage.audit import document_sha256

@@ -15,9 +15,9 @@ import pytest
 from pypdf import PdfReader
 
 from app.cli import main
-from app.core.analysis import TrackingQA
 from app.core.protocols import BUILTIN_PROTOCOLS
 from app.core.simulator import simulate_session
+from app.qa import TrackingQA
 from app.reports import canonical_json, document_sha256
 from app.reports.pdf import ReportContext, pdf_bytes
 from tests.recordings import simulate_recording
@@ -147,9 +147,9 @@ def test_cli_analyze_pdf(qa: TrackingQA, tmp_path: Path, capsys: pytest.CaptureF
     assert rc == 2 and "cannot write" in err.strip().splitlines()[-1]
 
 
-def test_the_core_still_imports_only_numpy_and_scipy() -> None:
+def test_the_facade_imports_no_report_library_until_a_report_is_drawn() -> None:
     code = (
-        "import sys, app.core.analysis; "
+        "import sys, app.qa; "
         "bad = sorted(m for m in ('reportlab', 'matplotlib', 'app.reports') if m in sys.modules); "
         "print(bad); sys.exit(1 if bad else 0)"
     )

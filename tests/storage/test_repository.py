@@ -376,9 +376,9 @@ def test_results_stored_under_schema_1_stay_readable_and_keep_their_verdict(
     """A result judged by the previous software (schema 1, srs v1: 30 % dropout was 'lost
     tracking', action) is stored as it was; re-analysing with today's software (schema 2,
     srs v2: dropout is availability, judged apart) adds a result and leaves it alone."""
-    from app.core.analysis import SCHEMA, TrackingQA
     from app.core.simulator import TrackerPreset
     from app.core.tolerances import SRS_V1
+    from app.qa import SCHEMA, TrackingQA
 
     preset = TrackerPreset(
         name="dropout", kind="ir", frame_rate_hz=8.0, position_noise_mm=(0.03,) * 3,

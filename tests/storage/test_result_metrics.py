@@ -9,9 +9,9 @@ import pytest
 from sqlalchemy import insert, select, text
 from sqlalchemy.exc import DBAPIError
 
-from app.core.analysis import TrackingQA
 from app.core.protocols import get_protocol
 from app.core.simulator import simulate_session
+from app.qa import TrackingQA
 from app.storage import repository as repo
 from app.storage.db import Database, alembic_config, init_db
 from app.storage.models import AnalysisResult, ImmutableRowError, MetricName, ResultMetric

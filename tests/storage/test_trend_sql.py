@@ -11,9 +11,9 @@ import struct
 import numpy as np
 from sqlalchemy import select
 
-from app.core.analysis import TrackingQA
 from app.core.protocols import get_protocol
 from app.core.simulator import simulate_session
+from app.qa import TrackingQA
 from app.storage import repository as repo
 from app.storage import trends as trend_store
 from app.storage.db import Database
