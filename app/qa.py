@@ -37,6 +37,7 @@ from app.core.calibration import (
     window_indices,
 )
 from app.core.data import FrameSet, PoseTable, finite_rows, first_non_increasing
+from app.core.design import calibration_pose_gain
 from app.core.evaluation import EVALUATION, Z95, Evaluation, evaluate
 from app.core.jsonsafe import plain_json
 from app.core.timing import (
@@ -619,8 +620,6 @@ def suggest_calibration_poses(
 ) -> str:
     """A sentence naming the calibration poses that would shrink the calibration's
     uncertainty at the judged poses the most (see :func:`calibration_pose_gain`)."""
-    from app.core.calibration import calibration_pose_gain
-
     try:
         ranked = calibration_pose_gain(poses, cal, ev, judged, profile)
     except Exception:  # advice only; the refusal itself stands

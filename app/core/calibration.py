@@ -347,10 +347,12 @@ def _check_handedness(
 
 
 # ----------------------------------------------------------------------------- model
+# The model, its whitening and its Jacobian are public: protocol design (app.core.design)
+# builds the same Fisher information for poses that have not been measured yet.
 
 
 @dataclass(frozen=True, eq=False)
-class _Model:
+class CalibrationModel:
     """Residuals of the forward model at the pose means, whitened by the pose-mean noise.
 
     Parameters ``x`` (12) perturb a base estimate: ``R_HA = exp(x[0:3]) R_HA0`` (H axes),
@@ -440,16 +442,18 @@ def _logm(E: NDArray[np.float64]) -> NDArray[np.float64]:
     return w * f[:, None]
 
 
-def _whitening(
+def whitening(
     cov_frame: NDArray[np.float64], n: NDArray[np.int64], floor: float
 ) -> NDArray[np.float64]:
+    """Whitening matrices (m, 3, 3) of ``m`` pose means: the inverse Cholesky factors of
+    ``cov_frame / n + floor² I`` (the mean of ``n`` frames, plus the pose scatter)."""
     cov = cov_frame[None, :, :] / n[:, None, None] + (floor**2) * np.eye(3)[None]
     cov = cov + 1e-30 * np.eye(3)[None]  # a noiseless simulation must still factor
     L = np.linalg.cholesky(cov)
     return np.linalg.inv(L)
 
 
-def _jacobian(fun: Any, x0: NDArray[np.float64], cols: slice, h: float) -> NDArray[np.float64]:
+def jacobian(fun: Any, x0: NDArray[np.float64], cols: slice, h: float) -> NDArray[np.float64]:
     """Central-difference Jacobian of ``fun`` over ``x0[cols]`` (12 parameters at most)."""
     idx = range(cols.start, cols.stop)
     J = []
@@ -460,7 +464,7 @@ def _jacobian(fun: Any, x0: NDArray[np.float64], cols: slice, h: float) -> NDArr
     return np.column_stack(J)
 
 
-def _inverse(F: NDArray[np.float64]) -> NDArray[np.float64]:
+def inverse_fisher(F: NDArray[np.float64]) -> NDArray[np.float64]:
     """Inverse of a Fisher information; a direction the data do not determine gets a huge
     variance (not the zero a pseudo-inverse would give it)."""
     d = np.sqrt(np.clip(np.diag(F), 1e-300, None))
@@ -478,7 +482,7 @@ def _cov(
     reduced χ² when the data scatter more than the noise model says."""
     dof = max(len(r) - J.shape[1], 1)
     chi2 = float(r @ r) / dof
-    cov = _inverse(J.T @ J) * (max(1.0, chi2) if inflate else 1.0)
+    cov = inverse_fisher(J.T @ J) * (max(1.0, chi2) if inflate else 1.0)
     return cov, chi2
 
 
@@ -646,16 +650,16 @@ def calibrate(
 
     cov_p, cov_r = noise.covariances()
 
-    def make_model(sp_mm: float, sp_rad: float) -> _Model:
-        return _Model(
+    def make_model(sp_mm: float, sp_rad: float) -> CalibrationModel:
+        return CalibrationModel(
             R_HA0=R_HA,
             R_AM0=R_AM,
             delta=delta,
             R_ref=R_ref,
             pos=pos,
             rot=rot,
-            Wp=_whitening(cov_p, n, sp_mm),
-            Wr=_whitening(cov_r, n, sp_rad),
+            Wp=whitening(cov_p, n, sp_mm),
+            Wr=whitening(cov_r, n, sp_rad),
         )
 
     fixed_mm = None if pose_floor_mm is None else float(pose_floor_mm)
@@ -667,7 +671,7 @@ def calibrate(
     # parameters equally: the variance components make each half's χ² equal to them.
     dof_half = 3 * len(u) - 6
 
-    def scatter_at(model: _Model, x: NDArray[np.float64]) -> tuple[float, float]:
+    def scatter_at(model: CalibrationModel, x: NDArray[np.float64]) -> tuple[float, float]:
         e_p, e_r = model.raw(x)
         sp = (
             fixed_mm
@@ -692,15 +696,15 @@ def calibrate(
         full = np.zeros((12, 12))
         f: Callable[[NDArray[np.float64]], NDArray[np.float64]]
         f = lambda z: model.residuals(z, ist, "p")  # noqa: E731
-        cov, c = _cov(_jacobian(f, x, slice(0, 6), h), f(x))
+        cov, c = _cov(jacobian(f, x, slice(0, 6), h), f(x))
         chis.append(c)
         full[0:6, 0:6] = cov
         f = lambda z: model.residuals(z, ~ist, "p")  # noqa: E731
-        cov, c = _cov(_jacobian(f, x, slice(6, 9), h), f(x))
+        cov, c = _cov(jacobian(f, x, slice(6, 9), h), f(x))
         chis.append(c)
         full[6:9, 6:9] = cov
         f = lambda z: model.residuals(z, ist, "r")  # noqa: E731
-        cov, c = _cov(_jacobian(f, x, slice(9, 12), h), f(x))
+        cov, c = _cov(jacobian(f, x, slice(9, 12), h), f(x))
         chis.append(c)
         full[9:12, 9:12] = cov
         # Blocks only: each sub-problem's own uncertainty, their correlations ignored.
@@ -817,19 +821,19 @@ def cramer_rao_bound(
     R_AH = R_HA.inv()
     pos = d_AM + R_AH.apply(ref[:, :3] + R_ref.apply(d_HN) - d_HN)
     rot = R_AH * R_ref * R_HA * R_AM
-    model = _Model(
+    model = CalibrationModel(
         R_HA0=R_HA,
         R_AM0=R_AM,
         delta=ref[:, :3],
         R_ref=R_ref,
         pos=pos,
         rot=rot,
-        Wp=_whitening(np.diag(noise.position_mm**2), n, 0.0),
-        Wr=_whitening(np.diag(np.deg2rad(noise.rotation_deg) ** 2), n, 0.0),
+        Wp=whitening(np.diag(noise.position_mm**2), n, 0.0),
+        Wr=whitening(np.diag(np.deg2rad(noise.rotation_deg) ** 2), n, 0.0),
     )
     x = np.concatenate([np.zeros(3), d_AM, d_HN, np.zeros(3)])
     everything = np.ones(len(ref), dtype=bool)
-    J = _jacobian(lambda z: model.residuals(z, everything), x, slice(0, 12), 1e-6)
+    J = jacobian(lambda z: model.residuals(z, everything), x, slice(0, 12), 1e-6)
     cov = np.linalg.inv(J.T @ J)
 
     def norm(sl: slice, deg: bool = False) -> float:
@@ -842,78 +846,3 @@ def cramer_rao_bound(
         "delta_HN_mm": norm(slice(6, 9)),
         "R_AM_deg": norm(slice(9, 12), True),
     }
-
-
-# ----------------------------------------------------------------------------- advice
-
-#: Candidate additions to a calibration protocol, each a ± pair, for the advice of
-#: :func:`calibration_pose_gain`.
-CANDIDATE_POSES: tuple[tuple[str, str, tuple[float, ...]], ...] = (
-    ("pitch ±5° at the isocentre", CAL_R, (0, 0, 0, 5, 0, 0)),
-    ("roll ±5° at the isocentre", CAL_R, (0, 0, 0, 0, 5, 0)),
-    ("yaw ±5° at the isocentre", CAL_R, (0, 0, 0, 0, 0, 5)),
-    ("LR ±10 mm translations", CAL_T, (10, 0, 0, 0, 0, 0)),
-    ("SI ±10 mm translations", CAL_T, (0, 10, 0, 0, 0, 0)),
-    ("AP ±10 mm translations", CAL_T, (0, 0, 10, 0, 0, 0)),
-)
-
-
-def _fisher_of_poses(
-    cal: Calibration, pose6: NDArray[np.float64], n_frames: int
-) -> NDArray[np.float64]:
-    """Fisher information (12 × 12) that calibration poses at ``pose6`` would add, with
-    ``n_frames`` frames each at the calibration's frame noise and pose scatter."""
-    noise = cal.noise or FrameNoise(np.full(3, DEFAULT_NOISE_MM), np.full(3, DEFAULT_NOISE_DEG))
-    cov_p, cov_r = noise.covariances()
-    pos, rot = cal.predict(pose6)
-    n = np.full(len(pose6), max(int(n_frames), 1))
-    model = _Model(
-        R_HA0=cal.R_HA,
-        R_AM0=cal.R_AM,
-        delta=pose6[:, :3],
-        R_ref=Rotation.from_euler(EULER_SEQ, pose6[:, 3:], degrees=True),
-        pos=pos,
-        rot=rot,
-        Wp=_whitening(cov_p, n, cal.pose_scatter_mm),
-        Wr=_whitening(cov_r, n, float(np.deg2rad(cal.pose_scatter_deg))),
-    )
-    x = np.concatenate([np.zeros(3), cal.delta_AM_mm, cal.delta_HN_mm, np.zeros(3)])
-    everything = np.ones(len(pose6), dtype=bool)
-    J = _jacobian(lambda z: model.residuals(z, everything), x, slice(0, 12), 1e-6)
-    return J.T @ J
-
-
-def calibration_pose_gain(
-    poses: PoseTable, cal: Calibration, ev: Any, judged: NDArray[np.bool_], profile: Any
-) -> list[tuple[str, float]]:
-    """Which candidate calibration poses would best cut the calibration's uncertainty at
-    the judged evaluation poses: ``[(name, worst ratio after adding it)]``, best first.
-
-    The ratio is the worst, over judged poses and axes, of the calibration's 95 %
-    uncertainty over the profile's tolerance. Each candidate ± pair's Fisher information
-    is added to the calibration's own (the inverse of its covariance) and propagated to
-    the judged poses' errors as in the evaluation.
-    """
-    from app.core.evaluation import Z95, calibration_error_covariance
-
-    if cal.covariance is None or not judged.any():
-        return []
-    F = np.linalg.pinv(cal.covariance)
-    cal_n = [e["n_frames"] for e in cal.residuals.get("poses", []) if e.get("used")]
-    n_frames = int(np.median(cal_n)) if cal_n else 10
-    ref = ev.reference[judged]
-    pos, rot = cal.predict(ref)
-    quat = rot.as_quat(scalar_first=True)
-    tol = np.array([profile.limits(a)[0] for a in AXES])
-    out = []
-    for name, _phase, p6 in CANDIDATE_POSES:
-        v = np.asarray(p6, dtype=float)
-        cand = np.vstack([v, -v])
-        C_new = _inverse(F + _fisher_of_poses(cal, cand, n_frames))
-        trial = Calibration(**{**cal.__dict__, "covariance": C_new})
-        c = calibration_error_covariance(trial, pos, quat, ref)
-        if c is None:
-            continue
-        u = np.sqrt(np.clip(np.diagonal(c, axis1=1, axis2=2), 0, None))
-        out.append((name, float(np.max(Z95 * u / tol))))
-    return sorted(out, key=lambda t: t[1])

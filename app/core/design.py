@@ -15,6 +15,10 @@ phantom's axes, frame rate and dropout) and a protocol (poses and dwells):
   (``J_i C J_iᵀ``, :func:`app.core.evaluation.calibration_error_covariance`) and the pose's
   own frame noise and the phantom scatter are added: ``u² = u_cal² + SD²/n + σ_p²``.
 
+After a session, :func:`calibration_pose_gain` turns the same information round: which
+calibration poses, added to the ones measured, would shrink the calibration's share of
+the judged poses' uncertainty the most (the advice of a weak-calibration warning).
+
 The session time counts each pose's dwell (an adaptive dwell at the time its target
 needs), the settle margin and a move whose duration follows the hexapod's longest strut
 stroke (``stroke / strut speed + acceleration time``, the simulated phantom's figures).
@@ -30,9 +34,18 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
-from app.core.calibration import Calibration, _jacobian, _Model, _whitening
-from app.core.data import PHASES
-from app.core.evaluation import calibration_error_covariance
+from app.core.calibration import (
+    DEFAULT_NOISE_DEG,
+    DEFAULT_NOISE_MM,
+    Calibration,
+    CalibrationModel,
+    FrameNoise,
+    inverse_fisher,
+    jacobian,
+    whitening,
+)
+from app.core.data import PHASES, PoseTable
+from app.core.evaluation import Z95, Evaluation, calibration_error_covariance
 from app.core.kinematics import PhantomGeometry, inverse_kinematics
 from app.core.protocols import Protocol
 from app.core.simulator import (
@@ -149,19 +162,19 @@ def calibration_covariance(
     rot = R_AH * R_ref * R_HA * ex.R_AM
     cp, cr = _frame_covariances(preset, R_AH)
     n = np.asarray(n_frames, dtype=float)
-    model = _Model(
+    model = CalibrationModel(
         R_HA0=R_HA,
         R_AM0=ex.R_AM,
         delta=ref[:, :3],
         R_ref=R_ref,
         pos=pos,
         rot=rot,
-        Wp=_whitening(cp, n, pose_scatter_mm),
-        Wr=_whitening(cr, n, math.radians(pose_scatter_deg)),
+        Wp=whitening(cp, n, pose_scatter_mm),
+        Wr=whitening(cr, n, math.radians(pose_scatter_deg)),
     )
     x = np.concatenate([np.zeros(3), d_AM, d_HN, np.zeros(3)])
     every = np.ones(len(ref), dtype=bool)
-    J = _jacobian(lambda z: model.residuals(z, every), x, slice(0, 12), 1e-6)
+    J = jacobian(lambda z: model.residuals(z, every), x, slice(0, 12), 1e-6)
     cov: NDArray[np.float64] = np.linalg.inv(J.T @ J).astype(np.float64)
     return cov
 
@@ -340,3 +353,80 @@ def format_prediction(pred: ProtocolPrediction) -> str:
         f"moves {t['moves'] / 60:.1f} min)"
     )
     return "\n".join(lines)
+
+
+# ----------------------------------------------------------------------------- advice
+
+#: Candidate additions to a calibration protocol, each a ± pair, for the advice of
+#: :func:`calibration_pose_gain`.
+CANDIDATE_POSES: tuple[tuple[str, str, tuple[float, ...]], ...] = (
+    ("pitch ±5° at the isocentre", CAL_R, (0, 0, 0, 5, 0, 0)),
+    ("roll ±5° at the isocentre", CAL_R, (0, 0, 0, 0, 5, 0)),
+    ("yaw ±5° at the isocentre", CAL_R, (0, 0, 0, 0, 0, 5)),
+    ("LR ±10 mm translations", CAL_T, (10, 0, 0, 0, 0, 0)),
+    ("SI ±10 mm translations", CAL_T, (0, 10, 0, 0, 0, 0)),
+    ("AP ±10 mm translations", CAL_T, (0, 0, 10, 0, 0, 0)),
+)
+
+
+def _fisher_of_poses(
+    cal: Calibration, pose6: NDArray[np.float64], n_frames: int
+) -> NDArray[np.float64]:
+    """Fisher information (12 × 12) that calibration poses at ``pose6`` would add, with
+    ``n_frames`` frames each at the calibration's frame noise and pose scatter."""
+    noise = cal.noise or FrameNoise(np.full(3, DEFAULT_NOISE_MM), np.full(3, DEFAULT_NOISE_DEG))
+    cov_p, cov_r = noise.covariances()
+    pos, rot = cal.predict(pose6)
+    n = np.full(len(pose6), max(int(n_frames), 1))
+    model = CalibrationModel(
+        R_HA0=cal.R_HA,
+        R_AM0=cal.R_AM,
+        delta=pose6[:, :3],
+        R_ref=Rotation.from_euler(EULER_SEQ, pose6[:, 3:], degrees=True),
+        pos=pos,
+        rot=rot,
+        Wp=whitening(cov_p, n, cal.pose_scatter_mm),
+        Wr=whitening(cov_r, n, float(np.deg2rad(cal.pose_scatter_deg))),
+    )
+    x = np.concatenate([np.zeros(3), cal.delta_AM_mm, cal.delta_HN_mm, np.zeros(3)])
+    everything = np.ones(len(pose6), dtype=bool)
+    J = jacobian(lambda z: model.residuals(z, everything), x, slice(0, 12), 1e-6)
+    return J.T @ J
+
+
+def calibration_pose_gain(
+    poses: PoseTable,
+    cal: Calibration,
+    ev: Evaluation,
+    judged: NDArray[np.bool_],
+    profile: ToleranceProfile,
+) -> list[tuple[str, float]]:
+    """Which candidate calibration poses would best cut the calibration's uncertainty at
+    the judged evaluation poses: ``[(name, worst ratio after adding it)]``, best first.
+
+    The ratio is the worst, over judged poses and axes, of the calibration's 95 %
+    uncertainty over the profile's tolerance. Each candidate ± pair's Fisher information
+    is added to the calibration's own (the inverse of its covariance) and propagated to
+    the judged poses' errors as in the evaluation.
+    """
+    if cal.covariance is None or not judged.any():
+        return []
+    F = np.linalg.pinv(cal.covariance)
+    cal_n = [e["n_frames"] for e in cal.residuals.get("poses", []) if e.get("used")]
+    n_frames = int(np.median(cal_n)) if cal_n else 10
+    ref = ev.reference[judged]
+    pos, rot = cal.predict(ref)
+    quat = rot.as_quat(scalar_first=True)
+    tol = np.array([profile.limits(a)[0] for a in AXES])
+    out = []
+    for name, _phase, p6 in CANDIDATE_POSES:
+        v = np.asarray(p6, dtype=float)
+        cand = np.vstack([v, -v])
+        C_new = inverse_fisher(F + _fisher_of_poses(cal, cand, n_frames))
+        trial = Calibration(**{**cal.__dict__, "covariance": C_new})
+        c = calibration_error_covariance(trial, pos, quat, ref)
+        if c is None:
+            continue
+        u = np.sqrt(np.clip(np.diagonal(c, axis1=1, axis2=2), 0, None))
+        out.append((name, float(np.max(Z95 * u / tol))))
+    return sorted(out, key=lambda t: t[1])

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from app.core.calibration import CalibrationError, _Model, _whitening, calibrate
+from app.core.calibration import CalibrationError, CalibrationModel, calibrate, whitening
 from app.core.protocols import Protocol, ProtocolPose, get_protocol
 from app.core.simulator import TrackerPreset, simulate_session
 from app.core.tolerances import SRS, fmt_vs
@@ -147,15 +147,15 @@ def test_matrix_residuals_match_the_rotation_model():
     rng = np.random.default_rng(0)
     m = len(CAL_POSES)
     R_ref = Rotation.from_euler("xyz", s.poses.intended[:, 3:], degrees=True)
-    model = _Model(
+    model = CalibrationModel(
         R_HA0=c.R_HA,
         R_AM0=c.R_AM,
         delta=s.poses.intended[:, :3],
         R_ref=R_ref,
         pos=rng.normal(size=(m, 3)),
         rot=Rotation.random(m, random_state=1),
-        Wp=_whitening(np.eye(3), np.ones(m, dtype=np.int64), 0.0),
-        Wr=_whitening(np.eye(3), np.ones(m, dtype=np.int64), 0.0),
+        Wp=whitening(np.eye(3), np.ones(m, dtype=np.int64), 0.0),
+        Wr=whitening(np.eye(3), np.ones(m, dtype=np.int64), 0.0),
     )
     x = np.concatenate([rng.normal(0, 0.01, 3), c.delta_AM_mm, c.delta_HN_mm, [0.01, -0.02, 0]])
     e_p, e_r = model.raw(x)
