@@ -39,7 +39,8 @@ GOAL_FRAMES_PER_S = 300_000
 
 def _seed(url: str, n_devices: int) -> tuple[str, list[int]]:
     from app.api.tokens import issue_token
-    from app.storage.db import Database, init_db
+    from app.storage.engine import Database
+    from app.storage.migrations import init_db
     from app.storage.models import Device, User
 
     init_db(url)

@@ -242,7 +242,8 @@ def _seed(url: str) -> Seeded:
     from app.core.protocols import get_protocol
     from app.core.simulator import simulate_session
     from app.jobs.worker import import_session
-    from app.storage.db import Database, init_db
+    from app.storage.engine import Database
+    from app.storage.migrations import init_db
     from app.storage.models import Device, Phantom, User
     from bench.bench_service import _bulk_history, _fix_sequences
 

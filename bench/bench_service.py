@@ -177,7 +177,8 @@ def _db_sizes(db: Any, tmp: Path) -> dict[str, float]:
 
     from sqlalchemy.engine import make_url
 
-    from app.storage.db import Database, init_db
+    from app.storage.engine import Database
+    from app.storage.migrations import init_db
 
     def vacuumed(url: str) -> int:
         path = str(make_url(url).database)
@@ -244,7 +245,8 @@ def run() -> dict[str, Any]:
     from app.importers.csvfiles import frames_csv_text, poses_csv_text
     from app.jobs.worker import import_session
     from app.settings import Settings
-    from app.storage.db import Database, init_db
+    from app.storage.engine import Database
+    from app.storage.migrations import init_db
     from app.storage.models import User
 
     out: dict[str, Any] = {}

@@ -10,7 +10,7 @@ from alembic import context
 from sqlalchemy import Connection
 
 from app.settings import database_url
-from app.storage.db import make_engine, resolve_url
+from app.storage.engine import make_engine, resolve_url
 from app.storage.models import Base
 
 config = context.config

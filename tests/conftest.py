@@ -11,7 +11,7 @@ Fixtures
 ``empty_db_url``
     The same, but with no tables at all (for migration tests).
 ``db``
-    ``app.storage.db.Database(db_url)``, disposed after the test.
+    ``app.storage.engine.Database(db_url)``, disposed after the test.
 ``engine`` / ``session``
     ``db.engine`` and a ``Session`` from ``db`` (closed after the test).
 ``pg_server`` (session scope)
@@ -36,7 +36,8 @@ import pytest
 from hypothesis import settings
 from sqlalchemy.orm import Session
 
-from app.storage.db import Database, init_db
+from app.storage.engine import Database
+from app.storage.migrations import init_db
 from tests.pgserver import PostgresServer, PostgresUnavailableError, start_postgres, stop_postgres
 
 # CI explores the same examples on every run, so a red build points at the change, not at

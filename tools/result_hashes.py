@@ -83,7 +83,8 @@ def _stored(db: Any, device_id: int, session: Any, profile: str, opts: dict[str,
 
 def hashes() -> dict[str, dict[str, str]]:
     from app.jobs.analysis import run_analysis
-    from app.storage.db import Database, init_db
+    from app.storage.engine import Database
+    from app.storage.migrations import init_db
     from app.storage.models import Device
 
     out: dict[str, dict[str, str]] = {}

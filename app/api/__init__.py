@@ -51,7 +51,8 @@ from app.hardware.trackers.push import PushHub
 from app.jobs.demo import seed_demo
 from app.jobs.worker import SessionWorker
 from app.settings import Settings
-from app.storage.db import Database, init_db
+from app.storage.engine import Database
+from app.storage.migrations import init_db
 from app.storage.repository import ensure_builtins
 
 log = logging.getLogger("trackqa.api")

@@ -26,7 +26,7 @@ from sqlalchemy.orm import Session, joinedload
 
 from app.api.errors import ApiError
 from app.storage.audit import audit
-from app.storage.db import Database
+from app.storage.engine import Database
 from app.storage.models import ApiToken, User, utcnow
 from app.storage.vocab import Role, TokenKind
 

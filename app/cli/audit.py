@@ -34,7 +34,7 @@ def _verify(args: argparse.Namespace) -> int:
 
     from app.settings import database_url
     from app.storage.audit import document_sha256, verify_audit_log
-    from app.storage.db import Database, DatabaseError, resolve_url
+    from app.storage.engine import Database, DatabaseError, resolve_url
     from app.storage.models import AnalysisResult
 
     url = resolve_url(database_url(args.db))

@@ -33,7 +33,7 @@ def shipped_revisions() -> list[tuple[str, str]]:
     """``(revision, description)`` of every migration the package ships, oldest first."""
     from alembic.script import ScriptDirectory
 
-    from app.storage.db import migrations_dir
+    from app.storage.migrations import migrations_dir
 
     script = ScriptDirectory(str(migrations_dir()))
     revisions = list(script.walk_revisions("base", "heads"))
@@ -42,7 +42,7 @@ def shipped_revisions() -> list[tuple[str, str]]:
 
 def _url(args: argparse.Namespace) -> str:
     from app.settings import database_url
-    from app.storage.db import resolve_url
+    from app.storage.engine import resolve_url
 
     return resolve_url(database_url(getattr(args, "db", None)))
 
@@ -50,7 +50,8 @@ def _url(args: argparse.Namespace) -> str:
 def _upgrade(args: argparse.Namespace) -> int:
     from sqlalchemy.exc import SQLAlchemyError
 
-    from app.storage.db import DatabaseError, init_db
+    from app.storage.engine import DatabaseError
+    from app.storage.migrations import init_db
 
     url = _url(args)
     try:
@@ -73,7 +74,8 @@ def _history(_args: argparse.Namespace) -> int:
 def _current(args: argparse.Namespace) -> int:
     from sqlalchemy.exc import SQLAlchemyError
 
-    from app.storage.db import DatabaseError, current_revision
+    from app.storage.engine import DatabaseError
+    from app.storage.migrations import current_revision
 
     try:
         revision = current_revision(_url(args))

@@ -104,7 +104,8 @@ def _database(url: str) -> Iterator[Any]:
     """The migrated database at ``url``, with database errors turned into one-line errors."""
     from sqlalchemy.exc import SQLAlchemyError
 
-    from app.storage.db import Database, DatabaseError, init_db
+    from app.storage.engine import Database, DatabaseError
+    from app.storage.migrations import init_db
 
     try:
         init_db(url)

@@ -40,7 +40,7 @@ from app.jobs.events import FINAL_STATUSES
 from app.jobs.service import SessionService, new_owner
 from app.storage import leases
 from app.storage import repository as repo
-from app.storage.db import Database
+from app.storage.engine import Database
 from app.storage.models import Phantom, PoseBlock, QASession, SessionLease, utcnow
 from app.storage.rawcodec import (
     _HEADER,

@@ -33,7 +33,7 @@ from app.core.protocols import get_protocol
 from app.core.simulator import TRACKER_PRESETS, Extrinsics, TrackerPreset, simulate_session
 from app.jobs.analysis import run_analysis
 from app.storage import repository as repo
-from app.storage.db import Database
+from app.storage.engine import Database
 from app.storage.models import Device, Phantom, QASession
 from app.storage.vocab import SessionSource, SessionStatus
 

@@ -21,7 +21,7 @@ from collections.abc import Callable, Iterator
 from typing import Any
 
 from app.storage import leases
-from app.storage.db import Database
+from app.storage.engine import Database
 from app.storage.vocab import TERMINAL_STATUSES
 
 #: Statuses that end a session's event stream.

@@ -38,7 +38,7 @@ from app.jobs.analysis import ANALYSIS_OPTIONS, analyze_session, run_analysis
 from app.jobs.events import FINAL_STATUSES, EventHub, Subscription, status_event
 from app.storage import leases
 from app.storage import repository as repo
-from app.storage.db import Database
+from app.storage.engine import Database
 from app.storage.models import Device, Phantom, QASession
 from app.storage.vocab import ACTIVE_STATUSES, Attachment, SessionSource, SessionStatus
 

@@ -48,7 +48,7 @@ from app.jobs.service import (
 )
 from app.storage import leases
 from app.storage import repository as repo
-from app.storage.db import Database
+from app.storage.engine import Database
 from app.storage.models import QASession
 
 __all__ = [

@@ -1,8 +1,9 @@
 """The audit log: one writer, a hash chain, and its verification.
 
 Every event is written by :func:`audit` (the only writer). An event is not inserted when
-:func:`audit` is called but when its transaction commits: :func:`_seal_pending` runs in
-``before_commit``, flushes everything else first, then takes the chain lock, reads the
+:func:`audit` is called but when its transaction commits: :func:`seal_pending` runs in
+``before_commit`` (installed on the project's sessionmaker by :mod:`app.storage.hooks`),
+flushes everything else first, then takes the chain lock, reads the
 last event's hash and inserts the pending events with
 
 * ``prev_hash``: the previous event's ``hash`` (NULL for the first event);
@@ -31,7 +32,7 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any
 
-from sqlalchemy import event, select, text
+from sqlalchemy import select, text
 from sqlalchemy.orm import Session
 
 from app.core.jsonsafe import plain_json
@@ -115,7 +116,7 @@ def audit(
     return ev
 
 
-def _take_unsealed(session: Session) -> None:
+def collect_added_events(session: Session, *_: Any) -> None:
     """``before_flush``: an AuditEvent added directly (``s.add``) waits for the commit too."""
     for obj in list(session.new):
         if isinstance(obj, AuditEvent) and obj.hash is None:
@@ -156,7 +157,7 @@ def _next_ids(session: Session, n: int, last_id: int) -> list[int]:
     return list(range(last_id + 1, last_id + n + 1))
 
 
-def _seal_pending(session: Session) -> None:
+def seal_pending(session: Session) -> None:
     """``before_commit``: insert the transaction's events at the end of the chain."""
     # Every other change first (this also collects events added with ``s.add``): the chain
     # lock must be the last lock the transaction takes.
@@ -177,13 +178,8 @@ def _seal_pending(session: Session) -> None:
     session.flush()
 
 
-def _drop_pending(session: Session, *_: Any) -> None:
+def drop_pending(session: Session, *_: Any) -> None:
     session.info.pop(_PENDING, None)
-
-
-event.listen(Session, "before_flush", lambda s, *_: _take_unsealed(s))
-event.listen(Session, "before_commit", _seal_pending)
-event.listen(Session, "after_rollback", _drop_pending)
 
 
 # --------------------------------------------------------------------------- verification

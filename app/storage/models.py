@@ -4,7 +4,7 @@ Design rules:
 
 * **Raw data is immutable.** A :class:`PoseBlock` (one pose's six-vectors plus every tracker
   frame received since the previous pose, as one binary blob) is written once and never
-  updated; the ORM refuses it (see :func:`_refuse_immutable_changes`) and a database
+  updated; the ORM refuses it (see :mod:`app.storage.hooks`) and a database
   trigger does too.
 * **Results are versioned.** Re-analysis adds a new :class:`AnalysisResult` for the same
   session and flips ``is_current``; old results stay, with snapshots of the protocol and
@@ -35,12 +35,10 @@ from sqlalchemy import (
     String,
     Text,
     UniqueConstraint,
-    event,
-    inspect,
     text,
 )
 from sqlalchemy.engine import Dialect
-from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, relationship
+from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 from sqlalchemy.types import TypeDecorator
 
 from app.core.vocab import Phase, Reference
@@ -606,64 +604,3 @@ class AuditEvent(Base):
     prev_hash: Mapped[str | None] = mapped_column(String(64))
     #: SHA-256 over this event's content and ``prev_hash`` (see app.storage.audit)
     hash: Mapped[str | None] = mapped_column(String(64))
-
-
-class ImmutableRowError(RuntimeError):
-    """An attempt to change raw data or the audit log."""
-
-
-_NEVER_DELETED = (
-    PoseBlock,
-    AuditEvent,
-    AnalysisResult,
-    ResultPose,
-    ResultMetric,
-    MetricName,
-    ProtocolVersion,
-    ProfileVersion,
-)
-_NEVER_MODIFIED = (
-    PoseBlock | AuditEvent | ResultPose | ResultMetric | MetricName
-    | ProtocolVersion | ProfileVersion
-)  # fmt: skip
-
-
-@event.listens_for(Session, "before_flush")
-def _refuse_immutable_changes(session: Session, flush_context: Any, instances: Any) -> None:
-    """Raw data, results, audit events and protocol / profile versions (which results
-    reference) are written once: refuse updates and deletes.
-
-    The one exception is a result's ``is_current`` flag.
-    """
-    for obj in session.dirty:
-        if isinstance(obj, _NEVER_MODIFIED) and session.is_modified(obj):
-            raise ImmutableRowError(f"{type(obj).__name__} rows are never modified once written")
-        if isinstance(obj, AnalysisResult):
-            state = inspect(obj)
-            changed = [
-                a.key
-                for a in state.mapper.column_attrs
-                if a.key != "is_current" and state.attrs[a.key].history.has_changes()
-            ]
-            if changed:
-                raise ImmutableRowError(
-                    f"analysis results are never modified (only is_current may change): {changed}"
-                )
-    for obj in session.deleted:
-        if isinstance(obj, _NEVER_DELETED):
-            raise ImmutableRowError(f"{type(obj).__name__} rows are never deleted")
-
-
-@event.listens_for(Session, "before_flush")
-def _refuse_review_changes(session: Session, flush_context: Any, instances: Any) -> None:
-    """Review records are written once: a later word is a new ``comment`` record."""
-    for obj in session.dirty:
-        if isinstance(obj, ResultReview) and session.is_modified(obj):
-            raise ImmutableRowError("review records are never modified; add a comment instead")
-    for obj in session.deleted:
-        if isinstance(obj, ResultReview):
-            raise ImmutableRowError("review records are never deleted")
-
-
-# The audit writer's hooks (chaining at commit) must be in place whenever models are used.
-from app.storage import audit as _audit  # noqa: E402, F401

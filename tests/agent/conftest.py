@@ -24,7 +24,7 @@ from app.api.tokens import issue_agent_token, issue_token
 from app.core.data import FrameSet
 from app.hardware.phantom.simulator import PhantomSimulator
 from app.storage import repository as repo
-from app.storage.db import Database
+from app.storage.engine import Database
 from app.storage.models import Phantom, QASession, User
 from app.storage.rawcodec import decode_frames
 

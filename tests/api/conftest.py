@@ -19,7 +19,7 @@ from fastapi.testclient import TestClient
 from app.api import create_app
 from app.api.tokens import issue_token
 from app.settings import Settings
-from app.storage.db import Database
+from app.storage.engine import Database
 from app.storage.models import User
 from app.storage.vocab import Role
 

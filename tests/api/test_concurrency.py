@@ -23,7 +23,7 @@ from sqlalchemy import func, select
 from app.core.protocols import get_protocol
 from app.core.simulator import simulate_session
 from app.importers.csvfiles import frames_csv_text, poses_csv_text
-from app.storage.db import Database
+from app.storage.engine import Database
 from app.storage.models import AuditEvent, PoseBlock, QASession
 from tests.api.conftest import make_tokens
 from tests.db_factories import add_device, add_phantom

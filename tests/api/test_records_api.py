@@ -19,7 +19,7 @@ from app.core.simulator import simulate_session
 from app.jobs.analysis import analyze_session
 from app.storage import repository as repo
 from app.storage.audit import document_sha256, verify_audit_log
-from app.storage.db import Database
+from app.storage.engine import Database
 from app.storage.models import AnalysisResult, ApiToken, AuditEvent
 from tests.api.conftest import Api, make_tokens
 from tests.api.test_sessions import _events, _setup, _start

@@ -15,7 +15,8 @@ from app.core.protocols import BUILTIN_PROTOCOLS
 from app.core.simulator import SimulatedSession, simulate_session
 from app.jobs.analysis import analyze_session
 from app.storage import repository as repo
-from app.storage.models import ImmutableRowError, ResultReview
+from app.storage.hooks import ImmutableRowError
+from app.storage.models import ResultReview
 from tests.api.conftest import Api
 from tests.db_factories import add_device
 

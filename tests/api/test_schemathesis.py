@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 
-from app.storage.db import Database
+from app.storage.engine import Database
 from tests.api.conftest import make_tokens
 from tests.live_servers import serve
 

@@ -156,7 +156,7 @@ def test_interrupted_session_is_marked_and_keeps_data(db_url: str) -> None:
     """A session left running by a dead server is `interrupted` at the next start."""
     from app.core.data import FrameSet
     from app.settings import Settings
-    from app.storage.db import Database
+    from app.storage.engine import Database
 
     db = Database(db_url)
     with db.transaction() as s:

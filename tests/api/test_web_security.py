@@ -27,7 +27,7 @@ from app.importers.csvfiles import (
     parse_frames_csv_file,
 )
 from app.settings import Settings
-from app.storage.db import Database
+from app.storage.engine import Database
 from app.storage.repository import load_raw
 from tests.api.conftest import Api, make_tokens
 from tests.live_servers import serve, trackqa_command

@@ -18,7 +18,7 @@ import pytest
 from playwright.sync_api import Page, expect
 
 from app.storage import repository as repo
-from app.storage.db import Database
+from app.storage.engine import Database
 from app.storage.models import utcnow
 from tests.browser.conftest import Dashboard, wait_for_demo
 from tests.db_factories import fake_document

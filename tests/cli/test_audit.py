@@ -19,7 +19,7 @@ from sqlalchemy import text
 
 from app.storage import repository as repo
 from app.storage.audit import event_hash
-from app.storage.db import Database
+from app.storage.engine import Database
 from app.storage.models import AuditEvent
 from tests.storage.test_records import _events, _seed
 

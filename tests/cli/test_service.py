@@ -14,7 +14,7 @@ from pathlib import Path
 import httpx
 
 from app.api.deps import find_token
-from app.storage.db import Database
+from app.storage.engine import Database
 from tests.live_servers import REPO, TRACKQA, free_port, stop_process, wait_until_healthy
 
 

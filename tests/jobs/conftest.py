@@ -8,7 +8,7 @@ from collections.abc import Iterator
 import pytest
 
 from app.jobs.worker import SessionWorker
-from app.storage.db import Database
+from app.storage.engine import Database
 
 
 @pytest.fixture

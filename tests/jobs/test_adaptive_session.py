@@ -9,7 +9,7 @@ from sqlalchemy import select
 from app.core.protocols import get_protocol
 from app.jobs.worker import SessionWorker
 from app.storage import repository as repo
-from app.storage.db import Database
+from app.storage.engine import Database
 from app.storage.models import PoseBlock, QASession
 from tests.db_factories import add_device, add_phantom
 

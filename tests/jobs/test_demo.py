@@ -10,7 +10,7 @@ from sqlalchemy import func, select
 from app.jobs.analysis import run_analysis
 from app.jobs.demo import DEMO_DEVICES, seed_demo
 from app.storage import repository as repo
-from app.storage.db import Database
+from app.storage.engine import Database
 from app.storage.models import AnalysisResult, Device, Phantom, QASession
 
 TODAY = dt.date(2026, 12, 14)  # a Monday

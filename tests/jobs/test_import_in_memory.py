@@ -12,7 +12,7 @@ from app.core.simulator import simulate_session
 from app.jobs.analysis import analyze_session
 from app.jobs.worker import import_session
 from app.storage import repository as repo
-from app.storage.db import Database
+from app.storage.engine import Database
 from tests.db_factories import add_device
 
 

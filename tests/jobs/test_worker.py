@@ -25,7 +25,7 @@ from app.qa import TrackingQA
 from app.storage import leases
 from app.storage import repository as repo
 from app.storage.audit import document_sha256
-from app.storage.db import Database
+from app.storage.engine import Database
 from app.storage.models import AuditEvent, Device, Phantom, PoseBlock, QASession, utcnow
 from tests.db_factories import add_device, add_phantom
 from tests.paper import TABLE_I_MAX
@@ -183,7 +183,7 @@ _VICTIM = textwrap.dedent(
     """
     import sys, time
     from app.jobs.worker import SessionWorker
-    from app.storage.db import Database
+    from app.storage.engine import Database
     db = Database(sys.argv[1])
     w = SessionWorker(db, sim_speed=20.0, lease_ttl_s=3.0, heartbeat_s=0.2)
     w.start()

@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 from app.settings import DEFAULT_DATABASE_URL, Settings, database_url
-from app.storage.db import Database, DatabaseError, make_engine, resolve_url
+from app.storage.engine import Database, DatabaseError, make_engine, resolve_url
 
 
 def test_url_resolution(monkeypatch: pytest.MonkeyPatch) -> None:

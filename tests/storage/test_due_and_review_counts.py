@@ -13,7 +13,7 @@ from sqlalchemy import select
 
 from app.storage import repository as repo
 from app.storage import schedules as sched
-from app.storage.db import Database
+from app.storage.engine import Database
 from app.storage.models import QASession, User
 from app.storage.reviews import add_review, review_states, unreviewed_count
 from tests.db_factories import add_device, fake_document

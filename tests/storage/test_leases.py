@@ -9,7 +9,7 @@ from sqlalchemy.exc import OperationalError
 
 from app.storage import leases
 from app.storage import repository as repo
-from app.storage.db import Database
+from app.storage.engine import Database
 from app.storage.models import QASession, utcnow
 from tests.db_factories import add_device, add_phantom
 

@@ -7,8 +7,10 @@ from alembic.autogenerate import compare_metadata
 from alembic.migration import MigrationContext
 from sqlalchemy import inspect, text
 
-from app.storage.db import Database, downgrade_db, init_db
-from app.storage.models import AuditEvent, Base, Device, ImmutableRowError, PoseBlock, QASession
+from app.storage.engine import Database
+from app.storage.hooks import ImmutableRowError
+from app.storage.migrations import downgrade_db, init_db
+from app.storage.models import AuditEvent, Base, Device, PoseBlock, QASession
 
 EXPECTED_TABLES = {t.name for t in Base.metadata.sorted_tables}
 
@@ -130,7 +132,7 @@ def test_0002_chains_existing_events_demotes_duplicate_currents_and_downgrades(
     from alembic import command
 
     from app.storage.audit import document_sha256, verify_audit_log
-    from app.storage.db import alembic_config
+    from app.storage.migrations import alembic_config
     from app.storage.models import AnalysisResult
 
     command.upgrade(alembic_config(empty_db_url), "0001")

@@ -24,14 +24,10 @@ from sqlalchemy.exc import DBAPIError
 
 from app.storage import repository as repo
 from app.storage.audit import document_sha256, event_hash, verify_audit_log
-from app.storage.db import Database, init_db
-from app.storage.models import (
-    AnalysisResult,
-    AuditEvent,
-    Device,
-    ImmutableRowError,
-    ProtocolVersion,
-)
+from app.storage.engine import Database
+from app.storage.hooks import ImmutableRowError
+from app.storage.migrations import init_db
+from app.storage.models import AnalysisResult, AuditEvent, Device, ProtocolVersion
 from tests.db_factories import add_device
 
 REPO = Path(__file__).resolve().parents[2]
@@ -302,7 +298,8 @@ def test_unchained_insert_is_refused(db: Database) -> None:
 
 _WRITER = """
 import sys, time
-from app.storage.db import Database, init_db
+from app.storage.engine import Database
+from app.storage.migrations import init_db
 from app.storage import repository as repo
 db = Database(sys.argv[1])
 db.engine.connect().close()

@@ -15,7 +15,7 @@ from app.core.protocols import get_protocol
 from app.core.simulator import simulate_session
 from app.jobs.analysis import analyze_session
 from app.storage import repository as repo
-from app.storage.db import Database
+from app.storage.engine import Database
 from app.storage.models import AnalysisResult, ProtocolVersion, ResultPose
 from tests.db_factories import SRS_SNAPSHOT, add_device, add_phantom, fake_document
 from tests.storage.test_rawcodec import assert_bit_exact

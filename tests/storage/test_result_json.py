@@ -6,7 +6,7 @@ from __future__ import annotations
 import json
 
 from app.storage import repository as repo
-from app.storage.db import Database
+from app.storage.engine import Database
 from app.storage.models import AnalysisResult
 from tests.db_factories import add_device, fake_document
 

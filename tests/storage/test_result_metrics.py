@@ -13,8 +13,10 @@ from app.core.protocols import get_protocol
 from app.core.simulator import simulate_session
 from app.qa import TrackingQA
 from app.storage import repository as repo
-from app.storage.db import Database, alembic_config, init_db
-from app.storage.models import AnalysisResult, ImmutableRowError, MetricName, ResultMetric
+from app.storage.engine import Database
+from app.storage.hooks import ImmutableRowError
+from app.storage.migrations import alembic_config, init_db
+from app.storage.models import AnalysisResult, MetricName, ResultMetric
 from tests.db_factories import add_device, fake_document
 
 UTC = dt.UTC

@@ -19,7 +19,7 @@ import pytest
 
 from app.storage import repository as repo
 from app.storage import trends as trend_store
-from app.storage.db import Database
+from app.storage.engine import Database
 from tests.db_factories import add_device, fake_document
 
 UTC = dt.UTC

@@ -23,7 +23,7 @@ from sqlalchemy import insert
 from app.core.drift import DriftSettings
 from app.storage import repository as repo
 from app.storage import trends as trend_store
-from app.storage.db import Database
+from app.storage.engine import Database
 from app.storage.models import AnalysisResult, QASession
 from tests.db_factories import add_device
 

@@ -16,7 +16,7 @@ from app.core.simulator import simulate_session
 from app.qa import TrackingQA
 from app.storage import repository as repo
 from app.storage import trends as trend_store
-from app.storage.db import Database
+from app.storage.engine import Database
 from app.storage.models import AnalysisResult, QASession
 from tests.db_factories import add_device, fake_document
 

@@ -10,7 +10,7 @@ from argon2 import PasswordHasher
 
 from app.storage import repository as repo
 from app.storage import users as store
-from app.storage.db import Database
+from app.storage.engine import Database
 from app.storage.models import LoginAttempt, User, utcnow
 
 PASSWORD = "a long enough secret"

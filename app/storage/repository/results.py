@@ -17,7 +17,7 @@ from app import __version__
 from app.core.jsonsafe import plain_json
 from app.core.vocab import AXES, VerdictStatus
 from app.storage.audit import audit, document_sha256
-from app.storage.db import SURROGATE_ESCAPE_RE, safe_json_loads
+from app.storage.jsoncodec import SURROGATE_ESCAPE_RE, safe_json_loads
 from app.storage.models import (
     AnalysisResult,
     MetricName,

@@ -14,7 +14,7 @@ from sqlalchemy.orm import Session
 from sqlalchemy.sql.functions import FunctionElement
 
 from app.core.vocab import AXES
-from app.storage.db import safe_json_loads
+from app.storage.jsoncodec import safe_json_loads
 from app.storage.models import (
     AnalysisResult,
     Device,

@@ -1,8 +1,9 @@
-"""Engines, sessions and schema migration for SQLite (default) and PostgreSQL.
+"""Engines and sessions for SQLite (default) and PostgreSQL.
 
 Usage::
 
-    from app.storage.db import Database, init_db
+    from app.storage.engine import Database
+    from app.storage.migrations import init_db
 
     init_db(url)                    # alembic upgrade head; what ``trackqa serve`` does
     db = Database(url)              # engine + sessionmaker
@@ -13,13 +14,13 @@ Usage::
     db.dispose()
 
 The URL always comes from the caller: the configuration (``TRACKQA_DATABASE_URL`` and its
-default) is read in one place, :class:`app.settings.Settings`.
+default) is read in one place, :class:`app.settings.Settings`. Every session of a
+:class:`Database` carries the record rules of :mod:`app.storage.hooks`; the JSON columns
+are read by :mod:`app.storage.jsoncodec`; the schema is :mod:`app.storage.migrations`'.
 """
 
 from __future__ import annotations
 
-import json
-import re
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -29,7 +30,8 @@ from sqlalchemy import Engine, create_engine, event
 from sqlalchemy.engine import make_url
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.resources import Asset, MissingAssetError, asset_dir
+from app.storage.hooks import install_hooks
+from app.storage.jsoncodec import safe_json_loads
 
 #: How long a SQLite writer waits for another one before giving up (the worker and the API
 #: write from different threads).
@@ -49,33 +51,6 @@ def resolve_url(url: str) -> str:
         if url.startswith(prefix):
             return "postgresql+psycopg://" + url[len(prefix) :]
     return url
-
-
-SURROGATE_ESCAPE_RE = re.compile(r"\\u[dD][89abAB]")
-
-
-def _scrub(value: Any) -> Any:
-    """``value`` with every lone surrogate replaced by U+FFFD (pairs become their character)."""
-    if isinstance(value, str):
-        return value.encode("utf-16", "surrogatepass").decode("utf-16", "replace")
-    if isinstance(value, dict):
-        return {_scrub(k): _scrub(v) for k, v in value.items()}
-    if isinstance(value, list):
-        return [_scrub(v) for v in value]
-    return value
-
-
-def safe_json_loads(text: str | bytes) -> Any:
-    """Read a stored JSON column so that it can always be sent back.
-
-    A lone surrogate escape (``"\\ud800"``) is valid JSON but not encodable Unicode: one
-    stored by an older version made every list that contained it fail. Such strings are
-    read with U+FFFD in its place; the row itself is left as it is.
-    """
-    if isinstance(text, bytes):
-        text = text.decode("utf-8", "replace")
-    value = json.loads(text)
-    return _scrub(value) if SURROGATE_ESCAPE_RE.search(text) else value
 
 
 def _lenient_text(raw: bytes) -> str:
@@ -165,6 +140,7 @@ class Database:
         self.engine = engine
         self.url = self.engine.url.render_as_string(hide_password=False)
         self.sessionmaker: sessionmaker[Session] = sessionmaker(self.engine, expire_on_commit=False)
+        install_hooks(self.sessionmaker)
 
     @property
     def dialect(self) -> str:
@@ -184,60 +160,3 @@ class Database:
 
     def __repr__(self) -> str:
         return f"Database({self.engine.url.render_as_string(hide_password=True)!r})"
-
-
-def migrations_dir() -> Path:
-    """The Alembic script directory shipped with the package (:mod:`app.resources`)."""
-    try:
-        return asset_dir(Asset.MIGRATIONS)
-    except MissingAssetError as exc:
-        raise DatabaseError(str(exc)) from exc
-
-
-def alembic_config(url: str) -> Any:
-    """An Alembic ``Config`` for ``url`` without needing ``alembic.ini`` on disk."""
-    from alembic.config import Config
-
-    cfg = Config()
-    cfg.set_main_option("script_location", str(migrations_dir()))
-    # ConfigParser interpolates '%': escape it (URL-encoded passwords contain it).
-    cfg.set_main_option("sqlalchemy.url", resolve_url(url).replace("%", "%%"))
-    return cfg
-
-
-def init_db(url: str, *, seed_builtins: bool = True) -> None:
-    """Bring the database at ``url`` to the newest schema (``alembic upgrade head``).
-
-    Then, unless ``seed_builtins`` is false, register the built-in protocols and tolerance
-    profiles (idempotent), so that listing them needs no special case.
-    """
-    from alembic import command
-
-    command.upgrade(alembic_config(url), "head")
-    if seed_builtins:
-        from app.storage.repository import ensure_builtins
-
-        db = Database(url)
-        try:
-            with db.transaction() as s:
-                ensure_builtins(s)
-        finally:
-            db.dispose()
-
-
-def downgrade_db(url: str, revision: str = "base") -> None:
-    from alembic import command
-
-    command.downgrade(alembic_config(url), revision)
-
-
-def current_revision(url: str) -> str | None:
-    """The Alembic revision the database at ``url`` is at, or ``None`` before any migration."""
-    from alembic.runtime.migration import MigrationContext
-
-    engine = make_engine(url)
-    try:
-        with engine.connect() as conn:
-            return MigrationContext.configure(conn).get_current_revision()
-    finally:
-        engine.dispose()
