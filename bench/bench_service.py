@@ -9,7 +9,7 @@
 * Import throughput in frames/s: a ``paper-2016`` recording through
   ``POST /devices/{id}/imports`` (CSV parse, storage, analysis), and through
   ``import_session`` directly.
-* The drift charts of a year-long and of the ten-year trend (``app.storage.trends``)
+* The drift charts of a year-long and of the ten-year trend (``repo.drift_trend``)
   against the plain year-long trend (``repository.trends``) on the same history, as
   ratios; the ten-year trend's HTTP latency beside the year-long one's.
 * The demo backfill of ``trackqa serve --demo`` (3 devices × about 60 days), on SQLite.
@@ -284,7 +284,7 @@ def run() -> dict[str, Any]:
         # The drift charts against the plain trend, same data, same run: a year shown out
         # of ten years of history (the charts read the earlier nine as ids and values).
         from app.storage import repository as repo
-        from app.storage.trends import drift_trend
+        from app.storage.repository import drift_trend
 
         # As the server does once started (app.api._freeze_startup_objects): what the
         # set-up made stays out of the collector's passes, so they time the request alone.

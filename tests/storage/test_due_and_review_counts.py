@@ -15,7 +15,7 @@ from app.storage import repository as repo
 from app.storage import schedules as sched
 from app.storage.engine import Database
 from app.storage.models import QASession, User
-from app.storage.reviews import add_review, review_states, unreviewed_count
+from app.storage.repository import add_review, review_states, unreviewed_count
 from tests.db_factories import add_device, fake_document
 
 NOW = dt.datetime(2026, 3, 10, 12, 0, tzinfo=dt.UTC)

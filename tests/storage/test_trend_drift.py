@@ -18,7 +18,6 @@ import datetime as dt
 import pytest
 
 from app.storage import repository as repo
-from app.storage import trends as trend_store
 from app.storage.engine import Database
 from tests.db_factories import add_device, fake_document
 
@@ -45,7 +44,7 @@ def _history(db: Database, values: list[float]) -> tuple[int, list[int]]:
 def test_the_first_flag_is_where_the_cusum_signals_by_hand(db: Database) -> None:
     dev, ids = _history(db, SERIES)
     with db.session() as s:
-        t = trend_store.drift_trend(s, dev, "max_rmse.si_mm")
+        t = repo.drift_trend(s, dev, "max_rmse.si_mm")
     pts = t["points"]
     assert t["baseline"]["kind"] == "first_n" and t["baseline"]["n"] == 20
     assert t["baseline"]["session_ids"] == ids[:20] and t["baseline"]["complete"]
@@ -69,7 +68,7 @@ def test_the_first_flag_is_where_the_cusum_signals_by_hand(db: Database) -> None
 def test_a_narrower_date_range_keeps_the_flags(db: Database) -> None:
     dev, ids = _history(db, SERIES)
     with db.session() as s:
-        t = trend_store.drift_trend(s, dev, "max_rmse.si_mm", since=T0 + dt.timedelta(days=25))
+        t = repo.drift_trend(s, dev, "max_rmse.si_mm", since=T0 + dt.timedelta(days=25))
     assert [p["session_id"] for p in t["points"]] == ids[25:]
     assert [p["drift"] for p in t["points"]] == [False] + [True] * 6
     assert t["baseline"]["session_ids"] == ids[:20]
@@ -79,26 +78,26 @@ def test_chosen_baseline_sessions_and_a_short_history(db: Database) -> None:
     dev, ids = _history(db, SERIES)
     with db.session() as s:
         # The last two of the step as the baseline: mean 0.33, moving range 0 -> sigma 0.
-        t = trend_store.drift_trend(s, dev, "max_rmse.si_mm", baseline_sessions=ids[-2:])
+        t = repo.drift_trend(s, dev, "max_rmse.si_mm", baseline_sessions=ids[-2:])
         assert t["baseline"]["kind"] == "sessions" and t["baseline"]["sigma"] == 0.0
         assert [p["drift"] for p in t["points"][:30]] == [None] * 30  # before the baseline
         assert [p["drift"] for p in t["points"][30:]] == [False, False]
-        t = trend_store.drift_trend(s, dev, "max_rmse.si_mm", baseline_n=40)
+        t = repo.drift_trend(s, dev, "max_rmse.si_mm", baseline_n=40)
         assert not t["baseline"]["complete"] and t["control_limits"] is None
         assert {p["drift"] for p in t["points"]} == {None}
         with pytest.raises(repo.InvalidError, match="not both"):
-            trend_store.drift_trend(s, dev, "max_rmse.si_mm", baseline_n=5, baseline_sessions=[1])
+            repo.drift_trend(s, dev, "max_rmse.si_mm", baseline_n=5, baseline_sessions=[1])
         with pytest.raises(repo.InvalidError, match="without a value"):
-            trend_store.drift_trend(s, dev, "max_rmse.si_mm", baseline_sessions=[ids[0], 99999])
+            repo.drift_trend(s, dev, "max_rmse.si_mm", baseline_sessions=[ids[0], 99999])
         with pytest.raises(repo.InvalidError, match="baseline_n"):
-            trend_store.drift_trend(s, dev, "max_rmse.si_mm", baseline_n=1)
+            repo.drift_trend(s, dev, "max_rmse.si_mm", baseline_n=1)
 
 
 def test_points_are_coloured_by_the_metric_not_the_verdict(db: Database) -> None:
     dev, _ = _history(db, [0.2, 0.6, 1.2])
     with db.session() as s:
-        si = trend_store.drift_trend(s, dev, "max_rmse.si_mm")["points"]
-        lr = trend_store.drift_trend(s, dev, "max_rmse.lr_mm")["points"]
+        si = repo.drift_trend(s, dev, "max_rmse.si_mm")["points"]
+        lr = repo.drift_trend(s, dev, "max_rmse.lr_mm")["points"]
     assert [p["status"] for p in si] == ["ok", "tolerance", "action"]  # levels 0.5 / 1.0 mm
     assert [p["verdict"] for p in lr] == ["ok", "tolerance", "tolerance"]
     assert [p["status"] for p in lr] == ["ok", "ok", "ok"]  # LR is 0.1 mm every day
@@ -107,11 +106,11 @@ def test_points_are_coloured_by_the_metric_not_the_verdict(db: Database) -> None
 def test_metric_names_and_csv_rows(db: Database) -> None:
     dev, ids = _history(db, SERIES[:3])
     with db.session() as s:
-        m = trend_store.trend_metrics(s, dev)
-        t = trend_store.drift_trend(s, dev, "max_rmse.si_mm", baseline_n=2)
+        m = repo.trend_metrics(s, dev)
+        t = repo.drift_trend(s, dev, "max_rmse.si_mm", baseline_n=2)
     assert "max_rmse.si_mm" in m["metrics"] and "table_i.lr5.si_mm" in m["metrics"]
     assert m["pose_ids"][:1] == ["E-iso-none"]
-    rows = list(trend_store.trend_csv_rows(t))
+    rows = list(repo.trend_csv_rows(t))
     assert rows[0][4] == "value_mm" and len(rows) == 4
     assert [r[0] for r in rows[1:]] == [str(i) for i in ids]
     assert float(rows[3][4]) == 0.30 and rows[3][15] in ("true", "false")

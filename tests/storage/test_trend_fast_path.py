@@ -22,7 +22,6 @@ from sqlalchemy import insert
 
 from app.core.drift import DriftSettings
 from app.storage import repository as repo
-from app.storage import trends as trend_store
 from app.storage.engine import Database
 from app.storage.models import AnalysisResult, QASession
 from tests.db_factories import add_device
@@ -54,7 +53,7 @@ def _reference(
         base = valued[:baseline_n]
         complete = len(base) >= baseline_n
     for p in pts:
-        p["status"] = trend_store.metric_status(p["value"], p["tolerance"], p["action"])
+        p["status"] = repo.metric_status(p["value"], p["tolerance"], p["action"])
         p.update(drift=None, drift_rules=[], in_baseline=False, ewma=None)
         p.update(cusum_pos=None, cusum_neg=None)
     for i in base:
@@ -196,21 +195,21 @@ def test_fast_trend_equals_the_reference(db: Database, case: str) -> None:
     since = T0 + dt.timedelta(days=1234, hours=1)
     with db.session() as s:
         if case == "whole":
-            got, want = trend_store.drift_trend(s, dev, METRIC), _reference(s, dev)
+            got, want = repo.drift_trend(s, dev, METRIC), _reference(s, dev)
         elif case == "since":
-            got = trend_store.drift_trend(s, dev, METRIC, since=since)
+            got = repo.drift_trend(s, dev, METRIC, since=since)
             want = _reference(s, dev, since=since)
         elif case == "baseline_n":
-            got = trend_store.drift_trend(s, dev, METRIC, since=since, baseline_n=200)
+            got = repo.drift_trend(s, dev, METRIC, since=since, baseline_n=200)
             want = _reference(s, dev, since=since, baseline_n=200)
         elif case == "baseline_sessions":
             # Partly before `since` (hidden) and partly after (shown).
             chosen = [i for i in ids[300:340] + ids[1300:1310] if i not in no_value]
-            got = trend_store.drift_trend(s, dev, METRIC, since=since, baseline_sessions=chosen)
+            got = repo.drift_trend(s, dev, METRIC, since=since, baseline_sessions=chosen)
             want = _reference(s, dev, since=since, baseline_sessions=chosen)
         else:
             st = DriftSettings(ewma_lambda=0.05, ewma_width=2.7, cusum_k=0.25, cusum_h=5.0)
-            got = trend_store.drift_trend(s, dev, METRIC, settings=st)
+            got = repo.drift_trend(s, dev, METRIC, settings=st)
             want = _reference(s, dev, st=st)
     # The series must exercise what is compared: flags of every rule, gaps, two profiles.
     pts = got["points"]

@@ -15,7 +15,6 @@ from app.core.protocols import get_protocol
 from app.core.simulator import simulate_session
 from app.qa import TrackingQA
 from app.storage import repository as repo
-from app.storage import trends as trend_store
 from app.storage.engine import Database
 from app.storage.models import AnalysisResult, QASession
 from tests.db_factories import add_device, fake_document
@@ -139,9 +138,7 @@ def test_trend_times_are_written_by_the_database_as_isoformat_writes_them(db: Da
         plain = repo.trends(s, dev, "max_rmse.si_mm")
         assert [p.at for p in plain.points] == sorted(times)
         assert [p["at"] for p in plain.to_dict()["points"]] == expected
-        assert [p["at"] for p in trend_store.drift_trend(s, dev, "max_rmse.si_mm")["points"]] == (
-            expected
-        )
+        assert [p["at"] for p in repo.drift_trend(s, dev, "max_rmse.si_mm")["points"]] == (expected)
 
 
 def test_latest_sessions_is_each_devices_newest_with_the_status(db: Database) -> None:

@@ -22,7 +22,6 @@ from app.api.errors import ApiError
 from app.api.openapi import errors
 from app.api.schemas import NAME_PATTERN, Id, NameParam, Version, VersionedOut, _finite_json
 from app.api.validation import check_protocol_reach
-from app.storage import catalogue
 from app.storage import repository as repo
 from app.storage.models import Phantom, ProfileVersion, ProtocolVersion
 
@@ -54,7 +53,7 @@ class Kind:
     model: type[ProtocolVersion] | type[ProfileVersion]
 
     def rows(self, db: Session, name: str) -> list[Any]:
-        return catalogue.versions(db, self.model, name)
+        return repo.version_history(db, self.model, name)
 
     def get(self, db: Session, name: str, version: int | None = None) -> Any:
         rows = self.rows(db, name)
@@ -76,7 +75,7 @@ class Kind:
             )
         elif phantom_id is not None:
             raise ApiError(422, "phantom_id applies to protocols only", "validation_error")
-        row = catalogue.add_version(db, self.model, body, user_id=user.id)
+        row = repo.store_version(db, self.model, body, user_id=user.id)
         db.commit()
         return row
 

@@ -21,7 +21,6 @@ from app.api.schemas import (
 )
 from app.api.validation import check_axis_mapping, check_tracker_source
 from app.core.vocab import DeviceKind
-from app.storage import catalogue
 from app.storage import repository as repo
 from app.storage.models import Device
 
@@ -38,9 +37,7 @@ def list_devices(
     limit: Limit = 100,
     offset: Offset = 0,
 ) -> repo.Page:
-    return catalogue.list_devices(
-        db, room=room, kind=kind, active=active, limit=limit, offset=offset
-    )
+    return repo.list_devices(db, room=room, kind=kind, active=active, limit=limit, offset=offset)
 
 
 @router.post(
@@ -55,8 +52,8 @@ def create_device(body: DeviceIn, db: DbSession, user: Physicist) -> Device:
     (``invalid_tracker_source``, ``invalid_axis_mapping``)."""
     check_tracker_source(body.tracker_source)
     check_axis_mapping(body.axis_mapping, body.kind)
-    catalogue.check_device_defaults(db, body.model_dump())
-    dev = catalogue.create(db, Device, body.model_dump(), user_id=user.id)
+    repo.check_device_defaults(db, body.model_dump())
+    dev = repo.create_item(db, Device, body.model_dump(), user_id=user.id)
     db.commit()
     return dev
 
@@ -67,13 +64,13 @@ def create_device(body: DeviceIn, db: DbSession, user: Physicist) -> Device:
 def update_device(device_id: Id, body: DevicePatch, db: DbSession, user: Physicist) -> Device:
     dev = repo.get(db, Device, device_id)
     changes: dict[str, Any] = body.model_dump(exclude_unset=True)
-    catalogue.check_device_defaults(db, changes)
+    repo.check_device_defaults(db, changes)
     if "tracker_source" in changes:
         check_tracker_source(changes["tracker_source"])
     if "axis_mapping" in changes or "kind" in changes:
         mapping = changes.get("axis_mapping", dev.axis_mapping)
         check_axis_mapping(mapping, changes.get("kind", dev.kind))
-    catalogue.update(db, dev, changes, user_id=user.id)
+    repo.update_item(db, dev, changes, user_id=user.id)
     db.commit()
     return dev
 

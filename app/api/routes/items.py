@@ -1,7 +1,8 @@
 """The routes a device and a phantom share: read one, and delete one that nothing uses.
 
-Both are catalogue rows (:mod:`app.storage.catalogue`) that sessions refer to, so their
-``GET /{id}`` and ``DELETE /{id}`` are the same code, declared here once per router.
+Both are catalogue rows (:mod:`app.storage.repository.catalogue`) that sessions refer to,
+so their ``GET /{id}`` and ``DELETE /{id}`` are the same code, declared here once per
+router.
 
 No ``from __future__ import annotations`` here: FastAPI reads the handlers' annotations
 at run time, and the path parameter's type is made inside :func:`add_item_routes`.
@@ -15,7 +16,6 @@ from pydantic import BaseModel
 from app.api.deps import DbSession, Physicist, Viewer
 from app.api.openapi import errors
 from app.api.schemas import Id
-from app.storage import catalogue
 from app.storage import repository as repo
 from app.storage.models import Device, Phantom
 
@@ -47,6 +47,6 @@ def add_item_routes(
         'deactivate it instead (``PATCH {"active": false}``).',
     )
     def delete_item(item_id: ItemId, db: DbSession, user: Physicist) -> Response:
-        catalogue.delete(db, repo.get(db, model, item_id), user_id=user.id)
+        repo.delete_item(db, repo.get(db, model, item_id), user_id=user.id)
         db.commit()
         return Response(status_code=204)

@@ -23,7 +23,7 @@ from app.core.vocab import DUE_WORST_FIRST, DueStatus, VerdictStatus
 from app.storage import repository as repo
 from app.storage import schedules as sched
 from app.storage.models import Device, QASession, utcnow
-from app.storage.reviews import unreviewed_count
+from app.storage.repository import unreviewed_count
 from app.storage.vocab import ACTIVE_STATUSES
 
 router = APIRouter(tags=["overview"])

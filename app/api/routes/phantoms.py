@@ -11,7 +11,6 @@ from app.api.errors import ApiError
 from app.api.openapi import errors
 from app.api.routes.items import add_item_routes
 from app.api.schemas import Id, Limit, Offset, Page, PhantomIn, PhantomOut, PhantomPatch
-from app.storage import catalogue
 from app.storage import repository as repo
 from app.storage.models import Phantom
 
@@ -26,7 +25,7 @@ def list_phantoms(
     limit: Limit = 100,
     offset: Offset = 0,
 ) -> repo.Page:
-    return catalogue.list_phantoms(db, active=active, limit=limit, offset=offset)
+    return repo.list_phantoms(db, active=active, limit=limit, offset=offset)
 
 
 def check_port_url(request: Request, url: str, what: str = "port_url") -> None:
@@ -63,7 +62,7 @@ def create_phantom(body: PhantomIn, request: Request, db: DbSession, user: Physi
     to a host in ``TRACKQA_PHANTOM_HOSTS``; anything else is refused with 422."""
     check_port_url(request, body.port_url)
     _check_geometry(body.geometry)
-    ph = catalogue.create(db, Phantom, body.model_dump(), user_id=user.id)
+    ph = repo.create_item(db, Phantom, body.model_dump(), user_id=user.id)
     db.commit()
     return ph
 
@@ -78,7 +77,7 @@ def update_phantom(
     if body.port_url is not None:
         check_port_url(request, body.port_url)
     _check_geometry(body.geometry)
-    catalogue.update(db, ph, body.model_dump(exclude_unset=True), user_id=user.id)
+    repo.update_item(db, ph, body.model_dump(exclude_unset=True), user_id=user.id)
     db.commit()
     return ph
 

@@ -22,7 +22,6 @@ from app.api.openapi import errors
 from app.api.routes.sessions import get_session_or_404
 from app.api.schemas import CommentIn, Id, ReviewIn, ReviewOut
 from app.storage import repository as repo
-from app.storage import reviews
 from app.storage.models import Device, Phantom, ResultReview, User
 
 router = APIRouter(prefix="/sessions", tags=["review and reports"])
@@ -32,17 +31,17 @@ def _record(
     db: DbSession, request: Request, session_id: int, user: User, decision: str, body: Any
 ) -> Any:
     try:
-        row = reviews.add_review(
+        row = repo.add_review(
             db, session_id, user, decision, body.comment, result_id=body.result_id
         )
     except repo.NotFoundError:
         raise not_found("session", session_id) from None
-    except reviews.OwnWorkError as exc:
+    except repo.OwnWorkError as exc:
         audit_refusal(db, request, user, "approving own session", session_id=session_id)
         raise ApiError(403, str(exc), "own_session") from None
-    except reviews.LockedError as exc:
+    except repo.LockedError as exc:
         raise ApiError(409, str(exc), "locked") from None
-    except reviews.NoResultError as exc:
+    except repo.NoResultError as exc:
         raise ApiError(409, str(exc), "no_result") from None
     except repo.ConflictError as exc:
         raise ApiError(409, str(exc), "conflict") from None
@@ -91,7 +90,7 @@ def comment_session(
 )
 def list_session_reviews(session_id: Id, db: DbSession, _: Viewer) -> list[ResultReview]:
     get_session_or_404(db, session_id)
-    return reviews.list_reviews(db, session_id)
+    return repo.list_reviews(db, session_id)
 
 
 @router.get(
@@ -112,7 +111,7 @@ def session_report(session_id: Id, request: Request, db: DbSession, _: Viewer) -
     device = db.get(Device, sess.device_id)
     phantom = db.get(Phantom, sess.phantom_id) if sess.phantom_id is not None else None
     operator = db.get(User, sess.requested_by_id) if sess.requested_by_id is not None else None
-    records = [r for r in reviews.list_reviews(db, session_id) if r.result_id == res.id]
+    records = [r for r in repo.list_reviews(db, session_id) if r.result_id == res.id]
     settings = getattr(request.app.state, "settings", None)
     document = dict(res.document)
     stored_hash = getattr(res, "content_sha256", None)

@@ -41,7 +41,7 @@ from app.jobs.analysis import analyze_session
 from app.storage import repository as repo
 from app.storage.audit import audit
 from app.storage.models import AnalysisResult, Device, Phantom, QASession, User
-from app.storage.reviews import review_states
+from app.storage.repository import review_states
 from app.storage.vocab import ACTIVE_STATUSES, Attachment, ReviewState, SessionStatus
 
 router = APIRouter(prefix="/sessions", tags=["sessions"])
@@ -310,7 +310,7 @@ def list_results(session_id: Id, db: DbSession, _: Viewer) -> list[AnalysisResul
     summary="Every analysis of this session with who, when, how and why, oldest first",
 )
 def result_history(session_id: Id, db: DbSession, _: Viewer) -> Any:
-    from app.storage.results import result_history as history
+    from app.storage.repository import result_history as history
 
     get_session_or_404(db, session_id)
     return history(db, session_id)

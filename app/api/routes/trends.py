@@ -24,7 +24,7 @@ from pydantic_core import to_json
 from app.api.deps import DbSession, Viewer
 from app.api.openapi import errors
 from app.api.schemas import Id, SafeText, Timestamp
-from app.storage import trends as trend_store
+from app.storage import repository as repo
 
 router = APIRouter(tags=["trends"])
 
@@ -141,14 +141,14 @@ BaselineN = Annotated[
     int | None,
     Query(
         ge=2,
-        le=trend_store.MAX_BASELINE_SESSIONS,
-        description=f"baseline: the first N sessions (default {trend_store.DEFAULT_BASELINE_N})",
+        le=repo.MAX_BASELINE_SESSIONS,
+        description=f"baseline: the first N sessions (default {repo.DEFAULT_BASELINE_N})",
     ),
 ]
 BaselineSessions = Annotated[
     list[Id] | None,
     Query(
-        max_length=trend_store.MAX_BASELINE_SESSIONS,
+        max_length=repo.MAX_BASELINE_SESSIONS,
         description="baseline: these session ids (repeat the parameter); not with baseline_n",
     ),
 ]
@@ -179,7 +179,7 @@ TrendParams = Annotated[TrendQuery, Depends(trend_query)]
 
 
 def _answer(db: Any, device_id: int, q: TrendQuery) -> dict[str, Any]:
-    return trend_store.drift_trend(
+    return repo.drift_trend(
         db,
         device_id,
         q.metric,
@@ -241,7 +241,7 @@ def device_trend_batch(
 def _csv_stream(answer: dict[str, Any]) -> Iterator[bytes]:
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    for row in trend_store.trend_csv_rows(answer):
+    for row in repo.trend_csv_rows(answer):
         w.writerow(row)
         if buf.tell() > 64_000:
             yield buf.getvalue().encode()
@@ -278,4 +278,4 @@ def device_trend_csv(device_id: Id, db: DbSession, _: Viewer, q: TrendParams) ->
 def device_trend_metrics(device_id: Id, db: DbSession, _: Viewer) -> Any:
     """Summary metric names (``max_rmse.si_mm``, ``table_i.lr5.si_mm``, ...) and the
     evaluation pose ids for ``pose.<pose_id>.rmse.<axis>``."""
-    return trend_store.trend_metrics(db, device_id)
+    return repo.trend_metrics(db, device_id)

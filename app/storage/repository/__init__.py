@@ -13,11 +13,15 @@ Raw data is written once (:func:`save_pose_block`, :func:`save_raw`) and read ba
 One data-access layer, one module per topic:
 
 * :mod:`.base`: errors, lookups and pagination shared by the topics.
-* :mod:`.catalogue`: Protocols and tolerance profiles: built-ins, versions, resolution by name.
+* :mod:`.catalogue`: devices and phantoms (audited changes; never deleted while sessions
+  refer to them), protocols and tolerance profiles (built-ins, versions, resolution by name).
 * :mod:`.sessions`: QA sessions: creation, status, listing, the idempotency key.
 * :mod:`.raw`: Raw data: pose blocks written once and read back exactly.
-* :mod:`.results`: Analysis results: stored as the current one, older ones kept; their summaries.
+* :mod:`.results`: Analysis results: stored as the current one, older ones kept; their
+  summaries; a session's analysis history.
+* :mod:`.reviews`: review and sign-off of results, and the sessions' review states.
 * :mod:`.trends`: Trends of one metric over a device's results, and the overview's latest data.
+* :mod:`.drift`: a trend's baseline, control limits and drift flags (``app.core.drift``).
 """
 
 from __future__ import annotations
@@ -39,10 +43,27 @@ from app.storage.repository.base import (
 from app.storage.repository.catalogue import (
     add_profile_version,
     add_protocol_version,
+    check_device_defaults,
+    create_item,
+    delete_item,
     ensure_builtins,
+    list_devices,
+    list_phantoms,
     list_versions,
     resolve_profile,
     resolve_protocol,
+    sessions_using,
+    store_version,
+    update_item,
+    version_history,
+)
+from app.storage.repository.drift import (
+    DEFAULT_BASELINE_N,
+    MAX_BASELINE_SESSIONS,
+    drift_trend,
+    metric_status,
+    trend_csv_rows,
+    trend_metrics,
 )
 from app.storage.repository.raw import (
     load_poses,
@@ -58,9 +79,25 @@ from app.storage.repository.results import (
     current_result,
     list_results,
     metric_ids,
+    result_history,
     save_result,
     save_result_metrics,
     summarize,
+)
+from app.storage.repository.reviews import (
+    MAX_COMMENT_CHARS,
+    SIGNOFF_DECISIONS,
+    LockedError,
+    NoResultError,
+    OwnWorkError,
+    SessionReview,
+    add_review,
+    is_own_work,
+    list_reviews,
+    review_condition,
+    review_states,
+    signoff,
+    unreviewed_count,
 )
 from app.storage.repository.sessions import (
     active_session_on_phantom,
@@ -86,52 +123,81 @@ from app.storage.repository.trends import (
 from app.storage.vocab import TERMINAL_STATUSES
 
 __all__ = [
+    "DEFAULT_BASELINE_N",
+    "MAX_BASELINE_SESSIONS",
+    "MAX_COMMENT_CHARS",
     "METRIC_RE",
+    "SIGNOFF_DECISIONS",
     "TERMINAL_STATUSES",
     "ConflictError",
     "InUseError",
     "InvalidError",
+    "LockedError",
+    "NoResultError",
     "NotFoundError",
+    "OwnWorkError",
     "Page",
     "RepositoryError",
+    "SessionReview",
     "Trend",
     "TrendPoint",
     "TrendRow",
     "active_session_on_phantom",
     "add_profile_version",
     "add_protocol_version",
+    "add_review",
     "audit",
+    "check_device_defaults",
     "check_metric",
+    "create_item",
     "create_session",
     "current_document_json",
     "current_result",
+    "delete_item",
+    "drift_trend",
     "ensure_builtins",
     "find_session_by_idempotency_key",
     "get",
+    "is_own_work",
     "latest_sessions",
     "list_audit",
+    "list_devices",
+    "list_phantoms",
     "list_results",
+    "list_reviews",
     "list_sessions",
     "list_versions",
     "load_poses",
     "load_raw",
     "metric_ids",
+    "metric_status",
     "metric_unit",
     "page",
     "profile_levels",
     "raw_size_bytes",
     "resolve_profile",
     "resolve_protocol",
+    "result_history",
+    "review_condition",
+    "review_states",
     "save_pose_block",
     "save_raw",
     "save_result",
     "save_result_metrics",
+    "sessions_using",
     "set_status",
+    "signoff",
     "split_frames",
+    "store_version",
     "summarize",
     "take_frames",
+    "trend_csv_rows",
+    "trend_metrics",
     "trend_rows",
     "trends",
+    "unreviewed_count",
+    "update_item",
+    "version_history",
     "with_metric_value",
     "worst_of_trends",
 ]

@@ -1,4 +1,9 @@
-"""Analysis results: stored as the current one, older ones kept; their summaries."""
+"""Analysis results: stored as the current one, older ones kept; their summaries; a
+session's analysis history.
+
+The reason of a reanalysis is recorded in its audit event (``session.reanalyze``,
+``detail.reason``), the append-only place for it; :func:`result_history` reads it from there.
+"""
 
 from __future__ import annotations
 
@@ -7,7 +12,7 @@ import json
 import math
 import re
 from collections.abc import Iterable
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from sqlalchemy import Text, cast, insert, select, update
 from sqlalchemy.dialects import postgresql, sqlite
@@ -20,18 +25,17 @@ from app.storage.audit import audit, document_sha256
 from app.storage.jsoncodec import SURROGATE_ESCAPE_RE, safe_json_loads
 from app.storage.models import (
     AnalysisResult,
+    AuditEvent,
     MetricName,
     ProfileVersion,
     ProtocolVersion,
     QASession,
     ResultMetric,
     ResultPose,
+    User,
     utcnow,
 )
 from app.storage.repository.base import InvalidError, get
-
-if TYPE_CHECKING:
-    pass
 
 
 def summarize(document: dict[str, Any]) -> dict[str, float]:
@@ -280,3 +284,51 @@ def current_document_json(s: Session, session_id: int) -> str | None:
 def list_results(s: Session, session_id: int) -> list[AnalysisResult]:
     q = select(AnalysisResult).where(AnalysisResult.session_id == session_id)
     return list(s.scalars(q.order_by(AnalysisResult.id)))
+
+
+def result_history(s: Session, session_id: int) -> list[dict[str, Any]]:
+    """Oldest first: id, time, author (id and name), method, reference, profile, verdict,
+    software version, ``is_current`` (the one the result page shows) and ``reason``."""
+    cols = (
+        AnalysisResult.id,
+        AnalysisResult.created_at,
+        AnalysisResult.created_by_id,
+        User.name,
+        AnalysisResult.method,
+        AnalysisResult.reference,
+        AnalysisResult.profile_name,
+        AnalysisResult.profile_version,
+        AnalysisResult.verdict_status,
+        AnalysisResult.software_version,
+        AnalysisResult.is_current,
+        AnalysisResult.content_sha256,
+    )
+    rows = s.execute(
+        select(*cols)
+        .outerjoin(User, User.id == AnalysisResult.created_by_id)
+        .where(AnalysisResult.session_id == session_id)
+        .order_by(AnalysisResult.id)
+    ).all()
+    reasons: dict[int, str] = {}
+    for (detail,) in s.execute(
+        select(AuditEvent.detail).where(
+            AuditEvent.action == "session.reanalyze",
+            AuditEvent.entity == "session",
+            AuditEvent.entity_id == str(session_id),
+        )
+    ):
+        rid, reason = (detail or {}).get("result_id"), (detail or {}).get("reason")
+        if isinstance(rid, int) and isinstance(reason, str):
+            reasons[rid] = reason
+    keys = (
+        "id", "created_at", "created_by_id", "created_by_name", "method", "reference",
+        "profile_name", "profile_version", "verdict_status", "software_version", "is_current",
+        "content_sha256",
+    )  # fmt: skip
+    out = []
+    for row in rows:
+        item: dict[str, Any] = dict(zip(keys, row, strict=True))
+        item["session_id"] = session_id
+        item["reason"] = reasons.get(item["id"])
+        out.append(item)
+    return out

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import datetime as dt
 from collections.abc import Sequence
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from sqlalchemy import select
 from sqlalchemy.orm import Session
@@ -18,15 +18,13 @@ from app.storage.models import (
     utcnow,
 )
 from app.storage.repository.base import InvalidError, Page, get, in_window, page, where_given
+from app.storage.repository.reviews import review_condition
 from app.storage.vocab import (
     ACTIVE_STATUSES,
     TERMINAL_STATUSES,
     SessionSource,
     SessionStatus,
 )
-
-if TYPE_CHECKING:
-    pass
 
 
 def create_session(
@@ -121,7 +119,7 @@ def list_sessions(
     """Sessions newest first, filtered; ``since`` is inclusive, ``until`` exclusive.
 
     ``review`` (``unreviewed``, ``approved``, ``rejected``) keeps sessions whose current
-    result is in that review state (see :mod:`app.storage.reviews`)."""
+    result is in that review state (see :mod:`app.storage.repository.reviews`)."""
     q = where_given(
         select(QASession),
         (QASession.device_id, device_id),
@@ -138,8 +136,6 @@ def list_sessions(
             )
         q = q.where(QASession.status.in_(statuses))
     if review is not None:
-        from app.storage.reviews import review_condition
-
         q = q.where(review_condition(review))
     if verdict is not None:  # the current result's verdict
         if verdict not in set(VerdictStatus):

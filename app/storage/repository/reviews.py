@@ -5,7 +5,7 @@ that of its current result (``unreviewed``, ``approved`` or ``rejected``; ``None
 has no result), so a re-analysis, which makes a new current result, needs its own review.
 
 * A sign-off (``approve`` or ``reject``) locks the result: a second sign-off is a
-  :class:`~app.storage.repository.ConflictError`, also under concurrency (a partial
+  :class:`~app.storage.repository.base.ConflictError`, also under concurrency (a partial
   unique index allows one sign-off per result).
 * ``comment`` records may be appended at any time, before or after the sign-off; no
   record is ever edited or deleted.
@@ -30,7 +30,7 @@ from sqlalchemy.orm import Session
 
 from app.core.text import check_text
 from app.reports import document_sha256
-from app.storage import repository as repo
+from app.storage.audit import audit
 from app.storage.models import (
     AnalysisResult,
     QASession,
@@ -38,6 +38,8 @@ from app.storage.models import (
     User,
     utcnow,
 )
+from app.storage.repository.base import ConflictError, InvalidError, RepositoryError, get
+from app.storage.repository.results import current_result
 from app.storage.vocab import ReviewDecision, ReviewState
 
 SIGNOFF_DECISIONS = (ReviewDecision.APPROVE, ReviewDecision.REJECT)
@@ -49,15 +51,15 @@ _STATE_OF: dict[str | None, ReviewState] = {
 }
 
 
-class OwnWorkError(repo.RepositoryError):
+class OwnWorkError(RepositoryError):
     """Approving one's own session without the ``may_approve_own`` permission (403)."""
 
 
-class LockedError(repo.ConflictError):
+class LockedError(ConflictError):
     """The result already has its sign-off (409)."""
 
 
-class NoResultError(repo.ConflictError):
+class NoResultError(ConflictError):
     """The session has no result to review (409)."""
 
 
@@ -110,7 +112,7 @@ def review_states(s: Session, session_ids: list[int]) -> dict[int, SessionReview
 def review_condition(state: str) -> Any:
     """A WHERE clause on ``QASession`` for sessions whose current result is in ``state``."""
     if state not in tuple(ReviewState):
-        raise repo.InvalidError(
+        raise InvalidError(
             f"unknown review state {state!r}; expected one of {', '.join(ReviewState)}"
         )
     signed = exists().where(
@@ -166,17 +168,17 @@ def is_own_work(sess: QASession, res: AnalysisResult, user: User) -> bool:
 
 def _check_comment(comment: str, decision: str) -> str:
     if not isinstance(comment, str):
-        raise repo.InvalidError("comment must be a string")
+        raise InvalidError("comment must be a string")
     comment = comment.strip()
     if len(comment) > MAX_COMMENT_CHARS:
-        raise repo.InvalidError(f"comment longer than {MAX_COMMENT_CHARS} characters")
+        raise InvalidError(f"comment longer than {MAX_COMMENT_CHARS} characters")
     try:
         check_text(comment)
     except ValueError as exc:
-        raise repo.InvalidError(f"comment: {exc}") from None
+        raise InvalidError(f"comment: {exc}") from None
     if decision in (ReviewDecision.REJECT, ReviewDecision.COMMENT) and not comment:
         what = "a rejection needs" if decision == ReviewDecision.REJECT else "a comment needs"
-        raise repo.InvalidError(f"{what} some text")
+        raise InvalidError(f"{what} some text")
     return comment
 
 
@@ -192,14 +194,14 @@ def add_review(
     """Record ``decision`` on the session's current result (``result_id``, when given, must
     be it: you sign what you looked at). Roles are the caller's to check."""
     if decision not in tuple(ReviewDecision):
-        raise repo.InvalidError(f"decision must be approve, reject or comment, got {decision!r}")
+        raise InvalidError(f"decision must be approve, reject or comment, got {decision!r}")
     comment = _check_comment(comment, decision)
-    sess = repo.get(s, QASession, session_id)
-    res = repo.current_result(s, session_id)
+    sess = get(s, QASession, session_id)
+    res = current_result(s, session_id)
     if res is None:
         raise NoResultError(f"session {session_id} has no result to review (status {sess.status})")
     if result_id is not None and result_id != res.id:
-        raise repo.ConflictError(
+        raise ConflictError(
             f"result {result_id} is not the current result of session {session_id} "
             f"(result {res.id} is); reload and review that one"
         )
@@ -239,7 +241,7 @@ def add_review(
         raise LockedError(
             f"result {res.id} of session {session_id} was signed by someone else just now"
         ) from None
-    repo.audit(
+    audit(
         s,
         f"result.{decision}",
         "session",

@@ -23,8 +23,9 @@ from sqlalchemy import select, true
 from sqlalchemy.orm import Session
 
 from app.core.drift import DriftSettings, detect_drift, estimate_baseline
-from app.storage import repository as repo
 from app.storage.models import AnalysisResult, Device, QASession, ResultPose
+from app.storage.repository.base import InvalidError, get
+from app.storage.repository.trends import check_metric, trend_rows, with_metric_value
 
 #: Pawlicki et al. (2005) build their limits on 20 or more in-control sessions.
 DEFAULT_BASELINE_N = 20
@@ -64,14 +65,14 @@ def drift_trend(
     """
     if baseline_sessions:
         if len(baseline_sessions) > MAX_BASELINE_SESSIONS:
-            raise repo.InvalidError(f"at most {MAX_BASELINE_SESSIONS} baseline sessions")
+            raise InvalidError(f"at most {MAX_BASELINE_SESSIONS} baseline sessions")
         if baseline_n is not None:
-            raise repo.InvalidError("give baseline_n or baseline_sessions, not both")
+            raise InvalidError("give baseline_n or baseline_sessions, not both")
     n_wanted = DEFAULT_BASELINE_N if baseline_n is None else baseline_n
     if not 2 <= n_wanted <= MAX_BASELINE_SESSIONS:
-        raise repo.InvalidError(f"baseline_n must be 2 to {MAX_BASELINE_SESSIONS}")
+        raise InvalidError(f"baseline_n must be 2 to {MAX_BASELINE_SESSIONS}")
     st = settings or DriftSettings()
-    m, unit = repo.check_metric(s, device_id, metric)
+    m, unit = check_metric(s, device_id, metric)
     shown = _shown_points(s, device_id, metric, m, unit, since, until)
     # The charts need every earlier value too, but only the value: one light query.
     prior = [] if since is None else _values_before(s, device_id, metric, m, since)
@@ -85,7 +86,7 @@ def drift_trend(
         base_idx = [i for i in valued if ids[i] in chosen]
         missing = chosen - {ids[i] for i in base_idx}
         if missing:
-            raise repo.InvalidError(
+            raise InvalidError(
                 "baseline sessions without a value of this metric for this device: "
                 + ", ".join(str(x) for x in sorted(missing)[:20])
             )
@@ -201,7 +202,7 @@ def _shown_points(
             "cusum_pos": None,
             "cusum_neg": None,
         }
-        for sid, rid, at, verdict, conditions, pname, pversion, tol, act, value in repo.trend_rows(
+        for sid, rid, at, verdict, conditions, pname, pversion, tol, act, value in trend_rows(
             s, device_id, metric, m, unit, since=since, until=until
         )
     ]
@@ -217,7 +218,7 @@ def _values_before(
 ) -> list[tuple[int, float | None]]:
     """``(session_id, value)`` of the device's current results before ``before``, in
     trend order, read by the same keys as ``repository.trend_rows``."""
-    q = repo.with_metric_value(s, m, metric, [QASession.id]).where(
+    q = with_metric_value(s, m, metric, [QASession.id]).where(
         QASession.device_id == device_id,
         AnalysisResult.is_current == true(),
         QASession.created_at < before,
@@ -301,7 +302,7 @@ def trend_csv_rows(answer: dict[str, Any]) -> Iterator[list[str]]:
 def trend_metrics(s: Session, device_id: int) -> dict[str, Any]:
     """The metric names a device's newest current result offers: its summary names, and
     the evaluation pose ids for ``pose.<id>.rmse.<axis>`` / ``pose.<id>.error.<axis>``."""
-    repo.get(s, Device, device_id)
+    get(s, Device, device_id)
     row = s.execute(
         select(AnalysisResult.id, AnalysisResult.summary)
         .join(QASession, QASession.id == AnalysisResult.session_id)
