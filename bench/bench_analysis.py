@@ -126,7 +126,7 @@ from typing import Any
 from app.core import calibration, evaluation, timing
 from app.qa import TrackingQA
 from app.importers.csvfiles import read_frames_csv, read_poses_csv
-from app.reports import document_sha256
+from app.records import document_sha256
 def stage(name, fn):
     w, c = clocks(); r = fn(); w1, c1 = clocks(); t[name] = (w1 - w, c1 - c); return r
 poses = stage("read poses.csv", lambda: read_poses_csv(Path(sys.argv[1])))

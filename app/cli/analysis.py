@@ -200,7 +200,7 @@ def _cmd_analyze(args: argparse.Namespace) -> int:
         _write_pdf(args, res)
     if args.json:
         from app.contracts.result import ResultDocument
-        from app.reports import document_sha256  # the storage's rule, without SQLAlchemy
+        from app.records import document_sha256
 
         # The same document the service stores, with the same content hash; it goes
         # through the typed model, so what is printed is what the schema says.

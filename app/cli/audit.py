@@ -32,8 +32,9 @@ def _verify(args: argparse.Namespace) -> int:
     from sqlalchemy import select
     from sqlalchemy.exc import SQLAlchemyError
 
+    from app.records import document_fault
     from app.settings import database_url
-    from app.storage.audit import document_sha256, verify_audit_log
+    from app.storage.audit import verify_audit_log
     from app.storage.engine import Database, DatabaseError, resolve_url
     from app.storage.models import AnalysisResult
 
@@ -54,11 +55,9 @@ def _verify(args: argparse.Namespace) -> int:
             )
             for rid, document, stored in rows:
                 n_results += 1
-                if stored is None or document_sha256(document or {}) != stored:
-                    bad_result = (rid, "has no content hash" if stored is None else "was edited")
-                    break
-                if document.get("content_sha256") not in (None, stored):
-                    bad_result = (rid, "carries a content hash that is not its own")
+                fault = document_fault(document or {}, stored)
+                if fault is not None:
+                    bad_result = (rid, fault)
                     break
     except SQLAlchemyError as exc:
         orig = getattr(exc, "orig", None) or exc

@@ -25,7 +25,7 @@ from typing import IO, Any
 
 from app import __version__
 from app.core.vocab import AXES
-from app.reports import document_sha256
+from app.records import document_sha256
 
 AXIS_LABEL = {
     "lr_mm": "LR mm",

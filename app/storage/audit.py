@@ -7,7 +7,7 @@ flushes everything else first, then takes the chain lock, reads the
 last event's hash and inserts the pending events with
 
 * ``prev_hash``: the previous event's ``hash`` (NULL for the first event);
-* ``hash``: SHA-256 of the canonical JSON (:func:`canonical_json`) of the event's id,
+* ``hash``: SHA-256 of the canonical JSON (:func:`app.records.canonical_json`) of the event's id,
   time, user, action, entity, entity id, detail and ``prev_hash``.
 
 The chain lock is taken last, after every other lock of the transaction, so it cannot be
@@ -26,8 +26,6 @@ QA record, a ticket) to anchor it.
 from __future__ import annotations
 
 import datetime as dt
-import hashlib
-import json
 from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any
@@ -36,22 +34,13 @@ from sqlalchemy import select, text
 from sqlalchemy.orm import Session
 
 from app.core.jsonsafe import plain_json
+from app.records import canonical_json, sha256_hex
 from app.storage.models import AuditEvent, utcnow
 
 #: ``Session.info`` key of the events waiting for their transaction to commit.
 _PENDING = "trackqa.audit_pending"
 #: The advisory lock that serialises audit writers on PostgreSQL ("tqaaudit" in ASCII).
 AUDIT_LOCK_KEY = 0x7471_6161_7564_6974
-
-
-def canonical_json(value: Any) -> str:
-    """The one JSON text of ``value`` that is hashed: sorted keys, no spaces, ASCII only."""
-    return json.dumps(value, sort_keys=True, separators=(",", ":"), ensure_ascii=True,
-                      allow_nan=False)  # fmt: skip
-
-
-def sha256_hex(value: Any) -> str:
-    return hashlib.sha256(canonical_json(value).encode("ascii")).hexdigest()
 
 
 def _time_text(at: dt.datetime) -> str:
@@ -76,12 +65,6 @@ def event_content(ev: AuditEvent) -> dict[str, Any]:
 
 def event_hash(ev: AuditEvent) -> str:
     return sha256_hex(event_content(ev))
-
-
-def document_sha256(document: dict[str, Any]) -> str:
-    """The content hash of a result document: SHA-256 of its canonical JSON without the
-    ``content_sha256`` key itself."""
-    return sha256_hex({k: v for k, v in document.items() if k != "content_sha256"})
 
 
 # --------------------------------------------------------------------------- the writer

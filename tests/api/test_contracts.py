@@ -8,7 +8,7 @@ from app.api.vocab_js import vocab_js
 from app.cli import main as cli_main
 from app.contracts.result import ResultDocument
 from app.core.vocab import Axis, Phase, VerdictStatus
-from app.storage.audit import document_sha256
+from app.records import document_sha256
 from app.storage.vocab import TERMINAL_STATUSES, ReviewState, Role, SessionStatus
 from tests.api.conftest import Api
 from tests.recordings import simulate_recording

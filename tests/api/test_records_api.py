@@ -17,8 +17,9 @@ import numpy as np
 from app.core.protocols import get_protocol
 from app.core.simulator import simulate_session
 from app.jobs.analysis import analyze_session
+from app.records import document_sha256
 from app.storage import repository as repo
-from app.storage.audit import document_sha256, verify_audit_log
+from app.storage.audit import verify_audit_log
 from app.storage.engine import Database
 from app.storage.models import AnalysisResult, ApiToken, AuditEvent
 from tests.api.conftest import Api, make_tokens

@@ -4,19 +4,22 @@ review filter, append-only records, and the PDF report of a session."""
 
 from __future__ import annotations
 
+import hashlib
 import io
+import json
 from typing import Any
 
 import pytest
-from sqlalchemy import text
+from sqlalchemy import inspect, text
 from sqlalchemy.exc import DBAPIError, IntegrityError
 
 from app.core.protocols import BUILTIN_PROTOCOLS
 from app.core.simulator import SimulatedSession, simulate_session
 from app.jobs.analysis import analyze_session
+from app.records import document_sha256
 from app.storage import repository as repo
 from app.storage.hooks import ImmutableRowError
-from app.storage.models import ResultReview
+from app.storage.models import AnalysisResult, ResultReview
 from tests.api.conftest import Api
 from tests.db_factories import add_device
 
@@ -86,7 +89,7 @@ def test_approve_signs_the_current_result_and_is_audited(
     assert rec["user_name"] == "physicist-user" and rec["own_work"] is False
     # The sign-off names the content it covers.
     doc = api.get(f"{S}/{sid}/result", "viewer").json()
-    from app.reports import document_sha256
+    from app.records import document_sha256
 
     assert rec["result_sha256"] == document_sha256(doc)
 
@@ -222,6 +225,60 @@ def test_a_signed_result_is_locked_and_comments_are_appended(
         s.flush()
 
 
+def _plant_result(api: Api, sid: int, document: dict[str, Any], recorded: str) -> int:
+    """Make a new current result of ``sid`` whose stored document and recorded hash the
+    test chooses: how a document edited behind the database's back (or stored with a
+    false ``content_sha256`` key) looks to the sign-off. Rows are only added."""
+    with api.db.transaction() as s:
+        old = repo.current_result(s, sid)
+        assert old is not None
+        cols = {a.key: getattr(old, a.key) for a in inspect(old).mapper.column_attrs}
+        del cols["id"]
+        old.is_current = False
+        s.flush()
+        row = AnalysisResult(**{**cols, "document": document, "content_sha256": recorded})
+        s.add(row)
+        s.flush()
+        return row.id
+
+
+def test_a_sign_off_records_the_documents_real_hash_never_its_claim(
+    api: Api, recording: SimulatedSession
+) -> None:
+    sid = _session(api, recording)
+    doc = api.get(f"{S}/{sid}/result", "viewer").json()
+    real = hashlib.sha256(
+        json.dumps(
+            {k: v for k, v in doc.items() if k != "content_sha256"},
+            sort_keys=True,
+            separators=(",", ":"),
+        ).encode("ascii")
+    ).hexdigest()
+    assert doc["content_sha256"] == real
+    false_claim = "0" * 64
+    edited = json.loads(json.dumps(doc))
+    edited["verdict"]["status"] = "ok" if doc["verdict"]["status"] != "ok" else "action"
+    for stored, fault in (
+        ({**doc, "content_sha256": false_claim}, "carries a content hash that is not its own"),
+        (edited, "was edited"),
+    ):
+        rid = _plant_result(api, sid, stored, real)
+        for decision in ("approve", "reject"):
+            r = _review(api, sid, "physicist", decision, "looks fine", result_id=rid)
+            assert r.status_code == 409, r.text
+            assert r.json()["code"] == "not_intact", r.text
+            assert f"result {rid} of session {sid} {fault}" in r.json()["detail"]
+        # A comment is no signature: it is kept, under the hash of the content as it is.
+        c = api.post(f"{S}/{sid}/comments", "operator", json={"comment": "numbers look odd"})
+        assert c.status_code == 201, c.text
+        assert c.json()["result_sha256"] == document_sha256(stored) != false_claim
+    assert [x["decision"] for x in api.get(f"{S}/{sid}/reviews", "viewer").json()] == [
+        "comment",
+        "comment",
+    ]
+    assert api.get(f"{S}/{sid}", "viewer").json()["review"] == "unreviewed"
+
+
 def test_reanalysing_a_signed_session_needs_its_own_review(
     api: Api, recording: SimulatedSession
 ) -> None:
@@ -311,7 +368,7 @@ def test_the_report_pdf_holds_the_session_and_its_sign_off(
     reader = PdfReader(io.BytesIO(r.content))
     body = "\n".join(page.extract_text() for page in reader.pages)
     dev = api.get(f"/api/v1/devices/{s['device_id']}", "viewer").json()
-    from app.reports import document_sha256
+    from app.records import document_sha256
 
     for want in (
         f"session {sid}",

@@ -328,7 +328,7 @@ def test_result_page_draws_the_3d_plot_and_the_coloured_rmse_table(
     assert result["verdict"]["status"].upper() in verdict.locator(".big").inner_text()
     assert page.locator("#verdict-reasons li").count() == len(result["verdict"]["reasons"])
     # The page shows the document's content hash, which is the hash of what it shows.
-    from app.storage.audit import document_sha256
+    from app.records import document_sha256
 
     assert len(result["content_sha256"]) == 64
     assert result["content_sha256"] == document_sha256(result)

@@ -16,7 +16,7 @@ from app.contracts.result import ResultDocument, result_json_schema
 from app.core.protocols import get_protocol
 from app.core.simulator import drop_frames, simulate_session
 from app.qa import TrackingQA
-from app.storage.audit import canonical_json
+from app.records import canonical_json
 
 ROOT = Path(__file__).resolve().parents[2]
 

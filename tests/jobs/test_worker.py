@@ -22,9 +22,9 @@ from app.core.simulator import TRACKER_PRESETS, simulate_session
 from app.core.vocab import AXES
 from app.jobs.worker import PhantomBusyError, SessionWorker, import_session
 from app.qa import TrackingQA
+from app.records import document_sha256
 from app.storage import leases
 from app.storage import repository as repo
-from app.storage.audit import document_sha256
 from app.storage.engine import Database
 from app.storage.models import AuditEvent, Device, Phantom, PoseBlock, QASession, utcnow
 from tests.db_factories import add_device, add_phantom

@@ -18,7 +18,7 @@ from app.cli import main
 from app.core.protocols import BUILTIN_PROTOCOLS
 from app.core.simulator import simulate_session
 from app.qa import TrackingQA
-from app.reports import canonical_json, document_sha256
+from app.records import canonical_json, document_sha256
 from app.reports.pdf import ReportContext, pdf_bytes
 from tests.recordings import simulate_recording
 
@@ -68,9 +68,6 @@ def test_publish_pdf_writes_the_whole_report(qa: TrackingQA, tmp_path: Path) -> 
 
     digest = hashlib.sha256(canonical_json(doc).encode("ascii")).hexdigest()
     assert digest == document_sha256(doc) and digest in text
-    from app.storage.audit import document_sha256 as stored_rule
-
-    assert stored_rule(doc) == digest  # the service's hash of the same document
     assert {"ok": "✔ OK", "tolerance": "▲ TOLERANCE", "action": "✖ ACTION"}[
         doc["verdict"]["status"]
     ] in text
@@ -109,7 +106,8 @@ def test_later_fields_are_shown_when_present(qa: TrackingQA) -> None:
     assert "time offset estimated from 3 poses only" in text
     assert "a 2.5 s gap in the frames at t = 40 s (frame_gap)" in text
     assert "analysis_s" in text and "0.42" in text
-    assert "ab" * 32 in text  # a stored hash is shown as it is
+    # The hash printed is the document's own, recomputed; never the one it claims.
+    assert "ab" * 32 not in text and document_sha256(doc) in text
     assert "✖ untracked" in text
     flat = " ".join(text.split())  # a table cell may wrap
     assert "0.235 [0.123, 0.346]" in flat and "0.057 [0.012, 0.099]" in flat

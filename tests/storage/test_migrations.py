@@ -131,7 +131,8 @@ def test_0002_chains_existing_events_demotes_duplicate_currents_and_downgrades(
     concurrent re-analyses left them) is chained, hashed and repaired by the upgrade."""
     from alembic import command
 
-    from app.storage.audit import document_sha256, verify_audit_log
+    from app.records import document_sha256
+    from app.storage.audit import verify_audit_log
     from app.storage.migrations import alembic_config
     from app.storage.models import AnalysisResult
 

@@ -22,8 +22,9 @@ from sqlalchemy import select, text
 from sqlalchemy.engine import make_url
 from sqlalchemy.exc import DBAPIError
 
+from app.records import document_sha256
 from app.storage import repository as repo
-from app.storage.audit import document_sha256, event_hash, verify_audit_log
+from app.storage.audit import event_hash, verify_audit_log
 from app.storage.engine import Database
 from app.storage.hooks import ImmutableRowError
 from app.storage.migrations import init_db

@@ -43,8 +43,8 @@ def _record(
         raise ApiError(409, str(exc), "locked") from None
     except repo.NoResultError as exc:
         raise ApiError(409, str(exc), "no_result") from None
-    except repo.ConflictError as exc:
-        raise ApiError(409, str(exc), "conflict") from None
+    except repo.ConflictError as exc:  # and NotIntactError, "not_intact"
+        raise ApiError(409, str(exc), exc.code) from None
     except repo.InvalidError as exc:
         raise ApiError(422, str(exc), "validation_error") from None
     db.commit()
@@ -114,9 +114,6 @@ def session_report(session_id: Id, request: Request, db: DbSession, _: Viewer) -
     records = [r for r in repo.list_reviews(db, session_id) if r.result_id == res.id]
     settings = getattr(request.app.state, "settings", None)
     document = dict(res.document)
-    stored_hash = getattr(res, "content_sha256", None)
-    if stored_hash and "content_sha256" not in document:
-        document["content_sha256"] = stored_hash
     ctx = ReportContext(
         site=getattr(settings, "site_name", "") or "",
         device=device.name if device else f"device {sess.device_id}",

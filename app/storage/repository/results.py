@@ -21,7 +21,8 @@ from sqlalchemy.orm import Session
 from app import __version__
 from app.core.jsonsafe import plain_json
 from app.core.vocab import AXES, VerdictStatus
-from app.storage.audit import audit, document_sha256
+from app.records import canonical_json, document_sha256
+from app.storage.audit import audit
 from app.storage.jsoncodec import SURROGATE_ESCAPE_RE, safe_json_loads
 from app.storage.models import (
     AnalysisResult,
@@ -217,7 +218,7 @@ def _stored_version(
 
 
 def _canonical(value: Any) -> str:
-    return json.dumps(plain_json(value), sort_keys=True, separators=(",", ":"))
+    return canonical_json(plain_json(value))
 
 
 def _result_pose(p: dict[str, Any]) -> ResultPose:

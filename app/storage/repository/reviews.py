@@ -9,6 +9,10 @@ has no result), so a re-analysis, which makes a new current result, needs its ow
   unique index allows one sign-off per result).
 * ``comment`` records may be appended at any time, before or after the sign-off; no
   record is ever edited or deleted.
+* A sign-off records the SHA-256 of the document as it is (recomputed, never the hash the
+  document carries), and is refused when that is not the result's recorded hash
+  (:func:`app.records.document_fault`): a document edited behind the database's back is
+  not signed.
 * Approving your own work (you ran the session, or produced its current result by a
   re-analysis) needs the user's ``may_approve_own`` flag, off by default. Rejecting is
   always allowed: it only asks for another look.
@@ -29,7 +33,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from app.core.text import check_text
-from app.reports import document_sha256
+from app.records import document_fault, document_sha256
 from app.storage.audit import audit
 from app.storage.models import (
     AnalysisResult,
@@ -61,6 +65,13 @@ class LockedError(ConflictError):
 
 class NoResultError(ConflictError):
     """The session has no result to review (409)."""
+
+
+class NotIntactError(ConflictError):
+    """The result's document does not match its recorded content hash (409): a signature
+    would cover content nobody can vouch for."""
+
+    code = "not_intact"
 
 
 @dataclass(frozen=True)
@@ -206,7 +217,15 @@ def add_review(
             f"(result {res.id} is); reload and review that one"
         )
     own = is_own_work(sess, res, user)
+    content_sha256 = document_sha256(res.document)
     if decision in SIGNOFF_DECISIONS:
+        fault = document_fault(res.document, res.content_sha256)
+        if fault is not None:
+            raise NotIntactError(
+                f"result {res.id} of session {session_id} {fault}: its document does not "
+                "match its record, so it cannot be signed (trackqa audit verify checks "
+                "every record)"
+            )
         done = signoff(s, res.id)
         if done is not None:
             raise LockedError(
@@ -229,7 +248,7 @@ def add_review(
         decision=decision,
         comment=comment,
         own_work=own,
-        result_sha256=document_sha256(res.document),
+        result_sha256=content_sha256,
         at=utcnow(),
     )
     try:
