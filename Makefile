@@ -32,10 +32,12 @@ $(STAMP): uv.lock pyproject.toml | $(UV)
 run: $(STAMP)
 	$(BIN)/trackqa serve --demo
 
+# lint-imports: the layer table of docs/architecture.md and "no import circles" ([tool.importlinter]).
 lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 	$(BIN)/mypy
+	$(BIN)/lint-imports --no-logo
 
 format: $(STAMP)
 	$(BIN)/ruff format .
@@ -98,4 +100,4 @@ bench: $(STAMP)
 	$(BIN)/python -m bench
 
 clean:
-	rm -rf $(VENV) $(TOOLS) $(LOWEST) .pytest_cache .ruff_cache .mypy_cache .hypothesis build dist
+	rm -rf $(VENV) $(TOOLS) $(LOWEST) .pytest_cache .ruff_cache .mypy_cache .import_linter_cache .hypothesis build dist
