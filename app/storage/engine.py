@@ -26,7 +26,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from sqlalchemy import Engine, create_engine, event
+from sqlalchemy import Engine, create_engine, event, text
 from sqlalchemy.engine import CursorResult, make_url
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -154,6 +154,15 @@ class Database:
         """A session in a transaction: committed on success, rolled back on an exception."""
         with self.sessionmaker.begin() as s:
             yield s
+
+    def reachable(self) -> bool:
+        """Whether the database answers a trivial query now (a health probe: never raises)."""
+        try:
+            with self.session() as s:
+                s.execute(text("SELECT 1"))
+        except Exception:  # reported, not raised: a probe answers even when the DB is down
+            return False
+        return True
 
     def dispose(self) -> None:
         self.engine.dispose()

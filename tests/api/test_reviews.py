@@ -325,6 +325,34 @@ def test_the_review_filter_and_sessions_without_a_result(
     assert _review(api, 99999, "physicist", "approve").status_code == 404
 
 
+def test_the_source_and_verdict_filters_take_their_vocabularies_only(
+    api: Api, recording: SimulatedSession
+) -> None:
+    sid = _session(api, recording)
+    verdict = api.get(f"{S}/{sid}", "viewer").json()["verdict"]
+    assert verdict in ("ok", "tolerance", "action")
+
+    def listed(query: str) -> set[int]:
+        r = api.get(f"{S}?{query}&limit=500", "viewer")
+        assert r.status_code == 200, r.text
+        return {x["id"] for x in r.json()["items"]}
+
+    assert sid in listed("source=import") and sid not in listed("source=acquisition")
+    assert sid in listed(f"verdict={verdict}")
+    assert all(
+        sid not in listed(f"verdict={v}") for v in ("ok", "tolerance", "action") if v != verdict
+    )
+    for query, field, allowed in (
+        ("source=Import", "source", "'acquisition' or 'import'"),
+        ("source=import%0A", "source", "'acquisition' or 'import'"),
+        ("verdict=ok|action", "verdict", "'ok', 'tolerance' or 'action'"),
+        ("verdict=" + "x" * 5000, "verdict", "'ok', 'tolerance' or 'action'"),
+    ):
+        r = api.get(f"{S}?{query}", "viewer")
+        assert r.status_code == 422 and r.json()["code"] == "validation_error", (query, r.text)
+        assert field in r.json()["detail"] and allowed in r.json()["detail"], r.text
+
+
 def test_hostile_review_bodies_get_precise_422s(api: Api, recording: SimulatedSession) -> None:
     sid = _session(api, recording)
     url = f"{S}/{sid}/review"

@@ -7,27 +7,17 @@ from typing import Any
 import anyio
 import anyio.to_thread
 from fastapi import APIRouter, Request
-from sqlalchemy import text
 
 from app import __version__
 
 router = APIRouter(tags=["health"])
 
 
-def _database_ok(db: Any) -> bool:
-    try:
-        with db.session() as s:
-            s.execute(text("SELECT 1"))
-    except Exception:  # reported, not raised: health must answer even when the DB is down
-        return False
-    return True
-
-
 @router.get("/health", summary="Service and database status (no auth)")
 async def health(request: Request) -> dict[str, Any]:
     # Its own small thread limit: a burst of imports or reads cannot queue health behind it.
     limiter = getattr(request.app.state, "health_limiter", None)
-    db_ok = await anyio.to_thread.run_sync(_database_ok, request.app.state.db, limiter=limiter)
+    db_ok = await anyio.to_thread.run_sync(request.app.state.db.reachable, limiter=limiter)
     return {
         "status": "ok" if db_ok else "degraded",
         "version": __version__,

@@ -302,7 +302,7 @@ def _import(
     database = request.app.state.db
     fingerprint = _fingerprint(fmt, poses_file, frames_file, opts)
     with database.session() as db:
-        device = db.get(Device, device_id)
+        device = repo.find(db, Device, device_id)
         if device is None:
             raise not_found("device", device_id)
         if key is not None:
@@ -332,7 +332,7 @@ def _import(
         source_format=fmt,
     )
     with database.session() as db:
-        sess = db.get(QASession, outcome.session_id)
+        sess = repo.get(db, QASession, outcome.session_id)
         if not outcome.created:  # a concurrent retry with the same key stored it first
             return _replay(db, sess, fingerprint)
         body = session_out(db, [sess])[0]

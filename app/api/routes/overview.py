@@ -13,7 +13,6 @@ from zoneinfo import ZoneInfo
 
 from fastapi import APIRouter, Query, Request
 from fastapi.responses import JSONResponse
-from sqlalchemy import select
 
 from app.api.deps import DbSession, Viewer
 from app.api.routes.sessions import session_out
@@ -22,9 +21,8 @@ from app.core.schedule import local_date
 from app.core.vocab import DUE_WORST_FIRST, DueStatus, VerdictStatus
 from app.storage import repository as repo
 from app.storage import schedules as sched
-from app.storage.models import Device, QASession, utcnow
+from app.storage.models import Device, utcnow
 from app.storage.repository import unreviewed_count
-from app.storage.vocab import ACTIVE_STATUSES
 
 router = APIRouter(tags=["overview"])
 
@@ -52,10 +50,7 @@ def overview(
     ``action`` and ``tolerance`` (by their last completed verdict), ``running``, and
     ``unreviewed`` (sessions of those devices whose current result awaits sign-off)."""
     since = utcnow() - dt.timedelta(days=days)
-    q = select(Device).order_by(Device.name, Device.id).limit(MAX_LIMIT)
-    if active is not None:
-        q = q.where(Device.active == active)
-    devices = list(db.scalars(q))
+    devices: list[Device] = repo.list_devices(db, active=active, limit=MAX_LIMIT).items
     ids = [d.id for d in devices]
     latest = repo.latest_sessions(db, ids)
     latest_out = dict(zip(latest, session_out(db, list(latest.values())), strict=True))
@@ -65,14 +60,7 @@ def overview(
     # A retired device is not due: its due list stays empty and it counts in no summary.
     for item in sched.due_items(db, tz=tz, device_ids=ids):
         due[item.device_id].append(item.to_dict())
-    running: dict[int, QASession] = {}
-    if ids:
-        in_progress = (
-            select(QASession)
-            .where(QASession.device_id.in_(ids), QASession.status.in_(ACTIVE_STATUSES))
-            .order_by(QASession.created_at, QASession.id)
-        )
-        running = {r.device_id: r for r in db.scalars(in_progress)}  # the newest wins
+    running = repo.running_sessions(db, ids)
     running_out = dict(zip(running, session_out(db, list(running.values())), strict=True))
     # Every device listed (no filter, none cut off by the limit): no device join needed.
     every_device = active is None and len(devices) < MAX_LIMIT

@@ -24,6 +24,7 @@ from app.api.openapi import errors
 from app.api.schemas import Id
 from app.hardware.trackers.push import MAX_BUFFERED_FRAMES, PushHub
 from app.importers.push import MAX_FRAMES
+from app.storage import repository as repo
 from app.storage.audit import audit
 from app.storage.models import Device
 
@@ -93,7 +94,7 @@ async def push_frames(
     from app.importers.push import parse_push_batch
 
     received_at_s = time.time()
-    device = db.get(Device, device_id)
+    device = repo.find(db, Device, device_id)
     if device is None:
         raise not_found("device", device_id)
     raw = await request.body()

@@ -108,9 +108,11 @@ def session_report(session_id: Id, request: Request, db: DbSession, _: Viewer) -
         raise ApiError(
             404, f"session {session_id} has no result yet (status {sess.status})", "no_result"
         )
-    device = db.get(Device, sess.device_id)
-    phantom = db.get(Phantom, sess.phantom_id) if sess.phantom_id is not None else None
-    operator = db.get(User, sess.requested_by_id) if sess.requested_by_id is not None else None
+    device = repo.find(db, Device, sess.device_id)
+    phantom = repo.find(db, Phantom, sess.phantom_id) if sess.phantom_id is not None else None
+    operator = (
+        repo.find(db, User, sess.requested_by_id) if sess.requested_by_id is not None else None
+    )
     records = [r for r in repo.list_reviews(db, session_id) if r.result_id == res.id]
     settings = getattr(request.app.state, "settings", None)
     document = dict(res.document)

@@ -231,7 +231,7 @@ def protocol_duration(
         raise ApiError(404, str(exc), "not_found") from None
     geometry = None
     if phantom_id is not None:
-        ph = db.get(Phantom, phantom_id)
+        ph = repo.find(db, Phantom, phantom_id)
         if ph is None:
             raise ApiError(422, f"phantom {phantom_id} does not exist", "validation_error")
         if ph.geometry:

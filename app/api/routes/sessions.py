@@ -15,7 +15,6 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Depends, Query, Request, Response
 from fastapi.responses import PlainTextResponse, StreamingResponse
 from fastapi.sse import EventSourceResponse, ServerSentEvent
-from sqlalchemy import select
 from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
@@ -40,9 +39,8 @@ from app.core.vocab import VerdictStatus
 from app.jobs.analysis import analyze_session
 from app.storage import repository as repo
 from app.storage.audit import audit
-from app.storage.models import AnalysisResult, Device, Phantom, QASession, User
-from app.storage.repository import review_states
-from app.storage.vocab import ACTIVE_STATUSES, Attachment, ReviewState, SessionStatus
+from app.storage.models import AnalysisResult, Device, Phantom, QASession
+from app.storage.vocab import ACTIVE_STATUSES, Attachment, ReviewState, SessionSource, SessionStatus
 
 router = APIRouter(prefix="/sessions", tags=["sessions"])
 
@@ -52,22 +50,10 @@ STATUS_CHECK_S = 5.0
 
 
 def session_out(db: Session, sessions: Sequence[QASession]) -> list[SessionOut]:
-    """Sessions with their current result's verdict, in one query for the whole page."""
-    ids = [s.id for s in sessions]
-    current: dict[int, tuple[int, str]] = {}
-    if ids:
-        rows = db.execute(
-            select(AnalysisResult.session_id, AnalysisResult.id, AnalysisResult.verdict_status)
-            .where(AnalysisResult.session_id.in_(ids), AnalysisResult.is_current.is_(True))
-            .order_by(AnalysisResult.id)
-        ).all()
-        current = {sid: (rid, verdict) for sid, rid, verdict in rows}
-    user_ids = {s.requested_by_id for s in sessions if s.requested_by_id is not None}
-    names: dict[int, str] = {}
-    if user_ids:
-        named = db.execute(select(User.id, User.name).where(User.id.in_(user_ids))).all()
-        names = {uid: name for uid, name in named}
-    reviewed = review_states(db, ids)
+    """Sessions with their current result's verdict, their requester and review state,
+    read for the whole page at once (:func:`repo.session_facts`)."""
+    facts = repo.session_facts(db, sessions)
+    current, names, reviewed = facts.current, facts.user_names, facts.reviews
     out = []
     for s in sessions:
         item = SessionOut.model_validate(s)
@@ -85,7 +71,7 @@ def session_out(db: Session, sessions: Sequence[QASession]) -> list[SessionOut]:
 
 
 def get_session_or_404(db: Session, session_id: int) -> QASession:
-    sess = db.get(QASession, session_id)
+    sess = repo.find(db, QASession, session_id)
     if sess is None:
         raise not_found("session", session_id)
     return sess
@@ -109,9 +95,9 @@ def create_session(body: SessionCreate, request: Request, db: DbSession, user: O
     """Queue an acquisition and its analysis; 409 while the phantom is busy."""
     from app.jobs.worker import PhantomBusyError
 
-    if db.get(Device, body.device_id) is None:
+    if repo.find(db, Device, body.device_id) is None:
         raise ApiError(422, f"device {body.device_id} does not exist", "validation_error")
-    phantom = db.get(Phantom, body.phantom_id)
+    phantom = repo.find(db, Phantom, body.phantom_id)
     if phantom is None:
         raise ApiError(422, f"phantom {body.phantom_id} does not exist", "validation_error")
     # Checked again: the allow-list may have shrunk since the phantom was registered. An
@@ -154,9 +140,9 @@ def list_sessions(
     device_id: Id | None = None,
     phantom_id: Id | None = None,
     status: Annotated[list[SessionStatus] | None, Query()] = None,
-    source: Annotated[str | None, Query(pattern="^(acquisition|import)$")] = None,
+    source: SessionSource | None = None,
     review: ReviewState | None = None,
-    verdict: Annotated[str | None, Query(pattern="^(ok|tolerance|action)$")] = None,
+    verdict: VerdictStatus | None = None,
     from_: Annotated[Timestamp | None, Query(alias="from")] = None,
     to: Timestamp | None = None,
     limit: Limit = 50,
@@ -323,7 +309,7 @@ def result_history(session_id: Id, db: DbSession, _: Viewer) -> Any:
     summary="One analysis",
 )
 def get_one_result(session_id: Id, result_id: Id, db: DbSession, _: Viewer) -> AnalysisResult:
-    res = db.get(AnalysisResult, result_id)
+    res = repo.find(db, AnalysisResult, result_id)
     if res is None or res.session_id != session_id:
         raise not_found(f"result of session {session_id}", result_id)
     return res
@@ -378,40 +364,17 @@ def _csv_headers(filename: str) -> dict[str, str]:
     return {"Content-Disposition": f'attachment; filename="{filename}"'}
 
 
-def _frame_blocks(db: Session, session_id: int) -> tuple[list[int], tuple[str, ...]]:
-    """The session's raw blocks in order, and the optional columns all of them hold.
-
-    Only each blob's header is read here (``substr``), never the frames themselves.
-    """
-    from sqlalchemy import func
-
-    from app.storage.models import PoseBlock
-    from app.storage.rawcodec import HEADER_BYTES, optional_columns
-
-    rows = db.execute(
-        select(PoseBlock.id, PoseBlock.n_frames, func.substr(PoseBlock.frames, 1, HEADER_BYTES))
-        .where(PoseBlock.session_id == session_id)
-        .order_by(PoseBlock.index)
-    ).all()
-    # as FrameSet.concatenate: a provenance column survives only if every part has it
-    present = [set(optional_columns(bytes(head))) for _, n, head in rows if n]
-    common = set.intersection(*present) if present else set()
-    return [bid for bid, _, _ in rows], tuple(sorted(common))
-
-
 def _frames_csv_stream(database: Any, block_ids: list[int], optional: tuple[str, ...]) -> Any:
     """``frames.csv`` one raw block at a time: memory does not grow with the session."""
     from app.importers.csvfiles import frames_csv_columns, frames_csv_rows
-    from app.storage.models import PoseBlock
-    from app.storage.rawcodec import decode_frames
 
     yield (",".join(frames_csv_columns(optional)) + "\n").encode()
     for bid in block_ids:
         with database.session() as db:
-            blob = db.scalar(select(PoseBlock.frames).where(PoseBlock.id == bid))
-        if blob is None:
+            frames = repo.block_frames(db, bid)
+        if frames is None:
             continue
-        for chunk in frames_csv_rows(decode_frames(blob), optional):
+        for chunk in frames_csv_rows(frames, optional):
             yield chunk.encode()
 
 
@@ -423,7 +386,7 @@ def _frames_csv_stream(database: Any, block_ids: list[int], optional: tuple[str,
 )
 def export_frames(session_id: Id, request: Request, db: DbSession, _: Viewer) -> StreamingResponse:
     get_session_or_404(db, session_id)
-    block_ids, optional = _frame_blocks(db, session_id)
+    block_ids, optional = repo.frame_blocks(db, session_id)
     db.close()  # give the connection back: each block is read with a connection of its own
     return StreamingResponse(
         _frames_csv_stream(request.app.state.db, block_ids, optional),

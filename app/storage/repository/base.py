@@ -48,6 +48,11 @@ class InvalidError(RepositoryError, ValueError):
     pass
 
 
+def find(s: Session, model: type[M], id_: int) -> M | None:
+    """The row of ``model`` with primary key ``id_``, or None."""
+    return s.get(model, id_)
+
+
 def get(s: Session, model: type[M], id_: int) -> M:
     """The row of ``model`` with primary key ``id_``, or :class:`NotFoundError`."""
     obj = s.get(model, id_)

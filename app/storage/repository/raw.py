@@ -18,7 +18,7 @@ from app.storage.models import (
     PoseBlock,
     QASession,
 )
-from app.storage.rawcodec import decode_frames, encode_frames
+from app.storage.rawcodec import HEADER_BYTES, decode_frames, encode_frames, optional_columns
 from app.storage.repository.base import ConflictError, InvalidError, _nan, _opt_float, _six, get
 
 if TYPE_CHECKING:
@@ -150,6 +150,29 @@ def raw_size_bytes(s: Session, session_id: int) -> int:
         select(func.sum(func.length(PoseBlock.frames))).where(PoseBlock.session_id == session_id)
     )
     return int(total or 0)
+
+
+def frame_blocks(s: Session, session_id: int) -> tuple[list[int], tuple[str, ...]]:
+    """A session's raw block ids in order, and the optional frame columns all of them hold.
+
+    Only each blob's header is read (``substr``), never the frames themselves: a caller
+    streams the frames a block at a time (:func:`block_frames`).
+    """
+    rows = s.execute(
+        select(PoseBlock.id, PoseBlock.n_frames, func.substr(PoseBlock.frames, 1, HEADER_BYTES))
+        .where(PoseBlock.session_id == session_id)
+        .order_by(PoseBlock.index)
+    ).all()
+    # as FrameSet.concatenate: a provenance column survives only if every part has it
+    present = [set(optional_columns(bytes(head))) for _, n, head in rows if n]
+    common = set.intersection(*present) if present else set()
+    return [bid for bid, _, _ in rows], tuple(sorted(common))
+
+
+def block_frames(s: Session, block_id: int) -> FrameSet | None:
+    """The frames of one raw block, or None when there is no such block."""
+    blob = s.scalar(select(PoseBlock.frames).where(PoseBlock.id == block_id))
+    return None if blob is None else decode_frames(blob)
 
 
 def load_raw(s: Session, session_id: int) -> tuple[PoseTable, FrameSet]:

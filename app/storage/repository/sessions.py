@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import datetime as dt
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any
 
 from sqlalchemy import select
@@ -15,10 +16,11 @@ from app.storage.models import (
     AnalysisResult,
     Device,
     QASession,
+    User,
     utcnow,
 )
 from app.storage.repository.base import InvalidError, Page, get, in_window, page, where_given
-from app.storage.repository.reviews import review_condition
+from app.storage.repository.reviews import SessionReview, review_condition, review_states
 from app.storage.vocab import (
     ACTIVE_STATUSES,
     TERMINAL_STATUSES,
@@ -147,6 +149,51 @@ def list_sessions(
             .exists()
         )  # fmt: skip
     return page(s, q, QASession.created_at.desc(), limit, offset, tiebreak=QASession.id.desc())
+
+
+@dataclass(frozen=True)
+class SessionFacts:
+    """What a list of sessions shows beside their own columns, read for the whole list."""
+
+    #: session id → (its current result's id, that result's verdict)
+    current: dict[int, tuple[int, str]]
+    #: user id → name, for the users who requested the sessions
+    user_names: dict[int, str]
+    #: session id → its review state (sessions with a current result)
+    reviews: dict[int, SessionReview]
+
+
+def session_facts(s: Session, sessions: Sequence[QASession]) -> SessionFacts:
+    """The current results, requesters and review states of ``sessions``, in three queries
+    whatever their number."""
+    ids = [x.id for x in sessions]
+    current: dict[int, tuple[int, str]] = {}
+    if ids:
+        rows = s.execute(
+            select(AnalysisResult.session_id, AnalysisResult.id, AnalysisResult.verdict_status)
+            .where(AnalysisResult.session_id.in_(ids), AnalysisResult.is_current.is_(True))
+            .order_by(AnalysisResult.id)
+        ).all()
+        current = {sid: (rid, verdict) for sid, rid, verdict in rows}
+    user_ids = {x.requested_by_id for x in sessions if x.requested_by_id is not None}
+    names: dict[int, str] = {}
+    if user_ids:
+        named = s.execute(select(User.id, User.name).where(User.id.in_(user_ids))).all()
+        names = {uid: name for uid, name in named}
+    return SessionFacts(current=current, user_names=names, reviews=review_states(s, ids))
+
+
+def running_sessions(s: Session, device_ids: Sequence[int]) -> dict[int, QASession]:
+    """Each device's newest queued, running or analyzing session (devices without one are
+    left out)."""
+    if not device_ids:
+        return {}
+    q = (
+        select(QASession)
+        .where(QASession.device_id.in_(list(device_ids)), QASession.status.in_(ACTIVE_STATUSES))
+        .order_by(QASession.created_at, QASession.id)
+    )
+    return {r.device_id: r for r in s.scalars(q)}  # the newest wins
 
 
 def active_session_on_phantom(s: Session, phantom_id: int) -> QASession | None:
