@@ -18,7 +18,7 @@ from pathlib import Path
 from sqlalchemy import select
 
 from app.api.tokens import issue_agent_token
-from app.storage.db import Database, resolve_url
+from app.storage.engine import Database, resolve_url
 from app.storage.models import Device, Phantom
 
 token_file = Path(sys.argv[1])

@@ -13,7 +13,7 @@ import time
 
 from sqlalchemy import text
 
-from app.storage.db import make_engine, resolve_url
+from app.storage.engine import make_engine, resolve_url
 
 deadline = time.monotonic() + float(sys.argv[1])
 engine = make_engine(resolve_url())

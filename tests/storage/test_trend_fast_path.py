@@ -1,6 +1,6 @@
 """The trend answer is exactly that of a straightforward implementation, on both engines.
 
-``app.storage.trends.drift_trend`` reads its points with its own query, writes the charts'
+``repo.drift_trend`` reads its points with its own query, writes the charts'
 results into them from lists and runs the EWMA as a linear filter. The reference below is
 the plain way: ``repository.trends`` for the points, and the three charts as loops over the
 textbook recursions. Over a seeded random history of 2,000 sessions with a drift, a few

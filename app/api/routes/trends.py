@@ -1,5 +1,5 @@
 """``GET /api/v1/devices/{id}/trends``: one metric of a device's results over time, with a
-baseline, control limits and a drift flag per point (``app.storage.trends``); several
+baseline, control limits and a drift flag per point (``repo.drift_trend``); several
 metrics' answers in one request (``/trends/batch``), the CSV export and the list of metric
 names.
 

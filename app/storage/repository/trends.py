@@ -211,7 +211,7 @@ def trend_rows(
     include_not_current: bool = False,
 ) -> Iterator[TrendRow]:
     """The rows of a trend (``m``, ``unit`` from :func:`check_metric`), oldest first:
-    what :func:`trends` and ``app.storage.trends.drift_trend`` build their points from.
+    what :func:`trends` and :func:`.drift.drift_trend` build their points from.
 
     A generator over the cursor: a ten-year trend is thousands of rows, and holding each
     as a database row and a tuple beside the caller's point kept them alive through the
