@@ -18,12 +18,13 @@ from pathlib import Path
 from sqlalchemy import select
 
 from app.api.tokens import issue_agent_token
+from app.settings import database_url
 from app.storage.engine import Database, resolve_url
 from app.storage.models import Device, Phantom
 
 token_file = Path(sys.argv[1])
 name = os.environ["TRACKQA_AGENT_PHANTOM"]
-db = Database(resolve_url())
+db = Database(resolve_url(database_url()))
 with db.session() as s:
     ph = s.scalars(select(Phantom).where(Phantom.name == name)).first()
     if ph is None:

@@ -13,10 +13,11 @@ import time
 
 from sqlalchemy import text
 
+from app.settings import database_url
 from app.storage.engine import make_engine, resolve_url
 
 deadline = time.monotonic() + float(sys.argv[1])
-engine = make_engine(resolve_url())
+engine = make_engine(resolve_url(database_url()))
 last = None
 while True:
     try:

@@ -233,3 +233,36 @@ def test_an_installation_without_its_migrations_says_so(installed: Installed) ->
     assert proc.returncode == 2
     assert "migrations files are missing from this installation" in proc.stderr
     assert "reinstall the trackqa wheel" in proc.stderr
+
+
+def _heredoc(script: Path) -> str:
+    """The Python a container start script runs (``python - ... <<'PY'`` ... ``PY``)."""
+    lines = script.read_text(encoding="utf-8").splitlines()
+    start = next(i for i, line in enumerate(lines) if line.endswith("<<'PY'"))
+    end = lines.index("PY", start + 1)
+    return "\n".join(lines[start + 1 : end]) + "\n"
+
+
+@pytest.mark.parametrize("name", ["prestart.sh", "agent-init.sh"])
+def test_the_container_scripts_python_imports_what_exists(name: str) -> None:
+    import ast
+    import importlib
+
+    for node in ast.walk(ast.parse(_heredoc(REPO / "docker" / name))):
+        if isinstance(node, ast.ImportFrom) and (node.module or "").startswith("app"):
+            module = importlib.import_module(node.module or "")
+            for alias in node.names:
+                assert hasattr(module, alias.name), f"{name}: {node.module}.{alias.name}"
+
+
+def test_the_container_waits_for_the_configured_database(tmp_path: Path) -> None:
+    env = {**os.environ, "TRACKQA_DATABASE_URL": f"sqlite:///{tmp_path / 'up.db'}"}
+    r = subprocess.run(
+        [sys.executable, "-", "5"],
+        input=_heredoc(REPO / "docker" / "prestart.sh"),
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=60,
+    )
+    assert r.returncode == 0 and "database is up" in r.stdout, r.stdout + r.stderr
