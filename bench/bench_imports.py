@@ -39,7 +39,8 @@ GOAL_FRAMES_PER_S = 300_000
 
 def _seed(url: str, n_devices: int) -> tuple[str, list[int]]:
     from app.api.tokens import issue_token
-    from app.storage.db import Database, init_db
+    from app.storage.engine import Database
+    from app.storage.migrations import init_db
     from app.storage.models import Device, User
 
     init_db(url)
@@ -224,9 +225,9 @@ def run() -> None:
 
 def _split(tmp: Path) -> None:
     """CPU seconds of an import's parts, in this process (see the module docstring)."""
-    from app.core.analysis import TrackingQA
     from app.importers import import_frames
     from app.importers.csvfiles import parse_frames_csv_file, parse_poses_csv
+    from app.qa import TrackingQA
     from app.storage.rawcodec import encode_frames
     from app.storage.repository.raw import split_frames, take_frames
 

@@ -9,7 +9,7 @@
 * Import throughput in frames/s: a ``paper-2016`` recording through
   ``POST /devices/{id}/imports`` (CSV parse, storage, analysis), and through
   ``import_session`` directly.
-* The drift charts of a year-long and of the ten-year trend (``app.storage.trends``)
+* The drift charts of a year-long and of the ten-year trend (``repo.drift_trend``)
   against the plain year-long trend (``repository.trends``) on the same history, as
   ratios; the ten-year trend's HTTP latency beside the year-long one's.
 * The demo backfill of ``trackqa serve --demo`` (3 devices × about 60 days), on SQLite.
@@ -48,9 +48,9 @@ def _percentiles(samples_s: list[float]) -> dict[str, float]:
 
 def _daily_summary_template() -> tuple[dict[str, Any], dict[str, Any]]:
     """A real daily-quick result document and its summary, to vary per day."""
-    from app.core.analysis import TrackingQA
     from app.core.protocols import get_protocol
     from app.core.simulator import simulate_session
+    from app.qa import TrackingQA
     from app.storage.repository import summarize
 
     sim = simulate_session(get_protocol("daily-quick"), "polaris-like", seed=1)
@@ -177,7 +177,8 @@ def _db_sizes(db: Any, tmp: Path) -> dict[str, float]:
 
     from sqlalchemy.engine import make_url
 
-    from app.storage.db import Database, init_db
+    from app.storage.engine import Database
+    from app.storage.migrations import init_db
 
     def vacuumed(url: str) -> int:
         path = str(make_url(url).database)
@@ -244,7 +245,8 @@ def run() -> dict[str, Any]:
     from app.importers.csvfiles import frames_csv_text, poses_csv_text
     from app.jobs.worker import import_session
     from app.settings import Settings
-    from app.storage.db import Database, init_db
+    from app.storage.engine import Database
+    from app.storage.migrations import init_db
     from app.storage.models import User
 
     out: dict[str, Any] = {}
@@ -282,7 +284,7 @@ def run() -> dict[str, Any]:
         # The drift charts against the plain trend, same data, same run: a year shown out
         # of ten years of history (the charts read the earlier nine as ids and values).
         from app.storage import repository as repo
-        from app.storage.trends import drift_trend
+        from app.storage.repository import drift_trend
 
         # As the server does once started (app.api._freeze_startup_objects): what the
         # set-up made stays out of the collector's passes, so they time the request alone.

@@ -23,10 +23,10 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from app.cli import main
-from app.core.analysis import TrackingQA
 from app.core.data import FrameSet, PoseTable
 from app.core.vocab import AXES
 from app.importers.csvfiles import read_frames_csv, read_poses_csv
+from app.qa import TrackingQA
 
 SPEED = 20.0
 TRACKER_SEED = 8

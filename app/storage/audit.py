@@ -1,12 +1,13 @@
 """The audit log: one writer, a hash chain, and its verification.
 
 Every event is written by :func:`audit` (the only writer). An event is not inserted when
-:func:`audit` is called but when its transaction commits: :func:`_seal_pending` runs in
-``before_commit``, flushes everything else first, then takes the chain lock, reads the
+:func:`audit` is called but when its transaction commits: :func:`seal_pending` runs in
+``before_commit`` (installed on the project's sessionmaker by :mod:`app.storage.hooks`),
+flushes everything else first, then takes the chain lock, reads the
 last event's hash and inserts the pending events with
 
 * ``prev_hash``: the previous event's ``hash`` (NULL for the first event);
-* ``hash``: SHA-256 of the canonical JSON (:func:`canonical_json`) of the event's id,
+* ``hash``: SHA-256 of the canonical JSON (:func:`app.records.canonical_json`) of the event's id,
   time, user, action, entity, entity id, detail and ``prev_hash``.
 
 The chain lock is taken last, after every other lock of the transaction, so it cannot be
@@ -25,32 +26,21 @@ QA record, a ticket) to anchor it.
 from __future__ import annotations
 
 import datetime as dt
-import hashlib
-import json
 from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any
 
-from sqlalchemy import event, select, text
+from sqlalchemy import select, text
 from sqlalchemy.orm import Session
 
 from app.core.jsonsafe import plain_json
+from app.records import canonical_json, sha256_hex
 from app.storage.models import AuditEvent, utcnow
 
 #: ``Session.info`` key of the events waiting for their transaction to commit.
 _PENDING = "trackqa.audit_pending"
 #: The advisory lock that serialises audit writers on PostgreSQL ("tqaaudit" in ASCII).
 AUDIT_LOCK_KEY = 0x7471_6161_7564_6974
-
-
-def canonical_json(value: Any) -> str:
-    """The one JSON text of ``value`` that is hashed: sorted keys, no spaces, ASCII only."""
-    return json.dumps(value, sort_keys=True, separators=(",", ":"), ensure_ascii=True,
-                      allow_nan=False)  # fmt: skip
-
-
-def sha256_hex(value: Any) -> str:
-    return hashlib.sha256(canonical_json(value).encode("ascii")).hexdigest()
 
 
 def _time_text(at: dt.datetime) -> str:
@@ -75,12 +65,6 @@ def event_content(ev: AuditEvent) -> dict[str, Any]:
 
 def event_hash(ev: AuditEvent) -> str:
     return sha256_hex(event_content(ev))
-
-
-def document_sha256(document: dict[str, Any]) -> str:
-    """The content hash of a result document: SHA-256 of its canonical JSON without the
-    ``content_sha256`` key itself."""
-    return sha256_hex({k: v for k, v in document.items() if k != "content_sha256"})
 
 
 # --------------------------------------------------------------------------- the writer
@@ -115,7 +99,7 @@ def audit(
     return ev
 
 
-def _take_unsealed(session: Session) -> None:
+def collect_added_events(session: Session, *_: Any) -> None:
     """``before_flush``: an AuditEvent added directly (``s.add``) waits for the commit too."""
     for obj in list(session.new):
         if isinstance(obj, AuditEvent) and obj.hash is None:
@@ -156,7 +140,7 @@ def _next_ids(session: Session, n: int, last_id: int) -> list[int]:
     return list(range(last_id + 1, last_id + n + 1))
 
 
-def _seal_pending(session: Session) -> None:
+def seal_pending(session: Session) -> None:
     """``before_commit``: insert the transaction's events at the end of the chain."""
     # Every other change first (this also collects events added with ``s.add``): the chain
     # lock must be the last lock the transaction takes.
@@ -177,13 +161,8 @@ def _seal_pending(session: Session) -> None:
     session.flush()
 
 
-def _drop_pending(session: Session, *_: Any) -> None:
+def drop_pending(session: Session, *_: Any) -> None:
     session.info.pop(_PENDING, None)
-
-
-event.listen(Session, "before_flush", lambda s, *_: _take_unsealed(s))
-event.listen(Session, "before_commit", _seal_pending)
-event.listen(Session, "after_rollback", _drop_pending)
 
 
 # --------------------------------------------------------------------------- verification

@@ -28,7 +28,7 @@ from sqlalchemy import delete, func, select, update
 from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.orm import Session
 
-from app.storage.db import affected_rows
+from app.storage.engine import affected_rows
 from app.storage.models import (
     PoseBlock,
     QASession,

@@ -14,7 +14,7 @@ from sqlalchemy import select
 from app.core.vocab import FRAME_STATUSES
 from app.jobs.worker import SessionWorker
 from app.storage import repository as repo
-from app.storage.db import Database
+from app.storage.engine import Database
 from app.storage.models import AuditEvent, QASession
 from tests.db_factories import add_device, add_phantom
 from tests.ndi_session import (

@@ -15,7 +15,7 @@ from app.core.protocols import get_protocol
 from app.core.simulator import simulate_session
 from app.jobs.analysis import analyze_session
 from app.storage import repository as repo
-from app.storage.db import Database
+from app.storage.engine import Database
 from app.storage.models import AnalysisResult, ProtocolVersion, ResultPose
 from tests.db_factories import SRS_SNAPSHOT, add_device, add_phantom, fake_document
 from tests.storage.test_rawcodec import assert_bit_exact
@@ -376,9 +376,9 @@ def test_results_stored_under_schema_1_stay_readable_and_keep_their_verdict(
     """A result judged by the previous software (schema 1, srs v1: 30 % dropout was 'lost
     tracking', action) is stored as it was; re-analysing with today's software (schema 2,
     srs v2: dropout is availability, judged apart) adds a result and leaves it alone."""
-    from app.core.analysis import SCHEMA, TrackingQA
     from app.core.simulator import TrackerPreset
     from app.core.tolerances import SRS_V1
+    from app.qa import SCHEMA, TrackingQA
 
     preset = TrackerPreset(
         name="dropout", kind="ir", frame_rate_hz=8.0, position_noise_mm=(0.03,) * 3,

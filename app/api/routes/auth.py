@@ -21,7 +21,7 @@ from app.api.tokens import issue_token
 from app.resources import installed_command
 from app.storage import users as store
 from app.storage.audit import audit
-from app.storage.db import affected_rows
+from app.storage.engine import affected_rows
 from app.storage.models import ApiToken, User, utcnow
 
 router = APIRouter(prefix="/auth", tags=["auth"])
